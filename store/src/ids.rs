@@ -1,0 +1,280 @@
+//! Identifiers and small value types parsed at the edge, so the rest of the code cannot hold bad states.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, StoreError};
+
+/// An episode identifier: 1 to 128 characters of `[A-Za-z0-9._-]`, not starting with `.`.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct EpisodeId(String);
+
+impl EpisodeId {
+    /// Parses an episode id.
+    pub fn new(raw: impl Into<String>) -> Result<Self> {
+        let raw = raw.into();
+        let ok_chars = raw
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+        if raw.is_empty() || raw.len() > 128 || !ok_chars || raw.starts_with('.') {
+            return Err(StoreError::invalid(
+                "episode_id",
+                "1-128 characters of [A-Za-z0-9._-], not starting with '.'",
+                raw,
+            ));
+        }
+        Ok(EpisodeId(raw))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for EpisodeId {
+    type Error = StoreError;
+    fn try_from(value: String) -> Result<Self> {
+        EpisodeId::new(value)
+    }
+}
+
+impl From<EpisodeId> for String {
+    fn from(value: EpisodeId) -> Self {
+        value.0
+    }
+}
+
+impl FromStr for EpisodeId {
+    type Err = StoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        EpisodeId::new(s)
+    }
+}
+
+impl fmt::Display for EpisodeId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// Index of a frame within its episode (0-based, on the episode's frame clock).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct FrameIndex(pub u32);
+
+impl fmt::Display for FrameIndex {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
+
+/// The collection system a demonstration was recorded with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub enum CollectionSystem {
+    /// TacUMI handheld gripper: Vive tracker, Xense tactile sensors, LeRobot v3 recordings.
+    #[serde(rename = "tacumi")]
+    TacUmi,
+    /// SLAM-based UMI (GoPro + ORB-SLAM3), replay buffer and camera trajectories.
+    #[serde(rename = "slam-umi")]
+    SlamUmi,
+    /// VR teleoperation recorded as ROS 2 MCAP bags.
+    #[serde(rename = "vr-teleop")]
+    VrTeleop,
+}
+
+impl CollectionSystem {
+    pub const ALL: [CollectionSystem; 3] = [
+        CollectionSystem::TacUmi,
+        CollectionSystem::SlamUmi,
+        CollectionSystem::VrTeleop,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CollectionSystem::TacUmi => "tacumi",
+            CollectionSystem::SlamUmi => "slam-umi",
+            CollectionSystem::VrTeleop => "vr-teleop",
+        }
+    }
+}
+
+impl FromStr for CollectionSystem {
+    type Err = StoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        CollectionSystem::ALL
+            .into_iter()
+            .find(|system| system.as_str() == s)
+            .ok_or_else(|| StoreError::invalid("system", "one of tacumi, slam-umi, vr-teleop", s))
+    }
+}
+
+impl fmt::Display for CollectionSystem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How a frame's pose came to be: measured, filled in by interpolation, or not known at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackingState {
+    Ok = 0,
+    Interpolated = 1,
+    Lost = 2,
+}
+
+impl TrackingState {
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
+    pub fn from_code(code: u8) -> Result<Self> {
+        match code {
+            0 => Ok(TrackingState::Ok),
+            1 => Ok(TrackingState::Interpolated),
+            2 => Ok(TrackingState::Lost),
+            other => Err(StoreError::invalid(
+                "tracking",
+                "0 (ok), 1 (interpolated) or 2 (lost)",
+                other.to_string(),
+            )),
+        }
+    }
+}
+
+/// Name of a media stream (`wrist_cam`, `left_tactile`, ...): 1-64 characters of `[a-z0-9_]`.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct StreamName(String);
+
+impl StreamName {
+    pub fn new(raw: impl Into<String>) -> Result<Self> {
+        let raw = raw.into();
+        let ok = !raw.is_empty()
+            && raw.len() <= 64
+            && raw
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+        if !ok {
+            return Err(StoreError::invalid("stream", "1-64 characters of [a-z0-9_]", raw));
+        }
+        Ok(StreamName(raw))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for StreamName {
+    type Error = StoreError;
+    fn try_from(value: String) -> Result<Self> {
+        StreamName::new(value)
+    }
+}
+
+impl From<StreamName> for String {
+    fn from(value: StreamName) -> Self {
+        value.0
+    }
+}
+
+impl fmt::Display for StreamName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// A table of the store: `episodes`, `frames`, or the media table of one stream.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum TableName {
+    Episodes,
+    Frames,
+    Media(StreamName),
+}
+
+impl TableName {
+    /// The name used in manifests and as the data folder: `episodes`, `frames`, `media.<stream>`.
+    pub fn as_string(&self) -> String {
+        match self {
+            TableName::Episodes => "episodes".to_owned(),
+            TableName::Frames => "frames".to_owned(),
+            TableName::Media(stream) => format!("media.{stream}"),
+        }
+    }
+
+    pub fn parse(raw: &str) -> Result<Self> {
+        match raw {
+            "episodes" => Ok(TableName::Episodes),
+            "frames" => Ok(TableName::Frames),
+            other => match other.strip_prefix("media.") {
+                Some(stream) => Ok(TableName::Media(StreamName::new(stream)?)),
+                None => Err(StoreError::invalid(
+                    "table",
+                    "episodes, frames or media.<stream>",
+                    other,
+                )),
+            },
+        }
+    }
+}
+
+impl fmt::Display for TableName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.as_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn episode_id_rejects_path_tricks() {
+        for bad in ["", "../x", "a/b", ".hidden", "a b", &"x".repeat(129)] {
+            let err = EpisodeId::new(bad).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(err.contains("invalid episode_id"), "{bad:?} gave {err:?}");
+        }
+        assert_eq!(
+            EpisodeId::new("tacumi-0a1b-007").map(String::from).ok().as_deref(),
+            Some("tacumi-0a1b-007")
+        );
+    }
+
+    #[test]
+    fn table_names_round_trip() {
+        for raw in ["episodes", "frames", "media.wrist_cam", "media.left_tactile"] {
+            let table = TableName::parse(raw).ok();
+            assert_eq!(table.map(|t| t.as_string()).as_deref(), Some(raw));
+        }
+        assert!(matches!(
+            TableName::parse("media.Wrist"),
+            Err(StoreError::InvalidValue { field: "stream", .. })
+        ));
+        assert!(matches!(
+            TableName::parse("poses"),
+            Err(StoreError::InvalidValue { field: "table", .. })
+        ));
+    }
+
+    #[test]
+    fn systems_parse_and_print() {
+        for system in CollectionSystem::ALL {
+            assert_eq!(system.as_str().parse::<CollectionSystem>().ok(), Some(system));
+        }
+        assert!("umi".parse::<CollectionSystem>().is_err());
+    }
+
+    proptest! {
+        #[test]
+        fn tracking_codes_round_trip(code in 0u8..=255) {
+            match TrackingState::from_code(code) {
+                Ok(state) => prop_assert_eq!(state.code(), code),
+                Err(_) => prop_assert!(code > 2),
+            }
+        }
+    }
+}

@@ -1,0 +1,66 @@
+//! The versioned columnar store of touchline: every demonstration as Arrow tables in
+//! Parquet files (`episodes`, `frames`, one `media.<stream>` table per camera or tactile
+//! sensor), behind manifests that make each commit one atomic create-if-absent.
+//!
+//! Data files are immutable and uniquely named; version `N` is the manifest
+//! `_versions/N.json`; a reader holds a [`Snapshot`] of one version whatever is committed
+//! meanwhile. Storage goes through `object_store`, so a bucket is a configuration change.
+//!
+//! ```
+//! use touchline_store::{ArmState, EpisodeId, FrameIndex, FrameRecord, Store, TrackingState, frames_to_batch, TableName};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! # let dir = tempfile::tempdir()?;
+//! let runtime = tokio::runtime::Runtime::new()?;
+//! runtime.block_on(async {
+//!     let store = Store::local(dir.path())?;
+//!     store.init().await?;
+//!     let episode = EpisodeId::new("demo-0")?;
+//!     let frame = FrameRecord {
+//!         episode: episode.clone(),
+//!         index: FrameIndex(0),
+//!         timestamp_s: 0.0,
+//!         arms: vec![ArmState::from_parts([0.4, 0.0, 0.2], [0.0, 0.0, 0.0, 1.0], 0.08, TrackingState::Ok)?],
+//!         joint_positions: None,
+//!         force_fields: vec![],
+//!     };
+//!     let mut txn = store.begin().await?;
+//!     txn.write_table(TableName::Frames, &[frames_to_batch(&[frame.clone()])?]).await?;
+//!     txn.commit("one frame").await?;
+//!     let snapshot = store.snapshot(None).await?;
+//!     assert_eq!(snapshot.frames(&episode).await?, vec![frame]);
+//!     Ok::<_, touchline_store::StoreError>(())
+//! })?;
+//! # Ok(())
+//! # }
+//! ```
+
+mod error;
+mod ids;
+mod maintenance;
+mod manifest;
+mod records;
+mod schema;
+mod store;
+mod writer;
+
+pub use error::{Result, StoreError};
+pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
+pub use maintenance::{GcReport, LogEntry, StoreInfo, TableInfo, VerifyReport};
+pub use manifest::{
+    DATA_DIR, DataFile, EpisodeSpan, Manifest, Operation, OperationKind, SourceRecord, TableState, VERSIONS_DIR,
+    manifest_path,
+};
+pub use records::{
+    ArmState, EpisodeRecord, ForceField, FrameRecord, MediaRecord, QUATERNION_NORM_TOLERANCE, RgbImage,
+    episodes_from_batch, episodes_to_batch, frames_from_batch, frames_to_batch, media_from_batch, media_to_batch,
+};
+pub use schema::{
+    FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS, FORMAT_VERSION, TRAIN_IMAGE_SIDE, episodes_schema,
+    frames_schema, media_schema, schema_fingerprint, schema_for,
+};
+pub use store::{CommitOutcome, FrameSample, Snapshot, Store, Transaction};
+pub use writer::{TableWriter, writer_properties};
+
+/// Re-exported so that callers build batches with the same arrow version.
+pub use arrow;
+pub use nalgebra;

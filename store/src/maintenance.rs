@@ -1,0 +1,344 @@
+//! `verify`, `gc`, `log` and `info`: the store's maintenance and reporting.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Duration;
+
+use chrono::{DateTime, Utc};
+use futures::TryStreamExt;
+use object_store::ObjectStoreExt;
+use object_store::path::Path as ObjectPath;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Result, StoreError};
+use crate::ids::{CollectionSystem, TableName};
+use crate::manifest::{DATA_DIR, DataFile, OperationKind};
+use crate::schema::{schema_fingerprint, schema_for};
+use crate::store::Store;
+
+/// What `verify` found.
+#[derive(Debug, Clone, Serialize)]
+pub struct VerifyReport {
+    pub versions: Vec<u64>,
+    pub files_checked: usize,
+    pub bytes_checked: u64,
+    /// One sentence per problem, naming the file.
+    pub problems: Vec<String>,
+}
+
+impl VerifyReport {
+    pub fn ok(&self) -> bool {
+        self.problems.is_empty()
+    }
+}
+
+/// What `gc` removed (or would remove, in a dry run).
+#[derive(Debug, Clone, Serialize)]
+pub struct GcReport {
+    pub dry_run: bool,
+    pub referenced_files: usize,
+    pub removed: Vec<String>,
+    pub removed_bytes: u64,
+    /// Unreferenced files younger than the grace period, kept because a commit may still be on its way.
+    pub kept_recent: usize,
+}
+
+/// One line of `log`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LogEntry {
+    pub version: u64,
+    pub committed_at: DateTime<Utc>,
+    pub kind: OperationKind,
+    pub message: String,
+    /// Per table: (files added, rows added).
+    pub added: BTreeMap<String, (usize, u64)>,
+    pub removed_files: usize,
+}
+
+/// `store info`.
+#[derive(Debug, Clone, Serialize)]
+pub struct StoreInfo {
+    pub location: String,
+    pub version: u64,
+    pub versions: usize,
+    pub tables: BTreeMap<String, TableInfo>,
+    pub episodes: u64,
+    pub frames: u64,
+    /// Rows per media stream.
+    pub media: BTreeMap<String, u64>,
+    /// Episodes per collection system.
+    pub systems: BTreeMap<String, u64>,
+    pub sources: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TableInfo {
+    pub files: usize,
+    pub rows: u64,
+    pub bytes: u64,
+}
+
+impl Store {
+    /// Checks every data file referenced by `version` (or by every version when `None`):
+    /// present, of the recorded size and sha256, a readable Parquet file of the table's
+    /// schema and row count.
+    pub async fn verify(&self, version: Option<u64>) -> Result<VerifyReport> {
+        let versions = match version {
+            Some(v) => vec![v],
+            None => self.versions().await?,
+        };
+        if versions.is_empty() {
+            return Err(StoreError::NotAStore {
+                location: self.location().to_owned(),
+            });
+        }
+        let mut report = VerifyReport {
+            versions: versions.clone(),
+            files_checked: 0,
+            bytes_checked: 0,
+            problems: Vec::new(),
+        };
+        let mut checked: BTreeSet<String> = BTreeSet::new();
+        for v in versions {
+            let manifest = match self.manifest(v).await {
+                Ok(m) => m,
+                Err(e) => {
+                    report.problems.push(e.to_string());
+                    continue;
+                }
+            };
+            for (table, state) in &manifest.tables {
+                let expected = TableName::parse(table).map(|t| schema_fingerprint(&schema_for(&t)));
+                match expected {
+                    Ok(fp) if fp == state.schema_fingerprint => {}
+                    Ok(fp) => report.problems.push(format!(
+                        "version {v}: table {table} has schema fingerprint {}, this build expects {fp}",
+                        state.schema_fingerprint
+                    )),
+                    Err(e) => report.problems.push(format!("version {v}: {e}")),
+                }
+                for file in &state.files {
+                    if !checked.insert(file.path.clone()) {
+                        continue;
+                    }
+                    report.files_checked += 1;
+                    report.bytes_checked += file.size;
+                    if let Err(e) = self.verify_file(table, file).await {
+                        report.problems.push(format!("version {v}: {e}"));
+                    }
+                }
+            }
+        }
+        Ok(report)
+    }
+
+    async fn verify_file(&self, table: &str, file: &DataFile) -> Result<()> {
+        let location = ObjectPath::from(file.path.as_str());
+        let bytes = match self.objects().get(&location).await {
+            Ok(result) => result
+                .bytes()
+                .await
+                .map_err(|e| StoreError::object_store(&file.path, e))?,
+            Err(object_store::Error::NotFound { .. }) => {
+                return Err(StoreError::MissingDataFile {
+                    path: file.path.clone(),
+                    version: file.added_in,
+                });
+            }
+            Err(e) => return Err(StoreError::object_store(&file.path, e)),
+        };
+        if bytes.len() as u64 != file.size {
+            return Err(StoreError::IntegrityMismatch {
+                path: file.path.clone(),
+                what: "size",
+                expected: file.size.to_string(),
+                got: bytes.len().to_string(),
+            });
+        }
+        let sha = hex::encode(Sha256::digest(&bytes));
+        if sha != file.sha256 {
+            return Err(StoreError::IntegrityMismatch {
+                path: file.path.clone(),
+                what: "sha256",
+                expected: file.sha256.clone(),
+                got: sha,
+            });
+        }
+        let footer = self.footer(table, file).await?;
+        let rows = footer.metadata().file_metadata().num_rows();
+        if rows < 0 || rows as u64 != file.rows {
+            return Err(StoreError::IntegrityMismatch {
+                path: file.path.clone(),
+                what: "row count",
+                expected: file.rows.to_string(),
+                got: rows.to_string(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Removes data files that no version references and that are older than `grace`
+    /// (so that a commit in flight keeps its files). Never removes a referenced file.
+    pub async fn gc(&self, grace: Duration, dry_run: bool) -> Result<GcReport> {
+        let mut referenced = BTreeSet::new();
+        for v in self.versions().await? {
+            // A manifest that does not parse stops gc: its files cannot be known to be free.
+            let manifest = self.manifest(v).await?;
+            referenced.extend(manifest.all_files().map(|(_, f)| f.path.clone()));
+        }
+        let cutoff = Utc::now() - chrono::Duration::from_std(grace).unwrap_or(chrono::Duration::MAX);
+        let prefix = ObjectPath::from(DATA_DIR);
+        let listed: Vec<_> = self
+            .objects()
+            .list(Some(&prefix))
+            .try_collect()
+            .await
+            .map_err(|e| StoreError::object_store(DATA_DIR, e))?;
+        let mut report = GcReport {
+            dry_run,
+            referenced_files: referenced.len(),
+            removed: Vec::new(),
+            removed_bytes: 0,
+            kept_recent: 0,
+        };
+        for meta in listed {
+            let path = meta.location.to_string();
+            if referenced.contains(&path) {
+                continue;
+            }
+            if meta.last_modified > cutoff {
+                report.kept_recent += 1;
+                continue;
+            }
+            if !dry_run {
+                self.objects()
+                    .delete(&meta.location)
+                    .await
+                    .map_err(|e| StoreError::object_store(&path, e))?;
+            }
+            report.removed_bytes += meta.size;
+            report.removed.push(path);
+        }
+        self.gc_local_staging(cutoff, dry_run, &mut report)?;
+        Ok(report)
+    }
+
+    /// Uploads killed half-way leave `name#N` staging files that object_store's listing hides.
+    fn gc_local_staging(&self, cutoff: DateTime<Utc>, dry_run: bool, report: &mut GcReport) -> Result<()> {
+        let Some(root) = self.local_root() else {
+            return Ok(());
+        };
+        let mut pending = vec![root.join(DATA_DIR), root.join(crate::manifest::VERSIONS_DIR)];
+        while let Some(dir) = pending.pop() {
+            let Ok(entries) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            for entry in entries.flatten() {
+                let path = entry.path();
+                let Ok(meta) = entry.metadata() else { continue };
+                if meta.is_dir() {
+                    pending.push(path);
+                    continue;
+                }
+                let name = entry.file_name().to_string_lossy().into_owned();
+                let staging = name
+                    .rsplit_once('#')
+                    .is_some_and(|(_, n)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+                let modified: DateTime<Utc> = meta.modified().map(DateTime::from).unwrap_or_else(|_| Utc::now());
+                if !staging {
+                    continue;
+                }
+                if modified > cutoff {
+                    report.kept_recent += 1;
+                    continue;
+                }
+                if !dry_run {
+                    std::fs::remove_file(&path).map_err(|source| StoreError::Io {
+                        path: path.clone(),
+                        source,
+                    })?;
+                }
+                report.removed_bytes += meta.len();
+                report
+                    .removed
+                    .push(path.strip_prefix(root).unwrap_or(&path).display().to_string());
+            }
+        }
+        Ok(())
+    }
+
+    /// Every version with what its commit added and removed.
+    pub async fn log(&self) -> Result<Vec<LogEntry>> {
+        let mut out = Vec::new();
+        let mut previous: BTreeSet<String> = BTreeSet::new();
+        for v in self.versions().await? {
+            let manifest = self.manifest(v).await?;
+            let current: BTreeSet<String> = manifest.all_files().map(|(_, f)| f.path.clone()).collect();
+            let mut added: BTreeMap<String, (usize, u64)> = BTreeMap::new();
+            for (table, file) in manifest.all_files() {
+                if !previous.contains(&file.path) {
+                    let entry = added.entry(table.to_owned()).or_default();
+                    entry.0 += 1;
+                    entry.1 += file.rows;
+                }
+            }
+            out.push(LogEntry {
+                version: v,
+                committed_at: manifest.committed_at,
+                kind: manifest.operation.kind.clone(),
+                message: manifest.operation.message.clone(),
+                added,
+                removed_files: previous.difference(&current).count(),
+            });
+            previous = current;
+        }
+        Ok(out)
+    }
+
+    /// Counts of `version` (the latest when `None`).
+    pub async fn info(&self, version: Option<u64>) -> Result<StoreInfo> {
+        let versions = self.versions().await?;
+        let snapshot = self.snapshot(version).await?;
+        let manifest = snapshot.manifest();
+        let tables = manifest
+            .tables
+            .iter()
+            .map(|(name, state)| {
+                (
+                    name.clone(),
+                    TableInfo {
+                        files: state.files.len(),
+                        rows: state.files.iter().map(|f| f.rows).sum(),
+                        bytes: state.files.iter().map(|f| f.size).sum(),
+                    },
+                )
+            })
+            .collect();
+        let media = snapshot
+            .media_streams()
+            .into_iter()
+            .map(|s| {
+                let rows = manifest.table_rows(&TableName::Media(s.clone()).to_string());
+                (s.to_string(), rows)
+            })
+            .collect();
+        let mut systems: BTreeMap<String, u64> = CollectionSystem::ALL
+            .iter()
+            .map(|s| (s.as_str().to_owned(), 0))
+            .collect();
+        for episode in snapshot.episodes().await? {
+            *systems.entry(episode.system.as_str().to_owned()).or_default() += 1;
+        }
+        Ok(StoreInfo {
+            location: self.location().to_owned(),
+            version: manifest.version,
+            versions: versions.len(),
+            tables,
+            episodes: manifest.table_rows("episodes"),
+            frames: manifest.table_rows("frames"),
+            media,
+            systems,
+            sources: manifest.sources.len(),
+        })
+    }
+}

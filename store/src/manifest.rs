@@ -1,0 +1,182 @@
+//! Manifests: one JSON document per version, naming every data file of the snapshot.
+
+use std::collections::BTreeMap;
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, StoreError};
+use crate::ids::{CollectionSystem, EpisodeId};
+
+/// Folder of the manifests, relative to the store root.
+pub const VERSIONS_DIR: &str = "_versions";
+/// Folder of the data files, relative to the store root.
+pub const DATA_DIR: &str = "data";
+
+/// Object path of the manifest of `version`. Zero-padded so that names sort by version.
+pub fn manifest_path(version: u64) -> String {
+    format!("{VERSIONS_DIR}/{version:020}.json")
+}
+
+/// The version a manifest file name stands for, if it is one.
+pub fn parse_manifest_name(name: &str) -> Option<u64> {
+    let digits = name.strip_suffix(".json")?;
+    (digits.len() == 20 && digits.bytes().all(|b| b.is_ascii_digit()))
+        .then(|| digits.parse().ok())
+        .flatten()
+}
+
+/// What a commit did.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OperationKind {
+    /// The empty first version.
+    Init,
+    /// Files added, none removed: rebases on a newer version after a lost race.
+    Append,
+    /// Files replaced (e.g. the episodes table rewritten with metrics): fails on a lost race
+    /// if a file it replaces is gone.
+    Rewrite,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Operation {
+    pub kind: OperationKind,
+    /// One line for `store log`.
+    pub message: String,
+}
+
+/// The rows of one episode inside a data file: rows `first_row .. first_row + rows`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSpan {
+    pub episode: EpisodeId,
+    pub first_row: u64,
+    pub rows: u64,
+}
+
+/// One immutable Parquet file of a table.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DataFile {
+    /// Object path relative to the store root.
+    pub path: String,
+    pub size: u64,
+    pub sha256: String,
+    pub rows: u64,
+    /// Version whose commit added the file.
+    pub added_in: u64,
+    /// Where each episode's rows sit, so reads of one episode or one frame skip the others.
+    pub episodes: Vec<EpisodeSpan>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TableState {
+    pub schema_fingerprint: String,
+    pub files: Vec<DataFile>,
+}
+
+/// An ingested source: what makes re-ingesting the same bytes a no-op.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SourceRecord {
+    pub sha256: String,
+    pub name: String,
+    pub system: CollectionSystem,
+    pub episodes: Vec<EpisodeId>,
+    pub added_in: u64,
+}
+
+/// A whole snapshot of the store.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Layout version of the tables ([`crate::FORMAT_VERSION`]).
+    pub format_version: u32,
+    pub version: u64,
+    pub parent: Option<u64>,
+    pub committed_at: DateTime<Utc>,
+    pub operation: Operation,
+    pub tables: BTreeMap<String, TableState>,
+    #[serde(default)]
+    pub sources: Vec<SourceRecord>,
+    /// Named JSON documents attached to the version by later stages (e.g. statistics).
+    #[serde(default)]
+    pub attachments: BTreeMap<String, serde_json::Value>,
+}
+
+impl Manifest {
+    /// Parses a manifest read from `path`, checking that it is the version its name says.
+    pub fn parse(path: &str, bytes: &[u8], expected_version: u64) -> Result<Self> {
+        let manifest: Manifest = serde_json::from_slice(bytes).map_err(|e| StoreError::ManifestParse {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        if manifest.version != expected_version {
+            return Err(StoreError::ManifestParse {
+                path: path.to_owned(),
+                reason: format!(
+                    "expected version {expected_version}, document says {}",
+                    manifest.version
+                ),
+            });
+        }
+        if manifest.format_version > crate::schema::FORMAT_VERSION {
+            return Err(StoreError::ManifestParse {
+                path: path.to_owned(),
+                reason: format!(
+                    "format version {} is newer than this build understands ({})",
+                    manifest.format_version,
+                    crate::schema::FORMAT_VERSION
+                ),
+            });
+        }
+        Ok(manifest)
+    }
+
+    pub fn to_json(&self) -> Result<Vec<u8>> {
+        serde_json::to_vec_pretty(self).map_err(|e| StoreError::ManifestParse {
+            path: manifest_path(self.version),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Every data file referenced by this version.
+    pub fn all_files(&self) -> impl Iterator<Item = (&str, &DataFile)> {
+        self.tables
+            .iter()
+            .flat_map(|(table, state)| state.files.iter().map(move |f| (table.as_str(), f)))
+    }
+
+    pub fn table_rows(&self, table: &str) -> u64 {
+        self.tables
+            .get(table)
+            .map_or(0, |t| t.files.iter().map(|f| f.rows).sum())
+    }
+
+    pub fn source(&self, sha256: &str) -> Option<&SourceRecord> {
+        self.sources.iter().find(|s| s.sha256 == sha256)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn manifest_names_sort_and_parse() {
+        assert_eq!(manifest_path(7), "_versions/00000000000000000007.json");
+        assert_eq!(parse_manifest_name("00000000000000000007.json"), Some(7));
+        assert_eq!(parse_manifest_name("7.json"), None);
+        assert_eq!(parse_manifest_name("00000000000000000007.json#1"), None);
+        assert!(manifest_path(10) > manifest_path(9));
+    }
+
+    #[test]
+    fn truncated_manifest_is_a_parse_error_naming_the_file() {
+        let err = Manifest::parse("_versions/x.json", br#"{"format_version": 1, "vers"#, 3);
+        match err {
+            Err(StoreError::ManifestParse { path, reason }) => {
+                assert_eq!(path, "_versions/x.json");
+                assert!(reason.contains("EOF"), "{reason}");
+            }
+            other => panic!("expected ManifestParse, got {other:?}"),
+        }
+    }
+}

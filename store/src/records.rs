@@ -1,0 +1,744 @@
+//! Typed rows of every table and their conversion to and from Arrow record batches.
+//!
+//! Constructors check their input (finite values, unit quaternions, image sizes), so a record
+//! that exists is one the store can hold.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, ListArray, RecordBatch,
+    StringArray, UInt8Array, UInt32Array,
+};
+use arrow::buffer::{NullBuffer, OffsetBuffer};
+use arrow::datatypes::{DataType, FieldRef, SchemaRef};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+use crate::error::{Result, StoreError};
+use crate::ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TrackingState};
+use crate::schema::{FORCE_FIELD_LEN, episodes_schema, frames_schema, media_schema};
+
+/// How far from 1 a quaternion's norm may be before it is rejected rather than normalised.
+pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
+
+/// Pose, gripper and tracking state of one arm (gripper) at one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmState {
+    /// End-effector pose in the robot base frame.
+    pub base_from_ee: Isometry3<f64>,
+    /// Gripper opening in metres.
+    pub gripper_width: f32,
+    pub tracking: TrackingState,
+}
+
+impl ArmState {
+    /// Builds an arm state from a position (m) and an `[x, y, z, w]` quaternion, which must be
+    /// finite and of unit norm within [`QUATERNION_NORM_TOLERANCE`].
+    pub fn from_parts(
+        position: [f64; 3],
+        quaternion_xyzw: [f64; 4],
+        gripper_width: f32,
+        tracking: TrackingState,
+    ) -> Result<Self> {
+        if position.iter().any(|v| !v.is_finite()) {
+            return Err(StoreError::invalid(
+                "position",
+                "finite metres",
+                format!("{position:?}"),
+            ));
+        }
+        let [x, y, z, w] = quaternion_xyzw;
+        let quaternion = Quaternion::new(w, x, y, z);
+        let norm = quaternion.norm();
+        if !norm.is_finite() || (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Err(StoreError::invalid(
+                "orientation_xyzw",
+                format!("a unit quaternion (|q| within {QUATERNION_NORM_TOLERANCE} of 1)"),
+                format!("{quaternion_xyzw:?} with norm {norm}"),
+            ));
+        }
+        Self::new(
+            Isometry3::from_parts(
+                Translation3::new(position[0], position[1], position[2]),
+                UnitQuaternion::new_normalize(quaternion),
+            ),
+            gripper_width,
+            tracking,
+        )
+    }
+
+    /// Builds an arm state from a pose; the gripper width must be finite.
+    pub fn new(base_from_ee: Isometry3<f64>, gripper_width: f32, tracking: TrackingState) -> Result<Self> {
+        if !gripper_width.is_finite() {
+            return Err(StoreError::invalid(
+                "gripper_width",
+                "finite metres",
+                gripper_width.to_string(),
+            ));
+        }
+        if base_from_ee.translation.vector.iter().any(|v| !v.is_finite()) {
+            return Err(StoreError::invalid(
+                "position",
+                "finite metres",
+                format!("{:?}", base_from_ee.translation.vector),
+            ));
+        }
+        Ok(ArmState {
+            base_from_ee,
+            gripper_width,
+            tracking,
+        })
+    }
+
+    pub fn position(&self) -> [f64; 3] {
+        let t = &self.base_from_ee.translation.vector;
+        [t.x, t.y, t.z]
+    }
+
+    pub fn quaternion_xyzw(&self) -> [f64; 4] {
+        let q = self.base_from_ee.rotation.quaternion();
+        [q.i, q.j, q.k, q.w]
+    }
+}
+
+/// A force field of one Xense sensor: 35 x 20 x 3 float32 values, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ForceField(Vec<f32>);
+
+impl ForceField {
+    pub fn new(values: Vec<f32>) -> Result<Self> {
+        if values.len() != FORCE_FIELD_LEN {
+            return Err(StoreError::invalid(
+                "force_fields",
+                format!("{FORCE_FIELD_LEN} values (35 x 20 x 3)"),
+                format!("{} values", values.len()),
+            ));
+        }
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(StoreError::invalid("force_fields", "finite values", "NaN or infinity"));
+        }
+        Ok(ForceField(values))
+    }
+
+    pub fn values(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+/// One row of `frames`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRecord {
+    pub episode: EpisodeId,
+    pub index: FrameIndex,
+    pub timestamp_s: f64,
+    /// One entry per arm, in the episode's arm order.
+    pub arms: Vec<ArmState>,
+    /// All arms' joints concatenated, in the episode's `joint_names` order.
+    pub joint_positions: Option<Vec<f32>>,
+    /// One per force sensor, in the episode's `force_sensors` order.
+    pub force_fields: Vec<ForceField>,
+}
+
+/// One row of `episodes`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    pub id: EpisodeId,
+    pub system: CollectionSystem,
+    pub task: String,
+    pub operator: Option<String>,
+    /// sha256 of the uploaded source bytes this episode came from.
+    pub source_sha256: String,
+    pub source_name: String,
+    pub fps: f64,
+    pub frame_count: u32,
+    pub duration_s: f64,
+    pub arms: u8,
+    pub valid: bool,
+    pub invalid_reason: Option<String>,
+    /// Whether the attempt succeeded, where the upload says so (failed attempts are kept).
+    pub success: Option<bool>,
+    pub joint_names: Vec<String>,
+    pub force_sensors: Vec<String>,
+    pub media_streams: Vec<StreamName>,
+}
+
+/// A uint8 RGB image, row-major, `height * width * 3` bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    height: u32,
+    width: u32,
+    pixels: Vec<u8>,
+}
+
+impl RgbImage {
+    pub fn new(height: u32, width: u32, pixels: Vec<u8>) -> Result<Self> {
+        let expected = height as usize * width as usize * 3;
+        if height == 0 || width == 0 || pixels.len() != expected {
+            return Err(StoreError::invalid(
+                "pixels",
+                format!("{height} x {width} x 3 = {expected} bytes"),
+                format!("{} bytes", pixels.len()),
+            ));
+        }
+        Ok(RgbImage { height, width, pixels })
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn pixels(&self) -> &[u8] {
+        &self.pixels
+    }
+}
+
+/// One row of a `media.<stream>` table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MediaRecord {
+    pub episode: EpisodeId,
+    pub index: FrameIndex,
+    pub timestamp_s: f64,
+    /// Encoding of `original` (`png`, `jpeg`, `jxl`), or `None` where the source was a video
+    /// stream (the video file itself is kept with the upload).
+    pub encoding: Option<String>,
+    pub original: Option<Vec<u8>>,
+    pub source_height: u32,
+    pub source_width: u32,
+    /// The training-resolution copy.
+    pub image: RgbImage,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Arrow conversion helpers.
+
+fn item_field(schema: &SchemaRef, column: &str) -> Result<FieldRef> {
+    let field = schema
+        .field_with_name(column)
+        .map_err(|e| StoreError::arrow(format!("schema column {column}"), e))?;
+    match field.data_type() {
+        DataType::List(item) | DataType::FixedSizeList(item, _) => Ok(item.clone()),
+        other => Err(StoreError::BadColumn {
+            table: "schema".into(),
+            column: column.into(),
+            expected: format!("a list type, found {other}"),
+        }),
+    }
+}
+
+fn offsets(lengths: impl IntoIterator<Item = usize>) -> OffsetBuffer<i32> {
+    OffsetBuffer::from_lengths(lengths)
+}
+
+fn list(
+    item: FieldRef,
+    lengths: impl IntoIterator<Item = usize>,
+    values: ArrayRef,
+    nulls: Option<NullBuffer>,
+) -> Result<ArrayRef> {
+    ListArray::try_new(item, offsets(lengths), values, nulls)
+        .map(|a| Arc::new(a) as ArrayRef)
+        .map_err(|e| StoreError::arrow("building list column", e))
+}
+
+fn fixed(item: FieldRef, size: i32, values: ArrayRef) -> Result<ArrayRef> {
+    FixedSizeListArray::try_new(item, size, values, None)
+        .map(|a| Arc::new(a) as ArrayRef)
+        .map_err(|e| StoreError::arrow("building fixed-size list column", e))
+}
+
+fn utf8_lists(schema: &SchemaRef, column: &str, rows: impl Iterator<Item = Vec<String>>) -> Result<ArrayRef> {
+    let rows: Vec<Vec<String>> = rows.collect();
+    let values = StringArray::from(rows.iter().flatten().map(String::as_str).collect::<Vec<_>>());
+    list(
+        item_field(schema, column)?,
+        rows.iter().map(Vec::len),
+        Arc::new(values),
+        None,
+    )
+}
+
+fn batch(schema: SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch> {
+    RecordBatch::try_new(schema, columns).map_err(|e| StoreError::arrow("building record batch", e))
+}
+
+/// Typed access to a record batch's columns with errors that name table and column.
+struct Columns<'a> {
+    table: &'static str,
+    batch: &'a RecordBatch,
+}
+
+impl<'a> Columns<'a> {
+    fn get<T: Array + 'static>(&self, name: &str, expected: &str) -> Result<&'a T> {
+        self.batch
+            .column_by_name(name)
+            .and_then(|c| c.as_any().downcast_ref::<T>())
+            .ok_or_else(|| self.bad(name, expected))
+    }
+
+    fn bad(&self, name: &str, expected: &str) -> StoreError {
+        StoreError::BadColumn {
+            table: self.table.into(),
+            column: name.into(),
+            expected: expected.into(),
+        }
+    }
+
+    fn list_values<T: Array + 'static>(&self, list: &'a ListArray, name: &str, expected: &str) -> Result<&'a T> {
+        list.values()
+            .as_any()
+            .downcast_ref::<T>()
+            .ok_or_else(|| self.bad(name, expected))
+    }
+
+    fn fixed_values<T: Array + 'static>(
+        &self,
+        list: &'a FixedSizeListArray,
+        name: &str,
+        expected: &str,
+    ) -> Result<&'a T> {
+        list.values()
+            .as_any()
+            .downcast_ref::<T>()
+            .ok_or_else(|| self.bad(name, expected))
+    }
+
+    fn strings_at(&self, name: &str, row: usize) -> Result<Vec<String>> {
+        let lists = self.get::<ListArray>(name, "list<utf8>")?;
+        let values = lists.value(row);
+        let strings = values
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| self.bad(name, "list<utf8>"))?;
+        Ok(strings.iter().map(|s| s.unwrap_or_default().to_owned()).collect())
+    }
+}
+
+fn opt_string(array: &StringArray, row: usize) -> Option<String> {
+    array.is_valid(row).then(|| array.value(row).to_owned())
+}
+
+// ---------------------------------------------------------------------------------------------
+// episodes
+
+/// Converts episode rows into a batch of the `episodes` schema.
+pub fn episodes_to_batch(rows: &[EpisodeRecord]) -> Result<RecordBatch> {
+    let schema = episodes_schema();
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.id.as_str()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.system.as_str()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.task.as_str()))),
+        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.operator.as_deref()))),
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| r.source_sha256.as_str()),
+        )),
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().map(|r| r.source_name.as_str()),
+        )),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.fps))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.frame_count))),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.duration_s))),
+        Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.arms))),
+        Arc::new(BooleanArray::from_iter(rows.iter().map(|r| Some(r.valid)))),
+        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.invalid_reason.as_deref()))),
+        Arc::new(BooleanArray::from_iter(rows.iter().map(|r| r.success))),
+        utf8_lists(&schema, "joint_names", rows.iter().map(|r| r.joint_names.clone()))?,
+        utf8_lists(&schema, "force_sensors", rows.iter().map(|r| r.force_sensors.clone()))?,
+        utf8_lists(
+            &schema,
+            "media_streams",
+            rows.iter()
+                .map(|r| r.media_streams.iter().map(|s| s.as_str().to_owned()).collect()),
+        )?,
+    ];
+    batch(schema, columns)
+}
+
+/// Parses a batch of the `episodes` schema into rows.
+pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
+    let c = Columns {
+        table: "episodes",
+        batch,
+    };
+    let id = c.get::<StringArray>("episode_id", "utf8")?;
+    let system = c.get::<StringArray>("system", "utf8")?;
+    let task = c.get::<StringArray>("task", "utf8")?;
+    let operator = c.get::<StringArray>("operator", "utf8")?;
+    let sha = c.get::<StringArray>("source_sha256", "utf8")?;
+    let source_name = c.get::<StringArray>("source_name", "utf8")?;
+    let fps = c.get::<Float64Array>("fps", "float64")?;
+    let frame_count = c.get::<UInt32Array>("frame_count", "uint32")?;
+    let duration = c.get::<Float64Array>("duration_s", "float64")?;
+    let arms = c.get::<UInt8Array>("arms", "uint8")?;
+    let valid = c.get::<BooleanArray>("valid", "bool")?;
+    let invalid_reason = c.get::<StringArray>("invalid_reason", "utf8")?;
+    let success = c.get::<BooleanArray>("success", "bool")?;
+    (0..batch.num_rows())
+        .map(|row| {
+            Ok(EpisodeRecord {
+                id: EpisodeId::new(id.value(row))?,
+                system: system.value(row).parse()?,
+                task: task.value(row).to_owned(),
+                operator: opt_string(operator, row),
+                source_sha256: sha.value(row).to_owned(),
+                source_name: source_name.value(row).to_owned(),
+                fps: fps.value(row),
+                frame_count: frame_count.value(row),
+                duration_s: duration.value(row),
+                arms: arms.value(row),
+                valid: valid.value(row),
+                invalid_reason: opt_string(invalid_reason, row),
+                success: success.is_valid(row).then(|| success.value(row)),
+                joint_names: c.strings_at("joint_names", row)?,
+                force_sensors: c.strings_at("force_sensors", row)?,
+                media_streams: c
+                    .strings_at("media_streams", row)?
+                    .into_iter()
+                    .map(StreamName::new)
+                    .collect::<Result<_>>()?,
+            })
+        })
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// frames
+
+/// Converts frame rows into a batch of the `frames` schema.
+pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
+    let schema = frames_schema();
+    let position_item = item_field(&schema, "position")?;
+    let orientation_item = item_field(&schema, "orientation_xyzw")?;
+    let force_item = item_field(&schema, "force_fields")?;
+    let arm_counts = || rows.iter().map(|r| r.arms.len());
+
+    let positions = Float64Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().flat_map(|a| a.position())));
+    let quaternions = Float64Array::from_iter_values(
+        rows.iter()
+            .flat_map(|r| r.arms.iter().flat_map(|a| a.quaternion_xyzw())),
+    );
+    let grippers = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().map(|a| a.gripper_width)));
+    let tracking = UInt8Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().map(|a| a.tracking.code())));
+    let joints = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.joint_positions.iter().flatten().copied()));
+    let joint_nulls = NullBuffer::from(rows.iter().map(|r| r.joint_positions.is_some()).collect::<Vec<_>>());
+    let forces = Float32Array::from_iter_values(
+        rows.iter()
+            .flat_map(|r| r.force_fields.iter().flat_map(|f| f.values().iter().copied())),
+    );
+
+    let fixed_item = |list_item: &FieldRef| -> Result<FieldRef> {
+        match list_item.data_type() {
+            DataType::FixedSizeList(inner, _) => Ok(inner.clone()),
+            other => Err(StoreError::BadColumn {
+                table: "frames".into(),
+                column: list_item.name().clone(),
+                expected: format!("fixed-size list, schema has {other}"),
+            }),
+        }
+    };
+
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.episode.as_str()))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.index.0))),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.timestamp_s))),
+        list(
+            position_item.clone(),
+            arm_counts(),
+            fixed(fixed_item(&position_item)?, 3, Arc::new(positions))?,
+            None,
+        )?,
+        list(
+            orientation_item.clone(),
+            arm_counts(),
+            fixed(fixed_item(&orientation_item)?, 4, Arc::new(quaternions))?,
+            None,
+        )?,
+        list(
+            item_field(&schema, "gripper_width")?,
+            arm_counts(),
+            Arc::new(grippers),
+            None,
+        )?,
+        list(item_field(&schema, "tracking")?, arm_counts(), Arc::new(tracking), None)?,
+        list(
+            item_field(&schema, "joint_positions")?,
+            rows.iter().map(|r| r.joint_positions.as_ref().map_or(0, Vec::len)),
+            Arc::new(joints),
+            Some(joint_nulls),
+        )?,
+        list(
+            force_item.clone(),
+            rows.iter().map(|r| r.force_fields.len()),
+            fixed(fixed_item(&force_item)?, FORCE_FIELD_LEN as i32, Arc::new(forces))?,
+            None,
+        )?,
+    ];
+    batch(schema, columns)
+}
+
+/// Parses a batch of the `frames` schema into rows.
+pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
+    let c = Columns { table: "frames", batch };
+    let episode = c.get::<StringArray>("episode_id", "utf8")?;
+    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
+    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
+    let position = c.get::<ListArray>("position", "list<float64[3]>")?;
+    let position_fixed = c.list_values::<FixedSizeListArray>(position, "position", "list<float64[3]>")?;
+    let position_values = c.fixed_values::<Float64Array>(position_fixed, "position", "list<float64[3]>")?;
+    let orientation = c.get::<ListArray>("orientation_xyzw", "list<float64[4]>")?;
+    let orientation_fixed = c.list_values::<FixedSizeListArray>(orientation, "orientation_xyzw", "list<float64[4]>")?;
+    let orientation_values =
+        c.fixed_values::<Float64Array>(orientation_fixed, "orientation_xyzw", "list<float64[4]>")?;
+    let gripper = c.get::<ListArray>("gripper_width", "list<float32>")?;
+    let gripper_values = c.list_values::<Float32Array>(gripper, "gripper_width", "list<float32>")?;
+    let tracking = c.get::<ListArray>("tracking", "list<uint8>")?;
+    let tracking_values = c.list_values::<UInt8Array>(tracking, "tracking", "list<uint8>")?;
+    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
+    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
+    let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
+    let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
+    let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
+
+    let mut out = Vec::with_capacity(batch.num_rows());
+    for row in 0..batch.num_rows() {
+        let arm_range = position.value_offsets()[row] as usize..position.value_offsets()[row + 1] as usize;
+        let orientation_start = orientation.value_offsets()[row] as usize;
+        let gripper_start = gripper.value_offsets()[row] as usize;
+        let tracking_start = tracking.value_offsets()[row] as usize;
+        let mut arms = Vec::with_capacity(arm_range.len());
+        for (k, arm) in arm_range.enumerate() {
+            let p = arm * 3;
+            let q = (orientation_start + k) * 4;
+            let pos = [
+                position_values.value(p),
+                position_values.value(p + 1),
+                position_values.value(p + 2),
+            ];
+            let quat = [
+                orientation_values.value(q),
+                orientation_values.value(q + 1),
+                orientation_values.value(q + 2),
+                orientation_values.value(q + 3),
+            ];
+            arms.push(ArmState::from_parts(
+                pos,
+                quat,
+                gripper_values.value(gripper_start + k),
+                TrackingState::from_code(tracking_values.value(tracking_start + k))?,
+            )?);
+        }
+        let joint_positions = joints.is_valid(row).then(|| {
+            let (start, end) = (
+                joints.value_offsets()[row] as usize,
+                joints.value_offsets()[row + 1] as usize,
+            );
+            joint_values.values()[start..end].to_vec()
+        });
+        let (f_start, f_end) = (
+            forces.value_offsets()[row] as usize,
+            forces.value_offsets()[row + 1] as usize,
+        );
+        let force_fields = (f_start..f_end)
+            .map(|f| ForceField::new(force_values.values()[f * FORCE_FIELD_LEN..(f + 1) * FORCE_FIELD_LEN].to_vec()))
+            .collect::<Result<Vec<_>>>()?;
+        out.push(FrameRecord {
+            episode: EpisodeId::new(episode.value(row))?,
+            index: FrameIndex(index.value(row)),
+            timestamp_s: timestamp.value(row),
+            arms,
+            joint_positions,
+            force_fields,
+        });
+    }
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// media
+
+/// Converts media rows into a batch of the media schema.
+pub fn media_to_batch(rows: &[MediaRecord]) -> Result<RecordBatch> {
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.episode.as_str()))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.index.0))),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.timestamp_s))),
+        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.encoding.as_deref()))),
+        Arc::new(BinaryArray::from_iter(rows.iter().map(|r| r.original.as_deref()))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.source_height))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.source_width))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.image.height))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.image.width))),
+        Arc::new(BinaryArray::from_iter_values(
+            rows.iter().map(|r| r.image.pixels.as_slice()),
+        )),
+    ];
+    batch(media_schema(), columns)
+}
+
+/// Parses a batch of the media schema into rows.
+pub fn media_from_batch(batch: &RecordBatch) -> Result<Vec<MediaRecord>> {
+    let c = Columns { table: "media", batch };
+    let episode = c.get::<StringArray>("episode_id", "utf8")?;
+    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
+    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
+    let encoding = c.get::<StringArray>("encoding", "utf8")?;
+    let original = c.get::<BinaryArray>("original", "binary")?;
+    let source_height = c.get::<UInt32Array>("source_height", "uint32")?;
+    let source_width = c.get::<UInt32Array>("source_width", "uint32")?;
+    let height = c.get::<UInt32Array>("height", "uint32")?;
+    let width = c.get::<UInt32Array>("width", "uint32")?;
+    let pixels = c.get::<BinaryArray>("pixels", "binary")?;
+    (0..batch.num_rows())
+        .map(|row| {
+            Ok(MediaRecord {
+                episode: EpisodeId::new(episode.value(row))?,
+                index: FrameIndex(index.value(row)),
+                timestamp_s: timestamp.value(row),
+                encoding: opt_string(encoding, row),
+                original: original.is_valid(row).then(|| original.value(row).to_vec()),
+                source_height: source_height.value(row),
+                source_width: source_width.value(row),
+                image: RgbImage::new(height.value(row), width.value(row), pixels.value(row).to_vec())?,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn episode(name: &str) -> EpisodeId {
+        EpisodeId::new(name).unwrap_or_else(|_| unreachable!("valid literal"))
+    }
+
+    fn frame(k: u32, arms: usize, with_joints: bool, sensors: usize) -> Result<FrameRecord> {
+        let arms = (0..arms)
+            .map(|a| {
+                let angle = 0.1 * f64::from(k) + a as f64;
+                let half = angle / 2.0;
+                ArmState::from_parts(
+                    [0.1 * f64::from(k), -0.2 * a as f64, 0.3],
+                    [0.0, 0.0, half.sin(), half.cos()],
+                    0.05,
+                    if k % 3 == 0 {
+                        TrackingState::Interpolated
+                    } else {
+                        TrackingState::Ok
+                    },
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(FrameRecord {
+            episode: episode("ep-1"),
+            index: FrameIndex(k),
+            timestamp_s: f64::from(k) / 30.0,
+            arms,
+            joint_positions: with_joints.then(|| vec![0.5; 7]),
+            force_fields: (0..sensors)
+                .map(|s| ForceField::new(vec![s as f32 + 0.25; FORCE_FIELD_LEN]))
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    #[test]
+    fn frames_round_trip_single_and_dual_arm() -> Result<()> {
+        let rows = vec![frame(0, 1, false, 2)?, frame(1, 2, true, 0)?, frame(2, 2, false, 4)?];
+        let batch = frames_to_batch(&rows)?;
+        assert_eq!(batch.num_rows(), 3);
+        assert_eq!(frames_from_batch(&batch)?, rows);
+        Ok(())
+    }
+
+    #[test]
+    fn quaternion_far_from_unit_is_rejected_with_field_name() {
+        let err = ArmState::from_parts([0.0; 3], [0.0, 0.0, 0.0, 1.2], 0.0, TrackingState::Ok);
+        let message = err.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(message.contains("orientation_xyzw"), "{message}");
+        assert!(message.contains("norm 1.2"), "{message}");
+    }
+
+    #[test]
+    fn nan_position_and_short_force_field_are_rejected() {
+        assert!(matches!(
+            ArmState::from_parts([f64::NAN, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], 0.0, TrackingState::Ok),
+            Err(StoreError::InvalidValue { field: "position", .. })
+        ));
+        assert!(matches!(
+            ForceField::new(vec![0.0; 10]),
+            Err(StoreError::InvalidValue {
+                field: "force_fields",
+                ..
+            })
+        ));
+        assert!(matches!(
+            RgbImage::new(2, 2, vec![0; 11]),
+            Err(StoreError::InvalidValue { field: "pixels", .. })
+        ));
+    }
+
+    #[test]
+    fn episodes_and_media_round_trip() -> Result<()> {
+        let episodes = vec![EpisodeRecord {
+            id: episode("ep-1"),
+            system: CollectionSystem::SlamUmi,
+            task: "vase wiping".into(),
+            operator: None,
+            source_sha256: "ab".repeat(32),
+            source_name: "dataset.zarr.zip".into(),
+            fps: 59.94,
+            frame_count: 3,
+            duration_s: 0.05,
+            arms: 2,
+            valid: false,
+            invalid_reason: Some("gap of 1.2 s".into()),
+            success: Some(true),
+            joint_names: vec![],
+            force_sensors: vec!["left".into()],
+            media_streams: vec![StreamName::new("camera0_rgb")?],
+        }];
+        assert_eq!(episodes_from_batch(&episodes_to_batch(&episodes)?)?, episodes);
+
+        let media = vec![MediaRecord {
+            episode: episode("ep-1"),
+            index: FrameIndex(0),
+            timestamp_s: 0.0,
+            encoding: Some("png".into()),
+            original: Some(vec![1, 2, 3]),
+            source_height: 480,
+            source_width: 640,
+            image: RgbImage::new(2, 1, vec![9; 6])?,
+        }];
+        assert_eq!(media_from_batch(&media_to_batch(&media)?)?, media);
+        Ok(())
+    }
+
+    proptest! {
+        #[test]
+        fn arm_pose_round_trips_through_arrow(
+            x in -2.0f64..2.0, y in -2.0f64..2.0, z in -2.0f64..2.0,
+            qx in -1.0f64..1.0, qy in -1.0f64..1.0, qz in -1.0f64..1.0, qw in -1.0f64..1.0,
+            width in 0.0f32..0.12,
+        ) {
+            let norm = (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
+            prop_assume!(norm > 1e-3);
+            let q = [qx / norm, qy / norm, qz / norm, qw / norm];
+            let arm = ArmState::from_parts([x, y, z], q, width, TrackingState::Lost).map_err(|e| TestCaseError::fail(e.to_string()))?;
+            let row = FrameRecord {
+                episode: episode("p"),
+                index: FrameIndex(7),
+                timestamp_s: 0.25,
+                arms: vec![arm.clone()],
+                joint_positions: None,
+                force_fields: vec![],
+            };
+            let back = frames_to_batch(std::slice::from_ref(&row)).and_then(|b| frames_from_batch(&b)).map_err(|e| TestCaseError::fail(e.to_string()))?;
+            prop_assert_eq!(back.len(), 1);
+            prop_assert!((back[0].arms[0].base_from_ee.rotation.angle_to(&arm.base_from_ee.rotation)).abs() < 1e-9);
+            prop_assert_eq!(back[0].arms[0].position(), [x, y, z]);
+        }
+    }
+}

@@ -1,0 +1,814 @@
+//! The store handle: versions, snapshots, transactions and commits.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use arrow::array::RecordBatch;
+use chrono::Utc;
+use futures::TryStreamExt;
+use object_store::local::LocalFileSystem;
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
+use parquet::arrow::ParquetRecordBatchStreamBuilder;
+use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, RowSelection, RowSelector};
+use parquet::arrow::async_reader::ParquetObjectReader;
+use parquet::file::metadata::PageIndexPolicy;
+
+use crate::error::{Result, StoreError};
+use crate::ids::{EpisodeId, FrameIndex, StreamName, TableName};
+use crate::manifest::{
+    DataFile, Manifest, Operation, OperationKind, SourceRecord, TableState, VERSIONS_DIR, manifest_path,
+    parse_manifest_name,
+};
+use crate::records::{
+    EpisodeRecord, FrameRecord, MediaRecord, episodes_from_batch, episodes_to_batch, frames_from_batch,
+    media_from_batch,
+};
+use crate::schema::{FORMAT_VERSION, describe_schema, schema_fingerprint, schema_for, schemas_agree};
+use crate::writer::TableWriter;
+
+/// How many times a commit that lost a race re-applies itself on the newer version.
+const MAX_COMMIT_ATTEMPTS: usize = 64;
+
+/// A handle on one store. Cheap to clone; all clones share one cache of Parquet footers.
+#[derive(Clone)]
+pub struct Store {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    objects: Arc<dyn ObjectStore>,
+    location: String,
+    local_root: Option<PathBuf>,
+    footers: Mutex<HashMap<String, ArrowReaderMetadata>>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store").field("location", &self.inner.location).finish()
+    }
+}
+
+impl Store {
+    /// A store in a local directory, created if it does not exist yet.
+    pub fn local(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|source| StoreError::Io {
+            path: dir.to_owned(),
+            source,
+        })?;
+        let root = dir.canonicalize().map_err(|source| StoreError::Io {
+            path: dir.to_owned(),
+            source,
+        })?;
+        let objects = LocalFileSystem::new_with_prefix(&root)
+            .map_err(|e| StoreError::object_store(root.display().to_string(), e))?;
+        Ok(Self::build(Arc::new(objects), root.display().to_string(), Some(root)))
+    }
+
+    /// A store on any `object_store` backend (S3-compatible buckets, memory for tests, ...).
+    pub fn from_object_store(objects: Arc<dyn ObjectStore>, location: impl Into<String>) -> Self {
+        Self::build(objects, location.into(), None)
+    }
+
+    fn build(objects: Arc<dyn ObjectStore>, location: String, local_root: Option<PathBuf>) -> Self {
+        Store {
+            inner: Arc::new(Inner {
+                objects,
+                location,
+                local_root,
+                footers: Mutex::new(HashMap::new()),
+            }),
+        }
+    }
+
+    pub fn location(&self) -> &str {
+        &self.inner.location
+    }
+
+    pub(crate) fn objects(&self) -> &Arc<dyn ObjectStore> {
+        &self.inner.objects
+    }
+
+    pub(crate) fn local_root(&self) -> Option<&Path> {
+        self.inner.local_root.as_deref()
+    }
+
+    /// Creates version 0, an empty store. Fails if any version exists.
+    pub async fn init(&self) -> Result<u64> {
+        if let Some(version) = self.versions().await?.last() {
+            return Err(StoreError::AlreadyInitialized {
+                location: self.location().to_owned(),
+                version: *version,
+            });
+        }
+        let manifest = Manifest {
+            format_version: FORMAT_VERSION,
+            version: 0,
+            parent: None,
+            committed_at: Utc::now(),
+            operation: Operation {
+                kind: OperationKind::Init,
+                message: "init".into(),
+            },
+            tables: BTreeMap::new(),
+            sources: Vec::new(),
+            attachments: BTreeMap::new(),
+        };
+        match self.put_manifest(&manifest).await? {
+            true => Ok(0),
+            false => Err(StoreError::AlreadyInitialized {
+                location: self.location().to_owned(),
+                version: 0,
+            }),
+        }
+    }
+
+    /// Every committed version, ascending.
+    pub async fn versions(&self) -> Result<Vec<u64>> {
+        let prefix = ObjectPath::from(VERSIONS_DIR);
+        let listed: Vec<_> = self
+            .objects()
+            .list(Some(&prefix))
+            .try_collect()
+            .await
+            .map_err(|e| StoreError::object_store(VERSIONS_DIR, e))?;
+        let mut versions: Vec<u64> = listed
+            .iter()
+            .filter_map(|meta| meta.location.filename().and_then(parse_manifest_name))
+            .collect();
+        versions.sort_unstable();
+        Ok(versions)
+    }
+
+    /// The newest committed version.
+    pub async fn latest_version(&self) -> Result<u64> {
+        self.versions()
+            .await?
+            .last()
+            .copied()
+            .ok_or_else(|| StoreError::NotAStore {
+                location: self.location().to_owned(),
+            })
+    }
+
+    /// Reads and parses the manifest of `version`.
+    pub async fn manifest(&self, version: u64) -> Result<Manifest> {
+        let path = manifest_path(version);
+        let bytes = match self.objects().get(&ObjectPath::from(path.as_str())).await {
+            Ok(result) => result.bytes().await.map_err(|e| StoreError::object_store(&path, e))?,
+            Err(object_store::Error::NotFound { .. }) => {
+                let latest = self.latest_version().await?;
+                return Err(StoreError::VersionNotFound { version, latest });
+            }
+            Err(e) => return Err(StoreError::object_store(&path, e)),
+        };
+        Manifest::parse(&path, &bytes, version)
+    }
+
+    /// A consistent read view of `version` (the latest when `None`).
+    pub async fn snapshot(&self, version: Option<u64>) -> Result<Snapshot> {
+        let version = match version {
+            Some(v) => v,
+            None => self.latest_version().await?,
+        };
+        Ok(Snapshot::new(self.clone(), Arc::new(self.manifest(version).await?)))
+    }
+
+    /// Starts a transaction on the latest version.
+    pub async fn begin(&self) -> Result<Transaction> {
+        let base = self.snapshot(None).await?;
+        Ok(Transaction {
+            store: self.clone(),
+            base: base.manifest,
+            added: BTreeMap::new(),
+            removed: BTreeMap::new(),
+            sources: Vec::new(),
+            attachments: BTreeMap::new(),
+        })
+    }
+
+    /// Atomically creates the manifest file; `false` when that version already exists.
+    async fn put_manifest(&self, manifest: &Manifest) -> Result<bool> {
+        let path = manifest_path(manifest.version);
+        let options = PutOptions {
+            mode: PutMode::Create,
+            ..Default::default()
+        };
+        let payload = PutPayload::from(manifest.to_json()?);
+        match self
+            .objects()
+            .put_opts(&ObjectPath::from(path.as_str()), payload, options)
+            .await
+        {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
+            Err(e) => Err(StoreError::object_store(path, e)),
+        }
+    }
+
+    /// Parquet footer and page index of a data file, read once per store handle.
+    pub(crate) async fn footer(&self, table: &str, file: &DataFile) -> Result<ArrowReaderMetadata> {
+        if let Ok(cache) = self.inner.footers.lock() {
+            if let Some(meta) = cache.get(&file.path) {
+                return Ok(meta.clone());
+            }
+        }
+        let mut reader = self.reader(file);
+        let options = ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Required);
+        let meta = match ArrowReaderMetadata::load_async(&mut reader, options).await {
+            Ok(meta) => meta,
+            Err(e) => return Err(self.classify_read_error(file, e).await),
+        };
+        let table_name = TableName::parse(table)?;
+        let expected = schema_for(&table_name);
+        if !schemas_agree(&expected, meta.schema()) {
+            return Err(StoreError::SchemaMismatch {
+                path: file.path.clone(),
+                table: table.to_owned(),
+                expected: describe_schema(&expected),
+                found: describe_schema(meta.schema()),
+            });
+        }
+        if let Ok(mut cache) = self.inner.footers.lock() {
+            cache.insert(file.path.clone(), meta.clone());
+        }
+        Ok(meta)
+    }
+
+    fn reader(&self, file: &DataFile) -> ParquetObjectReader {
+        ParquetObjectReader::new(self.objects().clone(), ObjectPath::from(file.path.as_str())).with_file_size(file.size)
+    }
+
+    /// Turns a Parquet read failure into "missing" or "corrupt", naming the file.
+    async fn classify_read_error(&self, file: &DataFile, error: parquet::errors::ParquetError) -> StoreError {
+        match self.objects().head(&ObjectPath::from(file.path.as_str())).await {
+            Err(object_store::Error::NotFound { .. }) => StoreError::MissingDataFile {
+                path: file.path.clone(),
+                version: file.added_in,
+            },
+            Ok(meta) if meta.size != file.size => StoreError::IntegrityMismatch {
+                path: file.path.clone(),
+                what: "size",
+                expected: file.size.to_string(),
+                got: meta.size.to_string(),
+            },
+            _ => StoreError::CorruptDataFile {
+                path: file.path.clone(),
+                reason: error.to_string(),
+            },
+        }
+    }
+
+    /// Reads rows of one data file, all of them or a selection.
+    pub(crate) async fn read_file(
+        &self,
+        table: &str,
+        file: &DataFile,
+        selection: Option<RowSelection>,
+    ) -> Result<Vec<RecordBatch>> {
+        let meta = self.footer(table, file).await?;
+        let mut builder =
+            ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta).with_batch_size(8192);
+        if let Some(selection) = selection {
+            builder = builder.with_row_selection(selection);
+        }
+        let stream = match builder.build() {
+            Ok(stream) => stream,
+            Err(e) => return Err(self.classify_read_error(file, e).await),
+        };
+        match stream.try_collect().await {
+            Ok(batches) => Ok(batches),
+            Err(e) => Err(self.classify_read_error(file, e).await),
+        }
+    }
+}
+
+/// Selects the given (sorted, unique) rows of a file.
+fn select_rows(rows: &[u64], total: u64) -> RowSelection {
+    let mut selectors = Vec::with_capacity(rows.len() * 2 + 1);
+    let mut cursor = 0u64;
+    for &row in rows {
+        if row > cursor {
+            selectors.push(RowSelector::skip((row - cursor) as usize));
+        }
+        selectors.push(RowSelector::select(1));
+        cursor = row + 1;
+    }
+    if total > cursor {
+        selectors.push(RowSelector::skip((total - cursor) as usize));
+    }
+    RowSelection::from(selectors)
+}
+
+/// Where an episode's rows are in one table.
+#[derive(Debug, Clone)]
+struct Located {
+    file: usize,
+    first_row: u64,
+    rows: u64,
+}
+
+/// One frame with the media of every requested stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameSample {
+    pub frame: FrameRecord,
+    pub media: Vec<(StreamName, MediaRecord)>,
+}
+
+/// A read-only view of one version. Everything read through it belongs to that version,
+/// whatever is committed meanwhile.
+#[derive(Clone)]
+pub struct Snapshot {
+    store: Store,
+    manifest: Arc<Manifest>,
+    index: Arc<BTreeMap<String, HashMap<EpisodeId, Located>>>,
+}
+
+impl std::fmt::Debug for Snapshot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Snapshot")
+            .field("version", &self.manifest.version)
+            .finish()
+    }
+}
+
+impl Snapshot {
+    fn new(store: Store, manifest: Arc<Manifest>) -> Self {
+        let index = manifest
+            .tables
+            .iter()
+            .map(|(table, state)| {
+                let spans = state
+                    .files
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(file, data)| {
+                        data.episodes.iter().map(move |span| {
+                            (
+                                span.episode.clone(),
+                                Located {
+                                    file,
+                                    first_row: span.first_row,
+                                    rows: span.rows,
+                                },
+                            )
+                        })
+                    })
+                    .collect();
+                (table.clone(), spans)
+            })
+            .collect();
+        Snapshot {
+            store,
+            manifest,
+            index: Arc::new(index),
+        }
+    }
+
+    pub fn version(&self) -> u64 {
+        self.manifest.version
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// Names of the media streams that have a table in this version.
+    pub fn media_streams(&self) -> Vec<StreamName> {
+        self.manifest
+            .tables
+            .keys()
+            .filter_map(|t| match TableName::parse(t) {
+                Ok(TableName::Media(stream)) => Some(stream),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn table(&self, table: &TableName) -> Result<(&TableState, &HashMap<EpisodeId, Located>)> {
+        let name = table.to_string();
+        match (self.manifest.tables.get(&name), self.index.get(&name)) {
+            (Some(state), Some(index)) => Ok((state, index)),
+            _ => Err(StoreError::UnknownTable {
+                table: name,
+                version: self.version(),
+            }),
+        }
+    }
+
+    /// Every batch of a table, file by file.
+    pub async fn scan_table(&self, table: &TableName) -> Result<Vec<RecordBatch>> {
+        let Some(state) = self.manifest.tables.get(&table.to_string()) else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::new();
+        for file in &state.files {
+            out.extend(self.store.read_file(&table.to_string(), file, None).await?);
+        }
+        Ok(out)
+    }
+
+    /// All episodes of this version.
+    pub async fn episodes(&self) -> Result<Vec<EpisodeRecord>> {
+        let mut out = Vec::new();
+        for batch in self.scan_table(&TableName::Episodes).await? {
+            out.extend(episodes_from_batch(&batch)?);
+        }
+        Ok(out)
+    }
+
+    /// The episode row of `episode`.
+    pub async fn episode(&self, episode: &EpisodeId) -> Result<EpisodeRecord> {
+        let batches = self.scan_episode(&TableName::Episodes, episode).await?;
+        batches
+            .iter()
+            .map(episodes_from_batch)
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .flatten()
+            .next()
+            .ok_or_else(|| self.not_found(episode))
+    }
+
+    fn not_found(&self, episode: &EpisodeId) -> StoreError {
+        StoreError::EpisodeNotFound {
+            episode: episode.to_string(),
+            version: self.version(),
+        }
+    }
+
+    fn locate(&self, table: &TableName, episode: &EpisodeId) -> Result<(&DataFile, Located)> {
+        let (state, index) = self.table(table)?;
+        let located = index.get(episode).ok_or_else(|| self.not_found(episode))?;
+        let file = state.files.get(located.file).ok_or_else(|| self.not_found(episode))?;
+        Ok((file, located.clone()))
+    }
+
+    /// The rows of one episode in one table, reading only the pages that hold them.
+    pub async fn scan_episode(&self, table: &TableName, episode: &EpisodeId) -> Result<Vec<RecordBatch>> {
+        let (file, at) = self.locate(table, episode)?;
+        let mut selectors = Vec::new();
+        if at.first_row > 0 {
+            selectors.push(RowSelector::skip(at.first_row as usize));
+        }
+        selectors.push(RowSelector::select(at.rows as usize));
+        let rest = file.rows.saturating_sub(at.first_row + at.rows);
+        if rest > 0 {
+            selectors.push(RowSelector::skip(rest as usize));
+        }
+        self.store
+            .read_file(&table.to_string(), file, Some(RowSelection::from(selectors)))
+            .await
+    }
+
+    /// All frames of one episode as typed rows.
+    pub async fn frames(&self, episode: &EpisodeId) -> Result<Vec<FrameRecord>> {
+        let mut out = Vec::new();
+        for batch in self.scan_episode(&TableName::Frames, episode).await? {
+            out.extend(frames_from_batch(&batch)?);
+        }
+        Ok(out)
+    }
+
+    /// All media rows of one episode's stream.
+    pub async fn media(&self, stream: &StreamName, episode: &EpisodeId) -> Result<Vec<MediaRecord>> {
+        let mut out = Vec::new();
+        for batch in self.scan_episode(&TableName::Media(stream.clone()), episode).await? {
+            out.extend(media_from_batch(&batch)?);
+        }
+        Ok(out)
+    }
+
+    /// Takes arbitrary frames with the media of `streams`, reading only the pages that hold them.
+    /// Results come back in request order; a frame without a row in a stream gets no entry
+    /// for that stream.
+    pub async fn take(&self, requests: &[(EpisodeId, FrameIndex)], streams: &[StreamName]) -> Result<Vec<FrameSample>> {
+        let frames_table = TableName::Frames;
+        let frames = self.take_rows(&frames_table, requests, true).await?;
+        let frames: Vec<FrameRecord> = frames
+            .into_iter()
+            .map(|batch| {
+                frames_from_batch(&batch?)?
+                    .into_iter()
+                    .next()
+                    .ok_or_else(|| StoreError::CorruptDataFile {
+                        path: "frames".into(),
+                        reason: "selected row missing".into(),
+                    })
+            })
+            .collect::<Result<_>>()?;
+        let mut media_per_stream = Vec::new();
+        for stream in streams {
+            let table = TableName::Media(stream.clone());
+            let rows = self.take_rows(&table, requests, false).await?;
+            media_per_stream.push((stream.clone(), rows));
+        }
+        let mut out = Vec::with_capacity(frames.len());
+        for (k, frame) in frames.into_iter().enumerate() {
+            let mut media = Vec::new();
+            for (stream, rows) in &mut media_per_stream {
+                if let Some(Ok(batch)) = rows.get(k) {
+                    if let Some(record) = media_from_batch(batch)?.into_iter().next() {
+                        media.push((stream.clone(), record));
+                    }
+                }
+            }
+            out.push(FrameSample { frame, media });
+        }
+        Ok(out)
+    }
+
+    /// One single-row batch per request, in request order. Missing rows are errors when
+    /// `required`, otherwise `Err` placeholders that the caller skips.
+    async fn take_rows(
+        &self,
+        table: &TableName,
+        requests: &[(EpisodeId, FrameIndex)],
+        required: bool,
+    ) -> Result<Vec<Result<RecordBatch>>> {
+        let mut out: Vec<Result<RecordBatch>> = (0..requests.len())
+            .map(|_| {
+                Err(StoreError::UnknownTable {
+                    table: table.to_string(),
+                    version: self.version(),
+                })
+            })
+            .collect();
+        let (state, _) = match self.table(table) {
+            Ok(found) => found,
+            Err(e) if required => return Err(e),
+            Err(_) => return Ok(out),
+        };
+        // file -> (row in file, request positions)
+        let mut per_file: BTreeMap<usize, BTreeMap<u64, Vec<usize>>> = BTreeMap::new();
+        for (position, (episode, frame)) in requests.iter().enumerate() {
+            let located = match self.locate(table, episode) {
+                Ok((_, located)) => located,
+                Err(e) if required => return Err(e),
+                Err(_) => continue,
+            };
+            if u64::from(frame.0) >= located.rows {
+                if required {
+                    return Err(StoreError::FrameOutOfRange {
+                        episode: episode.to_string(),
+                        frame: frame.0,
+                        frames: located.rows,
+                    });
+                }
+                continue;
+            }
+            per_file
+                .entry(located.file)
+                .or_default()
+                .entry(located.first_row + u64::from(frame.0))
+                .or_default()
+                .push(position);
+        }
+        for (file_index, rows) in per_file {
+            let Some(file) = state.files.get(file_index) else {
+                continue;
+            };
+            let wanted: Vec<u64> = rows.keys().copied().collect();
+            let batches = self
+                .store
+                .read_file(&table.to_string(), file, Some(select_rows(&wanted, file.rows)))
+                .await?;
+            let mut taken = Vec::with_capacity(wanted.len());
+            for batch in batches {
+                for row in 0..batch.num_rows() {
+                    taken.push(batch.slice(row, 1));
+                }
+            }
+            for (batch, positions) in taken.into_iter().zip(rows.values()) {
+                for &position in positions {
+                    if let Some(slot) = out.get_mut(position) {
+                        *slot = Ok(batch.clone());
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// The result of a commit.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CommitOutcome {
+    /// The new version.
+    Committed { version: u64 },
+    /// The source was already ingested (by this or a concurrent writer) at `version`;
+    /// nothing was committed.
+    AlreadyPresent { version: u64, sha256: String },
+}
+
+/// Changes staged on a base version. Data files are written as they are added; nothing is
+/// visible until [`Transaction::commit`] creates the next manifest.
+pub struct Transaction {
+    store: Store,
+    base: Arc<Manifest>,
+    added: BTreeMap<TableName, Vec<DataFile>>,
+    removed: BTreeMap<String, BTreeSet<String>>,
+    sources: Vec<SourceRecord>,
+    attachments: BTreeMap<String, serde_json::Value>,
+}
+
+impl std::fmt::Debug for Transaction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Transaction")
+            .field("base", &self.base.version)
+            .field("added", &self.added.values().map(Vec::len).sum::<usize>())
+            .finish()
+    }
+}
+
+impl Transaction {
+    pub fn base_version(&self) -> u64 {
+        self.base.version
+    }
+
+    pub fn base(&self) -> &Manifest {
+        &self.base
+    }
+
+    /// A streaming writer for a new data file of `table`; hand it back to [`Self::finish_file`].
+    pub fn table_writer(&self, table: TableName) -> Result<TableWriter> {
+        TableWriter::new(table)
+    }
+
+    /// Uploads a finished writer's file and stages it.
+    pub async fn finish_file(&mut self, writer: TableWriter) -> Result<()> {
+        let table = writer.table().clone();
+        let file = writer.finish(self.store.objects()).await?;
+        if file.rows > 0 {
+            self.added.entry(table).or_default().push(file);
+        }
+        Ok(())
+    }
+
+    /// Writes `batches` as one new data file of `table`.
+    pub async fn write_table(&mut self, table: TableName, batches: &[RecordBatch]) -> Result<()> {
+        let mut writer = self.table_writer(table)?;
+        for batch in batches {
+            writer.write(batch)?;
+        }
+        self.finish_file(writer).await
+    }
+
+    /// Writes episode rows.
+    pub async fn write_episodes(&mut self, episodes: &[EpisodeRecord]) -> Result<()> {
+        self.write_table(TableName::Episodes, &[episodes_to_batch(episodes)?])
+            .await
+    }
+
+    /// Drops every file the base version has for `table` (to be replaced by files written in
+    /// this transaction). If a concurrent commit removed one of them, the commit conflicts.
+    pub fn replace_table(&mut self, table: &TableName) {
+        let name = table.to_string();
+        let files = self
+            .base
+            .tables
+            .get(&name)
+            .map(|t| t.files.iter().map(|f| f.path.clone()).collect())
+            .unwrap_or_default();
+        self.removed.insert(name, files);
+    }
+
+    /// Records the source these changes came from; a commit of a source already in the
+    /// store does nothing and says so.
+    pub fn record_source(&mut self, source: SourceRecord) {
+        self.sources.push(source);
+    }
+
+    /// Attaches a named JSON document to the new version (replacing one of the same name).
+    pub fn attach(&mut self, name: impl Into<String>, value: serde_json::Value) {
+        self.attachments.insert(name.into(), value);
+    }
+
+    /// Commits: creates manifest `base + 1` if absent. On a lost race, an append re-applies
+    /// itself on the winner's version; a rewrite whose replaced files are gone fails with
+    /// [`StoreError::CommitConflict`]. Data files of a failed commit are left for `gc`.
+    pub async fn commit(self, message: impl Into<String>) -> Result<CommitOutcome> {
+        let message = message.into();
+        let mut base = self.base.clone();
+        for _ in 0..MAX_COMMIT_ATTEMPTS {
+            for source in &self.sources {
+                if let Some(existing) = base.source(&source.sha256) {
+                    return Ok(CommitOutcome::AlreadyPresent {
+                        version: existing.added_in,
+                        sha256: source.sha256.clone(),
+                    });
+                }
+            }
+            let next = self.apply(&base, &message)?;
+            if self.store.put_manifest(&next).await? {
+                tracing::info!(version = next.version, %message, "committed");
+                return Ok(CommitOutcome::Committed { version: next.version });
+            }
+            let latest = self.store.latest_version().await?;
+            tracing::debug!(lost_to = latest, "commit lost a race; re-applying");
+            base = Arc::new(self.store.manifest(latest).await?);
+        }
+        Err(StoreError::CommitConflict {
+            version: base.version + 1,
+            reason: format!("gave up after {MAX_COMMIT_ATTEMPTS} attempts against concurrent writers"),
+        })
+    }
+
+    fn apply(&self, base: &Manifest, message: &str) -> Result<Manifest> {
+        let version = base.version + 1;
+        let mut tables = base.tables.clone();
+        for (table, paths) in &self.removed {
+            let Some(state) = tables.get_mut(table) else {
+                if paths.is_empty() {
+                    continue;
+                }
+                return Err(StoreError::CommitConflict {
+                    version,
+                    reason: format!("table {table} was removed by version {}", base.version),
+                });
+            };
+            for path in paths {
+                if !state.files.iter().any(|f| &f.path == path) {
+                    return Err(StoreError::CommitConflict {
+                        version,
+                        reason: format!(
+                            "{path} of table {table}, which this commit replaces, was already replaced by version {}",
+                            base.version
+                        ),
+                    });
+                }
+            }
+            state.files.retain(|f| !paths.contains(&f.path));
+        }
+        for (table, files) in &self.added {
+            let name = table.to_string();
+            let state = tables.entry(name.clone()).or_insert_with(|| TableState {
+                schema_fingerprint: schema_fingerprint(&schema_for(table)),
+                files: Vec::new(),
+            });
+            let existing: BTreeSet<&EpisodeId> = state
+                .files
+                .iter()
+                .flat_map(|f| f.episodes.iter().map(|s| &s.episode))
+                .collect();
+            for file in files {
+                if let Some(span) = file.episodes.iter().find(|s| existing.contains(&s.episode)) {
+                    return Err(StoreError::CommitConflict {
+                        version,
+                        reason: format!("episode {} already has rows in table {name}", span.episode),
+                    });
+                }
+            }
+            state.files.extend(files.iter().cloned().map(|mut f| {
+                f.added_in = version;
+                f
+            }));
+        }
+        let kind = if self.removed.is_empty() {
+            OperationKind::Append
+        } else {
+            OperationKind::Rewrite
+        };
+        let mut sources = base.sources.clone();
+        sources.extend(self.sources.iter().cloned().map(|mut s| {
+            s.added_in = version;
+            s
+        }));
+        let mut attachments = base.attachments.clone();
+        attachments.extend(self.attachments.clone());
+        Ok(Manifest {
+            format_version: FORMAT_VERSION,
+            version,
+            parent: Some(base.version),
+            committed_at: Utc::now(),
+            operation: Operation {
+                kind,
+                message: message.to_owned(),
+            },
+            tables,
+            sources,
+            attachments,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_selection_covers_the_whole_file() {
+        let selection = select_rows(&[0, 5, 6, 9], 12);
+        let selectors: Vec<RowSelector> = selection.into();
+        let total: usize = selectors.iter().map(|s| s.row_count).sum();
+        assert_eq!(total, 12);
+        let selected: usize = selectors.iter().filter(|s| !s.skip).map(|s| s.row_count).sum();
+        assert_eq!(selected, 4);
+    }
+}

@@ -1,0 +1,281 @@
+//! Writing one immutable Parquet data file of a table, streaming through a local spool file.
+
+use std::fs::File;
+use std::io::{BufWriter, Read, Write};
+use std::sync::Arc;
+
+use arrow::array::{Array, RecordBatch, StringArray, UInt32Array};
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, WriteMultipart};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Result, StoreError};
+use crate::ids::{EpisodeId, TableName};
+use crate::manifest::{DATA_DIR, DataFile, EpisodeSpan};
+use crate::schema::{describe_schema, schema_for, schemas_agree};
+
+/// Rows per data page of `frames`: small pages keep a single-frame read to a few KiB of
+/// low-dimensional columns; the force-field column is bounded by bytes instead.
+const FRAMES_PAGE_ROWS: usize = 256;
+const FRAMES_PAGE_BYTES: usize = 64 * 1024;
+const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
+/// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
+const MEDIA_ROW_GROUP_ROWS: usize = 64;
+const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
+
+/// Parquet settings of each table (measured in docs/BENCHMARKS.md).
+pub fn writer_properties(table: &TableName) -> WriterProperties {
+    let zstd = |level| Compression::ZSTD(ZstdLevel::try_new(level).unwrap_or_default());
+    let base = WriterProperties::builder()
+        .set_created_by(format!("touchline {}", env!("CARGO_PKG_VERSION")))
+        .set_statistics_enabled(EnabledStatistics::Page)
+        .set_compression(zstd(3));
+    match table {
+        TableName::Episodes => base.build(),
+        TableName::Frames => base
+            .set_max_row_group_row_count(Some(FRAMES_ROW_GROUP_ROWS))
+            .set_data_page_row_count_limit(FRAMES_PAGE_ROWS)
+            .set_write_batch_size(FRAMES_PAGE_ROWS)
+            .set_data_page_size_limit(FRAMES_PAGE_BYTES)
+            .set_column_dictionary_enabled(
+                ColumnPath::from(vec![
+                    "force_fields".into(),
+                    "list".into(),
+                    "item".into(),
+                    "list".into(),
+                    "item".into(),
+                ]),
+                false,
+            )
+            .build(),
+        TableName::Media(_) => base
+            .set_max_row_group_row_count(Some(MEDIA_ROW_GROUP_ROWS))
+            .set_data_page_row_count_limit(1)
+            .set_write_batch_size(1)
+            .set_column_compression(ColumnPath::from("pixels"), zstd(1))
+            .set_column_dictionary_enabled(ColumnPath::from("pixels"), false)
+            .set_column_dictionary_enabled(ColumnPath::from("original"), false)
+            .set_column_statistics_enabled(ColumnPath::from("pixels"), EnabledStatistics::None)
+            .set_column_statistics_enabled(ColumnPath::from("original"), EnabledStatistics::None)
+            .build(),
+    }
+}
+
+/// A `Write` that hashes what passes through it.
+struct HashingFile {
+    file: BufWriter<File>,
+    hasher: Sha256,
+    written: u64,
+}
+
+impl Write for HashingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        self.written += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+/// Streams record batches of one table into a new data file.
+///
+/// Rows of one episode must be contiguous and, for `frames` and media tables, numbered
+/// `0, 1, 2, ...` by `frame_index`: that is what lets a reader find frame `k` of an episode
+/// at row `first_row + k` without scanning.
+pub struct TableWriter {
+    table: TableName,
+    path: String,
+    spool: tempfile::NamedTempFile,
+    writer: ArrowWriter<HashingFile>,
+    spans: Vec<EpisodeSpan>,
+    rows: u64,
+}
+
+impl std::fmt::Debug for TableWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TableWriter")
+            .field("table", &self.table)
+            .field("path", &self.path)
+            .field("rows", &self.rows)
+            .finish()
+    }
+}
+
+impl TableWriter {
+    pub(crate) fn new(table: TableName) -> Result<Self> {
+        let path = format!("{DATA_DIR}/{table}/{}.parquet", uuid::Uuid::new_v4().simple());
+        let spool = tempfile::NamedTempFile::new().map_err(|source| StoreError::Io {
+            path: std::env::temp_dir(),
+            source,
+        })?;
+        let file = spool.reopen().map_err(|source| StoreError::Io {
+            path: spool.path().to_owned(),
+            source,
+        })?;
+        let sink = HashingFile {
+            file: BufWriter::new(file),
+            hasher: Sha256::new(),
+            written: 0,
+        };
+        let writer =
+            ArrowWriter::try_new(sink, schema_for(&table), Some(writer_properties(&table))).map_err(|source| {
+                StoreError::Parquet {
+                    path: path.clone(),
+                    source,
+                }
+            })?;
+        Ok(TableWriter {
+            table,
+            path,
+            spool,
+            writer,
+            spans: Vec::new(),
+            rows: 0,
+        })
+    }
+
+    pub fn table(&self) -> &TableName {
+        &self.table
+    }
+
+    /// Appends a batch; its schema must be the table's.
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        let expected = schema_for(&self.table);
+        if !schemas_agree(&expected, &batch.schema()) {
+            return Err(StoreError::SchemaMismatch {
+                path: self.path.clone(),
+                table: self.table.to_string(),
+                expected: describe_schema(&expected),
+                found: describe_schema(&batch.schema()),
+            });
+        }
+        self.track_spans(batch)?;
+        self.writer.write(batch).map_err(|source| StoreError::Parquet {
+            path: self.path.clone(),
+            source,
+        })
+    }
+
+    fn track_spans(&mut self, batch: &RecordBatch) -> Result<()> {
+        let table = self.table.to_string();
+        let bad = |column: &str, expected: &str| StoreError::BadColumn {
+            table: table.clone(),
+            column: column.into(),
+            expected: expected.into(),
+        };
+        let episodes = batch
+            .column_by_name("episode_id")
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .ok_or_else(|| bad("episode_id", "utf8"))?;
+        let frame_index = match self.table {
+            TableName::Episodes => None,
+            _ => Some(
+                batch
+                    .column_by_name("frame_index")
+                    .and_then(|c| c.as_any().downcast_ref::<UInt32Array>())
+                    .ok_or_else(|| bad("frame_index", "uint32"))?,
+            ),
+        };
+        for row in 0..batch.num_rows() {
+            let id = episodes.value(row);
+            let continues = self.spans.last().is_some_and(|s| s.episode.as_str() == id);
+            if !continues {
+                if self.spans.iter().any(|s| s.episode.as_str() == id) {
+                    return Err(StoreError::invalid(
+                        "episode_id",
+                        format!("the rows of episode {id} contiguous in table {table}"),
+                        "rows of another episode in between",
+                    ));
+                }
+                self.spans.push(EpisodeSpan {
+                    episode: EpisodeId::new(id)?,
+                    first_row: self.rows + row as u64,
+                    rows: 0,
+                });
+            }
+            let Some(span) = self.spans.last_mut() else {
+                continue;
+            };
+            if let Some(frames) = frame_index {
+                if frames.is_null(row) || u64::from(frames.value(row)) != span.rows {
+                    return Err(StoreError::invalid(
+                        "frame_index",
+                        format!(
+                            "frame {} of episode {id} in table {table} (frames numbered from 0 without gaps)",
+                            span.rows
+                        ),
+                        frames.value(row).to_string(),
+                    ));
+                }
+            }
+            span.rows += 1;
+        }
+        self.rows += batch.num_rows() as u64;
+        Ok(())
+    }
+
+    /// Closes the file and uploads it under its unique name; the file belongs to no version
+    /// until a transaction that lists it commits.
+    pub(crate) async fn finish(self, objects: &Arc<dyn ObjectStore>) -> Result<DataFile> {
+        let TableWriter {
+            path,
+            spool,
+            writer,
+            spans,
+            rows,
+            ..
+        } = self;
+        let mut sink = writer.into_inner().map_err(|source| StoreError::Parquet {
+            path: path.clone(),
+            source,
+        })?;
+        sink.flush().map_err(|source| StoreError::Io {
+            path: spool.path().to_owned(),
+            source,
+        })?;
+        let sha256 = hex::encode(sink.hasher.finalize());
+        let size = sink.written;
+        drop(sink.file);
+
+        let io_err = |source| StoreError::Io {
+            path: spool.path().to_owned(),
+            source,
+        };
+        let location = ObjectPath::from(path.as_str());
+        let upload = objects
+            .put_multipart(&location)
+            .await
+            .map_err(|e| StoreError::object_store(&path, e))?;
+        let mut upload = WriteMultipart::new_with_chunk_size(upload, UPLOAD_CHUNK);
+        let mut file = spool.reopen().map_err(io_err)?;
+        let mut buffer = vec![0u8; UPLOAD_CHUNK];
+        loop {
+            let n = file.read(&mut buffer).map_err(io_err)?;
+            if n == 0 {
+                break;
+            }
+            upload
+                .wait_for_capacity(4)
+                .await
+                .map_err(|e| StoreError::object_store(&path, e))?;
+            upload.write(&buffer[..n]);
+        }
+        upload.finish().await.map_err(|e| StoreError::object_store(&path, e))?;
+        Ok(DataFile {
+            path,
+            size,
+            sha256,
+            rows,
+            added_in: 0,
+            episodes: spans,
+        })
+    }
+}
