@@ -1,0 +1,390 @@
+//! Store behaviour across commits: round trips, snapshots, races, corrupt files, maintenance.
+
+mod common;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use common::{SMALL, Shape, id, stage, synthetic};
+use touchline_store::{
+    CommitOutcome, EpisodeId, FrameIndex, Manifest, OperationKind, Store, StoreError, StreamName, TableName,
+    episodes_to_batch, frames_to_batch, manifest_path,
+};
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime")
+}
+
+async fn new_store() -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::local(dir.path()).expect("store");
+    store.init().await.expect("init");
+    (dir, store)
+}
+
+async fn commit_episodes(store: &Store, names: &[&str], shape: &Shape) -> u64 {
+    let episodes: Vec<_> = names.iter().enumerate().map(|(k, n)| synthetic(n, shape, k as u32)).collect();
+    let mut txn = store.begin().await.expect("begin");
+    stage(&mut txn, &episodes).await.expect("stage");
+    match txn.commit(format!("add {names:?}")).await.expect("commit") {
+        CommitOutcome::Committed { version } => version,
+        other => panic!("expected a commit, got {other:?}"),
+    }
+}
+
+#[test]
+fn every_table_round_trips_through_parquet() {
+    runtime().block_on(async {
+        let (_dir, store) = new_store().await;
+        let dual = Shape { frames: 40, arms: 2, force_sensors: 4, streams: &["wrist_cam", "right_tactile"], image_side: 16 };
+        let a = synthetic("ep-a", &SMALL, 1);
+        let b = synthetic("ep-b", &dual, 2);
+        let mut txn = store.begin().await.unwrap();
+        stage(&mut txn, &[a, b]).await.unwrap();
+        assert_eq!(txn.commit("two").await.unwrap(), CommitOutcome::Committed { version: 1 });
+
+        let snapshot = store.snapshot(None).await.unwrap();
+        let a = synthetic("ep-a", &SMALL, 1);
+        let b = synthetic("ep-b", &dual, 2);
+        let mut episodes = snapshot.episodes().await.unwrap();
+        episodes.sort_by(|x, y| x.id.cmp(&y.id));
+        assert_eq!(episodes, vec![a.episode.clone(), b.episode.clone()]);
+        assert_eq!(snapshot.frames(&a.episode.id).await.unwrap(), a.frames);
+        assert_eq!(snapshot.frames(&b.episode.id).await.unwrap(), b.frames);
+        let wrist = StreamName::new("wrist_cam").unwrap();
+        assert_eq!(snapshot.media(&wrist, &b.episode.id).await.unwrap(), b.media[0].1);
+        assert_eq!(snapshot.episode(&b.episode.id).await.unwrap().arms, 2);
+
+        // Random access: frames of both episodes with media, in request order.
+        let requests = vec![(id("ep-b"), FrameIndex(33)), (id("ep-a"), FrameIndex(3)), (id("ep-b"), FrameIndex(0))];
+        let taken = snapshot.take(&requests, &[wrist.clone(), StreamName::new("left_tactile").unwrap()]).await.unwrap();
+        assert_eq!(taken[0].frame, b.frames[33]);
+        assert_eq!(taken[1].frame, a.frames[3]);
+        assert_eq!(taken[2].frame, b.frames[0]);
+        assert_eq!(taken[0].media.len(), 1, "ep-b has no left_tactile stream");
+        assert_eq!(taken[0].media[0].1, b.media[0].1[33]);
+        assert_eq!(taken[1].media.len(), 2);
+        assert_eq!(taken[1].media[1].1, a.media[1].1[3]);
+
+        let out_of_range = snapshot.take(&[(id("ep-a"), FrameIndex(12))], &[]).await;
+        assert!(matches!(out_of_range, Err(StoreError::FrameOutOfRange { frame: 12, frames: 12, .. })), "{out_of_range:?}");
+        let unknown = snapshot.frames(&id("nope")).await;
+        assert!(matches!(unknown, Err(StoreError::EpisodeNotFound { .. })), "{unknown:?}");
+
+        let info = store.info(None).await.unwrap();
+        assert_eq!((info.episodes, info.frames), (2, 52));
+        assert_eq!(info.media.get("wrist_cam"), Some(&52));
+        assert_eq!(info.media.get("left_tactile"), Some(&12));
+        assert_eq!(info.systems.values().sum::<u64>(), 2);
+        assert!(store.verify(None).await.unwrap().ok());
+    });
+}
+
+#[test]
+fn files_are_plain_parquet_with_page_index_and_statistics() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        let manifest = store.manifest(1).await.unwrap();
+        let frames = &manifest.tables["frames"].files[0];
+        let file = std::fs::File::open(dir.path().join(&frames.path)).unwrap();
+        let options = parquet::arrow::arrow_reader::ArrowReaderOptions::new()
+            .with_page_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).unwrap();
+        let meta = reader.metadata();
+        assert!(meta.offset_index().is_some(), "offset index written");
+        assert!(meta.column_index().is_some(), "column index written");
+        let column = meta.row_group(0).column(1);
+        assert!(matches!(column.compression(), parquet::basic::Compression::ZSTD(_)));
+        assert!(column.statistics().is_some());
+        let rows: usize = reader.build().unwrap().map(|b| b.unwrap().num_rows()).sum();
+        assert_eq!(rows, 12);
+    });
+}
+
+#[test]
+fn snapshots_are_isolated_from_later_commits() {
+    runtime().block_on(async {
+        let (_dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        let v1 = store.snapshot(None).await.unwrap();
+
+        // v2 appends; v3 rewrites the episodes table (marks ep-a invalid).
+        commit_episodes(&store, &["ep-b"], &SMALL).await;
+        let mut txn = store.begin().await.unwrap();
+        let mut episodes = store.snapshot(None).await.unwrap().episodes().await.unwrap();
+        for e in &mut episodes {
+            e.valid = e.id.as_str() != "ep-a";
+        }
+        txn.replace_table(&TableName::Episodes);
+        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
+        assert_eq!(txn.commit("mark ep-a invalid").await.unwrap(), CommitOutcome::Committed { version: 3 });
+
+        assert_eq!(v1.version(), 1);
+        let old = v1.episodes().await.unwrap();
+        assert_eq!(old.len(), 1);
+        assert!(old[0].valid);
+        let reopened = store.snapshot(Some(1)).await.unwrap().episodes().await.unwrap();
+        assert_eq!(reopened, old);
+        let latest = store.snapshot(None).await.unwrap().episodes().await.unwrap();
+        assert_eq!(latest.len(), 2);
+        assert_eq!(latest.iter().filter(|e| !e.valid).count(), 1);
+        assert_eq!(store.manifest(3).await.unwrap().operation.kind, OperationKind::Rewrite);
+        assert!(matches!(store.snapshot(Some(9)).await, Err(StoreError::VersionNotFound { version: 9, latest: 3 })));
+
+        let log = store.log().await.unwrap();
+        assert_eq!(log.len(), 4);
+        assert_eq!(log[2].added["frames"], (1, 12));
+        assert_eq!(log[3].removed_files, 2, "the two old episodes files");
+        assert_eq!(log[3].added.get("episodes"), Some(&(1, 2)));
+    });
+}
+
+#[test]
+fn concurrent_appends_all_land_and_rewrites_conflict() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        // Eight writers on separate handles (as separate processes would be) from the same base.
+        let mut txns = Vec::new();
+        for k in 0..8u32 {
+            let handle = Store::local(dir.path()).unwrap();
+            let mut txn = handle.begin().await.unwrap();
+            assert_eq!(txn.base_version(), 0);
+            stage(&mut txn, &[synthetic(&format!("ep-{k}"), &SMALL, k)]).await.unwrap();
+            txns.push(txn);
+        }
+        let results = futures::future::join_all(txns.into_iter().map(|t| t.commit("race"))).await;
+        let mut versions: Vec<u64> = results
+            .into_iter()
+            .map(|r| match r.unwrap() {
+                CommitOutcome::Committed { version } => version,
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        versions.sort_unstable();
+        assert_eq!(versions, (1..=8).collect::<Vec<_>>());
+        let snapshot = store.snapshot(None).await.unwrap();
+        assert_eq!(snapshot.episodes().await.unwrap().len(), 8);
+        for k in 0..8 {
+            assert_eq!(snapshot.frames(&id(&format!("ep-{k}"))).await.unwrap().len(), 12);
+        }
+
+        // Two rewrites of the same table from the same base: exactly one wins.
+        let episodes = snapshot.episodes().await.unwrap();
+        let mut rewrites = Vec::new();
+        for _ in 0..2 {
+            let mut txn = store.begin().await.unwrap();
+            txn.replace_table(&TableName::Episodes);
+            txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
+            rewrites.push(txn);
+        }
+        let results = futures::future::join_all(rewrites.into_iter().map(|t| t.commit("rewrite"))).await;
+        let wins = results.iter().filter(|r| matches!(r, Ok(CommitOutcome::Committed { version: 9 }))).count();
+        let conflicts: Vec<_> = results.iter().filter_map(|r| r.as_ref().err()).collect();
+        assert_eq!(wins, 1, "{results:?}");
+        assert_eq!(conflicts.len(), 1);
+        assert!(matches!(conflicts[0], StoreError::CommitConflict { version: 10, .. }), "{conflicts:?}");
+        assert!(conflicts[0].to_string().contains("already replaced by version 9"));
+        assert_eq!(store.latest_version().await.unwrap(), 9);
+        assert_eq!(store.snapshot(None).await.unwrap().episodes().await.unwrap().len(), 8);
+
+        // The same source committed twice at once: one commit, one no-op naming the version.
+        let mut same = Vec::new();
+        for _ in 0..2 {
+            let mut txn = store.begin().await.unwrap();
+            stage(&mut txn, &[synthetic("ep-dup", &SMALL, 1)]).await.unwrap();
+            same.push(txn);
+        }
+        let results = futures::future::join_all(same.into_iter().map(|t| t.commit("dup"))).await;
+        let outcomes: Vec<_> = results.into_iter().map(|r| r.unwrap()).collect();
+        assert!(outcomes.contains(&CommitOutcome::Committed { version: 10 }), "{outcomes:?}");
+        assert!(outcomes.iter().any(|o| matches!(o, CommitOutcome::AlreadyPresent { version: 10, .. })), "{outcomes:?}");
+        assert!(store.verify(None).await.unwrap().ok());
+    });
+}
+
+#[test]
+fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
+    runtime().block_on(async {
+        let (_dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        let before = store.manifest(1).await.unwrap();
+
+        let mut again = synthetic("ep-a", &SMALL, 9);
+        again.episode.source_sha256 = common::sha_of("another source");
+        let mut txn = store.begin().await.unwrap();
+        stage(&mut txn, &[again]).await.unwrap();
+        let err = txn.commit("dup episode").await.unwrap_err();
+        assert!(matches!(err, StoreError::CommitConflict { .. }), "{err}");
+        assert!(err.to_string().contains("episode ep-a already has rows"), "{err}");
+
+        // Wrong schema for the table.
+        let txn = store.begin().await.unwrap();
+        let mut writer = txn.table_writer(TableName::Frames).unwrap();
+        let batch = episodes_to_batch(&[synthetic("ep-x", &SMALL, 0).episode]).unwrap();
+        let err = writer.write(&batch).unwrap_err();
+        assert!(matches!(err, StoreError::SchemaMismatch { ref table, .. } if table == "frames"), "{err}");
+
+        // Frames of one episode out of order.
+        let mut frames = synthetic("ep-y", &SMALL, 0).frames;
+        frames.swap(2, 3);
+        let err = writer.write(&frames_to_batch(&frames).unwrap()).unwrap_err();
+        assert!(err.to_string().contains("frame_index"), "{err}");
+
+        assert_eq!(store.latest_version().await.unwrap(), 1);
+        assert_eq!(store.manifest(1).await.unwrap(), before);
+    });
+}
+
+/// Finds the one data file of `table` in the latest manifest.
+async fn file_of(store: &Store, table: &str) -> touchline_store::DataFile {
+    let manifest = store.manifest(store.latest_version().await.unwrap()).await.unwrap();
+    manifest.tables[table].files[0].clone()
+}
+
+#[test]
+fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        let frames = file_of(&store, "frames").await;
+        let path = dir.path().join(&frames.path);
+        let bytes = std::fs::read(&path).unwrap();
+
+        // Truncated.
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let fresh = Store::local(dir.path()).unwrap();
+        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        match &err {
+            StoreError::IntegrityMismatch { path, what: "size", .. } => assert_eq!(path, &frames.path),
+            other => panic!("expected a size mismatch, got {other:?}"),
+        }
+        let report = fresh.verify(None).await.unwrap();
+        assert!(!report.ok());
+        assert!(report.problems[0].contains(&frames.path), "{:?}", report.problems);
+
+        // Same size, garbage footer.
+        let mut corrupt = bytes.clone();
+        let n = corrupt.len();
+        for b in &mut corrupt[n - 60..n - 8] {
+            *b = 0xA5;
+        }
+        std::fs::write(&path, &corrupt).unwrap();
+        let fresh = Store::local(dir.path()).unwrap();
+        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        assert!(matches!(&err, StoreError::CorruptDataFile { path, .. } if path == &frames.path), "{err:?}");
+        assert!(err.to_string().starts_with(&format!("{}: corrupt Parquet file", frames.path)), "{err}");
+        let report = fresh.verify(Some(1)).await.unwrap();
+        assert!(report.problems.iter().any(|p| p.contains("sha256 mismatch")), "{:?}", report.problems);
+
+        // Missing.
+        std::fs::remove_file(&path).unwrap();
+        let fresh = Store::local(dir.path()).unwrap();
+        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        assert!(matches!(&err, StoreError::MissingDataFile { path, version: 1 } if path == &frames.path), "{err:?}");
+
+        // Restored: everything reads again.
+        std::fs::write(&path, &bytes).unwrap();
+        let fresh = Store::local(dir.path()).unwrap();
+        assert_eq!(fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap().len(), 12);
+        assert!(fresh.verify(None).await.unwrap().ok());
+    });
+}
+
+#[test]
+fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        let media = file_of(&store, "media.wrist_cam").await;
+        // Hand-edit the manifest so that `frames` points at a media file.
+        let manifest_file = dir.path().join(manifest_path(1));
+        let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(&manifest_file).unwrap()).unwrap();
+        let frames = manifest.tables.get_mut("frames").unwrap();
+        frames.files[0].path = media.path.clone();
+        frames.files[0].size = media.size;
+        std::fs::write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).unwrap();
+
+        let fresh = Store::local(dir.path()).unwrap();
+        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        match &err {
+            StoreError::SchemaMismatch { path, table, expected, found } => {
+                assert_eq!(path, &media.path);
+                assert_eq!(table, "frames");
+                assert!(expected.contains("force_fields"));
+                assert!(found.contains("pixels"));
+            }
+            other => panic!("expected SchemaMismatch, got {other:?}"),
+        }
+    });
+}
+
+#[test]
+fn a_manifest_that_does_not_parse_is_named() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        std::fs::write(dir.path().join(manifest_path(1)), b"{\"format_version\": 1, \"vers").unwrap();
+        let err = store.snapshot(None).await.unwrap_err();
+        match &err {
+            StoreError::ManifestParse { path, .. } => assert_eq!(path, &manifest_path(1)),
+            other => panic!("expected ManifestParse, got {other:?}"),
+        }
+        // The older version still reads; a new commit cannot build on the broken one.
+        assert_eq!(store.snapshot(Some(0)).await.unwrap().version(), 0);
+        let err = store.begin().await.unwrap_err();
+        assert!(matches!(err, StoreError::ManifestParse { .. }));
+        // gc refuses to guess which files the broken version references.
+        assert!(matches!(store.gc(Duration::ZERO, false).await, Err(StoreError::ManifestParse { .. })));
+    });
+}
+
+#[test]
+fn gc_removes_only_unreferenced_files_past_the_grace_period() {
+    runtime().block_on(async {
+        let (dir, store) = new_store().await;
+        commit_episodes(&store, &["ep-a"], &SMALL).await;
+        // An abandoned transaction leaves orphan data files.
+        let mut txn = store.begin().await.unwrap();
+        stage(&mut txn, &[synthetic("ep-orphan", &SMALL, 3)]).await.unwrap();
+        drop(txn);
+        // A rewrite leaves the old episodes file referenced by version 1 only: it must stay.
+        let mut txn = store.begin().await.unwrap();
+        let episodes = store.snapshot(None).await.unwrap().episodes().await.unwrap();
+        txn.replace_table(&TableName::Episodes);
+        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
+        txn.commit("rewrite").await.unwrap();
+
+        let recent = store.gc(Duration::from_secs(3600), false).await.unwrap();
+        assert!(recent.removed.is_empty());
+        assert_eq!(recent.kept_recent, 4, "orphans are younger than the grace period");
+
+        let dry = store.gc(Duration::ZERO, true).await.unwrap();
+        assert_eq!(dry.removed.len(), 4);
+        let done = store.gc(Duration::ZERO, false).await.unwrap();
+        assert_eq!(done.removed, dry.removed);
+        for removed in &done.removed {
+            assert!(!dir.path().join(removed).exists());
+        }
+        // Every version still verifies and reads, including the one before the rewrite.
+        assert!(store.verify(None).await.unwrap().ok());
+        assert_eq!(store.snapshot(Some(1)).await.unwrap().episodes().await.unwrap().len(), 1);
+        assert_eq!(store.gc(Duration::ZERO, false).await.unwrap().removed.len(), 0);
+    });
+}
+
+#[test]
+fn a_store_on_another_object_store_backend_works_the_same() {
+    runtime().block_on(async {
+        let memory = Arc::new(object_store::memory::InMemory::new());
+        let store = Store::from_object_store(memory, "memory://test");
+        assert!(matches!(store.latest_version().await, Err(StoreError::NotAStore { .. })));
+        store.init().await.unwrap();
+        assert!(matches!(store.init().await, Err(StoreError::AlreadyInitialized { version: 0, .. })));
+        commit_episodes(&store, &["ep-a", "ep-b"], &SMALL).await;
+        let snapshot = store.snapshot(None).await.unwrap();
+        let taken = snapshot.take(&[(EpisodeId::new("ep-b").unwrap(), FrameIndex(11))], &[]).await.unwrap();
+        assert_eq!(taken[0].frame.index, FrameIndex(11));
+        assert!(store.verify(None).await.unwrap().ok());
+    });
+}
