@@ -1,1 +1,93 @@
-fn main() {}
+//! `touchline`: the command line of the touchline data pipeline.
+
+mod config;
+mod store_cmd;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+/// touchline: visuo-tactile demonstrations in, versioned columnar datasets and training batches out.
+#[derive(Debug, Parser)]
+#[command(name = "touchline", version, about, long_about = None)]
+struct Cli {
+    /// Directory of the store (default: `store.path` of the config, else ./touchline-store).
+    #[arg(long, global = true, env = "TOUCHLINE_STORE", value_name = "PATH")]
+    store: Option<PathBuf>,
+
+    /// Configuration file (default: ./touchline.toml if present).
+    #[arg(long, global = true, env = "TOUCHLINE_CONFIG", value_name = "FILE")]
+    config: Option<PathBuf>,
+
+    /// Print one JSON document instead of text (for scripts).
+    #[arg(long, global = true)]
+    json: bool,
+
+    /// More log output (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Create, inspect and maintain the store.
+    #[command(subcommand)]
+    Store(store_cmd::StoreCommand),
+}
+
+/// What every command gets: the resolved store location, output mode and config.
+#[derive(Debug)]
+pub struct Context {
+    pub store_path: PathBuf,
+    pub json: bool,
+    pub config: config::Config,
+}
+
+impl Context {
+    pub fn open_store(&self) -> anyhow::Result<touchline_store::Store> {
+        Ok(touchline_store::Store::local(&self.store_path)?)
+    }
+}
+
+fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let config = config::load(cli.config.as_deref())?;
+    let store_path = cli.store.clone().unwrap_or_else(|| config.store.path.clone());
+    let context = Context {
+        store_path,
+        json: cli.json,
+        config,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        match cli.command {
+            Command::Store(command) => store_cmd::run(&context, command).await,
+        }
+    })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing(cli.verbose);
+    match run(cli) {
+        Ok(code) => code,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -12,7 +12,7 @@
 //! # let dir = tempfile::tempdir()?;
 //! let runtime = tokio::runtime::Runtime::new()?;
 //! runtime.block_on(async {
-//!     let store = Store::local(dir.path())?;
+//!     let store = Store::create_local(dir.path())?;
 //!     store.init().await?;
 //!     let episode = EpisodeId::new("demo-0")?;
 //!     let frame = FrameRecord {

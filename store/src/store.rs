@@ -51,13 +51,14 @@ impl std::fmt::Debug for Store {
 }
 
 impl Store {
-    /// A store in a local directory, created if it does not exist yet.
+    /// A store in an existing local directory.
     pub fn local(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref();
-        std::fs::create_dir_all(dir).map_err(|source| StoreError::Io {
-            path: dir.to_owned(),
-            source,
-        })?;
+        if !dir.is_dir() {
+            return Err(StoreError::NotAStore {
+                location: dir.display().to_string(),
+            });
+        }
         let root = dir.canonicalize().map_err(|source| StoreError::Io {
             path: dir.to_owned(),
             source,
@@ -81,6 +82,16 @@ impl Store {
                 footers: Mutex::new(HashMap::new()),
             }),
         }
+    }
+
+    /// A store in a local directory, creating the directory if needed (then [`Store::init`] it).
+    pub fn create_local(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|source| StoreError::Io {
+            path: dir.to_owned(),
+            source,
+        })?;
+        Self::local(dir)
     }
 
     pub fn location(&self) -> &str {

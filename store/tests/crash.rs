@@ -71,12 +71,12 @@ async fn assert_consistent(store: &Store) -> usize {
 fn killed_writers_never_damage_the_store() {
     let dir = tempfile::tempdir().expect("tempdir");
     let rt = runtime();
-    let store = Store::local(dir.path()).expect("store");
+    let store = Store::create_local(dir.path()).expect("store");
     rt.block_on(store.init()).expect("init");
 
     // Calibrate: how long a full uninterrupted run of the writer takes here.
     let calibration_dir = tempfile::tempdir().expect("tempdir");
-    let calibration = Store::local(calibration_dir.path()).expect("store");
+    let calibration = Store::create_local(calibration_dir.path()).expect("store");
     rt.block_on(calibration.init()).expect("init");
     let started = Instant::now();
     let status = spawn_child(calibration_dir.path()).wait().expect("child runs");
@@ -96,7 +96,7 @@ fn killed_writers_never_damage_the_store() {
             kills += 1;
         }
         let _ = child.wait();
-        let fresh = Store::local(dir.path()).expect("store");
+        let fresh = Store::create_local(dir.path()).expect("store");
         let now = rt.block_on(assert_consistent(&fresh));
         assert!(now >= previous, "committed episodes were lost: {previous} -> {now}");
         previous = now;
@@ -106,7 +106,7 @@ fn killed_writers_never_damage_the_store() {
     // Re-running the same writes converges: every source exactly once.
     let status = spawn_child(dir.path()).wait().expect("child runs");
     assert!(status.success());
-    let fresh = Store::local(dir.path()).expect("store");
+    let fresh = Store::create_local(dir.path()).expect("store");
     assert_eq!(rt.block_on(assert_consistent(&fresh)), SOURCES as usize);
     let snapshot = rt.block_on(fresh.snapshot(None)).expect("snapshot");
     for k in 0..SOURCES {

@@ -17,7 +17,7 @@ fn runtime() -> tokio::runtime::Runtime {
 
 async fn new_store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::local(dir.path()).expect("store");
+    let store = Store::create_local(dir.path()).expect("store");
     store.init().await.expect("init");
     (dir, store)
 }
@@ -147,7 +147,7 @@ fn concurrent_appends_all_land_and_rewrites_conflict() {
         // Eight writers on separate handles (as separate processes would be) from the same base.
         let mut txns = Vec::new();
         for k in 0..8u32 {
-            let handle = Store::local(dir.path()).unwrap();
+            let handle = Store::create_local(dir.path()).unwrap();
             let mut txn = handle.begin().await.unwrap();
             assert_eq!(txn.base_version(), 0);
             stage(&mut txn, &[synthetic(&format!("ep-{k}"), &SMALL, k)]).await.unwrap();
@@ -253,7 +253,7 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
 
         // Truncated.
         std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
-        let fresh = Store::local(dir.path()).unwrap();
+        let fresh = Store::create_local(dir.path()).unwrap();
         let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
         match &err {
             StoreError::IntegrityMismatch { path, what: "size", .. } => assert_eq!(path, &frames.path),
@@ -270,7 +270,7 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
             *b = 0xA5;
         }
         std::fs::write(&path, &corrupt).unwrap();
-        let fresh = Store::local(dir.path()).unwrap();
+        let fresh = Store::create_local(dir.path()).unwrap();
         let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
         assert!(matches!(&err, StoreError::CorruptDataFile { path, .. } if path == &frames.path), "{err:?}");
         assert!(err.to_string().starts_with(&format!("{}: corrupt Parquet file", frames.path)), "{err}");
@@ -279,13 +279,13 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
 
         // Missing.
         std::fs::remove_file(&path).unwrap();
-        let fresh = Store::local(dir.path()).unwrap();
+        let fresh = Store::create_local(dir.path()).unwrap();
         let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
         assert!(matches!(&err, StoreError::MissingDataFile { path, version: 1 } if path == &frames.path), "{err:?}");
 
         // Restored: everything reads again.
         std::fs::write(&path, &bytes).unwrap();
-        let fresh = Store::local(dir.path()).unwrap();
+        let fresh = Store::create_local(dir.path()).unwrap();
         assert_eq!(fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap().len(), 12);
         assert!(fresh.verify(None).await.unwrap().ok());
     });
@@ -305,7 +305,7 @@ fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
         frames.files[0].size = media.size;
         std::fs::write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).unwrap();
 
-        let fresh = Store::local(dir.path()).unwrap();
+        let fresh = Store::create_local(dir.path()).unwrap();
         let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
         match &err {
             StoreError::SchemaMismatch { path, table, expected, found } => {
