@@ -80,7 +80,13 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                 println!();
                 println!("{:<24} {:>6} {:>10} {:>12}", "table", "files", "rows", "size");
                 for (name, table) in &info.tables {
-                    println!("{:<24} {:>6} {:>10} {:>12}", name, table.files, table.rows, mib(table.bytes));
+                    println!(
+                        "{:<24} {:>6} {:>10} {:>12}",
+                        name,
+                        table.files,
+                        table.rows,
+                        mib(table.bytes)
+                    );
                 }
                 println!();
                 println!("{:<12} {:>8}", "system", "episodes");

@@ -1,1 +1,105 @@
+//! The `touchline` binary as a newcomer or a script uses it.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn touchline(store: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(store)
+        .args(args)
+        .env_remove("TOUCHLINE_CONFIG")
+        .env_remove("RUST_LOG")
+        .output()
+        .expect("run touchline")
+}
+
+fn stdout_json(output: &Output) -> serde_json::Value {
+    assert!(
+        output.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).expect("one JSON document on stdout")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn store_commands_report_json_and_fail_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+
+    let missing = touchline(&store, &["store", "info"]);
+    assert!(!missing.status.success());
+    let message = stderr(&missing);
+    assert_eq!(message.lines().count(), 1, "{message}");
+    assert!(
+        message.starts_with("error: ") && message.contains("not a touchline store"),
+        "{message}"
+    );
+
+    let init = stdout_json(&touchline(&store, &["--json", "store", "init"]));
+    assert_eq!(init["version"], 0);
+    let again = touchline(&store, &["store", "init"]);
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("already exists"));
+
+    let info = stdout_json(&touchline(&store, &["store", "info", "--json"]));
+    assert_eq!(info["version"], 0);
+    assert_eq!(info["episodes"], 0);
+    assert_eq!(info["frames"], 0);
+    for system in ["tacumi", "slam-umi", "vr-teleop"] {
+        assert_eq!(info["systems"][system], 0, "{info}");
+    }
+
+    let verify = stdout_json(&touchline(&store, &["store", "verify", "--json"]));
+    assert_eq!(verify["ok"], true);
+    let log = stdout_json(&touchline(&store, &["store", "log", "--json"]));
+    assert_eq!(log.as_array().map(Vec::len), Some(1));
+    let gc = stdout_json(&touchline(&store, &["store", "gc", "--grace", "0", "--json"]));
+    assert_eq!(gc["removed"].as_array().map(Vec::len), Some(0));
+
+    let old = touchline(&store, &["store", "info", "--version", "7"]);
+    assert!(!old.status.success());
+    assert!(
+        stderr(&old).contains("version 7 does not exist (latest is 0)"),
+        "{}",
+        stderr(&old)
+    );
+}
+
+#[test]
+fn config_file_chooses_the_store_and_bad_config_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("touchline.toml");
+    std::fs::write(
+        &config,
+        format!("[store]\npath = {:?}\n", dir.path().join("from-config")),
+    )
+    .unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .args(["--config", config.to_str().unwrap(), "--json", "store", "init"])
+        .env_remove("TOUCHLINE_STORE")
+        .output()
+        .unwrap();
+    let init = stdout_json(&output);
+    assert!(init["location"].as_str().unwrap().ends_with("from-config"), "{init}");
+
+    std::fs::write(&config, "[store]\npth = 3\n").unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .args(["--config", config.to_str().unwrap(), "store", "info"])
+        .env_remove("TOUCHLINE_STORE")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let message = stderr(&output);
+    assert!(
+        message.contains("touchline.toml") && message.contains("unknown field `pth`"),
+        "{message}"
+    );
+}

@@ -1,6 +1,8 @@
 //! A writer killed at random points of its commits never damages the store, and re-running
 //! the same writes converges to the same content.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+
 mod common;
 
 use std::process::{Command, Stdio};
@@ -22,7 +24,10 @@ const SHAPE: Shape = Shape {
 };
 
 fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime")
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
 }
 
 /// The writer: commits sources 0..SOURCES in order, skipping those already present.
@@ -34,7 +39,14 @@ fn crash_child() {
         let store = Store::local(&dir).expect("store");
         for k in 0..SOURCES {
             let episode = synthetic(&format!("ep-{k:02}"), &SHAPE, k);
-            if store.snapshot(None).await.expect("snapshot").manifest().source(&episode.episode.source_sha256).is_some() {
+            if store
+                .snapshot(None)
+                .await
+                .expect("snapshot")
+                .manifest()
+                .source(&episode.episode.source_sha256)
+                .is_some()
+            {
                 continue;
             }
             let mut txn = store.begin().await.expect("begin");
@@ -110,12 +122,15 @@ fn killed_writers_never_damage_the_store() {
     assert_eq!(rt.block_on(assert_consistent(&fresh)), SOURCES as usize);
     let snapshot = rt.block_on(fresh.snapshot(None)).expect("snapshot");
     for k in 0..SOURCES {
-        let frames = rt.block_on(snapshot.frames(&id(&format!("ep-{k:02}")))).expect("frames");
+        let frames = rt
+            .block_on(snapshot.frames(&id(&format!("ep-{k:02}"))))
+            .expect("frames");
         assert_eq!(frames, synthetic(&format!("ep-{k:02}"), &SHAPE, k).frames);
     }
     // A repeated commit of an ingested source is a no-op.
     let mut txn = rt.block_on(fresh.begin()).expect("begin");
-    rt.block_on(stage(&mut txn, &[synthetic("ep-03", &SHAPE, 3)])).expect("stage");
+    rt.block_on(stage(&mut txn, &[synthetic("ep-03", &SHAPE, 3)]))
+        .expect("stage");
     let outcome = rt.block_on(txn.commit("again")).expect("commit");
     assert!(matches!(outcome, CommitOutcome::AlreadyPresent { .. }), "{outcome:?}");
 
@@ -125,7 +140,12 @@ fn killed_writers_never_damage_the_store() {
     assert!(verify.ok(), "{:?}", verify.problems);
     let referenced: usize = gc.referenced_files;
     let on_disk = walk(&dir.path().join("data"));
-    assert_eq!(on_disk, referenced, "after gc only referenced files remain ({} removed)", gc.removed.len());
+    assert_eq!(
+        on_disk,
+        referenced,
+        "after gc only referenced files remain ({} removed)",
+        gc.removed.len()
+    );
 }
 
 fn walk(dir: &std::path::Path) -> usize {

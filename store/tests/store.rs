@@ -1,5 +1,7 @@
 //! Store behaviour across commits: round trips, snapshots, races, corrupt files, maintenance.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+
 mod common;
 
 use std::sync::Arc;
@@ -12,7 +14,11 @@ use touchline_store::{
 };
 
 fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime")
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
 }
 
 async fn new_store() -> (tempfile::TempDir, Store) {
@@ -23,7 +29,11 @@ async fn new_store() -> (tempfile::TempDir, Store) {
 }
 
 async fn commit_episodes(store: &Store, names: &[&str], shape: &Shape) -> u64 {
-    let episodes: Vec<_> = names.iter().enumerate().map(|(k, n)| synthetic(n, shape, k as u32)).collect();
+    let episodes: Vec<_> = names
+        .iter()
+        .enumerate()
+        .map(|(k, n)| synthetic(n, shape, k as u32))
+        .collect();
     let mut txn = store.begin().await.expect("begin");
     stage(&mut txn, &episodes).await.expect("stage");
     match txn.commit(format!("add {names:?}")).await.expect("commit") {
@@ -36,12 +46,21 @@ async fn commit_episodes(store: &Store, names: &[&str], shape: &Shape) -> u64 {
 fn every_table_round_trips_through_parquet() {
     runtime().block_on(async {
         let (_dir, store) = new_store().await;
-        let dual = Shape { frames: 40, arms: 2, force_sensors: 4, streams: &["wrist_cam", "right_tactile"], image_side: 16 };
+        let dual = Shape {
+            frames: 40,
+            arms: 2,
+            force_sensors: 4,
+            streams: &["wrist_cam", "right_tactile"],
+            image_side: 16,
+        };
         let a = synthetic("ep-a", &SMALL, 1);
         let b = synthetic("ep-b", &dual, 2);
         let mut txn = store.begin().await.unwrap();
         stage(&mut txn, &[a, b]).await.unwrap();
-        assert_eq!(txn.commit("two").await.unwrap(), CommitOutcome::Committed { version: 1 });
+        assert_eq!(
+            txn.commit("two").await.unwrap(),
+            CommitOutcome::Committed { version: 1 }
+        );
 
         let snapshot = store.snapshot(None).await.unwrap();
         let a = synthetic("ep-a", &SMALL, 1);
@@ -56,8 +75,15 @@ fn every_table_round_trips_through_parquet() {
         assert_eq!(snapshot.episode(&b.episode.id).await.unwrap().arms, 2);
 
         // Random access: frames of both episodes with media, in request order.
-        let requests = vec![(id("ep-b"), FrameIndex(33)), (id("ep-a"), FrameIndex(3)), (id("ep-b"), FrameIndex(0))];
-        let taken = snapshot.take(&requests, &[wrist.clone(), StreamName::new("left_tactile").unwrap()]).await.unwrap();
+        let requests = vec![
+            (id("ep-b"), FrameIndex(33)),
+            (id("ep-a"), FrameIndex(3)),
+            (id("ep-b"), FrameIndex(0)),
+        ];
+        let taken = snapshot
+            .take(&requests, &[wrist.clone(), StreamName::new("left_tactile").unwrap()])
+            .await
+            .unwrap();
         assert_eq!(taken[0].frame, b.frames[33]);
         assert_eq!(taken[1].frame, a.frames[3]);
         assert_eq!(taken[2].frame, b.frames[0]);
@@ -67,9 +93,22 @@ fn every_table_round_trips_through_parquet() {
         assert_eq!(taken[1].media[1].1, a.media[1].1[3]);
 
         let out_of_range = snapshot.take(&[(id("ep-a"), FrameIndex(12))], &[]).await;
-        assert!(matches!(out_of_range, Err(StoreError::FrameOutOfRange { frame: 12, frames: 12, .. })), "{out_of_range:?}");
+        assert!(
+            matches!(
+                out_of_range,
+                Err(StoreError::FrameOutOfRange {
+                    frame: 12,
+                    frames: 12,
+                    ..
+                })
+            ),
+            "{out_of_range:?}"
+        );
         let unknown = snapshot.frames(&id("nope")).await;
-        assert!(matches!(unknown, Err(StoreError::EpisodeNotFound { .. })), "{unknown:?}");
+        assert!(
+            matches!(unknown, Err(StoreError::EpisodeNotFound { .. })),
+            "{unknown:?}"
+        );
 
         let info = store.info(None).await.unwrap();
         assert_eq!((info.episodes, info.frames), (2, 52));
@@ -90,7 +129,8 @@ fn files_are_plain_parquet_with_page_index_and_statistics() {
         let file = std::fs::File::open(dir.path().join(&frames.path)).unwrap();
         let options = parquet::arrow::arrow_reader::ArrowReaderOptions::new()
             .with_page_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
-        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).unwrap();
+        let reader =
+            parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).unwrap();
         let meta = reader.metadata();
         assert!(meta.offset_index().is_some(), "offset index written");
         assert!(meta.column_index().is_some(), "column index written");
@@ -117,8 +157,13 @@ fn snapshots_are_isolated_from_later_commits() {
             e.valid = e.id.as_str() != "ep-a";
         }
         txn.replace_table(&TableName::Episodes);
-        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
-        assert_eq!(txn.commit("mark ep-a invalid").await.unwrap(), CommitOutcome::Committed { version: 3 });
+        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()])
+            .await
+            .unwrap();
+        assert_eq!(
+            txn.commit("mark ep-a invalid").await.unwrap(),
+            CommitOutcome::Committed { version: 3 }
+        );
 
         assert_eq!(v1.version(), 1);
         let old = v1.episodes().await.unwrap();
@@ -130,7 +175,10 @@ fn snapshots_are_isolated_from_later_commits() {
         assert_eq!(latest.len(), 2);
         assert_eq!(latest.iter().filter(|e| !e.valid).count(), 1);
         assert_eq!(store.manifest(3).await.unwrap().operation.kind, OperationKind::Rewrite);
-        assert!(matches!(store.snapshot(Some(9)).await, Err(StoreError::VersionNotFound { version: 9, latest: 3 })));
+        assert!(matches!(
+            store.snapshot(Some(9)).await,
+            Err(StoreError::VersionNotFound { version: 9, latest: 3 })
+        ));
 
         let log = store.log().await.unwrap();
         assert_eq!(log.len(), 4);
@@ -150,7 +198,9 @@ fn concurrent_appends_all_land_and_rewrites_conflict() {
             let handle = Store::create_local(dir.path()).unwrap();
             let mut txn = handle.begin().await.unwrap();
             assert_eq!(txn.base_version(), 0);
-            stage(&mut txn, &[synthetic(&format!("ep-{k}"), &SMALL, k)]).await.unwrap();
+            stage(&mut txn, &[synthetic(&format!("ep-{k}"), &SMALL, k)])
+                .await
+                .unwrap();
             txns.push(txn);
         }
         let results = futures::future::join_all(txns.into_iter().map(|t| t.commit("race"))).await;
@@ -175,15 +225,23 @@ fn concurrent_appends_all_land_and_rewrites_conflict() {
         for _ in 0..2 {
             let mut txn = store.begin().await.unwrap();
             txn.replace_table(&TableName::Episodes);
-            txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
+            txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()])
+                .await
+                .unwrap();
             rewrites.push(txn);
         }
         let results = futures::future::join_all(rewrites.into_iter().map(|t| t.commit("rewrite"))).await;
-        let wins = results.iter().filter(|r| matches!(r, Ok(CommitOutcome::Committed { version: 9 }))).count();
+        let wins = results
+            .iter()
+            .filter(|r| matches!(r, Ok(CommitOutcome::Committed { version: 9 })))
+            .count();
         let conflicts: Vec<_> = results.iter().filter_map(|r| r.as_ref().err()).collect();
         assert_eq!(wins, 1, "{results:?}");
         assert_eq!(conflicts.len(), 1);
-        assert!(matches!(conflicts[0], StoreError::CommitConflict { version: 10, .. }), "{conflicts:?}");
+        assert!(
+            matches!(conflicts[0], StoreError::CommitConflict { version: 10, .. }),
+            "{conflicts:?}"
+        );
         assert!(conflicts[0].to_string().contains("already replaced by version 9"));
         assert_eq!(store.latest_version().await.unwrap(), 9);
         assert_eq!(store.snapshot(None).await.unwrap().episodes().await.unwrap().len(), 8);
@@ -197,8 +255,16 @@ fn concurrent_appends_all_land_and_rewrites_conflict() {
         }
         let results = futures::future::join_all(same.into_iter().map(|t| t.commit("dup"))).await;
         let outcomes: Vec<_> = results.into_iter().map(|r| r.unwrap()).collect();
-        assert!(outcomes.contains(&CommitOutcome::Committed { version: 10 }), "{outcomes:?}");
-        assert!(outcomes.iter().any(|o| matches!(o, CommitOutcome::AlreadyPresent { version: 10, .. })), "{outcomes:?}");
+        assert!(
+            outcomes.contains(&CommitOutcome::Committed { version: 10 }),
+            "{outcomes:?}"
+        );
+        assert!(
+            outcomes
+                .iter()
+                .any(|o| matches!(o, CommitOutcome::AlreadyPresent { version: 10, .. })),
+            "{outcomes:?}"
+        );
         assert!(store.verify(None).await.unwrap().ok());
     });
 }
@@ -223,7 +289,10 @@ fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
         let mut writer = txn.table_writer(TableName::Frames).unwrap();
         let batch = episodes_to_batch(&[synthetic("ep-x", &SMALL, 0).episode]).unwrap();
         let err = writer.write(&batch).unwrap_err();
-        assert!(matches!(err, StoreError::SchemaMismatch { ref table, .. } if table == "frames"), "{err}");
+        assert!(
+            matches!(err, StoreError::SchemaMismatch { ref table, .. } if table == "frames"),
+            "{err}"
+        );
 
         // Frames of one episode out of order.
         let mut frames = synthetic("ep-y", &SMALL, 0).frames;
@@ -254,7 +323,13 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         // Truncated.
         std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
         let fresh = Store::create_local(dir.path()).unwrap();
-        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        let err = fresh
+            .snapshot(None)
+            .await
+            .unwrap()
+            .frames(&id("ep-a"))
+            .await
+            .unwrap_err();
         match &err {
             StoreError::IntegrityMismatch { path, what: "size", .. } => assert_eq!(path, &frames.path),
             other => panic!("expected a size mismatch, got {other:?}"),
@@ -271,22 +346,58 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         }
         std::fs::write(&path, &corrupt).unwrap();
         let fresh = Store::create_local(dir.path()).unwrap();
-        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
-        assert!(matches!(&err, StoreError::CorruptDataFile { path, .. } if path == &frames.path), "{err:?}");
-        assert!(err.to_string().starts_with(&format!("{}: corrupt Parquet file", frames.path)), "{err}");
+        let err = fresh
+            .snapshot(None)
+            .await
+            .unwrap()
+            .frames(&id("ep-a"))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(&err, StoreError::CorruptDataFile { path, .. } if path == &frames.path),
+            "{err:?}"
+        );
+        assert!(
+            err.to_string()
+                .starts_with(&format!("{}: corrupt Parquet file", frames.path)),
+            "{err}"
+        );
         let report = fresh.verify(Some(1)).await.unwrap();
-        assert!(report.problems.iter().any(|p| p.contains("sha256 mismatch")), "{:?}", report.problems);
+        assert!(
+            report.problems.iter().any(|p| p.contains("sha256 mismatch")),
+            "{:?}",
+            report.problems
+        );
 
         // Missing.
         std::fs::remove_file(&path).unwrap();
         let fresh = Store::create_local(dir.path()).unwrap();
-        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
-        assert!(matches!(&err, StoreError::MissingDataFile { path, version: 1 } if path == &frames.path), "{err:?}");
+        let err = fresh
+            .snapshot(None)
+            .await
+            .unwrap()
+            .frames(&id("ep-a"))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(&err, StoreError::MissingDataFile { path, version: 1 } if path == &frames.path),
+            "{err:?}"
+        );
 
         // Restored: everything reads again.
         std::fs::write(&path, &bytes).unwrap();
         let fresh = Store::create_local(dir.path()).unwrap();
-        assert_eq!(fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap().len(), 12);
+        assert_eq!(
+            fresh
+                .snapshot(None)
+                .await
+                .unwrap()
+                .frames(&id("ep-a"))
+                .await
+                .unwrap()
+                .len(),
+            12
+        );
         assert!(fresh.verify(None).await.unwrap().ok());
     });
 }
@@ -306,9 +417,20 @@ fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
         std::fs::write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).unwrap();
 
         let fresh = Store::create_local(dir.path()).unwrap();
-        let err = fresh.snapshot(None).await.unwrap().frames(&id("ep-a")).await.unwrap_err();
+        let err = fresh
+            .snapshot(None)
+            .await
+            .unwrap()
+            .frames(&id("ep-a"))
+            .await
+            .unwrap_err();
         match &err {
-            StoreError::SchemaMismatch { path, table, expected, found } => {
+            StoreError::SchemaMismatch {
+                path,
+                table,
+                expected,
+                found,
+            } => {
                 assert_eq!(path, &media.path);
                 assert_eq!(table, "frames");
                 assert!(expected.contains("force_fields"));
@@ -335,7 +457,10 @@ fn a_manifest_that_does_not_parse_is_named() {
         let err = store.begin().await.unwrap_err();
         assert!(matches!(err, StoreError::ManifestParse { .. }));
         // gc refuses to guess which files the broken version references.
-        assert!(matches!(store.gc(Duration::ZERO, false).await, Err(StoreError::ManifestParse { .. })));
+        assert!(matches!(
+            store.gc(Duration::ZERO, false).await,
+            Err(StoreError::ManifestParse { .. })
+        ));
     });
 }
 
@@ -352,7 +477,9 @@ fn gc_removes_only_unreferenced_files_past_the_grace_period() {
         let mut txn = store.begin().await.unwrap();
         let episodes = store.snapshot(None).await.unwrap().episodes().await.unwrap();
         txn.replace_table(&TableName::Episodes);
-        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()]).await.unwrap();
+        txn.write_table(TableName::Episodes, &[episodes_to_batch(&episodes).unwrap()])
+            .await
+            .unwrap();
         txn.commit("rewrite").await.unwrap();
 
         let recent = store.gc(Duration::from_secs(3600), false).await.unwrap();
@@ -368,7 +495,10 @@ fn gc_removes_only_unreferenced_files_past_the_grace_period() {
         }
         // Every version still verifies and reads, including the one before the rewrite.
         assert!(store.verify(None).await.unwrap().ok());
-        assert_eq!(store.snapshot(Some(1)).await.unwrap().episodes().await.unwrap().len(), 1);
+        assert_eq!(
+            store.snapshot(Some(1)).await.unwrap().episodes().await.unwrap().len(),
+            1
+        );
         assert_eq!(store.gc(Duration::ZERO, false).await.unwrap().removed.len(), 0);
     });
 }
@@ -378,12 +508,21 @@ fn a_store_on_another_object_store_backend_works_the_same() {
     runtime().block_on(async {
         let memory = Arc::new(object_store::memory::InMemory::new());
         let store = Store::from_object_store(memory, "memory://test");
-        assert!(matches!(store.latest_version().await, Err(StoreError::NotAStore { .. })));
+        assert!(matches!(
+            store.latest_version().await,
+            Err(StoreError::NotAStore { .. })
+        ));
         store.init().await.unwrap();
-        assert!(matches!(store.init().await, Err(StoreError::AlreadyInitialized { version: 0, .. })));
+        assert!(matches!(
+            store.init().await,
+            Err(StoreError::AlreadyInitialized { version: 0, .. })
+        ));
         commit_episodes(&store, &["ep-a", "ep-b"], &SMALL).await;
         let snapshot = store.snapshot(None).await.unwrap();
-        let taken = snapshot.take(&[(EpisodeId::new("ep-b").unwrap(), FrameIndex(11))], &[]).await.unwrap();
+        let taken = snapshot
+            .take(&[(EpisodeId::new("ep-b").unwrap(), FrameIndex(11))], &[])
+            .await
+            .unwrap();
         assert_eq!(taken[0].frame.index, FrameIndex(11));
         assert!(store.verify(None).await.unwrap().ok());
     });

@@ -3,8 +3,8 @@
 
 use touchline_store::{
     ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
-    MediaRecord, Result, RgbImage, SourceRecord, StreamName, TableName, Transaction, TrackingState,
-    episodes_to_batch, frames_to_batch, media_to_batch,
+    MediaRecord, Result, RgbImage, SourceRecord, StreamName, TableName, TrackingState, Transaction, episodes_to_batch,
+    frames_to_batch, media_to_batch,
 };
 
 pub struct Shape {
@@ -52,10 +52,18 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
                 .map(|a| {
                     let angle = 0.01 * f64::from(k + seed) + a as f64;
                     ArmState::from_parts(
-                        [0.3 + 0.001 * f64::from(k), 0.1 * a as f64, 0.2 + 0.0001 * f64::from(seed)],
+                        [
+                            0.3 + 0.001 * f64::from(k),
+                            0.1 * a as f64,
+                            0.2 + 0.0001 * f64::from(seed),
+                        ],
                         [0.0, 0.0, (angle / 2.0).sin(), (angle / 2.0).cos()],
                         0.04 + 0.0001 * k as f32,
-                        if k % 5 == 4 { TrackingState::Lost } else { TrackingState::Ok },
+                        if k % 5 == 4 {
+                            TrackingState::Lost
+                        } else {
+                            TrackingState::Ok
+                        },
                     )
                     .expect("valid pose")
                 })
@@ -69,7 +77,9 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
                 force_fields: (0..shape.force_sensors)
                     .map(|s| {
                         ForceField::new(
-                            (0..FORCE_FIELD_LEN).map(|i| ((i as u32 + k + seed + s as u32) % 97) as f32 * 0.01).collect(),
+                            (0..FORCE_FIELD_LEN)
+                                .map(|i| ((i as u32 + k + seed + s as u32) % 97) as f32 * 0.01)
+                                .collect(),
                         )
                         .expect("valid force field")
                     })
@@ -118,7 +128,11 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
         success: Some(true),
         joint_names: Vec::new(),
         force_sensors: (0..shape.force_sensors).map(|s| format!("sensor{s}")).collect(),
-        media_streams: shape.streams.iter().map(|s| StreamName::new(*s).expect("valid")).collect(),
+        media_streams: shape
+            .streams
+            .iter()
+            .map(|s| StreamName::new(*s).expect("valid"))
+            .collect(),
     };
     SyntheticEpisode { episode, frames, media }
 }
@@ -126,7 +140,8 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
 /// Stages episodes (all tables) in a transaction, one data file per table.
 pub async fn stage(txn: &mut Transaction, episodes: &[SyntheticEpisode]) -> Result<()> {
     let records: Vec<EpisodeRecord> = episodes.iter().map(|e| e.episode.clone()).collect();
-    txn.write_table(TableName::Episodes, &[episodes_to_batch(&records)?]).await?;
+    txn.write_table(TableName::Episodes, &[episodes_to_batch(&records)?])
+        .await?;
     let mut frames = txn.table_writer(TableName::Frames)?;
     for e in episodes {
         frames.write(&frames_to_batch(&e.frames)?)?;
@@ -140,7 +155,8 @@ pub async fn stage(txn: &mut Transaction, episodes: &[SyntheticEpisode]) -> Resu
     }
     for (stream, rows) in streams {
         let rows: Vec<MediaRecord> = rows.into_iter().cloned().collect();
-        txn.write_table(TableName::Media(stream), &[media_to_batch(&rows)?]).await?;
+        txn.write_table(TableName::Media(stream), &[media_to_batch(&rows)?])
+            .await?;
     }
     for e in episodes {
         txn.record_source(SourceRecord {
