@@ -1,1 +1,32 @@
-//! placeholder
+//! Transform stages of touchline: calibration of tracker poses into the robot base frame,
+//! resampling of multi-rate streams onto the frame clock, and rotation representations.
+//!
+//! ```
+//! use touchline_transforms::{Calibration, Rig, Rot6dConvention, rot6d_from_rotation, rotation_from_rot6d};
+//! use touchline_store::nalgebra::{Isometry3, Rotation3};
+//! # fn main() -> Result<(), touchline_transforms::TransformError> {
+//! let rig = Rig::new(&Calibration::default())?;
+//! let base_from_ee = rig.base_from_ee(&Isometry3::identity());
+//! assert!((base_from_ee.translation.z - 0.16).abs() < 1e-12); // TacUMI's default TCP offset
+//!
+//! let r = Rotation3::from_euler_angles(0.1, 0.2, 0.3);
+//! let six = rot6d_from_rotation(&r, Rot6dConvention::Columns);
+//! assert!(rotation_from_rot6d(six, Rot6dConvention::Columns)?.angle_to(&r) < 1e-12);
+//! # Ok(())
+//! # }
+//! ```
+
+mod calibration;
+mod error;
+mod resample;
+mod rotation;
+
+pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE};
+pub use error::{Result, TransformError};
+pub use resample::{
+    FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
+    resample_linear, resample_poses,
+};
+pub use rotation::{
+    Rot6dConvention, axis_angle_from_rotation, rot6d_from_rotation, rotation_from_axis_angle, rotation_from_rot6d,
+};
