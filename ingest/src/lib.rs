@@ -1,7 +1,20 @@
-//! Ingest of touchline: readers of the three collection systems' recordings.
+//! Ingest of touchline: readers of the three collection systems' recordings (TacUMI as
+//! LeRobot datasets, SLAM-UMI replay buffers and camera trajectories, VR teleoperation as
+//! ROS 2 MCAP bags), the pipeline that turns them into one store commit per source, and
+//! the simulator that writes sample recordings in each native format.
 
+mod assemble;
+mod config;
 mod error;
 pub mod mcap_file;
+pub mod media;
+mod report;
 pub mod ros2;
+mod sink;
+pub mod vr_teleop;
 
+pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
+pub use config::{IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig};
 pub use error::{IngestError, Result};
+pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};
+pub use sink::{EpisodeSink, MemorySink, SourceInfo, StoreSink, files_under};

@@ -1,0 +1,187 @@
+//! From per-stream samples to stored episodes: resampling onto the frame clock, gap
+//! handling, and the frame rows of each resulting episode.
+
+use std::path::Path;
+
+use touchline_store::{
+    ArmState, CollectionSystem, EpisodeId, EpisodeRecord, ForceField, FrameIndex, FrameRecord, StreamName,
+    TrackingState,
+};
+use touchline_transforms::{FrameClock, PoseSample, Segment, apply_gap_policy, resample_linear, resample_poses};
+
+use crate::config::IngestConfig;
+use crate::error::{IngestError, Result};
+use crate::sink::{EpisodeSink, SourceInfo};
+
+/// One arm's pose (already in the robot base frame) and gripper samples.
+#[derive(Debug, Clone, Default)]
+pub struct ArmTrack {
+    pub poses: Vec<PoseSample>,
+    pub gripper_times: Vec<f64>,
+    pub gripper: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct JointTrack {
+    pub names: Vec<String>,
+    pub times: Vec<f64>,
+    /// One row per sample, `names.len()` values each.
+    pub values: Vec<Vec<f64>>,
+}
+
+/// An episode's low-dimensional data on its frame clock.
+#[derive(Debug, Clone)]
+pub struct FrameTable {
+    pub clock: FrameClock,
+    /// Per frame, one state per arm.
+    pub arms: Vec<Vec<ArmState>>,
+    pub joints: Option<Vec<Vec<f32>>>,
+    /// Per frame, one field per force sensor (empty when there are none).
+    pub force_fields: Vec<Vec<ForceField>>,
+}
+
+impl FrameTable {
+    pub fn tracking(&self) -> Vec<TrackingState> {
+        // A frame is as good as its worst arm.
+        self.arms
+            .iter()
+            .map(|arms| {
+                arms.iter()
+                    .map(|a| a.tracking)
+                    .max_by_key(|t| t.code())
+                    .unwrap_or(TrackingState::Ok)
+            })
+            .collect()
+    }
+}
+
+/// Resamples arm and joint tracks onto `clock`.
+pub fn resample_tracks(
+    path: &Path,
+    arms: &[ArmTrack],
+    joints: Option<&JointTrack>,
+    clock: FrameClock,
+    max_gap_s: f64,
+) -> Result<FrameTable> {
+    let transform = |e| IngestError::transform(path, e);
+    let mut per_arm = Vec::with_capacity(arms.len());
+    for arm in arms {
+        let poses = resample_poses(&arm.poses, &clock, max_gap_s).map_err(transform)?;
+        let widths = if arm.gripper.is_empty() {
+            vec![0.0; clock.frames]
+        } else {
+            resample_linear("gripper width", &arm.gripper_times, &arm.gripper, &clock).map_err(transform)?
+        };
+        let states = poses
+            .into_iter()
+            .zip(widths)
+            .map(|(p, w)| Ok(ArmState::new(p.pose, w as f32, p.tracking)?))
+            .collect::<Result<Vec<_>>>()?;
+        per_arm.push(states);
+    }
+    let arms_per_frame = (0..clock.frames)
+        .map(|k| per_arm.iter().map(|a| a[k].clone()).collect())
+        .collect();
+    let joints = match joints {
+        Some(track) if !track.times.is_empty() => {
+            let mut columns = Vec::with_capacity(track.names.len());
+            for j in 0..track.names.len() {
+                let values: Vec<f64> = track
+                    .values
+                    .iter()
+                    .map(|row| row.get(j).copied().unwrap_or(f64::NAN))
+                    .collect();
+                columns.push(resample_linear("joint positions", &track.times, &values, &clock).map_err(transform)?);
+            }
+            Some(
+                (0..clock.frames)
+                    .map(|k| columns.iter().map(|c| c[k] as f32).collect())
+                    .collect(),
+            )
+        }
+        _ => None,
+    };
+    Ok(FrameTable {
+        clock,
+        arms: arms_per_frame,
+        joints,
+        force_fields: vec![Vec::new(); clock.frames],
+    })
+}
+
+/// What every episode of a source shares.
+#[derive(Debug, Clone)]
+pub struct EpisodeMeta {
+    pub system: CollectionSystem,
+    pub task: String,
+    pub operator: Option<String>,
+    pub success: Option<bool>,
+    pub joint_names: Vec<String>,
+    pub force_sensors: Vec<String>,
+    pub media_streams: Vec<StreamName>,
+}
+
+/// Applies the gap policy to a frame table.
+pub fn segments(table: &FrameTable, config: &IngestConfig) -> Vec<Segment> {
+    apply_gap_policy(
+        &table.tracking(),
+        table.clock.fps,
+        config.max_gap_s,
+        config.min_frames,
+        config.gap_policy,
+    )
+}
+
+/// Writes the frame rows of one segment as episode `id` and returns its episode row (the
+/// caller writes media for the same frames, then hands the row to the sink).
+pub fn write_segment_frames(
+    sink: &mut dyn EpisodeSink,
+    source: &SourceInfo,
+    id: &EpisodeId,
+    table: &FrameTable,
+    segment: &Segment,
+    meta: &EpisodeMeta,
+) -> Result<EpisodeRecord> {
+    let frames = segment.frames.len();
+    if frames == 0 {
+        return Err(IngestError::EmptyEpisode {
+            path: source.root.clone(),
+            episode: id.to_string(),
+        });
+    }
+    let start = table.clock.time(segment.frames.start);
+    let rows: Vec<FrameRecord> = segment
+        .frames
+        .clone()
+        .enumerate()
+        .map(|(k, frame)| FrameRecord {
+            episode: id.clone(),
+            index: FrameIndex(k as u32),
+            timestamp_s: table.clock.time(frame) - start,
+            arms: table.arms[frame].clone(),
+            joint_positions: table.joints.as_ref().map(|j| j[frame].clone()),
+            force_fields: table.force_fields[frame].clone(),
+        })
+        .collect();
+    for chunk in rows.chunks(1024) {
+        sink.frames(chunk)?;
+    }
+    Ok(EpisodeRecord {
+        id: id.clone(),
+        system: meta.system,
+        task: meta.task.clone(),
+        operator: meta.operator.clone(),
+        source_sha256: source.sha256.clone(),
+        source_name: source.name.clone(),
+        fps: table.clock.fps,
+        frame_count: frames as u32,
+        duration_s: frames as f64 / table.clock.fps,
+        arms: table.arms.first().map_or(0, |a| a.len() as u8),
+        valid: segment.valid,
+        invalid_reason: segment.reason.clone(),
+        success: meta.success,
+        joint_names: meta.joint_names.clone(),
+        force_sensors: meta.force_sensors.clone(),
+        media_streams: meta.media_streams.clone(),
+    })
+}

@@ -1,0 +1,138 @@
+//! Ingest configuration (the `[ingest]` section of touchline.toml).
+
+use serde::{Deserialize, Serialize};
+use touchline_transforms::{Calibration, GapPolicy, RigidTransform, Rot6dConvention};
+
+/// Settings shared by every system, plus one section per system.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// Frame clock of the stored episodes, where the source does not fix one (MCAP, SLAM CSV).
+    pub fps: f64,
+    /// Tracking gaps longer than this are "lost" rather than interpolated, and trigger `gap_policy`.
+    pub max_gap_s: f64,
+    pub gap_policy: GapPolicy,
+    /// Episodes (or split pieces) shorter than this are dropped; UMI uses 24.
+    pub min_frames: usize,
+    /// Side of the training-resolution image copy.
+    pub image_side: u32,
+    /// Task label when the recording carries none.
+    pub task: Option<String>,
+    pub operator: Option<String>,
+    pub tacumi: TacUmiConfig,
+    pub slam_umi: SlamUmiConfig,
+    pub vr_teleop: VrTeleopConfig,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        IngestConfig {
+            fps: 30.0,
+            max_gap_s: 0.5,
+            gap_policy: GapPolicy::Invalidate,
+            min_frames: 24,
+            image_side: touchline_store::TRAIN_IMAGE_SIDE,
+            task: None,
+            operator: None,
+            tacumi: TacUmiConfig::default(),
+            slam_umi: SlamUmiConfig::default(),
+            vr_teleop: VrTeleopConfig::default(),
+        }
+    }
+}
+
+impl IngestConfig {
+    /// The same configuration with another tracking-gap limit.
+    pub fn with_max_gap(mut self, max_gap_s: f64) -> Self {
+        self.max_gap_s = max_gap_s;
+        self
+    }
+}
+
+/// What the TacUMI LeRobot fork's `observation.state` pose is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StateFrame {
+    /// The Vive tracker in the Lighthouse world, `world_from_tracker`: calibrated at ingest.
+    #[default]
+    WorldFromTracker,
+    /// Already the TCP in the robot base, `base_from_ee`.
+    BaseFromEe,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TacUmiConfig {
+    pub calibration: Calibration,
+    pub state_frame: StateFrame,
+    pub rot6d: Rot6dConvention,
+    /// Feature holding the pose (`observation.state`).
+    pub state_key: String,
+    /// Path of the ffmpeg binary used to decode videos.
+    pub ffmpeg: String,
+}
+
+impl Default for TacUmiConfig {
+    fn default() -> Self {
+        TacUmiConfig {
+            calibration: Calibration::default(),
+            state_frame: StateFrame::WorldFromTracker,
+            rot6d: Rot6dConvention::Columns,
+            state_key: "observation.state".into(),
+            ffmpeg: "ffmpeg".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlamUmiConfig {
+    /// SLAM map frame to robot base, and camera to TCP.
+    pub calibration: Calibration,
+}
+
+impl Default for SlamUmiConfig {
+    fn default() -> Self {
+        SlamUmiConfig {
+            calibration: Calibration {
+                world_from_base: RigidTransform::default(),
+                tracker_from_ee: RigidTransform::default(),
+            },
+        }
+    }
+}
+
+/// Which topics of a bag are what. Empty entries are detected by schema name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TopicMap {
+    /// End-effector pose per arm: PoseStamped, TransformStamped or TFMessage topics.
+    pub ee_pose: Vec<String>,
+    /// Child frame to follow on TFMessage/TransformStamped topics, per arm.
+    pub ee_child_frame: Vec<String>,
+    /// Gripper width per arm: std_msgs Float32/Float64 or JointState (first gripper joint).
+    pub gripper: Vec<String>,
+    pub joint_states: Option<String>,
+    /// Image or CompressedImage topic of the wrist camera (`""`: record no camera).
+    pub wrist_image: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VrTeleopConfig {
+    pub topics: TopicMap,
+    /// The recorded poses are the robot's end effector in its base frame: identity by default.
+    pub calibration: Calibration,
+}
+
+impl Default for VrTeleopConfig {
+    fn default() -> Self {
+        VrTeleopConfig {
+            topics: TopicMap::default(),
+            calibration: Calibration {
+                world_from_base: RigidTransform::default(),
+                tracker_from_ee: RigidTransform::default(),
+            },
+        }
+    }
+}

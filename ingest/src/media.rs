@@ -1,0 +1,200 @@
+//! Image handling at ingest: decoding encoded frames, converting raw ROS encodings, and the
+//! training-resolution copy that lets serving skip decoding.
+
+use std::path::Path;
+
+use image::imageops::FilterType;
+use image::{ImageBuffer, Rgb};
+use touchline_store::RgbImage;
+
+use crate::error::{IngestError, Result};
+
+/// A decoded RGB8 frame at source resolution.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DecodedFrame {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+fn image_error(path: &Path, what: impl Into<String>, reason: impl std::fmt::Display) -> IngestError {
+    IngestError::Image {
+        path: path.to_owned(),
+        what: what.into(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Decodes PNG or JPEG bytes; returns the encoding name and the RGB frame.
+pub fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&'static str, DecodedFrame)> {
+    let format = image::guess_format(bytes).map_err(|e| image_error(path, what, e))?;
+    let encoding = match format {
+        image::ImageFormat::Png => "png",
+        image::ImageFormat::Jpeg => "jpeg",
+        other => {
+            return Err(image_error(
+                path,
+                what,
+                format!("unsupported image format {other:?} (expected PNG or JPEG)"),
+            ));
+        }
+    };
+    let decoded = image::load_from_memory_with_format(bytes, format)
+        .map_err(|e| image_error(path, what, e))?
+        .to_rgb8();
+    let (width, height) = decoded.dimensions();
+    Ok((
+        encoding,
+        DecodedFrame {
+            width,
+            height,
+            rgb: decoded.into_raw(),
+        },
+    ))
+}
+
+/// Converts a raw `sensor_msgs/Image` payload to RGB8.
+pub fn raw_to_rgb(
+    path: &Path,
+    what: &str,
+    encoding: &str,
+    width: u32,
+    height: u32,
+    step: u32,
+    data: &[u8],
+) -> Result<DecodedFrame> {
+    let channels: usize = match encoding {
+        "rgb8" | "bgr8" => 3,
+        "rgba8" | "bgra8" => 4,
+        "mono8" | "8UC1" => 1,
+        other => {
+            return Err(image_error(
+                path,
+                what,
+                format!("raw encoding `{other}` (expected rgb8, bgr8, rgba8, bgra8 or mono8)"),
+            ));
+        }
+    };
+    let (w, h, step) = (width as usize, height as usize, step as usize);
+    if w == 0 || h == 0 || step < w * channels || data.len() < step * (h - 1) + w * channels {
+        return Err(image_error(
+            path,
+            what,
+            format!(
+                "{width} x {height} {encoding} with step {step} needs {} bytes, message has {}",
+                step * h,
+                data.len()
+            ),
+        ));
+    }
+    let mut rgb = Vec::with_capacity(w * h * 3);
+    for row in 0..h {
+        let line = &data[row * step..row * step + w * channels];
+        for px in line.chunks_exact(channels) {
+            match encoding {
+                "rgb8" | "rgba8" => rgb.extend_from_slice(&px[..3]),
+                "bgr8" | "bgra8" => rgb.extend_from_slice(&[px[2], px[1], px[0]]),
+                _ => rgb.extend_from_slice(&[px[0], px[0], px[0]]),
+            }
+        }
+    }
+    Ok(DecodedFrame { width, height, rgb })
+}
+
+/// The training-resolution copy: resized to `side` x `side` (aspect not kept, as the
+/// policies' image encoders expect square inputs).
+pub fn training_copy(path: &Path, what: &str, frame: &DecodedFrame, side: u32) -> Result<RgbImage> {
+    let buffer: ImageBuffer<Rgb<u8>, &[u8]> = ImageBuffer::from_raw(frame.width, frame.height, frame.rgb.as_slice())
+        .ok_or_else(|| {
+            image_error(
+                path,
+                what,
+                format!(
+                    "{} bytes is not {} x {} RGB",
+                    frame.rgb.len(),
+                    frame.width,
+                    frame.height
+                ),
+            )
+        })?;
+    let resized = if frame.width == side && frame.height == side {
+        frame.rgb.clone()
+    } else {
+        image::imageops::resize(&buffer, side, side, FilterType::Triangle).into_raw()
+    };
+    Ok(RgbImage::new(side, side, resized)?)
+}
+
+/// Encodes an RGB frame as PNG (simulator, fixtures).
+pub fn encode_png(frame: &DecodedFrame) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let encoder = image::codecs::png::PngEncoder::new(&mut out);
+    image::ImageEncoder::write_image(
+        encoder,
+        &frame.rgb,
+        frame.width,
+        frame.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| image_error(Path::new("<memory>"), "png", e))?;
+    Ok(out)
+}
+
+/// Encodes an RGB frame as JPEG (simulator).
+pub fn encode_jpeg(frame: &DecodedFrame, quality: u8) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
+    image::ImageEncoder::write_image(
+        encoder,
+        &frame.rgb,
+        frame.width,
+        frame.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| image_error(Path::new("<memory>"), "jpeg", e))?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(width: u32, height: u32) -> DecodedFrame {
+        let rgb = (0..width * height * 3).map(|i| (i % 256) as u8).collect();
+        DecodedFrame { width, height, rgb }
+    }
+
+    #[test]
+    fn png_round_trips_and_jpeg_decodes() {
+        let f = frame(5, 3);
+        let (encoding, back) = decode_encoded(Path::new("x"), "wrist", &encode_png(&f).unwrap()).unwrap();
+        assert_eq!(encoding, "png");
+        assert_eq!(back, f);
+        let (encoding, jpeg) =
+            decode_encoded(Path::new("x"), "wrist", &encode_jpeg(&frame(16, 16), 90).unwrap()).unwrap();
+        assert_eq!((encoding, jpeg.width, jpeg.height), ("jpeg", 16, 16));
+        let err = decode_encoded(Path::new("cam.mcap"), "/wrist", b"garbage")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("cam.mcap") && err.contains("/wrist"), "{err}");
+    }
+
+    #[test]
+    fn raw_encodings_convert_and_short_payloads_are_rejected() {
+        let bgr = raw_to_rgb(Path::new("x"), "img", "bgr8", 2, 1, 6, &[1, 2, 3, 4, 5, 6]).unwrap();
+        assert_eq!(bgr.rgb, vec![3, 2, 1, 6, 5, 4]);
+        let mono = raw_to_rgb(Path::new("x"), "img", "mono8", 2, 1, 4, &[7, 8, 0, 0]).unwrap();
+        assert_eq!(mono.rgb, vec![7, 7, 7, 8, 8, 8]);
+        assert!(raw_to_rgb(Path::new("x"), "img", "rgb8", 4, 4, 12, &[0; 10]).is_err());
+        assert!(raw_to_rgb(Path::new("x"), "img", "yuv422", 1, 1, 2, &[0; 2]).is_err());
+    }
+
+    #[test]
+    fn training_copy_is_square_at_the_requested_side() {
+        let copy = training_copy(Path::new("x"), "wrist", &frame(64, 48), 32).unwrap();
+        assert_eq!(
+            (copy.width(), copy.height(), copy.pixels().len()),
+            (32, 32, 32 * 32 * 3)
+        );
+    }
+}

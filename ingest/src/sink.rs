@@ -1,0 +1,213 @@
+//! Where readers put episodes: a store transaction (one source = one commit) or memory.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+use touchline_store::{
+    CollectionSystem, CommitOutcome, EpisodeId, EpisodeRecord, FrameRecord, MediaRecord, SourceRecord, Store,
+    StreamName, TableName, TableWriter, Transaction, frames_to_batch, media_to_batch,
+};
+
+use crate::error::{IngestError, Result};
+
+/// Receives episodes from a reader. Rows of one episode arrive contiguously per table, frame
+/// indices from 0; the episode row comes last.
+pub trait EpisodeSink {
+    fn frames(&mut self, rows: &[FrameRecord]) -> Result<()>;
+    fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()>;
+    fn episode(&mut self, record: EpisodeRecord) -> Result<()>;
+}
+
+/// Collects everything in memory (tests, small tools).
+#[derive(Debug, Default)]
+pub struct MemorySink {
+    pub frames: Vec<FrameRecord>,
+    pub media: BTreeMap<StreamName, Vec<MediaRecord>>,
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+impl EpisodeSink for MemorySink {
+    fn frames(&mut self, rows: &[FrameRecord]) -> Result<()> {
+        self.frames.extend_from_slice(rows);
+        Ok(())
+    }
+
+    fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()> {
+        self.media.entry(stream.clone()).or_default().extend_from_slice(rows);
+        Ok(())
+    }
+
+    fn episode(&mut self, record: EpisodeRecord) -> Result<()> {
+        self.episodes.push(record);
+        Ok(())
+    }
+}
+
+/// Streams episodes into data files of one transaction; nothing is visible until
+/// [`StoreSink::commit`], and a dropped sink leaves only unreferenced files for `gc`.
+pub struct StoreSink {
+    txn: Transaction,
+    frames: Option<TableWriter>,
+    media: BTreeMap<StreamName, TableWriter>,
+    episodes: Vec<EpisodeRecord>,
+}
+
+impl std::fmt::Debug for StoreSink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StoreSink")
+            .field("episodes", &self.episodes.len())
+            .finish()
+    }
+}
+
+impl StoreSink {
+    pub async fn begin(store: &Store) -> Result<Self> {
+        let txn = store.begin().await?;
+        Ok(StoreSink {
+            txn,
+            frames: None,
+            media: BTreeMap::new(),
+            episodes: Vec::new(),
+        })
+    }
+
+    /// The version this ingest builds on.
+    pub fn base(&self) -> &touchline_store::Manifest {
+        self.txn.base()
+    }
+
+    pub fn episodes(&self) -> &[EpisodeRecord] {
+        &self.episodes
+    }
+
+    /// Uploads the data files and commits them with the source record.
+    pub async fn commit(mut self, source: SourceRecord, message: String) -> Result<CommitOutcome> {
+        if let Some(frames) = self.frames.take() {
+            self.txn.finish_file(frames).await?;
+        }
+        for (_, writer) in std::mem::take(&mut self.media) {
+            self.txn.finish_file(writer).await?;
+        }
+        self.txn.write_episodes(&self.episodes).await?;
+        self.txn.record_source(source);
+        Ok(self.txn.commit(message).await?)
+    }
+}
+
+impl EpisodeSink for StoreSink {
+    fn frames(&mut self, rows: &[FrameRecord]) -> Result<()> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let writer = match &mut self.frames {
+            Some(writer) => writer,
+            slot => slot.insert(self.txn.table_writer(TableName::Frames)?),
+        };
+        writer.write(&frames_to_batch(rows)?)?;
+        Ok(())
+    }
+
+    fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        if !self.media.contains_key(stream) {
+            let writer = self.txn.table_writer(TableName::Media(stream.clone()))?;
+            self.media.insert(stream.clone(), writer);
+        }
+        if let Some(writer) = self.media.get_mut(stream) {
+            writer.write(&media_to_batch(rows)?)?;
+        }
+        Ok(())
+    }
+
+    fn episode(&mut self, record: EpisodeRecord) -> Result<()> {
+        self.episodes.push(record);
+        Ok(())
+    }
+}
+
+/// One recording as uploaded: its files, their combined sha256, and a display name.
+#[derive(Debug, Clone)]
+pub struct SourceInfo {
+    pub name: String,
+    pub root: PathBuf,
+    pub files: Vec<PathBuf>,
+    pub sha256: String,
+    pub bytes: u64,
+}
+
+impl SourceInfo {
+    /// Hashes the files (sorted by path relative to `root`, each name then content).
+    pub fn hash(root: &Path, mut files: Vec<PathBuf>) -> Result<Self> {
+        files.sort();
+        let mut hasher = Sha256::new();
+        let mut bytes = 0;
+        let mut buffer = vec![0u8; 1 << 20];
+        for file in &files {
+            let relative = file.strip_prefix(root).unwrap_or(file);
+            hasher.update(relative.to_string_lossy().as_bytes());
+            hasher.update([0]);
+            let mut reader = std::fs::File::open(file).map_err(|e| IngestError::io(file, e))?;
+            loop {
+                let n = std::io::Read::read(&mut reader, &mut buffer).map_err(|e| IngestError::io(file, e))?;
+                if n == 0 {
+                    break;
+                }
+                bytes += n as u64;
+                hasher.update(&buffer[..n]);
+            }
+        }
+        let name = root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| root.display().to_string());
+        Ok(SourceInfo {
+            name,
+            root: root.to_owned(),
+            files,
+            sha256: hex::encode(hasher.finalize()),
+            bytes,
+        })
+    }
+
+    /// `tacumi-<12 hex of the source sha>-<k>`: the same bytes give the same ids.
+    pub fn episode_id(&self, system: CollectionSystem, k: usize) -> Result<EpisodeId> {
+        Ok(EpisodeId::new(format!(
+            "{}-{}-{k:03}",
+            system.as_str(),
+            &self.sha256[..12]
+        ))?)
+    }
+
+    pub fn record(&self, system: CollectionSystem, episodes: Vec<EpisodeId>) -> SourceRecord {
+        SourceRecord {
+            sha256: self.sha256.clone(),
+            name: self.name.clone(),
+            system,
+            episodes,
+            added_in: 0,
+        }
+    }
+}
+
+/// Every regular file under `dir`, recursively.
+pub fn files_under(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut pending = vec![dir.to_owned()];
+    while let Some(current) = pending.pop() {
+        for entry in std::fs::read_dir(&current).map_err(|e| IngestError::io(&current, e))? {
+            let entry = entry.map_err(|e| IngestError::io(&current, e))?;
+            let path = entry.path();
+            let kind = entry.file_type().map_err(|e| IngestError::io(&path, e))?;
+            if kind.is_dir() {
+                pending.push(path);
+            } else if kind.is_file() {
+                out.push(path);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
