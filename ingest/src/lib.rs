@@ -3,9 +3,11 @@
 //! ROS 2 MCAP bags), the pipeline that turns them into one store commit per source, and
 //! the simulator that writes sample recordings in each native format.
 
+mod arrow_util;
 mod assemble;
 mod config;
 mod error;
+pub mod lerobot;
 pub mod mcap_file;
 pub mod media;
 mod report;

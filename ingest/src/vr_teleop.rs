@@ -401,9 +401,27 @@ pub fn read_bag(
     sink: &mut dyn EpisodeSink,
     progress: &dyn Progress,
 ) -> Result<(SourceInfo, IngestReport)> {
+    let (mcaps, source) = bag_source(input)?;
+    read_bag_source(input, &mcaps, &source, config, sink, progress).map(|report| (source, report))
+}
+
+/// The bag's .mcap files in order and its source identity (hash over .mcap and .yaml files).
+pub fn bag_source(input: &Path) -> Result<(Vec<PathBuf>, SourceInfo)> {
     let (root, mcaps, hashed) = bag_files(input)?;
     let source = SourceInfo::hash(if input.is_dir() { input } else { &root }, hashed)?;
-    let mut report = IngestReport::new(&source, CollectionSystem::VrTeleop);
+    Ok((mcaps, source))
+}
+
+/// [`read_bag`] for a source already listed and hashed.
+pub fn read_bag_source(
+    input: &Path,
+    mcaps: &[PathBuf],
+    source: &SourceInfo,
+    config: &IngestConfig,
+    sink: &mut dyn EpisodeSink,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
+    let mut report = IngestReport::new(source, CollectionSystem::VrTeleop);
     let rig = Rig::new(&config.vr_teleop.calibration.clone()).map_err(|e| IngestError::transform(input, e))?;
 
     // Pass 1: channels, metadata, low-dimensional samples and image times.
@@ -414,7 +432,7 @@ pub fn read_bag(
     let mut decode_failures: BTreeMap<String, (usize, String)> = BTreeMap::new();
     let mut origin_ns: Option<u64> = None;
     progress.start("reading bag", source.bytes);
-    for file in &mcaps {
+    for file in mcaps {
         read_mcap(file, |event| {
             match event {
                 McapEvent::Channel(channel) => note_channel(channel, &mut topics, &mut undecodable, &mut unsupported),
@@ -553,7 +571,7 @@ pub fn read_bag(
     let mut ids = Vec::new();
     for (k, piece) in pieces.iter().enumerate() {
         let id = source.episode_id(CollectionSystem::VrTeleop, k)?;
-        records.push(write_segment_frames(sink, &source, &id, &table, piece, &meta)?);
+        records.push(write_segment_frames(sink, source, &id, &table, piece, &meta)?);
         ids.push(id);
     }
 
@@ -580,7 +598,7 @@ pub fn read_bag(
         let side = config.image_side;
         let needed: BTreeSet<usize> = wanted.keys().copied().collect();
         progress.start("decoding wrist images", needed.len() as u64);
-        for file in &mcaps {
+        for file in mcaps {
             if index > last_needed {
                 break;
             }
@@ -637,7 +655,7 @@ pub fn read_bag(
         report.add_episode(&record);
         sink.episode(record)?;
     }
-    Ok((source, report))
+    Ok(report)
 }
 
 fn note_channel(

@@ -1,0 +1,980 @@
+//! TacUMI recordings: LeRobotDataset v3.0 (and v2.1) folders as the TouchGuide LeRobot fork
+//! writes them. Every feature's shape is read from meta/info.json; videos are decoded by FFmpeg.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use serde_json::Value as Json;
+use touchline_store::arrow::array::RecordBatch;
+use touchline_store::{
+    ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
+    MediaRecord, StreamName, TrackingState,
+};
+use touchline_transforms::{Rig, check_monotonic, rotation_from_rot6d};
+
+use crate::arrow_util::{
+    column, f64_values, flat_row, i64_values, image_bytes, read_parquet, string_lists, string_values,
+};
+use crate::config::{IngestConfig, StateFrame};
+use crate::error::{IngestError, Result};
+use crate::media::{DecodedFrame, decode_encoded, training_copy};
+use crate::report::{IngestReport, Progress};
+use crate::sink::{EpisodeSink, SourceInfo, files_under};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Version {
+    V21,
+    V30,
+}
+
+#[derive(Debug, Clone)]
+pub struct Feature {
+    pub key: String,
+    pub dtype: String,
+    pub shape: Vec<usize>,
+    pub names: Vec<String>,
+    pub info: Json,
+}
+
+impl Feature {
+    fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// (height, width) of an image feature whether stored as (H, W, C) or (C, H, W).
+    fn image_size(&self) -> Option<(u32, u32)> {
+        if let (Some(h), Some(w)) = (
+            self.info.get("video.height").and_then(Json::as_u64),
+            self.info.get("video.width").and_then(Json::as_u64),
+        ) {
+            return Some((h as u32, w as u32));
+        }
+        let position = |name: &str| self.names.iter().position(|n| n == name);
+        match (position("height"), position("width")) {
+            (Some(h), Some(w)) => Some((*self.shape.get(h)? as u32, *self.shape.get(w)? as u32)),
+            _ => match self.shape.as_slice() {
+                [3, h, w] => Some((*h as u32, *w as u32)),
+                [h, w, _] => Some((*h as u32, *w as u32)),
+                _ => None,
+            },
+        }
+    }
+}
+
+/// meta/info.json.
+#[derive(Debug, Clone)]
+pub struct Info {
+    pub version: Version,
+    pub fps: f64,
+    pub robot_type: String,
+    pub data_path: String,
+    pub video_path: Option<String>,
+    pub total_episodes: u64,
+    pub features: BTreeMap<String, Feature>,
+}
+
+fn names_of(value: Option<&Json>) -> Vec<String> {
+    match value {
+        Some(Json::Array(items)) => items.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect(),
+        // Some datasets write {"motors": [...]}.
+        Some(Json::Object(map)) => map.values().next().map(|v| names_of(Some(v))).unwrap_or_default(),
+        _ => Vec::new(),
+    }
+}
+
+/// Parses meta/info.json.
+pub fn parse_info(path: &Path, text: &str) -> Result<Info> {
+    let json: Json = serde_json::from_str(text).map_err(|e| IngestError::format(path, "info.json", e))?;
+    let field = |name: &str, expected: &str| IngestError::field(path, name, expected, "missing or of another type");
+    let version = match json.get("codebase_version").and_then(Json::as_str) {
+        Some("v3.0") => Version::V30,
+        Some("v2.1") | Some("v2.0") => Version::V21,
+        Some(other) => return Err(IngestError::field(path, "codebase_version", "v3.0 or v2.1", other)),
+        None => return Err(field("codebase_version", "v3.0 or v2.1")),
+    };
+    let fps = json
+        .get("fps")
+        .and_then(Json::as_f64)
+        .filter(|f| *f > 0.0)
+        .ok_or_else(|| field("fps", "a positive number"))?;
+    let features_json = json
+        .get("features")
+        .and_then(Json::as_object)
+        .ok_or_else(|| field("features", "an object"))?;
+    let mut features = BTreeMap::new();
+    for (key, f) in features_json {
+        let dtype = f
+            .get("dtype")
+            .and_then(Json::as_str)
+            .ok_or_else(|| field(&format!("features.{key}.dtype"), "a string"))?;
+        let shape = f
+            .get("shape")
+            .and_then(Json::as_array)
+            .map(|s| {
+                s.iter()
+                    .filter_map(Json::as_u64)
+                    .map(|v| v as usize)
+                    .collect::<Vec<_>>()
+            })
+            .ok_or_else(|| field(&format!("features.{key}.shape"), "a list of sizes"))?;
+        features.insert(
+            key.clone(),
+            Feature {
+                key: key.clone(),
+                dtype: dtype.to_owned(),
+                shape,
+                names: names_of(f.get("names")),
+                info: f.get("info").cloned().unwrap_or(Json::Null),
+            },
+        );
+    }
+    Ok(Info {
+        version,
+        fps,
+        robot_type: json.get("robot_type").and_then(Json::as_str).unwrap_or("").to_owned(),
+        data_path: json
+            .get("data_path")
+            .and_then(Json::as_str)
+            .ok_or_else(|| field("data_path", "a path template"))?
+            .to_owned(),
+        video_path: json.get("video_path").and_then(Json::as_str).map(str::to_owned),
+        total_episodes: json.get("total_episodes").and_then(Json::as_u64).unwrap_or(0),
+        features,
+    })
+}
+
+/// One episode of meta/episodes.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeMetaRow {
+    pub index: i64,
+    pub tasks: Vec<String>,
+    pub length: usize,
+    pub data_chunk: i64,
+    pub data_file: i64,
+    /// Per video key: (chunk, file, from_timestamp).
+    pub videos: BTreeMap<String, (i64, i64, f64)>,
+}
+
+fn fill(template: &str, values: &[(&str, String)]) -> String {
+    let mut out = template.to_owned();
+    for (key, value) in values {
+        for pattern in [format!("{{{key}:03d}}"), format!("{{{key}:06d}}"), format!("{{{key}}}")] {
+            if out.contains(&pattern) {
+                let width = if pattern.contains(":03d") {
+                    3
+                } else if pattern.contains(":06d") {
+                    6
+                } else {
+                    0
+                };
+                let replacement = match value.parse::<i64>() {
+                    Ok(n) if width > 0 => format!("{n:0width$}"),
+                    _ => value.clone(),
+                };
+                out = out.replace(&pattern, &replacement);
+            }
+        }
+    }
+    out
+}
+
+fn read_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMetaRow>> {
+    let dir = root.join("meta/episodes");
+    let files: Vec<PathBuf> = files_under(&dir)?
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "parquet"))
+        .collect();
+    if files.is_empty() {
+        return Err(IngestError::Missing {
+            path: dir,
+            what: "episode metadata",
+            expected: "chunk-*/file-*.parquet".into(),
+            available: "none".into(),
+        });
+    }
+    let video_keys: Vec<&String> = info
+        .features
+        .values()
+        .filter(|f| f.dtype == "video")
+        .map(|f| &f.key)
+        .collect();
+    let mut out = Vec::new();
+    for file in files {
+        for batch in read_parquet(&file)? {
+            let ints = |name: &str| -> Result<Vec<i64>> { i64_values(&file, name, column(&file, &batch, name)?) };
+            let index = ints("episode_index")?;
+            let length = ints("length")?;
+            let chunk = ints("data/chunk_index")?;
+            let file_index = ints("data/file_index")?;
+            let tasks = string_lists(&file, "tasks", column(&file, &batch, "tasks")?)?;
+            let mut videos: Vec<BTreeMap<String, (i64, i64, f64)>> = vec![BTreeMap::new(); batch.num_rows()];
+            for key in &video_keys {
+                let c = ints(&format!("videos/{key}/chunk_index"))?;
+                let f = ints(&format!("videos/{key}/file_index"))?;
+                let from_name = format!("videos/{key}/from_timestamp");
+                let from = f64_values(&file, &from_name, column(&file, &batch, &from_name)?)?;
+                for row in 0..batch.num_rows() {
+                    videos[row].insert((*key).clone(), (c[row], f[row], from[row]));
+                }
+            }
+            for row in 0..batch.num_rows() {
+                out.push(EpisodeMetaRow {
+                    index: index[row],
+                    tasks: tasks[row].clone(),
+                    length: usize::try_from(length[row]).map_err(|_| {
+                        IngestError::field(&file, "length", "a non-negative count", length[row].to_string())
+                    })?,
+                    data_chunk: chunk[row],
+                    data_file: file_index[row],
+                    videos: std::mem::take(&mut videos[row]),
+                });
+            }
+        }
+    }
+    out.sort_by_key(|e| e.index);
+    Ok(out)
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<Json>> {
+    let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| IngestError::format(path, format!("line {}", i + 1), e)))
+        .collect()
+}
+
+fn read_episodes_v21(root: &Path, info: &Info, chunks_size: i64) -> Result<Vec<EpisodeMetaRow>> {
+    let path = root.join("meta/episodes.jsonl");
+    let mut out = Vec::new();
+    for (line, json) in read_jsonl(&path)?.into_iter().enumerate() {
+        let bad = |field: &str| IngestError::field(&path, format!("line {} {field}", line + 1), "present", "missing");
+        let index = json
+            .get("episode_index")
+            .and_then(Json::as_i64)
+            .ok_or_else(|| bad("episode_index"))?;
+        let length = json.get("length").and_then(Json::as_u64).ok_or_else(|| bad("length"))? as usize;
+        let tasks = json.get("tasks").map(|t| names_of(Some(t))).unwrap_or_default();
+        let videos = info
+            .features
+            .values()
+            .filter(|f| f.dtype == "video")
+            .map(|f| (f.key.clone(), (index / chunks_size, index, 0.0)))
+            .collect();
+        out.push(EpisodeMetaRow {
+            index,
+            tasks,
+            length,
+            data_chunk: index / chunks_size,
+            data_file: index,
+            videos,
+        });
+    }
+    out.sort_by_key(|e| e.index);
+    Ok(out)
+}
+
+/// Task texts by task_index (only used where an episode's `tasks` list is empty).
+fn read_tasks(root: &Path, version: Version) -> Result<BTreeMap<i64, String>> {
+    let mut out = BTreeMap::new();
+    match version {
+        Version::V30 => {
+            let path = root.join("meta/tasks.parquet");
+            if !path.exists() {
+                return Ok(out);
+            }
+            for batch in read_parquet(&path)? {
+                let index = i64_values(&path, "task_index", column(&path, &batch, "task_index")?)?;
+                // The task text is a column `task`, or pandas' index column.
+                let text_column = batch
+                    .column_by_name("task")
+                    .or_else(|| batch.column_by_name("__index_level_0__"));
+                let Some(text_column) = text_column else {
+                    return Err(IngestError::Missing {
+                        path,
+                        what: "task text column",
+                        expected: "task or __index_level_0__".into(),
+                        available: batch
+                            .schema()
+                            .fields()
+                            .iter()
+                            .map(|f| f.name().clone())
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                    });
+                };
+                for (i, t) in index.into_iter().zip(string_values(&path, "task", text_column)?) {
+                    out.insert(i, t);
+                }
+            }
+        }
+        Version::V21 => {
+            let path = root.join("meta/tasks.jsonl");
+            if path.exists() {
+                for json in read_jsonl(&path)? {
+                    if let (Some(i), Some(t)) = (
+                        json.get("task_index").and_then(Json::as_i64),
+                        json.get("task").and_then(Json::as_str),
+                    ) {
+                        out.insert(i, t.to_owned());
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Stream name of a LeRobot image key: `observation.images.left_tactile` -> `left_tactile`.
+pub fn stream_name(key: &str) -> Result<StreamName> {
+    let short = key
+        .strip_prefix("observation.images.")
+        .or_else(|| key.strip_prefix("observation."))
+        .unwrap_or(key);
+    let cleaned: String = short
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    Ok(StreamName::new(cleaned)?)
+}
+
+/// Where the pose of each arm sits in the state vector, from the feature's names.
+#[derive(Debug, Clone)]
+struct ArmLayout {
+    position: [usize; 3],
+    rot6d: [usize; 6],
+    gripper: Option<usize>,
+}
+
+fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
+    let names = &state.names;
+    if names.is_empty() {
+        // Unnamed: the fork's order, one arm per 10 values.
+        if state.len() % 10 != 0 || state.len() == 0 {
+            return Err(IngestError::field(
+                path,
+                format!("features.{}.names", state.key),
+                "names, or 10 values per arm",
+                format!("shape {:?} without names", state.shape),
+            ));
+        }
+        return Ok((0..state.len() / 10)
+            .map(|a| {
+                let o = a * 10;
+                ArmLayout {
+                    position: [o, o + 1, o + 2],
+                    rot6d: [o + 3, o + 4, o + 5, o + 6, o + 7, o + 8],
+                    gripper: Some(o + 9),
+                }
+            })
+            .collect());
+    }
+    // Arms are the distinct prefixes before `tcp.x` (`""`, `left_`, `right_`...).
+    let prefixes: Vec<String> = names
+        .iter()
+        .filter_map(|n| n.strip_suffix("tcp.x").map(str::to_owned))
+        .collect();
+    if prefixes.is_empty() {
+        return Err(IngestError::field(
+            path,
+            format!("features.{}.names", state.key),
+            "[tcp.x, tcp.y, tcp.z, tcp.r1..tcp.r6, gripper.pos] per arm",
+            names.join(", "),
+        ));
+    }
+    prefixes
+        .iter()
+        .map(|prefix| {
+            let find = |n: &str| {
+                names.iter().position(|x| x == &format!("{prefix}{n}")).ok_or_else(|| {
+                    IngestError::field(
+                        path,
+                        format!("features.{}.names", state.key),
+                        format!("{prefix}{n}"),
+                        names.join(", "),
+                    )
+                })
+            };
+            Ok(ArmLayout {
+                position: [find("tcp.x")?, find("tcp.y")?, find("tcp.z")?],
+                rot6d: [
+                    find("tcp.r1")?,
+                    find("tcp.r2")?,
+                    find("tcp.r3")?,
+                    find("tcp.r4")?,
+                    find("tcp.r5")?,
+                    find("tcp.r6")?,
+                ],
+                gripper: names.iter().position(|x| x == &format!("{prefix}gripper.pos")),
+            })
+        })
+        .collect()
+}
+
+/// The dataset folder of a path (the folder itself, or the one above meta/info.json).
+pub fn dataset_root(path: &Path) -> Option<PathBuf> {
+    let candidate = if path.is_file() {
+        path.parent()?.parent()?.to_owned()
+    } else {
+        path.to_owned()
+    };
+    candidate.join("meta/info.json").exists().then_some(candidate)
+}
+
+/// Lists and hashes a dataset folder.
+pub fn dataset_source(path: &Path) -> Result<SourceInfo> {
+    let root = dataset_root(path).ok_or_else(|| IngestError::WrongSystem {
+        path: path.to_owned(),
+        expected: "tacumi",
+        reason: "no meta/info.json (not a LeRobot dataset)".into(),
+    })?;
+    SourceInfo::hash(&root, files_under(&root)?)
+}
+
+struct Reader<'a> {
+    root: PathBuf,
+    info: Info,
+    config: &'a IngestConfig,
+    rig: Rig,
+    layouts: Vec<ArmLayout>,
+    state_key: String,
+    force_keys: Vec<String>,
+    image_keys: Vec<String>,
+    video_keys: Vec<String>,
+    source: &'a SourceInfo,
+}
+
+/// Rows of one episode gathered from the data files.
+#[derive(Default)]
+struct EpisodeRows {
+    timestamps: Vec<f64>,
+    frame_index: Vec<i64>,
+    states: Vec<Vec<f64>>,
+    forces: Vec<Vec<ForceField>>,
+    images: BTreeMap<String, usize>,
+}
+
+/// Reads a LeRobot dataset into `sink`.
+pub fn read_dataset(
+    path: &Path,
+    source: &SourceInfo,
+    config: &IngestConfig,
+    sink: &mut dyn EpisodeSink,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
+    let root = dataset_root(path).ok_or_else(|| IngestError::WrongSystem {
+        path: path.to_owned(),
+        expected: "tacumi",
+        reason: "no meta/info.json (not a LeRobot dataset)".into(),
+    })?;
+    let info_path = root.join("meta/info.json");
+    let text = std::fs::read_to_string(&info_path).map_err(|e| IngestError::io(&info_path, e))?;
+    let info = parse_info(&info_path, &text)?;
+    let chunks_size = serde_json::from_str::<Json>(&text)
+        .ok()
+        .and_then(|j| j.get("chunks_size").and_then(Json::as_i64))
+        .unwrap_or(1000)
+        .max(1);
+    let mut report = IngestReport::new(source, CollectionSystem::TacUmi);
+    if !info.robot_type.is_empty() && info.robot_type != "xense_flare" {
+        report.notes.push(format!(
+            "robot_type {} (TacUMI records as xense_flare)",
+            info.robot_type
+        ));
+    }
+    let tac = &config.tacumi;
+    let state = info.features.get(&tac.state_key).ok_or_else(|| IngestError::Missing {
+        path: info_path.clone(),
+        what: "state feature",
+        expected: tac.state_key.clone(),
+        available: info.features.keys().cloned().collect::<Vec<_>>().join(", "),
+    })?;
+    let layouts = arm_layouts(&info_path, state)?;
+    let force_keys: Vec<String> = info
+        .features
+        .values()
+        .filter(|f| f.dtype.starts_with("float") && f.shape.len() == 3 && f.len() == FORCE_FIELD_LEN)
+        .map(|f| f.key.clone())
+        .collect();
+    for f in info.features.values() {
+        if f.dtype.starts_with("float") && f.shape.len() == 3 && f.len() != FORCE_FIELD_LEN {
+            report.skipped_channels.push(format!(
+                "{}: force field of shape {:?} (store holds 35 x 20 x 3)",
+                f.key, f.shape
+            ));
+        }
+    }
+    let image_keys: Vec<String> = info
+        .features
+        .values()
+        .filter(|f| f.dtype == "image")
+        .map(|f| f.key.clone())
+        .collect();
+    let video_keys: Vec<String> = info
+        .features
+        .values()
+        .filter(|f| f.dtype == "video")
+        .map(|f| f.key.clone())
+        .collect();
+    let reader = Reader {
+        rig: Rig::new(&tac.calibration).map_err(|e| IngestError::transform(&info_path, e))?,
+        root: root.clone(),
+        info,
+        config,
+        layouts,
+        state_key: tac.state_key.clone(),
+        force_keys,
+        image_keys,
+        video_keys,
+        source,
+    };
+    let episodes = match reader.info.version {
+        Version::V30 => read_episodes_v30(&root, &reader.info)?,
+        Version::V21 => read_episodes_v21(&root, &reader.info, chunks_size)?,
+    };
+    if episodes.is_empty() {
+        return Err(IngestError::EmptyEpisode {
+            path: root,
+            episode: "(no episodes in meta)".into(),
+        });
+    }
+    let tasks = read_tasks(&root, reader.info.version)?;
+    progress.start("reading episodes", episodes.len() as u64);
+    // Group episodes by data file, in order.
+    let mut by_file: BTreeMap<(i64, i64), Vec<&EpisodeMetaRow>> = BTreeMap::new();
+    for e in &episodes {
+        by_file.entry((e.data_chunk, e.data_file)).or_default().push(e);
+    }
+    let mut ordinal = 0usize;
+    for ((chunk, file), metas) in by_file {
+        let data_path = root.join(fill(
+            &reader.info.data_path,
+            &[
+                ("chunk_index", chunk.to_string()),
+                ("file_index", file.to_string()),
+                ("episode_chunk", chunk.to_string()),
+                ("episode_index", file.to_string()),
+            ],
+        ));
+        let batches = read_parquet(&data_path)?;
+        for meta in metas {
+            let id = source.episode_id(CollectionSystem::TacUmi, ordinal)?;
+            ordinal += 1;
+            let task = meta
+                .tasks
+                .first()
+                .cloned()
+                .or_else(|| tasks.get(&meta.index).cloned())
+                .or_else(|| config.task.clone())
+                .unwrap_or_else(|| "unspecified".into());
+            let record = reader.episode(&data_path, &batches, meta, &id, task, sink)?;
+            report.add_episode(&record);
+            sink.episode(record)?;
+            progress.advance(1);
+        }
+    }
+    progress.finish();
+    if reader.info.total_episodes != 0 && reader.info.total_episodes != episodes.len() as u64 {
+        report.warnings.push(format!(
+            "info.json says {} episodes, meta lists {}",
+            reader.info.total_episodes,
+            episodes.len()
+        ));
+    }
+    Ok(report)
+}
+
+impl Reader<'_> {
+    fn pose(&self, data_path: &Path, row: usize, state: &[f64], layout: &ArmLayout) -> Result<ArmState> {
+        let at = |i: usize| state.get(i).copied().unwrap_or(f64::NAN);
+        let position = layout.position.map(at);
+        let six = layout.rot6d.map(at);
+        let field = |what: &str| format!("{} row {row} {what}", self.state_key);
+        if position.iter().chain(six.iter()).any(|v| !v.is_finite()) {
+            return Err(IngestError::field(
+                data_path,
+                field("pose"),
+                "finite values",
+                format!("{position:?} {six:?}"),
+            ));
+        }
+        let rotation =
+            rotation_from_rot6d(six, self.config.tacumi.rot6d).map_err(|e| IngestError::transform(data_path, e))?;
+        let pose = Isometry3::from_parts(
+            Translation3::new(position[0], position[1], position[2]),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        );
+        let base_from_ee = match self.config.tacumi.state_frame {
+            StateFrame::WorldFromTracker => self.rig.base_from_ee(&pose),
+            StateFrame::BaseFromEe => pose,
+        };
+        let gripper = layout.gripper.map(at).unwrap_or(0.0);
+        Ok(ArmState::new(base_from_ee, gripper as f32, TrackingState::Ok)?)
+    }
+
+    fn episode(
+        &self,
+        data_path: &Path,
+        batches: &[RecordBatch],
+        meta: &EpisodeMetaRow,
+        id: &EpisodeId,
+        task: String,
+        sink: &mut dyn EpisodeSink,
+    ) -> Result<EpisodeRecord> {
+        let side = self.config.image_side;
+        let state_feature = &self.info.features[&self.state_key];
+        let mut rows = EpisodeRows::default();
+        let mut arms_per_frame: Vec<Vec<ArmState>> = Vec::new();
+        for batch in batches {
+            let episode_index = i64_values(data_path, "episode_index", column(data_path, batch, "episode_index")?)?;
+            let selected: Vec<usize> = (0..batch.num_rows())
+                .filter(|&r| episode_index[r] == meta.index)
+                .collect();
+            if selected.is_empty() {
+                continue;
+            }
+            let timestamps = f64_values(data_path, "timestamp", column(data_path, batch, "timestamp")?)?;
+            let frame_index = i64_values(data_path, "frame_index", column(data_path, batch, "frame_index")?)?;
+            let state_column = column(data_path, batch, &self.state_key)?;
+            for &r in &selected {
+                let state = flat_row(data_path, &self.state_key, state_column, r)?;
+                if state.len() != state_feature.len() {
+                    return Err(IngestError::field(
+                        data_path,
+                        format!("{} row {r}", self.state_key),
+                        format!(
+                            "{} values (info.json shape {:?})",
+                            state_feature.len(),
+                            state_feature.shape
+                        ),
+                        format!("{} values", state.len()),
+                    ));
+                }
+                let arms = self
+                    .layouts
+                    .iter()
+                    .map(|l| self.pose(data_path, r, &state, l))
+                    .collect::<Result<Vec<_>>>()?;
+                arms_per_frame.push(arms);
+                rows.states.push(state);
+                rows.timestamps.push(timestamps[r]);
+                rows.frame_index.push(frame_index[r]);
+                let mut forces = Vec::with_capacity(self.force_keys.len());
+                for key in &self.force_keys {
+                    let values = flat_row(data_path, key, column(data_path, batch, key)?, r)?;
+                    if values.len() != FORCE_FIELD_LEN {
+                        return Err(IngestError::field(
+                            data_path,
+                            format!("{key} row {r}"),
+                            format!("{FORCE_FIELD_LEN} values (35 x 20 x 3)"),
+                            format!("{} values", values.len()),
+                        ));
+                    }
+                    forces.push(
+                        ForceField::new(values.into_iter().map(|v| v as f32).collect()).map_err(|e| {
+                            IngestError::field(data_path, format!("{key} row {r}"), "finite values", e.to_string())
+                        })?,
+                    );
+                }
+                rows.forces.push(forces);
+            }
+            // Image-dtype streams: decode as we go, memory stays at one batch.
+            for key in &self.image_keys {
+                let stream = stream_name(key)?;
+                let images = column(data_path, batch, key)?;
+                let mut out = Vec::with_capacity(selected.len());
+                for &r in &selected {
+                    let what = format!("{key} row {r}");
+                    let bytes = image_bytes(data_path, key, images, r)?;
+                    let (encoding, frame) = decode_encoded(data_path, &what, &bytes)?;
+                    let k = rows.images.entry(key.clone()).or_insert(0);
+                    out.push(MediaRecord {
+                        episode: id.clone(),
+                        index: FrameIndex(*k as u32),
+                        timestamp_s: timestamps[r],
+                        encoding: Some(encoding.to_owned()),
+                        original: Some(bytes),
+                        source_height: frame.height,
+                        source_width: frame.width,
+                        image: training_copy(data_path, &what, &frame, side)?,
+                    });
+                    *k += 1;
+                }
+                sink.media(&stream, &out)?;
+            }
+        }
+        let frames = rows.timestamps.len();
+        if frames == 0 {
+            return Err(IngestError::EmptyEpisode {
+                path: data_path.to_owned(),
+                episode: format!("episode_index {}", meta.index),
+            });
+        }
+        if frames != meta.length {
+            return Err(IngestError::field(
+                data_path,
+                format!("episode_index {} rows", meta.index),
+                format!("{} rows (meta length)", meta.length),
+                format!("{frames} rows"),
+            ));
+        }
+        if rows.frame_index.iter().enumerate().any(|(k, f)| *f != k as i64) {
+            return Err(IngestError::field(
+                data_path,
+                format!("episode_index {} frame_index", meta.index),
+                "0, 1, 2, ... in order",
+                "a gap or reordering",
+            ));
+        }
+        check_monotonic("timestamp", rows.timestamps.iter().copied())
+            .map_err(|e| IngestError::transform(data_path, e))?;
+
+        for key in &self.video_keys {
+            self.decode_video(key, meta, id, &rows.timestamps, sink)?;
+        }
+
+        let records: Vec<FrameRecord> = (0..frames)
+            .map(|k| FrameRecord {
+                episode: id.clone(),
+                index: FrameIndex(k as u32),
+                timestamp_s: rows.timestamps[k] - rows.timestamps[0],
+                arms: arms_per_frame[k].clone(),
+                joint_positions: None,
+                force_fields: rows.forces[k].clone(),
+            })
+            .collect();
+        for chunk in records.chunks(1024) {
+            sink.frames(chunk)?;
+        }
+        let mut media_streams: Vec<StreamName> = self
+            .video_keys
+            .iter()
+            .chain(&self.image_keys)
+            .map(|k| stream_name(k))
+            .collect::<Result<_>>()?;
+        media_streams.sort();
+        Ok(EpisodeRecord {
+            id: id.clone(),
+            system: CollectionSystem::TacUmi,
+            task,
+            operator: self.config.operator.clone(),
+            source_sha256: self.source.sha256.clone(),
+            source_name: self.source.name.clone(),
+            fps: self.info.fps,
+            frame_count: frames as u32,
+            duration_s: frames as f64 / self.info.fps,
+            arms: self.layouts.len() as u8,
+            valid: true,
+            invalid_reason: None,
+            success: None,
+            joint_names: Vec::new(),
+            force_sensors: self
+                .force_keys
+                .iter()
+                .map(|k| k.rsplit('.').next().unwrap_or(k).to_owned())
+                .collect(),
+            media_streams,
+        })
+    }
+
+    /// Decodes this episode's frames of one video key through FFmpeg, streaming.
+    fn decode_video(
+        &self,
+        key: &str,
+        meta: &EpisodeMetaRow,
+        id: &EpisodeId,
+        timestamps: &[f64],
+        sink: &mut dyn EpisodeSink,
+    ) -> Result<()> {
+        let feature = &self.info.features[key];
+        let Some(template) = &self.info.video_path else {
+            return Err(IngestError::field(
+                self.root.join("meta/info.json"),
+                "video_path",
+                "a path template for video features",
+                "missing",
+            ));
+        };
+        let (chunk, file, from) = meta.videos.get(key).copied().unwrap_or((0, 0, 0.0));
+        let video = self.root.join(fill(
+            template,
+            &[
+                ("video_key", key.to_owned()),
+                ("chunk_index", chunk.to_string()),
+                ("file_index", file.to_string()),
+                ("episode_chunk", chunk.to_string()),
+                ("episode_index", file.to_string()),
+            ],
+        ));
+        if !video.exists() {
+            return Err(IngestError::Missing {
+                path: video.clone(),
+                what: "video file",
+                expected: format!("{key} of episode_index {}", meta.index),
+                available: "nothing at that path".into(),
+            });
+        }
+        let (height, width) = feature.image_size().ok_or_else(|| {
+            IngestError::field(
+                self.root.join("meta/info.json"),
+                format!("features.{key}.shape"),
+                "(H, W, 3) or (3, H, W)",
+                format!("{:?}", feature.shape),
+            )
+        })?;
+        let stream = stream_name(key)?;
+        let frame_bytes = height as usize * width as usize * 3;
+        let mut child = Command::new(&self.config.tacumi.ffmpeg)
+            .args(["-nostdin", "-v", "error", "-ss", &format!("{from:.6}"), "-i"])
+            .arg(&video)
+            .args([
+                "-frames:v",
+                &timestamps.len().to_string(),
+                "-f",
+                "rawvideo",
+                "-pix_fmt",
+                "rgb24",
+                "-",
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| IngestError::Ffmpeg {
+                path: video.clone(),
+                reason: format!(
+                    "cannot run `{}` ({e}); install FFmpeg (apt-get install ffmpeg)",
+                    self.config.tacumi.ffmpeg
+                ),
+            })?;
+        let mut stdout = child.stdout.take().ok_or_else(|| IngestError::Ffmpeg {
+            path: video.clone(),
+            reason: "no stdout".into(),
+        })?;
+        let mut buffer = vec![0u8; frame_bytes];
+        let mut pending = Vec::new();
+        let mut decoded = 0usize;
+        let side = self.config.image_side;
+        loop {
+            match read_full(&mut stdout, &mut buffer) {
+                Ok(true) => {}
+                Ok(false) => break,
+                Err(e) => return Err(IngestError::io(&video, e)),
+            }
+            if decoded >= timestamps.len() {
+                break;
+            }
+            let frame = DecodedFrame {
+                width,
+                height,
+                rgb: buffer.clone(),
+            };
+            let what = format!("{key} frame {decoded}");
+            pending.push(MediaRecord {
+                episode: id.clone(),
+                index: FrameIndex(decoded as u32),
+                timestamp_s: timestamps[decoded] - timestamps[0],
+                encoding: None,
+                original: None,
+                source_height: height,
+                source_width: width,
+                image: training_copy(&video, &what, &frame, side)?,
+            });
+            decoded += 1;
+            if pending.len() >= 64 {
+                sink.media(&stream, &pending)?;
+                pending.clear();
+            }
+        }
+        sink.media(&stream, &pending)?;
+        let mut stderr = String::new();
+        if let Some(mut e) = child.stderr.take() {
+            let _ = e.read_to_string(&mut stderr);
+        }
+        let status = child.wait().map_err(|e| IngestError::io(&video, e))?;
+        if !status.success() {
+            return Err(IngestError::Ffmpeg {
+                path: video,
+                reason: stderr.lines().last().unwrap_or("failed").to_owned(),
+            });
+        }
+        if decoded != timestamps.len() {
+            return Err(IngestError::Ffmpeg {
+                path: video,
+                reason: format!(
+                    "{key}: {decoded} frames from {from:.3} s for episode_index {}, expected {} ({width} x {height} from info.json)",
+                    meta.index,
+                    timestamps.len()
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Fills `buffer` completely; `false` at a clean end of stream.
+fn read_full(reader: &mut impl Read, buffer: &mut [u8]) -> std::io::Result<bool> {
+    let mut filled = 0;
+    while filled < buffer.len() {
+        let n = reader.read(&mut buffer[filled..])?;
+        if n == 0 {
+            return if filled == 0 {
+                Ok(false)
+            } else {
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    "partial frame from ffmpeg",
+                ))
+            };
+        }
+        filled += n;
+    }
+    Ok(true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn path_templates_of_both_versions() {
+        assert_eq!(
+            fill(
+                "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                &[("chunk_index", "0".into()), ("file_index", "12".into())]
+            ),
+            "data/chunk-000/file-012.parquet"
+        );
+        assert_eq!(
+            fill(
+                "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+                &[
+                    ("video_key", "observation.images.wrist_cam".into()),
+                    ("episode_chunk", "0".into()),
+                    ("episode_index", "7".into())
+                ]
+            ),
+            "videos/chunk-000/observation.images.wrist_cam/episode_000007.mp4"
+        );
+    }
+
+    #[test]
+    fn stream_names_are_store_safe() {
+        assert_eq!(
+            stream_name("observation.images.wrist_cam").unwrap().as_str(),
+            "wrist_cam"
+        );
+        assert_eq!(
+            stream_name("observation.images.Left-Tactile").unwrap().as_str(),
+            "left_tactile"
+        );
+    }
+}

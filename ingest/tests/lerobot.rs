@@ -1,0 +1,198 @@
+//! TacUMI / LeRobot datasets: fixtures written by fixtures/lerobot/generate.py (pyarrow +
+//! PyAV/libsvtav1) and the real apple_storage metadata.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+
+use std::path::{Path, PathBuf};
+
+use touchline_ingest::lerobot::{self, Version};
+use touchline_ingest::{IngestConfig, IngestError, MemorySink, NoProgress};
+use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use touchline_store::{StreamName, TrackingState};
+use touchline_transforms::{Calibration, Rig};
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/lerobot")
+        .join(name)
+}
+
+fn read(path: &Path, config: &IngestConfig) -> Result<MemorySink, IngestError> {
+    let source = lerobot::dataset_source(path)?;
+    let mut sink = MemorySink::default();
+    lerobot::read_dataset(path, &source, config, &mut sink, &NoProgress)?;
+    Ok(sink)
+}
+
+fn expected_world_from_tracker(e: usize, k: usize) -> Isometry3<f64> {
+    let t = k as f64 / 30.0;
+    Isometry3::from_parts(
+        Translation3::new(0.3 + 0.05 * t, 0.1 + 0.01 * e as f64, 0.25),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, 0.2 * t),
+    )
+}
+
+fn check(sink: &MemorySink) {
+    assert_eq!(sink.episodes.len(), 2);
+    assert_eq!(sink.episodes[0].task, "lock opening");
+    assert_eq!(sink.episodes[1].task, "chip handover");
+    assert_eq!(
+        sink.episodes.iter().map(|e| e.frame_count).collect::<Vec<_>>(),
+        vec![20, 15]
+    );
+    assert_eq!(sink.episodes[0].force_sensors, vec!["left"]);
+    let rig = Rig::new(&Calibration::default()).unwrap();
+    let mut offset = 0;
+    for (e, episode) in sink.episodes.iter().enumerate() {
+        let frames: Vec<_> = sink.frames.iter().filter(|f| f.episode == episode.id).collect();
+        assert_eq!(frames.len(), episode.frame_count as usize);
+        for (k, frame) in frames.iter().enumerate() {
+            let arm = &frame.arms[0];
+            assert_eq!(arm.tracking, TrackingState::Ok);
+            // base_from_ee = base_from_world * world_from_tracker * tracker_from_ee (16 cm TCP offset).
+            let expected = rig.base_from_ee(&expected_world_from_tracker(e, k));
+            assert!(
+                (arm.base_from_ee.translation.vector - expected.translation.vector).norm() < 1e-6,
+                "episode {e} frame {k}"
+            );
+            assert!(arm.base_from_ee.rotation.angle_to(&expected.rotation) < 1e-5);
+            assert!((f64::from(arm.gripper_width) - (0.06 + 0.01 * (k as f64 / 30.0).sin())).abs() < 1e-6);
+            let force = frame.force_fields[0].values();
+            assert!((f64::from(force[7]) - (0.007 + 0.01 * k as f64)).abs() < 1e-6);
+        }
+        // Video frames: solid (8k, 60e, 100), AV1/H.264 lossy.
+        let wrist = &sink.media[&StreamName::new("wrist_cam").unwrap()][offset..offset + episode.frame_count as usize];
+        for (k, row) in wrist.iter().enumerate() {
+            assert_eq!(row.episode, episode.id);
+            let px = &row.image.pixels()[3 * (112 * 224 + 112)..][..3];
+            let expected = [(8 * k) as i32, (60 * e) as i32, 100];
+            for c in 0..3 {
+                assert!(
+                    (i32::from(px[c]) - expected[c]).abs() <= 12,
+                    "episode {e} frame {k} channel {c}: {px:?} vs {expected:?}"
+                );
+            }
+            assert_eq!((row.source_width, row.source_height), (64, 48));
+            assert!(row.original.is_none());
+        }
+        // PNG tactile: lossless, original bytes kept.
+        let tactile =
+            &sink.media[&StreamName::new("left_tactile").unwrap()][offset..offset + episode.frame_count as usize];
+        for (k, row) in tactile.iter().enumerate() {
+            assert_eq!(row.encoding.as_deref(), Some("png"));
+            assert!(row.original.as_ref().unwrap().starts_with(b"\x89PNG"));
+            assert_eq!((row.source_width, row.source_height), (40, 70));
+            assert_eq!(row.image.pixels()[1], ((10 * k) % 256) as u8);
+            assert_eq!(row.image.pixels()[2], (30 * e) as u8);
+        }
+        offset += episode.frame_count as usize;
+    }
+}
+
+#[test]
+fn v30_with_av1_video_png_images_and_force_fields() {
+    check(&read(&fixture("v30"), &IngestConfig::default()).unwrap());
+}
+
+#[test]
+fn v21_with_h264_videos_reads_the_same() {
+    check(&read(&fixture("v21"), &IngestConfig::default()).unwrap());
+}
+
+#[test]
+fn real_info_json_of_both_versions_parses() {
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/lerobot/apple_storage_meta");
+    for (folder, version) in [("v21_apple_storage", Version::V21), ("v30_apple_storage", Version::V30)] {
+        let path = shared.join(folder).join("meta/info.json");
+        let info = lerobot::parse_info(&path, &std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(info.version, version);
+        assert_eq!(info.fps, 30.0);
+        assert_eq!(info.robot_type, "reachy2");
+        let image = &info.features["observation.image"];
+        assert_eq!(image.dtype, "video");
+        assert_eq!(image.shape, vec![3, 240, 320], "channel-first in this dataset");
+        assert_eq!(info.features["observation.state"].shape, vec![19]);
+    }
+    // A Reachy2 dataset is not a TacUMI one: its state has no tcp names; the error says what was expected.
+    let err = read(&shared.join("v30_apple_storage"), &IngestConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("observation.state") && err.contains("10 values per arm"),
+        "{err}"
+    );
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    for entry in walk(from) {
+        let target = to.join(entry.strip_prefix(from).unwrap());
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::copy(&entry, &target).unwrap();
+    }
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
+
+#[test]
+fn broken_datasets_give_one_error_naming_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    // Missing mp4.
+    let missing = dir.path().join("missing");
+    copy_dir(&fixture("v30"), &missing);
+    std::fs::remove_file(missing.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4")).unwrap();
+    let err = read(&missing, &IngestConfig::default()).unwrap_err();
+    assert!(matches!(err, IngestError::Missing { what: "video file", .. }), "{err}");
+    assert!(err.to_string().contains("file-000.mp4"));
+
+    // Unreadable mp4.
+    let garbage = dir.path().join("garbage");
+    copy_dir(&fixture("v30"), &garbage);
+    std::fs::write(
+        garbage.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4"),
+        b"not a video",
+    )
+    .unwrap();
+    let err = read(&garbage, &IngestConfig::default()).unwrap_err();
+    assert!(matches!(err, IngestError::Ffmpeg { .. }), "{err}");
+
+    // info.json shape disagreeing with the data.
+    let shape = dir.path().join("shape");
+    copy_dir(&fixture("v30"), &shape);
+    let info_path = shape.join("meta/info.json");
+    let text = std::fs::read_to_string(&info_path).unwrap();
+    let mut info: serde_json::Value = serde_json::from_str(&text).unwrap();
+    info["features"]["observation.state"]["shape"] = serde_json::json!([12]);
+    info["features"]["observation.state"]["names"] = serde_json::Value::Null;
+    std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
+    let err = read(&shape, &IngestConfig::default()).unwrap_err().to_string();
+    assert!(err.contains("info.json") && err.contains("10 values per arm"), "{err}");
+    info["features"]["observation.state"]["shape"] = serde_json::json!([20]);
+    std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
+    let err = read(&shape, &IngestConfig::default()).unwrap_err().to_string();
+    assert!(
+        err.contains("file-000.parquet")
+            && err.contains("20 values (info.json shape [20])")
+            && err.contains("got 10 values"),
+        "{err}"
+    );
+
+    // Not a LeRobot dataset at all.
+    let err = read(dir.path(), &IngestConfig::default()).unwrap_err();
+    assert!(
+        matches!(err, IngestError::WrongSystem { expected: "tacumi", .. }),
+        "{err}"
+    );
+
+    // No ffmpeg.
+    let mut config = IngestConfig::default();
+    config.tacumi.ffmpeg = "/nonexistent/ffmpeg".into();
+    let err = read(&fixture("v30"), &config).unwrap_err().to_string();
+    assert!(err.contains("install FFmpeg"), "{err}");
+}
