@@ -89,11 +89,14 @@ impl Default for TacUmiConfig {
 pub struct SlamUmiConfig {
     /// SLAM map frame to robot base, and camera to TCP.
     pub calibration: Calibration,
+    /// Frame rate of replay buffers (zarr stores none; UMI's GoPros record 59.94 fps).
+    pub replay_buffer_fps: f64,
 }
 
 impl Default for SlamUmiConfig {
     fn default() -> Self {
         SlamUmiConfig {
+            replay_buffer_fps: 59.94,
             calibration: Calibration {
                 world_from_base: RigidTransform::default(),
                 tracker_from_ee: RigidTransform::default(),

@@ -5,6 +5,7 @@
 
 mod arrow_util;
 mod assemble;
+pub mod blosc;
 mod config;
 mod error;
 pub mod lerobot;
@@ -13,7 +14,9 @@ pub mod media;
 mod report;
 pub mod ros2;
 mod sink;
+pub mod slam_umi;
 pub mod vr_teleop;
+pub mod zarr;
 
 pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
 pub use config::{IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig};

@@ -63,6 +63,10 @@ pub struct ResampledPose {
     pub tracking: TrackingState,
 }
 
+/// A sample this close to a frame time is that frame's measurement: recorders print times
+/// to microseconds, so a 60 Hz sample at 1.166667 s is the 30 Hz frame at 7/6 s.
+const ON_SAMPLE_S: f64 = 1e-6;
+
 /// Checks that times strictly increase and are finite.
 pub fn check_monotonic(field: &'static str, times: impl IntoIterator<Item = f64>) -> Result<()> {
     let mut previous = f64::NEG_INFINITY;
@@ -118,13 +122,13 @@ pub fn resample_poses(samples: &[PoseSample], clock: &FrameClock, max_gap_s: f64
     let mut next = 0usize; // first anchor with time >= t
     for frame in 0..clock.frames {
         let t = clock.time(frame);
-        while next < anchors.len() && anchors[next].time_s < t - 1e-12 {
+        while next < anchors.len() && anchors[next].time_s < t - ON_SAMPLE_S {
             next += 1;
         }
         let before = next.checked_sub(1).map(|i| anchors[i]);
         let after = anchors.get(next).copied();
         let resampled = match (before, after) {
-            (_, Some(b)) if (b.time_s - t).abs() <= 1e-12 => ResampledPose {
+            (_, Some(b)) if (b.time_s - t).abs() <= ON_SAMPLE_S => ResampledPose {
                 pose: b.pose,
                 tracking: TrackingState::Ok,
             },

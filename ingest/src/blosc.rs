@@ -1,0 +1,192 @@
+//! Decoder (and a store-only encoder) of Blosc 1 frames, the default compressor of zarr v2 /
+//! numcodecs and of UMI's replay buffers. Sans-IO: bytes in, bytes out.
+
+/// Why a frame did not decode.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BloscError(pub String);
+
+const HEADER: usize = 16;
+const DOSHUFFLE: u8 = 0x1;
+const MEMCPYED: u8 = 0x2;
+const DOBITSHUFFLE: u8 = 0x4;
+const DONT_SPLIT: u8 = 0x10;
+const MAX_SPLITS: usize = 16;
+const MIN_BUFFERSIZE: usize = 128;
+
+fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
+    bytes
+        .get(at..at + 4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+        .ok_or_else(|| {
+            BloscError(format!(
+                "frame ends at byte {} inside a header field at {at}",
+                bytes.len()
+            ))
+        })
+}
+
+/// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as unsupported).
+pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
+    if frame.len() < HEADER {
+        return Err(BloscError(format!(
+            "frame of {} bytes is shorter than the 16-byte header",
+            frame.len()
+        )));
+    }
+    let flags = frame[2];
+    let typesize = usize::from(frame[3]).max(1);
+    let nbytes = u32_at(frame, 4)?;
+    let blocksize = u32_at(frame, 8)?;
+    let cbytes = u32_at(frame, 12)?;
+    if cbytes > frame.len() {
+        return Err(BloscError(format!(
+            "header says {cbytes} compressed bytes, frame has {}",
+            frame.len()
+        )));
+    }
+    if nbytes > 1 << 29 {
+        return Err(BloscError(format!(
+            "header says {nbytes} bytes uncompressed (more than 512 MiB in one chunk)"
+        )));
+    }
+    if flags & MEMCPYED != 0 {
+        return frame
+            .get(HEADER..HEADER + nbytes)
+            .map(<[u8]>::to_vec)
+            .ok_or_else(|| BloscError("memcpyed frame shorter than its size".into()));
+    }
+    if flags & DOBITSHUFFLE != 0 {
+        return Err(BloscError(
+            "bit-shuffled Blosc frames are not supported (use shuffle=0 or 1)".into(),
+        ));
+    }
+    if blocksize == 0 {
+        return if nbytes == 0 {
+            Ok(Vec::new())
+        } else {
+            Err(BloscError("block size 0".into()))
+        };
+    }
+    let codec = flags >> 5;
+    let blocks = nbytes.div_ceil(blocksize);
+    if HEADER + 4 * blocks > frame.len() {
+        return Err(BloscError(format!(
+            "{blocks} blocks declared, frame too short for their offsets"
+        )));
+    }
+    // Grown block by block, so a lying header cannot make us allocate before data backs it.
+    let mut out = Vec::new();
+    let mut scratch = Vec::new();
+    for block in 0..blocks {
+        let start = u32_at(frame, HEADER + 4 * block)?;
+        let bsize = blocksize.min(nbytes - block * blocksize);
+        let leftover = bsize < blocksize;
+        let split =
+            flags & DONT_SPLIT == 0 && typesize <= MAX_SPLITS && blocksize / typesize >= MIN_BUFFERSIZE && !leftover;
+        let streams = if split { typesize } else { 1 };
+        let stream_size = bsize / streams;
+        let mut at = start;
+        scratch.resize(bsize, 0);
+        let target = &mut scratch[..bsize];
+        for s in 0..streams {
+            let csize = u32_at(frame, at)?;
+            at += 4;
+            let src = frame
+                .get(at..at + csize)
+                .ok_or_else(|| BloscError(format!("block {block} stream {s} runs past the frame end")))?;
+            let dst = &mut target[s * stream_size..(s + 1) * stream_size];
+            if csize == stream_size {
+                dst.copy_from_slice(src);
+            } else {
+                let written = match codec {
+                    1 => lz4_flex::block::decompress_into(src, dst)
+                        .map_err(|e| BloscError(format!("lz4 block {block}: {e}")))?,
+                    4 => zstd::bulk::decompress_to_buffer(src, dst)
+                        .map_err(|e| BloscError(format!("zstd block {block}: {e}")))?,
+                    0 => {
+                        return Err(BloscError(
+                            "blosclz streams are not supported (use cname lz4 or zstd)".into(),
+                        ));
+                    }
+                    2 => {
+                        return Err(BloscError(
+                            "snappy streams are not supported (use cname lz4 or zstd)".into(),
+                        ));
+                    }
+                    3 => {
+                        return Err(BloscError(
+                            "zlib streams are not supported (use cname lz4 or zstd)".into(),
+                        ));
+                    }
+                    other => return Err(BloscError(format!("unknown Blosc codec {other}"))),
+                };
+                if written != stream_size {
+                    return Err(BloscError(format!(
+                        "block {block} stream {s}: {written} bytes, expected {stream_size}"
+                    )));
+                }
+            }
+            at += csize;
+        }
+        let offset = out.len();
+        out.resize(offset + bsize, 0);
+        let dest = &mut out[offset..];
+        if flags & DOSHUFFLE != 0 && typesize > 1 {
+            unshuffle(typesize, &scratch[..bsize], dest);
+        } else {
+            dest.copy_from_slice(&scratch[..bsize]);
+        }
+    }
+    Ok(out)
+}
+
+/// Byte unshuffle: byte `j` of element `i` was stored at `j * elements + i`.
+fn unshuffle(typesize: usize, src: &[u8], dest: &mut [u8]) {
+    let elements = src.len() / typesize;
+    for i in 0..elements {
+        for j in 0..typesize {
+            dest[i * typesize + j] = src[j * elements + i];
+        }
+    }
+    let tail = elements * typesize;
+    dest[tail..].copy_from_slice(&src[tail..]);
+}
+
+/// A valid Blosc 1 frame that stores `data` uncompressed (the memcpyed flag), which every
+/// Blosc reader accepts. Used by the simulator, which has no Blosc compressor.
+pub fn store_uncompressed(data: &[u8], typesize: u8) -> Vec<u8> {
+    let mut frame = Vec::with_capacity(HEADER + data.len());
+    let size = data.len() as u32;
+    frame.extend_from_slice(&[2, 1, MEMCPYED | DONT_SPLIT, typesize]);
+    frame.extend_from_slice(&size.to_le_bytes());
+    frame.extend_from_slice(&size.max(1).to_le_bytes());
+    frame.extend_from_slice(&(size + HEADER as u32).to_le_bytes());
+    frame.extend_from_slice(data);
+    frame
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn short_and_lying_frames_are_errors() {
+        assert!(decompress(&[0; 8]).is_err());
+        let mut frame = store_uncompressed(&[1, 2, 3], 1);
+        frame[12] = 200;
+        assert!(decompress(&frame).unwrap_err().0.contains("compressed bytes"));
+    }
+
+    proptest! {
+        #[test]
+        fn memcpyed_frames_round_trip(data in proptest::collection::vec(any::<u8>(), 0..4096), typesize in 1u8..9) {
+            prop_assert_eq!(decompress(&store_uncompressed(&data, typesize)).map_err(|e| TestCaseError::fail(e.0))?, data);
+        }
+
+        #[test]
+        fn garbage_never_panics(data in proptest::collection::vec(any::<u8>(), 0..256)) {
+            let _ = decompress(&data);
+        }
+    }
+}
