@@ -13,6 +13,9 @@ pub struct Config {
     pub store: StoreConfig,
     #[serde(default)]
     pub gc: GcConfig,
+    /// Frame clock, gap policy, calibration and topic maps of ingest.
+    #[serde(default)]
+    pub ingest: touchline_ingest::IngestConfig,
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -1,6 +1,7 @@
 //! `touchline`: the command line of the touchline data pipeline.
 
 mod config;
+mod ingest_cmd;
 mod store_cmd;
 
 use std::path::PathBuf;
@@ -35,6 +36,39 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Build sample recordings of all three systems, ingest them into --store, print a summary.
+    Demo {
+        /// Where the recordings go.
+        #[arg(long, default_value = "touchline-demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Demonstrations per task and system.
+        #[arg(long, default_value_t = 3)]
+        demos: usize,
+    },
+    /// Ingest recordings (LeRobot folders, UMI replay buffers or camera_trajectory.csv, ROS 2 MCAP bags).
+    Ingest {
+        /// Collection system (detected from the files when omitted).
+        #[arg(long, value_parser = ingest_cmd::parse_system)]
+        system: Option<touchline_store::CollectionSystem>,
+        /// Task label where the recording carries none.
+        #[arg(long)]
+        task: Option<String>,
+        #[arg(long)]
+        operator: Option<String>,
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+    },
+    /// Write sample recordings of all three systems in their native formats.
+    Simulate {
+        #[arg(long, default_value = "touchline-recordings")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 3)]
+        demos: usize,
+    },
     /// Create, inspect and maintain the store.
     #[command(subcommand)]
     Store(store_cmd::StoreCommand),
@@ -69,6 +103,7 @@ fn init_tracing(verbose: u8) {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let config = config::load(cli.config.as_deref())?;
+    let cli_store = cli.store.clone();
     let store_path = cli.store.clone().unwrap_or_else(|| config.store.path.clone());
     let context = Context {
         store_path,
@@ -79,6 +114,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     runtime.block_on(async move {
         match cli.command {
             Command::Store(command) => store_cmd::run(&context, command).await,
+            Command::Ingest {
+                system,
+                task,
+                operator,
+                paths,
+            } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
+            Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
+            Command::Demo { out, seed, demos } => {
+                let context = Context {
+                    store_path: cli_store.unwrap_or_else(|| out.join("store")),
+                    ..context
+                };
+                ingest_cmd::demo(&context, &out, seed, demos).await
+            }
         }
     })
 }

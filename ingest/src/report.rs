@@ -6,7 +6,7 @@ use touchline_store::{CollectionSystem, EpisodeRecord};
 use crate::sink::SourceInfo;
 
 /// Progress of a long step; the CLI draws bars, tests ignore it.
-pub trait Progress {
+pub trait Progress: Send + Sync {
     fn start(&self, label: &str, total: u64);
     fn advance(&self, n: u64);
     fn finish(&self);

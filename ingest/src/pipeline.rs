@@ -1,0 +1,148 @@
+//! One source in, one commit out: detection of the collection system, idempotency by the
+//! source's sha256, and the reader that fits.
+
+use std::path::{Path, PathBuf};
+
+use touchline_store::{CollectionSystem, CommitOutcome, Store};
+
+use crate::config::IngestConfig;
+use crate::error::{IngestError, Result};
+use crate::report::{IngestReport, Progress};
+use crate::sink::{SourceInfo, StoreSink};
+use crate::{lerobot, slam_umi, vr_teleop};
+
+/// The recording formats touchline reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SourceKind {
+    /// LeRobot dataset folder (TacUMI).
+    LeRobot,
+    /// UMI replay buffer, `.zarr.zip` or `.zarr` (SLAM-UMI).
+    ReplayBuffer,
+    /// Raw ORB-SLAM3 `camera_trajectory.csv` of one demo (SLAM-UMI).
+    Trajectory,
+    /// ROS 2 bag in MCAP (VR teleop).
+    Bag,
+}
+
+impl SourceKind {
+    pub fn system(self) -> CollectionSystem {
+        match self {
+            SourceKind::LeRobot => CollectionSystem::TacUmi,
+            SourceKind::ReplayBuffer | SourceKind::Trajectory => CollectionSystem::SlamUmi,
+            SourceKind::Bag => CollectionSystem::VrTeleop,
+        }
+    }
+}
+
+/// What a path is, from its layout (never its name alone).
+pub fn detect(path: &Path) -> Result<SourceKind> {
+    if !path.exists() {
+        return Err(IngestError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
+        ));
+    }
+    if lerobot::dataset_root(path).is_some() {
+        return Ok(SourceKind::LeRobot);
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_lowercase())
+        .unwrap_or_default();
+    if path.is_file() {
+        if name.ends_with(".mcap") {
+            return Ok(SourceKind::Bag);
+        }
+        if name.ends_with(".zip") {
+            return Ok(SourceKind::ReplayBuffer);
+        }
+        if name == "camera_trajectory.csv" {
+            return Ok(SourceKind::Trajectory);
+        }
+        return Err(IngestError::UnknownSource { path: path.to_owned() });
+    }
+    if path.join(".zgroup").exists() && (path.join("meta/episode_ends").exists() || path.join("data").exists()) {
+        return Ok(SourceKind::ReplayBuffer);
+    }
+    if path.join("camera_trajectory.csv").exists() {
+        return Ok(SourceKind::Trajectory);
+    }
+    let has_mcap = std::fs::read_dir(path)
+        .map_err(|e| IngestError::io(path, e))?
+        .flatten()
+        .any(|e| e.path().extension().is_some_and(|x| x == "mcap"));
+    if has_mcap {
+        return Ok(SourceKind::Bag);
+    }
+    Err(IngestError::UnknownSource { path: path.to_owned() })
+}
+
+fn source_of(kind: SourceKind, path: &Path) -> Result<(SourceInfo, Vec<PathBuf>)> {
+    Ok(match kind {
+        SourceKind::LeRobot => (lerobot::dataset_source(path)?, Vec::new()),
+        SourceKind::ReplayBuffer => (slam_umi::replay_buffer_source(path)?, Vec::new()),
+        SourceKind::Trajectory => (slam_umi::trajectory_source(path)?.1, Vec::new()),
+        SourceKind::Bag => {
+            let (mcaps, source) = vr_teleop::bag_source(path)?;
+            (source, mcaps)
+        }
+    })
+}
+
+/// Ingests one source as one commit. `system` (when given) must match what the files are.
+/// The same bytes ingested again change nothing and say so (`already_present`).
+pub async fn ingest_path(
+    store: &Store,
+    path: &Path,
+    system: Option<CollectionSystem>,
+    config: &IngestConfig,
+    progress: &dyn Progress,
+) -> Result<IngestReport> {
+    let kind = detect(path)?;
+    if let Some(expected) = system {
+        if expected != kind.system() {
+            return Err(IngestError::WrongSystem {
+                path: path.to_owned(),
+                expected: expected.as_str(),
+                reason: format!("its layout is a {} recording ({kind:?})", kind.system()),
+            });
+        }
+    }
+    let system = kind.system();
+    let (source, mcaps) = source_of(kind, path)?;
+    let latest = store.snapshot(None).await?;
+    if let Some(existing) = latest.manifest().source(&source.sha256) {
+        let mut report = IngestReport::new(&source, system);
+        report.version = Some(existing.added_in);
+        report.already_present = true;
+        report.notes.push(format!(
+            "already ingested in version {} ({} episodes): nothing to do",
+            existing.added_in,
+            existing.episodes.len()
+        ));
+        return Ok(report);
+    }
+    let mut sink = StoreSink::begin(store).await?;
+    let mut report = match kind {
+        SourceKind::LeRobot => lerobot::read_dataset(path, &source, config, &mut sink, progress)?,
+        SourceKind::ReplayBuffer => slam_umi::read_replay_buffer(path, &source, config, &mut sink, progress)?,
+        SourceKind::Trajectory => {
+            let (dir, _) = slam_umi::trajectory_source(path)?;
+            slam_umi::read_trajectory(&dir, &source, config, &mut sink)?
+        }
+        SourceKind::Bag => vr_teleop::read_bag_source(path, &mcaps, &source, config, &mut sink, progress)?,
+    };
+    let ids = sink.episodes().iter().map(|e| e.id.clone()).collect();
+    let message = format!("ingest {} {} ({} episodes)", system, source.name, report.episodes.len());
+    match sink.commit(source.record(system, ids), message).await? {
+        CommitOutcome::Committed { version } => report.version = Some(version),
+        CommitOutcome::AlreadyPresent { version, .. } => {
+            report.version = Some(version);
+            report.already_present = true;
+            report.notes.push(format!(
+                "a concurrent ingest committed the same bytes in version {version}"
+            ));
+        }
+    }
+    Ok(report)
+}

@@ -1,0 +1,390 @@
+//! TacUMI as the TouchGuide LeRobot fork records it: a LeRobotDataset v3.0 folder.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde_json::json;
+use touchline_store::CollectionSystem;
+use touchline_store::arrow::array::{
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch,
+    StringArray, StructArray,
+};
+use touchline_store::arrow::buffer::OffsetBuffer;
+use touchline_store::arrow::datatypes::{DataType, Field, Fields};
+use touchline_transforms::{Calibration, Rig, Rot6dConvention, rot6d_from_rotation};
+
+use super::render::{force_field, tactile_image, wrist_image};
+use super::{SimulateOptions, Written, expert, gaussian, rng_for};
+use crate::error::{IngestError, Result};
+use crate::media::encode_png;
+
+const FPS: f64 = 30.0;
+const WRIST: (u32, u32) = (96, 128); // H, W
+const TACTILE: (u32, u32) = (70, 40); // Xense 350 x 200, scaled by 1/5
+const NAMES: [&str; 10] = [
+    "tcp.x",
+    "tcp.y",
+    "tcp.z",
+    "tcp.r1",
+    "tcp.r2",
+    "tcp.r3",
+    "tcp.r4",
+    "tcp.r5",
+    "tcp.r6",
+    "gripper.pos",
+];
+
+fn arrow_err(path: &Path, e: impl std::fmt::Display) -> IngestError {
+    IngestError::format(path, "writing parquet", e)
+}
+
+fn fixed_f32(values: Vec<f32>, size: i32) -> Result<FixedSizeListArray> {
+    FixedSizeListArray::try_new(
+        Arc::new(Field::new("element", DataType::Float32, true)),
+        size,
+        Arc::new(Float32Array::from(values)),
+        None,
+    )
+    .map_err(|e| arrow_err(Path::new("<memory>"), e))
+}
+
+fn nested_force(values: Vec<f32>) -> Result<ArrayRef> {
+    let inner = fixed_f32(values, 3)?;
+    let mid = FixedSizeListArray::try_new(
+        Arc::new(Field::new("element", inner.data_type().clone(), true)),
+        20,
+        Arc::new(inner),
+        None,
+    )
+    .map_err(|e| arrow_err(Path::new("<memory>"), e))?;
+    let outer = FixedSizeListArray::try_new(
+        Arc::new(Field::new("element", mid.data_type().clone(), true)),
+        35,
+        Arc::new(mid),
+        None,
+    )
+    .map_err(|e| arrow_err(Path::new("<memory>"), e))?;
+    Ok(Arc::new(outer))
+}
+
+fn image_struct(pngs: Vec<Vec<u8>>) -> ArrayRef {
+    let fields = Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]);
+    let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(pngs.iter().map(Vec::as_slice)));
+    let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; pngs.len()]));
+    Arc::new(StructArray::new(fields, vec![bytes, paths], None))
+}
+
+fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+    }
+    let file = std::fs::File::create(path).map_err(|e| IngestError::io(path, e))?;
+    let mut writer =
+        parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| arrow_err(path, e))?;
+    writer.write(batch).map_err(|e| arrow_err(path, e))?;
+    writer.close().map_err(|e| arrow_err(path, e))?;
+    Ok(())
+}
+
+/// The best AV1 encoder this FFmpeg has (LeRobot's default is libsvtav1), else H.264.
+fn video_codec(ffmpeg: &str) -> Result<(&'static str, &'static str)> {
+    let output = Command::new(ffmpeg)
+        .args(["-hide_banner", "-encoders"])
+        .output()
+        .map_err(|e| IngestError::Ffmpeg {
+            path: PathBuf::from(ffmpeg),
+            reason: format!("cannot run ffmpeg ({e}); install FFmpeg (apt-get install ffmpeg)"),
+        })?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    for (encoder, name) in [("libsvtav1", "av1"), ("libaom-av1", "av1"), ("libx264", "h264")] {
+        if text.contains(encoder) {
+            return Ok((encoder, name));
+        }
+    }
+    Err(IngestError::Ffmpeg {
+        path: PathBuf::from(ffmpeg),
+        reason: "no AV1 or H.264 encoder in this FFmpeg".into(),
+    })
+}
+
+fn encode_video(ffmpeg: &str, encoder: &str, path: &Path, frames: &[Vec<u8>]) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+    }
+    let size = format!("{}x{}", WRIST.1, WRIST.0);
+    let mut args = vec![
+        "-nostdin", "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &size, "-r", "30", "-i", "-",
+        "-c:v", encoder, "-pix_fmt", "yuv420p", "-g", "2",
+    ];
+    if encoder == "libsvtav1" {
+        args.extend(["-preset", "12", "-crf", "30", "-svtav1-params", "log-level=0"]);
+    }
+    let mut child = Command::new(ffmpeg)
+        .args(&args)
+        .arg(path)
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| IngestError::Ffmpeg {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+    if let Some(mut stdin) = child.stdin.take() {
+        for frame in frames {
+            stdin.write_all(frame).map_err(|e| IngestError::io(path, e))?;
+        }
+    }
+    let output = child.wait_with_output().map_err(|e| IngestError::io(path, e))?;
+    if !output.status.success() {
+        return Err(IngestError::Ffmpeg {
+            path: path.to_owned(),
+            reason: String::from_utf8_lossy(&output.stderr)
+                .lines()
+                .last()
+                .unwrap_or("failed")
+                .to_owned(),
+        });
+    }
+    Ok(())
+}
+
+fn state_vector(world_from_tracker: &Isometry3<f64>, gripper: f64) -> [f32; 10] {
+    let t = world_from_tracker.translation.vector;
+    let six = rot6d_from_rotation(
+        &world_from_tracker.rotation.to_rotation_matrix(),
+        Rot6dConvention::Columns,
+    );
+    [
+        t.x as f32,
+        t.y as f32,
+        t.z as f32,
+        six[0] as f32,
+        six[1] as f32,
+        six[2] as f32,
+        six[3] as f32,
+        six[4] as f32,
+        six[5] as f32,
+        gripper as f32,
+    ]
+}
+
+pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> {
+    if root.exists() {
+        std::fs::remove_dir_all(root).map_err(|e| IngestError::io(root, e))?;
+    }
+    let (encoder, codec_name) = video_codec(&options.ffmpeg)?;
+    // The simulator's Lighthouse world is the robot base; the tracker sits 16 cm behind the TCP.
+    let rig = Rig::new(&Calibration::default()).map_err(|e| IngestError::transform(root, e))?;
+
+    let mut states: Vec<[f32; 10]> = Vec::new();
+    let mut timestamps = Vec::new();
+    let mut frame_index = Vec::new();
+    let mut episode_index = Vec::new();
+    let mut task_index = Vec::new();
+    let mut forces = [Vec::new(), Vec::new()];
+    let mut tactile = [Vec::new(), Vec::new()];
+    let mut video = Vec::new();
+    let mut episodes = Vec::new(); // (episode, task, length, from)
+    let mut tasks: Vec<&str> = Vec::new();
+    let mut e = 0i64;
+    for task in &options.tasks {
+        let t_index = tasks.len() as i64;
+        tasks.push(task.label());
+        for demo in 0..options.demos_per_task {
+            let expert = expert(options.seed, *task, demo);
+            let mut rng = rng_for(options.seed, 1, *task, demo);
+            let frames = (expert.duration_s * FPS).round() as usize + 1;
+            let from = video.len() as f64 / FPS;
+            for k in 0..frames {
+                let state = expert.at(k as f64 / FPS);
+                // Vive: ~1 mm position jitter and ~0.1 degree of rotation noise.
+                let jitter = Vector3::new(gaussian(&mut rng), gaussian(&mut rng), gaussian(&mut rng)) * 0.001;
+                let wobble = UnitQuaternion::from_scaled_axis(
+                    Vector3::new(gaussian(&mut rng), gaussian(&mut rng), gaussian(&mut rng)) * 0.0017,
+                );
+                let measured = Isometry3::from_parts(
+                    Translation3::from(state.base_from_ee.translation.vector + jitter),
+                    wobble * state.base_from_ee.rotation,
+                );
+                // Magnetic encoder: 0.1 mm noise.
+                let gripper = state.gripper_width + 0.0001 * gaussian(&mut rng);
+                states.push(state_vector(&rig.world_from_tracker(&measured), gripper));
+                timestamps.push(k as f64 / FPS);
+                frame_index.push(k as i64);
+                episode_index.push(e);
+                task_index.push(t_index);
+                for (s, mirror) in [(0usize, 1.0), (1, -1.0)] {
+                    forces[s].extend(force_field(&state, mirror));
+                    tactile[s].push(encode_png(&tactile_image(&state, TACTILE.1, TACTILE.0, mirror))?);
+                }
+                video.push(wrist_image(&state, WRIST.1, WRIST.0, [200, 60 + 40 * task.index() as u8, 40]).rgb);
+            }
+            episodes.push((e, task.label(), frames, from));
+            e += 1;
+        }
+    }
+    let total = states.len();
+    // action = the next frame's state (the last repeats), as recorded by lerobot-record.
+    let actions: Vec<[f32; 10]> = (0..total)
+        .map(|i| {
+            if i + 1 < total && episode_index[i + 1] == episode_index[i] {
+                states[i + 1]
+            } else {
+                states[i]
+            }
+        })
+        .collect();
+    let flat = |rows: &[[f32; 10]]| rows.iter().flat_map(|r| r.iter().copied()).collect::<Vec<f32>>();
+    let [force_left, force_right] = forces;
+    let [tactile_left, tactile_right] = tactile;
+    let columns: Vec<(&str, ArrayRef)> = vec![
+        ("observation.images.left_tactile", image_struct(tactile_left)),
+        ("observation.images.right_tactile", image_struct(tactile_right)),
+        ("observation.force.left", nested_force(force_left)?),
+        ("observation.force.right", nested_force(force_right)?),
+        ("observation.state", Arc::new(fixed_f32(flat(&states), 10)?)),
+        ("action", Arc::new(fixed_f32(flat(&actions), 10)?)),
+        (
+            "timestamp",
+            Arc::new(Float32Array::from_iter_values(timestamps.iter().map(|t| *t as f32))),
+        ),
+        ("frame_index", Arc::new(Int64Array::from(frame_index))),
+        ("episode_index", Arc::new(Int64Array::from(episode_index.clone()))),
+        ("index", Arc::new(Int64Array::from_iter_values(0..total as i64))),
+        ("task_index", Arc::new(Int64Array::from(task_index))),
+    ];
+    let data = RecordBatch::try_from_iter(columns).map_err(|e| arrow_err(root, e))?;
+    write_parquet(&root.join("data/chunk-000/file-000.parquet"), &data)?;
+    encode_video(
+        &options.ffmpeg,
+        encoder,
+        &root.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4"),
+        &video,
+    )?;
+
+    let mut cumulative = 0i64;
+    let mut from_index = Vec::new();
+    let mut to_index = Vec::new();
+    for (_, _, length, _) in &episodes {
+        from_index.push(cumulative);
+        cumulative += *length as i64;
+        to_index.push(cumulative);
+    }
+    let n = episodes.len();
+    let task_lists = ListArray::try_new(
+        Arc::new(Field::new("element", DataType::Utf8, true)),
+        OffsetBuffer::from_lengths(std::iter::repeat_n(1, n)),
+        Arc::new(StringArray::from_iter_values(episodes.iter().map(|e| e.1))),
+        None,
+    )
+    .map_err(|e| arrow_err(root, e))?;
+    let zeros = || -> ArrayRef { Arc::new(Int64Array::from(vec![0i64; n])) };
+    let key = "videos/observation.images.wrist_cam";
+    let meta = RecordBatch::try_from_iter(vec![
+        (
+            "episode_index",
+            Arc::new(Int64Array::from_iter_values(episodes.iter().map(|e| e.0))) as ArrayRef,
+        ),
+        ("tasks", Arc::new(task_lists)),
+        (
+            "length",
+            Arc::new(Int64Array::from_iter_values(episodes.iter().map(|e| e.2 as i64))),
+        ),
+        ("data/chunk_index", zeros()),
+        ("data/file_index", zeros()),
+        ("dataset_from_index", Arc::new(Int64Array::from(from_index))),
+        ("dataset_to_index", Arc::new(Int64Array::from(to_index))),
+        (&format!("{key}/chunk_index"), zeros()),
+        (&format!("{key}/file_index"), zeros()),
+        (
+            &format!("{key}/from_timestamp"),
+            Arc::new(Float64Array::from_iter_values(episodes.iter().map(|e| e.3))),
+        ),
+        (
+            &format!("{key}/to_timestamp"),
+            Arc::new(Float64Array::from_iter_values(
+                episodes.iter().map(|e| e.3 + e.2 as f64 / FPS),
+            )),
+        ),
+        ("meta/episodes/chunk_index", zeros()),
+        ("meta/episodes/file_index", zeros()),
+    ])
+    .map_err(|e| arrow_err(root, e))?;
+    write_parquet(&root.join("meta/episodes/chunk-000/file-000.parquet"), &meta)?;
+    let task_table = RecordBatch::try_from_iter(vec![
+        (
+            "task_index",
+            Arc::new(Int64Array::from_iter_values(0..tasks.len() as i64)) as ArrayRef,
+        ),
+        ("task", Arc::new(StringArray::from(tasks.clone()))),
+    ])
+    .map_err(|e| arrow_err(root, e))?;
+    write_parquet(&root.join("meta/tasks.parquet"), &task_table)?;
+
+    let image =
+        |h: u32, w: u32| json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
+    let vector = || json!({"dtype": "float32", "shape": [10], "names": NAMES});
+    let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
+    let info = json!({
+        "codebase_version": "v3.0",
+        "robot_type": "xense_flare",
+        "total_episodes": n,
+        "total_frames": total,
+        "total_tasks": tasks.len(),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": FPS,
+        "splits": {"train": format!("0:{n}")},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": {
+            "observation.images.wrist_cam": {
+                "dtype": "video", "shape": [WRIST.0, WRIST.1, 3], "names": ["height", "width", "channels"],
+                "info": {"video.height": WRIST.0, "video.width": WRIST.1, "video.codec": codec_name, "video.pix_fmt": "yuv420p",
+                         "video.is_depth_map": false, "video.fps": FPS, "video.channels": 3, "has_audio": false}
+            },
+            "observation.images.left_tactile": image(TACTILE.0, TACTILE.1),
+            "observation.images.right_tactile": image(TACTILE.0, TACTILE.1),
+            "observation.force.left": {"dtype": "float32", "shape": [35, 20, 3], "names": null},
+            "observation.force.right": {"dtype": "float32", "shape": [35, 20, 3], "names": null},
+            "observation.state": vector(),
+            "action": vector(),
+            "timestamp": scalar("float32"),
+            "frame_index": scalar("int64"),
+            "episode_index": scalar("int64"),
+            "index": scalar("int64"),
+            "task_index": scalar("int64"),
+        }
+    });
+    let stats = json!({ "observation.state": column_stats(&states), "action": column_stats(&actions) });
+    for (name, value) in [("info.json", info), ("stats.json", stats)] {
+        let path = root.join("meta").join(name);
+        let text = serde_json::to_string_pretty(&value).map_err(|e| IngestError::format(&path, "json", e))?;
+        std::fs::write(&path, text).map_err(|e| IngestError::io(&path, e))?;
+    }
+    Ok(Written {
+        system: CollectionSystem::TacUmi,
+        path: root.to_owned(),
+        episodes: n,
+    })
+}
+
+fn column_stats(rows: &[[f32; 10]]) -> serde_json::Value {
+    let n = rows.len().max(1) as f64;
+    let column = |j: usize| rows.iter().map(move |r| f64::from(r[j]));
+    let mean: Vec<f64> = (0..10).map(|j| column(j).sum::<f64>() / n).collect();
+    json!({
+        "min": (0..10).map(|j| column(j).fold(f64::INFINITY, f64::min)).collect::<Vec<_>>(),
+        "max": (0..10).map(|j| column(j).fold(f64::NEG_INFINITY, f64::max)).collect::<Vec<_>>(),
+        "mean": mean,
+        "std": (0..10).map(|j| (column(j).map(|v| (v - mean[j]).powi(2)).sum::<f64>() / n).sqrt()).collect::<Vec<_>>(),
+        "count": [rows.len()],
+    })
+}
