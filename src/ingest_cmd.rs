@@ -215,11 +215,20 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
     let (reports, failures) = ingest_all(&store, &paths, None, &context.config.ingest, context.json).await;
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
+    let snapshot = store.snapshot(None).await?;
+    let rows = touchline_viz::rows_from_episodes(&snapshot.episodes().await?);
+    let dashboard = out.join("dashboard.html");
+    std::fs::write(
+        &dashboard,
+        touchline_viz::dashboard_html(store.location(), snapshot.version(), &rows),
+    )
+    .with_context(|| format!("writing {}", dashboard.display()))?;
     if context.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
+                "dashboard": dashboard,
             }))?
         );
     } else {

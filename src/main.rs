@@ -69,6 +69,11 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         demos: usize,
     },
+    /// Serve the HTTP API and the dashboard over --store.
+    Serve {
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        listen: String,
+    },
     /// Create, inspect and maintain the store.
     #[command(subcommand)]
     Store(store_cmd::StoreCommand),
@@ -120,6 +125,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 operator,
                 paths,
             } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
+            Command::Serve { listen } => {
+                let store = context.open_store()?;
+                store.latest_version().await?;
+                let listener = tokio::net::TcpListener::bind(&listen)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
+                eprintln!(
+                    "serving {} on http://{} (dashboard at /dashboard)",
+                    store.location(),
+                    listener.local_addr()?
+                );
+                touchline_api::serve(listener, store).await?;
+                Ok(ExitCode::SUCCESS)
+            }
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -1,0 +1,34 @@
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use touchline_store::StoreError;
+
+/// Errors of the service; each maps to one status code and a one-sentence JSON body.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("cannot listen: {0}")]
+    Bind(#[source] std::io::Error),
+    #[error("server: {0}")]
+    Serve(#[source] std::io::Error),
+}
+
+pub type Result<T, E = ApiError> = std::result::Result<T, E>;
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = match &self {
+            ApiError::Store(
+                StoreError::VersionNotFound { .. }
+                | StoreError::EpisodeNotFound { .. }
+                | StoreError::FrameOutOfRange { .. },
+            ) => StatusCode::NOT_FOUND,
+            ApiError::Store(StoreError::NotAStore { .. }) => StatusCode::SERVICE_UNAVAILABLE,
+            _ => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        if status.is_server_error() {
+            tracing::error!(error = %self, "request failed");
+        }
+        (status, axum::Json(serde_json::json!({"error": self.to_string()}))).into_response()
+    }
+}
