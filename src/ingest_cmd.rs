@@ -56,8 +56,8 @@ pub fn parse_system(raw: &str) -> Result<CollectionSystem, String> {
 
 fn print_reports(reports: &[IngestReport]) {
     println!(
-        "{:<10} {:<44} {:>8} {:>8} {:>9} {:>7}  {}",
-        "system", "source", "episodes", "frames", "duration", "version", "status"
+        "{:<10} {:<44} {:>8} {:>8} {:>9} {:>7}  status",
+        "system", "source", "episodes", "frames", "duration", "version"
     );
     for r in reports {
         let name = Path::new(&r.source)

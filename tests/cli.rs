@@ -1,6 +1,11 @@
 //! The `touchline` binary as a newcomer or a script uses it.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests and benches may fail loudly
 
 use std::path::Path;
 use std::process::{Command, Output};

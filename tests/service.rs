@@ -1,6 +1,11 @@
 //! The HTTP service over a store that ingest filled: a real server on a loopback port.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
 
 use std::path::Path;
 

@@ -73,7 +73,7 @@ pub fn string_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<St
 
 /// A list-of-strings column (LeRobot's `tasks`), one list per row.
 pub fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec<String>>> {
-    let item = match array.data_type() {
+    match array.data_type() {
         DataType::List(_) => {
             let list = array.as_list::<i32>();
             (0..list.len())
@@ -87,8 +87,7 @@ pub fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec
                 .collect()
         }
         _ => string_values(path, name, array).map(|v| v.into_iter().map(|s| vec![s]).collect()),
-    };
-    item
+    }
 }
 
 /// All numbers of row `row` of a (possibly nested) list column, flattened in row-major order.

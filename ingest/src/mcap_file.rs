@@ -97,7 +97,7 @@ pub fn read_mcap(path: &Path, mut on_event: impl FnMut(McapEvent<'_>) -> Result<
         let event = event.map_err(|e| mcap_error(offset, e.to_string()))?;
         match event {
             LinearReadEvent::ReadRequest(need) => {
-                let buffer = reader.insert(need.min(READ_CHUNK).max(1));
+                let buffer = reader.insert(need.clamp(1, READ_CHUNK));
                 let read = file.read(buffer).map_err(|e| IngestError::io(path, e))?;
                 if read == 0 {
                     return Err(mcap_error(

@@ -119,7 +119,7 @@ fn stamp(value: &Value, log_time_ns: u64, origin_ns: u64) -> f64 {
     let header_ns = value.get("header.stamp").and_then(|s| {
         let sec = s.get("sec")?.as_f64()? as i64;
         let nanosec = s.get("nanosec")?.as_f64()? as i64;
-        Some(sec.checked_mul(1_000_000_000)?.checked_add(nanosec)?)
+        sec.checked_mul(1_000_000_000)?.checked_add(nanosec)
     });
     let ns = match header_ns {
         Some(ns) if ns > 0 => ns,
@@ -436,7 +436,10 @@ pub fn read_bag_source(
         read_mcap(file, |event| {
             match event {
                 McapEvent::Channel(channel) => note_channel(channel, &mut topics, &mut undecodable, &mut unsupported),
-                McapEvent::Metadata { name, values } if name == "touchline" => metadata.extend(values.clone()),
+                McapEvent::Metadata {
+                    name: "touchline",
+                    values,
+                } => metadata.extend(values.clone()),
                 McapEvent::Metadata { .. } => {}
                 McapEvent::Message {
                     channel,
@@ -540,7 +543,7 @@ pub fn read_bag_source(
         .filter_map(|a| a.poses.last())
         .map(|p| p.time_s)
         .fold(f64::INFINITY, f64::min);
-    if arms.iter().any(|a| a.poses.is_empty()) || !(last >= first) {
+    if arms.iter().any(|a| a.poses.is_empty()) || last < first || !last.is_finite() {
         return Err(IngestError::EmptyEpisode {
             path: input.to_owned(),
             episode: resolved.ee_pose.join(", "),
@@ -692,7 +695,7 @@ fn decode_image(path: &Path, what: &str, type_name: &str, value: &Value) -> Resu
         let (Some(width), Some(height), Some(step)) = (get("width"), get("height"), get("step")) else {
             return Err(IngestError::field(
                 path,
-                format!("{what}"),
+                what.to_string(),
                 "width, height and step",
                 "missing",
             ));

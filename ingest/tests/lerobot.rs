@@ -1,7 +1,12 @@
 //! TacUMI / LeRobot datasets: fixtures written by fixtures/lerobot/generate.py (pyarrow +
 //! PyAV/libsvtav1) and the real apple_storage metadata.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,11 @@
 //! The CDR decoder against the reference decoder (mcap-ros2-support) on real rosbag2 files.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -33,7 +38,7 @@ fn to_json(value: &Value) -> Json {
 fn same(ours: &Json, reference: &Json, at: &str) -> Result<(), String> {
     match (ours, reference) {
         (Json::Object(o), Json::Array(r)) if o.contains_key("bytes_len") => {
-            if o["bytes_len"] == Json::from(r.len()) {
+            if o["bytes_len"] == r.len() {
                 Ok(())
             } else {
                 Err(format!("{at}: byte array length {} vs {}", o["bytes_len"], r.len()))
@@ -153,8 +158,8 @@ fn service_event_channels_are_undecodable_not_fatal_and_wrong_encoding_is_named(
         },
     )
     .unwrap();
-    assert_eq!(kinds["/test_topic1"], true);
-    assert_eq!(kinds["/test_service1/_service_event"], false);
+    assert!(kinds["/test_topic1"]);
+    assert!(!kinds["/test_service1/_service_event"]);
 
     let mut decoders = Vec::new();
     read_mcap(

@@ -1,7 +1,12 @@
 //! SLAM-UMI: replay buffers written by zarr + numcodecs + imagecodecs and raw ORB-SLAM3
 //! trajectories (fixtures/slam_umi/generate.py).
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
 
 use std::path::{Path, PathBuf};
 

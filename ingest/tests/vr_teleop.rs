@@ -1,6 +1,11 @@
 //! VR-teleop bags written by mcap-ros2-support (fixtures/vr_teleop/generate.py).
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
 
 use std::path::{Path, PathBuf};
 

@@ -1,7 +1,12 @@
 //! A writer killed at random points of its commits never damages the store, and re-running
 //! the same writes converges to the same content.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests and benches may fail loudly
 
 mod common;
 

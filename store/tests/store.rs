@@ -1,6 +1,11 @@
 //! Store behaviour across commits: round trips, snapshots, races, corrupt files, maintenance.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests and benches may fail loudly
 
 mod common;
 

@@ -174,8 +174,7 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
         }
     }
     events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut sequence = 0u32;
-    for (t, kind, _) in events {
+    for (sequence, (t, kind, _)) in events.into_iter().enumerate() {
         let state = expert.at(timeline.expert_time(t));
         let t_ns = t0_ns + (t * 1e9).round() as u64;
         let mut cdr = Cdr::new();
@@ -225,12 +224,11 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
         };
         let header = mcap::records::MessageHeader {
             channel_id,
-            sequence,
+            sequence: sequence as u32,
             log_time: t_ns,
             publish_time: t_ns,
         };
         writer.write_to_known_channel(&header, &cdr.0).map_err(mcap_err)?;
-        sequence += 1;
     }
     writer.finish().map_err(mcap_err)?;
     Ok(Written {
