@@ -46,17 +46,74 @@ impl Default for GcConfig {
     }
 }
 
+/// Prefix of environment overrides: `TOUCHLINE__INGEST__MAX_GAP_S=0.25` sets `[ingest] max_gap_s`.
+const ENV_PREFIX: &str = "TOUCHLINE__";
+
 /// The file named by `--config`/`TOUCHLINE_CONFIG`, else `./touchline.toml` if it exists,
-/// else the defaults.
+/// else the defaults; then `TOUCHLINE__SECTION__KEY` environment overrides.
 pub fn load(explicit: Option<&Path>) -> anyhow::Result<Config> {
     let path = match explicit {
         Some(path) => Some(path.to_owned()),
         None => Some(PathBuf::from("touchline.toml")).filter(|p| p.exists()),
     };
-    let Some(path) = path else {
-        return Ok(Config::default());
+    let (mut table, origin) = match &path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+            let table: toml::Table = toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+            (table, path.display().to_string())
+        }
+        None => (toml::Table::new(), "defaults".to_owned()),
     };
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading config {}", path.display()))?;
-    let config: Config = toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+    let overrides: Vec<(String, String)> = std::env::vars().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect();
+    apply_overrides(&mut table, &overrides)?;
+    let config: Config = toml::Value::Table(table)
+        .try_into()
+        .with_context(|| format!("config {origin} with {} environment override(s)", overrides.len()))?;
     Ok(config)
+}
+
+/// Sets `a.b.c` from `TOUCHLINE__A__B__C`; the value is parsed as TOML (number, bool,
+/// array), else taken as a string.
+fn apply_overrides(table: &mut toml::Table, overrides: &[(String, String)]) -> anyhow::Result<()> {
+    for (key, raw) in overrides {
+        let path: Vec<String> = key[ENV_PREFIX.len()..].split("__").map(str::to_lowercase).collect();
+        let Some((last, parents)) = path.split_last() else {
+            continue;
+        };
+        let mut node = &mut *table;
+        for part in parents {
+            let entry = node
+                .entry(part.clone())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            node = entry
+                .as_table_mut()
+                .ok_or_else(|| anyhow::anyhow!("{key}: `{part}` is not a section"))?;
+        }
+        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.clone()));
+        node.insert(last.clone(), value);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn environment_overrides_set_nested_keys_with_types() {
+        let mut table: toml::Table = toml::from_str("[gc]\ngrace_seconds = 5\n").unwrap_or_default();
+        let overrides = vec![
+            ("TOUCHLINE__GC__GRACE_SECONDS".to_owned(), "60".to_owned()),
+            ("TOUCHLINE__INGEST__MAX_GAP_S".to_owned(), "0.25".to_owned()),
+            ("TOUCHLINE__INGEST__TASK".to_owned(), "lock opening".to_owned()),
+        ];
+        apply_overrides(&mut table, &overrides).unwrap_or_default();
+        let config: Config = toml::Value::Table(table).try_into().unwrap_or_default();
+        assert_eq!(config.gc.grace_seconds, 60);
+        assert_eq!(config.ingest.max_gap_s, 0.25);
+        assert_eq!(config.ingest.task.as_deref(), Some("lock opening"));
+    }
 }

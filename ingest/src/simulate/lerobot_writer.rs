@@ -17,7 +17,7 @@ use touchline_store::arrow::datatypes::{DataType, Field, Fields};
 use touchline_transforms::{Calibration, Rig, Rot6dConvention, rot6d_from_rotation};
 
 use super::render::{force_field, tactile_image, wrist_image};
-use super::{SimulateOptions, Written, expert, gaussian, rng_for};
+use super::{SimulateOptions, Written, expert_for, gaussian, rng_for};
 use crate::error::{IngestError, Result};
 use crate::media::encode_png;
 
@@ -197,7 +197,7 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
         let t_index = tasks.len() as i64;
         tasks.push(task.label());
         for demo in 0..options.demos_per_task {
-            let expert = expert(options.seed, *task, demo);
+            let expert = expert_for(options, *task, demo);
             let mut rng = rng_for(options.seed, 1, *task, demo);
             let frames = (expert.duration_s * FPS).round() as usize + 1;
             let from = video.len() as f64 / FPS;

@@ -9,7 +9,7 @@ use rand::Rng;
 use touchline_store::CollectionSystem;
 
 use super::render::wrist_image;
-use super::{SimulateOptions, Task, Written, expert, gaussian, rng_for};
+use super::{SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
 use crate::error::{IngestError, Result};
 use crate::media::encode_jpeg;
 
@@ -91,7 +91,7 @@ impl Timeline {
 
 pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
     std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
-    let expert = expert(options.seed, task, demo);
+    let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 4, task, demo);
     let stretch = rng.random_range(1.25..1.45);
     let mut pauses: Vec<(f64, f64)> = (0..2)
@@ -111,7 +111,7 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
     let duration = timeline.duration(expert.duration_s);
 
     let path = dir.join(format!(
-        "{}_{demo:02}_0.mcap",
+        "{}_0.mcap",
         dir.file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default()
@@ -124,6 +124,10 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
     };
     let mut writer = mcap::WriteOptions::new()
         .profile("ros2")
+        // The summary's schema and channel copies come out of a HashMap in mcap 0.25, in a
+        // different order each run; without them the same seed writes the same bytes.
+        .repeat_channels(false)
+        .repeat_schemas(false)
         .create(file)
         .map_err(mcap_err)?;
     let schema = |w: &mut mcap::Writer<_>, name: &str, text: String| w.add_schema(name, "ros2msg", text.as_bytes());

@@ -61,6 +61,8 @@ pub struct SimulateOptions {
     pub demos_per_task: usize,
     pub tasks: Vec<Task>,
     pub ffmpeg: String,
+    /// Multiplies every demonstration's length (benchmarks of long recordings).
+    pub duration_scale: f64,
 }
 
 impl Default for SimulateOptions {
@@ -70,6 +72,7 @@ impl Default for SimulateOptions {
             demos_per_task: 3,
             tasks: Task::ALL.to_vec(),
             ffmpeg: "ffmpeg".into(),
+            duration_scale: 1.0,
         }
     }
 }
@@ -222,6 +225,13 @@ pub fn gaussian(rng: &mut StdRng) -> f64 {
 /// The expert of demo `demo` of `task` (the same for every system).
 pub fn expert(seed: u64, task: Task, demo: usize) -> Expert {
     Expert::new(task, &mut rng_for(seed, 0, task, demo))
+}
+
+/// The expert as `options` asks for it (lengthened by `duration_scale`).
+pub fn expert_for(options: &SimulateOptions, task: Task, demo: usize) -> Expert {
+    let mut e = expert(options.seed, task, demo);
+    e.duration_s *= options.duration_scale.max(0.01);
+    e
 }
 
 fn create_dir(path: &Path) -> Result<()> {

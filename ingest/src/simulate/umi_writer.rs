@@ -12,7 +12,7 @@ use touchline_store::CollectionSystem;
 use touchline_transforms::axis_angle_from_rotation;
 
 use super::render::wrist_image;
-use super::{Expert, SimulateOptions, Task, Written, expert, gaussian, rng_for};
+use super::{Expert, SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
 use crate::blosc;
 use crate::error::{IngestError, Result};
 use crate::zarr::encode_jxl;
@@ -65,7 +65,7 @@ fn write_text(path: &Path, text: &str) -> Result<()> {
 
 pub fn write_raw_demo(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
     std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
-    let expert = expert(options.seed, task, demo);
+    let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 2, task, demo);
     let observed = observe(&expert, &mut rng, SLAM_FPS);
     let mut trajectory = String::from("frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n");
@@ -162,7 +162,7 @@ pub fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -
     let mut ends: Vec<i64> = Vec::new();
     // Demos of the buffer are other takes than the raw ones (demo numbers after them).
     for demo in options.demos_per_task..2 * options.demos_per_task {
-        let expert = expert(options.seed, task, demo);
+        let expert = expert_for(options, task, demo);
         let mut rng = rng_for(options.seed, 3, task, demo);
         let observed = observe(&expert, &mut rng, REPLAY_FPS);
         let mut piece: Vec<usize> = Vec::new();

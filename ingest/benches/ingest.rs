@@ -1,0 +1,124 @@
+//! Ingest throughput (frames/s, MB/s) per system and peak memory for a short and a 10x longer
+//! recording. Each measurement runs in a child process so its peak RSS is its own.
+//!
+//! `cargo bench -p touchline-ingest --bench ingest`
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use touchline_ingest::simulate::{SimulateOptions, Task, simulate};
+use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_store::{CollectionSystem, Store};
+
+fn peak_rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+fn child(store_dir: &Path, source: &Path) {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let store = Store::create_local(store_dir).unwrap();
+        store.init().await.unwrap();
+        let started = Instant::now();
+        let report = ingest_path(&store, source, None, &IngestConfig::default(), &NoProgress)
+            .await
+            .unwrap();
+        let seconds = started.elapsed().as_secs_f64();
+        println!(
+            "{} {} {} {seconds} {}",
+            report.system.as_str(),
+            report.frames(),
+            report.bytes,
+            peak_rss_kib()
+        );
+    });
+}
+
+fn sources(root: &Path, scale: f64) -> Vec<(String, PathBuf)> {
+    let options = SimulateOptions {
+        demos_per_task: 1,
+        tasks: vec![Task::VaseWiping],
+        duration_scale: scale,
+        ..Default::default()
+    };
+    let written = simulate(root, &options).unwrap();
+    let pick = |system: CollectionSystem, suffix: &str| {
+        written
+            .iter()
+            .find(|w| w.system == system && w.path.to_string_lossy().ends_with(suffix))
+            .map(|w| w.path.clone())
+            .unwrap()
+    };
+    vec![
+        (
+            "tacumi (LeRobot v3, AV1 + PNG + force)".into(),
+            pick(CollectionSystem::TacUmi, "tacumi_demos"),
+        ),
+        (
+            "slam-umi (camera_trajectory.csv)".into(),
+            pick(CollectionSystem::SlamUmi, "vase_wiping_00"),
+        ),
+        (
+            "slam-umi (replay buffer, JPEG XL)".into(),
+            pick(CollectionSystem::SlamUmi, ".zarr.zip"),
+        ),
+        (
+            "vr-teleop (MCAP, JPEG)".into(),
+            pick(CollectionSystem::VrTeleop, "vase_wiping_00"),
+        ),
+    ]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(at) = args.iter().position(|a| a == "--child") {
+        child(Path::new(&args[at + 1]), Path::new(&args[at + 2]));
+        return;
+    }
+    if args.iter().any(|a| a == "--list") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    println!(
+        "{:<40} {:>5} {:>8} {:>8} {:>7} {:>9} {:>7} {:>9}",
+        "source", "scale", "frames", "MB", "s", "frames/s", "MB/s", "peak MiB"
+    );
+    for scale in [1.0, 10.0] {
+        let root = dir.path().join(format!("x{scale}"));
+        for (label, path) in sources(&root, scale) {
+            let store = root.join(format!("store-{}", label.len()));
+            let output = Command::new(std::env::current_exe().unwrap())
+                .arg("--child")
+                .arg(&store)
+                .arg(&path)
+                .output()
+                .unwrap();
+            assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+            let text = String::from_utf8_lossy(&output.stdout);
+            let fields: Vec<&str> = text.split_whitespace().collect();
+            let frames: f64 = fields[1].parse().unwrap();
+            let mb = fields[2].parse::<f64>().unwrap() / 1e6;
+            let seconds: f64 = fields[3].parse().unwrap();
+            let peak = fields[4].parse::<f64>().unwrap() / 1024.0;
+            println!(
+                "{label:<40} {scale:>5} {frames:>8} {mb:>8.2} {seconds:>7.2} {:>9.0} {:>7.2} {peak:>9.0}",
+                frames / seconds,
+                mb / seconds
+            );
+        }
+    }
+}
