@@ -453,14 +453,73 @@ struct Reader<'a> {
     source: &'a SourceInfo,
 }
 
-/// Rows of one episode gathered from the data files.
-#[derive(Default)]
-struct EpisodeRows {
-    timestamps: Vec<f64>,
-    frame_index: Vec<i64>,
-    states: Vec<Vec<f64>>,
-    forces: Vec<Vec<ForceField>>,
-    images: BTreeMap<String, usize>,
+/// Where each episode's rows are in one data file.
+struct EpisodeRowMap {
+    total: usize,
+    spans: BTreeMap<i64, (usize, usize)>,
+}
+
+/// Reads only the `episode_index` column of a data file to find each episode's rows, which
+/// must be contiguous.
+fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
+    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| IngestError::format(path, "parquet", e))?;
+    let mask = parquet::arrow::ProjectionMask::columns(builder.parquet_schema(), ["episode_index"]);
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(8192)
+        .build()
+        .map_err(|e| IngestError::format(path, "parquet", e))?;
+    let mut spans: BTreeMap<i64, (usize, usize)> = BTreeMap::new();
+    let mut total = 0usize;
+    let mut previous: Option<i64> = None;
+    for batch in reader {
+        let batch = batch.map_err(|e| IngestError::format(path, "parquet", e))?;
+        for index in i64_values(path, "episode_index", column(path, &batch, "episode_index")?)? {
+            if previous != Some(index) {
+                if spans.contains_key(&index) {
+                    return Err(IngestError::field(
+                        path,
+                        format!("episode_index at row {total}"),
+                        "the rows of each episode contiguous",
+                        format!("episode {index} again after others"),
+                    ));
+                }
+                spans.insert(index, (total, 0));
+                previous = Some(index);
+            }
+            if let Some(span) = spans.get_mut(&index) {
+                span.1 += 1;
+            }
+            total += 1;
+        }
+    }
+    Ok(EpisodeRowMap { total, spans })
+}
+
+/// Batches of rows `first .. first + count` of a data file, reading only their pages.
+fn read_rows(
+    path: &Path,
+    first: usize,
+    count: usize,
+    total: usize,
+) -> Result<impl Iterator<Item = Result<RecordBatch>> + use<>> {
+    use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
+    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let mut selectors = vec![RowSelector::skip(first), RowSelector::select(count)];
+    if total > first + count {
+        selectors.push(RowSelector::skip(total - first - count));
+    }
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| {
+            b.with_batch_size(256)
+                .with_row_selection(RowSelection::from(selectors))
+                .build()
+        })
+        .map_err(|e| IngestError::format(path, "parquet", e))?;
+    let path = path.to_owned();
+    Ok(reader.map(move |b| b.map_err(|e| IngestError::format(&path, "parquet", e))))
 }
 
 /// Reads a LeRobot dataset into `sink`.
@@ -565,7 +624,7 @@ pub fn read_dataset(
                 ("episode_index", file.to_string()),
             ],
         ));
-        let batches = read_parquet(&data_path)?;
+        let rows = episode_rows(&data_path)?;
         for meta in metas {
             let id = source.episode_id(CollectionSystem::TacUmi, ordinal)?;
             ordinal += 1;
@@ -576,7 +635,7 @@ pub fn read_dataset(
                 .or_else(|| tasks.get(&meta.index).cloned())
                 .or_else(|| config.task.clone())
                 .unwrap_or_else(|| "unspecified".into());
-            let record = reader.episode(&data_path, &batches, meta, &id, task, sink)?;
+            let record = reader.episode(&data_path, &rows, meta, &id, task, sink)?;
             report.add_episode(&record);
             sink.episode(record)?;
             progress.advance(1);
@@ -621,10 +680,12 @@ impl Reader<'_> {
         Ok(ArmState::new(base_from_ee, gripper as f32, TrackingState::Ok)?)
     }
 
+    /// Streams one episode's rows (batches of 256, only this episode's pages) into the sink.
+    #[allow(clippy::too_many_arguments)]
     fn episode(
         &self,
         data_path: &Path,
-        batches: &[RecordBatch],
+        rows: &EpisodeRowMap,
         meta: &EpisodeMetaRow,
         id: &EpisodeId,
         task: String,
@@ -632,25 +693,44 @@ impl Reader<'_> {
     ) -> Result<EpisodeRecord> {
         let side = self.config.image_side;
         let state_feature = &self.info.features[&self.state_key];
-        let mut rows = EpisodeRows::default();
-        let mut arms_per_frame: Vec<Vec<ArmState>> = Vec::new();
-        for batch in batches {
-            let episode_index = i64_values(data_path, "episode_index", column(data_path, batch, "episode_index")?)?;
-            let selected: Vec<usize> = (0..batch.num_rows())
-                .filter(|&r| episode_index[r] == meta.index)
-                .collect();
-            if selected.is_empty() {
-                continue;
-            }
-            let timestamps = f64_values(data_path, "timestamp", column(data_path, batch, "timestamp")?)?;
-            let frame_index = i64_values(data_path, "frame_index", column(data_path, batch, "frame_index")?)?;
-            let state_column = column(data_path, batch, &self.state_key)?;
-            for &r in &selected {
+        let Some(&(first_row, count)) = rows.spans.get(&meta.index) else {
+            return Err(IngestError::EmptyEpisode {
+                path: data_path.to_owned(),
+                episode: format!("episode_index {}", meta.index),
+            });
+        };
+        if count != meta.length {
+            return Err(IngestError::field(
+                data_path,
+                format!("episode_index {} rows", meta.index),
+                format!("{} rows (meta length)", meta.length),
+                format!("{count} rows"),
+            ));
+        }
+        let mut timestamps: Vec<f64> = Vec::with_capacity(count);
+        let mut images_seen = 0usize;
+        for batch in read_rows(data_path, first_row, count, rows.total)? {
+            let batch = batch?;
+            let batch_times = f64_values(data_path, "timestamp", column(data_path, &batch, "timestamp")?)?;
+            let frame_index = i64_values(data_path, "frame_index", column(data_path, &batch, "frame_index")?)?;
+            let state_column = column(data_path, &batch, &self.state_key)?;
+            let mut frames = Vec::with_capacity(batch.num_rows());
+            for r in 0..batch.num_rows() {
+                let k = timestamps.len();
+                let row = first_row + k;
+                if frame_index[r] != k as i64 {
+                    return Err(IngestError::field(
+                        data_path,
+                        format!("episode_index {} frame_index at row {row}", meta.index),
+                        format!("{k} (frames 0, 1, 2, ... in order)"),
+                        frame_index[r].to_string(),
+                    ));
+                }
                 let state = flat_row(data_path, &self.state_key, state_column, r)?;
                 if state.len() != state_feature.len() {
                     return Err(IngestError::field(
                         data_path,
-                        format!("{} row {r}", self.state_key),
+                        format!("{} row {row}", self.state_key),
                         format!(
                             "{} values (info.json shape {:?})",
                             state_feature.len(),
@@ -662,98 +742,71 @@ impl Reader<'_> {
                 let arms = self
                     .layouts
                     .iter()
-                    .map(|l| self.pose(data_path, r, &state, l))
+                    .map(|l| self.pose(data_path, row, &state, l))
                     .collect::<Result<Vec<_>>>()?;
-                arms_per_frame.push(arms);
-                rows.states.push(state);
-                rows.timestamps.push(timestamps[r]);
-                rows.frame_index.push(frame_index[r]);
                 let mut forces = Vec::with_capacity(self.force_keys.len());
                 for key in &self.force_keys {
-                    let values = flat_row(data_path, key, column(data_path, batch, key)?, r)?;
+                    let values = flat_row(data_path, key, column(data_path, &batch, key)?, r)?;
                     if values.len() != FORCE_FIELD_LEN {
                         return Err(IngestError::field(
                             data_path,
-                            format!("{key} row {r}"),
+                            format!("{key} row {row}"),
                             format!("{FORCE_FIELD_LEN} values (35 x 20 x 3)"),
                             format!("{} values", values.len()),
                         ));
                     }
                     forces.push(
                         ForceField::new(values.into_iter().map(|v| v as f32).collect()).map_err(|e| {
-                            IngestError::field(data_path, format!("{key} row {r}"), "finite values", e.to_string())
+                            IngestError::field(data_path, format!("{key} row {row}"), "finite values", e.to_string())
                         })?,
                     );
                 }
-                rows.forces.push(forces);
+                timestamps.push(batch_times[r]);
+                frames.push(FrameRecord {
+                    episode: id.clone(),
+                    index: FrameIndex(k as u32),
+                    timestamp_s: batch_times[r] - timestamps[0],
+                    arms,
+                    joint_positions: None,
+                    force_fields: forces,
+                });
             }
-            // Image-dtype streams: decode as we go, memory stays at one batch.
+            sink.frames(&frames)?;
+            // Image-dtype streams: decoded batch by batch, like everything else.
             for key in &self.image_keys {
                 let stream = stream_name(key)?;
-                let images = column(data_path, batch, key)?;
-                let mut out = Vec::with_capacity(selected.len());
-                for &r in &selected {
-                    let what = format!("{key} row {r}");
+                let images = column(data_path, &batch, key)?;
+                let mut out = Vec::with_capacity(batch.num_rows());
+                for (r, time) in batch_times.iter().enumerate() {
+                    let k = images_seen + r;
+                    let what = format!("{key} row {}", first_row + k);
                     let bytes = image_bytes(data_path, key, images, r)?;
                     let (encoding, frame) = decode_encoded(data_path, &what, &bytes)?;
-                    let k = rows.images.entry(key.clone()).or_insert(0);
                     out.push(MediaRecord {
                         episode: id.clone(),
-                        index: FrameIndex(*k as u32),
-                        timestamp_s: timestamps[r],
+                        index: FrameIndex(k as u32),
+                        timestamp_s: time - timestamps[0],
                         encoding: Some(encoding.to_owned()),
                         original: Some(bytes),
                         source_height: frame.height,
                         source_width: frame.width,
                         image: training_copy(data_path, &what, &frame, side)?,
                     });
-                    *k += 1;
                 }
                 sink.media(&stream, &out)?;
             }
+            images_seen += batch.num_rows();
         }
-        let frames = rows.timestamps.len();
+        let frames = timestamps.len();
         if frames == 0 {
             return Err(IngestError::EmptyEpisode {
                 path: data_path.to_owned(),
                 episode: format!("episode_index {}", meta.index),
             });
         }
-        if frames != meta.length {
-            return Err(IngestError::field(
-                data_path,
-                format!("episode_index {} rows", meta.index),
-                format!("{} rows (meta length)", meta.length),
-                format!("{frames} rows"),
-            ));
-        }
-        if rows.frame_index.iter().enumerate().any(|(k, f)| *f != k as i64) {
-            return Err(IngestError::field(
-                data_path,
-                format!("episode_index {} frame_index", meta.index),
-                "0, 1, 2, ... in order",
-                "a gap or reordering",
-            ));
-        }
-        check_monotonic("timestamp", rows.timestamps.iter().copied())
-            .map_err(|e| IngestError::transform(data_path, e))?;
-
+        check_monotonic("timestamp", timestamps.iter().copied()).map_err(|e| IngestError::transform(data_path, e))?;
         for key in &self.video_keys {
-            self.decode_video(key, meta, id, &rows.timestamps, sink)?;
-        }
-
-        let records: Vec<FrameRecord> = (0..frames)
-            .map(|k| FrameRecord {
-                episode: id.clone(),
-                index: FrameIndex(k as u32),
-                timestamp_s: rows.timestamps[k] - rows.timestamps[0],
-                arms: arms_per_frame[k].clone(),
-                joint_positions: None,
-                force_fields: rows.forces[k].clone(),
-            })
-            .collect();
-        for chunk in records.chunks(1024) {
-            sink.frames(chunk)?;
+            self.decode_video(key, meta, id, &timestamps, sink)?;
         }
         let mut media_streams: Vec<StreamName> = self
             .video_keys

@@ -23,6 +23,7 @@ use crate::schema::{describe_schema, schema_for, schemas_agree};
 const FRAMES_PAGE_ROWS: usize = 256;
 const FRAMES_PAGE_BYTES: usize = 64 * 1024;
 const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
+const FRAMES_ROW_GROUP_BYTES: usize = 32 * 1024 * 1024;
 /// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
 const MEDIA_ROW_GROUP_ROWS: usize = 64;
 const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
@@ -38,6 +39,8 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
         TableName::Episodes => base.build(),
         TableName::Frames => base
             .set_max_row_group_row_count(Some(FRAMES_ROW_GROUP_ROWS))
+            // Force fields make rows 17 KiB: bound the writer's buffered row group by bytes too.
+            .set_max_row_group_bytes(Some(FRAMES_ROW_GROUP_BYTES))
             .set_data_page_row_count_limit(FRAMES_PAGE_ROWS)
             .set_write_batch_size(FRAMES_PAGE_ROWS)
             .set_data_page_size_limit(FRAMES_PAGE_BYTES)
