@@ -327,6 +327,21 @@ mod tests {
         );
     }
 
+    proptest::proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic_the_decoder(data in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..512)) {
+            let set = parse("t/msg/T", "string s\nfloat64[] xs\nuint8[] raw\nint16[3] fixed\nN n\n===\nMSG: t/N\nstring[] names\nbool flag\n").unwrap();
+            let _ = decode(&set, &data);
+        }
+
+        #[test]
+        fn arbitrary_schema_text_never_panics_the_parser(text in "[a-z0-9_/\\[\\]<=# \n=:-]{0,200}") {
+            if let Ok(set) = parse("t/msg/T", &text) {
+                let _ = decode(&set, &[0, 1, 0, 0, 9, 9, 9, 9, 9, 9, 9, 9]);
+            }
+        }
+    }
+
     #[test]
     fn json_messages_map_to_the_same_tree() {
         let json: serde_json::Value = serde_json::json!({"pose": {"position": {"x": 1.5, "y": 0, "z": -2}}});
