@@ -106,8 +106,9 @@ fn relative_file_paths(text: &str) -> Vec<String> {
 #[derive(Debug, Default)]
 struct TopicSamples {
     schema: String,
-    /// (time, value) of low-dimensional messages.
-    values: Vec<(f64, Value)>,
+    /// (time, sample) of low-dimensional messages, reduced to their numbers at read time so
+    /// that a long bag costs a few dozen bytes per message.
+    values: Vec<(f64, Compact)>,
     /// Times of image messages (payloads are read in the second pass).
     image_times: Vec<f64>,
 }
@@ -139,16 +140,90 @@ fn is_lowdim(type_name: &str) -> bool {
     )
 }
 
-fn pose_from(value: &Value, position: &str, orientation: &str) -> Option<Isometry3<f64>> {
-    let p = value.get(position)?;
-    let q = value.get(orientation)?;
-    let (x, y, z) = (p.get("x")?.as_f64()?, p.get("y")?.as_f64()?, p.get("z")?.as_f64()?);
-    let (qx, qy, qz, qw) = (
-        q.get("x")?.as_f64()?,
-        q.get("y")?.as_f64()?,
-        q.get("z")?.as_f64()?,
-        q.get("w")?.as_f64()?,
-    );
+/// What pass 1 keeps of a low-dimensional message.
+#[derive(Debug, Clone)]
+enum Compact {
+    /// x, y, z, qx, qy, qz, qw (NaN where a field was missing).
+    Pose([f64; 7]),
+    /// TF transforms: (child frame, pose).
+    Transforms(Vec<(String, [f64; 7])>),
+    /// Joint names (shared between messages while they do not change) and positions.
+    Joints(std::sync::Arc<Vec<String>>, Vec<f64>),
+    Scalar(f64),
+}
+
+fn pose_fields(value: &Value, position: &str, orientation: &str) -> [f64; 7] {
+    let number = |path: &str, key: &str| {
+        value
+            .get(path)
+            .and_then(|v| v.get(key))
+            .and_then(Value::as_f64)
+            .unwrap_or(f64::NAN)
+    };
+    [
+        number(position, "x"),
+        number(position, "y"),
+        number(position, "z"),
+        number(orientation, "x"),
+        number(orientation, "y"),
+        number(orientation, "z"),
+        number(orientation, "w"),
+    ]
+}
+
+fn compact(type_name: &str, value: &Value, previous_names: Option<&std::sync::Arc<Vec<String>>>) -> Option<Compact> {
+    match type_name {
+        "PoseStamped" => Some(Compact::Pose(pose_fields(value, "pose.position", "pose.orientation"))),
+        "TransformStamped" => Some(Compact::Transforms(vec![(
+            value
+                .get("child_frame_id")
+                .and_then(Value::as_str)
+                .unwrap_or("")
+                .to_owned(),
+            pose_fields(value, "transform.translation", "transform.rotation"),
+        )])),
+        "TFMessage" => Some(Compact::Transforms(
+            value
+                .get("transforms")
+                .and_then(Value::as_array)
+                .unwrap_or(&[])
+                .iter()
+                .map(|t| {
+                    (
+                        t.get("child_frame_id").and_then(Value::as_str).unwrap_or("").to_owned(),
+                        pose_fields(t, "transform.translation", "transform.rotation"),
+                    )
+                })
+                .collect(),
+        )),
+        "JointState" => {
+            let names: Vec<String> = value
+                .get("name")
+                .and_then(Value::as_array)
+                .unwrap_or(&[])
+                .iter()
+                .filter_map(|n| n.as_str().map(str::to_owned))
+                .collect();
+            let positions = value
+                .get("position")
+                .and_then(Value::as_array)
+                .unwrap_or(&[])
+                .iter()
+                .filter_map(Value::as_f64)
+                .collect();
+            let names = match previous_names {
+                Some(previous) if **previous == names => previous.clone(),
+                _ => std::sync::Arc::new(names),
+            };
+            Some(Compact::Joints(names, positions))
+        }
+        "Float32" | "Float64" => value.get("data").and_then(Value::as_f64).map(Compact::Scalar),
+        _ => None,
+    }
+}
+
+fn pose_from(fields: &[f64; 7]) -> Option<Isometry3<f64>> {
+    let [x, y, z, qx, qy, qz, qw] = *fields;
     let quaternion = Quaternion::new(qw, qx, qy, qz);
     let norm = quaternion.norm();
     if ![x, y, z].iter().all(|v| v.is_finite())
@@ -163,7 +238,8 @@ fn pose_from(value: &Value, position: &str, orientation: &str) -> Option<Isometr
     ))
 }
 
-/// Poses of one topic, following `child_frame` on TF topics.
+/// Poses of one topic, following `child_frame` on TF topics (whose transforms take their
+/// message's time).
 fn pose_samples(
     path: &Path,
     topic: &str,
@@ -172,35 +248,27 @@ fn pose_samples(
     rig: &Rig,
 ) -> Result<Vec<PoseSample>> {
     let mut out = Vec::new();
-    for (index, (time_s, value)) in samples.values.iter().enumerate() {
-        let transforms: Vec<(f64, &Value)> = match samples.schema.as_str() {
-            "PoseStamped" => vec![(*time_s, value)],
-            "TransformStamped" => vec![(*time_s, value)],
-            _ => value
-                .get("transforms")
-                .and_then(Value::as_array)
-                .unwrap_or(&[])
+    for (index, (time_s, sample)) in samples.values.iter().enumerate() {
+        let poses: Vec<&[f64; 7]> = match sample {
+            Compact::Pose(fields) => vec![fields],
+            Compact::Transforms(transforms) => transforms
                 .iter()
-                .filter(|t| child_frame.is_none_or(|c| t.get("child_frame_id").and_then(Value::as_str) == Some(c)))
-                // TF transforms take their message's time.
-                .map(|t| (*time_s, t))
+                .filter(|(child, _)| child_frame.is_none_or(|c| c == child))
+                .map(|(_, f)| f)
                 .collect(),
+            _ => Vec::new(),
         };
-        for (t, v) in transforms {
-            let pose = match samples.schema.as_str() {
-                "PoseStamped" => pose_from(v, "pose.position", "pose.orientation"),
-                _ => pose_from(v, "transform.translation", "transform.rotation"),
-            };
-            let Some(pose) = pose else {
+        for fields in poses {
+            let Some(pose) = pose_from(fields) else {
                 return Err(IngestError::field(
                     path,
                     format!("{topic} message {index} pose"),
                     "finite position and a unit quaternion",
-                    format!("{v:?}").chars().take(200).collect::<String>(),
+                    format!("{fields:?}"),
                 ));
             };
             out.push(PoseSample {
-                time_s: t,
+                time_s: *time_s,
                 pose: rig.base_from_ee(&pose),
                 measured: true,
             });
@@ -209,22 +277,18 @@ fn pose_samples(
     Ok(out)
 }
 
-/// Gripper widths of a Float32/Float64 or JointState topic.
+/// Gripper widths of a Float32/Float64 or JointState topic (its first joint named *gripper*).
 fn gripper_samples(samples: &TopicSamples) -> (Vec<f64>, Vec<f64>) {
     let mut times = Vec::new();
     let mut widths = Vec::new();
-    for (t, value) in &samples.values {
-        let width = match samples.schema.as_str() {
-            "JointState" => {
-                let names = value.get("name").and_then(Value::as_array).unwrap_or(&[]);
-                let positions = value.get("position").and_then(Value::as_array).unwrap_or(&[]);
-                let index = names
-                    .iter()
-                    .position(|n| n.as_str().is_some_and(|s| s.contains("gripper")))
-                    .unwrap_or(0);
-                positions.get(index).and_then(Value::as_f64)
+    for (t, sample) in &samples.values {
+        let width = match sample {
+            Compact::Joints(names, positions) => {
+                let index = names.iter().position(|n| n.contains("gripper")).unwrap_or(0);
+                positions.get(index).copied()
             }
-            _ => value.get("data").and_then(Value::as_f64),
+            Compact::Scalar(v) => Some(*v),
+            _ => None,
         };
         if let Some(w) = width {
             times.push(*t);
@@ -236,21 +300,10 @@ fn gripper_samples(samples: &TopicSamples) -> (Vec<f64>, Vec<f64>) {
 
 fn joint_track(samples: &TopicSamples, exclude_gripper: bool) -> JointTrack {
     let mut track = JointTrack::default();
-    for (t, value) in &samples.values {
-        let names: Vec<String> = value
-            .get("name")
-            .and_then(Value::as_array)
-            .unwrap_or(&[])
-            .iter()
-            .filter_map(|n| n.as_str().map(str::to_owned))
-            .collect();
-        let positions: Vec<f64> = value
-            .get("position")
-            .and_then(Value::as_array)
-            .unwrap_or(&[])
-            .iter()
-            .filter_map(Value::as_f64)
-            .collect();
+    for (t, sample) in &samples.values {
+        let Compact::Joints(names, positions) = sample else {
+            continue;
+        };
         let keep: Vec<usize> = (0..names.len().min(positions.len()))
             .filter(|&i| !(exclude_gripper && names[i].contains("gripper")))
             .collect();
@@ -460,7 +513,13 @@ pub fn read_bag_source(
                             if is_image(type_name) {
                                 entry.image_times.push(t);
                             } else {
-                                entry.values.push((t, value));
+                                let previous_names = match entry.values.last() {
+                                    Some((_, Compact::Joints(names, _))) => Some(names),
+                                    _ => None,
+                                };
+                                if let Some(sample) = compact(type_name, &value, previous_names) {
+                                    entry.values.push((t, sample));
+                                }
                             }
                         }
                         Err(reason) => {
