@@ -16,13 +16,20 @@
 //! # }
 //! ```
 
+mod actions;
 mod calibration;
 mod error;
+mod noise;
 mod resample;
 mod rotation;
 
+pub use actions::{
+    ActionChunk, ChunkSpec, RotationOut, absolute_pose, absolute_state, joint_chunk, observation_frames, pose_action,
+    relative_chunk, relative_pose,
+};
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE};
 pub use error::{Result, TransformError};
+pub use noise::{DdpmSchedule, DrawKey, Stream, flow_interpolate, geometric, philox4x32};
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
     resample_linear, resample_poses,
