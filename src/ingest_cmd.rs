@@ -213,6 +213,9 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
     eprintln!("ingesting {} recordings into {}", written.len(), store.location());
     let paths: Vec<PathBuf> = written.iter().map(|w| w.path.clone()).collect();
     let (reports, failures) = ingest_all(&store, &paths, None, &context.config.ingest, context.json).await;
+    let (_, episodes, trajectories) =
+        crate::quality_cmd::compute(&store, None, &touchline_transforms::QualityConfig::default()).await?;
+    let quality = touchline_transforms::aggregate(&episodes, &trajectories, touchline_transforms::GroupBy::System)?;
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
     let snapshot = store.snapshot(None).await?;
@@ -228,7 +231,7 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
-                "dashboard": dashboard,
+                "dashboard": dashboard, "quality": quality,
             }))?
         );
     } else {
@@ -253,6 +256,8 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
                 of.iter().map(|e| e.duration_s).sum::<f64>() / 60.0
             );
         }
+        println!();
+        crate::quality_cmd::print_table(&quality);
         println!();
         println!(
             "store {} at version {}: {} episodes, {} frames; verify {}",

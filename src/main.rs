@@ -2,6 +2,7 @@
 
 mod config;
 mod ingest_cmd;
+mod quality_cmd;
 mod store_cmd;
 
 use std::path::PathBuf;
@@ -69,6 +70,15 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         demos: usize,
     },
+    /// Trajectory-quality metrics per episode (written back as a new version) and the comparison table.
+    Quality {
+        /// Group by collection system, by task, or both.
+        #[arg(long, value_enum, default_value = "system")]
+        by: QualityGroup,
+        /// Report an older version (read-only).
+        #[arg(long)]
+        version: Option<u64>,
+    },
     /// Serve the HTTP API and the dashboard over --store.
     Serve {
         #[arg(long, default_value = "127.0.0.1:8080")]
@@ -77,6 +87,23 @@ enum Command {
     /// Create, inspect and maintain the store.
     #[command(subcommand)]
     Store(store_cmd::StoreCommand),
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum QualityGroup {
+    System,
+    Task,
+    SystemAndTask,
+}
+
+impl From<QualityGroup> for touchline_transforms::GroupBy {
+    fn from(group: QualityGroup) -> Self {
+        match group {
+            QualityGroup::System => touchline_transforms::GroupBy::System,
+            QualityGroup::Task => touchline_transforms::GroupBy::Task,
+            QualityGroup::SystemAndTask => touchline_transforms::GroupBy::SystemAndTask,
+        }
+    }
 }
 
 /// What every command gets: the resolved store location, output mode and config.
@@ -125,6 +152,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 operator,
                 paths,
             } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
+            Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
             Command::Serve { listen } => {
                 let store = context.open_store()?;
                 store.latest_version().await?;

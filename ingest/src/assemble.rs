@@ -183,5 +183,6 @@ pub fn write_segment_frames(
         joint_names: meta.joint_names.clone(),
         force_sensors: meta.force_sensors.clone(),
         media_streams: meta.media_streams.clone(),
+        quality: None,
     })
 }

@@ -836,6 +836,7 @@ impl Reader<'_> {
                 .map(|k| k.rsplit('.').next().unwrap_or(k).to_owned())
                 .collect(),
             media_streams,
+            quality: None,
         })
     }
 

@@ -237,6 +237,7 @@ pub fn read_replay_buffer(
             joint_names: Vec::new(),
             force_sensors: Vec::new(),
             media_streams: camera_meta.iter().map(|(s, _)| s.clone()).collect(),
+            quality: None,
         };
         report.add_episode(&record);
         sink.episode(record)?;

@@ -51,7 +51,7 @@ pub use manifest::{
     manifest_path,
 };
 pub use records::{
-    ArmState, EpisodeRecord, ForceField, FrameRecord, MediaRecord, QUATERNION_NORM_TOLERANCE, RgbImage,
+    ArmState, EpisodeQuality, EpisodeRecord, ForceField, FrameRecord, MediaRecord, QUATERNION_NORM_TOLERANCE, RgbImage,
     episodes_from_batch, episodes_to_batch, frames_from_batch, frames_to_batch, media_from_batch, media_to_batch,
 };
 pub use schema::{

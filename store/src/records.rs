@@ -159,6 +159,23 @@ pub struct EpisodeRecord {
     pub joint_names: Vec<String>,
     pub force_sensors: Vec<String>,
     pub media_streams: Vec<StreamName>,
+    /// Trajectory-quality metrics, once computed.
+    pub quality: Option<EpisodeQuality>,
+}
+
+/// Per-episode trajectory-quality metrics (definitions and units in docs/METRICS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpisodeQuality {
+    pub lost_fraction: f64,
+    pub interpolated_fraction: f64,
+    pub longest_gap_s: f64,
+    pub speed_outliers: u32,
+    pub hampel_outliers: u32,
+    pub jerk_rms: f64,
+    pub sparc: f64,
+    pub idle_fraction: f64,
+    pub gripper_noise_mm: f64,
+    pub path_length_m: f64,
 }
 
 /// A uint8 RGB image, row-major, `height * width * 3` bytes.
@@ -353,6 +370,25 @@ pub fn episodes_to_batch(rows: &[EpisodeRecord]) -> Result<RecordBatch> {
                 .map(|r| r.media_streams.iter().map(|s| s.as_str().to_owned()).collect()),
         )?,
     ];
+    let mut columns = columns;
+    let q = |f: fn(&EpisodeQuality) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.quality.as_ref().map(f))))
+    };
+    let n = |f: fn(&EpisodeQuality) -> u32| -> ArrayRef {
+        Arc::new(UInt32Array::from_iter(rows.iter().map(|r| r.quality.as_ref().map(f))))
+    };
+    columns.extend([
+        q(|m| m.lost_fraction),
+        q(|m| m.interpolated_fraction),
+        q(|m| m.longest_gap_s),
+        n(|m| m.speed_outliers),
+        n(|m| m.hampel_outliers),
+        q(|m| m.jerk_rms),
+        q(|m| m.sparc),
+        q(|m| m.idle_fraction),
+        q(|m| m.gripper_noise_mm),
+        q(|m| m.path_length_m),
+    ]);
     batch(schema, columns)
 }
 
@@ -375,6 +411,16 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
     let valid = c.get::<BooleanArray>("valid", "bool")?;
     let invalid_reason = c.get::<StringArray>("invalid_reason", "utf8")?;
     let success = c.get::<BooleanArray>("success", "bool")?;
+    let float = |name: &str| c.get::<Float64Array>(name, "float64");
+    let (lost, interpolated, gap) = (
+        float("lost_fraction")?,
+        float("interpolated_fraction")?,
+        float("longest_gap_s")?,
+    );
+    let (jerk, sparc, idle) = (float("jerk_rms")?, float("sparc")?, float("idle_fraction")?);
+    let (gripper_noise, path_length) = (float("gripper_noise_mm")?, float("path_length_m")?);
+    let speed_outliers = c.get::<UInt32Array>("speed_outliers", "uint32")?;
+    let hampel_outliers = c.get::<UInt32Array>("hampel_outliers", "uint32")?;
     (0..batch.num_rows())
         .map(|row| {
             Ok(EpisodeRecord {
@@ -398,6 +444,18 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
                     .into_iter()
                     .map(StreamName::new)
                     .collect::<Result<_>>()?,
+                quality: lost.is_valid(row).then(|| EpisodeQuality {
+                    lost_fraction: lost.value(row),
+                    interpolated_fraction: interpolated.value(row),
+                    longest_gap_s: gap.value(row),
+                    speed_outliers: speed_outliers.value(row),
+                    hampel_outliers: hampel_outliers.value(row),
+                    jerk_rms: jerk.value(row),
+                    sparc: sparc.value(row),
+                    idle_fraction: idle.value(row),
+                    gripper_noise_mm: gripper_noise.value(row),
+                    path_length_m: path_length.value(row),
+                }),
             })
         })
         .collect()
@@ -699,6 +757,11 @@ mod tests {
             joint_names: vec![],
             force_sensors: vec!["left".into()],
             media_streams: vec![StreamName::new("camera0_rgb")?],
+            quality: Some(EpisodeQuality {
+                jerk_rms: 1.5,
+                speed_outliers: 3,
+                ..Default::default()
+            }),
         }];
         assert_eq!(episodes_from_batch(&episodes_to_batch(&episodes)?)?, episodes);
 

@@ -16,7 +16,7 @@ pub const FORCE_FIELD_LEN: usize = FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3;
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
 /// Version of the table layout; bumped when a schema changes incompatibly.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 fn fixed_f64(len: i32) -> DataType {
     DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float64, false)), len)
@@ -49,6 +49,17 @@ pub fn episodes_schema() -> SchemaRef {
         Field::new("joint_names", utf8_list(), false),
         Field::new("force_sensors", utf8_list(), false),
         Field::new("media_streams", utf8_list(), false),
+        // Trajectory-quality metrics (docs/METRICS.md); null until `touchline quality` ran.
+        Field::new("lost_fraction", DataType::Float64, true),
+        Field::new("interpolated_fraction", DataType::Float64, true),
+        Field::new("longest_gap_s", DataType::Float64, true),
+        Field::new("speed_outliers", DataType::UInt32, true),
+        Field::new("hampel_outliers", DataType::UInt32, true),
+        Field::new("jerk_rms", DataType::Float64, true),
+        Field::new("sparc", DataType::Float64, true),
+        Field::new("idle_fraction", DataType::Float64, true),
+        Field::new("gripper_noise_mm", DataType::Float64, true),
+        Field::new("path_length_m", DataType::Float64, true),
     ]))
 }
 

@@ -20,6 +20,7 @@ mod actions;
 mod calibration;
 mod error;
 mod noise;
+mod quality;
 mod resample;
 mod rotation;
 
@@ -30,6 +31,9 @@ pub use actions::{
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE};
 pub use error::{Result, TransformError};
 pub use noise::{DdpmSchedule, DrawKey, Stream, flow_interpolate, geometric, philox4x32};
+pub use quality::{
+    GroupBy, GroupQuality, QualityConfig, aggregate, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc,
+};
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
     resample_linear, resample_poses,

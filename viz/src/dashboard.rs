@@ -93,6 +93,7 @@ mod tests {
             joint_names: vec![],
             force_sensors: vec![],
             media_streams: vec![],
+            quality: None,
         }
     }
 

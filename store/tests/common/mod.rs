@@ -133,6 +133,7 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
             .iter()
             .map(|s| StreamName::new(*s).expect("valid"))
             .collect(),
+        quality: None,
     };
     SyntheticEpisode { episode, frames, media }
 }

@@ -1,0 +1,124 @@
+//! `touchline quality`: per-episode metrics written back to the episodes table as a new
+//! version, and the per-system/task comparison table.
+
+use std::process::ExitCode;
+
+use touchline_store::nalgebra::Vector3;
+use touchline_store::{CommitOutcome, EpisodeRecord, Store, TableName};
+use touchline_transforms::{GroupBy, GroupQuality, QualityConfig, aggregate, dtw_trajectory, episode_quality};
+
+use crate::Context;
+
+/// Computes missing metrics of `version` (latest: and commits them), returns the episodes
+/// with metrics, their DTW trajectories and the version they belong to.
+pub async fn compute(
+    store: &Store,
+    version: Option<u64>,
+    config: &QualityConfig,
+) -> anyhow::Result<(u64, Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>)> {
+    let snapshot = store.snapshot(version).await?;
+    let mut episodes = snapshot.episodes().await?;
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    let mut computed = 0;
+    for episode in &mut episodes {
+        let frames = snapshot.frames(&episode.id).await?;
+        trajectories.push(dtw_trajectory(&frames, config.dtw_points));
+        if episode.quality.is_none() {
+            episode.quality = Some(
+                episode_quality(&frames, episode.fps, config)
+                    .map_err(|e| anyhow::anyhow!("episode {}: {e}", episode.id))?,
+            );
+            computed += 1;
+        }
+    }
+    let mut at = snapshot.version();
+    if computed > 0 && version.is_none() {
+        let mut txn = store.begin().await?;
+        if txn.base_version() == snapshot.version() {
+            txn.replace_table(&TableName::Episodes);
+            txn.write_episodes(&episodes).await?;
+            if let CommitOutcome::Committed { version } =
+                txn.commit(format!("quality metrics for {computed} episodes")).await?
+            {
+                at = version;
+            }
+        }
+    }
+    Ok((at, episodes, trajectories))
+}
+
+fn percent(v: f64) -> String {
+    if v.is_nan() {
+        "-".into()
+    } else {
+        format!("{:.1}", 100.0 * v)
+    }
+}
+
+fn number(v: f64, digits: usize) -> String {
+    if v.is_nan() {
+        "-".into()
+    } else {
+        format!("{v:.digits$}")
+    }
+}
+
+pub fn print_table(rows: &[GroupQuality]) {
+    println!(
+        "{:<10} {:<14} {:>8} {:>6} {:>7} {:>8} {:>6} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7}",
+        "system",
+        "task",
+        "attempts",
+        "valid%",
+        "minutes",
+        "mean s",
+        "lost%",
+        "interp%",
+        "gap s",
+        "jumps/mn",
+        "hampel/m",
+        "jerk",
+        "sparc",
+        "idle%",
+        "grip mm",
+        "consist"
+    );
+    for r in rows {
+        println!(
+            "{:<10} {:<14} {:>8} {:>6} {:>7.2} {:>8.1} {:>6} {:>7} {:>6.2} {:>8.1} {:>8.1} {:>8.0} {:>7} {:>6} {:>7} {:>7}",
+            r.system.as_deref().unwrap_or("(all)"),
+            r.task.as_deref().unwrap_or("(all)"),
+            r.attempts,
+            percent(r.valid_rate),
+            r.minutes,
+            r.mean_duration_s,
+            percent(r.lost_fraction),
+            percent(r.interpolated_fraction),
+            r.longest_gap_s,
+            r.speed_outliers_per_min,
+            r.hampel_outliers_per_min,
+            r.jerk_rms,
+            number(r.sparc, 2),
+            percent(r.idle_fraction),
+            number(r.gripper_noise_mm, 2),
+            r.consistency.map_or("-".into(), |c| format!("{c:.3}")),
+        );
+    }
+}
+
+pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    let config = QualityConfig::default();
+    let (at, episodes, trajectories) = compute(&store, version, &config).await?;
+    let rows = aggregate(&episodes, &trajectories, by)?;
+    if context.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"version": at, "by": by, "groups": rows}))?
+        );
+    } else {
+        println!("quality of version {at} ({} episodes)", episodes.len());
+        print_table(&rows);
+    }
+    Ok(ExitCode::SUCCESS)
+}

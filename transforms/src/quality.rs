@@ -1,0 +1,568 @@
+//! Trajectory-consistency metrics: per episode (tracking loss, gaps, outliers, jerk,
+//! smoothness, hesitation, gripper noise) and per (system, task) group (cross-demo DTW
+//! consistency around a medoid, valid rate, attempts, minutes). Definitions and units are in
+//! docs/METRICS.md; the group aggregates are computed with polars.
+
+use nalgebra::Vector3;
+use polars::prelude::*;
+use rustfft::FftPlanner;
+use rustfft::num_complex::Complex;
+use serde::{Deserialize, Serialize};
+use touchline_store::{EpisodeQuality, EpisodeRecord, FrameRecord, TrackingState};
+
+use crate::error::{Result, TransformError};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QualityConfig {
+    /// Physical speed limit of a hand-held gripper's tracking (m/s).
+    pub max_speed_m_s: f64,
+    /// Acceleration limit (m/s^2) on positions low-passed over `smoothing_s`.
+    pub max_accel_m_s2: f64,
+    /// Window of the moving average used for speed, acceleration, idle and path length.
+    pub smoothing_s: f64,
+    /// Hampel filter: half-window (frames), threshold in robust sigmas, and a floor (m) below
+    /// which deviations are never outliers.
+    pub hampel_half_window: usize,
+    pub hampel_sigmas: f64,
+    pub hampel_floor_m: f64,
+    /// Below this speed (m/s) and angular speed (rad/s) a frame is idle.
+    pub idle_speed_m_s: f64,
+    pub idle_angular_speed_rad_s: f64,
+    /// Fraction of the episode at each end not counted as hesitation (start and end rest).
+    pub idle_margin: f64,
+    /// Points each trajectory is resampled to for DTW.
+    pub dtw_points: usize,
+}
+
+impl Default for QualityConfig {
+    fn default() -> Self {
+        QualityConfig {
+            max_speed_m_s: 2.0,
+            max_accel_m_s2: 10.0,
+            smoothing_s: 0.2,
+            hampel_half_window: 3,
+            hampel_sigmas: 3.0,
+            hampel_floor_m: 0.005,
+            idle_speed_m_s: 0.01,
+            idle_angular_speed_rad_s: 0.05,
+            idle_margin: 0.1,
+            dtw_points: 100,
+        }
+    }
+}
+
+fn moving_average(points: &[Vector3<f64>], half: usize) -> Vec<Vector3<f64>> {
+    (0..points.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(half), (i + half + 1).min(points.len()));
+            points[a..b].iter().sum::<Vector3<f64>>() / (b - a) as f64
+        })
+        .collect()
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n == 0 {
+        return 0.0;
+    }
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        (values[n / 2 - 1] + values[n / 2]) / 2.0
+    }
+}
+
+/// Frames flagged by a Hampel filter on any position axis.
+fn hampel_outliers(points: &[Vector3<f64>], config: &QualityConfig) -> u32 {
+    let h = config.hampel_half_window;
+    let mut count = 0;
+    for i in 0..points.len() {
+        let (a, b) = (i.saturating_sub(h), (i + h + 1).min(points.len()));
+        let flagged = (0..3).any(|axis| {
+            let mut window: Vec<f64> = points[a..b].iter().map(|p| p[axis]).collect();
+            let m = median(&mut window);
+            let mut deviations: Vec<f64> = window.iter().map(|v| (v - m).abs()).collect();
+            let mad = median(&mut deviations);
+            let deviation = (points[i][axis] - m).abs();
+            deviation > config.hampel_floor_m && deviation > config.hampel_sigmas * 1.4826 * mad
+        });
+        count += u32::from(flagged);
+    }
+    count
+}
+
+/// Spectral arc length (Balasubramanian et al. 2015) of a speed profile: more negative is
+/// less smooth. Cut-off 10 Hz, amplitude threshold 0.05, zero-padded 4 times.
+pub fn sparc(speed: &[f64], fps: f64) -> f64 {
+    if speed.len() < 4 || speed.iter().all(|v| *v == 0.0) {
+        return 0.0;
+    }
+    let n = (speed.len().next_power_of_two()) << 4;
+    let mut buffer: Vec<Complex<f64>> = speed.iter().map(|v| Complex::new(*v, 0.0)).collect();
+    buffer.resize(n, Complex::new(0.0, 0.0));
+    FftPlanner::new().plan_fft_forward(n).process(&mut buffer);
+    let magnitudes: Vec<f64> = buffer[..n / 2].iter().map(|c| c.norm()).collect();
+    let peak = magnitudes.iter().copied().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
+    let df = fps / n as f64;
+    let (cutoff, threshold) = (10.0f64.min(fps / 2.0), 0.05);
+    let within: Vec<f64> = magnitudes
+        .iter()
+        .take(((cutoff / df) as usize).max(2))
+        .map(|m| m / peak)
+        .collect();
+    let last = within.iter().rposition(|m| *m >= threshold).unwrap_or(1).max(1);
+    let band = &within[..=last];
+    let span = band.len() as f64 * df;
+    -band
+        .windows(2)
+        .map(|w| ((df / span).powi(2) + (w[1] - w[0]).powi(2)).sqrt())
+        .sum::<f64>()
+}
+
+/// The metrics of one episode from its frames (the first arm's trajectory; tracking counts
+/// a frame as lost/interpolated when any arm is).
+pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig) -> Result<EpisodeQuality> {
+    if frames.is_empty() || fps.is_nan() || fps <= 0.0 {
+        return Err(TransformError::InvalidInput {
+            field: "episode",
+            expected: "frames at a positive fps".into(),
+            got: format!("{} frames at {fps}", frames.len()),
+        });
+    }
+    let dt = 1.0 / fps;
+    let worst = |f: &FrameRecord| {
+        f.arms
+            .iter()
+            .map(|a| a.tracking)
+            .max_by_key(|t| t.code())
+            .unwrap_or(TrackingState::Ok)
+    };
+    let states: Vec<TrackingState> = frames.iter().map(worst).collect();
+    let n = frames.len() as f64;
+    let lost = states.iter().filter(|s| **s == TrackingState::Lost).count() as f64 / n;
+    let interpolated = states.iter().filter(|s| **s == TrackingState::Interpolated).count() as f64 / n;
+    let mut longest = 0usize;
+    let mut run = 0usize;
+    for s in &states {
+        run = if *s == TrackingState::Ok { 0 } else { run + 1 };
+        longest = longest.max(run);
+    }
+    let raw: Vec<Vector3<f64>> = frames
+        .iter()
+        .map(|f| {
+            f.arms
+                .first()
+                .map(|a| a.base_from_ee.translation.vector)
+                .unwrap_or_default()
+        })
+        .collect();
+    let half = ((config.smoothing_s * fps / 2.0).round() as usize).max(1);
+    let smooth = moving_average(&raw, half);
+    let velocity: Vec<Vector3<f64>> = smooth.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+    let speed: Vec<f64> = velocity.iter().map(|v| v.norm()).collect();
+    let raw_speed: Vec<f64> = raw.windows(2).map(|w| (w[1] - w[0]).norm() / dt).collect();
+    let accel: Vec<f64> = velocity.windows(2).map(|w| (w[1] - w[0]).norm() / dt).collect();
+    let speed_outliers = raw_speed.iter().filter(|v| **v > config.max_speed_m_s).count()
+        + accel.iter().filter(|a| **a > config.max_accel_m_s2).count();
+    let jerks: Vec<f64> = raw
+        .windows(4)
+        .map(|w| ((w[3] - 3.0 * w[2] + 3.0 * w[1] - w[0]) / (dt * dt * dt)).norm_squared())
+        .collect();
+    let jerk_rms = if jerks.is_empty() {
+        0.0
+    } else {
+        (jerks.iter().sum::<f64>() / jerks.len() as f64).sqrt()
+    };
+    // Turning a lock in place is motion too: idle needs both speeds low.
+    let rotations: Vec<_> = frames
+        .iter()
+        .map(|f| f.arms.first().map(|a| a.base_from_ee.rotation).unwrap_or_default())
+        .collect();
+    let angular: Vec<f64> = (0..speed.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(half), (i + 1 + half).min(rotations.len() - 1));
+            rotations[a].angle_to(&rotations[b]) / ((b - a).max(1) as f64 * dt)
+        })
+        .collect();
+    let margin = (config.idle_margin * speed.len() as f64) as usize;
+    let middle = margin.min(speed.len())..speed.len().saturating_sub(margin).max(margin.min(speed.len()));
+    let idle_frames = middle
+        .clone()
+        .filter(|&i| speed[i] < config.idle_speed_m_s && angular[i] < config.idle_angular_speed_rad_s)
+        .count();
+    let idle = if middle.is_empty() {
+        0.0
+    } else {
+        idle_frames as f64 / middle.len() as f64
+    };
+    let widths: Vec<f64> = frames
+        .iter()
+        .map(|f| f.arms.first().map_or(0.0, |a| f64::from(a.gripper_width)))
+        .collect();
+    let residuals: Vec<f64> = (0..widths.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(2), (i + 3).min(widths.len()));
+            let mut window = widths[a..b].to_vec();
+            widths[i] - median(&mut window)
+        })
+        .collect();
+    let gripper_noise_mm = 1000.0 * (residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64).sqrt();
+    Ok(EpisodeQuality {
+        lost_fraction: lost,
+        interpolated_fraction: interpolated,
+        longest_gap_s: longest as f64 * dt,
+        speed_outliers: speed_outliers as u32,
+        hampel_outliers: hampel_outliers(&raw, config),
+        jerk_rms,
+        sparc: sparc(&speed, fps),
+        idle_fraction: idle,
+        gripper_noise_mm,
+        path_length_m: smooth.windows(2).map(|w| (w[1] - w[0]).norm()).sum(),
+    })
+}
+
+/// A trajectory reduced for cross-demo comparison: `points` positions evenly spaced in time.
+pub fn dtw_trajectory(frames: &[FrameRecord], points: usize) -> Vec<Vector3<f64>> {
+    if frames.is_empty() {
+        return Vec::new();
+    }
+    let n = points.max(2).min(frames.len());
+    (0..n)
+        .map(|i| {
+            let k = i * (frames.len() - 1) / (n - 1).max(1);
+            frames[k]
+                .arms
+                .first()
+                .map(|a| a.base_from_ee.translation.vector)
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// Dynamic time warping: the mean distance (m) along the optimal alignment.
+pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
+    if a.is_empty() || b.is_empty() {
+        return f64::INFINITY;
+    }
+    let m = b.len();
+    let mut previous = vec![(f64::INFINITY, 0usize); m + 1];
+    previous[0] = (0.0, 0);
+    for pa in a {
+        let mut current = vec![(f64::INFINITY, 0usize); m + 1];
+        for j in 1..=m {
+            let cost = (pa - b[j - 1]).norm();
+            let best = [previous[j], current[j - 1], previous[j - 1]]
+                .into_iter()
+                .min_by(|x, y| x.0.total_cmp(&y.0))
+                .unwrap_or((f64::INFINITY, 0));
+            current[j] = (best.0 + cost, best.1 + 1);
+        }
+        previous = current;
+    }
+    let (total, steps) = previous[m];
+    total / steps.max(1) as f64
+}
+
+/// Mean DTW distance of each member to the group's medoid, divided by the mean path length:
+/// 0 is perfectly repeatable demonstrations.
+pub fn consistency(trajectories: &[Vec<Vector3<f64>>], path_lengths: &[f64]) -> Option<f64> {
+    if trajectories.len() < 2 {
+        return None;
+    }
+    let n = trajectories.len();
+    let mut distance = vec![0.0; n * n];
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let d = dtw_distance(&trajectories[i], &trajectories[j]);
+            distance[i * n + j] = d;
+            distance[j * n + i] = d;
+        }
+    }
+    let medoid = (0..n).min_by(|&x, &y| {
+        distance[x * n..(x + 1) * n]
+            .iter()
+            .sum::<f64>()
+            .total_cmp(&distance[y * n..(y + 1) * n].iter().sum::<f64>())
+    })?;
+    let spread = distance[medoid * n..(medoid + 1) * n].iter().sum::<f64>() / (n - 1) as f64;
+    let length = path_lengths.iter().sum::<f64>() / path_lengths.len().max(1) as f64;
+    Some(spread / length.max(1e-9))
+}
+
+/// Trajectories of one task's demos and their path lengths.
+type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
+
+/// How groups are formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroupBy {
+    System,
+    Task,
+    SystemAndTask,
+}
+
+/// One line of the comparison table (the paper's Table "User study" and Fig. "Trajectory
+/// visualization" as numbers).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GroupQuality {
+    pub system: Option<String>,
+    pub task: Option<String>,
+    pub attempts: u32,
+    pub failed_attempts: u32,
+    pub valid: u32,
+    pub valid_rate: f64,
+    pub minutes: f64,
+    pub mean_duration_s: f64,
+    pub lost_fraction: f64,
+    pub interpolated_fraction: f64,
+    pub longest_gap_s: f64,
+    pub speed_outliers_per_min: f64,
+    pub hampel_outliers_per_min: f64,
+    pub jerk_rms: f64,
+    pub sparc: f64,
+    pub idle_fraction: f64,
+    pub gripper_noise_mm: f64,
+    /// Cross-demo consistency (DTW to the medoid / path length), per task within the group.
+    pub consistency: Option<f64>,
+}
+
+fn polars_error(e: PolarsError) -> TransformError {
+    TransformError::InvalidInput {
+        field: "quality aggregate",
+        expected: "a valid table".into(),
+        got: e.to_string(),
+    }
+}
+
+/// Aggregates episodes (which must carry `quality`) per group with polars, and adds the
+/// cross-demo consistency of each group from the trajectories (`(episode index, trajectory)`).
+pub fn aggregate(
+    episodes: &[EpisodeRecord],
+    trajectories: &[Vec<Vector3<f64>>],
+    by: GroupBy,
+) -> Result<Vec<GroupQuality>> {
+    let q = |f: fn(&EpisodeQuality) -> f64| -> Vec<f64> {
+        episodes
+            .iter()
+            .map(|e| e.quality.as_ref().map_or(f64::NAN, f))
+            .collect()
+    };
+    let frame = df!(
+        "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),
+        "task" => episodes.iter().map(|e| e.task.as_str()).collect::<Vec<_>>(),
+        "valid" => episodes.iter().map(|e| u32::from(e.valid)).collect::<Vec<_>>(),
+        "failed" => episodes.iter().map(|e| u32::from(e.success == Some(false))).collect::<Vec<_>>(),
+        "duration_s" => episodes.iter().map(|e| e.duration_s).collect::<Vec<_>>(),
+        "lost_fraction" => q(|m| m.lost_fraction),
+        "interpolated_fraction" => q(|m| m.interpolated_fraction),
+        "longest_gap_s" => q(|m| m.longest_gap_s),
+        "speed_outliers" => q(|m| f64::from(m.speed_outliers)),
+        "hampel_outliers" => q(|m| f64::from(m.hampel_outliers)),
+        "jerk_rms" => q(|m| m.jerk_rms),
+        "sparc" => q(|m| m.sparc),
+        "idle_fraction" => q(|m| m.idle_fraction),
+        "gripper_noise_mm" => q(|m| m.gripper_noise_mm),
+    )
+    .map_err(polars_error)?;
+    let keys: Vec<&str> = match by {
+        GroupBy::System => vec!["system"],
+        GroupBy::Task => vec!["task"],
+        GroupBy::SystemAndTask => vec!["system", "task"],
+    };
+    let minutes = col("duration_s").sum() / lit(60.0);
+    let out = frame
+        .lazy()
+        .group_by(keys.iter().map(|k| col(*k)).collect::<Vec<_>>())
+        .agg([
+            len().alias("attempts"),
+            col("failed").sum().alias("failed"),
+            col("valid").sum().alias("valid"),
+            minutes.clone().alias("minutes"),
+            col("duration_s").mean().alias("mean_duration_s"),
+            col("lost_fraction").mean(),
+            col("interpolated_fraction").mean(),
+            col("longest_gap_s").max(),
+            (col("speed_outliers").sum() / minutes.clone()).alias("speed_outliers_per_min"),
+            (col("hampel_outliers").sum() / minutes).alias("hampel_outliers_per_min"),
+            col("jerk_rms").mean(),
+            col("sparc").mean(),
+            col("idle_fraction").mean(),
+            col("gripper_noise_mm").mean(),
+        ])
+        .sort(keys.clone(), SortMultipleOptions::default())
+        .collect()
+        .map_err(polars_error)?;
+    let text = |name: &str| -> Result<Vec<Option<String>>> {
+        if !keys.contains(&name) {
+            return Ok(vec![None; out.height()]);
+        }
+        let strings = out.column(name).and_then(|c| c.str()).map_err(polars_error)?;
+        Ok((0..strings.len()).map(|i| strings.get(i).map(str::to_owned)).collect())
+    };
+    let number = |name: &str| -> Result<Vec<f64>> {
+        let column = out
+            .column(name)
+            .map_err(polars_error)?
+            .cast(&DataType::Float64)
+            .map_err(polars_error)?;
+        let values = column.f64().map_err(polars_error)?;
+        Ok((0..values.len()).map(|i| values.get(i).unwrap_or(f64::NAN)).collect())
+    };
+    let (systems, tasks) = (text("system")?, text("task")?);
+    let columns: Vec<Vec<f64>> = [
+        "attempts",
+        "failed",
+        "valid",
+        "minutes",
+        "mean_duration_s",
+        "lost_fraction",
+        "interpolated_fraction",
+        "longest_gap_s",
+        "speed_outliers_per_min",
+        "hampel_outliers_per_min",
+        "jerk_rms",
+        "sparc",
+        "idle_fraction",
+        "gripper_noise_mm",
+    ]
+    .iter()
+    .map(|c| number(c))
+    .collect::<Result<_>>()?;
+    let mut rows = Vec::with_capacity(out.height());
+    for i in 0..out.height() {
+        let member = |e: &EpisodeRecord| {
+            systems[i].as_deref().is_none_or(|s| s == e.system.as_str())
+                && tasks[i].as_deref().is_none_or(|t| t == e.task)
+        };
+        // Consistency is about demos of the same task: average it over the group's tasks.
+        let mut per_task: std::collections::BTreeMap<&str, TaskTrajectories> = Default::default();
+        for (k, e) in episodes.iter().enumerate().filter(|(_, e)| member(e)) {
+            if let (Some(t), Some(q)) = (trajectories.get(k), &e.quality) {
+                let entry = per_task.entry(e.task.as_str()).or_default();
+                entry.0.push(t.clone());
+                entry.1.push(q.path_length_m);
+            }
+        }
+        let values: Vec<f64> = per_task.values().filter_map(|(t, l)| consistency(t, l)).collect();
+        let c = |j: usize| columns[j][i];
+        rows.push(GroupQuality {
+            system: systems[i].clone(),
+            task: tasks[i].clone(),
+            attempts: c(0) as u32,
+            failed_attempts: c(1) as u32,
+            valid: c(2) as u32,
+            valid_rate: if c(0) > 0.0 { c(2) / c(0) } else { 0.0 },
+            minutes: c(3),
+            mean_duration_s: c(4),
+            lost_fraction: c(5),
+            interpolated_fraction: c(6),
+            longest_gap_s: c(7),
+            speed_outliers_per_min: c(8),
+            hampel_outliers_per_min: c(9),
+            jerk_rms: c(10),
+            sparc: c(11),
+            idle_fraction: c(12),
+            gripper_noise_mm: c(13),
+            consistency: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
+        });
+    }
+    Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+    use touchline_store::{ArmState, EpisodeId, FrameIndex};
+
+    fn frames(positions: &[[f64; 3]], tracking: impl Fn(usize) -> TrackingState) -> Vec<FrameRecord> {
+        positions
+            .iter()
+            .enumerate()
+            .map(|(k, p)| FrameRecord {
+                episode: EpisodeId::new("e").unwrap(),
+                index: FrameIndex(k as u32),
+                timestamp_s: k as f64 / 30.0,
+                arms: vec![
+                    ArmState::new(
+                        Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::identity()),
+                        0.05,
+                        tracking(k),
+                    )
+                    .unwrap(),
+                ],
+                joint_positions: None,
+                force_fields: vec![],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_straight_constant_speed_line_is_clean() {
+        let line: Vec<[f64; 3]> = (0..90).map(|k| [0.003 * k as f64, 0.0, 0.0]).collect();
+        let q = episode_quality(&frames(&line, |_| TrackingState::Ok), 30.0, &QualityConfig::default()).unwrap();
+        assert_eq!((q.lost_fraction, q.speed_outliers, q.hampel_outliers), (0.0, 0, 0));
+        assert!(q.jerk_rms < 1e-6, "{}", q.jerk_rms);
+        assert_eq!(q.idle_fraction, 0.0);
+        assert!((q.path_length_m - 0.003 * 89.0).abs() < 0.01);
+        assert_eq!(q.gripper_noise_mm, 0.0);
+    }
+
+    #[test]
+    fn spikes_gaps_and_pauses_are_counted() {
+        let mut path: Vec<[f64; 3]> = (0..120usize)
+            .map(|k| [0.002 * k.min(40) as f64 + 0.002 * k.saturating_sub(80) as f64, 0.0, 0.0])
+            .collect();
+        path[20][1] = 0.08; // a 8 cm SLAM outlier: 2.4 m/s in and out
+        let q = episode_quality(
+            &frames(&path, |k| {
+                if (60..75).contains(&k) {
+                    TrackingState::Lost
+                } else {
+                    TrackingState::Ok
+                }
+            }),
+            30.0,
+            &QualityConfig::default(),
+        )
+        .unwrap();
+        assert!(q.speed_outliers >= 2, "{}", q.speed_outliers);
+        assert_eq!(q.hampel_outliers, 1);
+        assert!((q.lost_fraction - 15.0 / 120.0).abs() < 1e-12);
+        assert!((q.longest_gap_s - 0.5).abs() < 1e-9);
+        assert!(q.idle_fraction > 0.3, "frames 40..80 stand still: {}", q.idle_fraction);
+        assert!(q.jerk_rms > 500.0, "{}", q.jerk_rms);
+    }
+
+    #[test]
+    fn dtw_of_a_time_warped_copy_is_zero_and_consistency_ranks_spread() {
+        let a: Vec<Vector3<f64>> = (0..50).map(|k| Vector3::new(k as f64 * 0.01, 0.0, 0.0)).collect();
+        let slow: Vec<Vector3<f64>> = (0..100)
+            .map(|k| Vector3::new((k / 2) as f64 * 0.01, 0.0, 0.0))
+            .collect();
+        assert!(dtw_distance(&a, &slow) < 1e-12);
+        let shifted: Vec<Vector3<f64>> = a.iter().map(|p| p + Vector3::new(0.0, 0.05, 0.0)).collect();
+        assert!((dtw_distance(&a, &shifted) - 0.05).abs() < 1e-9);
+        let tight = consistency(&[a.clone(), slow.clone(), a.clone()], &[0.5, 0.5, 0.5]).unwrap();
+        let loose = consistency(&[a.clone(), shifted.clone(), slow], &[0.5, 0.5, 0.5]).unwrap();
+        assert!(tight < loose);
+        assert_eq!(consistency(&[a], &[0.5]), None);
+    }
+
+    #[test]
+    fn sparc_prefers_one_smooth_movement_to_a_hesitant_one() {
+        // One bell-shaped speed profile vs the same distance in three sub-movements.
+        let bump = |n: usize| (0..n).map(move |k| (std::f64::consts::PI * k as f64 / (n - 1) as f64).sin().powi(2));
+        let one: Vec<f64> = bump(120).collect();
+        let three: Vec<f64> = bump(40).chain(bump(40)).chain(bump(40)).collect();
+        assert!(
+            sparc(&one, 30.0) > sparc(&three, 30.0),
+            "{} {}",
+            sparc(&one, 30.0),
+            sparc(&three, 30.0)
+        );
+        assert!(sparc(&one, 30.0) < 0.0);
+    }
+}
