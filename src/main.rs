@@ -3,6 +3,7 @@
 mod config;
 mod ingest_cmd;
 mod quality_cmd;
+mod stats_cmd;
 mod store_cmd;
 
 use std::path::PathBuf;
@@ -79,6 +80,8 @@ enum Command {
         #[arg(long)]
         version: Option<u64>,
     },
+    /// Normalisation statistics (min, max, mean, std, count, q01..q99) per feature, overall and per system.
+    Stats,
     /// Serve the HTTP API and the dashboard over --store.
     Serve {
         #[arg(long, default_value = "127.0.0.1:8080")]
@@ -153,6 +156,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 paths,
             } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
             Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
+            Command::Stats => stats_cmd::run(&context).await,
             Command::Serve { listen } => {
                 let store = context.open_store()?;
                 store.latest_version().await?;

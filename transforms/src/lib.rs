@@ -23,6 +23,7 @@ mod noise;
 mod quality;
 mod resample;
 mod rotation;
+mod stats;
 
 pub use actions::{
     ActionChunk, ChunkSpec, RotationOut, absolute_pose, absolute_state, joint_chunk, observation_frames, pose_action,
@@ -41,3 +42,4 @@ pub use resample::{
 pub use rotation::{
     Rot6dConvention, axis_angle_from_rotation, rot6d_from_rotation, rotation_from_axis_angle, rotation_from_rot6d,
 };
+pub use stats::{DEFAULT_ALPHA, FeatureStats, Sketch, Summary};

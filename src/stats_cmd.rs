@@ -1,0 +1,144 @@
+//! `touchline stats`: normalisation statistics per feature, overall and per collection
+//! system, stored with the version (manifest attachment `stats`) and merged when episodes
+//! are added: only episodes not yet counted are read.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::process::ExitCode;
+
+use serde::{Deserialize, Serialize};
+use touchline_store::{CommitOutcome, Store};
+use touchline_transforms::{DEFAULT_ALPHA, FeatureStats, Rot6dConvention, RotationOut, absolute_state};
+
+use crate::Context;
+
+const ATTACHMENT: &str = "stats";
+
+/// What the manifest keeps: the sketches (so later episodes merge in) and which episodes
+/// they cover.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct StatsAttachment {
+    pub episodes: BTreeSet<String>,
+    /// group (`all` or a system) -> feature -> stats.
+    pub groups: BTreeMap<String, BTreeMap<String, FeatureStats>>,
+}
+
+fn state_names(arms: usize) -> Vec<String> {
+    let per_arm = ["x", "y", "z", "r1", "r2", "r3", "r4", "r5", "r6", "gripper"];
+    (0..arms)
+        .flat_map(|a| per_arm.iter().map(move |n| format!("arm{a}.{n}")))
+        .collect()
+}
+
+fn merge_into(
+    groups: &mut BTreeMap<String, BTreeMap<String, FeatureStats>>,
+    group: &str,
+    feature: &str,
+    stats: &FeatureStats,
+) -> anyhow::Result<()> {
+    let features = groups.entry(group.to_owned()).or_default();
+    match features.get_mut(feature) {
+        Some(existing) => existing.merge(stats)?,
+        None => {
+            features.insert(feature.to_owned(), stats.clone());
+        }
+    }
+    Ok(())
+}
+
+/// Brings the latest version's statistics up to date; returns them and their version.
+pub async fn update(store: &Store) -> anyhow::Result<(u64, StatsAttachment)> {
+    let snapshot = store.snapshot(None).await?;
+    let mut stats: StatsAttachment = match snapshot.manifest().attachments.get(ATTACHMENT) {
+        Some(value) => serde_json::from_value(value.clone())
+            .map_err(|e| anyhow::anyhow!("attachment `stats` of version {}: {e}", snapshot.version()))?,
+        None => StatsAttachment::default(),
+    };
+    let episodes = snapshot.episodes().await?;
+    let mut added = 0;
+    let counted = stats.episodes.clone();
+    for episode in episodes.iter().filter(|e| !counted.contains(e.id.as_str())) {
+        let frames = snapshot.frames(&episode.id).await?;
+        let arms = usize::from(episode.arms);
+        let mut state = FeatureStats::new(state_names(arms), DEFAULT_ALPHA)?;
+        let mut joints = FeatureStats::new(episode.joint_names.clone(), DEFAULT_ALPHA)?;
+        for frame in &frames {
+            state.add(&absolute_state(
+                &frame.arms,
+                RotationOut::Rot6d(Rot6dConvention::Columns),
+            ))?;
+            if let Some(j) = &frame.joint_positions {
+                if j.len() == episode.joint_names.len() {
+                    joints.add(j)?;
+                }
+            }
+        }
+        let state_key = format!("observation.state/{arms}arm");
+        for group in ["all", episode.system.as_str()] {
+            merge_into(&mut stats.groups, group, &state_key, &state)?;
+            if !episode.joint_names.is_empty() {
+                merge_into(&mut stats.groups, group, "observation.joints", &joints)?;
+            }
+        }
+        stats.episodes.insert(episode.id.to_string());
+        added += 1;
+    }
+    let mut version = snapshot.version();
+    if added > 0 {
+        let mut txn = store.begin().await?;
+        txn.attach(ATTACHMENT, serde_json::to_value(&stats)?);
+        if let CommitOutcome::Committed { version: v } =
+            txn.commit(format!("statistics: {added} episodes added")).await?
+        {
+            version = v;
+        }
+    }
+    Ok((version, stats))
+}
+
+/// LeRobot-style JSON per group and feature.
+pub fn summaries(stats: &StatsAttachment) -> serde_json::Value {
+    let groups: serde_json::Map<String, serde_json::Value> = stats
+        .groups
+        .iter()
+        .map(|(group, features)| {
+            let features: serde_json::Map<String, serde_json::Value> = features
+                .iter()
+                .map(|(name, f)| (name.clone(), f.to_lerobot_json()))
+                .collect();
+            (group.clone(), serde_json::Value::Object(features))
+        })
+        .collect();
+    serde_json::Value::Object(groups)
+}
+
+pub async fn run(context: &Context) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    let (version, stats) = update(&store).await?;
+    if context.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"version": version, "episodes": stats.episodes.len(), "stats": summaries(&stats)})
+            )?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("statistics of version {version} ({} episodes)", stats.episodes.len());
+    for (group, features) in &stats.groups {
+        for (feature, f) in features {
+            println!("\n{group} / {feature}");
+            println!(
+                "{:<14} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>9}",
+                "dimension", "min", "q01", "q50", "q99", "max", "mean", "std"
+            );
+            for (name, sketch) in f.names.iter().zip(&f.sketches) {
+                let s = sketch.summary();
+                println!(
+                    "{name:<14} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>9.4}",
+                    s.min, s.q01, s.q50, s.q99, s.max, s.mean, s.std
+                );
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
