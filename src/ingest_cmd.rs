@@ -216,6 +216,7 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
     let (_, episodes, trajectories) =
         crate::quality_cmd::compute(&store, None, &touchline_transforms::QualityConfig::default()).await?;
     let quality = touchline_transforms::aggregate(&episodes, &trajectories, touchline_transforms::GroupBy::System)?;
+    let (_, stats) = crate::stats_cmd::update(&store).await?;
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
     let snapshot = store.snapshot(None).await?;
@@ -231,7 +232,7 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
-                "dashboard": dashboard, "quality": quality,
+                "dashboard": dashboard, "quality": quality, "stats": crate::stats_cmd::summaries(&stats),
             }))?
         );
     } else {
@@ -258,6 +259,10 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
         }
         println!();
         crate::quality_cmd::print_table(&quality);
+        println!(
+            "statistics of {} episodes stored with the version (touchline stats)",
+            stats.episodes.len()
+        );
         println!();
         println!(
             "store {} at version {}: {} episodes, {} frames; verify {}",
