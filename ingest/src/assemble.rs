@@ -19,6 +19,9 @@ pub struct ArmTrack {
     pub poses: Vec<PoseSample>,
     pub gripper_times: Vec<f64>,
     pub gripper: Vec<f64>,
+    /// Wrench samples (fx, fy, fz, tx, ty, tz), where recorded.
+    pub wrench_times: Vec<f64>,
+    pub wrench: Vec<[f64; 6]>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -38,6 +41,8 @@ pub struct FrameTable {
     pub joints: Option<Vec<Vec<f32>>>,
     /// Per frame, one field per force sensor (empty when there are none).
     pub force_fields: Vec<Vec<ForceField>>,
+    /// Per frame, one wrench per arm (empty when not recorded).
+    pub wrench: Vec<Vec<[f32; 6]>>,
 }
 
 impl FrameTable {
@@ -101,11 +106,26 @@ pub fn resample_tracks(
         }
         _ => None,
     };
+    // Wrenches are stored only when every arm has them (one per arm per frame).
+    let mut wrench = vec![Vec::new(); clock.frames];
+    if !arms.is_empty() && arms.iter().all(|a| !a.wrench.is_empty()) {
+        for arm in arms {
+            let mut columns = Vec::with_capacity(6);
+            for axis in 0..6 {
+                let values: Vec<f64> = arm.wrench.iter().map(|w| w[axis]).collect();
+                columns.push(resample_linear("wrench", &arm.wrench_times, &values, &clock).map_err(transform)?);
+            }
+            for (k, frame) in wrench.iter_mut().enumerate() {
+                frame.push(std::array::from_fn(|axis| columns[axis][k] as f32));
+            }
+        }
+    }
     Ok(FrameTable {
         clock,
         arms: arms_per_frame,
         joints,
         force_fields: vec![Vec::new(); clock.frames],
+        wrench,
     })
 }
 
@@ -161,6 +181,7 @@ pub fn write_segment_frames(
             arms: table.arms[frame].clone(),
             joint_positions: table.joints.as_ref().map(|j| j[frame].clone()),
             force_fields: table.force_fields[frame].clone(),
+            wrench: table.wrench[frame].clone(),
         })
         .collect();
     for chunk in rows.chunks(1024) {

@@ -116,6 +116,8 @@ pub struct TopicMap {
     /// Gripper width per arm: std_msgs Float32/Float64 or JointState (first gripper joint).
     pub gripper: Vec<String>,
     pub joint_states: Option<String>,
+    /// WrenchStamped topic per arm (force/torque sensor or the robot's estimate).
+    pub wrench: Vec<String>,
     /// Image or CompressedImage topic of the wrist camera (`""`: record no camera).
     pub wrist_image: Option<String>,
 }

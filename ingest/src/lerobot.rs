@@ -769,6 +769,7 @@ impl Reader<'_> {
                     arms,
                     joint_positions: None,
                     force_fields: forces,
+                    wrench: Vec::new(),
                 });
             }
             sink.frames(&frames)?;

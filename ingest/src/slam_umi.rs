@@ -211,6 +211,7 @@ pub fn read_replay_buffer(
                     arms,
                     joint_positions: None,
                     force_fields: Vec::new(),
+                    wrench: Vec::new(),
                 })
             })
             .collect::<Result<_>>()?;
@@ -423,6 +424,7 @@ pub fn read_trajectory(
         poses,
         gripper_times,
         gripper,
+        ..Default::default()
     }];
     let table = resample_tracks(&csv_path, &arms, None, clock, config.max_gap_s)?;
     let labels_path = dir.join("touchline.json");

@@ -136,7 +136,14 @@ fn is_image(type_name: &str) -> bool {
 fn is_lowdim(type_name: &str) -> bool {
     matches!(
         type_name,
-        "PoseStamped" | "TransformStamped" | "TFMessage" | "JointState" | "Float32" | "Float64"
+        "PoseStamped"
+            | "TransformStamped"
+            | "TFMessage"
+            | "JointState"
+            | "Float32"
+            | "Float64"
+            | "WrenchStamped"
+            | "Wrench"
     )
 }
 
@@ -150,6 +157,8 @@ enum Compact {
     /// Joint names (shared between messages while they do not change) and positions.
     Joints(std::sync::Arc<Vec<String>>, Vec<f64>),
     Scalar(f64),
+    /// fx, fy, fz, tx, ty, tz.
+    Wrench([f64; 6]),
 }
 
 fn pose_fields(value: &Value, position: &str, orientation: &str) -> [f64; 7] {
@@ -218,6 +227,18 @@ fn compact(type_name: &str, value: &Value, previous_names: Option<&std::sync::Ar
             Some(Compact::Joints(names, positions))
         }
         "Float32" | "Float64" => value.get("data").and_then(Value::as_f64).map(Compact::Scalar),
+        "WrenchStamped" | "Wrench" => {
+            let root = if type_name == "WrenchStamped" { "wrench." } else { "" };
+            let number = |path: String| value.get(&path).and_then(Value::as_f64).unwrap_or(f64::NAN);
+            Some(Compact::Wrench([
+                number(format!("{root}force.x")),
+                number(format!("{root}force.y")),
+                number(format!("{root}force.z")),
+                number(format!("{root}torque.x")),
+                number(format!("{root}torque.y")),
+                number(format!("{root}torque.z")),
+            ]))
+        }
         _ => None,
     }
 }
@@ -319,6 +340,27 @@ fn joint_track(samples: &TopicSamples, exclude_gripper: bool) -> JointTrack {
     track
 }
 
+/// Wrench samples of a WrenchStamped topic; non-finite values are an error naming the message.
+fn wrench_samples(path: &Path, topic: &str, samples: &TopicSamples) -> Result<(Vec<f64>, Vec<[f64; 6]>)> {
+    let mut times = Vec::new();
+    let mut values = Vec::new();
+    for (index, (t, sample)) in samples.values.iter().enumerate() {
+        if let Compact::Wrench(w) = sample {
+            if w.iter().any(|v| !v.is_finite()) {
+                return Err(IngestError::field(
+                    path,
+                    format!("{topic} message {index} wrench"),
+                    "finite force and torque",
+                    format!("{w:?}"),
+                ));
+            }
+            times.push(*t);
+            values.push(*w);
+        }
+    }
+    Ok((times, values))
+}
+
 /// The resolved topic map, with a sentence per automatic choice.
 #[derive(Debug, Clone, Default)]
 struct Resolved {
@@ -327,6 +369,7 @@ struct Resolved {
     gripper: Vec<Option<String>>,
     joint_states: Option<String>,
     wrist_image: Option<String>,
+    wrench: Vec<Option<String>>,
 }
 
 fn resolve(
@@ -404,6 +447,22 @@ fn resolve(
             require(topic)?;
         }
         resolved.gripper = map.gripper.iter().cloned().map(Some).collect();
+    }
+    if map.wrench.is_empty() {
+        let candidates = by_type(&["WrenchStamped"]);
+        resolved.wrench = (0..resolved.ee_pose.len())
+            .map(|i| candidates.get(i).cloned())
+            .collect();
+        for topic in resolved.wrench.iter().flatten() {
+            report
+                .notes
+                .push(format!("wrench: {topic} (detected by schema WrenchStamped)"));
+        }
+    } else {
+        for topic in &map.wrench {
+            require(topic)?;
+        }
+        resolved.wrench = map.wrench.iter().cloned().map(Some).collect();
     }
     resolved.joint_states = match &map.joint_states {
         Some(topic) => {
@@ -549,6 +608,7 @@ pub fn read_bag_source(
         .ee_pose
         .iter()
         .chain(resolved.gripper.iter().flatten())
+        .chain(resolved.wrench.iter().flatten())
         .chain(&resolved.joint_states)
         .chain(&resolved.wrist_image)
     {
@@ -581,10 +641,16 @@ pub fn read_bag_source(
             Some(g) => gripper_samples(topics.get(g).unwrap_or(&empty)),
             None => (Vec::new(), Vec::new()),
         };
+        let (wrench_times, wrench) = match resolved.wrench.get(k).cloned().flatten() {
+            Some(w) => wrench_samples(input, &w, topics.get(&w).unwrap_or(&empty))?,
+            None => (Vec::new(), Vec::new()),
+        };
         arms.push(ArmTrack {
             poses,
             gripper_times,
             gripper,
+            wrench_times,
+            wrench,
         });
     }
     let joints = resolved

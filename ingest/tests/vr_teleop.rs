@@ -56,6 +56,11 @@ fn a_split_bag_becomes_one_episode_on_the_30_hz_clock() {
         assert!((z - 0.2).abs() < 1e-12);
         assert!((arm.base_from_ee.rotation.angle() - 0.3 * t).abs() < 1e-6, "yaw at {t}");
         assert!((f64::from(arm.gripper_width) - (0.08 - 0.02 * t)).abs() < 1e-6);
+        let wrench = frame.wrench[0];
+        assert!(
+            (f64::from(wrench[2]) - (-2.0 - t)).abs() < 1e-5 && (f64::from(wrench[3]) - 0.1 * t).abs() < 1e-5,
+            "wrench at {t}: {wrench:?}"
+        );
         let joints = frame.joint_positions.as_ref().unwrap();
         assert!((f64::from(joints[2]) - (0.2 + 0.01 * t)).abs() < 1e-5);
     }
@@ -215,6 +220,10 @@ fn real_sample_bags_with_poses_images_and_undecodable_channels() {
     assert_eq!(sink.episodes.len(), 1);
     assert_eq!(sink.frames.len() as u32, sink.episodes[0].frame_count);
     assert!(sink.frames.iter().all(|f| f.arms.len() == 1));
+    assert!(
+        sink.frames.iter().all(|f| f.wrench.len() == 1),
+        "WrenchStamped detected and stored per arm"
+    );
     assert!(!sink.media.contains_key(&StreamName::new("wrist_cam").unwrap()));
     assert!(
         !report.notes.iter().any(|n| n.contains("wrist image")),

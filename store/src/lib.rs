@@ -22,6 +22,7 @@
 //!         arms: vec![ArmState::from_parts([0.4, 0.0, 0.2], [0.0, 0.0, 0.0, 1.0], 0.08, TrackingState::Ok)?],
 //!         joint_positions: None,
 //!         force_fields: vec![],
+//!         wrench: vec![],
 //!     };
 //!     let mut txn = store.begin().await?;
 //!     txn.write_table(TableName::Frames, &[frames_to_batch(&[frame.clone()])?]).await?;

@@ -136,6 +136,8 @@ pub struct FrameRecord {
     pub joint_positions: Option<Vec<f32>>,
     /// One per force sensor, in the episode's `force_sensors` order.
     pub force_fields: Vec<ForceField>,
+    /// One per arm where a wrench was recorded (else empty): fx, fy, fz, tx, ty, tz.
+    pub wrench: Vec<[f32; 6]>,
 }
 
 /// One row of `episodes`.
@@ -470,6 +472,8 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
     let position_item = item_field(&schema, "position")?;
     let orientation_item = item_field(&schema, "orientation_xyzw")?;
     let force_item = item_field(&schema, "force_fields")?;
+    let wrench_item = item_field(&schema, "wrench")?;
+    let wrenches = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.wrench.iter().flatten().copied()));
     let arm_counts = || rows.iter().map(|r| r.arms.len());
 
     let positions = Float64Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().flat_map(|a| a.position())));
@@ -532,6 +536,12 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
             fixed(fixed_item(&force_item)?, FORCE_FIELD_LEN as i32, Arc::new(forces))?,
             None,
         )?,
+        list(
+            wrench_item.clone(),
+            rows.iter().map(|r| r.wrench.len()),
+            fixed(fixed_item(&wrench_item)?, 6, Arc::new(wrenches))?,
+            None,
+        )?,
     ];
     batch(schema, columns)
 }
@@ -558,6 +568,9 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
     let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
     let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
+    let wrench = c.get::<ListArray>("wrench", "list<float32[6]>")?;
+    let wrench_fixed = c.list_values::<FixedSizeListArray>(wrench, "wrench", "list<float32[6]>")?;
+    let wrench_values = c.fixed_values::<Float32Array>(wrench_fixed, "wrench", "list<float32[6]>")?;
 
     let mut out = Vec::with_capacity(batch.num_rows());
     for row in 0..batch.num_rows() {
@@ -601,6 +614,13 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
         let force_fields = (f_start..f_end)
             .map(|f| ForceField::new(force_values.values()[f * FORCE_FIELD_LEN..(f + 1) * FORCE_FIELD_LEN].to_vec()))
             .collect::<Result<Vec<_>>>()?;
+        let (w_start, w_end) = (
+            wrench.value_offsets()[row] as usize,
+            wrench.value_offsets()[row + 1] as usize,
+        );
+        let wrench = (w_start..w_end)
+            .map(|w| std::array::from_fn(|i| wrench_values.value(w * 6 + i)))
+            .collect();
         out.push(FrameRecord {
             episode: EpisodeId::new(episode.value(row))?,
             index: FrameIndex(index.value(row)),
@@ -608,6 +628,7 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
             arms,
             joint_positions,
             force_fields,
+            wrench,
         });
     }
     Ok(out)
@@ -699,6 +720,11 @@ mod tests {
             force_fields: (0..sensors)
                 .map(|s| ForceField::new(vec![s as f32 + 0.25; FORCE_FIELD_LEN]))
                 .collect::<Result<_>>()?,
+            wrench: if with_joints {
+                vec![[1.0, 2.0, 3.0, 0.1, 0.2, 0.3]; 2]
+            } else {
+                vec![]
+            },
         })
     }
 
@@ -797,6 +823,7 @@ mod tests {
                 arms: vec![arm.clone()],
                 joint_positions: None,
                 force_fields: vec![],
+                wrench: vec![],
             };
             let back = frames_to_batch(std::slice::from_ref(&row)).and_then(|b| frames_from_batch(&b)).map_err(|e| TestCaseError::fail(e.to_string()))?;
             prop_assert_eq!(back.len(), 1);

@@ -82,6 +82,15 @@ pub fn frames_schema() -> SchemaRef {
             )),
             false,
         ),
+        // Per arm where recorded (F/T sensor or robot estimate): fx, fy, fz (N), tx, ty, tz (N m).
+        Field::new(
+            "wrench",
+            list_of(DataType::FixedSizeList(
+                Arc::new(Field::new("item", DataType::Float32, false)),
+                6,
+            )),
+            false,
+        ),
     ]))
 }
 

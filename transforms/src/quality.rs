@@ -241,17 +241,22 @@ pub fn dtw_trajectory(frames: &[FrameRecord], points: usize) -> Vec<Vector3<f64>
         .collect()
 }
 
-/// Dynamic time warping: the mean distance (m) along the optimal alignment.
+/// Dynamic time warping within a Sakoe-Chiba band of 10 % of the length (at least the length
+/// difference): the mean distance (m) along the optimal alignment.
 pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
     if a.is_empty() || b.is_empty() {
         return f64::INFINITY;
     }
-    let m = b.len();
+    let (n, m) = (a.len(), b.len());
+    let band = (n.max(m) / 10).max(n.abs_diff(m)).max(1);
     let mut previous = vec![(f64::INFINITY, 0usize); m + 1];
     previous[0] = (0.0, 0);
-    for pa in a {
+    for (i, pa) in a.iter().enumerate() {
         let mut current = vec![(f64::INFINITY, 0usize); m + 1];
-        for j in 1..=m {
+        // Row i covers the columns near the diagonal i * m / n.
+        let centre = (i + 1) * m / n;
+        let (lo, hi) = (centre.saturating_sub(band).max(1), (centre + band).min(m));
+        for j in lo..=hi {
             let cost = (pa - b[j - 1]).norm();
             let best = [previous[j], current[j - 1], previous[j - 1]]
                 .into_iter()
@@ -495,6 +500,7 @@ mod tests {
                 ],
                 joint_positions: None,
                 force_fields: vec![],
+                wrench: vec![],
             })
             .collect()
     }

@@ -84,6 +84,11 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
                         .expect("valid force field")
                     })
                     .collect(),
+                wrench: if shape.arms == 2 {
+                    vec![[0.5, -0.5, 9.81, 0.0, 0.01, 0.0]; 2]
+                } else {
+                    vec![]
+                },
             }
         })
         .collect();

@@ -1,0 +1,97 @@
+//! Quality metrics over 1,000 episodes of 1,000 frames (goal: under 1 s):
+//! `cargo bench -p touchline-transforms --bench quality`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
+
+use std::time::Instant;
+
+use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use touchline_store::{ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord, TrackingState};
+use touchline_transforms::{GroupBy, QualityConfig, aggregate, dtw_trajectory, episode_quality};
+
+fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
+    let id = EpisodeId::new(format!("ep-{e}")).unwrap();
+    let frames = (0..1000)
+        .map(|k| {
+            let t = k as f64 / 30.0;
+            let wobble = ((k * 7919 + e * 31) % 1000) as f64 * 1e-6;
+            let pose = Isometry3::from_parts(
+                Translation3::new(
+                    0.4 + 0.1 * (t * 0.5).sin() + wobble,
+                    0.05 * (t * 0.3 + e as f64).cos(),
+                    0.2 + wobble,
+                ),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1 * t),
+            );
+            FrameRecord {
+                episode: id.clone(),
+                index: FrameIndex(k as u32),
+                timestamp_s: t,
+                arms: vec![
+                    ArmState::new(
+                        pose,
+                        0.05,
+                        if k % 97 == 0 {
+                            TrackingState::Interpolated
+                        } else {
+                            TrackingState::Ok
+                        },
+                    )
+                    .unwrap(),
+                ],
+                joint_positions: None,
+                force_fields: vec![],
+                wrench: vec![],
+            }
+        })
+        .collect();
+    let record = EpisodeRecord {
+        id,
+        system: CollectionSystem::ALL[e % 3],
+        task: ["lock opening", "chip handover", "vase wiping"][(e / 3) % 3].into(),
+        operator: None,
+        source_sha256: String::new(),
+        source_name: String::new(),
+        fps: 30.0,
+        frame_count: 1000,
+        duration_s: 1000.0 / 30.0,
+        arms: 1,
+        valid: true,
+        invalid_reason: None,
+        success: None,
+        joint_names: vec![],
+        force_sensors: vec![],
+        media_streams: vec![],
+        quality: None,
+    };
+    (record, frames)
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return;
+    }
+    let data: Vec<(EpisodeRecord, Vec<FrameRecord>)> = (0..1000).map(episode).collect();
+    let config = QualityConfig::default();
+    for run in 0..3 {
+        let started = Instant::now();
+        let mut episodes = Vec::with_capacity(data.len());
+        let mut trajectories = Vec::with_capacity(data.len());
+        for (record, frames) in &data {
+            let mut record = record.clone();
+            record.quality = Some(episode_quality(frames, record.fps, &config).unwrap());
+            trajectories.push(dtw_trajectory(frames, config.dtw_points));
+            episodes.push(record);
+        }
+        let per_episode = started.elapsed();
+        let rows = aggregate(&episodes, &trajectories, GroupBy::SystemAndTask).unwrap();
+        let total = started.elapsed();
+        println!(
+            "run {run}: 1000 episodes x 1000 frames: per-episode metrics {:.3} s, groups + DTW consistency {:.3} s, total {:.3} s ({} groups)",
+            per_episode.as_secs_f64(),
+            (total - per_episode).as_secs_f64(),
+            total.as_secs_f64(),
+            rows.len()
+        );
+    }
+}
