@@ -180,25 +180,42 @@ pub fn resample_linear(field: &'static str, times: &[f64], values: &[f64], clock
         });
     }
     check_monotonic(field, times.iter().copied())?;
-    let mut out = Vec::with_capacity(clock.frames);
+    Ok(bracketed(times, clock)
+        .map(|(t, bracket)| match bracket {
+            Bracket::Between(a, b) => {
+                let (ta, tb) = (times[a], times[b]);
+                let alpha = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
+                values[a] + (values[b] - values[a]) * alpha
+            }
+            Bracket::Before => values[0],
+            Bracket::After(a) => values[a],
+        })
+        .collect())
+}
+
+/// Where a frame time falls among sorted sample times.
+enum Bracket {
+    Before,
+    Between(usize, usize),
+    After(usize),
+}
+
+/// Each frame time of `clock` with the samples around it (one forward pass).
+fn bracketed<'a>(times: &'a [f64], clock: &FrameClock) -> impl Iterator<Item = (f64, Bracket)> + 'a {
+    let clock = *clock;
     let mut next = 0usize;
-    for frame in 0..clock.frames {
+    (0..clock.frames).map(move |frame| {
         let t = clock.time(frame);
         while next < times.len() && times[next] < t {
             next += 1;
         }
-        let value = match (next.checked_sub(1), times.get(next)) {
-            (Some(a), Some(&tb)) => {
-                let ta = times[a];
-                let alpha = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
-                values[a] + (values[next] - values[a]) * alpha
-            }
-            (None, _) => values[0],
-            (Some(a), None) => values[a],
+        let bracket = match (next.checked_sub(1), next < times.len()) {
+            (Some(a), true) => Bracket::Between(a, next),
+            (None, _) => Bracket::Before,
+            (Some(a), false) => Bracket::After(a),
         };
-        out.push(value);
-    }
-    Ok(out)
+        (t, bracket)
+    })
 }
 
 /// For each frame, the index of the sample nearest in time (media streams: an image is
@@ -212,27 +229,20 @@ pub fn nearest_indices(field: &'static str, times: &[f64], clock: &FrameClock) -
         });
     }
     check_monotonic(field, times.iter().copied())?;
-    let mut out = Vec::with_capacity(clock.frames);
-    let mut next = 0usize;
-    for frame in 0..clock.frames {
-        let t = clock.time(frame);
-        while next < times.len() && times[next] < t {
-            next += 1;
-        }
-        let pick = match (next.checked_sub(1), times.get(next)) {
-            (Some(a), Some(&tb)) => {
-                if t - times[a] <= tb - t {
+    Ok(bracketed(times, clock)
+        .map(|(t, bracket)| match bracket {
+            // On a tie the earlier sample: never a frame from the future.
+            Bracket::Between(a, b) => {
+                if t - times[a] <= times[b] - t {
                     a
                 } else {
-                    next
+                    b
                 }
             }
-            (None, _) => 0,
-            (Some(a), None) => a,
-        };
-        out.push(pick);
-    }
-    Ok(out)
+            Bracket::Before => 0,
+            Bracket::After(a) => a,
+        })
+        .collect())
 }
 
 /// What to do with an episode whose tracking is lost for longer than the limit.
