@@ -66,6 +66,9 @@ pub enum StoreError {
     #[error("table `{table}` does not exist in version {version}")]
     UnknownTable { table: String, version: u64 },
 
+    #[error("table {table} has no column {column}")]
+    UnknownColumn { table: String, column: String },
+
     #[error("{path}: object store: {source}")]
     ObjectStore {
         path: String,

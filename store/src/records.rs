@@ -546,12 +546,13 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
     batch(schema, columns)
 }
 
-/// Parses a batch of the `frames` schema into rows.
-pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
+/// The columns of `frames` that hold arm states.
+pub const ARM_COLUMNS: [&str; 4] = ["position", "orientation_xyzw", "gripper_width", "tracking"];
+
+/// Parses the arm columns ([`ARM_COLUMNS`]) of a `frames` batch, possibly projected to
+/// just those: one `Vec<ArmState>` per row.
+pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
     let c = Columns { table: "frames", batch };
-    let episode = c.get::<StringArray>("episode_id", "utf8")?;
-    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
-    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
     let position = c.get::<ListArray>("position", "list<float64[3]>")?;
     let position_fixed = c.list_values::<FixedSizeListArray>(position, "position", "list<float64[3]>")?;
     let position_values = c.fixed_values::<Float64Array>(position_fixed, "position", "list<float64[3]>")?;
@@ -563,15 +564,6 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let gripper_values = c.list_values::<Float32Array>(gripper, "gripper_width", "list<float32>")?;
     let tracking = c.get::<ListArray>("tracking", "list<uint8>")?;
     let tracking_values = c.list_values::<UInt8Array>(tracking, "tracking", "list<uint8>")?;
-    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
-    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
-    let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
-    let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
-    let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
-    let wrench = c.get::<ListArray>("wrench", "list<float32[6]>")?;
-    let wrench_fixed = c.list_values::<FixedSizeListArray>(wrench, "wrench", "list<float32[6]>")?;
-    let wrench_values = c.fixed_values::<Float32Array>(wrench_fixed, "wrench", "list<float32[6]>")?;
-
     let mut out = Vec::with_capacity(batch.num_rows());
     for row in 0..batch.num_rows() {
         let arm_range = position.value_offsets()[row] as usize..position.value_offsets()[row + 1] as usize;
@@ -600,6 +592,32 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
                 TrackingState::from_code(tracking_values.value(tracking_start + k))?,
             )?);
         }
+        out.push(arms);
+    }
+    Ok(out)
+}
+
+/// Parses a batch of the `frames` schema into rows.
+pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
+    let c = Columns { table: "frames", batch };
+    let episode = c.get::<StringArray>("episode_id", "utf8")?;
+    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
+    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
+    let mut arms = arms_from_batch(batch)?.into_iter();
+    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
+    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
+    let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
+    let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
+    let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
+    let wrench = c.get::<ListArray>("wrench", "list<float32[6]>")?;
+    let wrench_fixed = c.list_values::<FixedSizeListArray>(wrench, "wrench", "list<float32[6]>")?;
+    let wrench_values = c.fixed_values::<Float32Array>(wrench_fixed, "wrench", "list<float32[6]>")?;
+
+    let mut out = Vec::with_capacity(batch.num_rows());
+    for row in 0..batch.num_rows() {
+        let arms = arms
+            .next()
+            .ok_or_else(|| StoreError::invalid("frames", "one arm list per row", "fewer"))?;
         let joint_positions = joints.is_valid(row).then(|| {
             let (start, end) = (
                 joints.value_offsets()[row] as usize,

@@ -10,9 +10,9 @@ use futures::TryStreamExt;
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
-use parquet::arrow::ParquetRecordBatchStreamBuilder;
 use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, RowSelection, RowSelector};
 use parquet::arrow::async_reader::ParquetObjectReader;
+use parquet::arrow::{ParquetRecordBatchStreamBuilder, ProjectionMask};
 use parquet::file::metadata::PageIndexPolicy;
 
 use crate::error::{Result, StoreError};
@@ -22,8 +22,8 @@ use crate::manifest::{
     parse_manifest_name,
 };
 use crate::records::{
-    EpisodeRecord, FrameRecord, MediaRecord, episodes_from_batch, episodes_to_batch, frames_from_batch,
-    media_from_batch,
+    ARM_COLUMNS, ArmState, EpisodeRecord, FrameRecord, MediaRecord, arms_from_batch, episodes_from_batch,
+    episodes_to_batch, frames_from_batch, media_from_batch,
 };
 use crate::schema::{FORMAT_VERSION, describe_schema, schema_fingerprint, schema_for, schemas_agree};
 use crate::writer::TableWriter;
@@ -279,9 +279,39 @@ impl Store {
         file: &DataFile,
         selection: Option<RowSelection>,
     ) -> Result<Vec<RecordBatch>> {
+        self.read_file_columns(table, file, selection, None).await
+    }
+
+    /// Like `read_file`, decoding only the named top-level columns (in schema order).
+    pub(crate) async fn read_file_columns(
+        &self,
+        table: &str,
+        file: &DataFile,
+        selection: Option<RowSelection>,
+        columns: Option<&[&str]>,
+    ) -> Result<Vec<RecordBatch>> {
         let meta = self.footer(table, file).await?;
+        let projection = match columns {
+            Some(names) => {
+                let schema = meta.schema();
+                let roots = names
+                    .iter()
+                    .map(|name| {
+                        schema.index_of(name).map_err(|_| StoreError::UnknownColumn {
+                            table: table.to_string(),
+                            column: (*name).to_string(),
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Some(ProjectionMask::roots(meta.parquet_schema(), roots))
+            }
+            None => None,
+        };
         let mut builder =
             ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta).with_batch_size(8192);
+        if let Some(projection) = projection {
+            builder = builder.with_projection(projection);
+        }
         if let Some(selection) = selection {
             builder = builder.with_row_selection(selection);
         }
@@ -309,6 +339,20 @@ fn select_rows(rows: &[u64], total: u64) -> RowSelection {
     }
     if total > cursor {
         selectors.push(RowSelector::skip((total - cursor) as usize));
+    }
+    RowSelection::from(selectors)
+}
+
+/// Selects one episode's contiguous rows of a file.
+fn episode_rows(file: &DataFile, at: &Located) -> RowSelection {
+    let mut selectors = Vec::with_capacity(3);
+    if at.first_row > 0 {
+        selectors.push(RowSelector::skip(at.first_row as usize));
+    }
+    selectors.push(RowSelector::select(at.rows as usize));
+    let rest = file.rows.saturating_sub(at.first_row + at.rows);
+    if rest > 0 {
+        selectors.push(RowSelector::skip(rest as usize));
     }
     RowSelection::from(selectors)
 }
@@ -464,17 +508,8 @@ impl Snapshot {
     /// The rows of one episode in one table, reading only the pages that hold them.
     pub async fn scan_episode(&self, table: &TableName, episode: &EpisodeId) -> Result<Vec<RecordBatch>> {
         let (file, at) = self.locate(table, episode)?;
-        let mut selectors = Vec::new();
-        if at.first_row > 0 {
-            selectors.push(RowSelector::skip(at.first_row as usize));
-        }
-        selectors.push(RowSelector::select(at.rows as usize));
-        let rest = file.rows.saturating_sub(at.first_row + at.rows);
-        if rest > 0 {
-            selectors.push(RowSelector::skip(rest as usize));
-        }
         self.store
-            .read_file(&table.to_string(), file, Some(RowSelection::from(selectors)))
+            .read_file(&table.to_string(), file, Some(episode_rows(file, &at)))
             .await
     }
 
@@ -501,7 +536,7 @@ impl Snapshot {
     /// for that stream.
     pub async fn take(&self, requests: &[(EpisodeId, FrameIndex)], streams: &[StreamName]) -> Result<Vec<FrameSample>> {
         let frames_table = TableName::Frames;
-        let frames = self.take_rows(&frames_table, requests, true).await?;
+        let frames = self.take_rows(&frames_table, requests, true, None).await?;
         let frames: Vec<FrameRecord> = frames
             .into_iter()
             .map(|batch| {
@@ -517,7 +552,7 @@ impl Snapshot {
         let mut media_per_stream = Vec::new();
         for stream in streams {
             let table = TableName::Media(stream.clone());
-            let rows = self.take_rows(&table, requests, false).await?;
+            let rows = self.take_rows(&table, requests, false, None).await?;
             media_per_stream.push((stream.clone(), rows));
         }
         let mut out = Vec::with_capacity(frames.len());
@@ -535,6 +570,40 @@ impl Snapshot {
         Ok(out)
     }
 
+    /// Takes arbitrary rows of `table`, decoding only `columns`: one single-row batch per
+    /// request, in request order, `None` where the episode has no row there (a stream it
+    /// lacks). The frames table must hold every requested frame.
+    pub async fn take_columns(
+        &self,
+        table: &TableName,
+        requests: &[(EpisodeId, FrameIndex)],
+        columns: &[&str],
+    ) -> Result<Vec<Option<RecordBatch>>> {
+        let required = *table == TableName::Frames;
+        let rows = self.take_rows(table, requests, required, Some(columns)).await?;
+        Ok(rows.into_iter().map(|row| row.ok()).collect())
+    }
+
+    /// Every frame's arm states of one episode, decoding only the pose columns (no force
+    /// fields, joints or wrenches): what action chunks and trajectory metrics need.
+    pub async fn arm_tracks(&self, episode: &EpisodeId) -> Result<Vec<Vec<ArmState>>> {
+        let (file, at) = self.locate(&TableName::Frames, episode)?;
+        let batches = self
+            .store
+            .read_file_columns(
+                &TableName::Frames.to_string(),
+                file,
+                Some(episode_rows(file, &at)),
+                Some(&ARM_COLUMNS),
+            )
+            .await?;
+        let mut out = Vec::with_capacity(at.rows as usize);
+        for batch in &batches {
+            out.extend(arms_from_batch(batch)?);
+        }
+        Ok(out)
+    }
+
     /// One single-row batch per request, in request order. Missing rows are errors when
     /// `required`, otherwise `Err` placeholders that the caller skips.
     async fn take_rows(
@@ -542,6 +611,7 @@ impl Snapshot {
         table: &TableName,
         requests: &[(EpisodeId, FrameIndex)],
         required: bool,
+        columns: Option<&[&str]>,
     ) -> Result<Vec<Result<RecordBatch>>> {
         let mut out: Vec<Result<RecordBatch>> = (0..requests.len())
             .map(|_| {
@@ -588,7 +658,7 @@ impl Snapshot {
             let wanted: Vec<u64> = rows.keys().copied().collect();
             let batches = self
                 .store
-                .read_file(&table.to_string(), file, Some(select_rows(&wanted, file.rows)))
+                .read_file_columns(&table.to_string(), file, Some(select_rows(&wanted, file.rows)), columns)
                 .await?;
             let mut taken = Vec::with_capacity(wanted.len());
             for batch in batches {

@@ -97,6 +97,36 @@ fn every_table_round_trips_through_parquet() {
         assert_eq!(taken[1].media.len(), 2);
         assert_eq!(taken[1].media[1].1, a.media[1].1[3]);
 
+        // Projected reads: only the named columns are decoded, rows in request order.
+        let pixels = snapshot
+            .take_columns(&TableName::Media(wrist.clone()), &requests, &["pixels"])
+            .await
+            .unwrap();
+        let first = pixels[0].as_ref().unwrap();
+        assert_eq!(first.num_columns(), 1);
+        let bytes = first
+            .column(0)
+            .as_any()
+            .downcast_ref::<arrow::array::BinaryArray>()
+            .unwrap();
+        assert_eq!(bytes.value(0), b.media[0].1[33].image.pixels());
+        let left = snapshot
+            .take_columns(
+                &TableName::Media(StreamName::new("left_tactile").unwrap()),
+                &requests,
+                &["pixels"],
+            )
+            .await
+            .unwrap();
+        assert!(left[0].is_none() && left[1].is_some(), "ep-b has no left_tactile rows");
+        let bad_column = snapshot.take_columns(&TableName::Frames, &requests, &["nope"]).await;
+        assert!(
+            matches!(bad_column, Err(StoreError::UnknownColumn { .. })),
+            "{bad_column:?}"
+        );
+        let tracks = snapshot.arm_tracks(&b.episode.id).await.unwrap();
+        assert_eq!(tracks, b.frames.iter().map(|f| f.arms.clone()).collect::<Vec<_>>());
+
         let out_of_range = snapshot.take(&[(id("ep-a"), FrameIndex(12))], &[]).await;
         assert!(
             matches!(
