@@ -15,6 +15,36 @@ pub enum TransformError {
         time_s: f64,
         previous_s: f64,
     },
+
+    #[error("episode {episode}: {field}: expected {expected}, got {got}")]
+    EpisodeMismatch {
+        episode: String,
+        field: &'static str,
+        expected: String,
+        got: String,
+    },
+
+    #[error("{table} has no row for frame {frame} of episode {episode}")]
+    MissingRow { table: String, episode: String, frame: u32 },
+
+    #[error("{context}: {source}")]
+    Arrow {
+        context: String,
+        #[source]
+        source: Box<arrow::error::ArrowError>,
+    },
+
+    #[error("sampler worker failed: {0}")]
+    Worker(String),
+
+    #[error(transparent)]
+    Store(Box<touchline_store::StoreError>),
+}
+
+impl From<touchline_store::StoreError> for TransformError {
+    fn from(error: touchline_store::StoreError) -> Self {
+        TransformError::Store(Box::new(error))
+    }
 }
 
 pub type Result<T, E = TransformError> = std::result::Result<T, E>;

@@ -20,6 +20,7 @@ mod actions;
 mod calibration;
 mod error;
 mod noise;
+mod pairs;
 mod quality;
 mod resample;
 mod rotation;
@@ -32,6 +33,10 @@ pub use actions::{
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE};
 pub use error::{Result, TransformError};
 pub use noise::{DdpmSchedule, DrawKey, Stream, flow_interpolate, geometric, philox4x32};
+pub use pairs::{
+    EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample, plan_epoch,
+    shard_batches,
+};
 pub use quality::{
     GroupBy, GroupQuality, QualityConfig, aggregate, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc,
 };

@@ -50,6 +50,7 @@ pub enum Stream {
     Epsilon = 3,
     NegativeOffset = 4,
     Shuffle = 5,
+    Group = 6,
 }
 
 impl DrawKey {

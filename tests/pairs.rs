@@ -1,0 +1,426 @@
+//! Contrastive pair batches read from a real store: contents, determinism whatever the
+//! threads, sharding byte for byte, and the Arrow IPC wire format.
+
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::field_reassign_with_default
+)] // tests may fail loudly
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use futures::TryStreamExt;
+use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_store::arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
+use touchline_store::arrow::datatypes::{Float32Type, Int32Type, UInt8Type, UInt32Type, UInt64Type};
+use touchline_store::arrow::ipc::reader::StreamReader;
+use touchline_store::arrow::ipc::writer::StreamWriter;
+use touchline_store::{CollectionSystem, EpisodeId, Snapshot, Store, StreamName};
+use touchline_transforms::{
+    ChunkSpec, DdpmSchedule, EpisodeFilter, NoiseMode, NoiseSpec, PairSampler, PairSpec, TransformError, relative_chunk,
+};
+
+fn fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("ingest/tests/fixtures")
+        .join(rel)
+}
+
+fn runtime(threads: usize) -> tokio::runtime::Runtime {
+    if threads == 1 {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+    } else {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(threads)
+            .enable_all()
+            .build()
+            .unwrap()
+    }
+}
+
+/// A store with the TacUMI LeRobot v3 fixture (wrist camera, tactile images, force fields)
+/// and the SLAM-UMI replay buffer (two arms).
+fn store(dir: &Path) -> Store {
+    let store = Store::create_local(dir).unwrap();
+    runtime(2).block_on(async {
+        store.init().await.unwrap();
+        for source in [fixture("lerobot/v30"), fixture("slam_umi/dataset.zarr.zip")] {
+            ingest_path(&store, &source, None, &IngestConfig::default(), &NoProgress)
+                .await
+                .unwrap();
+        }
+    });
+    store
+}
+
+fn tacumi_spec() -> PairSpec {
+    PairSpec {
+        seed: 5,
+        chunk: ChunkSpec {
+            horizon: 4,
+            n_obs_steps: 2,
+            obs_stride: 2,
+            ..ChunkSpec::default()
+        },
+        episodes: EpisodeFilter {
+            systems: vec![CollectionSystem::TacUmi],
+            ..EpisodeFilter::default()
+        },
+        batch_size: 6,
+        group_size: 3,
+        min_dt: 2,
+        max_dt: 4,
+        noise: NoiseSpec {
+            fraction_end: 0.6,
+            ..NoiseSpec::default()
+        },
+        ..PairSpec::default()
+    }
+}
+
+fn ipc_bytes(batches: &[RecordBatch]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut writer = StreamWriter::try_new(&mut out, &batches[0].schema()).unwrap();
+    for batch in batches {
+        writer.write(batch).unwrap();
+    }
+    writer.finish().unwrap();
+    drop(writer);
+    out
+}
+
+async fn epoch(
+    snapshot: Snapshot,
+    spec: PairSpec,
+    epoch: u32,
+    rank: usize,
+    world: usize,
+    concurrency: usize,
+) -> Vec<RecordBatch> {
+    let sampler = Arc::new(PairSampler::new(snapshot, spec).await.unwrap());
+    let plan = Arc::new(sampler.plan(epoch).unwrap());
+    let batches = sampler.shard(&plan, rank, world).unwrap();
+    sampler.stream(plan, batches, concurrency).try_collect().await.unwrap()
+}
+
+fn list_values<'a>(batch: &'a RecordBatch, name: &str) -> &'a FixedSizeListArray {
+    batch
+        .column_by_name(name)
+        .unwrap_or_else(|| panic!("no {name}"))
+        .as_fixed_size_list()
+}
+
+#[test]
+fn a_batch_holds_what_the_spec_asks_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    let rt = runtime(2);
+    rt.block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        let spec = tacumi_spec();
+        let batches = epoch(snapshot.clone(), spec.clone(), 0, 0, 1, 2).await;
+        let rows: usize = batches.iter().map(RecordBatch::num_rows).sum();
+        assert_eq!(rows, 35, "every TacUMI frame is a positive once per epoch");
+        assert!(batches.iter().all(|b| b.num_rows() <= 6));
+
+        let schema = batches[0].schema();
+        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+        for expected in [
+            "sample_index",
+            "observation.state",
+            "observation.images.wrist_cam",
+            "observation.images.left_tactile",
+            "observation.force_fields",
+            "action",
+            "action_is_pad",
+            "noised_action",
+            "noise",
+            "noise_step",
+            "negative_action",
+        ] {
+            assert!(names.contains(&expected), "{expected} in {names:?}");
+        }
+        let shape = schema
+            .field_with_name("observation.images.wrist_cam")
+            .unwrap()
+            .metadata()
+            .get("shape")
+            .unwrap();
+        assert_eq!(shape, "[2,224,224,3]");
+        let described: serde_json::Value = serde_json::from_str(&schema.metadata()["touchline.pairs"]).unwrap();
+        assert_eq!(described["layout"]["action_dim"], 10);
+        assert_eq!(described["store_version"], snapshot.version());
+
+        let schedule = DdpmSchedule::squaredcos_cap_v2(100).unwrap();
+        let wrist = StreamName::new("wrist_cam").unwrap();
+        let mut noised_count = 0;
+        let mut noises = std::collections::HashSet::new();
+        let mut group_episode = std::collections::HashMap::new();
+        for batch in &batches {
+            let episode = batch.column_by_name("episode_id").unwrap().as_string::<i32>();
+            let frame = batch
+                .column_by_name("frame_index")
+                .unwrap()
+                .as_primitive::<UInt32Type>();
+            let group = batch
+                .column_by_name("group_index")
+                .unwrap()
+                .as_primitive::<UInt32Type>();
+            let steps = batch.column_by_name("noise_step").unwrap().as_primitive::<Int32Type>();
+            let dts = batch.column_by_name("negative_dt").unwrap().as_primitive::<Int32Type>();
+            for row in 0..batch.num_rows() {
+                let id = EpisodeId::new(episode.value(row)).unwrap();
+                let t = frame.value(row) as usize;
+                assert_eq!(
+                    group_episode.entry(group.value(row)).or_insert_with(|| id.clone()),
+                    &id,
+                    "a group holds one episode"
+                );
+                let frames = snapshot.frames(&id).await.unwrap();
+                let tracks: Vec<_> = frames.iter().map(|f| f.arms.clone()).collect();
+                let chunk = relative_chunk(&tracks, t, &spec.chunk).unwrap();
+                let action = list_values(batch, "action").value(row);
+                assert_eq!(action.as_primitive::<Float32Type>().values(), &chunk.values[..]);
+
+                let dt = dts.value(row);
+                assert!((2..=4).contains(&dt.unsigned_abs()), "|dt| = {dt}");
+                let shifted = relative_chunk(&tracks, (t as i64 + i64::from(dt)) as usize, &spec.chunk).unwrap();
+                let negative = list_values(batch, "negative_action").value(row);
+                assert_eq!(negative.as_primitive::<Float32Type>().values(), &shifted.values[..]);
+
+                // Observation window: frames t-2 and t (clamped to 0, padded), images of those frames.
+                let obs = list_values(batch, "observation.frame_index").value(row);
+                let obs = obs.as_primitive::<UInt32Type>();
+                assert_eq!(obs.value(1) as usize, t);
+                assert_eq!(obs.value(0) as usize, t.saturating_sub(2));
+                let media = snapshot.media(&wrist, &id).await.unwrap();
+                let pixels = list_values(batch, "observation.images.wrist_cam").value(row);
+                let pixels = pixels.as_primitive::<UInt8Type>().values();
+                assert_eq!(&pixels[224 * 224 * 3..], media[t].image.pixels());
+                let fields = list_values(batch, "observation.force_fields").value(row);
+                assert_eq!(
+                    &fields.as_primitive::<Float32Type>().values()[2100..],
+                    frames[t].force_fields[0].values()
+                );
+
+                let noised = list_values(batch, "noised_action").value(row);
+                let noised = noised.as_primitive::<Float32Type>().values();
+                if steps.is_valid(row) {
+                    noised_count += 1;
+                    let k = steps.value(row) as usize;
+                    assert!(k < 100);
+                    let noise = list_values(batch, "noise").value(row);
+                    let bits: Vec<u32> = noise
+                        .as_primitive::<Float32Type>()
+                        .values()
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect();
+                    assert!(noises.insert(bits), "every sample draws its own noise");
+                    let expected = schedule
+                        .add_noise(&chunk.values, noise.as_primitive::<Float32Type>().values(), k)
+                        .unwrap();
+                    for (a, b) in noised.iter().zip(&expected) {
+                        assert!((a - b).abs() <= 1e-6, "{a} vs {b}");
+                    }
+                } else {
+                    assert!(list_values(batch, "noise").is_null(row));
+                    assert_eq!(noised, &chunk.values[..]);
+                }
+            }
+        }
+        assert!(
+            (10..=32).contains(&noised_count),
+            "about 60% of 35 noised, got {noised_count}"
+        );
+
+        // Flow matching: x_t = (1 - t) A + t eps with t = (k + 1) / T.
+        let flow = PairSpec {
+            noise: NoiseSpec {
+                mode: NoiseMode::Flow,
+                fraction_end: 1.0,
+                ..NoiseSpec::default()
+            },
+            ..tacumi_spec()
+        };
+        let batch = &epoch(snapshot.clone(), flow, 0, 0, 1, 1).await[0];
+        let t = batch.column_by_name("flow_t").unwrap().as_primitive::<Float32Type>();
+        let k = batch.column_by_name("noise_step").unwrap().as_primitive::<Int32Type>();
+        for row in 0..batch.num_rows() {
+            assert!((t.value(row) - (k.value(row) + 1) as f32 / 100.0).abs() < 1e-7);
+            let a = list_values(batch, "action").value(row);
+            let e = list_values(batch, "noise").value(row);
+            let x = list_values(batch, "noised_action").value(row);
+            let (a, e, x) = (
+                a.as_primitive::<Float32Type>(),
+                e.as_primitive::<Float32Type>(),
+                x.as_primitive::<Float32Type>(),
+            );
+            for i in 0..a.len() {
+                let expected = (1.0 - t.value(row)) * a.value(i) + t.value(row) * e.value(i);
+                assert!((x.value(i) - expected).abs() < 1e-6);
+            }
+        }
+    });
+}
+
+#[test]
+fn the_same_request_gives_the_same_bytes_whatever_the_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    let spec = tacumi_spec();
+    let one = runtime(1).block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        ipc_bytes(&epoch(snapshot, spec.clone(), 2, 0, 1, 1).await)
+    });
+    let two = runtime(2).block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        ipc_bytes(&epoch(snapshot, spec.clone(), 2, 0, 1, 8).await)
+    });
+    assert_eq!(one, two);
+    let other_epoch = runtime(2).block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        ipc_bytes(&epoch(snapshot, spec.clone(), 3, 0, 1, 8).await)
+    });
+    assert_ne!(one, other_epoch, "another epoch is another draw");
+
+    // The wire format reads back as it was written.
+    let reader = StreamReader::try_new(std::io::Cursor::new(&one), None).unwrap();
+    let read: Vec<RecordBatch> = reader.map(Result::unwrap).collect();
+    assert_eq!(ipc_bytes(&read), one);
+}
+
+#[test]
+fn shards_of_every_world_size_are_the_epoch_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    let rt = runtime(2);
+    rt.block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        let spec = PairSpec {
+            batch_size: 4,
+            ..tacumi_spec()
+        };
+        let whole = epoch(snapshot.clone(), spec.clone(), 1, 0, 1, 2).await;
+        for world in 2..=3 {
+            let mut by_batch = Vec::new();
+            for rank in 0..world {
+                for (i, batch) in epoch(snapshot.clone(), spec.clone(), 1, rank, world, 2)
+                    .await
+                    .into_iter()
+                    .enumerate()
+                {
+                    by_batch.push((rank + i * world, batch));
+                }
+            }
+            by_batch.sort_by_key(|(b, _)| *b);
+            assert_eq!(by_batch.len(), whole.len(), "world {world}");
+            for ((b, batch), expected) in by_batch.iter().zip(&whole) {
+                assert_eq!(
+                    ipc_bytes(std::slice::from_ref(batch)),
+                    ipc_bytes(std::slice::from_ref(expected)),
+                    "batch {b}"
+                );
+            }
+            let indices: Vec<u64> = by_batch
+                .iter()
+                .flat_map(|(_, b)| {
+                    b.column_by_name("sample_index")
+                        .unwrap()
+                        .as_primitive::<UInt64Type>()
+                        .values()
+                        .to_vec()
+                })
+                .collect();
+            assert_eq!(indices, (0..35).collect::<Vec<u64>>());
+        }
+        // drop_last: only full batches, the same count on every rank.
+        let even = PairSpec {
+            drop_last: true,
+            ..spec.clone()
+        };
+        let counts: Vec<usize> =
+            futures::future::join_all((0..3).map(|rank| epoch(snapshot.clone(), even.clone(), 1, rank, 3, 1)))
+                .await
+                .iter()
+                .map(|b| {
+                    assert!(b.iter().all(|b| b.num_rows() == 4));
+                    b.len()
+                })
+                .collect();
+        assert_eq!(
+            counts,
+            vec![2, 2, 2],
+            "35 samples / 4 = 8 full batches, 6 of them even over 3 ranks"
+        );
+    });
+}
+
+#[test]
+fn episodes_that_do_not_share_a_layout_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    runtime(2).block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        let mixed = PairSpec {
+            episodes: EpisodeFilter::default(),
+            streams: vec![],
+            force_fields: false,
+            ..tacumi_spec()
+        };
+        let err = PairSampler::new(snapshot.clone(), mixed).await.unwrap_err();
+        match &err {
+            TransformError::EpisodeMismatch {
+                field: "arms", episode, ..
+            } => assert!(!episode.is_empty()),
+            other => panic!("{other:?}"),
+        }
+        let missing = PairSpec {
+            streams: vec![StreamName::new("right_tactile").unwrap()],
+            ..tacumi_spec()
+        };
+        let err = PairSampler::new(snapshot.clone(), missing).await.unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                TransformError::EpisodeMismatch {
+                    field: "media_streams",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        assert!(err.to_string().contains("right_tactile"), "{err}");
+        let none = PairSpec {
+            episodes: EpisodeFilter {
+                tasks: vec!["no such task".into()],
+                ..EpisodeFilter::default()
+            },
+            ..tacumi_spec()
+        };
+        let err = PairSampler::new(snapshot.clone(), none).await.unwrap_err();
+        assert!(
+            matches!(err, TransformError::InvalidInput { field: "episodes", .. }),
+            "{err:?}"
+        );
+
+        // Two-armed SLAM-UMI alone works: 20-value actions, two arms' state.
+        let slam = PairSpec {
+            episodes: EpisodeFilter {
+                systems: vec![CollectionSystem::SlamUmi],
+                ..EpisodeFilter::default()
+            },
+            ..tacumi_spec()
+        };
+        let sampler = PairSampler::new(snapshot.clone(), slam).await.unwrap();
+        assert_eq!(sampler.layout().action_dim, 20);
+        let plan = sampler.plan(0).unwrap();
+        let batch = sampler.batch(&plan, 0..plan.samples.len().min(3)).await.unwrap();
+        assert_eq!(batch.num_rows(), plan.samples.len().min(3));
+    });
+}

@@ -1,0 +1,1040 @@
+//! Contrastive pairs with noise augmentation: what CPM training consumes.
+//!
+//! A sample is an observation `O_t` (the `n_obs_steps` window of images, force fields and
+//! absolute state ending at frame `t`) and the relative action chunk `A_t` starting at `t`:
+//! the positive pair. Negatives come from the same episode at other time steps: a batch is
+//! made of *groups*, each holding `group_size` time steps of one episode spaced `g` frames
+//! apart (`g ~ U{min_dt..=max_dt}` per episode and epoch), so that every off-diagonal entry
+//! of a group's block of the InfoNCE matrix is a hard temporal negative `(O_{t+dt}, A_t)` or
+//! `(O_t, A_{t+dt})`; the rest of the batch gives the usual in-batch negatives. Each sample
+//! also carries one explicit `A_{t+dt}` with `|dt|` in `[min_dt, max_dt]`.
+//!
+//! Every random quantity is a pure function of (seed, epoch, global sample index) through
+//! Philox ([`DrawKey`]): a batch has the same bytes whatever the thread count or the world
+//! size, and the shards of the `world` ranks partition an epoch exactly.
+//!
+//! The planning half ([`plan_epoch`], [`shard_batches`]) is sans-IO; [`PairSampler`] reads
+//! the rows a batch needs from a [`Snapshot`] and assembles an Arrow [`RecordBatch`] in the
+//! schema of [`PairSampler::schema`] (documented in docs/FORMAT.md, "Pair batches").
+
+use std::collections::{BTreeSet, HashMap};
+use std::ops::Range;
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int32Array, ListArray, RecordBatch,
+    StringArray, UInt8Array, UInt32Array, UInt64Array,
+};
+use arrow::buffer::{BooleanBuffer, NullBuffer};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use futures::{Stream, StreamExt};
+use serde::{Deserialize, Serialize};
+use touchline_store::{
+    ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, FrameIndex, Snapshot, StreamName, TableName,
+    TrackingState,
+};
+
+use crate::actions::{ChunkSpec, absolute_state, observation_frames, relative_chunk};
+use crate::error::{Result, TransformError};
+use crate::noise::{DdpmSchedule, DrawKey, Stream as DrawStream, flow_interpolate, geometric};
+
+/// How actions are noised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseMode {
+    /// Clean actions only.
+    None,
+    /// DDPM: `A_k = sqrt(abar_k) A + sqrt(1 - abar_k) eps`, squaredcos_cap_v2 schedule.
+    Diffusion,
+    /// Flow matching (pi0: `t = 1` is noise): `x_t = (1 - t) A + t eps`, `t = (k + 1) / steps`.
+    Flow,
+}
+
+/// Noise augmentation of the action (the paper's "noise pretraining").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseSpec {
+    pub mode: NoiseMode,
+    /// Training steps T of the schedule (Diffusion Policy: 100).
+    pub steps: usize,
+    /// `k ~ Geometric(p)`, failures before success, clipped to `[0, steps - 1]` (DynaGuide: 0.05).
+    pub p: f64,
+    /// Fraction of samples noised at epoch 0.
+    pub fraction_start: f64,
+    /// Fraction reached after `ramp_epochs` epochs (DynaGuide ramps to 0.5).
+    pub fraction_end: f64,
+    /// Epochs of the linear ramp; 0 means `fraction_end` from the first epoch.
+    pub ramp_epochs: u32,
+}
+
+impl Default for NoiseSpec {
+    fn default() -> Self {
+        NoiseSpec {
+            mode: NoiseMode::Diffusion,
+            steps: 100,
+            p: 0.05,
+            fraction_start: 0.5,
+            fraction_end: 0.5,
+            ramp_epochs: 0,
+        }
+    }
+}
+
+impl NoiseSpec {
+    /// The fraction of samples noised in `epoch`.
+    pub fn fraction(&self, epoch: u32) -> f64 {
+        if self.ramp_epochs == 0 || epoch >= self.ramp_epochs {
+            return self.fraction_end;
+        }
+        let progress = f64::from(epoch) / f64::from(self.ramp_epochs);
+        self.fraction_start + (self.fraction_end - self.fraction_start) * progress
+    }
+
+    fn check(&self) -> Result<()> {
+        let fraction_ok = |f: f64| (0.0..=1.0).contains(&f);
+        if self.steps == 0 || !(self.p > 0.0 && self.p <= 1.0) {
+            return Err(invalid(
+                "noise",
+                "steps >= 1 and p in (0, 1]",
+                format!("steps {}, p {}", self.steps, self.p),
+            ));
+        }
+        if !fraction_ok(self.fraction_start) || !fraction_ok(self.fraction_end) {
+            return Err(invalid(
+                "noise fraction",
+                "fraction_start and fraction_end in [0, 1]",
+                format!("{} and {}", self.fraction_start, self.fraction_end),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Which episodes a sampler draws from.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EpisodeFilter {
+    /// Collection systems to include; empty: all.
+    pub systems: Vec<CollectionSystem>,
+    /// Tasks to include; empty: all.
+    pub tasks: Vec<String>,
+    /// Also sample episodes marked invalid (failed attempts, too short).
+    pub include_invalid: bool,
+}
+
+impl EpisodeFilter {
+    fn admits(&self, episode: &EpisodeRecord) -> bool {
+        (self.include_invalid || episode.valid)
+            && (self.systems.is_empty() || self.systems.contains(&episode.system))
+            && (self.tasks.is_empty() || self.tasks.contains(&episode.task))
+    }
+}
+
+/// Everything that defines the samples of an epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PairSpec {
+    pub seed: u64,
+    pub chunk: ChunkSpec,
+    pub episodes: EpisodeFilter,
+    /// Image streams of the observation; empty: every stream all selected episodes have.
+    pub streams: Vec<StreamName>,
+    /// Include the force fields of the observation frames.
+    pub force_fields: bool,
+    /// Square training resolution of images; `None`: the store's training copy as it is.
+    pub image_side: Option<u32>,
+    pub batch_size: usize,
+    /// Time steps of one episode per group (1: no grouping, in-batch negatives only).
+    pub group_size: usize,
+    /// Range of `|dt|` in frames for temporal negatives.
+    pub min_dt: usize,
+    pub max_dt: usize,
+    pub noise: NoiseSpec,
+    /// Drop the last partial batch and the batches that would give ranks unequal counts.
+    pub drop_last: bool,
+    /// Frames where an arm's tracking was lost are not used as `t`.
+    pub skip_lost: bool,
+}
+
+impl Default for PairSpec {
+    fn default() -> Self {
+        PairSpec {
+            seed: 0,
+            chunk: ChunkSpec::default(),
+            episodes: EpisodeFilter::default(),
+            streams: Vec::new(),
+            force_fields: true,
+            image_side: None,
+            batch_size: 64,
+            group_size: 8,
+            min_dt: 5,
+            max_dt: 30,
+            noise: NoiseSpec::default(),
+            drop_last: false,
+            skip_lost: true,
+        }
+    }
+}
+
+impl PairSpec {
+    pub fn check(&self) -> Result<()> {
+        self.chunk.check()?;
+        self.noise.check()?;
+        if self.batch_size == 0 || self.group_size == 0 {
+            return Err(invalid(
+                "pair spec",
+                "batch_size and group_size of at least 1",
+                format!("batch_size {}, group_size {}", self.batch_size, self.group_size),
+            ));
+        }
+        if self.min_dt == 0 || self.max_dt < self.min_dt {
+            return Err(invalid(
+                "pair spec dt",
+                "1 <= min_dt <= max_dt",
+                format!("min_dt {}, max_dt {}", self.min_dt, self.max_dt),
+            ));
+        }
+        if self.image_side == Some(0) {
+            return Err(invalid("image_side", "at least 1 pixel", "0"));
+        }
+        Ok(())
+    }
+}
+
+fn invalid(field: &'static str, expected: impl Into<String>, got: impl Into<String>) -> TransformError {
+    TransformError::InvalidInput {
+        field,
+        expected: expected.into(),
+        got: got.into(),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Planning (sans-IO)
+
+/// One sample of an epoch: frame `frame` of the `episode`-th selected episode (in id order),
+/// in group `group`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct PlannedSample {
+    pub episode: u32,
+    pub frame: u32,
+    pub group: u32,
+}
+
+/// The samples of one epoch, in order; the global sample index is the position.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpochPlan {
+    pub epoch: u32,
+    pub samples: Vec<PlannedSample>,
+}
+
+/// A uniform integer in `0..n` (n >= 1) from one draw.
+fn below(key: &DrawKey, stream: DrawStream, index: u32, n: usize) -> usize {
+    ((key.uniform(stream, index) * n as f64) as usize).min(n.saturating_sub(1))
+}
+
+/// Orders the anchors of an epoch into groups. `anchors[e]` are the usable frames of episode
+/// `e`, increasing. Per episode and epoch a spacing `g ~ U{min_dt..=max_dt}` (at most
+/// `len / group_size`, so a residue class holds a whole group) and a phase are drawn; the
+/// anchors are ordered by residue class modulo `g` (so consecutive ones are `g` frames apart),
+/// rotated by the phase, and cut into groups of `group_size`. Full groups are shuffled, then
+/// the shorter tail groups, shuffled, follow: with `batch_size` a multiple of `group_size`
+/// every batch but the last few holds whole groups. Every anchor is in exactly one group.
+pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<EpochPlan> {
+    spec.check()?;
+    let mut full: Vec<(u32, Vec<u32>)> = Vec::new();
+    let mut tails: Vec<(u32, Vec<u32>)> = Vec::new();
+    for (e, frames) in anchors.iter().enumerate() {
+        if frames.is_empty() {
+            continue;
+        }
+        let episode = e as u32;
+        let key = DrawKey {
+            seed: spec.seed,
+            epoch,
+            rank: 0,
+            sample: u64::from(episode),
+        };
+        let widest = (frames.len() / spec.group_size).max(1);
+        let span = spec.max_dt - spec.min_dt + 1;
+        let gap = (spec.min_dt + below(&key, DrawStream::Group, 0, span))
+            .min(widest)
+            .max(1);
+        let mut ordered: Vec<u32> = Vec::with_capacity(frames.len());
+        for residue in 0..gap {
+            ordered.extend(frames.iter().copied().filter(|f| *f as usize % gap == residue));
+        }
+        let phase = below(&key, DrawStream::Group, 1, ordered.len());
+        ordered.rotate_left(phase);
+        for chunk in ordered.chunks(spec.group_size) {
+            let group = (episode, chunk.to_vec());
+            if chunk.len() == spec.group_size {
+                full.push(group);
+            } else {
+                tails.push(group);
+            }
+        }
+    }
+    shuffle(&mut full, spec.seed, epoch, 0);
+    shuffle(&mut tails, spec.seed, epoch, 1);
+    let mut samples = Vec::with_capacity(anchors.iter().map(Vec::len).sum());
+    for (group, (episode, frames)) in full.into_iter().chain(tails).enumerate() {
+        samples.extend(frames.into_iter().map(|frame| PlannedSample {
+            episode,
+            frame,
+            group: group as u32,
+        }));
+    }
+    Ok(EpochPlan { epoch, samples })
+}
+
+/// Fisher-Yates with one Philox draw per position.
+fn shuffle<T>(items: &mut [T], seed: u64, epoch: u32, which: u32) {
+    for i in (1..items.len()).rev() {
+        let key = DrawKey {
+            seed,
+            epoch,
+            rank: which,
+            sample: i as u64,
+        };
+        let j = below(&key, DrawStream::Shuffle, 0, i + 1);
+        items.swap(i, j);
+    }
+}
+
+/// The sample ranges of the batches of `rank` out of `world`: batch `b` of the epoch goes to
+/// rank `b mod world`. Without `drop_last` the ranks' batches partition `0..samples` exactly
+/// (counts differ by at most one); with it, only full batches are served, the same number to
+/// every rank.
+pub fn shard_batches(
+    samples: usize,
+    batch_size: usize,
+    rank: usize,
+    world: usize,
+    drop_last: bool,
+) -> Result<Vec<Range<usize>>> {
+    if world == 0 || rank >= world || batch_size == 0 {
+        return Err(invalid(
+            "shard",
+            "rank < world_size, world_size >= 1, batch_size >= 1",
+            format!("rank {rank}, world_size {world}, batch_size {batch_size}"),
+        ));
+    }
+    let batches = if drop_last {
+        samples / batch_size / world * world
+    } else {
+        samples.div_ceil(batch_size)
+    };
+    Ok((rank..batches)
+        .step_by(world)
+        .map(|b| b * batch_size..((b + 1) * batch_size).min(samples))
+        .collect())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Assembly
+
+/// One selected episode, its arm tracks and the frames usable as `t`.
+#[derive(Debug)]
+struct EpisodeTrack {
+    id: EpisodeId,
+    tracks: Vec<Vec<ArmState>>,
+    anchors: Vec<u32>,
+}
+
+/// Shapes every selected episode shares.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct PairLayout {
+    pub arms: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub force_sensors: usize,
+    pub streams: Vec<StreamName>,
+    pub image_side: Option<u32>,
+}
+
+/// Draws contrastive pairs from one snapshot. Cheap to share (`Arc`) between tasks.
+#[derive(Debug)]
+pub struct PairSampler {
+    snapshot: Snapshot,
+    spec: PairSpec,
+    schedule: Option<DdpmSchedule>,
+    episodes: Vec<EpisodeTrack>,
+    layout: PairLayout,
+    schema: SchemaRef,
+}
+
+impl PairSampler {
+    /// Selects the episodes of `spec.episodes` (in id order) and reads their arm tracks.
+    /// All of them must share arms, force sensors and the chosen image streams.
+    pub async fn new(snapshot: Snapshot, spec: PairSpec) -> Result<Self> {
+        spec.check()?;
+        let mut selected: Vec<EpisodeRecord> = snapshot
+            .episodes()
+            .await?
+            .into_iter()
+            .filter(|e| spec.episodes.admits(e))
+            .collect();
+        selected.sort_by(|a, b| a.id.cmp(&b.id));
+        let Some(first) = selected.first() else {
+            return Err(invalid(
+                "episodes",
+                "at least one episode matching the filter",
+                format!("none in version {} for {:?}", snapshot.version(), spec.episodes),
+            ));
+        };
+        let streams = if spec.streams.is_empty() {
+            let mut common: BTreeSet<StreamName> = first.media_streams.iter().cloned().collect();
+            for e in &selected {
+                common.retain(|s| e.media_streams.contains(s));
+            }
+            common.into_iter().collect()
+        } else {
+            spec.streams.clone()
+        };
+        let force_sensors = if spec.force_fields {
+            first.force_sensors.len()
+        } else {
+            0
+        };
+        let arms = usize::from(first.arms);
+        for e in &selected {
+            let mismatch = |field: &'static str, expected: String, got: String| TransformError::EpisodeMismatch {
+                episode: e.id.to_string(),
+                field,
+                expected,
+                got,
+            };
+            if usize::from(e.arms) != arms {
+                return Err(mismatch("arms", arms.to_string(), e.arms.to_string()));
+            }
+            if spec.force_fields && e.force_sensors.len() != force_sensors {
+                return Err(mismatch(
+                    "force_sensors",
+                    format!("{force_sensors} sensors like {}", first.id),
+                    e.force_sensors.len().to_string(),
+                ));
+            }
+            if let Some(missing) = streams.iter().find(|s| !e.media_streams.contains(s)) {
+                return Err(mismatch(
+                    "media_streams",
+                    format!("a `{missing}` stream"),
+                    format!(
+                        "{:?}",
+                        e.media_streams.iter().map(StreamName::as_str).collect::<Vec<_>>()
+                    ),
+                ));
+            }
+        }
+        let mut episodes = Vec::with_capacity(selected.len());
+        for e in &selected {
+            let tracks = snapshot.arm_tracks(&e.id).await?;
+            if let Some(bad) = tracks.iter().position(|arms_at| arms_at.len() != arms) {
+                return Err(TransformError::EpisodeMismatch {
+                    episode: e.id.to_string(),
+                    field: "arms",
+                    expected: format!("{arms} per frame"),
+                    got: format!("{} at frame {bad}", tracks[bad].len()),
+                });
+            }
+            let anchors = (0..tracks.len() as u32)
+                .filter(|&t| !spec.skip_lost || tracks[t as usize].iter().all(|a| a.tracking != TrackingState::Lost))
+                .collect();
+            episodes.push(EpisodeTrack {
+                id: e.id.clone(),
+                tracks,
+                anchors,
+            });
+        }
+        let layout = PairLayout {
+            arms,
+            action_dim: spec.chunk.action_dim(arms),
+            state_dim: spec.chunk.action_dim(arms),
+            force_sensors,
+            streams,
+            image_side: spec.image_side,
+        };
+        let schedule = match spec.noise.mode {
+            NoiseMode::Diffusion => Some(DdpmSchedule::squaredcos_cap_v2(spec.noise.steps)?),
+            NoiseMode::None | NoiseMode::Flow => None,
+        };
+        let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
+        let schema = pair_schema(&spec, &layout, side, snapshot.version())?;
+        Ok(PairSampler {
+            snapshot,
+            spec,
+            schedule,
+            episodes,
+            layout,
+            schema,
+        })
+    }
+
+    pub fn spec(&self) -> &PairSpec {
+        &self.spec
+    }
+
+    pub fn layout(&self) -> &PairLayout {
+        &self.layout
+    }
+
+    /// The schema of every batch (the wire format of the batch endpoint).
+    pub fn schema(&self) -> SchemaRef {
+        self.schema.clone()
+    }
+
+    /// Ids of the selected episodes; `PlannedSample::episode` indexes this.
+    pub fn episode_ids(&self) -> Vec<EpisodeId> {
+        self.episodes.iter().map(|e| e.id.clone()).collect()
+    }
+
+    /// The samples of `epoch`.
+    pub fn plan(&self, epoch: u32) -> Result<EpochPlan> {
+        let anchors: Vec<Vec<u32>> = self.episodes.iter().map(|e| e.anchors.clone()).collect();
+        plan_epoch(&anchors, &self.spec, epoch)
+    }
+
+    /// The batches (sample ranges) of `rank` of `world` in `plan`.
+    pub fn shard(&self, plan: &EpochPlan, rank: usize, world: usize) -> Result<Vec<Range<usize>>> {
+        shard_batches(
+            plan.samples.len(),
+            self.spec.batch_size,
+            rank,
+            world,
+            self.spec.drop_last,
+        )
+    }
+
+    /// Assembles the samples `range` of `plan` into one batch.
+    pub async fn batch(&self, plan: &EpochPlan, range: Range<usize>) -> Result<RecordBatch> {
+        let Some(samples) = plan.samples.get(range.clone()) else {
+            return Err(invalid(
+                "batch range",
+                format!("within 0..{}", plan.samples.len()),
+                format!("{range:?}"),
+            ));
+        };
+        let spec = &self.spec;
+        let layout = &self.layout;
+        let n_obs = spec.chunk.n_obs_steps;
+        let horizon = spec.chunk.horizon;
+        let dim = layout.action_dim;
+        let n = samples.len();
+
+        let mut episode_ids = Vec::with_capacity(n);
+        let mut obs_index = Vec::with_capacity(n * n_obs);
+        let mut obs_pad = Vec::with_capacity(n * n_obs);
+        let mut requests = Vec::with_capacity(n * n_obs);
+        let mut state = Vec::with_capacity(n * n_obs * layout.state_dim);
+        let mut action = Vec::with_capacity(n * horizon * dim);
+        let mut action_pad = Vec::with_capacity(n * horizon);
+        let mut negative_dt = Vec::with_capacity(n);
+        let mut negative = Vec::with_capacity(n * horizon * dim);
+        for (k, planned) in samples.iter().enumerate() {
+            let episode = self.episodes.get(planned.episode as usize).ok_or_else(|| {
+                invalid(
+                    "planned episode",
+                    format!("< {}", self.episodes.len()),
+                    planned.episode.to_string(),
+                )
+            })?;
+            let t = planned.frame as usize;
+            episode_ids.push(episode.id.as_str());
+            for (frame, pad) in observation_frames(t, &spec.chunk) {
+                let arms = episode.tracks.get(frame).ok_or_else(|| {
+                    invalid(
+                        "planned frame",
+                        format!("< {} in {}", episode.tracks.len(), episode.id),
+                        frame.to_string(),
+                    )
+                })?;
+                obs_index.push(frame as u32);
+                obs_pad.push(pad);
+                requests.push((episode.id.clone(), FrameIndex(frame as u32)));
+                state.extend(absolute_state(arms, spec.chunk.rotation));
+            }
+            let chunk = relative_chunk(&episode.tracks, t, &spec.chunk)?;
+            action.extend_from_slice(&chunk.values);
+            action_pad.extend_from_slice(&chunk.is_pad);
+            let global = (range.start + k) as u64;
+            let (shifted, dt) = self.negative_frame(episode.tracks.len(), t, global, plan.epoch);
+            negative_dt.push(dt);
+            negative.extend(relative_chunk(&episode.tracks, shifted, &spec.chunk)?.values);
+        }
+
+        // Noise: one decision, one step and one eps per sample, shared by the sample's
+        // positive and its explicit negative so that the noise level is no cue.
+        let fraction = spec.noise.fraction(plan.epoch);
+        let per_sample = horizon * dim;
+        let mut noised = Vec::with_capacity(action.len());
+        let mut noised_negative = Vec::with_capacity(action.len());
+        let mut noise = Vec::with_capacity(action.len());
+        let mut noise_valid = Vec::with_capacity(n);
+        let mut noise_step = Vec::with_capacity(n);
+        let mut flow_t = Vec::with_capacity(n);
+        for k in 0..n {
+            let key = DrawKey {
+                seed: spec.seed,
+                epoch: plan.epoch,
+                rank: 0,
+                sample: (range.start + k) as u64,
+            };
+            let clean = &action[k * per_sample..(k + 1) * per_sample];
+            let clean_negative = &negative[k * per_sample..(k + 1) * per_sample];
+            let noised_here = spec.noise.mode != NoiseMode::None && key.uniform(DrawStream::NoiseOrNot, 0) < fraction;
+            if !noised_here {
+                noised.extend_from_slice(clean);
+                noised_negative.extend_from_slice(clean_negative);
+                noise.extend(std::iter::repeat_n(0.0f32, per_sample));
+                noise_valid.push(false);
+                noise_step.push(None);
+                flow_t.push(None);
+                continue;
+            }
+            let step = geometric(
+                key.uniform(DrawStream::NoiseStep, 0),
+                spec.noise.p,
+                spec.noise.steps - 1,
+            )?;
+            let eps = key.normals(DrawStream::Epsilon, per_sample);
+            match (&self.schedule, spec.noise.mode) {
+                (Some(schedule), NoiseMode::Diffusion) => {
+                    noised.extend(schedule.add_noise(clean, &eps, step)?);
+                    noised_negative.extend(schedule.add_noise(clean_negative, &eps, step)?);
+                    flow_t.push(None);
+                }
+                _ => {
+                    let t = (step + 1) as f64 / spec.noise.steps as f64;
+                    noised.extend(flow_interpolate(clean, &eps, t)?);
+                    noised_negative.extend(flow_interpolate(clean_negative, &eps, t)?);
+                    flow_t.push(Some(t as f32));
+                }
+            }
+            noise.extend_from_slice(&eps);
+            noise_valid.push(true);
+            noise_step.push(Some(step as i32));
+        }
+
+        let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
+        let mut columns: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values((range.start as u64)..(range.end as u64))),
+            Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.group))),
+            Arc::new(StringArray::from_iter_values(episode_ids)),
+            Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.frame))),
+            fixed_list(Arc::new(UInt32Array::from(obs_index)), n_obs, None)?,
+            fixed_list(Arc::new(BooleanArray::from(obs_pad)), n_obs, None)?,
+            fixed_list(Arc::new(Float32Array::from(state)), n_obs * layout.state_dim, None)?,
+        ];
+        for stream in &layout.streams {
+            let pixels = self.images(stream, &requests, side).await?;
+            columns.push(fixed_list(
+                Arc::new(UInt8Array::from(pixels)),
+                n_obs * image_len(side),
+                None,
+            )?);
+        }
+        if layout.force_sensors > 0 {
+            let fields = self.force_fields(&requests).await?;
+            columns.push(fixed_list(
+                Arc::new(Float32Array::from(fields)),
+                n_obs * layout.force_sensors * FORCE_FIELD_LEN,
+                None,
+            )?);
+        }
+        let noise_nulls = Some(NullBuffer::new(BooleanBuffer::from(noise_valid)));
+        columns.extend([
+            fixed_list(Arc::new(Float32Array::from(action)), per_sample, None)?,
+            fixed_list(Arc::new(BooleanArray::from(action_pad)), horizon, None)?,
+            fixed_list(Arc::new(Float32Array::from(noised)), per_sample, None)?,
+            fixed_list(Arc::new(Float32Array::from(noise)), per_sample, noise_nulls)?,
+            Arc::new(Int32Array::from(noise_step)) as ArrayRef,
+            Arc::new(Float32Array::from(flow_t)) as ArrayRef,
+            Arc::new(Int32Array::from(negative_dt)) as ArrayRef,
+            fixed_list(Arc::new(Float32Array::from(negative)), per_sample, None)?,
+            fixed_list(Arc::new(Float32Array::from(noised_negative)), per_sample, None)?,
+        ]);
+        RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| TransformError::Arrow {
+            context: "pair batch".into(),
+            source: Box::new(e),
+        })
+    }
+
+    /// `t + dt` with `|dt| ~ U{min_dt..=max_dt}` and a random sign; the other sign where
+    /// that one leaves the episode, the farthest frame where both do.
+    fn negative_frame(&self, frames: usize, t: usize, sample: u64, epoch: u32) -> (usize, i32) {
+        let key = DrawKey {
+            seed: self.spec.seed,
+            epoch,
+            rank: 0,
+            sample,
+        };
+        let span = self.spec.max_dt - self.spec.min_dt + 1;
+        let magnitude = self.spec.min_dt + below(&key, DrawStream::NegativeOffset, 0, span);
+        let forward_first = key.uniform(DrawStream::NegativeOffset, 1) < 0.5;
+        let forward = (t + magnitude < frames).then_some(t + magnitude);
+        let backward = t.checked_sub(magnitude);
+        let chosen = match (forward_first, forward, backward) {
+            (true, Some(f), _) | (false, Some(f), None) => f,
+            (_, _, Some(b)) => b,
+            (_, None, None) => {
+                // Both directions leave a short episode: the farthest frame is the hardest
+                // negative there is.
+                if t >= frames.saturating_sub(1) - t {
+                    0
+                } else {
+                    frames.saturating_sub(1)
+                }
+            }
+        };
+        (chosen, chosen as i32 - t as i32)
+    }
+
+    /// Pixels of `requests` in one stream at `side` x `side`, request order.
+    async fn images(&self, stream: &StreamName, requests: &[(EpisodeId, FrameIndex)], side: u32) -> Result<Vec<u8>> {
+        let rows = self
+            .snapshot
+            .take_columns(
+                &TableName::Media(stream.clone()),
+                requests,
+                &["height", "width", "pixels"],
+            )
+            .await?;
+        let mut out = Vec::with_capacity(requests.len() * image_len(side));
+        for (row, (episode, frame)) in rows.iter().zip(requests) {
+            let missing = || TransformError::MissingRow {
+                table: format!("media.{stream}"),
+                episode: episode.to_string(),
+                frame: frame.0,
+            };
+            let row = row.as_ref().ok_or_else(missing)?;
+            let height = column::<UInt32Array>(row, 0, "height")?.value(0);
+            let width = column::<UInt32Array>(row, 1, "width")?.value(0);
+            let pixels = column::<BinaryArray>(row, 2, "pixels")?.value(0);
+            if height == side && width == side {
+                out.extend_from_slice(pixels);
+            } else {
+                out.extend(resize(pixels, width, height, side).ok_or_else(|| {
+                    invalid(
+                        "media pixels",
+                        format!(
+                            "{height} x {width} x 3 bytes in media.{stream} of {episode} frame {}",
+                            frame.0
+                        ),
+                        format!("{} bytes", pixels.len()),
+                    )
+                })?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Force fields of `requests`, sensors concatenated, request order.
+    async fn force_fields(&self, requests: &[(EpisodeId, FrameIndex)]) -> Result<Vec<f32>> {
+        let rows = self
+            .snapshot
+            .take_columns(&TableName::Frames, requests, &["force_fields"])
+            .await?;
+        let per_frame = self.layout.force_sensors * FORCE_FIELD_LEN;
+        let mut out = Vec::with_capacity(requests.len() * per_frame);
+        for (row, (episode, frame)) in rows.iter().zip(requests) {
+            let row = row.as_ref().ok_or_else(|| TransformError::MissingRow {
+                table: "frames".into(),
+                episode: episode.to_string(),
+                frame: frame.0,
+            })?;
+            let list = column::<ListArray>(row, 0, "force_fields")?;
+            let fields = list.value(0);
+            let fixed = fields
+                .as_any()
+                .downcast_ref::<FixedSizeListArray>()
+                .ok_or_else(|| wrong_type("force_fields"))?;
+            let values = fixed.values();
+            let values = values
+                .as_any()
+                .downcast_ref::<Float32Array>()
+                .ok_or_else(|| wrong_type("force_fields"))?;
+            if values.len() != per_frame {
+                return Err(TransformError::EpisodeMismatch {
+                    episode: episode.to_string(),
+                    field: "force_fields",
+                    expected: format!("{} sensors at frame {}", self.layout.force_sensors, frame.0),
+                    got: format!("{}", values.len() / FORCE_FIELD_LEN),
+                });
+            }
+            out.extend_from_slice(values.values());
+        }
+        Ok(out)
+    }
+
+    /// Assembles `batches` of `plan` on the current tokio runtime, up to `concurrency` at a
+    /// time (each on its own task, so on as many worker threads as the runtime has); yields
+    /// them in order. The bytes do not depend on `concurrency` or the runtime's threads.
+    pub fn stream(
+        self: &Arc<Self>,
+        plan: Arc<EpochPlan>,
+        batches: Vec<Range<usize>>,
+        concurrency: usize,
+    ) -> impl Stream<Item = Result<RecordBatch>> + use<> {
+        let sampler = Arc::clone(self);
+        futures::stream::iter(batches)
+            .map(move |range| {
+                let sampler = Arc::clone(&sampler);
+                let plan = Arc::clone(&plan);
+                tokio::spawn(async move { sampler.batch(&plan, range).await })
+            })
+            .buffered(concurrency.max(1))
+            .map(|joined| {
+                joined
+                    .map_err(|e| TransformError::Worker(e.to_string()))
+                    .and_then(|r| r)
+            })
+    }
+}
+
+fn image_len(side: u32) -> usize {
+    side as usize * side as usize * 3
+}
+
+fn wrong_type(column: &'static str) -> TransformError {
+    invalid(column, "the store's column type", "another type")
+}
+
+fn column<'a, T: Array + 'static>(batch: &'a RecordBatch, index: usize, name: &'static str) -> Result<&'a T> {
+    batch
+        .columns()
+        .get(index)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .filter(|c| !c.is_empty())
+        .ok_or_else(|| wrong_type(name))
+}
+
+/// Bilinear (triangle filter) resize of an RGB image to `side` x `side`.
+fn resize(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
+    let image = image::RgbImage::from_raw(width, height, pixels.to_vec())?;
+    Some(image::imageops::resize(&image, side, side, image::imageops::FilterType::Triangle).into_raw())
+}
+
+fn fixed_list(values: ArrayRef, size: usize, nulls: Option<NullBuffer>) -> Result<ArrayRef> {
+    let field = Arc::new(Field::new("item", values.data_type().clone(), false));
+    let size = i32::try_from(size).map_err(|_| invalid("list size", "< 2^31", size.to_string()))?;
+    FixedSizeListArray::try_new(field, size, values, nulls)
+        .map(|a| Arc::new(a) as ArrayRef)
+        .map_err(|e| TransformError::Arrow {
+            context: "pair column".into(),
+            source: Box::new(e),
+        })
+}
+
+fn fixed_field(name: &str, item: DataType, shape: &[usize], nullable: bool) -> Field {
+    let len: usize = shape.iter().product();
+    Field::new(
+        name,
+        DataType::FixedSizeList(Arc::new(Field::new("item", item, false)), len as i32),
+        nullable,
+    )
+    .with_metadata(HashMap::from([(
+        "shape".to_string(),
+        serde_json::to_string(shape).unwrap_or_default(),
+    )]))
+}
+
+/// The schema of pair batches. Field metadata `shape` gives each fixed-size list's row-major
+/// shape; schema metadata `touchline.pairs` the spec, layout and store version as JSON.
+fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) -> Result<SchemaRef> {
+    let n_obs = spec.chunk.n_obs_steps;
+    let chunk = [spec.chunk.horizon, layout.action_dim];
+    let side = side as usize;
+    let mut fields = vec![
+        Field::new("sample_index", DataType::UInt64, false),
+        Field::new("group_index", DataType::UInt32, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("frame_index", DataType::UInt32, false),
+        fixed_field("observation.frame_index", DataType::UInt32, &[n_obs], false),
+        fixed_field("observation.is_pad", DataType::Boolean, &[n_obs], false),
+        fixed_field(
+            "observation.state",
+            DataType::Float32,
+            &[n_obs, layout.state_dim],
+            false,
+        ),
+    ];
+    for stream in &layout.streams {
+        fields.push(fixed_field(
+            &format!("observation.images.{stream}"),
+            DataType::UInt8,
+            &[n_obs, side, side, 3],
+            false,
+        ));
+    }
+    if layout.force_sensors > 0 {
+        fields.push(fixed_field(
+            "observation.force_fields",
+            DataType::Float32,
+            &[
+                n_obs,
+                layout.force_sensors,
+                touchline_store::FORCE_FIELD_ROWS,
+                touchline_store::FORCE_FIELD_COLS,
+                3,
+            ],
+            false,
+        ));
+    }
+    fields.extend([
+        fixed_field("action", DataType::Float32, &chunk, false),
+        fixed_field("action_is_pad", DataType::Boolean, &[spec.chunk.horizon], false),
+        fixed_field("noised_action", DataType::Float32, &chunk, false),
+        fixed_field("noise", DataType::Float32, &chunk, true),
+        Field::new("noise_step", DataType::Int32, true),
+        Field::new("flow_t", DataType::Float32, true),
+        Field::new("negative_dt", DataType::Int32, false),
+        fixed_field("negative_action", DataType::Float32, &chunk, false),
+        fixed_field("noised_negative_action", DataType::Float32, &chunk, false),
+    ]);
+    let description = serde_json::json!({
+        "spec": spec,
+        "layout": layout,
+        "store_version": version,
+    });
+    let metadata = HashMap::from([("touchline.pairs".to_string(), description.to_string())]);
+    Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use std::collections::BTreeMap;
+
+    fn spec(batch_size: usize, group_size: usize, min_dt: usize, max_dt: usize) -> PairSpec {
+        PairSpec {
+            seed: 11,
+            batch_size,
+            group_size,
+            min_dt,
+            max_dt,
+            ..PairSpec::default()
+        }
+    }
+
+    fn lengths_to_anchors(lengths: &[usize]) -> Vec<Vec<u32>> {
+        lengths.iter().map(|&l| (0..l as u32).collect()).collect()
+    }
+
+    #[test]
+    fn groups_hold_one_episode_spaced_by_a_constant_gap() {
+        let anchors = lengths_to_anchors(&[200, 150, 7]);
+        let plan = plan_epoch(&anchors, &spec(16, 4, 5, 9), 3).unwrap();
+        let mut groups: BTreeMap<u32, Vec<PlannedSample>> = BTreeMap::new();
+        for s in &plan.samples {
+            groups.entry(s.group).or_default().push(*s);
+        }
+        let mut full_seen_after_tail = false;
+        let mut tail_started = false;
+        for members in groups.values() {
+            assert!(
+                members.iter().all(|m| m.episode == members[0].episode),
+                "one episode per group"
+            );
+            if members.len() < 4 {
+                tail_started = true;
+            } else if tail_started {
+                full_seen_after_tail = true;
+            }
+            if members[0].episode < 2 {
+                // Within a residue run consecutive anchors are exactly g apart, g in 5..=9;
+                // a run may wrap to the next residue class once per episode.
+                let diffs: Vec<i64> = members
+                    .windows(2)
+                    .map(|w| i64::from(w[1].frame) - i64::from(w[0].frame))
+                    .collect();
+                let regular = diffs.iter().filter(|d| (5..=9).contains(*d)).count();
+                assert!(regular + 1 >= diffs.len(), "{diffs:?}");
+            }
+        }
+        assert!(!full_seen_after_tail, "tail groups come after every full group");
+        // A 7-frame episode with groups of 4: gap clamped to 7 / 4 = 1.
+        let short: Vec<u32> = plan
+            .samples
+            .iter()
+            .filter(|s| s.episode == 2)
+            .map(|s| s.frame)
+            .collect();
+        assert_eq!(short.len(), 7);
+    }
+
+    #[test]
+    fn bad_specs_and_shards_are_errors() {
+        assert!(plan_epoch(&[], &spec(0, 1, 1, 1), 0).is_err());
+        assert!(plan_epoch(&[], &spec(4, 1, 3, 2), 0).is_err());
+        assert!(matches!(
+            shard_batches(10, 4, 2, 2, false),
+            Err(TransformError::InvalidInput { field: "shard", .. })
+        ));
+        let mut noisy = spec(4, 1, 1, 1);
+        noisy.noise.fraction_end = 1.5;
+        assert!(noisy.check().is_err());
+    }
+
+    #[test]
+    fn the_noised_fraction_ramps_linearly() {
+        let noise = NoiseSpec {
+            fraction_start: 0.0,
+            fraction_end: 0.5,
+            ramp_epochs: 10,
+            ..NoiseSpec::default()
+        };
+        assert_eq!(noise.fraction(0), 0.0);
+        assert!((noise.fraction(4) - 0.2).abs() < 1e-12);
+        assert_eq!(noise.fraction(10), 0.5);
+        assert_eq!(noise.fraction(99), 0.5);
+    }
+
+    proptest! {
+        #[test]
+        fn every_anchor_is_planned_exactly_once_and_plans_are_pure(
+            lengths in proptest::collection::vec(0usize..120, 1..8),
+            group in 1usize..9,
+            min_dt in 1usize..6,
+            extra in 0usize..10,
+            epoch in 0u32..5,
+        ) {
+            let anchors = lengths_to_anchors(&lengths);
+            let s = spec(8, group, min_dt, min_dt + extra);
+            let plan = plan_epoch(&anchors, &s, epoch).unwrap();
+            prop_assert_eq!(&plan, &plan_epoch(&anchors, &s, epoch).unwrap());
+            let mut seen: Vec<(u32, u32)> = plan.samples.iter().map(|p| (p.episode, p.frame)).collect();
+            seen.sort_unstable();
+            let expected: Vec<(u32, u32)> = lengths
+                .iter()
+                .enumerate()
+                .flat_map(|(e, &l)| (0..l as u32).map(move |f| (e as u32, f)))
+                .collect();
+            prop_assert_eq!(seen, expected);
+        }
+
+        #[test]
+        fn shards_partition_an_epoch(samples in 0usize..500, batch in 1usize..40, world in 1usize..6) {
+            let mut covered = Vec::new();
+            for rank in 0..world {
+                for range in shard_batches(samples, batch, rank, world, false).unwrap() {
+                    prop_assert!(range.len() <= batch && !range.is_empty());
+                    covered.extend(range);
+                }
+            }
+            covered.sort_unstable();
+            prop_assert_eq!(covered, (0..samples).collect::<Vec<_>>());
+
+            let counts: Vec<usize> = (0..world)
+                .map(|rank| shard_batches(samples, batch, rank, world, true).unwrap().len())
+                .collect();
+            prop_assert!(counts.iter().all(|&c| c == counts[0]), "{:?}", counts);
+            prop_assert_eq!(counts[0], samples / batch / world);
+            for rank in 0..world {
+                for range in shard_batches(samples, batch, rank, world, true).unwrap() {
+                    prop_assert_eq!(range.len(), batch);
+                }
+            }
+        }
+    }
+}
