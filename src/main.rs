@@ -2,6 +2,7 @@
 
 mod config;
 mod ingest_cmd;
+mod pairs_cmd;
 mod quality_cmd;
 mod stats_cmd;
 mod store_cmd;
@@ -80,6 +81,8 @@ enum Command {
         #[arg(long)]
         version: Option<u64>,
     },
+    /// Draw contrastive pairs (one epoch, or one rank's shard) as Arrow IPC; prints samples/s and MB/s.
+    Pairs(pairs_cmd::PairsArgs),
     /// Normalisation statistics (min, max, mean, std, count, q01..q99) per feature, overall and per system.
     Stats,
     /// Serve the HTTP API and the dashboard over --store.
@@ -145,7 +148,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         json: cli.json,
         config,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    if let Command::Pairs(pairs_cmd::PairsArgs {
+        threads: Some(threads), ..
+    }) = &cli.command
+    {
+        builder.worker_threads((*threads).max(1));
+    }
+    let runtime = builder.enable_all().build()?;
     runtime.block_on(async move {
         match cli.command {
             Command::Store(command) => store_cmd::run(&context, command).await,
@@ -157,6 +167,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
             Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
             Command::Stats => stats_cmd::run(&context).await,
+            Command::Pairs(args) => pairs_cmd::run(&context, args).await,
             Command::Serve { listen } => {
                 let store = context.open_store()?;
                 store.latest_version().await?;

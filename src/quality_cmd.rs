@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use touchline_store::nalgebra::Vector3;
 use touchline_store::{CommitOutcome, EpisodeRecord, Store, TableName};
-use touchline_transforms::{GroupBy, GroupQuality, QualityConfig, aggregate, dtw_trajectory, episode_quality};
+use touchline_transforms::{GroupBy, GroupQuality, QualityConfig, aggregate, dtw_trajectory, episode_quality, par_map};
 
 use crate::Context;
 
@@ -18,16 +18,26 @@ pub async fn compute(
 ) -> anyhow::Result<(u64, Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>)> {
     let snapshot = store.snapshot(version).await?;
     let mut episodes = snapshot.episodes().await?;
+    // Poses only (no force fields or joints are decoded); the metrics then run on every core.
+    let mut tracks = Vec::with_capacity(episodes.len());
+    for episode in &episodes {
+        tracks.push(snapshot.arm_tracks(&episode.id).await?);
+    }
+    let jobs: Vec<(usize, &Vec<Vec<touchline_store::ArmState>>)> = tracks.iter().enumerate().collect();
+    let results = par_map(&jobs, |&(k, track)| {
+        let trajectory = dtw_trajectory(track, config.dtw_points);
+        let quality = match episodes[k].quality {
+            Some(_) => None,
+            None => Some(episode_quality(track, episodes[k].fps, config)),
+        };
+        (trajectory, quality)
+    });
     let mut trajectories = Vec::with_capacity(episodes.len());
     let mut computed = 0;
-    for episode in &mut episodes {
-        let frames = snapshot.frames(&episode.id).await?;
-        trajectories.push(dtw_trajectory(&frames, config.dtw_points));
-        if episode.quality.is_none() {
-            episode.quality = Some(
-                episode_quality(&frames, episode.fps, config)
-                    .map_err(|e| anyhow::anyhow!("episode {}: {e}", episode.id))?,
-            );
+    for (episode, (trajectory, quality)) in episodes.iter_mut().zip(results) {
+        trajectories.push(trajectory);
+        if let Some(quality) = quality {
+            episode.quality = Some(quality.map_err(|e| anyhow::anyhow!("episode {}: {e}", episode.id))?);
             computed += 1;
         }
     }

@@ -424,3 +424,67 @@ fn episodes_that_do_not_share_a_layout_are_refused_by_name() {
         assert_eq!(batch.num_rows(), plan.samples.len().min(3));
     });
 }
+
+#[test]
+fn the_spec_example_in_the_format_doc_parses_to_the_defaults() {
+    let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/FORMAT.md")).unwrap();
+    let section = &doc[doc.find("The spec (`PairSpec`").unwrap()..];
+    let start = section.find("```json").unwrap() + "```json".len();
+    let end = start + section[start..].find("```").unwrap();
+    let parsed: PairSpec = serde_json::from_str(&section[start..end]).unwrap();
+    let mut expected = PairSpec::default();
+    expected.episodes.systems = vec![CollectionSystem::TacUmi];
+    assert_eq!(parsed, expected);
+    let typo = serde_json::from_str::<PairSpec>(r#"{"batchsize": 3}"#).unwrap_err();
+    assert!(typo.to_string().contains("batchsize"), "{typo}");
+}
+
+#[test]
+fn the_pairs_command_writes_an_arrow_stream_and_reports_throughput() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    store(&store_dir);
+    let spec_path = dir.path().join("spec.json");
+    std::fs::write(&spec_path, serde_json::to_string(&tacumi_spec()).unwrap()).unwrap();
+    let out_path = dir.path().join("epoch.arrows");
+    let run = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_touchline"))
+            .arg("--store")
+            .arg(&store_dir)
+            .args(["--json", "pairs", "--spec"])
+            .arg(&spec_path)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[
+        "--threads",
+        "2",
+        "--rank",
+        "1",
+        "--world-size",
+        "2",
+        "--out",
+        out_path.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["epoch_samples"], 35);
+    assert_eq!(report["batches"], 3, "6 batches of 6, every other one");
+    assert_eq!(report["threads"], 2);
+    assert!(report["samples_per_s"].as_f64().unwrap() > 0.0);
+    let reader = StreamReader::try_new(std::fs::File::open(&out_path).unwrap(), None).unwrap();
+    let batches: Vec<RecordBatch> = reader.map(Result::unwrap).collect();
+    let rows: usize = batches.iter().map(RecordBatch::num_rows).sum();
+    assert_eq!(rows as u64, report["samples"].as_u64().unwrap());
+    let first = batches[0]
+        .column_by_name("sample_index")
+        .unwrap()
+        .as_primitive::<UInt64Type>();
+    assert_eq!(first.value(0), 6, "rank 1 starts with batch 1");
+
+    let bad = run(&["--rank", "2", "--world-size", "2"]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("rank 2, world_size 2"), "{stderr}");
+}

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use touchline_store::{ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord, TrackingState};
-use touchline_transforms::{GroupBy, QualityConfig, aggregate, dtw_trajectory, episode_quality};
+use touchline_transforms::{GroupBy, QualityConfig, aggregate, dtw_trajectory, episode_quality, par_map_on};
 
 fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
     let id = EpisodeId::new(format!("ep-{e}")).unwrap();
@@ -71,27 +71,42 @@ fn main() {
     if std::env::args().any(|a| a == "--list") {
         return;
     }
-    let data: Vec<(EpisodeRecord, Vec<FrameRecord>)> = (0..1000).map(episode).collect();
+    let data: Vec<(EpisodeRecord, Vec<Vec<ArmState>>)> = (0..1000)
+        .map(|e| {
+            let (record, frames) = episode(e);
+            (record, frames.into_iter().map(|f| f.arms).collect())
+        })
+        .collect();
     let config = QualityConfig::default();
-    for run in 0..3 {
-        let started = Instant::now();
-        let mut episodes = Vec::with_capacity(data.len());
-        let mut trajectories = Vec::with_capacity(data.len());
-        for (record, frames) in &data {
-            let mut record = record.clone();
-            record.quality = Some(episode_quality(frames, record.fps, &config).unwrap());
-            trajectories.push(dtw_trajectory(frames, config.dtw_points));
-            episodes.push(record);
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    for threads in [1, cores] {
+        for run in 0..3 {
+            let started = Instant::now();
+            let results = par_map_on(&data, threads, |(record, tracks)| {
+                (
+                    episode_quality(tracks, record.fps, &config).unwrap(),
+                    dtw_trajectory(tracks, config.dtw_points),
+                )
+            });
+            let mut episodes = Vec::with_capacity(data.len());
+            let mut trajectories = Vec::with_capacity(data.len());
+            for ((record, _), (quality, trajectory)) in data.iter().zip(results) {
+                let mut record = record.clone();
+                record.quality = Some(quality);
+                episodes.push(record);
+                trajectories.push(trajectory);
+            }
+            let per_episode = started.elapsed();
+            // aggregate's DTW pairs use every core (par_map); per-episode metrics use `threads`.
+            let rows = aggregate(&episodes, &trajectories, GroupBy::SystemAndTask).unwrap();
+            let total = started.elapsed();
+            println!(
+                "run {run}, per-episode metrics on {threads} thread(s): 1000 episodes x 1000 frames: per-episode {:.3} s, groups + DTW consistency {:.3} s, total {:.3} s ({} groups)",
+                per_episode.as_secs_f64(),
+                (total - per_episode).as_secs_f64(),
+                total.as_secs_f64(),
+                rows.len()
+            );
         }
-        let per_episode = started.elapsed();
-        let rows = aggregate(&episodes, &trajectories, GroupBy::SystemAndTask).unwrap();
-        let total = started.elapsed();
-        println!(
-            "run {run}: 1000 episodes x 1000 frames: per-episode metrics {:.3} s, groups + DTW consistency {:.3} s, total {:.3} s ({} groups)",
-            per_episode.as_secs_f64(),
-            (total - per_episode).as_secs_f64(),
-            total.as_secs_f64(),
-            rows.len()
-        );
     }
 }

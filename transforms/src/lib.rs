@@ -21,6 +21,7 @@ mod calibration;
 mod error;
 mod noise;
 mod pairs;
+mod parallel;
 mod quality;
 mod resample;
 mod rotation;
@@ -37,6 +38,7 @@ pub use pairs::{
     EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample, plan_epoch,
     shard_batches,
 };
+pub use parallel::{par_map, par_map_on};
 pub use quality::{
     GroupBy, GroupQuality, QualityConfig, aggregate, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc,
 };

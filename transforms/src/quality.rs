@@ -8,9 +8,10 @@ use polars::prelude::*;
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 use serde::{Deserialize, Serialize};
-use touchline_store::{EpisodeQuality, EpisodeRecord, FrameRecord, TrackingState};
+use touchline_store::{ArmState, EpisodeQuality, EpisodeRecord, TrackingState};
 
 use crate::error::{Result, TransformError};
+use crate::parallel::par_map;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -77,13 +78,16 @@ fn median(values: &mut [f64]) -> f64 {
 /// Frames flagged by a Hampel filter on any position axis.
 fn hampel_outliers(points: &[Vector3<f64>], config: &QualityConfig) -> u32 {
     let h = config.hampel_half_window;
+    let (mut window, mut deviations) = (Vec::with_capacity(2 * h + 1), Vec::with_capacity(2 * h + 1));
     let mut count = 0;
     for i in 0..points.len() {
         let (a, b) = (i.saturating_sub(h), (i + h + 1).min(points.len()));
         let flagged = (0..3).any(|axis| {
-            let mut window: Vec<f64> = points[a..b].iter().map(|p| p[axis]).collect();
+            window.clear();
+            window.extend(points[a..b].iter().map(|p| p[axis]));
             let m = median(&mut window);
-            let mut deviations: Vec<f64> = window.iter().map(|v| (v - m).abs()).collect();
+            deviations.clear();
+            deviations.extend(window.iter().map(|v| (v - m).abs()));
             let mad = median(&mut deviations);
             let deviation = (points[i][axis] - m).abs();
             deviation > config.hampel_floor_m && deviation > config.hampel_sigmas * 1.4826 * mad
@@ -93,8 +97,14 @@ fn hampel_outliers(points: &[Vector3<f64>], config: &QualityConfig) -> u32 {
     count
 }
 
+thread_local! {
+    // Plans (twiddle tables) are reused across episodes of the same padded length.
+    static FFT_PLANNER: std::cell::RefCell<FftPlanner<f64>> = std::cell::RefCell::new(FftPlanner::new());
+}
+
 /// Spectral arc length (Balasubramanian et al. 2015) of a speed profile: more negative is
-/// less smooth. Cut-off 10 Hz, amplitude threshold 0.05, zero-padded 4 times.
+/// less smooth. Cut-off 10 Hz, amplitude threshold 0.05, padding level 4 as the reference
+/// code (FFT length `2^(ceil(log2 n) + 4)`).
 pub fn sparc(speed: &[f64], fps: f64) -> f64 {
     if speed.len() < 4 || speed.iter().all(|v| *v == 0.0) {
         return 0.0;
@@ -102,7 +112,8 @@ pub fn sparc(speed: &[f64], fps: f64) -> f64 {
     let n = (speed.len().next_power_of_two()) << 4;
     let mut buffer: Vec<Complex<f64>> = speed.iter().map(|v| Complex::new(*v, 0.0)).collect();
     buffer.resize(n, Complex::new(0.0, 0.0));
-    FftPlanner::new().plan_fft_forward(n).process(&mut buffer);
+    let fft = FFT_PLANNER.with(|planner| planner.borrow_mut().plan_fft_forward(n));
+    fft.process(&mut buffer);
     let magnitudes: Vec<f64> = buffer[..n / 2].iter().map(|c| c.norm()).collect();
     let peak = magnitudes.iter().copied().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
     let df = fps / n as f64;
@@ -123,7 +134,7 @@ pub fn sparc(speed: &[f64], fps: f64) -> f64 {
 
 /// The metrics of one episode from its frames (the first arm's trajectory; tracking counts
 /// a frame as lost/interpolated when any arm is).
-pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig) -> Result<EpisodeQuality> {
+pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfig) -> Result<EpisodeQuality> {
     if frames.is_empty() || fps.is_nan() || fps <= 0.0 {
         return Err(TransformError::InvalidInput {
             field: "episode",
@@ -132,9 +143,8 @@ pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig)
         });
     }
     let dt = 1.0 / fps;
-    let worst = |f: &FrameRecord| {
-        f.arms
-            .iter()
+    let worst = |f: &Vec<ArmState>| {
+        f.iter()
             .map(|a| a.tracking)
             .max_by_key(|t| t.code())
             .unwrap_or(TrackingState::Ok)
@@ -151,12 +161,7 @@ pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig)
     }
     let raw: Vec<Vector3<f64>> = frames
         .iter()
-        .map(|f| {
-            f.arms
-                .first()
-                .map(|a| a.base_from_ee.translation.vector)
-                .unwrap_or_default()
-        })
+        .map(|f| f.first().map(|a| a.base_from_ee.translation.vector).unwrap_or_default())
         .collect();
     let half = ((config.smoothing_s * fps / 2.0).round() as usize).max(1);
     let smooth = moving_average(&raw, half);
@@ -178,7 +183,7 @@ pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig)
     // Turning a lock in place is motion too: idle needs both speeds low.
     let rotations: Vec<_> = frames
         .iter()
-        .map(|f| f.arms.first().map(|a| a.base_from_ee.rotation).unwrap_or_default())
+        .map(|f| f.first().map(|a| a.base_from_ee.rotation).unwrap_or_default())
         .collect();
     let angular: Vec<f64> = (0..speed.len())
         .map(|i| {
@@ -199,12 +204,14 @@ pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig)
     };
     let widths: Vec<f64> = frames
         .iter()
-        .map(|f| f.arms.first().map_or(0.0, |a| f64::from(a.gripper_width)))
+        .map(|f| f.first().map_or(0.0, |a| f64::from(a.gripper_width)))
         .collect();
+    let mut window = Vec::with_capacity(5);
     let residuals: Vec<f64> = (0..widths.len())
         .map(|i| {
             let (a, b) = (i.saturating_sub(2), (i + 3).min(widths.len()));
-            let mut window = widths[a..b].to_vec();
+            window.clear();
+            window.extend_from_slice(&widths[a..b]);
             widths[i] - median(&mut window)
         })
         .collect();
@@ -224,7 +231,7 @@ pub fn episode_quality(frames: &[FrameRecord], fps: f64, config: &QualityConfig)
 }
 
 /// A trajectory reduced for cross-demo comparison: `points` positions evenly spaced in time.
-pub fn dtw_trajectory(frames: &[FrameRecord], points: usize) -> Vec<Vector3<f64>> {
+pub fn dtw_trajectory(frames: &[Vec<ArmState>], points: usize) -> Vec<Vector3<f64>> {
     if frames.is_empty() {
         return Vec::new();
     }
@@ -233,7 +240,6 @@ pub fn dtw_trajectory(frames: &[FrameRecord], points: usize) -> Vec<Vector3<f64>
         .map(|i| {
             let k = i * (frames.len() - 1) / (n - 1).max(1);
             frames[k]
-                .arms
                 .first()
                 .map(|a| a.base_from_ee.translation.vector)
                 .unwrap_or_default()
@@ -249,22 +255,36 @@ pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
     }
     let (n, m) = (a.len(), b.len());
     let band = (n.max(m) / 10).max(n.abs_diff(m)).max(1);
+    // Two rows, reused: only the band of each row is written, the rest stays infinite.
     let mut previous = vec![(f64::INFINITY, 0usize); m + 1];
+    let mut current = vec![(f64::INFINITY, 0usize); m + 1];
     previous[0] = (0.0, 0);
+    // The band each buffer holds from its last use; everything else is infinite.
+    let (mut previous_band, mut current_band) = (0..0, 0..0);
     for (i, pa) in a.iter().enumerate() {
-        let mut current = vec![(f64::INFINITY, 0usize); m + 1];
+        for cell in &mut current[current_band.clone()] {
+            *cell = (f64::INFINITY, 0);
+        }
         // Row i covers the columns near the diagonal i * m / n.
         let centre = (i + 1) * m / n;
         let (lo, hi) = (centre.saturating_sub(band).max(1), (centre + band).min(m));
         for j in lo..=hi {
             let cost = (pa - b[j - 1]).norm();
-            let best = [previous[j], current[j - 1], previous[j - 1]]
-                .into_iter()
-                .min_by(|x, y| x.0.total_cmp(&y.0))
-                .unwrap_or((f64::INFINITY, 0));
+            let (up, left, diagonal) = (previous[j], current[j - 1], previous[j - 1]);
+            let mut best = diagonal;
+            if up.0 < best.0 {
+                best = up;
+            }
+            if left.0 < best.0 {
+                best = left;
+            }
             current[j] = (best.0 + cost, best.1 + 1);
         }
-        previous = current;
+        if i == 0 {
+            previous[0] = (f64::INFINITY, 0);
+        }
+        std::mem::swap(&mut previous, &mut current);
+        current_band = std::mem::replace(&mut previous_band, lo..hi + 1);
     }
     let (total, steps) = previous[m];
     total / steps.max(1) as f64
@@ -277,13 +297,12 @@ pub fn consistency(trajectories: &[Vec<Vector3<f64>>], path_lengths: &[f64]) -> 
         return None;
     }
     let n = trajectories.len();
+    let pairs: Vec<(usize, usize)> = (0..n).flat_map(|i| ((i + 1)..n).map(move |j| (i, j))).collect();
+    let distances = par_map(&pairs, |&(i, j)| dtw_distance(&trajectories[i], &trajectories[j]));
     let mut distance = vec![0.0; n * n];
-    for i in 0..n {
-        for j in (i + 1)..n {
-            let d = dtw_distance(&trajectories[i], &trajectories[j]);
-            distance[i * n + j] = d;
-            distance[j * n + i] = d;
-        }
+    for (&(i, j), d) in pairs.iter().zip(distances) {
+        distance[i * n + j] = d;
+        distance[j * n + i] = d;
     }
     let medoid = (0..n).min_by(|&x, &y| {
         distance[x * n..(x + 1) * n]
@@ -480,29 +499,56 @@ pub fn aggregate(
 mod tests {
     use super::*;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-    use touchline_store::{ArmState, EpisodeId, FrameIndex};
 
-    fn frames(positions: &[[f64; 3]], tracking: impl Fn(usize) -> TrackingState) -> Vec<FrameRecord> {
+    fn frames(positions: &[[f64; 3]], tracking: impl Fn(usize) -> TrackingState) -> Vec<Vec<ArmState>> {
         positions
             .iter()
             .enumerate()
-            .map(|(k, p)| FrameRecord {
-                episode: EpisodeId::new("e").unwrap(),
-                index: FrameIndex(k as u32),
-                timestamp_s: k as f64 / 30.0,
-                arms: vec![
+            .map(|(k, p)| {
+                vec![
                     ArmState::new(
                         Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::identity()),
                         0.05,
                         tracking(k),
                     )
                     .unwrap(),
-                ],
-                joint_positions: None,
-                force_fields: vec![],
-                wrench: vec![],
+                ]
             })
             .collect()
+    }
+
+    /// The textbook banded DTW, one fresh row per step: what the buffered version must equal.
+    fn dtw_reference(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
+        let (n, m) = (a.len(), b.len());
+        let band = (n.max(m) / 10).max(n.abs_diff(m)).max(1);
+        let mut previous = vec![(f64::INFINITY, 0usize); m + 1];
+        previous[0] = (0.0, 0);
+        for (i, pa) in a.iter().enumerate() {
+            let mut current = vec![(f64::INFINITY, 0usize); m + 1];
+            let centre = (i + 1) * m / n;
+            for j in centre.saturating_sub(band).max(1)..=(centre + band).min(m) {
+                let best = [previous[j - 1], previous[j], current[j - 1]]
+                    .into_iter()
+                    .min_by(|x, y| x.0.total_cmp(&y.0))
+                    .unwrap();
+                current[j] = (best.0 + (pa - b[j - 1]).norm(), best.1 + 1);
+            }
+            previous = current;
+        }
+        previous[m].0 / previous[m].1.max(1) as f64
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn buffered_dtw_equals_the_textbook_recursion(
+            a in proptest::collection::vec(proptest::array::uniform3(-1.0f64..1.0), 1..60),
+            b in proptest::collection::vec(proptest::array::uniform3(-1.0f64..1.0), 1..60),
+        ) {
+            let a: Vec<Vector3<f64>> = a.into_iter().map(Vector3::from).collect();
+            let b: Vec<Vector3<f64>> = b.into_iter().map(Vector3::from).collect();
+            let (fast, slow) = (dtw_distance(&a, &b), dtw_reference(&a, &b));
+            proptest::prop_assert!(fast == slow || (fast - slow).abs() < 1e-12, "{} vs {}", fast, slow);
+        }
     }
 
     #[test]

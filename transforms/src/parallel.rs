@@ -1,0 +1,44 @@
+//! Data parallelism over the machine's cores with scoped threads: results come back in input
+//! order, so the output never depends on the number of threads.
+
+/// `f` over every item, on up to `available_parallelism` threads, in order.
+pub fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism().map_or(1, usize::from);
+    par_map_on(items, threads, f)
+}
+
+/// [`par_map`] on exactly `threads` threads (at least one).
+pub fn par_map_on<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = threads.clamp(1, items.len().max(1));
+    if threads == 1 {
+        return items.iter().map(f).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = items
+            .chunks(chunk)
+            .map(|part| scope.spawn(move || part.iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        // A worker only panics if `f` does; re-raise it here rather than lose results.
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn results_keep_input_order_on_any_thread_count() {
+        let items: Vec<u64> = (0..1001).collect();
+        let expected: Vec<u64> = items.iter().map(|x| x * x).collect();
+        for threads in [1, 2, 3, 8, 2000] {
+            assert_eq!(par_map_on(&items, threads, |x| x * x), expected, "{threads} threads");
+        }
+        assert!(par_map_on(&[] as &[u8], 4, |x| *x).is_empty());
+    }
+}
