@@ -1,12 +1,14 @@
 //! Transforms against vectors written by their reference implementations
-//! (fixtures/generate.py: diffusers, torch, scipy).
+//! (fixtures/generate.py: diffusers, torch, scipy; fixtures/generate_umi.py: UMI's pose code).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
 use serde_json::Value;
-use touchline_store::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use touchline_store::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use touchline_store::{ArmState, TrackingState};
 use touchline_transforms::{
-    DdpmSchedule, DrawKey, Rot6dConvention, Stream, geometric, relative_pose, rot6d_from_rotation,
+    ChunkSpec, DdpmSchedule, DrawKey, Rot6dConvention, RotationOut, Stream, absolute_pose, geometric, relative_chunk,
+    relative_pose, rot6d_from_rotation, rotation_from_rot6d,
 };
 
 fn fixture(name: &str) -> Value {
@@ -119,6 +121,75 @@ fn relative_poses_and_both_rot6d_conventions_match_scipy() {
         ] {
             for (a, b) in rot6d_from_rotation(&r, convention).iter().zip(floats(&case[key])) {
                 assert!((a - b).abs() < 1e-9, "{key}: {a} vs {b}");
+            }
+        }
+    }
+}
+
+/// UMI's 6-D pose: position and rotation vector.
+fn umi_pose(v: &[f64]) -> Isometry3<f64> {
+    Isometry3::new(Vector3::new(v[0], v[1], v[2]), Vector3::new(v[3], v[4], v[5]))
+}
+
+#[test]
+fn relative_actions_match_umis_own_pose_code() {
+    let cases = fixture("umi_poses.json");
+    assert!(cases.as_array().unwrap().len() >= 10);
+    for case in cases.as_array().unwrap() {
+        let base = umi_pose(&floats(&case["base_pose"]));
+        let frames: Vec<Vec<ArmState>> = case["chunk_poses"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| vec![ArmState::new(umi_pose(&floats(p)), 0.05, TrackingState::Ok).unwrap()])
+            .collect();
+        // The chunk relative to the observation pose, as UMI's training transform computes it.
+        let mut with_base = vec![vec![ArmState::new(base, 0.05, TrackingState::Ok).unwrap()]];
+        with_base.extend(frames.iter().cloned());
+        for (convention, key) in [
+            (Rot6dConvention::Rows, "relative_pose10d_rows"),
+            (Rot6dConvention::Columns, "relative_rot6d_columns"),
+        ] {
+            let spec = ChunkSpec {
+                horizon: 5,
+                rotation: RotationOut::Rot6d(convention),
+                ..ChunkSpec::default()
+            };
+            let chunk = relative_chunk(&with_base, 0, &spec).unwrap();
+            for (i, expected) in case[key].as_array().unwrap().iter().enumerate() {
+                let expected = floats(expected);
+                let step = chunk.step(i + 1);
+                let (ours, theirs) = match convention {
+                    Rot6dConvention::Rows => (&step[..9], &expected[..]),
+                    Rot6dConvention::Columns => (&step[3..9], &expected[..]),
+                };
+                for (a, b) in ours.iter().zip(theirs) {
+                    // f32 action vectors: the reference is f64.
+                    assert!((f64::from(*a) - b).abs() < 1e-6, "{key} step {i}: {a} vs {b}");
+                }
+            }
+        }
+        // Back to absolute (UMI's eval transform, backward=True).
+        for (k, expected) in case["absolute_back_mat"].as_array().unwrap().iter().enumerate() {
+            let rel = relative_pose(&base, &frames[k][0].base_from_ee);
+            let back = absolute_pose(&base, &rel).to_homogeneous();
+            for (r, row) in expected.as_array().unwrap().iter().enumerate() {
+                for (c, v) in floats(row).iter().enumerate() {
+                    assert!((back[(r, c)] - v).abs() < 1e-9);
+                }
+            }
+        }
+        // Gram-Schmidt of unnormalised 6-D vectors (UMI's rot6d_to_mat), both conventions.
+        let d6: [f64; 6] = floats(&case["d6"]).try_into().unwrap();
+        for (convention, key) in [
+            (Rot6dConvention::Rows, "rot6d_to_mat_rows"),
+            (Rot6dConvention::Columns, "rot6d_to_mat_columns"),
+        ] {
+            let ours = rotation_from_rot6d(d6, convention).unwrap();
+            for (r, row) in case[key].as_array().unwrap().iter().enumerate() {
+                for (c, v) in floats(row).iter().enumerate() {
+                    assert!((ours[(r, c)] - v).abs() < 1e-9, "{key}");
+                }
             }
         }
     }
