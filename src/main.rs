@@ -84,7 +84,11 @@ enum Command {
     /// Draw contrastive pairs (one epoch, or one rank's shard) as Arrow IPC; prints samples/s and MB/s.
     Pairs(pairs_cmd::PairsArgs),
     /// Normalisation statistics (min, max, mean, std, count, q01..q99) per feature, overall and per system.
-    Stats,
+    Stats {
+        /// Report an older version (read-only; computed in memory where it has none stored).
+        #[arg(long)]
+        version: Option<u64>,
+    },
     /// Serve the HTTP API and the dashboard over --store.
     Serve {
         #[arg(long, default_value = "127.0.0.1:8080")]
@@ -166,7 +170,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 paths,
             } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
             Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
-            Command::Stats => stats_cmd::run(&context).await,
+            Command::Stats { version } => stats_cmd::run(&context, version).await,
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
             Command::Serve { listen } => {
                 let store = context.open_store()?;

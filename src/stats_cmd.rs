@@ -1,13 +1,18 @@
 //! `touchline stats`: normalisation statistics per feature, overall and per collection
 //! system, stored with the version (manifest attachment `stats`) and merged when episodes
-//! are added: only episodes not yet counted are read.
+//! are added: only episodes not yet counted are read. Besides the absolute state and the
+//! joints, the relative action chunks of every frame (the default `ChunkSpec`: 16 steps,
+//! columns rot6d, padded steps left out) are counted per dimension, as policies normalise
+//! relative actions, not absolute poses.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::ExitCode;
 
 use serde::{Deserialize, Serialize};
 use touchline_store::{CommitOutcome, Store};
-use touchline_transforms::{DEFAULT_ALPHA, FeatureStats, Rot6dConvention, RotationOut, absolute_state};
+use touchline_transforms::{
+    ChunkSpec, DEFAULT_ALPHA, FeatureStats, Rot6dConvention, RotationOut, absolute_state, relative_chunk,
+};
 
 use crate::Context;
 
@@ -20,6 +25,10 @@ pub struct StatsAttachment {
     pub episodes: BTreeSet<String>,
     /// group (`all` or a system) -> feature -> stats.
     pub groups: BTreeMap<String, BTreeMap<String, FeatureStats>>,
+    /// The chunk spec of the `action.relative` features (absent in attachments written before
+    /// they were counted: those are recomputed).
+    #[serde(default)]
+    pub action_chunk: Option<ChunkSpec>,
 }
 
 fn state_names(arms: usize) -> Vec<String> {
@@ -48,40 +57,7 @@ fn merge_into(
 /// Brings the latest version's statistics up to date; returns them and their version.
 pub async fn update(store: &Store) -> anyhow::Result<(u64, StatsAttachment)> {
     let snapshot = store.snapshot(None).await?;
-    let mut stats: StatsAttachment = match snapshot.manifest().attachments.get(ATTACHMENT) {
-        Some(value) => serde_json::from_value(value.clone())
-            .map_err(|e| anyhow::anyhow!("attachment `stats` of version {}: {e}", snapshot.version()))?,
-        None => StatsAttachment::default(),
-    };
-    let episodes = snapshot.episodes().await?;
-    let mut added = 0;
-    let counted = stats.episodes.clone();
-    for episode in episodes.iter().filter(|e| !counted.contains(e.id.as_str())) {
-        let frames = snapshot.frames(&episode.id).await?;
-        let arms = usize::from(episode.arms);
-        let mut state = FeatureStats::new(state_names(arms), DEFAULT_ALPHA)?;
-        let mut joints = FeatureStats::new(episode.joint_names.clone(), DEFAULT_ALPHA)?;
-        for frame in &frames {
-            state.add(&absolute_state(
-                &frame.arms,
-                RotationOut::Rot6d(Rot6dConvention::Columns),
-            ))?;
-            if let Some(j) = &frame.joint_positions {
-                if j.len() == episode.joint_names.len() {
-                    joints.add(j)?;
-                }
-            }
-        }
-        let state_key = format!("observation.state/{arms}arm");
-        for group in ["all", episode.system.as_str()] {
-            merge_into(&mut stats.groups, group, &state_key, &state)?;
-            if !episode.joint_names.is_empty() {
-                merge_into(&mut stats.groups, group, "observation.joints", &joints)?;
-            }
-        }
-        stats.episodes.insert(episode.id.to_string());
-        added += 1;
-    }
+    let (stats, added) = compute(&snapshot).await?;
     let mut version = snapshot.version();
     if added > 0 {
         let mut txn = store.begin().await?;
@@ -93,6 +69,72 @@ pub async fn update(store: &Store) -> anyhow::Result<(u64, StatsAttachment)> {
         }
     }
     Ok((version, stats))
+}
+
+/// The statistics of `snapshot`: its attachment, brought up to date in memory with the
+/// episodes it does not count yet; returns them and how many episodes were added.
+pub async fn compute(snapshot: &touchline_store::Snapshot) -> anyhow::Result<(StatsAttachment, usize)> {
+    let mut stats: StatsAttachment = match snapshot.manifest().attachments.get(ATTACHMENT) {
+        Some(value) => serde_json::from_value(value.clone())
+            .map_err(|e| anyhow::anyhow!("attachment `stats` of version {}: {e}", snapshot.version()))?,
+        None => StatsAttachment::default(),
+    };
+    if stats.action_chunk.is_none() {
+        stats = StatsAttachment {
+            action_chunk: Some(ChunkSpec::default()),
+            ..StatsAttachment::default()
+        };
+    }
+    let chunk = stats.action_chunk.unwrap_or_default();
+    let episodes = snapshot.episodes().await?;
+    let mut added = 0;
+    let counted = stats.episodes.clone();
+    for episode in episodes.iter().filter(|e| !counted.contains(e.id.as_str())) {
+        let frames = snapshot.frames(&episode.id).await?;
+        let arms = usize::from(episode.arms);
+        let mut state = FeatureStats::new(state_names(arms), DEFAULT_ALPHA)?;
+        let mut actions = FeatureStats::new(state_names(arms), DEFAULT_ALPHA)?;
+        let mut joints = FeatureStats::new(episode.joint_names.clone(), DEFAULT_ALPHA)?;
+        let tracks: Vec<_> = frames.iter().map(|f| f.arms.clone()).collect();
+        for (t, frame) in frames.iter().enumerate() {
+            state.add(&absolute_state(
+                &frame.arms,
+                RotationOut::Rot6d(Rot6dConvention::Columns),
+            ))?;
+            let relative = relative_chunk(&tracks, t, &chunk)
+                .map_err(|e| anyhow::anyhow!("episode {} frame {t}: {e}", episode.id))?;
+            for (step, pad) in relative.is_pad.iter().enumerate() {
+                if !pad {
+                    actions.add(relative.step(step))?;
+                }
+            }
+            if let Some(j) = &frame.joint_positions {
+                if j.len() == episode.joint_names.len() {
+                    joints.add(j)?;
+                }
+            }
+        }
+        for group in ["all", episode.system.as_str()] {
+            merge_into(
+                &mut stats.groups,
+                group,
+                &format!("observation.state/{arms}arm"),
+                &state,
+            )?;
+            merge_into(
+                &mut stats.groups,
+                group,
+                &format!("action.relative/{arms}arm"),
+                &actions,
+            )?;
+            if !episode.joint_names.is_empty() {
+                merge_into(&mut stats.groups, group, "observation.joints", &joints)?;
+            }
+        }
+        stats.episodes.insert(episode.id.to_string());
+        added += 1;
+    }
+    Ok((stats, added))
 }
 
 /// LeRobot-style JSON per group and feature.
@@ -111,9 +153,17 @@ pub fn summaries(stats: &StatsAttachment) -> serde_json::Value {
     serde_json::Value::Object(groups)
 }
 
-pub async fn run(context: &Context) -> anyhow::Result<ExitCode> {
+/// Brings the latest version's statistics up to date (a new version when episodes were
+/// added), or with `version`, reports that older version's without writing anything.
+pub async fn run(context: &Context, version: Option<u64>) -> anyhow::Result<ExitCode> {
     let store = context.open_store()?;
-    let (version, stats) = update(&store).await?;
+    let (version, stats) = match version {
+        None => update(&store).await?,
+        Some(v) => {
+            let snapshot = store.snapshot(Some(v)).await?;
+            (snapshot.version(), compute(&snapshot).await?.0)
+        }
+    };
     if context.json {
         println!(
             "{}",

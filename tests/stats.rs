@@ -20,10 +20,15 @@ fn fixture(rel: &str) -> PathBuf {
 }
 
 fn stats(store: &Path) -> serde_json::Value {
+    stats_with(store, &[])
+}
+
+fn stats_with(store: &Path, extra: &[&str]) -> serde_json::Value {
     let out = Command::new(env!("CARGO_BIN_EXE_touchline"))
         .arg("--store")
         .arg(store)
         .args(["--json", "stats"])
+        .args(extra)
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -86,6 +91,18 @@ fn incremental_statistics_equal_a_single_pass() {
         versions.last().copied(),
         "nothing new: no new version"
     );
+    // An older version is reported as it was, read-only: the first ingest's stats version
+    // holds only the LeRobot fixture's two episodes.
+    let first = versions[0].to_string();
+    let old = stats_with(&incremental, &["--version", &first]);
+    assert_eq!(old["episodes"], 2);
+    assert_eq!(old["version"].as_u64(), Some(versions[0]));
+    // An ingest version without a stats attachment is computed in memory, nothing committed.
+    let before = (versions[0] - 1).to_string();
+    let computed = stats_with(&incremental, &["--version", &before]);
+    assert_eq!(computed["episodes"], 2);
+    assert_eq!(stats(&incremental)["version"].as_u64(), versions.last().copied());
+
     // Single pass over the same data.
     let (single, store) = make("single");
     for source in &sources {
@@ -101,6 +118,13 @@ fn incremental_statistics_equal_a_single_pass() {
         assert!(tacumi.get(key).is_some(), "{key}");
     }
     assert_eq!(tacumi["count"][0], 35);
+    // Relative action chunks (16 steps, padded steps left out): step 0 of every frame is the
+    // identity, so the first rot6d value reaches 1 and every frame contributes 1 to 16 steps.
+    let relative = &once["stats"]["tacumi"]["action.relative/1arm"];
+    let count = relative["count"][0].as_u64().unwrap();
+    assert!((35 + 15..=35 * 16).contains(&count), "{count}");
+    assert!((relative["max"][3].as_f64().unwrap() - 1.0).abs() < 1e-6);
+    assert!(relative["min"][0].as_f64().unwrap() <= 0.0 && relative["max"][0].as_f64().unwrap() >= 0.0);
     assert_eq!(once["stats"]["slam-umi"]["observation.state/2arm"]["count"][0], 21);
     assert_eq!(once["stats"]["all"]["observation.state/1arm"]["count"][0], 35 + 61);
     assert_eq!(
