@@ -217,6 +217,27 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
         crate::quality_cmd::compute(&store, None, &touchline_transforms::QualityConfig::default()).await?;
     let quality = touchline_transforms::aggregate(&episodes, &trajectories, touchline_transforms::GroupBy::System)?;
     let (_, stats) = crate::stats_cmd::update(&store).await?;
+    // What a CPM training job would read first: TacUMI contrastive pairs (4 batches of 64).
+    let pair_spec = touchline_transforms::PairSpec {
+        episodes: touchline_transforms::EpisodeFilter {
+            systems: vec![CollectionSystem::TacUmi],
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let pairs = crate::pairs_cmd::draw(
+        store.snapshot(None).await?,
+        pair_spec,
+        &crate::pairs_cmd::Draw {
+            epoch: 0,
+            rank: 0,
+            world_size: 1,
+            limit: Some(4),
+            threads: crate::pairs_cmd::default_threads(),
+            out: None,
+        },
+    )
+    .await?;
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
     let snapshot = store.snapshot(None).await?;
@@ -233,6 +254,7 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
                 "dashboard": dashboard, "quality": quality, "stats": crate::stats_cmd::summaries(&stats),
+                "pairs": pairs,
             }))?
         );
     } else {
@@ -262,6 +284,10 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
         println!(
             "statistics of {} episodes stored with the version (touchline stats)",
             stats.episodes.len()
+        );
+        println!(
+            "contrastive pairs (touchline pairs): {} TacUMI samples per epoch; {} drawn in {:.2} s, {:.0} samples/s, {:.0} MB/s",
+            pairs.epoch_samples, pairs.samples, pairs.seconds, pairs.samples_per_s, pairs.mb_per_s
         );
         println!();
         println!(

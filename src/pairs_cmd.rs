@@ -60,21 +60,21 @@ enum NoiseArg {
 }
 
 #[derive(Debug, Serialize)]
-struct Report {
-    version: u64,
-    epoch: u32,
-    rank: usize,
-    world_size: usize,
-    threads: usize,
-    episodes: usize,
-    epoch_samples: usize,
-    batches: usize,
-    samples: usize,
-    bytes: usize,
-    seconds: f64,
-    samples_per_s: f64,
-    mb_per_s: f64,
-    out: Option<PathBuf>,
+pub struct Report {
+    pub version: u64,
+    pub epoch: u32,
+    pub rank: usize,
+    pub world_size: usize,
+    pub threads: usize,
+    pub episodes: usize,
+    pub epoch_samples: usize,
+    pub batches: usize,
+    pub samples: usize,
+    pub bytes: usize,
+    pub seconds: f64,
+    pub samples_per_s: f64,
+    pub mb_per_s: f64,
+    pub out: Option<PathBuf>,
 }
 
 fn spec_from(args: &PairsArgs) -> anyhow::Result<PairSpec> {
@@ -107,21 +107,27 @@ fn spec_from(args: &PairsArgs) -> anyhow::Result<PairSpec> {
     Ok(spec)
 }
 
-pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode> {
-    let spec = spec_from(&args)?;
-    let store = context.open_store()?;
-    let snapshot = store.snapshot(args.version).await?;
+/// Where and how much to draw.
+#[derive(Debug, Clone)]
+pub struct Draw {
+    pub epoch: u32,
+    pub rank: usize,
+    pub world_size: usize,
+    pub limit: Option<usize>,
+    pub threads: usize,
+    pub out: Option<PathBuf>,
+}
+
+/// Draws the batches of `draw` from `snapshot`, writing them to `draw.out` if set.
+pub async fn draw(snapshot: touchline_store::Snapshot, spec: PairSpec, draw: &Draw) -> anyhow::Result<Report> {
     let version = snapshot.version();
     let sampler = Arc::new(PairSampler::new(snapshot, spec).await?);
-    let plan = Arc::new(sampler.plan(args.epoch)?);
-    let mut batches = sampler.shard(&plan, args.rank, args.world_size)?;
-    if let Some(limit) = args.limit {
+    let plan = Arc::new(sampler.plan(draw.epoch)?);
+    let mut batches = sampler.shard(&plan, draw.rank, draw.world_size)?;
+    if let Some(limit) = draw.limit {
         batches.truncate(limit);
     }
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
-    let mut writer = match &args.out {
+    let mut writer = match &draw.out {
         Some(path) => {
             let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
             Some(StreamWriter::try_new(std::io::BufWriter::new(file), &sampler.schema())?)
@@ -131,7 +137,7 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
     let started = Instant::now();
     let (mut count, mut samples, mut bytes) = (0usize, 0usize, 0usize);
     // Two batches in flight per thread keep every worker busy while one waits on reads.
-    let mut stream = Box::pin(sampler.stream(Arc::clone(&plan), batches, threads * 2));
+    let mut stream = Box::pin(sampler.stream(Arc::clone(&plan), batches, draw.threads * 2));
     while let Some(batch) = stream.next().await {
         let batch = batch?;
         count += 1;
@@ -145,12 +151,12 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
         writer.finish()?;
     }
     let seconds = started.elapsed().as_secs_f64();
-    let report = Report {
+    Ok(Report {
         version,
-        epoch: args.epoch,
-        rank: args.rank,
-        world_size: args.world_size,
-        threads,
+        epoch: draw.epoch,
+        rank: draw.rank,
+        world_size: draw.world_size,
+        threads: draw.threads,
         episodes: sampler.episode_ids().len(),
         epoch_samples: plan.samples.len(),
         batches: count,
@@ -159,8 +165,29 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
         seconds,
         samples_per_s: samples as f64 / seconds.max(1e-9),
         mb_per_s: bytes as f64 / 1e6 / seconds.max(1e-9),
+        out: draw.out.clone(),
+    })
+}
+
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}
+
+pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode> {
+    let spec = spec_from(&args)?;
+    let store = context.open_store()?;
+    let snapshot = store.snapshot(args.version).await?;
+    let threads = args.threads.unwrap_or_else(default_threads);
+    let request = Draw {
+        epoch: args.epoch,
+        rank: args.rank,
+        world_size: args.world_size,
+        limit: args.limit,
+        threads,
         out: args.out.clone(),
     };
+    let report = draw(snapshot, spec, &request).await?;
+    let (version, seconds) = (report.version, report.seconds);
     if context.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -108,3 +108,51 @@ fn config_file_chooses_the_store_and_bad_config_is_named() {
         "{message}"
     );
 }
+
+#[test]
+fn the_demo_runs_every_stage_and_a_second_run_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let demo = || {
+        Command::new(env!("CARGO_BIN_EXE_touchline"))
+            .args(["--json", "demo", "--demos", "1", "--out"])
+            .arg(&out)
+            .env_remove("TOUCHLINE_CONFIG")
+            .env_remove("TOUCHLINE_STORE")
+            .current_dir(dir.path())
+            .output()
+            .expect("run touchline demo")
+    };
+    let first = stdout_json(&demo());
+    assert_eq!(first["verify_ok"], true);
+    assert!(first["errors"].as_array().unwrap().is_empty(), "{}", first["errors"]);
+    let systems: Vec<&str> = first["quality"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|g| g["system"].as_str().unwrap())
+        .collect();
+    assert_eq!(systems.len(), 3, "{systems:?}");
+    let pairs = &first["pairs"];
+    assert!(pairs["samples"].as_u64().unwrap() > 0);
+    assert!(pairs["samples"].as_u64().unwrap() <= pairs["epoch_samples"].as_u64().unwrap());
+    assert!(pairs["bytes"].as_u64().unwrap() > 0);
+    assert!(out.join("dashboard.html").is_file());
+    assert!(first["stats"]["tacumi"]["action.relative/1arm"].is_object());
+    let version = first["store"]["version"].as_u64().unwrap();
+
+    let second = stdout_json(&demo());
+    assert!(
+        second["ingested"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["already_present"] == true),
+        "every source recognised by its sha256"
+    );
+    assert_eq!(
+        second["store"]["version"].as_u64(),
+        Some(version),
+        "nothing new: no new version"
+    );
+}
