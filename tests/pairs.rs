@@ -94,7 +94,7 @@ fn ipc_bytes(batches: &[RecordBatch]) -> Vec<u8> {
     out
 }
 
-async fn epoch(
+async fn epoch_batches(
     snapshot: Snapshot,
     spec: PairSpec,
     epoch: u32,
@@ -123,7 +123,7 @@ fn a_batch_holds_what_the_spec_asks_for() {
     rt.block_on(async {
         let snapshot = store.snapshot(None).await.unwrap();
         let spec = tacumi_spec();
-        let batches = epoch(snapshot.clone(), spec.clone(), 0, 0, 1, 2).await;
+        let batches = epoch_batches(snapshot.clone(), spec.clone(), 0, 0, 1, 2).await;
         let rows: usize = batches.iter().map(RecordBatch::num_rows).sum();
         assert_eq!(rows, 35, "every TacUMI frame is a positive once per epoch");
         assert!(batches.iter().all(|b| b.num_rows() <= 6));
@@ -248,7 +248,7 @@ fn a_batch_holds_what_the_spec_asks_for() {
             },
             ..tacumi_spec()
         };
-        let batch = &epoch(snapshot.clone(), flow, 0, 0, 1, 1).await[0];
+        let batch = &epoch_batches(snapshot.clone(), flow, 0, 0, 1, 1).await[0];
         let t = batch.column_by_name("flow_t").unwrap().as_primitive::<Float32Type>();
         let k = batch.column_by_name("noise_step").unwrap().as_primitive::<Int32Type>();
         for row in 0..batch.num_rows() {
@@ -276,16 +276,16 @@ fn the_same_request_gives_the_same_bytes_whatever_the_threads() {
     let spec = tacumi_spec();
     let one = runtime(1).block_on(async {
         let snapshot = store.snapshot(None).await.unwrap();
-        ipc_bytes(&epoch(snapshot, spec.clone(), 2, 0, 1, 1).await)
+        ipc_bytes(&epoch_batches(snapshot, spec.clone(), 2, 0, 1, 1).await)
     });
     let two = runtime(2).block_on(async {
         let snapshot = store.snapshot(None).await.unwrap();
-        ipc_bytes(&epoch(snapshot, spec.clone(), 2, 0, 1, 8).await)
+        ipc_bytes(&epoch_batches(snapshot, spec.clone(), 2, 0, 1, 8).await)
     });
     assert_eq!(one, two);
     let other_epoch = runtime(2).block_on(async {
         let snapshot = store.snapshot(None).await.unwrap();
-        ipc_bytes(&epoch(snapshot, spec.clone(), 3, 0, 1, 8).await)
+        ipc_bytes(&epoch_batches(snapshot, spec.clone(), 3, 0, 1, 8).await)
     });
     assert_ne!(one, other_epoch, "another epoch is another draw");
 
@@ -306,11 +306,11 @@ fn shards_of_every_world_size_are_the_epoch_byte_for_byte() {
             batch_size: 4,
             ..tacumi_spec()
         };
-        let whole = epoch(snapshot.clone(), spec.clone(), 1, 0, 1, 2).await;
+        let whole = epoch_batches(snapshot.clone(), spec.clone(), 1, 0, 1, 2).await;
         for world in 2..=3 {
             let mut by_batch = Vec::new();
             for rank in 0..world {
-                for (i, batch) in epoch(snapshot.clone(), spec.clone(), 1, rank, world, 2)
+                for (i, batch) in epoch_batches(snapshot.clone(), spec.clone(), 1, rank, world, 2)
                     .await
                     .into_iter()
                     .enumerate()
@@ -345,7 +345,7 @@ fn shards_of_every_world_size_are_the_epoch_byte_for_byte() {
             ..spec.clone()
         };
         let counts: Vec<usize> =
-            futures::future::join_all((0..3).map(|rank| epoch(snapshot.clone(), even.clone(), 1, rank, 3, 1)))
+            futures::future::join_all((0..3).map(|rank| epoch_batches(snapshot.clone(), even.clone(), 1, rank, 3, 1)))
                 .await
                 .iter()
                 .map(|b| {
@@ -487,4 +487,61 @@ fn the_pairs_command_writes_an_arrow_stream_and_reports_throughput() {
     assert!(!bad.status.success());
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("rank 2, world_size 2"), "{stderr}");
+}
+
+mod determinism {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 8, ..ProptestConfig::default() })]
+
+        /// Whatever the spec and the world size: one thread or several, any concurrency, and
+        /// the ranks' shards put together give the same bytes as the whole epoch.
+        #[test]
+        fn batches_are_a_pure_function_of_the_request(
+            seed in any::<u64>(),
+            batch_size in 1usize..12,
+            group_size in 1usize..6,
+            epoch in 0u32..100,
+            world in 1usize..4,
+            flow in any::<bool>(),
+        ) {
+            let dir = SHARED.get_or_init(|| {
+                let dir = tempfile::tempdir().unwrap();
+                store(dir.path());
+                dir
+            });
+            let store = Store::local(dir.path()).unwrap();
+            let spec = PairSpec {
+                seed,
+                batch_size,
+                group_size,
+                noise: NoiseSpec {
+                    mode: if flow { NoiseMode::Flow } else { NoiseMode::Diffusion },
+                    ..NoiseSpec::default()
+                },
+                force_fields: false,
+                streams: vec![StreamName::new("left_tactile").unwrap()],
+                ..tacumi_spec()
+            };
+            let whole = runtime(1).block_on(async {
+                let snapshot = store.snapshot(None).await.unwrap();
+                ipc_bytes(&epoch_batches(snapshot, spec.clone(), epoch, 0, 1, 1).await)
+            });
+            let sharded = runtime(2).block_on(async {
+                let snapshot = store.snapshot(None).await.unwrap();
+                let mut by_batch = Vec::new();
+                for rank in 0..world {
+                    let batches = epoch_batches(snapshot.clone(), spec.clone(), epoch, rank, world, 3).await;
+                    by_batch.extend(batches.into_iter().enumerate().map(|(i, b)| (rank + i * world, b)));
+                }
+                by_batch.sort_by_key(|(b, _)| *b);
+                ipc_bytes(&by_batch.into_iter().map(|(_, b)| b).collect::<Vec<_>>())
+            });
+            prop_assert!(whole == sharded, "bytes differ");
+        }
+    }
+
+    static SHARED: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
 }
