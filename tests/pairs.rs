@@ -545,3 +545,70 @@ mod determinism {
 
     static SHARED: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
 }
+
+#[test]
+fn joint_space_actions_come_with_the_joints() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::create_local(dir.path()).unwrap();
+    runtime(2).block_on(async {
+        store.init().await.unwrap();
+        for source in [fixture("vr_teleop/clean"), fixture("lerobot/v30")] {
+            ingest_path(&store, &source, None, &IngestConfig::default(), &NoProgress)
+                .await
+                .unwrap();
+        }
+        let snapshot = store.snapshot(None).await.unwrap();
+        let spec = PairSpec {
+            episodes: EpisodeFilter {
+                systems: vec![CollectionSystem::VrTeleop],
+                ..EpisodeFilter::default()
+            },
+            joints: true,
+            ..tacumi_spec()
+        };
+        let sampler = PairSampler::new(snapshot.clone(), spec.clone()).await.unwrap();
+        let joints = sampler.layout().joint_names.len();
+        assert!(joints > 0);
+        let plan = sampler.plan(0).unwrap();
+        let batch = sampler.batch(&plan, 0..plan.samples.len().min(10)).await.unwrap();
+        let shape = batch.schema().field_with_name("action.joints").unwrap().metadata()["shape"].clone();
+        assert_eq!(shape, format!("[4,{joints}]"));
+        let episode = batch.column_by_name("episode_id").unwrap().as_string::<i32>();
+        let frame = batch
+            .column_by_name("frame_index")
+            .unwrap()
+            .as_primitive::<UInt32Type>();
+        for row in 0..batch.num_rows() {
+            let frames = snapshot
+                .frames(&EpisodeId::new(episode.value(row)).unwrap())
+                .await
+                .unwrap();
+            let positions: Vec<Vec<f32>> = frames.iter().map(|f| f.joint_positions.clone().unwrap()).collect();
+            let t = frame.value(row) as usize;
+            let expected = touchline_transforms::joint_chunk(&positions, t, &spec.chunk).unwrap();
+            let got = list_values(&batch, "action.joints").value(row);
+            assert_eq!(got.as_primitive::<Float32Type>().values(), &expected.values[..]);
+            let observed = list_values(&batch, "observation.joints").value(row);
+            assert_eq!(
+                &observed.as_primitive::<Float32Type>().values()[joints..],
+                &positions[t][..]
+            );
+        }
+        // TacUMI recordings have no joints: asking for them names the episode.
+        let tacumi = PairSpec {
+            joints: true,
+            ..tacumi_spec()
+        };
+        let err = PairSampler::new(snapshot, tacumi).await.unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                TransformError::EpisodeMismatch {
+                    field: "joint_names",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+    });
+}

@@ -54,7 +54,7 @@ pub use manifest::{
 pub use records::{
     ARM_COLUMNS, ArmState, EpisodeQuality, EpisodeRecord, ForceField, FrameRecord, MediaRecord,
     QUATERNION_NORM_TOLERANCE, RgbImage, arms_from_batch, episodes_from_batch, episodes_to_batch, frames_from_batch,
-    frames_to_batch, media_from_batch, media_to_batch,
+    frames_to_batch, joints_from_batch, media_from_batch, media_to_batch,
 };
 pub use schema::{
     FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS, FORMAT_VERSION, TRAIN_IMAGE_SIDE, episodes_schema,

@@ -597,6 +597,24 @@ pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
     Ok(out)
 }
 
+/// Parses the `joint_positions` column of a `frames` batch, possibly projected to just it.
+pub fn joints_from_batch(batch: &RecordBatch) -> Result<Vec<Option<Vec<f32>>>> {
+    let c = Columns { table: "frames", batch };
+    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
+    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
+    Ok((0..batch.num_rows())
+        .map(|row| {
+            joints.is_valid(row).then(|| {
+                let (start, end) = (
+                    joints.value_offsets()[row] as usize,
+                    joints.value_offsets()[row + 1] as usize,
+                );
+                joint_values.values()[start..end].to_vec()
+            })
+        })
+        .collect())
+}
+
 /// Parses a batch of the `frames` schema into rows.
 pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let c = Columns { table: "frames", batch };
@@ -604,8 +622,7 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let index = c.get::<UInt32Array>("frame_index", "uint32")?;
     let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
     let mut arms = arms_from_batch(batch)?.into_iter();
-    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
-    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
+    let mut joints = joints_from_batch(batch)?.into_iter();
     let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
     let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
     let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
@@ -618,13 +635,7 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
         let arms = arms
             .next()
             .ok_or_else(|| StoreError::invalid("frames", "one arm list per row", "fewer"))?;
-        let joint_positions = joints.is_valid(row).then(|| {
-            let (start, end) = (
-                joints.value_offsets()[row] as usize,
-                joints.value_offsets()[row + 1] as usize,
-            );
-            joint_values.values()[start..end].to_vec()
-        });
+        let joint_positions = joints.next().flatten();
         let (f_start, f_end) = (
             forces.value_offsets()[row] as usize,
             forces.value_offsets()[row + 1] as usize,

@@ -23,7 +23,7 @@ use crate::manifest::{
 };
 use crate::records::{
     ARM_COLUMNS, ArmState, EpisodeRecord, FrameRecord, MediaRecord, arms_from_batch, episodes_from_batch,
-    episodes_to_batch, frames_from_batch, media_from_batch,
+    episodes_to_batch, frames_from_batch, joints_from_batch, media_from_batch,
 };
 use crate::schema::{FORMAT_VERSION, describe_schema, schema_fingerprint, schema_for, schemas_agree};
 use crate::writer::TableWriter;
@@ -584,22 +584,39 @@ impl Snapshot {
         Ok(rows.into_iter().map(|row| row.ok()).collect())
     }
 
+    /// The rows of one episode in one table, decoding only `columns`.
+    pub async fn episode_columns(
+        &self,
+        table: &TableName,
+        episode: &EpisodeId,
+        columns: &[&str],
+    ) -> Result<Vec<RecordBatch>> {
+        let (file, at) = self.locate(table, episode)?;
+        self.store
+            .read_file_columns(&table.to_string(), file, Some(episode_rows(file, &at)), Some(columns))
+            .await
+    }
+
     /// Every frame's arm states of one episode, decoding only the pose columns (no force
     /// fields, joints or wrenches): what action chunks and trajectory metrics need.
     pub async fn arm_tracks(&self, episode: &EpisodeId) -> Result<Vec<Vec<ArmState>>> {
-        let (file, at) = self.locate(&TableName::Frames, episode)?;
-        let batches = self
-            .store
-            .read_file_columns(
-                &TableName::Frames.to_string(),
-                file,
-                Some(episode_rows(file, &at)),
-                Some(&ARM_COLUMNS),
-            )
-            .await?;
-        let mut out = Vec::with_capacity(at.rows as usize);
+        let batches = self.episode_columns(&TableName::Frames, episode, &ARM_COLUMNS).await?;
+        let mut out = Vec::with_capacity(batches.iter().map(RecordBatch::num_rows).sum());
         for batch in &batches {
             out.extend(arms_from_batch(batch)?);
+        }
+        Ok(out)
+    }
+
+    /// Every frame's joint positions of one episode (`None` where a frame has none),
+    /// decoding only that column.
+    pub async fn joint_tracks(&self, episode: &EpisodeId) -> Result<Vec<Option<Vec<f32>>>> {
+        let batches = self
+            .episode_columns(&TableName::Frames, episode, &["joint_positions"])
+            .await?;
+        let mut out = Vec::with_capacity(batches.iter().map(RecordBatch::num_rows).sum());
+        for batch in &batches {
+            out.extend(joints_from_batch(batch)?);
         }
         Ok(out)
     }

@@ -1,5 +1,8 @@
 //! Transform stages of touchline: calibration of tracker poses into the robot base frame,
-//! resampling of multi-rate streams onto the frame clock, and rotation representations.
+//! resampling of multi-rate streams onto the frame clock, rotation representations, relative
+//! action chunks, noise augmentation, statistics, trajectory-quality metrics, and the
+//! contrastive pair sampler that CPM training reads ([`PairSampler`]; its planning half,
+//! [`plan_epoch`] and [`shard_batches`], is sans-IO).
 //!
 //! ```
 //! use touchline_transforms::{Calibration, Rig, Rot6dConvention, rot6d_from_rotation, rotation_from_rot6d};
@@ -12,6 +15,14 @@
 //! let r = Rotation3::from_euler_angles(0.1, 0.2, 0.3);
 //! let six = rot6d_from_rotation(&r, Rot6dConvention::Columns);
 //! assert!(rotation_from_rot6d(six, Rot6dConvention::Columns)?.angle_to(&r) < 1e-12);
+//!
+//! // An epoch of two episodes (100 and 40 usable frames) in groups of 4, and rank 1's shard
+//! // of 2: every frame is a positive once, the ranks' batches partition the epoch.
+//! let spec = touchline_transforms::PairSpec { group_size: 4, batch_size: 8, ..Default::default() };
+//! let plan = touchline_transforms::plan_epoch(&[(0..100).collect(), (0..40).collect()], &spec, 0)?;
+//! assert_eq!(plan.samples.len(), 140);
+//! let shard = touchline_transforms::shard_batches(plan.samples.len(), 8, 1, 2, false)?;
+//! assert_eq!(shard[0], 8..16);
 //! # Ok(())
 //! # }
 //! ```

@@ -51,6 +51,7 @@ pub enum Stream {
     NegativeOffset = 4,
     Shuffle = 5,
     Group = 6,
+    TailShuffle = 7,
 }
 
 impl DrawKey {

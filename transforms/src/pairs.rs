@@ -34,7 +34,7 @@ use touchline_store::{
     TrackingState,
 };
 
-use crate::actions::{ChunkSpec, absolute_state, observation_frames, relative_chunk};
+use crate::actions::{ChunkSpec, absolute_state, joint_chunk, observation_frames, relative_chunk};
 use crate::error::{Result, TransformError};
 use crate::noise::{DdpmSchedule, DrawKey, Stream as DrawStream, flow_interpolate, geometric};
 
@@ -141,6 +141,9 @@ pub struct PairSpec {
     pub streams: Vec<StreamName>,
     /// Include the force fields of the observation frames.
     pub force_fields: bool,
+    /// Include joint positions: `observation.joints` and absolute `action.joints` (every
+    /// selected episode must have the same joints).
+    pub joints: bool,
     /// Square training resolution of images; `None`: the store's training copy as it is.
     pub image_side: Option<u32>,
     pub batch_size: usize,
@@ -164,6 +167,7 @@ impl Default for PairSpec {
             episodes: EpisodeFilter::default(),
             streams: Vec::new(),
             force_fields: true,
+            joints: false,
             image_side: None,
             batch_size: 64,
             group_size: 8,
@@ -275,8 +279,8 @@ pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<E
             }
         }
     }
-    shuffle(&mut full, spec.seed, epoch, 0);
-    shuffle(&mut tails, spec.seed, epoch, 1);
+    shuffle(&mut full, spec.seed, epoch, DrawStream::Shuffle);
+    shuffle(&mut tails, spec.seed, epoch, DrawStream::TailShuffle);
     let mut samples = Vec::with_capacity(anchors.iter().map(Vec::len).sum());
     for (group, (episode, frames)) in full.into_iter().chain(tails).enumerate() {
         samples.extend(frames.into_iter().map(|frame| PlannedSample {
@@ -289,15 +293,15 @@ pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<E
 }
 
 /// Fisher-Yates with one Philox draw per position.
-fn shuffle<T>(items: &mut [T], seed: u64, epoch: u32, which: u32) {
+fn shuffle<T>(items: &mut [T], seed: u64, epoch: u32, stream: DrawStream) {
     for i in (1..items.len()).rev() {
         let key = DrawKey {
             seed,
             epoch,
-            rank: which,
+            rank: 0,
             sample: i as u64,
         };
-        let j = below(&key, DrawStream::Shuffle, 0, i + 1);
+        let j = below(&key, stream, 0, i + 1);
         items.swap(i, j);
     }
 }
@@ -339,6 +343,8 @@ pub fn shard_batches(
 struct EpisodeTrack {
     id: EpisodeId,
     tracks: Vec<Vec<ArmState>>,
+    /// Joint positions per frame, where the spec asks for them.
+    joints: Vec<Vec<f32>>,
     anchors: Vec<u32>,
 }
 
@@ -349,6 +355,8 @@ pub struct PairLayout {
     pub action_dim: usize,
     pub state_dim: usize,
     pub force_sensors: usize,
+    /// Joint names of `observation.joints` / `action.joints` (empty: not included).
+    pub joint_names: Vec<String>,
     pub streams: Vec<StreamName>,
     pub image_side: Option<u32>,
 }
@@ -415,6 +423,13 @@ impl PairSampler {
                     e.force_sensors.len().to_string(),
                 ));
             }
+            if spec.joints && (e.joint_names.is_empty() || e.joint_names != first.joint_names) {
+                return Err(mismatch(
+                    "joint_names",
+                    format!("{:?} like {}", first.joint_names, first.id),
+                    format!("{:?}", e.joint_names),
+                ));
+            }
             if let Some(missing) = streams.iter().find(|s| !e.media_streams.contains(s)) {
                 return Err(mismatch(
                     "media_streams",
@@ -437,12 +452,32 @@ impl PairSampler {
                     got: format!("{} at frame {bad}", tracks[bad].len()),
                 });
             }
+            let joints = if spec.joints {
+                let per_frame = snapshot.joint_tracks(&e.id).await?;
+                let expected = first.joint_names.len();
+                per_frame
+                    .into_iter()
+                    .enumerate()
+                    .map(|(k, j)| match j {
+                        Some(j) if j.len() == expected => Ok(j),
+                        other => Err(TransformError::EpisodeMismatch {
+                            episode: e.id.to_string(),
+                            field: "joint_positions",
+                            expected: format!("{expected} values at frame {k}"),
+                            got: other.map_or("none".into(), |j| j.len().to_string()),
+                        }),
+                    })
+                    .collect::<Result<Vec<_>>>()?
+            } else {
+                Vec::new()
+            };
             let anchors = (0..tracks.len() as u32)
                 .filter(|&t| !spec.skip_lost || tracks[t as usize].iter().all(|a| a.tracking != TrackingState::Lost))
                 .collect();
             episodes.push(EpisodeTrack {
                 id: e.id.clone(),
                 tracks,
+                joints,
                 anchors,
             });
         }
@@ -451,6 +486,11 @@ impl PairSampler {
             action_dim: spec.chunk.action_dim(arms),
             state_dim: spec.chunk.action_dim(arms),
             force_sensors,
+            joint_names: if spec.joints {
+                first.joint_names.clone()
+            } else {
+                Vec::new()
+            },
             streams,
             image_side: spec.image_side,
         };
@@ -528,6 +568,9 @@ impl PairSampler {
         let mut state = Vec::with_capacity(n * n_obs * layout.state_dim);
         let mut action = Vec::with_capacity(n * horizon * dim);
         let mut action_pad = Vec::with_capacity(n * horizon);
+        let n_joints = layout.joint_names.len();
+        let mut obs_joints = Vec::with_capacity(n * n_obs * n_joints);
+        let mut action_joints = Vec::with_capacity(n * horizon * n_joints);
         let mut negative_dt = Vec::with_capacity(n);
         let mut negative = Vec::with_capacity(n * horizon * dim);
         for (k, planned) in samples.iter().enumerate() {
@@ -552,6 +595,12 @@ impl PairSampler {
                 obs_pad.push(pad);
                 requests.push((episode.id.clone(), FrameIndex(frame as u32)));
                 state.extend(absolute_state(arms, spec.chunk.rotation));
+                if n_joints > 0 {
+                    obs_joints.extend_from_slice(&episode.joints[frame]);
+                }
+            }
+            if n_joints > 0 {
+                action_joints.extend(joint_chunk(&episode.joints, t, &spec.chunk)?.values);
             }
             let chunk = relative_chunk(&episode.tracks, t, &spec.chunk)?;
             action.extend_from_slice(&chunk.values);
@@ -633,6 +682,13 @@ impl PairSampler {
                 None,
             )?);
         }
+        if n_joints > 0 {
+            columns.push(fixed_list(
+                Arc::new(Float32Array::from(obs_joints)),
+                n_obs * n_joints,
+                None,
+            )?);
+        }
         if layout.force_sensors > 0 {
             let fields = self.force_fields(&requests).await?;
             columns.push(fixed_list(
@@ -645,6 +701,15 @@ impl PairSampler {
         columns.extend([
             fixed_list(Arc::new(Float32Array::from(action)), per_sample, None)?,
             fixed_list(Arc::new(BooleanArray::from(action_pad)), horizon, None)?,
+        ]);
+        if n_joints > 0 {
+            columns.push(fixed_list(
+                Arc::new(Float32Array::from(action_joints)),
+                horizon * n_joints,
+                None,
+            )?);
+        }
+        columns.extend([
             fixed_list(Arc::new(Float32Array::from(noised)), per_sample, None)?,
             fixed_list(Arc::new(Float32Array::from(noise)), per_sample, noise_nulls)?,
             Arc::new(Int32Array::from(noise_step)) as ArrayRef,
@@ -766,6 +831,19 @@ impl PairSampler {
         Ok(out)
     }
 
+    /// Every batch of `rank` of `world` in `epoch`, in order (plan, shard and [`Self::stream`]).
+    pub fn epoch_stream(
+        self: &Arc<Self>,
+        epoch: u32,
+        rank: usize,
+        world: usize,
+        concurrency: usize,
+    ) -> Result<impl Stream<Item = Result<RecordBatch>> + use<>> {
+        let plan = self.plan(epoch)?;
+        let batches = self.shard(&plan, rank, world)?;
+        Ok(self.stream(Arc::new(plan), batches, concurrency))
+    }
+
     /// Assembles `batches` of `plan` on the current tokio runtime, up to `concurrency` at a
     /// time (each on its own task, so on as many worker threads as the runtime has); yields
     /// them in order. The bytes do not depend on `concurrency` or the runtime's threads.
@@ -866,6 +944,15 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) ->
             false,
         ));
     }
+    let n_joints = layout.joint_names.len();
+    if n_joints > 0 {
+        fields.push(fixed_field(
+            "observation.joints",
+            DataType::Float32,
+            &[n_obs, n_joints],
+            false,
+        ));
+    }
     if layout.force_sensors > 0 {
         fields.push(fixed_field(
             "observation.force_fields",
@@ -883,6 +970,16 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) ->
     fields.extend([
         fixed_field("action", DataType::Float32, &chunk, false),
         fixed_field("action_is_pad", DataType::Boolean, &[spec.chunk.horizon], false),
+    ]);
+    if n_joints > 0 {
+        fields.push(fixed_field(
+            "action.joints",
+            DataType::Float32,
+            &[spec.chunk.horizon, n_joints],
+            false,
+        ));
+    }
+    fields.extend([
         fixed_field("noised_action", DataType::Float32, &chunk, false),
         fixed_field("noise", DataType::Float32, &chunk, true),
         Field::new("noise_step", DataType::Int32, true),
