@@ -612,3 +612,94 @@ fn joint_space_actions_come_with_the_joints() {
         );
     });
 }
+
+/// The interpreter with pyarrow: `TOUCHLINE_PYTHON`, else `python3`. Without pyarrow the test
+/// is skipped with a message, except under CI (`CI` set), where .ci/run installs it.
+fn python_with_pyarrow() -> Option<String> {
+    let python = std::env::var("TOUCHLINE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let found = std::process::Command::new(&python)
+        .args(["-c", "import pyarrow, numpy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if found {
+        return Some(python);
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{python} cannot import pyarrow and numpy (CI installs them: see .ci/run)"
+    );
+    eprintln!("skipped: {python} cannot import pyarrow and numpy (pip install pyarrow numpy)");
+    None
+}
+
+#[test]
+fn pyarrow_reads_the_wire_format() {
+    let Some(python) = python_with_pyarrow() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(&dir.path().join("store"));
+    let path = dir.path().join("epoch.arrows");
+    let batches = runtime(2).block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        epoch_batches(snapshot, tacumi_spec(), 0, 0, 1, 2).await
+    });
+    std::fs::write(&path, ipc_bytes(&batches)).unwrap();
+    let out = std::process::Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/read_pairs.py"))
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let seen: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+
+    assert_eq!(seen["rows"], 35);
+    let wrist = &seen["observation.images.wrist_cam"];
+    assert_eq!(wrist["shape"], serde_json::json!([35, 2, 224, 224, 3]));
+    let pixel_sum: u64 = batches
+        .iter()
+        .flat_map(|b| {
+            list_values(b, "observation.images.wrist_cam")
+                .values()
+                .as_primitive::<UInt8Type>()
+                .values()
+                .to_vec()
+        })
+        .map(u64::from)
+        .sum();
+    assert_eq!(wrist["sum"].as_u64(), Some(pixel_sum));
+    assert_eq!(seen["action"]["shape"], serde_json::json!([35, 4, 10]));
+    let action_sum: f64 = batches
+        .iter()
+        .flat_map(|b| {
+            list_values(b, "action")
+                .values()
+                .as_primitive::<Float32Type>()
+                .values()
+                .to_vec()
+        })
+        .map(f64::from)
+        .sum();
+    assert!((seen["action"]["sum"].as_f64().unwrap() - action_sum).abs() < 1e-6 * (1.0 + action_sum.abs()));
+    let steps: Vec<serde_json::Value> = batches
+        .iter()
+        .flat_map(|b| {
+            let k = b.column_by_name("noise_step").unwrap().as_primitive::<Int32Type>();
+            (0..k.len())
+                .map(|i| {
+                    if k.is_valid(i) {
+                        serde_json::json!(k.value(i))
+                    } else {
+                        serde_json::Value::Null
+                    }
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(seen["noise_steps"], serde_json::Value::Array(steps.clone()));
+    assert_eq!(
+        seen["noised_rows"].as_u64(),
+        Some(steps.iter().filter(|s| !s.is_null()).count() as u64)
+    );
+    assert_eq!(seen["sample_index"], serde_json::json!((0..35).collect::<Vec<u64>>()));
+}

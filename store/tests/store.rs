@@ -128,7 +128,10 @@ fn every_table_round_trips_through_parquet() {
         assert_eq!(tracks, b.frames.iter().map(|f| f.arms.clone()).collect::<Vec<_>>());
         for e in [&a, &b] {
             let joints = snapshot.joint_tracks(&e.episode.id).await.unwrap();
-            assert_eq!(joints, e.frames.iter().map(|f| f.joint_positions.clone()).collect::<Vec<_>>());
+            assert_eq!(
+                joints,
+                e.frames.iter().map(|f| f.joint_positions.clone()).collect::<Vec<_>>()
+            );
         }
         assert!(snapshot.joint_tracks(&b.episode.id).await.unwrap()[0].is_some());
 
