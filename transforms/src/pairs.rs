@@ -198,12 +198,32 @@ impl PairSpec {
                 format!("min_dt {}, max_dt {}", self.min_dt, self.max_dt),
             ));
         }
-        if self.image_side == Some(0) {
-            return Err(invalid("image_side", "at least 1 pixel", "0"));
+        if self.image_side.is_some_and(|side| side == 0 || side > MAX_IMAGE_SIDE) {
+            return Err(invalid(
+                "image_side",
+                format!("1 to {MAX_IMAGE_SIDE} pixels"),
+                format!("{:?}", self.image_side),
+            ));
+        }
+        // A spec may come from an HTTP request: bound what one batch can allocate.
+        let limits = [
+            ("horizon", self.chunk.horizon, MAX_HORIZON),
+            ("n_obs_steps", self.chunk.n_obs_steps, MAX_OBS_STEPS),
+            ("batch_size", self.batch_size, MAX_BATCH),
+            ("noise.steps", self.noise.steps, MAX_NOISE_STEPS),
+        ];
+        if let Some((name, value, max)) = limits.into_iter().find(|(_, value, max)| value > max) {
+            return Err(invalid("pair spec limit", format!("{name} <= {max}"), value.to_string()));
         }
         Ok(())
     }
 }
+
+const MAX_IMAGE_SIDE: u32 = 1024;
+const MAX_HORIZON: usize = 1024;
+const MAX_OBS_STEPS: usize = 64;
+const MAX_BATCH: usize = 65_536;
+const MAX_NOISE_STEPS: usize = 100_000;
 
 fn invalid(field: &'static str, expected: impl Into<String>, got: impl Into<String>) -> TransformError {
     TransformError::InvalidInput {
@@ -1071,6 +1091,13 @@ mod tests {
         let mut noisy = spec(4, 1, 1, 1);
         noisy.noise.fraction_end = 1.5;
         assert!(noisy.check().is_err());
+        let mut huge = spec(4, 1, 1, 1);
+        huge.chunk.horizon = 1 << 40;
+        let err = huge.check().unwrap_err();
+        assert!(err.to_string().contains("horizon <= 1024"), "{err}");
+        let mut wide = spec(4, 1, 1, 1);
+        wide.image_side = Some(100_000);
+        assert!(wide.check().is_err());
     }
 
     #[test]
