@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use touchline_store::ArmState;
 
 use crate::error::{Result, TransformError};
-use crate::rotation::{Rot6dConvention, rot6d_from_rotation};
+use crate::rotation::{Rot6dConvention, axis_angle_from_rotation, rot6d_from_rotation};
 
 /// How rotations are written into action vectors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -18,6 +18,9 @@ pub enum RotationOut {
     Rot6d(Rot6dConvention),
     /// 4 values, `x, y, z, w`.
     Quaternion,
+    /// 3 values: the rotation vector (axis times angle, rad), as UMI's 6-D poses; with two
+    /// arms this gives the paper's 14-value dual-arm actions (2 x (3 + 3 + 1)).
+    AxisAngle,
 }
 
 impl Default for RotationOut {
@@ -31,6 +34,7 @@ impl RotationOut {
         match self {
             RotationOut::Rot6d(_) => 6,
             RotationOut::Quaternion => 4,
+            RotationOut::AxisAngle => 3,
         }
     }
 
@@ -61,6 +65,9 @@ pub fn pose_action(pose: &Isometry3<f64>, gripper_width: f32, rotation: Rotation
         RotationOut::Quaternion => {
             let q = pose.rotation.quaternion();
             out.extend([q.i as f32, q.j as f32, q.k as f32, q.w as f32]);
+        }
+        RotationOut::AxisAngle => {
+            out.extend(axis_angle_from_rotation(&pose.rotation).map(|v| v as f32));
         }
     }
     out.push(gripper_width);
@@ -281,6 +288,14 @@ mod tests {
         assert!((chunk.step(1)[8 + 2] - 0.1).abs() < 1e-7, "right arm moved up");
         assert_eq!(chunk.step(1)[7], 0.01, "gripper stays absolute");
         assert_eq!(absolute_state(&frames[2], RotationOut::Quaternion).len(), 16);
+        // The paper's action shapes: 14 for two arms with rotation vectors, 10 for one with rot6d.
+        let axis_angle = ChunkSpec {
+            rotation: RotationOut::AxisAngle,
+            ..spec
+        };
+        let chunk = relative_chunk(&frames, 0, &axis_angle).unwrap();
+        assert_eq!(chunk.dim, 14);
+        assert_eq!(ChunkSpec::default().action_dim(1), 10);
     }
 
     #[test]

@@ -169,6 +169,19 @@ fn relative_actions_match_umis_own_pose_code() {
                 }
             }
         }
+        // Position and rotation vector: UMI's 6-D pose of the relative chunk.
+        let spec = ChunkSpec {
+            horizon: 5,
+            rotation: RotationOut::AxisAngle,
+            ..ChunkSpec::default()
+        };
+        let chunk = relative_chunk(&with_base, 0, &spec).unwrap();
+        assert_eq!(chunk.dim, 7);
+        for (i, expected) in case["relative_pose6d"].as_array().unwrap().iter().enumerate() {
+            for (a, b) in chunk.step(i + 1)[..6].iter().zip(floats(expected)) {
+                assert!((f64::from(*a) - b).abs() < 1e-6, "pose6d step {i}: {a} vs {b}");
+            }
+        }
         // Back to absolute (UMI's eval transform, backward=True).
         for (k, expected) in case["absolute_back_mat"].as_array().unwrap().iter().enumerate() {
             let rel = relative_pose(&base, &frames[k][0].base_from_ee);
