@@ -25,17 +25,22 @@ pub struct PairsArgs {
     /// Only episodes of this task.
     #[arg(long)]
     task: Option<String>,
+    /// Seed of every random draw (group spacing, shuffles, noise, negatives).
     #[arg(long)]
     seed: Option<u64>,
+    /// Samples per batch.
     #[arg(long)]
     batch_size: Option<usize>,
     /// Noise augmentation of the actions.
     #[arg(long, value_enum)]
     noise: Option<NoiseArg>,
+    /// Epoch to draw (draws and the noising fraction depend on it).
     #[arg(long, default_value_t = 0)]
     epoch: u32,
+    /// This process's rank: it gets the batches b with b mod world-size = rank.
     #[arg(long, default_value_t = 0)]
     rank: usize,
+    /// Number of ranks sharing the epoch.
     #[arg(long, default_value_t = 1)]
     world_size: usize,
     /// Stop after this many batches.

@@ -213,7 +213,11 @@ impl PairSpec {
             ("noise.steps", self.noise.steps, MAX_NOISE_STEPS),
         ];
         if let Some((name, value, max)) = limits.into_iter().find(|(_, value, max)| value > max) {
-            return Err(invalid("pair spec limit", format!("{name} <= {max}"), value.to_string()));
+            return Err(invalid(
+                "pair spec limit",
+                format!("{name} <= {max}"),
+                value.to_string(),
+            ));
         }
         Ok(())
     }
