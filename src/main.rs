@@ -11,6 +11,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+// Batches are tens of MB each: glibc hands such blocks back to the kernel on free, and every
+// new batch then pays for zeroed pages (a third of the sampler's time); mimalloc reuses them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use tracing_subscriber::EnvFilter;
 
 /// touchline: visuo-tactile demonstrations in, versioned columnar datasets and training batches out.
