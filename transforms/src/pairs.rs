@@ -434,11 +434,17 @@ impl PairSampler {
             let mismatch = |field: &'static str, expected: String, got: String| TransformError::EpisodeMismatch {
                 episode: e.id.to_string(),
                 field,
-                expected,
+                expected: format!(
+                    "{expected} (the samples of one sampler share a layout: select episodes by system or task)"
+                ),
                 got,
             };
             if usize::from(e.arms) != arms {
-                return Err(mismatch("arms", arms.to_string(), e.arms.to_string()));
+                return Err(mismatch(
+                    "arms",
+                    format!("{arms} like {}", first.id),
+                    e.arms.to_string(),
+                ));
             }
             if spec.force_fields && e.force_sensors.len() != force_sensors {
                 return Err(mismatch(
