@@ -9,6 +9,12 @@ use touchline_transforms::{GroupBy, GroupQuality, QualityConfig, aggregate, dtw_
 
 use crate::Context;
 
+/// Manifest attachment naming the definitions the stored metrics were computed with.
+const ATTACHMENT: &str = "quality";
+/// Bumped whenever a metric's definition changes (2: SPARC on the frame-to-frame speed), so
+/// that metrics stored under an older definition are recomputed instead of mixed with new ones.
+pub const METRICS_VERSION: u64 = 2;
+
 /// Computes missing metrics of `version` (latest: and commits them), returns the episodes
 /// with metrics, their DTW trajectories and the version they belong to.
 pub async fn compute(
@@ -18,6 +24,17 @@ pub async fn compute(
 ) -> anyhow::Result<(u64, Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>)> {
     let snapshot = store.snapshot(version).await?;
     let mut episodes = snapshot.episodes().await?;
+    let stored_definitions = snapshot
+        .manifest()
+        .attachments
+        .get(ATTACHMENT)
+        .and_then(|a| a.get("metrics_version"))
+        .and_then(serde_json::Value::as_u64);
+    if stored_definitions != Some(METRICS_VERSION) {
+        for episode in &mut episodes {
+            episode.quality = None;
+        }
+    }
     // Poses only (no force fields or joints are decoded); the metrics then run on every core.
     let mut tracks = Vec::with_capacity(episodes.len());
     for episode in &episodes {
@@ -47,6 +64,7 @@ pub async fn compute(
         if txn.base_version() == snapshot.version() {
             txn.replace_table(&TableName::Episodes);
             txn.write_episodes(&episodes).await?;
+            txn.attach(ATTACHMENT, serde_json::json!({ "metrics_version": METRICS_VERSION }));
             if let CommitOutcome::Committed { version } =
                 txn.commit(format!("quality metrics for {computed} episodes")).await?
             {

@@ -64,6 +64,7 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
     assert!(f(&tacumi, "jerk_rms") * 3.0 < f(&slam, "jerk_rms"), "{tacumi}\n{slam}");
     assert!(f(&tacumi, "hampel_outliers_per_min") < f(&slam, "hampel_outliers_per_min"));
     assert!(f(&tacumi, "speed_outliers_per_min") < f(&slam, "speed_outliers_per_min"));
+    assert!(f(&tacumi, "sparc") > f(&slam, "sparc"), "SPARC closer to 0 is smoother");
     // More consistent across demos of the same task.
     assert!(
         f(&tacumi, "consistency") * 2.0 < f(&slam, "consistency"),
@@ -92,6 +93,25 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
         .unwrap();
     let again: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
     assert_eq!(again["version"].as_u64(), Some(version));
+    // Metrics stored under older definitions are recomputed (one new version), not reused.
+    rt.block_on(async {
+        let store = Store::local(&store_dir).unwrap();
+        let mut txn = store.begin().await.unwrap();
+        txn.attach("quality", serde_json::json!({"metrics_version": 1}));
+        txn.commit("metrics of an older touchline").await.unwrap();
+    });
+    let recomputed = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(&store_dir)
+        .args(["--json", "quality", "--by", "system"])
+        .output()
+        .unwrap();
+    let recomputed: serde_json::Value = serde_json::from_slice(&recomputed.stdout).unwrap();
+    assert_eq!(recomputed["version"].as_u64(), Some(version + 2));
+    assert_eq!(
+        recomputed["groups"], report["groups"],
+        "same data, same definitions, same numbers"
+    );
     let verify = Command::new(env!("CARGO_BIN_EXE_touchline"))
         .arg("--store")
         .arg(&store_dir)

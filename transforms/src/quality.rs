@@ -223,7 +223,7 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
         speed_outliers: speed_outliers as u32,
         hampel_outliers: hampel_outliers(&raw, config),
         jerk_rms,
-        sparc: sparc(&speed, fps),
+        sparc: sparc(&raw_speed, fps),
         idle_fraction: idle,
         gripper_noise_mm,
         path_length_m: smooth.windows(2).map(|w| (w[1] - w[0]).norm()).sum(),
