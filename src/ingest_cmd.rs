@@ -159,7 +159,6 @@ pub fn simulate_cmd(context: &Context, out: &Path, seed: u64, demos: usize) -> a
     let options = SimulateOptions {
         seed,
         demos_per_task: demos,
-        ffmpeg: context.config.ingest.tacumi.ffmpeg.clone(),
         ..Default::default()
     };
     let written = simulate(out, &options).with_context(|| format!("simulating into {}", out.display()))?;
@@ -192,7 +191,6 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
     let options = SimulateOptions {
         seed,
         demos_per_task: demos,
-        ffmpeg: context.config.ingest.tacumi.ffmpeg.clone(),
         ..Default::default()
     };
     eprintln!(

@@ -68,8 +68,11 @@ pub struct TacUmiConfig {
     pub rot6d: Rot6dConvention,
     /// Feature holding the pose (`observation.state`).
     pub state_key: String,
-    /// Path of the ffmpeg binary used to decode videos.
+    /// The FFmpeg binary for videos that are not AV1 (H.264, HEVC); AV1 needs none.
     pub ffmpeg: String,
+    /// How far a frame's time may be from `from_timestamp + timestamp` (LeRobot's
+    /// `tolerance_s`, 1e-4 s).
+    pub video_tolerance_s: f64,
 }
 
 impl Default for TacUmiConfig {
@@ -80,6 +83,7 @@ impl Default for TacUmiConfig {
             rot6d: Rot6dConvention::Columns,
             state_key: "observation.state".into(),
             ffmpeg: "ffmpeg".into(),
+            video_tolerance_s: 1e-4,
         }
     }
 }

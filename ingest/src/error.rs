@@ -61,8 +61,13 @@ pub enum IngestError {
     #[error("{}: archive entry `{entry}` escapes the archive (absolute or `..` path)", path.display())]
     UnsafeArchivePath { path: PathBuf, entry: String },
 
-    #[error("{}: ffmpeg: {reason}", path.display())]
-    Ffmpeg { path: PathBuf, reason: String },
+    /// A video stream that cannot be read (the video error names the file).
+    #[error("video stream {stream}: {source}")]
+    Video {
+        stream: String,
+        #[source]
+        source: Box<touchline_video::VideoError>,
+    },
 
     #[error("{}: image {what}: {reason}", path.display())]
     Image {
@@ -118,6 +123,13 @@ impl IngestError {
             path: path.into(),
             context: context.into(),
             reason: reason.to_string(),
+        }
+    }
+
+    pub(crate) fn video(stream: impl Into<String>, source: touchline_video::VideoError) -> Self {
+        IngestError::Video {
+            stream: stream.into(),
+            source: Box::new(source),
         }
     }
 

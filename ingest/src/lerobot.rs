@@ -1,26 +1,26 @@
 //! TacUMI recordings: LeRobotDataset v3.0 (and v2.1) folders as the TouchGuide LeRobot fork
-//! writes them. Every feature's shape is read from meta/info.json; videos are decoded by FFmpeg.
+//! writes them. Every feature's shape is read from meta/info.json; AV1 videos (LeRobot's
+//! default) are decoded in process, other codecs through FFmpeg where it is installed.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use serde_json::Value as Json;
 use touchline_store::arrow::array::RecordBatch;
 use touchline_store::{
     ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
-    MediaRecord, StreamName, TrackingState,
+    MediaRecord, RgbImage, StreamName, TrackingState,
 };
 use touchline_transforms::{Rig, check_monotonic, rotation_from_rot6d};
+use touchline_video::{DecodeOptions, Resizer, VideoFile};
 
 use crate::arrow_util::{
     column, f64_values, flat_row, i64_values, image_bytes, read_parquet, string_lists, string_values,
 };
 use crate::config::{IngestConfig, StateFrame};
 use crate::error::{IngestError, Result};
-use crate::media::{DecodedFrame, decode_encoded, training_copy};
+use crate::media::{decode_encoded, training_copy};
 use crate::report::{IngestReport, Progress};
 use crate::sink::{EpisodeSink, SourceInfo, files_under};
 
@@ -806,9 +806,7 @@ impl Reader<'_> {
             });
         }
         check_monotonic("timestamp", timestamps.iter().copied()).map_err(|e| IngestError::transform(data_path, e))?;
-        for key in &self.video_keys {
-            self.decode_video(key, meta, id, &timestamps, sink)?;
-        }
+        self.decode_videos(meta, id, &timestamps, sink)?;
         let mut media_streams: Vec<StreamName> = self
             .video_keys
             .iter()
@@ -841,15 +839,49 @@ impl Reader<'_> {
         })
     }
 
-    /// Decodes this episode's frames of one video key through FFmpeg, streaming.
-    fn decode_video(
+    /// Decodes this episode's frames of every video stream, one thread per stream and
+    /// pipelined with the sink: each stream's training-resolution copies arrive in order, in
+    /// batches of 64, while the other streams keep decoding.
+    fn decode_videos(
         &self,
-        key: &str,
         meta: &EpisodeMetaRow,
         id: &EpisodeId,
         timestamps: &[f64],
         sink: &mut dyn EpisodeSink,
     ) -> Result<()> {
+        // Every file is opened (headers only) before any decoding, so that a missing file or
+        // codec is reported before work is done.
+        let jobs = self
+            .video_keys
+            .iter()
+            .map(|key| self.video_job(key, meta, timestamps))
+            .collect::<Result<Vec<_>>>()?;
+        if jobs.is_empty() {
+            return Ok(());
+        }
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let threads = cores.div_ceil(jobs.len()).max(1);
+        std::thread::scope(|scope| -> Result<()> {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Vec<MediaRecord>>)>(2 * jobs.len());
+            for (k, job) in jobs.iter().enumerate() {
+                let tx = tx.clone();
+                scope.spawn(move || {
+                    let mut emit = |batch: Vec<MediaRecord>| tx.send((k, Ok(batch))).is_ok();
+                    if let Err(e) = self.decode_stream(job, id, timestamps, threads, &mut emit) {
+                        let _ = tx.send((k, Err(e)));
+                    }
+                });
+            }
+            drop(tx);
+            // Returning early drops `rx`, which stops the other decoders at their next batch.
+            for (k, batch) in rx {
+                sink.media(&jobs[k].stream, &batch?)?;
+            }
+            Ok(())
+        })
+    }
+
+    fn video_job(&self, key: &str, meta: &EpisodeMetaRow, timestamps: &[f64]) -> Result<VideoJob> {
         let feature = &self.info.features[key];
         let Some(template) = &self.info.video_path else {
             return Err(IngestError::field(
@@ -860,7 +892,7 @@ impl Reader<'_> {
             ));
         };
         let (chunk, file, from) = meta.videos.get(key).copied().unwrap_or((0, 0, 0.0));
-        let video = self.root.join(fill(
+        let path = self.root.join(fill(
             template,
             &[
                 ("video_key", key.to_owned()),
@@ -870,9 +902,9 @@ impl Reader<'_> {
                 ("episode_index", file.to_string()),
             ],
         ));
-        if !video.exists() {
+        if !path.exists() {
             return Err(IngestError::Missing {
-                path: video.clone(),
+                path: path.clone(),
                 what: "video file",
                 expected: format!("{key} of episode_index {}", meta.index),
                 available: "nothing at that path".into(),
@@ -886,113 +918,91 @@ impl Reader<'_> {
                 format!("{:?}", feature.shape),
             )
         })?;
-        let stream = stream_name(key)?;
-        let frame_bytes = height as usize * width as usize * 3;
-        let mut child = Command::new(&self.config.tacumi.ffmpeg)
-            .args(["-nostdin", "-v", "error", "-ss", &format!("{from:.6}"), "-i"])
-            .arg(&video)
-            .args([
-                "-frames:v",
-                &timestamps.len().to_string(),
-                "-f",
-                "rawvideo",
-                "-pix_fmt",
-                "rgb24",
-                "-",
-            ])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| IngestError::Ffmpeg {
-                path: video.clone(),
-                reason: format!(
-                    "cannot run `{}` ({e}); install FFmpeg (apt-get install ffmpeg)",
-                    self.config.tacumi.ffmpeg
-                ),
-            })?;
-        let mut stdout = child.stdout.take().ok_or_else(|| IngestError::Ffmpeg {
-            path: video.clone(),
-            reason: "no stdout".into(),
-        })?;
-        let mut buffer = vec![0u8; frame_bytes];
-        let mut pending = Vec::new();
-        let mut decoded = 0usize;
+        let video = VideoFile::open(&path).map_err(|source| IngestError::video(key, source))?;
+        let info = video.info();
+        if (info.width, info.height) != (width, height) {
+            return Err(IngestError::field(
+                &path,
+                format!("{key} frame size"),
+                format!("{width} x {height} (features.{key}.shape in meta/info.json)"),
+                format!("{} x {}", info.width, info.height),
+            ));
+        }
+        // LeRobot's frame of row k: the one at from_timestamp + timestamp[k].
+        let times = timestamps.iter().map(|t| from + t).collect();
+        Ok(VideoJob {
+            key: key.to_owned(),
+            stream: stream_name(key)?,
+            video,
+            times,
+            width,
+            height,
+        })
+    }
+
+    fn decode_stream(
+        &self,
+        job: &VideoJob,
+        id: &EpisodeId,
+        timestamps: &[f64],
+        threads: usize,
+        emit: &mut dyn FnMut(Vec<MediaRecord>) -> bool,
+    ) -> Result<()> {
+        let tac = &self.config.tacumi;
+        let options = DecodeOptions {
+            threads,
+            frame_delay: 0,
+            ffmpeg: tac.ffmpeg.clone(),
+            tolerance_s: tac.video_tolerance_s,
+            force_ffmpeg: false,
+        };
+        let video_error = |source| IngestError::video(job.key.clone(), source);
         let side = self.config.image_side;
-        loop {
-            match read_full(&mut stdout, &mut buffer) {
-                Ok(true) => {}
-                Ok(false) => break,
-                Err(e) => return Err(IngestError::io(&video, e)),
-            }
-            if decoded >= timestamps.len() {
-                break;
-            }
-            let frame = DecodedFrame {
-                width,
-                height,
-                rgb: buffer.clone(),
-            };
-            let what = format!("{key} frame {decoded}");
-            pending.push(MediaRecord {
+        let mut resizer = Resizer::new();
+        let mut batch = Vec::with_capacity(64);
+        let frames = job.video.decode(&job.times, &options).map_err(video_error)?;
+        for (k, picture) in frames.enumerate() {
+            let picture = picture.map_err(video_error)?;
+            let what = format!("{} frame {k}", job.key);
+            let rgb = picture
+                .to_rgb_resized(&mut resizer, side, side)
+                .ok_or_else(|| IngestError::Image {
+                    path: job.video.path().to_owned(),
+                    what: what.clone(),
+                    reason: format!(
+                        "cannot resize {} x {} to {side} x {side}",
+                        picture.width(),
+                        picture.height()
+                    ),
+                })?;
+            batch.push(MediaRecord {
                 episode: id.clone(),
-                index: FrameIndex(decoded as u32),
-                timestamp_s: timestamps[decoded] - timestamps[0],
+                index: FrameIndex(k as u32),
+                timestamp_s: timestamps[k] - timestamps[0],
                 encoding: None,
                 original: None,
-                source_height: height,
-                source_width: width,
-                image: training_copy(&video, &what, &frame, side)?,
+                source_height: job.height,
+                source_width: job.width,
+                image: RgbImage::new(side, side, rgb)?,
             });
-            decoded += 1;
-            if pending.len() >= 64 {
-                sink.media(&stream, &pending)?;
-                pending.clear();
+            if batch.len() == 64 && !emit(std::mem::take(&mut batch)) {
+                return Ok(());
             }
         }
-        sink.media(&stream, &pending)?;
-        let mut stderr = String::new();
-        if let Some(mut e) = child.stderr.take() {
-            let _ = e.read_to_string(&mut stderr);
-        }
-        let status = child.wait().map_err(|e| IngestError::io(&video, e))?;
-        if !status.success() {
-            return Err(IngestError::Ffmpeg {
-                path: video,
-                reason: stderr.lines().last().unwrap_or("failed").to_owned(),
-            });
-        }
-        if decoded != timestamps.len() {
-            return Err(IngestError::Ffmpeg {
-                path: video,
-                reason: format!(
-                    "{key}: {decoded} frames from {from:.3} s for episode_index {}, expected {} ({width} x {height} from info.json)",
-                    meta.index,
-                    timestamps.len()
-                ),
-            });
-        }
+        emit(batch);
         Ok(())
     }
 }
 
-/// Fills `buffer` completely; `false` at a clean end of stream.
-fn read_full(reader: &mut impl Read, buffer: &mut [u8]) -> std::io::Result<bool> {
-    let mut filled = 0;
-    while filled < buffer.len() {
-        let n = reader.read(&mut buffer[filled..])?;
-        if n == 0 {
-            return if filled == 0 {
-                Ok(false)
-            } else {
-                Err(std::io::Error::new(
-                    std::io::ErrorKind::UnexpectedEof,
-                    "partial frame from ffmpeg",
-                ))
-            };
-        }
-        filled += n;
-    }
-    Ok(true)
+/// One video stream of one episode, opened.
+struct VideoJob {
+    key: String,
+    stream: StreamName,
+    video: VideoFile,
+    /// The times (seconds in the file) of the episode's frames.
+    times: Vec<f64>,
+    width: u32,
+    height: u32,
 }
 
 #[cfg(test)]

@@ -3,9 +3,8 @@
 
 use std::path::Path;
 
-use image::imageops::FilterType;
-use image::{ImageBuffer, Rgb};
 use touchline_store::RgbImage;
+use touchline_video::Resizer;
 
 use crate::error::{IngestError, Result};
 
@@ -102,26 +101,25 @@ pub fn raw_to_rgb(
 }
 
 /// The training-resolution copy: resized to `side` x `side` (aspect not kept, as the
-/// policies' image encoders expect square inputs).
+/// policies' image encoders expect square inputs) with a bilinear convolution (SIMD).
 pub fn training_copy(path: &Path, what: &str, frame: &DecodedFrame, side: u32) -> Result<RgbImage> {
-    let buffer: ImageBuffer<Rgb<u8>, &[u8]> = ImageBuffer::from_raw(frame.width, frame.height, frame.rgb.as_slice())
-        .ok_or_else(|| {
-            image_error(
-                path,
-                what,
-                format!(
-                    "{} bytes is not {} x {} RGB",
-                    frame.rgb.len(),
-                    frame.width,
-                    frame.height
-                ),
-            )
-        })?;
-    let resized = if frame.width == side && frame.height == side {
-        frame.rgb.clone()
-    } else {
-        image::imageops::resize(&buffer, side, side, FilterType::Triangle).into_raw()
+    let bad_size = || {
+        image_error(
+            path,
+            what,
+            format!(
+                "{} bytes is not {} x {} RGB",
+                frame.rgb.len(),
+                frame.width,
+                frame.height
+            ),
+        )
     };
+    if frame.width == 0 || frame.height == 0 || frame.rgb.len() != frame.width as usize * frame.height as usize * 3 {
+        return Err(bad_size());
+    }
+    let resized = touchline_video::resize_rgb(&mut Resizer::new(), frame.width, frame.height, &frame.rgb, side, side)
+        .ok_or_else(bad_size)?;
     Ok(RgbImage::new(side, side, resized)?)
 }
 

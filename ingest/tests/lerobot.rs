@@ -1,5 +1,5 @@
 //! TacUMI / LeRobot datasets: fixtures written by fixtures/lerobot/generate.py (pyarrow +
-//! PyAV/libsvtav1) and the real apple_storage metadata.
+//! PyAV/libsvtav1) and the real apple_storage metadata (tests/fixtures/third_party).
 
 #![allow(
     clippy::unwrap_used,
@@ -99,14 +99,56 @@ fn v30_with_av1_video_png_images_and_force_fields() {
     check(&read(&fixture("v30"), &IngestConfig::default()).unwrap());
 }
 
+/// Whether `ffmpeg` runs here; if not, says so on the terminal (the test harness does not
+/// capture a direct write to stderr), so that a skipped check is never silent.
+fn ffmpeg_or_notice(test: &str) -> bool {
+    let found = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if !found {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "NOTICE: {test} SKIPPED: needs FFmpeg for H.264 (apt-get install ffmpeg; .ci/run installs it)"
+        );
+    }
+    found
+}
+
 #[test]
 fn v21_with_h264_videos_reads_the_same() {
+    if !ffmpeg_or_notice("v21_with_h264_videos_reads_the_same") {
+        return;
+    }
     check(&read(&fixture("v21"), &IngestConfig::default()).unwrap());
 }
 
 #[test]
+fn av1_needs_no_ffmpeg_and_h264_without_it_says_how_to_get_it() {
+    let mut config = IngestConfig::default();
+    config.tacumi.ffmpeg = "/nonexistent/ffmpeg".into();
+    // LeRobot's default codec decodes in process.
+    check(&read(&fixture("v30"), &config).unwrap());
+    // H.264 names the stream, the codec and the fix.
+    let err = read(&fixture("v21"), &config).unwrap_err();
+    assert!(matches!(err, IngestError::Video { .. }), "{err}");
+    let text = err.to_string();
+    for part in [
+        "observation.images.wrist_cam",
+        "episode_000000.mp4",
+        "H.264",
+        "/nonexistent/ffmpeg",
+        "apt-get install ffmpeg",
+    ] {
+        assert!(text.contains(part), "{part} missing from: {text}");
+    }
+}
+
+#[test]
 fn real_info_json_of_both_versions_parses() {
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/lerobot/apple_storage_meta");
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party/lerobot/apple_storage_meta");
     for (folder, version) in [("v21_apple_storage", Version::V21), ("v30_apple_storage", Version::V30)] {
         let path = shared.join(folder).join("meta/info.json");
         let info = lerobot::parse_info(&path, &std::fs::read_to_string(&path).unwrap()).unwrap();
@@ -165,7 +207,48 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
     )
     .unwrap();
     let err = read(&garbage, &IngestConfig::default()).unwrap_err();
-    assert!(matches!(err, IngestError::Ffmpeg { .. }), "{err}");
+    assert!(matches!(err, IngestError::Video { .. }), "{err}");
+    assert!(
+        err.to_string().contains("file-000.mp4") && err.to_string().contains("not a readable MP4"),
+        "{err}"
+    );
+
+    // A video whose frames do not sit at from_timestamp + timestamp (LeRobot's tolerance).
+    let shifted = dir.path().join("shifted");
+    copy_dir(&fixture("v30"), &shifted);
+    let data = shifted.join("data/chunk-000/file-000.parquet");
+    let file = std::fs::File::open(&data).unwrap();
+    let batches: Vec<_> = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    let shift = |batch: &touchline_store::arrow::array::RecordBatch| {
+        let i = batch.schema().index_of("timestamp").unwrap();
+        let times = batch
+            .column(i)
+            .as_any()
+            .downcast_ref::<touchline_store::arrow::array::Float32Array>()
+            .unwrap();
+        let moved: touchline_store::arrow::array::Float32Array = times.iter().map(|t| t.map(|t| t + 0.01)).collect();
+        let mut columns = batch.columns().to_vec();
+        columns[i] = std::sync::Arc::new(moved);
+        touchline_store::arrow::array::RecordBatch::try_new(batch.schema(), columns).unwrap()
+    };
+    let out = std::fs::File::create(&data).unwrap();
+    let mut writer = parquet::arrow::ArrowWriter::try_new(out, batches[0].schema(), None).unwrap();
+    for b in &batches {
+        writer.write(&shift(b)).unwrap();
+    }
+    writer.close().unwrap();
+    let err = read(&shifted, &IngestConfig::default()).unwrap_err().to_string();
+    assert!(
+        err.contains("observation.images.wrist_cam")
+            && err.contains("no frame at 0.010000")
+            && err.contains("tolerance"),
+        "{err}"
+    );
 
     // info.json shape disagreeing with the data.
     let shape = dir.path().join("shape");
@@ -194,10 +277,4 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
         matches!(err, IngestError::WrongSystem { expected: "tacumi", .. }),
         "{err}"
     );
-
-    // No ffmpeg.
-    let mut config = IngestConfig::default();
-    config.tacumi.ffmpeg = "/nonexistent/ffmpeg".into();
-    let err = read(&fixture("v30"), &config).unwrap_err().to_string();
-    assert!(err.contains("install FFmpeg"), "{err}");
 }

@@ -16,7 +16,7 @@ use touchline_ingest::mcap_file::{Decoder, McapEvent, read_mcap};
 use touchline_ingest::ros2::Value;
 
 fn shared_mcap() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/mcap")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party/mcap")
 }
 
 fn to_json(value: &Value) -> Json {

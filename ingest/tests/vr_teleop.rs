@@ -172,7 +172,7 @@ fn bad_bags_give_one_clear_error() {
     );
 
     // A bag without any pose topic: the talker sample.
-    let talker = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/mcap/rosbag2_talker");
+    let talker = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party/mcap/rosbag2_talker");
     let err = vr_teleop::read_bag(
         &talker,
         &IngestConfig::default(),
@@ -187,7 +187,7 @@ fn bad_bags_give_one_clear_error() {
     );
 
     // A configured topic whose encoding we cannot read is an error for that channel.
-    let wrong = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/mcap/rosbag2_wrong_rmw_test");
+    let wrong = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party/mcap/rosbag2_wrong_rmw_test");
     let mut config = IngestConfig::default();
     config.vr_teleop.topics.ee_pose = vec!["/test_topic".into()];
     let err = vr_teleop::read_bag(&wrong, &config, &mut MemorySink::default(), &NoProgress).unwrap_err();
@@ -200,7 +200,7 @@ fn bad_bags_give_one_clear_error() {
 #[test]
 fn real_sample_bags_with_poses_images_and_undecodable_channels() {
     // rosbags-rs' bag: 94 topics including PoseStamped, Image (rgb8) and CompressedImage.
-    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/mcap/rosbags-rs_test_bag_mcap");
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/third_party/mcap/rosbags-rs_test_bag_mcap");
     let mut config = IngestConfig::default();
     config.min_frames = 1;
     config.vr_teleop.topics.ee_pose = vec!["/test/geometry_msgs/pose_stamped".into()];

@@ -1,8 +1,6 @@
 //! TacUMI as the TouchGuide LeRobot fork records it: a LeRobotDataset v3.0 folder.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::path::Path;
 use std::sync::Arc;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -92,68 +90,6 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
     Ok(())
 }
 
-/// The best AV1 encoder this FFmpeg has (LeRobot's default is libsvtav1), else H.264.
-fn video_codec(ffmpeg: &str) -> Result<(&'static str, &'static str)> {
-    let output = Command::new(ffmpeg)
-        .args(["-hide_banner", "-encoders"])
-        .output()
-        .map_err(|e| IngestError::Ffmpeg {
-            path: PathBuf::from(ffmpeg),
-            reason: format!("cannot run ffmpeg ({e}); install FFmpeg (apt-get install ffmpeg)"),
-        })?;
-    let text = String::from_utf8_lossy(&output.stdout);
-    for (encoder, name) in [("libsvtav1", "av1"), ("libaom-av1", "av1"), ("libx264", "h264")] {
-        if text.contains(encoder) {
-            return Ok((encoder, name));
-        }
-    }
-    Err(IngestError::Ffmpeg {
-        path: PathBuf::from(ffmpeg),
-        reason: "no AV1 or H.264 encoder in this FFmpeg".into(),
-    })
-}
-
-fn encode_video(ffmpeg: &str, encoder: &str, path: &Path, frames: &[Vec<u8>]) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
-    }
-    let size = format!("{}x{}", WRIST.1, WRIST.0);
-    let mut args = vec![
-        "-nostdin", "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &size, "-r", "30", "-i", "-",
-        "-c:v", encoder, "-pix_fmt", "yuv420p", "-g", "2",
-    ];
-    if encoder == "libsvtav1" {
-        args.extend(["-preset", "12", "-crf", "30", "-svtav1-params", "log-level=0"]);
-    }
-    let mut child = Command::new(ffmpeg)
-        .args(&args)
-        .arg(path)
-        .stdin(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .map_err(|e| IngestError::Ffmpeg {
-            path: path.to_owned(),
-            reason: e.to_string(),
-        })?;
-    if let Some(mut stdin) = child.stdin.take() {
-        for frame in frames {
-            stdin.write_all(frame).map_err(|e| IngestError::io(path, e))?;
-        }
-    }
-    let output = child.wait_with_output().map_err(|e| IngestError::io(path, e))?;
-    if !output.status.success() {
-        return Err(IngestError::Ffmpeg {
-            path: path.to_owned(),
-            reason: String::from_utf8_lossy(&output.stderr)
-                .lines()
-                .last()
-                .unwrap_or("failed")
-                .to_owned(),
-        });
-    }
-    Ok(())
-}
-
 fn state_vector(world_from_tracker: &Isometry3<f64>, gripper: f64) -> [f32; 10] {
     let t = world_from_tracker.translation.vector;
     let six = rot6d_from_rotation(
@@ -178,7 +114,6 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
     if root.exists() {
         std::fs::remove_dir_all(root).map_err(|e| IngestError::io(root, e))?;
     }
-    let (encoder, codec_name) = video_codec(&options.ffmpeg)?;
     // The simulator's Lighthouse world is the robot base; the tracker sits 16 cm behind the TCP.
     let rig = Rig::new(&Calibration::default()).map_err(|e| IngestError::transform(root, e))?;
 
@@ -261,12 +196,19 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
     ];
     let data = RecordBatch::try_from_iter(columns).map_err(|e| arrow_err(root, e))?;
     write_parquet(&root.join("data/chunk-000/file-000.parquet"), &data)?;
-    encode_video(
-        &options.ffmpeg,
-        encoder,
-        &root.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4"),
-        &video,
-    )?;
+    // AV1 as LeRobot writes it by default (libsvtav1, yuv420p, g=2), encoded in process.
+    let video_path = root.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4");
+    touchline_video::encode_av1_mp4(
+        &video_path,
+        WRIST.1,
+        WRIST.0,
+        video.iter().map(Vec::as_slice),
+        &touchline_video::EncodeOptions {
+            fps: FPS as u32,
+            ..Default::default()
+        },
+    )
+    .map_err(|source| IngestError::video("observation.images.wrist_cam", source))?;
 
     let mut cumulative = 0i64;
     let mut from_index = Vec::new();
@@ -347,7 +289,7 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
         "features": {
             "observation.images.wrist_cam": {
                 "dtype": "video", "shape": [WRIST.0, WRIST.1, 3], "names": ["height", "width", "channels"],
-                "info": {"video.height": WRIST.0, "video.width": WRIST.1, "video.codec": codec_name, "video.pix_fmt": "yuv420p",
+                "info": {"video.height": WRIST.0, "video.width": WRIST.1, "video.codec": "av1", "video.pix_fmt": "yuv420p",
                          "video.is_depth_map": false, "video.fps": FPS, "video.channels": 3, "has_audio": false}
             },
             "observation.images.left_tactile": image(TACTILE.0, TACTILE.1),

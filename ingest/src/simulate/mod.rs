@@ -60,7 +60,6 @@ pub struct SimulateOptions {
     pub seed: u64,
     pub demos_per_task: usize,
     pub tasks: Vec<Task>,
-    pub ffmpeg: String,
     /// Multiplies every demonstration's length (benchmarks of long recordings).
     pub duration_scale: f64,
 }
@@ -71,7 +70,6 @@ impl Default for SimulateOptions {
             seed: 0,
             demos_per_task: 3,
             tasks: Task::ALL.to_vec(),
-            ffmpeg: "ffmpeg".into(),
             duration_scale: 1.0,
         }
     }

@@ -1,0 +1,312 @@
+//! MP4 demuxing (re_mp4, Rerun's demuxer): the video track's samples, their byte ranges and
+//! presentation times, and which of them a list of requested timestamps selects.
+
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Result, VideoError};
+
+/// Largest compressed sample accepted (a 4K AV1 keyframe is a few MB).
+const MAX_SAMPLE_BYTES: u64 = 64 << 20;
+
+/// The codec of a video track.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Codec {
+    Av1,
+    H264,
+    Hevc,
+    Vp8,
+    Vp9,
+    Other(String),
+}
+
+impl Codec {
+    /// Decoded in process (no FFmpeg needed).
+    pub fn in_process(&self) -> bool {
+        matches!(self, Codec::Av1)
+    }
+}
+
+impl std::fmt::Display for Codec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Codec::Av1 => f.write_str("AV1"),
+            Codec::H264 => f.write_str("H.264"),
+            Codec::Hevc => f.write_str("HEVC"),
+            Codec::Vp8 => f.write_str("VP8"),
+            Codec::Vp9 => f.write_str("VP9"),
+            Codec::Other(name) => write!(f, "`{name}`"),
+        }
+    }
+}
+
+/// One compressed sample of the video track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct SampleRef {
+    pub offset: u64,
+    pub size: u64,
+    pub pts_s: f64,
+    pub sync: bool,
+}
+
+/// What a video file holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoInfo {
+    pub codec: Codec,
+    /// The codec string (e.g. `av01.0.04M.08`), where the demuxer knows it.
+    pub codec_string: Option<String>,
+    pub width: u32,
+    pub height: u32,
+    pub frames: usize,
+    pub duration_s: f64,
+}
+
+/// An MP4 file's video track, demuxed (headers only: the samples stay on disk).
+#[derive(Debug, Clone)]
+pub struct VideoFile {
+    pub(crate) path: PathBuf,
+    pub(crate) info: VideoInfo,
+    /// In presentation order.
+    pub(crate) samples: Vec<SampleRef>,
+    /// Decode order: `decode_order[i]` is the presentation index of the i-th sample to decode.
+    pub(crate) decode_order: Vec<usize>,
+}
+
+/// The samples that requested timestamps select: presentation indices, strictly increasing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Selection {
+    pub frames: Vec<usize>,
+}
+
+fn container(path: &Path, reason: impl std::fmt::Display) -> VideoError {
+    VideoError::Container {
+        path: path.to_owned(),
+        reason: reason.to_string(),
+    }
+}
+
+impl VideoFile {
+    /// Reads the file's boxes (not its media data) and its first video track.
+    pub fn open(path: &Path) -> Result<Self> {
+        let file = File::open(path).map_err(|e| VideoError::io(path, e))?;
+        let metadata = file.metadata().map_err(|e| VideoError::io(path, e))?;
+        if !metadata.is_file() {
+            return Err(container(path, "not a regular file"));
+        }
+        let size = metadata.len();
+        let reader = BufReader::new(file);
+        // re_mp4 reports malformed boxes as errors; a panic inside it is turned into one too,
+        // so that hostile bytes cannot take the process down.
+        let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| re_mp4::Mp4::read(reader, size)))
+            .map_err(|_| container(path, "the MP4 parser failed on this file"))?
+            .map_err(|e| container(path, e))?;
+        Self::from_mp4(path, &parsed, size)
+    }
+
+    fn from_mp4(path: &Path, mp4: &re_mp4::Mp4, file_size: u64) -> Result<Self> {
+        let tracks = mp4.tracks();
+        let Some(track) = tracks.values().find(|t| t.kind == Some(re_mp4::TrackKind::Video)) else {
+            let kinds: Vec<String> = tracks
+                .values()
+                .map(|t| t.kind.map(|k| k.to_string()).unwrap_or_else(|| "unknown".into()))
+                .collect();
+            return Err(VideoError::NoVideoTrack {
+                path: path.to_owned(),
+                tracks: if kinds.is_empty() {
+                    "none".into()
+                } else {
+                    kinds.join(", ")
+                },
+            });
+        };
+        let codec = match &track.trak(mp4).mdia.minf.stbl.stsd.contents {
+            re_mp4::StsdBoxContent::Av01(_) => Codec::Av1,
+            re_mp4::StsdBoxContent::Avc1(_) => Codec::H264,
+            re_mp4::StsdBoxContent::Hev1(_) | re_mp4::StsdBoxContent::Hvc1(_) => Codec::Hevc,
+            re_mp4::StsdBoxContent::Vp08(_) => Codec::Vp8,
+            re_mp4::StsdBoxContent::Vp09(_) => Codec::Vp9,
+            other => Codec::Other(format!("{other:?}").chars().take(24).collect()),
+        };
+        if track.timescale == 0 {
+            return Err(container(path, "video track timescale 0"));
+        }
+        let timescale = track.timescale as f64;
+        let mut samples = Vec::with_capacity(track.samples.len());
+        for (i, s) in track.samples.iter().enumerate() {
+            if s.size == 0 || s.size > MAX_SAMPLE_BYTES || s.offset.saturating_add(s.size) > file_size {
+                return Err(VideoError::Sample {
+                    path: path.to_owned(),
+                    sample: i,
+                    offset: s.offset,
+                    reason: format!(
+                        "{} bytes at byte {} do not fit the file ({file_size} bytes, at most {MAX_SAMPLE_BYTES} per sample)",
+                        s.size, s.offset
+                    ),
+                });
+            }
+            samples.push((
+                s.composition_timestamp,
+                SampleRef {
+                    offset: s.offset,
+                    size: s.size,
+                    pts_s: s.composition_timestamp as f64 / timescale,
+                    sync: s.is_sync,
+                },
+            ));
+        }
+        // Presentation order; ties keep decode order.
+        let mut order: Vec<usize> = (0..samples.len()).collect();
+        order.sort_by_key(|&i| (samples[i].0, i));
+        let mut presentation_of_decode = vec![0usize; samples.len()];
+        for (p, &d) in order.iter().enumerate() {
+            presentation_of_decode[d] = p;
+        }
+        let by_presentation: Vec<SampleRef> = order.iter().map(|&d| samples[d].1).collect();
+        let duration_s = by_presentation
+            .last()
+            .map(|s| {
+                s.pts_s
+                    + track
+                        .samples
+                        .last()
+                        .map(|l| l.duration as f64 / timescale)
+                        .unwrap_or(0.0)
+            })
+            .unwrap_or(0.0);
+        Ok(VideoFile {
+            path: path.to_owned(),
+            info: VideoInfo {
+                codec,
+                codec_string: track.codec_string(mp4),
+                width: u32::from(track.width),
+                height: u32::from(track.height),
+                frames: by_presentation.len(),
+                duration_s,
+            },
+            samples: by_presentation,
+            decode_order: presentation_of_decode,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn info(&self) -> &VideoInfo {
+        &self.info
+    }
+
+    /// Presentation time of every frame, seconds.
+    pub fn frame_times(&self) -> Vec<f64> {
+        self.samples.iter().map(|s| s.pts_s).collect()
+    }
+
+    /// The frame nearest each requested time (seconds in the file), each within
+    /// `tolerance_s`, as LeRobot selects frames (`tolerance_s`, 1e-4 s by default there).
+    pub fn select(&self, times: &[f64], tolerance_s: f64) -> Result<Selection> {
+        let mut frames = Vec::with_capacity(times.len());
+        let mut cursor = 0usize;
+        for &t in times {
+            let nearest = nearest_at_or_after(&self.samples, cursor, t);
+            let ok = nearest
+                .map(|i| (self.samples[i].pts_s - t).abs() <= tolerance_s)
+                .unwrap_or(false);
+            let Some(i) = nearest.filter(|_| ok && t.is_finite()) else {
+                return Err(VideoError::Timestamp {
+                    path: self.path.clone(),
+                    requested: t,
+                    nearest: nearest
+                        .map(|i| format!("{:.6} s", self.samples[i].pts_s))
+                        .unwrap_or_else(|| "none after the previous frame".into()),
+                    tolerance_s,
+                    frames: self.samples.len(),
+                    duration_s: self.info.duration_s,
+                });
+            };
+            frames.push(i);
+            cursor = i + 1;
+        }
+        Ok(Selection { frames })
+    }
+
+    /// The decode position decoding must start from to output frame `first` (a presentation
+    /// index): the last sync sample at or before it in decode order.
+    pub(crate) fn decode_start(&self, first: usize) -> usize {
+        let target = self.decode_position(first);
+        let mut start = target;
+        while start > 0 && !self.samples[self.decode_order[start]].sync {
+            start -= 1;
+        }
+        start
+    }
+}
+
+impl VideoFile {
+    /// Where presentation index `frame` sits in decode order.
+    pub(crate) fn decode_position(&self, frame: usize) -> usize {
+        self.decode_order.iter().position(|&p| p == frame).unwrap_or(0)
+    }
+}
+
+/// The index (>= `from`) whose time is nearest `t`.
+fn nearest_at_or_after(samples: &[SampleRef], from: usize, t: f64) -> Option<usize> {
+    let tail = samples.get(from..)?;
+    if tail.is_empty() {
+        return None;
+    }
+    let k = tail.partition_point(|s| s.pts_s < t);
+    let candidates = [k.checked_sub(1), Some(k).filter(|&k| k < tail.len())];
+    candidates
+        .into_iter()
+        .flatten()
+        .min_by(|&a, &b| (tail[a].pts_s - t).abs().total_cmp(&(tail[b].pts_s - t).abs()))
+        .map(|k| k + from)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(times: &[f64], sync_every: usize) -> VideoFile {
+        VideoFile {
+            path: PathBuf::from("v.mp4"),
+            info: VideoInfo {
+                codec: Codec::Av1,
+                codec_string: None,
+                width: 2,
+                height: 2,
+                frames: times.len(),
+                duration_s: times.last().copied().unwrap_or(0.0),
+            },
+            samples: times
+                .iter()
+                .enumerate()
+                .map(|(i, &t)| SampleRef {
+                    offset: 0,
+                    size: 1,
+                    pts_s: t,
+                    sync: i % sync_every == 0,
+                })
+                .collect(),
+            decode_order: (0..times.len()).collect(),
+        }
+    }
+
+    #[test]
+    fn selects_the_nearest_frame_within_tolerance() {
+        let times: Vec<f64> = (0..10).map(|k| k as f64 / 30.0).collect();
+        let v = file(&times, 4);
+        let picked = v
+            .select(&[2.0 / 30.0 + 1e-6, 3.0 / 30.0, 5.0 / 30.0 - 1e-6], 1e-4)
+            .unwrap();
+        assert_eq!(picked.frames, vec![2, 3, 5]);
+        assert_eq!(v.decode_start(5), 4);
+        assert_eq!(v.decode_start(3), 0);
+        let err = v.select(&[0.5 / 30.0], 1e-4).unwrap_err().to_string();
+        assert!(err.contains("v.mp4") && err.contains("no frame at 0.016667"), "{err}");
+        // Past the end, and a repeated time (each frame is used once, in order).
+        assert!(v.select(&[1.0], 1e-4).is_err());
+        assert!(v.select(&[0.1, 0.1], 1e-4).is_err());
+    }
+}
