@@ -213,7 +213,7 @@ pub async fn demo(context: &Context, out: &Path, seed: u64, demos: usize) -> any
     let (reports, failures) = ingest_all(&store, &paths, None, &context.config.ingest, context.json).await;
     let (_, episodes, trajectories) =
         crate::quality_cmd::compute(&store, None, &touchline_transforms::QualityConfig::default()).await?;
-    let quality = touchline_transforms::aggregate(&episodes, &trajectories, touchline_transforms::GroupBy::System)?;
+    let quality = touchline_analytics::aggregate(&episodes, &trajectories, touchline_analytics::GroupBy::System)?;
     let (_, stats) = crate::stats_cmd::update(&store).await?;
     // What a CPM training job would read first: TacUMI contrastive pairs (4 batches of 64).
     let pair_spec = touchline_transforms::PairSpec {

@@ -111,12 +111,12 @@ enum QualityGroup {
     SystemAndTask,
 }
 
-impl From<QualityGroup> for touchline_transforms::GroupBy {
+impl From<QualityGroup> for touchline_analytics::GroupBy {
     fn from(group: QualityGroup) -> Self {
         match group {
-            QualityGroup::System => touchline_transforms::GroupBy::System,
-            QualityGroup::Task => touchline_transforms::GroupBy::Task,
-            QualityGroup::SystemAndTask => touchline_transforms::GroupBy::SystemAndTask,
+            QualityGroup::System => touchline_analytics::GroupBy::System,
+            QualityGroup::Task => touchline_analytics::GroupBy::Task,
+            QualityGroup::SystemAndTask => touchline_analytics::GroupBy::SystemAndTask,
         }
     }
 }

@@ -3,9 +3,10 @@
 
 use std::process::ExitCode;
 
+use touchline_analytics::{GroupBy, GroupQuality, aggregate};
 use touchline_store::nalgebra::Vector3;
 use touchline_store::{CommitOutcome, EpisodeRecord, Store, TableName};
-use touchline_transforms::{GroupBy, GroupQuality, QualityConfig, aggregate, dtw_trajectory, episode_quality, par_map};
+use touchline_transforms::{QualityConfig, dtw_trajectory, episode_quality, par_map};
 
 use crate::Context;
 

@@ -6,10 +6,13 @@
 #[path = "../tests/common/mod.rs"]
 mod common;
 
+use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use common::{Shape, id, stage, synthetic};
 use criterion::{Criterion, Throughput, criterion_group};
+use parquet::file::reader::FileReader;
+use parquet::file::serialized_reader::{ReadOptionsBuilder, SerializedFileReader};
 use rand::{Rng, SeedableRng};
 use touchline_store::{FrameIndex, Store, StreamName, TableName, frames_to_batch, media_to_batch};
 
@@ -153,7 +156,139 @@ fn take(c: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, writes, take);
+/// The floor under `take`: the same pages of every column of `frames` and of each media table
+/// read and decompressed by parquet's synchronous low-level page reader, given their offsets
+/// (footers and page indexes parsed once beforehand, as the store caches them).
+struct FloorFile {
+    reader: SerializedFileReader<std::fs::File>,
+    /// First row of each row group.
+    starts: Vec<u64>,
+}
+
+fn floor_files(dir: &std::path::Path, snapshot: &touchline_store::Snapshot) -> HashMap<String, FloorFile> {
+    let mut out = HashMap::new();
+    for state in snapshot.manifest().tables.values() {
+        for file in &state.files {
+            let options = ReadOptionsBuilder::new().with_page_index().build();
+            let handle = std::fs::File::open(dir.join(&file.path)).expect("open");
+            let reader = SerializedFileReader::new_with_options(handle, options).expect("footer");
+            let mut starts = Vec::new();
+            let mut at = 0u64;
+            for rg in reader.metadata().row_groups() {
+                starts.push(at);
+                at += rg.num_rows() as u64;
+            }
+            out.insert(file.path.clone(), FloorFile { reader, starts });
+        }
+    }
+    out
+}
+
+/// (data file, row) of `request` in each of `tables`.
+fn locate(
+    snapshot: &touchline_store::Snapshot,
+    tables: &[String],
+    request: &(touchline_store::EpisodeId, FrameIndex),
+) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    for table in tables {
+        let state = &snapshot.manifest().tables[table];
+        for file in &state.files {
+            if let Some(span) = file.episodes.iter().find(|s| s.episode == request.0) {
+                out.push((file.path.clone(), span.first_row + u64::from(request.1.0)));
+            }
+        }
+    }
+    out
+}
+
+fn floor_read(files: &HashMap<String, FloorFile>, located: &[(String, u64)]) -> usize {
+    let mut bytes = 0;
+    for (path, row) in located {
+        let file = &files[path];
+        let rg = file.starts.partition_point(|&s| s <= *row) - 1;
+        let row_in_group = (*row - file.starts[rg]) as i64;
+        let group = file.reader.get_row_group(rg).expect("row group");
+        let offsets = &file.reader.metadata().offset_index().expect("offset index")[rg];
+        for (column, index) in offsets.iter().enumerate().take(group.num_columns()) {
+            let mut pages = group.get_column_page_reader(column).expect("pages");
+            let locations = index.page_locations();
+            let target = locations.partition_point(|p| p.first_row_index <= row_in_group) - 1;
+            let mut data_pages = 0;
+            while let Some(meta) = pages.peek_next_page().expect("peek") {
+                if meta.is_dict {
+                    bytes += pages
+                        .get_next_page()
+                        .expect("dict")
+                        .map(|p| p.buffer().len())
+                        .unwrap_or(0);
+                    continue;
+                }
+                if data_pages == target {
+                    bytes += pages
+                        .get_next_page()
+                        .expect("page")
+                        .map(|p| p.buffer().len())
+                        .unwrap_or(0);
+                    break;
+                }
+                pages.skip_next_page().expect("skip");
+                data_pages += 1;
+            }
+        }
+    }
+    bytes
+}
+
+/// p50 / p99 of `take` and of the floor, interleaved request by request in one run.
+fn take_against_floor(_: &mut Criterion) {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = build_take_store(&rt, dir.path());
+    let snapshot = rt.block_on(store.snapshot(None)).expect("snapshot");
+    let streams = vec![
+        StreamName::new("wrist_cam").expect("s"),
+        StreamName::new("left_tactile").expect("s"),
+    ];
+    let tables: Vec<String> = std::iter::once("frames".to_owned())
+        .chain(streams.iter().map(|s| TableName::Media(s.clone()).to_string()))
+        .collect();
+    let files = floor_files(dir.path(), &snapshot);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+    for _ in 0..200 {
+        let request = random_request(&mut rng);
+        rt.block_on(snapshot.take(std::slice::from_ref(&request), &streams))
+            .expect("take");
+        floor_read(&files, &locate(&snapshot, &tables, &request));
+    }
+    let (mut takes, mut floors) = (Vec::new(), Vec::new());
+    for _ in 0..2000 {
+        let request = random_request(&mut rng);
+        let started = Instant::now();
+        rt.block_on(snapshot.take(std::slice::from_ref(&request), &streams))
+            .expect("take");
+        takes.push(started.elapsed());
+        let started = Instant::now();
+        let bytes = floor_read(&files, &locate(&snapshot, &tables, &request));
+        floors.push(started.elapsed());
+        assert!(bytes > 2 * 224 * 224 * 3, "the floor decompressed the images");
+    }
+    takes.sort_unstable();
+    floors.sort_unstable();
+    let pct = |v: &[Duration], p: f64| v[((v.len() as f64 - 1.0) * p) as usize];
+    let ratio = |p: f64| pct(&takes, p).as_secs_f64() / pct(&floors, p).as_secs_f64();
+    println!(
+        "take vs floor (same pages, parquet page reader), 2000 interleaved: take p50 {:?} p99 {:?}; floor p50 {:?} p99 {:?}; ratio p50 {:.2}x p99 {:.2}x",
+        pct(&takes, 0.5),
+        pct(&takes, 0.99),
+        pct(&floors, 0.5),
+        pct(&floors, 0.99),
+        ratio(0.5),
+        ratio(0.99)
+    );
+}
+
+criterion_group!(benches, writes, take, take_against_floor);
 
 fn main() {
     benches();

@@ -50,9 +50,7 @@ pub use pairs::{
     shard_batches,
 };
 pub use parallel::{par_map, par_map_on};
-pub use quality::{
-    GroupBy, GroupQuality, QualityConfig, aggregate, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc,
-};
+pub use quality::{QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc};
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
     resample_linear, resample_poses,

@@ -1,14 +1,13 @@
 //! Trajectory-consistency metrics: per episode (tracking loss, gaps, outliers, jerk,
 //! smoothness, hesitation, gripper noise) and per (system, task) group (cross-demo DTW
 //! consistency around a medoid, valid rate, attempts, minutes). Definitions and units are in
-//! docs/METRICS.md; the group aggregates are computed with polars.
+//! docs/METRICS.md; the group aggregates (polars) live in touchline-analytics.
 
 use nalgebra::Vector3;
-use polars::prelude::*;
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 use serde::{Deserialize, Serialize};
-use touchline_store::{ArmState, EpisodeQuality, EpisodeRecord, TrackingState};
+use touchline_store::{ArmState, EpisodeQuality, TrackingState};
 
 use crate::error::{Result, TransformError};
 use crate::parallel::par_map;
@@ -316,185 +315,6 @@ pub fn consistency(trajectories: &[Vec<Vector3<f64>>], path_lengths: &[f64]) -> 
 }
 
 /// Trajectories of one task's demos and their path lengths.
-type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
-
-/// How groups are formed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GroupBy {
-    System,
-    Task,
-    SystemAndTask,
-}
-
-/// One line of the comparison table (the paper's Table "User study" and Fig. "Trajectory
-/// visualization" as numbers).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct GroupQuality {
-    pub system: Option<String>,
-    pub task: Option<String>,
-    pub attempts: u32,
-    pub failed_attempts: u32,
-    pub valid: u32,
-    pub valid_rate: f64,
-    pub minutes: f64,
-    pub mean_duration_s: f64,
-    pub lost_fraction: f64,
-    pub interpolated_fraction: f64,
-    pub longest_gap_s: f64,
-    pub speed_outliers_per_min: f64,
-    pub hampel_outliers_per_min: f64,
-    pub jerk_rms: f64,
-    pub sparc: f64,
-    pub idle_fraction: f64,
-    pub gripper_noise_mm: f64,
-    /// Cross-demo consistency (DTW to the medoid / path length), per task within the group.
-    pub consistency: Option<f64>,
-}
-
-fn polars_error(e: PolarsError) -> TransformError {
-    TransformError::InvalidInput {
-        field: "quality aggregate",
-        expected: "a valid table".into(),
-        got: e.to_string(),
-    }
-}
-
-/// Aggregates episodes (which must carry `quality`) per group with polars, and adds the
-/// cross-demo consistency of each group from the trajectories (`(episode index, trajectory)`).
-pub fn aggregate(
-    episodes: &[EpisodeRecord],
-    trajectories: &[Vec<Vector3<f64>>],
-    by: GroupBy,
-) -> Result<Vec<GroupQuality>> {
-    let q = |f: fn(&EpisodeQuality) -> f64| -> Vec<f64> {
-        episodes
-            .iter()
-            .map(|e| e.quality.as_ref().map_or(f64::NAN, f))
-            .collect()
-    };
-    let frame = df!(
-        "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),
-        "task" => episodes.iter().map(|e| e.task.as_str()).collect::<Vec<_>>(),
-        "valid" => episodes.iter().map(|e| u32::from(e.valid)).collect::<Vec<_>>(),
-        "failed" => episodes.iter().map(|e| u32::from(e.success == Some(false))).collect::<Vec<_>>(),
-        "duration_s" => episodes.iter().map(|e| e.duration_s).collect::<Vec<_>>(),
-        "lost_fraction" => q(|m| m.lost_fraction),
-        "interpolated_fraction" => q(|m| m.interpolated_fraction),
-        "longest_gap_s" => q(|m| m.longest_gap_s),
-        "speed_outliers" => q(|m| f64::from(m.speed_outliers)),
-        "hampel_outliers" => q(|m| f64::from(m.hampel_outliers)),
-        "jerk_rms" => q(|m| m.jerk_rms),
-        "sparc" => q(|m| m.sparc),
-        "idle_fraction" => q(|m| m.idle_fraction),
-        "gripper_noise_mm" => q(|m| m.gripper_noise_mm),
-    )
-    .map_err(polars_error)?;
-    let keys: Vec<&str> = match by {
-        GroupBy::System => vec!["system"],
-        GroupBy::Task => vec!["task"],
-        GroupBy::SystemAndTask => vec!["system", "task"],
-    };
-    let minutes = col("duration_s").sum() / lit(60.0);
-    let out = frame
-        .lazy()
-        .group_by(keys.iter().map(|k| col(*k)).collect::<Vec<_>>())
-        .agg([
-            len().alias("attempts"),
-            col("failed").sum().alias("failed"),
-            col("valid").sum().alias("valid"),
-            minutes.clone().alias("minutes"),
-            col("duration_s").mean().alias("mean_duration_s"),
-            col("lost_fraction").mean(),
-            col("interpolated_fraction").mean(),
-            col("longest_gap_s").max(),
-            (col("speed_outliers").sum() / minutes.clone()).alias("speed_outliers_per_min"),
-            (col("hampel_outliers").sum() / minutes).alias("hampel_outliers_per_min"),
-            col("jerk_rms").mean(),
-            col("sparc").mean(),
-            col("idle_fraction").mean(),
-            col("gripper_noise_mm").mean(),
-        ])
-        .sort(keys.clone(), SortMultipleOptions::default())
-        .collect()
-        .map_err(polars_error)?;
-    let text = |name: &str| -> Result<Vec<Option<String>>> {
-        if !keys.contains(&name) {
-            return Ok(vec![None; out.height()]);
-        }
-        let strings = out.column(name).and_then(|c| c.str()).map_err(polars_error)?;
-        Ok((0..strings.len()).map(|i| strings.get(i).map(str::to_owned)).collect())
-    };
-    let number = |name: &str| -> Result<Vec<f64>> {
-        let column = out
-            .column(name)
-            .map_err(polars_error)?
-            .cast(&DataType::Float64)
-            .map_err(polars_error)?;
-        let values = column.f64().map_err(polars_error)?;
-        Ok((0..values.len()).map(|i| values.get(i).unwrap_or(f64::NAN)).collect())
-    };
-    let (systems, tasks) = (text("system")?, text("task")?);
-    let columns: Vec<Vec<f64>> = [
-        "attempts",
-        "failed",
-        "valid",
-        "minutes",
-        "mean_duration_s",
-        "lost_fraction",
-        "interpolated_fraction",
-        "longest_gap_s",
-        "speed_outliers_per_min",
-        "hampel_outliers_per_min",
-        "jerk_rms",
-        "sparc",
-        "idle_fraction",
-        "gripper_noise_mm",
-    ]
-    .iter()
-    .map(|c| number(c))
-    .collect::<Result<_>>()?;
-    let mut rows = Vec::with_capacity(out.height());
-    for i in 0..out.height() {
-        let member = |e: &EpisodeRecord| {
-            systems[i].as_deref().is_none_or(|s| s == e.system.as_str())
-                && tasks[i].as_deref().is_none_or(|t| t == e.task)
-        };
-        // Consistency is about demos of the same task: average it over the group's tasks.
-        let mut per_task: std::collections::BTreeMap<&str, TaskTrajectories> = Default::default();
-        for (k, e) in episodes.iter().enumerate().filter(|(_, e)| member(e)) {
-            if let (Some(t), Some(q)) = (trajectories.get(k), &e.quality) {
-                let entry = per_task.entry(e.task.as_str()).or_default();
-                entry.0.push(t.clone());
-                entry.1.push(q.path_length_m);
-            }
-        }
-        let values: Vec<f64> = per_task.values().filter_map(|(t, l)| consistency(t, l)).collect();
-        let c = |j: usize| columns[j][i];
-        rows.push(GroupQuality {
-            system: systems[i].clone(),
-            task: tasks[i].clone(),
-            attempts: c(0) as u32,
-            failed_attempts: c(1) as u32,
-            valid: c(2) as u32,
-            valid_rate: if c(0) > 0.0 { c(2) / c(0) } else { 0.0 },
-            minutes: c(3),
-            mean_duration_s: c(4),
-            lost_fraction: c(5),
-            interpolated_fraction: c(6),
-            longest_gap_s: c(7),
-            speed_outliers_per_min: c(8),
-            hampel_outliers_per_min: c(9),
-            jerk_rms: c(10),
-            sparc: c(11),
-            idle_fraction: c(12),
-            gripper_noise_mm: c(13),
-            consistency: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
-        });
-    }
-    Ok(rows)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

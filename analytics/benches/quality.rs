@@ -1,13 +1,14 @@
 //! Quality metrics over 1,000 episodes of 1,000 frames (goal: under 1 s):
-//! `cargo bench -p touchline-transforms --bench quality`.
+//! `cargo bench --workspace --bench quality` (touchline-analytics).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
 
 use std::time::Instant;
 
+use touchline_analytics::{GroupBy, aggregate};
 use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use touchline_store::{ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord, TrackingState};
-use touchline_transforms::{GroupBy, QualityConfig, aggregate, dtw_trajectory, episode_quality, par_map_on};
+use touchline_transforms::{QualityConfig, dtw_trajectory, episode_quality, par_map_on};
 
 fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
     let id = EpisodeId::new(format!("ep-{e}")).unwrap();
