@@ -29,6 +29,16 @@ const MEDIA_ROW_GROUP_ROWS: usize = 64;
 const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
 
 /// Parquet settings of each table (measured in docs/BENCHMARKS.md).
+/// Compression of training-resolution pixels (TOUCHLINE_PIXEL_CODEC=zstd1|lz4|none, for the
+/// benchmark that picks the default).
+fn pixel_compression() -> Compression {
+    match std::env::var("TOUCHLINE_PIXEL_CODEC").as_deref() {
+        Ok("lz4") => Compression::LZ4_RAW,
+        Ok("none") => Compression::UNCOMPRESSED,
+        _ => Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()),
+    }
+}
+
 pub fn writer_properties(table: &TableName) -> WriterProperties {
     let zstd = |level| Compression::ZSTD(ZstdLevel::try_new(level).unwrap_or_default());
     let base = WriterProperties::builder()
@@ -59,7 +69,7 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
             .set_max_row_group_row_count(Some(MEDIA_ROW_GROUP_ROWS))
             .set_data_page_row_count_limit(1)
             .set_write_batch_size(1)
-            .set_column_compression(ColumnPath::from("pixels"), zstd(1))
+            .set_column_compression(ColumnPath::from("pixels"), pixel_compression())
             .set_column_dictionary_enabled(ColumnPath::from("pixels"), false)
             .set_column_dictionary_enabled(ColumnPath::from("original"), false)
             .set_column_statistics_enabled(ColumnPath::from("pixels"), EnabledStatistics::None)
