@@ -859,8 +859,10 @@ impl Reader<'_> {
         if jobs.is_empty() {
             return Ok(());
         }
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        let threads = cores.div_ceil(jobs.len()).max(1);
+        // Every decoder may use every core: the streams differ in size (a 640 x 480 wrist
+        // camera beside 200 x 350 tactile images), and once the small ones are done the
+        // large one would otherwise decode on one core alone.
+        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         std::thread::scope(|scope| -> Result<()> {
             let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Vec<MediaRecord>>)>(2 * jobs.len());
             for (k, job) in jobs.iter().enumerate() {

@@ -49,8 +49,55 @@ impl EpisodeSink for MemorySink {
 pub struct StoreSink {
     txn: Transaction,
     frames: Option<TableWriter>,
-    media: BTreeMap<StreamName, TableWriter>,
+    media: BTreeMap<StreamName, BackgroundWriter>,
     episodes: Vec<EpisodeRecord>,
+}
+
+/// A media table's writer on its own thread: encoding and compressing pixels (most of an
+/// ingest's writing work) then runs beside the decoders instead of after them. At most
+/// `QUEUE` batches wait, so memory stays bounded.
+struct BackgroundWriter {
+    tx: Option<std::sync::mpsc::SyncSender<touchline_store::arrow::array::RecordBatch>>,
+    handle: Option<std::thread::JoinHandle<Result<TableWriter>>>,
+}
+
+impl BackgroundWriter {
+    const QUEUE: usize = 2;
+
+    fn spawn(mut writer: TableWriter) -> Self {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<touchline_store::arrow::array::RecordBatch>(Self::QUEUE);
+        let handle = std::thread::spawn(move || -> Result<TableWriter> {
+            for batch in rx {
+                writer.write(&batch)?;
+            }
+            Ok(writer)
+        });
+        BackgroundWriter {
+            tx: Some(tx),
+            handle: Some(handle),
+        }
+    }
+
+    fn write(&mut self, batch: touchline_store::arrow::array::RecordBatch) -> Result<()> {
+        let sent = self.tx.as_ref().map(|tx| tx.send(batch).is_ok()).unwrap_or(false);
+        if sent {
+            return Ok(());
+        }
+        // The thread stopped: it failed, and its error is the one to report.
+        self.join().map(|_| ())
+    }
+
+    fn join(&mut self) -> Result<TableWriter> {
+        self.tx = None;
+        match self.handle.take().map(std::thread::JoinHandle::join) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) | None => Err(IngestError::format(
+                "<media writer>",
+                "writing a media table",
+                "the writer thread stopped",
+            )),
+        }
+    }
 }
 
 impl std::fmt::Debug for StoreSink {
@@ -86,7 +133,8 @@ impl StoreSink {
         if let Some(frames) = self.frames.take() {
             self.txn.finish_file(frames).await?;
         }
-        for (_, writer) in std::mem::take(&mut self.media) {
+        for (_, mut writer) in std::mem::take(&mut self.media) {
+            let writer = writer.join()?;
             self.txn.finish_file(writer).await?;
         }
         self.txn.write_episodes(&self.episodes).await?;
@@ -114,10 +162,10 @@ impl EpisodeSink for StoreSink {
         }
         if !self.media.contains_key(stream) {
             let writer = self.txn.table_writer(TableName::Media(stream.clone()))?;
-            self.media.insert(stream.clone(), writer);
+            self.media.insert(stream.clone(), BackgroundWriter::spawn(writer));
         }
         if let Some(writer) = self.media.get_mut(stream) {
-            writer.write(&media_to_batch(rows)?)?;
+            writer.write(media_to_batch(rows)?)?;
         }
         Ok(())
     }

@@ -535,8 +535,18 @@ impl Snapshot {
     /// Results come back in request order; a frame without a row in a stream gets no entry
     /// for that stream.
     pub async fn take(&self, requests: &[(EpisodeId, FrameIndex)], streams: &[StreamName]) -> Result<Vec<FrameSample>> {
+        // Every table's pages are fetched at once: each read waits on its own I/O.
         let frames_table = TableName::Frames;
-        let frames = self.take_rows(&frames_table, requests, true, None).await?;
+        let media_tables: Vec<TableName> = streams.iter().map(|s| TableName::Media(s.clone())).collect();
+        let (frames, media_rows) = futures::future::try_join(
+            self.take_rows(&frames_table, requests, true, None),
+            futures::future::try_join_all(
+                media_tables
+                    .iter()
+                    .map(|table| self.take_rows(table, requests, false, None)),
+            ),
+        )
+        .await?;
         let frames: Vec<FrameRecord> = frames
             .into_iter()
             .map(|batch| {
@@ -549,12 +559,8 @@ impl Snapshot {
                     })
             })
             .collect::<Result<_>>()?;
-        let mut media_per_stream = Vec::new();
-        for stream in streams {
-            let table = TableName::Media(stream.clone());
-            let rows = self.take_rows(&table, requests, false, None).await?;
-            media_per_stream.push((stream.clone(), rows));
-        }
+        let mut media_per_stream: Vec<(StreamName, Vec<Result<RecordBatch>>)> =
+            streams.iter().cloned().zip(media_rows).collect();
         let mut out = Vec::with_capacity(frames.len());
         for (k, frame) in frames.into_iter().enumerate() {
             let mut media = Vec::new();

@@ -5,7 +5,7 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::process::{Child, ChildStdout, Command, Stdio};
 
-use fast_image_resize::images::Image;
+use fast_image_resize::images::{Image, ImageRef};
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 
 use crate::av1::{self, Data, Decoder, Layout, Sent};
@@ -102,8 +102,7 @@ pub fn resize_rgb(resizer: &mut Resizer, w: u32, h: u32, rgb: &[u8], width: u32,
     if (w, h) == (width, height) {
         return (rgb.len() == w as usize * h as usize * 3).then(|| rgb.to_vec());
     }
-    let mut source = rgb.to_vec();
-    let source = Image::from_slice_u8(w, h, &mut source, PixelType::U8x3).ok()?;
+    let source = ImageRef::new(w, h, rgb, PixelType::U8x3).ok()?;
     let mut target = Image::new(width, height, PixelType::U8x3);
     let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
     resizer.resize(&source, &mut target, &options).ok()?;

@@ -6,7 +6,7 @@
 //! copy is made like FFmpeg's scale filter makes one: each plane is resized in YUV (SIMD,
 //! fast_image_resize) and only the small result is converted.
 
-use fast_image_resize::images::Image;
+use fast_image_resize::images::{Image, ImageRef};
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 
 /// How chroma is subsampled.
@@ -177,8 +177,7 @@ impl YuvFrame {
         }
         let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
         let mut resize = |plane: &[u8], w: u32, h: u32| -> Option<Vec<u8>> {
-            let mut source = plane.to_vec();
-            let source = Image::from_slice_u8(w, h, &mut source, PixelType::U8).ok()?;
+            let source = ImageRef::new(w, h, plane, PixelType::U8).ok()?;
             let mut target = Image::new(width, height, PixelType::U8);
             resizer.resize(&source, &mut target, &options).ok()?;
             Some(target.into_vec())
