@@ -5,8 +5,7 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::process::{Child, ChildStdout, Command, Stdio};
 
-use fast_image_resize::images::{Image, ImageRef};
-use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+use fast_image_resize::Resizer;
 
 use crate::av1::{self, Data, Decoder, Layout, Sent};
 use crate::demux::{Selection, VideoFile};
@@ -102,11 +101,7 @@ pub fn resize_rgb(resizer: &mut Resizer, w: u32, h: u32, rgb: &[u8], width: u32,
     if (w, h) == (width, height) {
         return (rgb.len() == w as usize * h as usize * 3).then(|| rgb.to_vec());
     }
-    let source = ImageRef::new(w, h, rgb, PixelType::U8x3).ok()?;
-    let mut target = Image::new(width, height, PixelType::U8x3);
-    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
-    resizer.resize(&source, &mut target, &options).ok()?;
-    Some(target.into_vec())
+    crate::yuv::resize_bilinear::<fast_image_resize::pixels::U8x3>(resizer, rgb, w, h, width, height)
 }
 
 impl VideoFile {

@@ -6,8 +6,28 @@
 //! copy is made like FFmpeg's scale filter makes one: each plane is resized in YUV (SIMD,
 //! fast_image_resize) and only the small result is converted.
 
-use fast_image_resize::images::{Image, ImageRef};
-use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+use fast_image_resize::images::{TypedImage, TypedImageRef};
+use fast_image_resize::pixels::{InnerPixel, U8};
+use fast_image_resize::{FilterType, PixelTrait, ResizeAlg, ResizeOptions, Resizer};
+
+/// Resizes one image of pixel type `P` with a bilinear convolution (what `image`'s Triangle
+/// filter computes). Typed, so that only the kernels of the pixel types we use are compiled
+/// (`Resizer::resize` dispatches over every pixel type: a minute of the crate's build).
+pub(crate) fn resize_bilinear<P: PixelTrait + InnerPixel>(
+    resizer: &mut Resizer,
+    pixels: &[u8],
+    w: u32,
+    h: u32,
+    width: u32,
+    height: u32,
+) -> Option<Vec<u8>> {
+    let source = TypedImageRef::<P>::from_buffer(w, h, pixels).ok()?;
+    let mut out = vec![0u8; width as usize * height as usize * P::size()];
+    let mut target = TypedImage::<P>::from_buffer(width, height, &mut out).ok()?;
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    resizer.resize_typed(&source, &mut target, &options).ok()?;
+    Some(out)
+}
 
 /// How chroma is subsampled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -175,13 +195,7 @@ impl YuvFrame {
         if width == self.width && height == self.height {
             return Some(self.to_rgb());
         }
-        let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
-        let mut resize = |plane: &[u8], w: u32, h: u32| -> Option<Vec<u8>> {
-            let source = ImageRef::new(w, h, plane, PixelType::U8).ok()?;
-            let mut target = Image::new(width, height, PixelType::U8);
-            resizer.resize(&source, &mut target, &options).ok()?;
-            Some(target.into_vec())
-        };
+        let mut resize = |plane: &[u8], w: u32, h: u32| resize_bilinear::<U8>(resizer, plane, w, h, width, height);
         let y = resize(&self.y, self.width, self.height)?;
         let n = width as usize * height as usize;
         let mut rgb = vec![0u8; n * 3];
