@@ -7,7 +7,8 @@ and observation.state / action with the fork's names [tcp.x .. tcp.r6, gripper.p
 
 Frame content is synthetic but moves (a gradient and a disc that travel with the pose) so the
 codec does real work. Values are analytic so tests can check them: for frame k at t = k / fps
-of episode e, position (0.3 + 0.05 t, 0.1 + 0.01 e, 0.25), yaw 0.2 t, gripper 0.06 + 0.01 sin t,
+of episode e, position (0.3 + 0.05 t, 0.1 + 0.01 e, 0.25), yaw 0.2 t, gripper.pos 0.06 + 0.01 sin t
+(normalised to [0, 1] as the fork's xense_flare.py records it),
 force[i] = 0.001 i + 0.01 k.
 
 Needs lerobot in a venv of Python 3.12 (lerobot 0.6 requires it):

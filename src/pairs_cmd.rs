@@ -80,6 +80,10 @@ pub struct Report {
     pub samples_per_s: f64,
     pub mb_per_s: f64,
     pub out: Option<PathBuf>,
+    /// Selected episodes not sampled (too short for `min_dt`), with the reason.
+    pub excluded: Vec<(String, String)>,
+    /// Episodes whose groups are shorter than `group_size` (too short for a whole group).
+    pub shortened: Vec<String>,
 }
 
 fn spec_from(args: &PairsArgs) -> anyhow::Result<PairSpec> {
@@ -171,6 +175,16 @@ pub async fn draw(snapshot: touchline_store::Snapshot, spec: PairSpec, draw: &Dr
         samples_per_s: samples as f64 / seconds.max(1e-9),
         mb_per_s: bytes as f64 / 1e6 / seconds.max(1e-9),
         out: draw.out.clone(),
+        excluded: sampler
+            .excluded()
+            .iter()
+            .map(|(id, why)| (id.to_string(), why.clone()))
+            .collect(),
+        shortened: plan
+            .shortened
+            .iter()
+            .filter_map(|&e| sampler.episode_ids().get(e as usize).map(ToString::to_string))
+            .collect(),
     })
 }
 
@@ -191,6 +205,7 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
         threads,
         out: args.out.clone(),
     };
+    let request_group_size = spec.group_size;
     let report = draw(snapshot, spec, &request).await?;
     let (version, seconds) = (report.version, report.seconds);
     if context.json {
@@ -217,6 +232,17 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
                 .map(|p| format!(", written to {}", p.display()))
                 .unwrap_or_default()
         );
+        for (id, why) in &report.excluded {
+            println!("left out {id}: {why}");
+        }
+        if !report.shortened.is_empty() {
+            println!(
+                "{} episodes too short for groups of {} spaced min_dt apart: shorter groups ({})",
+                report.shortened.len(),
+                request_group_size,
+                report.shortened.join(", ")
+            );
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -6,15 +6,19 @@ use std::process::ExitCode;
 use touchline_analytics::{GroupBy, GroupQuality, aggregate};
 use touchline_store::nalgebra::Vector3;
 use touchline_store::{CommitOutcome, EpisodeRecord, Store, TableName};
-use touchline_transforms::{QualityConfig, dtw_trajectory, episode_quality, par_map};
+use touchline_transforms::{
+    LossEvidence, QualityConfig, dtw_trajectory, episode_quality, infer_tracking_loss, par_map,
+};
 
 use crate::Context;
 
 /// Manifest attachment naming the definitions the stored metrics were computed with.
 const ATTACHMENT: &str = "quality";
-/// Bumped whenever a metric's definition changes (2: SPARC on the frame-to-frame speed), so
-/// that metrics stored under an older definition are recomputed instead of mixed with new ones.
-pub const METRICS_VERSION: u64 = 2;
+/// Bumped whenever a metric's definition changes (2: SPARC on the frame-to-frame speed; 3: one
+/// analysis rate for every system, SPARC exactly as the reference code, tracking loss inferred
+/// where the source has no flag), so that metrics stored under an older definition are
+/// recomputed instead of mixed with new ones.
+pub const METRICS_VERSION: u64 = 3;
 
 /// Computes missing metrics of `version` (latest: and commits them), returns the episodes
 /// with metrics, their DTW trajectories and the version they belong to.
@@ -39,7 +43,11 @@ pub async fn compute(
     // Poses only (no force fields or joints are decoded); the metrics then run on every core.
     let mut tracks = Vec::with_capacity(episodes.len());
     for episode in &episodes {
-        tracks.push(snapshot.arm_tracks(&episode.id).await?);
+        let mut track = snapshot.arm_tracks(&episode.id).await?;
+        if LossEvidence::of(episode.system, &episode.source_name) == LossEvidence::Inferred {
+            infer_tracking_loss(&mut track, episode.fps, config);
+        }
+        tracks.push(track);
     }
     let jobs: Vec<(usize, &Vec<Vec<touchline_store::ArmState>>)> = tracks.iter().enumerate().collect();
     let results = par_map(&jobs, |&(k, track)| {
@@ -94,10 +102,11 @@ fn number(v: f64, digits: usize) -> String {
 
 pub fn print_table(rows: &[GroupQuality]) {
     println!(
-        "{:<10} {:<14} {:>8} {:>6} {:>7} {:>8} {:>6} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7}",
+        "{:<10} {:<14} {:>8} {:>5} {:>6} {:>7} {:>8} {:>6} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7}",
         "system",
         "task",
         "attempts",
+        "valid",
         "valid%",
         "minutes",
         "mean s",
@@ -114,10 +123,11 @@ pub fn print_table(rows: &[GroupQuality]) {
     );
     for r in rows {
         println!(
-            "{:<10} {:<14} {:>8} {:>6} {:>7.2} {:>8.1} {:>6} {:>7} {:>6.2} {:>8.1} {:>8.1} {:>8.0} {:>7} {:>6} {:>7} {:>7}",
+            "{:<10} {:<14} {:>8} {:>5} {:>6} {:>7.2} {:>8.1} {:>6} {:>7} {:>6.2} {:>8.1} {:>8.1} {:>8.0} {:>7} {:>6} {:>7} {:>7}",
             r.system.as_deref().unwrap_or("(all)"),
             r.task.as_deref().unwrap_or("(all)"),
             r.attempts,
+            r.valid,
             percent(r.valid_rate),
             r.minutes,
             r.mean_duration_s,

@@ -14,12 +14,13 @@ use std::sync::Arc;
 use futures::TryStreamExt;
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_store::arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
-use touchline_store::arrow::datatypes::{Float32Type, Int32Type, UInt8Type, UInt32Type, UInt64Type};
+use touchline_store::arrow::datatypes::{Float32Type, Float64Type, Int32Type, UInt8Type, UInt32Type, UInt64Type};
 use touchline_store::arrow::ipc::reader::StreamReader;
 use touchline_store::arrow::ipc::writer::StreamWriter;
 use touchline_store::{CollectionSystem, EpisodeId, Snapshot, Store, StreamName};
 use touchline_transforms::{
-    ChunkSpec, DdpmSchedule, EpisodeFilter, NoiseMode, NoiseSpec, PairSampler, PairSpec, TransformError, relative_chunk,
+    ActionSpace, ChunkSpec, DdpmSchedule, EpisodeFilter, FittedNormalizer, NoiseMode, NoiseSpec, Normalizer,
+    PairSampler, PairSpec, TransformError, relative_chunk,
 };
 
 fn fixture(rel: &str) -> PathBuf {
@@ -76,7 +77,8 @@ fn tacumi_spec() -> PairSpec {
         min_dt: 2,
         max_dt: 4,
         noise: NoiseSpec {
-            fraction_end: 0.6,
+            max_fraction: 0.6,
+            epochs: 0,
             ..NoiseSpec::default()
         },
         ..PairSpec::default()
@@ -156,6 +158,11 @@ fn a_batch_holds_what_the_spec_asks_for() {
         assert_eq!(described["layout"]["action_dim"], 10);
         assert_eq!(described["store_version"], snapshot.version());
 
+        // Actions come in the normaliser's space (min/max to [-1, 1] by default); its
+        // parameters travel in the schema so a trainer can invert them.
+        let normalizer: FittedNormalizer = serde_json::from_str(&schema.metadata()["touchline.normalizer"]).unwrap();
+        assert_eq!(normalizer.kind, Normalizer::MinMax);
+        assert_eq!(normalizer.scale.len(), 10);
         let schedule = DdpmSchedule::squaredcos_cap_v2(100).unwrap();
         let wrist = StreamName::new("wrist_cam").unwrap();
         let mut noised_count = 0;
@@ -185,13 +192,32 @@ fn a_batch_holds_what_the_spec_asks_for() {
                 let tracks: Vec<_> = frames.iter().map(|f| f.arms.clone()).collect();
                 let chunk = relative_chunk(&tracks, t, &spec.chunk).unwrap();
                 let action = list_values(batch, "action").value(row);
-                assert_eq!(action.as_primitive::<Float32Type>().values(), &chunk.values[..]);
+                let action = action.as_primitive::<Float32Type>().values().to_vec();
+                assert!(
+                    action.iter().all(|v| (-1.0 - 1e-5..=1.0 + 1e-5).contains(v)),
+                    "{action:?}"
+                );
+                let mut raw = action.clone();
+                normalizer.invert(&mut raw);
+                for (a, b) in raw.iter().zip(&chunk.values) {
+                    assert!((a - b).abs() < 1e-5, "inverted {a} vs raw {b}");
+                }
+                let times = batch
+                    .column_by_name("timestamp_s")
+                    .unwrap()
+                    .as_primitive::<Float64Type>();
+                // t / fps on the frame clock; LeRobot stores float32 times.
+                assert!((times.value(row) - frames[t].timestamp_s).abs() < 1e-6);
 
                 let dt = dts.value(row);
                 assert!((2..=4).contains(&dt.unsigned_abs()), "|dt| = {dt}");
                 let shifted = relative_chunk(&tracks, (t as i64 + i64::from(dt)) as usize, &spec.chunk).unwrap();
                 let negative = list_values(batch, "negative_action").value(row);
-                assert_eq!(negative.as_primitive::<Float32Type>().values(), &shifted.values[..]);
+                let mut negative = negative.as_primitive::<Float32Type>().values().to_vec();
+                normalizer.invert(&mut negative);
+                for (a, b) in negative.iter().zip(&shifted.values) {
+                    assert!((a - b).abs() < 1e-5);
+                }
 
                 // Observation window: frames t-2 and t (clamped to 0, padded), images of those frames.
                 let obs = list_values(batch, "observation.frame_index").value(row);
@@ -223,14 +249,14 @@ fn a_batch_holds_what_the_spec_asks_for() {
                         .collect();
                     assert!(noises.insert(bits), "every sample draws its own noise");
                     let expected = schedule
-                        .add_noise(&chunk.values, noise.as_primitive::<Float32Type>().values(), k)
+                        .add_noise(&action, noise.as_primitive::<Float32Type>().values(), k)
                         .unwrap();
                     for (a, b) in noised.iter().zip(&expected) {
                         assert!((a - b).abs() <= 1e-6, "{a} vs {b}");
                     }
                 } else {
                     assert!(list_values(batch, "noise").is_null(row));
-                    assert_eq!(noised, &chunk.values[..]);
+                    assert_eq!(noised, &action[..]);
                 }
             }
         }
@@ -243,7 +269,8 @@ fn a_batch_holds_what_the_spec_asks_for() {
         let flow = PairSpec {
             noise: NoiseSpec {
                 mode: NoiseMode::Flow,
-                fraction_end: 1.0,
+                max_fraction: 1.0,
+                epochs: 0,
                 ..NoiseSpec::default()
             },
             ..tacumi_spec()
@@ -594,6 +621,57 @@ fn joint_space_actions_come_with_the_joints() {
                 &positions[t][..]
             );
         }
+        // Joint space as the action representation itself (the paper's dual-arm tasks):
+        // normalised, noised and negated like pose actions.
+        for space in [ActionSpace::Joints, ActionSpace::JointsRelative] {
+            let spec = PairSpec {
+                action_space: space,
+                noise: NoiseSpec {
+                    max_fraction: 1.0,
+                    epochs: 0,
+                    ..NoiseSpec::default()
+                },
+                ..spec.clone()
+            };
+            let sampler = PairSampler::new(snapshot.clone(), spec.clone()).await.unwrap();
+            assert_eq!(sampler.layout().action_dim, joints);
+            let plan = sampler.plan(0).unwrap();
+            let batch = sampler.batch(&plan, 0..plan.samples.len().min(10)).await.unwrap();
+            let normalizer: FittedNormalizer =
+                serde_json::from_str(&batch.schema().metadata()["touchline.normalizer"]).unwrap();
+            assert_eq!(normalizer.scale.len(), joints);
+            let episode = batch.column_by_name("episode_id").unwrap().as_string::<i32>();
+            let frame = batch
+                .column_by_name("frame_index")
+                .unwrap()
+                .as_primitive::<UInt32Type>();
+            for row in 0..batch.num_rows() {
+                let frames = snapshot
+                    .frames(&EpisodeId::new(episode.value(row)).unwrap())
+                    .await
+                    .unwrap();
+                let positions: Vec<Vec<f32>> = frames.iter().map(|f| f.joint_positions.clone().unwrap()).collect();
+                let t = frame.value(row) as usize;
+                let mut expected = touchline_transforms::joint_chunk(&positions, t, &spec.chunk)
+                    .unwrap()
+                    .values;
+                if space == ActionSpace::JointsRelative {
+                    for (i, v) in expected.iter_mut().enumerate() {
+                        *v -= positions[t][i % joints];
+                    }
+                }
+                let action = list_values(&batch, "action").value(row);
+                let action = action.as_primitive::<Float32Type>().values().to_vec();
+                let mut raw = action.clone();
+                normalizer.invert(&mut raw);
+                for (a, b) in raw.iter().zip(&expected) {
+                    assert!((a - b).abs() < 1e-5, "{space:?}: {a} vs {b}");
+                }
+                let noised = list_values(&batch, "noised_action").value(row);
+                assert_ne!(noised.as_primitive::<Float32Type>().values(), &action[..]);
+            }
+        }
+
         // TacUMI recordings have no joints: asking for them names the episode.
         let tacumi = PairSpec {
             joints: true,
@@ -726,4 +804,55 @@ fn pyarrow_reads_the_wire_format() {
         Some(steps.iter().filter(|s| !s.is_null()).count() as u64)
     );
     assert_eq!(seen["sample_index"], serde_json::json!((0..35).collect::<Vec<u64>>()));
+}
+
+#[test]
+fn short_and_failed_episodes_are_left_out_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::create_local(dir.path()).unwrap();
+    runtime(2).block_on(async {
+        store.init().await.unwrap();
+        ingest_path(
+            &store,
+            &fixture("lerobot/v30"),
+            None,
+            &IngestConfig::default(),
+            &NoProgress,
+        )
+        .await
+        .unwrap();
+        let snapshot = store.snapshot(None).await.unwrap();
+        // The fixture's episodes have 20 and 15 frames.
+        let spec = PairSpec {
+            min_dt: 16,
+            max_dt: 18,
+            ..tacumi_spec()
+        };
+        let sampler = PairSampler::new(snapshot.clone(), spec.clone()).await.unwrap();
+        // 15 frames: no frame has another 16 away, so the episode is left out and reported.
+        assert_eq!(sampler.excluded().len(), 1, "{:?}", sampler.excluded());
+        assert!(
+            sampler.excluded()[0].1.contains("min_dt = 16"),
+            "{:?}",
+            sampler.excluded()
+        );
+        let plan = sampler.plan(0).unwrap();
+        // 20 frames: only t <= 3 and t >= 16 have a partner 16 away.
+        assert_eq!(plan.samples.len(), 8);
+        let batch = sampler.batch(&plan, 0..plan.samples.len()).await.unwrap();
+        let dts = batch.column_by_name("negative_dt").unwrap().as_primitive::<Int32Type>();
+        assert!(
+            dts.values().iter().all(|d| d.unsigned_abs() >= 16),
+            "{:?}",
+            dts.values()
+        );
+        // Too short for everything: a clear error.
+        let none = PairSpec {
+            min_dt: 40,
+            max_dt: 40,
+            ..tacumi_spec()
+        };
+        let err = PairSampler::new(snapshot, none).await.unwrap_err().to_string();
+        assert!(err.contains("min_dt = 40"), "{err}");
+    });
 }

@@ -60,10 +60,14 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
     let (tacumi, slam, teleop) = (group("tacumi"), group("slam-umi"), group("vr-teleop"));
     let f = |g: &serde_json::Value, k: &str| g[k].as_f64().unwrap();
 
-    // TacUMI is smoother than SLAM-UMI: less jerk, fewer jump and Hampel outliers.
-    assert!(f(&tacumi, "jerk_rms") * 3.0 < f(&slam, "jerk_rms"), "{tacumi}\n{slam}");
+    // TacUMI is smoother than SLAM-UMI: less jerk, fewer Hampel and jump outliers. Both are
+    // measured on the same 30 Hz clock: the factor of 3 this test once asked for came from
+    // SLAM-UMI's 59.94 fps (jerk grows with the cube of the rate), not from the trackers.
+    assert!(f(&tacumi, "jerk_rms") * 1.5 < f(&slam, "jerk_rms"), "{tacumi}\n{slam}");
     assert!(f(&tacumi, "hampel_outliers_per_min") < f(&slam, "hampel_outliers_per_min"));
-    assert!(f(&tacumi, "speed_outliers_per_min") < f(&slam, "speed_outliers_per_min"));
+    // One-sample SLAM spikes between two 30 Hz samples are halved by the resampling and may
+    // fall under the 2 m/s limit; never more jumps for TacUMI.
+    assert!(f(&tacumi, "speed_outliers_per_min") <= f(&slam, "speed_outliers_per_min"));
     assert!(f(&tacumi, "sparc") > f(&slam, "sparc"), "SPARC closer to 0 is smoother");
     // More consistent across demos of the same task.
     assert!(

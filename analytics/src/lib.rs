@@ -85,7 +85,9 @@ pub fn aggregate(
     let frame = df!(
         "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),
         "task" => episodes.iter().map(|e| e.task.as_str()).collect::<Vec<_>>(),
-        "valid" => episodes.iter().map(|e| u32::from(e.valid)).collect::<Vec<_>>(),
+        // The paper's "Valid Data": usable demonstrations, so neither invalid tracking nor a
+        // failed attempt; Valid Rate = Valid Data / Attempts (user-study table).
+        "valid" => episodes.iter().map(|e| u32::from(e.valid && e.success != Some(false))).collect::<Vec<_>>(),
         "failed" => episodes.iter().map(|e| u32::from(e.success == Some(false))).collect::<Vec<_>>(),
         "duration_s" => episodes.iter().map(|e| e.duration_s).collect::<Vec<_>>(),
         "lost_fraction" => q(|m| m.lost_fraction),

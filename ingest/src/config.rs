@@ -49,25 +49,42 @@ impl IngestConfig {
     }
 }
 
-/// What the TacUMI LeRobot fork's `observation.state` pose is.
+/// What the pose of a LeRobot dataset's `observation.state` (`tcp.*`) is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum StateFrame {
-    /// The Vive tracker in the Lighthouse world, `world_from_tracker`: calibrated at ingest.
+    /// The end effector in the robot base, `base_from_ee`: what the TouchGuide fork records
+    /// (`teleop_vive_tracker.py` `get_action`: `ee_init @ inv(vive_init @ vive2ee) @
+    /// (vive_current @ vive2ee)`), stored as it is.
     #[default]
-    WorldFromTracker,
-    /// Already the TCP in the robot base, `base_from_ee`.
     BaseFromEe,
+    /// The Vive tracker in the Lighthouse world, `world_from_tracker` (raw tracker logs):
+    /// `calibration` (or `anchor`) brings it into the base at ingest.
+    WorldFromTracker,
 }
+
+/// The Xense Flare gripper's full opening (the fork's `gripper_max_pos`, 85 mm).
+pub const XENSE_FLARE_FULL_OPENING_M: f64 = 0.085;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TacUmiConfig {
+    /// Used only with `state_frame = "world_from_tracker"`; its default `tracker_from_ee` is
+    /// the fork's `vive_to_ee` (0.16 m along z, quaternion wxyz [0.676, -0.207, -0.207, -0.676]).
     pub calibration: Calibration,
     pub state_frame: StateFrame,
+    /// With `world_from_tracker`: one `[x, y, z, qw, qx, qy, qz]` per arm, the end effector's
+    /// pose in the base at each episode's first frame (the fork's `init_tcp_pose`, by which it
+    /// anchors the tracker at connect time). Replaces `calibration.world_from_base`.
+    pub anchor: Option<Vec<[f64; 7]>>,
     pub rot6d: Rot6dConvention,
     /// Feature holding the pose (`observation.state`).
     pub state_key: String,
+    /// Gripper width in metres that `gripper.pos = 1` stands for. The fork records the Xense
+    /// Flare's encoder normalised to [0, 1] (`xense_flare.py` `get_gripper_position`: readout
+    /// over `gripper_max_readout` = 83, 1 = fully open); the Flare opens 85 mm
+    /// (`gripper_max_pos`). A dataset that already holds metres takes 1.0.
+    pub gripper_full_opening_m: f64,
     /// The FFmpeg binary for videos that are not AV1 (H.264, HEVC); AV1 needs none.
     pub ffmpeg: String,
     /// How far a frame's time may be from `from_timestamp + timestamp` (LeRobot's
@@ -79,9 +96,11 @@ impl Default for TacUmiConfig {
     fn default() -> Self {
         TacUmiConfig {
             calibration: Calibration::default(),
-            state_frame: StateFrame::WorldFromTracker,
+            state_frame: StateFrame::BaseFromEe,
+            anchor: None,
             rot6d: Rot6dConvention::Columns,
             state_key: "observation.state".into(),
+            gripper_full_opening_m: XENSE_FLARE_FULL_OPENING_M,
             ffmpeg: "ffmpeg".into(),
             video_tolerance_s: 1e-4,
         }

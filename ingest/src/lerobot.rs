@@ -440,11 +440,43 @@ pub fn dataset_source(path: &Path) -> Result<SourceInfo> {
     SourceInfo::hash(&root, files_under(&root)?)
 }
 
+/// `tacumi.anchor` parsed: one unit-quaternion pose per arm.
+fn anchor_poses(path: &Path, poses: &[[f64; 7]], arms: usize) -> Result<Vec<Isometry3<f64>>> {
+    if poses.len() != arms {
+        return Err(IngestError::field(
+            path,
+            "ingest.tacumi.anchor",
+            format!("one [x, y, z, qw, qx, qy, qz] per arm ({arms})"),
+            format!("{} poses", poses.len()),
+        ));
+    }
+    poses
+        .iter()
+        .map(|&[x, y, z, qw, qx, qy, qz]| {
+            let q = nalgebra::Quaternion::new(qw, qx, qy, qz);
+            if [x, y, z].iter().any(|v| !v.is_finite()) || !q.norm().is_finite() || (q.norm() - 1.0).abs() > 1e-3 {
+                return Err(IngestError::field(
+                    path,
+                    "ingest.tacumi.anchor",
+                    "finite positions and unit quaternions (w, x, y, z)",
+                    format!("{:?}", [x, y, z, qw, qx, qy, qz]),
+                ));
+            }
+            Ok(Isometry3::from_parts(
+                Translation3::new(x, y, z),
+                UnitQuaternion::from_quaternion(q),
+            ))
+        })
+        .collect()
+}
+
 struct Reader<'a> {
     root: PathBuf,
     info: Info,
     config: &'a IngestConfig,
     rig: Rig,
+    /// `tacumi.anchor`, one `base_from_ee` per arm.
+    anchors: Option<Vec<Isometry3<f64>>>,
     layouts: Vec<ArmLayout>,
     state_key: String,
     force_keys: Vec<String>,
@@ -584,8 +616,13 @@ pub fn read_dataset(
         .filter(|f| f.dtype == "video")
         .map(|f| f.key.clone())
         .collect();
+    let anchors = match &tac.anchor {
+        None => None,
+        Some(poses) => Some(anchor_poses(&info_path, poses, layouts.len())?),
+    };
     let reader = Reader {
         rig: Rig::new(&tac.calibration).map_err(|e| IngestError::transform(&info_path, e))?,
+        anchors,
         root: root.clone(),
         info,
         config,
@@ -653,7 +690,15 @@ pub fn read_dataset(
 }
 
 impl Reader<'_> {
-    fn pose(&self, data_path: &Path, row: usize, state: &[f64], layout: &ArmLayout) -> Result<ArmState> {
+    /// The recorded pose of one arm (`tcp.*` as it is: `base_from_ee` or `world_from_tracker`
+    /// by `state_frame`) and its gripper value (normalised by the fork).
+    fn recorded_pose(
+        &self,
+        data_path: &Path,
+        row: usize,
+        state: &[f64],
+        layout: &ArmLayout,
+    ) -> Result<(Isometry3<f64>, f64)> {
         let at = |i: usize| state.get(i).copied().unwrap_or(f64::NAN);
         let position = layout.position.map(at);
         let six = layout.rot6d.map(at);
@@ -672,12 +717,41 @@ impl Reader<'_> {
             Translation3::new(position[0], position[1], position[2]),
             UnitQuaternion::from_rotation_matrix(&rotation),
         );
-        let base_from_ee = match self.config.tacumi.state_frame {
-            StateFrame::WorldFromTracker => self.rig.base_from_ee(&pose),
-            StateFrame::BaseFromEe => pose,
-        };
         let gripper = layout.gripper.map(at).unwrap_or(0.0);
-        Ok(ArmState::new(base_from_ee, gripper as f32, TrackingState::Ok)?)
+        if !gripper.is_finite() {
+            return Err(IngestError::field(
+                data_path,
+                field("gripper.pos"),
+                "a finite value",
+                gripper.to_string(),
+            ));
+        }
+        Ok((pose, gripper))
+    }
+
+    /// Every arm's state at one row. With `world_from_tracker` and an anchor, the rigs of the
+    /// episode are fixed at its first row (`rigs` empty until then).
+    fn arm_states(&self, data_path: &Path, row: usize, state: &[f64], rigs: &mut Vec<Rig>) -> Result<Vec<ArmState>> {
+        let mut arms = Vec::with_capacity(self.layouts.len());
+        for (a, layout) in self.layouts.iter().enumerate() {
+            let (pose, gripper) = self.recorded_pose(data_path, row, state, layout)?;
+            let base_from_ee = match self.config.tacumi.state_frame {
+                StateFrame::BaseFromEe => pose,
+                StateFrame::WorldFromTracker => {
+                    if rigs.len() <= a {
+                        let rig = match self.anchors.as_ref().and_then(|anchors| anchors.get(a)) {
+                            Some(init) => self.rig.anchored(&pose, init),
+                            None => self.rig,
+                        };
+                        rigs.push(rig);
+                    }
+                    rigs.get(a).unwrap_or(&self.rig).base_from_ee(&pose)
+                }
+            };
+            let width = gripper * self.config.tacumi.gripper_full_opening_m;
+            arms.push(ArmState::new(base_from_ee, width as f32, TrackingState::Ok)?);
+        }
+        Ok(arms)
     }
 
     /// Streams one episode's rows (batches of 256, only this episode's pages) into the sink.
@@ -709,6 +783,7 @@ impl Reader<'_> {
         }
         let mut timestamps: Vec<f64> = Vec::with_capacity(count);
         let mut images_seen = 0usize;
+        let mut rigs = Vec::new();
         for batch in read_rows(data_path, first_row, count, rows.total)? {
             let batch = batch?;
             let batch_times = f64_values(data_path, "timestamp", column(data_path, &batch, "timestamp")?)?;
@@ -739,11 +814,7 @@ impl Reader<'_> {
                         format!("{} values", state.len()),
                     ));
                 }
-                let arms = self
-                    .layouts
-                    .iter()
-                    .map(|l| self.pose(data_path, row, &state, l))
-                    .collect::<Result<Vec<_>>>()?;
+                let arms = self.arm_states(data_path, row, &state, &mut rigs)?;
                 let mut forces = Vec::with_capacity(self.force_keys.len());
                 for key in &self.force_keys {
                     let values = flat_row(data_path, key, column(data_path, &batch, key)?, r)?;

@@ -21,7 +21,9 @@ pub mod vr_teleop;
 pub mod zarr;
 
 pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
-pub use config::{IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig};
+pub use config::{
+    IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig, XENSE_FLARE_FULL_OPENING_M,
+};
 pub use error::{IngestError, Result};
 pub use pipeline::{SourceKind, detect, ingest_path};
 pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};

@@ -11,10 +11,10 @@
 use std::path::{Path, PathBuf};
 
 use touchline_ingest::lerobot::{self, Version};
-use touchline_ingest::{IngestConfig, IngestError, MemorySink, NoProgress};
+use touchline_ingest::{IngestConfig, IngestError, MemorySink, NoProgress, StateFrame};
 use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use touchline_store::{StreamName, TrackingState};
-use touchline_transforms::{Calibration, Rig};
+use touchline_transforms::Rig;
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -29,7 +29,8 @@ fn read(path: &Path, config: &IngestConfig) -> Result<MemorySink, IngestError> {
     Ok(sink)
 }
 
-fn expected_world_from_tracker(e: usize, k: usize) -> Isometry3<f64> {
+/// The fixture's recorded `tcp.*` pose (analytic, see the generator).
+fn recorded_pose(e: usize, k: usize) -> Isometry3<f64> {
     let t = k as f64 / 30.0;
     Isometry3::from_parts(
         Translation3::new(0.3 + 0.05 * t, 0.1 + 0.01 * e as f64, 0.25),
@@ -37,7 +38,19 @@ fn expected_world_from_tracker(e: usize, k: usize) -> Isometry3<f64> {
     )
 }
 
-fn check(sink: &MemorySink) {
+/// What the store must hold for the recorded pose under `config`.
+fn expected_pose(config: &IngestConfig, e: usize, k: usize) -> Isometry3<f64> {
+    match config.tacumi.state_frame {
+        // The fork's `tcp.*` is already the TCP in the robot base: stored as it is.
+        StateFrame::BaseFromEe => recorded_pose(e, k),
+        // A raw tracker log: base_from_ee = base_from_world * world_from_tracker * tracker_from_ee.
+        StateFrame::WorldFromTracker => Rig::new(&config.tacumi.calibration)
+            .unwrap()
+            .base_from_ee(&recorded_pose(e, k)),
+    }
+}
+
+fn check(sink: &MemorySink, config: &IngestConfig) {
     assert_eq!(sink.episodes.len(), 2);
     assert_eq!(sink.episodes[0].task, "lock opening");
     assert_eq!(sink.episodes[1].task, "chip handover");
@@ -46,7 +59,6 @@ fn check(sink: &MemorySink) {
         vec![20, 15]
     );
     assert_eq!(sink.episodes[0].force_sensors, vec!["left"]);
-    let rig = Rig::new(&Calibration::default()).unwrap();
     let mut offset = 0;
     for (e, episode) in sink.episodes.iter().enumerate() {
         let frames: Vec<_> = sink.frames.iter().filter(|f| f.episode == episode.id).collect();
@@ -54,14 +66,15 @@ fn check(sink: &MemorySink) {
         for (k, frame) in frames.iter().enumerate() {
             let arm = &frame.arms[0];
             assert_eq!(arm.tracking, TrackingState::Ok);
-            // base_from_ee = base_from_world * world_from_tracker * tracker_from_ee (16 cm TCP offset).
-            let expected = rig.base_from_ee(&expected_world_from_tracker(e, k));
+            let expected = expected_pose(config, e, k);
             assert!(
                 (arm.base_from_ee.translation.vector - expected.translation.vector).norm() < 1e-6,
                 "episode {e} frame {k}"
             );
             assert!(arm.base_from_ee.rotation.angle_to(&expected.rotation) < 1e-5);
-            assert!((f64::from(arm.gripper_width) - (0.06 + 0.01 * (k as f64 / 30.0).sin())).abs() < 1e-6);
+            // gripper.pos is the fork's normalised opening: metres = value x full opening.
+            let opening = (0.06 + 0.01 * (k as f64 / 30.0).sin()) * config.tacumi.gripper_full_opening_m;
+            assert!((f64::from(arm.gripper_width) - opening).abs() < 1e-6);
             let force = frame.force_fields[0].values();
             assert!((f64::from(force[7]) - (0.007 + 0.01 * k as f64)).abs() < 1e-6);
         }
@@ -96,7 +109,70 @@ fn check(sink: &MemorySink) {
 
 #[test]
 fn v30_with_av1_video_png_images_and_force_fields() {
-    check(&read(&fixture("v30"), &IngestConfig::default()).unwrap());
+    let config = IngestConfig::default();
+    check(&read(&fixture("v30"), &config).unwrap(), &config);
+}
+
+#[test]
+fn by_default_the_stored_pose_is_the_recorded_tcp_and_not_offset_again() {
+    // The old default applied the tracker-to-TCP offset to poses that already were the TCP:
+    // 16 cm off. Checked directly so that `check`'s expectation cannot hide it.
+    let sink = read(&fixture("v30"), &IngestConfig::default()).unwrap();
+    let first = &sink.frames[0].arms[0].base_from_ee;
+    assert!((first.translation.vector - recorded_pose(0, 0).translation.vector).norm() < 1e-6);
+    assert!((sink.frames[0].arms[0].gripper_width - 0.06 * 0.085).abs() < 1e-6);
+}
+
+#[test]
+fn tracker_in_world_mode_applies_the_forks_full_vive_to_ee() {
+    let mut config = IngestConfig::default();
+    config.tacumi.state_frame = StateFrame::WorldFromTracker;
+    let sink = read(&fixture("v30"), &config).unwrap();
+    check(&sink, &config);
+    // The TCP is 16 cm along the tracker's z axis and turned by the mounting rotation.
+    let stored = &sink.frames[0].arms[0].base_from_ee;
+    let offset = recorded_pose(0, 0).inverse() * stored;
+    assert!((offset.translation.vector.norm() - 0.16).abs() < 1e-6);
+    assert!(offset.rotation.angle() > 1.0);
+}
+
+#[test]
+fn tracker_in_world_mode_can_anchor_each_episode_at_the_init_tcp_pose() {
+    let mut config = IngestConfig::default();
+    config.tacumi.state_frame = StateFrame::WorldFromTracker;
+    // The fork's default init_tcp_pose (Flexiv Rizon 4 home), [x, y, z, qw, qx, qy, qz].
+    let init = [0.693307, -0.114902, 0.14589, 0.004567, 0.003238, 0.999984, 0.001246];
+    config.tacumi.anchor = Some(vec![init]);
+    let sink = read(&fixture("v30"), &config).unwrap();
+    let rig = Rig::new(&config.tacumi.calibration).unwrap();
+    let init_pose = Isometry3::from_parts(
+        Translation3::new(init[0], init[1], init[2]),
+        UnitQuaternion::from_quaternion(touchline_store::nalgebra::Quaternion::new(
+            init[3], init[4], init[5], init[6],
+        )),
+    );
+    for (e, episode) in sink.episodes.iter().enumerate() {
+        let frames: Vec<_> = sink.frames.iter().filter(|f| f.episode == episode.id).collect();
+        // ee_init @ inv(vive_init @ vive2ee) @ (vive_current @ vive2ee), per episode.
+        let anchored = rig.anchored(&recorded_pose(e, 0), &init_pose);
+        for (k, frame) in frames.iter().enumerate() {
+            let expected = anchored.base_from_ee(&recorded_pose(e, k));
+            let got = &frame.arms[0].base_from_ee;
+            assert!(
+                (got.translation.vector - expected.translation.vector).norm() < 1e-6,
+                "episode {e} frame {k}"
+            );
+            assert!(got.rotation.angle_to(&expected.rotation) < 1e-5);
+        }
+        assert!((frames[0].arms[0].base_from_ee.translation.vector - init_pose.translation.vector).norm() < 1e-6);
+    }
+    // One anchor per arm, or a clear error.
+    config.tacumi.anchor = Some(vec![init, init]);
+    let err = read(&fixture("v30"), &config).unwrap_err().to_string();
+    assert!(
+        err.contains("ingest.tacumi.anchor") && err.contains("one [x, y, z, qw, qx, qy, qz] per arm"),
+        "{err}"
+    );
 }
 
 /// Whether `ffmpeg` runs here; if not, says so on the terminal (the test harness does not
@@ -122,7 +198,8 @@ fn v21_with_h264_videos_reads_the_same() {
     if !ffmpeg_or_notice("v21_with_h264_videos_reads_the_same") {
         return;
     }
-    check(&read(&fixture("v21"), &IngestConfig::default()).unwrap());
+    let config = IngestConfig::default();
+    check(&read(&fixture("v21"), &config).unwrap(), &config);
 }
 
 #[test]
@@ -130,7 +207,7 @@ fn av1_needs_no_ffmpeg_and_h264_without_it_says_how_to_get_it() {
     let mut config = IngestConfig::default();
     config.tacumi.ffmpeg = "/nonexistent/ffmpeg".into();
     // LeRobot's default codec decodes in process.
-    check(&read(&fixture("v30"), &config).unwrap());
+    check(&read(&fixture("v30"), &config).unwrap(), &config);
     // H.264 names the stream, the codec and the fix.
     let err = read(&fixture("v21"), &config).unwrap_err();
     assert!(matches!(err, IngestError::Video { .. }), "{err}");

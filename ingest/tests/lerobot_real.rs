@@ -11,8 +11,11 @@
 
 use std::path::{Path, PathBuf};
 
-use touchline_ingest::{IngestConfig, MemorySink, NoProgress, StateFrame, lerobot};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use touchline_ingest::{IngestConfig, MemorySink, NoProgress, lerobot};
 use touchline_store::StreamName;
+use touchline_store::arrow::array::{Array, AsArray};
+use touchline_store::arrow::datatypes::{Float32Type, Int64Type};
 use touchline_store::nalgebra::UnitQuaternion;
 
 fn root() -> PathBuf {
@@ -55,7 +58,6 @@ fn mean_diff(a: &[u8], b: &[u8]) -> f64 {
 fn lerobot_written_tacumi_dataset_ingests_without_ffmpeg() {
     let mut config = IngestConfig::default();
     config.tacumi.ffmpeg = "/nonexistent/ffmpeg".into(); // AV1 needs none
-    config.tacumi.state_frame = StateFrame::BaseFromEe; // the fork records base_from_ee
     let sink = read(&config);
     assert_eq!(sink.episodes.len(), 2);
     assert_eq!(
@@ -108,6 +110,86 @@ fn lerobot_written_tacumi_dataset_ingests_without_ffmpeg() {
                 other > own,
                 "{stream} row {i}: closer to frame {neighbour} ({other}) than its own ({own})"
             );
+        }
+    }
+}
+
+/// `observation.state` rows of the fixture's data file as lerobot wrote them:
+/// (episode_index, frame_index, 10 values).
+fn recorded_states() -> Vec<(i64, i64, Vec<f64>)> {
+    let file = std::fs::File::open(root().join("data/chunk-000/file-000.parquet")).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let mut rows = Vec::new();
+    for batch in reader {
+        let batch = batch.unwrap();
+        let episode = batch
+            .column_by_name("episode_index")
+            .unwrap()
+            .as_primitive::<Int64Type>()
+            .clone();
+        let frame = batch
+            .column_by_name("frame_index")
+            .unwrap()
+            .as_primitive::<Int64Type>()
+            .clone();
+        let column = batch.column_by_name("observation.state").unwrap();
+        let state: Vec<Vec<f64>> = (0..column.len())
+            .map(|r| {
+                let row = match (column.as_fixed_size_list_opt(), column.as_list_opt::<i32>()) {
+                    (Some(list), _) => list.value(r),
+                    (None, Some(list)) => list.value(r),
+                    (None, None) => column.as_list::<i64>().value(r),
+                };
+                row.as_primitive::<Float32Type>()
+                    .values()
+                    .iter()
+                    .map(|v| f64::from(*v))
+                    .collect()
+            })
+            .collect();
+        for (r, values) in state.into_iter().enumerate() {
+            rows.push((episode.value(r), frame.value(r), values));
+        }
+    }
+    rows
+}
+
+#[test]
+fn every_stored_pose_is_the_recorded_tcp_pose() {
+    // The fork's tcp.* is base_from_ee already: stored exactly (rot6d columns re-orthonormalised,
+    // float32 in the file), gripper.pos (normalised) times the Flare's full opening.
+    let config = IngestConfig::default();
+    let sink = read(&config);
+    let recorded = recorded_states();
+    assert_eq!(recorded.len(), sink.frames.len());
+    for (e, episode) in sink.episodes.iter().enumerate() {
+        let frames: Vec<_> = sink.frames.iter().filter(|f| f.episode == episode.id).collect();
+        for (k, frame) in frames.iter().enumerate() {
+            let (_, _, values) = recorded
+                .iter()
+                .find(|(re, rk, _)| *re == e as i64 && *rk == k as i64)
+                .unwrap();
+            let pose = &frame.arms[0].base_from_ee;
+            let r = pose.rotation.to_rotation_matrix();
+            let got = [
+                pose.translation.x,
+                pose.translation.y,
+                pose.translation.z,
+                r[(0, 0)],
+                r[(1, 0)],
+                r[(2, 0)],
+                r[(0, 1)],
+                r[(1, 1)],
+                r[(2, 1)],
+            ];
+            for (i, (g, v)) in got.iter().zip(values).enumerate() {
+                assert!(
+                    (g - v).abs() < 1e-6,
+                    "episode {e} frame {k} value {i}: stored {g}, recorded {v}"
+                );
+            }
+            let width = f64::from(frame.arms[0].gripper_width);
+            assert!((width - values[9] * config.tacumi.gripper_full_opening_m).abs() < 1e-6);
         }
     }
 }

@@ -18,8 +18,9 @@ pub enum RotationOut {
     Rot6d(Rot6dConvention),
     /// 4 values, `x, y, z, w`.
     Quaternion,
-    /// 3 values: the rotation vector (axis times angle, rad), as UMI's 6-D poses; with two
-    /// arms this gives the paper's 14-value dual-arm actions (2 x (3 + 3 + 1)).
+    /// 3 values: the rotation vector (axis times angle, rad), as UMI's 6-D poses (7 values per
+    /// arm with the gripper). Not the paper's 14-value dual-arm actions: those are absolute
+    /// joint positions (6 joints and a gripper per arm, `ActionSpace::Joints`).
     AxisAngle,
 }
 
@@ -288,7 +289,8 @@ mod tests {
         assert!((chunk.step(1)[8 + 2] - 0.1).abs() < 1e-7, "right arm moved up");
         assert_eq!(chunk.step(1)[7], 0.01, "gripper stays absolute");
         assert_eq!(absolute_state(&frames[2], RotationOut::Quaternion).len(), 16);
-        // The paper's action shapes: 14 for two arms with rotation vectors, 10 for one with rot6d.
+        // Two arms with rotation vectors: 2 x (3 + 3 + 1) = 14 (UMI-style poses; the paper's
+        // dual-arm 14 values are joints instead); one arm with rot6d: the paper's 10.
         let axis_angle = ChunkSpec {
             rotation: RotationOut::AxisAngle,
             ..spec

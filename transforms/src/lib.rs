@@ -31,6 +31,7 @@ mod actions;
 mod calibration;
 mod error;
 mod noise;
+mod normalize;
 mod pairs;
 mod parallel;
 mod quality;
@@ -42,15 +43,18 @@ pub use actions::{
     ActionChunk, ChunkSpec, RotationOut, absolute_pose, absolute_state, joint_chunk, observation_frames, pose_action,
     relative_chunk, relative_pose,
 };
-pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE};
+pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ};
 pub use error::{Result, TransformError};
 pub use noise::{DdpmSchedule, DrawKey, Stream, flow_interpolate, geometric, philox4x32};
+pub use normalize::{FittedNormalizer, Normalizer};
 pub use pairs::{
-    EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample, plan_epoch,
-    shard_batches,
+    ActionSpace, EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample,
+    plan_epoch, shard_batches,
 };
 pub use parallel::{par_map, par_map_on};
-pub use quality::{QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, sparc};
+pub use quality::{
+    LossEvidence, QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, infer_tracking_loss, sparc,
+};
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
     resample_linear, resample_poses,

@@ -22,8 +22,8 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int32Array, ListArray, RecordBatch,
-    StringArray, UInt8Array, UInt32Array, UInt64Array,
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, ListArray,
+    RecordBatch, StringArray, UInt8Array, UInt32Array, UInt64Array,
 };
 use arrow::buffer::{BooleanBuffer, NullBuffer};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
@@ -34,9 +34,11 @@ use touchline_store::{
     TrackingState,
 };
 
-use crate::actions::{ChunkSpec, absolute_state, joint_chunk, observation_frames, relative_chunk};
+use crate::actions::{ActionChunk, ChunkSpec, absolute_state, joint_chunk, observation_frames, relative_chunk};
 use crate::error::{Result, TransformError};
 use crate::noise::{DdpmSchedule, DrawKey, Stream as DrawStream, flow_interpolate, geometric};
+use crate::normalize::{FittedNormalizer, Normalizer};
+use crate::stats::{DEFAULT_ALPHA, FeatureStats};
 
 /// How actions are noised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -50,7 +52,8 @@ pub enum NoiseMode {
     Flow,
 }
 
-/// Noise augmentation of the action (the paper's "noise pretraining").
+/// Noise augmentation of the action (the paper's "noise pretraining"), applied in the
+/// normalised action space of [`PairSpec::normalizer`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseSpec {
@@ -59,12 +62,12 @@ pub struct NoiseSpec {
     pub steps: usize,
     /// `k ~ Geometric(p)`, failures before success, clipped to `[0, steps - 1]` (DynaGuide: 0.05).
     pub p: f64,
-    /// Fraction of samples noised at epoch 0.
-    pub fraction_start: f64,
-    /// Fraction reached after `ramp_epochs` epochs (DynaGuide ramps to 0.5).
-    pub fraction_end: f64,
-    /// Epochs of the linear ramp; 0 means `fraction_end` from the first epoch.
-    pub ramp_epochs: u32,
+    /// The noised fraction's ceiling (DynaGuide: 0.5).
+    pub max_fraction: f64,
+    /// DynaGuide's ramp (`train_dynaguide.py`: `chance_of_mask = min(0.5, i / num_epochs)`):
+    /// epoch `e` noises `min(max_fraction, e / epochs)` of the samples, `epochs` being the
+    /// training run's length; 0 noises `max_fraction` from the first epoch.
+    pub epochs: u32,
 }
 
 impl Default for NoiseSpec {
@@ -73,9 +76,8 @@ impl Default for NoiseSpec {
             mode: NoiseMode::Diffusion,
             steps: 100,
             p: 0.05,
-            fraction_start: 0.5,
-            fraction_end: 0.5,
-            ramp_epochs: 0,
+            max_fraction: 0.5,
+            epochs: 100,
         }
     }
 }
@@ -83,15 +85,13 @@ impl Default for NoiseSpec {
 impl NoiseSpec {
     /// The fraction of samples noised in `epoch`.
     pub fn fraction(&self, epoch: u32) -> f64 {
-        if self.ramp_epochs == 0 || epoch >= self.ramp_epochs {
-            return self.fraction_end;
+        if self.epochs == 0 {
+            return self.max_fraction;
         }
-        let progress = f64::from(epoch) / f64::from(self.ramp_epochs);
-        self.fraction_start + (self.fraction_end - self.fraction_start) * progress
+        (f64::from(epoch) / f64::from(self.epochs)).min(self.max_fraction)
     }
 
     fn check(&self) -> Result<()> {
-        let fraction_ok = |f: f64| (0.0..=1.0).contains(&f);
         if self.steps == 0 || !(self.p > 0.0 && self.p <= 1.0) {
             return Err(invalid(
                 "noise",
@@ -99,14 +99,35 @@ impl NoiseSpec {
                 format!("steps {}, p {}", self.steps, self.p),
             ));
         }
-        if !fraction_ok(self.fraction_start) || !fraction_ok(self.fraction_end) {
+        if !(0.0..=1.0).contains(&self.max_fraction) {
             return Err(invalid(
-                "noise fraction",
-                "fraction_start and fraction_end in [0, 1]",
-                format!("{} and {}", self.fraction_start, self.fraction_end),
+                "noise max_fraction",
+                "in [0, 1]",
+                self.max_fraction.to_string(),
             ));
         }
         Ok(())
+    }
+}
+
+/// What the `action` columns of a batch hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSpace {
+    /// Relative end-effector chunks: per arm position, rotation (`chunk.rotation`) relative
+    /// to its pose at `t`, and gripper width (TacUMI, SLAM-UMI).
+    #[default]
+    EePose,
+    /// Absolute joint positions (the paper's dual-arm tasks: "the robot's absolute joint
+    /// space"; the fork's `bi_arx5`: 6 joints and a gripper per arm).
+    Joints,
+    /// Joint positions minus those at `t`.
+    JointsRelative,
+}
+
+impl ActionSpace {
+    fn uses_joints(self) -> bool {
+        matches!(self, ActionSpace::Joints | ActionSpace::JointsRelative)
     }
 }
 
@@ -118,13 +139,17 @@ pub struct EpisodeFilter {
     pub systems: Vec<CollectionSystem>,
     /// Tasks to include; empty: all.
     pub tasks: Vec<String>,
-    /// Also sample episodes marked invalid (failed attempts, too short).
+    /// Also sample episodes marked invalid (tracking lost, too short).
     pub include_invalid: bool,
+    /// Also sample attempts the source marks as failed (`success = false`); by default only
+    /// expert demonstrations are trained on.
+    pub include_failed: bool,
 }
 
 impl EpisodeFilter {
     fn admits(&self, episode: &EpisodeRecord) -> bool {
         (self.include_invalid || episode.valid)
+            && (self.include_failed || episode.success != Some(false))
             && (self.systems.is_empty() || self.systems.contains(&episode.system))
             && (self.tasks.is_empty() || self.tasks.contains(&episode.task))
     }
@@ -153,6 +178,11 @@ pub struct PairSpec {
     pub min_dt: usize,
     pub max_dt: usize,
     pub noise: NoiseSpec,
+    /// What `action` holds.
+    pub action_space: ActionSpace,
+    /// How actions are normalised before noise is added (fitted on every chunk of the
+    /// selected episodes under this spec's chunk and action space).
+    pub normalizer: Normalizer,
     /// Drop the last partial batch and the batches that would give ranks unequal counts.
     pub drop_last: bool,
     /// Frames where an arm's tracking was lost are not used as `t`.
@@ -174,6 +204,8 @@ impl Default for PairSpec {
             min_dt: 5,
             max_dt: 30,
             noise: NoiseSpec::default(),
+            action_space: ActionSpace::default(),
+            normalizer: Normalizer::default(),
             drop_last: false,
             skip_lost: true,
         }
@@ -254,6 +286,9 @@ pub struct PlannedSample {
 pub struct EpochPlan {
     pub epoch: u32,
     pub samples: Vec<PlannedSample>,
+    /// Episodes (indices) too short for a whole group spaced `min_dt` apart: their groups
+    /// are shorter than `group_size` (never closer than `min_dt`).
+    pub shortened: Vec<u32>,
 }
 
 /// A uniform integer in `0..n` (n >= 1) from one draw.
@@ -262,16 +297,19 @@ fn below(key: &DrawKey, stream: DrawStream, index: u32, n: usize) -> usize {
 }
 
 /// Orders the anchors of an epoch into groups. `anchors[e]` are the usable frames of episode
-/// `e`, increasing. Per episode and epoch a spacing `g ~ U{min_dt..=max_dt}` (at most
-/// `len / group_size`, so a residue class holds a whole group) and a phase are drawn; the
-/// anchors are ordered by residue class modulo `g` (so consecutive ones are `g` frames apart),
-/// rotated by the phase, and cut into groups of `group_size`. Full groups are shuffled, then
-/// the shorter tail groups, shuffled, follow: with `batch_size` a multiple of `group_size`
-/// every batch but the last few holds whole groups. Every anchor is in exactly one group.
+/// `e`, increasing. Per episode and epoch a spacing `g ~ U{min_dt..=max_dt}` is drawn (at
+/// most `len / group_size`, so a residue class holds a whole group, but never below
+/// `min_dt`); the anchors are split by residue class modulo `g` (consecutive ones are `g`
+/// frames apart), each class rotated by a drawn phase and cut into groups of `group_size`,
+/// so any two time steps of a group are at least `min_dt` frames apart. Full groups are
+/// shuffled, then the shorter tail groups, shuffled, follow: with `batch_size` a multiple of
+/// `group_size` every batch but the last few holds whole groups. Every anchor is in exactly
+/// one group.
 pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<EpochPlan> {
     spec.check()?;
     let mut full: Vec<(u32, Vec<u32>)> = Vec::new();
     let mut tails: Vec<(u32, Vec<u32>)> = Vec::new();
+    let mut shortened = Vec::new();
     for (e, frames) in anchors.iter().enumerate() {
         if frames.is_empty() {
             continue;
@@ -283,23 +321,31 @@ pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<E
             rank: 0,
             sample: u64::from(episode),
         };
-        let widest = (frames.len() / spec.group_size).max(1);
+        let widest = frames.len() / spec.group_size;
         let span = spec.max_dt - spec.min_dt + 1;
-        let gap = (spec.min_dt + below(&key, DrawStream::Group, 0, span))
-            .min(widest)
-            .max(1);
-        let mut ordered: Vec<u32> = Vec::with_capacity(frames.len());
-        for residue in 0..gap {
-            ordered.extend(frames.iter().copied().filter(|f| *f as usize % gap == residue));
+        let drawn = spec.min_dt + below(&key, DrawStream::Group, 0, span);
+        let gap = drawn.min(widest).max(spec.min_dt);
+        if widest < spec.min_dt && spec.group_size > 1 {
+            shortened.push(episode);
         }
-        let phase = below(&key, DrawStream::Group, 1, ordered.len());
-        ordered.rotate_left(phase);
-        for chunk in ordered.chunks(spec.group_size) {
-            let group = (episode, chunk.to_vec());
-            if chunk.len() == spec.group_size {
-                full.push(group);
-            } else {
-                tails.push(group);
+        for residue in 0..gap {
+            let mut class: Vec<u32> = frames
+                .iter()
+                .copied()
+                .filter(|f| *f as usize % gap == residue)
+                .collect();
+            if class.is_empty() {
+                continue;
+            }
+            let phase = below(&key, DrawStream::Group, 1 + residue as u32, class.len());
+            class.rotate_left(phase);
+            for chunk in class.chunks(spec.group_size) {
+                let group = (episode, chunk.to_vec());
+                if chunk.len() == spec.group_size {
+                    full.push(group);
+                } else {
+                    tails.push(group);
+                }
             }
         }
     }
@@ -313,7 +359,11 @@ pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<E
             group: group as u32,
         }));
     }
-    Ok(EpochPlan { epoch, samples })
+    Ok(EpochPlan {
+        epoch,
+        samples,
+        shortened,
+    })
 }
 
 /// Fisher-Yates with one Philox draw per position.
@@ -366,6 +416,8 @@ pub fn shard_batches(
 #[derive(Debug)]
 struct EpisodeTrack {
     id: EpisodeId,
+    /// Frame rate of the episode's frame clock (frame k is at k / fps).
+    fps: f64,
     tracks: Vec<Vec<ArmState>>,
     /// Joint positions per frame, where the spec asks for them.
     joints: Vec<Vec<f32>>,
@@ -393,7 +445,28 @@ pub struct PairSampler {
     schedule: Option<DdpmSchedule>,
     episodes: Vec<EpisodeTrack>,
     layout: PairLayout,
+    normalizer: FittedNormalizer,
+    /// Selected episodes left out, and why.
+    excluded: Vec<(EpisodeId, String)>,
     schema: SchemaRef,
+}
+
+/// The action chunk of `spec.action_space` starting at `t`.
+fn action_chunk(spec: &PairSpec, episode: &EpisodeTrack, t: usize) -> Result<ActionChunk> {
+    match spec.action_space {
+        ActionSpace::EePose => relative_chunk(&episode.tracks, t, &spec.chunk),
+        ActionSpace::Joints => joint_chunk(&episode.joints, t, &spec.chunk),
+        ActionSpace::JointsRelative => {
+            let mut chunk = joint_chunk(&episode.joints, t, &spec.chunk)?;
+            let current = episode.joints.get(t).map(Vec::as_slice).unwrap_or_default();
+            for step in chunk.values.chunks_mut(chunk.dim.max(1)) {
+                for (v, q) in step.iter_mut().zip(current) {
+                    *v -= q;
+                }
+            }
+            Ok(chunk)
+        }
+    }
 }
 
 impl PairSampler {
@@ -430,6 +503,7 @@ impl PairSampler {
             0
         };
         let arms = usize::from(first.arms);
+        let need_joints = spec.joints || spec.action_space.uses_joints();
         for e in &selected {
             let mismatch = |field: &'static str, expected: String, got: String| TransformError::EpisodeMismatch {
                 episode: e.id.to_string(),
@@ -453,7 +527,7 @@ impl PairSampler {
                     e.force_sensors.len().to_string(),
                 ));
             }
-            if spec.joints && (e.joint_names.is_empty() || e.joint_names != first.joint_names) {
+            if need_joints && (e.joint_names.is_empty() || e.joint_names != first.joint_names) {
                 return Err(mismatch(
                     "joint_names",
                     format!("{:?} like {}", first.joint_names, first.id),
@@ -472,6 +546,7 @@ impl PairSampler {
             }
         }
         let mut episodes = Vec::with_capacity(selected.len());
+        let mut excluded = Vec::new();
         for e in &selected {
             let tracks = snapshot.arm_tracks(&e.id).await?;
             if let Some(bad) = tracks.iter().position(|arms_at| arms_at.len() != arms) {
@@ -482,7 +557,7 @@ impl PairSampler {
                     got: format!("{} at frame {bad}", tracks[bad].len()),
                 });
             }
-            let joints = if spec.joints {
+            let joints = if need_joints {
                 let per_frame = snapshot.joint_tracks(&e.id).await?;
                 let expected = first.joint_names.len();
                 per_frame
@@ -501,22 +576,48 @@ impl PairSampler {
             } else {
                 Vec::new()
             };
-            let anchors = (0..tracks.len() as u32)
-                .filter(|&t| !spec.skip_lost || tracks[t as usize].iter().all(|a| a.tracking != TrackingState::Lost))
+            // A usable t has a frame at least min_dt away for its explicit negative.
+            let len = tracks.len();
+            let anchors: Vec<u32> = (0..len)
+                .filter(|&t| !spec.skip_lost || tracks[t].iter().all(|a| a.tracking != TrackingState::Lost))
+                .filter(|&t| t >= spec.min_dt || t + spec.min_dt < len)
+                .map(|t| t as u32)
                 .collect();
+            if anchors.is_empty() {
+                excluded.push((
+                    e.id.clone(),
+                    format!(
+                        "{len} frames: no usable frame with another at least min_dt = {} frames away",
+                        spec.min_dt
+                    ),
+                ));
+                continue;
+            }
             episodes.push(EpisodeTrack {
                 id: e.id.clone(),
+                fps: e.fps,
                 tracks,
                 joints,
                 anchors,
             });
         }
+        if episodes.is_empty() {
+            return Err(invalid(
+                "episodes",
+                format!("at least one episode longer than min_dt = {} frames", spec.min_dt),
+                format!("{} selected, all too short", excluded.len()),
+            ));
+        }
+        let normalizer = fit_normalizer(&spec, &episodes)?;
         let layout = PairLayout {
             arms,
-            action_dim: spec.chunk.action_dim(arms),
+            action_dim: match spec.action_space {
+                ActionSpace::EePose => spec.chunk.action_dim(arms),
+                ActionSpace::Joints | ActionSpace::JointsRelative => first.joint_names.len(),
+            },
             state_dim: spec.chunk.action_dim(arms),
             force_sensors,
-            joint_names: if spec.joints {
+            joint_names: if need_joints {
                 first.joint_names.clone()
             } else {
                 Vec::new()
@@ -529,15 +630,28 @@ impl PairSampler {
             NoiseMode::None | NoiseMode::Flow => None,
         };
         let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
-        let schema = pair_schema(&spec, &layout, side, snapshot.version())?;
+        let schema = pair_schema(&spec, &layout, &normalizer, side, snapshot.version())?;
         Ok(PairSampler {
             snapshot,
             spec,
             schedule,
             episodes,
             layout,
+            normalizer,
+            excluded,
             schema,
         })
+    }
+
+    /// The action normaliser fitted on the selected episodes (its parameters are also in the
+    /// schema metadata, `touchline.normalizer`).
+    pub fn normalizer(&self) -> &FittedNormalizer {
+        &self.normalizer
+    }
+
+    /// Selected episodes that are not sampled, with the reason (too short for `min_dt`).
+    pub fn excluded(&self) -> &[(EpisodeId, String)] {
+        &self.excluded
     }
 
     pub fn spec(&self) -> &PairSpec {
@@ -603,6 +717,7 @@ impl PairSampler {
         let mut action_joints = Vec::with_capacity(n * horizon * n_joints);
         let mut negative_dt = Vec::with_capacity(n);
         let mut negative = Vec::with_capacity(n * horizon * dim);
+        let mut timestamps = Vec::with_capacity(n);
         for (k, planned) in samples.iter().enumerate() {
             let episode = self.episodes.get(planned.episode as usize).ok_or_else(|| {
                 invalid(
@@ -613,6 +728,7 @@ impl PairSampler {
             })?;
             let t = planned.frame as usize;
             episode_ids.push(episode.id.as_str());
+            timestamps.push(t as f64 / episode.fps);
             for (frame, pad) in observation_frames(t, &spec.chunk) {
                 let arms = episode.tracks.get(frame).ok_or_else(|| {
                     invalid(
@@ -632,14 +748,17 @@ impl PairSampler {
             if n_joints > 0 {
                 action_joints.extend(joint_chunk(&episode.joints, t, &spec.chunk)?.values);
             }
-            let chunk = relative_chunk(&episode.tracks, t, &spec.chunk)?;
+            let chunk = action_chunk(spec, episode, t)?;
             action.extend_from_slice(&chunk.values);
             action_pad.extend_from_slice(&chunk.is_pad);
             let global = (range.start + k) as u64;
             let (shifted, dt) = self.negative_frame(episode.tracks.len(), t, global, plan.epoch);
             negative_dt.push(dt);
-            negative.extend(relative_chunk(&episode.tracks, shifted, &spec.chunk)?.values);
+            negative.extend(action_chunk(spec, episode, shifted)?.values);
         }
+        // Into the policy's normalised space, where its denoiser (and so our noise) works.
+        self.normalizer.apply(&mut action);
+        self.normalizer.apply(&mut negative);
 
         // Noise: one decision, one step and one eps per sample, shared by the sample's
         // positive and its explicit negative so that the noise level is no cue.
@@ -700,6 +819,7 @@ impl PairSampler {
             Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.group))),
             Arc::new(StringArray::from_iter_values(episode_ids)),
             Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.frame))),
+            Arc::new(Float64Array::from(timestamps)),
             fixed_list(Arc::new(UInt32Array::from(obs_index)), n_obs, None)?,
             fixed_list(Arc::new(BooleanArray::from(obs_pad)), n_obs, None)?,
             fixed_list(Arc::new(Float32Array::from(state)), n_obs * layout.state_dim, None)?,
@@ -948,7 +1068,41 @@ fn fixed_field(name: &str, item: DataType, shape: &[usize], nullable: bool) -> F
 
 /// The schema of pair batches. Field metadata `shape` gives each fixed-size list's row-major
 /// shape; schema metadata `touchline.pairs` the spec, layout and store version as JSON.
-fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) -> Result<SchemaRef> {
+/// Fits the spec's normaliser on every frame's chunk of `episodes` (padded steps left out),
+/// the same chunks `touchline stats` counts, so the batch is normalised as the policy's data.
+fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack]) -> Result<FittedNormalizer> {
+    let first = episodes
+        .first()
+        .ok_or_else(|| invalid("normalizer", "at least one episode to fit on", "none"))?;
+    let dim = action_chunk(spec, first, 0)?.dim;
+    let names: Vec<String> = (0..dim).map(|d| format!("action.{d}")).collect();
+    // CPU work on the caller's thread pool of scoped threads (the sampler is built once).
+    let per_episode = crate::parallel::par_map(episodes, |episode| -> Result<FeatureStats> {
+        let mut stats = FeatureStats::new(names.clone(), DEFAULT_ALPHA)?;
+        for t in 0..episode.tracks.len() {
+            let chunk = action_chunk(spec, episode, t)?;
+            for (step, pad) in chunk.is_pad.iter().enumerate() {
+                if !pad {
+                    stats.add(chunk.step(step))?;
+                }
+            }
+        }
+        Ok(stats)
+    });
+    let mut total = FeatureStats::new(names, DEFAULT_ALPHA)?;
+    for stats in per_episode {
+        total.merge(&stats?)?;
+    }
+    Ok(FittedNormalizer::fit(spec.normalizer, &total))
+}
+
+fn pair_schema(
+    spec: &PairSpec,
+    layout: &PairLayout,
+    normalizer: &FittedNormalizer,
+    side: u32,
+    version: u64,
+) -> Result<SchemaRef> {
     let n_obs = spec.chunk.n_obs_steps;
     let chunk = [spec.chunk.horizon, layout.action_dim];
     let side = side as usize;
@@ -957,6 +1111,7 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) ->
         Field::new("group_index", DataType::UInt32, false),
         Field::new("episode_id", DataType::Utf8, false),
         Field::new("frame_index", DataType::UInt32, false),
+        Field::new("timestamp_s", DataType::Float64, false),
         fixed_field("observation.frame_index", DataType::UInt32, &[n_obs], false),
         fixed_field("observation.is_pad", DataType::Boolean, &[n_obs], false),
         fixed_field(
@@ -1023,7 +1178,12 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, side: u32, version: u64) ->
         "layout": layout,
         "store_version": version,
     });
-    let metadata = HashMap::from([("touchline.pairs".to_string(), description.to_string())]);
+    let normalizer =
+        serde_json::to_string(normalizer).map_err(|e| invalid("normalizer", "serialisable", e.to_string()))?;
+    let metadata = HashMap::from([
+        ("touchline.pairs".to_string(), description.to_string()),
+        ("touchline.normalizer".to_string(), normalizer),
+    ]);
     Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
 }
 
@@ -1068,19 +1228,19 @@ mod tests {
             } else if tail_started {
                 full_seen_after_tail = true;
             }
-            if members[0].episode < 2 {
-                // Within a residue run consecutive anchors are exactly g apart, g in 5..=9;
-                // a run may wrap to the next residue class once per episode.
-                let diffs: Vec<i64> = members
-                    .windows(2)
-                    .map(|w| i64::from(w[1].frame) - i64::from(w[0].frame))
-                    .collect();
-                let regular = diffs.iter().filter(|d| (5..=9).contains(*d)).count();
-                assert!(regular + 1 >= diffs.len(), "{diffs:?}");
+            // A group is one residue class: all frames the same gap g in 5..=9 apart
+            // (a rotated class wraps around once, by a multiple of g).
+            let mut frames: Vec<i64> = members.iter().map(|m| i64::from(m.frame)).collect();
+            frames.sort_unstable();
+            let diffs: Vec<i64> = frames.windows(2).map(|w| w[1] - w[0]).collect();
+            if let Some(&g) = diffs.iter().min() {
+                assert!((5..=9).contains(&g), "{diffs:?}");
+                assert!(diffs.iter().all(|d| d % g == 0), "{diffs:?}");
             }
         }
         assert!(!full_seen_after_tail, "tail groups come after every full group");
-        // A 7-frame episode with groups of 4: gap clamped to 7 / 4 = 1.
+        // A 7-frame episode with groups of 4 cannot hold a group spaced 5 apart: its groups
+        // are shortened (and it is reported), never spaced closer than min_dt.
         let short: Vec<u32> = plan
             .samples
             .iter()
@@ -1088,6 +1248,71 @@ mod tests {
             .map(|s| s.frame)
             .collect();
         assert_eq!(short.len(), 7);
+        assert_eq!(plan.shortened, vec![2]);
+    }
+
+    proptest! {
+        #[test]
+        fn no_two_time_steps_of_a_group_are_closer_than_min_dt(
+            lengths in proptest::collection::vec(1usize..80, 1..6),
+            group in 2usize..9,
+            min_dt in 1usize..12,
+            extra in 0usize..6,
+        ) {
+            // The old planner clamped the spacing to len / group_size (down to 1 frame) and
+            // let groups run across residue classes.
+            let plan = plan_epoch(&lengths_to_anchors(&lengths), &spec(8, group, min_dt, min_dt + extra), 0).unwrap();
+            let mut groups: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+            for s in &plan.samples {
+                groups.entry(s.group).or_default().push(s.frame);
+            }
+            for frames in groups.values() {
+                for (i, a) in frames.iter().enumerate() {
+                    for b in &frames[i + 1..] {
+                        prop_assert!(a.abs_diff(*b) as usize >= min_dt, "{frames:?} min_dt {min_dt}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn failed_attempts_are_left_out_unless_asked_for() {
+        let mut episode = EpisodeRecord {
+            id: EpisodeId::new("e").unwrap(),
+            system: CollectionSystem::SlamUmi,
+            task: "cup".into(),
+            operator: None,
+            source_sha256: String::new(),
+            source_name: String::new(),
+            fps: 30.0,
+            frame_count: 10,
+            duration_s: 0.3,
+            arms: 1,
+            valid: true,
+            invalid_reason: None,
+            success: Some(false),
+            joint_names: Vec::new(),
+            force_sensors: Vec::new(),
+            media_streams: Vec::new(),
+            quality: None,
+        };
+        let filter = EpisodeFilter::default();
+        assert!(
+            !filter.admits(&episode),
+            "a failed attempt is not an expert demonstration"
+        );
+        assert!(
+            EpisodeFilter {
+                include_failed: true,
+                ..EpisodeFilter::default()
+            }
+            .admits(&episode)
+        );
+        episode.success = None; // the source does not say: kept
+        assert!(filter.admits(&episode));
+        episode.success = Some(true);
+        assert!(filter.admits(&episode));
     }
 
     #[test]
@@ -1099,7 +1324,7 @@ mod tests {
             Err(TransformError::InvalidInput { field: "shard", .. })
         ));
         let mut noisy = spec(4, 1, 1, 1);
-        noisy.noise.fraction_end = 1.5;
+        noisy.noise.max_fraction = 1.5;
         assert!(noisy.check().is_err());
         let mut huge = spec(4, 1, 1, 1);
         huge.chunk.horizon = 1 << 40;
@@ -1111,17 +1336,24 @@ mod tests {
     }
 
     #[test]
-    fn the_noised_fraction_ramps_linearly() {
+    fn the_noised_fraction_ramps_like_dynaguide_by_default() {
+        // train_dynaguide.py: chance_of_mask = min(0.5, i / num_epochs).
         let noise = NoiseSpec {
-            fraction_start: 0.0,
-            fraction_end: 0.5,
-            ramp_epochs: 10,
+            epochs: 10,
             ..NoiseSpec::default()
         };
         assert_eq!(noise.fraction(0), 0.0);
-        assert!((noise.fraction(4) - 0.2).abs() < 1e-12);
-        assert_eq!(noise.fraction(10), 0.5);
+        assert!((noise.fraction(3) - 0.3).abs() < 1e-12);
+        assert_eq!(noise.fraction(5), 0.5);
         assert_eq!(noise.fraction(99), 0.5);
+        // The default ramps too (the old default noised half of epoch 0).
+        assert_eq!(NoiseSpec::default().fraction(0), 0.0);
+        assert!((NoiseSpec::default().fraction(10) - 0.1).abs() < 1e-12);
+        let flat = NoiseSpec {
+            epochs: 0,
+            ..NoiseSpec::default()
+        };
+        assert_eq!(flat.fraction(0), 0.5);
     }
 
     proptest! {

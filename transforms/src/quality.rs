@@ -3,11 +3,11 @@
 //! consistency around a medoid, valid rate, attempts, minutes). Definitions and units are in
 //! docs/METRICS.md; the group aggregates (polars) live in touchline-analytics.
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 use serde::{Deserialize, Serialize};
-use touchline_store::{ArmState, EpisodeQuality, TrackingState};
+use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, TrackingState};
 
 use crate::error::{Result, TransformError};
 use crate::parallel::par_map;
@@ -33,6 +33,14 @@ pub struct QualityConfig {
     pub idle_margin: f64,
     /// Points each trajectory is resampled to for DTW.
     pub dtw_points: usize,
+    /// Loss inference ([`infer_tracking_loss`]): a held pose this many frames long, then a
+    /// step longer than this (m), was a loss.
+    pub frozen_frames: usize,
+    pub resume_step_m: f64,
+    /// Rate (Hz) every episode's poses are resampled to before jerk, speed and acceleration
+    /// outliers, Hampel counts, SPARC, hesitation and path length, so that systems recorded
+    /// at 30 and 59.94 fps are compared on the same footing; 0 keeps each episode's rate.
+    pub analysis_hz: f64,
 }
 
 impl Default for QualityConfig {
@@ -48,6 +56,9 @@ impl Default for QualityConfig {
             idle_angular_speed_rad_s: 0.05,
             idle_margin: 0.1,
             dtw_points: 100,
+            analysis_hz: 30.0,
+            frozen_frames: 3,
+            resume_step_m: 0.01,
         }
     }
 }
@@ -101,34 +112,163 @@ thread_local! {
     static FFT_PLANNER: std::cell::RefCell<FftPlanner<f64>> = std::cell::RefCell::new(FftPlanner::new());
 }
 
-/// Spectral arc length (Balasubramanian et al. 2015) of a speed profile: more negative is
-/// less smooth. Cut-off 10 Hz, amplitude threshold 0.05, padding level 4 as the reference
-/// code (FFT length `2^(ceil(log2 n) + 4)`).
-pub fn sparc(speed: &[f64], fps: f64) -> f64 {
-    if speed.len() < 4 || speed.iter().all(|v| *v == 0.0) {
+/// SPARC's zero padding: the FFT length is `2^(ceil(log2 n) + PAD_LEVEL)`.
+const SPARC_PAD_LEVEL: u32 = 4;
+/// SPARC's maximum cut-off frequency (Hz) and amplitude threshold.
+const SPARC_CUTOFF_HZ: f64 = 10.0;
+const SPARC_AMPLITUDE_THRESHOLD: f64 = 0.05;
+
+/// Spectral arc length (Balasubramanian, Melendez-Calderon, Roby-Brami and Burdet 2015, "On
+/// the analysis of movement smoothness", J. NeuroEng. Rehabil.) of a speed profile sampled at
+/// `fs`; more negative is less smooth. Exactly their reference `sparc(movement, fs)`
+/// (siva82kb/SPARC, padlevel 4, fc 10 Hz, amp_th 0.05): the magnitude spectrum normalised by
+/// its peak, the bins at frequencies `<= fc` (the cut-off bin included), narrowed to the
+/// first..last bin at or above the threshold, and the arc length of that curve with the
+/// frequency axis normalised by the band's own width (the adaptive cut-off). Checked against
+/// the reference's values in tests/fixtures/sparc. An all-zero profile is perfectly still: 0.
+pub fn sparc(speed: &[f64], fs: f64) -> f64 {
+    if speed.len() < 2 || speed.iter().all(|v| *v == 0.0) || fs.is_nan() || fs <= 0.0 {
         return 0.0;
     }
-    let n = (speed.len().next_power_of_two()) << 4;
+    let n = speed.len().next_power_of_two() << SPARC_PAD_LEVEL;
     let mut buffer: Vec<Complex<f64>> = speed.iter().map(|v| Complex::new(*v, 0.0)).collect();
     buffer.resize(n, Complex::new(0.0, 0.0));
     let fft = FFT_PLANNER.with(|planner| planner.borrow_mut().plan_fft_forward(n));
     fft.process(&mut buffer);
-    let magnitudes: Vec<f64> = buffer[..n / 2].iter().map(|c| c.norm()).collect();
+    let magnitudes: Vec<f64> = buffer.iter().map(|c| c.norm()).collect();
     let peak = magnitudes.iter().copied().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
-    let df = fps / n as f64;
-    let (cutoff, threshold) = (10.0f64.min(fps / 2.0), 0.05);
-    let within: Vec<f64> = magnitudes
+    let df = fs / n as f64;
+    // numpy's `arange(0, fs, fs / nfft)`: bin k at `k * df`.
+    let band: Vec<(f64, f64)> = magnitudes
         .iter()
-        .take(((cutoff / df) as usize).max(2))
-        .map(|m| m / peak)
+        .enumerate()
+        .map(|(k, m)| (k as f64 * df, m / peak))
+        .take_while(|(f, _)| *f <= SPARC_CUTOFF_HZ)
         .collect();
-    let last = within.iter().rposition(|m| *m >= threshold).unwrap_or(1).max(1);
-    let band = &within[..=last];
-    let span = band.len() as f64 * df;
-    -band
+    let above = |(_, m): &&(f64, f64)| *m >= SPARC_AMPLITUDE_THRESHOLD;
+    let (Some(first), Some(last)) = (
+        band.iter().position(|b| above(&b)),
+        band.iter().rposition(|b| above(&b)),
+    ) else {
+        return 0.0;
+    };
+    let selected = &band[first..=last];
+    let width = selected[selected.len() - 1].0 - selected[0].0;
+    if width <= 0.0 {
+        return 0.0;
+    }
+    -selected
         .windows(2)
-        .map(|w| ((df / span).powi(2) + (w[1] - w[0]).powi(2)).sqrt())
+        .map(|w| (((w[1].0 - w[0].0) / width).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt())
         .sum::<f64>()
+}
+
+/// The first arm's trajectory resampled to `rate` Hz (linear positions, slerped rotations),
+/// so that every system's metrics are computed on the same clock; `rate` 0 keeps the frames.
+fn analysis_track(frames: &[Vec<ArmState>], fps: f64, rate: f64) -> (Vec<Vector3<f64>>, Vec<UnitQuaternion<f64>>, f64) {
+    let pose = |f: &Vec<ArmState>| {
+        f.first()
+            .map(|a| (a.base_from_ee.translation.vector, a.base_from_ee.rotation))
+            .unwrap_or_default()
+    };
+    let native: Vec<(Vector3<f64>, UnitQuaternion<f64>)> = frames.iter().map(pose).collect();
+    if rate.is_nan() || rate <= 0.0 || (rate - fps).abs() < 1e-9 || native.len() < 2 {
+        let (p, r) = native.into_iter().unzip();
+        return (p, r, fps);
+    }
+    let duration = (native.len() - 1) as f64 / fps;
+    let count = (duration * rate + 1e-9).floor() as usize + 1;
+    let (positions, rotations) = (0..count)
+        .map(|k| {
+            let s = k as f64 / rate * fps;
+            let i = (s.floor() as usize).min(native.len() - 1);
+            let frac = s - i as f64;
+            match native.get(i + 1) {
+                Some(next) if frac > 1e-12 => {
+                    let (p0, r0) = native[i];
+                    (
+                        p0 + (next.0 - p0) * frac,
+                        r0.try_slerp(&next.1, frac, 1e-9).unwrap_or(r0),
+                    )
+                }
+                _ => native[i],
+            }
+        })
+        .unzip();
+    (positions, rotations, rate)
+}
+
+/// How a source knows that tracking was lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossEvidence {
+    /// The recording flags it (ORB-SLAM's `is_lost` in camera_trajectory.csv) or it shows as
+    /// missing messages on the frame clock (ROS 2 bags): stored as `lost` at ingest.
+    Measured,
+    /// The recording has no flag (the fork's Vive poses in LeRobot datasets, UMI replay
+    /// buffers): [`infer_tracking_loss`] marks frozen-then-jumping and jumping poses.
+    Inferred,
+}
+
+impl LossEvidence {
+    /// What an episode's source gives: TacUMI (LeRobot) and SLAM-UMI replay buffers have no
+    /// loss flag; raw SLAM trajectories and VR-teleop bags do.
+    pub fn of(system: CollectionSystem, source_name: &str) -> Self {
+        match system {
+            CollectionSystem::TacUmi => LossEvidence::Inferred,
+            CollectionSystem::SlamUmi if source_name.contains(".zarr") => LossEvidence::Inferred,
+            _ => LossEvidence::Measured,
+        }
+    }
+}
+
+/// Marks as `lost` the frames where a recording without a loss flag shows it: a pose that
+/// jumps faster than `max_speed_m_s` (a relocalisation, or a glitch), and a run of at least
+/// `frozen_frames` bit-identical poses that ends in a step longer than `resume_step_m` (a
+/// tracker that held its last pose while lost: pysurvive does, and the fork's dead-zone
+/// filter makes a resting gripper frozen too, which is why a frozen run alone is not loss).
+/// Returns how many frames it marked.
+pub fn infer_tracking_loss(frames: &mut [Vec<ArmState>], fps: f64, config: &QualityConfig) -> usize {
+    let arms = frames.first().map_or(0, Vec::len);
+    let max_step = config.max_speed_m_s / fps;
+    let mut marked = vec![false; frames.len()];
+    for arm in 0..arms {
+        let pose = |k: usize| frames.get(k).and_then(|f| f.get(arm)).map(|a| a.base_from_ee);
+        let mut run_start = 0;
+        let mut jumped = false;
+        for k in 1..frames.len() {
+            let (Some(previous), Some(current)) = (pose(k - 1), pose(k)) else {
+                continue;
+            };
+            let step = (current.translation.vector - previous.translation.vector).norm();
+            let frozen = step == 0.0 && current.rotation == previous.rotation;
+            if frozen {
+                continue;
+            }
+            // Frames run_start..k held one pose.
+            if k - run_start >= config.frozen_frames && step > config.resume_step_m {
+                marked[run_start + 1..k].iter_mut().for_each(|m| *m = true);
+            }
+            // A spike jumps out and back: the step back lands on the true pose.
+            if step > max_step && !jumped {
+                marked[k] = true;
+                jumped = true;
+            } else {
+                jumped = false;
+            }
+            run_start = k;
+        }
+    }
+    let mut count = 0;
+    for (frame, lost) in frames.iter_mut().zip(&marked) {
+        if *lost {
+            count += 1;
+            for arm in frame.iter_mut() {
+                arm.tracking = TrackingState::Lost;
+            }
+        }
+    }
+    count
 }
 
 /// The metrics of one episode from its frames (the first arm's trajectory; tracking counts
@@ -141,7 +281,7 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
             got: format!("{} frames at {fps}", frames.len()),
         });
     }
-    let dt = 1.0 / fps;
+    let frame_dt = 1.0 / fps;
     let worst = |f: &Vec<ArmState>| {
         f.iter()
             .map(|a| a.tracking)
@@ -158,10 +298,10 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
         run = if *s == TrackingState::Ok { 0 } else { run + 1 };
         longest = longest.max(run);
     }
-    let raw: Vec<Vector3<f64>> = frames
-        .iter()
-        .map(|f| f.first().map(|a| a.base_from_ee.translation.vector).unwrap_or_default())
-        .collect();
+    // Motion metrics on one clock for every system (jerk of the same 0.5 mm jitter grows
+    // with the cube of the rate); tracking fractions and gripper noise stay per frame.
+    let (raw, rotations, fps) = analysis_track(frames, fps, config.analysis_hz);
+    let dt = 1.0 / fps;
     let half = ((config.smoothing_s * fps / 2.0).round() as usize).max(1);
     let smooth = moving_average(&raw, half);
     let velocity: Vec<Vector3<f64>> = smooth.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
@@ -180,10 +320,6 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
         (jerks.iter().sum::<f64>() / jerks.len() as f64).sqrt()
     };
     // Turning a lock in place is motion too: idle needs both speeds low.
-    let rotations: Vec<_> = frames
-        .iter()
-        .map(|f| f.first().map(|a| a.base_from_ee.rotation).unwrap_or_default())
-        .collect();
     let angular: Vec<f64> = (0..speed.len())
         .map(|i| {
             let (a, b) = (i.saturating_sub(half), (i + 1 + half).min(rotations.len() - 1));
@@ -218,7 +354,7 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
     Ok(EpisodeQuality {
         lost_fraction: lost,
         interpolated_fraction: interpolated,
-        longest_gap_s: longest as f64 * dt,
+        longest_gap_s: longest as f64 * frame_dt,
         speed_outliers: speed_outliers as u32,
         hampel_outliers: hampel_outliers(&raw, config),
         jerk_rms,
@@ -421,6 +557,105 @@ mod tests {
         let loose = consistency(&[a.clone(), shifted.clone(), slow], &[0.5, 0.5, 0.5]).unwrap();
         assert!(tight < loose);
         assert_eq!(consistency(&[a], &[0.5]), None);
+    }
+
+    #[test]
+    fn sparc_equals_the_reference_implementation() {
+        // tests/fixtures/sparc/generate.py runs Balasubramanian et al.'s smoothness.py.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sparc/sparc.json");
+        let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let curves = fixture["curves"].as_array().unwrap();
+        assert!(curves.len() >= 5);
+        for curve in curves {
+            let speed: Vec<f64> = curve["speed"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let fs = curve["fs"].as_f64().unwrap();
+            let expected = curve["sparc"].as_f64().unwrap();
+            let got = sparc(&speed, fs);
+            assert!(
+                (got - expected).abs() < 1e-9,
+                "{}: {got} vs reference {expected}",
+                curve["name"]
+            );
+        }
+        // The value the reference's own docstring states.
+        let t: Vec<f64> = (0..200).map(|k| -1.0 + 0.01 * k as f64).collect();
+        let bell: Vec<f64> = t.iter().map(|t| (-5.0 * t * t).exp()).collect();
+        assert_eq!(format!("{:.5}", sparc(&bell, 100.0)), "-1.41403");
+    }
+
+    /// A wiping motion with 0.5 mm tracking jitter, sampled at `fps`.
+    fn jittery_wipe(fps: f64, seconds: f64, seed: u64) -> Vec<[f64; 3]> {
+        let mut state = seed;
+        let mut gaussian = move || {
+            // Box-Muller on a 64-bit LCG: deterministic and enough for a test.
+            let mut uniform = || {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+            };
+            let (u, v) = (uniform(), uniform());
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        (0..(seconds * fps) as usize)
+            .map(|k| {
+                let t = k as f64 / fps;
+                let w = std::f64::consts::TAU * 0.5 * t;
+                [
+                    0.3 + 0.05 * w.cos() + 0.0005 * gaussian(),
+                    0.05 * w.sin() + 0.0005 * gaussian(),
+                    0.1 + 0.0005 * gaussian(),
+                ]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_same_motion_at_30_and_60_hz_gets_the_same_metrics() {
+        // Before metrics had one analysis rate, 60 fps gave ~8x the jerk of 30 fps (1 / dt^3)
+        // for the same jitter. Tolerances, for 60 s of independent jitter draws: at an exact
+        // 2:1 ratio jerk within 10 % and SPARC within 15 %; at 59.94 fps the interpolation
+        // averages neighbouring jitter samples (docs/METRICS.md), so jerk reads 0-30 % lower.
+        // Path length, hesitation and jumps are deterministic: 2 %.
+        let config = QualityConfig::default();
+        let at = |fps: f64, seed: u64| {
+            episode_quality(
+                &frames(&jittery_wipe(fps, 60.0, seed), |_| TrackingState::Ok),
+                fps,
+                &config,
+            )
+            .unwrap()
+        };
+        let (slow, fast, ntsc) = (at(30.0, 1), at(60.0, 2), at(59.94, 3));
+        for (q, jerk_range) in [(fast, 0.9..1.1), (ntsc, 0.7..1.05)] {
+            let ratio = q.jerk_rms / slow.jerk_rms;
+            assert!(jerk_range.contains(&ratio), "jerk {} vs {}", q.jerk_rms, slow.jerk_rms);
+            assert!(
+                (q.sparc / slow.sparc - 1.0).abs() < 0.15,
+                "sparc {} vs {}",
+                q.sparc,
+                slow.sparc
+            );
+            assert!((q.path_length_m / slow.path_length_m - 1.0).abs() < 0.02);
+            assert!((q.idle_fraction - slow.idle_fraction).abs() < 0.02);
+            assert_eq!(q.speed_outliers, slow.speed_outliers);
+        }
+        let native = QualityConfig {
+            analysis_hz: 0.0,
+            ..QualityConfig::default()
+        };
+        let unfair = episode_quality(
+            &frames(&jittery_wipe(60.0, 60.0, 2), |_| TrackingState::Ok),
+            60.0,
+            &native,
+        )
+        .unwrap();
+        assert!(unfair.jerk_rms > 4.0 * slow.jerk_rms, "the test must see the old bias");
     }
 
     #[test]

@@ -231,6 +231,16 @@ impl FeatureStats {
         Ok(())
     }
 
+    /// Per-dimension summaries, in `names` order.
+    pub fn summaries(&self) -> Vec<Summary> {
+        self.sketches.iter().map(Sketch::summary).collect()
+    }
+
+    /// Rows added (every dimension counts each row once).
+    pub fn count(&self) -> u64 {
+        self.sketches.first().map_or(0, Sketch::count)
+    }
+
     /// LeRobot's stats.json layout: `{min: [..], max: [..], mean, std, count, q01, ...}`.
     pub fn to_lerobot_json(&self) -> serde_json::Value {
         let summaries: Vec<Summary> = self.sketches.iter().map(Sketch::summary).collect();

@@ -12,10 +12,11 @@ use touchline_store::arrow::array::{
 };
 use touchline_store::arrow::buffer::OffsetBuffer;
 use touchline_store::arrow::datatypes::{DataType, Field, Fields};
-use touchline_transforms::{Calibration, Rig, Rot6dConvention, rot6d_from_rotation};
+use touchline_transforms::{Rot6dConvention, rot6d_from_rotation};
 
 use super::render::{force_field, tactile_image, wrist_image};
 use super::{SimulateOptions, Written, expert_for, gaussian, rng_for};
+use crate::config::XENSE_FLARE_FULL_OPENING_M;
 use crate::error::{IngestError, Result};
 use crate::media::encode_png;
 
@@ -90,12 +91,12 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
     Ok(())
 }
 
-fn state_vector(world_from_tracker: &Isometry3<f64>, gripper: f64) -> [f32; 10] {
-    let t = world_from_tracker.translation.vector;
-    let six = rot6d_from_rotation(
-        &world_from_tracker.rotation.to_rotation_matrix(),
-        Rot6dConvention::Columns,
-    );
+/// One row of `observation.state` as the fork writes it: `tcp.*` is the end effector in the
+/// robot base (rot6d: the first two columns of R), `gripper.pos` the encoder normalised to
+/// [0, 1] (1 = fully open).
+fn state_vector(base_from_ee: &Isometry3<f64>, gripper_normalised: f64) -> [f32; 10] {
+    let t = base_from_ee.translation.vector;
+    let six = rot6d_from_rotation(&base_from_ee.rotation.to_rotation_matrix(), Rot6dConvention::Columns);
     [
         t.x as f32,
         t.y as f32,
@@ -106,7 +107,7 @@ fn state_vector(world_from_tracker: &Isometry3<f64>, gripper: f64) -> [f32; 10] 
         six[3] as f32,
         six[4] as f32,
         six[5] as f32,
-        gripper as f32,
+        gripper_normalised as f32,
     ]
 }
 
@@ -114,9 +115,6 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
     if root.exists() {
         std::fs::remove_dir_all(root).map_err(|e| IngestError::io(root, e))?;
     }
-    // The simulator's Lighthouse world is the robot base; the tracker sits 16 cm behind the TCP.
-    let rig = Rig::new(&Calibration::default()).map_err(|e| IngestError::transform(root, e))?;
-
     let mut states: Vec<[f32; 10]> = Vec::new();
     let mut timestamps = Vec::new();
     let mut frame_index = Vec::new();
@@ -147,9 +145,11 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
                     Translation3::from(state.base_from_ee.translation.vector + jitter),
                     wobble * state.base_from_ee.rotation,
                 );
-                // Magnetic encoder: 0.1 mm noise.
-                let gripper = state.gripper_width + 0.0001 * gaussian(&mut rng);
-                states.push(state_vector(&rig.world_from_tracker(&measured), gripper));
+                // Magnetic encoder: 0.1 mm noise, normalised by the full opening and clamped
+                // as `xense_flare.py` does.
+                let width = state.gripper_width + 0.0001 * gaussian(&mut rng);
+                let gripper = (width / XENSE_FLARE_FULL_OPENING_M).clamp(0.0, 1.0);
+                states.push(state_vector(&measured, gripper));
                 timestamps.push(k as f64 / FPS);
                 frame_index.push(k as i64);
                 episode_index.push(e);
