@@ -7,7 +7,7 @@ use touchline_analytics::{GroupBy, GroupQuality, aggregate};
 use touchline_store::nalgebra::Vector3;
 use touchline_store::{CommitOutcome, EpisodeRecord, Store, TableName};
 use touchline_transforms::{
-    LossEvidence, QualityConfig, dtw_trajectory, episode_quality, infer_tracking_loss, par_map,
+    LossEvidence, QualityConfig, dtw_trajectory, episode_quality, has_poses, infer_tracking_loss, par_map,
 };
 
 use crate::Context;
@@ -51,9 +51,17 @@ pub async fn compute(
     }
     let jobs: Vec<(usize, &Vec<Vec<touchline_store::ArmState>>)> = tracks.iter().enumerate().collect();
     let results = par_map(&jobs, |&(k, track)| {
-        let trajectory = dtw_trajectory(track, config.dtw_points);
+        // Episodes recorded in joint space only have no end-effector path: their metrics are
+        // not available (null), rather than computed on invented poses.
+        let posed = has_poses(track);
+        let trajectory = if posed {
+            dtw_trajectory(track, config.dtw_points)
+        } else {
+            Vec::new()
+        };
         let quality = match episodes[k].quality {
             Some(_) => None,
+            None if !posed => None,
             None => Some(episode_quality(track, episodes[k].fps, config)),
         };
         (trajectory, quality)

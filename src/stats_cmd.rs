@@ -96,16 +96,20 @@ pub async fn compute(snapshot: &touchline_store::Snapshot) -> anyhow::Result<(St
         let mut actions = FeatureStats::new(state_names(arms), DEFAULT_ALPHA)?;
         let mut joints = FeatureStats::new(episode.joint_names.clone(), DEFAULT_ALPHA)?;
         let tracks: Vec<_> = frames.iter().map(|f| f.arms.clone()).collect();
+        // Arms recorded in joint space only have no pose features (joints are counted).
+        let posed = tracks.iter().flatten().all(|a| a.base_from_ee.is_some());
         for (t, frame) in frames.iter().enumerate() {
-            state.add(&absolute_state(
-                &frame.arms,
-                RotationOut::Rot6d(Rot6dConvention::Columns),
-            ))?;
-            let relative = relative_chunk(&tracks, t, &chunk)
-                .map_err(|e| anyhow::anyhow!("episode {} frame {t}: {e}", episode.id))?;
-            for (step, pad) in relative.is_pad.iter().enumerate() {
-                if !pad {
-                    actions.add(relative.step(step))?;
+            if posed {
+                state.add(&absolute_state(
+                    &frame.arms,
+                    RotationOut::Rot6d(Rot6dConvention::Columns),
+                )?)?;
+                let relative = relative_chunk(&tracks, t, &chunk)
+                    .map_err(|e| anyhow::anyhow!("episode {} frame {t}: {e}", episode.id))?;
+                for (step, pad) in relative.is_pad.iter().enumerate() {
+                    if !pad {
+                        actions.add(relative.step(step))?;
+                    }
                 }
             }
             if let Some(j) = &frame.joint_positions {
@@ -115,18 +119,20 @@ pub async fn compute(snapshot: &touchline_store::Snapshot) -> anyhow::Result<(St
             }
         }
         for group in ["all", episode.system.as_str()] {
-            merge_into(
-                &mut stats.groups,
-                group,
-                &format!("observation.state/{arms}arm"),
-                &state,
-            )?;
-            merge_into(
-                &mut stats.groups,
-                group,
-                &format!("action.relative/{arms}arm"),
-                &actions,
-            )?;
+            if posed {
+                merge_into(
+                    &mut stats.groups,
+                    group,
+                    &format!("observation.state/{arms}arm"),
+                    &state,
+                )?;
+                merge_into(
+                    &mut stats.groups,
+                    group,
+                    &format!("action.relative/{arms}arm"),
+                    &actions,
+                )?;
+            }
             if !episode.joint_names.is_empty() {
                 merge_into(&mut stats.groups, group, "observation.joints", &joints)?;
             }

@@ -856,3 +856,76 @@ fn short_and_failed_episodes_are_left_out_and_reported() {
         assert!(err.contains("min_dt = 40"), "{err}");
     });
 }
+
+#[test]
+fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = Store::create_local(&store_dir).unwrap();
+    runtime(2).block_on(async {
+        store.init().await.unwrap();
+        ingest_path(
+            &store,
+            &fixture("lerobot_bi_arx5"),
+            None,
+            &IngestConfig::default(),
+            &NoProgress,
+        )
+        .await
+        .unwrap();
+        let snapshot = store.snapshot(None).await.unwrap();
+        let episodes = EpisodeFilter {
+            systems: vec![CollectionSystem::VrTeleop],
+            ..EpisodeFilter::default()
+        };
+        // Relative end-effector actions need poses: refused by name.
+        let pose_spec = PairSpec {
+            episodes: episodes.clone(),
+            force_fields: false,
+            min_dt: 2,
+            max_dt: 3,
+            ..PairSpec::default()
+        };
+        let err = PairSampler::new(snapshot.clone(), pose_spec.clone()).await.unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                TransformError::EpisodeMismatch {
+                    field: "end-effector pose",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        // Joint space: the 12 joints, state and actions.
+        let spec = PairSpec {
+            action_space: ActionSpace::Joints,
+            ..pose_spec
+        };
+        let sampler = PairSampler::new(snapshot, spec).await.unwrap();
+        assert_eq!(sampler.layout().action_dim, 12);
+        assert_eq!(sampler.layout().state_dim, 12);
+        let plan = sampler.plan(0).unwrap();
+        let batch = sampler.batch(&plan, 0..plan.samples.len().min(8)).await.unwrap();
+        assert_eq!(
+            batch.schema().field_with_name("action").unwrap().metadata()["shape"],
+            "[16,12]"
+        );
+    });
+    // The trajectory metrics are of an end-effector path: not available, not invented.
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(&store_dir)
+        .args(["--json", "quality", "--by", "system"])
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let group = &report["groups"][0];
+    assert_eq!(group["system"], "vr-teleop");
+    assert_eq!(group["attempts"], 2);
+    assert!(
+        group["jerk_rms"].is_null() || group["jerk_rms"].as_f64().is_some_and(f64::is_nan),
+        "{group}"
+    );
+}

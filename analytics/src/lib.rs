@@ -76,11 +76,10 @@ pub fn aggregate(
     trajectories: &[Vec<Vector3<f64>>],
     by: GroupBy,
 ) -> Result<Vec<GroupQuality>> {
-    let q = |f: fn(&EpisodeQuality) -> f64| -> Vec<f64> {
-        episodes
-            .iter()
-            .map(|e| e.quality.as_ref().map_or(f64::NAN, f))
-            .collect()
+    // Null where an episode has no metrics (recorded in joint space only): polars' means and
+    // sums skip nulls, so such episodes count as attempts and minutes but not in the metrics.
+    let q = |f: fn(&EpisodeQuality) -> f64| -> Vec<Option<f64>> {
+        episodes.iter().map(|e| e.quality.as_ref().map(f)).collect()
     };
     let frame = df!(
         "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),

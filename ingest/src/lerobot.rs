@@ -355,6 +355,58 @@ struct ArmLayout {
     gripper: Option<usize>,
 }
 
+/// Where one arm's joints sit in a joint-space state vector (the fork's `bi_arx5`:
+/// `left_joint_1.pos .. left_joint_6.pos, left_gripper.pos, right_...`).
+#[derive(Debug, Clone)]
+struct JointArm {
+    /// Joint indices in joint order, and their names without `.pos`.
+    joints: Vec<(usize, String)>,
+    gripper: Option<usize>,
+}
+
+/// The joint-space layout of `state`, if its names are the fork's joint names and it has no
+/// `tcp.*` pose.
+fn joint_layout(state: &Feature) -> Option<Vec<JointArm>> {
+    let names = &state.names;
+    let joint_of = |n: &str| -> Option<(String, u32)> {
+        let stem = n.strip_suffix(".pos")?;
+        let at = stem.rfind("joint_")?;
+        let index: u32 = stem[at + "joint_".len()..].parse().ok()?;
+        Some((stem[..at].to_owned(), index))
+    };
+    let mut prefixes: Vec<String> = Vec::new();
+    for n in names {
+        if let Some((prefix, _)) = joint_of(n) {
+            if !prefixes.contains(&prefix) {
+                prefixes.push(prefix);
+            }
+        }
+    }
+    if prefixes.is_empty() || names.iter().any(|n| n.ends_with("tcp.x")) {
+        return None;
+    }
+    Some(
+        prefixes
+            .iter()
+            .map(|prefix| {
+                let mut joints: Vec<(u32, usize, String)> = names
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(i, n)| {
+                        let (p, index) = joint_of(n)?;
+                        (p == *prefix).then(|| (index, i, n.trim_end_matches(".pos").to_owned()))
+                    })
+                    .collect();
+                joints.sort();
+                JointArm {
+                    joints: joints.into_iter().map(|(_, i, n)| (i, n)).collect(),
+                    gripper: names.iter().position(|x| x == &format!("{prefix}gripper.pos")),
+                }
+            })
+            .collect(),
+    )
+}
+
 fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
     let names = &state.names;
     if names.is_empty() {
@@ -387,7 +439,7 @@ fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
         return Err(IngestError::field(
             path,
             format!("features.{}.names", state.key),
-            "[tcp.x, tcp.y, tcp.z, tcp.r1..tcp.r6, gripper.pos] per arm",
+            "[tcp.x, tcp.y, tcp.z, tcp.r1..tcp.r6, gripper.pos] per arm, or joints [joint_1.pos .., gripper.pos] per arm (bi_arx5)",
             names.join(", "),
         ));
     }
@@ -475,6 +527,8 @@ struct Reader<'a> {
     info: Info,
     config: &'a IngestConfig,
     rig: Rig,
+    /// Set for robots recorded in joint space only (`layouts` is then empty).
+    joints: Option<Vec<JointArm>>,
     /// `tacumi.anchor`, one `base_from_ee` per arm.
     anchors: Option<Vec<Isometry3<f64>>>,
     layouts: Vec<ArmLayout>,
@@ -589,7 +643,14 @@ pub fn read_dataset(
         expected: tac.state_key.clone(),
         available: info.features.keys().cloned().collect::<Vec<_>>().join(", "),
     })?;
-    let layouts = arm_layouts(&info_path, state)?;
+    let joints = joint_layout(state);
+    let layouts = match joints {
+        Some(_) => Vec::new(),
+        None => arm_layouts(&info_path, state)?,
+    };
+    if joints.is_some() {
+        report.system = CollectionSystem::VrTeleop;
+    }
     let force_keys: Vec<String> = info
         .features
         .values()
@@ -622,6 +683,7 @@ pub fn read_dataset(
     };
     let reader = Reader {
         rig: Rig::new(&tac.calibration).map_err(|e| IngestError::transform(&info_path, e))?,
+        joints,
         anchors,
         root: root.clone(),
         info,
@@ -729,6 +791,44 @@ impl Reader<'_> {
         Ok((pose, gripper))
     }
 
+    /// A joint-space row: each arm's gripper (metres, as the ARX5 SDK reports it) without a
+    /// pose, and all arms' joints concatenated.
+    fn joint_states(
+        &self,
+        data_path: &Path,
+        row: usize,
+        state: &[f64],
+        arms: &[JointArm],
+    ) -> Result<(Vec<ArmState>, Vec<f32>)> {
+        let at = |i: usize| state.get(i).copied().unwrap_or(f64::NAN);
+        let mut states = Vec::with_capacity(arms.len());
+        let mut joints = Vec::new();
+        for arm in arms {
+            for (i, name) in &arm.joints {
+                let v = at(*i);
+                if !v.is_finite() {
+                    return Err(IngestError::field(
+                        data_path,
+                        format!("{} row {row} {name}.pos", self.state_key),
+                        "a finite joint position (rad)",
+                        v.to_string(),
+                    ));
+                }
+                joints.push(v as f32);
+            }
+            let width = arm.gripper.map(at).unwrap_or(0.0);
+            states.push(ArmState::without_pose(width as f32).map_err(|e| {
+                IngestError::field(
+                    data_path,
+                    format!("{} row {row} gripper.pos", self.state_key),
+                    "finite metres",
+                    e.to_string(),
+                )
+            })?);
+        }
+        Ok((states, joints))
+    }
+
     /// Every arm's state at one row. With `world_from_tracker` and an anchor, the rigs of the
     /// episode are fixed at its first row (`rigs` empty until then).
     fn arm_states(&self, data_path: &Path, row: usize, state: &[f64], rigs: &mut Vec<Rig>) -> Result<Vec<ArmState>> {
@@ -814,7 +914,13 @@ impl Reader<'_> {
                         format!("{} values", state.len()),
                     ));
                 }
-                let arms = self.arm_states(data_path, row, &state, &mut rigs)?;
+                let (arms, joint_positions) = match &self.joints {
+                    Some(joint_arms) => {
+                        let (arms, joints) = self.joint_states(data_path, row, &state, joint_arms)?;
+                        (arms, Some(joints))
+                    }
+                    None => (self.arm_states(data_path, row, &state, &mut rigs)?, None),
+                };
                 let mut forces = Vec::with_capacity(self.force_keys.len());
                 for key in &self.force_keys {
                     let values = flat_row(data_path, key, column(data_path, &batch, key)?, r)?;
@@ -838,7 +944,7 @@ impl Reader<'_> {
                     index: FrameIndex(k as u32),
                     timestamp_s: batch_times[r] - timestamps[0],
                     arms,
-                    joint_positions: None,
+                    joint_positions,
                     force_fields: forces,
                     wrench: Vec::new(),
                 });
@@ -887,7 +993,13 @@ impl Reader<'_> {
         media_streams.sort();
         Ok(EpisodeRecord {
             id: id.clone(),
-            system: CollectionSystem::TacUmi,
+            // A robot recorded in joint space (the fork's bi_arx5, the paper's teleoperated
+            // dual-arm tasks) is the VR-teleop system's data; TacUMI records poses.
+            system: if self.joints.is_some() {
+                CollectionSystem::VrTeleop
+            } else {
+                CollectionSystem::TacUmi
+            },
             task,
             operator: self.config.operator.clone(),
             source_sha256: self.source.sha256.clone(),
@@ -895,11 +1007,16 @@ impl Reader<'_> {
             fps: self.info.fps,
             frame_count: frames as u32,
             duration_s: frames as f64 / self.info.fps,
-            arms: self.layouts.len() as u8,
+            arms: self.joints.as_ref().map_or(self.layouts.len(), Vec::len) as u8,
             valid: true,
             invalid_reason: None,
             success: None,
-            joint_names: Vec::new(),
+            joint_names: self
+                .joints
+                .iter()
+                .flatten()
+                .flat_map(|arm| arm.joints.iter().map(|(_, name)| name.clone()))
+                .collect(),
             force_sensors: self
                 .force_keys
                 .iter()

@@ -68,10 +68,10 @@ fn check(sink: &MemorySink, config: &IngestConfig) {
             assert_eq!(arm.tracking, TrackingState::Ok);
             let expected = expected_pose(config, e, k);
             assert!(
-                (arm.base_from_ee.translation.vector - expected.translation.vector).norm() < 1e-6,
+                (arm.base_from_ee.unwrap().translation.vector - expected.translation.vector).norm() < 1e-6,
                 "episode {e} frame {k}"
             );
-            assert!(arm.base_from_ee.rotation.angle_to(&expected.rotation) < 1e-5);
+            assert!(arm.base_from_ee.unwrap().rotation.angle_to(&expected.rotation) < 1e-5);
             // gripper.pos is the fork's normalised opening: metres = value x full opening.
             let opening = (0.06 + 0.01 * (k as f64 / 30.0).sin()) * config.tacumi.gripper_full_opening_m;
             assert!((f64::from(arm.gripper_width) - opening).abs() < 1e-6);
@@ -118,7 +118,7 @@ fn by_default_the_stored_pose_is_the_recorded_tcp_and_not_offset_again() {
     // The old default applied the tracker-to-TCP offset to poses that already were the TCP:
     // 16 cm off. Checked directly so that `check`'s expectation cannot hide it.
     let sink = read(&fixture("v30"), &IngestConfig::default()).unwrap();
-    let first = &sink.frames[0].arms[0].base_from_ee;
+    let first = sink.frames[0].arms[0].base_from_ee.unwrap();
     assert!((first.translation.vector - recorded_pose(0, 0).translation.vector).norm() < 1e-6);
     assert!((sink.frames[0].arms[0].gripper_width - 0.06 * 0.085).abs() < 1e-6);
 }
@@ -130,7 +130,7 @@ fn tracker_in_world_mode_applies_the_forks_full_vive_to_ee() {
     let sink = read(&fixture("v30"), &config).unwrap();
     check(&sink, &config);
     // The TCP is 16 cm along the tracker's z axis and turned by the mounting rotation.
-    let stored = &sink.frames[0].arms[0].base_from_ee;
+    let stored = sink.frames[0].arms[0].base_from_ee.unwrap();
     let offset = recorded_pose(0, 0).inverse() * stored;
     assert!((offset.translation.vector.norm() - 0.16).abs() < 1e-6);
     assert!(offset.rotation.angle() > 1.0);
@@ -157,14 +157,16 @@ fn tracker_in_world_mode_can_anchor_each_episode_at_the_init_tcp_pose() {
         let anchored = rig.anchored(&recorded_pose(e, 0), &init_pose);
         for (k, frame) in frames.iter().enumerate() {
             let expected = anchored.base_from_ee(&recorded_pose(e, k));
-            let got = &frame.arms[0].base_from_ee;
+            let got = frame.arms[0].base_from_ee.unwrap();
             assert!(
                 (got.translation.vector - expected.translation.vector).norm() < 1e-6,
                 "episode {e} frame {k}"
             );
             assert!(got.rotation.angle_to(&expected.rotation) < 1e-5);
         }
-        assert!((frames[0].arms[0].base_from_ee.translation.vector - init_pose.translation.vector).norm() < 1e-6);
+        assert!(
+            (frames[0].arms[0].base_from_ee.unwrap().translation.vector - init_pose.translation.vector).norm() < 1e-6
+        );
     }
     // One anchor per arm, or a clear error.
     config.tacumi.anchor = Some(vec![init, init]);

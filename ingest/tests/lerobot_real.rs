@@ -75,13 +75,13 @@ fn lerobot_written_tacumi_dataset_ingests_without_ffmpeg() {
         for (k, frame) in frames.iter().enumerate() {
             let t = k as f64 / 30.0;
             let arm = &frame.arms[0];
-            let p = arm.base_from_ee.translation.vector;
+            let p = arm.base_from_ee.unwrap().translation.vector;
             let expected = [0.3 + 0.05 * t, 0.1 + 0.01 * e as f64, 0.25];
             for i in 0..3 {
                 assert!((p[i] - expected[i]).abs() < 1e-6, "episode {e} frame {k}: {p:?}");
             }
             let yaw = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.2 * t);
-            assert!(arm.base_from_ee.rotation.angle_to(&yaw) < 1e-5);
+            assert!(arm.base_from_ee.unwrap().rotation.angle_to(&yaw) < 1e-5);
             // Nested-list (Array3D) force fields: left = grid + 0.01 k, right = its negative.
             let (left, right) = (frame.force_fields[0].values(), frame.force_fields[1].values());
             assert!((f64::from(left[7]) - (0.007 + 0.01 * k as f64)).abs() < 1e-6);
@@ -169,7 +169,7 @@ fn every_stored_pose_is_the_recorded_tcp_pose() {
                 .iter()
                 .find(|(re, rk, _)| *re == e as i64 && *rk == k as i64)
                 .unwrap();
-            let pose = &frame.arms[0].base_from_ee;
+            let pose = frame.arms[0].base_from_ee.unwrap();
             let r = pose.rotation.to_rotation_matrix();
             let got = [
                 pose.translation.x,

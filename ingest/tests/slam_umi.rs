@@ -41,14 +41,14 @@ fn check_buffer(sink: &MemorySink) {
             let frame = &sink.frames[at + k];
             assert_eq!(frame.episode, episode.id);
             for (r, arm) in frame.arms.iter().enumerate() {
-                let [x, y, z] = arm.position();
+                let [x, y, z] = arm.position().unwrap();
                 assert!(
                     (x - (0.1 * k as f64 + r as f64)).abs() < 1e-6,
                     "robot {r} episode {e} frame {k}"
                 );
                 assert!((y - 0.01 * e as f64).abs() < 1e-6);
                 assert!((z - 0.2).abs() < 1e-6);
-                assert!((arm.base_from_ee.rotation.angle() - 0.05 * k as f64).abs() < 1e-6);
+                assert!((arm.base_from_ee.unwrap().rotation.angle() - 0.05 * k as f64).abs() < 1e-6);
                 assert!((f64::from(arm.gripper_width) - (0.05 + 0.001 * k as f64)).abs() < 1e-6);
                 assert_eq!(arm.tracking, TrackingState::Ok);
             }
@@ -127,7 +127,7 @@ fn raw_trajectory_keeps_lost_frames_as_lost_or_interpolated() {
     for f in &sink.frames {
         let t = f.timestamp_s;
         assert!(
-            (f.arms[0].position()[0] - (0.5 + 0.1 * t)).abs() < 1e-6,
+            (f.arms[0].position().unwrap()[0] - (0.5 + 0.1 * t)).abs() < 1e-6,
             "frame {}",
             f.index
         );

@@ -50,11 +50,14 @@ fn a_split_bag_becomes_one_episode_on_the_30_hz_clock() {
         let t = frame.timestamp_s;
         let arm = &frame.arms[0];
         assert_eq!(arm.tracking, TrackingState::Ok, "frame {}", frame.index);
-        let [x, y, z] = arm.position();
+        let [x, y, z] = arm.position().unwrap();
         assert!((x - (0.4 + 0.1 * t)).abs() < 1e-9, "x at {t}");
         assert!((y - 0.05 * t.sin()).abs() < 2e-6, "y at {t}");
         assert!((z - 0.2).abs() < 1e-12);
-        assert!((arm.base_from_ee.rotation.angle() - 0.3 * t).abs() < 1e-6, "yaw at {t}");
+        assert!(
+            (arm.base_from_ee.unwrap().rotation.angle() - 0.3 * t).abs() < 1e-6,
+            "yaw at {t}"
+        );
         assert!((f64::from(arm.gripper_width) - (0.08 - 0.02 * t)).abs() < 1e-6);
         let wrench = frame.wrench[0];
         assert!(

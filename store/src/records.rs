@@ -23,8 +23,9 @@ pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 /// Pose, gripper and tracking state of one arm (gripper) at one frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ArmState {
-    /// End-effector pose in the robot base frame.
-    pub base_from_ee: Isometry3<f64>,
+    /// End-effector pose in the robot base frame; `None` for an arm recorded in joint space
+    /// only (the fork's `bi_arx5`), where no pose is invented.
+    pub base_from_ee: Option<Isometry3<f64>>,
     /// Gripper opening in metres.
     pub gripper_width: f32,
     pub tracking: TrackingState,
@@ -83,20 +84,40 @@ impl ArmState {
             ));
         }
         Ok(ArmState {
-            base_from_ee,
+            base_from_ee: Some(base_from_ee),
             gripper_width,
             tracking,
         })
     }
 
-    pub fn position(&self) -> [f64; 3] {
-        let t = &self.base_from_ee.translation.vector;
-        [t.x, t.y, t.z]
+    /// An arm recorded in joint space only: its gripper width, no pose.
+    pub fn without_pose(gripper_width: f32) -> Result<Self> {
+        if !gripper_width.is_finite() {
+            return Err(StoreError::invalid(
+                "gripper_width",
+                "finite metres",
+                gripper_width.to_string(),
+            ));
+        }
+        Ok(ArmState {
+            base_from_ee: None,
+            gripper_width,
+            tracking: TrackingState::Ok,
+        })
     }
 
-    pub fn quaternion_xyzw(&self) -> [f64; 4] {
-        let q = self.base_from_ee.rotation.quaternion();
-        [q.i, q.j, q.k, q.w]
+    pub fn position(&self) -> Option<[f64; 3]> {
+        self.base_from_ee.map(|pose| {
+            let t = &pose.translation.vector;
+            [t.x, t.y, t.z]
+        })
+    }
+
+    pub fn quaternion_xyzw(&self) -> Option<[f64; 4]> {
+        self.base_from_ee.map(|pose| {
+            let q = pose.rotation.quaternion();
+            [q.i, q.j, q.k, q.w]
+        })
     }
 }
 
@@ -475,11 +496,33 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
     let wrench_item = item_field(&schema, "wrench")?;
     let wrenches = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.wrench.iter().flatten().copied()));
     let arm_counts = || rows.iter().map(|r| r.arms.len());
+    // Arms recorded in joint space only have empty pose lists; a frame has poses for all of
+    // its arms or for none.
+    if let Some(row) = rows.iter().find(|r| {
+        let posed = r.arms.iter().filter(|a| a.base_from_ee.is_some()).count();
+        posed != 0 && posed != r.arms.len()
+    }) {
+        return Err(StoreError::invalid(
+            "position",
+            "a pose for every arm of a frame or for none",
+            format!(
+                "episode {} frame {}: some arms without a pose",
+                row.episode, row.index.0
+            ),
+        ));
+    }
+    let pose_counts = || {
+        rows.iter()
+            .map(|r| r.arms.iter().filter(|a| a.base_from_ee.is_some()).count())
+    };
 
-    let positions = Float64Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().flat_map(|a| a.position())));
+    let positions = Float64Array::from_iter_values(
+        rows.iter()
+            .flat_map(|r| r.arms.iter().filter_map(ArmState::position).flatten()),
+    );
     let quaternions = Float64Array::from_iter_values(
         rows.iter()
-            .flat_map(|r| r.arms.iter().flat_map(|a| a.quaternion_xyzw())),
+            .flat_map(|r| r.arms.iter().filter_map(ArmState::quaternion_xyzw).flatten()),
     );
     let grippers = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().map(|a| a.gripper_width)));
     let tracking = UInt8Array::from_iter_values(rows.iter().flat_map(|r| r.arms.iter().map(|a| a.tracking.code())));
@@ -507,13 +550,13 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.timestamp_s))),
         list(
             position_item.clone(),
-            arm_counts(),
+            pose_counts(),
             fixed(fixed_item(&position_item)?, 3, Arc::new(positions))?,
             None,
         )?,
         list(
             orientation_item.clone(),
-            arm_counts(),
+            pose_counts(),
             fixed(fixed_item(&orientation_item)?, 4, Arc::new(quaternions))?,
             None,
         )?,
@@ -570,6 +613,22 @@ pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
         let orientation_start = orientation.value_offsets()[row] as usize;
         let gripper_start = gripper.value_offsets()[row] as usize;
         let tracking_start = tracking.value_offsets()[row] as usize;
+        let arm_count = gripper.value_offsets()[row + 1] as usize - gripper_start;
+        if arm_range.is_empty() && arm_count > 0 {
+            // Recorded in joint space only.
+            arms_without_pose(&mut out, gripper_values, gripper_start, arm_count)?;
+            continue;
+        }
+        if arm_range.len() != arm_count {
+            return Err(StoreError::BadColumn {
+                table: "frames".into(),
+                column: "position".into(),
+                expected: format!(
+                    "{arm_count} poses (one per gripper_width) or none, row {row} has {}",
+                    arm_range.len()
+                ),
+            });
+        }
         let mut arms = Vec::with_capacity(arm_range.len());
         for (k, arm) in arm_range.enumerate() {
             let p = arm * 3;
@@ -595,6 +654,14 @@ pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
         out.push(arms);
     }
     Ok(out)
+}
+
+fn arms_without_pose(out: &mut Vec<Vec<ArmState>>, grippers: &Float32Array, start: usize, count: usize) -> Result<()> {
+    let arms = (start..start + count)
+        .map(|i| ArmState::without_pose(grippers.value(i)))
+        .collect::<Result<Vec<_>>>()?;
+    out.push(arms);
+    Ok(())
 }
 
 /// Parses the `joint_positions` column of a `frames` batch, possibly projected to just it.
@@ -856,8 +923,37 @@ mod tests {
             };
             let back = frames_to_batch(std::slice::from_ref(&row)).and_then(|b| frames_from_batch(&b)).map_err(|e| TestCaseError::fail(e.to_string()))?;
             prop_assert_eq!(back.len(), 1);
-            prop_assert!((back[0].arms[0].base_from_ee.rotation.angle_to(&arm.base_from_ee.rotation)).abs() < 1e-9);
-            prop_assert_eq!(back[0].arms[0].position(), [x, y, z]);
+            let (got, want) = (back[0].arms[0].base_from_ee.unwrap(), arm.base_from_ee.unwrap());
+            prop_assert!(got.rotation.angle_to(&want.rotation).abs() < 1e-9);
+            prop_assert_eq!(back[0].arms[0].position(), Some([x, y, z]));
         }
+    }
+
+    #[test]
+    fn arms_recorded_in_joint_space_round_trip_without_invented_poses() -> Result<()> {
+        let rows: Vec<FrameRecord> = (0..3)
+            .map(|k| FrameRecord {
+                episode: episode("bi"),
+                index: FrameIndex(k),
+                timestamp_s: f64::from(k) / 30.0,
+                arms: vec![
+                    ArmState::without_pose(0.01).unwrap(),
+                    ArmState::without_pose(0.02 * k as f32).unwrap(),
+                ],
+                joint_positions: Some((0..12).map(|j| j as f32 * 0.1).collect()),
+                force_fields: vec![],
+                wrench: vec![],
+            })
+            .collect();
+        let batch = frames_to_batch(&rows)?;
+        let position = batch.column_by_name("position").unwrap();
+        assert_eq!(position.as_any().downcast_ref::<ListArray>().unwrap().value(0).len(), 0);
+        assert_eq!(frames_from_batch(&batch)?, rows);
+        // A frame with a pose for one arm and not the other is refused.
+        let mut mixed = rows[0].clone();
+        mixed.arms[0] = ArmState::new(Isometry3::identity(), 0.01, TrackingState::Ok)?;
+        let err = frames_to_batch(&[mixed]).unwrap_err().to_string();
+        assert!(err.contains("a pose for every arm of a frame or for none"), "{err}");
+        Ok(())
     }
 }

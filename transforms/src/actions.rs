@@ -167,7 +167,10 @@ pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> R
             });
         }
         for (base, arm) in current.iter().zip(future) {
-            let rel = relative_pose(&base.base_from_ee, &arm.base_from_ee);
+            let (Some(base_pose), Some(pose)) = (base.base_from_ee.as_ref(), arm.base_from_ee.as_ref()) else {
+                return Err(no_pose());
+            };
+            let rel = relative_pose(base_pose, pose);
             pose_action(&rel, arm.gripper_width, spec.rotation, &mut values);
         }
         is_pad.push(pad);
@@ -219,14 +222,24 @@ pub fn observation_frames(t: usize, spec: &ChunkSpec) -> Vec<(usize, bool)> {
         .collect()
 }
 
+fn no_pose() -> TransformError {
+    TransformError::InvalidInput {
+        field: "end-effector pose",
+        expected: "arms with poses (this episode was recorded in joint space: use joint actions)".into(),
+        got: "an arm without a pose".into(),
+    }
+}
+
 /// The robot state of a frame: absolute poses (the paper: pi0.5 sees one observation step,
-/// a relative state would always be the identity).
-pub fn absolute_state(frame: &[ArmState], rotation: RotationOut) -> Vec<f32> {
+/// a relative state would always be the identity). Arms recorded in joint space only have
+/// no pose state: an error.
+pub fn absolute_state(frame: &[ArmState], rotation: RotationOut) -> Result<Vec<f32>> {
     let mut out = Vec::with_capacity(frame.len() * (4 + rotation.len()));
     for arm in frame {
-        pose_action(&arm.base_from_ee, arm.gripper_width, rotation, &mut out);
+        let pose = arm.base_from_ee.as_ref().ok_or_else(no_pose)?;
+        pose_action(pose, arm.gripper_width, rotation, &mut out);
     }
-    out
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -288,7 +301,7 @@ mod tests {
         assert_eq!(chunk.dim, 16);
         assert!((chunk.step(1)[8 + 2] - 0.1).abs() < 1e-7, "right arm moved up");
         assert_eq!(chunk.step(1)[7], 0.01, "gripper stays absolute");
-        assert_eq!(absolute_state(&frames[2], RotationOut::Quaternion).len(), 16);
+        assert_eq!(absolute_state(&frames[2], RotationOut::Quaternion).unwrap().len(), 16);
         // Two arms with rotation vectors: 2 x (3 + 3 + 1) = 14 (UMI-style poses; the paper's
         // dual-arm 14 values are joints instead); one arm with rot6d: the paper's 10.
         let axis_angle = ChunkSpec {

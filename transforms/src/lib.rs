@@ -53,7 +53,8 @@ pub use pairs::{
 };
 pub use parallel::{par_map, par_map_on};
 pub use quality::{
-    LossEvidence, QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, infer_tracking_loss, sparc,
+    LossEvidence, QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, has_poses,
+    infer_tracking_loss, sparc,
 };
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,

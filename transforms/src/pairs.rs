@@ -549,6 +549,15 @@ impl PairSampler {
         let mut excluded = Vec::new();
         for e in &selected {
             let tracks = snapshot.arm_tracks(&e.id).await?;
+            if spec.action_space == ActionSpace::EePose && tracks.iter().flatten().any(|arm| arm.base_from_ee.is_none())
+            {
+                return Err(TransformError::EpisodeMismatch {
+                    episode: e.id.to_string(),
+                    field: "end-effector pose",
+                    expected: "poses for `action_space: ee_pose` (recorded in joint space: use `joints`)".into(),
+                    got: "arms without poses".into(),
+                });
+            }
             if let Some(bad) = tracks.iter().position(|arms_at| arms_at.len() != arms) {
                 return Err(TransformError::EpisodeMismatch {
                     episode: e.id.to_string(),
@@ -615,7 +624,10 @@ impl PairSampler {
                 ActionSpace::EePose => spec.chunk.action_dim(arms),
                 ActionSpace::Joints | ActionSpace::JointsRelative => first.joint_names.len(),
             },
-            state_dim: spec.chunk.action_dim(arms),
+            state_dim: match spec.action_space {
+                ActionSpace::EePose => spec.chunk.action_dim(arms),
+                ActionSpace::Joints | ActionSpace::JointsRelative => first.joint_names.len(),
+            },
             force_sensors,
             joint_names: if need_joints {
                 first.joint_names.clone()
@@ -740,7 +752,12 @@ impl PairSampler {
                 obs_index.push(frame as u32);
                 obs_pad.push(pad);
                 requests.push((episode.id.clone(), FrameIndex(frame as u32)));
-                state.extend(absolute_state(arms, spec.chunk.rotation));
+                match spec.action_space {
+                    ActionSpace::EePose => state.extend(absolute_state(arms, spec.chunk.rotation)?),
+                    ActionSpace::Joints | ActionSpace::JointsRelative => {
+                        state.extend_from_slice(episode.joints.get(frame).map(Vec::as_slice).unwrap_or_default());
+                    }
+                }
                 if n_joints > 0 {
                     obs_joints.extend_from_slice(&episode.joints[frame]);
                 }

@@ -168,7 +168,8 @@ pub fn sparc(speed: &[f64], fs: f64) -> f64 {
 fn analysis_track(frames: &[Vec<ArmState>], fps: f64, rate: f64) -> (Vec<Vector3<f64>>, Vec<UnitQuaternion<f64>>, f64) {
     let pose = |f: &Vec<ArmState>| {
         f.first()
-            .map(|a| (a.base_from_ee.translation.vector, a.base_from_ee.rotation))
+            .and_then(|a| a.base_from_ee)
+            .map(|p| (p.translation.vector, p.rotation))
             .unwrap_or_default()
     };
     let native: Vec<(Vector3<f64>, UnitQuaternion<f64>)> = frames.iter().map(pose).collect();
@@ -196,6 +197,12 @@ fn analysis_track(frames: &[Vec<ArmState>], fps: f64, rate: f64) -> (Vec<Vector3
         })
         .unzip();
     (positions, rotations, rate)
+}
+
+/// Whether every arm of every frame has an end-effector pose (arms recorded in joint space
+/// only do not, and their trajectory metrics are not available).
+pub fn has_poses(frames: &[Vec<ArmState>]) -> bool {
+    frames.iter().flatten().all(|a| a.base_from_ee.is_some())
 }
 
 /// How a source knows that tracking was lost.
@@ -233,7 +240,7 @@ pub fn infer_tracking_loss(frames: &mut [Vec<ArmState>], fps: f64, config: &Qual
     let max_step = config.max_speed_m_s / fps;
     let mut marked = vec![false; frames.len()];
     for arm in 0..arms {
-        let pose = |k: usize| frames.get(k).and_then(|f| f.get(arm)).map(|a| a.base_from_ee);
+        let pose = |k: usize| frames.get(k).and_then(|f| f.get(arm)).and_then(|a| a.base_from_ee);
         let mut run_start = 0;
         let mut jumped = false;
         for k in 1..frames.len() {
@@ -279,6 +286,13 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
             field: "episode",
             expected: "frames at a positive fps".into(),
             got: format!("{} frames at {fps}", frames.len()),
+        });
+    }
+    if !has_poses(frames) {
+        return Err(TransformError::InvalidInput {
+            field: "end-effector pose",
+            expected: "poses (the metrics are of the end effector's path)".into(),
+            got: "an episode recorded in joint space only".into(),
         });
     }
     let frame_dt = 1.0 / fps;
@@ -376,7 +390,8 @@ pub fn dtw_trajectory(frames: &[Vec<ArmState>], points: usize) -> Vec<Vector3<f6
             let k = i * (frames.len() - 1) / (n - 1).max(1);
             frames[k]
                 .first()
-                .map(|a| a.base_from_ee.translation.vector)
+                .and_then(|a| a.base_from_ee)
+                .map(|p| p.translation.vector)
                 .unwrap_or_default()
         })
         .collect()

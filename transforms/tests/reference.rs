@@ -184,7 +184,7 @@ fn relative_actions_match_umis_own_pose_code() {
         }
         // Back to absolute (UMI's eval transform, backward=True).
         for (k, expected) in case["absolute_back_mat"].as_array().unwrap().iter().enumerate() {
-            let rel = relative_pose(&base, &frames[k][0].base_from_ee);
+            let rel = relative_pose(&base, &frames[k][0].base_from_ee.unwrap());
             let back = absolute_pose(&base, &rel).to_homogeneous();
             for (r, row) in expected.as_array().unwrap().iter().enumerate() {
                 for (c, v) in floats(row).iter().enumerate() {
