@@ -1,6 +1,6 @@
 //! The store handle: versions, snapshots, transactions and commits.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -28,8 +28,86 @@ use crate::records::{
 use crate::schema::{FORMAT_VERSION, describe_schema, schema_fingerprint, schema_for, schemas_agree};
 use crate::writer::TableWriter;
 
-/// How many times a commit that lost a race re-applies itself on the newer version.
-const MAX_COMMIT_ATTEMPTS: usize = 64;
+/// Where the latest version is noted (a hint, checked before it is used).
+const LATEST_HINT: &str = "_versions/_latest";
+/// Versions probed past the hint before listing instead.
+const LATEST_PROBES: usize = 16;
+
+/// The knobs of a [`Store`] handle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StoreOptions {
+    /// Rows per record batch when reading a table.
+    pub read_batch_size: usize,
+    /// How many times a commit that lost a race re-applies itself on the newer version.
+    pub commit_retries: usize,
+    /// Parquet footers (with page indexes) kept in memory, oldest evicted first: a server over
+    /// a large store must not grow without limit.
+    pub footer_cache_entries: usize,
+}
+
+impl Default for StoreOptions {
+    fn default() -> Self {
+        StoreOptions {
+            read_batch_size: 8192,
+            commit_retries: 64,
+            footer_cache_entries: 1024,
+        }
+    }
+}
+
+impl StoreOptions {
+    pub fn with_read_batch_size(mut self, rows: usize) -> Self {
+        self.read_batch_size = rows.max(1);
+        self
+    }
+
+    pub fn with_commit_retries(mut self, retries: usize) -> Self {
+        self.commit_retries = retries.max(1);
+        self
+    }
+
+    pub fn with_footer_cache_entries(mut self, entries: usize) -> Self {
+        self.footer_cache_entries = entries;
+        self
+    }
+}
+
+/// Footers by data-file path, at most `capacity`, evicting in insertion order.
+struct FooterCache {
+    capacity: usize,
+    entries: HashMap<String, ArrowReaderMetadata>,
+    order: VecDeque<String>,
+}
+
+impl FooterCache {
+    fn new(capacity: usize) -> Self {
+        FooterCache {
+            capacity,
+            entries: HashMap::new(),
+            order: VecDeque::new(),
+        }
+    }
+
+    fn get(&self, path: &str) -> Option<ArrowReaderMetadata> {
+        self.entries.get(path).cloned()
+    }
+
+    fn insert(&mut self, path: String, meta: ArrowReaderMetadata) {
+        if self.capacity == 0 || self.entries.contains_key(&path) {
+            return;
+        }
+        while self.entries.len() >= self.capacity {
+            match self.order.pop_front() {
+                Some(oldest) => {
+                    self.entries.remove(&oldest);
+                }
+                None => break,
+            }
+        }
+        self.order.push_back(path.clone());
+        self.entries.insert(path, meta);
+    }
+}
 
 /// A handle on one store. Cheap to clone; all clones share one cache of Parquet footers.
 #[derive(Clone)]
@@ -41,7 +119,8 @@ struct Inner {
     objects: Arc<dyn ObjectStore>,
     location: String,
     local_root: Option<PathBuf>,
-    footers: Mutex<HashMap<String, ArrowReaderMetadata>>,
+    options: StoreOptions,
+    footers: Mutex<FooterCache>,
 }
 
 impl std::fmt::Debug for Store {
@@ -74,14 +153,38 @@ impl Store {
     }
 
     fn build(objects: Arc<dyn ObjectStore>, location: String, local_root: Option<PathBuf>) -> Self {
+        let options = StoreOptions::default();
         Store {
             inner: Arc::new(Inner {
                 objects,
                 location,
                 local_root,
-                footers: Mutex::new(HashMap::new()),
+                options,
+                footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
             }),
         }
+    }
+
+    /// The same store with other options (a new handle: its footer cache starts empty).
+    pub fn with_options(&self, options: StoreOptions) -> Self {
+        Store {
+            inner: Arc::new(Inner {
+                objects: self.inner.objects.clone(),
+                location: self.inner.location.clone(),
+                local_root: self.inner.local_root.clone(),
+                options,
+                footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
+            }),
+        }
+    }
+
+    pub fn options(&self) -> &StoreOptions {
+        &self.inner.options
+    }
+
+    /// Footers held in the cache now (at most `footer_cache_entries`).
+    pub fn cached_footers(&self) -> usize {
+        self.inner.footers.lock().map_or(0, |cache| cache.entries.len())
     }
 
     /// A store in a local directory, creating the directory if needed (then [`Store::init`] it).
@@ -153,8 +256,20 @@ impl Store {
         Ok(versions)
     }
 
-    /// The newest committed version.
+    /// The newest committed version, without listing `_versions/` when the `_latest` hint
+    /// can be used: the hint is trusted only once the manifest it names exists, and the
+    /// versions after it (commits whose hint update was lost) are found by probing forward.
+    /// A missing, unreadable or far-behind hint falls back to listing.
     pub async fn latest_version(&self) -> Result<u64> {
+        if let Some(hint) = self.latest_hint().await {
+            if self.manifest_exists(hint).await? {
+                for version in hint..hint + LATEST_PROBES as u64 {
+                    if !self.manifest_exists(version + 1).await? {
+                        return Ok(version);
+                    }
+                }
+            }
+        }
         self.versions()
             .await?
             .last()
@@ -162,6 +277,40 @@ impl Store {
             .ok_or_else(|| StoreError::NotAStore {
                 location: self.location().to_owned(),
             })
+    }
+
+    /// The version `_versions/_latest` names, if it holds one.
+    async fn latest_hint(&self) -> Option<u64> {
+        let bytes = self
+            .objects()
+            .get(&ObjectPath::from(LATEST_HINT))
+            .await
+            .ok()?
+            .bytes()
+            .await
+            .ok()?;
+        std::str::from_utf8(&bytes).ok()?.trim().parse().ok()
+    }
+
+    async fn manifest_exists(&self, version: u64) -> Result<bool> {
+        let path = manifest_path(version);
+        match self.objects().head(&ObjectPath::from(path.as_str())).await {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::NotFound { .. }) => Ok(false),
+            Err(e) => Err(StoreError::object_store(path, e)),
+        }
+    }
+
+    /// Points the hint at `version` unless it already names a newer one. Best effort: the
+    /// commit is the manifest; a lost hint only costs a listing or a few probes later.
+    async fn update_latest_hint(&self, version: u64) {
+        if self.latest_hint().await.is_some_and(|hint| hint >= version) {
+            return;
+        }
+        let payload = PutPayload::from(version.to_string().into_bytes());
+        if let Err(e) = self.objects().put(&ObjectPath::from(LATEST_HINT), payload).await {
+            tracing::warn!(version, error = %e, "could not update {LATEST_HINT}");
+        }
     }
 
     /// Reads and parses the manifest of `version`.
@@ -213,7 +362,10 @@ impl Store {
             .put_opts(&ObjectPath::from(path.as_str()), payload, options)
             .await
         {
-            Ok(_) => Ok(true),
+            Ok(_) => {
+                self.update_latest_hint(manifest.version).await;
+                Ok(true)
+            }
             Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
             Err(e) => Err(StoreError::object_store(path, e)),
         }
@@ -221,10 +373,8 @@ impl Store {
 
     /// Parquet footer and page index of a data file, read once per store handle.
     pub(crate) async fn footer(&self, table: &str, file: &DataFile) -> Result<ArrowReaderMetadata> {
-        if let Ok(cache) = self.inner.footers.lock() {
-            if let Some(meta) = cache.get(&file.path) {
-                return Ok(meta.clone());
-            }
+        if let Some(meta) = self.inner.footers.lock().ok().and_then(|cache| cache.get(&file.path)) {
+            return Ok(meta);
         }
         let mut reader = self.reader(file);
         let options = ArrowReaderOptions::new().with_page_index_policy(PageIndexPolicy::Required);
@@ -307,8 +457,8 @@ impl Store {
             }
             None => None,
         };
-        let mut builder =
-            ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta).with_batch_size(8192);
+        let mut builder = ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta)
+            .with_batch_size(self.inner.options.read_batch_size);
         if let Some(projection) = projection {
             builder = builder.with_projection(projection);
         }
@@ -800,7 +950,8 @@ impl Transaction {
     pub async fn commit(self, message: impl Into<String>) -> Result<CommitOutcome> {
         let message = message.into();
         let mut base = self.base.clone();
-        for _ in 0..MAX_COMMIT_ATTEMPTS {
+        let attempts = self.store.inner.options.commit_retries;
+        for _ in 0..attempts {
             for source in &self.sources {
                 if let Some(existing) = base.source(&source.sha256) {
                     return Ok(CommitOutcome::AlreadyPresent {
@@ -820,7 +971,7 @@ impl Transaction {
         }
         Err(StoreError::CommitConflict {
             version: base.version + 1,
-            reason: format!("gave up after {MAX_COMMIT_ATTEMPTS} attempts against concurrent writers"),
+            reason: format!("gave up after {attempts} attempts against concurrent writers"),
         })
     }
 

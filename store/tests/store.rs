@@ -570,3 +570,141 @@ fn a_store_on_another_object_store_backend_works_the_same() {
         assert!(store.verify(None).await.unwrap().ok());
     });
 }
+
+/// A local store that counts LIST requests, to show what finding the latest version costs.
+#[derive(Debug)]
+struct CountingStore {
+    inner: object_store::local::LocalFileSystem,
+    lists: std::sync::atomic::AtomicUsize,
+}
+
+impl std::fmt::Display for CountingStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "counting({})", self.inner)
+    }
+}
+
+#[async_trait::async_trait]
+impl object_store::ObjectStore for CountingStore {
+    async fn put_opts(
+        &self,
+        location: &object_store::path::Path,
+        payload: object_store::PutPayload,
+        opts: object_store::PutOptions,
+    ) -> object_store::Result<object_store::PutResult> {
+        self.inner.put_opts(location, payload, opts).await
+    }
+    async fn put_multipart_opts(
+        &self,
+        location: &object_store::path::Path,
+        opts: object_store::PutMultipartOptions,
+    ) -> object_store::Result<Box<dyn object_store::MultipartUpload>> {
+        self.inner.put_multipart_opts(location, opts).await
+    }
+    async fn get_opts(
+        &self,
+        location: &object_store::path::Path,
+        options: object_store::GetOptions,
+    ) -> object_store::Result<object_store::GetResult> {
+        self.inner.get_opts(location, options).await
+    }
+    fn delete_stream(
+        &self,
+        locations: futures::stream::BoxStream<'static, object_store::Result<object_store::path::Path>>,
+    ) -> futures::stream::BoxStream<'static, object_store::Result<object_store::path::Path>> {
+        self.inner.delete_stream(locations)
+    }
+    fn list(
+        &self,
+        prefix: Option<&object_store::path::Path>,
+    ) -> futures::stream::BoxStream<'static, object_store::Result<object_store::ObjectMeta>> {
+        self.lists.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.inner.list(prefix)
+    }
+    async fn list_with_delimiter(
+        &self,
+        prefix: Option<&object_store::path::Path>,
+    ) -> object_store::Result<object_store::ListResult> {
+        self.lists.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.inner.list_with_delimiter(prefix).await
+    }
+    async fn copy_opts(
+        &self,
+        from: &object_store::path::Path,
+        to: &object_store::path::Path,
+        options: object_store::CopyOptions,
+    ) -> object_store::Result<()> {
+        self.inner.copy_opts(from, to, options).await
+    }
+}
+
+#[test]
+fn the_latest_of_10000_versions_is_found_without_listing() {
+    let dir = tempfile::tempdir().unwrap();
+    let counting = Arc::new(CountingStore {
+        inner: object_store::local::LocalFileSystem::new_with_prefix(dir.path()).unwrap(),
+        lists: std::sync::atomic::AtomicUsize::new(0),
+    });
+    let lists = || counting.lists.load(std::sync::atomic::Ordering::SeqCst);
+    let store = Store::from_object_store(counting.clone(), dir.path().display().to_string());
+    runtime().block_on(async {
+        store.init().await.unwrap();
+        // 10,000 versions as an older touchline left them: manifests, no `_latest` hint.
+        let zero: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(manifest_path(0))).unwrap()).unwrap();
+        for v in 1..=10_000u64 {
+            let mut manifest = zero.clone();
+            manifest["version"] = v.into();
+            manifest["parent"] = (v - 1).into();
+            std::fs::write(dir.path().join(manifest_path(v)), manifest.to_string()).unwrap();
+        }
+        std::fs::remove_file(dir.path().join("_versions/_latest")).unwrap();
+        assert_eq!(store.latest_version().await.unwrap(), 10_000, "no hint: listed");
+        // A commit notes the version it made; from then on no listing.
+        let mut txn = store.begin().await.unwrap();
+        txn.attach("note", serde_json::json!({"k": 1}));
+        assert_eq!(
+            txn.commit("one more").await.unwrap(),
+            CommitOutcome::Committed { version: 10_001 }
+        );
+        let before = lists();
+        assert_eq!(store.latest_version().await.unwrap(), 10_001);
+        assert_eq!(store.snapshot(None).await.unwrap().version(), 10_001);
+        assert_eq!(lists(), before, "the hint is used: no LIST of _versions/");
+        // A commit whose hint update was lost is found by probing past the hint.
+        let mut next = zero.clone();
+        next["version"] = 10_002u64.into();
+        next["parent"] = 10_001u64.into();
+        std::fs::write(dir.path().join(manifest_path(10_002)), next.to_string()).unwrap();
+        assert_eq!(store.latest_version().await.unwrap(), 10_002);
+        assert_eq!(lists(), before);
+        // A hint naming a version that does not exist, or garbage, is not trusted.
+        for bad in ["20000", "not a number", "9000"] {
+            std::fs::write(dir.path().join("_versions/_latest"), bad).unwrap();
+            assert_eq!(store.latest_version().await.unwrap(), 10_002, "hint {bad:?}");
+        }
+        assert!(lists() > before, "an untrusted hint falls back to listing");
+        // Listing still shows every version.
+        assert_eq!(store.versions().await.unwrap().len(), 10_003);
+    });
+}
+
+#[test]
+fn the_footer_cache_is_bounded() {
+    runtime().block_on(async {
+        let (_dir, store) = new_store().await;
+        let store = store.with_options(touchline_store::StoreOptions::default().with_footer_cache_entries(2));
+        for k in 0..4 {
+            let name = format!("ep-{k}");
+            commit_episodes(&store, &[name.as_str()], &SMALL).await;
+        }
+        let snapshot = store.snapshot(None).await.unwrap();
+        // Every table file of four commits is read: more footers than the cache may hold.
+        for k in 0..4 {
+            let id = EpisodeId::new(format!("ep-{k}")).unwrap();
+            assert!(!snapshot.frames(&id).await.unwrap().is_empty());
+            assert!(store.cached_footers() <= 2, "{}", store.cached_footers());
+        }
+        assert_eq!(store.cached_footers(), 2);
+    });
+}
