@@ -119,7 +119,7 @@ pub async fn ingest_all(
                 }
                 reports.push(report);
             }
-            Err(error) => failures.push(error.to_string()),
+            Err(error) => failures.push(touchline_store::error_line(&error)),
         }
     }
     (reports, failures)
@@ -143,7 +143,10 @@ pub async fn ingest(
             serde_json::to_string_pretty(&serde_json::json!({"ingested": reports, "errors": failures}))?
         );
     } else {
-        print_reports(&reports);
+        // No header without rows: a failed ingest prints only its error.
+        if !reports.is_empty() {
+            print_reports(&reports);
+        }
         for failure in &failures {
             eprintln!("error: {failure}");
         }

@@ -7,6 +7,7 @@ mod quality_cmd;
 mod stats_cmd;
 mod store_cmd;
 
+use anyhow::Context as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -182,7 +183,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 store.latest_version().await?;
                 let listener = tokio::net::TcpListener::bind(&listen)
                     .await
-                    .map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
+                    .with_context(|| format!("cannot listen on {listen}"))?;
                 eprintln!(
                     "serving {} on http://{} (dashboard at /dashboard)",
                     store.location(),
@@ -209,7 +210,8 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(code) => code,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            // What failed and why, each cause once (docs: errors are printed once).
+            eprintln!("error: {}", touchline_store::error_line(error.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -1,6 +1,7 @@
 //! `touchline quality`: per-episode metrics written back to the episodes table as a new
 //! version, and the per-system/task comparison table.
 
+use anyhow::Context as _;
 use std::process::ExitCode;
 
 use touchline_analytics::{GroupBy, GroupQuality, aggregate};
@@ -71,7 +72,7 @@ pub async fn compute(
     for (episode, (trajectory, quality)) in episodes.iter_mut().zip(results) {
         trajectories.push(trajectory);
         if let Some(quality) = quality {
-            episode.quality = Some(quality.map_err(|e| anyhow::anyhow!("episode {}: {e}", episode.id))?);
+            episode.quality = Some(quality.with_context(|| format!("episode {}", episode.id))?);
             computed += 1;
         }
     }

@@ -5,6 +5,7 @@
 //! columns rot6d, padded steps left out) are counted per dimension, as policies normalise
 //! relative actions, not absolute poses.
 
+use anyhow::Context as _;
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::ExitCode;
 
@@ -76,7 +77,7 @@ pub async fn update(store: &Store) -> anyhow::Result<(u64, StatsAttachment)> {
 pub async fn compute(snapshot: &touchline_store::Snapshot) -> anyhow::Result<(StatsAttachment, usize)> {
     let mut stats: StatsAttachment = match snapshot.manifest().attachments.get(ATTACHMENT) {
         Some(value) => serde_json::from_value(value.clone())
-            .map_err(|e| anyhow::anyhow!("attachment `stats` of version {}: {e}", snapshot.version()))?,
+            .with_context(|| format!("attachment `stats` of version {}", snapshot.version()))?,
         None => StatsAttachment::default(),
     };
     if stats.action_chunk.is_none() {
@@ -104,8 +105,8 @@ pub async fn compute(snapshot: &touchline_store::Snapshot) -> anyhow::Result<(St
                     &frame.arms,
                     RotationOut::Rot6d(Rot6dConvention::Columns),
                 )?)?;
-                let relative = relative_chunk(&tracks, t, &chunk)
-                    .map_err(|e| anyhow::anyhow!("episode {} frame {t}: {e}", episode.id))?;
+                let relative =
+                    relative_chunk(&tracks, t, &chunk).with_context(|| format!("episode {} frame {t}", episode.id))?;
                 for (step, pad) in relative.is_pad.iter().enumerate() {
                     if !pad {
                         actions.add(relative.step(step))?;

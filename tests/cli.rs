@@ -156,3 +156,53 @@ fn the_demo_runs_every_stage_and_a_second_run_changes_nothing() {
         "nothing new: no new version"
     );
 }
+
+/// No cause is printed twice: no `": "`-separated part of the line repeats the one before.
+fn assert_said_once(message: &str) {
+    assert_eq!(message.lines().count(), 1, "one line: {message}");
+    let parts: Vec<&str> = message.trim_end().split(": ").collect();
+    for pair in parts.windows(2) {
+        assert_ne!(pair[0].trim(), pair[1].trim(), "said twice: {message}");
+    }
+}
+
+#[test]
+fn errors_are_one_line_and_say_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    stdout_json(&touchline(&store, &["--json", "store", "init"]));
+
+    // A LeRobot dataset whose meta/info.json cannot be read (a directory): what failed (the
+    // file) and why (the io error), once.
+    let unreadable = dir.path().join("unreadable");
+    std::fs::create_dir_all(unreadable.join("meta/info.json")).unwrap();
+    let broken = touchline(&store, &["ingest", unreadable.to_str().unwrap()]);
+    assert!(!broken.status.success());
+    let message = stderr(&broken);
+    assert!(
+        message.starts_with("error: ") && message.contains("info.json") && message.contains("directory"),
+        "{message}"
+    );
+    assert_said_once(&message);
+
+    // A source that does not exist: the error, and no summary header without rows.
+    let missing = dir.path().join("no-such-recording");
+    let ingest = touchline(&store, &["ingest", missing.to_str().unwrap()]);
+    assert!(!ingest.status.success());
+    assert!(
+        ingest.stdout.is_empty(),
+        "no table: {}",
+        String::from_utf8_lossy(&ingest.stdout)
+    );
+    let message = stderr(&ingest);
+    assert!(message.contains("no-such-recording"), "{message}");
+    assert_said_once(&message);
+
+    // A recording that is not one: named with what was expected.
+    let junk = dir.path().join("junk");
+    std::fs::create_dir_all(&junk).unwrap();
+    std::fs::write(junk.join("notes.txt"), "not a recording").unwrap();
+    let message = stderr(&touchline(&store, &["ingest", junk.to_str().unwrap()]));
+    assert!(message.contains("cannot tell which collection system"), "{message}");
+    assert_said_once(&message);
+}

@@ -422,7 +422,7 @@ fn episodes_that_do_not_share_a_layout_are_refused_by_name() {
             ),
             "{err:?}"
         );
-        assert!(err.to_string().contains("right_tactile"), "{err}");
+        assert!(touchline_store::error_line(&err).contains("right_tactile"), "{err}");
         let none = PairSpec {
             episodes: EpisodeFilter {
                 tasks: vec!["no such task".into()],
@@ -852,7 +852,11 @@ fn short_and_failed_episodes_are_left_out_and_reported() {
             max_dt: 40,
             ..tacumi_spec()
         };
-        let err = PairSampler::new(snapshot, none).await.unwrap_err().to_string();
+        let err = PairSampler::new(snapshot, none)
+            .await
+            .map(|_| ())
+            .map_err(|e| touchline_store::error_line(&e))
+            .unwrap_err();
         assert!(err.contains("min_dt = 40"), "{err}");
     });
 }

@@ -7,9 +7,9 @@ use touchline_store::StoreError;
 pub enum ApiError {
     #[error(transparent)]
     Store(#[from] StoreError),
-    #[error("cannot listen: {0}")]
+    #[error("cannot listen")]
     Bind(#[source] std::io::Error),
-    #[error("server: {0}")]
+    #[error("server")]
     Serve(#[source] std::io::Error),
 }
 
@@ -27,8 +27,12 @@ impl IntoResponse for ApiError {
             _ => StatusCode::INTERNAL_SERVER_ERROR,
         };
         if status.is_server_error() {
-            tracing::error!(error = %self, "request failed");
+            tracing::error!(error = %touchline_store::error_line(&self), "request failed");
         }
-        (status, axum::Json(serde_json::json!({"error": self.to_string()}))).into_response()
+        (
+            status,
+            axum::Json(serde_json::json!({"error": touchline_store::error_line(&self)})),
+        )
+            .into_response()
     }
 }

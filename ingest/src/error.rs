@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         path: PathBuf,
         #[source]
@@ -62,7 +62,7 @@ pub enum IngestError {
     UnsafeArchivePath { path: PathBuf, entry: String },
 
     /// A video stream that cannot be read (the video error names the file).
-    #[error("video stream {stream}: {source}")]
+    #[error("video stream {stream}")]
     Video {
         stream: String,
         #[source]
@@ -83,7 +83,7 @@ pub enum IngestError {
         reason: String,
     },
 
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Transform {
         path: PathBuf,
         #[source]

@@ -170,7 +170,10 @@ fn tracker_in_world_mode_can_anchor_each_episode_at_the_init_tcp_pose() {
     }
     // One anchor per arm, or a clear error.
     config.tacumi.anchor = Some(vec![init, init]);
-    let err = read(&fixture("v30"), &config).unwrap_err().to_string();
+    let err = read(&fixture("v30"), &config)
+        .map(|_| ())
+        .map_err(|e| touchline_store::error_line(&e))
+        .unwrap_err();
     assert!(
         err.contains("ingest.tacumi.anchor") && err.contains("one [x, y, z, qw, qx, qy, qz] per arm"),
         "{err}"
@@ -213,7 +216,7 @@ fn av1_needs_no_ffmpeg_and_h264_without_it_says_how_to_get_it() {
     // H.264 names the stream, the codec and the fix.
     let err = read(&fixture("v21"), &config).unwrap_err();
     assert!(matches!(err, IngestError::Video { .. }), "{err}");
-    let text = err.to_string();
+    let text = touchline_store::error_line(&err);
     for part in [
         "observation.images.wrist_cam",
         "episode_000000.mp4",
@@ -240,9 +243,8 @@ fn real_info_json_of_both_versions_parses() {
         assert_eq!(info.features["observation.state"].shape, vec![19]);
     }
     // A Reachy2 dataset is not a TacUMI one: its state has no tcp names; the error says what was expected.
-    let err = read(&shared.join("v30_apple_storage"), &IngestConfig::default())
-        .unwrap_err()
-        .to_string();
+    let err = read(&shared.join("v30_apple_storage"), &IngestConfig::default()).unwrap_err();
+    let err = touchline_store::error_line(&err);
     assert!(
         err.contains("observation.state") && err.contains("10 values per arm"),
         "{err}"
@@ -275,7 +277,7 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
     std::fs::remove_file(missing.join("videos/observation.images.wrist_cam/chunk-000/file-000.mp4")).unwrap();
     let err = read(&missing, &IngestConfig::default()).unwrap_err();
     assert!(matches!(err, IngestError::Missing { what: "video file", .. }), "{err}");
-    assert!(err.to_string().contains("file-000.mp4"));
+    assert!(touchline_store::error_line(&err).contains("file-000.mp4"));
 
     // Unreadable mp4.
     let garbage = dir.path().join("garbage");
@@ -288,7 +290,8 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
     let err = read(&garbage, &IngestConfig::default()).unwrap_err();
     assert!(matches!(err, IngestError::Video { .. }), "{err}");
     assert!(
-        err.to_string().contains("file-000.mp4") && err.to_string().contains("not a readable MP4"),
+        touchline_store::error_line(&err).contains("file-000.mp4")
+            && touchline_store::error_line(&err).contains("not a readable MP4"),
         "{err}"
     );
 
@@ -321,7 +324,10 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
         writer.write(&shift(b)).unwrap();
     }
     writer.close().unwrap();
-    let err = read(&shifted, &IngestConfig::default()).unwrap_err().to_string();
+    let err = read(&shifted, &IngestConfig::default())
+        .map(|_| ())
+        .map_err(|e| touchline_store::error_line(&e))
+        .unwrap_err();
     assert!(
         err.contains("observation.images.wrist_cam")
             && err.contains("no frame at 0.010000")
@@ -338,11 +344,17 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
     info["features"]["observation.state"]["shape"] = serde_json::json!([12]);
     info["features"]["observation.state"]["names"] = serde_json::Value::Null;
     std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
-    let err = read(&shape, &IngestConfig::default()).unwrap_err().to_string();
+    let err = read(&shape, &IngestConfig::default())
+        .map(|_| ())
+        .map_err(|e| touchline_store::error_line(&e))
+        .unwrap_err();
     assert!(err.contains("info.json") && err.contains("10 values per arm"), "{err}");
     info["features"]["observation.state"]["shape"] = serde_json::json!([20]);
     std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
-    let err = read(&shape, &IngestConfig::default()).unwrap_err().to_string();
+    let err = read(&shape, &IngestConfig::default())
+        .map(|_| ())
+        .map_err(|e| touchline_store::error_line(&e))
+        .unwrap_err();
     assert!(
         err.contains("file-000.parquet")
             && err.contains("20 values (info.json shape [20])")

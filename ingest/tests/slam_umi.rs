@@ -98,7 +98,10 @@ fn zips_that_escape_the_archive_are_refused() {
         "{err}"
     );
     let err = read_buffer(&fixture("evil.zarr.zip")).unwrap_err();
-    assert!(err.to_string().contains("escapes the archive"), "{err}");
+    assert!(
+        touchline_store::error_line(&err).contains("escapes the archive"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -156,9 +159,8 @@ fn bad_trajectories_name_line_and_field() {
                1,0.1,OK,false,false,0,0,0,0,0,0,1.5\n";
     std::fs::write(dir.path().join("camera_trajectory.csv"), csv).unwrap();
     let (d, source) = slam_umi::trajectory_source(dir.path()).unwrap();
-    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default())
-        .unwrap_err()
-        .to_string();
+    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default()).unwrap_err();
+    let err = touchline_store::error_line(&err);
     assert!(
         err.contains("camera_trajectory.csv") && err.contains("line 3 q_x..q_w") && err.contains("norm 1.5"),
         "{err}"
@@ -169,18 +171,16 @@ fn bad_trajectories_name_line_and_field() {
                1,0.1,OK,false,false,0,0,0,0,0,0,1\n";
     std::fs::write(dir.path().join("camera_trajectory.csv"), csv).unwrap();
     let (d, source) = slam_umi::trajectory_source(dir.path()).unwrap();
-    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default())
-        .unwrap_err()
-        .to_string();
+    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default()).unwrap_err();
+    let err = touchline_store::error_line(&err);
     assert!(err.contains("timestamps must increase"), "{err}");
 
     let csv =
         "frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n0,0.0,OK,false,true,NaN,0,0,0,0,0,1\n";
     std::fs::write(dir.path().join("camera_trajectory.csv"), csv).unwrap();
     let (d, source) = slam_umi::trajectory_source(dir.path()).unwrap();
-    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default())
-        .unwrap_err()
-        .to_string();
+    let err = slam_umi::read_trajectory(&d, &source, &IngestConfig::default(), &mut MemorySink::default()).unwrap_err();
+    let err = touchline_store::error_line(&err);
     assert!(err.contains("line 2 x,y,z") && err.contains("finite"), "{err}");
 
     let csv = "frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n";

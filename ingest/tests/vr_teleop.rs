@@ -152,7 +152,7 @@ fn bad_bags_give_one_clear_error() {
     )
     .unwrap_err();
     assert!(matches!(err, IngestError::Mcap { .. }), "{err}");
-    assert!(err.to_string().contains("cut.mcap"));
+    assert!(touchline_store::error_line(&err).contains("cut.mcap"));
 
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();

@@ -69,28 +69,28 @@ pub enum StoreError {
     #[error("table {table} has no column {column}")]
     UnknownColumn { table: String, column: String },
 
-    #[error("{path}: object store: {source}")]
+    #[error("{path}: object store")]
     ObjectStore {
         path: String,
         #[source]
         source: object_store::Error,
     },
 
-    #[error("{path}: parquet: {source}")]
+    #[error("{path}: parquet")]
     Parquet {
         path: String,
         #[source]
         source: parquet::errors::ParquetError,
     },
 
-    #[error("{context}: arrow: {source}")]
+    #[error("{context}: arrow")]
     Arrow {
         context: String,
         #[source]
         source: arrow::error::ArrowError,
     },
 
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         path: PathBuf,
         #[source]
@@ -122,5 +122,47 @@ impl StoreError {
             expected: expected.into(),
             got: got.into(),
         }
+    }
+}
+
+/// An error and its causes on one line, each said once: `what failed: why: why`. A cause
+/// whose text the line already holds (errors that print their own source, as object_store's
+/// and io's wrappers do) is skipped, so nothing is printed twice.
+pub fn error_line(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = error.to_string();
+    let mut cause = error.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !text.is_empty() && !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+        cause = c.source();
+    }
+    line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn error_line_says_each_cause_once() {
+        // object_store's errors print their source in their own message too.
+        let io = std::io::Error::new(std::io::ErrorKind::PermissionDenied, "permission denied");
+        let inner = object_store::Error::Generic {
+            store: "LocalFileSystem",
+            source: Box::new(io),
+        };
+        let error = StoreError::object_store("_versions/1.json", inner);
+        let line = error_line(&error);
+        assert!(line.starts_with("_versions/1.json: object store: "), "{line}");
+        assert_eq!(line.matches("permission denied").count(), 1, "{line}");
+        // A chain whose parts are new is joined in order.
+        let io = StoreError::Io {
+            path: "data/x.parquet".into(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "gone"),
+        };
+        assert_eq!(error_line(&io), "data/x.parquet: gone");
     }
 }

@@ -44,7 +44,7 @@ mod schema;
 mod store;
 mod writer;
 
-pub use error::{Result, StoreError};
+pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
 pub use maintenance::{GcReport, LogEntry, StoreInfo, TableInfo, VerifyReport};
 pub use manifest::{

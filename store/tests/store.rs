@@ -325,7 +325,10 @@ fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
         stage(&mut txn, &[again]).await.unwrap();
         let err = txn.commit("dup episode").await.unwrap_err();
         assert!(matches!(err, StoreError::CommitConflict { .. }), "{err}");
-        assert!(err.to_string().contains("episode ep-a already has rows"), "{err}");
+        assert!(
+            touchline_store::error_line(&err).contains("episode ep-a already has rows"),
+            "{err}"
+        );
 
         // Wrong schema for the table.
         let txn = store.begin().await.unwrap();
@@ -341,7 +344,7 @@ fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
         let mut frames = synthetic("ep-y", &SMALL, 0).frames;
         frames.swap(2, 3);
         let err = writer.write(&frames_to_batch(&frames).unwrap()).unwrap_err();
-        assert!(err.to_string().contains("frame_index"), "{err}");
+        assert!(touchline_store::error_line(&err).contains("frame_index"), "{err}");
 
         assert_eq!(store.latest_version().await.unwrap(), 1);
         assert_eq!(store.manifest(1).await.unwrap(), before);

@@ -31,16 +31,13 @@ impl Default for RotationOut {
 }
 
 impl RotationOut {
-    pub fn len(self) -> usize {
+    /// Values per rotation.
+    pub fn dim(self) -> usize {
         match self {
             RotationOut::Rot6d(_) => 6,
             RotationOut::Quaternion => 4,
             RotationOut::AxisAngle => 3,
         }
-    }
-
-    pub fn is_empty(self) -> bool {
-        false
     }
 }
 
@@ -115,7 +112,7 @@ impl ChunkSpec {
 
     /// Values per action step for `arms` arms.
     pub fn action_dim(&self, arms: usize) -> usize {
-        arms * (3 + self.rotation.len() + 1)
+        arms * (3 + self.rotation.dim() + 1)
     }
 }
 
@@ -234,7 +231,7 @@ fn no_pose() -> TransformError {
 /// a relative state would always be the identity). Arms recorded in joint space only have
 /// no pose state: an error.
 pub fn absolute_state(frame: &[ArmState], rotation: RotationOut) -> Result<Vec<f32>> {
-    let mut out = Vec::with_capacity(frame.len() * (4 + rotation.len()));
+    let mut out = Vec::with_capacity(frame.len() * (4 + rotation.dim()));
     for arm in frame {
         let pose = arm.base_from_ee.as_ref().ok_or_else(no_pose)?;
         pose_action(pose, arm.gripper_width, rotation, &mut out);

@@ -27,7 +27,7 @@ pub enum TransformError {
     #[error("{table} has no row for frame {frame} of episode {episode}")]
     MissingRow { table: String, episode: String, frame: u32 },
 
-    #[error("{context}: {source}")]
+    #[error("{context}")]
     Arrow {
         context: String,
         #[source]

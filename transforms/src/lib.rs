@@ -45,7 +45,7 @@ pub use actions::{
 };
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ};
 pub use error::{Result, TransformError};
-pub use noise::{DdpmSchedule, DrawKey, Stream, flow_interpolate, geometric, philox4x32};
+pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, philox4x32};
 pub use normalize::{FittedNormalizer, Normalizer};
 pub use pairs::{
     ActionSpace, EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample,

@@ -2,7 +2,8 @@
 //! DDPM's `squaredcos_cap_v2` schedule and `add_noise` as diffusers computes them, the
 //! flow-matching interpolation, and draws of the noising step `k ~ Geometric(p)` (failures
 //! before the first success, as torch), all from a counter-based generator so that every
-//! draw is a pure function of (seed, epoch, rank, sample index).
+//! draw is a pure function of (seed, epoch, global sample index): the same on every rank and
+//! thread count.
 
 use serde::{Deserialize, Serialize};
 
@@ -37,14 +38,14 @@ pub fn philox4x32(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
 pub struct DrawKey {
     pub seed: u64,
     pub epoch: u32,
-    pub rank: u32,
+    /// The sample's (or group's) index in the whole epoch, not within a rank's shard.
     pub sample: u64,
 }
 
 /// Independent streams of one sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
-pub enum Stream {
+pub enum DrawStream {
     NoiseStep = 1,
     NoiseOrNot = 2,
     Epsilon = 3,
@@ -56,26 +57,27 @@ pub enum Stream {
 
 impl DrawKey {
     /// The `index`-th block of four u32 of `stream`.
-    pub fn block(&self, stream: Stream, index: u32) -> [u32; 4] {
+    pub fn block(&self, stream: DrawStream, index: u32) -> [u32; 4] {
         let key = [self.seed as u32, (self.seed >> 32) as u32];
         let counter = [
             self.sample as u32,
             (self.sample >> 32) as u32,
-            self.epoch ^ (self.rank << 16) ^ ((stream as u32) << 24),
-            index ^ self.rank.rotate_left(8),
+            // (The rank once took part here; it was always 0: draws are keyed globally.)
+            self.epoch ^ ((stream as u32) << 24),
+            index,
         ];
         philox4x32(counter, key)
     }
 
     /// A uniform draw in (0, 1) (never exactly 0 or 1), 53-bit.
-    pub fn uniform(&self, stream: Stream, index: u32) -> f64 {
+    pub fn uniform(&self, stream: DrawStream, index: u32) -> f64 {
         let b = self.block(stream, index);
         let bits = (u64::from(b[0]) << 21) ^ (u64::from(b[1]) >> 11);
         ((bits & ((1 << 53) - 1)) as f64 + 0.5) / (1u64 << 53) as f64
     }
 
     /// Standard normal draws (Box-Muller over consecutive uniforms).
-    pub fn normals(&self, stream: Stream, n: usize) -> Vec<f32> {
+    pub fn normals(&self, stream: DrawStream, n: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(n);
         let mut i = 0u32;
         while out.len() < n {
@@ -219,22 +221,29 @@ mod tests {
         let key = DrawKey {
             seed: 7,
             epoch: 1,
-            rank: 0,
             sample: 42,
         };
-        assert_eq!(key.uniform(Stream::NoiseStep, 0), key.uniform(Stream::NoiseStep, 0));
+        assert_eq!(
+            key.uniform(DrawStream::NoiseStep, 0),
+            key.uniform(DrawStream::NoiseStep, 0)
+        );
         for other in [
             DrawKey { seed: 8, ..key },
             DrawKey { epoch: 2, ..key },
-            DrawKey { rank: 1, ..key },
             DrawKey { sample: 43, ..key },
         ] {
-            assert_ne!(key.uniform(Stream::NoiseStep, 0), other.uniform(Stream::NoiseStep, 0));
+            assert_ne!(
+                key.uniform(DrawStream::NoiseStep, 0),
+                other.uniform(DrawStream::NoiseStep, 0)
+            );
         }
-        assert_ne!(key.uniform(Stream::NoiseStep, 0), key.uniform(Stream::Epsilon, 0));
-        let n = key.normals(Stream::Epsilon, 5);
+        assert_ne!(
+            key.uniform(DrawStream::NoiseStep, 0),
+            key.uniform(DrawStream::Epsilon, 0)
+        );
+        let n = key.normals(DrawStream::Epsilon, 5);
         assert_eq!(n.len(), 5);
-        assert_eq!(n, key.normals(Stream::Epsilon, 5));
+        assert_eq!(n, key.normals(DrawStream::Epsilon, 5));
     }
 
     #[test]

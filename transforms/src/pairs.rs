@@ -36,7 +36,7 @@ use touchline_store::{
 
 use crate::actions::{ActionChunk, ChunkSpec, absolute_state, joint_chunk, observation_frames, relative_chunk};
 use crate::error::{Result, TransformError};
-use crate::noise::{DdpmSchedule, DrawKey, Stream as DrawStream, flow_interpolate, geometric};
+use crate::noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric};
 use crate::normalize::{FittedNormalizer, Normalizer};
 use crate::stats::{DEFAULT_ALPHA, FeatureStats};
 
@@ -318,7 +318,6 @@ pub fn plan_epoch(anchors: &[Vec<u32>], spec: &PairSpec, epoch: u32) -> Result<E
         let key = DrawKey {
             seed: spec.seed,
             epoch,
-            rank: 0,
             sample: u64::from(episode),
         };
         let widest = frames.len() / spec.group_size;
@@ -372,7 +371,6 @@ fn shuffle<T>(items: &mut [T], seed: u64, epoch: u32, stream: DrawStream) {
         let key = DrawKey {
             seed,
             epoch,
-            rank: 0,
             sample: i as u64,
         };
         let j = below(&key, stream, 0, i + 1);
@@ -674,7 +672,7 @@ impl PairSampler {
         &self.layout
     }
 
-    /// The schema of every batch (the wire format of the batch endpoint).
+    /// The schema of every batch (the wire format `touchline pairs` writes).
     pub fn schema(&self) -> SchemaRef {
         self.schema.clone()
     }
@@ -791,7 +789,6 @@ impl PairSampler {
             let key = DrawKey {
                 seed: spec.seed,
                 epoch: plan.epoch,
-                rank: 0,
                 sample: (range.start + k) as u64,
             };
             let clean = &action[k * per_sample..(k + 1) * per_sample];
@@ -897,7 +894,6 @@ impl PairSampler {
         let key = DrawKey {
             seed: self.spec.seed,
             epoch,
-            rank: 0,
             sample,
         };
         let span = self.spec.max_dt - self.spec.min_dt + 1;

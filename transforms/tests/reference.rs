@@ -7,8 +7,8 @@ use serde_json::Value;
 use touchline_store::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use touchline_store::{ArmState, TrackingState};
 use touchline_transforms::{
-    ChunkSpec, DdpmSchedule, DrawKey, Rot6dConvention, RotationOut, Stream, absolute_pose, geometric, relative_chunk,
-    relative_pose, rot6d_from_rotation, rotation_from_rot6d,
+    ChunkSpec, DdpmSchedule, DrawKey, DrawStream, Rot6dConvention, RotationOut, absolute_pose, geometric,
+    relative_chunk, relative_pose, rot6d_from_rotation, rotation_from_rot6d,
 };
 
 fn fixture(name: &str) -> Value {
@@ -74,10 +74,9 @@ fn geometric_draws_have_torch_distribution() {
             let u = DrawKey {
                 seed: 0,
                 epoch: 0,
-                rank: 0,
                 sample,
             }
-            .uniform(Stream::NoiseStep, 0);
+            .uniform(DrawStream::NoiseStep, 0);
             geometric(u, p, usize::MAX).unwrap() as f64
         })
         .collect();

@@ -7,6 +7,19 @@ use std::path::{Path, PathBuf};
 use proptest::prelude::*;
 use touchline_video::{Codec, DecodeOptions, VideoError, VideoFile};
 
+/// The error and its causes (what the CLI prints; touchline-video does not depend on the
+/// store, which holds the real one).
+fn error_line(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = error.to_string();
+    let mut cause = error.source();
+    while let Some(c) = cause {
+        line.push_str(": ");
+        line.push_str(&c.to_string());
+        cause = c.source();
+    }
+    line
+}
+
 fn fixture(relative: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../ingest/tests/fixtures")
@@ -26,7 +39,7 @@ fn h264_without_ffmpeg_names_the_file_the_codec_and_the_fix() {
     };
     let err = video.decode(&video.frame_times()[..3], &options).unwrap_err();
     assert!(matches!(err, VideoError::FfmpegMissing { .. }), "{err}");
-    let text = err.to_string();
+    let text = error_line(&err);
     for part in [
         "episode_000000.mp4",
         "H.264",
@@ -44,7 +57,7 @@ fn not_an_mp4_and_truncated_mp4s_are_refused() {
     std::fs::write(&garbage, b"definitely not a video").unwrap();
     let err = VideoFile::open(&garbage).unwrap_err();
     assert!(matches!(err, VideoError::Container { .. }), "{err}");
-    assert!(err.to_string().contains("garbage.mp4"), "{err}");
+    assert!(error_line(&err).contains("garbage.mp4"), "{err}");
 
     // Cut inside the media data: the sample table points past the end.
     let bytes = std::fs::read(fixture(WRIST_AV1)).unwrap();
@@ -62,7 +75,7 @@ fn not_an_mp4_and_truncated_mp4s_are_refused() {
     }
     // A directory.
     let err = VideoFile::open(dir.path()).unwrap_err();
-    assert!(err.to_string().contains(&dir.path().display().to_string()), "{err}");
+    assert!(error_line(&err).contains(&dir.path().display().to_string()), "{err}");
 }
 
 #[test]
