@@ -48,14 +48,7 @@ fn runtime(threads: usize) -> tokio::runtime::Runtime {
 /// and the SLAM-UMI replay buffer (two arms).
 fn store(dir: &Path) -> Store {
     let store = Store::create_local(dir).unwrap();
-    runtime(2).block_on(async {
-        store.init().await.unwrap();
-        for source in [fixture("lerobot/v30"), fixture("slam_umi/dataset.zarr.zip")] {
-            ingest_path(&store, &source, None, &IngestConfig::default(), &NoProgress)
-                .await
-                .unwrap();
-        }
-    });
+    runtime(2).block_on(ingest_into(&store, &["lerobot/v30", "slam_umi/dataset.zarr.zip"]));
     store
 }
 
@@ -82,6 +75,16 @@ fn tacumi_spec() -> PairSpec {
             ..NoiseSpec::default()
         },
         ..PairSpec::default()
+    }
+}
+
+/// Initialises `store` and ingests the fixtures (paths under ingest/tests/fixtures) into it.
+async fn ingest_into(store: &Store, fixtures: &[&str]) {
+    store.init().await.unwrap();
+    for source in fixtures {
+        ingest_path(store, &fixture(source), None, &IngestConfig::default(), &NoProgress)
+            .await
+            .unwrap();
     }
 }
 
@@ -578,12 +581,7 @@ fn joint_space_actions_come_with_the_joints() {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::create_local(dir.path()).unwrap();
     runtime(2).block_on(async {
-        store.init().await.unwrap();
-        for source in [fixture("vr_teleop/clean"), fixture("lerobot/v30")] {
-            ingest_path(&store, &source, None, &IngestConfig::default(), &NoProgress)
-                .await
-                .unwrap();
-        }
+        ingest_into(&store, &["vr_teleop/clean", "lerobot/v30"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
         let spec = PairSpec {
             episodes: EpisodeFilter {
@@ -807,20 +805,11 @@ fn pyarrow_reads_the_wire_format() {
 }
 
 #[test]
-fn short_and_failed_episodes_are_left_out_and_reported() {
+fn short_episodes_are_left_out_and_reported() {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::create_local(dir.path()).unwrap();
     runtime(2).block_on(async {
-        store.init().await.unwrap();
-        ingest_path(
-            &store,
-            &fixture("lerobot/v30"),
-            None,
-            &IngestConfig::default(),
-            &NoProgress,
-        )
-        .await
-        .unwrap();
+        ingest_into(&store, &["lerobot/v30"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
         // The fixture's episodes have 20 and 15 frames.
         let spec = PairSpec {
@@ -867,16 +856,7 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
     let store_dir = dir.path().join("store");
     let store = Store::create_local(&store_dir).unwrap();
     runtime(2).block_on(async {
-        store.init().await.unwrap();
-        ingest_path(
-            &store,
-            &fixture("lerobot_bi_arx5"),
-            None,
-            &IngestConfig::default(),
-            &NoProgress,
-        )
-        .await
-        .unwrap();
+        ingest_into(&store, &["lerobot_bi_arx5"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
         let episodes = EpisodeFilter {
             systems: vec![CollectionSystem::VrTeleop],

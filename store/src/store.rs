@@ -301,12 +301,9 @@ impl Store {
         }
     }
 
-    /// Points the hint at `version` unless it already names a newer one. Best effort: the
-    /// commit is the manifest; a lost hint only costs a listing or a few probes later.
+    /// Points the hint at `version`. Best effort: the commit is the manifest; a lost (or, after
+    /// a race, older) hint only costs a few probes or a listing later.
     async fn update_latest_hint(&self, version: u64) {
-        if self.latest_hint().await.is_some_and(|hint| hint >= version) {
-            return;
-        }
         let payload = PutPayload::from(version.to_string().into_bytes());
         if let Err(e) = self.objects().put(&ObjectPath::from(LATEST_HINT), payload).await {
             tracing::warn!(version, error = %e, "could not update {LATEST_HINT}");

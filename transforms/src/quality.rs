@@ -153,7 +153,7 @@ pub fn sparc(speed: &[f64], fs: f64) -> f64 {
         return 0.0;
     };
     let selected = &band[first..=last];
-    let width = selected[selected.len() - 1].0 - selected[0].0;
+    let width = band[last].0 - band[first].0;
     if width <= 0.0 {
         return 0.0;
     }

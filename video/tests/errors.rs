@@ -5,20 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
+use touchline_store::error_line;
 use touchline_video::{Codec, DecodeOptions, VideoError, VideoFile};
-
-/// The error and its causes (what the CLI prints; touchline-video does not depend on the
-/// store, which holds the real one).
-fn error_line(error: &(dyn std::error::Error + 'static)) -> String {
-    let mut line = error.to_string();
-    let mut cause = error.source();
-    while let Some(c) = cause {
-        line.push_str(": ");
-        line.push_str(&c.to_string());
-        cause = c.source();
-    }
-    line
-}
 
 fn fixture(relative: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
