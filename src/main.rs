@@ -1,6 +1,7 @@
 //! `touchline`: the command line of the touchline data pipeline.
 
 mod config;
+mod demo;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;
@@ -59,7 +60,7 @@ enum Command {
     /// Ingest recordings (LeRobot folders, UMI replay buffers or camera_trajectory.csv, ROS 2 MCAP bags).
     Ingest {
         /// Collection system (detected from the files when omitted).
-        #[arg(long, value_parser = ingest_cmd::parse_system)]
+        #[arg(long)]
         system: Option<touchline_store::CollectionSystem>,
         /// Task label where the recording carries none.
         #[arg(long)]
@@ -198,7 +199,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     store_path: cli_store.unwrap_or_else(|| out.join("store")),
                     ..context
                 };
-                ingest_cmd::demo(&context, &out, seed, demos).await
+                demo::run(&context, &out, seed, demos).await
             }
         }
     })

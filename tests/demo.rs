@@ -8,8 +8,8 @@
     clippy::field_reassign_with_default
 )] // tests may fail loudly
 
-use touchline_ingest::simulate::{SimulateOptions, Task, simulate};
 use touchline_ingest::{IngestConfig, IngestError, NoProgress, ingest_path};
+use touchline_sim::{SimulateOptions, Task, simulate};
 use touchline_store::{CollectionSystem, Store, TrackingState};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -11,8 +11,8 @@
 
 use std::process::Command;
 
-use touchline_ingest::simulate::{SimulateOptions, Task, simulate};
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_sim::{SimulateOptions, Task, simulate};
 use touchline_store::Store;
 
 #[test]

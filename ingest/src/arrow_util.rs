@@ -13,10 +13,10 @@ pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(4096).build())
-        .map_err(|e| IngestError::format(path, "parquet", e))?;
+        .map_err(|e| IngestError::codec(path, "parquet", e))?;
     reader
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| IngestError::format(path, "parquet", e))
+        .map_err(|e| IngestError::codec(path, "parquet", e))
 }
 
 pub fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {

@@ -2,8 +2,27 @@
 //! numcodecs and of UMI's replay buffers. Sans-IO: bytes in, bytes out.
 
 /// Why a frame did not decode.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct BloscError(pub String);
+#[derive(Debug, thiserror::Error)]
+pub enum BloscError {
+    /// The frame's header or layout is not what Blosc 1 writes, or uses a codec or shuffle
+    /// touchline does not decode.
+    #[error("{0}")]
+    Malformed(String),
+    /// An LZ4 stream of the frame did not decompress.
+    #[error("lz4 block {block}")]
+    Lz4 {
+        block: usize,
+        #[source]
+        source: lz4_flex::block::DecompressError,
+    },
+    /// A zstd stream of the frame did not decompress.
+    #[error("zstd block {block}")]
+    Zstd {
+        block: usize,
+        #[source]
+        source: std::io::Error,
+    },
+}
 
 const HEADER: usize = 16;
 const DOSHUFFLE: u8 = 0x1;
@@ -18,7 +37,7 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
         .get(at..at + 4)
         .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
         .ok_or_else(|| {
-            BloscError(format!(
+            BloscError::Malformed(format!(
                 "frame ends at byte {} inside a header field at {at}",
                 bytes.len()
             ))
@@ -28,7 +47,7 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
 /// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as unsupported).
 pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
     if frame.len() < HEADER {
-        return Err(BloscError(format!(
+        return Err(BloscError::Malformed(format!(
             "frame of {} bytes is shorter than the 16-byte header",
             frame.len()
         )));
@@ -39,13 +58,13 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
     let blocksize = u32_at(frame, 8)?;
     let cbytes = u32_at(frame, 12)?;
     if cbytes > frame.len() {
-        return Err(BloscError(format!(
+        return Err(BloscError::Malformed(format!(
             "header says {cbytes} compressed bytes, frame has {}",
             frame.len()
         )));
     }
     if nbytes > 1 << 29 {
-        return Err(BloscError(format!(
+        return Err(BloscError::Malformed(format!(
             "header says {nbytes} bytes uncompressed (more than 512 MiB in one chunk)"
         )));
     }
@@ -53,10 +72,10 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
         return frame
             .get(HEADER..HEADER + nbytes)
             .map(<[u8]>::to_vec)
-            .ok_or_else(|| BloscError("memcpyed frame shorter than its size".into()));
+            .ok_or_else(|| BloscError::Malformed("memcpyed frame shorter than its size".into()));
     }
     if flags & DOBITSHUFFLE != 0 {
-        return Err(BloscError(
+        return Err(BloscError::Malformed(
             "bit-shuffled Blosc frames are not supported (use shuffle=0 or 1)".into(),
         ));
     }
@@ -64,13 +83,13 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
         return if nbytes == 0 {
             Ok(Vec::new())
         } else {
-            Err(BloscError("block size 0".into()))
+            Err(BloscError::Malformed("block size 0".into()))
         };
     }
     let codec = flags >> 5;
     let blocks = nbytes.div_ceil(blocksize);
     if HEADER + 4 * blocks > frame.len() {
-        return Err(BloscError(format!(
+        return Err(BloscError::Malformed(format!(
             "{blocks} blocks declared, frame too short for their offsets"
         )));
     }
@@ -93,35 +112,35 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
             at += 4;
             let src = frame
                 .get(at..at + csize)
-                .ok_or_else(|| BloscError(format!("block {block} stream {s} runs past the frame end")))?;
+                .ok_or_else(|| BloscError::Malformed(format!("block {block} stream {s} runs past the frame end")))?;
             let dst = &mut target[s * stream_size..(s + 1) * stream_size];
             if csize == stream_size {
                 dst.copy_from_slice(src);
             } else {
                 let written = match codec {
                     1 => lz4_flex::block::decompress_into(src, dst)
-                        .map_err(|e| BloscError(format!("lz4 block {block}: {e}")))?,
+                        .map_err(|source| BloscError::Lz4 { block, source })?,
                     4 => zstd::bulk::decompress_to_buffer(src, dst)
-                        .map_err(|e| BloscError(format!("zstd block {block}: {e}")))?,
+                        .map_err(|source| BloscError::Zstd { block, source })?,
                     0 => {
-                        return Err(BloscError(
+                        return Err(BloscError::Malformed(
                             "blosclz streams are not supported (use cname lz4 or zstd)".into(),
                         ));
                     }
                     2 => {
-                        return Err(BloscError(
+                        return Err(BloscError::Malformed(
                             "snappy streams are not supported (use cname lz4 or zstd)".into(),
                         ));
                     }
                     3 => {
-                        return Err(BloscError(
+                        return Err(BloscError::Malformed(
                             "zlib streams are not supported (use cname lz4 or zstd)".into(),
                         ));
                     }
-                    other => return Err(BloscError(format!("unknown Blosc codec {other}"))),
+                    other => return Err(BloscError::Malformed(format!("unknown Blosc codec {other}"))),
                 };
                 if written != stream_size {
-                    return Err(BloscError(format!(
+                    return Err(BloscError::Malformed(format!(
                         "block {block} stream {s}: {written} bytes, expected {stream_size}"
                     )));
                 }
@@ -175,13 +194,13 @@ mod tests {
         assert!(decompress(&[0; 8]).is_err());
         let mut frame = store_uncompressed(&[1, 2, 3], 1);
         frame[12] = 200;
-        assert!(decompress(&frame).unwrap_err().0.contains("compressed bytes"));
+        assert!(decompress(&frame).unwrap_err().to_string().contains("compressed bytes"));
     }
 
     proptest! {
         #[test]
         fn memcpyed_frames_round_trip(data in proptest::collection::vec(any::<u8>(), 0..4096), typesize in 1u8..9) {
-            prop_assert_eq!(decompress(&store_uncompressed(&data, typesize)).map_err(|e| TestCaseError::fail(e.0))?, data);
+            prop_assert_eq!(decompress(&store_uncompressed(&data, typesize)).map_err(|e| TestCaseError::fail(e.to_string()))?, data);
         }
 
         #[test]

@@ -14,19 +14,29 @@ pub enum IngestError {
     #[error("{}: not a valid MCAP file at byte {offset}: {reason}", path.display())]
     Mcap { path: PathBuf, offset: u64, reason: String },
 
-    #[error("{}: topic {topic}: unsupported message encoding `{encoding}` (expected cdr or json)", path.display())]
+    #[error("{}: topic {topic}: unsupported message encoding `{encoding}` (touchline reads cdr with ros2msg schemas, and json)", path.display())]
     UnsupportedEncoding {
         path: PathBuf,
         topic: String,
         encoding: String,
     },
 
-    #[error("{}: topic {topic}, message {index}: {reason}", path.display())]
+    #[error("{}: topic {topic}, message {index}", path.display())]
     Decode {
         path: PathBuf,
         topic: String,
         index: usize,
-        reason: String,
+        #[source]
+        source: crate::mcap_file::DecodeError,
+    },
+
+    /// Compressed or encoded bytes (a Blosc or zstd chunk, an image) that did not decode.
+    #[error("{}: {what}", path.display())]
+    Codec {
+        path: PathBuf,
+        what: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
 
     #[error("{}: no {what} found (looked for {expected}); available: {available}", path.display())]
@@ -90,6 +100,15 @@ pub enum IngestError {
         source: touchline_transforms::TransformError,
     },
 
+    /// The blocking task that read the recording stopped without an answer (it panicked or
+    /// the runtime shut down).
+    #[error("{}: the reader task stopped", path.display())]
+    Worker {
+        path: PathBuf,
+        #[source]
+        source: tokio::task::JoinError,
+    },
+
     #[error(transparent)]
     Store(#[from] touchline_store::StoreError),
 }
@@ -123,6 +142,18 @@ impl IngestError {
             path: path.into(),
             context: context.into(),
             reason: reason.to_string(),
+        }
+    }
+
+    pub(crate) fn codec(
+        path: impl Into<PathBuf>,
+        what: impl Into<String>,
+        source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
+        IngestError::Codec {
+            path: path.into(),
+            what: what.into(),
+            source: source.into(),
         }
     }
 

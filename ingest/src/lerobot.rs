@@ -87,7 +87,7 @@ fn names_of(value: Option<&Json>) -> Vec<String> {
 
 /// Parses meta/info.json.
 pub fn parse_info(path: &Path, text: &str) -> Result<Info> {
-    let json: Json = serde_json::from_str(text).map_err(|e| IngestError::format(path, "info.json", e))?;
+    let json: Json = serde_json::from_str(text).map_err(|e| IngestError::codec(path, "info.json", e))?;
     let field = |name: &str, expected: &str| IngestError::field(path, name, expected, "missing or of another type");
     let version = match json.get("codebase_version").and_then(Json::as_str) {
         Some("v3.0") => Version::V30,
@@ -243,7 +243,7 @@ fn read_jsonl(path: &Path) -> Result<Vec<Json>> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).map_err(|e| IngestError::format(path, format!("line {}", i + 1), e)))
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| IngestError::codec(path, format!("line {}", i + 1), e)))
         .collect()
 }
 
@@ -550,18 +550,18 @@ struct EpisodeRowMap {
 fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| IngestError::format(path, "parquet", e))?;
+        .map_err(|e| IngestError::codec(path, "parquet", e))?;
     let mask = parquet::arrow::ProjectionMask::columns(builder.parquet_schema(), ["episode_index"]);
     let reader = builder
         .with_projection(mask)
         .with_batch_size(8192)
         .build()
-        .map_err(|e| IngestError::format(path, "parquet", e))?;
+        .map_err(|e| IngestError::codec(path, "parquet", e))?;
     let mut spans: BTreeMap<i64, (usize, usize)> = BTreeMap::new();
     let mut total = 0usize;
     let mut previous: Option<i64> = None;
     for batch in reader {
-        let batch = batch.map_err(|e| IngestError::format(path, "parquet", e))?;
+        let batch = batch.map_err(|e| IngestError::codec(path, "parquet", e))?;
         for index in i64_values(path, "episode_index", column(path, &batch, "episode_index")?)? {
             if previous != Some(index) {
                 if spans.contains_key(&index) {
@@ -603,9 +603,9 @@ fn read_rows(
                 .with_row_selection(RowSelection::from(selectors))
                 .build()
         })
-        .map_err(|e| IngestError::format(path, "parquet", e))?;
+        .map_err(|e| IngestError::codec(path, "parquet", e))?;
     let path = path.to_owned();
-    Ok(reader.map(move |b| b.map_err(|e| IngestError::format(&path, "parquet", e))))
+    Ok(reader.map(move |b| b.map_err(|e| IngestError::codec(&path, "parquet", e))))
 }
 
 /// Reads a LeRobot dataset into `sink`.

@@ -1,7 +1,6 @@
 //! Ingest of touchline: readers of the three collection systems' recordings (TacUMI as
 //! LeRobot datasets, SLAM-UMI replay buffers and camera trajectories, VR teleoperation as
-//! ROS 2 MCAP bags), the pipeline that turns them into one store commit per source, and
-//! the simulator that writes sample recordings in each native format.
+//! ROS 2 MCAP bags), and the pipeline that turns them into one store commit per source.
 
 mod arrow_util;
 mod assemble;
@@ -14,7 +13,6 @@ pub mod media;
 mod pipeline;
 mod report;
 pub mod ros2;
-pub mod simulate;
 mod sink;
 pub mod slam_umi;
 pub mod vr_teleop;
@@ -25,6 +23,6 @@ pub use config::{
     IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig, XENSE_FLARE_FULL_OPENING_M,
 };
 pub use error::{IngestError, Result};
-pub use pipeline::{SourceKind, detect, ingest_path};
+pub use pipeline::{SourceKind, detect, ingest_path, ingest_paths};
 pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};
 pub use sink::{EpisodeSink, MemorySink, SourceInfo, StoreSink, files_under};

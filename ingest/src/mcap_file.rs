@@ -37,16 +37,28 @@ impl ChannelInfo {
         self.schema_name.rsplit('/').next().unwrap_or(&self.schema_name)
     }
 
-    pub fn decode(&self, data: &[u8]) -> std::result::Result<Value, String> {
+    pub fn decode(&self, data: &[u8]) -> std::result::Result<Value, DecodeError> {
         match &self.decoder {
-            Decoder::Cdr(set) => ros2::decode(set, data).map_err(|e| format!("CDR at byte {}: {}", e.offset, e.reason)),
-            Decoder::Json => serde_json::from_slice::<serde_json::Value>(data)
-                .map(|v| ros2::from_json(&v))
-                .map_err(|e| format!("JSON: {e}")),
-            Decoder::Undecodable(reason) => Err(reason.clone()),
-            Decoder::UnsupportedEncoding(encoding) => Err(format!("unsupported message encoding `{encoding}`")),
+            Decoder::Cdr(set) => Ok(ros2::decode(set, data)?),
+            Decoder::Json => Ok(ros2::from_json(&serde_json::from_slice::<serde_json::Value>(data)?)),
+            Decoder::Undecodable(reason) => Err(DecodeError::Schema(reason.clone())),
+            Decoder::UnsupportedEncoding(encoding) => Err(DecodeError::UnsupportedEncoding(encoding.clone())),
         }
     }
+}
+
+/// Why one message did not decode.
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    #[error(transparent)]
+    Cdr(#[from] ros2::CdrError),
+    #[error("JSON")]
+    Json(#[from] serde_json::Error),
+    /// The channel's schema could not be used (the reason names it).
+    #[error("{0}")]
+    Schema(String),
+    #[error("unsupported message encoding `{0}`")]
+    UnsupportedEncoding(String),
 }
 
 /// What the reader reports, in file order.

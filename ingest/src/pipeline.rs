@@ -89,8 +89,71 @@ fn source_of(kind: SourceKind, path: &Path) -> Result<(SourceInfo, Vec<PathBuf>)
     })
 }
 
+/// Ingests that may read at once in this process: each decodes on several threads already.
+static INGEST_SLOTS: std::sync::LazyLock<tokio::sync::Semaphore> = std::sync::LazyLock::new(|| {
+    tokio::sync::Semaphore::new(std::thread::available_parallelism().map_or(1, usize::from))
+});
+
+/// Runs `work` (file reading, hashing, decoding: CPU and blocking I/O) on tokio's blocking
+/// threads, so the async runtime's workers stay free for requests, forwarding its progress
+/// events to `progress` on the caller's task.
+async fn off_runtime<T: Send + 'static>(
+    path: &Path,
+    progress: &dyn Progress,
+    work: impl FnOnce(&dyn Progress) -> Result<T> + Send + 'static,
+) -> Result<T> {
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let mut task = tokio::task::spawn_blocking(move || work(&Forward(tx)));
+    let joined = loop {
+        tokio::select! {
+            Some(event) = rx.recv() => event.apply(progress),
+            joined = &mut task => break joined,
+        }
+    };
+    while let Ok(event) = rx.try_recv() {
+        event.apply(progress);
+    }
+    joined.map_err(|source| IngestError::Worker {
+        path: path.to_owned(),
+        source,
+    })?
+}
+
+enum Event {
+    Start(String, u64),
+    Advance(u64),
+    Finish,
+}
+
+impl Event {
+    fn apply(self, progress: &dyn Progress) {
+        match self {
+            Event::Start(label, total) => progress.start(&label, total),
+            Event::Advance(n) => progress.advance(n),
+            Event::Finish => progress.finish(),
+        }
+    }
+}
+
+/// Progress of a blocking task, sent to the task that awaits it.
+struct Forward(tokio::sync::mpsc::UnboundedSender<Event>);
+
+impl Progress for Forward {
+    // A closed channel means the awaiting task is gone: nobody is watching.
+    fn start(&self, label: &str, total: u64) {
+        let _ = self.0.send(Event::Start(label.to_owned(), total));
+    }
+    fn advance(&self, n: u64) {
+        let _ = self.0.send(Event::Advance(n));
+    }
+    fn finish(&self) {
+        let _ = self.0.send(Event::Finish);
+    }
+}
+
 /// Ingests one source as one commit. `system` (when given) must match what the files are.
-/// The same bytes ingested again change nothing and say so (`already_present`).
+/// The same bytes ingested again change nothing and say so (`already_present`). Reading,
+/// hashing and decoding run on blocking threads, at most one ingest per core at a time.
 pub async fn ingest_path(
     store: &Store,
     path: &Path,
@@ -98,7 +161,17 @@ pub async fn ingest_path(
     config: &IngestConfig,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
-    let kind = detect(path)?;
+    let _slot = INGEST_SLOTS
+        .acquire()
+        .await
+        .map_err(|_| IngestError::format(path, "ingest", "the ingest slots were closed"))?;
+    let owned = path.to_owned();
+    let (kind, source, mcaps) = off_runtime(path, progress, move |_| {
+        let kind = detect(&owned)?;
+        let (source, mcaps) = source_of(kind, &owned)?;
+        Ok((kind, source, mcaps))
+    })
+    .await?;
     if let Some(expected) = system {
         if expected != kind.system() {
             return Err(IngestError::WrongSystem {
@@ -109,7 +182,6 @@ pub async fn ingest_path(
         }
     }
     let system = kind.system();
-    let (source, mcaps) = source_of(kind, path)?;
     let latest = store.snapshot(None).await?;
     if let Some(existing) = latest.manifest().source(&source.sha256) {
         let mut report = IngestReport::new(&source, system);
@@ -123,15 +195,21 @@ pub async fn ingest_path(
         return Ok(report);
     }
     let mut sink = StoreSink::begin(store).await?;
-    let mut report = match kind {
-        SourceKind::LeRobot => lerobot::read_dataset(path, &source, config, &mut sink, progress)?,
-        SourceKind::ReplayBuffer => slam_umi::read_replay_buffer(path, &source, config, &mut sink, progress)?,
-        SourceKind::Trajectory => {
-            let (dir, _) = slam_umi::trajectory_source(path)?;
-            slam_umi::read_trajectory(&dir, &source, config, &mut sink)?
-        }
-        SourceKind::Bag => vr_teleop::read_bag_source(path, &mcaps, &source, config, &mut sink, progress)?,
-    };
+    let (owned, config, read_source) = (path.to_owned(), config.clone(), source.clone());
+    let (mut report, sink) = off_runtime(path, progress, move |progress| {
+        let (path, source, config) = (owned.as_path(), &read_source, &config);
+        let report = match kind {
+            SourceKind::LeRobot => lerobot::read_dataset(path, source, config, &mut sink, progress)?,
+            SourceKind::ReplayBuffer => slam_umi::read_replay_buffer(path, source, config, &mut sink, progress)?,
+            SourceKind::Trajectory => {
+                let (dir, _) = slam_umi::trajectory_source(path)?;
+                slam_umi::read_trajectory(&dir, source, config, &mut sink)?
+            }
+            SourceKind::Bag => vr_teleop::read_bag_source(path, &mcaps, source, config, &mut sink, progress)?,
+        };
+        Ok((report, sink))
+    })
+    .await?;
     let ids = sink.episodes().iter().map(|e| e.id.clone()).collect();
     let message = format!("ingest {} {} ({} episodes)", system, source.name, report.episodes.len());
     match sink.commit(source.record(system, ids), message).await? {
@@ -145,4 +223,20 @@ pub async fn ingest_path(
         }
     }
     Ok(report)
+}
+
+/// Ingests every path in turn, each as [`ingest_path`] does; a failure does not stop the
+/// others. Returns each path's outcome, in order.
+pub async fn ingest_paths(
+    store: &Store,
+    paths: &[PathBuf],
+    system: Option<CollectionSystem>,
+    config: &IngestConfig,
+    progress: &dyn Progress,
+) -> Vec<Result<IngestReport>> {
+    let mut outcomes = Vec::with_capacity(paths.len());
+    for path in paths {
+        outcomes.push(ingest_path(store, path, system, config, progress).await);
+    }
+    outcomes
 }

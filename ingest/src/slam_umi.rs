@@ -284,7 +284,7 @@ pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSa
         .from_reader(text.as_bytes());
     let headers = reader
         .headers()
-        .map_err(|e| IngestError::format(path, "csv header", e))?
+        .map_err(|e| IngestError::codec(path, "csv header", e))?
         .clone();
     let column = |name: &str| {
         headers
@@ -302,7 +302,7 @@ pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSa
     let mut out = Vec::new();
     for (row, record) in reader.records().enumerate() {
         let line = row + 2;
-        let record = record.map_err(|e| IngestError::format(path, format!("line {line}"), e))?;
+        let record = record.map_err(|e| IngestError::codec(path, format!("line {line}"), e))?;
         let number = |k: usize| -> Result<f64> {
             let raw = record.get(idx[k]).unwrap_or("");
             raw.parse::<f64>()
@@ -354,7 +354,7 @@ fn parse_widths(path: &Path, text: &str) -> Result<(Vec<f64>, Vec<f64>)> {
         .from_reader(text.as_bytes());
     let headers = reader
         .headers()
-        .map_err(|e| IngestError::format(path, "csv header", e))?
+        .map_err(|e| IngestError::codec(path, "csv header", e))?
         .clone();
     let find = |n: &str| headers.iter().position(|h| h == n);
     let (Some(t), Some(w)) = (find("timestamp"), find("width")) else {
@@ -367,7 +367,7 @@ fn parse_widths(path: &Path, text: &str) -> Result<(Vec<f64>, Vec<f64>)> {
     };
     let (mut times, mut widths) = (Vec::new(), Vec::new());
     for (row, record) in reader.records().enumerate() {
-        let record = record.map_err(|e| IngestError::format(path, format!("line {}", row + 2), e))?;
+        let record = record.map_err(|e| IngestError::codec(path, format!("line {}", row + 2), e))?;
         let get = |i: usize| {
             record
                 .get(i)

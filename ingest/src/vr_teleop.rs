@@ -376,6 +376,7 @@ fn resolve(
     path: &Path,
     map: &TopicMap,
     topics: &BTreeMap<String, TopicSamples>,
+    unsupported: &BTreeMap<String, String>,
     report: &mut IngestReport,
 ) -> Result<Resolved> {
     let by_type = |types: &[&str]| -> Vec<String> {
@@ -405,6 +406,18 @@ fn resolve(
             .find(|t| t.contains("ee") || t.contains("tcp") || t.contains("end_effector"))
             .or(candidates.first());
         let Some(topic) = preferred else {
+            // A pose topic that is there but in an encoding we do not read: say that.
+            let pose_types = ["PoseStamped", "TransformStamped", "TFMessage"];
+            if let Some((topic, encoding)) = unsupported
+                .iter()
+                .find(|(t, _)| topics.get(*t).is_some_and(|s| pose_types.contains(&s.schema.as_str())))
+            {
+                return Err(IngestError::UnsupportedEncoding {
+                    path: path.to_owned(),
+                    topic: topic.clone(),
+                    encoding: encoding.clone(),
+                });
+            }
             return Err(IngestError::Missing {
                 path: path.to_owned(),
                 what: "end-effector pose topic",
@@ -541,7 +554,7 @@ pub fn read_bag_source(
     let mut metadata: BTreeMap<String, String> = BTreeMap::new();
     let mut undecodable: BTreeMap<String, String> = BTreeMap::new();
     let mut unsupported: BTreeMap<String, String> = BTreeMap::new();
-    let mut decode_failures: BTreeMap<String, (usize, String)> = BTreeMap::new();
+    let mut decode_failures: BTreeMap<String, (usize, crate::mcap_file::DecodeError)> = BTreeMap::new();
     let mut origin_ns: Option<u64> = None;
     progress.start("reading bag", source.bytes);
     for file in mcaps {
@@ -602,7 +615,7 @@ pub fn read_bag_source(
             .push(format!("{topic}: unsupported message encoding `{encoding}`"));
     }
 
-    let resolved = resolve(input, &config.vr_teleop.topics, &topics, &mut report)?;
+    let resolved = resolve(input, &config.vr_teleop.topics, &topics, &unsupported, &mut report)?;
     // A topic we need that could not be decoded is an error for that topic, not a skip.
     for topic in resolved
         .ee_pose
@@ -619,12 +632,12 @@ pub fn read_bag_source(
                 encoding: encoding.clone(),
             });
         }
-        if let Some((count, reason)) = decode_failures.get(topic) {
+        if let Some((count, source)) = decode_failures.remove(topic) {
             return Err(IngestError::Decode {
                 path: input.to_owned(),
                 topic: topic.clone(),
-                index: *count,
-                reason: reason.clone(),
+                index: count,
+                source,
             });
         }
     }
@@ -742,11 +755,11 @@ pub fn read_bag_source(
                 let Some(targets) = wanted.get(&this) else {
                     return Ok(());
                 };
-                let value = channel.decode(data).map_err(|reason| IngestError::Decode {
+                let value = channel.decode(data).map_err(|source| IngestError::Decode {
                     path: file.clone(),
                     topic: image_topic.clone(),
                     index: this,
-                    reason,
+                    source,
                 })?;
                 let what = format!("{image_topic} message {this}");
                 let (encoding, original, frame) = decode_image(file, &what, channel.type_name(), &value)?;

@@ -34,12 +34,12 @@ impl ZarrStore {
             return Ok(ZarrStore::Dir(path.to_owned()));
         }
         let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
-        let mut archive = zip::ZipArchive::new(file).map_err(|e| IngestError::format(path, "zip archive", e))?;
+        let mut archive = zip::ZipArchive::new(file).map_err(|e| IngestError::codec(path, "zip archive", e))?;
         let mut names = BTreeMap::new();
         for index in 0..archive.len() {
             let entry = archive
                 .by_index_raw(index)
-                .map_err(|e| IngestError::format(path, "zip entry", e))?;
+                .map_err(|e| IngestError::codec(path, "zip entry", e))?;
             let name = entry.name().to_owned();
             if entry.enclosed_name().is_none()
                 || name.starts_with('/')
@@ -80,7 +80,7 @@ impl ZarrStore {
                 let Some(&index) = names.get(key) else { return Ok(None) };
                 let mut entry = archive
                     .by_index(index)
-                    .map_err(|e| IngestError::format(&*path, format!("zip entry {key}"), e))?;
+                    .map_err(|e| IngestError::codec(&*path, format!("zip entry {key}"), e))?;
                 let mut out = Vec::with_capacity(entry.size().min(1 << 26) as usize);
                 entry.read_to_end(&mut out).map_err(|e| IngestError::io(&*path, e))?;
                 Ok(Some(out))
@@ -165,7 +165,7 @@ impl ArrayMeta {
             expected: name.to_owned(),
             available: "see the replay buffer's data/ group".into(),
         })?;
-        let json: Json = serde_json::from_slice(&bytes).map_err(|e| IngestError::format(&path, ".zarray", e))?;
+        let json: Json = serde_json::from_slice(&bytes).map_err(|e| IngestError::codec(&path, ".zarray", e))?;
         let field = |f: &str, expected: &str, got: String| IngestError::field(&path, f, expected, got);
         if json.get("zarr_format").and_then(Json::as_u64) != Some(2) {
             return Err(field(
@@ -266,9 +266,9 @@ impl ArrayMeta {
         };
         let bytes = match self.compressor {
             Compressor::None => raw,
-            Compressor::Blosc => blosc::decompress(&raw).map_err(|e| IngestError::format(&path, "blosc chunk", e.0))?,
+            Compressor::Blosc => blosc::decompress(&raw).map_err(|e| IngestError::codec(&path, "blosc chunk", e))?,
             Compressor::Zstd => {
-                zstd::bulk::decompress(&raw, expected).map_err(|e| IngestError::format(&path, "zstd chunk", e))?
+                zstd::bulk::decompress(&raw, expected).map_err(|e| IngestError::codec(&path, "zstd chunk", e))?
             }
             Compressor::Jpegxl => decode_jxl(&path, &raw)?,
         };
@@ -334,25 +334,12 @@ impl ArrayMeta {
 fn decode_jxl(path: &Path, bytes: &[u8]) -> Result<Vec<u8>> {
     let image = jxl_oxide::JxlImage::builder()
         .read(bytes)
-        .map_err(|e| IngestError::format(path, "JPEG XL chunk", e))?;
+        .map_err(|e| IngestError::codec(path, "JPEG XL chunk", e))?;
     let render = image
         .render_frame(0)
-        .map_err(|e| IngestError::format(path, "JPEG XL chunk", e))?;
+        .map_err(|e| IngestError::codec(path, "JPEG XL chunk", e))?;
     let mut stream = render.stream_no_alpha();
     let mut out = vec![0u8; stream.width() as usize * stream.height() as usize * stream.channels() as usize];
     stream.write_to_buffer(&mut out);
-    Ok(out)
-}
-
-/// Encodes an RGB image losslessly as JPEG XL (the simulator's replay buffers).
-pub fn encode_jxl(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>> {
-    use zune_core::bit_depth::BitDepth;
-    use zune_core::colorspace::ColorSpace;
-    use zune_core::options::EncoderOptions;
-    let options = EncoderOptions::new(width as usize, height as usize, ColorSpace::RGB, BitDepth::Eight);
-    let mut out = Vec::new();
-    zune_jpegxl::JxlSimpleEncoder::new(rgb, options)
-        .encode(&mut out)
-        .map_err(|e| IngestError::format(Path::new("<memory>"), "JPEG XL encode", format!("{e:?}")))?;
     Ok(out)
 }

@@ -234,3 +234,46 @@ fn real_sample_bags_with_poses_images_and_undecodable_channels() {
         report.notes
     );
 }
+
+/// A bag whose only pose channel is in an encoding touchline does not read: the error names
+/// that topic, its encoding and the encodings touchline reads (not "no pose topic found").
+#[test]
+fn a_pose_topic_in_an_unread_encoding_is_named_with_its_encoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("bag");
+    std::fs::create_dir(&bag).unwrap();
+    let file = std::fs::File::create(bag.join("bag_0.mcap")).unwrap();
+    let mut writer = mcap::WriteOptions::new().profile("ros2").create(file).unwrap();
+    let schema = writer
+        .add_schema(
+            "geometry_msgs/msg/PoseStamped",
+            "ros2msg",
+            b"std_msgs/Header header\ngeometry_msgs/Pose pose\n",
+        )
+        .unwrap();
+    let channel = writer
+        .add_channel(schema, "/vr/ee_pose", "cbor", &std::collections::BTreeMap::new())
+        .unwrap();
+    for k in 0..3u64 {
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: k as u32,
+            log_time: 1_000_000_000 + k * 10_000_000,
+            publish_time: 1_000_000_000 + k * 10_000_000,
+        };
+        writer.write_to_known_channel(&header, &[0xa0]).unwrap();
+    }
+    writer.finish().unwrap();
+    drop(writer);
+
+    let err = vr_teleop::read_bag(&bag, &IngestConfig::default(), &mut MemorySink::default(), &NoProgress).unwrap_err();
+    assert!(
+        matches!(&err, IngestError::UnsupportedEncoding { topic, encoding, .. } if topic == "/vr/ee_pose" && encoding == "cbor"),
+        "{err}"
+    );
+    let line = touchline_store::error_line(&err);
+    assert!(
+        line.contains("/vr/ee_pose") && line.contains("`cbor`") && line.contains("cdr") && line.contains("json"),
+        "{line}"
+    );
+}

@@ -192,7 +192,7 @@ fn locate(
 ) -> Vec<(String, u64)> {
     let mut out = Vec::new();
     for table in tables {
-        let state = &snapshot.manifest().tables[table];
+        let state = &snapshot.manifest().tables[&touchline_store::TableName::parse(table).unwrap()];
         for file in &state.files {
             if let Some(span) = file.episodes.iter().find(|s| s.episode == request.0) {
                 out.push((file.path.clone(), span.first_row + u64::from(request.1.0)));

@@ -227,6 +227,22 @@ impl fmt::Display for TableName {
     }
 }
 
+// In manifests a table is its name: `episodes`, `frames`, `media.<stream>`. The derived
+// order (episodes < frames < media by stream) is the order of those names, so manifests
+// keep their key order.
+impl serde::Serialize for TableName {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        serializer.serialize_str(&self.as_string())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for TableName {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> std::result::Result<Self, D::Error> {
+        let raw = String::deserialize(deserializer)?;
+        TableName::parse(&raw).map_err(serde::de::Error::custom)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

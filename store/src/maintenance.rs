@@ -108,14 +108,12 @@ impl Store {
                 }
             };
             for (table, state) in &manifest.tables {
-                let expected = TableName::parse(table).map(|t| schema_fingerprint(&schema_for(&t)));
-                match expected {
-                    Ok(fp) if fp == state.schema_fingerprint => {}
-                    Ok(fp) => report.problems.push(format!(
-                        "version {v}: table {table} has schema fingerprint {}, this build expects {fp}",
+                let expected = schema_fingerprint(&schema_for(table));
+                if expected != state.schema_fingerprint {
+                    report.problems.push(format!(
+                        "version {v}: table {table} has schema fingerprint {}, this build expects {expected}",
                         state.schema_fingerprint
-                    )),
-                    Err(e) => report.problems.push(format!("version {v}: {e}")),
+                    ));
                 }
                 for file in &state.files {
                     if !checked.insert(file.path.clone()) {
@@ -123,7 +121,7 @@ impl Store {
                     }
                     report.files_checked += 1;
                     report.bytes_checked += file.size;
-                    if let Err(e) = self.verify_file(table, file).await {
+                    if let Err(e) = self.verify_file(&table.to_string(), file).await {
                         report.problems.push(format!("version {v}: {e}"));
                     }
                 }
@@ -277,7 +275,7 @@ impl Store {
             let mut added: BTreeMap<String, (usize, u64)> = BTreeMap::new();
             for (table, file) in manifest.all_files() {
                 if !previous.contains(&file.path) {
-                    let entry = added.entry(table.to_owned()).or_default();
+                    let entry = added.entry(table.to_string()).or_default();
                     entry.0 += 1;
                     entry.1 += file.rows;
                 }
@@ -305,7 +303,7 @@ impl Store {
             .iter()
             .map(|(name, state)| {
                 (
-                    name.clone(),
+                    name.to_string(),
                     TableInfo {
                         files: state.files.len(),
                         rows: state.files.iter().map(|f| f.rows).sum(),
@@ -318,7 +316,7 @@ impl Store {
             .media_streams()
             .into_iter()
             .map(|s| {
-                let rows = manifest.table_rows(&TableName::Media(s.clone()).to_string());
+                let rows = manifest.table_rows(&TableName::Media(s.clone()));
                 (s.to_string(), rows)
             })
             .collect();
@@ -334,8 +332,8 @@ impl Store {
             version: manifest.version,
             versions: versions.len(),
             tables,
-            episodes: manifest.table_rows("episodes"),
-            frames: manifest.table_rows("frames"),
+            episodes: manifest.table_rows(&TableName::Episodes),
+            frames: manifest.table_rows(&TableName::Frames),
             media,
             systems,
             sources: manifest.sources.len(),

@@ -6,7 +6,7 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, StoreError};
-use crate::ids::{CollectionSystem, EpisodeId};
+use crate::ids::{CollectionSystem, EpisodeId, TableName};
 
 /// Folder of the manifests, relative to the store root.
 pub const VERSIONS_DIR: &str = "_versions";
@@ -93,7 +93,7 @@ pub struct Manifest {
     pub parent: Option<u64>,
     pub committed_at: DateTime<Utc>,
     pub operation: Operation,
-    pub tables: BTreeMap<String, TableState>,
+    pub tables: BTreeMap<TableName, TableState>,
     #[serde(default)]
     pub sources: Vec<SourceRecord>,
     /// Named JSON documents attached to the version by later stages (e.g. statistics).
@@ -138,13 +138,14 @@ impl Manifest {
     }
 
     /// Every data file referenced by this version.
-    pub fn all_files(&self) -> impl Iterator<Item = (&str, &DataFile)> {
+    pub fn all_files(&self) -> impl Iterator<Item = (&TableName, &DataFile)> {
         self.tables
             .iter()
-            .flat_map(|(table, state)| state.files.iter().map(move |f| (table.as_str(), f)))
+            .flat_map(|(table, state)| state.files.iter().map(move |f| (table, f)))
     }
 
-    pub fn table_rows(&self, table: &str) -> u64 {
+    /// Rows of `table` in this version (0 where it has none).
+    pub fn table_rows(&self, table: &TableName) -> u64 {
         self.tables
             .get(table)
             .map_or(0, |t| t.files.iter().map(|f| f.rows).sum())

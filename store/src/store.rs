@@ -197,6 +197,20 @@ impl Store {
         Self::local(dir)
     }
 
+    /// The store in a local directory, created (directory and version 0) where there is none
+    /// yet. An existing store is opened as it is, never re-initialised.
+    pub async fn open_or_init_local(dir: impl AsRef<Path>) -> Result<Self> {
+        let store = Self::create_local(dir)?;
+        match store.latest_version().await {
+            Ok(_) => Ok(store),
+            Err(StoreError::NotAStore { .. }) => {
+                store.init().await?;
+                Ok(store)
+            }
+            Err(error) => Err(error),
+        }
+    }
+
     pub fn location(&self) -> &str {
         &self.inner.location
     }
@@ -525,7 +539,7 @@ pub struct FrameSample {
 pub struct Snapshot {
     store: Store,
     manifest: Arc<Manifest>,
-    index: Arc<BTreeMap<String, HashMap<EpisodeId, Located>>>,
+    index: Arc<BTreeMap<TableName, HashMap<EpisodeId, Located>>>,
 }
 
 impl std::fmt::Debug for Snapshot {
@@ -586,19 +600,18 @@ impl Snapshot {
         self.manifest
             .tables
             .keys()
-            .filter_map(|t| match TableName::parse(t) {
-                Ok(TableName::Media(stream)) => Some(stream),
-                _ => None,
+            .filter_map(|t| match t {
+                TableName::Media(stream) => Some(stream.clone()),
+                TableName::Episodes | TableName::Frames => None,
             })
             .collect()
     }
 
     fn table(&self, table: &TableName) -> Result<(&TableState, &HashMap<EpisodeId, Located>)> {
-        let name = table.to_string();
-        match (self.manifest.tables.get(&name), self.index.get(&name)) {
+        match (self.manifest.tables.get(table), self.index.get(table)) {
             (Some(state), Some(index)) => Ok((state, index)),
             _ => Err(StoreError::UnknownTable {
-                table: name,
+                table: table.to_string(),
                 version: self.version(),
             }),
         }
@@ -606,7 +619,7 @@ impl Snapshot {
 
     /// Every batch of a table, file by file.
     pub async fn scan_table(&self, table: &TableName) -> Result<Vec<RecordBatch>> {
-        let Some(state) = self.manifest.tables.get(&table.to_string()) else {
+        let Some(state) = self.manifest.tables.get(table) else {
             return Ok(Vec::new());
         };
         let mut out = Vec::new();
@@ -694,25 +707,29 @@ impl Snapshot {
             ),
         )
         .await?;
+        // Frames are required: every request has its row (or take_rows failed).
         let frames: Vec<FrameRecord> = frames
             .into_iter()
-            .map(|batch| {
-                frames_from_batch(&batch?)?
+            .zip(requests)
+            .map(|(batch, (episode, frame))| {
+                let batch = batch.ok_or_else(|| self.not_found(episode))?;
+                frames_from_batch(&batch)?
                     .into_iter()
                     .next()
-                    .ok_or_else(|| StoreError::CorruptDataFile {
-                        path: "frames".into(),
-                        reason: "selected row missing".into(),
+                    .ok_or_else(|| StoreError::FrameOutOfRange {
+                        episode: episode.to_string(),
+                        frame: frame.0,
+                        frames: 0,
                     })
             })
             .collect::<Result<_>>()?;
-        let mut media_per_stream: Vec<(StreamName, Vec<Result<RecordBatch>>)> =
+        let mut media_per_stream: Vec<(StreamName, Vec<Option<RecordBatch>>)> =
             streams.iter().cloned().zip(media_rows).collect();
         let mut out = Vec::with_capacity(frames.len());
         for (k, frame) in frames.into_iter().enumerate() {
             let mut media = Vec::new();
             for (stream, rows) in &mut media_per_stream {
-                if let Some(Ok(batch)) = rows.get(k) {
+                if let Some(Some(batch)) = rows.get(k) {
                     if let Some(record) = media_from_batch(batch)?.into_iter().next() {
                         media.push((stream.clone(), record));
                     }
@@ -733,8 +750,7 @@ impl Snapshot {
         columns: &[&str],
     ) -> Result<Vec<Option<RecordBatch>>> {
         let required = *table == TableName::Frames;
-        let rows = self.take_rows(table, requests, required, Some(columns)).await?;
-        Ok(rows.into_iter().map(|row| row.ok()).collect())
+        self.take_rows(table, requests, required, Some(columns)).await
     }
 
     /// The rows of one episode in one table, decoding only `columns`.
@@ -775,22 +791,16 @@ impl Snapshot {
     }
 
     /// One single-row batch per request, in request order. Missing rows are errors when
-    /// `required`, otherwise `Err` placeholders that the caller skips.
+    /// `required` (a data file returning fewer rows than selected is corrupt), otherwise
+    /// `None`.
     async fn take_rows(
         &self,
         table: &TableName,
         requests: &[(EpisodeId, FrameIndex)],
         required: bool,
         columns: Option<&[&str]>,
-    ) -> Result<Vec<Result<RecordBatch>>> {
-        let mut out: Vec<Result<RecordBatch>> = (0..requests.len())
-            .map(|_| {
-                Err(StoreError::UnknownTable {
-                    table: table.to_string(),
-                    version: self.version(),
-                })
-            })
-            .collect();
+    ) -> Result<Vec<Option<RecordBatch>>> {
+        let mut out: Vec<Option<RecordBatch>> = vec![None; requests.len()];
         let (state, _) = match self.table(table) {
             Ok(found) => found,
             Err(e) if required => return Err(e),
@@ -836,10 +846,16 @@ impl Snapshot {
                     taken.push(batch.slice(row, 1));
                 }
             }
+            if taken.len() != wanted.len() {
+                return Err(StoreError::CorruptDataFile {
+                    path: file.path.clone(),
+                    reason: format!("{} of {} selected rows came back", taken.len(), wanted.len()),
+                });
+            }
             for (batch, positions) in taken.into_iter().zip(rows.values()) {
                 for &position in positions {
                     if let Some(slot) = out.get_mut(position) {
-                        *slot = Ok(batch.clone());
+                        *slot = Some(batch.clone());
                     }
                 }
             }
@@ -864,7 +880,7 @@ pub struct Transaction {
     store: Store,
     base: Arc<Manifest>,
     added: BTreeMap<TableName, Vec<DataFile>>,
-    removed: BTreeMap<String, BTreeSet<String>>,
+    removed: BTreeMap<TableName, BTreeSet<String>>,
     sources: Vec<SourceRecord>,
     attachments: BTreeMap<String, serde_json::Value>,
 }
@@ -920,14 +936,13 @@ impl Transaction {
     /// Drops every file the base version has for `table` (to be replaced by files written in
     /// this transaction). If a concurrent commit removed one of them, the commit conflicts.
     pub fn replace_table(&mut self, table: &TableName) {
-        let name = table.to_string();
         let files = self
             .base
             .tables
-            .get(&name)
+            .get(table)
             .map(|t| t.files.iter().map(|f| f.path.clone()).collect())
             .unwrap_or_default();
-        self.removed.insert(name, files);
+        self.removed.insert(table.clone(), files);
     }
 
     /// Records the source these changes came from; a commit of a source already in the
@@ -999,8 +1014,7 @@ impl Transaction {
             state.files.retain(|f| !paths.contains(&f.path));
         }
         for (table, files) in &self.added {
-            let name = table.to_string();
-            let state = tables.entry(name.clone()).or_insert_with(|| TableState {
+            let state = tables.entry(table.clone()).or_insert_with(|| TableState {
                 schema_fingerprint: schema_fingerprint(&schema_for(table)),
                 files: Vec::new(),
             });
@@ -1013,7 +1027,7 @@ impl Transaction {
                 if let Some(span) = file.episodes.iter().find(|s| existing.contains(&s.episode)) {
                     return Err(StoreError::CommitConflict {
                         version,
-                        reason: format!("episode {} already has rows in table {name}", span.episode),
+                        reason: format!("episode {} already has rows in table {table}", span.episode),
                     });
                 }
             }

@@ -168,7 +168,7 @@ fn files_are_plain_parquet_with_page_index_and_statistics() {
         let (dir, store) = new_store().await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let manifest = store.manifest(1).await.unwrap();
-        let frames = &manifest.tables["frames"].files[0];
+        let frames = &manifest.tables[&TableName::Frames].files[0];
         let file = std::fs::File::open(dir.path().join(&frames.path)).unwrap();
         let options = parquet::arrow::arrow_reader::ArrowReaderOptions::new()
             .with_page_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
@@ -354,7 +354,7 @@ fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
 /// Finds the one data file of `table` in the latest manifest.
 async fn file_of(store: &Store, table: &str) -> touchline_store::DataFile {
     let manifest = store.manifest(store.latest_version().await.unwrap()).await.unwrap();
-    manifest.tables[table].files[0].clone()
+    manifest.tables[&TableName::parse(table).unwrap()].files[0].clone()
 }
 
 #[test]
@@ -457,7 +457,7 @@ fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
         // Hand-edit the manifest so that `frames` points at a media file.
         let manifest_file = dir.path().join(manifest_path(1));
         let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(&manifest_file).unwrap()).unwrap();
-        let frames = manifest.tables.get_mut("frames").unwrap();
+        let frames = manifest.tables.get_mut(&TableName::Frames).unwrap();
         frames.files[0].path = media.path.clone();
         frames.files[0].size = media.size;
         std::fs::write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).unwrap();

@@ -34,11 +34,39 @@ pub enum TransformError {
         source: Box<arrow::error::ArrowError>,
     },
 
-    #[error("sampler worker failed: {0}")]
-    Worker(String),
+    #[error("a worker task failed")]
+    Worker(#[from] tokio::task::JoinError),
+
+    #[error("manifest attachment `{name}` of version {version}")]
+    Attachment {
+        name: &'static str,
+        version: u64,
+        #[source]
+        source: serde_json::Error,
+    },
+
+    /// An error of one episode (and frame), with where it happened.
+    #[error("episode {episode}{}", frame.map(|f| format!(" frame {f}")).unwrap_or_default())]
+    InEpisode {
+        episode: String,
+        frame: Option<usize>,
+        #[source]
+        source: Box<TransformError>,
+    },
 
     #[error(transparent)]
     Store(Box<touchline_store::StoreError>),
+}
+
+impl TransformError {
+    /// This error, as having happened in `episode` (at `frame`).
+    pub fn at(self, episode: &touchline_store::EpisodeId, frame: Option<usize>) -> Self {
+        TransformError::InEpisode {
+            episode: episode.to_string(),
+            frame,
+            source: Box::new(self),
+        }
+    }
 }
 
 impl From<touchline_store::StoreError> for TransformError {

@@ -29,12 +29,15 @@
 
 mod actions;
 mod calibration;
+mod dataset_stats;
+mod draw;
 mod error;
 mod noise;
 mod normalize;
 mod pairs;
 mod parallel;
 mod quality;
+mod quality_run;
 mod resample;
 mod rotation;
 mod stats;
@@ -44,6 +47,8 @@ pub use actions::{
     relative_chunk, relative_pose,
 };
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ};
+pub use dataset_stats::{DatasetStats, STATS_ATTACHMENT, StatsUpdate, dataset_stats, update_dataset_stats};
+pub use draw::{DrawOptions, DrawReport, draw_pairs};
 pub use error::{Result, TransformError};
 pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, philox4x32};
 pub use normalize::{FittedNormalizer, Normalizer};
@@ -56,6 +61,7 @@ pub use quality::{
     LossEvidence, QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, has_poses,
     infer_tracking_loss, sparc,
 };
+pub use quality_run::{METRICS_VERSION, QUALITY_ATTACHMENT, QualityOptions, QualityRun, quality_metrics};
 pub use resample::{
     FrameClock, GapPolicy, PoseSample, ResampledPose, Segment, apply_gap_policy, check_monotonic, nearest_indices,
     resample_linear, resample_poses,

@@ -22,11 +22,11 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, ListArray,
-    RecordBatch, StringArray, UInt8Array, UInt32Array, UInt64Array,
+    Array, ArrayRef, AsArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, RecordBatch,
+    StringArray, UInt8Array, UInt32Array, UInt64Array,
 };
 use arrow::buffer::{BooleanBuffer, NullBuffer};
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::datatypes::{DataType, Field, Float32Type, Schema, SchemaRef, UInt32Type};
 use futures::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use touchline_store::{
@@ -435,9 +435,14 @@ pub struct PairLayout {
     pub image_side: Option<u32>,
 }
 
-/// Draws contrastive pairs from one snapshot. Cheap to share (`Arc`) between tasks.
+/// Draws contrastive pairs from one snapshot. Cheap to clone (clones share the episodes'
+/// tracks) and to share between tasks.
+#[derive(Debug, Clone)]
+pub struct PairSampler(Arc<SamplerState>);
+
+/// What a sampler holds: the snapshot, the selected episodes' tracks, the fitted normaliser.
 #[derive(Debug)]
-pub struct PairSampler {
+pub struct SamplerState {
     snapshot: Snapshot,
     spec: PairSpec,
     schedule: Option<DdpmSchedule>,
@@ -447,6 +452,13 @@ pub struct PairSampler {
     /// Selected episodes left out, and why.
     excluded: Vec<(EpisodeId, String)>,
     schema: SchemaRef,
+}
+
+impl std::ops::Deref for PairSampler {
+    type Target = SamplerState;
+    fn deref(&self) -> &SamplerState {
+        &self.0
+    }
 }
 
 /// The action chunk of `spec.action_space` starting at `t`.
@@ -615,7 +627,13 @@ impl PairSampler {
                 format!("{} selected, all too short", excluded.len()),
             ));
         }
-        let normalizer = fit_normalizer(&spec, &episodes)?;
+        // Fitting reads every frame's chunk on all cores: off the async runtime's threads.
+        let (spec, episodes, normalizer) = tokio::task::spawn_blocking(move || {
+            let normalizer = fit_normalizer(&spec, &episodes);
+            (spec, episodes, normalizer)
+        })
+        .await?;
+        let normalizer = normalizer?;
         let layout = PairLayout {
             arms,
             action_dim: match spec.action_space {
@@ -639,9 +657,8 @@ impl PairSampler {
             NoiseMode::Diffusion => Some(DdpmSchedule::squaredcos_cap_v2(spec.noise.steps)?),
             NoiseMode::None | NoiseMode::Flow => None,
         };
-        let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
-        let schema = pair_schema(&spec, &layout, &normalizer, side, snapshot.version())?;
-        Ok(PairSampler {
+        let schema = pair_schema(&spec, &layout, &normalizer, snapshot.version())?;
+        Ok(PairSampler(Arc::new(SamplerState {
             snapshot,
             spec,
             schedule,
@@ -650,7 +667,7 @@ impl PairSampler {
             normalizer,
             excluded,
             schema,
-        })
+        })))
     }
 
     /// The action normaliser fitted on the selected episodes (its parameters are also in the
@@ -699,7 +716,9 @@ impl PairSampler {
         )
     }
 
-    /// Assembles the samples `range` of `plan` into one batch.
+    /// Assembles the samples `range` of `plan` into one batch: the rows it needs are read
+    /// from the store (async I/O), then the batch is built on a blocking thread (actions,
+    /// noise, resizing and copying are CPU work that would stall the async runtime).
     pub async fn batch(&self, plan: &EpochPlan, range: Range<usize>) -> Result<RecordBatch> {
         let Some(samples) = plan.samples.get(range.clone()) else {
             return Err(invalid(
@@ -708,99 +727,174 @@ impl PairSampler {
                 format!("{range:?}"),
             ));
         };
-        let spec = &self.spec;
-        let layout = &self.layout;
-        let n_obs = spec.chunk.n_obs_steps;
-        let horizon = spec.chunk.horizon;
-        let dim = layout.action_dim;
-        let n = samples.len();
+        let samples = samples.to_vec();
+        let requests = self.requests(&samples)?;
+        let mut images = Vec::with_capacity(self.layout.streams.len());
+        for stream in &self.layout.streams {
+            let table = TableName::Media(stream.clone());
+            images.push(
+                self.snapshot
+                    .take_columns(&table, &requests, &["height", "width", "pixels"])
+                    .await?,
+            );
+        }
+        let forces = if self.layout.force_sensors > 0 {
+            self.snapshot
+                .take_columns(&TableName::Frames, &requests, &["force_fields"])
+                .await?
+        } else {
+            Vec::new()
+        };
+        let sampler = self.clone();
+        let (epoch, start) = (plan.epoch, range.start);
+        tokio::task::spawn_blocking(move || {
+            let rows = Rows {
+                requests,
+                images,
+                forces,
+            };
+            sampler.assemble(epoch, start, &samples, &rows)
+        })
+        .await?
+    }
 
-        let mut episode_ids = Vec::with_capacity(n);
-        let mut obs_index = Vec::with_capacity(n * n_obs);
-        let mut obs_pad = Vec::with_capacity(n * n_obs);
-        let mut requests = Vec::with_capacity(n * n_obs);
-        let mut state = Vec::with_capacity(n * n_obs * layout.state_dim);
-        let mut action = Vec::with_capacity(n * horizon * dim);
-        let mut action_pad = Vec::with_capacity(n * horizon);
-        let n_joints = layout.joint_names.len();
-        let mut obs_joints = Vec::with_capacity(n * n_obs * n_joints);
-        let mut action_joints = Vec::with_capacity(n * horizon * n_joints);
-        let mut negative_dt = Vec::with_capacity(n);
-        let mut negative = Vec::with_capacity(n * horizon * dim);
-        let mut timestamps = Vec::with_capacity(n);
+    /// The (episode, frame) of every observation step of `samples`, sample-major.
+    fn requests(&self, samples: &[PlannedSample]) -> Result<Vec<(EpisodeId, FrameIndex)>> {
+        let mut requests = Vec::with_capacity(samples.len() * self.spec.chunk.n_obs_steps);
+        for planned in samples {
+            let episode = self.episode(planned)?;
+            for (frame, _) in observation_frames(planned.frame as usize, &self.spec.chunk) {
+                requests.push((episode.id.clone(), FrameIndex(frame as u32)));
+            }
+        }
+        Ok(requests)
+    }
+
+    fn episode(&self, planned: &PlannedSample) -> Result<&EpisodeTrack> {
+        self.episodes.get(planned.episode as usize).ok_or_else(|| {
+            invalid(
+                "planned episode",
+                format!("< {}", self.episodes.len()),
+                planned.episode.to_string(),
+            )
+        })
+    }
+
+    /// The batch of `samples` (global indices from `start`) from the rows read for them.
+    fn assemble(&self, epoch: u32, start: usize, samples: &[PlannedSample], rows: &Rows) -> Result<RecordBatch> {
+        let mut parts = self.gather(epoch, start, samples)?;
+        // Into the policy's normalised space, where its denoiser (and so our noise) works.
+        self.normalizer.apply(&mut parts.action);
+        self.normalizer.apply(&mut parts.negative);
+        self.add_noise(epoch, start, &mut parts)?;
+        let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
+        for (stream, stream_rows) in self.layout.streams.iter().zip(&rows.images) {
+            parts.images.push(images(stream, stream_rows, &rows.requests, side)?);
+        }
+        if self.layout.force_sensors > 0 {
+            parts.force_fields = force_fields(self.layout.force_sensors, &rows.forces, &rows.requests)?;
+        }
+        let arrays = pair_columns(&self.spec, &self.layout, parts)?
+            .into_iter()
+            .map(|(_, array)| array)
+            .collect();
+        RecordBatch::try_new(self.schema.clone(), arrays).map_err(|e| TransformError::Arrow {
+            context: "pair batch".into(),
+            source: Box::new(e),
+        })
+    }
+
+    /// Per sample: the observation window's state and joints, the action chunk and the
+    /// explicit negative's (not yet normalised or noised).
+    fn gather(&self, epoch: u32, start: usize, samples: &[PlannedSample]) -> Result<BatchParts> {
+        let spec = &self.spec;
+        let (n, n_obs, horizon) = (samples.len(), spec.chunk.n_obs_steps, spec.chunk.horizon);
+        let n_joints = self.layout.joint_names.len();
+        let per_sample = horizon * self.layout.action_dim;
+        let mut parts = BatchParts {
+            sample_index: ((start as u64)..(start + n) as u64).collect(),
+            group_index: samples.iter().map(|s| s.group).collect(),
+            frame_index: samples.iter().map(|s| s.frame).collect(),
+            episode_ids: Vec::with_capacity(n),
+            timestamps: Vec::with_capacity(n),
+            obs_index: Vec::with_capacity(n * n_obs),
+            obs_pad: Vec::with_capacity(n * n_obs),
+            state: Vec::with_capacity(n * n_obs * self.layout.state_dim),
+            obs_joints: Vec::with_capacity(n * n_obs * n_joints),
+            action: Vec::with_capacity(n * per_sample),
+            action_pad: Vec::with_capacity(n * horizon),
+            action_joints: Vec::with_capacity(n * horizon * n_joints),
+            negative_dt: Vec::with_capacity(n),
+            negative: Vec::with_capacity(n * per_sample),
+            ..BatchParts::default()
+        };
         for (k, planned) in samples.iter().enumerate() {
-            let episode = self.episodes.get(planned.episode as usize).ok_or_else(|| {
-                invalid(
-                    "planned episode",
-                    format!("< {}", self.episodes.len()),
-                    planned.episode.to_string(),
-                )
-            })?;
+            let episode = self.episode(planned)?;
             let t = planned.frame as usize;
-            episode_ids.push(episode.id.as_str());
-            timestamps.push(t as f64 / episode.fps);
+            parts.episode_ids.push(episode.id.to_string());
+            parts.timestamps.push(t as f64 / episode.fps);
             for (frame, pad) in observation_frames(t, &spec.chunk) {
-                let arms = episode.tracks.get(frame).ok_or_else(|| {
+                let missing = || {
                     invalid(
                         "planned frame",
                         format!("< {} in {}", episode.tracks.len(), episode.id),
                         frame.to_string(),
                     )
-                })?;
-                obs_index.push(frame as u32);
-                obs_pad.push(pad);
-                requests.push((episode.id.clone(), FrameIndex(frame as u32)));
+                };
+                let arms = episode.tracks.get(frame).ok_or_else(missing)?;
+                let joints = episode.joints.get(frame).map(Vec::as_slice).unwrap_or_default();
+                parts.obs_index.push(frame as u32);
+                parts.obs_pad.push(pad);
                 match spec.action_space {
-                    ActionSpace::EePose => state.extend(absolute_state(arms, spec.chunk.rotation)?),
-                    ActionSpace::Joints | ActionSpace::JointsRelative => {
-                        state.extend_from_slice(episode.joints.get(frame).map(Vec::as_slice).unwrap_or_default());
-                    }
+                    ActionSpace::EePose => parts.state.extend(absolute_state(arms, spec.chunk.rotation)?),
+                    ActionSpace::Joints | ActionSpace::JointsRelative => parts.state.extend_from_slice(joints),
                 }
                 if n_joints > 0 {
-                    obs_joints.extend_from_slice(&episode.joints[frame]);
+                    parts.obs_joints.extend_from_slice(joints);
                 }
             }
             if n_joints > 0 {
-                action_joints.extend(joint_chunk(&episode.joints, t, &spec.chunk)?.values);
+                parts
+                    .action_joints
+                    .extend(joint_chunk(&episode.joints, t, &spec.chunk)?.values);
             }
             let chunk = action_chunk(spec, episode, t)?;
-            action.extend_from_slice(&chunk.values);
-            action_pad.extend_from_slice(&chunk.is_pad);
-            let global = (range.start + k) as u64;
-            let (shifted, dt) = self.negative_frame(episode.tracks.len(), t, global, plan.epoch);
-            negative_dt.push(dt);
-            negative.extend(action_chunk(spec, episode, shifted)?.values);
+            parts.action.extend_from_slice(&chunk.values);
+            parts.action_pad.extend_from_slice(&chunk.is_pad);
+            let (shifted, dt) = self.negative_frame(episode.tracks.len(), t, (start + k) as u64, epoch);
+            parts.negative_dt.push(dt);
+            parts.negative.extend(action_chunk(spec, episode, shifted)?.values);
         }
-        // Into the policy's normalised space, where its denoiser (and so our noise) works.
-        self.normalizer.apply(&mut action);
-        self.normalizer.apply(&mut negative);
+        Ok(parts)
+    }
 
-        // Noise: one decision, one step and one eps per sample, shared by the sample's
-        // positive and its explicit negative so that the noise level is no cue.
-        let fraction = spec.noise.fraction(plan.epoch);
-        let per_sample = horizon * dim;
-        let mut noised = Vec::with_capacity(action.len());
-        let mut noised_negative = Vec::with_capacity(action.len());
-        let mut noise = Vec::with_capacity(action.len());
-        let mut noise_valid = Vec::with_capacity(n);
-        let mut noise_step = Vec::with_capacity(n);
-        let mut flow_t = Vec::with_capacity(n);
-        for k in 0..n {
+    /// Noise: one decision, one step and one eps per sample, shared by the sample's positive
+    /// and its explicit negative so that the noise level is no cue.
+    fn add_noise(&self, epoch: u32, start: usize, parts: &mut BatchParts) -> Result<()> {
+        let spec = &self.spec;
+        let fraction = spec.noise.fraction(epoch);
+        let per_sample = spec.chunk.horizon * self.layout.action_dim;
+        let n = parts.sample_index.len();
+        for (k, (clean, clean_negative)) in parts
+            .action
+            .chunks(per_sample.max(1))
+            .zip(parts.negative.chunks(per_sample.max(1)))
+            .take(n)
+            .enumerate()
+        {
             let key = DrawKey {
                 seed: spec.seed,
-                epoch: plan.epoch,
-                sample: (range.start + k) as u64,
+                epoch,
+                sample: (start + k) as u64,
             };
-            let clean = &action[k * per_sample..(k + 1) * per_sample];
-            let clean_negative = &negative[k * per_sample..(k + 1) * per_sample];
             let noised_here = spec.noise.mode != NoiseMode::None && key.uniform(DrawStream::NoiseOrNot, 0) < fraction;
             if !noised_here {
-                noised.extend_from_slice(clean);
-                noised_negative.extend_from_slice(clean_negative);
-                noise.extend(std::iter::repeat_n(0.0f32, per_sample));
-                noise_valid.push(false);
-                noise_step.push(None);
-                flow_t.push(None);
+                parts.noised.extend_from_slice(clean);
+                parts.noised_negative.extend_from_slice(clean_negative);
+                parts.noise.extend(std::iter::repeat_n(0.0f32, per_sample));
+                parts.noise_valid.push(false);
+                parts.noise_step.push(None);
+                parts.flow_t.push(None);
                 continue;
             }
             let step = geometric(
@@ -811,81 +905,24 @@ impl PairSampler {
             let eps = key.normals(DrawStream::Epsilon, per_sample);
             match (&self.schedule, spec.noise.mode) {
                 (Some(schedule), NoiseMode::Diffusion) => {
-                    noised.extend(schedule.add_noise(clean, &eps, step)?);
-                    noised_negative.extend(schedule.add_noise(clean_negative, &eps, step)?);
-                    flow_t.push(None);
+                    parts.noised.extend(schedule.add_noise(clean, &eps, step)?);
+                    parts
+                        .noised_negative
+                        .extend(schedule.add_noise(clean_negative, &eps, step)?);
+                    parts.flow_t.push(None);
                 }
                 _ => {
                     let t = (step + 1) as f64 / spec.noise.steps as f64;
-                    noised.extend(flow_interpolate(clean, &eps, t)?);
-                    noised_negative.extend(flow_interpolate(clean_negative, &eps, t)?);
-                    flow_t.push(Some(t as f32));
+                    parts.noised.extend(flow_interpolate(clean, &eps, t)?);
+                    parts.noised_negative.extend(flow_interpolate(clean_negative, &eps, t)?);
+                    parts.flow_t.push(Some(t as f32));
                 }
             }
-            noise.extend_from_slice(&eps);
-            noise_valid.push(true);
-            noise_step.push(Some(step as i32));
+            parts.noise.extend_from_slice(&eps);
+            parts.noise_valid.push(true);
+            parts.noise_step.push(Some(step as i32));
         }
-
-        let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
-        let mut columns: Vec<ArrayRef> = vec![
-            Arc::new(UInt64Array::from_iter_values((range.start as u64)..(range.end as u64))),
-            Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.group))),
-            Arc::new(StringArray::from_iter_values(episode_ids)),
-            Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.frame))),
-            Arc::new(Float64Array::from(timestamps)),
-            fixed_list(Arc::new(UInt32Array::from(obs_index)), n_obs, None)?,
-            fixed_list(Arc::new(BooleanArray::from(obs_pad)), n_obs, None)?,
-            fixed_list(Arc::new(Float32Array::from(state)), n_obs * layout.state_dim, None)?,
-        ];
-        for stream in &layout.streams {
-            let pixels = self.images(stream, &requests, side).await?;
-            columns.push(fixed_list(
-                Arc::new(UInt8Array::from(pixels)),
-                n_obs * image_len(side),
-                None,
-            )?);
-        }
-        if n_joints > 0 {
-            columns.push(fixed_list(
-                Arc::new(Float32Array::from(obs_joints)),
-                n_obs * n_joints,
-                None,
-            )?);
-        }
-        if layout.force_sensors > 0 {
-            let fields = self.force_fields(&requests).await?;
-            columns.push(fixed_list(
-                Arc::new(Float32Array::from(fields)),
-                n_obs * layout.force_sensors * FORCE_FIELD_LEN,
-                None,
-            )?);
-        }
-        let noise_nulls = Some(NullBuffer::new(BooleanBuffer::from(noise_valid)));
-        columns.extend([
-            fixed_list(Arc::new(Float32Array::from(action)), per_sample, None)?,
-            fixed_list(Arc::new(BooleanArray::from(action_pad)), horizon, None)?,
-        ]);
-        if n_joints > 0 {
-            columns.push(fixed_list(
-                Arc::new(Float32Array::from(action_joints)),
-                horizon * n_joints,
-                None,
-            )?);
-        }
-        columns.extend([
-            fixed_list(Arc::new(Float32Array::from(noised)), per_sample, None)?,
-            fixed_list(Arc::new(Float32Array::from(noise)), per_sample, noise_nulls)?,
-            Arc::new(Int32Array::from(noise_step)) as ArrayRef,
-            Arc::new(Float32Array::from(flow_t)) as ArrayRef,
-            Arc::new(Int32Array::from(negative_dt)) as ArrayRef,
-            fixed_list(Arc::new(Float32Array::from(negative)), per_sample, None)?,
-            fixed_list(Arc::new(Float32Array::from(noised_negative)), per_sample, None)?,
-        ]);
-        RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| TransformError::Arrow {
-            context: "pair batch".into(),
-            source: Box::new(e),
-        })
+        Ok(())
     }
 
     /// `t + dt` with `|dt| ~ U{min_dt..=max_dt}` and a random sign; the other sign where
@@ -915,83 +952,6 @@ impl PairSampler {
             }
         };
         (chosen, chosen as i32 - t as i32)
-    }
-
-    /// Pixels of `requests` in one stream at `side` x `side`, request order.
-    async fn images(&self, stream: &StreamName, requests: &[(EpisodeId, FrameIndex)], side: u32) -> Result<Vec<u8>> {
-        let rows = self
-            .snapshot
-            .take_columns(
-                &TableName::Media(stream.clone()),
-                requests,
-                &["height", "width", "pixels"],
-            )
-            .await?;
-        let mut out = Vec::with_capacity(requests.len() * image_len(side));
-        for (row, (episode, frame)) in rows.iter().zip(requests) {
-            let missing = || TransformError::MissingRow {
-                table: format!("media.{stream}"),
-                episode: episode.to_string(),
-                frame: frame.0,
-            };
-            let row = row.as_ref().ok_or_else(missing)?;
-            let height = column::<UInt32Array>(row, 0, "height")?.value(0);
-            let width = column::<UInt32Array>(row, 1, "width")?.value(0);
-            let pixels = column::<BinaryArray>(row, 2, "pixels")?.value(0);
-            if height == side && width == side {
-                out.extend_from_slice(pixels);
-            } else {
-                out.extend(resize(pixels, width, height, side).ok_or_else(|| {
-                    invalid(
-                        "media pixels",
-                        format!(
-                            "{height} x {width} x 3 bytes in media.{stream} of {episode} frame {}",
-                            frame.0
-                        ),
-                        format!("{} bytes", pixels.len()),
-                    )
-                })?);
-            }
-        }
-        Ok(out)
-    }
-
-    /// Force fields of `requests`, sensors concatenated, request order.
-    async fn force_fields(&self, requests: &[(EpisodeId, FrameIndex)]) -> Result<Vec<f32>> {
-        let rows = self
-            .snapshot
-            .take_columns(&TableName::Frames, requests, &["force_fields"])
-            .await?;
-        let per_frame = self.layout.force_sensors * FORCE_FIELD_LEN;
-        let mut out = Vec::with_capacity(requests.len() * per_frame);
-        for (row, (episode, frame)) in rows.iter().zip(requests) {
-            let row = row.as_ref().ok_or_else(|| TransformError::MissingRow {
-                table: "frames".into(),
-                episode: episode.to_string(),
-                frame: frame.0,
-            })?;
-            let list = column::<ListArray>(row, 0, "force_fields")?;
-            let fields = list.value(0);
-            let fixed = fields
-                .as_any()
-                .downcast_ref::<FixedSizeListArray>()
-                .ok_or_else(|| wrong_type("force_fields"))?;
-            let values = fixed.values();
-            let values = values
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .ok_or_else(|| wrong_type("force_fields"))?;
-            if values.len() != per_frame {
-                return Err(TransformError::EpisodeMismatch {
-                    episode: episode.to_string(),
-                    field: "force_fields",
-                    expected: format!("{} sensors at frame {}", self.layout.force_sensors, frame.0),
-                    got: format!("{}", values.len() / FORCE_FIELD_LEN),
-                });
-            }
-            out.extend_from_slice(values.values());
-        }
-        Ok(out)
     }
 
     /// Every batch of `rank` of `world` in `epoch`, in order (plan, shard and [`Self::stream`]).
@@ -1024,11 +984,7 @@ impl PairSampler {
                 tokio::spawn(async move { sampler.batch(&plan, range).await })
             })
             .buffered(concurrency.max(1))
-            .map(|joined| {
-                joined
-                    .map_err(|e| TransformError::Worker(e.to_string()))
-                    .and_then(|r| r)
-            })
+            .map(|joined| joined.map_err(TransformError::from).and_then(|r| r))
     }
 }
 
@@ -1036,17 +992,124 @@ fn image_len(side: u32) -> usize {
     side as usize * side as usize * 3
 }
 
+/// The rows read from the store for one batch: the observation steps' (episode, frame), and
+/// for each of them the media rows of every stream and the frames row with force fields.
+struct Rows {
+    requests: Vec<(EpisodeId, FrameIndex)>,
+    images: Vec<Vec<Option<RecordBatch>>>,
+    forces: Vec<Option<RecordBatch>>,
+}
+
+/// The values of every column of one batch, flat and sample-major ([`pair_columns`] gives
+/// them their fields). Empty, it makes the schema.
+#[derive(Debug, Default)]
+struct BatchParts {
+    sample_index: Vec<u64>,
+    group_index: Vec<u32>,
+    episode_ids: Vec<String>,
+    frame_index: Vec<u32>,
+    timestamps: Vec<f64>,
+    obs_index: Vec<u32>,
+    obs_pad: Vec<bool>,
+    state: Vec<f32>,
+    /// Per stream of the layout, in its order.
+    images: Vec<Vec<u8>>,
+    obs_joints: Vec<f32>,
+    force_fields: Vec<f32>,
+    action: Vec<f32>,
+    action_pad: Vec<bool>,
+    action_joints: Vec<f32>,
+    noised: Vec<f32>,
+    noise: Vec<f32>,
+    noise_valid: Vec<bool>,
+    noise_step: Vec<Option<i32>>,
+    flow_t: Vec<Option<f32>>,
+    negative_dt: Vec<i32>,
+    negative: Vec<f32>,
+    noised_negative: Vec<f32>,
+}
+
 fn wrong_type(column: &'static str) -> TransformError {
     invalid(column, "the store's column type", "another type")
 }
 
-fn column<'a, T: Array + 'static>(batch: &'a RecordBatch, index: usize, name: &'static str) -> Result<&'a T> {
-    batch
-        .columns()
-        .get(index)
-        .and_then(|c| c.as_any().downcast_ref::<T>())
+/// The one value of `name` in a one-row batch.
+fn cell<'a, T>(
+    row: &'a RecordBatch,
+    name: &'static str,
+    cast: impl Fn(&'a dyn Array) -> Option<&'a T>,
+) -> Result<&'a T> {
+    row.column_by_name(name)
         .filter(|c| !c.is_empty())
+        .and_then(|c| cast(c.as_ref()))
         .ok_or_else(|| wrong_type(name))
+}
+
+/// Pixels of the `requests` rows of one stream at `side` x `side`, request order.
+fn images(
+    stream: &StreamName,
+    rows: &[Option<RecordBatch>],
+    requests: &[(EpisodeId, FrameIndex)],
+    side: u32,
+) -> Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(requests.len() * image_len(side));
+    for (row, (episode, frame)) in rows.iter().zip(requests) {
+        let row = row.as_ref().ok_or_else(|| TransformError::MissingRow {
+            table: format!("media.{stream}"),
+            episode: episode.to_string(),
+            frame: frame.0,
+        })?;
+        let height = cell(row, "height", |c| c.as_primitive_opt::<UInt32Type>())?.value(0);
+        let width = cell(row, "width", |c| c.as_primitive_opt::<UInt32Type>())?.value(0);
+        let pixels = cell(row, "pixels", |c| c.as_binary_opt::<i32>())?.value(0);
+        if height == side && width == side {
+            out.extend_from_slice(pixels);
+        } else {
+            out.extend(resize(pixels, width, height, side).ok_or_else(|| {
+                invalid(
+                    "media pixels",
+                    format!(
+                        "{height} x {width} x 3 bytes in media.{stream} of {episode} frame {}",
+                        frame.0
+                    ),
+                    format!("{} bytes", pixels.len()),
+                )
+            })?);
+        }
+    }
+    Ok(out)
+}
+
+/// Force fields of the `requests` rows of `frames`, sensors concatenated, request order.
+fn force_fields(
+    sensors: usize,
+    rows: &[Option<RecordBatch>],
+    requests: &[(EpisodeId, FrameIndex)],
+) -> Result<Vec<f32>> {
+    let per_frame = sensors * FORCE_FIELD_LEN;
+    let mut out = Vec::with_capacity(requests.len() * per_frame);
+    for (row, (episode, frame)) in rows.iter().zip(requests) {
+        let row = row.as_ref().ok_or_else(|| TransformError::MissingRow {
+            table: "frames".into(),
+            episode: episode.to_string(),
+            frame: frame.0,
+        })?;
+        let fields = cell(row, "force_fields", |c| c.as_list_opt::<i32>())?.value(0);
+        let values = fields
+            .as_fixed_size_list_opt()
+            .and_then(|fixed| fixed.values().as_primitive_opt::<Float32Type>())
+            .ok_or_else(|| wrong_type("force_fields"))?;
+        if values.len() != per_frame {
+            return Err(TransformError::EpisodeMismatch {
+                episode: episode.to_string(),
+                field: "force_fields",
+                expected: format!("{sensors} sensors at frame {}", frame.0),
+                got: format!("{}", values.len() / FORCE_FIELD_LEN),
+            });
+        }
+        out.extend_from_slice(values.values());
+    }
+    Ok(out)
 }
 
 /// Bilinear (triangle filter) resize of an RGB image to `side` x `side`.
@@ -1055,32 +1118,163 @@ fn resize(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> 
     Some(image::imageops::resize(&image, side, side, image::imageops::FilterType::Triangle).into_raw())
 }
 
-fn fixed_list(values: ArrayRef, size: usize, nulls: Option<NullBuffer>) -> Result<ArrayRef> {
-    let field = Arc::new(Field::new("item", values.data_type().clone(), false));
-    let size = i32::try_from(size).map_err(|_| invalid("list size", "< 2^31", size.to_string()))?;
-    FixedSizeListArray::try_new(field, size, values, nulls)
-        .map(|a| Arc::new(a) as ArrayRef)
-        .map_err(|e| TransformError::Arrow {
-            context: "pair column".into(),
-            source: Box::new(e),
-        })
+/// A batch's columns, each field beside its array so that the schema and the arrays cannot
+/// disagree on order, type or shape.
+#[derive(Default)]
+struct Columns(Vec<(Field, ArrayRef)>);
+
+impl Columns {
+    fn plain(&mut self, name: &str, array: ArrayRef, nullable: bool) {
+        self.0
+            .push((Field::new(name, array.data_type().clone(), nullable), array));
+    }
+
+    /// A fixed-size list column of row-major `shape` per row (field metadata `shape`).
+    fn fixed(&mut self, name: &str, shape: &[usize], values: ArrayRef, nulls: Option<NullBuffer>) -> Result<()> {
+        let len: usize = shape.iter().product();
+        let size = i32::try_from(len).map_err(|_| invalid("list size", "< 2^31", len.to_string()))?;
+        let item = Arc::new(Field::new("item", values.data_type().clone(), false));
+        let nullable = nulls.is_some();
+        let array =
+            FixedSizeListArray::try_new(Arc::clone(&item), size, values, nulls).map_err(|e| TransformError::Arrow {
+                context: format!("pair column {name}"),
+                source: Box::new(e),
+            })?;
+        let field = Field::new(name, DataType::FixedSizeList(item, size), nullable).with_metadata(HashMap::from([(
+            "shape".to_string(),
+            serde_json::to_string(shape).unwrap_or_default(),
+        )]));
+        self.0.push((field, Arc::new(array)));
+        Ok(())
+    }
 }
 
-fn fixed_field(name: &str, item: DataType, shape: &[usize], nullable: bool) -> Field {
-    let len: usize = shape.iter().product();
-    Field::new(
-        name,
-        DataType::FixedSizeList(Arc::new(Field::new("item", item, false)), len as i32),
-        nullable,
-    )
-    .with_metadata(HashMap::from([(
-        "shape".to_string(),
-        serde_json::to_string(shape).unwrap_or_default(),
-    )]))
+/// Every column of a pair batch in wire order (docs/FORMAT.md, "Pair batches").
+fn pair_columns(spec: &PairSpec, layout: &PairLayout, p: BatchParts) -> Result<Vec<(Field, ArrayRef)>> {
+    let n_obs = spec.chunk.n_obs_steps;
+    let horizon = spec.chunk.horizon;
+    let chunk = [horizon, layout.action_dim];
+    let side = spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE) as usize;
+    let n_joints = layout.joint_names.len();
+    let mut c = Columns::default();
+    c.plain("sample_index", Arc::new(UInt64Array::from(p.sample_index)), false);
+    c.plain("group_index", Arc::new(UInt32Array::from(p.group_index)), false);
+    c.plain("episode_id", Arc::new(StringArray::from(p.episode_ids)), false);
+    c.plain("frame_index", Arc::new(UInt32Array::from(p.frame_index)), false);
+    c.plain("timestamp_s", Arc::new(Float64Array::from(p.timestamps)), false);
+    c.fixed(
+        "observation.frame_index",
+        &[n_obs],
+        Arc::new(UInt32Array::from(p.obs_index)),
+        None,
+    )?;
+    c.fixed(
+        "observation.is_pad",
+        &[n_obs],
+        Arc::new(BooleanArray::from(p.obs_pad)),
+        None,
+    )?;
+    c.fixed(
+        "observation.state",
+        &[n_obs, layout.state_dim],
+        Arc::new(Float32Array::from(p.state)),
+        None,
+    )?;
+    let mut images = p.images.into_iter();
+    for stream in &layout.streams {
+        c.fixed(
+            &format!("observation.images.{stream}"),
+            &[n_obs, side, side, 3],
+            Arc::new(UInt8Array::from(images.next().unwrap_or_default())),
+            None,
+        )?;
+    }
+    if n_joints > 0 {
+        c.fixed(
+            "observation.joints",
+            &[n_obs, n_joints],
+            Arc::new(Float32Array::from(p.obs_joints)),
+            None,
+        )?;
+    }
+    if layout.force_sensors > 0 {
+        let shape = [
+            n_obs,
+            layout.force_sensors,
+            touchline_store::FORCE_FIELD_ROWS,
+            touchline_store::FORCE_FIELD_COLS,
+            3,
+        ];
+        c.fixed(
+            "observation.force_fields",
+            &shape,
+            Arc::new(Float32Array::from(p.force_fields)),
+            None,
+        )?;
+    }
+    c.fixed("action", &chunk, Arc::new(Float32Array::from(p.action)), None)?;
+    c.fixed(
+        "action_is_pad",
+        &[horizon],
+        Arc::new(BooleanArray::from(p.action_pad)),
+        None,
+    )?;
+    if n_joints > 0 {
+        c.fixed(
+            "action.joints",
+            &[horizon, n_joints],
+            Arc::new(Float32Array::from(p.action_joints)),
+            None,
+        )?;
+    }
+    c.fixed("noised_action", &chunk, Arc::new(Float32Array::from(p.noised)), None)?;
+    let noise_nulls = NullBuffer::new(BooleanBuffer::from(p.noise_valid));
+    c.fixed(
+        "noise",
+        &chunk,
+        Arc::new(Float32Array::from(p.noise)),
+        Some(noise_nulls),
+    )?;
+    c.plain("noise_step", Arc::new(Int32Array::from(p.noise_step)), true);
+    c.plain("flow_t", Arc::new(Float32Array::from(p.flow_t)), true);
+    c.plain("negative_dt", Arc::new(Int32Array::from(p.negative_dt)), false);
+    c.fixed(
+        "negative_action",
+        &chunk,
+        Arc::new(Float32Array::from(p.negative)),
+        None,
+    )?;
+    c.fixed(
+        "noised_negative_action",
+        &chunk,
+        Arc::new(Float32Array::from(p.noised_negative)),
+        None,
+    )?;
+    Ok(c.0)
 }
 
-/// The schema of pair batches. Field metadata `shape` gives each fixed-size list's row-major
-/// shape; schema metadata `touchline.pairs` the spec, layout and store version as JSON.
+/// The schema of pair batches: the fields of an empty batch's columns. Field metadata
+/// `shape` gives each fixed-size list's row-major shape; schema metadata `touchline.pairs`
+/// the spec, layout and store version as JSON, `touchline.normalizer` the fitted normaliser.
+fn pair_schema(spec: &PairSpec, layout: &PairLayout, normalizer: &FittedNormalizer, version: u64) -> Result<SchemaRef> {
+    let fields: Vec<Field> = pair_columns(spec, layout, BatchParts::default())?
+        .into_iter()
+        .map(|(field, _)| field)
+        .collect();
+    let description = serde_json::json!({
+        "spec": spec,
+        "layout": layout,
+        "store_version": version,
+    });
+    let normalizer =
+        serde_json::to_string(normalizer).map_err(|e| invalid("normalizer", "serialisable", e.to_string()))?;
+    let metadata = HashMap::from([
+        ("touchline.pairs".to_string(), description.to_string()),
+        ("touchline.normalizer".to_string(), normalizer),
+    ]);
+    Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
+}
+
 /// Fits the spec's normaliser on every frame's chunk of `episodes` (padded steps left out),
 /// the same chunks `touchline stats` counts, so the batch is normalised as the policy's data.
 fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack]) -> Result<FittedNormalizer> {
@@ -1107,97 +1301,6 @@ fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack]) -> Result<FittedNo
         total.merge(&stats?)?;
     }
     Ok(FittedNormalizer::fit(spec.normalizer, &total))
-}
-
-fn pair_schema(
-    spec: &PairSpec,
-    layout: &PairLayout,
-    normalizer: &FittedNormalizer,
-    side: u32,
-    version: u64,
-) -> Result<SchemaRef> {
-    let n_obs = spec.chunk.n_obs_steps;
-    let chunk = [spec.chunk.horizon, layout.action_dim];
-    let side = side as usize;
-    let mut fields = vec![
-        Field::new("sample_index", DataType::UInt64, false),
-        Field::new("group_index", DataType::UInt32, false),
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt32, false),
-        Field::new("timestamp_s", DataType::Float64, false),
-        fixed_field("observation.frame_index", DataType::UInt32, &[n_obs], false),
-        fixed_field("observation.is_pad", DataType::Boolean, &[n_obs], false),
-        fixed_field(
-            "observation.state",
-            DataType::Float32,
-            &[n_obs, layout.state_dim],
-            false,
-        ),
-    ];
-    for stream in &layout.streams {
-        fields.push(fixed_field(
-            &format!("observation.images.{stream}"),
-            DataType::UInt8,
-            &[n_obs, side, side, 3],
-            false,
-        ));
-    }
-    let n_joints = layout.joint_names.len();
-    if n_joints > 0 {
-        fields.push(fixed_field(
-            "observation.joints",
-            DataType::Float32,
-            &[n_obs, n_joints],
-            false,
-        ));
-    }
-    if layout.force_sensors > 0 {
-        fields.push(fixed_field(
-            "observation.force_fields",
-            DataType::Float32,
-            &[
-                n_obs,
-                layout.force_sensors,
-                touchline_store::FORCE_FIELD_ROWS,
-                touchline_store::FORCE_FIELD_COLS,
-                3,
-            ],
-            false,
-        ));
-    }
-    fields.extend([
-        fixed_field("action", DataType::Float32, &chunk, false),
-        fixed_field("action_is_pad", DataType::Boolean, &[spec.chunk.horizon], false),
-    ]);
-    if n_joints > 0 {
-        fields.push(fixed_field(
-            "action.joints",
-            DataType::Float32,
-            &[spec.chunk.horizon, n_joints],
-            false,
-        ));
-    }
-    fields.extend([
-        fixed_field("noised_action", DataType::Float32, &chunk, false),
-        fixed_field("noise", DataType::Float32, &chunk, true),
-        Field::new("noise_step", DataType::Int32, true),
-        Field::new("flow_t", DataType::Float32, true),
-        Field::new("negative_dt", DataType::Int32, false),
-        fixed_field("negative_action", DataType::Float32, &chunk, false),
-        fixed_field("noised_negative_action", DataType::Float32, &chunk, false),
-    ]);
-    let description = serde_json::json!({
-        "spec": spec,
-        "layout": layout,
-        "store_version": version,
-    });
-    let normalizer =
-        serde_json::to_string(normalizer).map_err(|e| invalid("normalizer", "serialisable", e.to_string()))?;
-    let metadata = HashMap::from([
-        ("touchline.pairs".to_string(), description.to_string()),
-        ("touchline.normalizer".to_string(), normalizer),
-    ]);
-    Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
 }
 
 #[cfg(test)]

@@ -64,7 +64,8 @@ impl Value {
 }
 
 /// Why a message did not decode: the byte offset and what was expected there.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("CDR at byte {offset}: {reason}")]
 pub struct CdrError {
     pub offset: usize,
     pub reason: String,

@@ -90,7 +90,8 @@ impl MessageSet {
 }
 
 /// Why a definition could not be parsed: the line and what was expected.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("line {line}: {reason}")]
 pub struct MsgDefError {
     pub line: usize,
     pub reason: String,

@@ -4,7 +4,7 @@
 use touchline_store::{FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS};
 
 use super::ExpertState;
-use crate::media::DecodedFrame;
+use touchline_ingest::media::DecodedFrame;
 
 /// The wrist camera: a table gradient, the target as a disk whose place and size follow the
 /// end effector, and the two fingers at the bottom whose gap follows the gripper.

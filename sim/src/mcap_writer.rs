@@ -10,8 +10,9 @@ use touchline_store::CollectionSystem;
 
 use super::render::wrist_image;
 use super::{SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
-use crate::error::{IngestError, Result};
-use crate::media::encode_jpeg;
+use touchline_ingest::media::encode_jpeg;
+
+use crate::error::{Result, SimError};
 
 const HEADER: &str = "================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
 const POSE_BODY: &str = "================================================================================\nMSG: geometry_msgs/Pose\nPoint position\nQuaternion orientation\n================================================================================\nMSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
@@ -90,7 +91,7 @@ impl Timeline {
 }
 
 pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
-    std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 4, task, demo);
     let stretch = rng.random_range(1.25..1.45);
@@ -116,12 +117,8 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default()
     ));
-    let file = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| IngestError::io(&path, e))?);
-    let mcap_err = |e: mcap::McapError| IngestError::Mcap {
-        path: path.clone(),
-        offset: 0,
-        reason: e.to_string(),
-    };
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| SimError::io(&path, e))?);
+    let mcap_err = |e: mcap::McapError| SimError::encode(&path, "MCAP", e);
     let mut writer = mcap::WriteOptions::new()
         .profile("ros2")
         // The summary's schema and channel copies come out of a HashMap in mcap 0.25, in a
@@ -222,7 +219,7 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
                 cdr.header(t_ns, "wrist_camera");
                 cdr.string("jpeg");
                 let frame = wrist_image(&state, 128, 96, [200, 60 + 40 * task as u8, 40]);
-                cdr.bytes(&encode_jpeg(&frame, 85)?);
+                cdr.bytes(&encode_jpeg(&frame, 85).map_err(|e| SimError::image(&path, "wrist JPEG", e))?);
                 image_channel
             }
         };

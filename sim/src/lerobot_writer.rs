@@ -16,9 +16,10 @@ use touchline_transforms::{Rot6dConvention, rot6d_from_rotation};
 
 use super::render::{force_field, tactile_image, wrist_image};
 use super::{SimulateOptions, Written, expert_for, gaussian, rng_for};
-use crate::config::XENSE_FLARE_FULL_OPENING_M;
-use crate::error::{IngestError, Result};
-use crate::media::encode_png;
+use touchline_ingest::XENSE_FLARE_FULL_OPENING_M;
+use touchline_ingest::media::encode_png;
+
+use crate::error::{Result, SimError};
 
 const FPS: f64 = 30.0;
 const WRIST: (u32, u32) = (96, 128); // H, W
@@ -36,8 +37,8 @@ const NAMES: [&str; 10] = [
     "gripper.pos",
 ];
 
-fn arrow_err(path: &Path, e: impl std::fmt::Display) -> IngestError {
-    IngestError::format(path, "writing parquet", e)
+fn arrow_err(path: &Path, e: impl std::error::Error + Send + Sync + 'static) -> SimError {
+    SimError::encode(path, "Parquet", e)
 }
 
 fn fixed_f32(values: Vec<f32>, size: i32) -> Result<FixedSizeListArray> {
@@ -81,9 +82,9 @@ fn image_struct(pngs: Vec<Vec<u8>>) -> ArrayRef {
 
 fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     }
-    let file = std::fs::File::create(path).map_err(|e| IngestError::io(path, e))?;
+    let file = std::fs::File::create(path).map_err(|e| SimError::io(path, e))?;
     let mut writer =
         parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| arrow_err(path, e))?;
     writer.write(batch).map_err(|e| arrow_err(path, e))?;
@@ -113,7 +114,7 @@ fn state_vector(base_from_ee: &Isometry3<f64>, gripper_normalised: f64) -> [f32;
 
 pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> {
     if root.exists() {
-        std::fs::remove_dir_all(root).map_err(|e| IngestError::io(root, e))?;
+        std::fs::remove_dir_all(root).map_err(|e| SimError::io(root, e))?;
     }
     let mut states: Vec<[f32; 10]> = Vec::new();
     let mut timestamps = Vec::new();
@@ -156,7 +157,10 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
                 task_index.push(t_index);
                 for (s, mirror) in [(0usize, 1.0), (1, -1.0)] {
                     forces[s].extend(force_field(&state, mirror));
-                    tactile[s].push(encode_png(&tactile_image(&state, TACTILE.1, TACTILE.0, mirror))?);
+                    tactile[s].push(
+                        encode_png(&tactile_image(&state, TACTILE.1, TACTILE.0, mirror))
+                            .map_err(|e| SimError::image(root, "tactile PNG", e))?,
+                    );
                 }
                 video.push(wrist_image(&state, WRIST.1, WRIST.0, [200, 60 + 40 * task.index() as u8, 40]).rgb);
             }
@@ -208,7 +212,11 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
             ..Default::default()
         },
     )
-    .map_err(|source| IngestError::video("observation.images.wrist_cam", source))?;
+    .map_err(|source| SimError::Video {
+        path: video_path.clone(),
+        stream: "observation.images.wrist_cam",
+        source: Box::new(source),
+    })?;
 
     let mut cumulative = 0i64;
     let mut from_index = Vec::new();
@@ -308,8 +316,8 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
     let stats = json!({ "observation.state": column_stats(&states), "action": column_stats(&actions) });
     for (name, value) in [("info.json", info), ("stats.json", stats)] {
         let path = root.join("meta").join(name);
-        let text = serde_json::to_string_pretty(&value).map_err(|e| IngestError::format(&path, "json", e))?;
-        std::fs::write(&path, text).map_err(|e| IngestError::io(&path, e))?;
+        let text = serde_json::to_string_pretty(&value).map_err(|e| SimError::encode(&path, "JSON", e))?;
+        std::fs::write(&path, text).map_err(|e| SimError::io(&path, e))?;
     }
     Ok(Written {
         system: CollectionSystem::TacUmi,

@@ -13,9 +13,9 @@ use touchline_transforms::axis_angle_from_rotation;
 
 use super::render::wrist_image;
 use super::{Expert, SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
-use crate::blosc;
-use crate::error::{IngestError, Result};
-use crate::zarr::encode_jxl;
+use touchline_ingest::blosc;
+
+use crate::error::{Result, SimError};
 
 const SLAM_FPS: f64 = 60.0;
 const REPLAY_FPS: f64 = 59.94;
@@ -60,11 +60,11 @@ fn observe(expert: &Expert, rng: &mut StdRng, fps: f64) -> SlamObservation {
 }
 
 fn write_text(path: &Path, text: &str) -> Result<()> {
-    std::fs::write(path, text).map_err(|e| IngestError::io(path, e))
+    std::fs::write(path, text).map_err(|e| SimError::io(path, e))
 }
 
 pub fn write_raw_demo(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
-    std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 2, task, demo);
     let observed = observe(&expert, &mut rng, SLAM_FPS);
@@ -123,8 +123,8 @@ impl ZipOut {
         let options = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
         self.zip
             .start_file(name, options)
-            .map_err(|e| IngestError::format(&self.path, "zip", e))?;
-        self.zip.write_all(bytes).map_err(|e| IngestError::io(&self.path, e))
+            .map_err(|e| SimError::encode(&self.path, "zip", e))?;
+        self.zip.write_all(bytes).map_err(|e| SimError::io(&self.path, e))
     }
 
     fn array(
@@ -148,9 +148,9 @@ fn blosc_meta() -> serde_json::Value {
 /// 24 frames dropped), 59.94 fps, JPEG XL camera frames.
 pub fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -> Result<Written> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     }
-    let file = std::fs::File::create(path).map_err(|e| IngestError::io(path, e))?;
+    let file = std::fs::File::create(path).map_err(|e| SimError::io(path, e))?;
     let mut out = ZipOut {
         path: path.to_owned(),
         zip: zip::ZipWriter::new(file),
@@ -187,7 +187,7 @@ pub fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -
                         CAMERA,
                         [200, 60 + 40 * task as u8, 40],
                     );
-                    images.push(encode_jxl(CAMERA, CAMERA, &frame.rgb)?);
+                    images.push(encode_jxl(path, CAMERA, CAMERA, &frame.rgb)?);
                 }
                 ends.push(pos.len() as i64 / 3);
             }
@@ -251,10 +251,22 @@ pub fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -
     for (k, image) in images.iter().enumerate() {
         out.entry(&format!("data/camera0_rgb/{k}.0.0.0"), image)?;
     }
-    out.zip.finish().map_err(|e| IngestError::format(path, "zip", e))?;
+    out.zip.finish().map_err(|e| SimError::encode(path, "zip", e))?;
     Ok(Written {
         system: CollectionSystem::SlamUmi,
         path: path.to_owned(),
         episodes: ends.len(),
     })
+}
+/// Encodes an RGB image losslessly as JPEG XL, as UMI's replay buffers hold them.
+fn encode_jxl(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>> {
+    use zune_core::bit_depth::BitDepth;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::EncoderOptions;
+    let options = EncoderOptions::new(width as usize, height as usize, ColorSpace::RGB, BitDepth::Eight);
+    let mut out = Vec::new();
+    zune_jpegxl::JxlSimpleEncoder::new(rgb, options)
+        .encode(&mut out)
+        .map_err(|e| SimError::encode(path, "JPEG XL image", format!("{e:?}")))?;
+    Ok(out)
 }

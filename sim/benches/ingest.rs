@@ -2,7 +2,7 @@
 //! and a 10x longer recording. Each measurement runs in a child process so its peak RSS is its
 //! own.
 //!
-//! `cargo bench -p touchline-ingest --bench ingest`
+//! `cargo bench --workspace --bench ingest`
 //!
 //! With `TOUCHLINE_BENCH_LEROBOT=dir[,dir...]` it also ingests LeRobot datasets written by the
 //! real lerobot library (bench/lerobot_tacumi.py) and only those.
@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use touchline_ingest::simulate::{SimulateOptions, Task, simulate};
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_sim::{SimulateOptions, Task, simulate};
 use touchline_store::{CollectionSystem, Store};
 
 fn peak_rss_kib() -> u64 {

@@ -8,6 +8,7 @@
 //!   widths (raw `camera_trajectory.csv` per demo, and UMI replay buffers per task).
 //! - VR teleop: latency, hesitation pauses and longer episodes (ROS 2 bags in MCAP).
 
+mod demo;
 mod lerobot_writer;
 mod mcap_writer;
 mod render;
@@ -21,7 +22,10 @@ use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use touchline_store::CollectionSystem;
 
-use crate::error::{IngestError, Result};
+mod error;
+
+pub use demo::{DemoIngest, DemoOptions, simulate_and_ingest};
+pub use error::{Result, SimError};
 
 /// Tasks of the paper the simulator knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -233,7 +237,7 @@ pub fn expert_for(options: &SimulateOptions, task: Task, demo: usize) -> Expert 
 }
 
 fn create_dir(path: &Path) -> Result<()> {
-    std::fs::create_dir_all(path).map_err(|e| IngestError::io(path, e))
+    std::fs::create_dir_all(path).map_err(|e| SimError::io(path, e))
 }
 
 /// Writes sample recordings of every system under `out`.

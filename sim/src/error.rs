@@ -1,0 +1,82 @@
+//! The one error type of the simulator: every variant names the file it was writing.
+
+use std::path::PathBuf;
+
+/// What went wrong writing a sample recording.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// Creating or writing a file or folder.
+    #[error("{}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    /// Encoding one part of a file (Parquet, JSON, zip, MCAP, JPEG XL).
+    #[error("{}: {what}", path.display())]
+    Encode {
+        path: PathBuf,
+        what: &'static str,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+
+    /// Encoding a video stream.
+    #[error("{}: video stream {stream}", path.display())]
+    Video {
+        path: PathBuf,
+        stream: &'static str,
+        #[source]
+        source: Box<touchline_video::VideoError>,
+    },
+
+    /// The blocking task that wrote the recordings stopped without an answer.
+    #[error("{}: the simulator task stopped", path.display())]
+    Worker {
+        path: PathBuf,
+        #[source]
+        source: tokio::task::JoinError,
+    },
+
+    /// Encoding an image with ingest's encoders.
+    #[error("{}: {what}", path.display())]
+    Image {
+        path: PathBuf,
+        what: &'static str,
+        #[source]
+        source: Box<touchline_ingest::IngestError>,
+    },
+}
+
+/// The simulator's result.
+pub type Result<T, E = SimError> = std::result::Result<T, E>;
+
+impl SimError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        SimError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn encode(
+        path: impl Into<PathBuf>,
+        what: &'static str,
+        source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
+        SimError::Encode {
+            path: path.into(),
+            what,
+            source: source.into(),
+        }
+    }
+
+    pub(crate) fn image(path: impl Into<PathBuf>, what: &'static str, source: touchline_ingest::IngestError) -> Self {
+        SimError::Image {
+            path: path.into(),
+            what,
+            source: Box::new(source),
+        }
+    }
+}

@@ -1,0 +1,128 @@
+//! `touchline demo`: sample recordings of all three systems ingested into a store, then
+//! each stage once (quality, statistics, pairs, verify, the dashboard page), printed.
+
+use std::path::Path;
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use touchline_analytics::{GroupBy, aggregate};
+use touchline_sim::{DemoOptions, SimulateOptions, simulate_and_ingest};
+use touchline_store::{CollectionSystem, Store};
+use touchline_transforms::{
+    DrawOptions, EpisodeFilter, PairSpec, QualityOptions, draw_pairs, quality_metrics, update_dataset_stats,
+};
+
+use crate::Context;
+use crate::ingest_cmd::{Bars, print_reports};
+
+pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyhow::Result<ExitCode> {
+    let recordings = out.join("recordings");
+    let options = DemoOptions {
+        simulate: SimulateOptions {
+            seed,
+            demos_per_task: demos,
+            ..Default::default()
+        },
+        ingest: context.config.ingest.clone(),
+    };
+    eprintln!(
+        "simulating {demos} demos per task for every system into {}, ingesting into {}",
+        recordings.display(),
+        context.store_path.display()
+    );
+    let store = Store::open_or_init_local(&context.store_path).await?;
+    let ingested = simulate_and_ingest(&recordings, &store, &options, &Bars::new(context.json))
+        .await
+        .with_context(|| format!("simulating into {}", recordings.display()))?;
+    let failures: Vec<String> = ingested
+        .failures
+        .iter()
+        .map(|(_, error)| touchline_store::error_line(error))
+        .collect();
+    let quality_run = quality_metrics(&store, &QualityOptions::default()).await?;
+    let quality = aggregate(&quality_run.episodes, &quality_run.trajectories, GroupBy::System)?;
+    let stats = update_dataset_stats(&store).await?.stats;
+    // What a CPM training job would read first: TacUMI contrastive pairs (4 batches of 64).
+    let pair_spec = PairSpec {
+        episodes: EpisodeFilter {
+            systems: vec![CollectionSystem::TacUmi],
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let draw = DrawOptions {
+        limit: Some(4),
+        ..DrawOptions::default()
+    };
+    let pairs = draw_pairs(store.snapshot(None).await?, pair_spec, &draw, None).await?;
+    let info = store.info(None).await?;
+    let verify = store.verify(None).await?;
+    let snapshot = store.snapshot(None).await?;
+    let rows = touchline_viz::rows_from_episodes(&snapshot.episodes().await?);
+    let dashboard = out.join("dashboard.html");
+    std::fs::write(
+        &dashboard,
+        touchline_viz::dashboard_html(store.location(), snapshot.version(), &rows),
+    )
+    .with_context(|| format!("writing {}", dashboard.display()))?;
+    let reports = &ingested.reports;
+    if context.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "recordings": ingested.written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
+                "dashboard": dashboard, "quality": quality, "stats": stats.summaries(),
+                "pairs": pairs,
+            }))?
+        );
+    } else {
+        print_reports(reports);
+        println!();
+        println!(
+            "{:<10} {:>8} {:>8} {:>10} {:>8}",
+            "system", "episodes", "valid", "frames", "minutes"
+        );
+        for system in CollectionSystem::ALL {
+            let of: Vec<_> = reports
+                .iter()
+                .filter(|r| r.system == system)
+                .flat_map(|r| &r.episodes)
+                .collect();
+            println!(
+                "{:<10} {:>8} {:>8} {:>10} {:>8.2}",
+                system.as_str(),
+                of.len(),
+                of.iter().filter(|e| e.valid).count(),
+                of.iter().map(|e| u64::from(e.frames)).sum::<u64>(),
+                of.iter().map(|e| e.duration_s).sum::<f64>() / 60.0
+            );
+        }
+        println!();
+        crate::quality_cmd::print_table(&quality);
+        println!(
+            "statistics of {} episodes stored with the version (touchline stats)",
+            stats.episodes.len()
+        );
+        println!(
+            "contrastive pairs (touchline pairs): {} TacUMI samples per epoch; {} drawn in {:.2} s, {:.0} samples/s, {:.0} MB/s",
+            pairs.epoch_samples, pairs.samples, pairs.seconds, pairs.samples_per_s, pairs.mb_per_s
+        );
+        println!();
+        println!(
+            "store {} at version {}: {} episodes, {} frames; verify {}",
+            info.location,
+            info.version,
+            info.episodes,
+            info.frames,
+            if verify.ok() { "ok" } else { "FAILED" }
+        );
+        for failure in &failures {
+            eprintln!("error: {failure}");
+        }
+    }
+    Ok(if failures.is_empty() && verify.ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}

@@ -1,0 +1,135 @@
+//! The quality stage over a store: per-episode metrics computed where missing (or stored
+//! under an older definition) and committed back into the episodes table as a new version.
+
+use nalgebra::Vector3;
+use touchline_store::{ArmState, CommitOutcome, EpisodeRecord, Store, TableName};
+
+use crate::error::Result;
+use crate::parallel::par_map;
+use crate::quality::{LossEvidence, QualityConfig, dtw_trajectory, episode_quality, has_poses, infer_tracking_loss};
+
+/// Manifest attachment naming the definitions the stored metrics were computed with.
+pub const QUALITY_ATTACHMENT: &str = "quality";
+
+/// Bumped whenever a metric's definition changes (2: SPARC on the frame-to-frame speed; 3: one
+/// analysis rate for every system, SPARC exactly as the reference code, tracking loss inferred
+/// where the source has no flag), so that metrics stored under an older definition are
+/// recomputed instead of mixed with new ones.
+pub const METRICS_VERSION: u64 = 3;
+
+/// What [`quality_metrics`] reads and whether it commits.
+#[derive(Debug, Clone, Default)]
+pub struct QualityOptions {
+    /// The version to read (`None`: the latest, whose missing metrics are committed; an older
+    /// version is only read, its missing metrics computed in memory).
+    pub version: Option<u64>,
+    /// Metric definitions and thresholds.
+    pub config: QualityConfig,
+}
+
+/// The episodes of a version with their metrics.
+#[derive(Debug, Clone)]
+pub struct QualityRun {
+    /// The version the metrics belong to (the new one where they were committed).
+    pub version: u64,
+    /// Every episode, with `quality` set where the episode has end-effector poses.
+    pub episodes: Vec<EpisodeRecord>,
+    /// Each episode's path resampled for DTW (empty for joint-space-only episodes).
+    pub trajectories: Vec<Vec<Vector3<f64>>>,
+    /// Episodes whose metrics were computed now.
+    pub computed: usize,
+}
+
+/// Computes the metrics `options.version` lacks (all of them where they were stored under
+/// another [`METRICS_VERSION`]); for the latest version, commits them as a new version.
+pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<QualityRun> {
+    let snapshot = store.snapshot(options.version).await?;
+    let mut episodes = snapshot.episodes().await?;
+    let stored_definitions = snapshot
+        .manifest()
+        .attachments
+        .get(QUALITY_ATTACHMENT)
+        .and_then(|a| a.get("metrics_version"))
+        .and_then(serde_json::Value::as_u64);
+    if stored_definitions != Some(METRICS_VERSION) {
+        for episode in &mut episodes {
+            episode.quality = None;
+        }
+    }
+    // Poses only (no force fields or joints are decoded).
+    let mut tracks = Vec::with_capacity(episodes.len());
+    for episode in &episodes {
+        tracks.push(snapshot.arm_tracks(&episode.id).await?);
+    }
+    let config = options.config;
+    // The metrics are CPU work on every core: off the async runtime's threads.
+    let (episodes, trajectories, computed) =
+        tokio::task::spawn_blocking(move || compute(episodes, tracks, &config)).await??;
+    let mut version = snapshot.version();
+    if computed > 0 && options.version.is_none() {
+        let mut txn = store.begin().await?;
+        // Metrics of another base would overwrite episodes committed meanwhile: leave them to
+        // the next run.
+        if txn.base_version() == snapshot.version() {
+            txn.replace_table(&TableName::Episodes);
+            txn.write_episodes(&episodes).await?;
+            txn.attach(
+                QUALITY_ATTACHMENT,
+                serde_json::json!({ "metrics_version": METRICS_VERSION }),
+            );
+            if let CommitOutcome::Committed { version: v } =
+                txn.commit(format!("quality metrics for {computed} episodes")).await?
+            {
+                version = v;
+            }
+        }
+    }
+    Ok(QualityRun {
+        version,
+        episodes,
+        trajectories,
+        computed,
+    })
+}
+
+type Computed = (Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>, usize);
+
+/// The metrics missing in `episodes` and every DTW trajectory, on all cores.
+fn compute(
+    mut episodes: Vec<EpisodeRecord>,
+    mut tracks: Vec<Vec<Vec<ArmState>>>,
+    config: &QualityConfig,
+) -> Result<Computed> {
+    for (episode, track) in episodes.iter().zip(&mut tracks) {
+        if LossEvidence::of(episode.system, &episode.source_name) == LossEvidence::Inferred {
+            infer_tracking_loss(track, episode.fps, config);
+        }
+    }
+    let jobs: Vec<(&EpisodeRecord, &Vec<Vec<ArmState>>)> = episodes.iter().zip(&tracks).collect();
+    let results = par_map(&jobs, |&(episode, track)| {
+        // Episodes recorded in joint space only have no end-effector path: their metrics are
+        // not available (null), rather than computed on invented poses.
+        let posed = has_poses(track);
+        let trajectory = if posed {
+            dtw_trajectory(track, config.dtw_points)
+        } else {
+            Vec::new()
+        };
+        let quality = match episode.quality {
+            Some(_) => None,
+            None if !posed => None,
+            None => Some(episode_quality(track, episode.fps, config)),
+        };
+        (trajectory, quality)
+    });
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    let mut computed = 0;
+    for (episode, (trajectory, quality)) in episodes.iter_mut().zip(results) {
+        trajectories.push(trajectory);
+        if let Some(quality) = quality {
+            episode.quality = Some(quality.map_err(|e| e.at(&episode.id, None))?);
+            computed += 1;
+        }
+    }
+    Ok((episodes, trajectories, computed))
+}
