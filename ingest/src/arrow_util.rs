@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use touchline_store::arrow::array::{Array, ArrayRef, AsArray, BinaryArray, RecordBatch, StringArray, StructArray};
+use touchline_store::arrow::array::{Array, ArrayRef, AsArray, RecordBatch};
 use touchline_store::arrow::compute::cast;
 use touchline_store::arrow::datatypes::{DataType, Float64Type, Int64Type};
 
@@ -24,14 +24,19 @@ pub fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a
         path: path.to_owned(),
         what: "column",
         expected: name.to_owned(),
-        available: batch
-            .schema()
-            .fields()
-            .iter()
-            .map(|f| f.name().clone())
-            .collect::<Vec<_>>()
-            .join(", "),
+        available: column_names(batch),
     })
+}
+
+/// The batch's column names, for errors that say what is there.
+pub fn column_names(batch: &RecordBatch) -> String {
+    batch
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.name().clone())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Any integer column as i64.
@@ -65,8 +70,7 @@ pub fn string_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<St
     let cast =
         cast(array, &DataType::Utf8).map_err(|e| IngestError::field(path, name, "a string column", e.to_string()))?;
     let strings = cast
-        .as_any()
-        .downcast_ref::<StringArray>()
+        .as_string_opt::<i32>()
         .ok_or_else(|| IngestError::field(path, name, "a string column", "other"))?;
     Ok(strings.iter().map(|s| s.unwrap_or_default().to_owned()).collect())
 }
@@ -93,11 +97,14 @@ pub fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec
 /// All numbers of row `row` of a (possibly nested) list column, flattened in row-major order.
 pub fn flat_row(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<f64>> {
     let bad = |got: String| IngestError::field(path, name, "a (nested) list of numbers", got);
+    if row >= array.len() {
+        return Err(bad(format!("{} rows, no row {row}", array.len())));
+    }
     let child: ArrayRef = match array.data_type() {
         DataType::List(_) => array.as_list::<i32>().value(row),
         DataType::LargeList(_) => array.as_list::<i64>().value(row),
         DataType::FixedSizeList(_, _) => array.as_fixed_size_list().value(row),
-        dt if dt.is_numeric() => return Ok(vec![f64_values(path, name, &array.slice(row, 1))?[0]]),
+        dt if dt.is_numeric() => return f64_values(path, name, &array.slice(row, 1)),
         other => return Err(bad(other.to_string())),
     };
     let mut out = Vec::new();
@@ -124,16 +131,13 @@ fn flatten_all(path: &Path, name: &str, array: &ArrayRef, out: &mut Vec<f64>) ->
 /// The encoded bytes of row `row` of a LeRobot `image` column (`struct<bytes, path>`).
 pub fn image_bytes(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<u8>> {
     let bad = |got: &str| IngestError::field(path, name, "struct<bytes: binary, path: string> with bytes set", got);
-    let fields = array
-        .as_any()
-        .downcast_ref::<StructArray>()
-        .ok_or_else(|| bad("not a struct"))?;
+    let fields = array.as_struct_opt().ok_or_else(|| bad("not a struct"))?;
     let bytes = fields.column_by_name("bytes").ok_or_else(|| bad("no `bytes` field"))?;
     let bytes = cast(bytes, &DataType::Binary).map_err(|e| bad(&e.to_string()))?;
-    let binary = bytes
-        .as_any()
-        .downcast_ref::<BinaryArray>()
-        .ok_or_else(|| bad("bytes is not binary"))?;
+    let binary = bytes.as_binary_opt::<i32>().ok_or_else(|| bad("bytes is not binary"))?;
+    if row >= binary.len() {
+        return Err(bad(&format!("{} rows, no row {row}", binary.len())));
+    }
     if binary.is_null(row) {
         return Err(bad(&format!("null bytes at row {row}")));
     }

@@ -16,7 +16,7 @@ use touchline_transforms::{Rig, check_monotonic, rotation_from_rot6d};
 use touchline_video::{DecodeOptions, Resizer, VideoFile};
 
 use crate::arrow_util::{
-    column, f64_values, flat_row, i64_values, image_bytes, read_parquet, string_lists, string_values,
+    column, column_names, f64_values, flat_row, i64_values, image_bytes, read_parquet, string_lists, string_values,
 };
 use crate::config::{IngestConfig, StateFrame};
 use crate::error::{IngestError, Result};
@@ -297,13 +297,7 @@ fn read_tasks(root: &Path, version: Version) -> Result<BTreeMap<i64, String>> {
                         path,
                         what: "task text column",
                         expected: "task or __index_level_0__".into(),
-                        available: batch
-                            .schema()
-                            .fields()
-                            .iter()
-                            .map(|f| f.name().clone())
-                            .collect::<Vec<_>>()
-                            .join(", "),
+                        available: column_names(&batch),
                     });
                 };
                 for (i, t) in index.into_iter().zip(string_values(&path, "task", text_column)?) {

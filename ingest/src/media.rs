@@ -123,36 +123,6 @@ pub fn training_copy(path: &Path, what: &str, frame: &DecodedFrame, side: u32) -
     Ok(RgbImage::new(side, side, resized)?)
 }
 
-/// Encodes an RGB frame as PNG (simulator, fixtures).
-pub fn encode_png(frame: &DecodedFrame) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    let encoder = image::codecs::png::PngEncoder::new(&mut out);
-    image::ImageEncoder::write_image(
-        encoder,
-        &frame.rgb,
-        frame.width,
-        frame.height,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| image_error(Path::new("<memory>"), "png", e))?;
-    Ok(out)
-}
-
-/// Encodes an RGB frame as JPEG (simulator).
-pub fn encode_jpeg(frame: &DecodedFrame, quality: u8) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
-    image::ImageEncoder::write_image(
-        encoder,
-        &frame.rgb,
-        frame.width,
-        frame.height,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| image_error(Path::new("<memory>"), "jpeg", e))?;
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -162,14 +132,27 @@ mod tests {
         DecodedFrame { width, height, rgb }
     }
 
+    fn encode(f: &DecodedFrame, format: image::ImageFormat) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image::RgbImage::from_raw(f.width, f.height, f.rgb.clone())
+            .unwrap()
+            .write_to(&mut out, format)
+            .unwrap();
+        out.into_inner()
+    }
+
     #[test]
     fn png_round_trips_and_jpeg_decodes() {
         let f = frame(5, 3);
-        let (encoding, back) = decode_encoded(Path::new("x"), "wrist", &encode_png(&f).unwrap()).unwrap();
+        let (encoding, back) = decode_encoded(Path::new("x"), "wrist", &encode(&f, image::ImageFormat::Png)).unwrap();
         assert_eq!(encoding, "png");
         assert_eq!(back, f);
-        let (encoding, jpeg) =
-            decode_encoded(Path::new("x"), "wrist", &encode_jpeg(&frame(16, 16), 90).unwrap()).unwrap();
+        let (encoding, jpeg) = decode_encoded(
+            Path::new("x"),
+            "wrist",
+            &encode(&frame(16, 16), image::ImageFormat::Jpeg),
+        )
+        .unwrap();
         assert_eq!((encoding, jpeg.width, jpeg.height), ("jpeg", 16, 16));
         let err = decode_encoded(Path::new("cam.mcap"), "/wrist", b"garbage")
             .unwrap_err()

@@ -277,8 +277,8 @@ fn truthy(text: &str) -> bool {
     matches!(text.trim().to_ascii_lowercase().as_str(), "true" | "1" | "yes")
 }
 
-/// Parses camera_trajectory.csv (sans-IO: text in, samples out). Lost rows are kept, unmeasured.
-pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSample>> {
+/// A CSV reader over `text` (fields trimmed) and its header row.
+fn csv_reader<'a>(path: &Path, text: &'a str) -> Result<(csv::Reader<&'a [u8]>, csv::StringRecord)> {
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_reader(text.as_bytes());
@@ -286,6 +286,12 @@ pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSa
         .headers()
         .map_err(|e| IngestError::codec(path, "csv header", e))?
         .clone();
+    Ok((reader, headers))
+}
+
+/// Parses camera_trajectory.csv (sans-IO: text in, samples out). Lost rows are kept, unmeasured.
+pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSample>> {
+    let (mut reader, headers) = csv_reader(path, text)?;
     let column = |name: &str| {
         headers
             .iter()
@@ -349,13 +355,7 @@ pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSa
 }
 
 fn parse_widths(path: &Path, text: &str) -> Result<(Vec<f64>, Vec<f64>)> {
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_reader(text.as_bytes());
-    let headers = reader
-        .headers()
-        .map_err(|e| IngestError::codec(path, "csv header", e))?
-        .clone();
+    let (mut reader, headers) = csv_reader(path, text)?;
     let find = |n: &str| headers.iter().position(|h| h == n);
     let (Some(t), Some(w)) = (find("timestamp"), find("width")) else {
         return Err(IngestError::Missing {

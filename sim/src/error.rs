@@ -38,15 +38,6 @@ pub enum SimError {
         #[source]
         source: tokio::task::JoinError,
     },
-
-    /// Encoding an image with ingest's encoders.
-    #[error("{}: {what}", path.display())]
-    Image {
-        path: PathBuf,
-        what: &'static str,
-        #[source]
-        source: Box<touchline_ingest::IngestError>,
-    },
 }
 
 /// The simulator's result.
@@ -69,14 +60,6 @@ impl SimError {
             path: path.into(),
             what,
             source: source.into(),
-        }
-    }
-
-    pub(crate) fn image(path: impl Into<PathBuf>, what: &'static str, source: touchline_ingest::IngestError) -> Self {
-        SimError::Image {
-            path: path.into(),
-            what,
-            source: Box::new(source),
         }
     }
 }

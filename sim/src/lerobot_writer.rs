@@ -14,10 +14,9 @@ use touchline_store::arrow::buffer::OffsetBuffer;
 use touchline_store::arrow::datatypes::{DataType, Field, Fields};
 use touchline_transforms::{Rot6dConvention, rot6d_from_rotation};
 
-use super::render::{force_field, tactile_image, wrist_image};
+use super::render::{encode_png, force_field, tactile_image, wrist_image};
 use super::{SimulateOptions, Written, expert_for, gaussian, rng_for};
 use touchline_ingest::XENSE_FLARE_FULL_OPENING_M;
-use touchline_ingest::media::encode_png;
 
 use crate::error::{Result, SimError};
 
@@ -157,10 +156,7 @@ pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> 
                 task_index.push(t_index);
                 for (s, mirror) in [(0usize, 1.0), (1, -1.0)] {
                     forces[s].extend(force_field(&state, mirror));
-                    tactile[s].push(
-                        encode_png(&tactile_image(&state, TACTILE.1, TACTILE.0, mirror))
-                            .map_err(|e| SimError::image(root, "tactile PNG", e))?,
-                    );
+                    tactile[s].push(encode_png(root, &tactile_image(&state, TACTILE.1, TACTILE.0, mirror))?);
                 }
                 video.push(wrist_image(&state, WRIST.1, WRIST.0, [200, 60 + 40 * task.index() as u8, 40]).rgb);
             }

@@ -8,9 +8,8 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use touchline_store::CollectionSystem;
 
-use super::render::wrist_image;
+use super::render::{encode_jpeg, wrist_image};
 use super::{SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
-use touchline_ingest::media::encode_jpeg;
 
 use crate::error::{Result, SimError};
 
@@ -219,7 +218,7 @@ pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize)
                 cdr.header(t_ns, "wrist_camera");
                 cdr.string("jpeg");
                 let frame = wrist_image(&state, 128, 96, [200, 60 + 40 * task as u8, 40]);
-                cdr.bytes(&encode_jpeg(&frame, 85).map_err(|e| SimError::image(&path, "wrist JPEG", e))?);
+                cdr.bytes(&encode_jpeg(&path, &frame, 85)?);
                 image_channel
             }
         };

@@ -4,7 +4,11 @@
 use touchline_store::{FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS};
 
 use super::ExpertState;
+use std::path::Path;
+
 use touchline_ingest::media::DecodedFrame;
+
+use crate::error::{Result, SimError};
 
 /// The wrist camera: a table gradient, the target as a disk whose place and size follow the
 /// end effector, and the two fingers at the bottom whose gap follows the gripper.
@@ -77,4 +81,30 @@ pub fn force_field(state: &ExpertState, mirror: f64) -> Vec<f32> {
         }
     }
     out
+}
+
+/// Encodes `frame` with `encoder` (PNG, JPEG), as the recorders write their images.
+fn encode(path: &Path, what: &'static str, frame: &DecodedFrame, encoder: impl image::ImageEncoder) -> Result<()> {
+    encoder
+        .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+        .map_err(|e| SimError::encode(path, what, e))
+}
+
+/// `frame` as PNG (the TacUMI tactile images).
+pub(crate) fn encode_png(path: &Path, frame: &DecodedFrame) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    encode(path, "PNG image", frame, image::codecs::png::PngEncoder::new(&mut out))?;
+    Ok(out)
+}
+
+/// `frame` as JPEG of `quality` (the VR teleop wrist camera's CompressedImage).
+pub(crate) fn encode_jpeg(path: &Path, frame: &DecodedFrame, quality: u8) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    encode(
+        path,
+        "JPEG image",
+        frame,
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality),
+    )?;
+    Ok(out)
 }

@@ -3,19 +3,20 @@
 //! Constructors check their input (finite values, unit quaternions, image sizes), so a record
 //! that exists is one the store can hold.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, ListArray, RecordBatch,
-    StringArray, UInt8Array, UInt32Array,
+    Array, ArrayRef, ArrowPrimitiveType, AsArray, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array,
+    Float64Array, ListArray, PrimitiveArray, RecordBatch, StringArray, UInt8Array, UInt32Array,
 };
 use arrow::buffer::{NullBuffer, OffsetBuffer};
-use arrow::datatypes::{DataType, FieldRef, SchemaRef};
+use arrow::datatypes::{Field, FieldRef, Float32Type, Float64Type, Schema, SchemaRef, UInt8Type, UInt32Type};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::error::{Result, StoreError};
 use crate::ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TrackingState};
-use crate::schema::{FORCE_FIELD_LEN, episodes_schema, frames_schema, media_schema};
+use crate::schema::FORCE_FIELD_LEN;
 
 /// How far from 1 a quaternion's norm may be before it is rejected rather than normalised.
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
@@ -254,54 +255,61 @@ pub struct MediaRecord {
 // ---------------------------------------------------------------------------------------------
 // Arrow conversion helpers.
 
-fn item_field(schema: &SchemaRef, column: &str) -> Result<FieldRef> {
-    let field = schema
-        .field_with_name(column)
-        .map_err(|e| StoreError::arrow(format!("schema column {column}"), e))?;
-    match field.data_type() {
-        DataType::List(item) | DataType::FixedSizeList(item, _) => Ok(item.clone()),
-        other => Err(StoreError::BadColumn {
-            table: "schema".into(),
-            column: column.into(),
-            expected: format!("a list type, found {other}"),
-        }),
+/// A table's columns, each field beside its array: the table's schema is the fields of its
+/// columns built from no rows, so schema and arrays cannot disagree on order, type or
+/// nullability.
+#[derive(Default)]
+pub(crate) struct TableColumns(Vec<(Field, ArrayRef)>);
+
+impl TableColumns {
+    fn push(&mut self, name: &str, nullable: bool, array: ArrayRef) {
+        self.0
+            .push((Field::new(name, array.data_type().clone(), nullable), array));
+    }
+
+    pub(crate) fn schema(&self) -> SchemaRef {
+        Arc::new(Schema::new(
+            self.0.iter().map(|(field, _)| field.clone()).collect::<Vec<_>>(),
+        ))
+    }
+
+    fn into_batch(self) -> Result<RecordBatch> {
+        let schema = self.schema();
+        let arrays = self.0.into_iter().map(|(_, array)| array).collect();
+        RecordBatch::try_new(schema, arrays).map_err(|e| StoreError::arrow("building record batch", e))
     }
 }
 
-fn offsets(lengths: impl IntoIterator<Item = usize>) -> OffsetBuffer<i32> {
-    OffsetBuffer::from_lengths(lengths)
+fn item(values: &ArrayRef) -> FieldRef {
+    Arc::new(Field::new("item", values.data_type().clone(), false))
 }
 
-fn list(
-    item: FieldRef,
-    lengths: impl IntoIterator<Item = usize>,
-    values: ArrayRef,
-    nulls: Option<NullBuffer>,
-) -> Result<ArrayRef> {
-    ListArray::try_new(item, offsets(lengths), values, nulls)
+/// A list column with `lengths[row]` items per row.
+fn list(lengths: impl IntoIterator<Item = usize>, values: ArrayRef, nulls: Option<NullBuffer>) -> Result<ArrayRef> {
+    ListArray::try_new(item(&values), OffsetBuffer::from_lengths(lengths), values, nulls)
         .map(|a| Arc::new(a) as ArrayRef)
         .map_err(|e| StoreError::arrow("building list column", e))
 }
 
-fn fixed(item: FieldRef, size: i32, values: ArrayRef) -> Result<ArrayRef> {
-    FixedSizeListArray::try_new(item, size, values, None)
+fn fixed(size: usize, values: ArrayRef) -> Result<ArrayRef> {
+    let size = i32::try_from(size).map_err(|_| StoreError::invalid("list size", "< 2^31", size.to_string()))?;
+    FixedSizeListArray::try_new(item(&values), size, values, None)
         .map(|a| Arc::new(a) as ArrayRef)
         .map_err(|e| StoreError::arrow("building fixed-size list column", e))
 }
 
-fn utf8_lists(schema: &SchemaRef, column: &str, rows: impl Iterator<Item = Vec<String>>) -> Result<ArrayRef> {
+fn utf8_lists(rows: impl Iterator<Item = Vec<String>>) -> Result<ArrayRef> {
     let rows: Vec<Vec<String>> = rows.collect();
     let values = StringArray::from(rows.iter().flatten().map(String::as_str).collect::<Vec<_>>());
-    list(
-        item_field(schema, column)?,
-        rows.iter().map(Vec::len),
-        Arc::new(values),
-        None,
-    )
+    list(rows.iter().map(Vec::len), Arc::new(values), None)
 }
 
-fn batch(schema: SchemaRef, columns: Vec<ArrayRef>) -> Result<RecordBatch> {
-    RecordBatch::try_new(schema, columns).map_err(|e| StoreError::arrow("building record batch", e))
+/// The rows `row` of `list` covers in its values.
+fn span(list: &ListArray, row: usize) -> Option<Range<usize>> {
+    let offsets = list.value_offsets();
+    let start = usize::try_from(*offsets.get(row)?).ok()?;
+    let end = usize::try_from(*offsets.get(row + 1)?).ok()?;
+    (start <= end).then_some(start..end)
 }
 
 /// Typed access to a record batch's columns with errors that name table and column.
@@ -311,13 +319,6 @@ struct Columns<'a> {
 }
 
 impl<'a> Columns<'a> {
-    fn get<T: Array + 'static>(&self, name: &str, expected: &str) -> Result<&'a T> {
-        self.batch
-            .column_by_name(name)
-            .and_then(|c| c.as_any().downcast_ref::<T>())
-            .ok_or_else(|| self.bad(name, expected))
-    }
-
     fn bad(&self, name: &str, expected: &str) -> StoreError {
         StoreError::BadColumn {
             table: self.table.into(),
@@ -326,33 +327,75 @@ impl<'a> Columns<'a> {
         }
     }
 
-    fn list_values<T: Array + 'static>(&self, list: &'a ListArray, name: &str, expected: &str) -> Result<&'a T> {
-        list.values()
-            .as_any()
-            .downcast_ref::<T>()
+    fn typed<T: ?Sized>(
+        &self,
+        name: &str,
+        expected: &str,
+        cast: impl Fn(&'a dyn Array) -> Option<&'a T>,
+    ) -> Result<&'a T> {
+        self.batch
+            .column_by_name(name)
+            .and_then(|c| cast(c.as_ref()))
             .ok_or_else(|| self.bad(name, expected))
     }
 
-    fn fixed_values<T: Array + 'static>(
+    fn strings(&self, name: &str) -> Result<&'a StringArray> {
+        self.typed(name, "utf8", |c| c.as_string_opt::<i32>())
+    }
+
+    fn primitive<T: ArrowPrimitiveType>(&self, name: &str, expected: &str) -> Result<&'a PrimitiveArray<T>> {
+        self.typed(name, expected, |c| c.as_primitive_opt::<T>())
+    }
+
+    fn booleans(&self, name: &str) -> Result<&'a BooleanArray> {
+        self.typed(name, "bool", |c| c.as_boolean_opt())
+    }
+
+    fn binary(&self, name: &str) -> Result<&'a BinaryArray> {
+        self.typed(name, "binary", |c| c.as_binary_opt::<i32>())
+    }
+
+    /// A `list<T>` column and its values.
+    fn list_of<T: ArrowPrimitiveType>(&self, name: &str, expected: &str) -> Result<(&'a ListArray, &'a [T::Native])> {
+        let list = self.typed(name, expected, |c| c.as_list_opt::<i32>())?;
+        let values = list
+            .values()
+            .as_primitive_opt::<T>()
+            .ok_or_else(|| self.bad(name, expected))?;
+        Ok((list, values.values()))
+    }
+
+    /// A `list<T[n]>` column and its flat values.
+    fn list_of_fixed<T: ArrowPrimitiveType>(
         &self,
-        list: &'a FixedSizeListArray,
         name: &str,
         expected: &str,
-    ) -> Result<&'a T> {
-        list.values()
-            .as_any()
-            .downcast_ref::<T>()
-            .ok_or_else(|| self.bad(name, expected))
+    ) -> Result<(&'a ListArray, &'a [T::Native])> {
+        let list = self.typed(name, expected, |c| c.as_list_opt::<i32>())?;
+        let values = list
+            .values()
+            .as_fixed_size_list_opt()
+            .and_then(|fixed| fixed.values().as_primitive_opt::<T>())
+            .ok_or_else(|| self.bad(name, expected))?;
+        Ok((list, values.values()))
+    }
+
+    /// The rows `row` of a list column covers, checked against its values.
+    fn span(&self, list: &ListArray, name: &str, row: usize) -> Result<Range<usize>> {
+        span(list, row).ok_or_else(|| self.bad(name, "list offsets within the values"))
     }
 
     fn strings_at(&self, name: &str, row: usize) -> Result<Vec<String>> {
-        let lists = self.get::<ListArray>(name, "list<utf8>")?;
-        let values = lists.value(row);
-        let strings = values
-            .as_any()
-            .downcast_ref::<StringArray>()
+        let lists = self.typed(name, "list<utf8>", |c| c.as_list_opt::<i32>())?;
+        let strings = lists
+            .values()
+            .as_string_opt::<i32>()
             .ok_or_else(|| self.bad(name, "list<utf8>"))?;
-        Ok(strings.iter().map(|s| s.unwrap_or_default().to_owned()).collect())
+        let range = self.span(lists, name, row)?;
+        if range.end > strings.len() {
+            return Err(self.bad(name, "list offsets within the values"));
+        }
+        Ok(range.map(|k| strings.value(k).to_owned()).collect())
     }
 }
 
@@ -360,59 +403,102 @@ fn opt_string(array: &StringArray, row: usize) -> Option<String> {
     array.is_valid(row).then(|| array.value(row).to_owned())
 }
 
+/// `values[range]` as an array of `N`, or a column error.
+fn chunk<const N: usize, T: Copy>(values: &[T], at: usize, bad: impl Fn() -> StoreError) -> Result<[T; N]> {
+    values
+        .get(at * N..(at + 1) * N)
+        .and_then(|v| <[T; N]>::try_from(v).ok())
+        .ok_or_else(bad)
+}
+
 // ---------------------------------------------------------------------------------------------
 // episodes
 
-/// Converts episode rows into a batch of the `episodes` schema.
-pub fn episodes_to_batch(rows: &[EpisodeRecord]) -> Result<RecordBatch> {
-    let schema = episodes_schema();
-    let columns: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.id.as_str()))),
-        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.system.as_str()))),
-        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.task.as_str()))),
-        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.operator.as_deref()))),
-        Arc::new(StringArray::from_iter_values(
-            rows.iter().map(|r| r.source_sha256.as_str()),
-        )),
-        Arc::new(StringArray::from_iter_values(
-            rows.iter().map(|r| r.source_name.as_str()),
-        )),
+/// The columns of `episodes` holding `rows`.
+pub(crate) fn episodes_columns(rows: &[EpisodeRecord]) -> Result<TableColumns> {
+    let mut c = TableColumns::default();
+    let utf8 =
+        |f: fn(&EpisodeRecord) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(rows.iter().map(f))) };
+    let utf8_opt =
+        |f: fn(&EpisodeRecord) -> Option<&str>| -> ArrayRef { Arc::new(StringArray::from_iter(rows.iter().map(f))) };
+    c.push("episode_id", false, utf8(|r| r.id.as_str()));
+    c.push("system", false, utf8(|r| r.system.as_str()));
+    c.push("task", false, utf8(|r| r.task.as_str()));
+    c.push("operator", true, utf8_opt(|r| r.operator.as_deref()));
+    c.push("source_sha256", false, utf8(|r| r.source_sha256.as_str()));
+    c.push("source_name", false, utf8(|r| r.source_name.as_str()));
+    c.push(
+        "fps",
+        false,
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.fps))),
+    );
+    c.push(
+        "frame_count",
+        false,
         Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.frame_count))),
+    );
+    c.push(
+        "duration_s",
+        false,
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.duration_s))),
+    );
+    c.push(
+        "arms",
+        false,
         Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.arms))),
+    );
+    c.push(
+        "valid",
+        false,
         Arc::new(BooleanArray::from_iter(rows.iter().map(|r| Some(r.valid)))),
-        Arc::new(StringArray::from_iter(rows.iter().map(|r| r.invalid_reason.as_deref()))),
+    );
+    c.push("invalid_reason", true, utf8_opt(|r| r.invalid_reason.as_deref()));
+    c.push(
+        "success",
+        true,
         Arc::new(BooleanArray::from_iter(rows.iter().map(|r| r.success))),
-        utf8_lists(&schema, "joint_names", rows.iter().map(|r| r.joint_names.clone()))?,
-        utf8_lists(&schema, "force_sensors", rows.iter().map(|r| r.force_sensors.clone()))?,
+    );
+    c.push(
+        "joint_names",
+        false,
+        utf8_lists(rows.iter().map(|r| r.joint_names.clone()))?,
+    );
+    c.push(
+        "force_sensors",
+        false,
+        utf8_lists(rows.iter().map(|r| r.force_sensors.clone()))?,
+    );
+    c.push(
+        "media_streams",
+        false,
         utf8_lists(
-            &schema,
-            "media_streams",
             rows.iter()
                 .map(|r| r.media_streams.iter().map(|s| s.as_str().to_owned()).collect()),
         )?,
-    ];
-    let mut columns = columns;
+    );
+    // Trajectory-quality metrics (docs/METRICS.md); null until `touchline quality` ran.
     let q = |f: fn(&EpisodeQuality) -> f64| -> ArrayRef {
         Arc::new(Float64Array::from_iter(rows.iter().map(|r| r.quality.as_ref().map(f))))
     };
     let n = |f: fn(&EpisodeQuality) -> u32| -> ArrayRef {
         Arc::new(UInt32Array::from_iter(rows.iter().map(|r| r.quality.as_ref().map(f))))
     };
-    columns.extend([
-        q(|m| m.lost_fraction),
-        q(|m| m.interpolated_fraction),
-        q(|m| m.longest_gap_s),
-        n(|m| m.speed_outliers),
-        n(|m| m.hampel_outliers),
-        q(|m| m.jerk_rms),
-        q(|m| m.sparc),
-        q(|m| m.idle_fraction),
-        q(|m| m.gripper_noise_mm),
-        q(|m| m.path_length_m),
-    ]);
-    batch(schema, columns)
+    c.push("lost_fraction", true, q(|m| m.lost_fraction));
+    c.push("interpolated_fraction", true, q(|m| m.interpolated_fraction));
+    c.push("longest_gap_s", true, q(|m| m.longest_gap_s));
+    c.push("speed_outliers", true, n(|m| m.speed_outliers));
+    c.push("hampel_outliers", true, n(|m| m.hampel_outliers));
+    c.push("jerk_rms", true, q(|m| m.jerk_rms));
+    c.push("sparc", true, q(|m| m.sparc));
+    c.push("idle_fraction", true, q(|m| m.idle_fraction));
+    c.push("gripper_noise_mm", true, q(|m| m.gripper_noise_mm));
+    c.push("path_length_m", true, q(|m| m.path_length_m));
+    Ok(c)
+}
+
+/// Converts episode rows into a batch of the `episodes` schema.
+pub fn episodes_to_batch(rows: &[EpisodeRecord]) -> Result<RecordBatch> {
+    episodes_columns(rows)?.into_batch()
 }
 
 /// Parses a batch of the `episodes` schema into rows.
@@ -421,20 +507,20 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
         table: "episodes",
         batch,
     };
-    let id = c.get::<StringArray>("episode_id", "utf8")?;
-    let system = c.get::<StringArray>("system", "utf8")?;
-    let task = c.get::<StringArray>("task", "utf8")?;
-    let operator = c.get::<StringArray>("operator", "utf8")?;
-    let sha = c.get::<StringArray>("source_sha256", "utf8")?;
-    let source_name = c.get::<StringArray>("source_name", "utf8")?;
-    let fps = c.get::<Float64Array>("fps", "float64")?;
-    let frame_count = c.get::<UInt32Array>("frame_count", "uint32")?;
-    let duration = c.get::<Float64Array>("duration_s", "float64")?;
-    let arms = c.get::<UInt8Array>("arms", "uint8")?;
-    let valid = c.get::<BooleanArray>("valid", "bool")?;
-    let invalid_reason = c.get::<StringArray>("invalid_reason", "utf8")?;
-    let success = c.get::<BooleanArray>("success", "bool")?;
-    let float = |name: &str| c.get::<Float64Array>(name, "float64");
+    let id = c.strings("episode_id")?;
+    let system = c.strings("system")?;
+    let task = c.strings("task")?;
+    let operator = c.strings("operator")?;
+    let sha = c.strings("source_sha256")?;
+    let source_name = c.strings("source_name")?;
+    let fps = c.primitive::<Float64Type>("fps", "float64")?;
+    let frame_count = c.primitive::<UInt32Type>("frame_count", "uint32")?;
+    let duration = c.primitive::<Float64Type>("duration_s", "float64")?;
+    let arms = c.primitive::<UInt8Type>("arms", "uint8")?;
+    let valid = c.booleans("valid")?;
+    let invalid_reason = c.strings("invalid_reason")?;
+    let success = c.booleans("success")?;
+    let float = |name: &str| c.primitive::<Float64Type>(name, "float64");
     let (lost, interpolated, gap) = (
         float("lost_fraction")?,
         float("interpolated_fraction")?,
@@ -442,8 +528,8 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
     );
     let (jerk, sparc, idle) = (float("jerk_rms")?, float("sparc")?, float("idle_fraction")?);
     let (gripper_noise, path_length) = (float("gripper_noise_mm")?, float("path_length_m")?);
-    let speed_outliers = c.get::<UInt32Array>("speed_outliers", "uint32")?;
-    let hampel_outliers = c.get::<UInt32Array>("hampel_outliers", "uint32")?;
+    let speed_outliers = c.primitive::<UInt32Type>("speed_outliers", "uint32")?;
+    let hampel_outliers = c.primitive::<UInt32Type>("hampel_outliers", "uint32")?;
     (0..batch.num_rows())
         .map(|row| {
             Ok(EpisodeRecord {
@@ -487,15 +573,8 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
 // ---------------------------------------------------------------------------------------------
 // frames
 
-/// Converts frame rows into a batch of the `frames` schema.
-pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
-    let schema = frames_schema();
-    let position_item = item_field(&schema, "position")?;
-    let orientation_item = item_field(&schema, "orientation_xyzw")?;
-    let force_item = item_field(&schema, "force_fields")?;
-    let wrench_item = item_field(&schema, "wrench")?;
-    let wrenches = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.wrench.iter().flatten().copied()));
-    let arm_counts = || rows.iter().map(|r| r.arms.len());
+/// The columns of `frames` holding `rows`; per-arm values are lists with one entry per arm.
+pub(crate) fn frames_columns(rows: &[FrameRecord]) -> Result<TableColumns> {
     // Arms recorded in joint space only have empty pose lists; a frame has poses for all of
     // its arms or for none.
     if let Some(row) = rows.iter().find(|r| {
@@ -515,7 +594,7 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
         rows.iter()
             .map(|r| r.arms.iter().filter(|a| a.base_from_ee.is_some()).count())
     };
-
+    let arm_counts = || rows.iter().map(|r| r.arms.len());
     let positions = Float64Array::from_iter_values(
         rows.iter()
             .flat_map(|r| r.arms.iter().filter_map(ArmState::position).flatten()),
@@ -532,61 +611,66 @@ pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
         rows.iter()
             .flat_map(|r| r.force_fields.iter().flat_map(|f| f.values().iter().copied())),
     );
+    let wrenches = Float32Array::from_iter_values(rows.iter().flat_map(|r| r.wrench.iter().flatten().copied()));
 
-    let fixed_item = |list_item: &FieldRef| -> Result<FieldRef> {
-        match list_item.data_type() {
-            DataType::FixedSizeList(inner, _) => Ok(inner.clone()),
-            other => Err(StoreError::BadColumn {
-                table: "frames".into(),
-                column: list_item.name().clone(),
-                expected: format!("fixed-size list, schema has {other}"),
-            }),
-        }
-    };
-
-    let columns: Vec<ArrayRef> = vec![
+    let mut c = TableColumns::default();
+    c.push(
+        "episode_id",
+        false,
         Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.episode.as_str()))),
+    );
+    c.push(
+        "frame_index",
+        false,
         Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.index.0))),
+    );
+    c.push(
+        "timestamp_s",
+        false,
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.timestamp_s))),
+    );
+    c.push(
+        "position",
+        false,
+        list(pose_counts(), fixed(3, Arc::new(positions))?, None)?,
+    );
+    c.push(
+        "orientation_xyzw",
+        false,
+        list(pose_counts(), fixed(4, Arc::new(quaternions))?, None)?,
+    );
+    c.push("gripper_width", false, list(arm_counts(), Arc::new(grippers), None)?);
+    c.push("tracking", false, list(arm_counts(), Arc::new(tracking), None)?);
+    c.push(
+        "joint_positions",
+        true,
         list(
-            position_item.clone(),
-            pose_counts(),
-            fixed(fixed_item(&position_item)?, 3, Arc::new(positions))?,
-            None,
-        )?,
-        list(
-            orientation_item.clone(),
-            pose_counts(),
-            fixed(fixed_item(&orientation_item)?, 4, Arc::new(quaternions))?,
-            None,
-        )?,
-        list(
-            item_field(&schema, "gripper_width")?,
-            arm_counts(),
-            Arc::new(grippers),
-            None,
-        )?,
-        list(item_field(&schema, "tracking")?, arm_counts(), Arc::new(tracking), None)?,
-        list(
-            item_field(&schema, "joint_positions")?,
             rows.iter().map(|r| r.joint_positions.as_ref().map_or(0, Vec::len)),
             Arc::new(joints),
             Some(joint_nulls),
         )?,
+    );
+    c.push(
+        "force_fields",
+        false,
         list(
-            force_item.clone(),
             rows.iter().map(|r| r.force_fields.len()),
-            fixed(fixed_item(&force_item)?, FORCE_FIELD_LEN as i32, Arc::new(forces))?,
+            fixed(FORCE_FIELD_LEN, Arc::new(forces))?,
             None,
         )?,
-        list(
-            wrench_item.clone(),
-            rows.iter().map(|r| r.wrench.len()),
-            fixed(fixed_item(&wrench_item)?, 6, Arc::new(wrenches))?,
-            None,
-        )?,
-    ];
-    batch(schema, columns)
+    );
+    // Per arm where recorded (F/T sensor or robot estimate): fx, fy, fz (N), tx, ty, tz (N m).
+    c.push(
+        "wrench",
+        false,
+        list(rows.iter().map(|r| r.wrench.len()), fixed(6, Arc::new(wrenches))?, None)?,
+    );
+    Ok(c)
+}
+
+/// Converts frame rows into a batch of the `frames` schema.
+pub fn frames_to_batch(rows: &[FrameRecord]) -> Result<RecordBatch> {
+    frames_columns(rows)?.into_batch()
 }
 
 /// The columns of `frames` that hold arm states.
@@ -596,59 +680,53 @@ pub const ARM_COLUMNS: [&str; 4] = ["position", "orientation_xyzw", "gripper_wid
 /// just those: one `Vec<ArmState>` per row.
 pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
     let c = Columns { table: "frames", batch };
-    let position = c.get::<ListArray>("position", "list<float64[3]>")?;
-    let position_fixed = c.list_values::<FixedSizeListArray>(position, "position", "list<float64[3]>")?;
-    let position_values = c.fixed_values::<Float64Array>(position_fixed, "position", "list<float64[3]>")?;
-    let orientation = c.get::<ListArray>("orientation_xyzw", "list<float64[4]>")?;
-    let orientation_fixed = c.list_values::<FixedSizeListArray>(orientation, "orientation_xyzw", "list<float64[4]>")?;
-    let orientation_values =
-        c.fixed_values::<Float64Array>(orientation_fixed, "orientation_xyzw", "list<float64[4]>")?;
-    let gripper = c.get::<ListArray>("gripper_width", "list<float32>")?;
-    let gripper_values = c.list_values::<Float32Array>(gripper, "gripper_width", "list<float32>")?;
-    let tracking = c.get::<ListArray>("tracking", "list<uint8>")?;
-    let tracking_values = c.list_values::<UInt8Array>(tracking, "tracking", "list<uint8>")?;
+    let (position, positions) = c.list_of_fixed::<Float64Type>("position", "list<float64[3]>")?;
+    let (orientation, quaternions) = c.list_of_fixed::<Float64Type>("orientation_xyzw", "list<float64[4]>")?;
+    let (gripper, grippers) = c.list_of::<Float32Type>("gripper_width", "list<float32>")?;
+    let (tracking, codes) = c.list_of::<UInt8Type>("tracking", "list<uint8>")?;
     let mut out = Vec::with_capacity(batch.num_rows());
     for row in 0..batch.num_rows() {
-        let arm_range = position.value_offsets()[row] as usize..position.value_offsets()[row + 1] as usize;
-        let orientation_start = orientation.value_offsets()[row] as usize;
-        let gripper_start = gripper.value_offsets()[row] as usize;
-        let tracking_start = tracking.value_offsets()[row] as usize;
-        let arm_count = gripper.value_offsets()[row + 1] as usize - gripper_start;
-        if arm_range.is_empty() && arm_count > 0 {
+        let poses = c.span(position, "position", row)?;
+        let orientations = c.span(orientation, "orientation_xyzw", row)?;
+        let widths = c.span(gripper, "gripper_width", row)?;
+        let states = c.span(tracking, "tracking", row)?;
+        let widths = grippers
+            .get(widths)
+            .ok_or_else(|| c.bad("gripper_width", "list offsets within the values"))?;
+        if poses.is_empty() && !widths.is_empty() {
             // Recorded in joint space only.
-            arms_without_pose(&mut out, gripper_values, gripper_start, arm_count)?;
+            out.push(
+                widths
+                    .iter()
+                    .map(|&w| ArmState::without_pose(w))
+                    .collect::<Result<Vec<_>>>()?,
+            );
             continue;
         }
-        if arm_range.len() != arm_count {
+        if poses.len() != widths.len() || orientations.len() != widths.len() || states.len() != widths.len() {
             return Err(StoreError::BadColumn {
                 table: "frames".into(),
                 column: "position".into(),
                 expected: format!(
-                    "{arm_count} poses (one per gripper_width) or none, row {row} has {}",
-                    arm_range.len()
+                    "{} poses (one per gripper_width) or none, row {row} has {}",
+                    widths.len(),
+                    poses.len()
                 ),
             });
         }
-        let mut arms = Vec::with_capacity(arm_range.len());
-        for (k, arm) in arm_range.enumerate() {
-            let p = arm * 3;
-            let q = (orientation_start + k) * 4;
-            let pos = [
-                position_values.value(p),
-                position_values.value(p + 1),
-                position_values.value(p + 2),
-            ];
-            let quat = [
-                orientation_values.value(q),
-                orientation_values.value(q + 1),
-                orientation_values.value(q + 2),
-                orientation_values.value(q + 3),
-            ];
+        let mut arms = Vec::with_capacity(widths.len());
+        for (k, ((pose, quat), state)) in poses.zip(orientations).zip(states).enumerate() {
+            let pos = chunk::<3, f64>(positions, pose, || c.bad("position", "3 values per pose"))?;
+            let quat = chunk::<4, f64>(quaternions, quat, || c.bad("orientation_xyzw", "4 values per pose"))?;
+            let code = codes
+                .get(state)
+                .ok_or_else(|| c.bad("tracking", "list offsets within the values"))?;
+            let width = widths.get(k).copied().unwrap_or_default();
             arms.push(ArmState::from_parts(
                 pos,
                 quat,
-                gripper_values.value(gripper_start + k),
-                TrackingState::from_code(tracking_values.value(tracking_start + k))?,
+                width,
+                TrackingState::from_code(*code)?,
             )?);
         }
         out.push(arms);
@@ -656,67 +734,49 @@ pub fn arms_from_batch(batch: &RecordBatch) -> Result<Vec<Vec<ArmState>>> {
     Ok(out)
 }
 
-fn arms_without_pose(out: &mut Vec<Vec<ArmState>>, grippers: &Float32Array, start: usize, count: usize) -> Result<()> {
-    let arms = (start..start + count)
-        .map(|i| ArmState::without_pose(grippers.value(i)))
-        .collect::<Result<Vec<_>>>()?;
-    out.push(arms);
-    Ok(())
-}
-
 /// Parses the `joint_positions` column of a `frames` batch, possibly projected to just it.
 pub fn joints_from_batch(batch: &RecordBatch) -> Result<Vec<Option<Vec<f32>>>> {
     let c = Columns { table: "frames", batch };
-    let joints = c.get::<ListArray>("joint_positions", "list<float32>")?;
-    let joint_values = c.list_values::<Float32Array>(joints, "joint_positions", "list<float32>")?;
-    Ok((0..batch.num_rows())
+    let (joints, values) = c.list_of::<Float32Type>("joint_positions", "list<float32>")?;
+    (0..batch.num_rows())
         .map(|row| {
-            joints.is_valid(row).then(|| {
-                let (start, end) = (
-                    joints.value_offsets()[row] as usize,
-                    joints.value_offsets()[row + 1] as usize,
-                );
-                joint_values.values()[start..end].to_vec()
-            })
+            if !joints.is_valid(row) {
+                return Ok(None);
+            }
+            let range = c.span(joints, "joint_positions", row)?;
+            values
+                .get(range)
+                .map(|v| Some(v.to_vec()))
+                .ok_or_else(|| c.bad("joint_positions", "list offsets within the values"))
         })
-        .collect())
+        .collect()
 }
 
 /// Parses a batch of the `frames` schema into rows.
 pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let c = Columns { table: "frames", batch };
-    let episode = c.get::<StringArray>("episode_id", "utf8")?;
-    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
-    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
-    let mut arms = arms_from_batch(batch)?.into_iter();
-    let mut joints = joints_from_batch(batch)?.into_iter();
-    let forces = c.get::<ListArray>("force_fields", "list<float32[2100]>")?;
-    let force_fixed = c.list_values::<FixedSizeListArray>(forces, "force_fields", "list<float32[2100]>")?;
-    let force_values = c.fixed_values::<Float32Array>(force_fixed, "force_fields", "list<float32[2100]>")?;
-    let wrench = c.get::<ListArray>("wrench", "list<float32[6]>")?;
-    let wrench_fixed = c.list_values::<FixedSizeListArray>(wrench, "wrench", "list<float32[6]>")?;
-    let wrench_values = c.fixed_values::<Float32Array>(wrench_fixed, "wrench", "list<float32[6]>")?;
-
+    let episode = c.strings("episode_id")?;
+    let index = c.primitive::<UInt32Type>("frame_index", "uint32")?;
+    let timestamp = c.primitive::<Float64Type>("timestamp_s", "float64")?;
+    let arms = arms_from_batch(batch)?;
+    let joints = joints_from_batch(batch)?;
+    let (forces, force_values) = c.list_of_fixed::<Float32Type>("force_fields", "list<float32[2100]>")?;
+    let (wrench, wrench_values) = c.list_of_fixed::<Float32Type>("wrench", "list<float32[6]>")?;
     let mut out = Vec::with_capacity(batch.num_rows());
-    for row in 0..batch.num_rows() {
-        let arms = arms
-            .next()
-            .ok_or_else(|| StoreError::invalid("frames", "one arm list per row", "fewer"))?;
-        let joint_positions = joints.next().flatten();
-        let (f_start, f_end) = (
-            forces.value_offsets()[row] as usize,
-            forces.value_offsets()[row + 1] as usize,
-        );
-        let force_fields = (f_start..f_end)
-            .map(|f| ForceField::new(force_values.values()[f * FORCE_FIELD_LEN..(f + 1) * FORCE_FIELD_LEN].to_vec()))
+    for (row, (arms, joint_positions)) in arms.into_iter().zip(joints).enumerate() {
+        let force_fields = c
+            .span(forces, "force_fields", row)?
+            .map(|f| {
+                let values = force_values
+                    .get(f * FORCE_FIELD_LEN..(f + 1) * FORCE_FIELD_LEN)
+                    .ok_or_else(|| c.bad("force_fields", "2100 values per field"))?;
+                ForceField::new(values.to_vec())
+            })
             .collect::<Result<Vec<_>>>()?;
-        let (w_start, w_end) = (
-            wrench.value_offsets()[row] as usize,
-            wrench.value_offsets()[row + 1] as usize,
-        );
-        let wrench = (w_start..w_end)
-            .map(|w| std::array::from_fn(|i| wrench_values.value(w * 6 + i)))
-            .collect();
+        let wrench = c
+            .span(wrench, "wrench", row)?
+            .map(|w| chunk::<6, f32>(wrench_values, w, || c.bad("wrench", "6 values per wrench")))
+            .collect::<Result<Vec<_>>>()?;
         out.push(FrameRecord {
             episode: EpisodeId::new(episode.value(row))?,
             index: FrameIndex(index.value(row)),
@@ -733,38 +793,63 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
 // ---------------------------------------------------------------------------------------------
 // media
 
-/// Converts media rows into a batch of the media schema.
-pub fn media_to_batch(rows: &[MediaRecord]) -> Result<RecordBatch> {
-    let columns: Vec<ArrayRef> = vec![
+/// The columns of a `media.<stream>` table holding `rows`.
+pub(crate) fn media_columns(rows: &[MediaRecord]) -> TableColumns {
+    let mut c = TableColumns::default();
+    let u32s = |f: fn(&MediaRecord) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
+    c.push(
+        "episode_id",
+        false,
         Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.episode.as_str()))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.index.0))),
+    );
+    c.push("frame_index", false, u32s(|r| r.index.0));
+    c.push(
+        "timestamp_s",
+        false,
         Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.timestamp_s))),
+    );
+    c.push(
+        "encoding",
+        true,
         Arc::new(StringArray::from_iter(rows.iter().map(|r| r.encoding.as_deref()))),
+    );
+    c.push(
+        "original",
+        true,
         Arc::new(BinaryArray::from_iter(rows.iter().map(|r| r.original.as_deref()))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.source_height))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.source_width))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.image.height))),
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.image.width))),
+    );
+    c.push("source_height", false, u32s(|r| r.source_height));
+    c.push("source_width", false, u32s(|r| r.source_width));
+    c.push("height", false, u32s(|r| r.image.height));
+    c.push("width", false, u32s(|r| r.image.width));
+    c.push(
+        "pixels",
+        false,
         Arc::new(BinaryArray::from_iter_values(
             rows.iter().map(|r| r.image.pixels.as_slice()),
         )),
-    ];
-    batch(media_schema(), columns)
+    );
+    c
+}
+
+/// Converts media rows into a batch of the media schema.
+pub fn media_to_batch(rows: &[MediaRecord]) -> Result<RecordBatch> {
+    media_columns(rows).into_batch()
 }
 
 /// Parses a batch of the media schema into rows.
 pub fn media_from_batch(batch: &RecordBatch) -> Result<Vec<MediaRecord>> {
     let c = Columns { table: "media", batch };
-    let episode = c.get::<StringArray>("episode_id", "utf8")?;
-    let index = c.get::<UInt32Array>("frame_index", "uint32")?;
-    let timestamp = c.get::<Float64Array>("timestamp_s", "float64")?;
-    let encoding = c.get::<StringArray>("encoding", "utf8")?;
-    let original = c.get::<BinaryArray>("original", "binary")?;
-    let source_height = c.get::<UInt32Array>("source_height", "uint32")?;
-    let source_width = c.get::<UInt32Array>("source_width", "uint32")?;
-    let height = c.get::<UInt32Array>("height", "uint32")?;
-    let width = c.get::<UInt32Array>("width", "uint32")?;
-    let pixels = c.get::<BinaryArray>("pixels", "binary")?;
+    let episode = c.strings("episode_id")?;
+    let index = c.primitive::<UInt32Type>("frame_index", "uint32")?;
+    let timestamp = c.primitive::<Float64Type>("timestamp_s", "float64")?;
+    let encoding = c.strings("encoding")?;
+    let original = c.binary("original")?;
+    let source_height = c.primitive::<UInt32Type>("source_height", "uint32")?;
+    let source_width = c.primitive::<UInt32Type>("source_width", "uint32")?;
+    let height = c.primitive::<UInt32Type>("height", "uint32")?;
+    let width = c.primitive::<UInt32Type>("width", "uint32")?;
+    let pixels = c.binary("pixels")?;
     (0..batch.num_rows())
         .map(|row| {
             Ok(MediaRecord {

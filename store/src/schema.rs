@@ -1,6 +1,6 @@
 //! The Arrow schemas of every table, defined once. docs/FORMAT.md documents them.
 
-use std::sync::Arc;
+use std::sync::{Arc, LazyLock};
 
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use sha2::{Digest, Sha256};
@@ -18,96 +18,29 @@ pub const TRAIN_IMAGE_SIDE: u32 = 224;
 /// Version of the table layout; bumped when a schema changes incompatibly.
 pub const FORMAT_VERSION: u32 = 2;
 
-fn fixed_f64(len: i32) -> DataType {
-    DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float64, false)), len)
+/// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
+/// fail: the tests pin every table's fingerprint, which an empty schema would change).
+fn schema_of(columns: crate::error::Result<crate::records::TableColumns>) -> SchemaRef {
+    columns.map_or_else(|_| Arc::new(Schema::empty()), |c| c.schema())
 }
 
-fn list_of(item: DataType) -> DataType {
-    DataType::List(Arc::new(Field::new("item", item, false)))
-}
+static EPISODES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::episodes_columns(&[])));
+static FRAMES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::frames_columns(&[])));
+static MEDIA: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(Ok(crate::records::media_columns(&[]))));
 
-fn utf8_list() -> DataType {
-    list_of(DataType::Utf8)
-}
-
-/// `episodes`: one row per episode.
+/// `episodes`: one row per episode (columns: `records::episodes_columns`).
 pub fn episodes_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("system", DataType::Utf8, false),
-        Field::new("task", DataType::Utf8, false),
-        Field::new("operator", DataType::Utf8, true),
-        Field::new("source_sha256", DataType::Utf8, false),
-        Field::new("source_name", DataType::Utf8, false),
-        Field::new("fps", DataType::Float64, false),
-        Field::new("frame_count", DataType::UInt32, false),
-        Field::new("duration_s", DataType::Float64, false),
-        Field::new("arms", DataType::UInt8, false),
-        Field::new("valid", DataType::Boolean, false),
-        Field::new("invalid_reason", DataType::Utf8, true),
-        Field::new("success", DataType::Boolean, true),
-        Field::new("joint_names", utf8_list(), false),
-        Field::new("force_sensors", utf8_list(), false),
-        Field::new("media_streams", utf8_list(), false),
-        // Trajectory-quality metrics (docs/METRICS.md); null until `touchline quality` ran.
-        Field::new("lost_fraction", DataType::Float64, true),
-        Field::new("interpolated_fraction", DataType::Float64, true),
-        Field::new("longest_gap_s", DataType::Float64, true),
-        Field::new("speed_outliers", DataType::UInt32, true),
-        Field::new("hampel_outliers", DataType::UInt32, true),
-        Field::new("jerk_rms", DataType::Float64, true),
-        Field::new("sparc", DataType::Float64, true),
-        Field::new("idle_fraction", DataType::Float64, true),
-        Field::new("gripper_noise_mm", DataType::Float64, true),
-        Field::new("path_length_m", DataType::Float64, true),
-    ]))
+    EPISODES.clone()
 }
 
 /// `frames`: one row per frame; per-arm values are lists with one entry per arm.
 pub fn frames_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt32, false),
-        Field::new("timestamp_s", DataType::Float64, false),
-        Field::new("position", list_of(fixed_f64(3)), false),
-        Field::new("orientation_xyzw", list_of(fixed_f64(4)), false),
-        Field::new("gripper_width", list_of(DataType::Float32), false),
-        Field::new("tracking", list_of(DataType::UInt8), false),
-        Field::new("joint_positions", list_of(DataType::Float32), true),
-        Field::new(
-            "force_fields",
-            list_of(DataType::FixedSizeList(
-                Arc::new(Field::new("item", DataType::Float32, false)),
-                FORCE_FIELD_LEN as i32,
-            )),
-            false,
-        ),
-        // Per arm where recorded (F/T sensor or robot estimate): fx, fy, fz (N), tx, ty, tz (N m).
-        Field::new(
-            "wrench",
-            list_of(DataType::FixedSizeList(
-                Arc::new(Field::new("item", DataType::Float32, false)),
-                6,
-            )),
-            false,
-        ),
-    ]))
+    FRAMES.clone()
 }
 
 /// `media.<stream>`: one row per frame of that stream.
 pub fn media_schema() -> SchemaRef {
-    Arc::new(Schema::new(vec![
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt32, false),
-        Field::new("timestamp_s", DataType::Float64, false),
-        Field::new("encoding", DataType::Utf8, true),
-        Field::new("original", DataType::Binary, true),
-        Field::new("source_height", DataType::UInt32, false),
-        Field::new("source_width", DataType::UInt32, false),
-        Field::new("height", DataType::UInt32, false),
-        Field::new("width", DataType::UInt32, false),
-        Field::new("pixels", DataType::Binary, false),
-    ]))
+    MEDIA.clone()
 }
 
 /// The schema every file of `table` must have.
@@ -176,6 +109,12 @@ mod tests {
         assert_ne!(frames, media);
         assert_eq!(episodes, schema_fingerprint(&episodes_schema()));
         assert_eq!(episodes.len(), 16);
+        // The layout of FORMAT_VERSION 2, as manifests written by earlier builds record it:
+        // the tables are built from their columns, and these must not move.
+        assert_eq!(
+            [episodes.as_str(), frames.as_str(), media.as_str()],
+            ["bbc9db155ead2e51", "ca30dcc2055d844f", "23c936a7636b2330"]
+        );
     }
 
     #[test]

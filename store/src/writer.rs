@@ -4,7 +4,8 @@ use std::fs::File;
 use std::io::{BufWriter, Read, Write};
 use std::sync::Arc;
 
-use arrow::array::{Array, RecordBatch, StringArray, UInt32Array};
+use arrow::array::{Array, AsArray, RecordBatch};
+use arrow::datatypes::UInt32Type;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, WriteMultipart};
 use parquet::arrow::ArrowWriter;
@@ -186,14 +187,14 @@ impl TableWriter {
         };
         let episodes = batch
             .column_by_name("episode_id")
-            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .and_then(|c| c.as_string_opt::<i32>())
             .ok_or_else(|| bad("episode_id", "utf8"))?;
         let frame_index = match self.table {
             TableName::Episodes => None,
             _ => Some(
                 batch
                     .column_by_name("frame_index")
-                    .and_then(|c| c.as_any().downcast_ref::<UInt32Array>())
+                    .and_then(|c| c.as_primitive_opt::<UInt32Type>())
                     .ok_or_else(|| bad("frame_index", "uint32"))?,
             ),
         };
