@@ -14,6 +14,10 @@
 //! # }
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(missing_docs)]
+#![warn(clippy::too_many_lines)]
+
 use nalgebra::Vector3;
 use polars::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -23,10 +27,12 @@ use touchline_transforms::consistency;
 /// The one error type of touchline-analytics.
 #[derive(Debug, thiserror::Error)]
 pub enum AnalyticsError {
-    #[error("quality aggregate: expected a valid table, got {reason}")]
-    Polars { reason: String },
+    /// polars refused the per-episode table or a group-by over it.
+    #[error("quality aggregate over the per-episode table")]
+    Polars(#[source] PolarsError),
 }
 
+/// The analytics result.
 pub type Result<T, E = AnalyticsError> = std::result::Result<T, E>;
 
 type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
@@ -35,8 +41,11 @@ type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GroupBy {
+    /// One row per collection system.
     System,
+    /// One row per task.
     Task,
+    /// One row per (system, task).
     SystemAndTask,
 }
 
@@ -44,33 +53,54 @@ pub enum GroupBy {
 /// visualization" as numbers).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct GroupQuality {
+    /// The group's system (`None`: grouped by task only).
     pub system: Option<String>,
+    /// The group's task (`None`: grouped by system only).
     pub task: Option<String>,
+    /// Demonstrations attempted (episodes, failed ones included).
     pub attempts: u32,
+    /// Attempts the operator marked failed.
     pub failed_attempts: u32,
+    /// Valid data: successful attempts whose trajectory passed ingest (the paper's count).
     pub valid: u32,
+    /// `valid / attempts`.
     pub valid_rate: f64,
+    /// Recorded minutes.
     pub minutes: f64,
+    /// Mean episode length (s).
     pub mean_duration_s: f64,
+    /// Fraction of frames with tracking lost (docs/METRICS.md, for this and the rest).
     pub lost_fraction: f64,
+    /// Fraction of frames interpolated.
     pub interpolated_fraction: f64,
+    /// Longest gap in tracking (s).
     pub longest_gap_s: f64,
+    /// Speed and acceleration outliers per minute.
     pub speed_outliers_per_min: f64,
+    /// Hampel-filter outliers per minute.
     pub hampel_outliers_per_min: f64,
+    /// RMS jerk (m/s^3) on the analysis clock.
     pub jerk_rms: f64,
+    /// SPARC smoothness (closer to 0: smoother).
     pub sparc: f64,
+    /// Fraction of the middle of episodes spent idle (hesitation).
     pub idle_fraction: f64,
+    /// Gripper-width noise (mm).
     pub gripper_noise_mm: f64,
     /// Cross-demo consistency (DTW to the medoid / path length), per task within the group.
     pub consistency: Option<f64>,
 }
 
 fn polars_error(e: PolarsError) -> AnalyticsError {
-    AnalyticsError::Polars { reason: e.to_string() }
+    AnalyticsError::Polars(e)
 }
 
 /// Aggregates episodes (which must carry `quality`) per group with polars, and adds the
 /// cross-demo consistency of each group from the trajectories (`(episode index, trajectory)`).
+#[expect(
+    clippy::too_many_lines,
+    reason = "one polars query plan, group-bys and joins in one expression"
+)]
 pub fn aggregate(
     episodes: &[EpisodeRecord],
     trajectories: &[Vec<Vector3<f64>>],

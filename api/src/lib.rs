@@ -11,6 +11,10 @@
 //! # }
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(missing_docs)]
+#![warn(clippy::too_many_lines)]
+
 mod error;
 mod routes;
 

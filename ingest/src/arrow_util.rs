@@ -9,7 +9,7 @@ use touchline_store::arrow::datatypes::{DataType, Float64Type, Int64Type};
 use crate::error::{IngestError, Result};
 
 /// Reads a whole Parquet file (small metadata tables) into batches.
-pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
+pub(crate) fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(4096).build())
@@ -19,7 +19,7 @@ pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
         .map_err(|e| IngestError::codec(path, "parquet", e))
 }
 
-pub fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
+pub(crate) fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
     batch.column_by_name(name).ok_or_else(|| IngestError::Missing {
         path: path.to_owned(),
         what: "column",
@@ -29,7 +29,7 @@ pub fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a
 }
 
 /// The batch's column names, for errors that say what is there.
-pub fn column_names(batch: &RecordBatch) -> String {
+pub(crate) fn column_names(batch: &RecordBatch) -> String {
     batch
         .schema()
         .fields()
@@ -40,7 +40,7 @@ pub fn column_names(batch: &RecordBatch) -> String {
 }
 
 /// Any integer column as i64.
-pub fn i64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<i64>> {
+pub(crate) fn i64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<i64>> {
     let cast = cast(array, &DataType::Int64)
         .map_err(|e| IngestError::field(path, name, "an integer column", e.to_string()))?;
     let values = cast.as_primitive::<Int64Type>();
@@ -56,7 +56,7 @@ pub fn i64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<i64>>
 }
 
 /// Any float column as f64.
-pub fn f64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<f64>> {
+pub(crate) fn f64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<f64>> {
     let cast = cast(array, &DataType::Float64)
         .map_err(|e| IngestError::field(path, name, "a numeric column", e.to_string()))?;
     let values = cast.as_primitive::<Float64Type>();
@@ -66,7 +66,7 @@ pub fn f64_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<f64>>
 }
 
 /// Any string column (utf8, large utf8, dictionary) as owned strings.
-pub fn string_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<String>> {
+pub(crate) fn string_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<String>> {
     let cast =
         cast(array, &DataType::Utf8).map_err(|e| IngestError::field(path, name, "a string column", e.to_string()))?;
     let strings = cast
@@ -76,7 +76,7 @@ pub fn string_values(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<St
 }
 
 /// A list-of-strings column (LeRobot's `tasks`), one list per row.
-pub fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec<String>>> {
+pub(crate) fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec<String>>> {
     match array.data_type() {
         DataType::List(_) => {
             let list = array.as_list::<i32>();
@@ -95,7 +95,7 @@ pub fn string_lists(path: &Path, name: &str, array: &ArrayRef) -> Result<Vec<Vec
 }
 
 /// All numbers of row `row` of a (possibly nested) list column, flattened in row-major order.
-pub fn flat_row(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<f64>> {
+pub(crate) fn flat_row(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<f64>> {
     let bad = |got: String| IngestError::field(path, name, "a (nested) list of numbers", got);
     if row >= array.len() {
         return Err(bad(format!("{} rows, no row {row}", array.len())));
@@ -129,7 +129,7 @@ fn flatten_all(path: &Path, name: &str, array: &ArrayRef, out: &mut Vec<f64>) ->
 }
 
 /// The encoded bytes of row `row` of a LeRobot `image` column (`struct<bytes, path>`).
-pub fn image_bytes(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<u8>> {
+pub(crate) fn image_bytes(path: &Path, name: &str, array: &ArrayRef, row: usize) -> Result<Vec<u8>> {
     let bad = |got: &str| IngestError::field(path, name, "struct<bytes: binary, path: string> with bytes set", got);
     let fields = array.as_struct_opt().ok_or_else(|| bad("not a struct"))?;
     let bytes = fields.column_by_name("bytes").ok_or_else(|| bad("no `bytes` field"))?;

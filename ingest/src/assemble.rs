@@ -61,7 +61,7 @@ impl FrameTable {
 }
 
 /// Resamples arm and joint tracks onto `clock`.
-pub fn resample_tracks(
+pub(crate) fn resample_tracks(
     path: &Path,
     arms: &[ArmTrack],
     joints: Option<&JointTrack>,
@@ -142,7 +142,7 @@ pub struct EpisodeMeta {
 }
 
 /// Applies the gap policy to a frame table.
-pub fn segments(table: &FrameTable, config: &IngestConfig) -> Vec<Segment> {
+pub(crate) fn segments(table: &FrameTable, config: &IngestConfig) -> Vec<Segment> {
     apply_gap_policy(
         &table.tracking(),
         table.clock.fps,
@@ -154,7 +154,7 @@ pub fn segments(table: &FrameTable, config: &IngestConfig) -> Vec<Segment> {
 
 /// Writes the frame rows of one segment as episode `id` and returns its episode row (the
 /// caller writes media for the same frames, then hands the row to the sink).
-pub fn write_segment_frames(
+pub(crate) fn write_segment_frames(
     sink: &mut dyn EpisodeSink,
     source: &SourceInfo,
     id: &EpisodeId,

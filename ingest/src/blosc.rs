@@ -45,6 +45,10 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
 }
 
 /// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as unsupported).
+#[expect(
+    clippy::too_many_lines,
+    reason = "the Blosc 1 frame layout, header to blocks, as the C library reads it"
+)]
 pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
     if frame.len() < HEADER {
         return Err(BloscError::Malformed(format!(

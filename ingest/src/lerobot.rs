@@ -603,6 +603,10 @@ fn read_rows(
 }
 
 /// Reads a LeRobot dataset into `sink`.
+#[expect(
+    clippy::too_many_lines,
+    reason = "the dataset walk: info, tasks, episodes, data files in order"
+)]
 pub fn read_dataset(
     path: &Path,
     source: &SourceInfo,
@@ -849,7 +853,10 @@ impl Reader<'_> {
     }
 
     /// Streams one episode's rows (batches of 256, only this episode's pages) into the sink.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_lines,
+        reason = "one episode's assembly from its parquet rows and video frames; to split with the video pipeline"
+    )]
     fn episode(
         &self,
         data_path: &Path,

@@ -2,6 +2,9 @@
 //! LeRobot datasets, SLAM-UMI replay buffers and camera trajectories, VR teleoperation as
 //! ROS 2 MCAP bags), and the pipeline that turns them into one store commit per source.
 
+#![warn(unreachable_pub)]
+#![warn(clippy::too_many_lines)]
+
 mod arrow_util;
 mod assemble;
 pub mod blosc;

@@ -43,6 +43,10 @@ pub fn replay_buffer_source(path: &Path) -> Result<SourceInfo> {
 
 /// Reads a UMI replay buffer into `sink`: one episode per `meta/episode_ends` entry, one arm per
 /// `robot{i}`, one media stream per `camera{j}_rgb`.
+#[expect(
+    clippy::too_many_lines,
+    reason = "reads the replay buffer's arrays in one pass; to split along robots and cameras"
+)]
 pub fn read_replay_buffer(
     path: &Path,
     source: &SourceInfo,

@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use touchline_store::{CollectionSystem, MediaRecord, StreamName};
-use touchline_transforms::{FrameClock, PoseSample, Rig, nearest_indices};
+use touchline_store::{CollectionSystem, EpisodeId, MediaRecord, StreamName};
+use touchline_transforms::{FrameClock, PoseSample, Rig, Segment, nearest_indices};
 
 use crate::assemble::{ArmTrack, EpisodeMeta, JointTrack, resample_tracks, segments, write_segment_frames};
 use crate::config::{IngestConfig, TopicMap};
@@ -372,6 +372,10 @@ struct Resolved {
     wrench: Vec<Option<String>>,
 }
 
+#[expect(
+    clippy::too_many_lines,
+    reason = "one block per topic role, each a few lines of the same shape"
+)]
 fn resolve(
     path: &Path,
     map: &TopicMap,
@@ -549,7 +553,123 @@ pub fn read_bag_source(
     let mut report = IngestReport::new(source, CollectionSystem::VrTeleop);
     let rig = Rig::new(&config.vr_teleop.calibration.clone()).map_err(|e| IngestError::transform(input, e))?;
 
-    // Pass 1: channels, metadata, low-dimensional samples and image times.
+    let BagScan {
+        topics,
+        metadata,
+        undecodable,
+        unsupported,
+        mut decode_failures,
+    } = scan_bag(mcaps, source, progress)?;
+    report_skipped(&mut report, &undecodable, &unsupported);
+
+    let resolved = resolve(input, &config.vr_teleop.topics, &topics, &unsupported, &mut report)?;
+    // A topic we need that could not be decoded is an error for that topic, not a skip.
+    for topic in resolved
+        .ee_pose
+        .iter()
+        .chain(resolved.gripper.iter().flatten())
+        .chain(resolved.wrench.iter().flatten())
+        .chain(&resolved.joint_states)
+        .chain(&resolved.wrist_image)
+    {
+        if let Some(encoding) = unsupported.get(topic) {
+            return Err(IngestError::UnsupportedEncoding {
+                path: input.to_owned(),
+                topic: topic.clone(),
+                encoding: encoding.clone(),
+            });
+        }
+        if let Some((count, source)) = decode_failures.remove(topic) {
+            return Err(IngestError::Decode {
+                path: input.to_owned(),
+                topic: topic.clone(),
+                index: count,
+                source,
+            });
+        }
+    }
+
+    let empty = TopicSamples::default();
+    let (arms, joints) = arm_tracks(input, &topics, &resolved, &rig)?;
+
+    let first = arms
+        .iter()
+        .filter_map(|a| a.poses.first())
+        .map(|p| p.time_s)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let last = arms
+        .iter()
+        .filter_map(|a| a.poses.last())
+        .map(|p| p.time_s)
+        .fold(f64::INFINITY, f64::min);
+    if arms.iter().any(|a| a.poses.is_empty()) || last < first || !last.is_finite() {
+        return Err(IngestError::EmptyEpisode {
+            path: input.to_owned(),
+            episode: resolved.ee_pose.join(", "),
+        });
+    }
+    let clock = FrameClock::covering(first, last, config.fps).map_err(|e| IngestError::transform(input, e))?;
+    let table = resample_tracks(input, &arms, joints.as_ref(), clock, config.max_gap_s)?;
+    let pieces = segments(&table, config);
+    let stream = StreamName::new(WRIST_STREAM)?;
+    let meta = EpisodeMeta {
+        system: CollectionSystem::VrTeleop,
+        task: metadata
+            .get("task")
+            .cloned()
+            .or_else(|| config.task.clone())
+            .unwrap_or_else(|| "unspecified".into()),
+        operator: metadata.get("operator").cloned().or_else(|| config.operator.clone()),
+        success: metadata.get("success").and_then(|s| s.parse().ok()),
+        joint_names: joints.as_ref().map(|j| j.names.clone()).unwrap_or_default(),
+        force_sensors: Vec::new(),
+        media_streams: if resolved.wrist_image.is_some() {
+            vec![stream.clone()]
+        } else {
+            Vec::new()
+        },
+    };
+    let mut records = Vec::new();
+    let mut ids = Vec::new();
+    for (k, piece) in pieces.iter().enumerate() {
+        let id = source.episode_id(CollectionSystem::VrTeleop, k)?;
+        records.push(write_segment_frames(sink, source, &id, &table, piece, &meta)?);
+        ids.push(id);
+    }
+
+    // Pass 2: images for the frames that were kept.
+    if let Some(topic) = &resolved.wrist_image {
+        let images = WristImages {
+            input,
+            mcaps,
+            topic,
+            clock: &clock,
+            pieces: &pieces,
+            ids: &ids,
+            stream: &stream,
+            side: config.image_side,
+        };
+        images.write(&topics.get(topic).unwrap_or(&empty).image_times, sink, progress)?;
+    }
+    for record in records {
+        report.add_episode(&record);
+        sink.episode(record)?;
+    }
+    Ok(report)
+}
+
+/// What a first pass over a bag's files finds: every channel with its low-dimensional
+/// samples and image times, the `touchline` metadata, and the channels that cannot be read.
+struct BagScan {
+    topics: BTreeMap<String, TopicSamples>,
+    metadata: BTreeMap<String, String>,
+    undecodable: BTreeMap<String, String>,
+    unsupported: BTreeMap<String, String>,
+    /// Per topic: messages that failed to decode, and the first failure.
+    decode_failures: BTreeMap<String, (usize, crate::mcap_file::DecodeError)>,
+}
+
+fn scan_bag(mcaps: &[PathBuf], source: &SourceInfo, progress: &dyn Progress) -> Result<BagScan> {
     let mut topics: BTreeMap<String, TopicSamples> = BTreeMap::new();
     let mut metadata: BTreeMap<String, String> = BTreeMap::new();
     let mut undecodable: BTreeMap<String, String> = BTreeMap::new();
@@ -606,47 +726,28 @@ pub fn read_bag_source(
         progress.advance(std::fs::metadata(file).map(|m| m.len()).unwrap_or(0));
     }
     progress.finish();
-    for (topic, reason) in &undecodable {
-        report.skipped_channels.push(format!("{topic}: {reason}"));
-    }
-    for (topic, encoding) in &unsupported {
-        report
-            .skipped_channels
-            .push(format!("{topic}: unsupported message encoding `{encoding}`"));
-    }
+    Ok(BagScan {
+        topics,
+        metadata,
+        undecodable,
+        unsupported,
+        decode_failures,
+    })
+}
 
-    let resolved = resolve(input, &config.vr_teleop.topics, &topics, &unsupported, &mut report)?;
-    // A topic we need that could not be decoded is an error for that topic, not a skip.
-    for topic in resolved
-        .ee_pose
-        .iter()
-        .chain(resolved.gripper.iter().flatten())
-        .chain(resolved.wrench.iter().flatten())
-        .chain(&resolved.joint_states)
-        .chain(&resolved.wrist_image)
-    {
-        if let Some(encoding) = unsupported.get(topic) {
-            return Err(IngestError::UnsupportedEncoding {
-                path: input.to_owned(),
-                topic: topic.clone(),
-                encoding: encoding.clone(),
-            });
-        }
-        if let Some((count, source)) = decode_failures.remove(topic) {
-            return Err(IngestError::Decode {
-                path: input.to_owned(),
-                topic: topic.clone(),
-                index: count,
-                source,
-            });
-        }
-    }
-
+/// The pose, gripper and wrench samples of every arm, and the joint track, of the resolved
+/// topics.
+fn arm_tracks(
+    input: &Path,
+    topics: &BTreeMap<String, TopicSamples>,
+    resolved: &Resolved,
+    rig: &Rig,
+) -> Result<(Vec<ArmTrack>, Option<JointTrack>)> {
     let empty = TopicSamples::default();
     let mut arms = Vec::new();
     for (k, topic) in resolved.ee_pose.iter().enumerate() {
         let samples = topics.get(topic).unwrap_or(&empty);
-        let mut poses = pose_samples(input, topic, samples, resolved.ee_child_frame[k].as_deref(), &rig)?;
+        let mut poses = pose_samples(input, topic, samples, resolved.ee_child_frame[k].as_deref(), rig)?;
         // Out-of-order stamps across split files are sorted; equal or decreasing stamps within
         // one topic are an error (reported by the resampler with the index).
         poses.sort_by(|a, b| a.time_s.total_cmp(&b.time_s));
@@ -671,56 +772,37 @@ pub fn read_bag_source(
         .as_ref()
         .map(|t| joint_track(topics.get(t).unwrap_or(&empty), true));
 
-    let first = arms
-        .iter()
-        .filter_map(|a| a.poses.first())
-        .map(|p| p.time_s)
-        .fold(f64::NEG_INFINITY, f64::max);
-    let last = arms
-        .iter()
-        .filter_map(|a| a.poses.last())
-        .map(|p| p.time_s)
-        .fold(f64::INFINITY, f64::min);
-    if arms.iter().any(|a| a.poses.is_empty()) || last < first || !last.is_finite() {
-        return Err(IngestError::EmptyEpisode {
-            path: input.to_owned(),
-            episode: resolved.ee_pose.join(", "),
-        });
-    }
-    let clock = FrameClock::covering(first, last, config.fps).map_err(|e| IngestError::transform(input, e))?;
-    let table = resample_tracks(input, &arms, joints.as_ref(), clock, config.max_gap_s)?;
-    let pieces = segments(&table, config);
-    let stream = StreamName::new(WRIST_STREAM)?;
-    let meta = EpisodeMeta {
-        system: CollectionSystem::VrTeleop,
-        task: metadata
-            .get("task")
-            .cloned()
-            .or_else(|| config.task.clone())
-            .unwrap_or_else(|| "unspecified".into()),
-        operator: metadata.get("operator").cloned().or_else(|| config.operator.clone()),
-        success: metadata.get("success").and_then(|s| s.parse().ok()),
-        joint_names: joints.as_ref().map(|j| j.names.clone()).unwrap_or_default(),
-        force_sensors: Vec::new(),
-        media_streams: if resolved.wrist_image.is_some() {
-            vec![stream.clone()]
-        } else {
-            Vec::new()
-        },
-    };
-    let mut records = Vec::new();
-    let mut ids = Vec::new();
-    for (k, piece) in pieces.iter().enumerate() {
-        let id = source.episode_id(CollectionSystem::VrTeleop, k)?;
-        records.push(write_segment_frames(sink, source, &id, &table, piece, &meta)?);
-        ids.push(id);
-    }
+    Ok((arms, joints))
+}
 
-    // Pass 2: images for the frames that were kept.
-    if let Some(image_topic) = &resolved.wrist_image {
-        let times = &topics.get(image_topic).unwrap_or(&empty).image_times;
+/// The wrist camera's images of the kept frames, one pass over the bag's files.
+struct WristImages<'a> {
+    input: &'a Path,
+    mcaps: &'a [PathBuf],
+    topic: &'a String,
+    clock: &'a FrameClock,
+    pieces: &'a [Segment],
+    ids: &'a [EpisodeId],
+    stream: &'a StreamName,
+    side: u32,
+}
+
+impl WristImages<'_> {
+    /// Decodes the image nearest each kept frame (`times`: the topic's image stamps) and
+    /// writes its media rows.
+    fn write(&self, times: &[f64], sink: &mut dyn EpisodeSink, progress: &dyn Progress) -> Result<()> {
+        let WristImages {
+            input,
+            mcaps,
+            topic: image_topic,
+            clock,
+            pieces,
+            ids,
+            stream,
+            side,
+        } = *self;
         let picks =
-            nearest_indices("wrist image timestamps", times, &clock).map_err(|e| IngestError::transform(input, e))?;
+            nearest_indices("wrist image timestamps", times, clock).map_err(|e| IngestError::transform(input, e))?;
         // image index -> [(episode position, frame within episode)], in frame order.
         let mut wanted: BTreeMap<usize, Vec<(usize, u32, f64)>> = BTreeMap::new();
         for (e, piece) in pieces.iter().enumerate() {
@@ -736,7 +818,6 @@ pub fn read_bag_source(
         let mut index = 0usize;
         let mut pending: Vec<MediaRecord> = Vec::new();
         let mut pending_episode = None;
-        let side = config.image_side;
         let needed: BTreeSet<usize> = wanted.keys().copied().collect();
         progress.start("decoding wrist images", needed.len() as u64);
         for file in mcaps {
@@ -766,7 +847,7 @@ pub fn read_bag_source(
                 let copy = training_copy(file, &what, &frame, side)?;
                 for &(episode, frame_index, timestamp_s) in targets {
                     if pending_episode != Some(episode) && !pending.is_empty() {
-                        sink.media(&stream, &pending)?;
+                        sink.media(stream, &pending)?;
                         pending.clear();
                     }
                     pending_episode = Some(episode);
@@ -781,7 +862,7 @@ pub fn read_bag_source(
                         image: copy.clone(),
                     });
                     if pending.len() >= 64 {
-                        sink.media(&stream, &pending)?;
+                        sink.media(stream, &pending)?;
                         pending.clear();
                     }
                 }
@@ -789,14 +870,26 @@ pub fn read_bag_source(
                 Ok(())
             })?;
         }
-        sink.media(&stream, &pending)?;
+        sink.media(stream, &pending)?;
         progress.finish();
+        Ok(())
     }
-    for record in records {
-        report.add_episode(&record);
-        sink.episode(record)?;
+}
+
+/// Channels left out of the episode, with why, for the summary.
+fn report_skipped(
+    report: &mut IngestReport,
+    undecodable: &BTreeMap<String, String>,
+    unsupported: &BTreeMap<String, String>,
+) {
+    for (topic, reason) in undecodable {
+        report.skipped_channels.push(format!("{topic}: {reason}"));
     }
-    Ok(report)
+    for (topic, encoding) in unsupported {
+        report
+            .skipped_channels
+            .push(format!("{topic}: unsupported message encoding `{encoding}`"));
+    }
 }
 
 fn note_channel(

@@ -12,14 +12,18 @@ use crate::{SimulateOptions, Written, simulate};
 /// What the demo simulates and how it ingests.
 #[derive(Debug, Clone, Default)]
 pub struct DemoOptions {
+    /// The recordings to write.
     pub simulate: SimulateOptions,
+    /// How to ingest them.
     pub ingest: IngestConfig,
 }
 
 /// The recordings written and what their ingest did.
 #[derive(Debug)]
 pub struct DemoIngest {
+    /// The recordings written.
     pub written: Vec<Written>,
+    /// What ingest did with each source that went in.
     pub reports: Vec<IngestReport>,
     /// Sources that failed to ingest, with why (the others went in).
     pub failures: Vec<(PathBuf, IngestError)>,

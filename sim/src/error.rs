@@ -8,7 +8,9 @@ pub enum SimError {
     /// Creating or writing a file or folder.
     #[error("{}", path.display())]
     Io {
+        /// The file or folder.
         path: PathBuf,
+        /// Why.
         #[source]
         source: std::io::Error,
     },
@@ -16,8 +18,11 @@ pub enum SimError {
     /// Encoding one part of a file (Parquet, JSON, zip, MCAP, JPEG XL).
     #[error("{}: {what}", path.display())]
     Encode {
+        /// The file being written.
         path: PathBuf,
+        /// What was being encoded.
         what: &'static str,
+        /// The encoder's error.
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
@@ -25,8 +30,11 @@ pub enum SimError {
     /// Encoding a video stream.
     #[error("{}: video stream {stream}", path.display())]
     Video {
+        /// The video file.
         path: PathBuf,
+        /// The LeRobot feature of the stream.
         stream: &'static str,
+        /// The encoder's error.
         #[source]
         source: Box<touchline_video::VideoError>,
     },
@@ -34,7 +42,9 @@ pub enum SimError {
     /// The blocking task that wrote the recordings stopped without an answer.
     #[error("{}: the simulator task stopped", path.display())]
     Worker {
+        /// Where the recordings were going.
         path: PathBuf,
+        /// Why the task stopped.
         #[source]
         source: tokio::task::JoinError,
     },

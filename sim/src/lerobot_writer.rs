@@ -111,7 +111,11 @@ fn state_vector(base_from_ee: &Isometry3<f64>, gripper_normalised: f64) -> [f32;
     ]
 }
 
-pub fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> {
+#[expect(
+    clippy::too_many_lines,
+    reason = "writes the dataset's files top to bottom as LeRobot lays them out"
+)]
+pub(crate) fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Written> {
     if root.exists() {
         std::fs::remove_dir_all(root).map_err(|e| SimError::io(root, e))?;
     }

@@ -8,6 +8,10 @@
 //!   widths (raw `camera_trajectory.csv` per demo, and UMI replay buffers per task).
 //! - VR teleop: latency, hesitation pauses and longer episodes (ROS 2 bags in MCAP).
 
+#![warn(unreachable_pub)]
+#![warn(missing_docs)]
+#![warn(clippy::too_many_lines)]
+
 mod demo;
 mod lerobot_writer;
 mod mcap_writer;
@@ -30,14 +34,19 @@ pub use error::{Result, SimError};
 /// Tasks of the paper the simulator knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub enum Task {
+    /// Turning a key in a lock (contact while turning a quarter).
     LockOpening,
+    /// Handing over a chip (a light, short grasp).
     ChipHandover,
+    /// Wiping a vase (sliding contact).
     VaseWiping,
 }
 
 impl Task {
+    /// Every task, in the paper's order.
     pub const ALL: [Task; 3] = [Task::LockOpening, Task::ChipHandover, Task::VaseWiping];
 
+    /// The task label recorded in the recordings (`lock opening`, ...).
     pub fn label(self) -> &'static str {
         match self {
             Task::LockOpening => "lock opening",
@@ -59,10 +68,14 @@ impl Task {
     }
 }
 
+/// What the simulator writes.
 #[derive(Debug, Clone)]
 pub struct SimulateOptions {
+    /// Seed of every random draw: the same seed writes the same bytes.
     pub seed: u64,
+    /// Demonstrations per task and system.
     pub demos_per_task: usize,
+    /// Tasks to record.
     pub tasks: Vec<Task>,
     /// Multiplies every demonstration's length (benchmarks of long recordings).
     pub duration_scale: f64,
@@ -82,15 +95,20 @@ impl Default for SimulateOptions {
 /// One recording the simulator wrote.
 #[derive(Debug, Clone, Serialize)]
 pub struct Written {
+    /// The system whose format it is in.
     pub system: CollectionSystem,
+    /// The recording's file or folder (what `touchline ingest` takes).
     pub path: PathBuf,
+    /// Episodes it holds.
     pub episodes: usize,
 }
 
 /// The state of the expert at one instant.
 #[derive(Debug, Clone, Copy)]
 pub struct ExpertState {
+    /// The end effector in the robot base frame.
     pub base_from_ee: Isometry3<f64>,
+    /// Gripper opening (m).
     pub gripper_width: f64,
     /// 0 (free) .. 1 (firm contact).
     pub contact: f64,
@@ -103,7 +121,9 @@ pub struct ExpertState {
 /// One expert demonstration: a smooth motion with a contact phase.
 #[derive(Debug, Clone, Copy)]
 pub struct Expert {
+    /// The task demonstrated.
     pub task: Task,
+    /// Length of the demonstration (s).
     pub duration_s: f64,
     contact_point: Vector3<f64>,
     grip: f64,

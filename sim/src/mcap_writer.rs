@@ -89,7 +89,11 @@ impl Timeline {
     }
 }
 
-pub fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
+#[expect(
+    clippy::too_many_lines,
+    reason = "writes one bag top to bottom: schemas, channels, then the messages in time order"
+)]
+pub(crate) fn write_bag(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
     std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 4, task, demo);

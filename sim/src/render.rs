@@ -12,7 +12,7 @@ use crate::error::{Result, SimError};
 
 /// The wrist camera: a table gradient, the target as a disk whose place and size follow the
 /// end effector, and the two fingers at the bottom whose gap follows the gripper.
-pub fn wrist_image(state: &ExpertState, width: u32, height: u32, hue: [u8; 3]) -> DecodedFrame {
+pub(crate) fn wrist_image(state: &ExpertState, width: u32, height: u32, hue: [u8; 3]) -> DecodedFrame {
     let p = state.base_from_ee.translation.vector;
     let relative = state.target - p;
     let distance = (-relative.z).max(0.03);
@@ -49,7 +49,7 @@ fn blob(state: &ExpertState, mirror: f64, u: f64, v: f64) -> f64 {
 }
 
 /// A tactile image (height x width): grey gel, a brighter imprint where it is pressed.
-pub fn tactile_image(state: &ExpertState, width: u32, height: u32, mirror: f64) -> DecodedFrame {
+pub(crate) fn tactile_image(state: &ExpertState, width: u32, height: u32, mirror: f64) -> DecodedFrame {
     let mut rgb = Vec::with_capacity((width * height * 3) as usize);
     for y in 0..height {
         for x in 0..width {
@@ -68,7 +68,7 @@ pub fn tactile_image(state: &ExpertState, width: u32, height: u32, mirror: f64) 
 }
 
 /// The force field: normal force where pressed, shear along the slip, in newtons.
-pub fn force_field(state: &ExpertState, mirror: f64) -> Vec<f32> {
+pub(crate) fn force_field(state: &ExpertState, mirror: f64) -> Vec<f32> {
     let mut out = Vec::with_capacity(FORCE_FIELD_LEN);
     for row in 0..FORCE_FIELD_ROWS {
         for col in 0..FORCE_FIELD_COLS {

@@ -63,7 +63,7 @@ fn write_text(path: &Path, text: &str) -> Result<()> {
     std::fs::write(path, text).map_err(|e| SimError::io(path, e))
 }
 
-pub fn write_raw_demo(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
+pub(crate) fn write_raw_demo(dir: &Path, options: &SimulateOptions, task: Task, demo: usize) -> Result<Written> {
     std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     let expert = expert_for(options, task, demo);
     let mut rng = rng_for(options.seed, 2, task, demo);
@@ -146,7 +146,11 @@ fn blosc_meta() -> serde_json::Value {
 
 /// One replay buffer per task, as UMI's pipeline leaves it: SLAM gaps cut out (pieces under
 /// 24 frames dropped), 59.94 fps, JPEG XL camera frames.
-pub fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -> Result<Written> {
+#[expect(
+    clippy::too_many_lines,
+    reason = "writes one replay buffer top to bottom as UMI lays it out"
+)]
+pub(crate) fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: Task) -> Result<Written> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
     }

@@ -35,6 +35,9 @@
 //! # }
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(clippy::too_many_lines)]
+
 mod error;
 mod ids;
 mod maintenance;

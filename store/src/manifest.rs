@@ -19,7 +19,7 @@ pub fn manifest_path(version: u64) -> String {
 }
 
 /// The version a manifest file name stands for, if it is one.
-pub fn parse_manifest_name(name: &str) -> Option<u64> {
+pub(crate) fn parse_manifest_name(name: &str) -> Option<u64> {
     let digits = name.strip_suffix(".json")?;
     (digits.len() == 20 && digits.bytes().all(|b| b.is_ascii_digit()))
         .then(|| digits.parse().ok())

@@ -63,7 +63,7 @@ pub fn schema_fingerprint(schema: &Schema) -> String {
 }
 
 /// Field list as text, for error messages.
-pub fn describe_schema(schema: &Schema) -> String {
+pub(crate) fn describe_schema(schema: &Schema) -> String {
     schema
         .fields()
         .iter()
@@ -87,7 +87,7 @@ fn describe_type(data_type: &DataType) -> String {
 
 /// Whether a schema read back from a file carries the same fields as the expected one
 /// (names, types, nullability; field metadata and list item names are ignored).
-pub fn schemas_agree(expected: &Schema, found: &Schema) -> bool {
+pub(crate) fn schemas_agree(expected: &Schema, found: &Schema) -> bool {
     expected.fields().len() == found.fields().len()
         && expected
             .fields()

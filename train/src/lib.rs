@@ -15,19 +15,34 @@
 //! assert!((guided[0] - (0.5 - 0.1 * 0.5 * 1.0)).abs() < 1e-6);
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(missing_docs)]
+#![warn(clippy::too_many_lines)]
+
 /// Bad arguments to a guidance step.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GuidanceError {
+    /// The prediction and the CPM gradient differ in length.
     #[error("prediction has {prediction} values, gradient {gradient}: they must match")]
-    LengthMismatch { prediction: usize, gradient: usize },
+    LengthMismatch {
+        /// Values in the policy's prediction.
+        prediction: usize,
+        /// Values in the gradient.
+        gradient: usize,
+    },
+    /// A parameter is outside its range.
     #[error("{name} = {value} is outside {range}")]
     OutOfRange {
+        /// The parameter.
         name: &'static str,
+        /// Its value.
         value: f64,
+        /// The range it must be in.
         range: &'static str,
     },
 }
 
+/// The result of guidance.
 pub type Result<T, E = GuidanceError> = std::result::Result<T, E>;
 
 fn check(prediction: &[f32], gradient: &[f32]) -> Result<()> {
@@ -100,6 +115,7 @@ pub struct SamplingStep {
     /// The time this iteration starts from: diffusion `k - 1` as diffusers' timestep (for
     /// inference steps equal to training steps), flow matching `k / K` in (0, 1].
     pub time: f64,
+    /// Whether this iteration applies the CPM gradient.
     pub guided: bool,
 }
 

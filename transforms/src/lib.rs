@@ -27,6 +27,9 @@
 //! # }
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(clippy::too_many_lines)]
+
 mod actions;
 mod calibration;
 mod dataset_stats;

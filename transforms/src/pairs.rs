@@ -482,6 +482,10 @@ fn action_chunk(spec: &PairSpec, episode: &EpisodeTrack, t: usize) -> Result<Act
 impl PairSampler {
     /// Selects the episodes of `spec.episodes` (in id order) and reads their arm tracks.
     /// All of them must share arms, force sensors and the chosen image streams.
+    #[expect(
+        clippy::too_many_lines,
+        reason = "selection, layout checks and track reading share the selected episodes; left to split with the sampler's next change"
+    )]
     pub async fn new(snapshot: Snapshot, spec: PairSpec) -> Result<Self> {
         spec.check()?;
         let mut selected: Vec<EpisodeRecord> = snapshot

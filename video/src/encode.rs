@@ -103,6 +103,10 @@ struct Sample {
 }
 
 /// Encodes RGB24 frames of `width` x `height` (even sizes) into an AV1 MP4 at `path`.
+#[expect(
+    clippy::too_many_lines,
+    reason = "one sequence of MP4 boxes, in file order; split, it would pass the same dozen values around"
+)]
 pub fn encode_av1_mp4<'a>(
     path: &Path,
     width: u32,

@@ -29,6 +29,9 @@
 //! # fn main() {}
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(clippy::too_many_lines)]
+
 mod av1;
 mod decode;
 mod demux;

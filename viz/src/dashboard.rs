@@ -7,11 +7,17 @@ use touchline_store::EpisodeRecord;
 /// One (system, task) line of the comparison table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SystemRow {
+    /// Collection system (`tacumi`, `slam-umi`, `vr-teleop`).
     pub system: String,
+    /// Task label.
     pub task: String,
+    /// Episodes recorded.
     pub episodes: usize,
+    /// Episodes marked valid at ingest.
     pub valid: usize,
+    /// Frames over all episodes.
     pub frames: u64,
+    /// Recorded minutes over all episodes.
     pub minutes: f64,
 }
 

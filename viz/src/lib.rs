@@ -7,6 +7,10 @@
 //! assert!(html.contains("<td>tacumi</td>"));
 //! ```
 
+#![warn(unreachable_pub)]
+#![warn(missing_docs)]
+#![warn(clippy::too_many_lines)]
+
 mod dashboard;
 
 pub use dashboard::{SystemRow, dashboard_html, rows_from_episodes};

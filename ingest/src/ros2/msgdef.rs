@@ -164,6 +164,7 @@ fn package_and_name(full: &str) -> (Option<&str>, &str) {
 }
 
 /// Parses a `ros2msg` schema named `root_name` (e.g. `geometry_msgs/msg/PoseStamped`).
+#[expect(clippy::too_many_lines, reason = "one match over the ros2msg grammar's line kinds")]
 pub fn parse(root_name: &str, text: &str) -> Result<MessageSet, MsgDefError> {
     // Split into sections at `===` lines.
     let mut sections: Vec<(String, String, usize)> = Vec::new();
