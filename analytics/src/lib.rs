@@ -17,6 +17,7 @@
 #![warn(unreachable_pub)]
 #![warn(missing_docs)]
 #![warn(clippy::too_many_lines)]
+#![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 use nalgebra::Vector3;
 use polars::prelude::*;
@@ -195,10 +196,9 @@ pub fn aggregate(
     .map(|c| number(c))
     .collect::<Result<_>>()?;
     let mut rows = Vec::with_capacity(out.height());
-    for i in 0..out.height() {
+    for (i, (system, task)) in systems.iter().zip(&tasks).enumerate().take(out.height()) {
         let member = |e: &EpisodeRecord| {
-            systems[i].as_deref().is_none_or(|s| s == e.system.as_str())
-                && tasks[i].as_deref().is_none_or(|t| t == e.task)
+            system.as_deref().is_none_or(|s| s == e.system.as_str()) && task.as_deref().is_none_or(|t| t == e.task)
         };
         // Consistency is about demos of the same task: average it over the group's tasks.
         let mut per_task: std::collections::BTreeMap<&str, TaskTrajectories> = Default::default();
@@ -210,10 +210,17 @@ pub fn aggregate(
             }
         }
         let values: Vec<f64> = per_task.values().filter_map(|(t, l)| consistency(t, l)).collect();
-        let c = |j: usize| columns[j][i];
+        // Every aggregate column has one value per group row.
+        let c = |j: usize| {
+            columns
+                .get(j)
+                .and_then(|column| column.get(i))
+                .copied()
+                .unwrap_or(f64::NAN)
+        };
         rows.push(GroupQuality {
-            system: systems[i].clone(),
-            task: tasks[i].clone(),
+            system: system.clone(),
+            task: task.clone(),
             attempts: c(0) as u32,
             failed_attempts: c(1) as u32,
             valid: c(2) as u32,

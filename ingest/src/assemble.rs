@@ -16,17 +16,24 @@ use crate::sink::{EpisodeSink, SourceInfo};
 /// One arm's pose (already in the robot base frame) and gripper samples.
 #[derive(Debug, Clone, Default)]
 pub struct ArmTrack {
+    /// End-effector poses in the base frame, in time order.
     pub poses: Vec<PoseSample>,
+    /// Times of the gripper readings (s).
     pub gripper_times: Vec<f64>,
+    /// Gripper widths (m).
     pub gripper: Vec<f64>,
     /// Wrench samples (fx, fy, fz, tx, ty, tz), where recorded.
     pub wrench_times: Vec<f64>,
+    /// Wrench readings (N, N m).
     pub wrench: Vec<[f64; 6]>,
 }
 
+/// Joint positions over time.
 #[derive(Debug, Clone, Default)]
 pub struct JointTrack {
+    /// Joint names, in order.
     pub names: Vec<String>,
+    /// Times of the readings (s).
     pub times: Vec<f64>,
     /// One row per sample, `names.len()` values each.
     pub values: Vec<Vec<f64>>,
@@ -35,9 +42,11 @@ pub struct JointTrack {
 /// An episode's low-dimensional data on its frame clock.
 #[derive(Debug, Clone)]
 pub struct FrameTable {
+    /// The frame clock the rows are on.
     pub clock: FrameClock,
     /// Per frame, one state per arm.
     pub arms: Vec<Vec<ArmState>>,
+    /// Joint positions per frame, where recorded.
     pub joints: Option<Vec<Vec<f32>>>,
     /// Per frame, one field per force sensor (empty when there are none).
     pub force_fields: Vec<Vec<ForceField>>,
@@ -46,6 +55,7 @@ pub struct FrameTable {
 }
 
 impl FrameTable {
+    /// Per frame: lost where any arm is lost, else interpolated where any is, else ok.
     pub fn tracking(&self) -> Vec<TrackingState> {
         // A frame is as good as its worst arm.
         self.arms
@@ -84,8 +94,9 @@ pub(crate) fn resample_tracks(
             .collect::<Result<Vec<_>>>()?;
         per_arm.push(states);
     }
+    // Every arm was resampled onto the same clock: one state per arm per frame.
     let arms_per_frame = (0..clock.frames)
-        .map(|k| per_arm.iter().map(|a| a[k].clone()).collect())
+        .map(|k| per_arm.iter().filter_map(|a| a.get(k).cloned()).collect())
         .collect();
     let joints = match joints {
         Some(track) if !track.times.is_empty() => {
@@ -100,7 +111,12 @@ pub(crate) fn resample_tracks(
             }
             Some(
                 (0..clock.frames)
-                    .map(|k| columns.iter().map(|c| c[k] as f32).collect())
+                    .map(|k| {
+                        columns
+                            .iter()
+                            .map(|c| c.get(k).copied().unwrap_or(f64::NAN) as f32)
+                            .collect()
+                    })
                     .collect(),
             )
         }
@@ -112,11 +128,17 @@ pub(crate) fn resample_tracks(
         for arm in arms {
             let mut columns = Vec::with_capacity(6);
             for axis in 0..6 {
-                let values: Vec<f64> = arm.wrench.iter().map(|w| w[axis]).collect();
+                let values: Vec<f64> = arm
+                    .wrench
+                    .iter()
+                    .map(|w| w.get(axis).copied().unwrap_or(f64::NAN))
+                    .collect();
                 columns.push(resample_linear("wrench", &arm.wrench_times, &values, &clock).map_err(transform)?);
             }
             for (k, frame) in wrench.iter_mut().enumerate() {
-                frame.push(std::array::from_fn(|axis| columns[axis][k] as f32));
+                frame.push(std::array::from_fn(|axis| {
+                    columns.get(axis).and_then(|c| c.get(k)).copied().unwrap_or(f64::NAN) as f32
+                }));
             }
         }
     }
@@ -132,12 +154,19 @@ pub(crate) fn resample_tracks(
 /// What every episode of a source shares.
 #[derive(Debug, Clone)]
 pub struct EpisodeMeta {
+    /// The system that recorded it.
     pub system: CollectionSystem,
+    /// Task label.
     pub task: String,
+    /// Who demonstrated, where recorded.
     pub operator: Option<String>,
+    /// Whether the attempt succeeded, where recorded.
     pub success: Option<bool>,
+    /// Names of the joint positions.
     pub joint_names: Vec<String>,
+    /// Names of the force sensors.
     pub force_sensors: Vec<String>,
+    /// Image streams.
     pub media_streams: Vec<StreamName>,
 }
 
@@ -170,20 +199,32 @@ pub(crate) fn write_segment_frames(
         });
     }
     let start = table.clock.time(segment.frames.start);
+    let outside = |frame: usize| {
+        IngestError::format(
+            &source.root,
+            format!("episode {id}"),
+            format!("frame {frame} is outside the {} frames of the table", table.arms.len()),
+        )
+    };
     let rows: Vec<FrameRecord> = segment
         .frames
         .clone()
         .enumerate()
-        .map(|(k, frame)| FrameRecord {
-            episode: id.clone(),
-            index: FrameIndex(k as u32),
-            timestamp_s: table.clock.time(frame) - start,
-            arms: table.arms[frame].clone(),
-            joint_positions: table.joints.as_ref().map(|j| j[frame].clone()),
-            force_fields: table.force_fields[frame].clone(),
-            wrench: table.wrench[frame].clone(),
+        .map(|(k, frame)| {
+            Ok(FrameRecord {
+                episode: id.clone(),
+                index: FrameIndex(k as u32),
+                timestamp_s: table.clock.time(frame) - start,
+                arms: table.arms.get(frame).ok_or_else(|| outside(frame))?.clone(),
+                joint_positions: match &table.joints {
+                    Some(j) => Some(j.get(frame).ok_or_else(|| outside(frame))?.clone()),
+                    None => None,
+                },
+                force_fields: table.force_fields.get(frame).ok_or_else(|| outside(frame))?.clone(),
+                wrench: table.wrench.get(frame).ok_or_else(|| outside(frame))?.clone(),
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     for chunk in rows.chunks(1024) {
         sink.frames(chunk)?;
     }

@@ -11,14 +11,18 @@ pub enum BloscError {
     /// An LZ4 stream of the frame did not decompress.
     #[error("lz4 block {block}")]
     Lz4 {
+        /// The block.
         block: usize,
+        /// lz4's error.
         #[source]
         source: lz4_flex::block::DecompressError,
     },
     /// A zstd stream of the frame did not decompress.
     #[error("zstd block {block}")]
     Zstd {
+        /// The block.
         block: usize,
+        /// zstd's error.
         #[source]
         source: std::io::Error,
     },
@@ -35,7 +39,8 @@ const MIN_BUFFERSIZE: usize = 128;
 fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
     bytes
         .get(at..at + 4)
-        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+        .and_then(|b| <[u8; 4]>::try_from(b).ok())
+        .map(|b| u32::from_le_bytes(b) as usize)
         .ok_or_else(|| {
             BloscError::Malformed(format!(
                 "frame ends at byte {} inside a header field at {at}",
@@ -50,14 +55,13 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
     reason = "the Blosc 1 frame layout, header to blocks, as the C library reads it"
 )]
 pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
-    if frame.len() < HEADER {
+    let (&[_, _, flags, typesize, ..], true) = (frame, frame.len() >= HEADER) else {
         return Err(BloscError::Malformed(format!(
             "frame of {} bytes is shorter than the 16-byte header",
             frame.len()
         )));
-    }
-    let flags = frame[2];
-    let typesize = usize::from(frame[3]).max(1);
+    };
+    let typesize = usize::from(typesize).max(1);
     let nbytes = u32_at(frame, 4)?;
     let blocksize = u32_at(frame, 8)?;
     let cbytes = u32_at(frame, 12)?;
@@ -110,14 +114,16 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
         let stream_size = bsize / streams;
         let mut at = start;
         scratch.resize(bsize, 0);
-        let target = &mut scratch[..bsize];
+        let target = scratch.as_mut_slice();
         for s in 0..streams {
             let csize = u32_at(frame, at)?;
             at += 4;
             let src = frame
                 .get(at..at + csize)
                 .ok_or_else(|| BloscError::Malformed(format!("block {block} stream {s} runs past the frame end")))?;
-            let dst = &mut target[s * stream_size..(s + 1) * stream_size];
+            let dst = target
+                .get_mut(s * stream_size..(s + 1) * stream_size)
+                .ok_or_else(|| BloscError::Malformed(format!("block {block} stream {s} is outside the block")))?;
             if csize == stream_size {
                 dst.copy_from_slice(src);
             } else {
@@ -153,11 +159,11 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
         }
         let offset = out.len();
         out.resize(offset + bsize, 0);
-        let dest = &mut out[offset..];
+        let dest = out.get_mut(offset..).unwrap_or_default();
         if flags & DOSHUFFLE != 0 && typesize > 1 {
-            unshuffle(typesize, &scratch[..bsize], dest);
+            unshuffle(typesize, &scratch, dest);
         } else {
-            dest.copy_from_slice(&scratch[..bsize]);
+            dest.copy_from_slice(&scratch);
         }
     }
     Ok(out)
@@ -166,13 +172,19 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
 /// Byte unshuffle: byte `j` of element `i` was stored at `j * elements + i`.
 fn unshuffle(typesize: usize, src: &[u8], dest: &mut [u8]) {
     let elements = src.len() / typesize;
-    for i in 0..elements {
-        for j in 0..typesize {
-            dest[i * typesize + j] = src[j * elements + i];
+    if elements > 0 {
+        for (j, plane) in src.chunks_exact(elements).take(typesize).enumerate() {
+            for (element, &byte) in dest.chunks_exact_mut(typesize).zip(plane) {
+                if let Some(d) = element.get_mut(j) {
+                    *d = byte;
+                }
+            }
         }
     }
     let tail = elements * typesize;
-    dest[tail..].copy_from_slice(&src[tail..]);
+    for (d, s) in dest.iter_mut().zip(src).skip(tail) {
+        *d = *s;
+    }
 }
 
 /// A valid Blosc 1 frame that stores `data` uncompressed (the memcpyed flag), which every

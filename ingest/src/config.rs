@@ -11,6 +11,7 @@ pub struct IngestConfig {
     pub fps: f64,
     /// Tracking gaps longer than this are "lost" rather than interpolated, and trigger `gap_policy`.
     pub max_gap_s: f64,
+    /// What a gap longer than `max_gap_s` does to its episode.
     pub gap_policy: GapPolicy,
     /// Episodes (or split pieces) shorter than this are dropped; UMI uses 24.
     pub min_frames: usize,
@@ -18,9 +19,13 @@ pub struct IngestConfig {
     pub image_side: u32,
     /// Task label when the recording carries none.
     pub task: Option<String>,
+    /// Operator when the recording names none.
     pub operator: Option<String>,
+    /// TacUMI (LeRobot) settings.
     pub tacumi: TacUmiConfig,
+    /// SLAM-UMI settings.
     pub slam_umi: SlamUmiConfig,
+    /// VR teleop (ROS 2 bag) settings.
     pub vr_teleop: VrTeleopConfig,
 }
 
@@ -66,17 +71,20 @@ pub enum StateFrame {
 /// The Xense Flare gripper's full opening (the fork's `gripper_max_pos`, 85 mm).
 pub const XENSE_FLARE_FULL_OPENING_M: f64 = 0.085;
 
+/// How TacUMI's LeRobot datasets are read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TacUmiConfig {
     /// Used only with `state_frame = "world_from_tracker"`; its default `tracker_from_ee` is
     /// the fork's `vive_to_ee` (0.16 m along z, quaternion wxyz [0.676, -0.207, -0.207, -0.676]).
     pub calibration: Calibration,
+    /// What `observation.state` holds (the fork: `base_from_ee`).
     pub state_frame: StateFrame,
     /// With `world_from_tracker`: one `[x, y, z, qw, qx, qy, qz]` per arm, the end effector's
     /// pose in the base at each episode's first frame (the fork's `init_tcp_pose`, by which it
     /// anchors the tracker at connect time). Replaces `calibration.world_from_base`.
     pub anchor: Option<Vec<[f64; 7]>>,
+    /// The rot6d convention of the state (the fork: columns).
     pub rot6d: Rot6dConvention,
     /// Feature holding the pose (`observation.state`).
     pub state_key: String,
@@ -107,6 +115,7 @@ impl Default for TacUmiConfig {
     }
 }
 
+/// How SLAM-UMI outputs are read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SlamUmiConfig {
@@ -138,6 +147,7 @@ pub struct TopicMap {
     pub ee_child_frame: Vec<String>,
     /// Gripper width per arm: std_msgs Float32/Float64 or JointState (first gripper joint).
     pub gripper: Vec<String>,
+    /// JointState topic (none: not read).
     pub joint_states: Option<String>,
     /// WrenchStamped topic per arm (force/torque sensor or the robot's estimate).
     pub wrench: Vec<String>,
@@ -145,9 +155,11 @@ pub struct TopicMap {
     pub wrist_image: Option<String>,
 }
 
+/// How VR teleop bags are read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VrTeleopConfig {
+    /// Which topics hold what (empty: detected by schema and name).
     pub topics: TopicMap,
     /// The recorded poses are the robot's end effector in its base frame: identity by default.
     pub calibration: Calibration,

@@ -2,30 +2,52 @@
 
 use std::path::PathBuf;
 
+/// What can go wrong reading a recording into the store; every variant names the file (and
+/// topic, field or entry) and what was expected.
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {
+    /// Reading a file failed.
     #[error("{}", path.display())]
     Io {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The underlying error.
         #[source]
         source: std::io::Error,
     },
 
+    /// Not a valid MCAP file at byte `offset`: `reason`.
     #[error("{}: not a valid MCAP file at byte {offset}: {reason}", path.display())]
-    Mcap { path: PathBuf, offset: u64, reason: String },
+    Mcap {
+        /// The file or object concerned.
+        path: PathBuf,
+        /// The byte offset.
+        offset: u64,
+        /// Why, in words.
+        reason: String,
+    },
 
+    /// Topic `topic`: unsupported message encoding `encoding` (touchline reads cdr with ros2msg schemas, and json).
     #[error("{}: topic {topic}: unsupported message encoding `{encoding}` (touchline reads cdr with ros2msg schemas, and json)", path.display())]
     UnsupportedEncoding {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The topic.
         topic: String,
+        /// The message encoding.
         encoding: String,
     },
 
+    /// Topic `topic`, message `index`.
     #[error("{}: topic {topic}, message {index}", path.display())]
     Decode {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The topic.
         topic: String,
+        /// The message index within the topic.
         index: usize,
+        /// The underlying error.
         #[source]
         source: crate::mcap_file::DecodeError,
     },
@@ -33,69 +55,115 @@ pub enum IngestError {
     /// Compressed or encoded bytes (a Blosc or zstd chunk, an image) that did not decode.
     #[error("{}: {what}", path.display())]
     Codec {
+        /// The file or object concerned.
         path: PathBuf,
+        /// What was being read or written.
         what: String,
+        /// The underlying error.
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
 
+    /// No `what` found (looked for `expected`); available: `available`.
     #[error("{}: no {what} found (looked for {expected}); available: {available}", path.display())]
     Missing {
+        /// The file or object concerned.
         path: PathBuf,
+        /// What was being read or written.
         what: &'static str,
+        /// What was expected.
         expected: String,
+        /// What is there instead.
         available: String,
     },
 
+    /// Field `field`: expected `expected`, got `got`.
     #[error("{}: field {field}: expected {expected}, got {got}", path.display())]
     Field {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The field or setting.
         field: String,
+        /// What was expected.
         expected: String,
+        /// What was found.
         got: String,
     },
 
+    /// Episode `episode` has no frames.
     #[error("{}: episode {episode} has no frames", path.display())]
-    EmptyEpisode { path: PathBuf, episode: String },
+    EmptyEpisode {
+        /// The file or object concerned.
+        path: PathBuf,
+        /// The episode.
+        episode: String,
+    },
 
+    /// Not a `expected` recording: `reason`.
     #[error("{}: not a {expected} recording: {reason}", path.display())]
     WrongSystem {
+        /// The file or object concerned.
         path: PathBuf,
+        /// What was expected.
         expected: &'static str,
+        /// Why, in words.
         reason: String,
     },
 
+    /// Cannot tell which collection system wrote this (expected a LeRobot folder with meta/info.json, a UMI replay buffer .zarr/.zarr.zip or camera_trajectory.csv, or ROS 2 .mcap bags).
     #[error("{}: cannot tell which collection system wrote this (expected a LeRobot folder with meta/info.json, a UMI replay buffer .zarr/.zarr.zip or camera_trajectory.csv, or ROS 2 .mcap bags)", path.display())]
-    UnknownSource { path: PathBuf },
+    UnknownSource {
+        /// The file or object concerned.
+        path: PathBuf,
+    },
 
+    /// Archive entry `entry` escapes the archive (absolute or `..` path).
     #[error("{}: archive entry `{entry}` escapes the archive (absolute or `..` path)", path.display())]
-    UnsafeArchivePath { path: PathBuf, entry: String },
+    UnsafeArchivePath {
+        /// The file or object concerned.
+        path: PathBuf,
+        /// The archive entry.
+        entry: String,
+    },
 
     /// A video stream that cannot be read (the video error names the file).
     #[error("video stream {stream}")]
     Video {
+        /// The stream.
         stream: String,
+        /// The underlying error.
         #[source]
         source: Box<touchline_video::VideoError>,
     },
 
+    /// Image `what`: `reason`.
     #[error("{}: image {what}: {reason}", path.display())]
     Image {
+        /// The file or object concerned.
         path: PathBuf,
+        /// What was being read or written.
         what: String,
+        /// Why, in words.
         reason: String,
     },
 
+    /// `context`: `reason`.
     #[error("{}: {context}: {reason}", path.display())]
     Format {
+        /// The file or object concerned.
         path: PathBuf,
+        /// What was being done.
         context: String,
+        /// Why, in words.
         reason: String,
     },
 
+    /// A transform stage refused the recording's data.
     #[error("{}", path.display())]
     Transform {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The underlying error.
         #[source]
         source: touchline_transforms::TransformError,
     },
@@ -104,15 +172,19 @@ pub enum IngestError {
     /// the runtime shut down).
     #[error("{}: the reader task stopped", path.display())]
     Worker {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The underlying error.
         #[source]
         source: tokio::task::JoinError,
     },
 
+    /// The store refused a write or commit.
     #[error(transparent)]
     Store(#[from] touchline_store::StoreError),
 }
 
+/// Result alias of ingest.
 pub type Result<T, E = IngestError> = std::result::Result<T, E>;
 
 impl IngestError {

@@ -24,18 +24,27 @@ use crate::media::{decode_encoded, training_copy};
 use crate::report::{IngestReport, Progress};
 use crate::sink::{EpisodeSink, SourceInfo, files_under};
 
+/// The LeRobot dataset layout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Version {
+    /// v2.1: one Parquet file and one video per episode.
     V21,
+    /// v3.0: chunked files holding many episodes.
     V30,
 }
 
+/// One feature of meta/info.json.
 #[derive(Debug, Clone)]
 pub struct Feature {
+    /// Its key (`observation.state`, ...).
     pub key: String,
+    /// Its dtype (`float32`, `video`, `image`, ...).
     pub dtype: String,
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// Names of its dimensions, where given.
     pub names: Vec<String>,
+    /// The feature's JSON as written.
     pub info: Json,
 }
 
@@ -67,12 +76,19 @@ impl Feature {
 /// meta/info.json.
 #[derive(Debug, Clone)]
 pub struct Info {
+    /// The layout.
     pub version: Version,
+    /// Frames per second.
     pub fps: f64,
+    /// `robot_type` (the fork's `tacumi`, `bi_arx5`, ...).
     pub robot_type: String,
+    /// Path template of the data files.
     pub data_path: String,
+    /// Path template of the video files.
     pub video_path: Option<String>,
+    /// Episodes the dataset says it holds.
     pub total_episodes: u64,
+    /// Every feature by key.
     pub features: BTreeMap<String, Feature>,
 }
 
@@ -149,10 +165,15 @@ pub fn parse_info(path: &Path, text: &str) -> Result<Info> {
 /// One episode of meta/episodes.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeMetaRow {
+    /// `episode_index`.
     pub index: i64,
+    /// Its task labels.
     pub tasks: Vec<String>,
+    /// Its frames.
     pub length: usize,
+    /// Chunk of its data file (v3.0).
     pub data_chunk: i64,
+    /// Index of its data file within the chunk (v3.0).
     pub data_file: i64,
     /// Per video key: (chunk, file, from_timestamp).
     pub videos: BTreeMap<String, (i64, i64, f64)>,
@@ -216,20 +237,24 @@ fn read_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMetaRow>> {
                 let f = ints(&format!("videos/{key}/file_index"))?;
                 let from_name = format!("videos/{key}/from_timestamp");
                 let from = f64_values(&file, &from_name, column(&file, &batch, &from_name)?)?;
-                for row in 0..batch.num_rows() {
-                    videos[row].insert((*key).clone(), (c[row], f[row], from[row]));
+                for (row, videos) in videos.iter_mut().enumerate() {
+                    let at = (
+                        cell(&file, "chunk_index", &c, row)?,
+                        cell(&file, "file_index", &f, row)?,
+                    );
+                    videos.insert((*key).clone(), (at.0, at.1, cell(&file, &from_name, &from, row)?));
                 }
             }
-            for row in 0..batch.num_rows() {
+            for (row, videos) in videos.into_iter().enumerate() {
+                let length = cell(&file, "length", &length, row)?;
                 out.push(EpisodeMetaRow {
-                    index: index[row],
-                    tasks: tasks[row].clone(),
-                    length: usize::try_from(length[row]).map_err(|_| {
-                        IngestError::field(&file, "length", "a non-negative count", length[row].to_string())
-                    })?,
-                    data_chunk: chunk[row],
-                    data_file: file_index[row],
-                    videos: std::mem::take(&mut videos[row]),
+                    index: cell(&file, "episode_index", &index, row)?,
+                    tasks: tasks.get(row).cloned().unwrap_or_default(),
+                    length: usize::try_from(length)
+                        .map_err(|_| IngestError::field(&file, "length", "a non-negative count", length.to_string()))?,
+                    data_chunk: cell(&file, "data/chunk_index", &chunk, row)?,
+                    data_file: cell(&file, "data/file_index", &file_index, row)?,
+                    videos,
                 });
             }
         }
@@ -867,7 +892,7 @@ impl Reader<'_> {
         sink: &mut dyn EpisodeSink,
     ) -> Result<EpisodeRecord> {
         let side = self.config.image_side;
-        let state_feature = &self.info.features[&self.state_key];
+        let state_feature = self.feature(&self.state_key)?;
         let Some(&(first_row, count)) = rows.spans.get(&meta.index) else {
             return Err(IngestError::EmptyEpisode {
                 path: data_path.to_owned(),
@@ -891,15 +916,15 @@ impl Reader<'_> {
             let frame_index = i64_values(data_path, "frame_index", column(data_path, &batch, "frame_index")?)?;
             let state_column = column(data_path, &batch, &self.state_key)?;
             let mut frames = Vec::with_capacity(batch.num_rows());
-            for r in 0..batch.num_rows() {
+            for (r, (&index, &time)) in frame_index.iter().zip(&batch_times).enumerate() {
                 let k = timestamps.len();
                 let row = first_row + k;
-                if frame_index[r] != k as i64 {
+                if index != k as i64 {
                     return Err(IngestError::field(
                         data_path,
                         format!("episode_index {} frame_index at row {row}", meta.index),
                         format!("{k} (frames 0, 1, 2, ... in order)"),
-                        frame_index[r].to_string(),
+                        index.to_string(),
                     ));
                 }
                 let state = flat_row(data_path, &self.state_key, state_column, r)?;
@@ -939,11 +964,12 @@ impl Reader<'_> {
                         })?,
                     );
                 }
-                timestamps.push(batch_times[r]);
+                timestamps.push(time);
+                let start = timestamps.first().copied().unwrap_or(time);
                 frames.push(FrameRecord {
                     episode: id.clone(),
                     index: FrameIndex(k as u32),
-                    timestamp_s: batch_times[r] - timestamps[0],
+                    timestamp_s: time - start,
                     arms,
                     joint_positions,
                     force_fields: forces,
@@ -964,7 +990,7 @@ impl Reader<'_> {
                     out.push(MediaRecord {
                         episode: id.clone(),
                         index: FrameIndex(k as u32),
-                        timestamp_s: time - timestamps[0],
+                        timestamp_s: time - timestamps.first().copied().unwrap_or(*time),
                         encoding: Some(encoding.to_owned()),
                         original: Some(bytes),
                         source_height: frame.height,
@@ -1066,14 +1092,26 @@ impl Reader<'_> {
             drop(tx);
             // Returning early drops `rx`, which stops the other decoders at their next batch.
             for (k, batch) in rx {
-                sink.media(&jobs[k].stream, &batch?)?;
+                if let Some(job) = jobs.get(k) {
+                    sink.media(&job.stream, &batch?)?;
+                }
             }
             Ok(())
         })
     }
 
+    /// The feature `key` of meta/info.json (every key the reader uses was taken from it).
+    fn feature(&self, key: &str) -> Result<&Feature> {
+        self.info.features.get(key).ok_or_else(|| IngestError::Missing {
+            path: self.root.join("meta/info.json"),
+            what: "feature",
+            expected: key.to_owned(),
+            available: self.info.features.keys().cloned().collect::<Vec<_>>().join(", "),
+        })
+    }
+
     fn video_job(&self, key: &str, meta: &EpisodeMetaRow, timestamps: &[f64]) -> Result<VideoJob> {
-        let feature = &self.info.features[key];
+        let feature = self.feature(key)?;
         let Some(template) = &self.info.video_path else {
             return Err(IngestError::field(
                 self.root.join("meta/info.json"),
@@ -1169,7 +1207,8 @@ impl Reader<'_> {
             batch.push(MediaRecord {
                 episode: id.clone(),
                 index: FrameIndex(k as u32),
-                timestamp_s: timestamps[k] - timestamps[0],
+                timestamp_s: timestamps.get(k).copied().unwrap_or_default()
+                    - timestamps.first().copied().unwrap_or_default(),
                 encoding: None,
                 original: None,
                 source_height: job.height,
@@ -1194,6 +1233,18 @@ struct VideoJob {
     times: Vec<f64>,
     width: u32,
     height: u32,
+}
+
+/// Row `row` of a column read from `path` (every column of a batch has its rows).
+fn cell<T: Copy>(path: &Path, name: &str, values: &[T], row: usize) -> Result<T> {
+    values.get(row).copied().ok_or_else(|| {
+        IngestError::field(
+            path,
+            name,
+            format!("a value at row {row}"),
+            format!("{} rows", values.len()),
+        )
+    })
 }
 
 #[cfg(test)]

@@ -3,7 +3,9 @@
 //! ROS 2 MCAP bags), and the pipeline that turns them into one store commit per source.
 
 #![warn(unreachable_pub)]
+#![warn(missing_docs)]
 #![warn(clippy::too_many_lines)]
+#![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod arrow_util;
 mod assemble;

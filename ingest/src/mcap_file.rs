@@ -15,7 +15,9 @@ use crate::ros2::{self, MessageSet, Value};
 /// How a channel's messages decode.
 #[derive(Debug, Clone)]
 pub enum Decoder {
+    /// CDR with the schema's ros2msg definitions.
     Cdr(Arc<MessageSet>),
+    /// JSON messages.
     Json,
     /// Cannot be decoded; the reason is reported once per channel.
     Undecodable(String),
@@ -23,11 +25,16 @@ pub enum Decoder {
     UnsupportedEncoding(String),
 }
 
+/// A channel of a bag with how its messages decode.
 #[derive(Debug, Clone)]
 pub struct ChannelInfo {
+    /// The topic.
     pub topic: String,
+    /// The schema name (`geometry_msgs/msg/PoseStamped`).
     pub schema_name: String,
+    /// The message encoding (`cdr`, `json`, ...).
     pub message_encoding: String,
+    /// How its messages decode.
     pub decoder: Decoder,
 }
 
@@ -37,6 +44,7 @@ impl ChannelInfo {
         self.schema_name.rsplit('/').next().unwrap_or(&self.schema_name)
     }
 
+    /// Decodes one message of this channel.
     pub fn decode(&self, data: &[u8]) -> std::result::Result<Value, DecodeError> {
         match &self.decoder {
             Decoder::Cdr(set) => Ok(ros2::decode(set, data)?),
@@ -50,13 +58,16 @@ impl ChannelInfo {
 /// Why one message did not decode.
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
+    /// The CDR bytes do not match the schema.
     #[error(transparent)]
     Cdr(#[from] ros2::CdrError),
+    /// The JSON does not parse.
     #[error("JSON")]
     Json(#[from] serde_json::Error),
     /// The channel's schema could not be used (the reason names it).
     #[error("{0}")]
     Schema(String),
+    /// The channel's encoding is not read.
     #[error("unsupported message encoding `{0}`")]
     UnsupportedEncoding(String),
 }
@@ -64,14 +75,22 @@ pub enum DecodeError {
 /// What the reader reports, in file order.
 #[derive(Debug)]
 pub enum McapEvent<'a> {
+    /// A channel, before its first message.
     Channel(&'a ChannelInfo),
+    /// One message.
     Message {
+        /// Its channel.
         channel: &'a ChannelInfo,
+        /// Its log time (ns).
         log_time_ns: u64,
+        /// Its bytes.
         data: &'a [u8],
     },
+    /// A metadata record.
     Metadata {
+        /// Its name.
         name: &'a str,
+        /// Its key-value pairs.
         values: &'a std::collections::BTreeMap<String, String>,
     },
 }

@@ -11,8 +11,11 @@ use crate::error::{IngestError, Result};
 /// A decoded RGB8 frame at source resolution.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DecodedFrame {
+    /// Columns.
     pub width: u32,
+    /// Rows.
     pub height: u32,
+    /// RGB bytes, row-major.
     pub rgb: Vec<u8>,
 }
 
@@ -87,13 +90,14 @@ pub fn raw_to_rgb(
         ));
     }
     let mut rgb = Vec::with_capacity(w * h * 3);
-    for row in 0..h {
-        let line = &data[row * step..row * step + w * channels];
-        for px in line.chunks_exact(channels) {
-            match encoding {
-                "rgb8" | "rgba8" => rgb.extend_from_slice(&px[..3]),
-                "bgr8" | "bgra8" => rgb.extend_from_slice(&[px[2], px[1], px[0]]),
-                _ => rgb.extend_from_slice(&[px[0], px[0], px[0]]),
+    // The size check above makes every line a whole slice of `data`.
+    for line in data.chunks(step.max(1)).take(h) {
+        for px in line.chunks_exact(channels).take(w) {
+            match (encoding, px) {
+                ("rgb8" | "rgba8", &[r, g, b, ..]) => rgb.extend_from_slice(&[r, g, b]),
+                ("bgr8" | "bgra8", &[b, g, r, ..]) => rgb.extend_from_slice(&[r, g, b]),
+                (_, &[v, ..]) => rgb.extend_from_slice(&[v, v, v]),
+                (_, []) => {}
             }
         }
     }

@@ -25,6 +25,7 @@ pub enum SourceKind {
 }
 
 impl SourceKind {
+    /// The system that writes this format.
     pub fn system(self) -> CollectionSystem {
         match self {
             SourceKind::LeRobot => CollectionSystem::TacUmi,

@@ -14,16 +14,22 @@ use crate::error::{IngestError, Result};
 /// Receives episodes from a reader. Rows of one episode arrive contiguously per table, frame
 /// indices from 0; the episode row comes last.
 pub trait EpisodeSink {
+    /// Frame rows of the current episode.
     fn frames(&mut self, rows: &[FrameRecord]) -> Result<()>;
+    /// Media rows of one stream of the current episode.
     fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()>;
+    /// The episode row, after its frames and media.
     fn episode(&mut self, record: EpisodeRecord) -> Result<()>;
 }
 
 /// Collects everything in memory (tests, small tools).
 #[derive(Debug, Default)]
 pub struct MemorySink {
+    /// Every frame row.
     pub frames: Vec<FrameRecord>,
+    /// Media rows per stream.
     pub media: BTreeMap<StreamName, Vec<MediaRecord>>,
+    /// Every episode row.
     pub episodes: Vec<EpisodeRecord>,
 }
 
@@ -109,6 +115,7 @@ impl std::fmt::Debug for StoreSink {
 }
 
 impl StoreSink {
+    /// A sink writing into a new transaction on the latest version.
     pub async fn begin(store: &Store) -> Result<Self> {
         let txn = store.begin().await?;
         Ok(StoreSink {
@@ -124,6 +131,7 @@ impl StoreSink {
         self.txn.base()
     }
 
+    /// Episodes written so far.
     pub fn episodes(&self) -> &[EpisodeRecord] {
         &self.episodes
     }
@@ -179,10 +187,15 @@ impl EpisodeSink for StoreSink {
 /// One recording as uploaded: its files, their combined sha256, and a display name.
 #[derive(Debug, Clone)]
 pub struct SourceInfo {
+    /// Display name (its file or folder name).
     pub name: String,
+    /// Its folder (or file).
     pub root: PathBuf,
+    /// Its files, sorted.
     pub files: Vec<PathBuf>,
+    /// sha256 over the files' relative names and contents.
     pub sha256: String,
+    /// Their size.
     pub bytes: u64,
 }
 
@@ -204,7 +217,7 @@ impl SourceInfo {
                     break;
                 }
                 bytes += n as u64;
-                hasher.update(&buffer[..n]);
+                hasher.update(buffer.get(..n).unwrap_or(&buffer));
             }
         }
         let name = root
@@ -229,6 +242,7 @@ impl SourceInfo {
         ))?)
     }
 
+    /// The manifest's record of this source.
     pub fn record(&self, system: CollectionSystem, episodes: Vec<EpisodeId>) -> SourceRecord {
         SourceRecord {
             sha256: self.sha256.clone(),

@@ -68,7 +68,7 @@ pub fn read_replay_buffer(
             episode: "meta/episode_ends is empty".into(),
         });
     }
-    if ends.windows(2).any(|w| w[1] <= w[0]) || ends[0] == 0 {
+    if ends.windows(2).any(|w| w.last() <= w.first()) || ends.first() == Some(&0) {
         return Err(IngestError::field(
             path,
             "meta/episode_ends",
@@ -142,12 +142,11 @@ pub fn read_replay_buffer(
         .iter()
         .map(|c| {
             let meta = ArrayMeta::open(&mut store, &format!("data/{c}"))?;
-            if meta.shape.len() != 4
-                || meta.shape[3] != 3
-                || meta.rows() != total
-                || meta.chunks[0] != 1
-                || meta.chunks[1..] != meta.shape[1..]
-            {
+            let whole_images = matches!(
+                (meta.shape.as_slice(), meta.chunks.as_slice()),
+                (&[_, h, w, 3], &[1, ch, cw, 3]) if (h, w) == (ch, cw)
+            );
+            if !whole_images || meta.rows() != total {
                 return Err(IngestError::field(
                     path,
                     format!("data/{c}"),
@@ -165,7 +164,10 @@ pub fn read_replay_buffer(
     for (e, &end) in ends.iter().enumerate() {
         let id = source.episode_id(CollectionSystem::SlamUmi, e)?;
         for (stream, meta) in &camera_meta {
-            let (height, width) = (meta.shape[1] as u32, meta.shape[2] as u32);
+            let &[_, height, width, _] = meta.shape.as_slice() else {
+                continue;
+            };
+            let (height, width) = (height as u32, width as u32);
             let mut rows = Vec::new();
             for (k, frame) in (start..end).enumerate() {
                 let what = format!("data/{}_rgb frame {frame}", stream);
@@ -195,15 +197,21 @@ pub fn read_replay_buffer(
                 let arms = per_robot
                     .iter()
                     .map(|(pos, rot, width)| {
-                        let rotation = rotation_from_axis_angle([rot[3 * i], rot[3 * i + 1], rot[3 * i + 2]])
-                            .map_err(|e| IngestError::transform(path, e))?;
-                        let world_from_ee = Isometry3::from_parts(
-                            Translation3::new(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2]),
-                            rotation,
-                        );
+                        let short = |name: &str| {
+                            IngestError::field(path, name.to_owned(), format!("a value for frame {i}"), "too few")
+                        };
+                        let [rx, ry, rz] = triple(rot, i).ok_or_else(|| short("data/robot*_eef_rot_axis_angle"))?;
+                        let [x, y, z] = triple(pos, i).ok_or_else(|| short("data/robot*_eef_pos"))?;
+                        let rotation =
+                            rotation_from_axis_angle([rx, ry, rz]).map_err(|e| IngestError::transform(path, e))?;
+                        let world_from_ee = Isometry3::from_parts(Translation3::new(x, y, z), rotation);
+                        let width = width
+                            .get(i)
+                            .copied()
+                            .ok_or_else(|| short("data/robot*_gripper_width"))?;
                         Ok(ArmState::new(
                             rig.base_from_ee(&world_from_ee),
-                            width[i] as f32,
+                            width as f32,
                             TrackingState::Ok,
                         )?)
                     })
@@ -313,13 +321,15 @@ pub fn parse_trajectory(path: &Path, text: &str, rig: &Rig) -> Result<Vec<PoseSa
     for (row, record) in reader.records().enumerate() {
         let line = row + 2;
         let record = record.map_err(|e| IngestError::codec(path, format!("line {line}"), e))?;
+        let raw = |k: usize| idx.get(k).and_then(|&i| record.get(i)).unwrap_or("");
         let number = |k: usize| -> Result<f64> {
-            let raw = record.get(idx[k]).unwrap_or("");
-            raw.parse::<f64>()
-                .map_err(|_| IngestError::field(path, format!("line {line} {}", names[k]), "a number", raw))
+            let name = names.get(k).copied().unwrap_or_default();
+            raw(k)
+                .parse::<f64>()
+                .map_err(|_| IngestError::field(path, format!("line {line} {name}"), "a number", raw(k)))
         };
         let time_s = number(0)?;
-        let lost = truthy(record.get(idx[1]).unwrap_or(""));
+        let lost = truthy(raw(1));
         let pose = if lost {
             Isometry3::identity()
         } else {
@@ -456,4 +466,9 @@ pub fn read_trajectory(
         ids.insert(k, id);
     }
     Ok(report)
+}
+
+/// Values `3 i .. 3 i + 3` of a flattened (n, 3) array.
+fn triple(values: &[f64], i: usize) -> Option<[f64; 3]> {
+    values.get(3 * i..3 * i + 3).and_then(|v| <[f64; 3]>::try_from(v).ok())
 }

@@ -17,6 +17,7 @@ use crate::report::{IngestReport, Progress};
 use crate::ros2::Value;
 use crate::sink::{EpisodeSink, SourceInfo, files_under};
 
+/// The media stream of a bag's wrist camera.
 pub const WRIST_STREAM: &str = "wrist_cam";
 
 /// The .mcap files of a bag (a folder or one file), in recording order: metadata.yaml's
@@ -325,17 +326,19 @@ fn joint_track(samples: &TopicSamples, exclude_gripper: bool) -> JointTrack {
         let Compact::Joints(names, positions) = sample else {
             continue;
         };
-        let keep: Vec<usize> = (0..names.len().min(positions.len()))
-            .filter(|&i| !(exclude_gripper && names[i].contains("gripper")))
+        let kept: Vec<(&String, f64)> = names
+            .iter()
+            .zip(positions.iter().copied())
+            .filter(|(name, _)| !(exclude_gripper && name.contains("gripper")))
             .collect();
         if track.names.is_empty() {
-            track.names = keep.iter().map(|&i| names[i].clone()).collect();
+            track.names = kept.iter().map(|(name, _)| (*name).clone()).collect();
         }
-        if keep.len() != track.names.len() {
+        if kept.len() != track.names.len() {
             continue;
         }
         track.times.push(*t);
-        track.values.push(keep.iter().map(|&i| positions[i]).collect());
+        track.values.push(kept.iter().map(|&(_, p)| p).collect());
     }
     track
 }
@@ -747,12 +750,13 @@ fn arm_tracks(
     let mut arms = Vec::new();
     for (k, topic) in resolved.ee_pose.iter().enumerate() {
         let samples = topics.get(topic).unwrap_or(&empty);
-        let mut poses = pose_samples(input, topic, samples, resolved.ee_child_frame[k].as_deref(), rig)?;
+        let child_frame = resolved.ee_child_frame.get(k).cloned().flatten();
+        let mut poses = pose_samples(input, topic, samples, child_frame.as_deref(), rig)?;
         // Out-of-order stamps across split files are sorted; equal or decreasing stamps within
         // one topic are an error (reported by the resampler with the index).
         poses.sort_by(|a, b| a.time_s.total_cmp(&b.time_s));
-        let (gripper_times, gripper) = match &resolved.gripper[k] {
-            Some(g) => gripper_samples(topics.get(g).unwrap_or(&empty)),
+        let (gripper_times, gripper) = match resolved.gripper.get(k).cloned().flatten() {
+            Some(g) => gripper_samples(topics.get(&g).unwrap_or(&empty)),
             None => (Vec::new(), Vec::new()),
         };
         let (wrench_times, wrench) = match resolved.wrench.get(k).cloned().flatten() {
@@ -807,11 +811,11 @@ impl WristImages<'_> {
         let mut wanted: BTreeMap<usize, Vec<(usize, u32, f64)>> = BTreeMap::new();
         for (e, piece) in pieces.iter().enumerate() {
             for (k, frame) in piece.frames.clone().enumerate() {
-                wanted.entry(picks[frame]).or_default().push((
-                    e,
-                    k as u32,
-                    clock.time(frame) - clock.time(piece.frames.start),
-                ));
+                let Some(&pick) = picks.get(frame) else { continue };
+                wanted
+                    .entry(pick)
+                    .or_default()
+                    .push((e, k as u32, clock.time(frame) - clock.time(piece.frames.start)));
             }
         }
         let last_needed = wanted.keys().next_back().copied().unwrap_or(0);
@@ -850,9 +854,10 @@ impl WristImages<'_> {
                         sink.media(stream, &pending)?;
                         pending.clear();
                     }
+                    let Some(id) = ids.get(episode) else { continue };
                     pending_episode = Some(episode);
                     pending.push(MediaRecord {
-                        episode: ids[episode].clone(),
+                        episode: id.clone(),
                         index: touchline_store::FrameIndex(frame_index),
                         timestamp_s,
                         encoding: encoding.map(str::to_owned),

@@ -12,10 +12,15 @@ use crate::error::{IngestError, Result};
 
 /// Where the keys of a zarr hierarchy live.
 pub enum ZarrStore {
+    /// A folder (`.zarr`).
     Dir(PathBuf),
+    /// A zip archive (`.zarr.zip`).
     Zip {
+        /// The archive.
         path: PathBuf,
+        /// Its reader.
         archive: Box<zip::ZipArchive<std::fs::File>>,
+        /// Entry index by key.
         names: BTreeMap<String, usize>,
     },
 }
@@ -59,6 +64,7 @@ impl ZarrStore {
         })
     }
 
+    /// The folder or archive.
     pub fn path(&self) -> &Path {
         match self {
             ZarrStore::Dir(path) | ZarrStore::Zip { path, .. } => path,
@@ -117,12 +123,18 @@ impl ZarrStore {
     }
 }
 
+/// Element types read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {
+    /// `|u1`.
     U8,
+    /// `<i4`.
     I32,
+    /// `<i8`.
     I64,
+    /// `<f4`.
     F32,
+    /// `<f8`.
     F64,
 }
 
@@ -136,26 +148,37 @@ impl Dtype {
     }
 }
 
+/// Chunk compressors read.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Compressor {
+    /// Uncompressed.
     None,
+    /// numcodecs Blosc.
     Blosc,
+    /// numcodecs Zstd.
     Zstd,
+    /// imagecodecs JPEG XL (UMI's camera arrays).
     Jpegxl,
 }
 
 /// A `.zarray` document.
 #[derive(Debug, Clone)]
 pub struct ArrayMeta {
+    /// The array's key.
     pub name: String,
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// Its chunk shape.
     pub chunks: Vec<usize>,
+    /// Its element type.
     pub dtype: Dtype,
+    /// Its compressor.
     pub compressor: Compressor,
     separator: String,
 }
 
 impl ArrayMeta {
+    /// Reads the `.zarray` of `name`.
     pub fn open(store: &mut ZarrStore, name: &str) -> Result<Self> {
         let key = format!("{name}/.zarray");
         let path = store.path().join(&key);
@@ -207,8 +230,8 @@ impl ArrayMeta {
         if json.get("order").and_then(Json::as_str).unwrap_or("C") != "C" {
             return Err(field("order", "C", "F".into()));
         }
-        if json.get("filters").is_some_and(|f| !f.is_null()) {
-            return Err(field("filters", "null", json["filters"].to_string()));
+        if let Some(filters) = json.get("filters").filter(|f| !f.is_null()) {
+            return Err(field("filters", "null", filters.to_string()));
         }
         let compressor = match json.get("compressor") {
             None | Some(Json::Null) => Compressor::None,
@@ -239,6 +262,7 @@ impl ArrayMeta {
         })
     }
 
+    /// Length of the first dimension.
     pub fn rows(&self) -> usize {
         self.shape.first().copied().unwrap_or(0)
     }
@@ -294,7 +318,15 @@ impl ArrayMeta {
             ));
         }
         let row_len = self.row_len();
-        let (rows_per_chunk, chunk_cols) = (self.chunks[0], self.chunks.get(1).copied().unwrap_or(1));
+        let Some(rows_per_chunk) = self.chunks.first().copied().filter(|&c| c > 0) else {
+            return Err(IngestError::field(
+                store.path().join(&self.name),
+                "chunks",
+                "a positive number of rows per chunk",
+                format!("{:?}", self.chunks),
+            ));
+        };
+        let chunk_cols = self.chunks.get(1).copied().unwrap_or(1);
         if chunk_cols != row_len.max(1) && self.shape.len() == 2 {
             return Err(IngestError::field(
                 store.path().join(&self.name),
@@ -313,16 +345,13 @@ impl ArrayMeta {
             let bytes = self.chunk(store, &index)?;
             let rows_here = rows_per_chunk.min(self.rows() - c * rows_per_chunk);
             for value in bytes.chunks_exact(size).take(rows_here * row_len.max(1)) {
+                // `chunks_exact(size)`: every value has the dtype's size.
                 out.push(match self.dtype {
-                    Dtype::U8 => f64::from(value[0]),
-                    Dtype::I32 => f64::from(i32::from_le_bytes([value[0], value[1], value[2], value[3]])),
-                    Dtype::I64 => i64::from_le_bytes([
-                        value[0], value[1], value[2], value[3], value[4], value[5], value[6], value[7],
-                    ]) as f64,
-                    Dtype::F32 => f64::from(f32::from_le_bytes([value[0], value[1], value[2], value[3]])),
-                    Dtype::F64 => f64::from_le_bytes([
-                        value[0], value[1], value[2], value[3], value[4], value[5], value[6], value[7],
-                    ]),
+                    Dtype::U8 => f64::from(u8::from_le_bytes(le_bytes(value))),
+                    Dtype::I32 => f64::from(i32::from_le_bytes(le_bytes(value))),
+                    Dtype::I64 => i64::from_le_bytes(le_bytes(value)) as f64,
+                    Dtype::F32 => f64::from(f32::from_le_bytes(le_bytes(value))),
+                    Dtype::F64 => f64::from_le_bytes(le_bytes(value)),
                 });
             }
         }
@@ -342,4 +371,12 @@ fn decode_jxl(path: &Path, bytes: &[u8]) -> Result<Vec<u8>> {
     let mut out = vec![0u8; stream.width() as usize * stream.height() as usize * stream.channels() as usize];
     stream.write_to_buffer(&mut out);
     Ok(out)
+}
+/// The first `N` bytes of `value` (zero-padded were it shorter).
+fn le_bytes<const N: usize>(value: &[u8]) -> [u8; N] {
+    let mut out = [0u8; N];
+    for (o, v) in out.iter_mut().zip(value) {
+        *o = *v;
+    }
+    out
 }

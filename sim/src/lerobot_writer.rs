@@ -158,9 +158,9 @@ pub(crate) fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Wr
                 frame_index.push(k as i64);
                 episode_index.push(e);
                 task_index.push(t_index);
-                for (s, mirror) in [(0usize, 1.0), (1, -1.0)] {
-                    forces[s].extend(force_field(&state, mirror));
-                    tactile[s].push(encode_png(root, &tactile_image(&state, TACTILE.1, TACTILE.0, mirror))?);
+                for ((forces, tactile), mirror) in forces.iter_mut().zip(tactile.iter_mut()).zip([1.0, -1.0]) {
+                    forces.extend(force_field(&state, mirror));
+                    tactile.push(encode_png(root, &tactile_image(&state, TACTILE.1, TACTILE.0, mirror))?);
                 }
                 video.push(wrist_image(&state, WRIST.1, WRIST.0, [200, 60 + 40 * task.index() as u8, 40]).rgb);
             }
@@ -171,12 +171,11 @@ pub(crate) fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Wr
     let total = states.len();
     // action = the next frame's state (the last repeats), as recorded by lerobot-record.
     let actions: Vec<[f32; 10]> = (0..total)
-        .map(|i| {
-            if i + 1 < total && episode_index[i + 1] == episode_index[i] {
-                states[i + 1]
-            } else {
-                states[i]
-            }
+        .filter_map(|i| {
+            let same_episode = episode_index
+                .get(i + 1)
+                .is_some_and(|e| Some(e) == episode_index.get(i));
+            states.get(if same_episode { i + 1 } else { i }).copied()
         })
         .collect();
     let flat = |rows: &[[f32; 10]]| rows.iter().flat_map(|r| r.iter().copied()).collect::<Vec<f32>>();
@@ -328,13 +327,17 @@ pub(crate) fn write_dataset(root: &Path, options: &SimulateOptions) -> Result<Wr
 
 fn column_stats(rows: &[[f32; 10]]) -> serde_json::Value {
     let n = rows.len().max(1) as f64;
-    let column = |j: usize| rows.iter().map(move |r| f64::from(r[j]));
+    let column = |j: usize| rows.iter().filter_map(move |r| r.get(j).copied().map(f64::from));
     let mean: Vec<f64> = (0..10).map(|j| column(j).sum::<f64>() / n).collect();
     json!({
         "min": (0..10).map(|j| column(j).fold(f64::INFINITY, f64::min)).collect::<Vec<_>>(),
         "max": (0..10).map(|j| column(j).fold(f64::NEG_INFINITY, f64::max)).collect::<Vec<_>>(),
         "mean": mean,
-        "std": (0..10).map(|j| (column(j).map(|v| (v - mean[j]).powi(2)).sum::<f64>() / n).sqrt()).collect::<Vec<_>>(),
+        "std": mean
+            .iter()
+            .enumerate()
+            .map(|(j, m)| (column(j).map(|v| (v - m).powi(2)).sum::<f64>() / n).sqrt())
+            .collect::<Vec<_>>(),
         "count": [rows.len()],
     })
 }

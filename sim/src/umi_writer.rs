@@ -180,10 +180,12 @@ pub(crate) fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: 
             if piece.len() >= 24 {
                 let mut last_width = 0.08;
                 for &k in piece.iter() {
-                    let Some(p) = observed.poses[k] else { continue };
+                    let Some(p) = observed.poses.get(k).copied().flatten() else {
+                        continue;
+                    };
                     pos.extend(p.translation.vector.iter().map(|v| *v as f32));
                     rot.extend(axis_angle_from_rotation(&p.rotation).iter().map(|v| *v as f32));
-                    last_width = observed.widths[k].unwrap_or(last_width);
+                    last_width = observed.widths.get(k).copied().flatten().unwrap_or(last_width);
                     width.push(last_width as f32);
                     let frame = wrist_image(
                         &expert.at(k as f64 / REPLAY_FPS),
@@ -198,8 +200,8 @@ pub(crate) fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: 
             piece.clear();
             Ok(())
         };
-        for k in 0..observed.poses.len() {
-            if observed.poses[k].is_some() {
+        for (k, pose) in observed.poses.iter().enumerate() {
+            if pose.is_some() {
                 piece.push(k);
             } else {
                 flush(&mut piece, &mut ends, &mut pos, &mut rot, &mut width, &mut images)?;

@@ -6,93 +6,189 @@ use std::path::PathBuf;
 /// table, episode or field concerned, and what was expected.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
+    /// Not a touchline store (no _versions/ manifests); run `touchline store init` first.
     #[error("{location}: not a touchline store (no _versions/ manifests); run `touchline store init` first")]
-    NotAStore { location: String },
+    NotAStore {
+        /// Where the store is.
+        location: String,
+    },
 
+    /// A touchline store already exists here (latest version `version`).
     #[error("{location}: a touchline store already exists here (latest version {version})")]
-    AlreadyInitialized { location: String, version: u64 },
+    AlreadyInitialized {
+        /// Where the store is.
+        location: String,
+        /// The store version.
+        version: u64,
+    },
 
+    /// Manifest does not parse: `reason`.
     #[error("{path}: manifest does not parse: {reason}")]
-    ManifestParse { path: String, reason: String },
+    ManifestParse {
+        /// The file or object concerned.
+        path: String,
+        /// Why, in words.
+        reason: String,
+    },
 
+    /// Version `version` does not exist (latest is `latest`).
     #[error("version {version} does not exist (latest is {latest})")]
-    VersionNotFound { version: u64, latest: u64 },
+    VersionNotFound {
+        /// The store version.
+        version: u64,
+        /// The latest version there is.
+        latest: u64,
+    },
 
+    /// Data file referenced by version `version` is missing.
     #[error("{path}: data file referenced by version {version} is missing")]
-    MissingDataFile { path: String, version: u64 },
+    MissingDataFile {
+        /// The file or object concerned.
+        path: String,
+        /// The store version.
+        version: u64,
+    },
 
+    /// Corrupt Parquet file: `reason`.
     #[error("{path}: corrupt Parquet file: {reason}")]
-    CorruptDataFile { path: String, reason: String },
+    CorruptDataFile {
+        /// The file or object concerned.
+        path: String,
+        /// Why, in words.
+        reason: String,
+    },
 
+    /// Schema of table `table` does not match: expected `expected`, found `found`.
     #[error("{path}: schema of table `{table}` does not match: expected {expected}, found {found}")]
     SchemaMismatch {
+        /// The file or object concerned.
         path: String,
+        /// The table.
         table: String,
+        /// What was expected.
         expected: String,
+        /// What was found.
         found: String,
     },
 
+    /// `what` mismatch: manifest says `expected`, file has `got`.
     #[error("{path}: {what} mismatch: manifest says {expected}, file has {got}")]
     IntegrityMismatch {
+        /// The file or object concerned.
         path: String,
+        /// What was being read or written.
         what: &'static str,
+        /// What was expected.
         expected: String,
+        /// What was found.
         got: String,
     },
 
+    /// Commit conflict at version `version`: `reason`.
     #[error("commit conflict at version {version}: {reason}")]
-    CommitConflict { version: u64, reason: String },
+    CommitConflict {
+        /// The store version.
+        version: u64,
+        /// Why, in words.
+        reason: String,
+    },
 
+    /// Invalid `field`: expected `expected`, got `got`.
     #[error("invalid {field}: expected {expected}, got {got}")]
     InvalidValue {
+        /// The field or setting.
         field: &'static str,
+        /// What was expected.
         expected: String,
+        /// What was found.
         got: String,
     },
 
+    /// Table `table`: column `column` expected `expected`.
     #[error("table `{table}`: column `{column}` expected {expected}")]
     BadColumn {
+        /// The table.
         table: String,
+        /// The column.
         column: String,
+        /// What was expected.
         expected: String,
     },
 
+    /// Episode `episode` is not in version `version`.
     #[error("episode {episode} is not in version {version}")]
-    EpisodeNotFound { episode: String, version: u64 },
+    EpisodeNotFound {
+        /// The episode.
+        episode: String,
+        /// The store version.
+        version: u64,
+    },
 
+    /// Episode `episode`: frame `frame` out of range (episode has `frames` frames).
     #[error("episode {episode}: frame {frame} out of range (episode has {frames} frames)")]
-    FrameOutOfRange { episode: String, frame: u32, frames: u64 },
+    FrameOutOfRange {
+        /// The episode.
+        episode: String,
+        /// The frame index.
+        frame: u32,
+        /// Frames there are.
+        frames: u64,
+    },
 
+    /// Table `table` does not exist in version `version`.
     #[error("table `{table}` does not exist in version {version}")]
-    UnknownTable { table: String, version: u64 },
+    UnknownTable {
+        /// The table.
+        table: String,
+        /// The store version.
+        version: u64,
+    },
 
+    /// Table `table` has no column `column`.
     #[error("table {table} has no column {column}")]
-    UnknownColumn { table: String, column: String },
+    UnknownColumn {
+        /// The table.
+        table: String,
+        /// The column.
+        column: String,
+    },
 
+    /// An object-store operation failed.
     #[error("{path}: object store")]
     ObjectStore {
+        /// The file or object concerned.
         path: String,
+        /// The underlying error.
         #[source]
         source: object_store::Error,
     },
 
+    /// Reading or writing a Parquet file failed.
     #[error("{path}: parquet")]
     Parquet {
+        /// The file or object concerned.
         path: String,
+        /// The underlying error.
         #[source]
         source: parquet::errors::ParquetError,
     },
 
+    /// Building or reading Arrow arrays failed.
     #[error("{context}: arrow")]
     Arrow {
+        /// What was being done.
         context: String,
+        /// The underlying error.
         #[source]
         source: arrow::error::ArrowError,
     },
 
+    /// A local file operation failed.
     #[error("{}", path.display())]
     Io {
+        /// The file or object concerned.
         path: PathBuf,
+        /// The underlying error.
         #[source]
         source: std::io::Error,
     },

@@ -29,6 +29,7 @@ impl EpisodeId {
         Ok(EpisodeId(raw))
     }
 
+    /// The id as text.
     pub fn as_str(&self) -> &str {
         &self.0
     }
@@ -85,12 +86,14 @@ pub enum CollectionSystem {
 }
 
 impl CollectionSystem {
+    /// Every system, in the paper's order.
     pub const ALL: [CollectionSystem; 3] = [
         CollectionSystem::TacUmi,
         CollectionSystem::SlamUmi,
         CollectionSystem::VrTeleop,
     ];
 
+    /// The name used in the store and on the command line (`tacumi`, `slam-umi`, `vr-teleop`).
     pub fn as_str(self) -> &'static str {
         match self {
             CollectionSystem::TacUmi => "tacumi",
@@ -120,16 +123,21 @@ impl fmt::Display for CollectionSystem {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TrackingState {
+    /// Tracked at this frame.
     Ok = 0,
+    /// Filled in between tracked samples (a short gap).
     Interpolated = 1,
+    /// Tracking lost: the pose is held, not measured.
     Lost = 2,
 }
 
 impl TrackingState {
+    /// The code stored in the `tracking` column.
     pub fn code(self) -> u8 {
         self as u8
     }
 
+    /// The state of a stored code; other codes are an error.
     pub fn from_code(code: u8) -> Result<Self> {
         match code {
             0 => Ok(TrackingState::Ok),
@@ -150,6 +158,7 @@ impl TrackingState {
 pub struct StreamName(String);
 
 impl StreamName {
+    /// A stream name: lower-case letters, digits and `_`, not empty.
     pub fn new(raw: impl Into<String>) -> Result<Self> {
         let raw = raw.into();
         let ok = !raw.is_empty()
@@ -163,6 +172,7 @@ impl StreamName {
         Ok(StreamName(raw))
     }
 
+    /// The name as text.
     pub fn as_str(&self) -> &str {
         &self.0
     }
@@ -190,8 +200,11 @@ impl fmt::Display for StreamName {
 /// A table of the store: `episodes`, `frames`, or the media table of one stream.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum TableName {
+    /// One row per episode.
     Episodes,
+    /// One row per frame.
     Frames,
+    /// One row per frame of one image stream.
     Media(StreamName),
 }
 
@@ -205,6 +218,7 @@ impl TableName {
         }
     }
 
+    /// Parses a table name as manifests write it.
     pub fn parse(raw: &str) -> Result<Self> {
         match raw {
             "episodes" => Ok(TableName::Episodes),

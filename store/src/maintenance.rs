@@ -19,14 +19,18 @@ use crate::store::Store;
 /// What `verify` found.
 #[derive(Debug, Clone, Serialize)]
 pub struct VerifyReport {
+    /// The versions checked.
     pub versions: Vec<u64>,
+    /// Data files read and hashed.
     pub files_checked: usize,
+    /// Bytes read.
     pub bytes_checked: u64,
     /// One sentence per problem, naming the file.
     pub problems: Vec<String>,
 }
 
 impl VerifyReport {
+    /// Whether no problem was found.
     pub fn ok(&self) -> bool {
         self.problems.is_empty()
     }
@@ -35,9 +39,13 @@ impl VerifyReport {
 /// What `gc` removed (or would remove, in a dry run).
 #[derive(Debug, Clone, Serialize)]
 pub struct GcReport {
+    /// Whether files were only listed, not removed.
     pub dry_run: bool,
+    /// Data files some version references (kept).
     pub referenced_files: usize,
+    /// Object paths removed (or that would be).
     pub removed: Vec<String>,
+    /// Their size in bytes.
     pub removed_bytes: u64,
     /// Unreferenced files younger than the grace period, kept because a commit may still be on its way.
     pub kept_recent: usize,
@@ -46,35 +54,51 @@ pub struct GcReport {
 /// One line of `log`.
 #[derive(Debug, Clone, Serialize)]
 pub struct LogEntry {
+    /// The version.
     pub version: u64,
+    /// When it was committed.
     pub committed_at: DateTime<Utc>,
+    /// Init, append or rewrite.
     pub kind: OperationKind,
+    /// The commit message.
     pub message: String,
     /// Per table: (files added, rows added).
     pub added: BTreeMap<String, (usize, u64)>,
+    /// Data files the previous version had and this one does not.
     pub removed_files: usize,
 }
 
 /// `store info`.
 #[derive(Debug, Clone, Serialize)]
 pub struct StoreInfo {
+    /// Where the store is.
     pub location: String,
+    /// The version described.
     pub version: u64,
+    /// Versions in the store.
     pub versions: usize,
+    /// Per table: files, rows, bytes.
     pub tables: BTreeMap<String, TableInfo>,
+    /// Episodes in this version.
     pub episodes: u64,
+    /// Frames in this version.
     pub frames: u64,
     /// Rows per media stream.
     pub media: BTreeMap<String, u64>,
     /// Episodes per collection system.
     pub systems: BTreeMap<String, u64>,
+    /// Recordings ingested.
     pub sources: usize,
 }
 
+/// Size of one table in one version.
 #[derive(Debug, Clone, Serialize)]
 pub struct TableInfo {
+    /// Data files.
     pub files: usize,
+    /// Rows over all files.
     pub rows: u64,
+    /// Bytes over all files.
     pub bytes: u64,
 }
 

@@ -39,8 +39,10 @@ pub enum OperationKind {
     Rewrite,
 }
 
+/// What a commit did.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Operation {
+    /// Init, append or rewrite.
     pub kind: OperationKind,
     /// One line for `store log`.
     pub message: String,
@@ -49,8 +51,11 @@ pub struct Operation {
 /// The rows of one episode inside a data file: rows `first_row .. first_row + rows`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EpisodeSpan {
+    /// The episode.
     pub episode: EpisodeId,
+    /// Its first row in the file.
     pub first_row: u64,
+    /// Its rows.
     pub rows: u64,
 }
 
@@ -59,8 +64,11 @@ pub struct EpisodeSpan {
 pub struct DataFile {
     /// Object path relative to the store root.
     pub path: String,
+    /// Bytes.
     pub size: u64,
+    /// sha256 of the file's bytes, checked by `verify`.
     pub sha256: String,
+    /// Rows in the file.
     pub rows: u64,
     /// Version whose commit added the file.
     pub added_in: u64,
@@ -68,19 +76,27 @@ pub struct DataFile {
     pub episodes: Vec<EpisodeSpan>,
 }
 
+/// One table of a version: its data files.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TableState {
+    /// The fingerprint of the schema the files were written with.
     pub schema_fingerprint: String,
+    /// The data files, in commit order.
     pub files: Vec<DataFile>,
 }
 
 /// An ingested source: what makes re-ingesting the same bytes a no-op.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SourceRecord {
+    /// sha256 over the recording's files (its identity).
     pub sha256: String,
+    /// Display name (the file or folder name).
     pub name: String,
+    /// The system that recorded it.
     pub system: CollectionSystem,
+    /// The episodes it became.
     pub episodes: Vec<EpisodeId>,
+    /// The version it was ingested in.
     pub added_in: u64,
 }
 
@@ -89,11 +105,17 @@ pub struct SourceRecord {
 pub struct Manifest {
     /// Layout version of the tables ([`crate::FORMAT_VERSION`]).
     pub format_version: u32,
+    /// This manifest's version.
     pub version: u64,
+    /// The version it was committed on (none for version 0).
     pub parent: Option<u64>,
+    /// When it was committed.
     pub committed_at: DateTime<Utc>,
+    /// What the commit did.
     pub operation: Operation,
+    /// Every table of the snapshot with its files.
     pub tables: BTreeMap<TableName, TableState>,
+    /// Every recording ingested up to this version.
     #[serde(default)]
     pub sources: Vec<SourceRecord>,
     /// Named JSON documents attached to the version by later stages (e.g. statistics).
@@ -130,6 +152,7 @@ impl Manifest {
         Ok(manifest)
     }
 
+    /// The manifest as stored (pretty JSON).
     pub fn to_json(&self) -> Result<Vec<u8>> {
         serde_json::to_vec_pretty(self).map_err(|e| StoreError::ManifestParse {
             path: manifest_path(self.version),
@@ -151,6 +174,7 @@ impl Manifest {
             .map_or(0, |t| t.files.iter().map(|f| f.rows).sum())
     }
 
+    /// The recording with this sha256, if ingested.
     pub fn source(&self, sha256: &str) -> Option<&SourceRecord> {
         self.sources.iter().find(|s| s.sha256 == sha256)
     }

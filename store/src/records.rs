@@ -29,6 +29,7 @@ pub struct ArmState {
     pub base_from_ee: Option<Isometry3<f64>>,
     /// Gripper opening in metres.
     pub gripper_width: f32,
+    /// Whether the pose was tracked, interpolated or lost.
     pub tracking: TrackingState,
 }
 
@@ -107,6 +108,7 @@ impl ArmState {
         })
     }
 
+    /// The end-effector position (m) in the base frame, where there is a pose.
     pub fn position(&self) -> Option<[f64; 3]> {
         self.base_from_ee.map(|pose| {
             let t = &pose.translation.vector;
@@ -114,6 +116,7 @@ impl ArmState {
         })
     }
 
+    /// The end-effector orientation as `[x, y, z, w]`, where there is a pose.
     pub fn quaternion_xyzw(&self) -> Option<[f64; 4]> {
         self.base_from_ee.map(|pose| {
             let q = pose.rotation.quaternion();
@@ -127,6 +130,7 @@ impl ArmState {
 pub struct ForceField(Vec<f32>);
 
 impl ForceField {
+    /// A force field of exactly `FORCE_FIELD_LEN` finite values.
     pub fn new(values: Vec<f32>) -> Result<Self> {
         if values.len() != FORCE_FIELD_LEN {
             return Err(StoreError::invalid(
@@ -141,6 +145,7 @@ impl ForceField {
         Ok(ForceField(values))
     }
 
+    /// The values, row-major (35 x 20 x 3).
     pub fn values(&self) -> &[f32] {
         &self.0
     }
@@ -149,8 +154,11 @@ impl ForceField {
 /// One row of `frames`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameRecord {
+    /// The episode.
     pub episode: EpisodeId,
+    /// Frame index within the episode, from 0.
     pub index: FrameIndex,
+    /// Time since the episode's first frame (s).
     pub timestamp_s: f64,
     /// One entry per arm, in the episode's arm order.
     pub arms: Vec<ArmState>,
@@ -165,23 +173,37 @@ pub struct FrameRecord {
 /// One row of `episodes`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRecord {
+    /// The episode's id.
     pub id: EpisodeId,
+    /// The system that recorded it.
     pub system: CollectionSystem,
+    /// Task label.
     pub task: String,
+    /// Who demonstrated, where recorded.
     pub operator: Option<String>,
     /// sha256 of the uploaded source bytes this episode came from.
     pub source_sha256: String,
+    /// Display name of the recording.
     pub source_name: String,
+    /// Frame rate of the frame clock.
     pub fps: f64,
+    /// Frames.
     pub frame_count: u32,
+    /// Length (s).
     pub duration_s: f64,
+    /// Arms (grippers) per frame.
     pub arms: u8,
+    /// Whether the episode passed ingest's checks (gaps, length).
     pub valid: bool,
+    /// Why not, where invalid.
     pub invalid_reason: Option<String>,
     /// Whether the attempt succeeded, where the upload says so (failed attempts are kept).
     pub success: Option<bool>,
+    /// Names of the joint positions, in order (empty: none recorded).
     pub joint_names: Vec<String>,
+    /// Names of the force sensors, in the order of `force_fields`.
     pub force_sensors: Vec<String>,
+    /// Image streams with a media table.
     pub media_streams: Vec<StreamName>,
     /// Trajectory-quality metrics, once computed.
     pub quality: Option<EpisodeQuality>,
@@ -190,15 +212,25 @@ pub struct EpisodeRecord {
 /// Per-episode trajectory-quality metrics (definitions and units in docs/METRICS.md).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EpisodeQuality {
+    /// Fraction of frames with tracking lost.
     pub lost_fraction: f64,
+    /// Fraction of frames interpolated.
     pub interpolated_fraction: f64,
+    /// Longest run of lost frames (s).
     pub longest_gap_s: f64,
+    /// Speed and acceleration outliers.
     pub speed_outliers: u32,
+    /// Hampel-filter position outliers.
     pub hampel_outliers: u32,
+    /// RMS jerk (m/s^3) on the analysis clock.
     pub jerk_rms: f64,
+    /// SPARC smoothness (closer to 0: smoother).
     pub sparc: f64,
+    /// Fraction of the episode's middle spent idle.
     pub idle_fraction: f64,
+    /// Gripper-width noise (mm).
     pub gripper_noise_mm: f64,
+    /// Length of the smoothed end-effector path (m).
     pub path_length_m: f64,
 }
 
@@ -211,6 +243,7 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
+    /// An RGB image; `pixels` must hold `height * width * 3` bytes.
     pub fn new(height: u32, width: u32, pixels: Vec<u8>) -> Result<Self> {
         let expected = height as usize * width as usize * 3;
         if height == 0 || width == 0 || pixels.len() != expected {
@@ -223,14 +256,17 @@ impl RgbImage {
         Ok(RgbImage { height, width, pixels })
     }
 
+    /// Rows.
     pub fn height(&self) -> u32 {
         self.height
     }
 
+    /// Columns.
     pub fn width(&self) -> u32 {
         self.width
     }
 
+    /// RGB bytes, row-major.
     pub fn pixels(&self) -> &[u8] {
         &self.pixels
     }
@@ -239,14 +275,20 @@ impl RgbImage {
 /// One row of a `media.<stream>` table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MediaRecord {
+    /// The episode.
     pub episode: EpisodeId,
+    /// Frame index within the episode.
     pub index: FrameIndex,
+    /// Time since the episode's first frame (s).
     pub timestamp_s: f64,
     /// Encoding of `original` (`png`, `jpeg`, `jxl`), or `None` where the source was a video
     /// stream (the video file itself is kept with the upload).
     pub encoding: Option<String>,
+    /// The encoded bytes as recorded (JPEG, PNG), where the source was encoded.
     pub original: Option<Vec<u8>>,
+    /// Height of the image as recorded.
     pub source_height: u32,
+    /// Width of the image as recorded.
     pub source_width: u32,
     /// The training-resolution copy.
     pub image: RgbImage,

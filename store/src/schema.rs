@@ -9,7 +9,9 @@ use crate::ids::TableName;
 
 /// Values per Xense force field: a 3-D force vector on a 35 x 20 grid.
 pub const FORCE_FIELD_ROWS: usize = 35;
+/// Columns of the force grid.
 pub const FORCE_FIELD_COLS: usize = 20;
+/// Values per force field.
 pub const FORCE_FIELD_LEN: usize = FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3;
 
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
@@ -59,7 +61,7 @@ pub fn schema_fingerprint(schema: &Schema) -> String {
         hasher.update(describe_field(field).as_bytes());
         hasher.update(b";");
     }
-    hex::encode(&hasher.finalize()[..8])
+    hex::encode(hasher.finalize().get(..8).unwrap_or_default())
 }
 
 /// Field list as text, for error messages.

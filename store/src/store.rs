@@ -56,16 +56,19 @@ impl Default for StoreOptions {
 }
 
 impl StoreOptions {
+    /// Rows per batch when reading data files.
     pub fn with_read_batch_size(mut self, rows: usize) -> Self {
         self.read_batch_size = rows.max(1);
         self
     }
 
+    /// How often a commit re-applies itself after losing a race.
     pub fn with_commit_retries(mut self, retries: usize) -> Self {
         self.commit_retries = retries.max(1);
         self
     }
 
+    /// Parquet footers kept in memory (FIFO-evicted beyond).
     pub fn with_footer_cache_entries(mut self, entries: usize) -> Self {
         self.footer_cache_entries = entries;
         self
@@ -178,6 +181,7 @@ impl Store {
         }
     }
 
+    /// The options of this handle.
     pub fn options(&self) -> &StoreOptions {
         &self.inner.options
     }
@@ -211,6 +215,7 @@ impl Store {
         }
     }
 
+    /// Where the store is (a path or URL).
     pub fn location(&self) -> &str {
         &self.inner.location
     }
@@ -529,7 +534,9 @@ struct Located {
 /// One frame with the media of every requested stream.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameSample {
+    /// The frame's row.
     pub frame: FrameRecord,
+    /// Its media rows, per requested stream that has one.
     pub media: Vec<(StreamName, MediaRecord)>,
 }
 
@@ -583,14 +590,17 @@ impl Snapshot {
         }
     }
 
+    /// The version this snapshot reads.
     pub fn version(&self) -> u64 {
         self.manifest.version
     }
 
+    /// Its manifest.
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
     }
 
+    /// The store it reads.
     pub fn store(&self) -> &Store {
         &self.store
     }
@@ -868,10 +878,18 @@ impl Snapshot {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum CommitOutcome {
     /// The new version.
-    Committed { version: u64 },
+    Committed {
+        /// The version created.
+        version: u64,
+    },
     /// The source was already ingested (by this or a concurrent writer) at `version`;
     /// nothing was committed.
-    AlreadyPresent { version: u64, sha256: String },
+    AlreadyPresent {
+        /// The version it landed in.
+        version: u64,
+        /// Its sha256.
+        sha256: String,
+    },
 }
 
 /// Changes staged on a base version. Data files are written as they are added; nothing is
@@ -895,10 +913,12 @@ impl std::fmt::Debug for Transaction {
 }
 
 impl Transaction {
+    /// The version these changes are staged on.
     pub fn base_version(&self) -> u64 {
         self.base.version
     }
 
+    /// Its manifest.
     pub fn base(&self) -> &Manifest {
         &self.base
     }

@@ -40,6 +40,7 @@ fn pixel_compression() -> Compression {
     }
 }
 
+/// The Parquet writer settings of `table` (compression, page index, statistics).
 pub fn writer_properties(table: &TableName) -> WriterProperties {
     let zstd = |level| Compression::ZSTD(ZstdLevel::try_new(level).unwrap_or_default());
     let base = WriterProperties::builder()
@@ -89,7 +90,8 @@ struct HashingFile {
 impl Write for HashingFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         let n = self.file.write(buf)?;
-        self.hasher.update(&buf[..n]);
+        // `write` returns at most `buf.len()`.
+        self.hasher.update(buf.get(..n).unwrap_or(buf));
         self.written += n as u64;
         Ok(n)
     }
@@ -156,6 +158,7 @@ impl TableWriter {
         })
     }
 
+    /// The table this writer writes.
     pub fn table(&self) -> &TableName {
         &self.table
     }
@@ -280,7 +283,7 @@ impl TableWriter {
                 .wait_for_capacity(4)
                 .await
                 .map_err(|e| StoreError::object_store(&path, e))?;
-            upload.write(&buffer[..n]);
+            upload.write(buffer.get(..n).unwrap_or(&buffer));
         }
         upload.finish().await.map_err(|e| StoreError::object_store(&path, e))?;
         Ok(DataFile {

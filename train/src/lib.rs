@@ -18,6 +18,7 @@
 #![warn(unreachable_pub)]
 #![warn(missing_docs)]
 #![warn(clippy::too_many_lines)]
+#![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 /// Bad arguments to a guidance step.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -83,6 +83,7 @@ pub struct ChunkSpec {
     pub n_obs_steps: usize,
     /// Frames between consecutive observation steps.
     pub obs_stride: usize,
+    /// How rotations are written in actions and state.
     pub rotation: RotationOut,
 }
 
@@ -99,6 +100,7 @@ impl Default for ChunkSpec {
 }
 
 impl ChunkSpec {
+    /// Refuses a spec that cannot make a chunk (zero horizon, stride or observation steps).
     pub fn check(&self) -> Result<()> {
         if self.horizon == 0 || self.action_stride == 0 || self.n_obs_steps == 0 || self.obs_stride == 0 {
             return Err(TransformError::InvalidInput {
@@ -119,14 +121,18 @@ impl ChunkSpec {
 /// A chunk of `horizon` action steps, row-major `horizon x dim`, with LeRobot's `is_pad`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionChunk {
+    /// Values per step.
     pub dim: usize,
+    /// `horizon * dim` values, step-major.
     pub values: Vec<f32>,
+    /// Per step: whether it lies past the episode's end (the last frame repeated).
     pub is_pad: Vec<bool>,
 }
 
 impl ActionChunk {
+    /// The values of step `i` (empty past the chunk's end).
     pub fn step(&self, i: usize) -> &[f32] {
-        &self.values[i * self.dim..(i + 1) * self.dim]
+        self.values.get(i * self.dim..(i + 1) * self.dim).unwrap_or_default()
     }
 }
 
@@ -155,7 +161,7 @@ pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> R
     let mut is_pad = Vec::with_capacity(spec.horizon);
     for i in 0..spec.horizon {
         let (index, pad) = frame_at(frames.len(), t + i * spec.action_stride);
-        let future = &frames[index];
+        let future = frames.get(index).map(Vec::as_slice).unwrap_or_default();
         if future.len() != arms {
             return Err(TransformError::InvalidInput {
                 field: "arms",
@@ -194,14 +200,15 @@ pub fn joint_chunk(joints: &[Vec<f32>], t: usize, spec: &ChunkSpec) -> Result<Ac
     let mut is_pad = Vec::with_capacity(spec.horizon);
     for i in 0..spec.horizon {
         let (index, pad) = frame_at(joints.len(), t + i * spec.action_stride);
-        if joints[index].len() != dim {
+        let at = joints.get(index).map(Vec::as_slice).unwrap_or_default();
+        if at.len() != dim {
             return Err(TransformError::InvalidInput {
                 field: "joint_positions",
                 expected: format!("{dim} values"),
-                got: joints[index].len().to_string(),
+                got: at.len().to_string(),
             });
         }
-        values.extend_from_slice(&joints[index]);
+        values.extend_from_slice(at);
         is_pad.push(pad);
     }
     Ok(ActionChunk { dim, values, is_pad })

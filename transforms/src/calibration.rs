@@ -11,10 +11,13 @@ use crate::error::{Result, TransformError};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct RigidTransform {
+    /// Translation (m).
     #[serde(default)]
     pub translation: [f64; 3],
+    /// Roll, pitch, yaw (rad); zero where `quat_wxyz` is given.
     #[serde(default)]
     pub rpy: [f64; 3],
+    /// Rotation as a unit quaternion `[w, x, y, z]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub quat_wxyz: Option<[f64; 4]>,
 }
@@ -24,6 +27,7 @@ pub struct RigidTransform {
 const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 
 impl RigidTransform {
+    /// A pure translation.
     pub fn translation(translation: [f64; 3]) -> Self {
         RigidTransform {
             translation,
@@ -41,6 +45,7 @@ impl RigidTransform {
         }
     }
 
+    /// The transform as an isometry; a non-unit quaternion or both rotations set is an error naming `field`.
     pub fn to_isometry(&self, field: &'static str) -> Result<Isometry3<f64>> {
         let quat = self.quat_wxyz.unwrap_or([1.0, 0.0, 0.0, 0.0]);
         if self
@@ -129,6 +134,7 @@ pub struct Rig {
 }
 
 impl Rig {
+    /// The rig of a calibration, its transforms checked.
     pub fn new(calibration: &Calibration) -> Result<Self> {
         Ok(Rig {
             base_from_world: calibration.world_from_base.to_isometry("world_from_base")?.inverse(),

@@ -43,21 +43,31 @@ impl Default for DrawOptions {
 /// What a draw produced.
 #[derive(Debug, Clone, Serialize)]
 pub struct DrawReport {
+    /// The store version drawn from.
     pub version: u64,
+    /// The epoch drawn.
     pub epoch: u32,
+    /// This rank.
     pub rank: usize,
+    /// Ranks sharing the epoch.
     pub world_size: usize,
+    /// Batches assembled at once.
     pub concurrency: usize,
     /// Episodes sampled.
     pub episodes: usize,
     /// Samples in the whole epoch (all ranks).
     pub epoch_samples: usize,
+    /// Batches drawn.
     pub batches: usize,
+    /// Samples drawn.
     pub samples: usize,
     /// In-memory size of the batches drawn.
     pub bytes: usize,
+    /// Wall time of the draw (s).
     pub seconds: f64,
+    /// Samples per second.
     pub samples_per_s: f64,
+    /// Megabytes of batches per second.
     pub mb_per_s: f64,
     /// Selected episodes not sampled (too short for `min_dt`), with the reason.
     pub excluded: Vec<(String, String)>,

@@ -28,7 +28,9 @@
 //! ```
 
 #![warn(unreachable_pub)]
+#![warn(missing_docs)]
 #![warn(clippy::too_many_lines)]
+#![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod actions;
 mod calibration;

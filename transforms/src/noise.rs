@@ -36,7 +36,9 @@ pub fn philox4x32(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
 /// Where a draw comes from: its sample, and which of the sample's random quantities it is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct DrawKey {
+    /// The spec's seed.
     pub seed: u64,
+    /// The epoch.
     pub epoch: u32,
     /// The sample's (or group's) index in the whole epoch, not within a rank's shard.
     pub sample: u64,
@@ -46,12 +48,19 @@ pub struct DrawKey {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
 pub enum DrawStream {
+    /// The noise step of a noised sample.
     NoiseStep = 1,
+    /// Whether the sample is noised.
     NoiseOrNot = 2,
+    /// The Gaussian noise.
     Epsilon = 3,
+    /// The explicit negative's offset and direction.
     NegativeOffset = 4,
+    /// The order of groups within an epoch.
     Shuffle = 5,
+    /// A group's spacing and start.
     Group = 6,
+    /// The order of the samples left over from whole groups.
     TailShuffle = 7,
 }
 
@@ -118,7 +127,9 @@ pub fn geometric(uniform: f64, p: f64, max: usize) -> Result<usize> {
 /// DDPM noise schedule (diffusers' `DDPMScheduler(beta_schedule="squaredcos_cap_v2")`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DdpmSchedule {
+    /// beta_k per training step.
     pub betas: Vec<f64>,
+    /// The cumulative product of `1 - beta_k` (diffusers' `alphas_cumprod`).
     pub alphas_cumprod: Vec<f64>,
 }
 
@@ -151,6 +162,7 @@ impl DdpmSchedule {
         Ok(DdpmSchedule { betas, alphas_cumprod })
     }
 
+    /// Training steps of the schedule.
     pub fn steps(&self) -> usize {
         self.betas.len()
     }

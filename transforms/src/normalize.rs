@@ -32,8 +32,11 @@ const RANGE_EPS: f64 = 1e-4;
 /// The fitted parameters of one normaliser for one feature: `x_n = scale * x + offset`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FittedNormalizer {
+    /// Which normaliser.
     pub kind: Normalizer,
+    /// Per dimension: the factor.
     pub scale: Vec<f32>,
+    /// Per dimension: the offset.
     pub offset: Vec<f32>,
     /// The statistics it was fitted on (per dimension), for the record.
     pub stats: Vec<Summary>,
@@ -94,6 +97,7 @@ impl FittedNormalizer {
         Ok(Self::fit(kind, &stats))
     }
 
+    /// Dimensions it normalises.
     pub fn dim(&self) -> usize {
         self.scale.len()
     }

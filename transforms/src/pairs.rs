@@ -57,6 +57,7 @@ pub enum NoiseMode {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseSpec {
+    /// How actions are noised.
     pub mode: NoiseMode,
     /// Training steps T of the schedule (Diffusion Policy: 100).
     pub steps: usize,
@@ -159,8 +160,11 @@ impl EpisodeFilter {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PairSpec {
+    /// Seed of every random draw.
     pub seed: u64,
+    /// Observation window and action chunk.
     pub chunk: ChunkSpec,
+    /// Which episodes to sample.
     pub episodes: EpisodeFilter,
     /// Image streams of the observation; empty: every stream all selected episodes have.
     pub streams: Vec<StreamName>,
@@ -171,12 +175,15 @@ pub struct PairSpec {
     pub joints: bool,
     /// Square training resolution of images; `None`: the store's training copy as it is.
     pub image_side: Option<u32>,
+    /// Samples per batch.
     pub batch_size: usize,
     /// Time steps of one episode per group (1: no grouping, in-batch negatives only).
     pub group_size: usize,
     /// Range of `|dt|` in frames for temporal negatives.
     pub min_dt: usize,
+    /// Upper end of that range.
     pub max_dt: usize,
+    /// Noise augmentation of the actions.
     pub noise: NoiseSpec,
     /// What `action` holds.
     pub action_space: ActionSpace,
@@ -213,6 +220,8 @@ impl Default for PairSpec {
 }
 
 impl PairSpec {
+    /// Refuses specs that cannot be drawn: a bad chunk or noise spec, empty batches or
+    /// groups, `min_dt` of 0 or above `max_dt`, and sizes past the limits one request may ask.
     pub fn check(&self) -> Result<()> {
         self.chunk.check()?;
         self.noise.check()?;
@@ -276,15 +285,20 @@ fn invalid(field: &'static str, expected: impl Into<String>, got: impl Into<Stri
 /// in group `group`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct PlannedSample {
+    /// Index into the sampler's episodes.
     pub episode: u32,
+    /// The frame t of the positive pair.
     pub frame: u32,
+    /// The group it belongs to.
     pub group: u32,
 }
 
 /// The samples of one epoch, in order; the global sample index is the position.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct EpochPlan {
+    /// The epoch planned.
     pub epoch: u32,
+    /// Every sample of the epoch, in batch order.
     pub samples: Vec<PlannedSample>,
     /// Episodes (indices) too short for a whole group spaced `min_dt` apart: their groups
     /// are shorter than `group_size` (never closer than `min_dt`).
@@ -425,13 +439,19 @@ struct EpisodeTrack {
 /// Shapes every selected episode shares.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct PairLayout {
+    /// Arms per frame.
     pub arms: usize,
+    /// Values per action step.
     pub action_dim: usize,
+    /// Values per observation step's state.
     pub state_dim: usize,
+    /// Force sensors in the observation (0: none).
     pub force_sensors: usize,
     /// Joint names of `observation.joints` / `action.joints` (empty: not included).
     pub joint_names: Vec<String>,
+    /// Image streams in the observation.
     pub streams: Vec<StreamName>,
+    /// Side of the square images (`None`: the store's 224).
     pub image_side: Option<u32>,
 }
 
@@ -572,12 +592,12 @@ impl PairSampler {
                     got: "arms without poses".into(),
                 });
             }
-            if let Some(bad) = tracks.iter().position(|arms_at| arms_at.len() != arms) {
+            if let Some((bad, arms_at)) = tracks.iter().enumerate().find(|(_, arms_at)| arms_at.len() != arms) {
                 return Err(TransformError::EpisodeMismatch {
                     episode: e.id.to_string(),
                     field: "arms",
                     expected: format!("{arms} per frame"),
-                    got: format!("{} at frame {bad}", tracks[bad].len()),
+                    got: format!("{} at frame {bad}", arms_at.len()),
                 });
             }
             let joints = if need_joints {
@@ -601,10 +621,12 @@ impl PairSampler {
             };
             // A usable t has a frame at least min_dt away for its explicit negative.
             let len = tracks.len();
-            let anchors: Vec<u32> = (0..len)
-                .filter(|&t| !spec.skip_lost || tracks[t].iter().all(|a| a.tracking != TrackingState::Lost))
-                .filter(|&t| t >= spec.min_dt || t + spec.min_dt < len)
-                .map(|t| t as u32)
+            let anchors: Vec<u32> = tracks
+                .iter()
+                .enumerate()
+                .filter(|(_, arms_at)| !spec.skip_lost || arms_at.iter().all(|a| a.tracking != TrackingState::Lost))
+                .filter(|&(t, _)| t >= spec.min_dt || t + spec.min_dt < len)
+                .map(|(t, _)| t as u32)
                 .collect();
             if anchors.is_empty() {
                 excluded.push((
@@ -685,10 +707,12 @@ impl PairSampler {
         &self.excluded
     }
 
+    /// The spec it draws by.
     pub fn spec(&self) -> &PairSpec {
         &self.spec
     }
 
+    /// The shapes of its samples.
     pub fn layout(&self) -> &PairLayout {
         &self.layout
     }

@@ -3,6 +3,17 @@
 //! consistency around a medoid, valid rate, attempts, minutes). Definitions and units are in
 //! docs/METRICS.md; the group aggregates (polars) live in touchline-analytics.
 
+// Sliding windows, DTW bands and the medoid's distance rows index arrays by positions
+// computed from those same arrays' lengths; the reference-vector tests (SPARC, DTW) cover
+// them. Input from recordings reaches this module only as whole pose tracks.
+#![cfg_attr(
+    not(test),
+    expect(
+        clippy::indexing_slicing,
+        reason = "window and band indices derive from the arrays' own lengths"
+    )
+)]
+
 use nalgebra::{UnitQuaternion, Vector3};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
@@ -12,6 +23,7 @@ use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, TrackingState}
 use crate::error::{Result, TransformError};
 use crate::parallel::par_map;
 
+/// Thresholds and windows of the quality metrics (docs/METRICS.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QualityConfig {
@@ -24,10 +36,13 @@ pub struct QualityConfig {
     /// Hampel filter: half-window (frames), threshold in robust sigmas, and a floor (m) below
     /// which deviations are never outliers.
     pub hampel_half_window: usize,
+    /// Hampel threshold (robust sigmas).
     pub hampel_sigmas: f64,
+    /// Hampel floor (m).
     pub hampel_floor_m: f64,
     /// Below this speed (m/s) and angular speed (rad/s) a frame is idle.
     pub idle_speed_m_s: f64,
+    /// Angular speed below which a frame is idle (rad/s).
     pub idle_angular_speed_rad_s: f64,
     /// Fraction of the episode at each end not counted as hesitation (start and end rest).
     pub idle_margin: f64,
@@ -36,6 +51,7 @@ pub struct QualityConfig {
     /// Loss inference ([`infer_tracking_loss`]): a held pose this many frames long, then a
     /// step longer than this (m), was a loss.
     pub frozen_frames: usize,
+    /// The step (m) after a held pose that marks a loss.
     pub resume_step_m: f64,
     /// Rate (Hz) every episode's poses are resampled to before jerk, speed and acceleration
     /// outliers, Hampel counts, SPARC, hesitation and path length, so that systems recorded

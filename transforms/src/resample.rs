@@ -12,8 +12,11 @@ use crate::error::{Result, TransformError};
 /// Frame `k` of an episode is at `start_s + k / fps`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameClock {
+    /// Time of frame 0 (s).
     pub start_s: f64,
+    /// Frames per second.
     pub fps: f64,
+    /// Frames on the clock.
     pub frames: usize,
 }
 
@@ -39,10 +42,12 @@ impl FrameClock {
         Ok(FrameClock { start_s, fps, frames })
     }
 
+    /// Time of `frame` (s).
     pub fn time(&self, frame: usize) -> f64 {
         self.start_s + frame as f64 / self.fps
     }
 
+    /// Time between frames (s).
     pub fn period(&self) -> f64 {
         1.0 / self.fps
     }
@@ -52,14 +57,20 @@ impl FrameClock {
 /// flagged (SLAM `is_lost`): they are kept in the record but never used as anchors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSample {
+    /// Time of the reading (s).
     pub time_s: f64,
+    /// The pose read.
     pub pose: Isometry3<f64>,
+    /// Whether the tracker measured it (false: flagged lost).
     pub measured: bool,
 }
 
+/// A pose on the frame clock with how it was obtained.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResampledPose {
+    /// The pose at the frame time.
     pub pose: Isometry3<f64>,
+    /// Measured at the frame, interpolated between readings, or lost.
     pub tracking: TrackingState,
 }
 
@@ -122,10 +133,10 @@ pub fn resample_poses(samples: &[PoseSample], clock: &FrameClock, max_gap_s: f64
     let mut next = 0usize; // first anchor with time >= t
     for frame in 0..clock.frames {
         let t = clock.time(frame);
-        while next < anchors.len() && anchors[next].time_s < t - ON_SAMPLE_S {
+        while anchors.get(next).is_some_and(|a| a.time_s < t - ON_SAMPLE_S) {
             next += 1;
         }
-        let before = next.checked_sub(1).map(|i| anchors[i]);
+        let before = next.checked_sub(1).and_then(|i| anchors.get(i).copied());
         let after = anchors.get(next).copied();
         let resampled = match (before, after) {
             (_, Some(b)) if (b.time_s - t).abs() <= ON_SAMPLE_S => ResampledPose {
@@ -180,15 +191,22 @@ pub fn resample_linear(field: &'static str, times: &[f64], values: &[f64], clock
         });
     }
     check_monotonic(field, times.iter().copied())?;
+    // Both have the same length (checked above); brackets index into them.
+    let at = |i: usize| {
+        (
+            times.get(i).copied().unwrap_or(f64::NAN),
+            values.get(i).copied().unwrap_or(f64::NAN),
+        )
+    };
     Ok(bracketed(times, clock)
         .map(|(t, bracket)| match bracket {
             Bracket::Between(a, b) => {
-                let (ta, tb) = (times[a], times[b]);
+                let ((ta, va), (tb, vb)) = (at(a), at(b));
                 let alpha = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
-                values[a] + (values[b] - values[a]) * alpha
+                va + (vb - va) * alpha
             }
-            Bracket::Before => values[0],
-            Bracket::After(a) => values[a],
+            Bracket::Before => at(0).1,
+            Bracket::After(a) => at(a).1,
         })
         .collect())
 }
@@ -206,7 +224,7 @@ fn bracketed<'a>(times: &'a [f64], clock: &FrameClock) -> impl Iterator<Item = (
     let mut next = 0usize;
     (0..clock.frames).map(move |frame| {
         let t = clock.time(frame);
-        while next < times.len() && times[next] < t {
+        while times.get(next).is_some_and(|&x| x < t) {
             next += 1;
         }
         let bracket = match (next.checked_sub(1), next < times.len()) {
@@ -233,11 +251,8 @@ pub fn nearest_indices(field: &'static str, times: &[f64], clock: &FrameClock) -
         .map(|(t, bracket)| match bracket {
             // On a tie the earlier sample: never a frame from the future.
             Bracket::Between(a, b) => {
-                if t - times[a] <= times[b] - t {
-                    a
-                } else {
-                    b
-                }
+                let time = |i: usize| times.get(i).copied().unwrap_or(f64::NAN);
+                if t - time(a) <= time(b) - t { a } else { b }
             }
             Bracket::Before => 0,
             Bracket::After(a) => a,
@@ -259,8 +274,11 @@ pub enum GapPolicy {
 /// One piece of an episode after gap handling.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Segment {
+    /// Frames of the clock it covers.
     pub frames: Range<usize>,
+    /// Whether it is valid data.
     pub valid: bool,
+    /// Why not, where invalid.
     pub reason: Option<String>,
 }
 
@@ -276,9 +294,9 @@ pub fn apply_gap_policy(
     let mut long_gaps: Vec<Range<usize>> = Vec::new();
     let mut k = 0;
     while k < tracking.len() {
-        if tracking[k] == TrackingState::Lost {
+        if tracking.get(k) == Some(&TrackingState::Lost) {
             let start = k;
-            while k < tracking.len() && tracking[k] == TrackingState::Lost {
+            while tracking.get(k) == Some(&TrackingState::Lost) {
                 k += 1;
             }
             if (k - start) as f64 / fps > max_gap_s {

@@ -68,6 +68,7 @@ pub fn rotation_from_axis_angle(rotvec: [f64; 3]) -> Result<UnitQuaternion<f64>>
     Ok(UnitQuaternion::from_scaled_axis(Vector3::from(rotvec)))
 }
 
+/// The rotation as an axis-angle vector (rad), as UMI stores `eef_rot_axis_angle`.
 pub fn axis_angle_from_rotation(rotation: &UnitQuaternion<f64>) -> [f64; 3] {
     let v = rotation.scaled_axis();
     [v.x, v.y, v.z]

@@ -35,19 +35,30 @@ pub struct Sketch {
 /// The summary LeRobot's stats.json holds for one dimension.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
+    /// Smallest value.
     pub min: f64,
+    /// Largest value.
     pub max: f64,
+    /// Mean.
     pub mean: f64,
+    /// Standard deviation.
     pub std: f64,
+    /// Values counted.
     pub count: u64,
+    /// 1st percentile.
     pub q01: f64,
+    /// 10th percentile.
     pub q10: f64,
+    /// Median.
     pub q50: f64,
+    /// 90th percentile.
     pub q90: f64,
+    /// 99th percentile.
     pub q99: f64,
 }
 
 impl Sketch {
+    /// An empty sketch of relative accuracy `alpha` (0 < alpha < 1).
     pub fn new(alpha: f64) -> Result<Self> {
         if !(alpha > 0.0 && alpha < 1.0) {
             return Err(TransformError::InvalidInput {
@@ -137,6 +148,7 @@ impl Sketch {
         Ok(())
     }
 
+    /// Values added.
     pub fn count(&self) -> u64 {
         self.count
     }
@@ -169,6 +181,7 @@ impl Sketch {
         self.max
     }
 
+    /// Min, max, mean, std, count and quantiles.
     pub fn summary(&self) -> Summary {
         let std = if self.count > 0 {
             (self.m2 / self.count as f64).max(0.0).sqrt()
@@ -193,16 +206,20 @@ impl Sketch {
 /// Statistics of one vector feature: one sketch per dimension.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeatureStats {
+    /// Name of each dimension.
     pub names: Vec<String>,
+    /// One sketch per dimension.
     pub sketches: Vec<Sketch>,
 }
 
 impl FeatureStats {
+    /// Empty statistics of the named dimensions.
     pub fn new(names: Vec<String>, alpha: f64) -> Result<Self> {
         let sketches = names.iter().map(|_| Sketch::new(alpha)).collect::<Result<_>>()?;
         Ok(FeatureStats { names, sketches })
     }
 
+    /// Counts one vector (one value per dimension).
     pub fn add(&mut self, values: &[f32]) -> Result<()> {
         if values.len() != self.sketches.len() {
             return Err(TransformError::InvalidInput {
@@ -217,6 +234,7 @@ impl FeatureStats {
         Ok(())
     }
 
+    /// Adds `other`'s counts (same dimensions and accuracy).
     pub fn merge(&mut self, other: &FeatureStats) -> Result<()> {
         if self.names != other.names {
             return Err(TransformError::InvalidInput {

@@ -245,12 +245,12 @@ impl Picture {
             (_, Layout::I422) => (w.div_ceil(2), h),
             (_, Layout::I444) => (w, h),
         };
-        let stride = self.raw.stride[usize::from(index > 0)];
+        let stride = *self.raw.stride.get(usize::from(index > 0))?;
         if stride <= 0 || (stride as usize) < pw || ph == 0 {
             return None;
         }
         let stride = stride as usize;
-        let data = self.raw.data[index]?;
+        let data = (*self.raw.data.get(index)?)?;
         let len = stride * (ph - 1) + pw;
         // SAFETY: dav1d allocates each 8-bit plane as `ph` rows of `stride` bytes (the last
         // row at least `pw`), alive until the picture is unreferenced, which borrows `self`.

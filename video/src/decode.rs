@@ -43,16 +43,23 @@ impl Default for DecodeOptions {
 /// A decoded frame: YUV planes from the in-process decoder, RGB from FFmpeg.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Picture {
+    /// Planes from the in-process AV1 decoder.
     Yuv(YuvFrame),
+    /// RGB24 from FFmpeg.
     Rgb {
+        /// Columns.
         width: u32,
+        /// Rows.
         height: u32,
+        /// RGB bytes, row-major.
         rgb: Vec<u8>,
+        /// Presentation time in the file (s).
         pts_s: f64,
     },
 }
 
 impl Picture {
+    /// Columns.
     pub fn width(&self) -> u32 {
         match self {
             Picture::Yuv(f) => f.width,
@@ -60,6 +67,7 @@ impl Picture {
         }
     }
 
+    /// Rows.
     pub fn height(&self) -> u32 {
         match self {
             Picture::Yuv(f) => f.height,
@@ -67,6 +75,7 @@ impl Picture {
         }
     }
 
+    /// Presentation time in the file (s).
     pub fn pts_s(&self) -> f64 {
         match self {
             Picture::Yuv(f) => f.pts_s,
@@ -189,6 +198,7 @@ impl Frames<'_> {
         self.wanted.len()
     }
 
+    /// Whether the request selected no frame.
     pub fn is_empty(&self) -> bool {
         self.wanted.is_empty()
     }
@@ -235,8 +245,15 @@ impl Frames<'_> {
                 continue;
             }
             if state.position < state.end {
-                let frame = self.file.decode_order[state.position];
-                let sample = self.file.samples[frame];
+                let Some((frame, sample)) = self
+                    .file
+                    .decode_order
+                    .get(state.position)
+                    .and_then(|&frame| Some((frame, *self.file.samples.get(frame)?)))
+                else {
+                    state.position = state.end;
+                    continue;
+                };
                 state.position += 1;
                 state.buffer.resize(sample.size as usize, 0);
                 let read = state
@@ -305,8 +322,9 @@ fn picture_to_yuv(file: &VideoFile, picture: &av1::Picture, index: usize) -> Res
             .plane(i)
             .ok_or_else(|| unsupported("picture plane", "8-bit planes", format!("plane {i} missing")))?;
         let mut out = Vec::with_capacity(w * h);
-        for row in 0..h {
-            out.extend_from_slice(&bytes[row * stride..row * stride + w]);
+        // `plane` gives `h` rows of `stride` bytes, the last at least `w`.
+        for line in bytes.chunks(stride.max(1)).take(h) {
+            out.extend_from_slice(line.get(..w).unwrap_or(line));
         }
         Ok(out)
     };
@@ -351,11 +369,12 @@ impl FfmpegState {
         }
         // Seek a quarter frame before the first wanted frame: FFmpeg's accurate seek then
         // drops every frame before it and keeps this one despite rounding.
-        let pts = file.samples[first].pts_s;
+        let pts_of = |i: usize| file.samples.get(i).map(|s| s.pts_s);
+        let pts = pts_of(first).unwrap_or(0.0);
         let before = first
             .checked_sub(1)
-            .map(|p| (pts - file.samples[p].pts_s) / 4.0)
-            .unwrap_or(0.0);
+            .and_then(pts_of)
+            .map_or(0.0, |previous| (pts - previous) / 4.0);
         let seek = (pts - before).max(0.0);
         let count = last - first + 1;
         let spawned = Command::new(&options.ffmpeg)

@@ -13,11 +13,17 @@ const MAX_SAMPLE_BYTES: u64 = 64 << 20;
 /// The codec of a video track.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Codec {
+    /// AV1 (decoded in process).
     Av1,
+    /// H.264 (FFmpeg).
     H264,
+    /// HEVC (FFmpeg).
     Hevc,
+    /// VP8 (FFmpeg).
     Vp8,
+    /// VP9 (FFmpeg).
     Vp9,
+    /// Another codec, by its sample-entry name.
     Other(String),
 }
 
@@ -53,12 +59,17 @@ pub(crate) struct SampleRef {
 /// What a video file holds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoInfo {
+    /// The track's codec.
     pub codec: Codec,
     /// The codec string (e.g. `av01.0.04M.08`), where the demuxer knows it.
     pub codec_string: Option<String>,
+    /// Columns.
     pub width: u32,
+    /// Rows.
     pub height: u32,
+    /// Samples (frames) in the track.
     pub frames: usize,
+    /// Presentation time of the last frame's end (s).
     pub duration_s: f64,
 }
 
@@ -76,6 +87,7 @@ pub struct VideoFile {
 /// The samples that requested timestamps select: presentation indices, strictly increasing.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Selection {
+    /// Presentation indices of the selected frames.
     pub frames: Vec<usize>,
 }
 
@@ -156,13 +168,15 @@ impl VideoFile {
             ));
         }
         // Presentation order; ties keep decode order.
-        let mut order: Vec<usize> = (0..samples.len()).collect();
-        order.sort_by_key(|&i| (samples[i].0, i));
+        let mut order: Vec<(usize, &(i64, SampleRef))> = samples.iter().enumerate().collect();
+        order.sort_by_key(|&(i, (pts, _))| (*pts, i));
         let mut presentation_of_decode = vec![0usize; samples.len()];
-        for (p, &d) in order.iter().enumerate() {
-            presentation_of_decode[d] = p;
+        for (p, &(d, _)) in order.iter().enumerate() {
+            if let Some(slot) = presentation_of_decode.get_mut(d) {
+                *slot = p;
+            }
         }
-        let by_presentation: Vec<SampleRef> = order.iter().map(|&d| samples[d].1).collect();
+        let by_presentation: Vec<SampleRef> = order.iter().map(|&(_, &(_, sample))| sample).collect();
         let duration_s = by_presentation
             .last()
             .map(|s| {
@@ -189,10 +203,12 @@ impl VideoFile {
         })
     }
 
+    /// The file.
     pub fn path(&self) -> &Path {
         &self.path
     }
 
+    /// Its video track.
     pub fn info(&self) -> &VideoInfo {
         &self.info
     }
@@ -209,15 +225,14 @@ impl VideoFile {
         let mut cursor = 0usize;
         for &t in times {
             let nearest = nearest_at_or_after(&self.samples, cursor, t);
-            let ok = nearest
-                .map(|i| (self.samples[i].pts_s - t).abs() <= tolerance_s)
-                .unwrap_or(false);
+            let pts = |i: usize| self.samples.get(i).map_or(f64::NAN, |s| s.pts_s);
+            let ok = nearest.is_some_and(|i| (pts(i) - t).abs() <= tolerance_s);
             let Some(i) = nearest.filter(|_| ok && t.is_finite()) else {
                 return Err(VideoError::Timestamp {
                     path: self.path.clone(),
                     requested: t,
                     nearest: nearest
-                        .map(|i| format!("{:.6} s", self.samples[i].pts_s))
+                        .map(|i| format!("{:.6} s", pts(i)))
                         .unwrap_or_else(|| "none after the previous frame".into()),
                     tolerance_s,
                     frames: self.samples.len(),
@@ -235,7 +250,13 @@ impl VideoFile {
     pub(crate) fn decode_start(&self, first: usize) -> usize {
         let target = self.decode_position(first);
         let mut start = target;
-        while start > 0 && !self.samples[self.decode_order[start]].sync {
+        let sync = |d: usize| {
+            self.decode_order
+                .get(d)
+                .and_then(|&p| self.samples.get(p))
+                .is_some_and(|s| s.sync)
+        };
+        while start > 0 && !sync(start) {
             start -= 1;
         }
         start
@@ -260,7 +281,10 @@ fn nearest_at_or_after(samples: &[SampleRef], from: usize, t: f64) -> Option<usi
     candidates
         .into_iter()
         .flatten()
-        .min_by(|&a, &b| (tail[a].pts_s - t).abs().total_cmp(&(tail[b].pts_s - t).abs()))
+        .min_by(|&a, &b| {
+            let distance = |i: usize| tail.get(i).map_or(f64::INFINITY, |s| (s.pts_s - t).abs());
+            distance(a).total_cmp(&distance(b))
+        })
         .map(|k| k + from)
 }
 

@@ -22,6 +22,7 @@ use crate::yuv::rgb_to_yuv420;
 /// How to encode.
 #[derive(Debug, Clone)]
 pub struct EncodeOptions {
+    /// Frame rate written into the file.
     pub fps: u32,
     /// Frames per group of pictures (LeRobot's default `g` is 2).
     pub gop: u64,
@@ -48,8 +49,11 @@ impl Default for EncodeOptions {
 /// What was written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct EncodeReport {
+    /// Frames written.
     pub frames: usize,
+    /// Of them keyframes.
     pub keyframes: usize,
+    /// Size of the file.
     pub bytes: u64,
 }
 
@@ -87,11 +91,11 @@ fn strip_temporal_delimiters(data: &[u8]) -> Vec<u8> {
                 break;
             }
         }
-        let end = (at + size).min(rest.len());
+        let (obu, tail) = rest.split_at((at + size).min(rest.len()));
         if obu_type != 2 {
-            out.extend_from_slice(&rest[..end]);
+            out.extend_from_slice(obu);
         }
-        rest = &rest[end..];
+        rest = tail;
     }
     out
 }

@@ -30,7 +30,9 @@
 //! ```
 
 #![warn(unreachable_pub)]
+#![warn(missing_docs)]
 #![warn(clippy::too_many_lines)]
+#![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod av1;
 mod decode;

@@ -34,8 +34,11 @@ pub(crate) fn resize_bilinear<P: PixelTrait + InnerPixel>(
 pub enum ChromaLayout {
     /// Luma only (monochrome).
     I400,
+    /// 4:2:0: chroma at half width and height.
     I420,
+    /// 4:2:2: chroma at half width.
     I422,
+    /// 4:4:4: full-size chroma.
     I444,
 }
 
@@ -65,6 +68,7 @@ pub enum ColorMatrix {
     /// BT.601, and what FFmpeg assumes when the stream leaves it unspecified (LeRobot's
     /// libsvtav1 videos do).
     Bt601,
+    /// BT.709.
     Bt709,
     /// The planes hold G, B, R as they are.
     Identity,
@@ -73,13 +77,21 @@ pub enum ColorMatrix {
 /// One decoded picture with tightly packed 8-bit planes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct YuvFrame {
+    /// Columns.
     pub width: u32,
+    /// Rows.
     pub height: u32,
+    /// Chroma subsampling.
     pub layout: ChromaLayout,
+    /// YUV -> RGB coefficients.
     pub matrix: ColorMatrix,
+    /// Full (0-255) or limited (16-235) range.
     pub full_range: bool,
+    /// Luma plane, `width x height`.
     pub y: Vec<u8>,
+    /// Cb plane (chroma size of `layout`).
     pub u: Vec<u8>,
+    /// Cr plane.
     pub v: Vec<u8>,
     /// Presentation time in the file, seconds.
     pub pts_s: f64,
@@ -134,9 +146,11 @@ fn convert_row(c: &Coefficients, y: &[u8], u: &[u8], v: &[u8], rgb: &mut [u8]) {
     for (((px, &y), &u), &v) in rgb.chunks_exact_mut(3).zip(y).zip(u).zip(v) {
         let luma = (i32::from(y) - c.y_offset) * c.y_scale + round;
         let (cb, cr) = (i32::from(u) - 128, i32::from(v) - 128);
-        px[0] = clamp_u8(luma + c.r_v * cr);
-        px[1] = clamp_u8(luma - c.g_u * cb - c.g_v * cr);
-        px[2] = clamp_u8(luma + c.b_u * cb);
+        px.copy_from_slice(&[
+            clamp_u8(luma + c.r_v * cr),
+            clamp_u8(luma - c.g_u * cb - c.g_v * cr),
+            clamp_u8(luma + c.b_u * cb),
+        ]);
     }
 }
 
@@ -166,20 +180,23 @@ impl YuvFrame {
         let (sx, sy) = self.layout.shifts();
         let (cw, _) = self.layout.chroma_size(self.width, self.height);
         let cw = cw as usize;
-        let mut u_row = vec![0u8; w];
-        let mut v_row = vec![0u8; w];
-        for (row, out) in rgb.chunks_exact_mut(w * 3).enumerate() {
-            let y = &self.y[row * w..(row + 1) * w];
+        let mut u_row = vec![128u8; w];
+        let mut v_row = vec![128u8; w];
+        if w == 0 {
+            return rgb;
+        }
+        // Planes shorter than the picture (never from the decoder) leave black rows.
+        for (row, (out, y)) in rgb.chunks_exact_mut(w * 3).zip(self.y.chunks_exact(w)).enumerate() {
             if self.layout == ChromaLayout::I400 {
                 mono_row(coefficients.as_ref(), y, out);
                 continue;
             }
             let c_row = row >> sy;
-            let u = &self.u[c_row * cw..(c_row + 1) * cw];
-            let v = &self.v[c_row * cw..(c_row + 1) * cw];
-            for x in 0..w {
-                u_row[x] = u[x >> sx];
-                v_row[x] = v[x >> sx];
+            let u = self.u.get(c_row * cw..(c_row + 1) * cw).unwrap_or_default();
+            let v = self.v.get(c_row * cw..(c_row + 1) * cw).unwrap_or_default();
+            for (x, (u_px, v_px)) in u_row.iter_mut().zip(v_row.iter_mut()).enumerate() {
+                *u_px = u.get(x >> sx).copied().unwrap_or(128);
+                *v_px = v.get(x >> sx).copied().unwrap_or(128);
             }
             match &coefficients {
                 Some(c) => convert_row(c, y, &u_row, &v_row, out),
@@ -223,9 +240,10 @@ pub(crate) fn rgb_to_yuv420(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>
     let kg = 1.0 - kr - kb;
     let luma = |r: f64, g: f64, b: f64| kr * r + kg * g + kb * b;
     let mut y = vec![0u8; width * height];
-    for (i, px) in rgb.chunks_exact(3).enumerate().take(width * height) {
-        let l = luma(f64::from(px[0]), f64::from(px[1]), f64::from(px[2]));
-        y[i] = (16.0 + l * 219.0 / 255.0).round().clamp(0.0, 255.0) as u8;
+    for (y, px) in y.iter_mut().zip(rgb.chunks_exact(3)) {
+        let &[r, g, b] = px else { continue };
+        let l = luma(f64::from(r), f64::from(g), f64::from(b));
+        *y = (16.0 + l * 219.0 / 255.0).round().clamp(0.0, 255.0) as u8;
     }
     let (cw, ch) = (width.div_ceil(2), height.div_ceil(2));
     let mut u = vec![128u8; cw * ch];
@@ -236,11 +254,11 @@ pub(crate) fn rgb_to_yuv420(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>
             for dy in 0..2 {
                 for dx in 0..2 {
                     let (x, yy) = (2 * cx + dx, 2 * cy + dy);
-                    if x < width && yy < height {
-                        let p = &rgb[(yy * width + x) * 3..(yy * width + x) * 3 + 3];
-                        r += f64::from(p[0]);
-                        g += f64::from(p[1]);
-                        b += f64::from(p[2]);
+                    let at = (yy * width + x) * 3;
+                    if let (true, Some(&[pr, pg, pb])) = (x < width && yy < height, rgb.get(at..at + 3)) {
+                        r += f64::from(pr);
+                        g += f64::from(pg);
+                        b += f64::from(pb);
                         n += 1.0;
                     }
                 }
@@ -249,8 +267,10 @@ pub(crate) fn rgb_to_yuv420(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>
             let l = luma(r, g, b);
             let cb = (b - l) / (2.0 * (1.0 - kb));
             let cr = (r - l) / (2.0 * (1.0 - kr));
-            u[cy * cw + cx] = (128.0 + cb * 224.0 / 255.0).round().clamp(0.0, 255.0) as u8;
-            v[cy * cw + cx] = (128.0 + cr * 224.0 / 255.0).round().clamp(0.0, 255.0) as u8;
+            if let (Some(u), Some(v)) = (u.get_mut(cy * cw + cx), v.get_mut(cy * cw + cx)) {
+                *u = (128.0 + cb * 224.0 / 255.0).round().clamp(0.0, 255.0) as u8;
+                *v = (128.0 + cr * 224.0 / 255.0).round().clamp(0.0, 255.0) as u8;
+            }
         }
     }
     (y, u, v)

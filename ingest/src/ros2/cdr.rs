@@ -6,14 +6,21 @@ use super::msgdef::{Arity, FieldType, MessageSet, Primitive};
 /// A decoded message or field.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Value {
+    /// A bool.
     Bool(bool),
+    /// A signed integer.
     Int(i64),
+    /// An unsigned integer (bytes too).
     UInt(u64),
+    /// A float.
     Float(f64),
+    /// A string.
     String(String),
     /// `uint8[]` / `byte[]`, kept as bytes (image payloads).
     Bytes(Vec<u8>),
+    /// A sequence or fixed array.
     Array(Vec<Value>),
+    /// A message: its fields in order.
     Struct(Vec<(String, Value)>),
 }
 
@@ -26,6 +33,7 @@ impl Value {
         })
     }
 
+    /// Any number as f64.
     pub fn as_f64(&self) -> Option<f64> {
         match *self {
             Value::Float(v) => Some(v),
@@ -35,6 +43,7 @@ impl Value {
         }
     }
 
+    /// A string's text.
     pub fn as_str(&self) -> Option<&str> {
         match self {
             Value::String(s) => Some(s),
@@ -42,6 +51,7 @@ impl Value {
         }
     }
 
+    /// An array's elements.
     pub fn as_array(&self) -> Option<&[Value]> {
         match self {
             Value::Array(items) => Some(items),
@@ -49,6 +59,7 @@ impl Value {
         }
     }
 
+    /// A `uint8[]` as bytes.
     pub fn as_bytes(&self) -> Option<&[u8]> {
         match self {
             Value::Bytes(bytes) => Some(bytes),
@@ -67,7 +78,9 @@ impl Value {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("CDR at byte {offset}: {reason}")]
 pub struct CdrError {
+    /// Byte offset in the message.
     pub offset: usize,
+    /// What was expected there.
     pub reason: String,
 }
 
@@ -135,9 +148,11 @@ impl<'a> Cursor<'a> {
 
     fn primitive(&mut self, p: Primitive) -> Result<Value, CdrError> {
         Ok(match p {
-            Primitive::Bool => Value::Bool(self.take(1)?[0] != 0),
-            Primitive::Byte | Primitive::UInt8 | Primitive::Char => Value::UInt(u64::from(self.take(1)?[0])),
-            Primitive::Int8 => Value::Int(i64::from(self.take(1)?[0] as i8)),
+            Primitive::Bool => Value::Bool(u8::from_le_bytes(self.fixed::<1>()?) != 0),
+            Primitive::Byte | Primitive::UInt8 | Primitive::Char => {
+                Value::UInt(u64::from(u8::from_le_bytes(self.fixed::<1>()?)))
+            }
+            Primitive::Int8 => Value::Int(i64::from(i8::from_le_bytes(self.fixed::<1>()?))),
             Primitive::Int16 => Value::Int(i64::from(i16::from_le_bytes(self.fixed::<2>()?))),
             Primitive::UInt16 => Value::UInt(u64::from(u16::from_le_bytes(self.fixed::<2>()?))),
             Primitive::Int32 => Value::Int(i64::from(i32::from_le_bytes(self.fixed::<4>()?))),
@@ -158,7 +173,11 @@ impl<'a> Cursor<'a> {
                 let bytes = self.take(n * 4)?;
                 let text: String = bytes
                     .chunks_exact(4)
-                    .filter_map(|c| char::from_u32(u32::from_le_bytes([c[0], c[1], c[2], c[3]])))
+                    .filter_map(|c| {
+                        <[u8; 4]>::try_from(c)
+                            .ok()
+                            .and_then(|b| char::from_u32(u32::from_le_bytes(b)))
+                    })
                     .take_while(|c| *c != '\0')
                     .collect();
                 Value::String(text)
@@ -237,11 +256,15 @@ fn decode_many(
 
 /// Decodes one CDR message (with its 4-byte encapsulation header) of the set's root type.
 pub fn decode(set: &MessageSet, message: &[u8]) -> Result<Value, CdrError> {
-    let header = message.get(..4).ok_or_else(|| CdrError {
+    let short = || CdrError {
         offset: 0,
         reason: format!("expected a 4-byte CDR header, message has {} bytes", message.len()),
-    })?;
-    let little_endian = match header[1] {
+    };
+    let (header, data) = message.split_at_checked(4).ok_or_else(short)?;
+    let &[_, representation, ..] = header else {
+        return Err(short());
+    };
+    let little_endian = match representation {
         0x01 | 0x03 => true,
         0x00 | 0x02 => false,
         other => {
@@ -252,7 +275,7 @@ pub fn decode(set: &MessageSet, message: &[u8]) -> Result<Value, CdrError> {
         }
     };
     let mut cursor = Cursor {
-        data: &message[4..],
+        data,
         pos: 0,
         little_endian,
     };

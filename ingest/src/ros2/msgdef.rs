@@ -6,20 +6,35 @@ use std::collections::HashMap;
 /// A primitive ROS type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Primitive {
+    /// `bool`.
     Bool,
+    /// `byte`.
     Byte,
+    /// `char`.
     Char,
+    /// `int8`.
     Int8,
+    /// `uint8`.
     UInt8,
+    /// `int16`.
     Int16,
+    /// `uint16`.
     UInt16,
+    /// `int32`.
     Int32,
+    /// `uint32`.
     UInt32,
+    /// `int64`.
     Int64,
+    /// `uint64`.
     UInt64,
+    /// `float32`.
     Float32,
+    /// `float64`.
     Float64,
+    /// `string`.
     String,
+    /// `wstring`.
     WString,
 }
 
@@ -48,42 +63,55 @@ impl Primitive {
     }
 }
 
+/// A field's type.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum FieldType {
+    /// A primitive.
     Primitive(Primitive),
     /// Index into [`MessageSet::messages`].
     Message(usize),
 }
 
+/// How many values a field holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Arity {
+    /// One.
     Single,
+    /// A fixed-size array.
     Fixed(usize),
     /// Unbounded or bounded (`T[<=N]`) sequence: a uint32 count precedes the elements.
     Sequence,
 }
 
+/// One field of a message definition.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Field {
+    /// Its name.
     pub name: String,
+    /// Its type.
     pub field_type: FieldType,
+    /// How many values.
     pub arity: Arity,
 }
 
+/// One message type.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MessageDef {
     /// `pkg/msg/Type` as written, or the schema name for the root.
     pub name: String,
+    /// Its fields in order.
     pub fields: Vec<Field>,
 }
 
 /// A root message and every type it uses, with nested references resolved.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MessageSet {
+    /// The root type first, then the types it uses.
     pub messages: Vec<MessageDef>,
 }
 
 impl MessageSet {
+    /// The schema's own type.
     pub fn root(&self) -> Option<&MessageDef> {
         self.messages.first()
     }
@@ -93,7 +121,9 @@ impl MessageSet {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("line {line}: {reason}")]
 pub struct MsgDefError {
+    /// The line of the definition.
     pub line: usize,
+    /// What was expected there.
     pub reason: String,
 }
 
@@ -265,10 +295,13 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageSet, MsgDefError> {
             if depth > messages.len() {
                 return Err(MsgDefError {
                     line: 1,
-                    reason: format!("type `{}` contains itself", messages[start].name),
+                    reason: format!(
+                        "type `{}` contains itself",
+                        messages.get(start).map_or("", |m| m.name.as_str())
+                    ),
                 });
             }
-            for field in &messages[index].fields {
+            for field in messages.get(index).map(|m| m.fields.as_slice()).unwrap_or_default() {
                 if let (FieldType::Message(inner), Arity::Single | Arity::Fixed(_)) = (&field.field_type, field.arity) {
                     stack.push((*inner, depth + 1));
                 }
