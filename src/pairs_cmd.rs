@@ -104,7 +104,7 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
         rank: args.rank,
         world_size: args.world_size,
         limit: args.limit,
-        // Two batches in flight per thread keep every worker busy while one waits on reads.
+        // Two batches in flight per thread keep every thread busy while one waits on reads.
         concurrency: threads * 2,
     };
     let request_group_size = spec.group_size;

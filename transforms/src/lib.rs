@@ -61,7 +61,7 @@ pub use pairs::{
     ActionSpace, EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample,
     plan_epoch, shard_batches,
 };
-pub use parallel::{par_map, par_map_on};
+pub use parallel::{init_cpu_threads, par_map, par_map_on};
 pub use quality::{
     LossEvidence, QualityConfig, consistency, dtw_distance, dtw_trajectory, episode_quality, has_poses,
     infer_tracking_loss, sparc,

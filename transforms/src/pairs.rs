@@ -744,9 +744,9 @@ impl PairSampler {
         )
     }
 
-    /// Assembles the samples `range` of `plan` into one batch: the rows it needs are read
-    /// from the store (async I/O), then the batch is built on a blocking thread (actions,
-    /// noise, resizing and copying are CPU work that would stall the async runtime).
+    /// Assembles the samples `range` of `plan` into one batch on the current runtime:
+    /// reads the rows it needs (each stream's pages, then its pixels, one stream at a time),
+    /// then the actions and noise. [`Self::stream`] runs this on the CPU runtime.
     pub async fn batch(&self, plan: &EpochPlan, range: Range<usize>) -> Result<RecordBatch> {
         let Some(samples) = plan.samples.get(range.clone()) else {
             return Err(invalid(
@@ -755,35 +755,27 @@ impl PairSampler {
                 format!("{range:?}"),
             ));
         };
-        let samples = samples.to_vec();
-        let requests = self.requests(&samples)?;
-        let mut images = Vec::with_capacity(self.layout.streams.len());
+        let requests = self.requests(samples)?;
+        let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
+        let mut pixels = Vec::with_capacity(self.layout.streams.len());
         for stream in &self.layout.streams {
             let table = TableName::Media(stream.clone());
-            images.push(
-                self.snapshot
-                    .take_columns(&table, &requests, &["height", "width", "pixels"])
-                    .await?,
-            );
+            let rows = self
+                .snapshot
+                .take_columns(&table, &requests, &["height", "width", "pixels"])
+                .await?;
+            pixels.push(images(stream, &rows, &requests, side)?);
         }
         let forces = if self.layout.force_sensors > 0 {
-            self.snapshot
+            let rows = self
+                .snapshot
                 .take_columns(&TableName::Frames, &requests, &["force_fields"])
-                .await?
+                .await?;
+            force_fields(self.layout.force_sensors, &rows, &requests)?
         } else {
             Vec::new()
         };
-        let sampler = self.clone();
-        let (epoch, start) = (plan.epoch, range.start);
-        tokio::task::spawn_blocking(move || {
-            let rows = Rows {
-                requests,
-                images,
-                forces,
-            };
-            sampler.assemble(epoch, start, &samples, &rows)
-        })
-        .await?
+        self.assemble(plan.epoch, range.start, samples, pixels, forces)
     }
 
     /// The (episode, frame) of every observation step of `samples`, sample-major.
@@ -808,20 +800,23 @@ impl PairSampler {
         })
     }
 
-    /// The batch of `samples` (global indices from `start`) from the rows read for them.
-    fn assemble(&self, epoch: u32, start: usize, samples: &[PlannedSample], rows: &Rows) -> Result<RecordBatch> {
+    /// The batch of `samples` (global indices from `start`) with their images (per stream)
+    /// and force fields.
+    fn assemble(
+        &self,
+        epoch: u32,
+        start: usize,
+        samples: &[PlannedSample],
+        images: Vec<Vec<u8>>,
+        force_fields: Vec<f32>,
+    ) -> Result<RecordBatch> {
         let mut parts = self.gather(epoch, start, samples)?;
         // Into the policy's normalised space, where its denoiser (and so our noise) works.
         self.normalizer.apply(&mut parts.action);
         self.normalizer.apply(&mut parts.negative);
         self.add_noise(epoch, start, &mut parts)?;
-        let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
-        for (stream, stream_rows) in self.layout.streams.iter().zip(&rows.images) {
-            parts.images.push(images(stream, stream_rows, &rows.requests, side)?);
-        }
-        if self.layout.force_sensors > 0 {
-            parts.force_fields = force_fields(self.layout.force_sensors, &rows.forces, &rows.requests)?;
-        }
+        parts.images = images;
+        parts.force_fields = force_fields;
         let arrays = pair_columns(&self.spec, &self.layout, parts)?
             .into_iter()
             .map(|(_, array)| array)
@@ -995,9 +990,9 @@ impl PairSampler {
         Ok(self.stream(Arc::new(plan), batches, concurrency))
     }
 
-    /// Assembles `batches` of `plan` on the current tokio runtime, up to `concurrency` at a
-    /// time (each on its own task, so on as many worker threads as the runtime has); yields
-    /// them in order. The bytes do not depend on `concurrency` or the runtime's threads.
+    /// Assembles `batches` of `plan` on the CPU runtime (its own threads, one per core or as
+    /// [`crate::init_cpu_threads`] set them), up to `concurrency` at a time; yields them in
+    /// order. The bytes do not depend on `concurrency` or the number of threads.
     pub fn stream(
         self: &Arc<Self>,
         plan: Arc<EpochPlan>,
@@ -1005,11 +1000,17 @@ impl PairSampler {
         concurrency: usize,
     ) -> impl Stream<Item = Result<RecordBatch>> + use<> {
         let sampler = Arc::clone(self);
+        let cpu = crate::parallel::cpu_runtime();
         futures::stream::iter(batches)
             .map(move |range| {
                 let sampler = Arc::clone(&sampler);
                 let plan = Arc::clone(&plan);
-                tokio::spawn(async move { sampler.batch(&plan, range).await })
+                let work = async move { sampler.batch(&plan, range).await };
+                // On the CPU runtime's threads, not the caller's (a server's) workers.
+                match &cpu {
+                    Some(cpu) => cpu.spawn(work),
+                    None => tokio::spawn(work),
+                }
             })
             .buffered(concurrency.max(1))
             .map(|joined| joined.map_err(TransformError::from).and_then(|r| r))
@@ -1018,14 +1019,6 @@ impl PairSampler {
 
 fn image_len(side: u32) -> usize {
     side as usize * side as usize * 3
-}
-
-/// The rows read from the store for one batch: the observation steps' (episode, frame), and
-/// for each of them the media rows of every stream and the frames row with force fields.
-struct Rows {
-    requests: Vec<(EpisodeId, FrameIndex)>,
-    images: Vec<Vec<Option<RecordBatch>>>,
-    forces: Vec<Option<RecordBatch>>,
 }
 
 /// The values of every column of one batch, flat and sample-major ([`pair_columns`] gives

@@ -28,6 +28,37 @@ pub fn par_map_on<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) 
     })
 }
 
+/// The runtime batch assembly runs on: its own worker threads, so that decoding and copying
+/// (CPU work that holds a thread for milliseconds) never occupy the threads of the runtime
+/// that serves requests (lance's `spawn_cpu` is the model). Created on first use with one
+/// thread per core, or as [`init_cpu_threads`] asked.
+static CPU_RUNTIME: std::sync::OnceLock<Option<tokio::runtime::Runtime>> = std::sync::OnceLock::new();
+static CPU_THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+
+/// Sizes the CPU runtime (before its first use; later calls change nothing). Returns whether
+/// this size is the one in effect.
+pub fn init_cpu_threads(threads: usize) -> bool {
+    let threads = threads.max(1);
+    *CPU_THREADS.get_or_init(|| threads) == threads && CPU_RUNTIME.get().is_none()
+}
+
+/// A handle to the CPU runtime; `None` if it could not be started (then work runs where
+/// it is awaited).
+pub(crate) fn cpu_runtime() -> Option<tokio::runtime::Handle> {
+    CPU_RUNTIME
+        .get_or_init(|| {
+            let threads = *CPU_THREADS.get_or_init(|| std::thread::available_parallelism().map_or(1, usize::from));
+            tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(threads)
+                .thread_name("touchline-cpu")
+                .enable_all()
+                .build()
+                .ok()
+        })
+        .as_ref()
+        .map(|runtime| runtime.handle().clone())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
