@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde_json::Value as Json;
 use touchline_store::{
-    ArmState, CollectionSystem, EpisodeRecord, FrameIndex, FrameRecord, MediaRecord, StreamName, TrackingState,
+    ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord, MediaRecord, StreamName,
+    TrackingState,
 };
 use touchline_transforms::{FrameClock, PoseSample, Rig, rotation_from_axis_angle};
 
@@ -43,10 +44,6 @@ pub fn replay_buffer_source(path: &Path) -> Result<SourceInfo> {
 
 /// Reads a UMI replay buffer into `sink`: one episode per `meta/episode_ends` entry, one arm per
 /// `robot{i}`, one media stream per `camera{j}_rgb`.
-#[expect(
-    clippy::too_many_lines,
-    reason = "reads the replay buffer's arrays in one pass; to split along robots and cameras"
-)]
 pub fn read_replay_buffer(
     path: &Path,
     source: &SourceInfo,
@@ -56,26 +53,7 @@ pub fn read_replay_buffer(
 ) -> Result<IngestReport> {
     let mut store = ZarrStore::open(path)?;
     let mut report = IngestReport::new(source, CollectionSystem::SlamUmi);
-    let ends_meta = ArrayMeta::open(&mut store, "meta/episode_ends")?;
-    let ends: Vec<usize> = ends_meta
-        .read_f64(&mut store)?
-        .into_iter()
-        .map(|v| v as usize)
-        .collect();
-    if ends.is_empty() {
-        return Err(IngestError::EmptyEpisode {
-            path: path.to_owned(),
-            episode: "meta/episode_ends is empty".into(),
-        });
-    }
-    if ends.windows(2).any(|w| w.last() <= w.first()) || ends.first() == Some(&0) {
-        return Err(IngestError::field(
-            path,
-            "meta/episode_ends",
-            "strictly increasing cumulative frame counts",
-            format!("{ends:?}"),
-        ));
-    }
+    let ends = episode_ends(&mut store, path)?;
     let total = *ends.last().unwrap_or(&0);
     let arrays = store.arrays("data")?;
     let robots: Vec<usize> = (0..8)
@@ -105,128 +83,24 @@ pub fn read_replay_buffer(
     let attrs = store.get(".zattrs")?.and_then(|b| serde_json::from_slice(&b).ok());
     let (task, operator, success) = labels(attrs);
 
-    // Low-dimensional arrays are small: read them whole.
-    let mut per_robot = Vec::new();
-    for &r in &robots {
-        let read = |store: &mut ZarrStore, name: String, width: usize| -> Result<Vec<f64>> {
-            let meta = ArrayMeta::open(store, &format!("data/{name}"))?;
-            if meta.rows() != total || meta.row_len() != width {
-                return Err(IngestError::field(
-                    path,
-                    format!("data/{name}"),
-                    format!("shape ({total}, {width}) to match meta/episode_ends"),
-                    format!("{:?}", meta.shape),
-                ));
-            }
-            let values = meta.read_f64(store)?;
-            if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
-                return Err(IngestError::field(
-                    path,
-                    format!("data/{name} row {}", bad / width),
-                    "finite values",
-                    "NaN or infinity",
-                ));
-            }
-            Ok(values)
-        };
-        let pos = read(&mut store, format!("robot{r}_eef_pos"), 3)?;
-        let rot = read(&mut store, format!("robot{r}_eef_rot_axis_angle"), 3)?;
-        let width = if arrays.contains(&format!("robot{r}_gripper_width")) {
-            read(&mut store, format!("robot{r}_gripper_width"), 1)?
-        } else {
-            vec![0.0; total]
-        };
-        per_robot.push((pos, rot, width));
-    }
-    let camera_meta: Vec<(StreamName, ArrayMeta)> = cameras
-        .iter()
-        .map(|c| {
-            let meta = ArrayMeta::open(&mut store, &format!("data/{c}"))?;
-            let whole_images = matches!(
-                (meta.shape.as_slice(), meta.chunks.as_slice()),
-                (&[_, h, w, 3], &[1, ch, cw, 3]) if (h, w) == (ch, cw)
-            );
-            if !whole_images || meta.rows() != total {
-                return Err(IngestError::field(
-                    path,
-                    format!("data/{c}"),
-                    format!("shape ({total}, H, W, 3) chunked (1, H, W, 3)"),
-                    format!("shape {:?} chunks {:?}", meta.shape, meta.chunks),
-                ));
-            }
-            Ok((StreamName::new(c.trim_end_matches("_rgb"))?, meta))
-        })
-        .collect::<Result<_>>()?;
-
+    let per_robot = robot_arrays(&mut store, path, &arrays, &robots, total)?;
+    let camera_meta = camera_arrays(&mut store, path, &cameras, total)?;
     let fps = config.slam_umi.replay_buffer_fps;
     progress.start("reading replay buffer", total as u64);
     let mut start = 0;
     for (e, &end) in ends.iter().enumerate() {
         let id = source.episode_id(CollectionSystem::SlamUmi, e)?;
+        let episode = ReplayEpisode {
+            path,
+            id: &id,
+            frames: start..end,
+            fps,
+            image_side: config.image_side,
+        };
         for (stream, meta) in &camera_meta {
-            let &[_, height, width, _] = meta.shape.as_slice() else {
-                continue;
-            };
-            let (height, width) = (height as u32, width as u32);
-            let mut rows = Vec::new();
-            for (k, frame) in (start..end).enumerate() {
-                let what = format!("data/{}_rgb frame {frame}", stream);
-                let original = store.get(&format!("data/{}_rgb/{frame}.0.0.0", stream))?;
-                let rgb = meta.chunk(&mut store, &[frame, 0, 0, 0])?;
-                let decoded = DecodedFrame { width, height, rgb };
-                rows.push(MediaRecord {
-                    episode: id.clone(),
-                    index: FrameIndex(k as u32),
-                    timestamp_s: k as f64 / fps,
-                    encoding: original.as_ref().map(|_| "jxl".to_owned()),
-                    original,
-                    source_height: height,
-                    source_width: width,
-                    image: training_copy(path, &what, &decoded, config.image_side)?,
-                });
-                if rows.len() >= 64 {
-                    sink.media(stream, &rows)?;
-                    rows.clear();
-                }
-            }
-            sink.media(stream, &rows)?;
+            episode.write_camera(&mut store, stream, meta, sink)?;
         }
-        let frames: Vec<FrameRecord> = (start..end)
-            .enumerate()
-            .map(|(k, i)| {
-                let arms = per_robot
-                    .iter()
-                    .map(|(pos, rot, width)| {
-                        let short = |name: &str| {
-                            IngestError::field(path, name.to_owned(), format!("a value for frame {i}"), "too few")
-                        };
-                        let [rx, ry, rz] = triple(rot, i).ok_or_else(|| short("data/robot*_eef_rot_axis_angle"))?;
-                        let [x, y, z] = triple(pos, i).ok_or_else(|| short("data/robot*_eef_pos"))?;
-                        let rotation =
-                            rotation_from_axis_angle([rx, ry, rz]).map_err(|e| IngestError::transform(path, e))?;
-                        let world_from_ee = Isometry3::from_parts(Translation3::new(x, y, z), rotation);
-                        let width = width
-                            .get(i)
-                            .copied()
-                            .ok_or_else(|| short("data/robot*_gripper_width"))?;
-                        Ok(ArmState::new(
-                            rig.base_from_ee(&world_from_ee),
-                            width as f32,
-                            TrackingState::Ok,
-                        )?)
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                Ok(FrameRecord {
-                    episode: id.clone(),
-                    index: FrameIndex(k as u32),
-                    timestamp_s: k as f64 / fps,
-                    arms,
-                    joint_positions: None,
-                    force_fields: Vec::new(),
-                    wrench: Vec::new(),
-                })
-            })
-            .collect::<Result<_>>()?;
+        let frames = episode.robot_frames(&rig, &per_robot)?;
         for chunk in frames.chunks(1024) {
             sink.frames(chunk)?;
         }
@@ -259,6 +133,192 @@ pub fn read_replay_buffer(
     }
     progress.finish();
     Ok(report)
+}
+
+/// `meta/episode_ends`: strictly increasing cumulative frame counts.
+fn episode_ends(store: &mut ZarrStore, path: &Path) -> Result<Vec<usize>> {
+    let ends_meta = ArrayMeta::open(store, "meta/episode_ends")?;
+    let ends: Vec<usize> = ends_meta.read_f64(store)?.into_iter().map(|v| v as usize).collect();
+    if ends.is_empty() {
+        return Err(IngestError::EmptyEpisode {
+            path: path.to_owned(),
+            episode: "meta/episode_ends is empty".into(),
+        });
+    }
+    if ends.windows(2).any(|w| w.last() <= w.first()) || ends.first() == Some(&0) {
+        return Err(IngestError::field(
+            path,
+            "meta/episode_ends",
+            "strictly increasing cumulative frame counts",
+            format!("{ends:?}"),
+        ));
+    }
+    Ok(ends)
+}
+
+/// One robot's arrays: end-effector positions and axis-angle rotations (flattened (n, 3)),
+/// and gripper widths.
+type RobotArrays = (Vec<f64>, Vec<f64>, Vec<f64>);
+
+/// Every robot's low-dimensional arrays, read whole (they are small), checked to cover
+/// `total` frames with finite values.
+fn robot_arrays(
+    store: &mut ZarrStore,
+    path: &Path,
+    arrays: &[String],
+    robots: &[usize],
+    total: usize,
+) -> Result<Vec<RobotArrays>> {
+    let mut per_robot = Vec::new();
+    for &r in robots {
+        let read = |store: &mut ZarrStore, name: String, width: usize| -> Result<Vec<f64>> {
+            let meta = ArrayMeta::open(store, &format!("data/{name}"))?;
+            if meta.rows() != total || meta.row_len() != width {
+                return Err(IngestError::field(
+                    path,
+                    format!("data/{name}"),
+                    format!("shape ({total}, {width}) to match meta/episode_ends"),
+                    format!("{:?}", meta.shape),
+                ));
+            }
+            let values = meta.read_f64(store)?;
+            if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+                return Err(IngestError::field(
+                    path,
+                    format!("data/{name} row {}", bad / width),
+                    "finite values",
+                    "NaN or infinity",
+                ));
+            }
+            Ok(values)
+        };
+        let pos = read(store, format!("robot{r}_eef_pos"), 3)?;
+        let rot = read(store, format!("robot{r}_eef_rot_axis_angle"), 3)?;
+        let width = if arrays.contains(&format!("robot{r}_gripper_width")) {
+            read(store, format!("robot{r}_gripper_width"), 1)?
+        } else {
+            vec![0.0; total]
+        };
+        per_robot.push((pos, rot, width));
+    }
+    Ok(per_robot)
+}
+
+/// The camera arrays, each checked to hold whole `(H, W, 3)` images chunked one per frame.
+fn camera_arrays(
+    store: &mut ZarrStore,
+    path: &Path,
+    cameras: &[String],
+    total: usize,
+) -> Result<Vec<(StreamName, ArrayMeta)>> {
+    cameras
+        .iter()
+        .map(|c| {
+            let meta = ArrayMeta::open(store, &format!("data/{c}"))?;
+            let whole_images = matches!(
+                (meta.shape.as_slice(), meta.chunks.as_slice()),
+                (&[_, h, w, 3], &[1, ch, cw, 3]) if (h, w) == (ch, cw)
+            );
+            if !whole_images || meta.rows() != total {
+                return Err(IngestError::field(
+                    path,
+                    format!("data/{c}"),
+                    format!("shape ({total}, H, W, 3) chunked (1, H, W, 3)"),
+                    format!("shape {:?} chunks {:?}", meta.shape, meta.chunks),
+                ));
+            }
+            Ok((StreamName::new(c.trim_end_matches("_rgb"))?, meta))
+        })
+        .collect()
+}
+
+/// One episode of a replay buffer: its frames of the buffer and where its rows go.
+struct ReplayEpisode<'a> {
+    path: &'a Path,
+    id: &'a EpisodeId,
+    frames: std::ops::Range<usize>,
+    fps: f64,
+    image_side: u32,
+}
+
+impl ReplayEpisode<'_> {
+    /// The episode's images of one camera, with their training copies.
+    fn write_camera(
+        &self,
+        store: &mut ZarrStore,
+        stream: &StreamName,
+        meta: &ArrayMeta,
+        sink: &mut dyn EpisodeSink,
+    ) -> Result<()> {
+        let &[_, height, width, _] = meta.shape.as_slice() else {
+            return Ok(());
+        };
+        let (height, width) = (height as u32, width as u32);
+        let mut rows = Vec::new();
+        for (k, frame) in self.frames.clone().enumerate() {
+            let what = format!("data/{}_rgb frame {frame}", stream);
+            let original = store.get(&format!("data/{}_rgb/{frame}.0.0.0", stream))?;
+            let rgb = meta.chunk(store, &[frame, 0, 0, 0])?;
+            let decoded = DecodedFrame { width, height, rgb };
+            rows.push(MediaRecord {
+                episode: self.id.clone(),
+                index: FrameIndex(k as u32),
+                timestamp_s: k as f64 / self.fps,
+                encoding: original.as_ref().map(|_| "jxl".to_owned()),
+                original,
+                source_height: height,
+                source_width: width,
+                image: training_copy(self.path, &what, &decoded, self.image_side)?,
+            });
+            if rows.len() >= 64 {
+                sink.media(stream, &rows)?;
+                rows.clear();
+            }
+        }
+        sink.media(stream, &rows)?;
+        Ok(())
+    }
+
+    /// The episode's frame rows: every robot's pose (into the base frame) and width.
+    fn robot_frames(&self, rig: &Rig, per_robot: &[RobotArrays]) -> Result<Vec<FrameRecord>> {
+        self.frames
+            .clone()
+            .enumerate()
+            .map(|(k, i)| {
+                let arms = per_robot
+                    .iter()
+                    .map(|(pos, rot, width)| {
+                        let short = |name: &str| {
+                            IngestError::field(self.path, name.to_owned(), format!("a value for frame {i}"), "too few")
+                        };
+                        let [rx, ry, rz] = triple(rot, i).ok_or_else(|| short("data/robot*_eef_rot_axis_angle"))?;
+                        let [x, y, z] = triple(pos, i).ok_or_else(|| short("data/robot*_eef_pos"))?;
+                        let rotation =
+                            rotation_from_axis_angle([rx, ry, rz]).map_err(|e| IngestError::transform(self.path, e))?;
+                        let world_from_ee = Isometry3::from_parts(Translation3::new(x, y, z), rotation);
+                        let width = width
+                            .get(i)
+                            .copied()
+                            .ok_or_else(|| short("data/robot*_gripper_width"))?;
+                        Ok(ArmState::new(
+                            rig.base_from_ee(&world_from_ee),
+                            width as f32,
+                            TrackingState::Ok,
+                        )?)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Ok(FrameRecord {
+                    episode: self.id.clone(),
+                    index: FrameIndex(k as u32),
+                    timestamp_s: k as f64 / self.fps,
+                    arms,
+                    joint_positions: None,
+                    force_fields: Vec::new(),
+                    wrench: Vec::new(),
+                })
+            })
+            .collect()
+    }
 }
 
 /// The folder of a raw SLAM demo and its files (camera_trajectory.csv, gripper_width.csv,
