@@ -502,10 +502,6 @@ fn action_chunk(spec: &PairSpec, episode: &EpisodeTrack, t: usize) -> Result<Act
 impl PairSampler {
     /// Selects the episodes of `spec.episodes` (in id order) and reads their arm tracks.
     /// All of them must share arms, force sensors and the chosen image streams.
-    #[expect(
-        clippy::too_many_lines,
-        reason = "selection, layout checks and track reading share the selected episodes; left to split with the sampler's next change"
-    )]
     pub async fn new(snapshot: Snapshot, spec: PairSpec) -> Result<Self> {
         spec.check()?;
         let mut selected: Vec<EpisodeRecord> = snapshot
@@ -538,113 +534,15 @@ impl PairSampler {
         };
         let arms = usize::from(first.arms);
         let need_joints = spec.joints || spec.action_space.uses_joints();
-        for e in &selected {
-            let mismatch = |field: &'static str, expected: String, got: String| TransformError::EpisodeMismatch {
-                episode: e.id.to_string(),
-                field,
-                expected: format!(
-                    "{expected} (the samples of one sampler share a layout: select episodes by system or task)"
-                ),
-                got,
-            };
-            if usize::from(e.arms) != arms {
-                return Err(mismatch(
-                    "arms",
-                    format!("{arms} like {}", first.id),
-                    e.arms.to_string(),
-                ));
-            }
-            if spec.force_fields && e.force_sensors.len() != force_sensors {
-                return Err(mismatch(
-                    "force_sensors",
-                    format!("{force_sensors} sensors like {}", first.id),
-                    e.force_sensors.len().to_string(),
-                ));
-            }
-            if need_joints && (e.joint_names.is_empty() || e.joint_names != first.joint_names) {
-                return Err(mismatch(
-                    "joint_names",
-                    format!("{:?} like {}", first.joint_names, first.id),
-                    format!("{:?}", e.joint_names),
-                ));
-            }
-            if let Some(missing) = streams.iter().find(|s| !e.media_streams.contains(s)) {
-                return Err(mismatch(
-                    "media_streams",
-                    format!("a `{missing}` stream"),
-                    format!(
-                        "{:?}",
-                        e.media_streams.iter().map(StreamName::as_str).collect::<Vec<_>>()
-                    ),
-                ));
-            }
-        }
+        check_shared_layout(&selected, &spec, &streams, force_sensors, need_joints)?;
         let mut episodes = Vec::with_capacity(selected.len());
         let mut excluded = Vec::new();
         for e in &selected {
-            let tracks = snapshot.arm_tracks(&e.id).await?;
-            if spec.action_space == ActionSpace::EePose && tracks.iter().flatten().any(|arm| arm.base_from_ee.is_none())
-            {
-                return Err(TransformError::EpisodeMismatch {
-                    episode: e.id.to_string(),
-                    field: "end-effector pose",
-                    expected: "poses for `action_space: ee_pose` (recorded in joint space: use `joints`)".into(),
-                    got: "arms without poses".into(),
-                });
+            let joint_count = need_joints.then_some(first.joint_names.len());
+            match read_episode(&snapshot, &spec, e, arms, joint_count).await? {
+                Ok(track) => episodes.push(track),
+                Err(why) => excluded.push((e.id.clone(), why)),
             }
-            if let Some((bad, arms_at)) = tracks.iter().enumerate().find(|(_, arms_at)| arms_at.len() != arms) {
-                return Err(TransformError::EpisodeMismatch {
-                    episode: e.id.to_string(),
-                    field: "arms",
-                    expected: format!("{arms} per frame"),
-                    got: format!("{} at frame {bad}", arms_at.len()),
-                });
-            }
-            let joints = if need_joints {
-                let per_frame = snapshot.joint_tracks(&e.id).await?;
-                let expected = first.joint_names.len();
-                per_frame
-                    .into_iter()
-                    .enumerate()
-                    .map(|(k, j)| match j {
-                        Some(j) if j.len() == expected => Ok(j),
-                        other => Err(TransformError::EpisodeMismatch {
-                            episode: e.id.to_string(),
-                            field: "joint_positions",
-                            expected: format!("{expected} values at frame {k}"),
-                            got: other.map_or("none".into(), |j| j.len().to_string()),
-                        }),
-                    })
-                    .collect::<Result<Vec<_>>>()?
-            } else {
-                Vec::new()
-            };
-            // A usable t has a frame at least min_dt away for its explicit negative.
-            let len = tracks.len();
-            let anchors: Vec<u32> = tracks
-                .iter()
-                .enumerate()
-                .filter(|(_, arms_at)| !spec.skip_lost || arms_at.iter().all(|a| a.tracking != TrackingState::Lost))
-                .filter(|&(t, _)| t >= spec.min_dt || t + spec.min_dt < len)
-                .map(|(t, _)| t as u32)
-                .collect();
-            if anchors.is_empty() {
-                excluded.push((
-                    e.id.clone(),
-                    format!(
-                        "{len} frames: no usable frame with another at least min_dt = {} frames away",
-                        spec.min_dt
-                    ),
-                ));
-                continue;
-            }
-            episodes.push(EpisodeTrack {
-                id: e.id.clone(),
-                fps: e.fps,
-                tracks,
-                joints,
-                anchors,
-            });
         }
         if episodes.is_empty() {
             return Err(invalid(
@@ -1294,6 +1192,131 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, normalizer: &FittedNormaliz
         ("touchline.normalizer".to_string(), normalizer),
     ]);
     Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
+}
+
+/// One selected episode's tracks (and joints where `joint_count` is given) with the frames
+/// that can anchor a sample; `Ok(Err(why))` where it has none (too short for `min_dt`).
+async fn read_episode(
+    snapshot: &Snapshot,
+    spec: &PairSpec,
+    e: &EpisodeRecord,
+    arms: usize,
+    joint_count: Option<usize>,
+) -> Result<std::result::Result<EpisodeTrack, String>> {
+    let tracks = snapshot.arm_tracks(&e.id).await?;
+    if spec.action_space == ActionSpace::EePose && tracks.iter().flatten().any(|arm| arm.base_from_ee.is_none()) {
+        return Err(TransformError::EpisodeMismatch {
+            episode: e.id.to_string(),
+            field: "end-effector pose",
+            expected: "poses for `action_space: ee_pose` (recorded in joint space: use `joints`)".into(),
+            got: "arms without poses".into(),
+        });
+    }
+    if let Some((bad, arms_at)) = tracks.iter().enumerate().find(|(_, arms_at)| arms_at.len() != arms) {
+        return Err(TransformError::EpisodeMismatch {
+            episode: e.id.to_string(),
+            field: "arms",
+            expected: format!("{arms} per frame"),
+            got: format!("{} at frame {bad}", arms_at.len()),
+        });
+    }
+    let joints = if let Some(expected) = joint_count {
+        let per_frame = snapshot.joint_tracks(&e.id).await?;
+        per_frame
+            .into_iter()
+            .enumerate()
+            .map(|(k, j)| match j {
+                Some(j) if j.len() == expected => Ok(j),
+                other => Err(TransformError::EpisodeMismatch {
+                    episode: e.id.to_string(),
+                    field: "joint_positions",
+                    expected: format!("{expected} values at frame {k}"),
+                    got: other.map_or("none".into(), |j| j.len().to_string()),
+                }),
+            })
+            .collect::<Result<Vec<_>>>()?
+    } else {
+        Vec::new()
+    };
+    // A usable t has a frame at least min_dt away for its explicit negative.
+    let len = tracks.len();
+    let anchors: Vec<u32> = tracks
+        .iter()
+        .enumerate()
+        .filter(|(_, arms_at)| !spec.skip_lost || arms_at.iter().all(|a| a.tracking != TrackingState::Lost))
+        .filter(|&(t, _)| t >= spec.min_dt || t + spec.min_dt < len)
+        .map(|(t, _)| t as u32)
+        .collect();
+    if anchors.is_empty() {
+        return Ok(Err(format!(
+            "{len} frames: no usable frame with another at least min_dt = {} frames away",
+            spec.min_dt
+        )));
+    }
+    Ok(Ok(EpisodeTrack {
+        id: e.id.clone(),
+        fps: e.fps,
+        tracks,
+        joints,
+        anchors,
+    }))
+}
+
+/// Refuses a selection whose episodes do not share the layout of the first: arms, force
+/// sensors, joint names and the chosen image streams.
+fn check_shared_layout(
+    selected: &[EpisodeRecord],
+    spec: &PairSpec,
+    streams: &[StreamName],
+    force_sensors: usize,
+    need_joints: bool,
+) -> Result<()> {
+    let Some(first) = selected.first() else {
+        return Ok(());
+    };
+    let arms = usize::from(first.arms);
+    for e in selected {
+        let mismatch = |field: &'static str, expected: String, got: String| TransformError::EpisodeMismatch {
+            episode: e.id.to_string(),
+            field,
+            expected: format!(
+                "{expected} (the samples of one sampler share a layout: select episodes by system or task)"
+            ),
+            got,
+        };
+        if usize::from(e.arms) != arms {
+            return Err(mismatch(
+                "arms",
+                format!("{arms} like {}", first.id),
+                e.arms.to_string(),
+            ));
+        }
+        if spec.force_fields && e.force_sensors.len() != force_sensors {
+            return Err(mismatch(
+                "force_sensors",
+                format!("{force_sensors} sensors like {}", first.id),
+                e.force_sensors.len().to_string(),
+            ));
+        }
+        if need_joints && (e.joint_names.is_empty() || e.joint_names != first.joint_names) {
+            return Err(mismatch(
+                "joint_names",
+                format!("{:?} like {}", first.joint_names, first.id),
+                format!("{:?}", e.joint_names),
+            ));
+        }
+        if let Some(missing) = streams.iter().find(|s| !e.media_streams.contains(s)) {
+            return Err(mismatch(
+                "media_streams",
+                format!("a `{missing}` stream"),
+                format!(
+                    "{:?}",
+                    e.media_streams.iter().map(StreamName::as_str).collect::<Vec<_>>()
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Fits the spec's normaliser on every frame's chunk of `episodes` (padded steps left out),
