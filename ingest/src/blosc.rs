@@ -50,10 +50,6 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
 }
 
 /// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as unsupported).
-#[expect(
-    clippy::too_many_lines,
-    reason = "the Blosc 1 frame layout, header to blocks, as the C library reads it"
-)]
 pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
     let (&[_, _, flags, typesize, ..], true) = (frame, frame.len() >= HEADER) else {
         return Err(BloscError::Malformed(format!(
@@ -127,28 +123,7 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
             if csize == stream_size {
                 dst.copy_from_slice(src);
             } else {
-                let written = match codec {
-                    1 => lz4_flex::block::decompress_into(src, dst)
-                        .map_err(|source| BloscError::Lz4 { block, source })?,
-                    4 => zstd::bulk::decompress_to_buffer(src, dst)
-                        .map_err(|source| BloscError::Zstd { block, source })?,
-                    0 => {
-                        return Err(BloscError::Malformed(
-                            "blosclz streams are not supported (use cname lz4 or zstd)".into(),
-                        ));
-                    }
-                    2 => {
-                        return Err(BloscError::Malformed(
-                            "snappy streams are not supported (use cname lz4 or zstd)".into(),
-                        ));
-                    }
-                    3 => {
-                        return Err(BloscError::Malformed(
-                            "zlib streams are not supported (use cname lz4 or zstd)".into(),
-                        ));
-                    }
-                    other => return Err(BloscError::Malformed(format!("unknown Blosc codec {other}"))),
-                };
+                let written = decompress_stream(codec, block, src, dst)?;
                 if written != stream_size {
                     return Err(BloscError::Malformed(format!(
                         "block {block} stream {s}: {written} bytes, expected {stream_size}"
@@ -167,6 +142,31 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
         }
     }
     Ok(out)
+}
+
+/// Decompresses one stream of block `block` into `dst` with the frame's codec; returns the
+/// bytes written.
+fn decompress_stream(codec: u8, block: usize, src: &[u8], dst: &mut [u8]) -> Result<usize, BloscError> {
+    Ok(match codec {
+        1 => lz4_flex::block::decompress_into(src, dst).map_err(|source| BloscError::Lz4 { block, source })?,
+        4 => zstd::bulk::decompress_to_buffer(src, dst).map_err(|source| BloscError::Zstd { block, source })?,
+        0 => {
+            return Err(BloscError::Malformed(
+                "blosclz streams are not supported (use cname lz4 or zstd)".into(),
+            ));
+        }
+        2 => {
+            return Err(BloscError::Malformed(
+                "snappy streams are not supported (use cname lz4 or zstd)".into(),
+            ));
+        }
+        3 => {
+            return Err(BloscError::Malformed(
+                "zlib streams are not supported (use cname lz4 or zstd)".into(),
+            ));
+        }
+        other => return Err(BloscError::Malformed(format!("unknown Blosc codec {other}"))),
+    })
 }
 
 /// Byte unshuffle: byte `j` of element `i` was stored at `j * elements + i`.
