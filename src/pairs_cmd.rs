@@ -2,7 +2,7 @@
 //! it as an Arrow IPC stream (what `pyarrow.ipc.open_stream` reads) and prints how fast.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context as _;
@@ -108,20 +108,21 @@ pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode>
         concurrency: threads * 2,
     };
     let request_group_size = spec.group_size;
-    let mut file = match &args.out {
-        Some(path) => Some(std::io::BufWriter::new(
-            std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+    // The writer keeps its path, for the error if the last bytes cannot be written.
+    let mut out = match &args.out {
+        Some(path) => Some((
+            path,
+            std::io::BufWriter::new(
+                std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+            ),
         )),
         None => None,
     };
-    let report = draw_pairs(snapshot, spec, &options, file.as_mut().map(|f| f as &mut dyn Write)).await?;
-    if let Some(mut file) = file {
-        file.flush().with_context(|| {
-            format!(
-                "cannot write {}",
-                args.out.as_deref().unwrap_or(Path::new("")).display()
-            )
-        })?;
+    let writer = out.as_mut().map(|(_, file)| file as &mut dyn Write);
+    let report = draw_pairs(snapshot, spec, &options, writer).await?;
+    if let Some((path, mut file)) = out {
+        file.flush()
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     let (version, seconds) = (report.version, report.seconds);
     if context.json {
