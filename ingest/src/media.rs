@@ -28,7 +28,7 @@ fn image_error(path: &Path, what: impl Into<String>, reason: impl std::fmt::Disp
 }
 
 /// Decodes PNG or JPEG bytes; returns the encoding name and the RGB frame.
-pub fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&'static str, DecodedFrame)> {
+pub(crate) fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&'static str, DecodedFrame)> {
     let format = image::guess_format(bytes).map_err(|e| image_error(path, what, e))?;
     let encoding = match format {
         image::ImageFormat::Png => "png",
@@ -56,7 +56,7 @@ pub fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&'static
 }
 
 /// Converts a raw `sensor_msgs/Image` payload to RGB8.
-pub fn raw_to_rgb(
+pub(crate) fn raw_to_rgb(
     path: &Path,
     what: &str,
     encoding: &str,
@@ -106,7 +106,7 @@ pub fn raw_to_rgb(
 
 /// The training-resolution copy: resized to `side` x `side` (aspect not kept, as the
 /// policies' image encoders expect square inputs) with a bilinear convolution (SIMD).
-pub fn training_copy(path: &Path, what: &str, frame: &DecodedFrame, side: u32) -> Result<RgbImage> {
+pub(crate) fn training_copy(path: &Path, what: &str, frame: &DecodedFrame, side: u32) -> Result<RgbImage> {
     let bad_size = || {
         image_error(
             path,

@@ -18,11 +18,11 @@ use crate::ros2::Value;
 use crate::sink::{EpisodeSink, SourceInfo, files_under};
 
 /// The media stream of a bag's wrist camera.
-pub const WRIST_STREAM: &str = "wrist_cam";
+pub(crate) const WRIST_STREAM: &str = "wrist_cam";
 
 /// The .mcap files of a bag (a folder or one file), in recording order: metadata.yaml's
 /// `relative_file_paths` when present, else by the numeric suffix rosbag2 gives splits.
-pub fn bag_files(path: &Path) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathBuf>)> {
+pub(crate) fn bag_files(path: &Path) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathBuf>)> {
     if path.is_file() {
         let root = path.parent().map(Path::to_owned).unwrap_or_default();
         return Ok((root, vec![path.to_owned()], vec![path.to_owned()]));
