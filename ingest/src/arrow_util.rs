@@ -10,7 +10,7 @@ use crate::error::{IngestError, Result};
 
 /// Reads a whole Parquet file (small metadata tables) into batches.
 pub(crate) fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
-    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let file = crate::sink::open_regular(path)?;
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(4096).build())
         .map_err(|e| IngestError::codec(path, "parquet", e))?;

@@ -27,6 +27,9 @@ pub struct IngestConfig {
     pub slam_umi: SlamUmiConfig,
     /// VR teleop (ROS 2 bag) settings.
     pub vr_teleop: VrTeleopConfig,
+    /// Bounds on what a recording may ask to be allocated or looped over, and on what is
+    /// physically possible.
+    pub limits: Limits,
 }
 
 impl Default for IngestConfig {
@@ -42,6 +45,55 @@ impl Default for IngestConfig {
             tacumi: TacUmiConfig::default(),
             slam_umi: SlamUmiConfig::default(),
             vr_teleop: VrTeleopConfig::default(),
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// Limits checked before anything a file declares is allocated, decompressed or looped
+/// over (sizes), and on the physical values read (`[ingest.limits]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Limits {
+    /// Largest single piece held in memory at once: an MCAP record or decompressed chunk, a
+    /// zarr chunk, a zip entry, a metadata file.
+    pub max_record_bytes: u64,
+    /// Largest array a reader decodes whole (a replay buffer's low-dimensional arrays).
+    pub max_array_bytes: u64,
+    /// Most bytes all of a zip archive's entries may declare, uncompressed.
+    pub max_archive_bytes: u64,
+    /// Most entries a zip archive may hold.
+    pub max_archive_entries: usize,
+    /// Highest uncompressed-to-compressed ratio of a zip entry larger than 16 MiB (deflate
+    /// reaches about 1000 on zeros; real chunks of a replay buffer are stored or near 1).
+    pub max_compression_ratio: u64,
+    /// Most chunks a zarr array may be split into.
+    pub max_chunks: u64,
+    /// Highest frame rate accepted (Hz); the lowest is anything above 0.
+    pub max_fps: f64,
+    /// Positions farther than this from the base (m) are refused: no arm reaches there.
+    pub workspace_radius_m: f64,
+    /// Frames whose end effector moves faster than this (m/s) are outliers: past what a hand
+    /// or a robot arm moves (a human hand peaks near 5 m/s).
+    pub max_speed_m_s: f64,
+    /// Frames whose end effector accelerates past this (m/s²) are outliers (about 50 g;
+    /// tracking noise at 1 kHz stays below it).
+    pub max_accel_m_s2: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_record_bytes: 256 << 20,
+            max_array_bytes: 1 << 30,
+            max_archive_bytes: 1 << 40,
+            max_archive_entries: 10_000_000,
+            max_compression_ratio: 1100,
+            max_chunks: 100_000_000,
+            max_fps: 10_000.0,
+            workspace_radius_m: 10.0,
+            max_speed_m_s: 10.0,
+            max_accel_m_s2: 500.0,
         }
     }
 }

@@ -179,6 +179,44 @@ pub enum IngestError {
         source: tokio::task::JoinError,
     },
 
+    /// Not a regular file (a FIFO, socket or device): nothing is read from it.
+    #[error("{}: is a {kind}, not a regular file (touchline reads regular files and folders, and symlinks to them)", path.display())]
+    NotRegularFile {
+        /// The file concerned.
+        path: PathBuf,
+        /// What it is instead (`FIFO`, `socket`, `character device`, ...).
+        kind: &'static str,
+    },
+
+    /// A size declared in the file is past its real size or a configured limit.
+    #[error("{}: {what} declares {declared} bytes, more than {limit}", path.display())]
+    TooLarge {
+        /// The file concerned.
+        path: PathBuf,
+        /// What declared the size (record, chunk, zip entry), and where.
+        what: String,
+        /// The size it declares.
+        declared: u64,
+        /// What bounds it: the bytes left in the file, or a setting of `[ingest.limits]`.
+        limit: String,
+    },
+
+    /// A value no recording can hold (a position 1e24 m from the base, a frame rate of
+    /// 1e308 Hz, timestamps that do not follow the frame rate).
+    #[error("{}: episode {episode}: {field} = {value}: {expected}", path.display())]
+    Implausible {
+        /// The recording.
+        path: PathBuf,
+        /// The episode (and frame) concerned.
+        episode: String,
+        /// The field.
+        field: String,
+        /// The value read.
+        value: String,
+        /// What is possible, and the setting that says so.
+        expected: String,
+    },
+
     /// The store refused a write or commit.
     #[error(transparent)]
     Store(#[from] touchline_store::StoreError),

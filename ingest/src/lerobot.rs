@@ -104,7 +104,13 @@ fn names_of(value: Option<&Json>) -> Vec<String> {
 /// Parses meta/info.json.
 pub fn parse_info(path: &Path, text: &str) -> Result<Info> {
     let json: Json = serde_json::from_str(text).map_err(|e| IngestError::codec(path, "info.json", e))?;
-    let field = |name: &str, expected: &str| IngestError::field(path, name, expected, "missing or of another type");
+    // Say what is there: `fps: -30` is not "missing".
+    let field = |name: &str, expected: &str| {
+        let got = json
+            .get(name)
+            .map_or_else(|| "nothing (missing)".to_owned(), ToString::to_string);
+        IngestError::field(path, name, expected, got)
+    };
     let version = match json.get("codebase_version").and_then(Json::as_str) {
         Some("v3.0") => Version::V30,
         Some("v2.1") | Some("v2.0") => Version::V21,
@@ -114,8 +120,8 @@ pub fn parse_info(path: &Path, text: &str) -> Result<Info> {
     let fps = json
         .get("fps")
         .and_then(Json::as_f64)
-        .filter(|f| *f > 0.0)
-        .ok_or_else(|| field("fps", "a positive number"))?;
+        .filter(|f| f.is_finite() && *f > 0.0)
+        .ok_or_else(|| field("fps", "a positive frame rate (Hz)"))?;
     let features_json = json
         .get("features")
         .and_then(Json::as_object)
@@ -264,7 +270,7 @@ fn read_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMetaRow>> {
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<Json>> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
+    let text = crate::sink::read_regular_text(path, crate::sink::METADATA_BYTES)?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
@@ -567,7 +573,7 @@ struct EpisodeRowMap {
 /// Reads only the `episode_index` column of a data file to find each episode's rows, which
 /// must be contiguous.
 fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
-    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let file = crate::sink::open_regular(path)?;
     let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| IngestError::codec(path, "parquet", e))?;
     let mask = parquet::arrow::ProjectionMask::columns(builder.parquet_schema(), ["episode_index"]);
@@ -611,7 +617,7 @@ fn read_rows(
     total: usize,
 ) -> Result<impl Iterator<Item = Result<RecordBatch>> + use<>> {
     use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
-    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let file = crate::sink::open_regular(path)?;
     let mut selectors = vec![RowSelector::skip(first), RowSelector::select(count)];
     if total > first + count {
         selectors.push(RowSelector::skip(total - first - count));
@@ -645,8 +651,19 @@ pub fn read_dataset(
         reason: "no meta/info.json (not a LeRobot dataset)".into(),
     })?;
     let info_path = root.join("meta/info.json");
-    let text = std::fs::read_to_string(&info_path).map_err(|e| IngestError::io(&info_path, e))?;
+    let text = crate::sink::read_regular_text(&info_path, crate::sink::METADATA_BYTES)?;
     let info = parse_info(&info_path, &text)?;
+    if info.fps > config.limits.max_fps {
+        return Err(IngestError::field(
+            &info_path,
+            "fps",
+            format!(
+                "a frame rate in (0, {}] Hz (ingest.limits.max_fps)",
+                config.limits.max_fps
+            ),
+            info.fps.to_string(),
+        ));
+    }
     let chunks_size = serde_json::from_str::<Json>(&text)
         .ok()
         .and_then(|j| j.get("chunks_size").and_then(Json::as_i64))

@@ -16,6 +16,7 @@ pub mod lerobot;
 pub mod mcap_file;
 pub mod media;
 mod pipeline;
+mod plausible;
 mod report;
 pub mod ros2;
 mod sink;
@@ -25,7 +26,7 @@ pub mod zarr;
 
 pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
 pub use config::{
-    IngestConfig, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig, XENSE_FLARE_FULL_OPENING_M,
+    IngestConfig, Limits, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig, XENSE_FLARE_FULL_OPENING_M,
 };
 pub use error::{IngestError, Result};
 pub use pipeline::{SourceKind, detect, ingest_path, ingest_paths};

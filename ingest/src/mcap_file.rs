@@ -1,5 +1,6 @@
-//! Streaming reader of MCAP files (sans-IO `LinearReader` fed from a file in chunks), which
-//! resolves channels to decoders built from the schema text in the file.
+//! Streaming reader of MCAP files (record framing and chunks read here, bounded; records
+//! parsed by the mcap crate), which resolves channels to decoders built from the schema
+//! text in the file.
 
 use std::collections::HashMap;
 use std::io::Read;
@@ -7,8 +8,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use mcap::records::Record;
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
 
+use crate::config::Limits;
 use crate::error::{IngestError, Result};
 use crate::ros2::{self, MessageSet, Value};
 
@@ -109,79 +110,296 @@ fn decoder_for(schema_name: &str, schema_encoding: &str, schema: &[u8], message_
     }
 }
 
-const READ_CHUNK: usize = 1 << 20;
+/// MCAP's magic, at the start and the end of every file.
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+const OP_FOOTER: u8 = 0x02;
+const OP_CHUNK: u8 = 0x06;
+/// Records whose content we use; the rest (indexes, attachments, statistics) are skipped
+/// without being read into memory.
+const WANTED: [u8; 5] = [0x03, 0x04, 0x05, OP_CHUNK, 0x0C];
 
 /// Reads `path` from start to end, calling `on_event` for every channel, message and
-/// metadata record. Memory stays at one chunk of the file plus one decompressed MCAP chunk.
-pub fn read_mcap(path: &Path, mut on_event: impl FnMut(McapEvent<'_>) -> Result<()>) -> Result<()> {
-    let mut file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
-    let mut reader = LinearReader::new();
-    let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
-    let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
-    let mut offset: u64 = 0;
+/// metadata record. Memory stays at one record (or one chunk, compressed and not), each
+/// bounded by the bytes left in the file and by `limits.max_record_bytes` before it is
+/// allocated.
+///
+/// The record framing and chunks are read here rather than by the mcap crate's
+/// `LinearReader`, which loops forever on a chunk whose `uncompressed_size` disagrees with
+/// its data; the records inside are parsed by `mcap::parse_record`.
+pub fn read_mcap(path: &Path, limits: &Limits, mut on_event: impl FnMut(McapEvent<'_>) -> Result<()>) -> Result<()> {
+    let file = crate::sink::open_regular(path)?;
+    let file_len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
+    let mut input = std::io::BufReader::with_capacity(1 << 20, file);
+    let mut state = McapState::default();
     let mcap_error = |offset: u64, reason: String| IngestError::Mcap {
         path: path.to_owned(),
         offset,
         reason,
     };
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| mcap_error(offset, e.to_string()))?;
-        match event {
-            LinearReadEvent::ReadRequest(need) => {
-                let buffer = reader.insert(need.clamp(1, READ_CHUNK));
-                let read = file.read(buffer).map_err(|e| IngestError::io(path, e))?;
-                if read == 0 {
-                    return Err(mcap_error(
-                        offset,
-                        "file ends before the MCAP footer (truncated?)".into(),
-                    ));
-                }
-                offset += read as u64;
-                reader.notify_read(read);
-            }
-            LinearReadEvent::Record { opcode, data } => {
-                let record = mcap::parse_record(opcode, data).map_err(|e| mcap_error(offset, e.to_string()))?;
-                match record {
-                    Record::Schema { header, data } => {
-                        schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
-                    }
-                    Record::Channel(channel) => {
-                        let (schema_name, schema_encoding, schema_data) = schemas
-                            .get(&channel.schema_id)
-                            .map(|(n, e, d)| (n.as_str(), e.as_str(), d.as_slice()))
-                            .unwrap_or(("", "", &[]));
-                        let info = ChannelInfo {
-                            topic: channel.topic.clone(),
-                            schema_name: schema_name.to_owned(),
-                            message_encoding: channel.message_encoding.clone(),
-                            decoder: decoder_for(schema_name, schema_encoding, schema_data, &channel.message_encoding),
-                        };
-                        on_event(McapEvent::Channel(&info))?;
-                        channels.insert(channel.id, info);
-                    }
-                    Record::Message { header, data } => {
-                        let Some(channel) = channels.get(&header.channel_id) else {
-                            return Err(mcap_error(
-                                offset,
-                                format!("message on unknown channel {}", header.channel_id),
-                            ));
-                        };
-                        on_event(McapEvent::Message {
-                            channel,
-                            log_time_ns: header.log_time,
-                            data: &data,
-                        })?;
-                    }
-                    Record::Metadata(metadata) => {
-                        on_event(McapEvent::Metadata {
-                            name: &metadata.name,
-                            values: &metadata.metadata,
-                        })?;
-                    }
-                    _ => {}
-                }
-            }
+    let read = |input: &mut std::io::BufReader<std::fs::File>, buffer: &mut [u8], offset: u64| {
+        input.read_exact(buffer).map_err(|e| match e.kind() {
+            std::io::ErrorKind::UnexpectedEof => mcap_error(offset, "file ends inside a record (truncated?)".into()),
+            _ => IngestError::io(path, e),
+        })
+    };
+    let mut magic = [0u8; 8];
+    read(&mut input, &mut magic, 0)?;
+    if &magic != MAGIC {
+        return Err(mcap_error(
+            0,
+            format!("expected the MCAP magic {MAGIC:?}, got {magic:?}"),
+        ));
+    }
+    let mut offset = MAGIC.len() as u64;
+    let mut content = Vec::new();
+    loop {
+        let mut header = [0u8; 9];
+        if file_len.saturating_sub(offset) < header.len() as u64 {
+            return Err(mcap_error(
+                offset,
+                "file ends before the MCAP footer (truncated?)".into(),
+            ));
         }
+        read(&mut input, &mut header, offset)?;
+        let [opcode, length @ ..] = header;
+        let length = u64::from_le_bytes(length);
+        let body = offset + header.len() as u64;
+        let left = file_len - body;
+        if length > left {
+            return Err(mcap_error(
+                offset,
+                format!(
+                    "record (opcode {opcode:#04x}) declares {length} bytes, {left} are left in the file (truncated, or a corrupt length)"
+                ),
+            ));
+        }
+        if opcode == OP_FOOTER {
+            return Ok(());
+        }
+        if !WANTED.contains(&opcode) {
+            let skip = i64::try_from(length).map_err(|_| mcap_error(offset, format!("record length {length}")))?;
+            input.seek_relative(skip).map_err(|e| IngestError::io(path, e))?;
+            offset = body + length;
+            continue;
+        }
+        check_record_size(path, limits, length, || {
+            format!("MCAP record (opcode {opcode:#04x}) at byte {offset}")
+        })?;
+        content.clear();
+        content.resize(length as usize, 0);
+        read(&mut input, &mut content, body)?;
+        if opcode == OP_CHUNK {
+            let records = decompress_chunk(path, limits, &content, offset)?;
+            for_each_record(&records, |inner, opcode, data| {
+                state.record(opcode, data, &mut on_event).map_err(|e| match e {
+                    RecordError::Framing { reason, .. } => RecordError::Framing {
+                        inner: Some(inner),
+                        reason,
+                    },
+                    event => event,
+                })
+            })
+            .map_err(|e| e.into_error(path, offset))?;
+        } else {
+            state
+                .record(opcode, &content, &mut on_event)
+                .map_err(|e| e.into_error(path, offset))?;
+        }
+        offset = body + length;
+    }
+}
+
+fn check_record_size(path: &Path, limits: &Limits, declared: u64, what: impl FnOnce() -> String) -> Result<()> {
+    if declared > limits.max_record_bytes {
+        return Err(IngestError::TooLarge {
+            path: path.to_owned(),
+            what: what(),
+            declared,
+            limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
+        });
     }
     Ok(())
+}
+
+/// The records of one chunk record's content (its header checked against its data: the
+/// declared uncompressed size must be what the data decompresses to, and its CRC match).
+fn decompress_chunk(path: &Path, limits: &Limits, content: &[u8], offset: u64) -> Result<Vec<u8>> {
+    let bad = |reason: String| IngestError::Mcap {
+        path: path.to_owned(),
+        offset,
+        reason: format!("chunk: {reason}"),
+    };
+    let mut at = 0usize;
+    let mut take = |n: usize| -> Result<&[u8]> {
+        let slice = content
+            .get(at..at.saturating_add(n))
+            .ok_or_else(|| bad(format!("header ends after {} of {} bytes", content.len(), at + n)))?;
+        at += n;
+        Ok(slice)
+    };
+    let u64_at = |bytes: &[u8]| bytes.try_into().map(u64::from_le_bytes).unwrap_or(0);
+    let _times = take(16)?;
+    let uncompressed_size = u64_at(take(8)?);
+    let crc = take(4)?.try_into().map(u32::from_le_bytes).unwrap_or(0);
+    let compression_len = take(4)?.try_into().map(u32::from_le_bytes).unwrap_or(0) as usize;
+    let compression = String::from_utf8_lossy(take(compression_len)?).into_owned();
+    let records_len = u64_at(take(8)?);
+    let data = content.get(at..).unwrap_or_default();
+    if records_len != data.len() as u64 {
+        return Err(bad(format!(
+            "records field declares {records_len} bytes, {} follow in the chunk",
+            data.len()
+        )));
+    }
+    check_record_size(path, limits, uncompressed_size, || {
+        format!("MCAP chunk at byte {offset} (uncompressed_size)")
+    })?;
+    let records = match compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, uncompressed_size as usize).map_err(|e| {
+            bad(format!(
+                "zstd data does not decompress to its uncompressed_size of {uncompressed_size} bytes: {e}"
+            ))
+        })?,
+        "lz4" => {
+            let mut out = Vec::with_capacity(uncompressed_size as usize);
+            lz4::Decoder::new(data)
+                .and_then(|decoder| decoder.take(uncompressed_size + 1).read_to_end(&mut out))
+                .map_err(|e| bad(format!("lz4 data does not decompress: {e}")))?;
+            out
+        }
+        other => {
+            return Err(bad(format!(
+                "compression `{other}` (touchline reads none, zstd and lz4)"
+            )));
+        }
+    };
+    if records.len() as u64 != uncompressed_size {
+        return Err(bad(format!(
+            "uncompressed_size says {uncompressed_size} bytes, the data holds {}",
+            records.len()
+        )));
+    }
+    if crc != 0 && crc32fast::hash(&records) != crc {
+        return Err(bad(format!(
+            "uncompressed CRC {crc:#010x} does not match the data ({:#010x})",
+            crc32fast::hash(&records)
+        )));
+    }
+    Ok(records)
+}
+
+/// Why a record inside a chunk (or the file) failed: framing errors get the chunk's offset
+/// added; errors of the callback pass through unchanged.
+enum RecordError {
+    Framing { inner: Option<usize>, reason: String },
+    Event(IngestError),
+}
+
+impl RecordError {
+    fn into_error(self, path: &Path, offset: u64) -> IngestError {
+        match self {
+            RecordError::Framing { inner, reason } => IngestError::Mcap {
+                path: path.to_owned(),
+                offset,
+                reason: match inner {
+                    None => reason,
+                    Some(inner) => format!("chunk record at byte {inner} of the chunk's records: {reason}"),
+                },
+            },
+            RecordError::Event(e) => e,
+        }
+    }
+}
+
+/// Calls `each(offset, opcode, data)` for the records of a chunk's decompressed records.
+fn for_each_record(
+    records: &[u8],
+    mut each: impl FnMut(usize, u8, &[u8]) -> std::result::Result<(), RecordError>,
+) -> std::result::Result<(), RecordError> {
+    let mut at = 0usize;
+    while at < records.len() {
+        let framing = |reason: String| RecordError::Framing {
+            inner: Some(at),
+            reason,
+        };
+        let header = records
+            .get(at..at + 9)
+            .ok_or_else(|| framing("record header ends with the chunk".into()))?;
+        let opcode = header.first().copied().unwrap_or(0);
+        let length = header
+            .get(1..9)
+            .and_then(|b| b.try_into().ok())
+            .map_or(0, u64::from_le_bytes);
+        let left = (records.len() - at - 9) as u64;
+        if length > left {
+            return Err(framing(format!(
+                "record (opcode {opcode:#04x}) declares {length} bytes, {left} are left in the chunk"
+            )));
+        }
+        let data = records.get(at + 9..at + 9 + length as usize).unwrap_or_default();
+        each(at, opcode, data)?;
+        at += 9 + length as usize;
+    }
+    Ok(())
+}
+
+/// Schemas and channels seen so far.
+#[derive(Default)]
+struct McapState {
+    schemas: HashMap<u16, (String, String, Vec<u8>)>,
+    channels: HashMap<u16, ChannelInfo>,
+}
+
+impl McapState {
+    fn record(
+        &mut self,
+        opcode: u8,
+        data: &[u8],
+        on_event: &mut impl FnMut(McapEvent<'_>) -> Result<()>,
+    ) -> std::result::Result<(), RecordError> {
+        let framing = |reason: String| RecordError::Framing { inner: None, reason };
+        let record = mcap::parse_record(opcode, data).map_err(|e| framing(e.to_string()))?;
+        match record {
+            Record::Schema { header, data } => {
+                self.schemas
+                    .insert(header.id, (header.name, header.encoding, data.into_owned()));
+            }
+            Record::Channel(channel) => {
+                let (schema_name, schema_encoding, schema_data) = self
+                    .schemas
+                    .get(&channel.schema_id)
+                    .map(|(n, e, d)| (n.as_str(), e.as_str(), d.as_slice()))
+                    .unwrap_or(("", "", &[]));
+                let info = ChannelInfo {
+                    topic: channel.topic.clone(),
+                    schema_name: schema_name.to_owned(),
+                    message_encoding: channel.message_encoding.clone(),
+                    decoder: decoder_for(schema_name, schema_encoding, schema_data, &channel.message_encoding),
+                };
+                on_event(McapEvent::Channel(&info)).map_err(RecordError::Event)?;
+                self.channels.insert(channel.id, info);
+            }
+            Record::Message { header, data } => {
+                let Some(channel) = self.channels.get(&header.channel_id) else {
+                    return Err(framing(format!("message on unknown channel {}", header.channel_id)));
+                };
+                on_event(McapEvent::Message {
+                    channel,
+                    log_time_ns: header.log_time,
+                    data: &data,
+                })
+                .map_err(RecordError::Event)?;
+            }
+            Record::Metadata(metadata) => {
+                on_event(McapEvent::Metadata {
+                    name: &metadata.name,
+                    values: &metadata.metadata,
+                })
+                .map_err(RecordError::Event)?;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
 }

@@ -7,6 +7,7 @@ use touchline_store::{CollectionSystem, CommitOutcome, Store};
 
 use crate::config::IngestConfig;
 use crate::error::{IngestError, Result};
+use crate::plausible::Plausible;
 use crate::report::{IngestReport, Progress};
 use crate::sink::{SourceInfo, StoreSink};
 use crate::{lerobot, slam_umi, vr_teleop};
@@ -37,12 +38,8 @@ impl SourceKind {
 
 /// What a path is, from its layout (never its name alone).
 pub fn detect(path: &Path) -> Result<SourceKind> {
-    if !path.exists() {
-        return Err(IngestError::io(
-            path,
-            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
-        ));
-    }
+    // Before anything opens it: a FIFO would block the reader.
+    crate::sink::check_regular(path)?;
     if lerobot::dataset_root(path).is_some() {
         return Ok(SourceKind::LeRobot);
     }
@@ -188,6 +185,11 @@ pub async fn ingest_path(
         let mut report = IngestReport::new(&source, system);
         report.version = Some(existing.added_in);
         report.already_present = true;
+        // The summary shows the episodes the store already holds for these bytes.
+        let ids: std::collections::HashSet<_> = existing.episodes.iter().collect();
+        for record in latest.episodes().await?.iter().filter(|e| ids.contains(&e.id)) {
+            report.add_episode(record);
+        }
         report.notes.push(format!(
             "already ingested in version {} ({} episodes): nothing to do",
             existing.added_in,
@@ -199,18 +201,26 @@ pub async fn ingest_path(
     let (owned, config, read_source) = (path.to_owned(), config.clone(), source.clone());
     let (mut report, sink) = off_runtime(path, progress, move |progress| {
         let (path, source, config) = (owned.as_path(), &read_source, &config);
+        let mut checked = Plausible::new(&mut sink, path, &config.limits);
+        let checked = &mut checked;
         let report = match kind {
-            SourceKind::LeRobot => lerobot::read_dataset(path, source, config, &mut sink, progress)?,
-            SourceKind::ReplayBuffer => slam_umi::read_replay_buffer(path, source, config, &mut sink, progress)?,
+            SourceKind::LeRobot => lerobot::read_dataset(path, source, config, checked, progress)?,
+            SourceKind::ReplayBuffer => slam_umi::read_replay_buffer(path, source, config, checked, progress)?,
             SourceKind::Trajectory => {
                 let (dir, _) = slam_umi::trajectory_source(path)?;
-                slam_umi::read_trajectory(&dir, source, config, &mut sink)?
+                slam_umi::read_trajectory(&dir, source, config, checked)?
             }
-            SourceKind::Bag => vr_teleop::read_bag_source(path, &mcaps, source, config, &mut sink, progress)?,
+            SourceKind::Bag => vr_teleop::read_bag_source(path, &mcaps, source, config, checked, progress)?,
         };
         Ok((report, sink))
     })
     .await?;
+    // The summary shows what is stored: the plausibility checks may have flagged episodes
+    // after the reader counted them.
+    report.episodes.clear();
+    for record in sink.episodes() {
+        report.add_episode(record);
+    }
     let ids = sink.episodes().iter().map(|e| e.id.clone()).collect();
     let message = format!("ingest {} {} ({} episodes)", system, source.name, report.episodes.len());
     match sink.commit(source.record(system, ids), message).await? {

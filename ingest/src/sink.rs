@@ -210,7 +210,7 @@ impl SourceInfo {
             let relative = file.strip_prefix(root).unwrap_or(file);
             hasher.update(relative.to_string_lossy().as_bytes());
             hasher.update([0]);
-            let mut reader = std::fs::File::open(file).map_err(|e| IngestError::io(file, e))?;
+            let mut reader = open_regular(file)?;
             loop {
                 let n = std::io::Read::read(&mut reader, &mut buffer).map_err(|e| IngestError::io(file, e))?;
                 if n == 0 {
@@ -254,19 +254,119 @@ impl SourceInfo {
     }
 }
 
-/// Every regular file under `dir`, recursively.
+/// What a file that is neither a regular file nor a folder is, in words.
+fn special_kind(kind: std::fs::FileType) -> &'static str {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if kind.is_fifo() {
+            return "FIFO";
+        }
+        if kind.is_socket() {
+            return "socket";
+        }
+        if kind.is_char_device() {
+            return "character device";
+        }
+        if kind.is_block_device() {
+            return "block device";
+        }
+    }
+    let _ = kind;
+    "special file"
+}
+
+/// Refuses anything that is not a regular file or a folder (following symlinks), before
+/// anything opens it: opening a FIFO blocks until a writer comes.
+pub(crate) fn check_regular(path: &Path) -> Result<std::fs::Metadata> {
+    let metadata = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
+    if metadata.is_file() || metadata.is_dir() {
+        Ok(metadata)
+    } else {
+        Err(IngestError::NotRegularFile {
+            path: path.to_owned(),
+            kind: special_kind(metadata.file_type()),
+        })
+    }
+}
+
+/// Opens a regular file (through symlinks); FIFOs, sockets, devices and folders are refused.
+pub(crate) fn open_regular(path: &Path) -> Result<std::fs::File> {
+    if check_regular(path)?.is_dir() {
+        return Err(IngestError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::IsADirectory, "is a directory, expected a file"),
+        ));
+    }
+    std::fs::File::open(path).map_err(|e| IngestError::io(path, e))
+}
+
+/// Largest metadata file read whole (info.json, episodes.jsonl, camera_trajectory.csv: an
+/// hour of a 60 fps trajectory is about 25 MB).
+pub(crate) const METADATA_BYTES: u64 = 256 << 20;
+
+/// Reads a whole regular file of at most `limit` bytes (metadata, CSV, JSON).
+pub(crate) fn read_regular(path: &Path, limit: u64) -> Result<Vec<u8>> {
+    let file = open_regular(path)?;
+    let size = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
+    if size > limit {
+        return Err(IngestError::TooLarge {
+            path: path.to_owned(),
+            what: "the file".into(),
+            declared: size,
+            limit: format!("{limit} (the most a metadata file is read whole)"),
+        });
+    }
+    let mut out = Vec::with_capacity(size as usize);
+    std::io::Read::read_to_end(&mut std::io::Read::take(file, limit + 1), &mut out)
+        .map_err(|e| IngestError::io(path, e))?;
+    Ok(out)
+}
+
+/// [`read_regular`] as UTF-8 text.
+pub(crate) fn read_regular_text(path: &Path, limit: u64) -> Result<String> {
+    String::from_utf8(read_regular(path, limit)?).map_err(|e| {
+        IngestError::field(
+            path,
+            "file",
+            "UTF-8 text",
+            format!("invalid UTF-8 at byte {}", e.utf8_error().valid_up_to()),
+        )
+    })
+}
+
+/// Every file under `dir`, recursively, sorted. Symlinks are followed (a Hugging Face cache
+/// is a folder of links into `blobs/`) and listed under the link's own path, so a source's
+/// identity is its layout and its content wherever the bytes live; a link cycle is read once.
+/// FIFOs, sockets and devices are refused, not skipped: a dataset missing a file it lists
+/// would otherwise fail later with a misleading error, or block.
 pub fn files_under(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
+    let mut seen = std::collections::HashSet::new();
     let mut pending = vec![dir.to_owned()];
     while let Some(current) = pending.pop() {
+        let real = std::fs::canonicalize(&current).map_err(|e| IngestError::io(&current, e))?;
+        if !seen.insert(real) {
+            continue;
+        }
         for entry in std::fs::read_dir(&current).map_err(|e| IngestError::io(&current, e))? {
             let entry = entry.map_err(|e| IngestError::io(&current, e))?;
             let path = entry.path();
-            let kind = entry.file_type().map_err(|e| IngestError::io(&path, e))?;
+            let mut kind = entry.file_type().map_err(|e| IngestError::io(&path, e))?;
+            if kind.is_symlink() {
+                kind = std::fs::metadata(&path)
+                    .map_err(|e| IngestError::io(&path, e))?
+                    .file_type();
+            }
             if kind.is_dir() {
                 pending.push(path);
             } else if kind.is_file() {
                 out.push(path);
+            } else {
+                return Err(IngestError::NotRegularFile {
+                    path,
+                    kind: special_kind(kind),
+                });
             }
         }
     }

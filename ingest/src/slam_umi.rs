@@ -51,7 +51,7 @@ pub fn read_replay_buffer(
     sink: &mut dyn EpisodeSink,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
-    let mut store = ZarrStore::open(path)?;
+    let mut store = ZarrStore::open(path, &config.limits)?;
     let mut report = IngestReport::new(source, CollectionSystem::SlamUmi);
     let ends = episode_ends(&mut store, path)?;
     let total = *ends.last().unwrap_or(&0);
@@ -138,7 +138,20 @@ pub fn read_replay_buffer(
 /// `meta/episode_ends`: strictly increasing cumulative frame counts.
 fn episode_ends(store: &mut ZarrStore, path: &Path) -> Result<Vec<usize>> {
     let ends_meta = ArrayMeta::open(store, "meta/episode_ends")?;
-    let ends: Vec<usize> = ends_meta.read_f64(store)?.into_iter().map(|v| v as usize).collect();
+    let raw = ends_meta.read_f64(store)?;
+    // Checked as read: a cast would turn -5 into 0 and the error would show what is not there.
+    if raw
+        .iter()
+        .any(|v| !(v.fract() == 0.0 && *v >= 0.0 && *v <= u32::MAX as f64))
+    {
+        return Err(IngestError::field(
+            path,
+            "meta/episode_ends",
+            "strictly increasing cumulative frame counts (non-negative integers)",
+            format!("{raw:?}"),
+        ));
+    }
+    let ends: Vec<usize> = raw.iter().map(|&v| v as usize).collect();
     if ends.is_empty() {
         return Err(IngestError::EmptyEpisode {
             path: path.to_owned(),
@@ -468,7 +481,7 @@ pub fn read_trajectory(
 ) -> Result<IngestReport> {
     let mut report = IngestReport::new(source, CollectionSystem::SlamUmi);
     let csv_path = dir.join("camera_trajectory.csv");
-    let text = std::fs::read_to_string(&csv_path).map_err(|e| IngestError::io(&csv_path, e))?;
+    let text = crate::sink::read_regular_text(&csv_path, crate::sink::METADATA_BYTES)?;
     let rig = Rig::new(&config.slam_umi.calibration).map_err(|e| IngestError::transform(&csv_path, e))?;
     let poses = parse_trajectory(&csv_path, &text, &rig)?;
     let lost = poses.iter().filter(|p| !p.measured).count();
@@ -478,7 +491,7 @@ pub fn read_trajectory(
     ));
     let widths_path = dir.join("gripper_width.csv");
     let (gripper_times, gripper) = if widths_path.exists() {
-        let text = std::fs::read_to_string(&widths_path).map_err(|e| IngestError::io(&widths_path, e))?;
+        let text = crate::sink::read_regular_text(&widths_path, crate::sink::METADATA_BYTES)?;
         parse_widths(&widths_path, &text)?
     } else {
         report
@@ -502,7 +515,7 @@ pub fn read_trajectory(
     }];
     let table = resample_tracks(&csv_path, &arms, None, clock, config.max_gap_s)?;
     let labels_path = dir.join("touchline.json");
-    let json = std::fs::read(&labels_path)
+    let json = crate::sink::read_regular(&labels_path, crate::sink::METADATA_BYTES)
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok());
     let (task, operator, success) = labels(json);

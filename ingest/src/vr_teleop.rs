@@ -35,7 +35,7 @@ pub(crate) fn bag_files(path: &Path) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathB
         .cloned()
         .collect();
     if metadata.exists() {
-        let text = std::fs::read_to_string(&metadata).map_err(|e| IngestError::io(&metadata, e))?;
+        let text = crate::sink::read_regular_text(&metadata, crate::sink::METADATA_BYTES)?;
         let listed = relative_file_paths(&text);
         if !listed.is_empty() {
             let mut ordered = Vec::new();
@@ -537,10 +537,12 @@ pub fn read_bag(
     read_bag_source(input, &mcaps, &source, config, sink, progress).map(|report| (source, report))
 }
 
-/// The bag's .mcap files in order and its source identity (hash over .mcap and .yaml files).
+/// The bag's .mcap files in order and its source identity: the hash of the folder's files
+/// (relative paths and contents), or of a single file's bytes alone, so that the same bag
+/// under another name is the same source.
 pub fn bag_source(input: &Path) -> Result<(Vec<PathBuf>, SourceInfo)> {
-    let (root, mcaps, hashed) = bag_files(input)?;
-    let source = SourceInfo::hash(if input.is_dir() { input } else { &root }, hashed)?;
+    let (_, mcaps, hashed) = bag_files(input)?;
+    let source = SourceInfo::hash(input, hashed)?;
     Ok((mcaps, source))
 }
 
@@ -562,7 +564,7 @@ pub fn read_bag_source(
         undecodable,
         unsupported,
         mut decode_failures,
-    } = scan_bag(mcaps, source, progress)?;
+    } = scan_bag(mcaps, source, &config.limits, progress)?;
     report_skipped(&mut report, &undecodable, &unsupported);
 
     let resolved = resolve(input, &config.vr_teleop.topics, &topics, &unsupported, &mut report)?;
@@ -651,6 +653,7 @@ pub fn read_bag_source(
             ids: &ids,
             stream: &stream,
             side: config.image_side,
+            limits: &config.limits,
         };
         images.write(&topics.get(topic).unwrap_or(&empty).image_times, sink, progress)?;
     }
@@ -672,7 +675,12 @@ struct BagScan {
     decode_failures: BTreeMap<String, (usize, crate::mcap_file::DecodeError)>,
 }
 
-fn scan_bag(mcaps: &[PathBuf], source: &SourceInfo, progress: &dyn Progress) -> Result<BagScan> {
+fn scan_bag(
+    mcaps: &[PathBuf],
+    source: &SourceInfo,
+    limits: &crate::config::Limits,
+    progress: &dyn Progress,
+) -> Result<BagScan> {
     let mut topics: BTreeMap<String, TopicSamples> = BTreeMap::new();
     let mut metadata: BTreeMap<String, String> = BTreeMap::new();
     let mut undecodable: BTreeMap<String, String> = BTreeMap::new();
@@ -681,7 +689,7 @@ fn scan_bag(mcaps: &[PathBuf], source: &SourceInfo, progress: &dyn Progress) -> 
     let mut origin_ns: Option<u64> = None;
     progress.start("reading bag", source.bytes);
     for file in mcaps {
-        read_mcap(file, |event| {
+        read_mcap(file, limits, |event| {
             match event {
                 McapEvent::Channel(channel) => note_channel(channel, &mut topics, &mut undecodable, &mut unsupported),
                 McapEvent::Metadata {
@@ -789,6 +797,7 @@ struct WristImages<'a> {
     ids: &'a [EpisodeId],
     stream: &'a StreamName,
     side: u32,
+    limits: &'a crate::config::Limits,
 }
 
 impl WristImages<'_> {
@@ -804,6 +813,7 @@ impl WristImages<'_> {
             ids,
             stream,
             side,
+            limits,
         } = *self;
         let picks =
             nearest_indices("wrist image timestamps", times, clock).map_err(|e| IngestError::transform(input, e))?;
@@ -828,7 +838,7 @@ impl WristImages<'_> {
             if index > last_needed {
                 break;
             }
-            read_mcap(file, |event| {
+            read_mcap(file, limits, |event| {
                 let McapEvent::Message { channel, data, .. } = event else {
                     return Ok(());
                 };

@@ -8,14 +8,22 @@ use std::path::{Path, PathBuf};
 use serde_json::Value as Json;
 
 use crate::blosc;
+use crate::config::Limits;
 use crate::error::{IngestError, Result};
 
 /// Where the keys of a zarr hierarchy live.
 pub enum ZarrStore {
     /// A folder (`.zarr`).
-    Dir(PathBuf),
+    Dir {
+        /// The folder.
+        path: PathBuf,
+        /// The bounds every key's size is checked against.
+        limits: Limits,
+    },
     /// A zip archive (`.zarr.zip`).
     Zip {
+        /// The bounds every entry's size is checked against.
+        limits: Limits,
         /// The archive.
         path: PathBuf,
         /// Its reader.
@@ -32,15 +40,28 @@ impl std::fmt::Debug for ZarrStore {
 }
 
 impl ZarrStore {
-    /// Opens a `.zarr` directory or a `.zarr.zip`; a zip entry that escapes the archive
-    /// (absolute or `..`) is refused before anything is read.
-    pub fn open(path: &Path) -> Result<Self> {
-        if path.is_dir() {
-            return Ok(ZarrStore::Dir(path.to_owned()));
+    /// Opens a `.zarr` directory or a `.zarr.zip`. A zip entry that escapes the archive
+    /// (absolute or `..`), and an archive past `limits` (entry count, total uncompressed
+    /// bytes, compression ratio of a large entry) are refused before anything is read.
+    pub fn open(path: &Path, limits: &Limits) -> Result<Self> {
+        if crate::sink::check_regular(path)?.is_dir() {
+            return Ok(ZarrStore::Dir {
+                path: path.to_owned(),
+                limits: limits.clone(),
+            });
         }
-        let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+        let file = crate::sink::open_regular(path)?;
         let mut archive = zip::ZipArchive::new(file).map_err(|e| IngestError::codec(path, "zip archive", e))?;
+        if archive.len() > limits.max_archive_entries {
+            return Err(IngestError::TooLarge {
+                path: path.to_owned(),
+                what: format!("the zip archive's {} entries", archive.len()),
+                declared: archive.len() as u64,
+                limit: format!("ingest.limits.max_archive_entries = {}", limits.max_archive_entries),
+            });
+        }
         let mut names = BTreeMap::new();
+        let mut total: u64 = 0;
         for index in 0..archive.len() {
             let entry = archive
                 .by_index_raw(index)
@@ -55,9 +76,35 @@ impl ZarrStore {
                     entry: name,
                 });
             }
+            let (size, packed) = (entry.size(), entry.compressed_size());
+            total = total.saturating_add(size);
+            if total > limits.max_archive_bytes {
+                return Err(IngestError::TooLarge {
+                    path: path.to_owned(),
+                    what: format!("the zip archive's entries, up to `{name}`, uncompressed"),
+                    declared: total,
+                    limit: format!("ingest.limits.max_archive_bytes = {}", limits.max_archive_bytes),
+                });
+            }
+            if size > LARGE_ENTRY && size / packed.max(1) > limits.max_compression_ratio {
+                return Err(IngestError::TooLarge {
+                    path: path.to_owned(),
+                    what: format!(
+                        "zip entry `{name}` ({packed} bytes compressed, ratio {}:1 over the limit of {}:1 of ingest.limits.max_compression_ratio)",
+                        size / packed.max(1),
+                        limits.max_compression_ratio
+                    ),
+                    declared: size,
+                    limit: format!(
+                        "{} bytes at that ratio",
+                        packed.saturating_mul(limits.max_compression_ratio)
+                    ),
+                });
+            }
             names.insert(name.trim_start_matches("./").to_owned(), index);
         }
         Ok(ZarrStore::Zip {
+            limits: limits.clone(),
             path: path.to_owned(),
             archive: Box::new(archive),
             names,
@@ -67,28 +114,61 @@ impl ZarrStore {
     /// The folder or archive.
     pub fn path(&self) -> &Path {
         match self {
-            ZarrStore::Dir(path) | ZarrStore::Zip { path, .. } => path,
+            ZarrStore::Dir { path, .. } | ZarrStore::Zip { path, .. } => path,
         }
     }
 
-    /// The bytes at `key`, or `None` when absent (a missing chunk is the fill value).
+    /// The bounds its keys are read under.
+    pub fn limits(&self) -> &Limits {
+        match self {
+            ZarrStore::Dir { limits, .. } | ZarrStore::Zip { limits, .. } => limits,
+        }
+    }
+
+    /// The bytes at `key`, or `None` when absent (a missing chunk is the fill value). A key
+    /// larger than `max_record_bytes` is refused before it is read; a zip entry must hold
+    /// exactly the bytes its header declares.
     pub fn get(&mut self, key: &str) -> Result<Option<Vec<u8>>> {
         match self {
-            ZarrStore::Dir(root) => {
-                let file = root.join(key);
-                match std::fs::read(&file) {
-                    Ok(bytes) => Ok(Some(bytes)),
+            ZarrStore::Dir { path, limits } => {
+                let file = path.join(key);
+                match std::fs::metadata(&file) {
                     Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-                    Err(e) => Err(IngestError::io(file, e)),
+                    _ => crate::sink::read_regular(&file, limits.max_record_bytes).map(Some),
                 }
             }
-            ZarrStore::Zip { path, archive, names } => {
+            ZarrStore::Zip {
+                path,
+                archive,
+                names,
+                limits,
+            } => {
                 let Some(&index) = names.get(key) else { return Ok(None) };
-                let mut entry = archive
+                let entry = archive
                     .by_index(index)
                     .map_err(|e| IngestError::codec(&*path, format!("zip entry {key}"), e))?;
-                let mut out = Vec::with_capacity(entry.size().min(1 << 26) as usize);
-                entry.read_to_end(&mut out).map_err(|e| IngestError::io(&*path, e))?;
+                let declared = entry.size();
+                if declared > limits.max_record_bytes {
+                    return Err(IngestError::TooLarge {
+                        path: path.clone(),
+                        what: format!("zip entry `{key}`"),
+                        declared,
+                        limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
+                    });
+                }
+                let mut out = Vec::with_capacity(declared as usize);
+                entry
+                    .take(declared + 1)
+                    .read_to_end(&mut out)
+                    .map_err(|e| IngestError::io(&*path, e))?;
+                if out.len() as u64 != declared {
+                    return Err(IngestError::field(
+                        &*path,
+                        format!("zip entry `{key}`"),
+                        format!("the {declared} bytes its header declares"),
+                        format!("{} bytes", out.len()),
+                    ));
+                }
                 Ok(Some(out))
             }
         }
@@ -99,7 +179,7 @@ impl ZarrStore {
         let prefix = format!("{group}/");
         let mut out = Vec::new();
         match self {
-            ZarrStore::Dir(root) => {
+            ZarrStore::Dir { path: root, .. } => {
                 let dir = root.join(group);
                 let entries = std::fs::read_dir(&dir).map_err(|e| IngestError::io(&dir, e))?;
                 for entry in entries.flatten() {
@@ -198,10 +278,20 @@ impl ArrayMeta {
             ));
         }
         let sizes = |f: &str| -> Result<Vec<usize>> {
-            json.get(f)
-                .and_then(Json::as_array)
-                .map(|a| a.iter().filter_map(Json::as_u64).map(|v| v as usize).collect())
-                .ok_or_else(|| field(f, "a list of sizes", "missing".into()))
+            let list = json
+                .get(f)
+                .ok_or_else(|| field(f, "a list of sizes", "missing".into()))?;
+            let values = list
+                .as_array()
+                .ok_or_else(|| field(f, "a list of sizes", list.to_string()))?;
+            values
+                .iter()
+                .map(|v| {
+                    v.as_u64()
+                        .and_then(|v| usize::try_from(v).ok())
+                        .ok_or_else(|| field(f, "a list of non-negative integers", list.to_string()))
+                })
+                .collect()
         };
         let shape = sizes("shape")?;
         let chunks = sizes("chunks")?;
@@ -248,6 +338,7 @@ impl ArrayMeta {
                 }
             },
         };
+        check_bounds(&path, &shape, &chunks, dtype, store.limits())?;
         Ok(ArrayMeta {
             name: name.to_owned(),
             shape,
@@ -294,7 +385,7 @@ impl ArrayMeta {
             Compressor::Zstd => {
                 zstd::bulk::decompress(&raw, expected).map_err(|e| IngestError::codec(&path, "zstd chunk", e))?
             }
-            Compressor::Jpegxl => decode_jxl(&path, &raw)?,
+            Compressor::Jpegxl => decode_jxl(&path, &raw, expected)?,
         };
         if bytes.len() != expected {
             return Err(IngestError::field(
@@ -335,6 +426,17 @@ impl ArrayMeta {
                 format!("{:?}", self.chunks),
             ));
         }
+        let whole = (self.rows() as u64)
+            .saturating_mul(row_len.max(1) as u64)
+            .saturating_mul(8);
+        if whole > store.limits().max_array_bytes {
+            return Err(IngestError::TooLarge {
+                path: store.path().join(&self.name),
+                what: format!("array of shape {:?}, decoded whole as f64", self.shape),
+                declared: whole,
+                limit: format!("ingest.limits.max_array_bytes = {}", store.limits().max_array_bytes),
+            });
+        }
         let mut out = Vec::with_capacity(self.rows() * row_len);
         let size = self.dtype.size();
         for c in 0..self.rows().div_ceil(rows_per_chunk) {
@@ -360,10 +462,21 @@ impl ArrayMeta {
 }
 
 /// Decodes one JPEG XL codestream to interleaved u8 samples.
-fn decode_jxl(path: &Path, bytes: &[u8]) -> Result<Vec<u8>> {
+/// Its dimensions must give `expected` bytes, checked before anything is decoded.
+fn decode_jxl(path: &Path, bytes: &[u8], expected: usize) -> Result<Vec<u8>> {
     let image = jxl_oxide::JxlImage::builder()
         .read(bytes)
         .map_err(|e| IngestError::codec(path, "JPEG XL chunk", e))?;
+    let (width, height) = (image.width(), image.height());
+    let declared = u64::from(width) * u64::from(height) * 3;
+    if declared != expected as u64 {
+        return Err(IngestError::field(
+            path,
+            "JPEG XL chunk",
+            format!("an RGB image of {expected} bytes (the array's chunk shape)"),
+            format!("a {width} x {height} image"),
+        ));
+    }
     let render = image
         .render_frame(0)
         .map_err(|e| IngestError::codec(path, "JPEG XL chunk", e))?;
@@ -372,6 +485,40 @@ fn decode_jxl(path: &Path, bytes: &[u8]) -> Result<Vec<u8>> {
     stream.write_to_buffer(&mut out);
     Ok(out)
 }
+/// Zip entries past this size must not compress more than `max_compression_ratio`.
+const LARGE_ENTRY: u64 = 16 << 20;
+
+/// Refuses a `.zarray` whose chunks are larger than `max_record_bytes` or more than
+/// `max_chunks`, with the products computed without overflow (a shape of 2^62 is data).
+fn check_bounds(path: &Path, shape: &[usize], chunks: &[usize], dtype: Dtype, limits: &Limits) -> Result<()> {
+    let chunk_bytes = chunks
+        .iter()
+        .try_fold(dtype.size() as u64, |acc, &c| acc.checked_mul(c as u64))
+        .unwrap_or(u64::MAX);
+    if chunk_bytes > limits.max_record_bytes {
+        return Err(IngestError::TooLarge {
+            path: path.to_owned(),
+            what: format!("field chunks: a chunk of {chunks:?} x {} bytes", dtype.size()),
+            declared: chunk_bytes,
+            limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
+        });
+    }
+    let count = shape
+        .iter()
+        .zip(chunks)
+        .try_fold(1u64, |acc, (&s, &c)| acc.checked_mul(s.div_ceil(c) as u64))
+        .unwrap_or(u64::MAX);
+    if count > limits.max_chunks {
+        return Err(IngestError::TooLarge {
+            path: path.to_owned(),
+            what: format!("field shape: {shape:?} in chunks of {chunks:?} is {count} chunks, which"),
+            declared: count,
+            limit: format!("ingest.limits.max_chunks = {} chunks", limits.max_chunks),
+        });
+    }
+    Ok(())
+}
+
 /// The first `N` bytes of `value` (zero-padded were it shorter).
 fn le_bytes<const N: usize>(value: &[u8]) -> [u8; N] {
     let mut out = [0u8; N];

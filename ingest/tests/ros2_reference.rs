@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value as Json;
 use sha2::{Digest, Sha256};
+use touchline_ingest::Limits;
 use touchline_ingest::mcap_file::{Decoder, McapEvent, read_mcap};
 use touchline_ingest::ros2::Value;
 
@@ -99,7 +100,7 @@ fn cdr_decoder_matches_mcap_ros2_support_on_every_real_bag() {
         }
         let skipped: Vec<String> = reference["skipped"].as_object().unwrap().keys().cloned().collect();
         let mut ours_failed: Vec<String> = Vec::new();
-        read_mcap(&bag, |event| {
+        read_mcap(&bag, &Limits::default(), |event| {
             if let McapEvent::Message {
                 channel,
                 log_time_ns,
@@ -150,6 +151,7 @@ fn service_event_channels_are_undecodable_not_fatal_and_wrong_encoding_is_named(
     let mut kinds = BTreeMap::new();
     read_mcap(
         &shared_mcap().join("rosbag2_bag_with_topics_and_service_events/bag_with_topics_and_service_events.mcap"),
+        &Limits::default(),
         |event| {
             if let McapEvent::Channel(channel) = event {
                 kinds.insert(channel.topic.clone(), matches!(channel.decoder, Decoder::Cdr(_)));
@@ -164,6 +166,7 @@ fn service_event_channels_are_undecodable_not_fatal_and_wrong_encoding_is_named(
     let mut decoders = Vec::new();
     read_mcap(
         &shared_mcap().join("rosbag2_wrong_rmw_test/wrong_rmw_test_0.mcap"),
+        &Limits::default(),
         |event| {
             if let McapEvent::Channel(channel) = event {
                 decoders.push(channel.decoder.clone());
@@ -185,12 +188,12 @@ fn truncated_mcap_is_an_error_naming_the_file() {
     let bytes = std::fs::read(shared_mcap().join("rosbag2_talker/talker.mcap")).unwrap();
     let truncated = dir.path().join("talker.mcap");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
-    let err = read_mcap(&truncated, |_| Ok(())).unwrap_err();
+    let err = read_mcap(&truncated, &Limits::default(), |_| Ok(())).unwrap_err();
     let message = err.to_string();
     assert!(
         message.contains("talker.mcap") && message.contains("not a valid MCAP file"),
         "{message}"
     );
     std::fs::write(&truncated, b"not an mcap at all").unwrap();
-    assert!(read_mcap(&truncated, |_| Ok(())).is_err());
+    assert!(read_mcap(&truncated, &Limits::default(), |_| Ok(())).is_err());
 }

@@ -92,7 +92,7 @@ fn blosc_lz4_and_zstd_shuffle_chunks_match_numcodecs() {
 
 #[test]
 fn zips_that_escape_the_archive_are_refused() {
-    let err = zarr::ZarrStore::open(&fixture("evil.zarr.zip")).unwrap_err();
+    let err = zarr::ZarrStore::open(&fixture("evil.zarr.zip"), &touchline_ingest::Limits::default()).unwrap_err();
     assert!(
         matches!(&err, IngestError::UnsafeArchivePath { entry, .. } if entry.contains("..") || entry.starts_with('/')),
         "{err}"

@@ -71,6 +71,15 @@ pub enum StoreError {
         found: String,
     },
 
+    /// A row read back differs from the row written: its checksum does not match.
+    #[error("{path}: {row} does not match its checksum (the file changed after it was written)")]
+    RowChecksum {
+        /// The data file.
+        path: String,
+        /// Which row (its episode and frame).
+        row: String,
+    },
+
     /// `what` mismatch: manifest says `expected`, file has `got`.
     #[error("{path}: {what} mismatch: manifest says {expected}, file has {got}")]
     IntegrityMismatch {

@@ -40,6 +40,7 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
+mod checksum;
 mod error;
 mod ids;
 mod maintenance;
@@ -49,6 +50,7 @@ mod schema;
 mod store;
 mod writer;
 
+pub use checksum::ROW_CHECKSUM;
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
 pub use maintenance::{GcReport, LogEntry, StoreInfo, TableInfo, VerifyReport};

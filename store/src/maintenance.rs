@@ -3,6 +3,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
+use arrow::array::AsArray;
 use chrono::{DateTime, Utc};
 use futures::TryStreamExt;
 use object_store::ObjectStoreExt;
@@ -15,6 +16,37 @@ use crate::ids::{CollectionSystem, TableName};
 use crate::manifest::{DATA_DIR, DataFile, OperationKind};
 use crate::schema::{schema_fingerprint, schema_for};
 use crate::store::Store;
+
+/// Removes a leftover local file older than `cutoff` (counts it either way).
+fn remove_if_old(
+    root: &std::path::Path,
+    path: &std::path::Path,
+    meta: &std::fs::Metadata,
+    cutoff: DateTime<Utc>,
+    dry_run: bool,
+    report: &mut GcReport,
+) -> Result<()> {
+    let modified: DateTime<Utc> = meta.modified().map(DateTime::from).unwrap_or_else(|_| Utc::now());
+    if modified > cutoff {
+        report.kept_recent += 1;
+        return Ok(());
+    }
+    if !dry_run {
+        std::fs::remove_file(path).map_err(|source| StoreError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+    }
+    report.removed_bytes += meta.len();
+    report
+        .removed
+        .push(path.strip_prefix(root).unwrap_or(path).display().to_string());
+    Ok(())
+}
+
+/// A local store's folder for the spool files of writers in flight (removed by `gc` once
+/// older than its grace period: a killed writer's).
+pub(crate) const STAGING_DIR: &str = "_staging";
 
 /// What `verify` found.
 #[derive(Debug, Clone, Serialize)]
@@ -122,6 +154,17 @@ impl Store {
             bytes_checked: 0,
             problems: Vec::new(),
         };
+        if version.is_none() {
+            // The chain has no holes: every version from 0 to the newest has its manifest.
+            let newest = versions.last().copied().unwrap_or(0);
+            let present: BTreeSet<u64> = versions.iter().copied().collect();
+            for missing in (0..=newest).filter(|v| !present.contains(v)) {
+                report.problems.push(format!(
+                    "version {missing}: its manifest {} is missing (versions 0 to {newest} must all be present)",
+                    crate::manifest::manifest_path(missing)
+                ));
+            }
+        }
         let mut checked: BTreeSet<String> = BTreeSet::new();
         for v in versions {
             let manifest = match self.manifest(v).await {
@@ -146,6 +189,8 @@ impl Store {
                     report.files_checked += 1;
                     report.bytes_checked += file.size;
                     if let Err(e) = self.verify_file(&table.to_string(), file).await {
+                        report.problems.push(format!("version {v}: {e}"));
+                    } else if let Err(e) = self.verify_spans(&table.to_string(), file).await {
                         report.problems.push(format!("version {v}: {e}"));
                     }
                 }
@@ -199,6 +244,66 @@ impl Store {
         Ok(())
     }
 
+    /// The manifest's episode spans of `file` tile its rows in order and name the episode
+    /// each row holds.
+    async fn verify_spans(&self, table: &str, file: &DataFile) -> Result<()> {
+        let mismatch = |expected: String, got: String| StoreError::IntegrityMismatch {
+            path: file.path.clone(),
+            what: "episode spans",
+            expected,
+            got,
+        };
+        let mut next = 0u64;
+        for span in &file.episodes {
+            if span.first_row != next {
+                return Err(mismatch(
+                    format!("episode {} to start at row {next}", span.episode),
+                    format!("row {}", span.first_row),
+                ));
+            }
+            next = span.first_row.saturating_add(span.rows);
+        }
+        if next != file.rows {
+            return Err(mismatch(
+                format!("spans covering the file's {} rows", file.rows),
+                format!("{next} rows"),
+            ));
+        }
+        let batches = self.read_file_columns(table, file, None, Some(&["episode_id"])).await?;
+        let mut runs: Vec<(String, u64)> = Vec::new();
+        for batch in &batches {
+            let ids = batch.column(0).as_string_opt::<i32>().ok_or_else(|| {
+                mismatch(
+                    "a utf8 episode_id column".into(),
+                    batch.column(0).data_type().to_string(),
+                )
+            })?;
+            for id in ids.iter().flatten() {
+                match runs.last_mut() {
+                    Some((last, rows)) if last == id => *rows += 1,
+                    _ => runs.push((id.to_owned(), 1)),
+                }
+            }
+        }
+        let spans: Vec<(String, u64)> = file.episodes.iter().map(|s| (s.episode.to_string(), s.rows)).collect();
+        if let Some((k, (span, run))) = spans.iter().zip(&runs).enumerate().find(|(_, (a, b))| a != b) {
+            return Err(mismatch(
+                format!(
+                    "span {k}: episode {} with {} rows, as the file's episode_id column holds",
+                    run.0, run.1
+                ),
+                format!("episode {} with {} rows", span.0, span.1),
+            ));
+        }
+        if spans.len() != runs.len() {
+            return Err(mismatch(
+                format!("{} spans, one per episode in the file", runs.len()),
+                format!("{}", spans.len()),
+            ));
+        }
+        Ok(())
+    }
+
     /// Removes data files that no version references and that are older than `grace`
     /// (so that a commit in flight keeps its files). Never removes a referenced file.
     pub async fn gc(&self, grace: Duration, dry_run: bool) -> Result<GcReport> {
@@ -245,12 +350,22 @@ impl Store {
         Ok(report)
     }
 
-    /// Uploads killed half-way leave `name#N` staging files that object_store's listing hides.
+    /// Uploads killed half-way leave `name#N` staging files that object_store's listing
+    /// hides, and writers killed before their upload leave spool files in `_staging/`.
     fn gc_local_staging(&self, cutoff: DateTime<Utc>, dry_run: bool, report: &mut GcReport) -> Result<()> {
         let Some(root) = self.local_root() else {
             return Ok(());
         };
         let mut pending = vec![root.join(DATA_DIR), root.join(crate::manifest::VERSIONS_DIR)];
+        // Every file of `_staging/` is a spool; elsewhere only `name#N` files are staging.
+        let spools = root.join(STAGING_DIR);
+        if let Ok(entries) = std::fs::read_dir(&spools) {
+            for entry in entries.flatten() {
+                if let Some(meta) = entry.metadata().ok().filter(std::fs::Metadata::is_file) {
+                    remove_if_old(root, &entry.path(), &meta, cutoff, dry_run, report)?;
+                }
+            }
+        }
         while let Some(dir) = pending.pop() {
             let Ok(entries) = std::fs::read_dir(&dir) else {
                 continue;
@@ -266,24 +381,9 @@ impl Store {
                 let staging = name
                     .rsplit_once('#')
                     .is_some_and(|(_, n)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
-                let modified: DateTime<Utc> = meta.modified().map(DateTime::from).unwrap_or_else(|_| Utc::now());
-                if !staging {
-                    continue;
+                if staging {
+                    remove_if_old(root, &path, &meta, cutoff, dry_run, report)?;
                 }
-                if modified > cutoff {
-                    report.kept_recent += 1;
-                    continue;
-                }
-                if !dry_run {
-                    std::fs::remove_file(&path).map_err(|source| StoreError::Io {
-                        path: path.clone(),
-                        source,
-                    })?;
-                }
-                report.removed_bytes += meta.len();
-                report
-                    .removed
-                    .push(path.strip_prefix(root).unwrap_or(&path).display().to_string());
             }
         }
         Ok(())

@@ -400,7 +400,10 @@ impl Store {
         };
         let table_name = TableName::parse(table)?;
         let expected = schema_for(&table_name);
-        if !schemas_agree(&expected, meta.schema()) {
+        // Files carry the row checksum column after the table's own (older ones do not).
+        let agree = schemas_agree(&crate::checksum::with_checksum(&expected), meta.schema())
+            || schemas_agree(&expected, meta.schema());
+        if !agree {
             return Err(StoreError::SchemaMismatch {
                 path: file.path.clone(),
                 table: table.to_owned(),
@@ -485,10 +488,15 @@ impl Store {
             Ok(stream) => stream,
             Err(e) => return Err(self.classify_read_error(file, e).await),
         };
-        match stream.try_collect().await {
-            Ok(batches) => Ok(batches),
-            Err(e) => Err(self.classify_read_error(file, e).await),
-        }
+        let batches: Vec<RecordBatch> = match stream.try_collect().await {
+            Ok(batches) => batches,
+            Err(e) => return Err(self.classify_read_error(file, e).await),
+        };
+        // A projection leaves the checksum out; a read of whole rows checks it.
+        batches
+            .into_iter()
+            .map(|batch| crate::checksum::verify_and_strip(&file.path, batch))
+            .collect()
     }
 }
 
@@ -925,7 +933,11 @@ impl Transaction {
 
     /// A streaming writer for a new data file of `table`; hand it back to [`Self::finish_file`].
     pub fn table_writer(&self, table: TableName) -> Result<TableWriter> {
-        TableWriter::new(table)
+        let staging = self
+            .store
+            .local_root()
+            .map(|root| root.join(crate::maintenance::STAGING_DIR));
+        TableWriter::new(table, staging.as_deref())
     }
 
     /// Uploads a finished writer's file and stages it.

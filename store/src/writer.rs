@@ -46,7 +46,10 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
     let base = WriterProperties::builder()
         .set_created_by(format!("touchline {}", env!("CARGO_PKG_VERSION")))
         .set_statistics_enabled(EnabledStatistics::Page)
-        .set_compression(zstd(3));
+        .set_compression(zstd(3))
+        // Checksums are random: no dictionary, no min/max worth keeping.
+        .set_column_dictionary_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), false)
+        .set_column_statistics_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), EnabledStatistics::None);
     match table {
         TableName::Episodes => base.build(),
         TableName::Frames => base
@@ -126,12 +129,20 @@ impl std::fmt::Debug for TableWriter {
 }
 
 impl TableWriter {
-    pub(crate) fn new(table: TableName) -> Result<Self> {
+    /// A writer spooling to a file in `spool_dir` (a local store's `_staging/`, where `gc`
+    /// finds what a killed writer left; the system's temporary folder otherwise).
+    pub(crate) fn new(table: TableName, spool_dir: Option<&std::path::Path>) -> Result<Self> {
         let path = format!("{DATA_DIR}/{table}/{}.parquet", uuid::Uuid::new_v4().simple());
-        let spool = tempfile::NamedTempFile::new().map_err(|source| StoreError::Io {
-            path: std::env::temp_dir(),
+        let dir = spool_dir.map_or_else(std::env::temp_dir, std::path::Path::to_owned);
+        std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
+            path: dir.clone(),
             source,
         })?;
+        let spool = tempfile::Builder::new()
+            .prefix("spool-")
+            .suffix(".parquet")
+            .tempfile_in(&dir)
+            .map_err(|source| StoreError::Io { path: dir, source })?;
         let file = spool.reopen().map_err(|source| StoreError::Io {
             path: spool.path().to_owned(),
             source,
@@ -141,13 +152,15 @@ impl TableWriter {
             hasher: Sha256::new(),
             written: 0,
         };
-        let writer =
-            ArrowWriter::try_new(sink, schema_for(&table), Some(writer_properties(&table))).map_err(|source| {
-                StoreError::Parquet {
-                    path: path.clone(),
-                    source,
-                }
-            })?;
+        let writer = ArrowWriter::try_new(
+            sink,
+            crate::checksum::with_checksum(&schema_for(&table)),
+            Some(writer_properties(&table)),
+        )
+        .map_err(|source| StoreError::Parquet {
+            path: path.clone(),
+            source,
+        })?;
         Ok(TableWriter {
             table,
             path,
@@ -175,7 +188,8 @@ impl TableWriter {
             });
         }
         self.track_spans(batch)?;
-        self.writer.write(batch).map_err(|source| StoreError::Parquet {
+        let checked = crate::checksum::append(&self.path, batch)?;
+        self.writer.write(&checked).map_err(|source| StoreError::Parquet {
             path: self.path.clone(),
             source,
         })
