@@ -65,7 +65,8 @@ pub struct Limits {
     /// Most entries a zip archive may hold.
     pub max_archive_entries: usize,
     /// Highest uncompressed-to-compressed ratio of a zip entry larger than 16 MiB (deflate
-    /// reaches about 1000 on zeros; real chunks of a replay buffer are stored or near 1).
+    /// reaches about 1000 on zeros; a replay buffer's chunks are Blosc, JPEG XL or stored:
+    /// near 1).
     pub max_compression_ratio: u64,
     /// Most chunks a zarr array may be split into.
     pub max_chunks: u64,
@@ -88,7 +89,7 @@ impl Default for Limits {
             max_array_bytes: 1 << 30,
             max_archive_bytes: 1 << 40,
             max_archive_entries: 10_000_000,
-            max_compression_ratio: 1100,
+            max_compression_ratio: 100,
             max_chunks: 100_000_000,
             max_fps: 10_000.0,
             workspace_radius_m: 10.0,

@@ -126,17 +126,34 @@ const WANTED: [u8; 5] = [0x03, 0x04, 0x05, OP_CHUNK, 0x0C];
 /// The record framing and chunks are read here rather than by the mcap crate's
 /// `LinearReader`, which loops forever on a chunk whose `uncompressed_size` disagrees with
 /// its data; the records inside are parsed by `mcap::parse_record`.
-pub fn read_mcap(path: &Path, limits: &Limits, mut on_event: impl FnMut(McapEvent<'_>) -> Result<()>) -> Result<()> {
+pub fn read_mcap(path: &Path, limits: &Limits, on_event: impl FnMut(McapEvent<'_>) -> Result<()>) -> Result<()> {
     let file = crate::sink::open_regular(path)?;
     let file_len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
-    let mut input = std::io::BufReader::with_capacity(1 << 20, file);
+    read_mcap_from(
+        path,
+        std::io::BufReader::with_capacity(1 << 20, file),
+        file_len,
+        limits,
+        on_event,
+    )
+}
+
+/// [`read_mcap`] over any reader of `file_len` bytes (`path` names it in errors): what the
+/// fuzz target calls on bytes in memory.
+pub fn read_mcap_from<R: Read + std::io::Seek>(
+    path: &Path,
+    mut input: std::io::BufReader<R>,
+    file_len: u64,
+    limits: &Limits,
+    mut on_event: impl FnMut(McapEvent<'_>) -> Result<()>,
+) -> Result<()> {
     let mut state = McapState::default();
     let mcap_error = |offset: u64, reason: String| IngestError::Mcap {
         path: path.to_owned(),
         offset,
         reason,
     };
-    let read = |input: &mut std::io::BufReader<std::fs::File>, buffer: &mut [u8], offset: u64| {
+    let read = |input: &mut std::io::BufReader<R>, buffer: &mut [u8], offset: u64| {
         input.read_exact(buffer).map_err(|e| match e.kind() {
             std::io::ErrorKind::UnexpectedEof => mcap_error(offset, "file ends inside a record (truncated?)".into()),
             _ => IngestError::io(path, e),

@@ -21,6 +21,9 @@ pub(crate) struct Plausible<'a> {
     current: Motion,
 }
 
+/// An arm's last position and, from the frame before it, velocity.
+type Kinematics = (Vector3<f64>, Option<Vector3<f64>>);
+
 /// What is known of the current episode's frames.
 #[derive(Default)]
 struct Motion {
@@ -28,7 +31,7 @@ struct Motion {
     first_time: Option<f64>,
     last_time: f64,
     /// Per arm: last position and velocity.
-    last: Vec<Option<(Vector3<f64>, Option<Vector3<f64>>)>>,
+    last: Vec<Option<Kinematics>>,
     too_fast: u64,
     fastest: Option<(u32, f64)>,
     too_sudden: u64,
@@ -183,5 +186,122 @@ impl EpisodeSink for Plausible<'_> {
         self.check_episode(&mut record)?;
         self.current = Motion::default();
         self.inner.episode(record)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::indexing_slicing)]
+
+    use super::*;
+    use crate::sink::MemorySink;
+    use touchline_store::{ArmState, CollectionSystem, EpisodeId, FrameIndex, TrackingState};
+
+    fn frame(k: u32, t: f64, x: f64) -> FrameRecord {
+        FrameRecord {
+            episode: EpisodeId::new("tacumi-000000000000-000").unwrap(),
+            index: FrameIndex(k),
+            timestamp_s: t,
+            arms: vec![ArmState::from_parts([x, 0.0, 0.3], [0.0, 0.0, 0.0, 1.0], 0.05, TrackingState::Ok).unwrap()],
+            joint_positions: None,
+            force_fields: Vec::new(),
+            wrench: Vec::new(),
+        }
+    }
+
+    fn episode(frames: u32, fps: f64) -> EpisodeRecord {
+        EpisodeRecord {
+            id: EpisodeId::new("tacumi-000000000000-000").unwrap(),
+            system: CollectionSystem::TacUmi,
+            task: "t".into(),
+            operator: None,
+            source_sha256: "0".repeat(64),
+            source_name: "s".into(),
+            fps,
+            frame_count: frames,
+            duration_s: f64::from(frames) / fps,
+            arms: 1,
+            valid: true,
+            invalid_reason: None,
+            success: None,
+            joint_names: Vec::new(),
+            force_sensors: Vec::new(),
+            media_streams: Vec::new(),
+            quality: None,
+        }
+    }
+
+    /// Feeds one episode of `xs` (m) at `fps` through the checks.
+    fn run(xs: &[f64], fps: f64, stamp_fps: f64) -> (Result<()>, MemorySink) {
+        let mut memory = MemorySink::default();
+        let limits = Limits::default();
+        let path = Path::new("rec");
+        let outcome = {
+            let mut sink = Plausible::new(&mut memory, path, &limits);
+            let rows: Vec<_> = xs
+                .iter()
+                .enumerate()
+                .map(|(k, &x)| frame(k as u32, k as f64 / stamp_fps, x))
+                .collect();
+            sink.frames(&rows)
+                .and_then(|()| sink.episode(episode(xs.len() as u32, fps)))
+        };
+        (outcome, memory)
+    }
+
+    #[test]
+    fn smooth_motion_passes_unchanged() {
+        let xs: Vec<f64> = (0..60).map(|k| 0.4 + 0.01 * f64::from(k)).collect(); // 0.3 m/s
+        let (outcome, memory) = run(&xs, 30.0, 30.0);
+        outcome.unwrap();
+        assert!(memory.episodes[0].valid);
+        assert_eq!(memory.frames.len(), 60);
+    }
+
+    #[test]
+    fn a_jump_past_a_hands_speed_marks_the_episode_invalid_and_says_where() {
+        // A step of 1 m between frames 11 and 12: 30 m/s.
+        let xs: Vec<f64> = (0..30).map(|k| if k < 12 { 0.4 } else { 1.4 }).collect();
+        let (outcome, memory) = run(&xs, 30.0, 30.0);
+        outcome.unwrap();
+        let stored = &memory.episodes[0];
+        assert!(!stored.valid);
+        let reason = stored.invalid_reason.as_deref().unwrap();
+        assert!(reason.starts_with("1 frames move faster than 10 m/s"), "{reason}");
+        assert!(reason.contains("3.000e1 m/s at frame 12"), "{reason}");
+        assert!(reason.contains("accelerate faster than 500 m/s²"), "{reason}");
+    }
+
+    #[test]
+    fn positions_out_of_reach_are_refused_naming_the_frame() {
+        let mut xs = vec![0.4; 10];
+        xs[7] = 11.0;
+        let (outcome, memory) = run(&xs, 30.0, 30.0);
+        let err = outcome.unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "rec: episode tacumi-000000000000-000 frame 7 arm 0: position = [1.1000e1, 0.0000e0, 3.0000e-1] m: within 10 m of the robot base (ingest.limits.workspace_radius_m)"
+        );
+        assert!(memory.frames.is_empty(), "nothing passed on from the refused batch");
+    }
+
+    #[test]
+    fn a_frame_rate_the_timestamps_do_not_follow_is_refused() {
+        let xs = vec![0.4; 31];
+        // 30 frames recorded at 30 Hz but called 60 Hz.
+        let err = run(&xs, 60.0, 30.0).0.unwrap_err();
+        assert!(
+            matches!(err, IngestError::Implausible { ref field, .. } if field == "timestamps"),
+            "{err}"
+        );
+        // One dropped-frame's worth of jitter passes.
+        run(&xs, 30.0, 29.5).0.unwrap();
+        for fps in [0.0, -30.0, 1e308, f64::NAN] {
+            let err = run(&xs, fps, 30.0).0.unwrap_err();
+            assert!(
+                matches!(err, IngestError::Implausible { ref field, .. } if field == "fps"),
+                "{fps}: {err}"
+            );
+        }
     }
 }

@@ -268,8 +268,15 @@ impl ArrayMeta {
             expected: name.to_owned(),
             available: "see the replay buffer's data/ group".into(),
         })?;
-        let json: Json = serde_json::from_slice(&bytes).map_err(|e| IngestError::codec(&path, ".zarray", e))?;
-        let field = |f: &str, expected: &str, got: String| IngestError::field(&path, f, expected, got);
+        Self::parse(&path, name, &bytes, store.limits())
+    }
+
+    /// Parses the bytes of a `.zarray` document (`path` names it in errors), checking that
+    /// its chunks are within `limits` (sans-IO: what [`ArrayMeta::open`] and the fuzz target
+    /// call).
+    pub fn parse(path: &Path, name: &str, bytes: &[u8], limits: &Limits) -> Result<Self> {
+        let json: Json = serde_json::from_slice(bytes).map_err(|e| IngestError::codec(path, ".zarray", e))?;
+        let field = |f: &str, expected: &str, got: String| IngestError::field(path, f, expected, got);
         if json.get("zarr_format").and_then(Json::as_u64) != Some(2) {
             return Err(field(
                 "zarr_format",
@@ -338,7 +345,7 @@ impl ArrayMeta {
                 }
             },
         };
-        check_bounds(&path, &shape, &chunks, dtype, store.limits())?;
+        check_bounds(path, &shape, &chunks, dtype, limits)?;
         Ok(ArrayMeta {
             name: name.to_owned(),
             shape,

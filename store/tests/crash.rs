@@ -17,6 +17,10 @@ use common::{Shape, id, stage, synthetic};
 use rand::{Rng, SeedableRng};
 use touchline_store::{CommitOutcome, Store};
 
+/// The two process tests time their kills by a calibration run: they must not share the
+/// machine with each other.
+static ALONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 const CHILD_ENV: &str = "TOUCHLINE_CRASH_CHILD_STORE";
 const SOURCES: u32 = 8;
 /// Big enough that a kill lands in the middle of writing data files as well as between steps.
@@ -61,10 +65,28 @@ fn crash_child() {
     });
 }
 
+/// Kill points per run of the test: 20 by default, `TOUCHLINE_CRASH_KILLS` for a stress run
+/// (docs/RELIABILITY.md has the figures of a run with 200).
+fn kill_points() -> usize {
+    std::env::var("TOUCHLINE_CRASH_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20)
+}
+
+/// The children's temporary folder: spools must not land there (a killed writer's would be
+/// out of `gc`'s reach), so the test checks it stays empty.
+fn child_tmp(dir: &std::path::Path) -> std::path::PathBuf {
+    dir.with_extension("tmp")
+}
+
 fn spawn_child(dir: &std::path::Path) -> std::process::Child {
+    let tmp = child_tmp(dir);
+    std::fs::create_dir_all(&tmp).expect("child TMPDIR");
     Command::new(std::env::current_exe().expect("test binary"))
         .args(["--ignored", "--exact", "crash_child", "--test-threads", "1"])
         .env(CHILD_ENV, dir)
+        .env("TMPDIR", &tmp)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -86,6 +108,7 @@ async fn assert_consistent(store: &Store) -> usize {
 
 #[test]
 fn killed_writers_never_damage_the_store() {
+    let _alone = ALONE.lock();
     let dir = tempfile::tempdir().expect("tempdir");
     let rt = runtime();
     let store = Store::create_local(dir.path()).expect("store");
@@ -103,7 +126,8 @@ fn killed_writers_never_damage_the_store() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let mut kills = 0;
     let mut previous = 0;
-    for _ in 0..20 {
+    let points = kill_points();
+    for _ in 0..points {
         let mut child = spawn_child(dir.path());
         // Kill somewhere inside one run (process start-up included).
         let delay = rng.random_range(0..full_run.as_millis().max(20) as u64 / 2);
@@ -118,7 +142,11 @@ fn killed_writers_never_damage_the_store() {
         assert!(now >= previous, "committed episodes were lost: {previous} -> {now}");
         previous = now;
     }
-    assert!(kills > 8, "only {kills} children were killed mid-run");
+    assert!(
+        kills > points * 2 / 5,
+        "only {kills} of {points} children were killed mid-run"
+    );
+    eprintln!("{kills} writers killed mid-run, {previous} episodes committed, 0 corrupt versions");
 
     // Re-running the same writes converges: every source exactly once.
     let status = spawn_child(dir.path()).wait().expect("child runs");
@@ -151,6 +179,107 @@ fn killed_writers_never_damage_the_store() {
         "after gc only referenced files remain ({} removed)",
         gc.removed.len()
     );
+    assert_eq!(
+        walk(&dir.path().join("_staging")),
+        0,
+        "gc removes the killed writers' spools"
+    );
+    assert_eq!(walk(&child_tmp(dir.path())), 0, "nothing was spooled outside the store");
+    let _ = std::fs::remove_dir_all(child_tmp(dir.path()));
+    let _ = std::fs::remove_dir_all(child_tmp(calibration_dir.path()));
+}
+
+const WRITER_ENV: &str = "TOUCHLINE_WRITER_CHILD";
+const WRITERS: u32 = 8;
+const SOURCES_PER_WRITER: u32 = 3;
+
+/// One of the concurrent writers: commits its own sources, one transaction each.
+#[test]
+#[ignore = "child process of `concurrent_writer_processes_and_readers_lose_nothing`"]
+fn writer_child() {
+    let Ok(spec) = std::env::var(WRITER_ENV) else { return };
+    let (k, dir) = spec.split_once(':').expect("k:dir");
+    let k: u32 = k.parse().expect("writer index");
+    runtime().block_on(async {
+        let store = Store::local(dir).expect("store");
+        for s in 0..SOURCES_PER_WRITER {
+            let n = k * SOURCES_PER_WRITER + s;
+            let mut txn = store.begin().await.expect("begin");
+            stage(&mut txn, &[synthetic(&format!("w{k}-{s}"), &SHAPE, n)])
+                .await
+                .expect("stage");
+            txn.commit(format!("writer {k} source {s}")).await.expect("commit");
+        }
+    });
+}
+
+/// Eight writer processes commit at once while this process reads every version as it
+/// appears: every read sees a whole version, and every episode lands exactly once.
+/// `TOUCHLINE_CONCURRENCY_ROUNDS` repeats it (docs/RELIABILITY.md).
+#[test]
+fn concurrent_writer_processes_and_readers_lose_nothing() {
+    let _alone = ALONE.lock();
+    let rounds: usize = std::env::var("TOUCHLINE_CONCURRENCY_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let rt = runtime();
+    let (mut reads, mut versions_read) = (0usize, 0usize);
+    for _ in 0..rounds {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::create_local(dir.path()).expect("store");
+        rt.block_on(store.init()).expect("init");
+        let mut children: Vec<_> = (0..WRITERS)
+            .map(|k| {
+                Command::new(std::env::current_exe().expect("test binary"))
+                    .args(["--ignored", "--exact", "writer_child", "--test-threads", "1"])
+                    .env(WRITER_ENV, format!("{k}:{}", dir.path().display()))
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .expect("spawn writer")
+            })
+            .collect();
+        let mut seen = 0u64;
+        loop {
+            let running = children.iter_mut().any(|c| c.try_wait().expect("poll").is_none());
+            let reader = Store::local(dir.path()).expect("store");
+            let latest = rt.block_on(reader.latest_version()).expect("latest");
+            if latest > seen {
+                // A version once visible is whole: its episodes and their frames all read.
+                let snapshot = rt.block_on(reader.snapshot(Some(latest))).expect("snapshot");
+                let episodes = rt.block_on(snapshot.episodes()).expect("episodes");
+                assert_eq!(episodes.len() as u64, latest, "one episode per commit");
+                for episode in &episodes {
+                    let frames = rt.block_on(snapshot.frames(&episode.id)).expect("frames");
+                    assert_eq!(frames.len(), SHAPE.frames as usize);
+                    reads += 1;
+                }
+                versions_read += 1;
+                seen = latest;
+            }
+            if !running {
+                break;
+            }
+        }
+        for child in &mut children {
+            assert!(child.wait().expect("writer").success(), "a writer failed");
+        }
+        let fresh = Store::local(dir.path()).expect("store");
+        assert_eq!(
+            rt.block_on(assert_consistent_any(&fresh)),
+            (WRITERS * SOURCES_PER_WRITER) as usize,
+            "every episode landed once"
+        );
+    }
+    eprintln!(
+        "{rounds} rounds of {WRITERS} writer processes: {versions_read} versions read whole, {reads} episode reads, 0 lost"
+    );
+}
+
+/// [`assert_consistent`] for stores whose episodes are all of [`SHAPE`].
+async fn assert_consistent_any(store: &Store) -> usize {
+    assert_consistent(store).await
 }
 
 fn walk(dir: &std::path::Path) -> usize {
