@@ -3,5 +3,8 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let _ = touchline_ingest::blosc::decompress(data);
+    // As zarr calls it: the chunk's size is known (here up to 1 MiB).
+    if let Ok(out) = touchline_ingest::blosc::decompress_limited(data, 1 << 20) {
+        assert!(out.len() <= 1 << 20);
+    }
 });

@@ -49,8 +49,18 @@ fn u32_at(bytes: &[u8], at: usize) -> Result<usize, BloscError> {
         })
 }
 
-/// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as unsupported).
+/// Most bytes one frame may decompress to through [`decompress`].
+const MAX_FRAME_BYTES: usize = 1 << 29;
+
+/// Decompresses one Blosc 1 frame (blosclz, snappy and zlib streams are reported as
+/// unsupported) of at most 512 MiB.
 pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
+    decompress_limited(frame, MAX_FRAME_BYTES)
+}
+
+/// [`decompress`] of a frame that must decompress to at most `max_bytes` (a zarr chunk knows
+/// its size): a header declaring more is refused before anything is allocated.
+pub fn decompress_limited(frame: &[u8], max_bytes: usize) -> Result<Vec<u8>, BloscError> {
     let (&[_, _, flags, typesize, ..], true) = (frame, frame.len() >= HEADER) else {
         return Err(BloscError::Malformed(format!(
             "frame of {} bytes is shorter than the 16-byte header",
@@ -67,9 +77,16 @@ pub fn decompress(frame: &[u8]) -> Result<Vec<u8>, BloscError> {
             frame.len()
         )));
     }
-    if nbytes > 1 << 29 {
+    if nbytes > max_bytes.min(MAX_FRAME_BYTES) {
         return Err(BloscError::Malformed(format!(
-            "header says {nbytes} bytes uncompressed (more than 512 MiB in one chunk)"
+            "header says {nbytes} bytes uncompressed, more than the {} expected",
+            max_bytes.min(MAX_FRAME_BYTES)
+        )));
+    }
+    if blocksize > nbytes && nbytes > 0 {
+        // Blosc writes blocks no larger than the frame's data.
+        return Err(BloscError::Malformed(format!(
+            "block size {blocksize} is larger than the frame's {nbytes} bytes"
         )));
     }
     if flags & MEMCPYED != 0 {

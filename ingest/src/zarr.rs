@@ -388,7 +388,9 @@ impl ArrayMeta {
         };
         let bytes = match self.compressor {
             Compressor::None => raw,
-            Compressor::Blosc => blosc::decompress(&raw).map_err(|e| IngestError::codec(&path, "blosc chunk", e))?,
+            Compressor::Blosc => {
+                blosc::decompress_limited(&raw, expected).map_err(|e| IngestError::codec(&path, "blosc chunk", e))?
+            }
             Compressor::Zstd => {
                 zstd::bulk::decompress(&raw, expected).map_err(|e| IngestError::codec(&path, "zstd chunk", e))?
             }

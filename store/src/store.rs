@@ -500,6 +500,18 @@ impl Store {
     }
 }
 
+/// A decoding error of rows read from `file`, named with the file: values that do not
+/// parse (a norm-inf quaternion) mean the file is not what was written.
+fn in_file<T>(file: &DataFile, decoded: Result<T>) -> Result<T> {
+    decoded.map_err(|e| match e {
+        StoreError::InvalidValue { .. } | StoreError::BadColumn { .. } => StoreError::CorruptDataFile {
+            path: file.path.clone(),
+            reason: e.to_string(),
+        },
+        other => other,
+    })
+}
+
 /// Selects the given (sorted, unique) rows of a file.
 fn select_rows(rows: &[u64], total: u64) -> RowSelection {
     let mut selectors = Vec::with_capacity(rows.len() * 2 + 1);
@@ -649,9 +661,14 @@ impl Snapshot {
 
     /// All episodes of this version.
     pub async fn episodes(&self) -> Result<Vec<EpisodeRecord>> {
+        let Some(state) = self.manifest.tables.get(&TableName::Episodes) else {
+            return Ok(Vec::new());
+        };
         let mut out = Vec::new();
-        for batch in self.scan_table(&TableName::Episodes).await? {
-            out.extend(episodes_from_batch(&batch)?);
+        for file in &state.files {
+            for batch in self.store.read_file("episodes", file, None).await? {
+                out.extend(in_file(file, episodes_from_batch(&batch))?);
+            }
         }
         Ok(out)
     }
@@ -693,9 +710,10 @@ impl Snapshot {
 
     /// All frames of one episode as typed rows.
     pub async fn frames(&self, episode: &EpisodeId) -> Result<Vec<FrameRecord>> {
+        let (file, _) = self.locate(&TableName::Frames, episode)?;
         let mut out = Vec::new();
         for batch in self.scan_episode(&TableName::Frames, episode).await? {
-            out.extend(frames_from_batch(&batch)?);
+            out.extend(in_file(file, frames_from_batch(&batch))?);
         }
         Ok(out)
     }
@@ -787,10 +805,11 @@ impl Snapshot {
     /// Every frame's arm states of one episode, decoding only the pose columns (no force
     /// fields, joints or wrenches): what action chunks and trajectory metrics need.
     pub async fn arm_tracks(&self, episode: &EpisodeId) -> Result<Vec<Vec<ArmState>>> {
+        let (file, _) = self.locate(&TableName::Frames, episode)?;
         let batches = self.episode_columns(&TableName::Frames, episode, &ARM_COLUMNS).await?;
         let mut out = Vec::with_capacity(batches.iter().map(RecordBatch::num_rows).sum());
         for batch in &batches {
-            out.extend(arms_from_batch(batch)?);
+            out.extend(in_file(file, arms_from_batch(batch))?);
         }
         Ok(out)
     }

@@ -68,6 +68,9 @@ impl std::fmt::Debug for Decoder {
 // between threads as allowed.
 unsafe impl Send for Decoder {}
 
+/// Largest frame decoded, in pixels (8192 x 8192).
+const FRAME_SIZE_LIMIT: std::ffi::c_uint = 8192 * 8192;
+
 impl Decoder {
     /// `threads`: 0 lets rav1d use every logical core; `max_frame_delay` 1 decodes frame by
     /// frame (lowest latency, tile threads only), 0 picks dav1d's default frame threading.
@@ -81,6 +84,9 @@ impl Decoder {
         };
         settings.n_threads = threads.min(256) as c_int;
         settings.max_frame_delay = max_frame_delay.min(256) as c_int;
+        // A sequence header may declare any size up to 65536 x 65536: refuse, rather than
+        // allocate, frames past 8K (dav1d then fails the frame with an error).
+        settings.frame_size_limit = FRAME_SIZE_LIMIT;
         let mut context: Option<Dav1dContext> = None;
         // SAFETY: both pointers come from live locals of the right types; on success dav1d
         // stores an owned context in `context`, which `Drop` closes.
