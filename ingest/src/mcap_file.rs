@@ -1,13 +1,11 @@
-//! Streaming reader of MCAP files (record framing and chunks read here, bounded; records
-//! parsed by the mcap crate), which resolves channels to decoders built from the schema
-//! text in the file.
+//! Streaming reader of MCAP files (record framing, chunks and the four record kinds used:
+//! schema, channel, message, metadata; every length checked before it is allocated), which
+//! resolves channels to decoders built from the schema text in the file.
 
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::Path;
 use std::sync::Arc;
-
-use mcap::records::Record;
 
 use crate::config::Limits;
 use crate::error::{IngestError, Result};
@@ -113,19 +111,24 @@ fn decoder_for(schema_name: &str, schema_encoding: &str, schema: &[u8], message_
 /// MCAP's magic, at the start and the end of every file.
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 const OP_FOOTER: u8 = 0x02;
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
 const OP_CHUNK: u8 = 0x06;
+const OP_METADATA: u8 = 0x0C;
 /// Records whose content we use; the rest (indexes, attachments, statistics) are skipped
 /// without being read into memory.
-const WANTED: [u8; 5] = [0x03, 0x04, 0x05, OP_CHUNK, 0x0C];
+const WANTED: [u8; 5] = [OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_METADATA];
 
 /// Reads `path` from start to end, calling `on_event` for every channel, message and
 /// metadata record. Memory stays at one record (or one chunk, compressed and not), each
 /// bounded by the bytes left in the file and by `limits.max_record_bytes` before it is
 /// allocated.
 ///
-/// The record framing and chunks are read here rather than by the mcap crate's
-/// `LinearReader`, which loops forever on a chunk whose `uncompressed_size` disagrees with
-/// its data; the records inside are parsed by `mcap::parse_record`.
+/// Records are read here rather than by the mcap crate, whose `LinearReader` loops forever on
+/// a chunk whose `uncompressed_size` disagrees with its data, and whose `parse_record`
+/// allocates a string's declared length before checking it (both found by fuzzing and
+/// reported in docs/RELIABILITY.md).
 pub fn read_mcap(path: &Path, limits: &Limits, on_event: impl FnMut(McapEvent<'_>) -> Result<()>) -> Result<()> {
     let file = crate::sink::open_regular(path)?;
     let file_len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
@@ -361,6 +364,85 @@ fn for_each_record(
     Ok(())
 }
 
+/// The fields of one record's content, each length checked against the bytes left before
+/// anything is allocated (the mcap crate's record parser reserves a string's declared length
+/// first: a 4 GB length in a 30 KB file aborts the process).
+struct Fields<'a> {
+    data: &'a [u8],
+    at: usize,
+    opcode: u8,
+}
+
+impl<'a> Fields<'a> {
+    fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
+        let end = self
+            .at
+            .checked_add(n)
+            .filter(|&end| end <= self.data.len())
+            .ok_or_else(|| {
+                format!(
+                    "record (opcode {:#04x}) needs {n} bytes at byte {} of its {}",
+                    self.opcode,
+                    self.at,
+                    self.data.len()
+                )
+            })?;
+        let slice = self.data.get(self.at..end).unwrap_or_default();
+        self.at = end;
+        Ok(slice)
+    }
+
+    fn array<const N: usize>(&mut self) -> std::result::Result<[u8; N], String> {
+        let bytes = self.take(N)?;
+        bytes.try_into().map_err(|_| "short field".to_owned())
+    }
+
+    fn u16(&mut self) -> std::result::Result<u16, String> {
+        self.array().map(u16::from_le_bytes)
+    }
+
+    fn u32(&mut self) -> std::result::Result<u32, String> {
+        self.array().map(u32::from_le_bytes)
+    }
+
+    fn u64(&mut self) -> std::result::Result<u64, String> {
+        self.array().map(u64::from_le_bytes)
+    }
+
+    fn bytes_u32(&mut self) -> std::result::Result<&'a [u8], String> {
+        let n = self.u32()? as usize;
+        self.take(n)
+    }
+
+    fn string(&mut self) -> std::result::Result<String, String> {
+        let bytes = self.bytes_u32()?;
+        String::from_utf8(bytes.to_vec()).map_err(|e| {
+            format!(
+                "record (opcode {:#04x}): a string field is not UTF-8 ({e})",
+                self.opcode
+            )
+        })
+    }
+
+    fn string_map(&mut self) -> std::result::Result<std::collections::BTreeMap<String, String>, String> {
+        let mut entries = Fields {
+            data: self.bytes_u32()?,
+            at: 0,
+            opcode: self.opcode,
+        };
+        let mut map = std::collections::BTreeMap::new();
+        while entries.at < entries.data.len() {
+            let key = entries.string()?;
+            map.insert(key, entries.string()?);
+        }
+        Ok(map)
+    }
+
+    fn rest(&self) -> &'a [u8] {
+        self.data.get(self.at..).unwrap_or_default()
+    }
+}
+
 /// Schemas and channels seen so far.
 #[derive(Default)]
 struct McapState {
@@ -376,42 +458,55 @@ impl McapState {
         on_event: &mut impl FnMut(McapEvent<'_>) -> Result<()>,
     ) -> std::result::Result<(), RecordError> {
         let framing = |reason: String| RecordError::Framing { inner: None, reason };
-        let record = mcap::parse_record(opcode, data).map_err(|e| framing(e.to_string()))?;
-        match record {
-            Record::Schema { header, data } => {
-                self.schemas
-                    .insert(header.id, (header.name, header.encoding, data.into_owned()));
+        let mut fields = Fields { data, at: 0, opcode };
+        match opcode {
+            OP_SCHEMA => {
+                let id = fields.u16().map_err(framing)?;
+                let name = fields.string().map_err(framing)?;
+                let encoding = fields.string().map_err(framing)?;
+                let schema = fields.bytes_u32().map_err(framing)?.to_vec();
+                self.schemas.insert(id, (name, encoding, schema));
             }
-            Record::Channel(channel) => {
+            OP_CHANNEL => {
+                let id = fields.u16().map_err(framing)?;
+                let schema_id = fields.u16().map_err(framing)?;
+                let topic = fields.string().map_err(framing)?;
+                let message_encoding = fields.string().map_err(framing)?;
                 let (schema_name, schema_encoding, schema_data) = self
                     .schemas
-                    .get(&channel.schema_id)
+                    .get(&schema_id)
                     .map(|(n, e, d)| (n.as_str(), e.as_str(), d.as_slice()))
                     .unwrap_or(("", "", &[]));
                 let info = ChannelInfo {
-                    topic: channel.topic.clone(),
+                    topic,
                     schema_name: schema_name.to_owned(),
-                    message_encoding: channel.message_encoding.clone(),
-                    decoder: decoder_for(schema_name, schema_encoding, schema_data, &channel.message_encoding),
+                    decoder: decoder_for(schema_name, schema_encoding, schema_data, &message_encoding),
+                    message_encoding,
                 };
                 on_event(McapEvent::Channel(&info)).map_err(RecordError::Event)?;
-                self.channels.insert(channel.id, info);
+                self.channels.insert(id, info);
             }
-            Record::Message { header, data } => {
-                let Some(channel) = self.channels.get(&header.channel_id) else {
-                    return Err(framing(format!("message on unknown channel {}", header.channel_id)));
+            OP_MESSAGE => {
+                let channel_id = fields.u16().map_err(framing)?;
+                let _sequence = fields.take(4).map_err(framing)?;
+                let log_time_ns = fields.u64().map_err(framing)?;
+                let _publish_time = fields.take(8).map_err(framing)?;
+                let Some(channel) = self.channels.get(&channel_id) else {
+                    return Err(framing(format!("message on unknown channel {channel_id}")));
                 };
                 on_event(McapEvent::Message {
                     channel,
-                    log_time_ns: header.log_time,
-                    data: &data,
+                    log_time_ns,
+                    data: fields.rest(),
                 })
                 .map_err(RecordError::Event)?;
             }
-            Record::Metadata(metadata) => {
+            OP_METADATA => {
+                let name = fields.string().map_err(framing)?;
+                let values = fields.string_map().map_err(framing)?;
                 on_event(McapEvent::Metadata {
-                    name: &metadata.name,
-                    values: &metadata.metadata,
+                    name: &name,
+                    values: &values,
                 })
                 .map_err(RecordError::Event)?;
             }

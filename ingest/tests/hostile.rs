@@ -507,3 +507,13 @@ fn verify_catches_an_edited_episode_span_and_a_missing_manifest() {
         report.problems
     );
 }
+
+#[test]
+fn fuzz_finds_stay_refused() {
+    // A string length of 4 GB inside a 10 KB file (was: out of memory in mcap's parse_record).
+    let path = fixtures().join("fuzz/mcap_string_length_4gb.mcap");
+    let err =
+        touchline_ingest::mcap_file::read_mcap(&path, &touchline_ingest::Limits::default(), |_| Ok(())).unwrap_err();
+    assert!(matches!(err, IngestError::Mcap { .. }), "{err}");
+    assert!(err.to_string().contains("needs 4059164935 bytes"), "{err}");
+}

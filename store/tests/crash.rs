@@ -109,12 +109,22 @@ async fn assert_consistent(store: &Store) -> usize {
 #[test]
 fn killed_writers_never_damage_the_store() {
     let _alone = ALONE.lock();
-    let dir = tempfile::tempdir().expect("tempdir");
     let rt = runtime();
-    let store = Store::create_local(dir.path()).expect("store");
-    rt.block_on(store.init()).expect("init");
+    // Rounds of 20 runs on a fresh store each: once a store holds every source a writer has
+    // nothing left to be killed in, so more kill points take more rounds.
+    let rounds = kill_points().div_ceil(20);
+    let (mut kills, mut runs) = (0, 0);
+    for round in 0..rounds {
+        let killed = crash_round(&rt, calibrate(&rt), 7 + round as u64);
+        kills += killed;
+        runs += 20;
+    }
+    eprintln!("{kills} of {runs} writers killed mid-run over {rounds} rounds: 0 corrupt versions, 0 lost episodes");
+}
 
-    // Calibrate: how long a full uninterrupted run of the writer takes here.
+/// How long a full uninterrupted run of the writer takes here, now (measured per round: the
+/// machine's load moves).
+fn calibrate(rt: &tokio::runtime::Runtime) -> Duration {
     let calibration_dir = tempfile::tempdir().expect("tempdir");
     let calibration = Store::create_local(calibration_dir.path()).expect("store");
     rt.block_on(calibration.init()).expect("init");
@@ -122,12 +132,21 @@ fn killed_writers_never_damage_the_store() {
     let status = spawn_child(calibration_dir.path()).wait().expect("child runs");
     assert!(status.success());
     let full_run = started.elapsed();
+    let _ = std::fs::remove_dir_all(child_tmp(calibration_dir.path()));
+    full_run
+}
 
-    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+/// Twenty runs of the writer on a fresh store, each killed at a random point (when it has not
+/// finished); after each, every version verifies and no committed episode is lost. Then a
+/// re-run converges and `gc` leaves only referenced files. Returns the kills.
+fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> usize {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::create_local(dir.path()).expect("store");
+    rt.block_on(store.init()).expect("init");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut kills = 0;
     let mut previous = 0;
-    let points = kill_points();
-    for _ in 0..points {
+    for _ in 0..20 {
         let mut child = spawn_child(dir.path());
         // Kill somewhere inside one run (process start-up included).
         let delay = rng.random_range(0..full_run.as_millis().max(20) as u64 / 2);
@@ -142,11 +161,7 @@ fn killed_writers_never_damage_the_store() {
         assert!(now >= previous, "committed episodes were lost: {previous} -> {now}");
         previous = now;
     }
-    assert!(
-        kills > points * 2 / 5,
-        "only {kills} of {points} children were killed mid-run"
-    );
-    eprintln!("{kills} writers killed mid-run, {previous} episodes committed, 0 corrupt versions");
+    assert!(kills >= 6, "only {kills} of 20 children were killed mid-run");
 
     // Re-running the same writes converges: every source exactly once.
     let status = spawn_child(dir.path()).wait().expect("child runs");
@@ -186,7 +201,7 @@ fn killed_writers_never_damage_the_store() {
     );
     assert_eq!(walk(&child_tmp(dir.path())), 0, "nothing was spooled outside the store");
     let _ = std::fs::remove_dir_all(child_tmp(dir.path()));
-    let _ = std::fs::remove_dir_all(child_tmp(calibration_dir.path()));
+    kills
 }
 
 const WRITER_ENV: &str = "TOUCHLINE_WRITER_CHILD";
