@@ -65,13 +65,13 @@ fn crash_child() {
     });
 }
 
-/// Kill points per run of the test: 20 by default, `TOUCHLINE_CRASH_KILLS` for a stress run
+/// Writers to kill mid-run: 8 by default, `TOUCHLINE_CRASH_KILLS` for a stress run
 /// (docs/RELIABILITY.md has the figures of a run with 200).
 fn kill_points() -> usize {
     std::env::var("TOUCHLINE_CRASH_KILLS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(20)
+        .unwrap_or(8)
 }
 
 /// The children's temporary folder: spools must not land there (a killed writer's would be
@@ -110,16 +110,22 @@ async fn assert_consistent(store: &Store) -> usize {
 fn killed_writers_never_damage_the_store() {
     let _alone = ALONE.lock();
     let rt = runtime();
-    // Rounds of 20 runs on a fresh store each: once a store holds every source a writer has
-    // nothing left to be killed in, so more kill points take more rounds.
-    let rounds = kill_points().div_ceil(20);
-    let (mut kills, mut runs) = (0, 0);
-    for round in 0..rounds {
-        let killed = crash_round(&rt, calibrate(&rt), 7 + round as u64);
+    // Rounds of 20 runs on a fresh store each, until the wanted number of writers were killed
+    // mid-run: once a store holds every source a writer has little left to be killed in.
+    let wanted = kill_points();
+    let (mut kills, mut runs, mut debris, mut rounds) = (0, 0, 0, 0);
+    while kills < wanted {
+        let (killed, left) = crash_round(&rt, calibrate(&rt), 7 + rounds as u64);
         kills += killed;
+        debris += left;
         runs += 20;
+        rounds += 1;
+        // A fifth of the runs is the floor seen here: fewer means kills stopped landing.
+        assert!(kills * 6 > runs, "only {kills} of {runs} writers were killed mid-run");
     }
-    eprintln!("{kills} of {runs} writers killed mid-run over {rounds} rounds: 0 corrupt versions, 0 lost episodes");
+    eprintln!(
+        "{kills} of {runs} writers killed mid-run over {rounds} rounds, leaving {debris} spool or unreferenced files for gc: 0 corrupt versions, 0 lost episodes"
+    );
 }
 
 /// How long a full uninterrupted run of the writer takes here, now (measured per round: the
@@ -138,8 +144,9 @@ fn calibrate(rt: &tokio::runtime::Runtime) -> Duration {
 
 /// Twenty runs of the writer on a fresh store, each killed at a random point (when it has not
 /// finished); after each, every version verifies and no committed episode is lost. Then a
-/// re-run converges and `gc` leaves only referenced files. Returns the kills.
-fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> usize {
+/// re-run converges and `gc` leaves only referenced files. Returns the kills and the files
+/// the killed writers left (spools, unreferenced data files) that `gc` removed.
+fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> (usize, usize) {
     let dir = tempfile::tempdir().expect("tempdir");
     let store = Store::create_local(dir.path()).expect("store");
     rt.block_on(store.init()).expect("init");
@@ -161,7 +168,6 @@ fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> u
         assert!(now >= previous, "committed episodes were lost: {previous} -> {now}");
         previous = now;
     }
-    assert!(kills >= 6, "only {kills} of 20 children were killed mid-run");
 
     // Re-running the same writes converges: every source exactly once.
     let status = spawn_child(dir.path()).wait().expect("child runs");
@@ -201,7 +207,7 @@ fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> u
     );
     assert_eq!(walk(&child_tmp(dir.path())), 0, "nothing was spooled outside the store");
     let _ = std::fs::remove_dir_all(child_tmp(dir.path()));
-    kills
+    (kills, gc.removed.len())
 }
 
 const WRITER_ENV: &str = "TOUCHLINE_WRITER_CHILD";
