@@ -913,3 +913,33 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
         "{group}"
     );
 }
+
+/// The row checksums of every data file (episodes, frames, each media table) recomputed in
+/// Python from docs/FORMAT.md's byte encoding with pyarrow and zlib: the format is what the
+/// docs say, so other readers can check it.
+#[test]
+fn pyarrow_recomputes_the_row_checksums_from_the_documented_encoding() {
+    let Some(python) = python_with_pyarrow() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("store");
+    let store = store(&root);
+    let manifest = runtime(2).block_on(store.snapshot(None)).unwrap().manifest().clone();
+    let files: Vec<(String, u64)> = manifest
+        .all_files()
+        .map(|(_, f)| (root.join(&f.path).display().to_string(), f.rows))
+        .collect();
+    assert!(files.len() >= 5, "episodes, frames and media tables: {files:?}");
+    let out = std::process::Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/row_checksums.py"))
+        .args(files.iter().map(|(path, _)| path))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let seen: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (path, rows) in &files {
+        assert_eq!(seen[path]["rows"], *rows, "{path}");
+        assert_eq!(seen[path]["mismatches"], 0, "{path}");
+    }
+}

@@ -27,7 +27,11 @@ fn image_error(path: &Path, what: impl Into<String>, reason: impl std::fmt::Disp
     }
 }
 
-/// Decodes PNG or JPEG bytes; returns the encoding name and the RGB frame.
+/// Largest side of a PNG or JPEG decoded (8K, as for video frames).
+const MAX_IMAGE_SIDE: u32 = 8192;
+
+/// Decodes PNG or JPEG bytes of at most 8192 pixels a side; returns the encoding name and
+/// the RGB frame.
 pub(crate) fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&'static str, DecodedFrame)> {
     let format = image::guess_format(bytes).map_err(|e| image_error(path, what, e))?;
     let encoding = match format {
@@ -41,9 +45,13 @@ pub(crate) fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&
             ));
         }
     };
-    let decoded = image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| image_error(path, what, e))?
-        .to_rgb8();
+    // The header's dimensions are checked before the pixels are allocated.
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    reader.limits(limits);
+    let decoded = reader.decode().map_err(|e| image_error(path, what, e))?.to_rgb8();
     let (width, height) = decoded.dimensions();
     Ok((
         encoding,
@@ -162,6 +170,21 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("cam.mcap") && err.contains("/wrist"), "{err}");
+    }
+
+    #[test]
+    fn an_image_declaring_huge_dimensions_is_refused_from_its_header() {
+        let mut png = encode(&frame(1, 1), image::ImageFormat::Png);
+        // IHDR: length (4) at 8, type at 12, width and height (big endian) at 16 and 20,
+        // CRC of type and data at 29.
+        png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32fast::hash(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        let err = decode_encoded(Path::new("cam.mcap"), "/wrist", &png).unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("cam.mcap") && message.contains("/wrist"), "{message}");
+        assert!(message.to_lowercase().contains("limit"), "{message}");
     }
 
     #[test]

@@ -3,17 +3,17 @@
 //! serve it, not only by `verify`. arrow-rs reads Parquet page checksums but does not write
 //! them, so the check lives in the data instead.
 //!
-//! The checksum is over the row's arrow row-format encoding (`arrow::row`), which is the same
-//! for the same values of the same schema, however the file splits them into pages. The
-//! column is a storage detail: writers append it, readers strip it, tables' schemas (and
+//! The checksum is over the row's values in column order (docs/FORMAT.md gives the byte
+//! encoding): the same for the same values of the same schema, however the file splits them
+//! into pages or a read slices them, and one contiguous update for the large fixed-width
+//! columns (pixels, force fields). The column is a storage detail: writers append it, readers strip it, tables' schemas (and
 //! their fingerprints) do not name it; files written before it existed carry none and are
 //! read unchecked.
 
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, RecordBatch, UInt32Array};
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef, UInt32Type};
-use arrow::row::{RowConverter, SortField};
+use arrow::datatypes::{ArrowPrimitiveType, DataType, Field, Schema, SchemaRef, UInt32Type};
 
 use crate::error::{Result, StoreError};
 
@@ -32,20 +32,145 @@ pub(crate) fn has_checksum(schema: &Schema) -> bool {
     schema.fields().last().is_some_and(|f| f.name() == ROW_CHECKSUM)
 }
 
-fn checksums(path: &str, columns: &[ArrayRef]) -> Result<Vec<u32>> {
-    let arrow = |source| StoreError::Arrow {
-        context: format!("{path}: row checksums"),
-        source,
+fn checksums(path: &str, columns: &[ArrayRef], fields: &[Arc<Field>]) -> Result<Vec<u32>> {
+    let rows = columns.first().map_or(0, |c| c.len());
+    let mut out = Vec::with_capacity(rows);
+    for row in 0..rows {
+        let mut hasher = crc32fast::Hasher::new();
+        for (column, field) in columns.iter().zip(fields) {
+            hash_one(&mut hasher, column.as_ref(), field.is_nullable(), row).map_err(|reason| {
+                StoreError::CorruptDataFile {
+                    path: path.to_owned(),
+                    reason: format!("row checksum of column {}: {reason}", field.name()),
+                }
+            })?;
+        }
+        out.push(hasher.finalize());
+    }
+    Ok(out)
+}
+
+/// The little-endian bytes of `len` values of a primitive array from `start`.
+fn primitive_bytes<T: ArrowPrimitiveType>(array: &dyn Array, start: usize, len: usize) -> Option<&[u8]> {
+    let width = std::mem::size_of::<T::Native>();
+    let values = array.as_primitive_opt::<T>()?.values();
+    values.inner().as_slice().get(start * width..(start + len) * width)
+}
+
+/// The bytes of `len` values from `start` where the type is fixed-width primitive.
+fn fixed_width(array: &dyn Array, start: usize, len: usize) -> Option<Option<&[u8]>> {
+    use arrow::datatypes::{
+        Float32Type, Float64Type, Int8Type, Int16Type, Int32Type, Int64Type, UInt8Type, UInt16Type, UInt64Type,
     };
-    let fields = columns.iter().map(|c| SortField::new(c.data_type().clone())).collect();
-    let converter = RowConverter::new(fields).map_err(arrow)?;
-    let rows = converter.convert_columns(columns).map_err(arrow)?;
-    Ok(rows.iter().map(|row| crc32fast::hash(row.as_ref())).collect())
+    Some(match array.data_type() {
+        DataType::UInt8 => primitive_bytes::<UInt8Type>(array, start, len),
+        DataType::UInt16 => primitive_bytes::<UInt16Type>(array, start, len),
+        DataType::UInt32 => primitive_bytes::<UInt32Type>(array, start, len),
+        DataType::UInt64 => primitive_bytes::<UInt64Type>(array, start, len),
+        DataType::Int8 => primitive_bytes::<Int8Type>(array, start, len),
+        DataType::Int16 => primitive_bytes::<Int16Type>(array, start, len),
+        DataType::Int32 => primitive_bytes::<Int32Type>(array, start, len),
+        DataType::Int64 => primitive_bytes::<Int64Type>(array, start, len),
+        DataType::Float32 => primitive_bytes::<Float32Type>(array, start, len),
+        DataType::Float64 => primitive_bytes::<Float64Type>(array, start, len),
+        _ => return None,
+    })
+}
+
+/// Hashes `len` values from `start`: one contiguous update for non-null fixed-width values
+/// (the pixels, force fields and poses), value by value otherwise.
+fn hash_range(
+    hasher: &mut crc32fast::Hasher,
+    array: &dyn Array,
+    nullable: bool,
+    start: usize,
+    len: usize,
+) -> std::result::Result<(), String> {
+    if !nullable {
+        if let Some(bytes) = fixed_width(array, start, len) {
+            hasher.update(bytes.ok_or("values past the array's end")?);
+            return Ok(());
+        }
+    }
+    for i in start..start + len {
+        hash_one(hasher, array, nullable, i)?;
+    }
+    Ok(())
+}
+
+/// Hashes value `i`: nullable values start with a validity byte (a null is that byte only,
+/// whatever its slot holds); strings, binaries and lists with their length (u32 LE).
+fn hash_one(
+    hasher: &mut crc32fast::Hasher,
+    array: &dyn Array,
+    nullable: bool,
+    i: usize,
+) -> std::result::Result<(), String> {
+    if i >= array.len() {
+        return Err(format!("value {i} past the array's {} values", array.len()));
+    }
+    if nullable {
+        if array.is_null(i) {
+            hasher.update(&[0]);
+            return Ok(());
+        }
+        hasher.update(&[1]);
+    }
+    let length = |n: usize| u32::try_from(n).unwrap_or(u32::MAX).to_le_bytes();
+    if let Some(bytes) = fixed_width(array, i, 1) {
+        hasher.update(bytes.ok_or("value past the array's end")?);
+        return Ok(());
+    }
+    match array.data_type() {
+        DataType::Boolean => {
+            let bools = array.as_boolean_opt().ok_or("not a boolean array")?;
+            hasher.update(&[u8::from(bools.value(i))]);
+        }
+        DataType::Utf8 => {
+            let value = array
+                .as_string_opt::<i32>()
+                .ok_or("not a utf8 array")?
+                .value(i)
+                .as_bytes();
+            hasher.update(&length(value.len()));
+            hasher.update(value);
+        }
+        DataType::Binary => {
+            let value = array.as_binary_opt::<i32>().ok_or("not a binary array")?.value(i);
+            hasher.update(&length(value.len()));
+            hasher.update(value);
+        }
+        DataType::List(item) => {
+            let list = array.as_list_opt::<i32>().ok_or("not a list array")?;
+            let offsets = list.value_offsets();
+            let (Some(&a), Some(&b)) = (offsets.get(i), offsets.get(i + 1)) else {
+                return Err("list offsets end early".into());
+            };
+            let (a, b) = (usize::try_from(a).unwrap_or(0), usize::try_from(b).unwrap_or(0));
+            hasher.update(&length(b.saturating_sub(a)));
+            hash_range(
+                hasher,
+                list.values().as_ref(),
+                item.is_nullable(),
+                a,
+                b.saturating_sub(a),
+            )?;
+        }
+        DataType::FixedSizeList(item, size) => {
+            let list = array.as_fixed_size_list_opt().ok_or("not a fixed-size list array")?;
+            let size = usize::try_from(*size).unwrap_or(0);
+            let start = usize::try_from(list.value_offset(i)).unwrap_or(0);
+            hash_range(hasher, list.values().as_ref(), item.is_nullable(), start, size)?;
+        }
+        other => return Err(format!("type {other} has no checksum encoding")),
+    }
+    Ok(())
 }
 
 /// `batch` (of the table's schema) with its checksum column appended.
 pub(crate) fn append(path: &str, batch: &RecordBatch) -> Result<RecordBatch> {
-    let sums: ArrayRef = Arc::new(UInt32Array::from(checksums(path, batch.columns())?));
+    let schema = batch.schema();
+    let sums: ArrayRef = Arc::new(UInt32Array::from(checksums(path, batch.columns(), schema.fields())?));
     let mut columns = batch.columns().to_vec();
     columns.push(sums);
     RecordBatch::try_new(with_checksum(&batch.schema()), columns).map_err(|source| StoreError::Arrow {
@@ -77,7 +202,7 @@ pub(crate) fn verify_and_strip(path: &str, batch: RecordBatch) -> Result<RecordB
             context: format!("{path}: row checksums"),
             source,
         })?;
-    let computed = checksums(path, data.columns())?;
+    let computed = checksums(path, data.columns(), data.schema().fields())?;
     if let Some(row) = computed
         .iter()
         .zip(stored.values().iter())
