@@ -247,6 +247,22 @@ impl IngestError {
         }
     }
 
+    /// A size declared in `path` past the setting `ingest.limits.<setting>` (= `limit`).
+    pub(crate) fn over_limit(
+        path: impl Into<PathBuf>,
+        what: impl Into<String>,
+        declared: u64,
+        setting: &str,
+        limit: impl std::fmt::Display,
+    ) -> Self {
+        IngestError::TooLarge {
+            path: path.into(),
+            what: what.into(),
+            declared,
+            limit: format!("ingest.limits.{setting} = {limit}"),
+        }
+    }
+
     pub(crate) fn format(path: impl Into<PathBuf>, context: impl Into<String>, reason: impl std::fmt::Display) -> Self {
         IngestError::Format {
             path: path.into(),

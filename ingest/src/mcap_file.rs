@@ -231,12 +231,13 @@ pub fn read_mcap_from<R: Read + std::io::Seek>(
 
 fn check_record_size(path: &Path, limits: &Limits, declared: u64, what: impl FnOnce() -> String) -> Result<()> {
     if declared > limits.max_record_bytes {
-        return Err(IngestError::TooLarge {
-            path: path.to_owned(),
-            what: what(),
+        return Err(IngestError::over_limit(
+            path,
+            what(),
             declared,
-            limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
-        });
+            "max_record_bytes",
+            limits.max_record_bytes,
+        ));
     }
     Ok(())
 }

@@ -22,10 +22,10 @@ pub(crate) const WRIST_STREAM: &str = "wrist_cam";
 
 /// The .mcap files of a bag (a folder or one file), in recording order: metadata.yaml's
 /// `relative_file_paths` when present, else by the numeric suffix rosbag2 gives splits.
-pub(crate) fn bag_files(path: &Path) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathBuf>)> {
+/// Returns the .mcap files and the files of the source's identity (.mcap and .yaml).
+pub(crate) fn bag_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
     if path.is_file() {
-        let root = path.parent().map(Path::to_owned).unwrap_or_default();
-        return Ok((root, vec![path.to_owned()], vec![path.to_owned()]));
+        return Ok((vec![path.to_owned()], vec![path.to_owned()]));
     }
     let all = files_under(path)?;
     let metadata = path.join("metadata.yaml");
@@ -78,7 +78,7 @@ pub(crate) fn bag_files(path: &Path) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathB
         .into_iter()
         .filter(|p| p.extension().is_some_and(|e| e == "mcap" || e == "yaml"))
         .collect();
-    Ok((path.to_owned(), mcaps, hashed))
+    Ok((mcaps, hashed))
 }
 
 /// The `relative_file_paths` list of a rosbag2 metadata.yaml (a flat YAML list).
@@ -541,7 +541,7 @@ pub fn read_bag(
 /// (relative paths and contents), or of a single file's bytes alone, so that the same bag
 /// under another name is the same source.
 pub fn bag_source(input: &Path) -> Result<(Vec<PathBuf>, SourceInfo)> {
-    let (_, mcaps, hashed) = bag_files(input)?;
+    let (mcaps, hashed) = bag_files(input)?;
     let source = SourceInfo::hash(input, hashed)?;
     Ok((mcaps, source))
 }

@@ -53,12 +53,13 @@ impl ZarrStore {
         let file = crate::sink::open_regular(path)?;
         let mut archive = zip::ZipArchive::new(file).map_err(|e| IngestError::codec(path, "zip archive", e))?;
         if archive.len() > limits.max_archive_entries {
-            return Err(IngestError::TooLarge {
-                path: path.to_owned(),
-                what: format!("the zip archive's {} entries", archive.len()),
-                declared: archive.len() as u64,
-                limit: format!("ingest.limits.max_archive_entries = {}", limits.max_archive_entries),
-            });
+            return Err(IngestError::over_limit(
+                path,
+                format!("the zip archive's {} entries", archive.len()),
+                archive.len() as u64,
+                "max_archive_entries",
+                limits.max_archive_entries,
+            ));
         }
         let mut names = BTreeMap::new();
         let mut total: u64 = 0;
@@ -79,12 +80,13 @@ impl ZarrStore {
             let (size, packed) = (entry.size(), entry.compressed_size());
             total = total.saturating_add(size);
             if total > limits.max_archive_bytes {
-                return Err(IngestError::TooLarge {
-                    path: path.to_owned(),
-                    what: format!("the zip archive's entries, up to `{name}`, uncompressed"),
-                    declared: total,
-                    limit: format!("ingest.limits.max_archive_bytes = {}", limits.max_archive_bytes),
-                });
+                return Err(IngestError::over_limit(
+                    path,
+                    format!("the zip archive's entries, up to `{name}`, uncompressed"),
+                    total,
+                    "max_archive_bytes",
+                    limits.max_archive_bytes,
+                ));
             }
             if size > LARGE_ENTRY && size / packed.max(1) > limits.max_compression_ratio {
                 return Err(IngestError::TooLarge {
@@ -149,12 +151,13 @@ impl ZarrStore {
                     .map_err(|e| IngestError::codec(&*path, format!("zip entry {key}"), e))?;
                 let declared = entry.size();
                 if declared > limits.max_record_bytes {
-                    return Err(IngestError::TooLarge {
-                        path: path.clone(),
-                        what: format!("zip entry `{key}`"),
+                    return Err(IngestError::over_limit(
+                        path.clone(),
+                        format!("zip entry `{key}`"),
                         declared,
-                        limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
-                    });
+                        "max_record_bytes",
+                        limits.max_record_bytes,
+                    ));
                 }
                 let mut out = Vec::with_capacity(declared as usize);
                 entry
@@ -439,12 +442,13 @@ impl ArrayMeta {
             .saturating_mul(row_len.max(1) as u64)
             .saturating_mul(8);
         if whole > store.limits().max_array_bytes {
-            return Err(IngestError::TooLarge {
-                path: store.path().join(&self.name),
-                what: format!("array of shape {:?}, decoded whole as f64", self.shape),
-                declared: whole,
-                limit: format!("ingest.limits.max_array_bytes = {}", store.limits().max_array_bytes),
-            });
+            return Err(IngestError::over_limit(
+                store.path().join(&self.name),
+                format!("array of shape {:?}, decoded whole as f64", self.shape),
+                whole,
+                "max_array_bytes",
+                store.limits().max_array_bytes,
+            ));
         }
         let mut out = Vec::with_capacity(self.rows() * row_len);
         let size = self.dtype.size();
@@ -505,12 +509,13 @@ fn check_bounds(path: &Path, shape: &[usize], chunks: &[usize], dtype: Dtype, li
         .try_fold(dtype.size() as u64, |acc, &c| acc.checked_mul(c as u64))
         .unwrap_or(u64::MAX);
     if chunk_bytes > limits.max_record_bytes {
-        return Err(IngestError::TooLarge {
-            path: path.to_owned(),
-            what: format!("field chunks: a chunk of {chunks:?} x {} bytes", dtype.size()),
-            declared: chunk_bytes,
-            limit: format!("ingest.limits.max_record_bytes = {}", limits.max_record_bytes),
-        });
+        return Err(IngestError::over_limit(
+            path,
+            format!("field chunks: a chunk of {chunks:?} x {} bytes", dtype.size()),
+            chunk_bytes,
+            "max_record_bytes",
+            limits.max_record_bytes,
+        ));
     }
     let count = shape
         .iter()
@@ -518,12 +523,13 @@ fn check_bounds(path: &Path, shape: &[usize], chunks: &[usize], dtype: Dtype, li
         .try_fold(1u64, |acc, (&s, &c)| acc.checked_mul(s.div_ceil(c) as u64))
         .unwrap_or(u64::MAX);
     if count > limits.max_chunks {
-        return Err(IngestError::TooLarge {
-            path: path.to_owned(),
-            what: format!("field shape: {shape:?} in chunks of {chunks:?} is {count} chunks, which"),
-            declared: count,
-            limit: format!("ingest.limits.max_chunks = {} chunks", limits.max_chunks),
-        });
+        return Err(IngestError::over_limit(
+            path,
+            format!("field shape: {shape:?} in chunks of {chunks:?} is {count} chunks, which"),
+            count,
+            "max_chunks",
+            limits.max_chunks,
+        ));
     }
     Ok(())
 }

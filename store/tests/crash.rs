@@ -288,7 +288,7 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
         }
         let fresh = Store::local(dir.path()).expect("store");
         assert_eq!(
-            rt.block_on(assert_consistent_any(&fresh)),
+            rt.block_on(assert_consistent(&fresh)),
             (WRITERS * SOURCES_PER_WRITER) as usize,
             "every episode landed once"
         );
@@ -296,11 +296,6 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
     eprintln!(
         "{rounds} rounds of {WRITERS} writer processes: {versions_read} versions read whole, {reads} episode reads, 0 lost"
     );
-}
-
-/// [`assert_consistent`] for stores whose episodes are all of [`SHAPE`].
-async fn assert_consistent_any(store: &Store) -> usize {
-    assert_consistent(store).await
 }
 
 fn walk(dir: &std::path::Path) -> usize {
