@@ -16,6 +16,9 @@ pub struct Config {
     /// Frame clock, gap policy, calibration and topic maps of ingest.
     #[serde(default)]
     pub ingest: touchline_ingest::IngestConfig,
+    /// The dataset service: database, service directory, limits, timeouts.
+    #[serde(default)]
+    pub service: touchline_api::ServiceConfig,
 }
 
 #[derive(Debug, Clone, Deserialize)]

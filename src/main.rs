@@ -5,10 +5,10 @@ mod demo;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;
+mod serve_cmd;
 mod stats_cmd;
 mod store_cmd;
 
-use anyhow::Context as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -96,11 +96,11 @@ enum Command {
         #[arg(long)]
         version: Option<u64>,
     },
-    /// Serve the HTTP API and the dashboard over --store.
-    Serve {
-        #[arg(long, default_value = "127.0.0.1:8080")]
-        listen: String,
-    },
+    /// Serve the dataset service (uploads, jobs, reads, training batches, dashboard) over --store.
+    Serve(serve_cmd::ServeArgs),
+    /// Create, list and revoke the service's bearer tokens.
+    #[command(subcommand)]
+    Token(serve_cmd::TokenCommand),
     /// Create, inspect and maintain the store.
     #[command(subcommand)]
     Store(store_cmd::StoreCommand),
@@ -181,20 +181,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
             Command::Stats { version } => stats_cmd::run(&context, version).await,
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
-            Command::Serve { listen } => {
-                let store = context.open_store()?;
-                store.latest_version().await?;
-                let listener = tokio::net::TcpListener::bind(&listen)
-                    .await
-                    .with_context(|| format!("cannot listen on {listen}"))?;
-                eprintln!(
-                    "serving {} on http://{} (dashboard at /dashboard)",
-                    store.location(),
-                    listener.local_addr()?
-                );
-                touchline_api::serve(listener, store).await?;
-                Ok(ExitCode::SUCCESS)
-            }
+            Command::Serve(args) => serve_cmd::serve(&context, args).await,
+            Command::Token(command) => serve_cmd::token(&context, command).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -1,42 +1,202 @@
+use std::path::PathBuf;
+
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
+use serde::Serialize;
 use touchline_store::StoreError;
+use touchline_transforms::TransformError;
+use utoipa::ToSchema;
 
-/// Errors of the service; each maps to one status code and a one-sentence JSON body.
+/// Errors of the service and its client; each maps to one status code and a one-sentence
+/// JSON body ([`ErrorBody`]).
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
     /// The store could not answer (404 for a missing version or episode, 500 otherwise).
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// The sampler refused a spec (400) or failed (500).
+    #[error(transparent)]
+    Transform(#[from] TransformError),
     /// The listening socket could not be opened.
     #[error("cannot listen")]
     Bind(#[source] std::io::Error),
     /// The server stopped with an I/O error.
     #[error("server")]
     Serve(#[source] std::io::Error),
+    /// The database could not be reached.
+    #[error("cannot connect to the database {url}")]
+    DatabaseConnect {
+        /// Its URL, password redacted.
+        url: String,
+        /// Why.
+        #[source]
+        source: sqlx::Error,
+    },
+    /// A statement failed.
+    #[error("database: {context}")]
+    Database {
+        /// What the statement was for.
+        context: &'static str,
+        /// Why.
+        #[source]
+        source: sqlx::Error,
+    },
+    /// The schema could not be brought up to date.
+    #[error("database migrations")]
+    Migrate {
+        /// Why.
+        #[source]
+        source: sqlx::migrate::MigrateError,
+    },
+    /// A row holds a value this version does not know.
+    #[error("database: {field} holds {value:?}, which this version of touchline does not know")]
+    CorruptRow {
+        /// Table and column.
+        field: &'static str,
+        /// What it holds.
+        value: String,
+    },
+    /// A file of the service directory could not be read or written.
+    #[error("{}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// No or an unknown bearer token (401).
+    #[error("{0}")]
+    Unauthorized(String),
+    /// The token's role may not do this (403).
+    #[error("{0}")]
+    Forbidden(String),
+    /// The request is malformed (400).
+    #[error("{0}")]
+    BadRequest(String),
+    /// No such thing (404).
+    #[error("{0} does not exist")]
+    NotFound(String),
+    /// The request clashes with the state (409).
+    #[error("{0}")]
+    Conflict(String),
+    /// The body is larger than allowed (413).
+    #[error("{0}")]
+    TooLarge(String),
+    /// The body is not a recording touchline reads (415).
+    #[error("{0}")]
+    Unsupported(String),
+    /// The body is well-formed but refused (an unsafe archive entry, the wrong system; 422).
+    #[error("{0}")]
+    Unprocessable(String),
+    /// An HTTP exchange of the client failed.
+    #[error("{context}")]
+    Client {
+        /// What the client was doing.
+        context: String,
+        /// Why.
+        #[source]
+        source: reqwest::Error,
+    },
+    /// The server answered an error status to the client.
+    #[error("{status}: {message}")]
+    Remote {
+        /// The status.
+        status: u16,
+        /// The server's sentence.
+        message: String,
+    },
+    /// The Arrow stream of batches could not be written or read.
+    #[error("{context}")]
+    Arrow {
+        /// What was being done.
+        context: &'static str,
+        /// Why.
+        #[source]
+        source: arrow::error::ArrowError,
+    },
 }
 
 /// The service's result.
 pub type Result<T, E = ApiError> = std::result::Result<T, E>;
 
+/// The body of every error answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    /// One sentence: what was wrong, naming the field, file or entry.
+    pub error: String,
+}
+
+impl ApiError {
+    pub(crate) fn corrupt_row(field: &'static str, value: &str) -> Self {
+        ApiError::CorruptRow {
+            field,
+            value: value.to_owned(),
+        }
+    }
+
+    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> ApiError {
+        let path = path.into();
+        move |source| ApiError::Io { path, source }
+    }
+
+    /// The status this error is answered with.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::Store(e) => store_status(e),
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Transform(e) => transform_status(e),
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::Unsupported(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::Remote { status, .. } => {
+                StatusCode::from_u16(*status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
+            }
+            _ => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+}
+
+fn store_status(e: &StoreError) -> StatusCode {
+    match e {
+        StoreError::VersionNotFound { .. }
+        | StoreError::EpisodeNotFound { .. }
+        | StoreError::FrameOutOfRange { .. } => StatusCode::NOT_FOUND,
+        StoreError::InvalidValue { .. } => StatusCode::BAD_REQUEST,
+        StoreError::NotAStore { .. } => StatusCode::SERVICE_UNAVAILABLE,
+        _ => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+/// A spec the sampler refuses (a bad field, episodes that cannot share a batch) is the
+/// client's to fix: 400, wherever in an episode it was found.
+fn transform_status(e: &TransformError) -> StatusCode {
+    match e {
+        TransformError::InvalidInput { .. } => StatusCode::BAD_REQUEST,
+        TransformError::InEpisode { source, .. } => transform_status(source),
+        TransformError::Store(e) => store_status(e),
+        _ => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let status = match &self {
-            ApiError::Store(
-                StoreError::VersionNotFound { .. }
-                | StoreError::EpisodeNotFound { .. }
-                | StoreError::FrameOutOfRange { .. },
-            ) => StatusCode::NOT_FOUND,
-            ApiError::Store(StoreError::NotAStore { .. }) => StatusCode::SERVICE_UNAVAILABLE,
-            _ => StatusCode::INTERNAL_SERVER_ERROR,
-        };
+        let status = self.status();
+        let line = touchline_store::error_line(&self);
         if status.is_server_error() {
-            tracing::error!(error = %touchline_store::error_line(&self), "request failed");
+            tracing::error!(error = %line, "request failed");
         }
-        (
-            status,
-            axum::Json(serde_json::json!({"error": touchline_store::error_line(&self)})),
-        )
-            .into_response()
+        let mut response = (status, axum::Json(ErrorBody { error: line })).into_response();
+        if status == StatusCode::UNAUTHORIZED {
+            response.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer realm=\"touchline\""),
+            );
+        }
+        response
     }
 }

@@ -1,13 +1,24 @@
-//! The touchline HTTP service. Routes so far: `GET /health`, `GET /v1/info`
-//! (`store info` as JSON, `?version=N` for an older snapshot), `GET /v1/episodes`, and
-//! `GET /dashboard` (the comparison page of touchline-viz). Uploads, jobs and batch
-//! streaming come with later issues.
+//! The touchline dataset service and its Rust client. Lab members upload recordings
+//! (`POST /v1/uploads`, resumable with `PATCH`), which become ingest jobs run by the server
+//! (`GET /v1/jobs/{id}`, `/events` as server-sent events); training jobs stream batches of
+//! the pair sampler as Arrow IPC (`POST /v1/batches`, deterministic, sharded, resumable from a
+//! cursor); everyone reads episodes, frames, media, quality and statistics at any version.
+//! Tokens with roles (reader < uploader < admin), uploads, jobs and an audit log live in
+//! SQLite (default) or PostgreSQL (replicas sharing a store) through one code path; the
+//! OpenAPI document is generated from the handlers (`/openapi.json`).
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), touchline_api::ApiError> {
+//! use touchline_api::{Service, ServiceConfig, serve};
 //! let store = touchline_store::Store::local("touchline-store")?;
+//! let config = ServiceConfig::default();
+//! let dir = config.dir_for(std::path::Path::new("touchline-store"));
+//! let database = config.database_for(std::path::Path::new("touchline-store"));
+//! let service = Service::open(store, dir, &database, config, Default::default()).await?;
+//! let token = service.db().create_token("trainer", touchline_api::Role::Reader).await?;
+//! println!("Authorization: Bearer {}", token.token);
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:8080").await.map_err(touchline_api::ApiError::Bind)?;
-//! touchline_api::serve(listener, store).await
+//! serve(listener, service, async { let _ = tokio::signal::ctrl_c().await; }).await
 //! # }
 //! ```
 
@@ -16,8 +27,24 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
+mod admin;
+mod archive;
+mod batches;
+mod client;
+mod db;
 mod error;
+mod jobs;
+mod metrics;
+mod reads;
 mod routes;
+mod state;
+mod uploads;
 
-pub use error::{ApiError, Result};
-pub use routes::{router, serve};
+pub use batches::{ARROW_STREAM, BatchRequest, Cursor};
+pub use client::Client;
+pub use db::{AuditEntry, Caller, Db, JobRow, JobState, NewToken, Role, TokenInfo, UploadRow, UploadState, now_ms};
+pub use error::{ApiError, ErrorBody, Result};
+pub use reads::{ArmJson, EpisodeDetail, EpisodePage, EpisodeSummary, FrameJson, FramePage};
+pub use routes::{openapi, router, serve};
+pub use state::{Service, ServiceConfig};
+pub use uploads::UploadAccepted;

@@ -1,85 +1,167 @@
+//! The routes, their OpenAPI document, the layers every request passes (request id,
+//! tracing span, metrics, body limits, timeouts) and serving with a graceful shutdown.
+
+use std::future::Future;
+use std::time::Duration;
+
 use axum::Router;
-use axum::extract::{Query, State};
-use axum::response::Html;
-use axum::routing::get;
-use serde::{Deserialize, Serialize};
-use touchline_store::Store;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderName, Request};
+use axum::routing::{get, patch, post};
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+use utoipa::OpenApi as _;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ApiError, Result};
+use crate::state::Service;
+use crate::{admin, batches, jobs, metrics, reads, uploads};
 
-#[derive(Debug, Deserialize)]
-struct VersionQuery {
-    version: Option<u64>,
-}
-
-#[derive(Debug, Serialize)]
-struct EpisodeJson {
-    id: String,
-    system: String,
-    task: String,
-    frames: u32,
-    duration_s: f64,
-    arms: u8,
-    valid: bool,
-    invalid_reason: Option<String>,
-    media_streams: Vec<String>,
-}
-
-async fn health() -> &'static str {
+/// Whether the service is up (no token needed).
+#[utoipa::path(get, path = "/healthz", tag = "operation",
+    responses((status = 200, description = "Serving", content_type = "text/plain", body = String)))]
+async fn healthz() -> &'static str {
     "ok"
 }
 
-async fn info(
-    State(store): State<Store>,
-    Query(q): Query<VersionQuery>,
-) -> Result<axum::Json<touchline_store::StoreInfo>> {
-    Ok(axum::Json(store.info(q.version).await?))
+/// This document (no token needed).
+#[utoipa::path(get, path = "/openapi.json", tag = "operation",
+    responses((status = 200, description = "The OpenAPI 3 document", body = Object)))]
+async fn openapi_json() -> axum::Json<utoipa::openapi::OpenApi> {
+    axum::Json(openapi())
 }
 
-async fn episodes(State(store): State<Store>, Query(q): Query<VersionQuery>) -> Result<axum::Json<serde_json::Value>> {
-    let snapshot = store.snapshot(q.version).await?;
-    let episodes: Vec<EpisodeJson> = snapshot
-        .episodes()
-        .await?
-        .into_iter()
-        .map(|e| EpisodeJson {
-            id: e.id.to_string(),
-            system: e.system.as_str().to_owned(),
-            task: e.task,
-            frames: e.frame_count,
-            duration_s: e.duration_s,
-            arms: e.arms,
-            valid: e.valid,
-            invalid_reason: e.invalid_reason,
-            media_streams: e.media_streams.iter().map(|s| s.to_string()).collect(),
-        })
-        .collect();
-    Ok(axum::Json(
-        serde_json::json!({"version": snapshot.version(), "episodes": episodes}),
-    ))
+struct BearerScheme;
+
+impl utoipa::Modify for BearerScheme {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
 }
 
-async fn dashboard(State(store): State<Store>) -> Result<Html<String>> {
-    let snapshot = store.snapshot(None).await?;
-    let rows = touchline_viz::rows_from_episodes(&snapshot.episodes().await?);
-    Ok(Html(touchline_viz::dashboard_html(
-        store.location(),
-        snapshot.version(),
-        &rows,
-    )))
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(title = "touchline", description = "Uploads of visuo-tactile demonstrations, ingest jobs, reads of the versioned store, and training batches as Arrow IPC streams. Every /v1 route needs `Authorization: Bearer <token>` (roles reader < uploader < admin)."),
+    paths(
+        healthz, openapi_json, metrics::metrics,
+        uploads::upload, uploads::create_resumable, uploads::patch_upload, uploads::get_upload,
+        jobs::list_jobs, jobs::get_job, jobs::job_events,
+        batches::batches,
+        reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::quality, reads::stats,
+        reads::dashboard,
+        admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
+    ),
+    modifiers(&BearerScheme),
+    tags(
+        (name = "uploads", description = "Recordings in"),
+        (name = "jobs", description = "Ingest jobs"),
+        (name = "batches", description = "Training batches out"),
+        (name = "reads", description = "The store's contents"),
+        (name = "admin", description = "Tokens and the audit log"),
+        (name = "operation", description = "Health, metrics, this document"),
+    )
+)]
+struct ApiDoc;
+
+/// The OpenAPI 3 document of every route.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    ApiDoc::openapi()
 }
 
-/// The service's routes over one store.
-pub fn router(store: Store) -> Router {
-    Router::new()
-        .route("/health", get(health))
-        .route("/v1/info", get(info))
-        .route("/v1/episodes", get(episodes))
-        .route("/dashboard", get(dashboard))
-        .with_state(store)
+/// The service's routes.
+pub fn router(service: Service) -> Router {
+    let config = &service.0.config;
+    let timeout = Duration::from_secs(config.request_timeout_s.max(1));
+    // Requests that answer at once: bounded bodies and a time limit.
+    let quick = Router::new()
+        .route("/v1/info", get(reads::info))
+        .route("/v1/episodes", get(reads::episodes))
+        .route("/v1/episodes/{id}", get(reads::episode))
+        .route("/v1/episodes/{id}/frames", get(reads::frames))
+        .route("/v1/episodes/{id}/media/{stream}/{frame}", get(reads::media))
+        .route("/v1/quality", get(reads::quality))
+        .route("/v1/stats", get(reads::stats))
+        .route("/v1/jobs", get(jobs::list_jobs))
+        .route("/v1/jobs/{id}", get(jobs::get_job))
+        .route("/v1/uploads/resumable", post(uploads::create_resumable))
+        .route("/v1/uploads/{id}", get(uploads::get_upload))
+        .route("/v1/tokens", get(admin::list_tokens).post(admin::create_token))
+        .route("/v1/tokens/{name}", axum::routing::delete(admin::revoke_token))
+        .route("/v1/audit", get(admin::audit))
+        .route("/healthz", get(healthz))
+        .route("/health", get(healthz))
+        .route("/openapi.json", get(openapi_json))
+        .route("/metrics", get(metrics::metrics))
+        .route("/dashboard", get(reads::dashboard))
+        .layer(TimeoutLayer::with_status_code(
+            axum::http::StatusCode::REQUEST_TIMEOUT,
+            timeout,
+        ))
+        .layer(DefaultBodyLimit::max(config.max_json_bytes));
+    // Streams: as long as the bytes flow. Uploads bound their size themselves.
+    let streams = Router::new()
+        .route("/v1/uploads", post(uploads::upload))
+        .route("/v1/uploads/{id}", patch(uploads::patch_upload))
+        .layer(DefaultBodyLimit::disable())
+        .route("/v1/batches", post(batches::batches))
+        .route("/v1/jobs/{id}/events", get(jobs::job_events))
+        .layer(DefaultBodyLimit::max(config.max_json_bytes));
+    let request_id = HeaderName::from_static("x-request-id");
+    quick
+        .merge(streams)
+        .route_layer(axum::middleware::from_fn_with_state(service.clone(), metrics::track))
+        .with_state(service)
+        .layer(TraceLayer::new_for_http().make_span_with(|request: &Request<_>| {
+            let id = request
+                .headers()
+                .get("x-request-id")
+                .and_then(|v| v.to_str().ok())
+                .unwrap_or("-");
+            tracing::info_span!("request", method = %request.method(), uri = %request.uri(), request_id = %id)
+        }))
+        .layer(PropagateRequestIdLayer::new(request_id.clone()))
+        .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid))
 }
 
-/// Serves until the listener fails.
-pub async fn serve(listener: tokio::net::TcpListener, store: Store) -> Result<()> {
-    axum::serve(listener, router(store)).await.map_err(ApiError::Serve)
+/// Serves `service` on `listener` and runs its ingest jobs, until `shutdown` resolves; then
+/// stops accepting, lets requests and running jobs finish for `shutdown_grace_s`, and parks
+/// jobs that have not (the next start takes them from the queue).
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    service: Service,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    // The runners live inside this future (not spawned): if it is dropped, as when the
+    // process dies, they stop with it and their jobs' leases lapse.
+    let runners = futures::future::join_all(
+        (0..service.0.config.job_runners.max(1)).map(|_| service.clone().run_jobs(stop_rx.clone())),
+    );
+    let grace = Duration::from_secs(service.0.config.shutdown_grace_s);
+    let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
+    let signal = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+        let _ = stopping_tx.send(());
+    };
+    let server = axum::serve(listener, router(service.clone())).with_graceful_shutdown(signal);
+    let server = async move { server.await.map_err(ApiError::Serve) };
+    // Once asked to stop, connections get `grace` to finish (a batch stream may run long).
+    let server = async move {
+        tokio::pin!(server);
+        tokio::select! {
+            served = &mut server => served,
+            () = async {
+                let _ = stopping_rx.await;
+                tokio::time::sleep(grace).await;
+            } => Ok(()),
+        }
+    };
+    let (served, _) = tokio::join!(server, runners);
+    served
 }

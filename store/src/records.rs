@@ -210,7 +210,7 @@ pub struct EpisodeRecord {
 }
 
 /// Per-episode trajectory-quality metrics (definitions and units in docs/METRICS.md).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct EpisodeQuality {
     /// Fraction of frames with tracking lost.
     pub lost_fraction: f64,

@@ -1,0 +1,251 @@
+//! What every handler shares: the store, the database, the settings, the metrics, the
+//! sampler cache, and the token extractors that enforce roles.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use axum::extract::FromRequestParts;
+use axum::http::request::Parts;
+use serde::Deserialize;
+use tokio::sync::{Mutex, Notify, OnceCell};
+use touchline_ingest::IngestConfig;
+use touchline_store::Store;
+use touchline_transforms::{PairSampler, PairSpec};
+
+use crate::db::{Caller, Db, Role};
+use crate::error::{ApiError, Result};
+use crate::metrics::Metrics;
+
+/// The service's settings (`[service]` of touchline.toml).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// Database URL: `sqlite://path` or `postgres://user:password@host/db`
+    /// (default: `sqlite://` in the service directory).
+    pub database: Option<String>,
+    /// Where uploads and unpacked archives live (default: `<store>.service` beside the store).
+    pub dir: Option<PathBuf>,
+    /// Largest upload accepted, in bytes.
+    pub max_upload_bytes: u64,
+    /// Largest JSON request body, in bytes.
+    pub max_json_bytes: usize,
+    /// Time limit of a request that is not a stream (uploads, batches and events are).
+    pub request_timeout_s: u64,
+    /// How long a job runner holds a job without reporting before another may take it.
+    pub job_lease_s: u64,
+    /// Jobs run at once by this server (each ingest uses every core already).
+    pub job_runners: usize,
+    /// Times a job is started before it is failed (a server stopped during each).
+    pub max_job_attempts: i64,
+    /// Batches one stream assembles ahead of the client (bounds its memory).
+    pub batches_in_flight: usize,
+    /// Batch streams served at once; more wait for a slot.
+    pub max_streams: usize,
+    /// Samplers (fitted normalisers and plans) kept for specs asked again.
+    pub sampler_cache: usize,
+    /// On shutdown, how long running jobs may take to finish before they are parked.
+    pub shutdown_grace_s: u64,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            database: None,
+            dir: None,
+            max_upload_bytes: 64 << 30,
+            max_json_bytes: 1 << 20,
+            request_timeout_s: 60,
+            job_lease_s: 30,
+            job_runners: 1,
+            max_job_attempts: 3,
+            batches_in_flight: 2,
+            max_streams: 64,
+            sampler_cache: 8,
+            shutdown_grace_s: 30,
+        }
+    }
+}
+
+impl ServiceConfig {
+    /// The service directory for a store at `store_path`.
+    pub fn dir_for(&self, store_path: &std::path::Path) -> PathBuf {
+        self.dir.clone().unwrap_or_else(|| {
+            let mut name = store_path
+                .file_name()
+                .map(|n| n.to_os_string())
+                .unwrap_or_else(|| "touchline-store".into());
+            name.push(".service");
+            store_path.with_file_name(name)
+        })
+    }
+
+    /// The database URL for a store at `store_path`.
+    pub fn database_for(&self, store_path: &std::path::Path) -> String {
+        self.database
+            .clone()
+            .unwrap_or_else(|| format!("sqlite://{}", self.dir_for(store_path).join("touchline.db").display()))
+    }
+}
+
+type SamplerKey = (u64, String);
+
+/// The shared state of one server.
+#[derive(Debug, Clone)]
+pub struct Service(pub(crate) Arc<Inner>);
+
+#[derive(Debug)]
+pub(crate) struct Inner {
+    pub(crate) store: Store,
+    pub(crate) db: Db,
+    pub(crate) config: ServiceConfig,
+    pub(crate) ingest: IngestConfig,
+    pub(crate) dir: PathBuf,
+    pub(crate) metrics: Metrics,
+    /// This process's name as a job owner.
+    pub(crate) owner: String,
+    /// Wakes the job runners when a job is queued here.
+    pub(crate) jobs_queued: Notify,
+    samplers: Mutex<Vec<(SamplerKey, Arc<OnceCell<Arc<PairSampler>>>)>>,
+    pub(crate) streams: Arc<tokio::sync::Semaphore>,
+    /// Per upload, a lock so that two requests never append to one file at once, and the
+    /// hash state of the bytes so far (recomputed from the file after a restart).
+    pub(crate) upload_locks: Mutex<HashMap<String, Arc<Mutex<Option<crate::uploads::Partial>>>>>,
+}
+
+impl Service {
+    /// A service over `store`, with its files in `dir` and its state in the database at
+    /// `database_url` (migrated on connect).
+    pub async fn open(
+        store: Store,
+        dir: PathBuf,
+        database_url: &str,
+        config: ServiceConfig,
+        ingest: IngestConfig,
+    ) -> Result<Self> {
+        std::fs::create_dir_all(&dir).map_err(ApiError::io(&dir))?;
+        let db = Db::connect(database_url).await?;
+        Self::new(store, db, dir, config, ingest)
+    }
+
+    /// A service over `store` with its state in `db`, its files in `dir`.
+    pub fn new(store: Store, db: Db, dir: PathBuf, config: ServiceConfig, ingest: IngestConfig) -> Result<Self> {
+        for sub in ["uploads", "jobs"] {
+            let path = dir.join(sub);
+            std::fs::create_dir_all(&path).map_err(ApiError::io(path))?;
+        }
+        Ok(Service(Arc::new(Inner {
+            streams: Arc::new(tokio::sync::Semaphore::new(config.max_streams.max(1))),
+            store,
+            db,
+            ingest,
+            dir,
+            metrics: Metrics::new(),
+            owner: format!("{}-{}", std::process::id(), uuid::Uuid::new_v4()),
+            jobs_queued: Notify::new(),
+            samplers: Mutex::new(Vec::new()),
+            upload_locks: Mutex::new(HashMap::new()),
+            config,
+        })))
+    }
+
+    /// The store served.
+    pub fn store(&self) -> &Store {
+        &self.0.store
+    }
+
+    /// The database.
+    pub fn db(&self) -> &Db {
+        &self.0.db
+    }
+
+    /// The sampler of `spec` over `version`, fitted once and kept for the next stream that
+    /// asks for the same spec (the normaliser fit reads every chunk).
+    pub(crate) async fn sampler(&self, version: u64, spec: PairSpec) -> Result<Arc<PairSampler>> {
+        let key = (
+            version,
+            serde_json::to_string(&spec).map_err(|e| ApiError::BadRequest(format!("pair spec: {e}")))?,
+        );
+        let cell = {
+            let mut cache = self.0.samplers.lock().await;
+            match cache.iter().position(|(k, _)| *k == key) {
+                Some(i) => {
+                    // Most recently used last.
+                    let entry = cache.remove(i);
+                    let cell = Arc::clone(&entry.1);
+                    cache.push(entry);
+                    cell
+                }
+                None => {
+                    let cell = Arc::new(OnceCell::new());
+                    cache.push((key, Arc::clone(&cell)));
+                    let keep = self.0.config.sampler_cache.max(1);
+                    if cache.len() > keep {
+                        let excess = cache.len() - keep;
+                        cache.drain(..excess);
+                    }
+                    cell
+                }
+            }
+        };
+        let store = self.0.store.clone();
+        let sampler = cell
+            .get_or_try_init(|| async move {
+                let snapshot = store.snapshot(Some(version)).await?;
+                Ok::<_, ApiError>(Arc::new(PairSampler::new(snapshot, spec).await?))
+            })
+            .await?;
+        Ok(Arc::clone(sampler))
+    }
+}
+
+fn bearer(parts: &Parts) -> Result<&str> {
+    let header = parts
+        .headers
+        .get(axum::http::header::AUTHORIZATION)
+        .ok_or_else(|| ApiError::Unauthorized("no bearer token: send `Authorization: Bearer <token>`".into()))?;
+    let value = header
+        .to_str()
+        .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
+    value
+        .strip_prefix("Bearer ")
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .ok_or_else(|| ApiError::Unauthorized("the Authorization header is not `Bearer <token>`".into()))
+}
+
+async fn caller_with(parts: &Parts, service: &Service, needed: Role) -> Result<Caller> {
+    let token = bearer(parts)?;
+    let caller = service
+        .0
+        .db
+        .caller(token)
+        .await?
+        .ok_or_else(|| ApiError::Unauthorized("unknown or revoked token".into()))?;
+    if caller.role < needed {
+        return Err(ApiError::Forbidden(format!(
+            "token {:?} has role {}; this needs {needed}",
+            caller.name, caller.role
+        )));
+    }
+    Ok(caller)
+}
+
+macro_rules! role_extractor {
+    ($name:ident, $role:expr, $doc:literal) => {
+        #[doc = $doc]
+        #[derive(Debug, Clone)]
+        pub(crate) struct $name(pub(crate) Caller);
+
+        impl FromRequestParts<Service> for $name {
+            type Rejection = ApiError;
+            async fn from_request_parts(parts: &mut Parts, service: &Service) -> Result<Self> {
+                Ok($name(caller_with(parts, service, $role).await?))
+            }
+        }
+    };
+}
+
+role_extractor!(Reader, Role::Reader, "A caller whose token may read.");
+role_extractor!(Uploader, Role::Uploader, "A caller whose token may upload.");
+role_extractor!(Admin, Role::Admin, "A caller whose token is an admin's.");

@@ -1,0 +1,531 @@
+//! Uploads: the body streams to a file in the service directory while its sha256 is
+//! computed, never held whole; `POST /v1/uploads` takes a whole recording in one request,
+//! `POST /v1/uploads/resumable` + `PATCH /v1/uploads/{id}` (tus-style `Upload-Offset`)
+//! take it in pieces that continue from the last byte the server has. Once every byte is in,
+//! the upload is inspected (container, archive safety, system) and becomes a job, or the
+//! job of the same bytes uploaded before.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr as _;
+use std::sync::Arc;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{Path as UrlPath, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use futures::StreamExt as _;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest as _, Sha256};
+use tokio::io::AsyncWriteExt as _;
+use tokio::sync::Mutex;
+use touchline_store::CollectionSystem;
+use utoipa::{IntoParams, ToSchema};
+
+use crate::archive::{self, Container};
+use crate::db::{JobRow, UploadRow, UploadState};
+use crate::error::{ApiError, ErrorBody, Result};
+use crate::state::{Reader, Service, Uploader};
+
+/// The bytes of an unfinished upload hashed so far.
+#[derive(Debug, Clone)]
+pub(crate) struct Partial {
+    hasher: Sha256,
+    offset: u64,
+}
+
+/// Where a recording is from.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub(crate) struct UploadQuery {
+    /// The recording's file name (kept as the episodes' source name).
+    filename: Option<String>,
+    /// `tacumi`, `slam-umi` or `vr-teleop`; detected from the bytes when absent, refused when it disagrees.
+    system: Option<String>,
+}
+
+/// A resumable upload's announcement.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub(crate) struct ResumableQuery {
+    /// The recording's file name.
+    filename: Option<String>,
+    /// `tacumi`, `slam-umi` or `vr-teleop` (detected when absent).
+    system: Option<String>,
+    /// The total size in bytes.
+    size: u64,
+}
+
+/// An upload that has all its bytes, and the job that ingests them.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct UploadAccepted {
+    /// The upload.
+    pub upload: UploadRow,
+    /// Its ingest job (the first upload's where the same bytes came before).
+    pub job: JobRow,
+    /// Whether the same bytes were uploaded before (nothing new is ingested).
+    pub duplicate: bool,
+}
+
+fn parse_system(system: Option<&str>) -> Result<Option<CollectionSystem>> {
+    system
+        .map(|s| {
+            serde_json::from_value::<CollectionSystem>(serde_json::Value::String(s.to_owned()))
+                .map_err(|_| ApiError::BadRequest(format!("system={s:?}: expected tacumi, slam-umi or vr-teleop")))
+        })
+        .transpose()
+}
+
+/// A file name that is safe to create: its last component, in a small alphabet.
+fn safe_filename(name: Option<&str>) -> String {
+    let last = name
+        .unwrap_or("")
+        .rsplit(['/', '\\'])
+        .next()
+        .unwrap_or("")
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_') {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect::<String>();
+    let trimmed = last.trim_start_matches('.');
+    if trimmed.is_empty() {
+        "upload".to_owned()
+    } else {
+        trimmed.chars().take(200).collect()
+    }
+}
+
+impl Service {
+    fn upload_path(&self, id: &str, filename: &str) -> PathBuf {
+        self.0.dir.join("uploads").join(id).join(filename)
+    }
+
+    async fn upload_lock(&self, id: &str) -> Arc<Mutex<Option<Partial>>> {
+        let mut locks = self.0.upload_locks.lock().await;
+        Arc::clone(locks.entry(id.to_owned()).or_default())
+    }
+
+    async fn forget_upload(&self, id: &str) {
+        self.0.upload_locks.lock().await.remove(id);
+    }
+
+    async fn new_upload(
+        &self,
+        caller: &str,
+        filename: Option<&str>,
+        system: Option<&str>,
+        size: Option<u64>,
+    ) -> Result<UploadRow> {
+        parse_system(system)?;
+        let max = self.0.config.max_upload_bytes;
+        if let Some(size) = size
+            && size > max
+        {
+            return Err(ApiError::TooLarge(format!(
+                "the upload has {size} bytes, past service.max_upload_bytes = {max}"
+            )));
+        }
+        let filename = safe_filename(filename);
+        let id = uuid::Uuid::new_v4().to_string();
+        let path = self.upload_path(&id, &filename);
+        if let Some(parent) = path.parent() {
+            tokio::fs::create_dir_all(parent).await.map_err(ApiError::io(parent))?;
+        }
+        tokio::fs::File::create(&path).await.map_err(ApiError::io(&path))?;
+        let size = size.map(|s| i64::try_from(s).unwrap_or(i64::MAX));
+        self.0
+            .db
+            .create_upload(&id, &filename, system, size, &path.to_string_lossy(), caller)
+            .await
+    }
+
+    /// Appends `body` to the upload at `offset` (which must be the bytes the server has);
+    /// returns the bytes it has now. A body cut short keeps what arrived.
+    async fn append(&self, upload: &UploadRow, offset: u64, body: Body) -> Result<(u64, Option<Partial>)> {
+        if upload.state != UploadState::Receiving {
+            return Err(ApiError::Conflict(format!(
+                "upload {} is {:?}, not receiving bytes",
+                upload.id, upload.state
+            )));
+        }
+        let lock = self.upload_lock(&upload.id).await;
+        let mut partial = lock.lock().await;
+        let path = PathBuf::from(&upload.path);
+        let have = tokio::fs::metadata(&path).await.map_err(ApiError::io(&path))?.len();
+        if offset != have {
+            return Err(ApiError::Conflict(format!(
+                "upload {}: the server has {have} bytes; send Upload-Offset: {have}",
+                upload.id
+            )));
+        }
+        let mut state = match partial.take() {
+            Some(p) if p.offset == have => p,
+            // After a restart: hash what is on disk again, at disk speed.
+            _ => rehash(&path).await?,
+        };
+        let max = self.0.config.max_upload_bytes;
+        let declared = upload.declared_size.and_then(|s| u64::try_from(s).ok());
+        let mut file = tokio::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .await
+            .map_err(ApiError::io(&path))?;
+        let mut stream = body.into_data_stream();
+        let mut outcome = Ok(());
+        while let Some(chunk) = stream.next().await {
+            let chunk = match chunk {
+                Ok(chunk) => chunk,
+                Err(e) => {
+                    outcome = Err(ApiError::BadRequest(format!("the upload's body was cut short: {e}")));
+                    break;
+                }
+            };
+            let after = state.offset + chunk.len() as u64;
+            if after > max || declared.is_some_and(|d| after > d) {
+                let limit = declared.map_or(format!("service.max_upload_bytes = {max}"), |d| {
+                    format!("the announced size {d}")
+                });
+                outcome = Err(ApiError::TooLarge(format!("the upload passes {limit} bytes")));
+                break;
+            }
+            if let Err(e) = file.write_all(&chunk).await {
+                outcome = Err(ApiError::io(&path)(e));
+                break;
+            }
+            state.hasher.update(&chunk);
+            state.offset = after;
+            self.0.metrics.upload_bytes.inc_by(chunk.len() as u64);
+        }
+        file.flush().await.map_err(ApiError::io(&path))?;
+        let received = i64::try_from(state.offset).unwrap_or(i64::MAX);
+        self.0.db.set_received(&upload.id, received).await?;
+        match outcome {
+            Ok(()) => {
+                let offset = state.offset;
+                Ok((offset, Some(state)))
+            }
+            Err(e @ ApiError::TooLarge(_)) => {
+                drop(partial);
+                self.refuse(upload, &e).await?;
+                Err(e)
+            }
+            Err(e) => {
+                *partial = Some(state);
+                Err(e)
+            }
+        }
+    }
+
+    async fn refuse(&self, upload: &UploadRow, why: &ApiError) -> Result<()> {
+        self.0.db.refuse_upload(&upload.id).await?;
+        remove_upload_files(Path::new(&upload.path)).await;
+        self.forget_upload(&upload.id).await;
+        self.0
+            .db
+            .audit(
+                &upload.created_by,
+                "upload",
+                &upload.id,
+                &touchline_store::error_line(why),
+            )
+            .await
+    }
+
+    /// Every byte is in: inspect, then queue a job (or find the first job of these bytes).
+    async fn finish(&self, upload: &UploadRow, partial: Partial) -> Result<UploadAccepted> {
+        let sha256 = hex::encode(partial.hasher.finalize());
+        let path = PathBuf::from(&upload.path);
+        let claimed = parse_system(upload.system.as_deref())?;
+        let limits = self.0.ingest.limits.clone();
+        let inspected = {
+            let path = path.clone();
+            tokio::task::spawn_blocking(move || -> Result<archive::Inspected> {
+                let mut head = [0u8; 512];
+                let n = read_head(&path, &mut head)?;
+                let container = archive::sniff(head.get(..n).unwrap_or(&[])).ok_or_else(|| {
+                    ApiError::Unsupported(
+                        "the upload is not an MCAP file, a zip or a tar archive (by its first bytes); nothing was stored"
+                            .into(),
+                    )
+                })?;
+                archive::inspect(&path, container, claimed, &limits)
+            })
+            .await
+            .map_err(|e| ApiError::BadRequest(format!("inspecting the upload failed: {e}")))?
+        };
+        let inspected = match inspected {
+            Ok(i) => i,
+            Err(e) => {
+                self.refuse(upload, &e).await?;
+                return Err(e);
+            }
+        };
+        // Ingest names sources by their file name: give MCAP files and zarr zips theirs.
+        let path = name_for_ingest(&path, &inspected).await?;
+        if path.to_string_lossy() != upload.path {
+            self.0.db.set_path(&upload.id, &path.to_string_lossy()).await?;
+        }
+        let kind = format!("{}:{}", inspected.container.as_str(), inspected.system.as_str());
+        let (job, duplicate) = self.0.db.complete_upload(&upload.id, &sha256, &kind).await?;
+        self.forget_upload(&upload.id).await;
+        if duplicate {
+            remove_upload_files(&path).await;
+        } else {
+            self.0.jobs_queued.notify_waiters();
+        }
+        let result = if duplicate {
+            format!("ok: duplicate of job {}", job.id)
+        } else {
+            format!("ok: job {}", job.id)
+        };
+        self.0
+            .db
+            .audit(&upload.created_by, "upload", &upload.id, &result)
+            .await?;
+        let upload = self
+            .0
+            .db
+            .upload(&upload.id)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("upload {}", upload.id)))?;
+        Ok(UploadAccepted { upload, job, duplicate })
+    }
+}
+
+fn read_head(path: &Path, head: &mut [u8]) -> Result<usize> {
+    use std::io::Read as _;
+    let mut file = std::fs::File::open(path).map_err(ApiError::io(path))?;
+    let mut n = 0;
+    while n < head.len() {
+        let got = file
+            .read(head.get_mut(n..).unwrap_or(&mut []))
+            .map_err(ApiError::io(path))?;
+        if got == 0 {
+            break;
+        }
+        n += got;
+    }
+    Ok(n)
+}
+
+async fn name_for_ingest(path: &Path, inspected: &archive::Inspected) -> Result<PathBuf> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let wanted = match (inspected.container, inspected.layout) {
+        (Container::Mcap, _) if !name.ends_with(".mcap") => format!("{name}.mcap"),
+        (Container::Zip, archive::Layout::AsIs) if !name.ends_with(".zip") => format!("{name}.zarr.zip"),
+        _ => return Ok(path.to_owned()),
+    };
+    let target = path.with_file_name(wanted);
+    tokio::fs::rename(path, &target).await.map_err(ApiError::io(&target))?;
+    Ok(target)
+}
+
+async fn rehash(path: &Path) -> Result<Partial> {
+    let path = path.to_owned();
+    tokio::task::spawn_blocking(move || {
+        let mut file = std::fs::File::open(&path).map_err(ApiError::io(&path))?;
+        let mut hasher = Sha256::new();
+        let offset = std::io::copy(&mut file, &mut hasher).map_err(ApiError::io(&path))?;
+        Ok(Partial { hasher, offset })
+    })
+    .await
+    .map_err(|e| ApiError::BadRequest(format!("hashing the upload failed: {e}")))?
+}
+
+/// Removes an upload's file and its folder.
+pub(crate) async fn remove_upload_files(path: &Path) {
+    let _ = tokio::fs::remove_file(path).await;
+    if let Some(parent) = path.parent() {
+        let _ = tokio::fs::remove_dir(parent).await;
+    }
+}
+
+fn content_length(headers: &HeaderMap) -> Option<u64> {
+    headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| u64::from_str(v).ok())
+}
+
+fn accepted(accepted: UploadAccepted) -> Response {
+    let status = if accepted.duplicate {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    (status, Json(accepted)).into_response()
+}
+
+/// Uploads a whole recording (an MCAP file, or a zip or tar of a LeRobot dataset, a UMI
+/// replay buffer or a SLAM-UMI folder) in one request; answers with its ingest job.
+#[utoipa::path(post, path = "/v1/uploads", tag = "uploads", params(UploadQuery),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The recording's bytes"),
+    responses(
+        (status = 202, description = "Queued for ingest", body = UploadAccepted),
+        (status = 200, description = "The same bytes were uploaded before: their job", body = UploadAccepted),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn upload(
+    State(service): State<Service>,
+    Uploader(caller): Uploader,
+    Query(query): Query<UploadQuery>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response> {
+    let upload = service
+        .new_upload(
+            &caller.name,
+            query.filename.as_deref(),
+            query.system.as_deref(),
+            content_length(&headers),
+        )
+        .await?;
+    let (_, partial) = service.append(&upload, 0, body).await?;
+    let partial = partial.ok_or_else(|| ApiError::BadRequest("the upload's body was cut short".into()))?;
+    let upload = service
+        .0
+        .db
+        .upload(&upload.id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("upload {}", upload.id)))?;
+    Ok(accepted(service.finish(&upload, partial).await?))
+}
+
+/// Announces a recording of `size` bytes to be sent in pieces with `PATCH /v1/uploads/{id}`.
+#[utoipa::path(post, path = "/v1/uploads/resumable", tag = "uploads", params(ResumableQuery),
+    responses(
+        (status = 201, description = "Send the bytes with PATCH from Upload-Offset 0", body = UploadRow),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 413, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn create_resumable(
+    State(service): State<Service>,
+    Uploader(caller): Uploader,
+    Query(query): Query<ResumableQuery>,
+) -> Result<Response> {
+    let upload = service
+        .new_upload(
+            &caller.name,
+            query.filename.as_deref(),
+            query.system.as_deref(),
+            Some(query.size),
+        )
+        .await?;
+    service
+        .0
+        .db
+        .audit(&caller.name, "upload.create", &upload.id, "ok")
+        .await?;
+    let mut response = (StatusCode::CREATED, Json(&upload)).into_response();
+    insert_offset(&mut response, 0, upload.declared_size);
+    if let Ok(location) = HeaderValue::from_str(&format!("/v1/uploads/{}", upload.id)) {
+        response.headers_mut().insert(axum::http::header::LOCATION, location);
+    }
+    Ok(response)
+}
+
+fn insert_offset(response: &mut Response, offset: u64, length: Option<i64>) {
+    response
+        .headers_mut()
+        .insert("upload-offset", HeaderValue::from(offset));
+    if let Some(length) = length {
+        response
+            .headers_mut()
+            .insert("upload-length", HeaderValue::from(length));
+    }
+}
+
+fn upload_offset(headers: &HeaderMap) -> Result<u64> {
+    headers
+        .get("upload-offset")
+        .ok_or_else(|| ApiError::BadRequest("PATCH needs an Upload-Offset header (the bytes the server has)".into()))?
+        .to_str()
+        .ok()
+        .and_then(|v| u64::from_str(v.trim()).ok())
+        .ok_or_else(|| ApiError::BadRequest("Upload-Offset: expected a number of bytes".into()))
+}
+
+async fn upload_row(service: &Service, id: &str) -> Result<UploadRow> {
+    if uuid::Uuid::parse_str(id).is_err() {
+        return Err(ApiError::NotFound(format!("upload {id:?}")));
+    }
+    service
+        .0
+        .db
+        .upload(id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("upload {id}")))
+}
+
+/// Appends bytes to a resumable upload from `Upload-Offset`; the last piece answers with the
+/// ingest job.
+#[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads",
+    params(("id" = String, Path, description = "The upload's id"),
+           ("Upload-Offset" = u64, Header, description = "Bytes the server has (from HEAD)")),
+    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"),
+    responses(
+        (status = 202, description = "Every byte is in: queued for ingest", body = UploadAccepted),
+        (status = 200, description = "Every byte is in; the same bytes came before", body = UploadAccepted),
+        (status = 204, description = "Appended; more bytes to come (Upload-Offset says how many the server has)"),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, description = "Upload-Offset is not what the server has", body = ErrorBody),
+        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn patch_upload(
+    State(service): State<Service>,
+    Uploader(_caller): Uploader,
+    UrlPath(id): UrlPath<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response> {
+    let offset = upload_offset(&headers)?;
+    let upload = upload_row(&service, &id).await?;
+    let (have, partial) = service.append(&upload, offset, body).await?;
+    let declared = upload.declared_size.and_then(|s| u64::try_from(s).ok());
+    if declared == Some(have)
+        && let Some(partial) = partial
+    {
+        let upload = upload_row(&service, &id).await?;
+        let mut response = accepted(service.finish(&upload, partial).await?);
+        insert_offset(&mut response, have, upload.declared_size);
+        return Ok(response);
+    }
+    if let Some(partial) = partial {
+        *service.upload_lock(&id).await.lock().await = Some(partial);
+    }
+    let mut response = StatusCode::NO_CONTENT.into_response();
+    insert_offset(&mut response, have, upload.declared_size);
+    Ok(response)
+}
+
+/// An upload: its state, the bytes the server has (also as `Upload-Offset`), its job.
+#[utoipa::path(get, path = "/v1/uploads/{id}", tag = "uploads",
+    params(("id" = String, Path, description = "The upload's id")),
+    responses((status = 200, body = UploadRow), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn get_upload(
+    State(service): State<Service>,
+    Reader(_caller): Reader,
+    UrlPath(id): UrlPath<String>,
+) -> Result<Response> {
+    let upload = upload_row(&service, &id).await?;
+    let have = tokio::fs::metadata(&upload.path).await.map_or(0, |m| m.len());
+    let have = if upload.state == UploadState::Receiving {
+        have
+    } else {
+        upload.received.max(0) as u64
+    };
+    let length = upload.declared_size;
+    let mut response = Json(upload).into_response();
+    insert_offset(&mut response, have, length);
+    Ok(response)
+}
