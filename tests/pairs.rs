@@ -8,6 +8,8 @@
     clippy::field_reassign_with_default
 )] // tests may fail loudly
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -689,52 +691,9 @@ fn joint_space_actions_come_with_the_joints() {
     });
 }
 
-/// An interpreter with pyarrow: `TOUCHLINE_PYTHON`, else the first of `python3`, `python` and
-/// every pyenv version that imports pyarrow and numpy. Without one the test says on the
-/// terminal that it was skipped and how to enable it (a direct write to stderr, which the
-/// harness does not capture), except under CI (`CI` set), where .ci/run installs pyarrow.
-fn python_with_pyarrow() -> Option<String> {
-    let mut candidates: Vec<String> = std::env::var("TOUCHLINE_PYTHON").into_iter().collect();
-    candidates.extend(["python3".to_owned(), "python".to_owned()]);
-    let pyenv_root = std::env::var("PYENV_ROOT")
-        .map(std::path::PathBuf::from)
-        .or_else(|_| std::env::var("HOME").map(|h| Path::new(&h).join(".pyenv")));
-    if let Ok(versions) = pyenv_root.map(|r| r.join("versions")) {
-        let mut found: Vec<String> = std::fs::read_dir(versions)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .map(|e| e.path().join("bin/python3").display().to_string())
-            .collect();
-        found.sort();
-        candidates.extend(found.into_iter().rev());
-    }
-    for python in &candidates {
-        let ok = std::process::Command::new(python)
-            .args(["-c", "import pyarrow, numpy"])
-            .output()
-            .is_ok_and(|o| o.status.success());
-        if ok {
-            return Some(python.clone());
-        }
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "no interpreter imports pyarrow and numpy (tried {candidates:?}; CI installs them: see .ci/run)"
-    );
-    use std::io::Write;
-    let _ = writeln!(
-        std::io::stderr(),
-        "NOTICE: pyarrow_reads_the_wire_format SKIPPED: no Python with pyarrow and numpy (tried {}); \
-         enable it with `pip install pyarrow numpy` or TOUCHLINE_PYTHON=/path/to/python",
-        candidates.join(", ")
-    );
-    None
-}
-
 #[test]
 fn pyarrow_reads_the_wire_format() {
-    let Some(python) = python_with_pyarrow() else {
+    let Some(python) = support::python_with("pyarrow, numpy", "pyarrow_reads_the_wire_format") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -919,7 +878,7 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
 /// docs say, so other readers can check it.
 #[test]
 fn pyarrow_recomputes_the_row_checksums_from_the_documented_encoding() {
-    let Some(python) = python_with_pyarrow() else {
+    let Some(python) = support::python_with("pyarrow, numpy", "pyarrow_recomputes_the_row_checksums_from_the_documented_encoding") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
