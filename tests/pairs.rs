@@ -878,7 +878,10 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
 /// docs say, so other readers can check it.
 #[test]
 fn pyarrow_recomputes_the_row_checksums_from_the_documented_encoding() {
-    let Some(python) = support::python_with("pyarrow, numpy", "pyarrow_recomputes_the_row_checksums_from_the_documented_encoding") else {
+    let Some(python) = support::python_with(
+        "pyarrow, numpy",
+        "pyarrow_recomputes_the_row_checksums_from_the_documented_encoding",
+    ) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

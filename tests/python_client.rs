@@ -29,7 +29,14 @@ async fn the_python_client_uploads_and_streams_batches() {
     let dir = tempfile::tempdir().unwrap();
     let store = new_store(&dir.path().join("store")).await;
     let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(&store, &dir.path().join("service"), &database, ServiceConfig::default(), None).await;
+    let server = Server::start(
+        &store,
+        &dir.path().join("service"),
+        &database,
+        ServiceConfig::default(),
+        None,
+    )
+    .await;
     let spec = PairSpec {
         batch_size: 8,
         image_side: Some(32),
@@ -49,7 +56,9 @@ async fn the_python_client_uploads_and_streams_batches() {
         .arg(&out)
         .env("PYTHONPATH", root.join("clients/python"));
     // The server answers on this runtime while the script runs on a blocking thread.
-    let output = tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap();
+    let output = tokio::task::spawn_blocking(move || command.output().unwrap())
+        .await
+        .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
         output.status.success(),
@@ -62,9 +71,14 @@ async fn the_python_client_uploads_and_streams_batches() {
         let _ = write!(std::io::stderr(), "{stdout}");
     }
     let mut direct = Vec::new();
-    draw_pairs(store.snapshot(None).await.unwrap(), spec, &DrawOptions::default(), Some(&mut direct))
-        .await
-        .unwrap();
+    draw_pairs(
+        store.snapshot(None).await.unwrap(),
+        spec,
+        &DrawOptions::default(),
+        Some(&mut direct),
+    )
+    .await
+    .unwrap();
     let received = decode(&std::fs::read(&out).unwrap());
     let expected = decode(&direct);
     assert_eq!(received.len(), expected.len());

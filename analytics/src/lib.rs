@@ -39,7 +39,7 @@ pub type Result<T, E = AnalyticsError> = std::result::Result<T, E>;
 type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
 
 /// How groups are formed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum GroupBy {
     /// One row per collection system.

@@ -1,7 +1,8 @@
 //! Admin routes: tokens and the audit log.
 
-use axum::Json;
-use axum::extract::{Path as UrlPath, Query, State};
+use axum::extract::State;
+
+use crate::extract::{Json, Path as UrlPath, Query};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
@@ -15,7 +16,8 @@ use crate::state::{Admin, Service};
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub(crate) struct NewTokenBody {
-    /// Its unique name.
+    /// Its unique name: 1 to 128 printable ASCII characters, no spaces.
+    #[schema(min_length = 1, max_length = 128, pattern = "^[!-~]+$")]
     name: String,
     /// What it may do.
     role: Role,
@@ -31,10 +33,13 @@ pub(crate) struct NewTokenJson {
 
 /// Every token (never the tokens themselves).
 #[utoipa::path(get, path = "/v1/tokens", tag = "admin",
-    responses((status = 200, body = Vec<TokenInfo>), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = Vec<TokenInfo>), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
-pub(crate) async fn list_tokens(State(service): State<Service>, Admin(_caller): Admin) -> Result<Json<Vec<TokenInfo>>> {
-    Ok(Json(service.0.db.tokens().await?))
+pub(crate) async fn list_tokens(
+    State(service): State<Service>,
+    Admin(_caller): Admin,
+) -> Result<axum::Json<Vec<TokenInfo>>> {
+    Ok(axum::Json(service.0.db.tokens().await?))
 }
 
 /// Makes a token.
@@ -65,7 +70,7 @@ pub(crate) async fn create_token(
     let made = made?;
     Ok((
         StatusCode::CREATED,
-        Json(NewTokenJson {
+        axum::Json(NewTokenJson {
             name: made.name,
             role: made.role,
             token: made.token,
@@ -77,14 +82,20 @@ pub(crate) async fn create_token(
 /// Revokes a token.
 #[utoipa::path(delete, path = "/v1/tokens/{name}", tag = "admin",
     params(("name" = String, Path, description = "The token's name")),
-    responses((status = 204, description = "Revoked"), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 204, description = "Revoked"), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, description = "The token making the request", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn revoke_token(
     State(service): State<Service>,
     Admin(caller): Admin,
     UrlPath(name): UrlPath<String>,
 ) -> Result<StatusCode> {
+    if name == caller.name {
+        // An admin revoking the token in hand would lock themselves out mid-request.
+        return Err(ApiError::Conflict(format!(
+            "token {name:?} is the one making this request; revoke it with another admin token or `touchline token revoke`"
+        )));
+    }
     let revoked = service.0.db.revoke_token(&name).await?;
     let result = if revoked { "ok" } else { "no such live token" };
     service.0.db.audit(&caller.name, "token.revoke", &name, result).await?;
@@ -99,7 +110,8 @@ pub(crate) async fn revoke_token(
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub(crate) struct AuditQuery {
-    /// At most this many entries, newest first (default 100, at most 10000).
+    /// At most this many entries, newest first (default 100).
+    #[param(minimum = 1, maximum = 10000)]
     limit: Option<u32>,
 }
 
@@ -112,7 +124,7 @@ pub(crate) async fn audit(
     State(service): State<Service>,
     Admin(_caller): Admin,
     Query(q): Query<AuditQuery>,
-) -> Result<Json<Vec<AuditEntry>>> {
-    let limit = i64::from(q.limit.unwrap_or(100).clamp(1, 10_000));
-    Ok(Json(service.0.db.audit_log(limit).await?))
+) -> Result<axum::Json<Vec<AuditEntry>>> {
+    let limit = crate::extract::limit(q.limit, 100, 10_000)? as i64;
+    Ok(axum::Json(service.0.db.audit_log(limit).await?))
 }

@@ -26,7 +26,6 @@ pub const ARROW_STREAM: &str = "application/vnd.apache.arrow.stream";
 
 /// Where in which epoch a stream of batches starts, beside the pair spec.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct Cursor {
     /// The store version to draw from (default: the latest when the request arrives; give
     /// it for byte-identical answers across time).
@@ -123,16 +122,13 @@ impl BatchRequest {
     }
 }
 
-/// The request body as the OpenAPI document shows it.
-#[derive(Debug, ToSchema)]
-#[allow(dead_code)] // only its schema is used
+/// The request body as the OpenAPI document shows it: the pair spec's fields and the
+/// cursor's side by side in one object.
+#[derive(Debug, Serialize, ToSchema)]
 pub(crate) struct BatchBody {
-    /// The pair spec's fields (docs/FORMAT.md "Pair batches"): seed, chunk, episodes,
-    /// streams, force_fields, joints, image_side, batch_size, group_size, min_dt, max_dt,
-    /// noise, action_space, normalizer, drop_last, skip_lost.
-    #[schema(value_type = Object)]
-    spec: (),
-    #[schema(inline)]
+    #[serde(flatten)]
+    spec: PairSpec,
+    #[serde(flatten)]
     cursor: Cursor,
 }
 

@@ -372,9 +372,9 @@ impl Db {
 
     /// Makes a token named `name` with `role`; the name must be new.
     pub async fn create_token(&self, name: &str, role: Role) -> Result<NewToken> {
-        if name.is_empty() || name.len() > 128 || name.chars().any(|c| c.is_control() || c.is_whitespace()) {
+        if name.is_empty() || name.len() > 128 || !name.bytes().all(|b| b.is_ascii_graphic()) {
             return Err(ApiError::BadRequest(format!(
-                "token name {name:?}: expected 1 to 128 characters without spaces"
+                "token name {name:?}: expected 1 to 128 printable ASCII characters without spaces"
             )));
         }
         let mut bytes = [0u8; 32];

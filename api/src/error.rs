@@ -165,7 +165,9 @@ fn store_status(e: &StoreError) -> StatusCode {
     match e {
         StoreError::VersionNotFound { .. }
         | StoreError::EpisodeNotFound { .. }
-        | StoreError::FrameOutOfRange { .. } => StatusCode::NOT_FOUND,
+        | StoreError::FrameOutOfRange { .. }
+        // An older version without the table (version 0 has none) holds no such episode.
+        | StoreError::UnknownTable { .. } => StatusCode::NOT_FOUND,
         StoreError::InvalidValue { .. } => StatusCode::BAD_REQUEST,
         StoreError::NotAStore { .. } => StatusCode::SERVICE_UNAVAILABLE,
         _ => StatusCode::INTERNAL_SERVER_ERROR,

@@ -9,7 +9,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::Json;
-use axum::extract::{Path as UrlPath, Query, State};
+use axum::extract::State;
+
+use crate::extract::{Path as UrlPath, Query};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use serde::Deserialize;
 use tokio::sync::watch;
@@ -291,8 +293,10 @@ async fn report_progress(
 #[into_params(parameter_in = Query)]
 pub(crate) struct JobsQuery {
     /// Only jobs in this state.
+    #[param(inline)]
     state: Option<JobState>,
-    /// At most this many, newest first (default 100, at most 1000).
+    /// At most this many, newest first (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<u32>,
 }
 
@@ -305,7 +309,7 @@ pub(crate) async fn list_jobs(
     Reader(_caller): Reader,
     Query(query): Query<JobsQuery>,
 ) -> Result<Json<Vec<JobRow>>> {
-    let limit = i64::from(query.limit.unwrap_or(100).clamp(1, 1000));
+    let limit = crate::extract::limit(query.limit, 100, 1000)? as i64;
     Ok(Json(service.0.db.jobs(query.state, limit).await?))
 }
 
@@ -324,7 +328,7 @@ async fn job_row(service: &Service, id: &str) -> Result<JobRow> {
 /// A job: its state, step and progress, and on failure one sentence why.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = String, Path, description = "The job's id")),
-    responses((status = 200, body = JobRow), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = JobRow), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn get_job(
     State(service): State<Service>,
@@ -338,7 +342,7 @@ pub(crate) async fn get_job(
 /// changes, then one `done` when it is over.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(("id" = String, Path, description = "The job's id")),
-    responses((status = 200, description = "Server-sent events", content_type = "text/event-stream", body = String),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, description = "Server-sent events", content_type = "text/event-stream", body = String),
         (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn job_events(

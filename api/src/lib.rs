@@ -33,6 +33,7 @@ mod batches;
 mod client;
 mod db;
 mod error;
+mod extract;
 mod jobs;
 mod metrics;
 mod reads;

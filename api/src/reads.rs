@@ -6,7 +6,9 @@
 use arrow::ipc::writer::StreamWriter;
 use arrow::record_batch::RecordBatch;
 use axum::Json;
-use axum::extract::{Path as UrlPath, Query, State};
+use axum::extract::State;
+
+use crate::extract::{Path as UrlPath, Query};
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::{Html, IntoResponse, Response};
 use serde::{Deserialize, Serialize};
@@ -31,15 +33,17 @@ pub(crate) struct VersionQuery {
 pub(crate) struct EpisodesQuery {
     /// The store version (default: the latest).
     version: Option<u64>,
-    /// Only this collection system (`tacumi`, `slam-umi`, `vr-teleop`).
-    system: Option<String>,
+    /// Only this collection system.
+    #[param(inline)]
+    system: Option<touchline_store::CollectionSystem>,
     /// Only this task.
     task: Option<String>,
     /// Only valid (`true`) or invalid (`false`) episodes.
     valid: Option<bool>,
     /// Skip this many (default 0).
     offset: Option<u64>,
-    /// At most this many (default 100, at most 1000).
+    /// At most this many (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<u64>,
 }
 
@@ -132,7 +136,7 @@ fn episode_id(raw: &str) -> Result<EpisodeId> {
 
 /// The store's summary (`touchline store info` as JSON).
 #[utoipa::path(get, path = "/v1/info", tag = "reads", params(VersionQuery),
-    responses((status = 200, body = Object), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = Object), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn info(
     State(service): State<Service>,
@@ -153,14 +157,7 @@ pub(crate) async fn episodes(
     Query(q): Query<EpisodesQuery>,
 ) -> Result<Json<EpisodePage>> {
     let snapshot = snapshot(&service, q.version).await?;
-    let system = q
-        .system
-        .as_deref()
-        .map(|s| {
-            serde_json::from_value::<touchline_store::CollectionSystem>(serde_json::Value::String(s.to_owned()))
-                .map_err(|_| ApiError::BadRequest(format!("system={s:?}: expected tacumi, slam-umi or vr-teleop")))
-        })
-        .transpose()?;
+    let system = q.system;
     let matching: Vec<EpisodeRecord> = snapshot
         .episodes()
         .await?
@@ -170,7 +167,7 @@ pub(crate) async fn episodes(
         .filter(|e| q.valid.is_none_or(|v| e.valid == v))
         .collect();
     let offset = q.offset.unwrap_or(0);
-    let limit = q.limit.unwrap_or(100).clamp(1, 1000);
+    let limit = crate::extract::limit(q.limit, 100, 1000)?;
     let page = matching
         .iter()
         .skip(usize::try_from(offset).unwrap_or(usize::MAX))
@@ -189,7 +186,7 @@ pub(crate) async fn episodes(
 /// One episode, with its quality metrics.
 #[utoipa::path(get, path = "/v1/episodes/{id}", tag = "reads",
     params(("id" = String, Path, description = "The episode's id"), VersionQuery),
-    responses((status = 200, body = EpisodeDetail), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = EpisodeDetail), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn episode(
     State(service): State<Service>,
@@ -225,7 +222,18 @@ pub(crate) struct FramesQuery {
     end: Option<u32>,
     /// `json` (at most 1000 frames) or `arrow` (any range; also chosen by
     /// `Accept: application/vnd.apache.arrow.stream`).
-    format: Option<String>,
+    #[param(inline)]
+    format: Option<FramesFormat>,
+}
+
+/// How frames are sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub(crate) enum FramesFormat {
+    /// JSON, at most 1000 frames.
+    Json,
+    /// An Arrow IPC stream of the store's `frames` columns.
+    Arrow,
 }
 
 /// One frame as JSON.
@@ -270,12 +278,9 @@ pub struct FramePage {
 const JSON_FRAMES: u32 = 1000;
 
 fn wants_arrow(q: &FramesQuery, headers: &HeaderMap) -> Result<bool> {
-    match q.format.as_deref() {
-        Some("arrow") => Ok(true),
-        Some("json") => Ok(false),
-        Some(other) => Err(ApiError::BadRequest(format!(
-            "format={other:?}: expected json or arrow"
-        ))),
+    match q.format {
+        Some(FramesFormat::Arrow) => Ok(true),
+        Some(FramesFormat::Json) => Ok(false),
         None => Ok(headers
             .get(header::ACCEPT)
             .and_then(|v| v.to_str().ok())
@@ -291,8 +296,8 @@ fn tracking_name(t: TrackingState) -> String {
 /// columns) for any range.
 #[utoipa::path(get, path = "/v1/episodes/{id}/frames", tag = "reads",
     params(("id" = String, Path, description = "The episode's id"), FramesQuery),
-    responses((status = 200, body = FramePage, content_type = "application/json"),
-        (status = 200, description = "Arrow IPC stream", content_type = "application/vnd.apache.arrow.stream", body = Vec<u8>),
+    responses((status = 200, description = "JSON (format=json, the default) or an Arrow IPC stream (format=arrow)",
+            content((FramePage = "application/json"), (Vec<u8> = "application/vnd.apache.arrow.stream"))),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn frames(
@@ -392,7 +397,18 @@ pub(crate) struct MediaQuery {
     version: Option<u64>,
     /// `original` (the recorded encoded bytes, where the store keeps them) or `training`
     /// (the training-resolution copy as PNG; the default).
-    variant: Option<String>,
+    #[param(inline)]
+    variant: Option<MediaVariant>,
+}
+
+/// Which copy of an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub(crate) enum MediaVariant {
+    /// The recorded encoded bytes (JPEG, PNG), where the store keeps them.
+    Original,
+    /// The training-resolution copy, as PNG.
+    Training,
 }
 
 fn content_type(encoding: &str) -> &'static str {
@@ -416,15 +432,7 @@ pub(crate) async fn media(
     UrlPath((id, stream, frame)): UrlPath<(String, String, u32)>,
     Query(q): Query<MediaQuery>,
 ) -> Result<Response> {
-    let original = match q.variant.as_deref() {
-        None | Some("training") => false,
-        Some("original") => true,
-        Some(other) => {
-            return Err(ApiError::BadRequest(format!(
-                "variant={other:?}: expected original or training"
-            )));
-        }
-    };
+    let original = q.variant == Some(MediaVariant::Original);
     let snapshot = snapshot(&service, q.version).await?;
     let id = episode_id(&id)?;
     let stream_name = StreamName::new(stream.clone()).map_err(|_| ApiError::NotFound(format!("stream {stream:?}")))?;
@@ -478,7 +486,7 @@ pub(crate) struct QualityQuery {
     /// The store version (default: the latest).
     version: Option<u64>,
     /// `system`, `task` or `system_and_task` (default `system`).
-    #[param(value_type = Option<String>)]
+    #[param(inline)]
     by: Option<touchline_analytics::GroupBy>,
 }
 
@@ -517,7 +525,7 @@ pub(crate) async fn quality(
 /// Normalisation statistics per feature, overall and per system (computed in memory where
 /// the version has none stored).
 #[utoipa::path(get, path = "/v1/stats", tag = "reads", params(VersionQuery),
-    responses((status = 200, body = Object), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = Object), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn stats(
     State(service): State<Service>,

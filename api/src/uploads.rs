@@ -11,7 +11,9 @@ use std::sync::Arc;
 
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{Path as UrlPath, Query, State};
+use axum::extract::State;
+
+use crate::extract::{Path as UrlPath, Query};
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt as _;
@@ -40,8 +42,9 @@ pub(crate) struct Partial {
 pub(crate) struct UploadQuery {
     /// The recording's file name (kept as the episodes' source name).
     filename: Option<String>,
-    /// `tacumi`, `slam-umi` or `vr-teleop`; detected from the bytes when absent, refused when it disagrees.
-    system: Option<String>,
+    /// The collection system; detected from the bytes when absent, refused when it disagrees.
+    #[param(inline)]
+    system: Option<CollectionSystem>,
 }
 
 /// A resumable upload's announcement.
@@ -50,8 +53,9 @@ pub(crate) struct UploadQuery {
 pub(crate) struct ResumableQuery {
     /// The recording's file name.
     filename: Option<String>,
-    /// `tacumi`, `slam-umi` or `vr-teleop` (detected when absent).
-    system: Option<String>,
+    /// The collection system (detected when absent).
+    #[param(inline)]
+    system: Option<CollectionSystem>,
     /// The total size in bytes.
     size: u64,
 }
@@ -118,10 +122,9 @@ impl Service {
         &self,
         caller: &str,
         filename: Option<&str>,
-        system: Option<&str>,
+        system: Option<CollectionSystem>,
         size: Option<u64>,
     ) -> Result<UploadRow> {
-        parse_system(system)?;
         let max = self.0.config.max_upload_bytes;
         if let Some(size) = size
             && size > max
@@ -140,7 +143,14 @@ impl Service {
         let size = size.map(|s| i64::try_from(s).unwrap_or(i64::MAX));
         self.0
             .db
-            .create_upload(&id, &filename, system, size, &path.to_string_lossy(), caller)
+            .create_upload(
+                &id,
+                &filename,
+                system.map(CollectionSystem::as_str),
+                size,
+                &path.to_string_lossy(),
+                caller,
+            )
             .await
     }
 
@@ -385,7 +395,7 @@ pub(crate) async fn upload(
         .new_upload(
             &caller.name,
             query.filename.as_deref(),
-            query.system.as_deref(),
+            query.system,
             content_length(&headers),
         )
         .await?;
@@ -413,12 +423,7 @@ pub(crate) async fn create_resumable(
     Query(query): Query<ResumableQuery>,
 ) -> Result<Response> {
     let upload = service
-        .new_upload(
-            &caller.name,
-            query.filename.as_deref(),
-            query.system.as_deref(),
-            Some(query.size),
-        )
+        .new_upload(&caller.name, query.filename.as_deref(), query.system, Some(query.size))
         .await?;
     service
         .0
@@ -471,7 +476,7 @@ async fn upload_row(service: &Service, id: &str) -> Result<UploadRow> {
 #[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads",
     params(("id" = String, Path, description = "The upload's id"),
            ("Upload-Offset" = u64, Header, description = "Bytes the server has (from HEAD)")),
-    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The next bytes (tus clients send application/offset+octet-stream, also accepted)"),
     responses(
         (status = 202, description = "Every byte is in: queued for ingest", body = UploadAccepted),
         (status = 200, description = "Every byte is in; the same bytes came before", body = UploadAccepted),
@@ -510,7 +515,7 @@ pub(crate) async fn patch_upload(
 /// An upload: its state, the bytes the server has (also as `Upload-Offset`), its job.
 #[utoipa::path(get, path = "/v1/uploads/{id}", tag = "uploads",
     params(("id" = String, Path, description = "The upload's id")),
-    responses((status = 200, body = UploadRow), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 400, description = "A malformed parameter or body", body = ErrorBody), (status = 200, body = UploadRow), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn get_upload(
     State(service): State<Service>,

@@ -72,7 +72,7 @@ impl fmt::Display for FrameIndex {
 }
 
 /// The collection system a demonstration was recorded with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 pub enum CollectionSystem {
     /// TacUMI handheld gripper: Vive tracker, Xense tactile sensors, LeRobot v3 recordings.
     #[serde(rename = "tacumi")]
@@ -153,7 +153,7 @@ impl TrackingState {
 }
 
 /// Name of a media stream (`wrist_cam`, `left_tactile`, ...): 1-64 characters of `[a-z0-9_]`.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(try_from = "String", into = "String")]
 pub struct StreamName(String);
 

@@ -11,7 +11,7 @@ use crate::error::{Result, TransformError};
 use crate::rotation::{Rot6dConvention, axis_angle_from_rotation, rot6d_from_rotation};
 
 /// How rotations are written into action vectors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case", tag = "kind", content = "convention")]
 pub enum RotationOut {
     /// 6 values, in the given convention (default: columns, as the TouchGuide fork).
@@ -72,7 +72,7 @@ pub fn pose_action(pose: &Isometry3<f64>, gripper_width: f32, rotation: Rotation
 }
 
 /// Sampling of a chunk: horizons and strides in frames.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ChunkSpec {
     /// Actions per chunk (H).

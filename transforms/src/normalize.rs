@@ -11,7 +11,7 @@ use crate::error::{Result, TransformError};
 use crate::stats::{DEFAULT_ALPHA, FeatureStats, Summary};
 
 /// Which normalisation the pair sampler applies to action chunks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Normalizer {
     /// Diffusion Policy's `LinearNormalizer` (`mode='limits'`): min/max to [-1, 1]; a

@@ -41,7 +41,7 @@ use crate::normalize::{FittedNormalizer, Normalizer};
 use crate::stats::{DEFAULT_ALPHA, FeatureStats};
 
 /// How actions are noised.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum NoiseMode {
     /// Clean actions only.
@@ -54,7 +54,7 @@ pub enum NoiseMode {
 
 /// Noise augmentation of the action (the paper's "noise pretraining"), applied in the
 /// normalised action space of [`PairSpec::normalizer`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseSpec {
     /// How actions are noised.
@@ -112,7 +112,7 @@ impl NoiseSpec {
 }
 
 /// What the `action` columns of a batch hold.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ActionSpace {
     /// Relative end-effector chunks: per arm position, rotation (`chunk.rotation`) relative
@@ -133,7 +133,7 @@ impl ActionSpace {
 }
 
 /// Which episodes a sampler draws from.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct EpisodeFilter {
     /// Collection systems to include; empty: all.
@@ -157,7 +157,7 @@ impl EpisodeFilter {
 }
 
 /// Everything that defines the samples of an epoch.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct PairSpec {
     /// Seed of every random draw.
