@@ -8,7 +8,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use arrow::ipc::writer::StreamWriter;
+use arrow::ipc::writer::{CompressionContext, DictionaryTracker, EncodedData, IpcDataGenerator, IpcWriteOptions};
 use axum::body::{Body, Bytes};
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
@@ -132,13 +132,75 @@ pub(crate) struct BatchBody {
     cursor: Cursor,
 }
 
-struct IpcChunks {
-    writer: StreamWriter<Vec<u8>>,
+/// Arrow IPC stream messages as `Bytes` to send, framed as `arrow_ipc::writer::write_message`
+/// frames them (the bytes equal `StreamWriter`'s), but with each batch's body moved into its
+/// own `Bytes` instead of copied into one buffer: tens of MB per batch not copied twice.
+struct IpcFrames {
+    generator: IpcDataGenerator,
+    tracker: DictionaryTracker,
+    options: IpcWriteOptions,
+    compression: CompressionContext,
 }
 
-impl IpcChunks {
-    fn take(&mut self) -> Bytes {
-        Bytes::from(std::mem::take(self.writer.get_mut()))
+const CONTINUATION: [u8; 4] = [0xff; 4];
+/// `IpcWriteOptions::default()`'s alignment (the service tests compare bytes with
+/// `StreamWriter`'s, so a change of default shows).
+const ALIGNMENT: usize = 64;
+
+impl IpcFrames {
+    fn new() -> Self {
+        IpcFrames {
+            generator: IpcDataGenerator::default(),
+            tracker: DictionaryTracker::new(false),
+            options: IpcWriteOptions::default(),
+            compression: CompressionContext::default(),
+        }
+    }
+
+    fn frame(&self, encoded: EncodedData, out: &mut Vec<Bytes>) {
+        let align = ALIGNMENT;
+        let flatbuf = encoded.ipc_message.len();
+        let aligned = (flatbuf + 8).div_ceil(align) * align;
+        let mut head = Vec::with_capacity(aligned);
+        head.extend_from_slice(&CONTINUATION);
+        head.extend_from_slice(&i32::try_from(aligned - 8).unwrap_or(i32::MAX).to_le_bytes());
+        head.extend_from_slice(&encoded.ipc_message);
+        head.resize(aligned, 0);
+        out.push(Bytes::from(head));
+        if !encoded.arrow_data.is_empty() {
+            let pad = encoded.arrow_data.len().next_multiple_of(align) - encoded.arrow_data.len();
+            out.push(Bytes::from(encoded.arrow_data));
+            if pad > 0 {
+                out.push(Bytes::from(vec![0u8; pad]));
+            }
+        }
+    }
+
+    fn schema(&mut self, schema: &arrow::datatypes::Schema) -> Vec<Bytes> {
+        let encoded = self
+            .generator
+            .schema_to_bytes_with_dictionary_tracker(schema, &mut self.tracker, &self.options);
+        let mut out = Vec::new();
+        self.frame(encoded, &mut out);
+        out
+    }
+
+    fn batch(&mut self, batch: &arrow::record_batch::RecordBatch) -> Result<Vec<Bytes>> {
+        let (dictionaries, message) = self
+            .generator
+            .encode(batch, &mut self.tracker, &self.options, &mut self.compression)
+            .map_err(arrow_error("encoding a batch"))?;
+        let mut out = Vec::with_capacity(3);
+        for d in dictionaries {
+            self.frame(d, &mut out);
+        }
+        self.frame(message, &mut out);
+        Ok(out)
+    }
+
+    /// The end-of-stream marker.
+    fn end() -> Bytes {
+        Bytes::from_static(&[0xff, 0xff, 0xff, 0xff, 0, 0, 0, 0])
     }
 }
 
@@ -183,52 +245,19 @@ pub(crate) async fn batches(State(service): State<Service>, Reader(_caller): Rea
         .acquire_owned()
         .await
         .map_err(|_| ApiError::Conflict("the server is shutting down".into()))?;
-    let writer = StreamWriter::try_new(Vec::new(), &sampler.schema()).map_err(arrow_error("writing the schema"))?;
-    let mut chunks = IpcChunks { writer };
-    let head = chunks.take();
-    // One message per batch, at most `in_flight` assembled ahead; the sender's end sees the
+    let mut frames = IpcFrames::new();
+    let head = frames.schema(&sampler.schema());
+    // One batch's pieces at a time, at most `in_flight` assembled ahead; the sender sees the
     // client go away (the body is dropped) and stops.
-    let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<Bytes, std::io::Error>>(1);
+    let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<Bytes, std::io::Error>>(2);
     let metrics_service = service.clone();
     tokio::spawn(async move {
         let _permit = permit;
         let metrics = &metrics_service.0.metrics;
         metrics.streams_open.inc();
-        if tx.send(Ok(head)).await.is_err() {
-            metrics.streams_open.dec();
-            return;
-        }
-        let mut stream = Box::pin(sampler.stream(plan, batches, in_flight));
-        let mut asked = Instant::now();
-        while let Some(batch) = stream.next().await {
-            let message = batch
-                .map_err(ApiError::from)
-                .and_then(|batch| chunks.writer.write(&batch).map_err(arrow_error("writing a batch")))
-                .map(|()| chunks.take());
-            match message {
-                Ok(bytes) => {
-                    metrics.batch_seconds.observe(asked.elapsed().as_secs_f64());
-                    metrics.batches.inc();
-                    metrics.batch_bytes.inc_by(bytes.len() as u64);
-                    if tx.send(Ok(bytes)).await.is_err() {
-                        break;
-                    }
-                    asked = Instant::now();
-                }
-                Err(e) => {
-                    // The head is sent: all that is left is to cut the stream, which the
-                    // reader sees as an error, never as a short epoch.
-                    tracing::error!(error = %touchline_store::error_line(&e), "batch stream failed");
-                    let _ = tx
-                        .send(Err(std::io::Error::other(touchline_store::error_line(&e))))
-                        .await;
-                    metrics.streams_open.dec();
-                    return;
-                }
-            }
-        }
-        if chunks.writer.finish().is_ok() {
-            let _ = tx.send(Ok(chunks.take())).await;
+        let sent = send_all(&tx, head).await;
+        if sent {
+            stream_batches(&tx, &mut frames, sampler.stream(plan, batches, in_flight), metrics).await;
         }
         metrics.streams_open.dec();
     });
@@ -240,6 +269,46 @@ pub(crate) async fn batches(State(service): State<Service>, Reader(_caller): Rea
     headers.insert("x-touchline-batches", HeaderValue::from(count));
     headers.insert("x-touchline-shard-batches", HeaderValue::from(shard_len));
     Ok(response)
+}
+
+async fn send_all(tx: &tokio::sync::mpsc::Sender<std::io::Result<Bytes>>, pieces: Vec<Bytes>) -> bool {
+    for piece in pieces {
+        if tx.send(Ok(piece)).await.is_err() {
+            return false;
+        }
+    }
+    true
+}
+
+async fn stream_batches(
+    tx: &tokio::sync::mpsc::Sender<std::io::Result<Bytes>>,
+    frames: &mut IpcFrames,
+    stream: impl futures::Stream<Item = touchline_transforms::Result<arrow::record_batch::RecordBatch>>,
+    metrics: &crate::metrics::Metrics,
+) {
+    let mut stream = std::pin::pin!(stream);
+    let mut asked = Instant::now();
+    while let Some(batch) = stream.next().await {
+        match batch.map_err(ApiError::from).and_then(|batch| frames.batch(&batch)) {
+            Ok(pieces) => {
+                metrics.batch_seconds.observe(asked.elapsed().as_secs_f64());
+                metrics.batches.inc();
+                metrics.batch_bytes.inc_by(pieces.iter().map(|p| p.len() as u64).sum());
+                if !send_all(tx, pieces).await {
+                    return;
+                }
+                asked = Instant::now();
+            }
+            Err(e) => {
+                // The head is sent: all that is left is to cut the stream, which the reader
+                // sees as an error, never as a short epoch.
+                tracing::error!(error = %touchline_store::error_line(&e), "batch stream failed");
+                let _ = tx.send(Err(std::io::Error::other(touchline_store::error_line(&e)))).await;
+                return;
+            }
+        }
+    }
+    let _ = tx.send(Ok(IpcFrames::end())).await;
 }
 
 fn tokio_stream<T>(mut rx: tokio::sync::mpsc::Receiver<T>) -> impl futures::Stream<Item = T> {

@@ -7,7 +7,8 @@ use std::time::Duration;
 use arrow::buffer::Buffer;
 use arrow::ipc::reader::StreamDecoder;
 use arrow::record_batch::RecordBatch;
-use futures::{Stream, StreamExt as _};
+use futures::StreamExt as _;
+use futures::stream::BoxStream;
 
 use crate::batches::BatchRequest;
 use crate::db::JobRow;
@@ -223,7 +224,7 @@ impl Client {
     }
 
     /// The batches of `request`, decoded as they arrive.
-    pub async fn batches(&self, request: &BatchRequest) -> Result<impl Stream<Item = Result<RecordBatch>> + use<>> {
+    pub async fn batches(&self, request: &BatchRequest) -> Result<BoxStream<'static, Result<RecordBatch>>> {
         let response = self.batch_bytes(request).await?;
         let bytes = response.bytes_stream();
         let state = (
@@ -277,6 +278,7 @@ impl Client {
                     }
                 }
             },
-        ))
+        )
+        .boxed())
     }
 }
