@@ -23,11 +23,24 @@ async fn schemathesis_finds_no_failure() {
     };
     let dir = tempfile::tempdir().unwrap();
     let store = new_store(&dir.path().join("store")).await;
-    ingest_path(&store, &fixtures().join("vr_teleop/gappy.mcap"), None, &IngestConfig::default(), &NoProgress)
-        .await
-        .unwrap();
+    ingest_path(
+        &store,
+        &fixtures().join("vr_teleop/gappy.mcap"),
+        None,
+        &IngestConfig::default(),
+        &NoProgress,
+    )
+    .await
+    .unwrap();
     let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(&store, &dir.path().join("service"), &database, ServiceConfig::default(), None).await;
+    let server = Server::start(
+        &store,
+        &dir.path().join("service"),
+        &database,
+        ServiceConfig::default(),
+        None,
+    )
+    .await;
     let mut command = std::process::Command::new(&python);
     command
         .args([
@@ -38,10 +51,19 @@ async fn schemathesis_finds_no_failure() {
         .arg(server.url("/openapi.json"))
         .arg("--header")
         .arg(format!("Authorization: Bearer {}", server.tokens.admin))
-        .args(["--max-examples", "25", "--seed", "20261215", "--exclude-checks", "positive_data_acceptance"])
+        .args([
+            "--max-examples",
+            "25",
+            "--seed",
+            "20261215",
+            "--exclude-checks",
+            "positive_data_acceptance",
+        ])
         .env("NO_COLOR", "1")
         .current_dir(dir.path());
-    let output = tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap();
+    let output = tokio::task::spawn_blocking(move || command.output().unwrap())
+        .await
+        .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
         output.status.success(),

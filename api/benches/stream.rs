@@ -137,9 +137,15 @@ async fn main() {
     let mut uploads = Vec::new();
     for w in &written {
         if w.system == CollectionSystem::TacUmi {
-            touchline_ingest::ingest_path(&store, &w.path, None, &Default::default(), &touchline_ingest::NoProgress)
-                .await
-                .unwrap();
+            touchline_ingest::ingest_path(
+                &store,
+                &w.path,
+                None,
+                &Default::default(),
+                &touchline_ingest::NoProgress,
+            )
+            .await
+            .unwrap();
         } else if w.path.extension().is_some_and(|e| e == "mcap") || w.path.is_file() {
             uploads.push(w.path.clone());
         }
@@ -160,7 +166,9 @@ async fn main() {
     tokio::spawn(touchline_api::serve(listener, service.clone(), std::future::pending()));
     let client = touchline_api::Client::new(&base, &token).unwrap();
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
-    println!("store: {frames} TacUMI frames; {cores} cores; batches of 64: wrist + 2 tactile at 224 x 224, 16-step chunk, force fields, negatives");
+    println!(
+        "store: {frames} TacUMI frames; {cores} cores; batches of 64: wrist + 2 tactile at 224 x 224, 16-step chunk, force fields, negatives"
+    );
 
     // The sampler is fitted on the first request for a spec; time the streams after it.
     let request = |cursor: Cursor| BatchRequest { spec: spec(), cursor };
@@ -176,7 +184,9 @@ async fn main() {
     .await;
 
     let snapshot = store.snapshot(None).await.unwrap();
-    let alone = draw_pairs(snapshot, spec(), &DrawOptions::default(), None).await.unwrap();
+    let alone = draw_pairs(snapshot, spec(), &DrawOptions::default(), None)
+        .await
+        .unwrap();
     println!(
         "sampler alone (no HTTP): {} batches, {:.0} samples/s, {:.0} MB/s",
         alone.batches, alone.samples_per_s, alone.mb_per_s
@@ -227,7 +237,12 @@ async fn main() {
     }
     drop(body);
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let metrics = reqwest::get(format!("{base}/metrics")).await.unwrap().text().await.unwrap();
+    let metrics = reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     let open = metrics
         .lines()
         .find(|l| l.starts_with("touchline_batch_streams_open "))
@@ -285,7 +300,7 @@ async fn main() {
         }
         let upload_errors = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let jobs = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        for path in uploads.iter().take(4).cloned() {
+        for path in uploads.into_iter().take(4) {
             let (client, upload_errors, jobs) = (client.clone(), upload_errors.clone(), jobs.clone());
             tasks.push(tokio::spawn(async move {
                 // The first upload ingests; the rest of the minute re-sends the same bytes

@@ -303,7 +303,9 @@ async fn stream_batches(
                 // The head is sent: all that is left is to cut the stream, which the reader
                 // sees as an error, never as a short epoch.
                 tracing::error!(error = %touchline_store::error_line(&e), "batch stream failed");
-                let _ = tx.send(Err(std::io::Error::other(touchline_store::error_line(&e)))).await;
+                let _ = tx
+                    .send(Err(std::io::Error::other(touchline_store::error_line(&e))))
+                    .await;
                 return;
             }
         }

@@ -233,9 +233,8 @@ impl Client {
             Buffer::from(Vec::<u8>::new()),
             false,
         );
-        Ok(futures::stream::unfold(
-            state,
-            |(mut bytes, mut decoder, mut pending, mut done)| async move {
+        Ok(
+            futures::stream::unfold(state, |(mut bytes, mut decoder, mut pending, mut done)| async move {
                 loop {
                     if !pending.is_empty() {
                         match decoder.decode(&mut pending) {
@@ -277,8 +276,8 @@ impl Client {
                         }
                     }
                 }
-            },
+            })
+            .boxed(),
         )
-        .boxed())
     }
 }

@@ -441,7 +441,7 @@ pub(crate) async fn media(
         return Err(ApiError::NotFound(format!("stream {stream} of episode {id}")));
     }
     let samples = snapshot
-        .take(&[(id.clone(), FrameIndex(frame))], &[stream_name.clone()])
+        .take(&[(id.clone(), FrameIndex(frame))], std::slice::from_ref(&stream_name))
         .await?;
     let media = samples
         .into_iter()

@@ -89,6 +89,8 @@ impl ServiceConfig {
 }
 
 type SamplerKey = (u64, String);
+/// A sampler fitted once however many requests ask for it at the same time.
+type SamplerCell = Arc<OnceCell<Arc<PairSampler>>>;
 
 /// The shared state of one server.
 #[derive(Debug, Clone)]
@@ -106,7 +108,7 @@ pub(crate) struct Inner {
     pub(crate) owner: String,
     /// Wakes the job runners when a job is queued here.
     pub(crate) jobs_queued: Notify,
-    samplers: Mutex<Vec<(SamplerKey, Arc<OnceCell<Arc<PairSampler>>>)>>,
+    samplers: Mutex<Vec<(SamplerKey, SamplerCell)>>,
     pub(crate) streams: Arc<tokio::sync::Semaphore>,
     /// Per upload, a lock so that two requests never append to one file at once, and the
     /// hash state of the bytes so far (recomputed from the file after a restart).
