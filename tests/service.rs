@@ -764,7 +764,11 @@ async fn job_events_stream_progress_until_done() {
     let events: Vec<&str> = text.lines().filter_map(|l| l.strip_prefix("event: ")).collect();
     assert_eq!(events.last(), Some(&"done"), "{text}");
     assert!(events.len() >= 2, "progress before done: {text}");
-    let last_data = text.lines().filter_map(|l| l.strip_prefix("data: ")).next_back().unwrap();
+    let last_data = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .next_back()
+        .unwrap();
     let job: serde_json::Value = serde_json::from_str(last_data).unwrap();
     assert_eq!(job["state"], "succeeded");
     server.stop().await;
