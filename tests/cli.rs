@@ -206,3 +206,90 @@ fn errors_are_one_line_and_say_each_cause_once() {
     assert!(message.contains("cannot tell which collection system"), "{message}");
     assert_said_once(&message);
 }
+
+/// `touchline token create/list/revoke` against the service's default SQLite database, and
+/// `touchline serve` answering with the token made (a real process on a loopback port).
+#[test]
+fn tokens_are_made_listed_revoked_and_served_with() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    stdout_json(&touchline(&store, &["--json", "store", "init"]));
+    let made = stdout_json(&touchline(
+        &store,
+        &["--json", "token", "create", "--name", "trainer", "--role", "reader"],
+    ));
+    assert_eq!(
+        (made["name"].as_str(), made["role"].as_str()),
+        (Some("trainer"), Some("reader"))
+    );
+    let token = made["token"].as_str().unwrap().to_owned();
+    assert!(token.starts_with("tl_") && token.len() == 67, "{token}");
+    let db = std::fs::read(dir.path().join("store.service/touchline.db")).unwrap();
+    assert!(
+        !db.windows(token.len()).any(|w| w == token.as_bytes()),
+        "only the token's hash is stored"
+    );
+    let twice = touchline(&store, &["token", "create", "--name", "trainer", "--role", "admin"]);
+    assert!(!twice.status.success());
+    assert!(
+        stderr(&twice).contains("a token named \"trainer\" exists already"),
+        "{}",
+        stderr(&twice)
+    );
+    let bad = touchline(&store, &["token", "create", "--name", "x", "--role", "root"]);
+    assert!(!bad.status.success());
+    assert!(
+        stderr(&bad).contains("expected reader, uploader or admin"),
+        "{}",
+        stderr(&bad)
+    );
+
+    // A real server process.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(&store)
+        .args(["serve", "--addr", &addr])
+        .env_remove("TOUCHLINE_CONFIG")
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let get = |path: &str, token: &str| -> String {
+        use std::io::{Read, Write};
+        for _ in 0..100 {
+            if let Ok(mut stream) = std::net::TcpStream::connect(&addr) {
+                write!(
+                    stream,
+                    "GET {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nConnection: close\r\n\r\n"
+                )
+                .unwrap();
+                let mut response = String::new();
+                stream.read_to_string(&mut response).unwrap();
+                return response;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        panic!("the server did not come up on {addr}");
+    };
+    let answer = get("/v1/info", &token);
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    let revoked = touchline(&store, &["token", "revoke", "trainer"]);
+    assert!(revoked.status.success(), "{}", stderr(&revoked));
+    let answer = get("/v1/info", &token);
+    assert!(
+        answer.starts_with("HTTP/1.1 401"),
+        "a revoked token is refused at once: {answer}"
+    );
+    server.kill().unwrap();
+    let _ = server.wait();
+    let listed = stdout_json(&touchline(&store, &["--json", "token", "list"]));
+    assert_eq!(listed[0]["name"], "trainer");
+    assert!(listed[0]["revoked_ms"].is_number(), "{listed}");
+    let again = touchline(&store, &["token", "revoke", "trainer"]);
+    assert!(!again.status.success() && stderr(&again).contains("no live token named"));
+}

@@ -631,18 +631,6 @@ impl Db {
         }
     }
 
-    /// Uploads still receiving bytes whose last byte came before `before_ms`.
-    pub async fn stale_uploads(&self, before_ms: i64) -> Result<Vec<UploadRow>> {
-        let rows = sqlx::query(&format!(
-            "SELECT {UPLOAD_COLUMNS} FROM uploads WHERE state = 'receiving' AND updated_ms < $1"
-        ))
-        .bind(before_ms)
-        .fetch_all(&self.pool)
-        .await
-        .map_err(db_error("listing stale uploads"))?;
-        rows.iter().map(upload_from).collect()
-    }
-
     // -- jobs --------------------------------------------------------------------------------
 
     /// The job `id`.

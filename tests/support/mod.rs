@@ -16,9 +16,17 @@ pub fn database_kinds() -> Vec<&'static str> {
     if std::env::var("TOUCHLINE_TEST_POSTGRES").is_ok_and(|v| !v.is_empty()) {
         vec!["sqlite", "postgres"]
     } else {
-        eprintln!(
-            "NOTICE: PostgreSQL part skipped: set TOUCHLINE_TEST_POSTGRES=postgres://USER:PASSWORD@HOST/DB \
-             (a server where USER may CREATE DATABASE; .ci/run starts one) to run it"
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "TOUCHLINE_TEST_POSTGRES is not set (CI starts a PostgreSQL server: see .ci/run)"
+        );
+        use std::io::Write as _;
+        // Straight to stderr: the harness captures eprintln!, and a skip must be seen.
+        let _ = writeln!(
+            std::io::stderr(),
+            "NOTICE: the PostgreSQL part of the service tests SKIPPED: set \
+             TOUCHLINE_TEST_POSTGRES=postgres://USER:PASSWORD@HOST/DB (a user that may CREATE DATABASE; \
+             .ci/run starts one) to run it"
         );
         vec!["sqlite"]
     }
