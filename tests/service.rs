@@ -474,6 +474,35 @@ async fn bad_uploads_get_a_clear_4xx_and_change_nothing() {
         let leftovers: Vec<_> = walk(&dir.path().join("service/uploads"));
         assert!(leftovers.is_empty(), "refused bytes are deleted: {leftovers:?}");
         assert!(!dir.path().join("etc").exists());
+
+        // Accepted as a LeRobot dataset by its layout, refused by ingest: the job fails with
+        // one sentence naming the file inside the archive, and the store is unchanged.
+        let broken = {
+            use std::io::Write as _;
+            let mut out = std::io::Cursor::new(Vec::new());
+            let mut zip = zip::ZipWriter::new(&mut out);
+            zip.start_file("broken/meta/info.json", zip::write::SimpleFileOptions::default())
+                .unwrap();
+            zip.write_all(br#"{"codebase_version": "v3.0", "fps": "thirty"}"#)
+                .unwrap();
+            zip.finish().unwrap();
+            out.into_inner()
+        };
+        let broken_path = dir.path().join("broken.zip");
+        std::fs::write(&broken_path, &broken).unwrap();
+        let client = server.client(&server.tokens.uploader);
+        let accepted = client.upload(&broken_path, None).await.unwrap();
+        let job = client.wait_job(&accepted.job.id, WAIT).await.unwrap();
+        assert_eq!(job.state, JobState::Failed);
+        let why = job.error.unwrap();
+        assert!(why.contains("broken/meta/info.json"), "{why}");
+        assert!(!why.contains("/jobs/"), "paths as the uploader knows them: {why}");
+        assert_eq!(why.lines().count(), 1, "{why}");
+        // After a failure the same bytes may come again (a fixed configuration): a new job.
+        let again = client.upload(&broken_path, None).await.unwrap();
+        assert!(!again.duplicate && again.job.id != accepted.job.id);
+        client.wait_job(&again.job.id, WAIT).await.unwrap();
+        assert_eq!(store.latest_version().await.unwrap(), 0, "nothing was committed");
         server.stop().await;
     }
 }
