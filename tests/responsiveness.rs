@@ -135,16 +135,20 @@ async fn the_runtime_answers_while_an_ingest_and_a_batch_stream_run() {
         .await
         .unwrap();
     latencies.sort();
-    let (median, max) = (latencies[latencies.len() / 2], latencies[latencies.len() - 1]);
+    let at = |q: f64| latencies[((latencies.len() - 1) as f64 * q) as usize];
+    let (median, p95, max) = (at(0.5), at(0.95), at(1.0));
     assert!(
         latencies.len() >= 20 && batches.load(Ordering::SeqCst) >= 4,
         "the probes must overlap the work: {} probes, {} batches",
         latencies.len(),
         batches.load(Ordering::SeqCst)
     );
+    // Quantiles, not the maximum: another process on the machine (a parallel build) can
+    // delay a probe or two by a few hundred ms, while readers on the workers would hold
+    // both workers for whole episodes and delay most probes during the work.
     assert!(
-        median < std::time::Duration::from_millis(20) && max < std::time::Duration::from_millis(250),
-        "health probes took median {median:?}, max {max:?} over {} probes",
+        median < std::time::Duration::from_millis(20) && p95 < std::time::Duration::from_millis(100),
+        "health probes took median {median:?}, p95 {p95:?} (max {max:?}) over {} probes",
         latencies.len()
     );
     server.stop().await;

@@ -274,6 +274,60 @@ async fn uploads_of_every_system_become_episodes_and_batches_equal_the_sampler()
             .await;
         assert!(streamed == all);
 
+        // With negatives and noise off, the same endpoint feeds base-policy training: one
+        // observation window and clean action chunk per sample.
+        let mut base_policy = spec.clone();
+        base_policy.group_size = 1;
+        base_policy.noise.mode = touchline_transforms::NoiseMode::None;
+        let plain = decode(
+            &post_batches(
+                &server,
+                reader,
+                &BatchRequest {
+                    spec: base_policy,
+                    cursor: Cursor {
+                        version: Some(4),
+                        limit: Some(2),
+                        ..Cursor::default()
+                    },
+                },
+            )
+            .await,
+        );
+        assert_eq!(plain.len(), 2);
+        for batch in &plain {
+            assert_eq!(batch.column_by_name("action"), batch.column_by_name("noised_action"));
+            assert_eq!(batch.column_by_name("noise").unwrap().null_count(), batch.num_rows());
+        }
+
+        // A client that goes away stops the work for it.
+        let metric = |text: &str, name: &str| -> f64 {
+            text.lines()
+                .find_map(|l| l.strip_prefix(name).and_then(|v| v.trim().parse().ok()))
+                .unwrap_or(f64::NAN)
+        };
+        let response = server.client(reader).batch_bytes(&request).await.unwrap();
+        let mut body = response.bytes_stream();
+        body.next().await.unwrap().unwrap();
+        drop(body);
+        let mut open = f64::NAN;
+        for _ in 0..50 {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            let text = http
+                .get(server.url("/metrics"))
+                .send()
+                .await
+                .unwrap()
+                .text()
+                .await
+                .unwrap();
+            open = metric(&text, "touchline_batch_streams_open ");
+            if open == 0.0 {
+                break;
+            }
+        }
+        assert_eq!(open, 0.0, "the stream's task ended when its client left");
+
         // Metrics count what happened.
         let metrics = http
             .get(server.url("/metrics"))
