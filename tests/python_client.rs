@@ -9,17 +9,9 @@ mod support;
 use std::path::Path;
 
 use touchline_api::ServiceConfig;
-use touchline_store::arrow::record_batch::RecordBatch;
 use touchline_transforms::{DrawOptions, PairSpec, draw_pairs};
 
-use support::{Server, fixtures, fresh_database, new_store};
-
-fn decode(bytes: &[u8]) -> Vec<RecordBatch> {
-    touchline_store::arrow::ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None)
-        .unwrap()
-        .collect::<Result<Vec<_>, _>>()
-        .unwrap()
-}
+use support::{decode, fixtures, new_store, serve_fresh};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_python_client_uploads_and_streams_batches() {
@@ -28,15 +20,7 @@ async fn the_python_client_uploads_and_streams_batches() {
     };
     let dir = tempfile::tempdir().unwrap();
     let store = new_store(&dir.path().join("store")).await;
-    let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(
-        &store,
-        &dir.path().join("service"),
-        &database,
-        ServiceConfig::default(),
-        None,
-    )
-    .await;
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
     let spec = PairSpec {
         batch_size: 8,
         image_side: Some(32),

@@ -10,7 +10,7 @@ use touchline_api::ServiceConfig;
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_transforms::PairSpec;
 
-use support::{Server, fixtures, fresh_database, new_store};
+use support::{fixtures, new_store, serve_fresh};
 
 /// One `GET /healthz` on a fresh connection from a plain thread (outside the runtime, as a
 /// load balancer probes): how long until the whole answer is in.
@@ -64,15 +64,7 @@ async fn the_runtime_answers_while_an_ingest_and_a_batch_stream_run() {
         .await
         .unwrap();
 
-    let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(
-        &store,
-        &dir.path().join("service"),
-        &database,
-        ServiceConfig::default(),
-        None,
-    )
-    .await;
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
     let addr = server.addr;
     tokio::task::spawn_blocking(move || probe(addr)).await.unwrap();
 

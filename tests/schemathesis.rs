@@ -14,7 +14,7 @@ mod support;
 use touchline_api::ServiceConfig;
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 
-use support::{Server, fixtures, fresh_database, new_store};
+use support::{fixtures, new_store, serve_fresh};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn schemathesis_finds_no_failure() {
@@ -32,15 +32,7 @@ async fn schemathesis_finds_no_failure() {
     )
     .await
     .unwrap();
-    let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(
-        &store,
-        &dir.path().join("service"),
-        &database,
-        ServiceConfig::default(),
-        None,
-    )
-    .await;
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
     let mut command = std::process::Command::new(&python);
     command
         .args([

@@ -23,7 +23,9 @@ use touchline_store::Store;
 use touchline_store::arrow::record_batch::RecordBatch;
 use touchline_transforms::{DrawOptions, PairSpec, draw_pairs};
 
-use support::{Server, database_kinds, fixtures, fresh_database, new_store, tar_folder, zip_folder};
+use support::{
+    Server, database_kinds, decode, fixtures, fresh_database, new_store, serve_fresh, tar_folder, zip_folder,
+};
 
 const WAIT: Duration = Duration::from_secs(120);
 
@@ -33,13 +35,6 @@ fn small_spec() -> PairSpec {
         image_side: Some(32),
         ..Default::default()
     }
-}
-
-fn decode(bytes: &[u8]) -> Vec<RecordBatch> {
-    touchline_store::arrow::ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None)
-        .unwrap()
-        .collect::<Result<Vec<_>, _>>()
-        .unwrap()
 }
 
 async fn post_batches(server: &Server, token: &str, request: &BatchRequest) -> Vec<u8> {
@@ -59,15 +54,7 @@ async fn uploads_of_every_system_become_episodes_and_batches_equal_the_sampler()
     for kind in database_kinds() {
         let dir = tempfile::tempdir().unwrap();
         let store = new_store(&dir.path().join("store")).await;
-        let database = fresh_database(kind, dir.path()).await;
-        let server = Server::start(
-            &store,
-            &dir.path().join("service"),
-            &database,
-            ServiceConfig::default(),
-            None,
-        )
-        .await;
+        let (_, server) = serve_fresh(&store, dir.path(), kind, ServiceConfig::default()).await;
         let uploader = server.client(&server.tokens.uploader);
 
         let lerobot_zip = dir.path().join("pick_and_place.zip");
@@ -350,15 +337,7 @@ async fn the_auth_matrix_holds_on_every_route() {
     for kind in database_kinds() {
         let dir = tempfile::tempdir().unwrap();
         let store = new_store(&dir.path().join("store")).await;
-        let database = fresh_database(kind, dir.path()).await;
-        let server = Server::start(
-            &store,
-            &dir.path().join("service"),
-            &database,
-            ServiceConfig::default(),
-            None,
-        )
-        .await;
+        let (_, server) = serve_fresh(&store, dir.path(), kind, ServiceConfig::default()).await;
         let openapi = touchline_api::openapi();
         let doc = serde_json::to_value(&openapi).unwrap();
         let http = reqwest::Client::new();
@@ -585,15 +564,7 @@ async fn an_interrupted_upload_resumes_from_the_last_byte_the_server_has() {
     for kind in database_kinds() {
         let dir = tempfile::tempdir().unwrap();
         let store = new_store(&dir.path().join("store")).await;
-        let database = fresh_database(kind, dir.path()).await;
-        let server = Server::start(
-            &store,
-            &dir.path().join("service"),
-            &database,
-            ServiceConfig::default(),
-            None,
-        )
-        .await;
+        let (_, server) = serve_fresh(&store, dir.path(), kind, ServiceConfig::default()).await;
         let path = fixtures().join("slam_umi/dataset.zarr.zip");
         let bytes = std::fs::read(&path).unwrap();
         let http = reqwest::Client::new();
@@ -824,15 +795,7 @@ async fn a_restart_during_a_job_resumes_it_and_it_lands_once() {
 async fn job_events_stream_progress_until_done() {
     let dir = tempfile::tempdir().unwrap();
     let store = new_store(&dir.path().join("store")).await;
-    let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(
-        &store,
-        &dir.path().join("service"),
-        &database,
-        ServiceConfig::default(),
-        None,
-    )
-    .await;
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
     let zip = dir.path().join("ds.zip");
     zip_folder(&fixtures().join("lerobot/v30"), "ds", &zip);
     let accepted = server.client(&server.tokens.uploader).upload(&zip, None).await.unwrap();
@@ -884,15 +847,7 @@ async fn info_versions_and_dashboard_over_http() {
         .await
         .unwrap();
     assert_eq!(report.version, Some(1));
-    let database = fresh_database("sqlite", dir.path()).await;
-    let server = Server::start(
-        &store,
-        &dir.path().join("service"),
-        &database,
-        ServiceConfig::default(),
-        None,
-    )
-    .await;
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
     let http = reqwest::Client::new();
     let (status, body) = get(server.addr, "/healthz").await;
     assert_eq!((status, body.as_str()), (200, "ok"));

@@ -53,6 +53,23 @@ pub(crate) enum Layout {
     Unpack,
 }
 
+impl Layout {
+    pub(crate) fn as_str(self) -> &'static str {
+        match self {
+            Layout::AsIs => "as-is",
+            Layout::Unpack => "unpack",
+        }
+    }
+
+    pub(crate) fn parse(s: &str) -> Option<Self> {
+        match s {
+            "as-is" => Some(Layout::AsIs),
+            "unpack" => Some(Layout::Unpack),
+            _ => None,
+        }
+    }
+}
+
 /// What inspection found.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub(crate) struct Inspected {
@@ -337,12 +354,12 @@ fn write_entry(dest: &Path, entry: &Entry, reader: &mut dyn Read, written: &mut 
         std::fs::create_dir_all(parent).map_err(ApiError::io(parent))?;
     }
     let mut out = File::create(&target).map_err(ApiError::io(&target))?;
-    // The header's size is checked already; the bytes are bounded again as they are
-    // written, in case the header lied.
-    let allowed = limits.max_archive_bytes.saturating_sub(*written);
-    let copied = std::io::copy(&mut reader.take(allowed.saturating_add(1)), &mut out).map_err(ApiError::io(&target))?;
+    // The header's size was checked against the limits; the bytes are bounded by it as they
+    // are written, in case the header lied.
+    let bound = entry.size.min(limits.max_archive_bytes.saturating_sub(*written));
+    let copied = std::io::copy(&mut reader.take(bound.saturating_add(1)), &mut out).map_err(ApiError::io(&target))?;
     *written += copied;
-    if copied > allowed || copied > entry.size.max(1).saturating_mul(limits.max_compression_ratio.max(1)) + entry.size {
+    if copied > bound {
         return Err(refuse(&entry.name, "expands past what its header says"));
     }
     Ok(())

@@ -37,15 +37,6 @@ struct Step {
 struct JobProgress(Mutex<Step>);
 
 impl JobProgress {
-    fn set(&self, stage: &str) {
-        if let Ok(mut step) = self.0.lock() {
-            *step = Step {
-                stage: stage.to_owned(),
-                done: 0,
-                total: 0,
-            };
-        }
-    }
     fn get(&self) -> Step {
         self.0.lock().map(|s| s.clone()).unwrap_or_default()
     }
@@ -166,21 +157,14 @@ impl Service {
         upload: &UploadRow,
         progress: &Arc<JobProgress>,
     ) -> Result<(serde_json::Value, Option<i64>)> {
-        let (container, system) = parse_kind(upload)?;
+        let (container, system, layout) = parse_kind(upload)?;
         let source = PathBuf::from(&upload.path);
         let work = self.0.dir.join("jobs").join(&job.id);
         let limits = self.0.ingest.limits.clone();
-        let inspected = {
-            let source = source.clone();
-            let limits = limits.clone();
-            tokio::task::spawn_blocking(move || archive::inspect(&source, container, Some(system), &limits))
-                .await
-                .map_err(|e| ApiError::BadRequest(format!("inspecting the upload failed: {e}")))??
-        };
-        let root = match inspected.layout {
+        let root = match layout {
             Layout::AsIs => source.clone(),
             Layout::Unpack => {
-                progress.set("unpacking");
+                progress.start("unpacking", 0);
                 // A job run again (its server stopped) unpacks from scratch.
                 let _ = tokio::fs::remove_dir_all(&work).await;
                 let stem = upload_stem(&upload.filename);
@@ -225,15 +209,19 @@ fn upload_stem(filename: &str) -> String {
     }
 }
 
-fn parse_kind(upload: &UploadRow) -> Result<(Container, CollectionSystem)> {
+/// The upload's `kind` as inspection recorded it: `container:system:layout`.
+fn parse_kind(upload: &UploadRow) -> Result<(Container, CollectionSystem, Layout)> {
     let kind = upload.kind.as_deref().unwrap_or("");
-    let (container, system) = kind
-        .split_once(':')
-        .ok_or_else(|| ApiError::corrupt_row("uploads.kind", kind))?;
-    let container = Container::parse(container).ok_or_else(|| ApiError::corrupt_row("uploads.kind", kind))?;
-    let system = serde_json::from_value(serde_json::Value::String(system.to_owned()))
-        .map_err(|_| ApiError::corrupt_row("uploads.kind", kind))?;
-    Ok((container, system))
+    let corrupt = || ApiError::corrupt_row("uploads.kind", kind);
+    let mut parts = kind.split(':');
+    let (Some(container), Some(system), Some(layout), None) = (parts.next(), parts.next(), parts.next(), parts.next())
+    else {
+        return Err(corrupt());
+    };
+    let container = Container::parse(container).ok_or_else(corrupt)?;
+    let system = serde_json::from_value(serde_json::Value::String(system.to_owned())).map_err(|_| corrupt())?;
+    let layout = Layout::parse(layout).ok_or_else(corrupt)?;
+    Ok((container, system, layout))
 }
 
 async fn wait_true(mut flag: watch::Receiver<bool>) {

@@ -115,7 +115,7 @@ pub(crate) async fn metrics(State(service): State<Service>) -> Result<Response> 
         metrics
             .jobs
             .get_or_create(&JobLabels {
-                state: format!("{state:?}").to_lowercase(),
+                state: state.as_str().to_owned(),
             })
             .set(n);
     }

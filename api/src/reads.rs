@@ -463,20 +463,15 @@ pub(crate) async fn media(
     }
     let image = &media.image;
     let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut png)
-        .write_image_bytes(image.pixels(), image.width(), image.height())
-        .map_err(|e| ApiError::BadRequest(format!("encoding the frame as PNG: {e}")))?;
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut png),
+        image.pixels(),
+        image.width(),
+        image.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| ApiError::BadRequest(format!("encoding the frame as PNG: {e}")))?;
     Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("image/png"))], png).into_response())
-}
-
-trait PngBytes {
-    fn write_image_bytes(self, pixels: &[u8], width: u32, height: u32) -> image::ImageResult<()>;
-}
-
-impl<W: std::io::Write> PngBytes for image::codecs::png::PngEncoder<W> {
-    fn write_image_bytes(self, pixels: &[u8], width: u32, height: u32) -> image::ImageResult<()> {
-        image::ImageEncoder::write_image(self, pixels, width, height, image::ExtendedColorType::Rgb8)
-    }
 }
 
 /// How to group the quality table.

@@ -280,7 +280,13 @@ impl Service {
         if path.to_string_lossy() != upload.path {
             self.0.db.set_path(&upload.id, &path.to_string_lossy()).await?;
         }
-        let kind = format!("{}:{}", inspected.container.as_str(), inspected.system.as_str());
+        // What the job needs to know, so that it does not read the archive again to learn it.
+        let kind = format!(
+            "{}:{}:{}",
+            inspected.container.as_str(),
+            inspected.system.as_str(),
+            inspected.layout.as_str()
+        );
         let (job, duplicate) = self.0.db.complete_upload(&upload.id, &sha256, &kind).await?;
         self.forget_upload(&upload.id).await;
         if duplicate {

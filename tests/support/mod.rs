@@ -136,6 +136,22 @@ impl Server {
     }
 }
 
+/// A fresh database of `kind` and a server over `store` using it, its files in
+/// `dir/service`: the start of most service tests.
+pub async fn serve_fresh(store: &Store, dir: &Path, kind: &str, config: ServiceConfig) -> (String, Server) {
+    let database = fresh_database(kind, dir).await;
+    let server = Server::start(store, &dir.join("service"), &database, config, None).await;
+    (database, server)
+}
+
+/// The record batches of an Arrow IPC stream.
+pub fn decode(bytes: &[u8]) -> Vec<touchline_store::arrow::record_batch::RecordBatch> {
+    touchline_store::arrow::ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None)
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap()
+}
+
 /// A new, initialised store in `dir`.
 pub async fn new_store(dir: &Path) -> Store {
     let store = Store::create_local(dir).unwrap();
