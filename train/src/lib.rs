@@ -1,18 +1,25 @@
-//! The guidance steps of TouchGuide (the paper's Alg. 1), on plain slices so that any policy
-//! runtime can call them: given the gradient of the CPM feasibility score `s` with respect
-//! to the noisy action,
+//! The Contact Physical Model of TouchGuide in burn, and the guidance of the paper's Alg. 1.
 //!
-//! - diffusion (DDPM/DDIM, epsilon prediction): `eps_hat = eps - eta * sqrt(1 - abar_k) * grad_A s`
-//! - flow matching (pi0 direction, t = 1 is noise): `v_hat = v - eta * t / (1 - t) * grad_A s`
-//!
-//! Which steps are guided ([`guided_steps`]) follows Alg. 1: the last `K_TouchGuide` of `K`.
-//! The burn CPM that produces `grad_A s` comes with the training issue.
+//! [`Cpm`] scores how well an action chunk fits the visuo-tactile observation around it
+//! (`s = O_t . a_t`); it is trained with the symmetric InfoNCE loss ([`info_nce`]) on the pair
+//! batches of `touchline_transforms::PairSampler`. At inference the gradient of the score with
+//! respect to the noisy action steers a diffusion or flow-matching policy
+//! ([`guide_epsilon`], [`guide_velocity`], on the steps [`guided_steps`] selects).
+//! Everything runs on burn's pure-Rust CPU backend (`Device::flex()`).
 //!
 //! ```
-//! let eps = [0.5_f32, -0.25];
-//! let grad = [1.0_f32, 2.0];
-//! let guided = touchline_train::guide_epsilon(&eps, &grad, 0.1, 0.75).unwrap();
-//! assert!((guided[0] - (0.5 - 0.1 * 0.5 * 1.0)).abs() < 1e-6);
+//! use burn::prelude::*;
+//! use touchline_train::{CpmConfig, Observation};
+//!
+//! let device = Device::flex();
+//! let config = CpmConfig { image_streams: 0, force_sensors: 1, horizon: 4, action_dim: 2,
+//!     d_model: 16, embed_dim: 8, action_channels: 8, ..CpmConfig::default() };
+//! let cpm = config.init(&device).unwrap();
+//! let obs = Observation { images: None, force: Some(Tensor::zeros([3, 2, 2100], &device)), batch: 3 };
+//! let scores = cpm.score(&obs, Tensor::zeros([3, 4, 2], &device));
+//! assert_eq!(scores.dims(), [3]);
+//! // Scores are cosine similarities.
+//! assert!(scores.into_data().try_to_vec::<f32>().unwrap().iter().all(|s| s.abs() <= 1.0 + 1e-6));
 //! ```
 
 #![warn(unreachable_pub)]
@@ -20,229 +27,162 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
-/// Bad arguments to a guidance step.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum GuidanceError {
-    /// The prediction and the CPM gradient differ in length.
-    #[error("prediction has {prediction} values, gradient {gradient}: they must match")]
-    LengthMismatch {
-        /// Values in the policy's prediction.
-        prediction: usize,
-        /// Values in the gradient.
-        gradient: usize,
-    },
-    /// A parameter is outside its range.
-    #[error("{name} = {value} is outside {range}")]
-    OutOfRange {
-        /// The parameter.
-        name: &'static str,
-        /// Its value.
-        value: f64,
-        /// The range it must be in.
-        range: &'static str,
-    },
-}
+mod cpm;
+mod error;
+mod guidance;
+mod nn;
+mod weights;
 
-/// The result of guidance.
-pub type Result<T, E = GuidanceError> = std::result::Result<T, E>;
-
-fn check(prediction: &[f32], gradient: &[f32]) -> Result<()> {
-    if prediction.len() != gradient.len() {
-        return Err(GuidanceError::LengthMismatch {
-            prediction: prediction.len(),
-            gradient: gradient.len(),
-        });
-    }
-    Ok(())
-}
-
-/// Diffusion guidance: `eps - eta * sqrt(1 - alpha_bar) * grad`, with `alpha_bar` the
-/// cumulative product of the schedule at step k (in (0, 1]).
-pub fn guide_epsilon(eps: &[f32], gradient: &[f32], eta: f32, alpha_bar: f64) -> Result<Vec<f32>> {
-    check(eps, gradient)?;
-    if !(alpha_bar > 0.0 && alpha_bar <= 1.0) {
-        return Err(GuidanceError::OutOfRange {
-            name: "alpha_bar",
-            value: alpha_bar,
-            range: "(0, 1]",
-        });
-    }
-    let scale = eta * (1.0 - alpha_bar).sqrt() as f32;
-    Ok(eps.iter().zip(gradient).map(|(e, g)| e - scale * g).collect())
-}
-
-/// Flow-matching guidance: `v - eta * t / (1 - t) * grad`, `t` in [0, 1) (1 is pure noise,
-/// where the correction is unbounded and refused).
-pub fn guide_velocity(velocity: &[f32], gradient: &[f32], eta: f32, t: f64) -> Result<Vec<f32>> {
-    check(velocity, gradient)?;
-    if !(0.0..1.0).contains(&t) {
-        return Err(GuidanceError::OutOfRange {
-            name: "t",
-            value: t,
-            range: "[0, 1)",
-        });
-    }
-    let scale = eta * (t / (1.0 - t)) as f32;
-    Ok(velocity.iter().zip(gradient).map(|(v, g)| v - scale * g).collect())
-}
-
-/// The sampler of the base policy, for [`guided_steps`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Sampler {
-    /// DDPM / DDIM: Alg. 1 counts `k = K, ..., 1`; diffusers' `timesteps` run `K - 1, ..., 0`.
-    Diffusion,
-    /// Flow matching: time runs from 1 (noise) to 0 in `K` Euler steps of `1 / K` (pi0, pi0.5).
-    FlowMatching,
-}
-
-/// How many of the sampling steps are guided: Alg. 1's `K_TouchGuide`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum GuidanceSteps {
-    /// The last `n` steps (Diffusion Policy: the paper's counts of DDPM steps out of 100).
-    Last(usize),
-    /// The steps whose time is at most this fraction of the way from clean to noise: for
-    /// flow matching the scaled time of Alg. 1 (`K_TouchGuide = 0.3` of 10 steps guides the
-    /// last three, as the appendix says).
-    Fraction(f64),
-}
-
-/// One iteration of the sampling loop.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SamplingStep {
-    /// Position in the loop, 0 first (at pure noise).
-    pub iteration: usize,
-    /// Alg. 1's step number: `K` at the first iteration, 1 at the last.
-    pub k: usize,
-    /// The time this iteration starts from: diffusion `k - 1` as diffusers' timestep (for
-    /// inference steps equal to training steps), flow matching `k / K` in (0, 1].
-    pub time: f64,
-    /// Whether this iteration applies the CPM gradient.
-    pub guided: bool,
-}
-
-/// Which of `total` sampling steps Alg. 1 guides.
-///
-/// Convention: the paper's Alg. 1 (`for k = K, ..., 1: if k <= K_TouchGuide`), so the guided
-/// steps are always the **last** ones, nearest the clean action, where the CPM sees actions
-/// like those it was trained on. Code listings that loop `for i in range(K)` index the other
-/// way (i = 0 is pure noise); the returned list is in loop order, so callers index it by
-/// their own loop counter and never convert by hand. Fractions are counted in whole steps
-/// (`round(fraction * K)`) so that 0.3 of 10 steps is three steps, not two by floating-point
-/// accident.
-pub fn guided_steps(sampler: Sampler, total: usize, steps: GuidanceSteps) -> Result<Vec<SamplingStep>> {
-    if total == 0 {
-        return Err(GuidanceError::OutOfRange {
-            name: "total steps",
-            value: 0.0,
-            range: "at least 1",
-        });
-    }
-    let guided_count = match steps {
-        GuidanceSteps::Last(n) if n <= total => n,
-        GuidanceSteps::Last(n) => {
-            return Err(GuidanceError::OutOfRange {
-                name: "guided steps",
-                value: n as f64,
-                range: "0 ..= total steps",
-            });
-        }
-        GuidanceSteps::Fraction(f) if (0.0..=1.0).contains(&f) => (f * total as f64).round() as usize,
-        GuidanceSteps::Fraction(f) => {
-            return Err(GuidanceError::OutOfRange {
-                name: "guided fraction",
-                value: f,
-                range: "[0, 1]",
-            });
-        }
-    };
-    Ok((0..total)
-        .map(|iteration| {
-            let k = total - iteration;
-            let time = match sampler {
-                Sampler::Diffusion => (k - 1) as f64,
-                Sampler::FlowMatching => k as f64 / total as f64,
-            };
-            SamplingStep {
-                iteration,
-                k,
-                time,
-                guided: k <= guided_count,
-            }
-        })
-        .collect())
-}
+pub use cpm::{
+    ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, Observation, SmallCnn,
+    info_nce, retrieval_accuracy,
+};
+pub use error::{Result, TrainError};
+pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
+pub use nn::{
+    Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
+};
+pub use weights::{Naming, SamePaths, WeightFile};
 
 #[cfg(test)]
 mod tests {
+    use std::path::Path;
+
+    use burn::prelude::*;
+
     use super::*;
-    use proptest::prelude::*;
 
-    #[test]
-    fn flow_matching_guides_the_last_three_of_ten_steps_for_0_3() {
-        // Appendix: "K_TouchGuide = 0.3 means that contact physics steering is applied only
-        // during the last three flow-matching sampling steps" (pi0.5, 10 steps).
-        let steps = guided_steps(Sampler::FlowMatching, 10, GuidanceSteps::Fraction(0.3)).unwrap();
-        let guided: Vec<usize> = steps.iter().filter(|s| s.guided).map(|s| s.iteration).collect();
-        assert_eq!(guided, vec![7, 8, 9]);
-        let times: Vec<f64> = steps.iter().filter(|s| s.guided).map(|s| s.time).collect();
-        assert_eq!(times, vec![0.3, 0.2, 0.1]);
-        // The first iteration is pure noise (t = 1), never guided: its weight t / (1 - t) is unbounded.
-        assert_eq!((steps[0].k, steps[0].time, steps[0].guided), (10, 1.0, false));
+    fn fixture() -> WeightFile {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/cpm_reference.safetensors");
+        WeightFile::open(&path).unwrap()
     }
 
-    #[test]
-    fn diffusion_guides_k_at_most_k_tg_which_are_the_last_iterations() {
-        let steps = guided_steps(Sampler::Diffusion, 100, GuidanceSteps::Last(20)).unwrap();
-        let guided: Vec<&SamplingStep> = steps.iter().filter(|s| s.guided).collect();
-        assert_eq!(guided.len(), 20);
-        assert_eq!((guided[0].iteration, guided[0].k, guided[0].time), (80, 20, 19.0));
-        assert_eq!((guided[19].iteration, guided[19].k, guided[19].time), (99, 1, 0.0));
-        assert!(steps[..80].iter().all(|s| !s.guided));
+    fn values(file: &WeightFile, name: &str) -> (Vec<usize>, Vec<f32>) {
+        let (shape, values) = file.get(name).unwrap_or_else(|| panic!("fixture lacks {name}"));
+        (shape.to_vec(), values.to_vec())
     }
 
-    #[test]
-    fn guided_step_counts_out_of_range_are_refused() {
-        assert!(guided_steps(Sampler::Diffusion, 10, GuidanceSteps::Last(11)).is_err());
-        assert!(guided_steps(Sampler::FlowMatching, 10, GuidanceSteps::Fraction(1.5)).is_err());
-        assert!(guided_steps(Sampler::FlowMatching, 0, GuidanceSteps::Last(0)).is_err());
-        let none = guided_steps(Sampler::FlowMatching, 10, GuidanceSteps::Fraction(0.0)).unwrap();
-        assert!(none.iter().all(|s| !s.guided));
+    fn assert_close(name: &str, got: &[f32], expected: &[f32], tolerance: f32) {
+        assert_eq!(got.len(), expected.len(), "{name}: length");
+        let worst = got
+            .iter()
+            .zip(expected)
+            .map(|(g, e)| (g - e).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= tolerance, "{name}: max abs difference {worst} > {tolerance}");
     }
 
-    #[test]
-    fn bad_arguments_are_refused() {
-        assert_eq!(
-            guide_epsilon(&[1.0], &[1.0, 2.0], 1.0, 0.5),
-            Err(GuidanceError::LengthMismatch {
-                prediction: 1,
-                gradient: 2
-            })
-        );
-        assert!(guide_epsilon(&[1.0], &[1.0], 1.0, 0.0).is_err());
-        assert!(guide_velocity(&[1.0], &[1.0], 1.0, 1.0).is_err());
-    }
-
-    #[test]
-    fn flow_guidance_vanishes_at_clean_actions_and_grows_towards_noise() {
-        assert_eq!(guide_velocity(&[0.3], &[5.0], 2.0, 0.0).unwrap(), vec![0.3]);
-        let near_noise = guide_velocity(&[0.0], &[1.0], 1.0, 0.9).unwrap()[0];
-        assert!((near_noise + 9.0).abs() < 1e-5);
-    }
-
-    proptest! {
-        #[test]
-        fn guided_steps_are_a_suffix_of_the_loop(total in 1usize..200, n in 0usize..200) {
-            let n = n.min(total);
-            let steps = guided_steps(Sampler::Diffusion, total, GuidanceSteps::Last(n)).unwrap();
-            prop_assert_eq!(steps.iter().filter(|s| s.guided).count(), n);
-            prop_assert!(steps.iter().all(|s| s.guided == (s.iteration >= total - n)));
+    /// The configuration `fixtures/cpm_reference.py` builds.
+    fn reference_config() -> CpmConfig {
+        CpmConfig {
+            image_streams: 2,
+            n_obs: 2,
+            image_side: 16,
+            force_sensors: 1,
+            use_force: true,
+            horizon: 8,
+            action_dim: 4,
+            d_model: 32,
+            heads: 4,
+            layers: 2,
+            mlp_ratio: 4,
+            embed_dim: 16,
+            cnn_channels: [8, 16, 32],
+            action_channels: 16,
+            init_temperature: 0.07,
+            max_logit_scale: 100.0,
         }
+    }
 
-        #[test]
-        fn epsilon_guidance_is_linear_in_eta(e in -1.0f32..1.0, g in -1.0f32..1.0, eta in 0.0f32..2.0, abar in 0.01f64..1.0) {
-            let once = guide_epsilon(&[e], &[g], eta, abar).unwrap()[0];
-            let twice = guide_epsilon(&[e], &[g], 2.0 * eta, abar).unwrap()[0];
-            prop_assert!(((e - twice) - 2.0 * (e - once)).abs() < 1e-5);
+    fn reference_inputs(file: &WeightFile, device: &Device) -> (Observation, Tensor<3>, Tensor<2, Bool>) {
+        let (shape, pixels) = values(file, "input.images");
+        let pixels: Vec<u8> = pixels.iter().map(|&v| v as u8).collect();
+        let [b, streams, n_obs, side] = [shape[0], shape[1], shape[2], shape[3]];
+        let images = images_to_tensor(&pixels, b * streams * n_obs, side, side, device);
+        let (_, force) = values(file, "input.force");
+        let force = Tensor::from_data(TensorData::new(force, [b, 2, FORCE_FIELD_VALUES]), device);
+        let (ashape, actions) = values(file, "input.actions");
+        let actions = Tensor::from_data(TensorData::new(actions, [ashape[0], ashape[1], ashape[2]]), device);
+        let (_, mask) = values(file, "input.mask");
+        let mask = Tensor::<2>::from_data(TensorData::new(mask, [b, b]), device).greater_elem(0.5);
+        let obs = Observation {
+            images: Some(images),
+            force: Some(force),
+            batch: b,
+        };
+        (obs, actions, mask)
+    }
+
+    #[test]
+    fn the_cpm_matches_pytorch_on_the_same_weights_and_inputs() {
+        let file = fixture();
+        let device = Device::flex().autodiff();
+        let model = reference_config().init(&device).unwrap();
+        let naming = SamePaths {
+            prefix: "weight.".into(),
+        };
+        let model = file.load(model, &naming).unwrap();
+        let (obs, actions, mask) = reference_inputs(&file, &device);
+        let actions = actions.require_grad();
+
+        let o = model.observe(&obs);
+        let a = model.act(actions.clone());
+        let out = info_nce(o.clone(), a.clone(), model.logit_scale.val(), Some(mask));
+        let check = |name: &str, tensor: Tensor<2>| {
+            let got = tensor.into_data().try_to_vec::<f32>().unwrap();
+            assert_close(name, &got, &values(&file, name).1, 1e-5);
+        };
+        check("expected.observation", o);
+        check("expected.action", a);
+        check("expected.scores", out.similarity.clone());
+        let loss = out.loss.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert_close("expected.loss", &loss, &values(&file, "expected.loss").1, 1e-5);
+
+        let grads = out.loss.backward();
+        let grad_actions = actions.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap();
+        assert_close(
+            "expected.grad_actions_loss",
+            &grad_actions,
+            &values(&file, "expected.grad_actions_loss").1,
+            1e-5,
+        );
+        let params = burn::optim::GradientsParams::from_grads(grads, &model);
+        fn grad<const D: usize>(
+            params: &burn::optim::GradientsParams,
+            p: &burn::module::Param<Tensor<D>>,
+        ) -> Tensor<D> {
+            params.get::<D>(p.id).unwrap()
+        }
+        let vec = |t: Tensor<1>| t.into_data().try_to_vec::<f32>().unwrap();
+        let image = model.image.as_ref().unwrap();
+        let force = model.force.as_ref().unwrap();
+        let param_grads: [(&str, Vec<f32>); 7] = [
+            ("logit_scale", vec(grad(&params, &model.logit_scale))),
+            // burn holds Linear weights [in, out]; PyTorch [out, in].
+            (
+                "blocks.0.attn.query.weight",
+                vec(grad(&params, &model.blocks[0].attn.query.weight)
+                    .transpose()
+                    .flatten(0, 1)),
+            ),
+            (
+                "blocks.1.norm2.weight",
+                vec(grad(&params, &model.blocks[1].norm2.gamma)),
+            ),
+            (
+                "action.conv1.weight",
+                vec(grad(&params, &model.action.conv1.weight).flatten(0, 2)),
+            ),
+            (
+                "image.conv1.weight",
+                vec(grad(&params, &image.conv1.weight).flatten(0, 3)),
+            ),
+            ("force.fc1.bias", vec(grad(&params, force.fc1.bias.as_ref().unwrap()))),
+            ("pos", vec(grad(&params, &model.pos).flatten(0, 2))),
+        ];
+        for (name, got) in param_grads {
+            let key = format!("expected.grad.{name}");
+            assert_close(&key, &got, &values(&file, &key).1, 1e-5);
         }
     }
 }

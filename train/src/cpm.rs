@@ -1,0 +1,445 @@
+//! The Contact Physical Model (the paper's Sec. "Contact Physical Model", Fig. 3a).
+//!
+//! Observation tokens (one per camera or tactile image and observation step, from a shared
+//! image encoder; one per force-field sensor and step, from an MLP) are concatenated after a
+//! CLS token, given learned position embeddings, fused by `layers` pre-norm transformer blocks,
+//! and the CLS output, normalised and projected, is L2-normalised: `O_t`. The action chunk goes
+//! through a 1-D CNN over time and an MLP, L2-normalised: `a_t`. The feasibility score is
+//! `s = O_t . a_t`; training minimises the symmetric InfoNCE loss with CLIP's temperature
+//! (`logit_scale = ln(1 / tau)`, initialised to `ln(1 / 0.07)`, kept in `[0, ln 100]`).
+
+use burn::module::Param;
+use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::{gelu, log_softmax, relu};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, invalid};
+use crate::nn::{Block, BlockShape, l2_normalize};
+
+/// Values in one force field: 35 x 20 taxels, 3-D force each.
+pub const FORCE_FIELD_VALUES: usize = 35 * 20 * 3;
+
+/// The shape of a CPM: what it reads and how wide it is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CpmConfig {
+    /// Camera and tactile image streams of the observation (each a token per step).
+    pub image_streams: usize,
+    /// Observation steps per sample.
+    pub n_obs: usize,
+    /// Square image side the encoder is fed.
+    pub image_side: usize,
+    /// Force-field sensors (0: none); their fields are tokens of their own.
+    pub force_sensors: usize,
+    /// Read the force fields (the modality ablation switch; off: no force tokens).
+    pub use_force: bool,
+    /// Action chunk length.
+    pub horizon: usize,
+    /// Action dimensions per step.
+    pub action_dim: usize,
+    /// Token width of the fusion transformer.
+    pub d_model: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Fusion transformer blocks (the paper's N).
+    pub layers: usize,
+    /// MLP hidden width over `d_model`.
+    pub mlp_ratio: usize,
+    /// Width of `O_t` and `a_t`.
+    pub embed_dim: usize,
+    /// Channels of the small image encoder's three stride-2 convolutions.
+    pub cnn_channels: [usize; 3],
+    /// Channels of the action encoder's 1-D convolutions.
+    pub action_channels: usize,
+    /// Initial temperature `tau` (CLIP: 0.07).
+    pub init_temperature: f64,
+    /// Ceiling of `1 / tau` (CLIP: 100).
+    pub max_logit_scale: f64,
+}
+
+impl Default for CpmConfig {
+    fn default() -> Self {
+        CpmConfig {
+            image_streams: 3,
+            n_obs: 2,
+            image_side: 64,
+            force_sensors: 2,
+            use_force: true,
+            horizon: 16,
+            action_dim: 10,
+            d_model: 128,
+            heads: 4,
+            layers: 2,
+            mlp_ratio: 4,
+            embed_dim: 64,
+            cnn_channels: [16, 32, 64],
+            action_channels: 64,
+            init_temperature: 0.07,
+            max_logit_scale: 100.0,
+        }
+    }
+}
+
+impl CpmConfig {
+    /// Refuses shapes the model cannot be built with.
+    pub fn check(&self) -> Result<()> {
+        let positive = [
+            ("n_obs", self.n_obs),
+            ("horizon", self.horizon),
+            ("action_dim", self.action_dim),
+            ("d_model", self.d_model),
+            ("heads", self.heads),
+            ("mlp_ratio", self.mlp_ratio),
+            ("embed_dim", self.embed_dim),
+            ("action_channels", self.action_channels),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(invalid("cpm", "every size at least 1", format!("{name} = 0")));
+        }
+        if self.d_model % self.heads != 0 {
+            return Err(invalid(
+                "cpm.heads",
+                format!("a divisor of d_model {}", self.d_model),
+                self.heads,
+            ));
+        }
+        if self.image_streams > 0 && (self.image_side < 8 || self.cnn_channels.contains(&0)) {
+            return Err(invalid(
+                "cpm.image_side",
+                "at least 8 pixels and non-zero channels",
+                format!("{} / {:?}", self.image_side, self.cnn_channels),
+            ));
+        }
+        if self.tokens() == 0 {
+            return Err(invalid("cpm", "at least one image stream or force sensor", "none"));
+        }
+        if !(self.init_temperature > 0.0 && self.max_logit_scale >= 1.0 / self.init_temperature) {
+            return Err(invalid(
+                "cpm.init_temperature",
+                "tau > 0 with 1 / tau <= max_logit_scale",
+                self.init_temperature,
+            ));
+        }
+        Ok(())
+    }
+
+    fn force_tokens(&self) -> usize {
+        if self.use_force {
+            self.force_sensors * self.n_obs
+        } else {
+            0
+        }
+    }
+
+    /// Observation tokens per sample (without the CLS token).
+    pub fn tokens(&self) -> usize {
+        self.image_streams * self.n_obs + self.force_tokens()
+    }
+
+    /// Builds a randomly initialised model.
+    pub fn init(&self, device: &Device) -> Result<Cpm> {
+        self.check()?;
+        let d = self.d_model;
+        let [c1, c2, c3] = self.cnn_channels;
+        let conv = |cin: usize, cout: usize| {
+            Conv2dConfig::new([cin, cout], [3, 3])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(device)
+        };
+        let image = (self.image_streams > 0).then(|| SmallCnn {
+            conv1: conv(3, c1),
+            conv2: conv(c1, c2),
+            conv3: conv(c2, c3),
+            proj: LinearConfig::new(c3, d).init(device),
+        });
+        let force = (self.force_tokens() > 0).then(|| ForceEncoder {
+            fc1: LinearConfig::new(FORCE_FIELD_VALUES, d).init(device),
+            fc2: LinearConfig::new(d, d).init(device),
+        });
+        let shape = BlockShape {
+            d_model: d,
+            heads: self.heads,
+            mlp_hidden: d * self.mlp_ratio,
+            layer_norm_eps: 1e-5,
+            layer_scale: None,
+        };
+        let conv1d = |cin: usize| {
+            Conv1dConfig::new(cin, self.action_channels, 3)
+                .with_padding(PaddingConfig1d::Explicit(1, 1))
+                .init(device)
+        };
+        let normal = |shape: [usize; 3]| {
+            Param::from_tensor(Tensor::random(
+                shape,
+                burn::tensor::Distribution::Normal(0.0, 0.02),
+                device,
+            ))
+        };
+        Ok(Cpm {
+            image,
+            force,
+            cls: normal([1, 1, d]),
+            pos: normal([1, self.tokens() + 1, d]),
+            blocks: (0..self.layers).map(|_| Block::new(shape, device)).collect(),
+            norm: LayerNormConfig::new(d).init(device),
+            obs_proj: LinearConfig::new(d, self.embed_dim).init(device),
+            action: ActionEncoder {
+                conv1: conv1d(self.action_dim),
+                conv2: conv1d(self.action_channels),
+                fc1: LinearConfig::new(self.action_channels * self.horizon, d).init(device),
+                fc2: LinearConfig::new(d, self.embed_dim).init(device),
+            },
+            logit_scale: Param::from_tensor(Tensor::from_data(
+                TensorData::new(vec![(1.0 / self.init_temperature).ln() as f32], [1]),
+                device,
+            )),
+            max_logit_scale: self.max_logit_scale,
+        })
+    }
+}
+
+/// The small image encoder trained from scratch (the default when no pretrained weights are
+/// given): three 3 x 3 stride-2 convolutions with ReLU, global average pooling, a projection.
+#[derive(Module, Debug)]
+pub struct SmallCnn {
+    /// `3 -> c1`.
+    pub conv1: Conv2d,
+    /// `c1 -> c2`.
+    pub conv2: Conv2d,
+    /// `c2 -> c3`.
+    pub conv3: Conv2d,
+    /// `c3 -> d_model`.
+    pub proj: Linear,
+}
+
+impl SmallCnn {
+    /// `x`: normalised `[n, 3, s, s]`; out `[n, d_model]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let x = relu(self.conv1.forward(x));
+        let x = relu(self.conv2.forward(x));
+        let x = relu(self.conv3.forward(x));
+        let [n, c, h, w] = x.dims();
+        self.proj.forward(x.reshape([n, c, h * w]).mean_dim(2).reshape([n, c]))
+    }
+}
+
+/// One force field (35 x 20 x 3) to a token: Linear, GELU, Linear.
+#[derive(Module, Debug)]
+pub struct ForceEncoder {
+    /// `2100 -> d_model`.
+    pub fc1: Linear,
+    /// `d_model -> d_model`.
+    pub fc2: Linear,
+}
+
+/// The action encoder: two 1-D convolutions over the chunk's steps, then an MLP.
+#[derive(Module, Debug)]
+pub struct ActionEncoder {
+    /// `action_dim -> channels`, kernel 3, same padding.
+    pub conv1: Conv1d,
+    /// `channels -> channels`.
+    pub conv2: Conv1d,
+    /// `channels * horizon -> d_model`.
+    pub fc1: Linear,
+    /// `d_model -> embed_dim`.
+    pub fc2: Linear,
+}
+
+impl ActionEncoder {
+    /// `actions`: `[b, horizon, action_dim]`; out (not normalised) `[b, embed_dim]`.
+    pub fn forward(&self, actions: Tensor<3>) -> Tensor<2> {
+        let x = gelu(self.conv1.forward(actions.swap_dims(1, 2)));
+        let x = gelu(self.conv2.forward(x));
+        let [b, c, h] = x.dims();
+        self.fc2.forward(gelu(self.fc1.forward(x.reshape([b, c * h]))))
+    }
+}
+
+/// The CPM.
+#[derive(Module, Debug)]
+pub struct Cpm {
+    /// Image encoder shared by every camera and tactile stream.
+    pub image: Option<SmallCnn>,
+    /// Force-field encoder.
+    pub force: Option<ForceEncoder>,
+    /// The CLS token, `[1, 1, d_model]`.
+    pub cls: Param<Tensor<3>>,
+    /// Position (token type and step) embeddings, `[1, 1 + tokens, d_model]`.
+    pub pos: Param<Tensor<3>>,
+    /// The fusion transformer.
+    pub blocks: Vec<Block>,
+    /// Final LayerNorm.
+    pub norm: LayerNorm,
+    /// CLS output to `O_t`.
+    pub obs_proj: Linear,
+    /// Action chunk to `a_t`.
+    pub action: ActionEncoder,
+    /// `ln(1 / tau)`, `[1]`.
+    pub logit_scale: Param<Tensor<1>>,
+    max_logit_scale: f64,
+}
+
+/// One batch of observations as the model reads them.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// Normalised images `[batch * streams * n_obs, 3, side, side]`, ordered by sample, then
+    /// stream, then step; `None` without image streams.
+    pub images: Option<Tensor<4>>,
+    /// Force fields `[batch, n_obs * sensors, 2100]` (step-major); `None` without.
+    pub force: Option<Tensor<3>>,
+    /// Samples in the batch.
+    pub batch: usize,
+}
+
+impl Cpm {
+    /// `O_t`, L2-normalised, `[batch, embed_dim]`.
+    pub fn observe(&self, obs: &Observation) -> Tensor<2> {
+        let b = obs.batch;
+        let cls = self.cls.val();
+        let [_, _, d] = cls.dims();
+        let mut tokens = vec![cls.expand([b, 1, d])];
+        if let (Some(encoder), Some(images)) = (&self.image, &obs.images) {
+            let [n, _, _, _] = images.dims();
+            tokens.push(encoder.forward(images.clone()).reshape([b, n / b.max(1), d]));
+        }
+        if let (Some(encoder), Some(force)) = (&self.force, &obs.force) {
+            tokens.push(encoder.fc2.forward(gelu(encoder.fc1.forward(force.clone()))));
+        }
+        let mut x = Tensor::cat(tokens, 1) + self.pos.val();
+        for block in &self.blocks {
+            x = block.forward(x);
+        }
+        let cls_out = self.norm.forward(x).narrow(1, 0, 1).reshape([b, d]);
+        l2_normalize(self.obs_proj.forward(cls_out))
+    }
+
+    /// `a_t`, L2-normalised, `[batch, embed_dim]`.
+    pub fn act(&self, actions: Tensor<3>) -> Tensor<2> {
+        l2_normalize(self.action.forward(actions))
+    }
+
+    /// Each sample's feasibility score `O_i . a_i`, `[batch]`.
+    pub fn score(&self, obs: &Observation, actions: Tensor<3>) -> Tensor<1> {
+        let o = self.observe(obs);
+        let a = self.act(actions);
+        let [b, _] = o.dims();
+        (o * a).sum_dim(1).reshape([b])
+    }
+
+    /// Keeps `logit_scale` in `[0, ln(max_logit_scale)]` (OpenCLIP clamps it after every
+    /// optimiser step).
+    pub fn clamp_temperature(mut self) -> Self {
+        let max = self.max_logit_scale.ln();
+        self.logit_scale = self.logit_scale.map(|t| t.clamp(0.0, max));
+        self
+    }
+
+    /// `1 / tau`.
+    pub fn logit_scale(&self) -> f32 {
+        self.logit_scale.val().into_scalar::<f32>()
+    }
+}
+
+/// The losses of one batch.
+#[derive(Debug, Clone)]
+pub struct ContrastiveOutput {
+    /// `(L_{O->a} + L_{a->O}) / 2`, `[1]`.
+    pub loss: Tensor<1>,
+    /// The cosine similarities `O a^T`, `[batch, batch]`.
+    pub similarity: Tensor<2>,
+}
+
+/// Symmetric InfoNCE over a batch: `logits = exp(logit_scale) O a^T`, entries `(i, j)` where
+/// `mask` is true left out of both softmaxes (same episode, nearer than `min_dt`: not a true
+/// negative); the diagonal is never masked.
+pub fn info_nce(
+    o: Tensor<2>,
+    a: Tensor<2>,
+    logit_scale: Tensor<1>,
+    mask: Option<Tensor<2, Bool>>,
+) -> ContrastiveOutput {
+    let [b, _] = o.dims();
+    let device = o.device();
+    let similarity = o.matmul(a.transpose());
+    let mut logits = similarity.clone() * logit_scale.exp().reshape([1, 1]);
+    if let Some(mask) = mask {
+        let off_diagonal = mask.bool_and(Tensor::<2, Bool>::diag_mask([b, b], 0, &device));
+        logits = logits.mask_fill(off_diagonal, -1e9);
+    }
+    let eye = Tensor::<2>::eye(b, &device);
+    let forward = log_softmax(logits.clone(), 1) * eye.clone();
+    let backward = log_softmax(logits.transpose(), 1) * eye;
+    let l_oa = forward.sum().neg().div_scalar(b as f64);
+    let l_ao = backward.sum().neg().div_scalar(b as f64);
+    ContrastiveOutput {
+        loss: (l_oa + l_ao).div_scalar(2.0),
+        similarity,
+    }
+}
+
+/// Top-1 retrieval accuracy in both directions from a similarity matrix: the fraction of
+/// rows whose largest entry is the diagonal (`O -> a`), and of columns (`a -> O`).
+pub fn retrieval_accuracy(similarity: &[f32], batch: usize) -> (f64, f64) {
+    if batch == 0 {
+        return (0.0, 0.0);
+    }
+    let at = |i: usize, j: usize| similarity.get(i * batch + j).copied().unwrap_or(f32::NAN);
+    let best = |values: &mut dyn Iterator<Item = (usize, f32)>| {
+        values
+            .fold(
+                (usize::MAX, f32::NEG_INFINITY),
+                |best, (j, v)| if v > best.1 { (j, v) } else { best },
+            )
+            .0
+    };
+    let rows = (0..batch)
+        .filter(|&i| best(&mut (0..batch).map(|j| (j, at(i, j)))) == i)
+        .count();
+    let cols = (0..batch)
+        .filter(|&j| best(&mut (0..batch).map(|i| (i, at(i, j)))) == j)
+        .count();
+    (rows as f64 / batch as f64, cols as f64 / batch as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retrieval_counts_diagonal_maxima() {
+        // Row 1's maximum is off the diagonal; column 0's too (row 1 beats row 0 there).
+        let sim = [0.9, 0.1, 0.95, 0.2];
+        assert_eq!(retrieval_accuracy(&sim, 2), (0.5, 0.5));
+        assert_eq!(retrieval_accuracy(&[1.0, 0.0, 0.0, 1.0], 2), (1.0, 1.0));
+    }
+
+    #[test]
+    fn configs_that_cannot_build_are_refused() {
+        let bad_heads = CpmConfig {
+            heads: 3,
+            ..CpmConfig::default()
+        };
+        assert!(
+            bad_heads
+                .check()
+                .unwrap_err()
+                .to_string()
+                .contains("divisor of d_model 128")
+        );
+        let nothing = CpmConfig {
+            image_streams: 0,
+            force_sensors: 0,
+            ..CpmConfig::default()
+        };
+        assert!(
+            nothing
+                .check()
+                .unwrap_err()
+                .to_string()
+                .contains("at least one image stream")
+        );
+    }
+}
