@@ -31,6 +31,7 @@ mod cpm;
 mod error;
 mod guidance;
 mod nn;
+mod sampling;
 mod weights;
 
 pub use cpm::{
@@ -42,6 +43,7 @@ pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_ep
 pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
+pub use sampling::{BasePolicy, CpmGuide, FeasibilityGradient, Guidance, SampleShape, ToyGmmPolicy, ddpm_step, sample};
 pub use weights::{Naming, SamePaths, WeightFile};
 
 #[cfg(test)]
