@@ -261,6 +261,12 @@ fn create_dir(path: &Path) -> Result<()> {
     std::fs::create_dir_all(path).map_err(|e| SimError::io(path, e))
 }
 
+/// Writes only the TacUMI LeRobot dataset of [`simulate`] (into `out/tacumi/tacumi_demos`).
+pub fn simulate_tacumi(out: &Path, options: &SimulateOptions) -> Result<Written> {
+    create_dir(out)?;
+    lerobot_writer::write_dataset(&out.join("tacumi").join("tacumi_demos"), options)
+}
+
 /// Writes sample recordings of every system under `out`.
 pub fn simulate(out: &Path, options: &SimulateOptions) -> Result<Vec<Written>> {
     create_dir(out)?;

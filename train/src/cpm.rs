@@ -333,7 +333,9 @@ impl Cpm {
     /// optimiser step).
     pub fn clamp_temperature(mut self) -> Self {
         let max = self.max_logit_scale.ln();
-        self.logit_scale = self.logit_scale.map(|t| t.clamp(0.0, max));
+        // On the detached value, kept a leaf: a recorded clamp would be a graph node that
+        // every later step's backward runs through (and consumes).
+        self.logit_scale = self.logit_scale.map(|t| t.clamp(0.0, max).detach().require_grad());
         self
     }
 

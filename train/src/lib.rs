@@ -27,13 +27,18 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
+mod batch;
 mod cpm;
 mod error;
 mod guidance;
 mod nn;
 mod sampling;
+mod scores;
+mod source;
+mod trainer;
 mod weights;
 
+pub use batch::{ActionColumn, TrainBatch, image_columns, near_frame_mask};
 pub use cpm::{
     ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, Observation, SmallCnn,
     info_nce, retrieval_accuracy,
@@ -44,6 +49,11 @@ pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
 pub use sampling::{BasePolicy, CpmGuide, FeasibilityGradient, Guidance, SampleShape, ToyGmmPolicy, ddpm_step, sample};
+pub use scores::{EpisodeScores, episode_scores, window_offsets};
+pub use source::LocalSource;
+pub use trainer::{
+    BatchSource, CheckpointMeta, Metrics, TrainConfig, TrainState, Trainer, fit_to_batch, learning_rate,
+};
 pub use weights::{Naming, SamePaths, WeightFile};
 
 #[cfg(test)]

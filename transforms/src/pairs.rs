@@ -145,6 +145,12 @@ pub struct EpisodeFilter {
     /// Also sample attempts the source marks as failed (`success = false`); by default only
     /// expert demonstrations are trained on.
     pub include_failed: bool,
+    /// Only these episodes; empty: all (a validation split names its held-out episodes here).
+    #[schema(value_type = Vec<String>)]
+    pub ids: Vec<EpisodeId>,
+    /// Never these episodes (the training side of a split).
+    #[schema(value_type = Vec<String>)]
+    pub exclude_ids: Vec<EpisodeId>,
 }
 
 impl EpisodeFilter {
@@ -153,6 +159,8 @@ impl EpisodeFilter {
             && (self.include_failed || episode.success != Some(false))
             && (self.systems.is_empty() || self.systems.contains(&episode.system))
             && (self.tasks.is_empty() || self.tasks.contains(&episode.task))
+            && (self.ids.is_empty() || self.ids.contains(&episode.id))
+            && !self.exclude_ids.contains(&episode.id)
     }
 }
 
@@ -1473,6 +1481,17 @@ mod tests {
         assert!(filter.admits(&episode));
         episode.success = Some(true);
         assert!(filter.admits(&episode));
+        // A split: named episodes only, or all but the named ones.
+        let named = |ids: Vec<EpisodeId>, exclude_ids: Vec<EpisodeId>| EpisodeFilter {
+            ids,
+            exclude_ids,
+            ..EpisodeFilter::default()
+        };
+        let other = EpisodeId::new("someone-else").unwrap();
+        assert!(named(vec![episode.id.clone()], Vec::new()).admits(&episode));
+        assert!(!named(vec![other.clone()], Vec::new()).admits(&episode));
+        assert!(!named(Vec::new(), vec![episode.id.clone()]).admits(&episode));
+        assert!(named(Vec::new(), vec![other]).admits(&episode));
     }
 
     #[test]

@@ -1,0 +1,288 @@
+//! The CPM trained from the simulator's TacUMI recordings through the pair sampler: it
+//! learns (held-out retrieval far above chance), its score peaks at the true pair and falls
+//! with the time shift (the paper's appendix figure), and a run resumed from a checkpoint
+//! ends with exactly the weights of a straight run.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+
+use std::sync::OnceLock;
+
+use touchline_store::arrow::array::RecordBatch;
+
+use burn::prelude::*;
+use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_sim::{SimulateOptions, Task, simulate_tacumi};
+use touchline_store::{CollectionSystem, EpisodeId, Store};
+use touchline_train::{BatchSource, LocalSource, TrainConfig, Trainer, episode_scores, window_offsets};
+use touchline_transforms::{EpisodeFilter, NoiseMode, PairSpec};
+
+/// One simulated TacUMI store for every test of this file: 4 demos of two tasks.
+fn tacumi_store() -> &'static Store {
+    static STORE: OnceLock<(tempfile::TempDir, Store)> = OnceLock::new();
+    &STORE
+        .get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap();
+            let options = SimulateOptions {
+                demos_per_task: 4,
+                tasks: vec![Task::LockOpening, Task::VaseWiping],
+                seed: 5,
+                ..Default::default()
+            };
+            let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
+            let store = Store::create_local(&dir.path().join("store")).unwrap();
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async {
+                store.init().await.unwrap();
+                ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
+                    .await
+                    .unwrap();
+            });
+            (dir, store)
+        })
+        .1
+}
+
+fn episode_ids(store: &Store) -> Vec<EpisodeId> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut ids: Vec<EpisodeId> = store
+            .snapshot(None)
+            .await
+            .unwrap()
+            .episodes()
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|e| e.id)
+            .collect();
+        ids.sort();
+        ids
+    })
+}
+
+/// The batches of one epoch drawn once and replayed for every epoch: the resumption test
+/// measures the trainer, not the sampler.
+struct Replay(Vec<RecordBatch>);
+
+impl BatchSource for Replay {
+    fn epoch(
+        &mut self,
+        _epoch: u32,
+        start: usize,
+    ) -> touchline_train::Result<Box<dyn Iterator<Item = touchline_train::Result<RecordBatch>> + '_>> {
+        Ok(Box::new(self.0.iter().skip(start).cloned().map(Ok)))
+    }
+    fn batches_per_epoch(&mut self) -> touchline_train::Result<usize> {
+        Ok(self.0.len())
+    }
+    fn version(&self) -> Option<u64> {
+        None
+    }
+}
+
+fn spec(config: &TrainConfig, filter: EpisodeFilter) -> PairSpec {
+    PairSpec {
+        episodes: EpisodeFilter {
+            systems: vec![CollectionSystem::TacUmi],
+            ..filter
+        },
+        ..config.spec.clone()
+    }
+}
+
+#[test]
+fn a_short_cpu_run_learns_and_its_score_peaks_at_the_true_pair() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = tacumi_store();
+    let ids = episode_ids(store);
+    assert_eq!(ids.len(), 8, "{ids:?}");
+    // Two of the eight episodes (one per task) are held out.
+    let held_out: Vec<EpisodeId> = vec![ids[0].clone(), ids[7].clone()];
+    let mut config = TrainConfig::cpu_small();
+    config.epochs = 6;
+    config.lr = 2e-3;
+    config.validation_batches = Some(6);
+    let train_spec = spec(
+        &config,
+        EpisodeFilter {
+            exclude_ids: held_out.clone(),
+            ..Default::default()
+        },
+    );
+    let mut val_spec = spec(
+        &config,
+        EpisodeFilter {
+            ids: held_out.clone(),
+            ..Default::default()
+        },
+    );
+    val_spec.noise.max_fraction = 0.0;
+    config.spec = train_spec.clone();
+    let mut source = LocalSource::new(store, None, train_spec).unwrap();
+    let mut validation = LocalSource::new(store, None, val_spec).unwrap();
+    let device = Device::flex().autodiff();
+    let mut trainer = Trainer::new(config, &mut source, device.clone()).unwrap();
+    let before = trainer.validate(&mut validation).unwrap();
+    let out = dir.path().join("run");
+    let started = std::time::Instant::now();
+    let history = trainer
+        .run(&mut source, Some(&mut validation), &out, None, &mut |_| {})
+        .unwrap();
+    eprintln!(
+        "trained {} steps in {:.1} s",
+        trainer.state().step,
+        started.elapsed().as_secs_f64()
+    );
+    let after = history.last().unwrap();
+    let chance = after.chance.unwrap();
+    eprintln!("before {before:?}\nafter {after:?}");
+    // Chance is 1 / 32 for a batch of 32. A trained CPM finds the true pair among 31 others
+    // (7 of them from the same episode, at least 5 frames away) far more often.
+    let (o2a, a2o) = (after.accuracy_o_to_a.unwrap(), after.accuracy_a_to_o.unwrap());
+    assert!(
+        o2a >= 5.0 * chance && a2o >= 5.0 * chance,
+        "retrieval {o2a} / {a2o}, chance {chance}"
+    );
+    assert!(
+        after.loss < before.loss - 0.5,
+        "validation loss {} -> {}",
+        before.loss,
+        after.loss
+    );
+    // metrics.jsonl: one line per step and one per epoch's validation; a final checkpoint.
+    let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let steps = trainer.state().step;
+    assert_eq!(lines.lines().count() as u64, steps + 6);
+    let latest = std::fs::read_to_string(out.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest, format!("step-{steps:08}"));
+
+    // The appendix figure: a held-out episode's recorded actions against the observations
+    // six steps (at 10 Hz: 3 frames at 30 fps) before and after.
+    let mut score_spec = spec(
+        trainer.config(),
+        EpisodeFilter {
+            ids: held_out.clone(),
+            ..Default::default()
+        },
+    );
+    score_spec.noise.mode = NoiseMode::None;
+    let scoring = LocalSource::new(store, None, score_spec).unwrap();
+    let frames = scoring
+        .block_on(async { store.snapshot(None).await.unwrap().episodes().await.unwrap() })
+        .into_iter()
+        .find(|e| e.id == held_out[0])
+        .unwrap()
+        .frame_count;
+    let offsets = window_offsets(6, 10.0, 30.0);
+    assert_eq!(offsets, vec![-18, -15, -12, -9, -6, -3, 0, 3, 6, 9, 12, 15, 18]);
+    let model = trainer.model().valid();
+    let scores = scoring
+        .block_on(episode_scores(
+            &model,
+            &trainer.config().cpm,
+            scoring.sampler(),
+            0,
+            frames,
+            &offsets,
+            64,
+            &Device::flex(),
+        ))
+        .unwrap();
+    let mean = scores.mean_by_offset();
+    eprintln!("mean score by offset {mean:?}");
+    let at = |dt: i32| mean[offsets.iter().position(|&o| o == dt).unwrap()];
+    // Averaged over both directions, the score is highest for the true pair and falls
+    // strictly with |dt| (measured: 0.71, 0.69, 0.65, 0.59, 0.50, 0.41, 0.31).
+    let by_shift: Vec<f64> = (0..=6).map(|k| (at(3 * k) + at(-3 * k)) / 2.0).collect();
+    for k in 1..by_shift.len() {
+        assert!(by_shift[k] < by_shift[k - 1], "score by |dt|: {by_shift:?}");
+    }
+    // And in each direction the true pair beats every shift of 6 frames or more.
+    for dt in [6, 9, 12, 15, 18] {
+        assert!(
+            at(0) > at(dt) && at(0) > at(-dt),
+            "true pair {} vs +-{dt}: {} / {}",
+            at(0),
+            at(dt),
+            at(-dt)
+        );
+    }
+}
+
+#[test]
+fn a_resumed_run_ends_with_the_weights_of_a_straight_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = tacumi_store();
+    let mut config = TrainConfig::cpu_small();
+    // A small model and batch: 2000 steps in a test.
+    config.spec = spec(&config, EpisodeFilter::default());
+    config.spec.batch_size = 8;
+    config.spec.group_size = 4;
+    config.spec.image_side = Some(16);
+    config.cpm.d_model = 16;
+    config.cpm.heads = 2;
+    config.cpm.layers = 1;
+    config.cpm.embed_dim = 8;
+    config.cpm.cnn_channels = [4, 4, 8];
+    config.cpm.action_channels = 8;
+    let device = Device::flex().autodiff();
+    let mut local = LocalSource::new(store, None, config.spec.clone()).unwrap();
+    let batches: Vec<RecordBatch> = local.epoch(0, 0).unwrap().take(40).map(Result::unwrap).collect();
+    let mut source = Replay(batches);
+    let per_epoch = source.batches_per_epoch().unwrap() as u64;
+    // At least 2000 steps; the split falls inside an epoch (the stream cursor resumes).
+    config.epochs = 2000_u64.div_ceil(per_epoch) as u32;
+    config.steps_per_epoch = None;
+    let total = per_epoch * u64::from(config.epochs);
+    let half = total / 2 + u64::from((total / 2) % per_epoch == 0);
+    assert!(half % per_epoch != 0, "{half} of {per_epoch} per epoch");
+
+    // Both runs start from one checkpoint of the initial weights (so that no other test's
+    // use of the random generator can make their starts differ).
+    let mut straight = Trainer::new(config, &mut source, device.clone()).unwrap();
+    let start = straight.checkpoint(&dir.path().join("init")).unwrap();
+    let mut split = Trainer::resume(&start, device.clone()).unwrap();
+    straight
+        .run(&mut source, None, &dir.path().join("straight"), None, &mut |_| {})
+        .unwrap();
+    split
+        .run(&mut source, None, &dir.path().join("split"), Some(half), &mut |_| {})
+        .unwrap();
+    drop(split);
+    let checkpoint = dir.path().join(format!("split/checkpoints/step-{half:08}"));
+    let mut resumed = Trainer::resume(&checkpoint, device).unwrap();
+    assert_eq!(resumed.state().step, half);
+    resumed
+        .run(&mut source, None, &dir.path().join("split"), None, &mut |_| {})
+        .unwrap();
+    assert_eq!((resumed.state().step, straight.state().step), (total, total));
+    let weights = |t: &Trainer| -> Vec<Vec<f32>> {
+        let m = t.model();
+        vec![
+            m.logit_scale.val().into_data().try_to_vec().unwrap(),
+            m.blocks[0].attn.query.weight.val().into_data().try_to_vec().unwrap(),
+            m.action.fc2.weight.val().into_data().try_to_vec().unwrap(),
+            m.image
+                .as_ref()
+                .unwrap()
+                .conv1
+                .weight
+                .val()
+                .into_data()
+                .try_to_vec()
+                .unwrap(),
+            m.pos.val().into_data().try_to_vec().unwrap(),
+        ]
+    };
+    assert_eq!(
+        weights(&straight),
+        weights(&resumed),
+        "half + resume + half must equal the straight run"
+    );
+}

@@ -1,0 +1,189 @@
+//! Pair batches (docs/FORMAT.md, "Pair batches") to the tensors the CPM reads.
+
+use arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
+use arrow::datatypes::{Float32Type, UInt8Type, UInt32Type};
+use burn::prelude::*;
+
+use crate::cpm::{CpmConfig, FORCE_FIELD_VALUES, Observation};
+use crate::error::{Result, TrainError};
+use crate::nn::images_to_tensor;
+
+/// Which action column the positive pair takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionColumn {
+    /// `noised_action`: training (the paper's noise pretraining).
+    Noised,
+    /// `action`: clean chunks (validation retrieval).
+    Clean,
+}
+
+/// One batch as tensors.
+#[derive(Debug, Clone)]
+pub struct TrainBatch {
+    /// The observations.
+    pub observation: Observation,
+    /// Action chunks `[batch, horizon, action_dim]`, in the batch's normalised space.
+    pub actions: Tensor<3>,
+    /// `(i, j)` true where `i != j` come from one episode nearer than `min_dt` frames.
+    pub mask: Tensor<2, Bool>,
+    /// Samples.
+    pub len: usize,
+}
+
+fn batch_error(column: &str, expected: impl Into<String>, got: impl Into<String>) -> TrainError {
+    TrainError::Batch {
+        column: column.to_string(),
+        expected: expected.into(),
+        got: got.into(),
+    }
+}
+
+fn list<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a FixedSizeListArray> {
+    batch
+        .column_by_name(name)
+        .ok_or_else(|| batch_error(name, "a column of the pair batch", "no such column"))?
+        .as_fixed_size_list_opt()
+        .ok_or_else(|| batch_error(name, "a fixed-size list", "another type"))
+}
+
+/// The values of a fixed-size list column, sample-major, checked to be `per_row` per row.
+fn f32_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<f32>> {
+    let column = list(batch, name)?;
+    if column.value_length() as usize != per_row {
+        return Err(batch_error(
+            name,
+            format!("{per_row} values per row"),
+            column.value_length().to_string(),
+        ));
+    }
+    let values = column.values().slice(column.offset() * per_row, column.len() * per_row);
+    let values = values
+        .as_primitive_opt::<Float32Type>()
+        .ok_or_else(|| batch_error(name, "float32 values", values.data_type().to_string()))?;
+    Ok(values.values().to_vec())
+}
+
+fn u8_values<'a>(batch: &'a RecordBatch, name: &str, per_row: usize) -> Result<Vec<u8>> {
+    let column = list(batch, name)?;
+    if column.value_length() as usize != per_row {
+        return Err(batch_error(
+            name,
+            format!("{per_row} values per row"),
+            column.value_length().to_string(),
+        ));
+    }
+    let values = column.values().slice(column.offset() * per_row, column.len() * per_row);
+    let values = values
+        .as_primitive_opt::<UInt8Type>()
+        .ok_or_else(|| batch_error(name, "uint8 values", values.data_type().to_string()))?;
+    Ok(values.values().to_vec())
+}
+
+/// The image stream columns of a pair batch schema, in order.
+pub fn image_columns(batch: &RecordBatch) -> Vec<String> {
+    batch
+        .schema()
+        .fields()
+        .iter()
+        .filter(|f| f.name().starts_with("observation.images."))
+        .map(|f| f.name().clone())
+        .collect()
+}
+
+impl TrainBatch {
+    /// Reads the columns `config` needs from `batch`; `min_dt` (frames) makes the mask.
+    pub fn from_record_batch(
+        batch: &RecordBatch,
+        config: &CpmConfig,
+        action: ActionColumn,
+        min_dt: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let b = batch.num_rows();
+        let side = config.image_side;
+        let streams = image_columns(batch);
+        if streams.len() != config.image_streams {
+            return Err(batch_error(
+                "observation.images.*",
+                format!("{} image streams (the model's)", config.image_streams),
+                format!("{}: {}", streams.len(), streams.join(", ")),
+            ));
+        }
+        let images = if streams.is_empty() {
+            None
+        } else {
+            // Sample-major, then stream, then step: the token order of the model.
+            let per_stream = config.n_obs * side * side * 3;
+            let columns: Vec<Vec<u8>> = streams
+                .iter()
+                .map(|name| u8_values(batch, name, per_stream))
+                .collect::<Result<_>>()?;
+            let mut pixels = Vec::with_capacity(b * streams.len() * per_stream);
+            for row in 0..b {
+                for column in &columns {
+                    pixels.extend_from_slice(column.get(row * per_stream..(row + 1) * per_stream).unwrap_or_default());
+                }
+            }
+            Some(images_to_tensor(
+                &pixels,
+                b * streams.len() * config.n_obs,
+                side,
+                side,
+                device,
+            ))
+        };
+        let force = if config.use_force && config.force_sensors > 0 {
+            let per = config.n_obs * config.force_sensors * FORCE_FIELD_VALUES;
+            let values = f32_values(batch, "observation.force_fields", per)?;
+            Some(Tensor::from_data(
+                TensorData::new(values, [b, config.n_obs * config.force_sensors, FORCE_FIELD_VALUES]),
+                device,
+            ))
+        } else {
+            None
+        };
+        let name = match action {
+            ActionColumn::Noised => "noised_action",
+            ActionColumn::Clean => "action",
+        };
+        let values = f32_values(batch, name, config.horizon * config.action_dim)?;
+        let actions = Tensor::from_data(TensorData::new(values, [b, config.horizon, config.action_dim]), device);
+        let mask = near_frame_mask(batch, min_dt)?;
+        Ok(TrainBatch {
+            observation: Observation {
+                images,
+                force,
+                batch: b,
+            },
+            actions,
+            mask: Tensor::<2, Bool>::from_data(TensorData::new(mask, [b, b]), device),
+            len: b,
+        })
+    }
+}
+
+/// docs/FORMAT.md's false-negative mask: same episode, `|frame_i - frame_j| < min_dt`, `i != j`.
+pub fn near_frame_mask(batch: &RecordBatch, min_dt: usize) -> Result<Vec<bool>> {
+    let episodes = batch
+        .column_by_name("episode_id")
+        .and_then(|c| c.as_string_opt::<i32>())
+        .ok_or_else(|| batch_error("episode_id", "a utf8 column", "missing or another type"))?;
+    let frames = batch
+        .column_by_name("frame_index")
+        .and_then(|c| c.as_primitive_opt::<UInt32Type>())
+        .ok_or_else(|| batch_error("frame_index", "a uint32 column", "missing or another type"))?;
+    let b = batch.num_rows();
+    let mut mask = vec![false; b * b];
+    for i in 0..b {
+        for j in 0..b {
+            if i != j
+                && episodes.value(i) == episodes.value(j)
+                && (i64::from(frames.value(i)) - i64::from(frames.value(j))).unsigned_abs() < min_dt as u64
+                && let Some(slot) = mask.get_mut(i * b + j)
+            {
+                *slot = true;
+            }
+        }
+    }
+    Ok(mask)
+}

@@ -1,0 +1,130 @@
+//! Feasibility scores of recorded actions against the observations around them: the paper's
+//! appendix figure "Feasibility score visualization" (the score of frame t's action against
+//! the observations of the frames six steps before and after, at 10 Hz).
+
+use std::sync::Arc;
+
+use burn::prelude::*;
+use futures::StreamExt;
+use touchline_transforms::{EpochPlan, NoiseMode, PairSampler, PlannedSample};
+
+use crate::batch::{ActionColumn, TrainBatch};
+use crate::cpm::{Cpm, CpmConfig};
+use crate::error::{Result, TrainError, invalid};
+
+/// The scores of one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeScores {
+    /// The episode's position in the sampler's episodes.
+    pub episode: u32,
+    /// Frames scored (every frame of the episode).
+    pub frames: u32,
+    /// The observation offsets, in frames.
+    pub offsets: Vec<i32>,
+    /// `scores[t][k]`: the action of frame `t` against the observation of frame
+    /// `t + offsets[k]` (`NaN` where that frame is outside the episode).
+    pub scores: Vec<Vec<f32>>,
+}
+
+impl EpisodeScores {
+    /// The mean score per offset over the frames where it exists.
+    pub fn mean_by_offset(&self) -> Vec<f64> {
+        (0..self.offsets.len())
+            .map(|k| {
+                let values: Vec<f64> = self
+                    .scores
+                    .iter()
+                    .filter_map(|row| row.get(k).copied())
+                    .filter(|v| v.is_finite())
+                    .map(f64::from)
+                    .collect();
+                values.iter().sum::<f64>() / values.len().max(1) as f64
+            })
+            .collect()
+    }
+}
+
+/// Offsets of `steps` observations before and after at `hz` on an episode clock of `fps`
+/// (the appendix: 6 at 10 Hz).
+pub fn window_offsets(steps: i32, hz: f64, fps: f64) -> Vec<i32> {
+    let stride = (fps / hz).round().max(1.0) as i32;
+    (-steps..=steps).map(|k| k * stride).collect()
+}
+
+/// Scores every frame of the `episode`-th episode of `sampler` (its spec unnoised, or the
+/// scores would be of noised actions) against the observations at `offsets`. `O` and `a` of
+/// every frame are computed once; the scores are their dot products.
+pub async fn episode_scores(
+    cpm: &Cpm,
+    config: &CpmConfig,
+    sampler: &Arc<PairSampler>,
+    episode: u32,
+    frames: u32,
+    offsets: &[i32],
+    batch_size: usize,
+    device: &Device,
+) -> Result<EpisodeScores> {
+    if sampler.spec().noise.mode != NoiseMode::None {
+        return Err(invalid(
+            "score spec noise",
+            "mode \"none\" (recorded actions, unnoised)",
+            format!("{:?}", sampler.spec().noise.mode),
+        ));
+    }
+    let plan = Arc::new(EpochPlan {
+        epoch: 0,
+        samples: (0..frames)
+            .map(|frame| PlannedSample {
+                episode,
+                frame,
+                group: frame,
+            })
+            .collect(),
+        shortened: Vec::new(),
+    });
+    let ranges: Vec<_> = (0..frames as usize)
+        .step_by(batch_size.max(1))
+        .map(|start| start..(start + batch_size.max(1)).min(frames as usize))
+        .collect();
+    let mut stream = sampler.stream(Arc::clone(&plan), ranges, 2);
+    let (mut o_all, mut a_all) = (Vec::new(), Vec::new());
+    while let Some(batch) = stream.next().await {
+        let batch = batch.map_err(TrainError::from)?;
+        let t = TrainBatch::from_record_batch(&batch, config, ActionColumn::Clean, 1, device)?;
+        o_all.push(cpm.observe(&t.observation));
+        a_all.push(cpm.act(t.actions));
+    }
+    if o_all.is_empty() {
+        return Err(invalid("episode", "at least one frame", 0));
+    }
+    let o = Tensor::cat(o_all, 0);
+    let a = Tensor::cat(a_all, 0);
+    // similarity[i][j] = O_i . a_j.
+    let similarity = o
+        .matmul(a.transpose())
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap_or_default();
+    let n = frames as i64;
+    let scores = (0..n)
+        .map(|t| {
+            offsets
+                .iter()
+                .map(|&dt| {
+                    let obs = t + i64::from(dt);
+                    if (0..n).contains(&obs) {
+                        similarity.get((obs * n + t) as usize).copied().unwrap_or(f32::NAN)
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    Ok(EpisodeScores {
+        episode,
+        frames,
+        offsets: offsets.to_vec(),
+        scores,
+    })
+}

@@ -1,0 +1,71 @@
+//! [`BatchSource`] over a local store: the same sampler the service streams from.
+
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use futures::StreamExt;
+use touchline_store::Store;
+use touchline_transforms::{PairSampler, PairSpec};
+
+use crate::error::{Result, TrainError, invalid};
+use crate::trainer::BatchSource;
+
+/// Pair batches drawn in process from a store snapshot.
+#[derive(Debug)]
+pub struct LocalSource {
+    sampler: Arc<PairSampler>,
+    runtime: tokio::runtime::Runtime,
+    version: u64,
+}
+
+impl LocalSource {
+    /// Opens `version` (latest: `None`) of `store` and builds the sampler of `spec`.
+    pub fn new(store: &Store, version: Option<u64>, spec: PairSpec) -> Result<Self> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| invalid("runtime", "a tokio runtime", e))?;
+        let (sampler, version) = runtime.block_on(async {
+            let snapshot = store.snapshot(version).await?;
+            let version = snapshot.version();
+            Ok::<_, TrainError>((PairSampler::new(snapshot, spec).await?, version))
+        })?;
+        Ok(LocalSource {
+            sampler: Arc::new(sampler),
+            runtime,
+            version,
+        })
+    }
+
+    /// The sampler (its normaliser, layout and the episodes it left out).
+    pub fn sampler(&self) -> &Arc<PairSampler> {
+        &self.sampler
+    }
+
+    /// Runs `future` on this source's runtime (for [`crate::episode_scores`] and the like).
+    pub fn block_on<F: std::future::Future>(&self, future: F) -> F::Output {
+        self.runtime.block_on(future)
+    }
+}
+
+impl BatchSource for LocalSource {
+    fn epoch(&mut self, epoch: u32, start: usize) -> Result<Box<dyn Iterator<Item = Result<RecordBatch>> + '_>> {
+        let plan = Arc::new(self.sampler.plan(epoch)?);
+        let batches: Vec<_> = self.sampler.shard(&plan, 0, 1)?.into_iter().skip(start).collect();
+        // Two batches in flight: the next is assembled while the model trains on this one.
+        let mut stream = self.sampler.stream(plan, batches, 2);
+        let runtime = &self.runtime;
+        Ok(Box::new(std::iter::from_fn(move || {
+            runtime.block_on(stream.next()).map(|r| r.map_err(TrainError::from))
+        })))
+    }
+
+    fn batches_per_epoch(&mut self) -> Result<usize> {
+        let plan = self.sampler.plan(0)?;
+        Ok(self.sampler.shard(&plan, 0, 1)?.len())
+    }
+
+    fn version(&self) -> Option<u64> {
+        Some(self.version)
+    }
+}

@@ -1,0 +1,575 @@
+//! Training the CPM from a stream of pair batches: AdamW with linear warm-up and cosine
+//! decay, checkpoints that resume exactly (model, optimiser, schedule and stream cursor),
+//! validation on held-out episodes per epoch, metrics as JSON lines.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use arrow::array::{AsArray, RecordBatch};
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::store::ModuleRecord;
+use serde::{Deserialize, Serialize};
+use touchline_transforms::PairSpec;
+
+use crate::batch::{ActionColumn, TrainBatch, image_columns};
+use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, info_nce, retrieval_accuracy};
+use crate::error::{Result, TrainError, invalid};
+
+/// Everything a training run is defined by (`touchline train cpm --config cpm.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// The model's widths; its input shape is taken from the batches.
+    pub cpm: CpmConfig,
+    /// The pair batches (the `touchline pairs --spec` / `POST /v1/batches` spec).
+    pub spec: PairSpec,
+    /// Peak learning rate (the paper: 1e-5).
+    pub lr: f64,
+    /// AdamW's decoupled weight decay.
+    pub weight_decay: f64,
+    /// Fraction of all steps spent warming up linearly from 0 (the paper: 0.05).
+    pub warmup_ratio: f64,
+    /// Epochs (the paper: 200).
+    pub epochs: u32,
+    /// At most this many batches per epoch (all: none).
+    pub steps_per_epoch: Option<usize>,
+    /// Fraction of the episodes held out for validation (at least one when above 0).
+    pub validation_fraction: f64,
+    /// Validation batches per epoch (all: none).
+    pub validation_batches: Option<usize>,
+    /// Write a checkpoint every this many steps (and at the end); 0: only at the end.
+    pub checkpoint_every: u64,
+    /// Seed of the model's initialisation.
+    pub seed: u64,
+    /// Clip the gradient's global norm (none: no clipping).
+    pub grad_clip_norm: Option<f32>,
+}
+
+impl Default for TrainConfig {
+    /// The paper's CPM table: lr 1e-5, warm-up ratio 0.05, batch 64, 200 epochs.
+    fn default() -> Self {
+        TrainConfig {
+            cpm: CpmConfig::default(),
+            spec: PairSpec {
+                batch_size: 64,
+                ..PairSpec::default()
+            },
+            lr: 1e-5,
+            weight_decay: 1e-4,
+            warmup_ratio: 0.05,
+            epochs: 200,
+            steps_per_epoch: None,
+            validation_fraction: 0.1,
+            validation_batches: None,
+            checkpoint_every: 1000,
+            seed: 0,
+            grad_clip_norm: Some(1.0),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// A few minutes on two CPU cores: small images and widths, a higher learning rate.
+    pub fn cpu_small() -> Self {
+        let mut config = TrainConfig {
+            lr: 1e-3,
+            epochs: 4,
+            steps_per_epoch: Some(60),
+            validation_batches: Some(4),
+            checkpoint_every: 0,
+            ..TrainConfig::default()
+        };
+        config.spec.batch_size = 32;
+        config.spec.group_size = 4;
+        config.spec.image_side = Some(32);
+        config.cpm = CpmConfig {
+            d_model: 64,
+            heads: 4,
+            layers: 2,
+            embed_dim: 32,
+            cnn_channels: [8, 16, 32],
+            action_channels: 32,
+            ..CpmConfig::default()
+        };
+        config
+    }
+
+    fn check(&self) -> Result<()> {
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(invalid("lr", "a positive number", self.lr));
+        }
+        if !(0.0..1.0).contains(&self.warmup_ratio) {
+            return Err(invalid("warmup_ratio", "in [0, 1)", self.warmup_ratio));
+        }
+        if !(0.0..1.0).contains(&self.validation_fraction) {
+            return Err(invalid("validation_fraction", "in [0, 1)", self.validation_fraction));
+        }
+        if self.epochs == 0 {
+            return Err(invalid("epochs", "at least 1", 0));
+        }
+        Ok(())
+    }
+}
+
+/// Linear warm-up from 0, then cosine decay to 0 (Hugging Face's and diffusers'
+/// `get_cosine_schedule_with_warmup`).
+pub fn learning_rate(peak: f64, step: u64, warmup: u64, total: u64) -> f64 {
+    if step < warmup {
+        return peak * step as f64 / warmup.max(1) as f64;
+    }
+    let progress = (step - warmup) as f64 / total.saturating_sub(warmup).max(1) as f64;
+    peak * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
+}
+
+/// Pair batches of one epoch, from a local store or the service.
+pub trait BatchSource {
+    /// The batches of `epoch` from the `start`-th on.
+    fn epoch(&mut self, epoch: u32, start: usize) -> Result<Box<dyn Iterator<Item = Result<RecordBatch>> + '_>>;
+    /// Batches in one epoch.
+    fn batches_per_epoch(&mut self) -> Result<usize>;
+    /// The store version the batches come from.
+    fn version(&self) -> Option<u64>;
+}
+
+/// Where a run stands; saved in every checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct TrainState {
+    /// Optimiser steps taken.
+    pub step: u64,
+    /// The epoch the next batch comes from.
+    pub epoch: u32,
+    /// The next batch's position in that epoch.
+    pub batch: usize,
+    /// Steps of the whole run (the schedule's length).
+    pub total_steps: u64,
+    /// Steps of one epoch.
+    pub steps_per_epoch: u64,
+}
+
+/// What a checkpoint's `checkpoint.json` holds beside the burn records.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// The run's configuration, with the model shape the batches gave.
+    pub config: TrainConfig,
+    /// Where the run stood.
+    pub state: TrainState,
+    /// The store version trained from.
+    pub store_version: Option<u64>,
+    /// The action normaliser of the batches (`touchline.normalizer`, JSON): invert a_n =
+    /// scale * a + offset to get actions back.
+    pub normalizer: Option<serde_json::Value>,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// `train` (a step) or `validation` (an epoch's end).
+    pub kind: String,
+    /// Optimiser steps so far.
+    pub step: u64,
+    /// The epoch.
+    pub epoch: u32,
+    /// InfoNCE loss (mean over the validation batches).
+    pub loss: f64,
+    /// Top-1 retrieval accuracy, observation to action.
+    pub accuracy_o_to_a: Option<f64>,
+    /// Top-1 retrieval accuracy, action to observation.
+    pub accuracy_a_to_o: Option<f64>,
+    /// Chance level of that accuracy (`1 / batch` averaged over the batches).
+    pub chance: Option<f64>,
+    /// The learning rate of the step.
+    pub lr: Option<f64>,
+    /// `1 / tau`.
+    pub logit_scale: f64,
+    /// Training samples per second since the run (or its resumption) started.
+    pub samples_per_s: Option<f64>,
+}
+
+/// The model's input shape from a batch: streams, image side, force sensors, steps, horizon,
+/// action dimensions.
+pub fn fit_to_batch(config: &mut CpmConfig, batch: &RecordBatch) -> Result<()> {
+    let len = |name: &str| -> Result<usize> {
+        batch
+            .column_by_name(name)
+            .and_then(|c| c.as_fixed_size_list_opt())
+            .map(|c| c.value_length() as usize)
+            .ok_or_else(|| TrainError::Batch {
+                column: name.to_string(),
+                expected: "a fixed-size list column".into(),
+                got: "none".into(),
+            })
+    };
+    config.n_obs = len("observation.is_pad")?;
+    config.horizon = len("action_is_pad")?;
+    config.action_dim = len("action")? / config.horizon.max(1);
+    let streams = image_columns(batch);
+    config.image_streams = streams.len();
+    if let Some(first) = streams.first() {
+        let per_step = len(first)? / config.n_obs.max(1) / 3;
+        config.image_side = (per_step as f64).sqrt().round() as usize;
+    }
+    config.force_sensors = if batch.column_by_name("observation.force_fields").is_some() {
+        len("observation.force_fields")? / (config.n_obs.max(1) * FORCE_FIELD_VALUES)
+    } else {
+        0
+    };
+    Ok(())
+}
+
+/// A training run in progress.
+pub struct Trainer {
+    config: TrainConfig,
+    model: Cpm,
+    optim: ModuleOptimizer,
+    state: TrainState,
+    device: Device,
+    store_version: Option<u64>,
+    normalizer: Option<serde_json::Value>,
+    started: Instant,
+    samples: u64,
+}
+
+fn optimizer(config: &TrainConfig) -> ModuleOptimizer {
+    let mut adamw = AdamWConfig::new().with_weight_decay(config.weight_decay as f32);
+    if let Some(norm) = config.grad_clip_norm {
+        adamw = adamw.with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Norm(norm)));
+    }
+    adamw.init()
+}
+
+fn checkpoint_error(path: &Path, reason: impl ToString) -> TrainError {
+    TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+impl Trainer {
+    /// A new run: the model's input shape from `source`'s first batch, weights from
+    /// `config.seed`, the schedule over `epochs x batches per epoch` steps.
+    pub fn new(mut config: TrainConfig, source: &mut dyn BatchSource, device: Device) -> Result<Self> {
+        config.check()?;
+        let first = source.epoch(0, 0)?.next().ok_or_else(|| {
+            invalid(
+                "pair batches",
+                "at least one batch per epoch",
+                "none (no episode to sample?)",
+            )
+        })??;
+        fit_to_batch(&mut config.cpm, &first)?;
+        let normalizer = first
+            .schema()
+            .metadata()
+            .get("touchline.normalizer")
+            .and_then(|s| serde_json::from_str(s).ok());
+        device.seed(config.seed);
+        let model = config.cpm.init(&device)?;
+        let per_epoch = source.batches_per_epoch()?;
+        let per_epoch = config.steps_per_epoch.map_or(per_epoch, |cap| cap.min(per_epoch)) as u64;
+        let state = TrainState {
+            step: 0,
+            epoch: 0,
+            batch: 0,
+            total_steps: per_epoch * u64::from(config.epochs),
+            steps_per_epoch: per_epoch,
+        };
+        Ok(Trainer {
+            optim: optimizer(&config),
+            config,
+            model,
+            state,
+            device,
+            store_version: source.version(),
+            normalizer,
+            started: Instant::now(),
+            samples: 0,
+        })
+    }
+
+    /// Continues from a checkpoint folder written by [`Trainer::checkpoint`].
+    pub fn resume(dir: &Path, device: Device) -> Result<Self> {
+        let meta_path = dir.join("checkpoint.json");
+        let meta: CheckpointMeta =
+            serde_json::from_slice(&std::fs::read(&meta_path).map_err(|e| checkpoint_error(&meta_path, e))?)
+                .map_err(|e| checkpoint_error(&meta_path, e))?;
+        let model = meta.config.cpm.init(&device)?;
+        let model_path = dir.join("model.bpk");
+        let record = ModuleRecord::load(&model_path).map_err(|e| checkpoint_error(&model_path, e))?;
+        let model = model
+            .try_load_record(record)
+            .map_err(|e| checkpoint_error(&model_path, e))?;
+        let optim_path = dir.join("optimizer.bpk");
+        let bytes = std::fs::read(&optim_path).map_err(|e| checkpoint_error(&optim_path, e))?;
+        let optim = optimizer(&meta.config)
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+            .map_err(|e| checkpoint_error(&optim_path, e))?;
+        Ok(Trainer {
+            config: meta.config,
+            model,
+            optim,
+            state: meta.state,
+            device,
+            store_version: meta.store_version,
+            normalizer: meta.normalizer,
+            started: Instant::now(),
+            samples: 0,
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Cpm {
+        &self.model
+    }
+
+    /// The configuration (with the input shape filled in).
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// Where the run stands.
+    pub fn state(&self) -> TrainState {
+        self.state
+    }
+
+    /// One optimiser step on `batch`.
+    pub fn step(&mut self, batch: &RecordBatch) -> Result<Metrics> {
+        let tensors = TrainBatch::from_record_batch(
+            batch,
+            &self.config.cpm,
+            ActionColumn::Noised,
+            self.config.spec.min_dt,
+            &self.device,
+        )?;
+        let o = self.model.observe(&tensors.observation);
+        let a = self.model.act(tensors.actions);
+        let out = info_nce(o, a, self.model.logit_scale.val(), Some(tensors.mask));
+        let loss = f64::from(out.loss.clone().into_scalar::<f32>());
+        if !loss.is_finite() {
+            return Err(invalid("training loss", "a finite number", loss));
+        }
+        let grads = GradientsParams::from_grads(out.loss.backward(), &self.model);
+        let warmup = (self.config.warmup_ratio * self.state.total_steps as f64).round() as u64;
+        let lr = learning_rate(self.config.lr, self.state.step, warmup, self.state.total_steps);
+        let model = self.model.clone();
+        self.model = self.optim.step(lr, model, grads).clamp_temperature();
+        self.state.step += 1;
+        self.samples += tensors.len as u64;
+        Ok(Metrics {
+            kind: "train".into(),
+            step: self.state.step,
+            epoch: self.state.epoch,
+            loss,
+            accuracy_o_to_a: None,
+            accuracy_a_to_o: None,
+            chance: None,
+            lr: Some(lr),
+            logit_scale: f64::from(self.model.logit_scale()),
+            samples_per_s: Some(self.samples as f64 / self.started.elapsed().as_secs_f64().max(1e-9)),
+        })
+    }
+
+    /// Loss and retrieval accuracy on clean actions over `source`'s epoch 0.
+    pub fn validate(&self, source: &mut dyn BatchSource) -> Result<Metrics> {
+        let model = self.model.valid();
+        let device = self.device.clone().inner();
+        let (mut loss, mut o2a, mut a2o, mut chance, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        for batch in source
+            .epoch(0, 0)?
+            .take(self.config.validation_batches.unwrap_or(usize::MAX))
+        {
+            let batch = batch?;
+            let t = TrainBatch::from_record_batch(
+                &batch,
+                &self.config.cpm,
+                ActionColumn::Clean,
+                self.config.spec.min_dt,
+                &device,
+            )?;
+            let out = info_nce(
+                model.observe(&t.observation),
+                model.act(t.actions),
+                model.logit_scale.val(),
+                Some(t.mask),
+            );
+            loss += f64::from(out.loss.into_scalar::<f32>());
+            let sim = out.similarity.into_data().try_to_vec::<f32>().unwrap_or_default();
+            let (x, y) = retrieval_accuracy(&sim, t.len);
+            o2a += x;
+            a2o += y;
+            chance += 1.0 / t.len.max(1) as f64;
+            n += 1;
+        }
+        let n_f = n.max(1) as f64;
+        Ok(Metrics {
+            kind: "validation".into(),
+            step: self.state.step,
+            epoch: self.state.epoch,
+            loss: loss / n_f,
+            accuracy_o_to_a: Some(o2a / n_f),
+            accuracy_a_to_o: Some(a2o / n_f),
+            chance: Some(chance / n_f),
+            lr: None,
+            logit_scale: f64::from(self.model.logit_scale()),
+            samples_per_s: None,
+        })
+    }
+
+    /// Writes `dir/step-NNNNNNNN/` (model and optimiser burn records, `checkpoint.json`) and
+    /// points `dir/latest` at it. A folder is complete before its name appears.
+    pub fn checkpoint(&self, dir: &Path) -> Result<PathBuf> {
+        let name = format!("step-{:08}", self.state.step);
+        let target = dir.join(&name);
+        let partial = dir.join(format!(".{name}.partial"));
+        let io = |path: &Path, e: std::io::Error| TrainError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        };
+        std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
+        let model_path = partial.join("model.bpk");
+        self.model
+            .clone()
+            .into_record()
+            .save(&model_path)
+            .map_err(|e| checkpoint_error(&model_path, e))?;
+        let optim_path = partial.join("optimizer.bpk");
+        let bytes = self.optim.into_bytes().map_err(|e| checkpoint_error(&optim_path, e))?;
+        std::fs::write(&optim_path, &bytes[..]).map_err(|e| io(&optim_path, e))?;
+        let meta = CheckpointMeta {
+            config: self.config.clone(),
+            state: self.state,
+            store_version: self.store_version,
+            normalizer: self.normalizer.clone(),
+        };
+        let meta_path = partial.join("checkpoint.json");
+        let json = serde_json::to_vec_pretty(&meta).map_err(|e| checkpoint_error(&meta_path, e))?;
+        std::fs::write(&meta_path, json).map_err(|e| io(&meta_path, e))?;
+        if target.exists() {
+            std::fs::remove_dir_all(&target).map_err(|e| io(&target, e))?;
+        }
+        std::fs::rename(&partial, &target).map_err(|e| io(&target, e))?;
+        let latest = dir.join("latest");
+        let tmp = dir.join(".latest.partial");
+        std::fs::write(&tmp, &name).map_err(|e| io(&tmp, e))?;
+        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        Ok(target)
+    }
+
+    /// Trains until `config.epochs` are done (or `max_steps` more steps), validating after
+    /// each epoch when `validation` is given, checkpointing into `out/checkpoints`, appending
+    /// metrics to `out/metrics.jsonl`, and telling `progress` after every step.
+    pub fn run(
+        &mut self,
+        source: &mut dyn BatchSource,
+        mut validation: Option<&mut dyn BatchSource>,
+        out: &Path,
+        max_steps: Option<u64>,
+        progress: &mut dyn FnMut(&Metrics),
+    ) -> Result<Vec<Metrics>> {
+        let checkpoints = out.join("checkpoints");
+        let metrics_path = out.join("metrics.jsonl");
+        std::fs::create_dir_all(&checkpoints).map_err(|e| TrainError::Io {
+            path: checkpoints.clone(),
+            source: e,
+        })?;
+        let mut log = MetricsLog::open(&metrics_path)?;
+        let stop_at = max_steps.map(|n| self.state.step + n);
+        let per_epoch = self.state.steps_per_epoch as usize;
+        let mut validations = Vec::new();
+        while self.state.epoch < self.config.epochs {
+            let epoch = self.state.epoch;
+            let start = self.state.batch;
+            let mut taken = start;
+            let mut stopped = false;
+            {
+                let mut batches = source.epoch(epoch, start)?;
+                while taken < per_epoch {
+                    if stop_at.is_some_and(|s| self.state.step >= s) {
+                        stopped = true;
+                        break;
+                    }
+                    let Some(batch) = batches.next() else { break };
+                    let batch = batch?;
+                    let metrics = self.step(&batch)?;
+                    taken += 1;
+                    self.state.batch = taken;
+                    log.write(&metrics)?;
+                    progress(&metrics);
+                    if self.config.checkpoint_every > 0 && self.state.step % self.config.checkpoint_every == 0 {
+                        self.checkpoint(&checkpoints)?;
+                    }
+                }
+            }
+            if stopped {
+                break;
+            }
+            self.state.epoch += 1;
+            self.state.batch = 0;
+            if let Some(val) = validation.as_deref_mut() {
+                let metrics = self.validate(val)?;
+                log.write(&metrics)?;
+                progress(&metrics);
+                validations.push(metrics);
+            }
+        }
+        self.checkpoint(&checkpoints)?;
+        Ok(validations)
+    }
+}
+
+impl std::fmt::Debug for Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trainer")
+            .field("config", &self.config)
+            .field("state", &self.state)
+            .finish_non_exhaustive()
+    }
+}
+
+struct MetricsLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl MetricsLog {
+    fn open(path: &Path) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| TrainError::Io {
+                path: path.to_path_buf(),
+                source: e,
+            })?;
+        Ok(MetricsLog {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    fn write(&mut self, metrics: &Metrics) -> Result<()> {
+        use std::io::Write as _;
+        let mut line = serde_json::to_vec(metrics).map_err(|e| checkpoint_error(&self.path, e))?;
+        line.push(b'\n');
+        self.file.write_all(&line).map_err(|e| TrainError::Io {
+            path: self.path.clone(),
+            source: e,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_schedule_warms_up_linearly_then_decays_along_a_cosine() {
+        assert_eq!(learning_rate(1.0, 0, 10, 110), 0.0);
+        assert!((learning_rate(1.0, 5, 10, 110) - 0.5).abs() < 1e-12);
+        assert!((learning_rate(1.0, 10, 10, 110) - 1.0).abs() < 1e-12);
+        assert!((learning_rate(1.0, 60, 10, 110) - 0.5).abs() < 1e-12);
+        assert!(learning_rate(1.0, 110, 10, 110).abs() < 1e-12);
+        assert!(learning_rate(1.0, 500, 10, 110).abs() < 1e-12);
+    }
+}
