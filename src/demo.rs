@@ -54,7 +54,25 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         limit: Some(4),
         ..DrawOptions::default()
     };
-    let pairs = draw_pairs(store.snapshot(None).await?, pair_spec, &draw, None).await?;
+    let pairs = draw_pairs(store.snapshot(None).await?, pair_spec.clone(), &draw, None).await?;
+    // A small CPM trained on those pairs (TacUMI episodes, a held-out tenth for validation),
+    // then the feasibility scores of every TacUMI frame against its neighbours.
+    let cpm_dir = out.join("cpm");
+    let mut cpm_config = touchline_train::TrainConfig::cpu_small();
+    cpm_config.spec.episodes = pair_spec.episodes.clone();
+    cpm_config.epochs = 2;
+    cpm_config.steps_per_epoch = Some(40);
+    cpm_config.validation_fraction = 0.2;
+    eprintln!("training a small CPM on the TacUMI pairs into {}", cpm_dir.display());
+    let (train_store, train_dir, json) = (store.clone(), cpm_dir.clone(), context.json);
+    let validation = tokio::task::spawn_blocking(move || {
+        crate::train_cmd::train_blocking(Some(train_store), None, cpm_config, &train_dir, None, None, json)
+    })
+    .await
+    .context("the training thread")??;
+    let latest = std::fs::read_to_string(cpm_dir.join("checkpoints/latest")).context("the CPM's last checkpoint")?;
+    let checkpoint = cpm_dir.join("checkpoints").join(latest.trim());
+    let scores = crate::train_cmd::score_with(&store, &checkpoint, &[], 6, 10.0).await?;
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
     let snapshot = store.snapshot(None).await?;
@@ -72,7 +90,7 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": ingested.written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
                 "dashboard": dashboard, "quality": quality, "stats": stats.summaries(),
-                "pairs": pairs,
+                "pairs": pairs, "cpm": { "checkpoint": checkpoint, "validation": validation, "scores": scores },
             }))?
         );
     } else {
@@ -106,6 +124,30 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         println!(
             "contrastive pairs (touchline pairs): {} TacUMI samples per epoch; {} drawn in {:.2} s, {:.0} samples/s, {:.0} MB/s",
             pairs.epoch_samples, pairs.samples, pairs.seconds, pairs.samples_per_s, pairs.mb_per_s
+        );
+        if let Some(v) = &validation {
+            println!(
+                "CPM (touchline train cpm): {} steps; held-out retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %), loss {:.3}",
+                v.step,
+                100.0 * v.accuracy_o_to_a.unwrap_or(0.0),
+                100.0 * v.accuracy_a_to_o.unwrap_or(0.0),
+                100.0 * v.chance.unwrap_or(0.0),
+                v.loss
+            );
+        }
+        let shown: Vec<String> = scores
+            .offsets
+            .iter()
+            .zip(&scores.mean_by_offset)
+            .filter(|(dt, _)| **dt % 9 == 0)
+            .map(|(dt, s)| format!("{dt:+}: {s:.3}"))
+            .collect();
+        println!(
+            "feasibility scores (touchline score): {} frames of {} episodes in version {}; mean by offset (frames) {}",
+            scores.rows,
+            scores.episodes,
+            scores.version,
+            shown.join(", ")
         );
         println!();
         println!(

@@ -8,6 +8,7 @@ mod quality_cmd;
 mod serve_cmd;
 mod stats_cmd;
 mod store_cmd;
+mod train_cmd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -104,6 +105,12 @@ enum Command {
     /// Create, inspect and maintain the store.
     #[command(subcommand)]
     Store(store_cmd::StoreCommand),
+    /// Train models from the store or the service (the Contact Physical Model: `train cpm`).
+    #[command(subcommand)]
+    Train(train_cmd::TrainCommand),
+    /// Feasibility scores of recorded actions against the observations around them, by a CPM
+    /// checkpoint, written into the store as a new version.
+    Score(train_cmd::ScoreArgs),
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -183,6 +190,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
             Command::Serve(args) => serve_cmd::serve(&context, args).await,
             Command::Token(command) => serve_cmd::token(&context, command).await,
+            Command::Train(command) => train_cmd::train(&context, command).await,
+            Command::Score(args) => train_cmd::score(&context, args).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

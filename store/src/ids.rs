@@ -206,6 +206,8 @@ pub enum TableName {
     Frames,
     /// One row per frame of one image stream.
     Media(StreamName),
+    /// CPM feasibility scores: one row per frame and observation offset (`touchline score`).
+    Scores,
 }
 
 impl TableName {
@@ -215,6 +217,7 @@ impl TableName {
             TableName::Episodes => "episodes".to_owned(),
             TableName::Frames => "frames".to_owned(),
             TableName::Media(stream) => format!("media.{stream}"),
+            TableName::Scores => "scores".to_owned(),
         }
     }
 
@@ -223,11 +226,12 @@ impl TableName {
         match raw {
             "episodes" => Ok(TableName::Episodes),
             "frames" => Ok(TableName::Frames),
+            "scores" => Ok(TableName::Scores),
             other => match other.strip_prefix("media.") {
                 Some(stream) => Ok(TableName::Media(StreamName::new(stream)?)),
                 None => Err(StoreError::invalid(
                     "table",
-                    "episodes, frames or media.<stream>",
+                    "episodes, frames, scores or media.<stream>",
                     other,
                 )),
             },

@@ -29,6 +29,30 @@ fn schema_of(columns: crate::error::Result<crate::records::TableColumns>) -> Sch
 static EPISODES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::episodes_columns(&[])));
 static FRAMES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::frames_columns(&[])));
 static MEDIA: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(Ok(crate::records::media_columns(&[]))));
+static SCORES: LazyLock<SchemaRef> = LazyLock::new(|| {
+    Arc::new(Schema::new(vec![
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("frame_index", DataType::UInt32, false),
+        Field::new(
+            "observation_offsets",
+            DataType::List(Arc::new(Field::new("item", DataType::Int32, true))),
+            false,
+        ),
+        Field::new(
+            "scores",
+            DataType::List(Arc::new(Field::new("item", DataType::Float32, true))),
+            false,
+        ),
+        Field::new("checkpoint", DataType::Utf8, false),
+    ]))
+});
+
+/// `scores`: one row per frame; `scores[k]` is the CPM feasibility score of the frame's
+/// recorded action against the observation of frame `frame_index + observation_offsets[k]`
+/// (NaN where that frame is outside the episode), by the checkpoint named.
+pub fn scores_schema() -> SchemaRef {
+    SCORES.clone()
+}
 
 /// `episodes`: one row per episode (columns: `records::episodes_columns`).
 pub fn episodes_schema() -> SchemaRef {
@@ -51,6 +75,7 @@ pub fn schema_for(table: &TableName) -> SchemaRef {
         TableName::Episodes => episodes_schema(),
         TableName::Frames => frames_schema(),
         TableName::Media(_) => media_schema(),
+        TableName::Scores => scores_schema(),
     }
 }
 

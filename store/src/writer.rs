@@ -51,7 +51,7 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
         .set_column_dictionary_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), false)
         .set_column_statistics_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), EnabledStatistics::None);
     match table {
-        TableName::Episodes => base.build(),
+        TableName::Episodes | TableName::Scores => base.build(),
         TableName::Frames => base
             .set_max_row_group_row_count(Some(FRAMES_ROW_GROUP_ROWS))
             // Force fields make rows 17 KiB: bound the writer's buffered row group by bytes too.

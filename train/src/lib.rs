@@ -49,7 +49,7 @@ pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
 pub use sampling::{BasePolicy, CpmGuide, FeasibilityGradient, Guidance, SampleShape, ToyGmmPolicy, ddpm_step, sample};
-pub use scores::{EpisodeScores, episode_scores, window_offsets};
+pub use scores::{EpisodeScores, ScoreReport, episode_scores, score_store, window_offsets};
 pub use source::LocalSource;
 pub use trainer::{
     BatchSource, CheckpointMeta, Metrics, TrainConfig, TrainState, Trainer, fit_to_batch, learning_rate,

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use arrow::array::RecordBatch;
 use burn::prelude::*;
 use futures::StreamExt;
 use touchline_transforms::{EpochPlan, NoiseMode, PairSampler, PlannedSample};
@@ -126,5 +127,104 @@ pub async fn episode_scores(
         frames,
         offsets: offsets.to_vec(),
         scores,
+    })
+}
+
+/// What [`score_store`] did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ScoreReport {
+    /// The version holding the scores.
+    pub version: u64,
+    /// Episodes scored.
+    pub episodes: usize,
+    /// Rows written (one per frame).
+    pub rows: usize,
+    /// The observation offsets, in frames.
+    pub offsets: Vec<i32>,
+    /// Mean score per offset over every scored frame.
+    pub mean_by_offset: Vec<f64>,
+}
+
+/// Scores every selected episode of `spec` (noise off) with `cpm` over `offsets` and commits
+/// them as the store's `scores` table (replacing the previous scores) in a new version;
+/// `checkpoint` names the model in every row.
+pub async fn score_store(
+    store: &touchline_store::Store,
+    cpm: &Cpm,
+    config: &CpmConfig,
+    mut spec: touchline_transforms::PairSpec,
+    offsets: &[i32],
+    checkpoint: &str,
+    device: &Device,
+) -> Result<ScoreReport> {
+    use arrow::array::{ListArray, StringArray, UInt32Array};
+    use arrow::datatypes::{Float32Type, Int32Type};
+    spec.noise.mode = NoiseMode::None;
+    let snapshot = store.snapshot(None).await?;
+    let frames: std::collections::HashMap<_, _> = snapshot
+        .episodes()
+        .await?
+        .into_iter()
+        .map(|e| (e.id, e.frame_count))
+        .collect();
+    let sampler = Arc::new(PairSampler::new(snapshot, spec).await?);
+    let mut txn = store.begin().await?;
+    txn.replace_table(&touchline_store::TableName::Scores);
+    let (mut rows, mut sums, mut counts) = (0usize, vec![0f64; offsets.len()], vec![0usize; offsets.len()]);
+    let ids = sampler.episode_ids();
+    for (index, id) in ids.iter().enumerate() {
+        let n = frames.get(id).copied().unwrap_or(0);
+        if n == 0 {
+            continue;
+        }
+        let scores = episode_scores(cpm, config, &sampler, index as u32, n, offsets, 64, device).await?;
+        for row in &scores.scores {
+            for (k, &s) in row.iter().enumerate() {
+                if let (true, Some(sum), Some(count)) = (s.is_finite(), sums.get_mut(k), counts.get_mut(k)) {
+                    *sum += f64::from(s);
+                    *count += 1;
+                }
+            }
+        }
+        let len = scores.scores.len();
+        rows += len;
+        let offsets_col = ListArray::from_iter_primitive::<Int32Type, _, _>(
+            (0..len).map(|_| Some(offsets.iter().map(|&o| Some(o)).collect::<Vec<_>>())),
+        );
+        let scores_col = ListArray::from_iter_primitive::<Float32Type, _, _>(
+            scores
+                .scores
+                .iter()
+                .map(|row| Some(row.iter().map(|&s| Some(s)).collect::<Vec<_>>())),
+        );
+        let batch = RecordBatch::try_new(
+            touchline_store::scores_schema(),
+            vec![
+                Arc::new(StringArray::from(vec![id.as_str(); len])),
+                Arc::new(UInt32Array::from_iter_values(0..len as u32)),
+                Arc::new(offsets_col),
+                Arc::new(scores_col),
+                Arc::new(StringArray::from(vec![checkpoint; len])),
+            ],
+        )
+        .map_err(|e| invalid("scores batch", "the scores schema", e))?;
+        txn.write_table(touchline_store::TableName::Scores, &[batch]).await?;
+    }
+    let outcome = txn
+        .commit(format!(
+            "feasibility scores of {} episodes by checkpoint {checkpoint}",
+            ids.len()
+        ))
+        .await?;
+    let version = match outcome {
+        touchline_store::CommitOutcome::Committed { version } => version,
+        touchline_store::CommitOutcome::AlreadyPresent { version, .. } => version,
+    };
+    Ok(ScoreReport {
+        version,
+        episodes: ids.len(),
+        rows,
+        offsets: offsets.to_vec(),
+        mean_by_offset: sums.iter().zip(&counts).map(|(s, &c)| s / c.max(1) as f64).collect(),
     })
 }

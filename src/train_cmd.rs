@@ -1,0 +1,388 @@
+//! `touchline train cpm` (from a local store or the service) and `touchline score`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use burn::prelude::*;
+use futures::StreamExt;
+use indicatif::{ProgressBar, ProgressStyle};
+use sha2::Digest as _;
+use touchline_api::{BatchRequest, Client, Cursor};
+use touchline_store::arrow::array::RecordBatch;
+use touchline_store::{EpisodeId, Store};
+use touchline_train::{BatchSource, LocalSource, Metrics, TrainConfig, Trainer};
+use touchline_transforms::{EpisodeFilter, PairSpec};
+
+use crate::Context;
+
+#[derive(Debug, clap::Subcommand)]
+pub enum TrainCommand {
+    /// Train the Contact Physical Model from pair batches (--server streams them from the
+    /// service; otherwise they are drawn from --store in process).
+    Cpm(CpmArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The paper's CPM table: lr 1e-5, warm-up 0.05, batch 64, 200 epochs.
+    Paper,
+    /// Minutes on a CPU: 32-pixel images, small widths, lr 1e-3, 4 epochs of 60 steps.
+    Small,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CpmArgs {
+    /// The service to stream batches from (e.g. http://127.0.0.1:8080).
+    #[arg(long, requires = "token")]
+    pub server: Option<String>,
+    /// Bearer token for --server (reader role).
+    #[arg(long, env = "TOUCHLINE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Training configuration (TOML: [cpm], [spec], lr, epochs, ...; see docs/TRAINING.md).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Defaults the config file overrides.
+    #[arg(long, value_enum, default_value = "small")]
+    pub preset: Preset,
+    /// Run folder: checkpoints/, metrics.jsonl.
+    #[arg(long, default_value = "touchline-cpm")]
+    pub out: PathBuf,
+    /// Continue from this checkpoint folder (e.g. touchline-cpm/checkpoints/step-00001000).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Stop after this many steps (a checkpoint is written; --resume continues).
+    #[arg(long)]
+    pub steps: Option<u64>,
+}
+
+/// Pair batches from `POST /v1/batches`.
+struct HttpSource {
+    client: Client,
+    spec: PairSpec,
+    version: Option<u64>,
+    runtime: tokio::runtime::Handle,
+}
+
+impl HttpSource {
+    fn request(&self, epoch: u32, start: usize, limit: Option<usize>) -> BatchRequest {
+        BatchRequest {
+            spec: self.spec.clone(),
+            cursor: Cursor {
+                version: self.version,
+                epoch,
+                rank: 0,
+                world_size: 1,
+                start_batch: start,
+                limit,
+            },
+        }
+    }
+}
+
+fn api_error(e: touchline_api::ApiError) -> touchline_train::TrainError {
+    touchline_train::TrainError::InvalidConfig {
+        field: "service",
+        expected: "batches from the service".into(),
+        got: e.to_string(),
+    }
+}
+
+impl BatchSource for HttpSource {
+    fn epoch(
+        &mut self,
+        epoch: u32,
+        start: usize,
+    ) -> touchline_train::Result<Box<dyn Iterator<Item = touchline_train::Result<RecordBatch>> + '_>> {
+        let request = self.request(epoch, start, None);
+        let mut stream = self
+            .runtime
+            .block_on(self.client.batches(&request))
+            .map_err(api_error)?;
+        let runtime = self.runtime.clone();
+        Ok(Box::new(std::iter::from_fn(move || {
+            runtime.block_on(stream.next()).map(|r| r.map_err(api_error))
+        })))
+    }
+
+    fn batches_per_epoch(&mut self) -> touchline_train::Result<usize> {
+        let request = self.request(0, 0, Some(0));
+        let response = self
+            .runtime
+            .block_on(self.client.batch_bytes(&request))
+            .map_err(api_error)?;
+        let header = |name: &str| {
+            response
+                .headers()
+                .get(name)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.parse::<u64>().ok())
+        };
+        // Pin the version for the whole run: every epoch is drawn from the same data.
+        if self.version.is_none() {
+            self.version = header("x-touchline-version");
+        }
+        header("x-touchline-shard-batches").map(|n| n as usize).ok_or_else(|| {
+            api_error(touchline_api::ApiError::BadRequest(
+                "no x-touchline-shard-batches header".into(),
+            ))
+        })
+    }
+
+    fn version(&self) -> Option<u64> {
+        self.version
+    }
+}
+
+fn load_config(args: &CpmArgs) -> anyhow::Result<TrainConfig> {
+    let base = match args.preset {
+        Preset::Paper => TrainConfig::default(),
+        Preset::Small => TrainConfig::cpu_small(),
+    };
+    let Some(path) = &args.config else {
+        return Ok(base);
+    };
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    // The file's keys override the preset's, table by table.
+    let mut merged = toml::Value::try_from(&base).context("the preset as TOML")?;
+    let overrides: toml::Value = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    merge(&mut merged, overrides);
+    merged
+        .try_into()
+        .with_context(|| format!("{}: not a training configuration", path.display()))
+}
+
+fn merge(base: &mut toml::Value, overrides: toml::Value) {
+    match (base, overrides) {
+        (toml::Value::Table(base), toml::Value::Table(overrides)) => {
+            for (key, value) in overrides {
+                match base.get_mut(&key) {
+                    Some(slot) => merge(slot, value),
+                    None => {
+                        base.insert(key, value);
+                    }
+                }
+            }
+        }
+        (slot, value) => *slot = value,
+    }
+}
+
+/// Held-out episodes: every tenth (at least one) of the selected ones, by id.
+fn split(ids: &[EpisodeId], fraction: f64) -> Vec<EpisodeId> {
+    if fraction <= 0.0 || ids.len() < 2 {
+        return Vec::new();
+    }
+    let every = (1.0 / fraction).round().max(2.0) as usize;
+    ids.iter().step_by(every).cloned().collect()
+}
+
+fn progress_bar(total: u64, json: bool) -> ProgressBar {
+    if json {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// Runs a training job; returns the last validation metrics.
+pub fn train_blocking(
+    store: Option<Store>,
+    http: Option<(Client, tokio::runtime::Handle)>,
+    mut config: TrainConfig,
+    out: &Path,
+    resume: Option<&Path>,
+    steps: Option<u64>,
+    json: bool,
+) -> anyhow::Result<Option<Metrics>> {
+    let device = Device::flex().autodiff();
+    if let Some(dir) = resume {
+        config = Trainer::resume(dir, device.clone())
+            .with_context(|| format!("resuming from {}", dir.display()))?
+            .config()
+            .clone();
+    }
+    let (mut source, mut validation): (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>) = match (&store, http) {
+        (_, Some((client, runtime))) => (
+            Box::new(HttpSource {
+                client,
+                spec: config.spec.clone(),
+                version: None,
+                runtime,
+            }),
+            None,
+        ),
+        (Some(store), None) => {
+            let everything = LocalSource::new(store, None, config.spec.clone())?;
+            let ids = everything.sampler().episode_ids();
+            let held_out = split(&ids, config.validation_fraction);
+            let validation = if held_out.is_empty() {
+                None
+            } else {
+                let mut val_spec = config.spec.clone();
+                val_spec.episodes = EpisodeFilter {
+                    ids: held_out.clone(),
+                    ..config.spec.episodes.clone()
+                };
+                val_spec.noise.max_fraction = 0.0;
+                config.spec.episodes.exclude_ids = held_out;
+                Some(Box::new(LocalSource::new(store, None, val_spec)?) as Box<dyn BatchSource>)
+            };
+            (
+                Box::new(LocalSource::new(store, None, config.spec.clone())?),
+                validation,
+            )
+        }
+        (None, None) => anyhow::bail!("train cpm needs --store or --server"),
+    };
+    let mut trainer = match resume {
+        Some(dir) => Trainer::resume(dir, device)?,
+        None => Trainer::new(config, source.as_mut(), device)?,
+    };
+    let state = trainer.state();
+    eprintln!(
+        "training the CPM: {} steps ({} epochs of {}), {} parameters, into {}",
+        state.total_steps,
+        trainer.config().epochs,
+        state.steps_per_epoch,
+        trainer.model().num_params(),
+        out.display()
+    );
+    let bar = progress_bar(state.total_steps, json);
+    bar.set_position(state.step);
+    let mut last_validation = None;
+    let validation: Option<&mut dyn BatchSource> = match validation.as_mut() {
+        Some(v) => Some(v.as_mut()),
+        None => None,
+    };
+    let history = trainer.run(source.as_mut(), validation, out, steps, &mut |m| {
+        if m.kind == "train" {
+            bar.set_position(m.step);
+            bar.set_message(format!("loss {:.3}", m.loss));
+        } else {
+            bar.println(format!(
+                "epoch {}: validation loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",
+                m.epoch,
+                m.loss,
+                100.0 * m.accuracy_o_to_a.unwrap_or(0.0),
+                100.0 * m.accuracy_a_to_o.unwrap_or(0.0),
+                100.0 * m.chance.unwrap_or(0.0)
+            ));
+        }
+        if json {
+            if let Ok(line) = serde_json::to_string(m) {
+                println!("{line}");
+            }
+        }
+    })?;
+    bar.finish_and_clear();
+    if let Some(m) = history.last() {
+        last_validation = Some(m.clone());
+    }
+    Ok(last_validation)
+}
+
+pub async fn train(context: &Context, command: TrainCommand) -> anyhow::Result<ExitCode> {
+    let TrainCommand::Cpm(args) = command;
+    let config = load_config(&args)?;
+    let http = match (&args.server, &args.token) {
+        (Some(server), Some(token)) => Some((Client::new(server, token)?, tokio::runtime::Handle::current())),
+        _ => None,
+    };
+    let store = match http {
+        Some(_) => None,
+        None => Some(context.open_store()?),
+    };
+    let json = context.json;
+    let (out, resume, steps) = (args.out.clone(), args.resume.clone(), args.steps);
+    let result =
+        tokio::task::spawn_blocking(move || train_blocking(store, http, config, &out, resume.as_deref(), steps, json))
+            .await
+            .context("the training thread")??;
+    if let Some(m) = result {
+        eprintln!(
+            "validation: loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",
+            m.loss,
+            100.0 * m.accuracy_o_to_a.unwrap_or(0.0),
+            100.0 * m.accuracy_a_to_o.unwrap_or(0.0),
+            100.0 * m.chance.unwrap_or(0.0)
+        );
+    }
+    eprintln!("checkpoints in {}", args.out.join("checkpoints").display());
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ScoreArgs {
+    /// A checkpoint folder of `touchline train cpm` (e.g. touchline-cpm/checkpoints/step-00000240).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Episodes to score (comma-separated ids); default: every episode the checkpoint's spec selects.
+    #[arg(long, value_delimiter = ',')]
+    pub episodes: Vec<String>,
+    /// Observation steps before and after each frame (the paper's figure: 6).
+    #[arg(long, default_value_t = 6)]
+    pub window: i32,
+    /// Rate of those steps (the paper's figure: 10 Hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub hz: f64,
+}
+
+/// Scores with a checkpoint and commits them; returns the report.
+pub async fn score_with(
+    store: &Store,
+    checkpoint: &Path,
+    episodes: &[String],
+    window: i32,
+    hz: f64,
+) -> anyhow::Result<touchline_train::ScoreReport> {
+    let meta_path = checkpoint.join("checkpoint.json");
+    let meta_bytes = std::fs::read(&meta_path).with_context(|| format!("reading {}", meta_path.display()))?;
+    let hash = hex::encode(sha2::Sha256::digest(&meta_bytes));
+    let device = Device::flex().autodiff();
+    let trainer = Trainer::resume(checkpoint, device.clone())?;
+    let config = trainer.config().clone();
+    let model = trainer.model().valid();
+    let mut spec = config.spec.clone();
+    // Every episode of the spec's systems and tasks, held-out ones included.
+    spec.episodes.exclude_ids.clear();
+    if !episodes.is_empty() {
+        spec.episodes.ids = episodes.iter().map(EpisodeId::new).collect::<Result<_, _>>()?;
+    }
+    let snapshot = store.snapshot(None).await?;
+    let fps = snapshot.episodes().await?.first().map_or(30.0, |e| e.fps);
+    let offsets = touchline_train::window_offsets(window, hz, fps);
+    let checkpoint_name = format!("{}@{}", checkpoint.display(), &hash[..12.min(hash.len())]);
+    Ok(touchline_train::score_store(
+        store,
+        &model,
+        &config.cpm,
+        spec,
+        &offsets,
+        &checkpoint_name,
+        &device.inner(),
+    )
+    .await?)
+}
+
+pub async fn score(context: &Context, args: ScoreArgs) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    let report = score_with(&store, &args.checkpoint, &args.episodes, args.window, args.hz).await?;
+    if context.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "scored {} episodes ({} rows) into version {} (table `scores`)",
+            report.episodes, report.rows, report.version
+        );
+        println!("mean feasibility score by observation offset (frames):");
+        for (dt, s) in report.offsets.iter().zip(&report.mean_by_offset) {
+            println!("  {dt:>+4}  {s:>7.4}");
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
