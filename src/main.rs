@@ -29,8 +29,9 @@ struct Cli {
     #[arg(long, global = true, env = "TOUCHLINE_STORE", value_name = "PATH")]
     store: Option<PathBuf>,
 
-    /// Configuration file (default: ./touchline.toml if present).
-    #[arg(long, global = true, env = "TOUCHLINE_CONFIG", value_name = "FILE")]
+    /// Configuration file (default: ./touchline.toml if present). Given before the command:
+    /// `train cpm --config` is the training configuration.
+    #[arg(long, env = "TOUCHLINE_CONFIG", value_name = "FILE")]
     config: Option<PathBuf>,
 
     /// Print one JSON document instead of text (for scripts).

@@ -29,7 +29,7 @@ fn tacumi_store() -> &'static Store {
                 ..Default::default()
             };
             let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
-            let store = Store::create_local(&dir.path().join("store")).unwrap();
+            let store = Store::create_local(dir.path().join("store")).unwrap();
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()
@@ -187,8 +187,7 @@ fn a_short_cpu_run_learns_and_its_score_peaks_at_the_true_pair() {
             &model,
             &trainer.config().cpm,
             scoring.sampler(),
-            0,
-            frames,
+            (0, frames),
             &offsets,
             64,
             &Device::flex(),

@@ -63,7 +63,7 @@ fn f32_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<f32
     Ok(values.values().to_vec())
 }
 
-fn u8_values<'a>(batch: &'a RecordBatch, name: &str, per_row: usize) -> Result<Vec<u8>> {
+fn u8_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<u8>> {
     let column = list(batch, name)?;
     if column.value_length() as usize != per_row {
         return Err(batch_error(

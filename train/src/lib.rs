@@ -197,4 +197,34 @@ mod tests {
             assert_close(&key, &got, &values(&file, &key).1, 1e-5);
         }
     }
+
+    #[test]
+    fn the_guidance_gradient_matches_pytorch() {
+        let file = fixture();
+        let device = Device::flex().autodiff();
+        let model = reference_config().init(&device).unwrap();
+        let model = file
+            .load(
+                model,
+                &SamePaths {
+                    prefix: "weight.".into(),
+                },
+            )
+            .unwrap();
+        let (obs, _, _) = reference_inputs(&file, &device);
+        let (_, actions) = values(&file, "input.actions");
+        let guide = CpmGuide::new(&model, &obs, 8, 4);
+        let (scores, gradient) = guide.score_and_gradient(&actions).unwrap();
+        let (_, expected_scores) = values(&file, "expected.scores");
+        let diagonal: Vec<f32> = (0..6).map(|i| expected_scores[i * 6 + i]).collect();
+        assert_close("diagonal scores", &scores, &diagonal, 1e-5);
+        assert_close(
+            "expected.grad_actions_score",
+            &gradient,
+            &values(&file, "expected.grad_actions_score").1,
+            1e-5,
+        );
+        // A chunk count the observation does not have is refused, not guessed.
+        assert!(guide.score_and_gradient(&actions[..32]).is_err());
+    }
 }

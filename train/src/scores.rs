@@ -52,15 +52,14 @@ pub fn window_offsets(steps: i32, hz: f64, fps: f64) -> Vec<i32> {
     (-steps..=steps).map(|k| k * stride).collect()
 }
 
-/// Scores every frame of the `episode`-th episode of `sampler` (its spec unnoised, or the
+/// Scores every frame (of `frames`) of the `episode`-th episode of `sampler` (its spec unnoised, or the
 /// scores would be of noised actions) against the observations at `offsets`. `O` and `a` of
 /// every frame are computed once; the scores are their dot products.
 pub async fn episode_scores(
     cpm: &Cpm,
     config: &CpmConfig,
     sampler: &Arc<PairSampler>,
-    episode: u32,
-    frames: u32,
+    (episode, frames): (u32, u32),
     offsets: &[i32],
     batch_size: usize,
     device: &Device,
@@ -177,7 +176,7 @@ pub async fn score_store(
         if n == 0 {
             continue;
         }
-        let scores = episode_scores(cpm, config, &sampler, index as u32, n, offsets, 64, device).await?;
+        let scores = episode_scores(cpm, config, &sampler, (index as u32, n), offsets, 64, device).await?;
         for row in &scores.scores {
             for (k, &s) in row.iter().enumerate() {
                 if let (true, Some(sum), Some(count)) = (s.is_finite(), sums.get_mut(k), counts.get_mut(k)) {

@@ -47,22 +47,12 @@ impl WeightFile {
         for (name, view) in file.tensors() {
             let data = view.data();
             let values: Vec<f32> = match view.dtype() {
-                Dtype::F32 => data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect(),
-                Dtype::F64 => data
-                    .chunks_exact(8)
-                    .map(|b| f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32)
-                    .collect(),
-                Dtype::F16 => data
-                    .chunks_exact(2)
-                    .map(|b| half_to_f32(u16::from_le_bytes([b[0], b[1]])))
-                    .collect(),
-                Dtype::BF16 => data
-                    .chunks_exact(2)
-                    .map(|b| f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16))
-                    .collect(),
+                Dtype::F32 => le(data, f32::from_le_bytes),
+                Dtype::F64 => le(data, |b: [u8; 8]| f64::from_le_bytes(b) as f32),
+                Dtype::F16 => le(data, |b: [u8; 2]| half_to_f32(u16::from_le_bytes(b))),
+                Dtype::BF16 => le(data, |b: [u8; 2]| {
+                    f32::from_bits(u32::from(u16::from_le_bytes(b)) << 16)
+                }),
                 Dtype::U8 => data.iter().map(|&b| f32::from(b)).collect(),
                 _ => continue,
             };
@@ -225,6 +215,14 @@ impl ModuleMapper for Loader<'_> {
             None => param,
         }
     }
+}
+
+/// Little-endian values of `N` bytes each (safetensors' byte order).
+fn le<const N: usize>(data: &[u8], convert: impl Fn([u8; N]) -> f32) -> Vec<f32> {
+    data.chunks_exact(N)
+        .filter_map(|b| <[u8; N]>::try_from(b).ok())
+        .map(convert)
+        .collect()
 }
 
 /// IEEE 754 half to single precision.

@@ -1,0 +1,216 @@
+//! `touchline train cpm` and `touchline score` as a user runs them: from a local store, and
+//! from a live service through the Rust client (batches streamed over HTTP).
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+
+mod support;
+
+use std::path::Path;
+use std::process::Command;
+
+use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_store::arrow::array::AsArray;
+use touchline_store::{Store, TableName};
+
+/// A model and batches small enough for a few steps in a debug build.
+const TINY: &str = r#"
+epochs = 1
+steps_per_epoch = 4
+validation_fraction = 0.0
+checkpoint_every = 2
+
+[spec]
+batch_size = 8
+group_size = 4
+image_side = 16
+min_dt = 2
+max_dt = 6
+
+[spec.chunk]
+horizon = 8
+
+[cpm]
+d_model = 16
+heads = 2
+layers = 1
+embed_dim = 8
+cnn_channels = [4, 4, 8]
+action_channels = 8
+"#;
+
+async fn lerobot_store(dir: &Path) -> Store {
+    let store = support::new_store(dir).await;
+    ingest_path(
+        &store,
+        &support::fixtures().join("lerobot/v30"),
+        None,
+        &IngestConfig::default(),
+        &NoProgress,
+    )
+    .await
+    .unwrap();
+    store
+}
+
+fn touchline(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn train_from_the_store_then_score_into_a_new_version() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = lerobot_store(&store_dir).await;
+    let before = store.snapshot(None).await.unwrap().version();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).unwrap();
+    let run = dir.path().join("run");
+    let s = |p: &Path| p.to_str().unwrap().to_owned();
+    let out = touchline(&[
+        "--store",
+        &s(&store_dir),
+        "train",
+        "cpm",
+        "--config",
+        &s(&config),
+        "--out",
+        &s(&run),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines = metrics(&run);
+    assert_eq!(lines.iter().filter(|m| m["kind"] == "train").count(), 4);
+    assert!(lines.iter().all(|m| m["loss"].as_f64().unwrap().is_finite()));
+    // Checkpoints every 2 steps and at the end.
+    for step in ["step-00000002", "step-00000004"] {
+        assert!(run.join("checkpoints").join(step).join("model.bpk").is_file(), "{step}");
+    }
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoints/step-00000004/checkpoint.json")).unwrap()).unwrap();
+    assert_eq!(meta["store_version"], before);
+    assert_eq!(meta["config"]["cpm"]["horizon"], 8);
+    assert!(meta["normalizer"]["scale"].is_array(), "{}", meta["normalizer"]);
+
+    let checkpoint = run.join("checkpoints/step-00000004");
+    let out = touchline(&[
+        "--store",
+        &s(&store_dir),
+        "--json",
+        "score",
+        "--checkpoint",
+        &s(&checkpoint),
+        "--window",
+        "2",
+        "--hz",
+        "15",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["version"], before + 1);
+    assert_eq!(report["offsets"], serde_json::json!([-4, -2, 0, 2, 4]));
+    // The scores table: one row per frame of both episodes, five scores each, NaN only
+    // where the neighbour is outside the episode.
+    let store = Store::local(&store_dir).unwrap();
+    let snapshot = store.snapshot(None).await.unwrap();
+    let batches = snapshot.scan_table(&TableName::Scores).await.unwrap();
+    let rows: usize = batches.iter().map(|b| b.num_rows()).sum();
+    assert_eq!(rows, 35);
+    assert_eq!(report["rows"], 35);
+    for batch in &batches {
+        let scores = batch.column_by_name("scores").unwrap().as_list::<i32>();
+        let frames = batch
+            .column_by_name("frame_index")
+            .unwrap()
+            .as_primitive::<touchline_store::arrow::datatypes::UInt32Type>();
+        for row in 0..batch.num_rows() {
+            let values = scores.value(row);
+            let values = values.as_primitive::<touchline_store::arrow::datatypes::Float32Type>();
+            assert_eq!(values.len(), 5);
+            assert!(values.value(2).is_finite() && values.value(2).abs() <= 1.0 + 1e-5);
+            if frames.value(row) >= 4 {
+                assert!(
+                    values.value(0).is_finite(),
+                    "frame {} has a neighbour 4 frames back",
+                    frames.value(row)
+                );
+            } else {
+                assert!(values.value(0).is_nan());
+            }
+        }
+    }
+    // The version before the scores is unchanged (nothing committed is lost).
+    let old = store
+        .snapshot(Some(before))
+        .await
+        .unwrap()
+        .scan_table(&TableName::Scores)
+        .await
+        .unwrap();
+    assert_eq!(old.iter().map(|b| b.num_rows()).sum::<usize>(), 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn train_streams_batches_from_the_service() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = lerobot_store(&dir.path().join("store")).await;
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).unwrap();
+    let run = dir.path().join("run");
+    let (base, token) = (server.base.clone(), server.tokens.reader.clone());
+    let (config_s, run_s) = (config.to_str().unwrap().to_owned(), run.to_str().unwrap().to_owned());
+    let out = tokio::task::spawn_blocking(move || {
+        touchline(&[
+            "train", "cpm", "--server", &base, "--token", &token, "--config", &config_s, "--out", &run_s, "--steps",
+            "3",
+        ])
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(metrics(&run).iter().filter(|m| m["kind"] == "train").count(), 3);
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoints/step-00000003/checkpoint.json")).unwrap()).unwrap();
+    // Stopped inside the epoch: the cursor says where the stream resumes.
+    assert_eq!(
+        (meta["state"]["epoch"].as_u64(), meta["state"]["batch"].as_u64()),
+        (Some(0), Some(3))
+    );
+    assert_eq!(meta["store_version"], store.snapshot(None).await.unwrap().version());
+    // A wrong token is refused with the service's reason, not a panic.
+    let (base, run_s) = (
+        server.base.clone(),
+        dir.path().join("run2").to_str().unwrap().to_owned(),
+    );
+    let config_s = config.to_str().unwrap().to_owned();
+    let out = tokio::task::spawn_blocking(move || {
+        touchline(&[
+            "train",
+            "cpm",
+            "--server",
+            &base,
+            "--token",
+            "not-a-token",
+            "--config",
+            &config_s,
+            "--out",
+            &run_s,
+        ])
+    })
+    .await
+    .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("401") || stderr.contains("token"), "{stderr}");
+    server.stop().await;
+}
