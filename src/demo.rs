@@ -14,6 +14,7 @@ use touchline_transforms::{
 
 use crate::Context;
 use crate::ingest_cmd::{Bars, print_reports};
+use crate::train_cmd::TrainOutput;
 
 pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyhow::Result<ExitCode> {
     let recordings = out.join("recordings");
@@ -55,24 +56,51 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         ..DrawOptions::default()
     };
     let pairs = draw_pairs(store.snapshot(None).await?, pair_spec.clone(), &draw, None).await?;
-    // A small CPM trained on those pairs (TacUMI episodes, a held-out tenth for validation),
-    // then the feasibility scores of every TacUMI frame against its neighbours.
+    // A small CPM trained on those pairs (TacUMI episodes, a held-out fifth for validation),
+    // then the feasibility scores of every TacUMI frame against its neighbours. A second run
+    // over an unchanged store keeps both (running the demo again changes nothing).
     let cpm_dir = out.join("cpm");
-    let mut cpm_config = touchline_train::TrainConfig::cpu_small();
-    cpm_config.spec.episodes = pair_spec.episodes.clone();
-    cpm_config.epochs = 2;
-    cpm_config.steps_per_epoch = Some(40);
-    cpm_config.validation_fraction = 0.2;
-    eprintln!("training a small CPM on the TacUMI pairs into {}", cpm_dir.display());
-    let (train_store, train_dir, json) = (store.clone(), cpm_dir.clone(), context.json);
-    let validation = tokio::task::spawn_blocking(move || {
-        crate::train_cmd::train_blocking(Some(train_store), None, cpm_config, &train_dir, None, None, json)
-    })
-    .await
-    .context("the training thread")??;
-    let latest = std::fs::read_to_string(cpm_dir.join("checkpoints/latest")).context("the CPM's last checkpoint")?;
-    let checkpoint = cpm_dir.join("checkpoints").join(latest.trim());
-    let scores = crate::train_cmd::score_with(&store, &checkpoint, &[], 6, 10.0).await?;
+    let latest_path = cpm_dir.join("checkpoints/latest");
+    let unchanged = ingested.reports.iter().all(|r| r.already_present);
+    let has_scores = store
+        .snapshot(None)
+        .await?
+        .scan_table(&touchline_store::TableName::Scores)
+        .await?
+        .iter()
+        .any(|b| b.num_rows() > 0);
+    let (validation, scores) = if unchanged && has_scores && latest_path.is_file() {
+        eprintln!(
+            "the store is unchanged: keeping the CPM in {} and its scores",
+            cpm_dir.display()
+        );
+        (last_validation(&cpm_dir.join("metrics.jsonl")), None)
+    } else {
+        let mut cpm_config = touchline_train::TrainConfig::cpu_small();
+        cpm_config.spec.episodes = pair_spec.episodes.clone();
+        cpm_config.epochs = 2;
+        cpm_config.steps_per_epoch = Some(40);
+        cpm_config.validation_fraction = 0.2;
+        eprintln!("training a small CPM on the TacUMI pairs into {}", cpm_dir.display());
+        let output = if context.json {
+            TrainOutput::Quiet
+        } else {
+            TrainOutput::Bar
+        };
+        let (train_store, train_dir) = (store.clone(), cpm_dir.clone());
+        let validation = tokio::task::spawn_blocking(move || {
+            crate::train_cmd::train_blocking(Some(train_store), None, cpm_config, &train_dir, None, None, output)
+        })
+        .await
+        .context("the training thread")??;
+        let latest = std::fs::read_to_string(&latest_path).context("the CPM's last checkpoint")?;
+        let checkpoint = cpm_dir.join("checkpoints").join(latest.trim());
+        let scores = crate::train_cmd::score_with(&store, &checkpoint, &[], 6, 10.0).await?;
+        (validation, Some(scores))
+    };
+    let checkpoint = std::fs::read_to_string(&latest_path)
+        .map(|l| cpm_dir.join("checkpoints").join(l.trim()))
+        .ok();
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
     let snapshot = store.snapshot(None).await?;
@@ -135,20 +163,22 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
                 v.loss
             );
         }
-        let shown: Vec<String> = scores
-            .offsets
-            .iter()
-            .zip(&scores.mean_by_offset)
-            .filter(|(dt, _)| **dt % 9 == 0)
-            .map(|(dt, s)| format!("{dt:+}: {s:.3}"))
-            .collect();
-        println!(
-            "feasibility scores (touchline score): {} frames of {} episodes in version {}; mean by offset (frames) {}",
-            scores.rows,
-            scores.episodes,
-            scores.version,
-            shown.join(", ")
-        );
+        if let Some(scores) = &scores {
+            let shown: Vec<String> = scores
+                .offsets
+                .iter()
+                .zip(&scores.mean_by_offset)
+                .filter(|(dt, _)| **dt % 9 == 0)
+                .map(|(dt, s)| format!("{dt:+}: {s:.3}"))
+                .collect();
+            println!(
+                "feasibility scores (touchline score): {} frames of {} episodes in version {}; mean by offset (frames) {}",
+                scores.rows,
+                scores.episodes,
+                scores.version,
+                shown.join(", ")
+            );
+        }
         println!();
         println!(
             "store {} at version {}: {} episodes, {} frames; verify {}",
@@ -167,4 +197,14 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
     } else {
         ExitCode::FAILURE
     })
+}
+
+/// The last validation line of a run's metrics.
+fn last_validation(path: &Path) -> Option<touchline_train::Metrics> {
+    std::fs::read_to_string(path)
+        .ok()?
+        .lines()
+        .filter_map(|l| serde_json::from_str::<touchline_train::Metrics>(l).ok())
+        .filter(|m| m.kind == "validation")
+        .last()
 }

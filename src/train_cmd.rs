@@ -177,8 +177,19 @@ fn split(ids: &[EpisodeId], fraction: f64) -> Vec<EpisodeId> {
     ids.iter().step_by(every).cloned().collect()
 }
 
-fn progress_bar(total: u64, json: bool) -> ProgressBar {
-    if json {
+/// What a training run prints while it runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainOutput {
+    /// A progress bar and a line per validation (a terminal).
+    Bar,
+    /// One JSON line of metrics per step and validation (`--json`).
+    JsonLines,
+    /// Nothing (inside `demo --json`, whose one document comes at the end).
+    Quiet,
+}
+
+fn progress_bar(total: u64, output: TrainOutput) -> ProgressBar {
+    if output != TrainOutput::Bar {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(total);
@@ -197,7 +208,7 @@ pub fn train_blocking(
     out: &Path,
     resume: Option<&Path>,
     steps: Option<u64>,
-    json: bool,
+    output: TrainOutput,
 ) -> anyhow::Result<Option<Metrics>> {
     let device = Device::flex().autodiff();
     if let Some(dir) = resume {
@@ -252,7 +263,7 @@ pub fn train_blocking(
         trainer.model().num_params(),
         out.display()
     );
-    let bar = progress_bar(state.total_steps, json);
+    let bar = progress_bar(state.total_steps, output);
     bar.set_position(state.step);
     let mut last_validation = None;
     let validation: Option<&mut dyn BatchSource> = match validation.as_mut() {
@@ -273,10 +284,10 @@ pub fn train_blocking(
                 100.0 * m.chance.unwrap_or(0.0)
             ));
         }
-        if json {
-            if let Ok(line) = serde_json::to_string(m) {
-                println!("{line}");
-            }
+        if output == TrainOutput::JsonLines
+            && let Ok(line) = serde_json::to_string(m)
+        {
+            println!("{line}");
         }
     })?;
     bar.finish_and_clear();
@@ -297,12 +308,17 @@ pub async fn train(context: &Context, command: TrainCommand) -> anyhow::Result<E
         Some(_) => None,
         None => Some(context.open_store()?),
     };
-    let json = context.json;
+    let output = if context.json {
+        TrainOutput::JsonLines
+    } else {
+        TrainOutput::Bar
+    };
     let (out, resume, steps) = (args.out.clone(), args.resume.clone(), args.steps);
-    let result =
-        tokio::task::spawn_blocking(move || train_blocking(store, http, config, &out, resume.as_deref(), steps, json))
-            .await
-            .context("the training thread")??;
+    let result = tokio::task::spawn_blocking(move || {
+        train_blocking(store, http, config, &out, resume.as_deref(), steps, output)
+    })
+    .await
+    .context("the training thread")??;
     if let Some(m) = result {
         eprintln!(
             "validation: loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",

@@ -140,6 +140,12 @@ fn the_demo_runs_every_stage_and_a_second_run_changes_nothing() {
     assert!(out.join("dashboard.html").is_file());
     assert!(first["stats"]["tacumi"]["action.relative/1arm"].is_object());
     let version = first["store"]["version"].as_u64().unwrap();
+    // The small CPM: trained, validated on held-out episodes, its scores the last version.
+    let validation = &first["cpm"]["validation"];
+    assert!(validation["accuracy_o_to_a"].as_f64().unwrap() >= 0.0, "{validation}");
+    assert!(validation["chance"].as_f64().unwrap() > 0.0);
+    assert_eq!(first["cpm"]["scores"]["version"].as_u64(), Some(version));
+    assert!(first["cpm"]["checkpoint"].as_str().unwrap().contains("step-"));
 
     let second = stdout_json(&demo());
     assert!(

@@ -39,10 +39,15 @@ fn main() {
     };
     let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
     let store = Store::create_local(dir.path().join("store")).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
         store.init().await.unwrap();
-        ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress).await.unwrap();
+        ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
+            .await
+            .unwrap();
     });
     drop(rt);
 
@@ -70,7 +75,12 @@ fn main() {
 
     // The sampler alone.
     let started = Instant::now();
-    let batches: Vec<RecordBatch> = source.epoch(1, 0).unwrap().take(steps + 3).map(Result::unwrap).collect();
+    let batches: Vec<RecordBatch> = source
+        .epoch(1, 0)
+        .unwrap()
+        .take(steps + 3)
+        .map(Result::unwrap)
+        .collect();
     let sampler_rate = (batches.len() * batch_size) as f64 / started.elapsed().as_secs_f64();
     println!("sampler alone (in process, 2 in flight): {sampler_rate:.0} samples/s");
 
@@ -97,7 +107,10 @@ fn main() {
         trainer.step(&batch.unwrap()).unwrap();
         n += batch_size;
     }
-    println!("training from the store (sampler + model): {:.0} samples/s", n as f64 / t.elapsed().as_secs_f64());
+    println!(
+        "training from the store (sampler + model): {:.0} samples/s",
+        n as f64 / t.elapsed().as_secs_f64()
+    );
 
     // Guidance: one chunk per call (a robot's control step), toy policy, this CPM.
     let model = trainer.model();
@@ -110,7 +123,10 @@ fn main() {
     )
     .unwrap();
     let one = Observation {
-        images: first.observation.images.map(|i| i.narrow(0, 0, cpm.image_streams * cpm.n_obs)),
+        images: first
+            .observation
+            .images
+            .map(|i| i.narrow(0, 0, cpm.image_streams * cpm.n_obs)),
         force: first.observation.force.map(|f| f.narrow(0, 0, 1)),
         batch: 1,
     };
@@ -122,8 +138,24 @@ fn main() {
         action_dim: cpm.action_dim,
     };
     for (sampler, flow_steps, guidance, label) in [
-        (Sampler::Diffusion, 0, Guidance { eta: 4.0, steps: GuidanceSteps::Last(20) }, "DDPM 100 steps, K_TG 20"),
-        (Sampler::FlowMatching, 10, Guidance { eta: 10.0, steps: GuidanceSteps::Fraction(0.3) }, "flow 10 steps, K_TG 0.3"),
+        (
+            Sampler::Diffusion,
+            0,
+            Guidance {
+                eta: 4.0,
+                steps: GuidanceSteps::Last(20),
+            },
+            "DDPM 100 steps, K_TG 20",
+        ),
+        (
+            Sampler::FlowMatching,
+            10,
+            Guidance {
+                eta: 10.0,
+                steps: GuidanceSteps::Fraction(0.3),
+            },
+            "flow 10 steps, K_TG 0.3",
+        ),
     ] {
         let policy = ToyGmmPolicy {
             sampler,
