@@ -204,7 +204,7 @@ fn last_validation(path: &Path) -> Option<touchline_train::Metrics> {
     std::fs::read_to_string(path)
         .ok()?
         .lines()
+        .rev()
         .filter_map(|l| serde_json::from_str::<touchline_train::Metrics>(l).ok())
-        .filter(|m| m.kind == "validation")
-        .last()
+        .find(|m| m.kind == "validation")
 }
