@@ -29,6 +29,7 @@
 
 mod batch;
 mod cpm;
+mod dinov2;
 mod error;
 mod guidance;
 mod nn;
@@ -43,6 +44,7 @@ pub use cpm::{
     ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, Observation, SmallCnn,
     info_nce, retrieval_accuracy,
 };
+pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
 pub use error::{Result, TrainError};
 pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
 pub use nn::{
@@ -226,5 +228,28 @@ mod tests {
         );
         // A chunk count the observation does not have is refused, not guessed.
         assert!(guide.score_and_gradient(&actions[..32]).is_err());
+    }
+
+    #[test]
+    fn dinov2_matches_transformers_at_the_training_size_and_interpolated() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/dinov2_tiny");
+        let device = Device::flex();
+        let (model, weights) = Dinov2::from_pretrained(&dir, &device).unwrap();
+        assert_eq!(weights.sha256().len(), 64);
+        let io = WeightFile::open(&dir.join("io.safetensors")).unwrap();
+        for case in ["square", "wide"] {
+            let (shape, pixels) = values(&io, &format!("input.{case}"));
+            let pixels = Tensor::<4>::from_data(
+                TensorData::new(pixels, [shape[0], shape[1], shape[2], shape[3]]),
+                &device,
+            );
+            let out = model.forward(pixels);
+            let hidden = out.last_hidden_state.into_data().try_to_vec::<f32>().unwrap();
+            let key = format!("expected.{case}.last_hidden_state");
+            assert_close(&key, &hidden, &values(&io, &key).1, 1e-4);
+            let pooled = out.pooled.into_data().try_to_vec::<f32>().unwrap();
+            let key = format!("expected.{case}.pooler_output");
+            assert_close(&key, &pooled, &values(&io, &key).1, 1e-4);
+        }
     }
 }
