@@ -211,12 +211,16 @@ pub fn train_blocking(
     output: TrainOutput,
 ) -> anyhow::Result<Option<Metrics>> {
     let device = Device::flex().autodiff();
-    if let Some(dir) = resume {
-        config = Trainer::resume(dir, device.clone())
-            .with_context(|| format!("resuming from {}", dir.display()))?
-            .config()
-            .clone();
-    }
+    // A resumed run's configuration is the checkpoint's (read once; the trainer is kept).
+    let resumed = match resume {
+        Some(dir) => {
+            let trainer =
+                Trainer::resume(dir, device.clone()).with_context(|| format!("resuming from {}", dir.display()))?;
+            config = trainer.config().clone();
+            Some(trainer)
+        }
+        None => None,
+    };
     let (mut source, mut validation): (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>) = match (&store, http) {
         (_, Some((client, runtime))) => (
             Box::new(HttpSource {
@@ -250,8 +254,8 @@ pub fn train_blocking(
         }
         (None, None) => anyhow::bail!("train cpm needs --store or --server"),
     };
-    let mut trainer = match resume {
-        Some(dir) => Trainer::resume(dir, device)?,
+    let mut trainer = match resumed {
+        Some(trainer) => trainer,
         None => Trainer::new(config, source.as_mut(), device)?,
     };
     let state = trainer.state();

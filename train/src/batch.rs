@@ -1,7 +1,7 @@
 //! Pair batches (docs/FORMAT.md, "Pair batches") to the tensors the CPM reads.
 
 use arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
-use arrow::datatypes::{Float32Type, UInt8Type, UInt32Type};
+use arrow::datatypes::{ArrowPrimitiveType, Float32Type, UInt8Type, UInt32Type};
 use burn::prelude::*;
 
 use crate::cpm::{CpmConfig, FORCE_FIELD_VALUES, Observation};
@@ -46,8 +46,8 @@ fn list<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a FixedSizeListArray
         .ok_or_else(|| batch_error(name, "a fixed-size list", "another type"))
 }
 
-/// The values of a fixed-size list column, sample-major, checked to be `per_row` per row.
-fn f32_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<f32>> {
+/// The values of a fixed-size list column of `T`, sample-major, checked to be `per_row` per row.
+fn list_values<T: ArrowPrimitiveType>(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<T::Native>> {
     let column = list(batch, name)?;
     if column.value_length() as usize != per_row {
         return Err(batch_error(
@@ -58,24 +58,8 @@ fn f32_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<f32
     }
     let values = column.values().slice(column.offset() * per_row, column.len() * per_row);
     let values = values
-        .as_primitive_opt::<Float32Type>()
-        .ok_or_else(|| batch_error(name, "float32 values", values.data_type().to_string()))?;
-    Ok(values.values().to_vec())
-}
-
-fn u8_values(batch: &RecordBatch, name: &str, per_row: usize) -> Result<Vec<u8>> {
-    let column = list(batch, name)?;
-    if column.value_length() as usize != per_row {
-        return Err(batch_error(
-            name,
-            format!("{per_row} values per row"),
-            column.value_length().to_string(),
-        ));
-    }
-    let values = column.values().slice(column.offset() * per_row, column.len() * per_row);
-    let values = values
-        .as_primitive_opt::<UInt8Type>()
-        .ok_or_else(|| batch_error(name, "uint8 values", values.data_type().to_string()))?;
+        .as_primitive_opt::<T>()
+        .ok_or_else(|| batch_error(name, format!("{} values", T::DATA_TYPE), values.data_type().to_string()))?;
     Ok(values.values().to_vec())
 }
 
@@ -116,7 +100,7 @@ impl TrainBatch {
             let per_stream = config.n_obs * side * side * 3;
             let columns: Vec<Vec<u8>> = streams
                 .iter()
-                .map(|name| u8_values(batch, name, per_stream))
+                .map(|name| list_values::<UInt8Type>(batch, name, per_stream))
                 .collect::<Result<_>>()?;
             let mut pixels = Vec::with_capacity(b * streams.len() * per_stream);
             for row in 0..b {
@@ -134,7 +118,7 @@ impl TrainBatch {
         };
         let force = if config.use_force && config.force_sensors > 0 {
             let per = config.n_obs * config.force_sensors * FORCE_FIELD_VALUES;
-            let values = f32_values(batch, "observation.force_fields", per)?;
+            let values = list_values::<Float32Type>(batch, "observation.force_fields", per)?;
             Some(Tensor::from_data(
                 TensorData::new(values, [b, config.n_obs * config.force_sensors, FORCE_FIELD_VALUES]),
                 device,
@@ -146,7 +130,7 @@ impl TrainBatch {
             ActionColumn::Noised => "noised_action",
             ActionColumn::Clean => "action",
         };
-        let values = f32_values(batch, name, config.horizon * config.action_dim)?;
+        let values = list_values::<Float32Type>(batch, name, config.horizon * config.action_dim)?;
         let actions = Tensor::from_data(TensorData::new(values, [b, config.horizon, config.action_dim]), device);
         let mask = near_frame_mask(batch, min_dt)?;
         Ok(TrainBatch {

@@ -158,6 +158,15 @@ pub fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
     x / norm
 }
 
+/// A tensor's values as f32, or an error naming what was read (instead of an empty vector
+/// that a caller would take for data).
+pub(crate) fn values_of<const D: usize>(tensor: Tensor<D>, what: &'static str) -> crate::error::Result<Vec<f32>> {
+    tensor
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| crate::error::invalid(what, "f32 values", format!("{e:?}")))
+}
+
 /// ImageNet's per-channel mean and standard deviation (what DINOv2, torchvision's ResNet18
 /// and the small encoder are fed).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];

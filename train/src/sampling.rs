@@ -15,6 +15,7 @@ use touchline_transforms::{DdpmSchedule, DrawKey, DrawStream};
 use crate::cpm::{Cpm, Observation};
 use crate::error::{Result, invalid};
 use crate::guidance::{GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
+use crate::nn::values_of;
 
 /// A base policy: what it predicts for noisy actions at one step (its observation is its own
 /// business: a real policy holds the encoded images, the toy one needs none).
@@ -225,7 +226,7 @@ impl<'a> CpmGuide<'a> {
         .require_grad();
         let a = self.cpm.act(actions.clone());
         let scores = (self.observation.clone() * a).sum_dim(1).reshape([batch]);
-        let values = scores.clone().into_data().try_to_vec::<f32>().unwrap_or_default();
+        let values = values_of(scores.clone(), "feasibility scores")?;
         let grads = scores.sum().backward();
         let gradient = actions.grad(&grads).ok_or_else(|| {
             invalid(
@@ -234,7 +235,7 @@ impl<'a> CpmGuide<'a> {
                 "a plain one",
             )
         })?;
-        Ok((values, gradient.into_data().try_to_vec::<f32>().unwrap_or_default()))
+        Ok((values, values_of(gradient, "score gradient")?))
     }
 }
 

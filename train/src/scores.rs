@@ -12,6 +12,7 @@ use touchline_transforms::{EpochPlan, NoiseMode, PairSampler, PlannedSample};
 use crate::batch::{ActionColumn, TrainBatch};
 use crate::cpm::{Cpm, CpmConfig};
 use crate::error::{Result, TrainError, invalid};
+use crate::nn::values_of;
 
 /// The scores of one episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -100,11 +101,7 @@ pub async fn episode_scores(
     let o = Tensor::cat(o_all, 0);
     let a = Tensor::cat(a_all, 0);
     // similarity[i][j] = O_i . a_j.
-    let similarity = o
-        .matmul(a.transpose())
-        .into_data()
-        .try_to_vec::<f32>()
-        .unwrap_or_default();
+    let similarity = values_of(o.matmul(a.transpose()), "episode similarities")?;
     let n = frames as i64;
     let scores = (0..n)
         .map(|t| {

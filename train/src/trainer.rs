@@ -16,6 +16,7 @@ use touchline_transforms::PairSpec;
 use crate::batch::{ActionColumn, TrainBatch, image_columns};
 use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, info_nce, retrieval_accuracy};
 use crate::error::{Result, TrainError, invalid};
+use crate::nn::values_of;
 
 /// Everything a training run is defined by (`touchline train cpm --config cpm.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -394,7 +395,7 @@ impl Trainer {
                 Some(t.mask),
             );
             loss += f64::from(out.loss.into_scalar::<f32>());
-            let sim = out.similarity.into_data().try_to_vec::<f32>().unwrap_or_default();
+            let sim = values_of(out.similarity, "validation similarities")?;
             let (x, y) = retrieval_accuracy(&sim, t.len);
             o2a += x;
             a2o += y;

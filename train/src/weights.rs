@@ -83,24 +83,6 @@ impl WeightFile {
             .map(|(shape, values)| (shape.as_slice(), values.as_slice()))
     }
 
-    /// A tensor by name with the shape the caller needs, as a burn tensor.
-    pub fn tensor<const D: usize>(&self, name: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let (got, values) = self.get(name).ok_or_else(|| TrainError::MissingTensor {
-            path: self.path.clone(),
-            tensor: name.to_string(),
-            parameter: name.to_string(),
-        })?;
-        if got != shape {
-            return Err(TrainError::TensorMismatch {
-                path: self.path.clone(),
-                tensor: name.to_string(),
-                expected: format!("shape {shape:?}"),
-                got: format!("shape {got:?}"),
-            });
-        }
-        Ok(Tensor::from_data(TensorData::new(values.to_vec(), shape), device))
-    }
-
     /// Loads every parameter of `module` from this file, naming tensors with `naming`.
     pub fn load<M: Module>(&self, module: M, naming: &dyn Naming) -> Result<M> {
         let mut mapper = Loader {
