@@ -41,7 +41,7 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         .map(|(_, error)| touchline_store::error_line(error))
         .collect();
     let quality_run = quality_metrics(&store, &QualityOptions::default()).await?;
-    let quality = aggregate(&quality_run.episodes, &quality_run.trajectories, GroupBy::System)?;
+    let quality = aggregate(&quality_run, GroupBy::System)?;
     let stats = update_dataset_stats(&store).await?.stats;
     // What a CPM training job would read first: TacUMI contrastive pairs (4 batches of 64).
     let pair_spec = PairSpec {

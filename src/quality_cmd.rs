@@ -68,6 +68,25 @@ pub fn print_table(rows: &[GroupQuality]) {
             r.consistency.map_or("-".into(), |c| format!("{c:.3}")),
         );
     }
+    // Joint-space metrics stand in for groups recorded in joint space (rad, not m).
+    if rows.iter().any(|r| !r.joint_jerk_rms.is_nan()) {
+        println!("joint space (all arms' joints, where recorded):");
+        println!(
+            "{:<10} {:<14} {:>12} {:>7} {:>6} {:>7}",
+            "system", "task", "jerk rad/s3", "sparc", "idle%", "consist"
+        );
+        for r in rows.iter().filter(|r| !r.joint_jerk_rms.is_nan()) {
+            println!(
+                "{:<10} {:<14} {:>12} {:>7} {:>6} {:>7}",
+                r.system.as_deref().unwrap_or("(all)"),
+                r.task.as_deref().unwrap_or("(all)"),
+                number(r.joint_jerk_rms, 1),
+                number(r.joint_sparc, 2),
+                percent(r.joint_idle_fraction),
+                r.joint_consistency.map_or("-".into(), |c| format!("{c:.3}")),
+            );
+        }
+    }
 }
 
 pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow::Result<ExitCode> {
@@ -81,7 +100,7 @@ pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow
     )
     .await?;
     let (at, episodes) = (run.version, &run.episodes);
-    let rows = aggregate(episodes, &run.trajectories, by)?;
+    let rows = aggregate(&run, by)?;
     if context.json {
         println!(
             "{}",

@@ -871,6 +871,12 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
         group["jerk_rms"].is_null() || group["jerk_rms"].as_f64().is_some_and(f64::is_nan),
         "{group}"
     );
+    // Joint-space metrics stand in: the 12 joints' path is there to measure.
+    let jerk = group["joint_jerk_rms"].as_f64().unwrap_or(f64::NAN);
+    assert!(jerk.is_finite() && jerk > 0.0, "{group}");
+    assert!(group["joint_sparc"].as_f64().is_some_and(|s| s < 0.0), "{group}");
+    let idle = group["joint_idle_fraction"].as_f64().unwrap_or(f64::NAN);
+    assert!((0.0..=1.0).contains(&idle), "{group}");
 }
 
 /// The row checksums of every data file (episodes, frames, each media table) recomputed in

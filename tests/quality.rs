@@ -124,3 +124,61 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
         .unwrap();
     assert!(verify.status.success());
 }
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// A store written by the last build of table layout 2 (tests/fixtures/store_format_v2) reads,
+/// verifies and takes this build's metrics: the joint-space columns appended to `episodes`
+/// are null in its files, then computed and committed beside them.
+#[test]
+fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    copy_dir(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_format_v2/store"),
+        &store_dir,
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let store = Store::create_local(&store_dir).unwrap();
+        let old = store.snapshot(None).await.unwrap();
+        assert_eq!(old.version(), 3);
+        let episodes = old.episodes().await.unwrap();
+        assert_eq!(episodes.len(), 3);
+        assert!(episodes.iter().all(|e| e.joint_quality.is_none()));
+        // The MCAP episode has poses, and their metrics were stored by the old build.
+        assert_eq!(episodes.iter().filter(|e| e.quality.is_some()).count(), 1);
+        let report = store.verify(None).await.unwrap();
+        assert!(report.problems.is_empty(), "{:?}", report.problems);
+
+        let run = touchline_transforms::quality_metrics(&store, &touchline_transforms::QualityOptions::default())
+            .await
+            .unwrap();
+        assert_eq!((run.version, run.computed), (4, 3));
+        for e in &run.episodes {
+            let joints = e.joint_quality.unwrap_or_else(|| panic!("{} has joints: {e:?}", e.id));
+            assert!(joints.jerk_rms.is_finite() && joints.path_length_rad > 0.0, "{joints:?}");
+        }
+        let reread = store.snapshot(None).await.unwrap().episodes().await.unwrap();
+        assert_eq!(reread, run.episodes);
+        // The old version still reads as it was, and the whole history verifies.
+        assert!(store.snapshot(Some(3)).await.unwrap().episodes().await.unwrap()[0].joint_quality.is_none());
+        let report = store.verify(None).await.unwrap();
+        assert!(report.problems.is_empty(), "{:?}", report.problems);
+        assert_eq!(report.versions, vec![0, 1, 2, 3, 4]);
+    });
+}

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use touchline_analytics::{GroupBy, aggregate};
 use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use touchline_transforms::QualityRun;
 use touchline_store::{ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord, TrackingState};
 use touchline_transforms::{QualityConfig, dtw_trajectory, episode_quality, par_map_on};
 
@@ -64,6 +65,7 @@ fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
         force_sensors: vec![],
         media_streams: vec![],
         quality: None,
+        joint_quality: None,
     };
     (record, frames)
 }
@@ -99,7 +101,12 @@ fn main() {
             }
             let per_episode = started.elapsed();
             // aggregate's DTW pairs use every core (par_map); per-episode metrics use `threads`.
-            let rows = aggregate(&episodes, &trajectories, GroupBy::SystemAndTask).unwrap();
+            let quality = QualityRun {
+                episodes,
+                trajectories,
+                ..QualityRun::default()
+            };
+            let rows = aggregate(&quality, GroupBy::SystemAndTask).unwrap();
             let total = started.elapsed();
             println!(
                 "run {run}, per-episode metrics on {threads} thread(s): 1000 episodes x 1000 frames: per-episode {:.3} s, groups + DTW consistency {:.3} s, total {:.3} s ({} groups)",

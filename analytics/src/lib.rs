@@ -7,9 +7,10 @@
 //!
 //! ```
 //! use touchline_analytics::{GroupBy, aggregate};
+//! use touchline_transforms::QualityRun;
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! // No episodes, no rows.
-//! assert!(aggregate(&[], &[], GroupBy::System)?.is_empty());
+//! assert!(aggregate(&QualityRun::default(), GroupBy::System)?.is_empty());
 //! # Ok(())
 //! # }
 //! ```
@@ -19,11 +20,10 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
-use nalgebra::Vector3;
 use polars::prelude::*;
 use serde::{Deserialize, Serialize};
-use touchline_store::{EpisodeQuality, EpisodeRecord};
-use touchline_transforms::consistency;
+use touchline_store::{EpisodeQuality, EpisodeRecord, JointQuality};
+use touchline_transforms::{QualityRun, TrajectoryPoint, consistency};
 
 /// The one error type of touchline-analytics.
 #[derive(Debug, thiserror::Error)]
@@ -35,8 +35,6 @@ pub enum AnalyticsError {
 
 /// The analytics result.
 pub type Result<T, E = AnalyticsError> = std::result::Result<T, E>;
-
-type TaskTrajectories = (Vec<Vec<Vector3<f64>>>, Vec<f64>);
 
 /// How groups are formed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -90,27 +88,55 @@ pub struct GroupQuality {
     pub gripper_noise_mm: f64,
     /// Cross-demo consistency (DTW to the medoid / path length), per task within the group.
     pub consistency: Option<f64>,
+    /// Joint-space RMS jerk (rad/s^3) over the group's episodes that recorded joints (NaN:
+    /// none did); this and the next three stand in where poses were not recorded.
+    pub joint_jerk_rms: f64,
+    /// Joint-space SPARC.
+    pub joint_sparc: f64,
+    /// Joint-space hesitation (fraction of the middle of episodes with the joints idle).
+    pub joint_idle_fraction: f64,
+    /// Cross-demo consistency in joint space (DTW to the medoid / joint path length).
+    pub joint_consistency: Option<f64>,
+}
+
+/// Mean over the group's tasks of each task's cross-demo consistency: demos are only
+/// comparable within a task.
+fn task_consistency<'a, P: TrajectoryPoint + Clone>(
+    members: impl Iterator<Item = (usize, &'a EpisodeRecord)>,
+    trajectories: &[Vec<P>],
+    path_length: impl Fn(&EpisodeRecord) -> Option<f64>,
+) -> Option<f64> {
+    let mut per_task: std::collections::BTreeMap<&'a str, (Vec<Vec<P>>, Vec<f64>)> = Default::default();
+    for (k, e) in members {
+        if let (Some(t), Some(length)) = (trajectories.get(k).filter(|t| !t.is_empty()), path_length(e)) {
+            let entry = per_task.entry(e.task.as_str()).or_default();
+            entry.0.push(t.clone());
+            entry.1.push(length);
+        }
+    }
+    let values: Vec<f64> = per_task.values().filter_map(|(t, l)| consistency(t, l)).collect();
+    (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
 }
 
 fn polars_error(e: PolarsError) -> AnalyticsError {
     AnalyticsError::Polars(e)
 }
 
-/// Aggregates episodes (which must carry `quality`) per group with polars, and adds the
-/// cross-demo consistency of each group from the trajectories (`(episode index, trajectory)`).
+/// Aggregates a quality run's episodes per group with polars, and adds the cross-demo
+/// consistency of each group from the run's trajectories (end effector and joint space).
 #[expect(
     clippy::too_many_lines,
     reason = "one polars query plan, group-bys and joins in one expression"
 )]
-pub fn aggregate(
-    episodes: &[EpisodeRecord],
-    trajectories: &[Vec<Vector3<f64>>],
-    by: GroupBy,
-) -> Result<Vec<GroupQuality>> {
+pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
+    let episodes = &run.episodes;
     // Null where an episode has no metrics (recorded in joint space only): polars' means and
     // sums skip nulls, so such episodes count as attempts and minutes but not in the metrics.
     let q = |f: fn(&EpisodeQuality) -> f64| -> Vec<Option<f64>> {
         episodes.iter().map(|e| e.quality.as_ref().map(f)).collect()
+    };
+    let j = |f: fn(&JointQuality) -> f64| -> Vec<Option<f64>> {
+        episodes.iter().map(|e| e.joint_quality.as_ref().map(f)).collect()
     };
     let frame = df!(
         "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),
@@ -129,6 +155,9 @@ pub fn aggregate(
         "sparc" => q(|m| m.sparc),
         "idle_fraction" => q(|m| m.idle_fraction),
         "gripper_noise_mm" => q(|m| m.gripper_noise_mm),
+        "joint_jerk_rms" => j(|m| m.jerk_rms),
+        "joint_sparc" => j(|m| m.sparc),
+        "joint_idle_fraction" => j(|m| m.idle_fraction),
     )
     .map_err(polars_error)?;
     let keys: Vec<&str> = match by {
@@ -155,6 +184,9 @@ pub fn aggregate(
             col("sparc").mean(),
             col("idle_fraction").mean(),
             col("gripper_noise_mm").mean(),
+            col("joint_jerk_rms").mean(),
+            col("joint_sparc").mean(),
+            col("joint_idle_fraction").mean(),
         ])
         .sort(keys.clone(), SortMultipleOptions::default())
         .collect()
@@ -191,6 +223,9 @@ pub fn aggregate(
         "sparc",
         "idle_fraction",
         "gripper_noise_mm",
+        "joint_jerk_rms",
+        "joint_sparc",
+        "joint_idle_fraction",
     ]
     .iter()
     .map(|c| number(c))
@@ -200,16 +235,7 @@ pub fn aggregate(
         let member = |e: &EpisodeRecord| {
             system.as_deref().is_none_or(|s| s == e.system.as_str()) && task.as_deref().is_none_or(|t| t == e.task)
         };
-        // Consistency is about demos of the same task: average it over the group's tasks.
-        let mut per_task: std::collections::BTreeMap<&str, TaskTrajectories> = Default::default();
-        for (k, e) in episodes.iter().enumerate().filter(|(_, e)| member(e)) {
-            if let (Some(t), Some(q)) = (trajectories.get(k), &e.quality) {
-                let entry = per_task.entry(e.task.as_str()).or_default();
-                entry.0.push(t.clone());
-                entry.1.push(q.path_length_m);
-            }
-        }
-        let values: Vec<f64> = per_task.values().filter_map(|(t, l)| consistency(t, l)).collect();
+        let members = || episodes.iter().enumerate().filter(|(_, e)| member(e));
         // Every aggregate column has one value per group row.
         let c = |j: usize| {
             columns
@@ -236,7 +262,15 @@ pub fn aggregate(
             sparc: c(11),
             idle_fraction: c(12),
             gripper_noise_mm: c(13),
-            consistency: (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64),
+            consistency: task_consistency(members(), &run.trajectories, |e| {
+                e.quality.as_ref().map(|q| q.path_length_m)
+            }),
+            joint_jerk_rms: c(14),
+            joint_sparc: c(15),
+            joint_idle_fraction: c(16),
+            joint_consistency: task_consistency(members(), &run.joint_trajectories, |e| {
+                e.joint_quality.as_ref().map(|q| q.path_length_rad)
+            }),
         });
     }
     Ok(rows)

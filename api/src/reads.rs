@@ -124,6 +124,9 @@ pub struct EpisodeDetail {
     /// Trajectory-quality metrics (docs/METRICS.md), once `touchline quality` ran.
     #[schema(value_type = Option<Object>)]
     pub quality: Option<touchline_store::EpisodeQuality>,
+    /// Joint-space metrics (docs/METRICS.md), where joints were recorded.
+    #[schema(value_type = Option<Object>)]
+    pub joint_quality: Option<touchline_store::JointQuality>,
 }
 
 async fn snapshot(service: &Service, version: Option<u64>) -> Result<touchline_store::Snapshot> {
@@ -207,6 +210,7 @@ pub(crate) async fn episode(
         joint_names: e.joint_names.clone(),
         force_sensors: e.force_sensors.clone(),
         quality: e.quality,
+        joint_quality: e.joint_quality,
     }))
 }
 
@@ -510,7 +514,7 @@ pub(crate) async fn quality(
     )
     .await?;
     let by = q.by.unwrap_or(touchline_analytics::GroupBy::System);
-    let groups = touchline_analytics::aggregate(&run.episodes, &run.trajectories, by)
+    let groups = touchline_analytics::aggregate(&run, by)
         .map_err(|e| ApiError::BadRequest(format!("quality aggregate: {}", touchline_store::error_line(&e))))?;
     Ok(Json(
         serde_json::json!({"version": run.version, "by": by, "groups": groups}),

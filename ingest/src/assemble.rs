@@ -246,5 +246,6 @@ pub(crate) fn write_segment_frames(
         force_sensors: meta.force_sensors.clone(),
         media_streams: meta.media_streams.clone(),
         quality: None,
+        joint_quality: None,
     })
 }

@@ -1068,6 +1068,7 @@ impl Reader<'_> {
                 .collect(),
             media_streams,
             quality: None,
+            joint_quality: None,
         })
     }
 

@@ -228,6 +228,7 @@ mod tests {
             force_sensors: Vec::new(),
             media_streams: Vec::new(),
             quality: None,
+            joint_quality: None,
         }
     }
 

@@ -125,6 +125,7 @@ pub fn read_replay_buffer(
             force_sensors: Vec::new(),
             media_streams: camera_meta.iter().map(|(s, _)| s.clone()).collect(),
             quality: None,
+            joint_quality: None,
         };
         report.add_episode(&record);
         sink.episode(record)?;

@@ -27,6 +27,12 @@ pub(crate) fn with_checksum(schema: &Schema) -> SchemaRef {
     Arc::new(Schema::new_with_metadata(fields, schema.metadata().clone()))
 }
 
+/// A file's table columns: its schema less the checksum column, where it has one.
+pub(crate) fn without_checksum(schema: &Schema) -> Schema {
+    let keep = schema.fields().len() - usize::from(has_checksum(schema));
+    Schema::new(schema.fields().iter().take(keep).cloned().collect::<Vec<_>>())
+}
+
 /// Whether a file's schema ends with the checksum column.
 pub(crate) fn has_checksum(schema: &Schema) -> bool {
     schema.fields().last().is_some_and(|f| f.name() == ROW_CHECKSUM)

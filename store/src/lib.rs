@@ -59,7 +59,7 @@ pub use manifest::{
     manifest_path,
 };
 pub use records::{
-    ARM_COLUMNS, ArmState, EpisodeQuality, EpisodeRecord, ForceField, FrameRecord, MediaRecord,
+    ARM_COLUMNS, ArmState, EpisodeQuality, EpisodeRecord, ForceField, FrameRecord, JointQuality, MediaRecord,
     QUATERNION_NORM_TOLERANCE, RgbImage, arms_from_batch, episodes_from_batch, episodes_to_batch, frames_from_batch,
     frames_to_batch, joints_from_batch, media_from_batch, media_to_batch,
 };

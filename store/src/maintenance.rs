@@ -14,7 +14,7 @@ use sha2::{Digest, Sha256};
 use crate::error::{Result, StoreError};
 use crate::ids::{CollectionSystem, TableName};
 use crate::manifest::{DATA_DIR, DataFile, OperationKind};
-use crate::schema::{schema_fingerprint, schema_for};
+use crate::schema::{fingerprint_is_compatible, schema_fingerprint, schema_for};
 use crate::store::Store;
 
 /// Removes a leftover local file older than `cutoff` (counts it either way).
@@ -175,10 +175,11 @@ impl Store {
                 }
             };
             for (table, state) in &manifest.tables {
-                let expected = schema_fingerprint(&schema_for(table));
-                if expected != state.schema_fingerprint {
+                let schema = schema_for(table);
+                if !fingerprint_is_compatible(&schema, &state.schema_fingerprint) {
+                    let expected = schema_fingerprint(&schema);
                     report.problems.push(format!(
-                        "version {v}: table {table} has schema fingerprint {}, this build expects {expected}",
+                        "version {v}: table {table} has schema fingerprint {}, this build expects {expected} or an earlier layout of it",
                         state.schema_fingerprint
                     ));
                 }

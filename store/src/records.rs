@@ -205,8 +205,26 @@ pub struct EpisodeRecord {
     pub force_sensors: Vec<String>,
     /// Image streams with a media table.
     pub media_streams: Vec<StreamName>,
-    /// Trajectory-quality metrics, once computed.
+    /// Trajectory-quality metrics of the end effector, once computed (none for an episode
+    /// recorded in joint space only).
     pub quality: Option<EpisodeQuality>,
+    /// The joint-space metrics, once computed, for an episode that recorded joint positions.
+    pub joint_quality: Option<JointQuality>,
+}
+
+/// Per-episode metrics of the joint-space trajectory (all arms' joints as one vector; rad for
+/// revolute joints), on the same analysis clock as [`EpisodeQuality`]: what stands in for the
+/// end-effector metrics where an arm was recorded in joint space only (docs/METRICS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct JointQuality {
+    /// RMS of the joint vector's jerk (rad/s^3).
+    pub jerk_rms: f64,
+    /// SPARC of the joint-space speed profile (closer to 0: smoother).
+    pub sparc: f64,
+    /// Fraction of the episode's middle with the joints idle (hesitation).
+    pub idle_fraction: f64,
+    /// Length of the smoothed joint-space path (rad).
+    pub path_length_rad: f64,
 }
 
 /// Per-episode trajectory-quality metrics (definitions and units in docs/METRICS.md).
@@ -389,6 +407,19 @@ impl<'a> Columns<'a> {
         self.typed(name, expected, |c| c.as_primitive_opt::<T>())
     }
 
+    /// A column appended to the table after its first layout: `None` in older files, which
+    /// lack it (the schema check lets only trailing nullable columns be missing).
+    fn appended_primitive<T: ArrowPrimitiveType>(
+        &self,
+        name: &str,
+        expected: &str,
+    ) -> Result<Option<&'a PrimitiveArray<T>>> {
+        match self.batch.column_by_name(name) {
+            None => Ok(None),
+            Some(_) => self.primitive(name, expected).map(Some),
+        }
+    }
+
     fn booleans(&self, name: &str) -> Result<&'a BooleanArray> {
         self.typed(name, "bool", |c| c.as_boolean_opt())
     }
@@ -535,6 +566,16 @@ pub(crate) fn episodes_columns(rows: &[EpisodeRecord]) -> Result<TableColumns> {
     c.push("idle_fraction", true, q(|m| m.idle_fraction));
     c.push("gripper_noise_mm", true, q(|m| m.gripper_noise_mm));
     c.push("path_length_m", true, q(|m| m.path_length_m));
+    // Appended after the pose metrics (FORMAT_VERSION 3): files written before lack them.
+    let j = |f: fn(&JointQuality) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(
+            rows.iter().map(|r| r.joint_quality.as_ref().map(f)),
+        ))
+    };
+    c.push("joint_jerk_rms", true, j(|m| m.jerk_rms));
+    c.push("joint_sparc", true, j(|m| m.sparc));
+    c.push("joint_idle_fraction", true, j(|m| m.idle_fraction));
+    c.push("joint_path_length_rad", true, j(|m| m.path_length_rad));
     Ok(c)
 }
 
@@ -572,6 +613,16 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
     let (gripper_noise, path_length) = (float("gripper_noise_mm")?, float("path_length_m")?);
     let speed_outliers = c.primitive::<UInt32Type>("speed_outliers", "uint32")?;
     let hampel_outliers = c.primitive::<UInt32Type>("hampel_outliers", "uint32")?;
+    // Absent in files written before joint-space metrics existed: null there.
+    let appended = |name: &str| c.appended_primitive::<Float64Type>(name, "float64");
+    let (joint_jerk, joint_sparc) = (appended("joint_jerk_rms")?, appended("joint_sparc")?);
+    let (joint_idle, joint_path) = (
+        appended("joint_idle_fraction")?,
+        appended("joint_path_length_rad")?,
+    );
+    let value = |column: Option<&PrimitiveArray<Float64Type>>, row: usize| {
+        column.filter(|c| c.is_valid(row)).map(|c| c.value(row))
+    };
     (0..batch.num_rows())
         .map(|row| {
             Ok(EpisodeRecord {
@@ -606,6 +657,12 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
                     idle_fraction: idle.value(row),
                     gripper_noise_mm: gripper_noise.value(row),
                     path_length_m: path_length.value(row),
+                }),
+                joint_quality: value(joint_jerk, row).map(|jerk_rms| JointQuality {
+                    jerk_rms,
+                    sparc: value(joint_sparc, row).unwrap_or(f64::NAN),
+                    idle_fraction: value(joint_idle, row).unwrap_or(f64::NAN),
+                    path_length_rad: value(joint_path, row).unwrap_or(f64::NAN),
                 }),
             })
         })
@@ -1010,6 +1067,12 @@ mod tests {
                 jerk_rms: 1.5,
                 speed_outliers: 3,
                 ..Default::default()
+            }),
+            joint_quality: Some(JointQuality {
+                jerk_rms: 2.5,
+                sparc: -1.75,
+                idle_fraction: 0.25,
+                path_length_rad: 3.0,
             }),
         }];
         assert_eq!(episodes_from_batch(&episodes_to_batch(&episodes)?)?, episodes);

@@ -17,8 +17,10 @@ pub const FORCE_FIELD_LEN: usize = FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3;
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
-/// Version of the table layout; bumped when a schema changes incompatibly.
-pub const FORMAT_VERSION: u32 = 2;
+/// Version of the table layout (3: joint-space metrics appended to `episodes`). Columns are
+/// only ever appended, nullable: files of an earlier layout read on, their missing columns
+/// null; a build older than a store's layout refuses it by this number.
+pub const FORMAT_VERSION: u32 = 3;
 
 /// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
 /// fail: the tests pin every table's fingerprint, which an empty schema would change).
@@ -113,14 +115,30 @@ fn describe_type(data_type: &DataType) -> String {
 }
 
 /// Whether a schema read back from a file carries the same fields as the expected one
-/// (names, types, nullability; field metadata and list item names are ignored).
+/// (names, types, nullability; field metadata and list item names are ignored), or those
+/// of an earlier layout: the expected fields less trailing nullable ones appended since.
 pub(crate) fn schemas_agree(expected: &Schema, found: &Schema) -> bool {
-    expected.fields().len() == found.fields().len()
-        && expected
-            .fields()
-            .iter()
-            .zip(found.fields())
-            .all(|(e, f)| describe_field(e) == describe_field(f))
+    let (e, f) = (expected.fields(), found.fields());
+    f.len() <= e.len()
+        && e.iter().skip(f.len()).all(|field| field.is_nullable())
+        && e.iter().zip(f).all(|(e, f)| describe_field(e) == describe_field(f))
+}
+
+/// Whether `fingerprint` is that of `schema` or of one of its earlier layouts (the schema
+/// less trailing nullable fields): what `verify` accepts of a version's table.
+pub(crate) fn fingerprint_is_compatible(schema: &Schema, fingerprint: &str) -> bool {
+    let fields = schema.fields();
+    let mut keep = fields.len();
+    loop {
+        let prefix = Schema::new(fields.iter().take(keep).cloned().collect::<Vec<_>>());
+        if schema_fingerprint(&prefix) == fingerprint {
+            return true;
+        }
+        match keep.checked_sub(1) {
+            Some(shorter) if fields.get(shorter).is_some_and(|f| f.is_nullable()) => keep = shorter,
+            _ => return false,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -136,12 +154,31 @@ mod tests {
         assert_ne!(frames, media);
         assert_eq!(episodes, schema_fingerprint(&episodes_schema()));
         assert_eq!(episodes.len(), 16);
-        // The layout of FORMAT_VERSION 2, as manifests written by earlier builds record it:
-        // the tables are built from their columns, and these must not move.
+        // The layout of FORMAT_VERSION 3, as manifests record it: the tables are built from
+        // their columns, and these must not move.
         assert_eq!(
             [episodes.as_str(), frames.as_str(), media.as_str()],
-            ["bbc9db155ead2e51", "ca30dcc2055d844f", "23c936a7636b2330"]
+            ["38a651871ff54428", "ca30dcc2055d844f", "23c936a7636b2330"]
         );
+        // Manifests of FORMAT_VERSION 2 name the episodes layout before the joint metrics.
+        assert!(fingerprint_is_compatible(&episodes_schema(), "bbc9db155ead2e51"));
+        assert!(!fingerprint_is_compatible(&episodes_schema(), "ca30dcc2055d844f"));
+        assert!(!fingerprint_is_compatible(&frames_schema(), &episodes));
+    }
+
+    #[test]
+    fn files_of_an_earlier_layout_agree_and_others_do_not() {
+        let episodes = episodes_schema();
+        let earlier = Schema::new(episodes.fields().iter().take(episodes.fields().len() - 4).cloned().collect::<Vec<_>>());
+        assert!(schemas_agree(&episodes, &earlier));
+        // A missing column that is not nullable, or one in the middle, is not an earlier layout.
+        let gap = Schema::new(episodes.fields().iter().skip(1).cloned().collect::<Vec<_>>());
+        assert!(!schemas_agree(&episodes, &gap));
+        let frames = frames_schema();
+        let short = Schema::new(frames.fields().iter().take(3).cloned().collect::<Vec<_>>());
+        assert!(!schemas_agree(&frames, &short));
+        // A file with more columns than this build knows is from a newer one.
+        assert!(!schemas_agree(&earlier, &episodes));
     }
 
     #[test]

@@ -401,8 +401,7 @@ impl Store {
         let table_name = TableName::parse(table)?;
         let expected = schema_for(&table_name);
         // Files carry the row checksum column after the table's own (older ones do not).
-        let agree = schemas_agree(&crate::checksum::with_checksum(&expected), meta.schema())
-            || schemas_agree(&expected, meta.schema());
+        let agree = schemas_agree(&expected, &crate::checksum::without_checksum(meta.schema()));
         if !agree {
             return Err(StoreError::SchemaMismatch {
                 path: file.path.clone(),
@@ -1069,6 +1068,8 @@ impl Transaction {
                 schema_fingerprint: schema_fingerprint(&schema_for(table)),
                 files: Vec::new(),
             });
+            // The files added are of this build's layout; earlier files beside them read on.
+            state.schema_fingerprint = schema_fingerprint(&schema_for(table));
             let existing: BTreeSet<&EpisodeId> = state
                 .files
                 .iter()

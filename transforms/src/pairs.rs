@@ -1464,6 +1464,7 @@ mod tests {
             force_sensors: Vec::new(),
             media_streams: Vec::new(),
             quality: None,
+            joint_quality: None,
         };
         let filter = EpisodeFilter::default();
         assert!(

@@ -14,11 +14,11 @@
     )
 )]
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{DVector, UnitQuaternion, Vector3};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 use serde::{Deserialize, Serialize};
-use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, TrackingState};
+use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, JointQuality, TrackingState};
 
 use crate::error::{Result, TransformError};
 use crate::parallel::par_map;
@@ -57,6 +57,9 @@ pub struct QualityConfig {
     /// outliers, Hampel counts, SPARC, hesitation and path length, so that systems recorded
     /// at 30 and 59.94 fps are compared on the same footing; 0 keeps each episode's rate.
     pub analysis_hz: f64,
+    /// Below this joint-space speed (rad/s, the norm over all joints) a frame is idle, for
+    /// the joint-space hesitation.
+    pub idle_joint_speed_rad_s: f64,
 }
 
 impl Default for QualityConfig {
@@ -75,6 +78,7 @@ impl Default for QualityConfig {
             analysis_hz: 30.0,
             frozen_frames: 3,
             resume_step_m: 0.01,
+            idle_joint_speed_rad_s: 0.05,
         }
     }
 }
@@ -395,6 +399,102 @@ pub fn episode_quality(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfi
     })
 }
 
+/// Every frame's joint vector, where every frame has one of the same length (joint positions
+/// are recorded for the whole episode or not at all).
+fn joint_rows(joints: &[Option<Vec<f32>>]) -> Option<Vec<DVector<f64>>> {
+    let width = joints.first()?.as_ref()?.len();
+    if width == 0 {
+        return None;
+    }
+    joints
+        .iter()
+        .map(|frame| {
+            let frame = frame.as_ref().filter(|f| f.len() == width)?;
+            Some(DVector::from_iterator(width, frame.iter().map(|v| f64::from(*v))))
+        })
+        .collect()
+}
+
+/// Joint vectors resampled linearly to `rate` Hz (the analysis clock of the pose metrics);
+/// `rate` 0 keeps the frames.
+fn joint_analysis_track(rows: Vec<DVector<f64>>, fps: f64, rate: f64) -> (Vec<DVector<f64>>, f64) {
+    if rate.is_nan() || rate <= 0.0 || (rate - fps).abs() < 1e-9 || rows.len() < 2 {
+        return (rows, fps);
+    }
+    let duration = (rows.len() - 1) as f64 / fps;
+    let count = (duration * rate + 1e-9).floor() as usize + 1;
+    let resampled = (0..count)
+        .map(|k| {
+            let s = k as f64 / rate * fps;
+            let i = (s.floor() as usize).min(rows.len() - 1);
+            let frac = s - i as f64;
+            match rows.get(i + 1) {
+                Some(next) if frac > 1e-12 => &rows[i] + (next - &rows[i]) * frac,
+                _ => rows[i].clone(),
+            }
+        })
+        .collect();
+    (resampled, rate)
+}
+
+/// The joint-space metrics of one episode (all arms' joints as one vector), on the analysis
+/// clock: RMS jerk, SPARC of the joint-space speed, hesitation and path length, defined as
+/// their end-effector counterparts in [`episode_quality`] with joint angles for positions
+/// (docs/METRICS.md). `None` where the episode recorded no joints.
+pub fn joint_quality(joints: &[Option<Vec<f32>>], fps: f64, config: &QualityConfig) -> Option<JointQuality> {
+    if fps.is_nan() || fps <= 0.0 {
+        return None;
+    }
+    let (raw, fps) = joint_analysis_track(joint_rows(joints)?, fps, config.analysis_hz);
+    let dt = 1.0 / fps;
+    let half = ((config.smoothing_s * fps / 2.0).round() as usize).max(1);
+    let smooth: Vec<DVector<f64>> = (0..raw.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(half), (i + half + 1).min(raw.len()));
+            raw[a..b].iter().fold(DVector::zeros(raw[i].len()), |sum, q| sum + q) / (b - a) as f64
+        })
+        .collect();
+    let speed: Vec<f64> = smooth.windows(2).map(|w| w[1].metric_distance(&w[0]) / dt).collect();
+    let raw_speed: Vec<f64> = raw.windows(2).map(|w| w[1].metric_distance(&w[0]) / dt).collect();
+    let jerks: Vec<f64> = raw
+        .windows(4)
+        .map(|w| ((&w[3] - &w[2] * 3.0 + &w[1] * 3.0 - &w[0]) / (dt * dt * dt)).norm_squared())
+        .collect();
+    let jerk_rms = if jerks.is_empty() {
+        0.0
+    } else {
+        (jerks.iter().sum::<f64>() / jerks.len() as f64).sqrt()
+    };
+    let margin = (config.idle_margin * speed.len() as f64) as usize;
+    let middle = margin.min(speed.len())..speed.len().saturating_sub(margin).max(margin.min(speed.len()));
+    let idle_frames = middle
+        .clone()
+        .filter(|&i| speed[i] < config.idle_joint_speed_rad_s)
+        .count();
+    Some(JointQuality {
+        jerk_rms,
+        sparc: sparc(&raw_speed, fps),
+        idle_fraction: if middle.is_empty() {
+            0.0
+        } else {
+            idle_frames as f64 / middle.len() as f64
+        },
+        path_length_rad: speed.iter().sum::<f64>() * dt,
+    })
+}
+
+/// The joint-space trajectory reduced for cross-demo comparison (as [`dtw_trajectory`]);
+/// empty where the episode recorded no joints.
+pub fn joint_dtw_trajectory(joints: &[Option<Vec<f32>>], points: usize) -> Vec<DVector<f64>> {
+    let Some(rows) = joint_rows(joints) else {
+        return Vec::new();
+    };
+    let n = points.max(2).min(rows.len());
+    (0..n)
+        .map(|i| rows[i * (rows.len() - 1) / (n - 1).max(1)].clone())
+        .collect()
+}
+
 /// A trajectory reduced for cross-demo comparison: `points` positions evenly spaced in time.
 pub fn dtw_trajectory(frames: &[Vec<ArmState>], points: usize) -> Vec<Vector3<f64>> {
     if frames.is_empty() {
@@ -413,9 +513,28 @@ pub fn dtw_trajectory(frames: &[Vec<ArmState>], points: usize) -> Vec<Vector3<f6
         .collect()
 }
 
+/// A point of a trajectory compared by DTW: an end-effector position (m) or a joint vector
+/// (rad).
+pub trait TrajectoryPoint: Sync {
+    /// The Euclidean distance to `other`.
+    fn distance(&self, other: &Self) -> f64;
+}
+
+impl TrajectoryPoint for Vector3<f64> {
+    fn distance(&self, other: &Self) -> f64 {
+        (self - other).norm()
+    }
+}
+
+impl TrajectoryPoint for DVector<f64> {
+    fn distance(&self, other: &Self) -> f64 {
+        self.metric_distance(other)
+    }
+}
+
 /// Dynamic time warping within a Sakoe-Chiba band of 10 % of the length (at least the length
-/// difference): the mean distance (m) along the optimal alignment.
-pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
+/// difference): the mean distance (m, or rad in joint space) along the optimal alignment.
+pub fn dtw_distance<P: TrajectoryPoint>(a: &[P], b: &[P]) -> f64 {
     if a.is_empty() || b.is_empty() {
         return f64::INFINITY;
     }
@@ -435,7 +554,7 @@ pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
         let centre = (i + 1) * m / n;
         let (lo, hi) = (centre.saturating_sub(band).max(1), (centre + band).min(m));
         for j in lo..=hi {
-            let cost = (pa - b[j - 1]).norm();
+            let cost = pa.distance(&b[j - 1]);
             let (up, left, diagonal) = (previous[j], current[j - 1], previous[j - 1]);
             let mut best = diagonal;
             if up.0 < best.0 {
@@ -458,7 +577,7 @@ pub fn dtw_distance(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
 
 /// Mean DTW distance of each member to the group's medoid, divided by the mean path length:
 /// 0 is perfectly repeatable demonstrations.
-pub fn consistency(trajectories: &[Vec<Vector3<f64>>], path_lengths: &[f64]) -> Option<f64> {
+pub fn consistency<P: TrajectoryPoint>(trajectories: &[Vec<P>], path_lengths: &[f64]) -> Option<f64> {
     if trajectories.len() < 2 {
         return None;
     }
@@ -687,6 +806,71 @@ mod tests {
         )
         .unwrap();
         assert!(unfair.jerk_rms > 4.0 * slow.jerk_rms, "the test must see the old bias");
+    }
+
+    /// Six joints swinging through `amplitude` rad, with `pause_s` of rest in the middle and
+    /// `jitter` rad of encoder noise, at `fps`.
+    fn joint_swing(fps: f64, pause_s: f64, jitter: f64) -> Vec<Option<Vec<f32>>> {
+        let (move_s, mut seed) = (2.0, 7u64);
+        let mut noise = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * jitter
+        };
+        let total = 2.0 * move_s + pause_s;
+        (0..(total * fps) as usize)
+            .map(|k| {
+                let t = k as f64 / fps;
+                // Out, rest, back: a raised-cosine swing of 0.5 rad each way.
+                let phase = if t < move_s {
+                    0.5 - 0.5 * (std::f64::consts::PI * t / move_s).cos()
+                } else if t < move_s + pause_s {
+                    1.0
+                } else {
+                    0.5 + 0.5 * (std::f64::consts::PI * (t - move_s - pause_s) / move_s).cos()
+                };
+                Some((0..6).map(|j| (0.5 * phase * (1.0 + 0.1 * j as f64) + noise()) as f32).collect())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn joint_space_metrics_see_jitter_hesitation_and_length() {
+        let config = QualityConfig::default();
+        let smooth = joint_quality(&joint_swing(30.0, 0.0, 0.0), 30.0, &config).unwrap();
+        let jittery = joint_quality(&joint_swing(30.0, 0.0, 0.002), 30.0, &config).unwrap();
+        let hesitant = joint_quality(&joint_swing(30.0, 2.0, 0.0), 30.0, &config).unwrap();
+        assert!(jittery.jerk_rms > 5.0 * smooth.jerk_rms, "{jittery:?} {smooth:?}");
+        // Sub-movements apart in time are less smooth (SPARC's own example, as for poses).
+        assert!(hesitant.sparc < smooth.sparc, "{hesitant:?} {smooth:?}");
+        assert!(smooth.sparc < 0.0);
+        assert!(smooth.idle_fraction < 0.15, "{smooth:?}");
+        // 2 s of 6 s at rest, all of it in the counted middle.
+        assert!((0.25..0.45).contains(&hesitant.idle_fraction), "{hesitant:?}");
+        // Out and back: twice the joint-space distance of the swing.
+        let swing: f64 = (0..6).map(|j| (0.5 * (1.0 + 0.1 * j as f64)).powi(2)).sum::<f64>().sqrt();
+        assert!((smooth.path_length_rad / (2.0 * swing) - 1.0).abs() < 0.05, "{smooth:?}");
+        // Same motion at 60 Hz: the same numbers on the analysis clock.
+        let fast = joint_quality(&joint_swing(60.0, 0.0, 0.0), 60.0, &config).unwrap();
+        assert!((fast.jerk_rms / smooth.jerk_rms - 1.0).abs() < 0.1, "{fast:?} {smooth:?}");
+        assert!((fast.path_length_rad / smooth.path_length_rad - 1.0).abs() < 0.02);
+        // No joints, or joints in only part of the episode: not available.
+        assert_eq!(joint_quality(&[None, None], 30.0, &config), None);
+        let mut partial = joint_swing(30.0, 0.0, 0.0);
+        partial[10] = None;
+        assert_eq!(joint_quality(&partial, 30.0, &config), None);
+    }
+
+    #[test]
+    fn joint_space_consistency_ranks_spread() {
+        let base = joint_dtw_trajectory(&joint_swing(30.0, 0.0, 0.0), 50);
+        let slower = joint_dtw_trajectory(&joint_swing(30.0, 1.0, 0.0), 50);
+        let offset: Vec<DVector<f64>> = base.iter().map(|q| q.add_scalar(0.2)).collect();
+        assert_eq!(base.len(), 50);
+        let lengths = [2.0, 2.0, 2.0];
+        let tight = consistency(&[base.clone(), slower.clone(), base.clone()], &lengths).unwrap();
+        let loose = consistency(&[base.clone(), offset, slower], &lengths).unwrap();
+        assert!(tight < loose, "{tight} {loose}");
+        assert!(dtw_distance(&base, &base) < 1e-12);
     }
 
     #[test]

@@ -1,21 +1,24 @@
 //! The quality stage over a store: per-episode metrics computed where missing (or stored
 //! under an older definition) and committed back into the episodes table as a new version.
 
-use nalgebra::Vector3;
+use nalgebra::{DVector, Vector3};
 use touchline_store::{ArmState, CommitOutcome, EpisodeRecord, Store, TableName};
 
 use crate::error::Result;
 use crate::parallel::par_map;
-use crate::quality::{LossEvidence, QualityConfig, dtw_trajectory, episode_quality, has_poses, infer_tracking_loss};
+use crate::quality::{
+    LossEvidence, QualityConfig, dtw_trajectory, episode_quality, has_poses, infer_tracking_loss, joint_dtw_trajectory,
+    joint_quality,
+};
 
 /// Manifest attachment naming the definitions the stored metrics were computed with.
 pub const QUALITY_ATTACHMENT: &str = "quality";
 
 /// Bumped whenever a metric's definition changes (2: SPARC on the frame-to-frame speed; 3: one
 /// analysis rate for every system, SPARC exactly as the reference code, tracking loss inferred
-/// where the source has no flag), so that metrics stored under an older definition are
-/// recomputed instead of mixed with new ones.
-pub const METRICS_VERSION: u64 = 3;
+/// where the source has no flag; 4: joint-space metrics), so that metrics stored under an
+/// older definition are recomputed instead of mixed with new ones.
+pub const METRICS_VERSION: u64 = 4;
 
 /// What [`quality_metrics`] reads and whether it commits.
 #[derive(Debug, Clone, Default)]
@@ -28,7 +31,7 @@ pub struct QualityOptions {
 }
 
 /// The episodes of a version with their metrics.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct QualityRun {
     /// The version the metrics belong to (the new one where they were committed).
     pub version: u64,
@@ -36,6 +39,8 @@ pub struct QualityRun {
     pub episodes: Vec<EpisodeRecord>,
     /// Each episode's path resampled for DTW (empty for joint-space-only episodes).
     pub trajectories: Vec<Vec<Vector3<f64>>>,
+    /// Each episode's joint-space path resampled for DTW (empty where no joints were recorded).
+    pub joint_trajectories: Vec<Vec<DVector<f64>>>,
     /// Episodes whose metrics were computed now.
     pub computed: usize,
 }
@@ -54,16 +59,25 @@ pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<
     if stored_definitions != Some(METRICS_VERSION) {
         for episode in &mut episodes {
             episode.quality = None;
+            episode.joint_quality = None;
         }
     }
-    // Poses only (no force fields or joints are decoded).
+    // Poses, and joints where recorded (no force fields or images are decoded).
     let mut tracks = Vec::with_capacity(episodes.len());
     for episode in &episodes {
-        tracks.push(snapshot.arm_tracks(&episode.id).await?);
+        let joints = if episode.joint_names.is_empty() {
+            Vec::new()
+        } else {
+            snapshot.joint_tracks(&episode.id).await?
+        };
+        tracks.push(Track {
+            arms: snapshot.arm_tracks(&episode.id).await?,
+            joints,
+        });
     }
     let config = options.config;
     // The metrics are CPU work on every core: off the async runtime's threads.
-    let (episodes, trajectories, computed) =
+    let (episodes, trajectories, joint_trajectories, computed) =
         tokio::task::spawn_blocking(move || compute(episodes, tracks, &config)).await??;
     let mut version = snapshot.version();
     if computed > 0 && options.version.is_none() {
@@ -88,48 +102,65 @@ pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<
         version,
         episodes,
         trajectories,
+        joint_trajectories,
         computed,
     })
 }
 
-type Computed = (Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>, usize);
+/// One episode's arm states and joint positions (empty where none were recorded).
+struct Track {
+    arms: Vec<Vec<ArmState>>,
+    joints: Vec<Option<Vec<f32>>>,
+}
+
+type Computed = (Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>, Vec<Vec<DVector<f64>>>, usize);
 
 /// The metrics missing in `episodes` and every DTW trajectory, on all cores.
-fn compute(
-    mut episodes: Vec<EpisodeRecord>,
-    mut tracks: Vec<Vec<Vec<ArmState>>>,
-    config: &QualityConfig,
-) -> Result<Computed> {
+fn compute(mut episodes: Vec<EpisodeRecord>, mut tracks: Vec<Track>, config: &QualityConfig) -> Result<Computed> {
     for (episode, track) in episodes.iter().zip(&mut tracks) {
         if LossEvidence::of(episode.system, &episode.source_name) == LossEvidence::Inferred {
-            infer_tracking_loss(track, episode.fps, config);
+            infer_tracking_loss(&mut track.arms, episode.fps, config);
         }
     }
-    let jobs: Vec<(&EpisodeRecord, &Vec<Vec<ArmState>>)> = episodes.iter().zip(&tracks).collect();
+    let jobs: Vec<(&EpisodeRecord, &Track)> = episodes.iter().zip(&tracks).collect();
     let results = par_map(&jobs, |&(episode, track)| {
-        // Episodes recorded in joint space only have no end-effector path: their metrics are
-        // not available (null), rather than computed on invented poses.
-        let posed = has_poses(track);
+        // Episodes recorded in joint space only have no end-effector path: their pose metrics
+        // are not available (null), rather than computed on invented poses; their joint-space
+        // metrics stand in.
+        let posed = has_poses(&track.arms);
         let trajectory = if posed {
-            dtw_trajectory(track, config.dtw_points)
+            dtw_trajectory(&track.arms, config.dtw_points)
         } else {
             Vec::new()
         };
         let quality = match episode.quality {
             Some(_) => None,
             None if !posed => None,
-            None => Some(episode_quality(track, episode.fps, config)),
+            None => Some(episode_quality(&track.arms, episode.fps, config)),
         };
-        (trajectory, quality)
+        let joint_trajectory = joint_dtw_trajectory(&track.joints, config.dtw_points);
+        let joints = match episode.joint_quality {
+            Some(_) => None,
+            None => joint_quality(&track.joints, episode.fps, config),
+        };
+        (trajectory, quality, joint_trajectory, joints)
     });
     let mut trajectories = Vec::with_capacity(episodes.len());
+    let mut joint_trajectories = Vec::with_capacity(episodes.len());
     let mut computed = 0;
-    for (episode, (trajectory, quality)) in episodes.iter_mut().zip(results) {
+    for (episode, (trajectory, quality, joint_trajectory, joints)) in episodes.iter_mut().zip(results) {
         trajectories.push(trajectory);
+        joint_trajectories.push(joint_trajectory);
+        let mut changed = false;
         if let Some(quality) = quality {
             episode.quality = Some(quality.map_err(|e| e.at(&episode.id, None))?);
-            computed += 1;
+            changed = true;
         }
+        if let Some(joints) = joints {
+            episode.joint_quality = Some(joints);
+            changed = true;
+        }
+        computed += usize::from(changed);
     }
-    Ok((episodes, trajectories, computed))
+    Ok((episodes, trajectories, joint_trajectories, computed))
 }

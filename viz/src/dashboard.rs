@@ -100,6 +100,7 @@ mod tests {
             force_sensors: vec![],
             media_streams: vec![],
             quality: None,
+            joint_quality: None,
         }
     }
 

@@ -139,6 +139,7 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
             .map(|s| StreamName::new(*s).expect("valid"))
             .collect(),
         quality: None,
+        joint_quality: None,
     };
     SyntheticEpisode { episode, frames, media }
 }
