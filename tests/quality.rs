@@ -171,12 +171,19 @@ fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
         assert_eq!((run.version, run.computed), (4, 3));
         for e in &run.episodes {
             let joints = e.joint_quality.unwrap_or_else(|| panic!("{} has joints: {e:?}", e.id));
-            assert!(joints.jerk_rms.is_finite() && joints.path_length_rad > 0.0, "{joints:?}");
+            assert!(
+                joints.jerk_rms.is_finite() && joints.path_length_rad > 0.0,
+                "{joints:?}"
+            );
         }
         let reread = store.snapshot(None).await.unwrap().episodes().await.unwrap();
         assert_eq!(reread, run.episodes);
         // The old version still reads as it was, and the whole history verifies.
-        assert!(store.snapshot(Some(3)).await.unwrap().episodes().await.unwrap()[0].joint_quality.is_none());
+        assert!(
+            store.snapshot(Some(3)).await.unwrap().episodes().await.unwrap()[0]
+                .joint_quality
+                .is_none()
+        );
         let report = store.verify(None).await.unwrap();
         assert!(report.problems.is_empty(), "{:?}", report.problems);
         assert_eq!(report.versions, vec![0, 1, 2, 3, 4]);

@@ -30,6 +30,23 @@ pub struct IngestConfig {
     /// Bounds on what a recording may ask to be allocated or looped over, and on what is
     /// physically possible.
     pub limits: Limits,
+    /// Robot models of arms recorded in joint space only (`[[ingest.robot_model]]`): one per
+    /// arm in the recording's order, or one for every arm. Where given, each frame's
+    /// end-effector pose is computed from the joints by forward kinematics; where not, such
+    /// episodes hold joints and no invented poses.
+    pub robot_model: Vec<RobotModel>,
+}
+
+/// A URDF and the chain of it that is the arm (`[[ingest.robot_model]]`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotModel {
+    /// The URDF file (the fork's ARX5 SDK: `ARX5_SDK/models/X5.urdf`).
+    pub urdf: std::path::PathBuf,
+    /// The link the poses are in (the SDK's `base_link`).
+    pub base_link: String,
+    /// The end-effector link (the SDK's `eef_link`).
+    pub ee_link: String,
 }
 
 impl Default for IngestConfig {
@@ -46,6 +63,7 @@ impl Default for IngestConfig {
             slam_umi: SlamUmiConfig::default(),
             vr_teleop: VrTeleopConfig::default(),
             limits: Limits::default(),
+            robot_model: Vec::new(),
         }
     }
 }

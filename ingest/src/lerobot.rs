@@ -12,7 +12,7 @@ use touchline_store::{
     ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
     MediaRecord, RgbImage, StreamName, TrackingState,
 };
-use touchline_transforms::{Rig, check_monotonic, rotation_from_rot6d};
+use touchline_transforms::{Rig, SerialChain, check_monotonic, rotation_from_rot6d};
 use touchline_video::{DecodeOptions, Resizer, VideoFile};
 
 use crate::arrow_util::{
@@ -389,6 +389,52 @@ struct JointArm {
     gripper: Option<usize>,
 }
 
+/// The kinematic chain of each joint-space arm from `[[ingest.robot_model]]` (one per arm, or
+/// one for all), each checked to move as many joints as the arm recorded.
+fn robot_chains(info_path: &Path, models: &[crate::config::RobotModel], arms: &[JointArm]) -> Result<Vec<SerialChain>> {
+    if models.is_empty() {
+        return Ok(Vec::new());
+    }
+    if models.len() != 1 && models.len() != arms.len() {
+        return Err(IngestError::field(
+            info_path,
+            "ingest.robot_model",
+            format!("one robot model, or one per arm ({} arms recorded)", arms.len()),
+            format!("{} models", models.len()),
+        ));
+    }
+    arms.iter()
+        .enumerate()
+        .map(|(a, arm)| {
+            let model = models
+                .get(a)
+                .or(models.first())
+                .ok_or_else(|| IngestError::field(info_path, "ingest.robot_model", "a robot model", "none"))?;
+            let text = std::fs::read_to_string(&model.urdf).map_err(|e| IngestError::io(&model.urdf, e))?;
+            let chain = SerialChain::from_urdf(&text, &model.base_link, &model.ee_link)
+                .map_err(|e| IngestError::transform(&model.urdf, e))?;
+            let moving = chain.joint_names().len();
+            if moving != arm.joints.len() {
+                return Err(IngestError::field(
+                    &model.urdf,
+                    format!("chain {} -> {}", model.base_link, model.ee_link),
+                    format!(
+                        "{} moving joints, as arm {a} recorded ({})",
+                        arm.joints.len(),
+                        arm.joints
+                            .iter()
+                            .map(|(_, n)| n.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                    format!("{moving} ({})", chain.joint_names().join(", ")),
+                ));
+            }
+            Ok(chain)
+        })
+        .collect()
+}
+
 /// The joint-space layout of `state`, if its names are the fork's joint names and it has no
 /// `tcp.*` pose.
 fn joint_layout(state: &Feature) -> Option<Vec<JointArm>> {
@@ -554,6 +600,8 @@ struct Reader<'a> {
     rig: Rig,
     /// Set for robots recorded in joint space only (`layouts` is then empty).
     joints: Option<Vec<JointArm>>,
+    /// `robot_model`: each joint-space arm's kinematic chain (empty: no poses computed).
+    chains: Vec<SerialChain>,
     /// `tacumi.anchor`, one `base_from_ee` per arm.
     anchors: Option<Vec<Isometry3<f64>>>,
     layouts: Vec<ArmLayout>,
@@ -721,8 +769,13 @@ pub fn read_dataset(
         None => None,
         Some(poses) => Some(anchor_poses(&info_path, poses, layouts.len())?),
     };
+    let chains = match &joints {
+        Some(arms) => robot_chains(&info_path, &config.robot_model, arms)?,
+        None => Vec::new(),
+    };
     let reader = Reader {
         rig: Rig::new(&tac.calibration).map_err(|e| IngestError::transform(&info_path, e))?,
+        chains,
         joints,
         anchors,
         root: root.clone(),
@@ -843,7 +896,7 @@ impl Reader<'_> {
         let at = |i: usize| state.get(i).copied().unwrap_or(f64::NAN);
         let mut states = Vec::with_capacity(arms.len());
         let mut joints = Vec::new();
-        for arm in arms {
+        for (a, arm) in arms.iter().enumerate() {
             for (i, name) in &arm.joints {
                 let v = at(*i);
                 if !v.is_finite() {
@@ -857,14 +910,32 @@ impl Reader<'_> {
                 joints.push(v as f32);
             }
             let width = arm.gripper.map(at).unwrap_or(0.0);
-            states.push(ArmState::without_pose(width as f32).map_err(|e| {
+            let gripper_error = |e: touchline_store::StoreError| {
                 IngestError::field(
                     data_path,
                     format!("{} row {row} gripper.pos", self.state_key),
                     "finite metres",
                     e.to_string(),
                 )
-            })?);
+            };
+            let state = match self.chains.get(a) {
+                // Forward kinematics of the arm's own joints (f64 from the recording, not
+                // the stored f32).
+                Some(chain) => {
+                    let q: Vec<f64> = arm.joints.iter().map(|(i, _)| at(*i)).collect();
+                    let pose = chain.base_from_ee(&q).map_err(|e| {
+                        IngestError::field(
+                            data_path,
+                            format!("{} row {row}", self.state_key),
+                            "joint positions of the arm's robot model",
+                            e.to_string(),
+                        )
+                    })?;
+                    ArmState::new(pose, width as f32, TrackingState::Ok).map_err(gripper_error)?
+                }
+                None => ArmState::without_pose(width as f32).map_err(gripper_error)?,
+            };
+            states.push(state);
         }
         Ok((states, joints))
     }

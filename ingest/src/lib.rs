@@ -26,7 +26,8 @@ pub mod zarr;
 
 pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
 pub use config::{
-    IngestConfig, Limits, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig, XENSE_FLARE_FULL_OPENING_M,
+    IngestConfig, Limits, RobotModel, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig,
+    XENSE_FLARE_FULL_OPENING_M,
 };
 pub use error::{IngestError, Result};
 pub use pipeline::{SourceKind, detect, ingest_path, ingest_paths};

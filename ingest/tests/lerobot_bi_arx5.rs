@@ -71,3 +71,77 @@ fn a_bi_arx5_dataset_ingests_in_joint_space_without_poses() {
     }
     assert_eq!(sink.media[&StreamName::new("left_wrist").unwrap()].len(), 20);
 }
+
+fn x5_model(ee_link: &str) -> touchline_ingest::RobotModel {
+    touchline_ingest::RobotModel {
+        urdf: Path::new(env!("CARGO_MANIFEST_DIR")).join("../transforms/tests/fixtures/kinematics/X5.urdf"),
+        base_link: "base_link".into(),
+        ee_link: ee_link.into(),
+    }
+}
+
+/// With `[[ingest.robot_model]]` (the ARX5 SDK's X5.urdf for both arms), each frame's
+/// end-effector pose is the forward kinematics of that arm's recorded joints, and the pose
+/// metrics apply.
+#[test]
+fn a_configured_robot_model_gives_poses_by_forward_kinematics() {
+    let source = lerobot::dataset_source(&root()).unwrap();
+    let config = IngestConfig {
+        robot_model: vec![x5_model("eef_link")],
+        ..IngestConfig::default()
+    };
+    let mut sink = MemorySink::default();
+    lerobot::read_dataset(&root(), &source, &config, &mut sink, &NoProgress).unwrap();
+    let urdf = std::fs::read_to_string(x5_model("eef_link").urdf).unwrap();
+    let chain = touchline_transforms::SerialChain::from_urdf(&urdf, "base_link", "eef_link").unwrap();
+    for (e, episode) in sink.episodes.iter().enumerate() {
+        let frames: Vec<_> = sink.frames.iter().filter(|f| f.episode == episode.id).collect();
+        for (k, frame) in frames.iter().enumerate() {
+            let (joints, _) = expected(e, k);
+            for (a, arm) in frame.arms.iter().enumerate() {
+                let want = chain.base_from_ee(&joints[6 * a..6 * a + 6]).unwrap();
+                let got = arm.base_from_ee.expect("a pose from the robot model");
+                assert!(
+                    (got.translation.vector - want.translation.vector).norm() < 1e-5,
+                    "episode {e} frame {k} arm {a}: {got} vs {want}"
+                );
+                assert!(got.rotation.angle_to(&want.rotation) < 1e-5);
+            }
+        }
+        let arms: Vec<Vec<_>> = frames.iter().map(|f| f.arms.clone()).collect();
+        let quality = touchline_transforms::episode_quality(&arms, 30.0, &Default::default()).unwrap();
+        assert!(
+            quality.path_length_m > 0.0 && quality.jerk_rms.is_finite(),
+            "{quality:?}"
+        );
+    }
+}
+
+#[test]
+fn a_robot_model_that_does_not_fit_the_arm_is_refused_by_name() {
+    let source = lerobot::dataset_source(&root()).unwrap();
+    // base_link -> link4 moves four joints; the arms recorded six.
+    let config = IngestConfig {
+        robot_model: vec![x5_model("link4")],
+        ..IngestConfig::default()
+    };
+    let error = lerobot::read_dataset(&root(), &source, &config, &mut MemorySink::default(), &NoProgress)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("X5.urdf") && error.contains("6 moving joints"),
+        "{error}"
+    );
+    assert!(
+        error.contains("left_joint_1") && error.contains("4 (joint1, joint2, joint3, joint4)"),
+        "{error}"
+    );
+    let config = IngestConfig {
+        robot_model: vec![x5_model("eef_link"), x5_model("eef_link"), x5_model("eef_link")],
+        ..IngestConfig::default()
+    };
+    let error = lerobot::read_dataset(&root(), &source, &config, &mut MemorySink::default(), &NoProgress)
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("one per arm (2 arms recorded)"), "{error}");
+}

@@ -616,10 +616,7 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
     // Absent in files written before joint-space metrics existed: null there.
     let appended = |name: &str| c.appended_primitive::<Float64Type>(name, "float64");
     let (joint_jerk, joint_sparc) = (appended("joint_jerk_rms")?, appended("joint_sparc")?);
-    let (joint_idle, joint_path) = (
-        appended("joint_idle_fraction")?,
-        appended("joint_path_length_rad")?,
-    );
+    let (joint_idle, joint_path) = (appended("joint_idle_fraction")?, appended("joint_path_length_rad")?);
     let value = |column: Option<&PrimitiveArray<Float64Type>>, row: usize| {
         column.filter(|c| c.is_valid(row)).map(|c| c.value(row))
     };

@@ -169,7 +169,14 @@ mod tests {
     #[test]
     fn files_of_an_earlier_layout_agree_and_others_do_not() {
         let episodes = episodes_schema();
-        let earlier = Schema::new(episodes.fields().iter().take(episodes.fields().len() - 4).cloned().collect::<Vec<_>>());
+        let earlier = Schema::new(
+            episodes
+                .fields()
+                .iter()
+                .take(episodes.fields().len() - 4)
+                .cloned()
+                .collect::<Vec<_>>(),
+        );
         assert!(schemas_agree(&episodes, &earlier));
         // A missing column that is not nullable, or one in the middle, is not an earlier layout.
         let gap = Schema::new(episodes.fields().iter().skip(1).cloned().collect::<Vec<_>>());

@@ -37,6 +37,7 @@ mod calibration;
 mod dataset_stats;
 mod draw;
 mod error;
+mod kinematics;
 mod noise;
 mod normalize;
 mod pairs;
@@ -55,6 +56,7 @@ pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, 
 pub use dataset_stats::{DatasetStats, STATS_ATTACHMENT, StatsUpdate, dataset_stats, update_dataset_stats};
 pub use draw::{DrawOptions, DrawReport, draw_pairs};
 pub use error::{Result, TransformError};
+pub use kinematics::SerialChain;
 pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, philox4x32};
 pub use normalize::{FittedNormalizer, Normalizer};
 pub use pairs::{

@@ -828,7 +828,11 @@ mod tests {
                 } else {
                     0.5 + 0.5 * (std::f64::consts::PI * (t - move_s - pause_s) / move_s).cos()
                 };
-                Some((0..6).map(|j| (0.5 * phase * (1.0 + 0.1 * j as f64) + noise()) as f32).collect())
+                Some(
+                    (0..6)
+                        .map(|j| (0.5 * phase * (1.0 + 0.1 * j as f64) + noise()) as f32)
+                        .collect(),
+                )
             })
             .collect()
     }
@@ -847,11 +851,20 @@ mod tests {
         // 2 s of 6 s at rest, all of it in the counted middle.
         assert!((0.25..0.45).contains(&hesitant.idle_fraction), "{hesitant:?}");
         // Out and back: twice the joint-space distance of the swing.
-        let swing: f64 = (0..6).map(|j| (0.5 * (1.0 + 0.1 * j as f64)).powi(2)).sum::<f64>().sqrt();
-        assert!((smooth.path_length_rad / (2.0 * swing) - 1.0).abs() < 0.05, "{smooth:?}");
+        let swing: f64 = (0..6)
+            .map(|j| (0.5 * (1.0 + 0.1 * j as f64)).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(
+            (smooth.path_length_rad / (2.0 * swing) - 1.0).abs() < 0.05,
+            "{smooth:?}"
+        );
         // Same motion at 60 Hz: the same numbers on the analysis clock.
         let fast = joint_quality(&joint_swing(60.0, 0.0, 0.0), 60.0, &config).unwrap();
-        assert!((fast.jerk_rms / smooth.jerk_rms - 1.0).abs() < 0.1, "{fast:?} {smooth:?}");
+        assert!(
+            (fast.jerk_rms / smooth.jerk_rms - 1.0).abs() < 0.1,
+            "{fast:?} {smooth:?}"
+        );
         assert!((fast.path_length_rad / smooth.path_length_rad - 1.0).abs() < 0.02);
         // No joints, or joints in only part of the episode: not available.
         assert_eq!(joint_quality(&[None, None], 30.0, &config), None);

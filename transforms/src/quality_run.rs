@@ -113,7 +113,12 @@ struct Track {
     joints: Vec<Option<Vec<f32>>>,
 }
 
-type Computed = (Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>, Vec<Vec<DVector<f64>>>, usize);
+type Computed = (
+    Vec<EpisodeRecord>,
+    Vec<Vec<Vector3<f64>>>,
+    Vec<Vec<DVector<f64>>>,
+    usize,
+);
 
 /// The metrics missing in `episodes` and every DTW trajectory, on all cores.
 fn compute(mut episodes: Vec<EpisodeRecord>, mut tracks: Vec<Track>, config: &QualityConfig) -> Result<Computed> {
