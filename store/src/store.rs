@@ -951,11 +951,7 @@ impl Transaction {
 
     /// A streaming writer for a new data file of `table`; hand it back to [`Self::finish_file`].
     pub fn table_writer(&self, table: TableName) -> Result<TableWriter> {
-        let staging = self
-            .store
-            .local_root()
-            .map(|root| root.join(crate::maintenance::STAGING_DIR));
-        TableWriter::new(table, staging.as_deref())
+        TableWriter::new(table, self.store.local_root())
     }
 
     /// Uploads a finished writer's file and stages it.

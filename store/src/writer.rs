@@ -113,6 +113,9 @@ pub struct TableWriter {
     table: TableName,
     path: String,
     spool: tempfile::NamedTempFile,
+    /// The local store's root where the spool sits inside it: the finished file is renamed
+    /// into place rather than copied through the object store.
+    local_root: Option<std::path::PathBuf>,
     writer: ArrowWriter<HashingFile>,
     spans: Vec<EpisodeSpan>,
     rows: u64,
@@ -129,11 +132,12 @@ impl std::fmt::Debug for TableWriter {
 }
 
 impl TableWriter {
-    /// A writer spooling to a file in `spool_dir` (a local store's `_staging/`, where `gc`
-    /// finds what a killed writer left; the system's temporary folder otherwise).
-    pub(crate) fn new(table: TableName, spool_dir: Option<&std::path::Path>) -> Result<Self> {
+    /// A writer spooling to a file in a local store's `_staging/` (where `gc` finds what a
+    /// killed writer left; `local_root` is the store's root), or the system's temporary folder
+    /// for any other store.
+    pub(crate) fn new(table: TableName, local_root: Option<&std::path::Path>) -> Result<Self> {
         let path = format!("{DATA_DIR}/{table}/{}.parquet", uuid::Uuid::new_v4().simple());
-        let dir = spool_dir.map_or_else(std::env::temp_dir, std::path::Path::to_owned);
+        let dir = local_root.map_or_else(std::env::temp_dir, |root| root.join(crate::maintenance::STAGING_DIR));
         std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
             path: dir.clone(),
             source,
@@ -165,6 +169,7 @@ impl TableWriter {
             table,
             path,
             spool,
+            local_root: local_root.map(std::path::Path::to_owned),
             writer,
             spans: Vec::new(),
             rows: 0,
@@ -259,6 +264,7 @@ impl TableWriter {
         let TableWriter {
             path,
             spool,
+            local_root,
             writer,
             spans,
             rows,
@@ -280,16 +286,42 @@ impl TableWriter {
             path: spool.path().to_owned(),
             source,
         };
+        let file = DataFile {
+            path,
+            size,
+            sha256,
+            rows,
+            added_in: 0,
+            episodes: spans,
+        };
+        if let Some(root) = local_root {
+            // Same filesystem (the spool is in the store's `_staging/`): a rename, where the
+            // upload would read and write every byte again. The name is new (a UUID), and
+            // `noclobber` keeps it that way.
+            let target = root.join(&file.path);
+            if let Some(parent) = target.parent() {
+                std::fs::create_dir_all(parent).map_err(|source| StoreError::Io {
+                    path: parent.to_owned(),
+                    source,
+                })?;
+            }
+            spool.persist_noclobber(&target).map_err(|e| StoreError::Io {
+                path: target,
+                source: e.error,
+            })?;
+            return Ok(file);
+        }
+        let path = file.path.clone();
         let location = ObjectPath::from(path.as_str());
         let upload = objects
             .put_multipart(&location)
             .await
             .map_err(|e| StoreError::object_store(&path, e))?;
         let mut upload = WriteMultipart::new_with_chunk_size(upload, UPLOAD_CHUNK);
-        let mut file = spool.reopen().map_err(io_err)?;
+        let mut spooled = spool.reopen().map_err(io_err)?;
         let mut buffer = vec![0u8; UPLOAD_CHUNK];
         loop {
-            let n = file.read(&mut buffer).map_err(io_err)?;
+            let n = spooled.read(&mut buffer).map_err(io_err)?;
             if n == 0 {
                 break;
             }
@@ -300,13 +332,6 @@ impl TableWriter {
             upload.write(buffer.get(..n).unwrap_or(&buffer));
         }
         upload.finish().await.map_err(|e| StoreError::object_store(&path, e))?;
-        Ok(DataFile {
-            path,
-            size,
-            sha256,
-            rows,
-            added_in: 0,
-            episodes: spans,
-        })
+        Ok(file)
     }
 }
