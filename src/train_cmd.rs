@@ -12,7 +12,7 @@ use touchline_api::{BatchRequest, Client, Cursor};
 use touchline_store::arrow::array::RecordBatch;
 use touchline_store::{EpisodeId, Store};
 use touchline_train::{BatchSource, LocalSource, Metrics, TrainConfig, Trainer};
-use touchline_transforms::{EpisodeFilter, PairSpec};
+use touchline_transforms::{Holdout, PairSpec, SplitPart};
 
 use crate::Context;
 
@@ -168,15 +168,6 @@ fn merge(base: &mut toml::Value, overrides: toml::Value) {
     }
 }
 
-/// Held-out episodes: every tenth (at least one) of the selected ones, by id.
-fn split(ids: &[EpisodeId], fraction: f64) -> Vec<EpisodeId> {
-    if fraction <= 0.0 || ids.len() < 2 {
-        return Vec::new();
-    }
-    let every = (1.0 / fraction).round().max(2.0) as usize;
-    ids.iter().step_by(every).cloned().collect()
-}
-
 /// What a training run prints while it runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TrainOutput {
@@ -221,31 +212,41 @@ pub fn train_blocking(
         }
         None => None,
     };
-    let (mut source, mut validation): (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>) = match (&store, http) {
-        (_, Some((client, runtime))) => (
-            Box::new(HttpSource {
-                client,
-                spec: config.spec.clone(),
+    // One split rule, carried by the spec (`episodes.holdout`): a server applies it as the
+    // local sampler does, so both sides agree on which episodes are held out.
+    let holdout = |part| {
+        (config.validation_fraction > 0.0).then_some(Holdout {
+            fraction: config.validation_fraction,
+            part,
+        })
+    };
+    let mut validation_spec = config.spec.clone();
+    validation_spec.episodes.holdout = holdout(SplitPart::Validation);
+    validation_spec.noise.max_fraction = 0.0;
+    config.spec.episodes.holdout = holdout(SplitPart::Train);
+    let with_validation = validation_spec.episodes.holdout.is_some();
+    let (mut source, validation): (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>) = match (&store, http) {
+        (_, Some((client, runtime))) => {
+            let http = |spec| HttpSource {
+                client: client.clone(),
+                spec,
                 version: None,
-                runtime,
-            }),
-            None,
-        ),
+                runtime: runtime.clone(),
+            };
+            let validation = with_validation.then(|| Box::new(http(validation_spec)) as Box<dyn BatchSource>);
+            (Box::new(http(config.spec.clone())), validation)
+        }
         (Some(store), None) => {
-            let everything = LocalSource::new(store, None, config.spec.clone())?;
-            let ids = everything.sampler().episode_ids();
-            let held_out = split(&ids, config.validation_fraction);
-            let validation = if held_out.is_empty() {
-                None
-            } else {
-                let mut val_spec = config.spec.clone();
-                val_spec.episodes = EpisodeFilter {
-                    ids: held_out.clone(),
-                    ..config.spec.episodes.clone()
-                };
-                val_spec.noise.max_fraction = 0.0;
-                config.spec.episodes.exclude_ids = held_out;
-                Some(Box::new(LocalSource::new(store, None, val_spec)?) as Box<dyn BatchSource>)
+            // Fewer than two episodes hold nothing out: the validation side is then empty.
+            let validation = match with_validation {
+                true => match LocalSource::new(store, None, validation_spec) {
+                    Ok(source) => Some(Box::new(source) as Box<dyn BatchSource>),
+                    Err(error) => {
+                        eprintln!("no validation: {}", touchline_store::error_line(&error));
+                        None
+                    }
+                },
+                false => None,
             };
             (
                 Box::new(LocalSource::new(store, None, config.spec.clone())?),
@@ -253,6 +254,18 @@ pub fn train_blocking(
             )
         }
         (None, None) => anyhow::bail!("train cpm needs --store or --server"),
+    };
+    // A server's validation side may be empty too (one episode): asked before training.
+    let mut validation = match validation {
+        Some(mut v) => match v.batches_per_epoch() {
+            Ok(n) if n > 0 => Some(v),
+            Ok(_) => None,
+            Err(error) => {
+                eprintln!("no validation: {}", touchline_store::error_line(&error));
+                None
+            }
+        },
+        None => None,
     };
     let mut trainer = match resumed {
         Some(trainer) => trainer,

@@ -214,3 +214,68 @@ async fn train_streams_batches_from_the_service() {
     assert!(stderr.contains("401") || stderr.contains("token"), "{stderr}");
     server.stop().await;
 }
+
+/// The validation split travels in the spec (`episodes.holdout`): training from the service
+/// holds out the same episodes as training from the store, so the two runs, same seed, see
+/// the same batches and report the same validation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_service_and_the_store_hold_out_the_same_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = lerobot_store(&store_dir).await;
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+    let config = dir.path().join("split.toml");
+    std::fs::write(
+        &config,
+        TINY.replace("validation_fraction = 0.0", "validation_fraction = 0.5"),
+    )
+    .unwrap();
+    let (base, token) = (server.base.clone(), server.tokens.reader.clone());
+    let paths = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    let (config_s, remote, local, store_s) = (
+        config.to_str().unwrap().to_owned(),
+        paths("remote"),
+        paths("local"),
+        store_dir.to_str().unwrap().to_owned(),
+    );
+    let (remote_out, local_out) = tokio::task::spawn_blocking(move || {
+        (
+            touchline(&[
+                "train", "cpm", "--server", &base, "--token", &token, "--config", &config_s, "--out", &remote,
+            ]),
+            touchline(&[
+                "--store", &store_s, "train", "cpm", "--config", &config_s, "--out", &local,
+            ]),
+        )
+    })
+    .await
+    .unwrap();
+    for out in [&remote_out, &local_out] {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let validation = |run: &str| -> serde_json::Value {
+        let lines = metrics(&dir.path().join(run));
+        let found: Vec<_> = lines.into_iter().filter(|m| m["kind"] == "validation").collect();
+        assert_eq!(found.len(), 1, "one epoch, one validation: {found:?}");
+        found[0].clone()
+    };
+    let (remote, local) = (validation("remote"), validation("local"));
+    assert!(remote["loss"].as_f64().is_some_and(f64::is_finite), "{remote}");
+    assert_eq!(remote["loss"], local["loss"], "{remote}\n{local}");
+    assert!(remote["accuracy_o_to_a"].as_f64().is_some(), "{remote}");
+    assert_eq!(remote["accuracy_o_to_a"], local["accuracy_o_to_a"]);
+    // The held-out side is not trained on: the checkpoints name the training side.
+    let spec = |run: &str| -> serde_json::Value {
+        let checkpoints = dir.path().join(run).join("checkpoints");
+        let mut steps: Vec<_> = std::fs::read_dir(&checkpoints)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        steps.sort();
+        let meta = std::fs::read(steps.last().unwrap().join("checkpoint.json")).unwrap();
+        serde_json::from_slice::<serde_json::Value>(&meta).unwrap()["config"]["spec"]["episodes"]["holdout"].clone()
+    };
+    assert_eq!(spec("remote"), serde_json::json!({"fraction": 0.5, "part": "train"}));
+    assert_eq!(spec("local"), spec("remote"));
+    server.stop().await;
+}

@@ -60,8 +60,8 @@ pub use kinematics::SerialChain;
 pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, philox4x32};
 pub use normalize::{FittedNormalizer, Normalizer};
 pub use pairs::{
-    ActionSpace, EpisodeFilter, EpochPlan, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample,
-    plan_epoch, shard_batches,
+    ActionSpace, EpisodeFilter, EpochPlan, Holdout, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec,
+    PlannedSample, SplitPart, plan_epoch, shard_batches,
 };
 pub use parallel::{init_cpu_threads, par_map, par_map_on};
 pub use quality::{

@@ -151,6 +151,42 @@ pub struct EpisodeFilter {
     /// Never these episodes (the training side of a split).
     #[schema(value_type = Vec<String>)]
     pub exclude_ids: Vec<EpisodeId>,
+    /// A deterministic train/validation split of the episodes the rest of the filter admits:
+    /// the same rule on every machine, so a trainer and a server agree on it by the spec alone.
+    pub holdout: Option<Holdout>,
+}
+
+/// Which side of a [`Holdout`] a sampler draws from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitPart {
+    /// Every episode not held out.
+    Train,
+    /// The held-out episodes.
+    Validation,
+}
+
+/// Of the admitted episodes sorted by id, every `round(1 / fraction)`-th from the first (at
+/// least every second) is held out; with fewer than two there is nothing to hold out.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Holdout {
+    /// Fraction held out, in (0, 1).
+    pub fraction: f64,
+    /// The side drawn from.
+    pub part: SplitPart,
+}
+
+// Fractions are checked to be finite by `PairSpec::check`.
+impl Eq for Holdout {}
+
+impl Holdout {
+    /// Whether the episode at `index` of `count` admitted ones (sorted by id) is on `part`.
+    pub fn keeps(&self, index: usize, count: usize) -> bool {
+        let every = (1.0 / self.fraction).round().max(2.0) as usize;
+        let held_out = count >= 2 && index % every == 0;
+        held_out == (self.part == SplitPart::Validation)
+    }
 }
 
 impl EpisodeFilter {
@@ -233,6 +269,15 @@ impl PairSpec {
     pub fn check(&self) -> Result<()> {
         self.chunk.check()?;
         self.noise.check()?;
+        if let Some(holdout) = self.episodes.holdout {
+            if !(holdout.fraction > 0.0 && holdout.fraction < 1.0) {
+                return Err(invalid(
+                    "episodes holdout fraction",
+                    "in (0, 1)",
+                    holdout.fraction.to_string(),
+                ));
+            }
+        }
         if self.batch_size == 0 || self.group_size == 0 {
             return Err(invalid(
                 "pair spec",
@@ -519,6 +564,15 @@ impl PairSampler {
             .filter(|e| spec.episodes.admits(e))
             .collect();
         selected.sort_by(|a, b| a.id.cmp(&b.id));
+        if let Some(holdout) = spec.episodes.holdout {
+            let count = selected.len();
+            selected = selected
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| holdout.keeps(*i, count))
+                .map(|(_, e)| e)
+                .collect();
+        }
         let Some(first) = selected.first() else {
             return Err(invalid(
                 "episodes",
@@ -1493,6 +1547,31 @@ mod tests {
         assert!(!named(vec![other.clone()], Vec::new()).admits(&episode));
         assert!(!named(Vec::new(), vec![episode.id.clone()]).admits(&episode));
         assert!(named(Vec::new(), vec![other]).admits(&episode));
+        // A hold-out splits the admitted episodes in two disjoint parts that cover them all.
+        for count in 0..25 {
+            for fraction in [0.1, 0.25, 0.5, 0.9] {
+                let side = |part| {
+                    let holdout = Holdout { fraction, part };
+                    (0..count).filter(|i| holdout.keeps(*i, count)).collect::<Vec<_>>()
+                };
+                let (train, validation) = (side(SplitPart::Train), side(SplitPart::Validation));
+                assert_eq!(train.len() + validation.len(), count);
+                assert!(train.iter().all(|i| !validation.contains(i)));
+                if count >= 2 {
+                    assert!(!validation.is_empty() && !train.is_empty(), "{count} {fraction}");
+                } else {
+                    assert!(validation.is_empty());
+                }
+            }
+        }
+        let every_tenth = Holdout {
+            fraction: 0.1,
+            part: SplitPart::Validation,
+        };
+        assert_eq!(
+            (0..30).filter(|i| every_tenth.keeps(*i, 30)).collect::<Vec<_>>(),
+            [0, 10, 20]
+        );
     }
 
     #[test]
