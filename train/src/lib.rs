@@ -33,6 +33,7 @@ mod dinov2;
 mod error;
 mod guidance;
 mod nn;
+mod resnet;
 mod sampling;
 mod scores;
 mod source;
@@ -50,6 +51,7 @@ pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_ep
 pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
+pub use resnet::{BasicBlock, Downsample, ResNet18, ResNetOutput, TorchvisionNaming};
 pub use sampling::{BasePolicy, CpmGuide, FeasibilityGradient, Guidance, SampleShape, ToyGmmPolicy, ddpm_step, sample};
 pub use scores::{EpisodeScores, ScoreReport, episode_scores, score_store, window_offsets};
 pub use source::LocalSource;
@@ -251,5 +253,115 @@ mod tests {
             let key = format!("expected.{case}.pooler_output");
             assert_close(&key, &pooled, &values(&io, &key).1, 1e-4);
         }
+    }
+
+    /// `fixtures/resnet18_reference.py`'s closed-form weights (the same formula).
+    fn resnet_value(name: &str, shape: &[usize]) -> Vec<f32> {
+        let n: usize = shape.iter().product();
+        let phase = f64::from(name.bytes().map(u32::from).sum::<u32>() % 628) / 100.0;
+        let is_bn = name.contains("bn") || name.contains("downsample.1");
+        (0..n)
+            .map(|i| {
+                let s = (i as f64 * 0.37 + phase).sin();
+                let v = if name.ends_with("running_var") {
+                    1.0 + 0.25 * (s + 1.0)
+                } else if name.ends_with("running_mean") {
+                    0.1 * s
+                } else if name.starts_with("fc.") {
+                    0.01 * s
+                } else if is_bn && name.ends_with("weight") {
+                    1.0 + 0.2 * s
+                } else if name.ends_with("bias") {
+                    0.1 * s
+                } else {
+                    (2.0 / (n / shape[0]) as f64).sqrt() * s
+                };
+                v as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn resnet18_matches_torchvision() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/resnet18");
+        let layout: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("layout.json")).unwrap()).unwrap();
+        // The safetensors file torchvision's state dict makes, in its layout (names, shapes,
+        // dtypes: `num_batches_tracked` is int64).
+        let mut tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        for t in layout["tensors"].as_array().unwrap() {
+            let name = t["name"].as_str().unwrap().to_owned();
+            let shape: Vec<usize> = t["shape"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap() as usize)
+                .collect();
+            match t["dtype"].as_str().unwrap() {
+                "float32" => {
+                    let bytes = resnet_value(&name, &shape)
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect();
+                    tensors.push((name, safetensors::Dtype::F32, shape, bytes));
+                }
+                "int64" => tensors.push((name, safetensors::Dtype::I64, shape, 0i64.to_le_bytes().to_vec())),
+                other => panic!("{name}: {other}"),
+            }
+        }
+        assert_eq!(tensors.len(), 122);
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+            .iter()
+            .map(|(n, d, s, b)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+                )
+            })
+            .collect();
+        let bytes = safetensors::tensor::serialize(views, None).unwrap();
+        let weights = WeightFile::from_bytes(Path::new("resnet18.safetensors"), &bytes).unwrap();
+        let device = Device::flex();
+        let model = ResNet18::from_torchvision(&weights, &device).unwrap();
+        let io = WeightFile::open(&dir.join("io.safetensors")).unwrap();
+        for case in ["square", "wide"] {
+            let (shape, pixels) = values(&io, &format!("input.{case}"));
+            let pixels = Tensor::<4>::from_data(
+                TensorData::new(pixels, [shape[0], shape[1], shape[2], shape[3]]),
+                &device,
+            );
+            let out = model.forward(pixels);
+            let key = format!("expected.{case}.tokens");
+            let expected = values(&io, &key);
+            assert_eq!(out.tokens.dims().to_vec(), expected.0, "{key}");
+            assert_close(
+                &key,
+                &out.tokens.into_data().try_to_vec::<f32>().unwrap(),
+                &expected.1,
+                1e-4,
+            );
+            let key = format!("expected.{case}.pooled");
+            assert_close(
+                &key,
+                &out.pooled.into_data().try_to_vec::<f32>().unwrap(),
+                &values(&io, &key).1,
+                1e-4,
+            );
+        }
+        // A file missing a tensor is refused naming it and the parameter.
+        let short: Vec<_> = tensors
+            .iter()
+            .filter(|(n, ..)| n != "layer3.1.bn2.running_var")
+            .map(|(n, d, s, b)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+                )
+            })
+            .collect();
+        let bytes = safetensors::tensor::serialize(short, None).unwrap();
+        let weights = WeightFile::from_bytes(Path::new("short.safetensors"), &bytes).unwrap();
+        let error = ResNet18::from_torchvision(&weights, &device).unwrap_err().to_string();
+        assert!(error.contains("layer3.1.bn2.running_var"), "{error}");
     }
 }

@@ -5,7 +5,8 @@
 //! A [`ModuleMapper`] walks the burn module; each parameter's path (`blocks.0.attn.query.weight`)
 //! is turned into the file's tensor name by a [`Naming`], and the tensor is converted from the
 //! PyTorch convention: `Linear` weights are `[out, in]` there and `[in, out]` in burn,
-//! `LayerNorm`'s `weight`/`bias` are burn's `gamma`/`beta`. Every miss or mismatch is collected
+//! `LayerNorm`'s and `BatchNorm`'s `weight`/`bias` are burn's `gamma`/`beta` (running
+//! statistics keep their names). Every miss or mismatch is collected
 //! and reported with the file and tensor names; nothing is loaded partially.
 
 use std::collections::HashMap;
@@ -136,6 +137,8 @@ impl Loader<'_> {
         let (torch_leaf, transpose) = match (container, leaf) {
             ("Struct:LayerNorm", "gamma") => ("weight", false),
             ("Struct:LayerNorm", "beta") => ("bias", false),
+            ("Struct:BatchNorm", "gamma") => ("weight", false),
+            ("Struct:BatchNorm", "beta") => ("bias", false),
             ("Struct:Linear", "weight") => ("weight", true),
             (_, leaf) => (leaf, false),
         };
