@@ -112,6 +112,9 @@ enum Command {
     /// Feasibility scores of recorded actions against the observations around them, by a CPM
     /// checkpoint, written into the store as a new version.
     Score(train_cmd::ScoreArgs),
+    /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
+    /// written into the store as tables a pair spec can serve instead of pixels.
+    Embed(train_cmd::EmbedArgs),
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -193,6 +196,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Token(command) => serve_cmd::token(&context, command).await,
             Command::Train(command) => train_cmd::train(&context, command).await,
             Command::Score(args) => train_cmd::score(&context, args).await,
+            Command::Embed(args) => train_cmd::embed(&context, args).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -383,6 +383,7 @@ pub async fn score_with(
     let mut spec = config.spec.clone();
     // Every episode of the spec's systems and tasks, held-out ones included.
     spec.episodes.exclude_ids.clear();
+    spec.episodes.holdout = None;
     if !episodes.is_empty() {
         spec.episodes.ids = episodes.iter().map(EpisodeId::new).collect::<Result<_, _>>()?;
     }
@@ -416,6 +417,59 @@ pub async fn score(context: &Context, args: ScoreArgs) -> anyhow::Result<ExitCod
         for (dt, s) in report.offsets.iter().zip(&report.mean_by_offset) {
             println!("  {dt:>+4}  {s:>7.4}");
         }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `touchline embed`: frozen-encoder embeddings of every frame, as store tables.
+#[derive(Debug, clap::Args)]
+pub struct EmbedArgs {
+    /// The frozen encoder: `dinov2:DIR` (a transformers `Dinov2Model` folder, e.g. a
+    /// download of facebook/dinov2-small) or `resnet18:FILE` (a torchvision state dict saved
+    /// as safetensors).
+    #[arg(long)]
+    pub encoder: String,
+    /// The name the tables go by (`embeddings.<stream>.<name>`; a pair spec's `embeddings`).
+    #[arg(long)]
+    pub name: String,
+    /// Streams to embed (comma-separated); default: every media stream.
+    #[arg(long, value_delimiter = ',')]
+    pub streams: Vec<String>,
+    /// Square side the images are fed at (a multiple of the patch size; DINOv2 and
+    /// torchvision's ResNet18 are trained at 224).
+    #[arg(long, default_value_t = 224)]
+    pub side: usize,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+}
+
+pub async fn embed(context: &Context, args: EmbedArgs) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    let device = Device::flex();
+    let encoder = touchline_train::FrozenEncoder::open(&args.encoder, args.side, &device)?;
+    let name = touchline_store::StreamName::new(args.name.as_str())?;
+    let streams = args
+        .streams
+        .iter()
+        .map(|s| touchline_store::StreamName::new(s.as_str()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let report = touchline_train::embed_store(&store, &encoder, &name, &streams, args.batch, &device).await?;
+    if context.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else if report.tables.is_empty() {
+        println!("embeddings by {name} are up to date in version {}", report.version);
+    } else {
+        println!(
+            "embedded {} images ({:.1} images/s, {} {} of width {}) into version {}: {}",
+            report.images,
+            report.images_per_s,
+            encoder.kind,
+            &encoder.weights_sha256[..12],
+            encoder.width(),
+            report.version,
+            report.tables.join(", ")
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -208,6 +208,13 @@ pub enum TableName {
     Media(StreamName),
     /// CPM feasibility scores: one row per frame and observation offset (`touchline score`).
     Scores,
+    /// Frozen-encoder embeddings of one image stream: one row per frame (`touchline embed`).
+    Embeddings {
+        /// The image stream embedded.
+        stream: StreamName,
+        /// The encoder's name (the same characters as a stream's).
+        encoder: StreamName,
+    },
 }
 
 impl TableName {
@@ -218,6 +225,7 @@ impl TableName {
             TableName::Frames => "frames".to_owned(),
             TableName::Media(stream) => format!("media.{stream}"),
             TableName::Scores => "scores".to_owned(),
+            TableName::Embeddings { stream, encoder } => format!("embeddings.{stream}.{encoder}"),
         }
     }
 
@@ -227,14 +235,23 @@ impl TableName {
             "episodes" => Ok(TableName::Episodes),
             "frames" => Ok(TableName::Frames),
             "scores" => Ok(TableName::Scores),
-            other => match other.strip_prefix("media.") {
-                Some(stream) => Ok(TableName::Media(StreamName::new(stream)?)),
-                None => Err(StoreError::invalid(
+            other => {
+                if let Some(stream) = other.strip_prefix("media.") {
+                    return Ok(TableName::Media(StreamName::new(stream)?));
+                }
+                // Stream and encoder names hold no dots.
+                if let Some((stream, encoder)) = other.strip_prefix("embeddings.").and_then(|r| r.split_once('.')) {
+                    return Ok(TableName::Embeddings {
+                        stream: StreamName::new(stream)?,
+                        encoder: StreamName::new(encoder)?,
+                    });
+                }
+                Err(StoreError::invalid(
                     "table",
-                    "episodes, frames, scores or media.<stream>",
+                    "episodes, frames, scores, media.<stream> or embeddings.<stream>.<encoder>",
                     other,
-                )),
-            },
+                ))
+            }
         }
     }
 }
@@ -280,7 +297,14 @@ mod tests {
 
     #[test]
     fn table_names_round_trip() {
-        for raw in ["episodes", "frames", "media.wrist_cam", "media.left_tactile"] {
+        for raw in [
+            "episodes",
+            "frames",
+            "scores",
+            "media.wrist_cam",
+            "media.left_tactile",
+            "embeddings.wrist_cam.dinov2_small",
+        ] {
             let table = TableName::parse(raw).ok();
             assert_eq!(table.map(|t| t.as_string()).as_deref(), Some(raw));
         }
@@ -288,6 +312,9 @@ mod tests {
             TableName::parse("media.Wrist"),
             Err(StoreError::InvalidValue { field: "stream", .. })
         ));
+        for bad in ["embeddings.wrist_cam", "embeddings.wrist_cam.dino.v2", "embeddings..x"] {
+            assert!(TableName::parse(bad).is_err(), "{bad}");
+        }
         assert!(matches!(
             TableName::parse("poses"),
             Err(StoreError::InvalidValue { field: "table", .. })

@@ -64,8 +64,8 @@ pub use records::{
     frames_to_batch, joints_from_batch, media_from_batch, media_to_batch,
 };
 pub use schema::{
-    FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS, FORMAT_VERSION, TRAIN_IMAGE_SIDE, episodes_schema,
-    frames_schema, media_schema, schema_fingerprint, schema_for, scores_schema,
+    FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS, FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema,
+    episodes_schema, frames_schema, media_schema, schema_fingerprint, schema_for, scores_schema,
 };
 pub use store::{CommitOutcome, FrameSample, Snapshot, Store, StoreOptions, Transaction};
 pub use writer::{TableWriter, writer_properties};

@@ -49,6 +49,25 @@ static SCORES: LazyLock<SchemaRef> = LazyLock::new(|| {
     ]))
 });
 
+static EMBEDDINGS: LazyLock<SchemaRef> = LazyLock::new(|| {
+    Arc::new(Schema::new(vec![
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("frame_index", DataType::UInt32, false),
+        Field::new(
+            "embedding",
+            DataType::List(Arc::new(Field::new("item", DataType::Float32, true))),
+            false,
+        ),
+    ]))
+});
+
+/// `embeddings.<stream>.<encoder>`: one row per frame of the stream, its frozen encoder's
+/// pooled embedding (the width is the encoder's, named in the manifest attachment
+/// `embeddings` with the encoder's weight hash).
+pub fn embeddings_schema() -> SchemaRef {
+    EMBEDDINGS.clone()
+}
+
 /// `scores`: one row per frame; `scores[k]` is the CPM feasibility score of the frame's
 /// recorded action against the observation of frame `frame_index + observation_offsets[k]`
 /// (NaN where that frame is outside the episode), by the checkpoint named.
@@ -78,6 +97,7 @@ pub fn schema_for(table: &TableName) -> SchemaRef {
         TableName::Frames => frames_schema(),
         TableName::Media(_) => media_schema(),
         TableName::Scores => scores_schema(),
+        TableName::Embeddings { .. } => embeddings_schema(),
     }
 }
 

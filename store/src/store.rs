@@ -631,7 +631,7 @@ impl Snapshot {
             .keys()
             .filter_map(|t| match t {
                 TableName::Media(stream) => Some(stream.clone()),
-                TableName::Episodes | TableName::Frames | TableName::Scores => None,
+                _ => None,
             })
             .collect()
     }

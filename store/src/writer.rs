@@ -52,6 +52,16 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
         .set_column_statistics_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), EnabledStatistics::None);
     match table {
         TableName::Episodes | TableName::Scores => base.build(),
+        // Embeddings are read a frame at a time, like media: small pages.
+        TableName::Embeddings { .. } => base
+            .set_max_row_group_row_count(Some(FRAMES_ROW_GROUP_ROWS))
+            .set_data_page_row_count_limit(FRAMES_PAGE_ROWS)
+            .set_write_batch_size(FRAMES_PAGE_ROWS)
+            .set_column_dictionary_enabled(
+                ColumnPath::from(vec!["embedding".into(), "list".into(), "item".into()]),
+                false,
+            )
+            .build(),
         TableName::Frames => base
             .set_max_row_group_row_count(Some(FRAMES_ROW_GROUP_ROWS))
             // Force fields make rows 17 KiB: bound the writer's buffered row group by bytes too.

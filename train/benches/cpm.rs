@@ -127,6 +127,7 @@ fn main() {
             .observation
             .images
             .map(|i| i.narrow(0, 0, cpm.image_streams * cpm.n_obs)),
+        embeddings: first.observation.embeddings.map(|e| e.narrow(0, 0, 1)),
         force: first.observation.force.map(|f| f.narrow(0, 0, 1)),
         batch: 1,
     };

@@ -65,13 +65,33 @@ fn list_values<T: ArrowPrimitiveType>(batch: &RecordBatch, name: &str, per_row: 
 
 /// The image stream columns of a pair batch schema, in order.
 pub fn image_columns(batch: &RecordBatch) -> Vec<String> {
+    columns_with(batch, "observation.images.")
+}
+
+/// The embedding stream columns of a pair batch schema (a spec with `embeddings`), in order.
+pub fn embedding_columns(batch: &RecordBatch) -> Vec<String> {
+    columns_with(batch, "observation.embeddings.")
+}
+
+fn columns_with(batch: &RecordBatch, prefix: &str) -> Vec<String> {
     batch
         .schema()
         .fields()
         .iter()
-        .filter(|f| f.name().starts_with("observation.images."))
+        .filter(|f| f.name().starts_with(prefix))
         .map(|f| f.name().clone())
         .collect()
+}
+
+/// Sample-major, then column, then `per_row` values: the token order of the model.
+fn interleave<T: Copy>(columns: &[Vec<T>], rows: usize, per_row: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(rows * columns.len() * per_row);
+    for row in 0..rows {
+        for column in columns {
+            out.extend_from_slice(column.get(row * per_row..(row + 1) * per_row).unwrap_or_default());
+        }
+    }
+    out
 }
 
 impl TrainBatch {
@@ -85,37 +105,46 @@ impl TrainBatch {
     ) -> Result<Self> {
         let b = batch.num_rows();
         let side = config.image_side;
-        let streams = image_columns(batch);
+        let (prefix, streams) = if config.embedding_width > 0 {
+            ("observation.embeddings.*", embedding_columns(batch))
+        } else {
+            ("observation.images.*", image_columns(batch))
+        };
         if streams.len() != config.image_streams {
             return Err(batch_error(
-                "observation.images.*",
+                prefix,
                 format!("{} image streams (the model's)", config.image_streams),
                 format!("{}: {}", streams.len(), streams.join(", ")),
             ));
         }
-        let images = if streams.is_empty() {
-            None
-        } else {
-            // Sample-major, then stream, then step: the token order of the model.
+        let (mut images, mut embeddings) = (None, None);
+        if !streams.is_empty() && config.embedding_width > 0 {
+            let per_stream = config.n_obs * config.embedding_width;
+            let columns: Vec<Vec<f32>> = streams
+                .iter()
+                .map(|name| list_values::<Float32Type>(batch, name, per_stream))
+                .collect::<Result<_>>()?;
+            embeddings = Some(Tensor::from_data(
+                TensorData::new(
+                    interleave(&columns, b, per_stream),
+                    [b, streams.len() * config.n_obs, config.embedding_width],
+                ),
+                device,
+            ));
+        } else if !streams.is_empty() {
             let per_stream = config.n_obs * side * side * 3;
             let columns: Vec<Vec<u8>> = streams
                 .iter()
                 .map(|name| list_values::<UInt8Type>(batch, name, per_stream))
                 .collect::<Result<_>>()?;
-            let mut pixels = Vec::with_capacity(b * streams.len() * per_stream);
-            for row in 0..b {
-                for column in &columns {
-                    pixels.extend_from_slice(column.get(row * per_stream..(row + 1) * per_stream).unwrap_or_default());
-                }
-            }
-            Some(images_to_tensor(
-                &pixels,
+            images = Some(images_to_tensor(
+                &interleave(&columns, b, per_stream),
                 b * streams.len() * config.n_obs,
                 side,
                 side,
                 device,
-            ))
-        };
+            ));
+        }
         let force = if config.use_force && config.force_sensors > 0 {
             let per = config.n_obs * config.force_sensors * FORCE_FIELD_VALUES;
             let values = list_values::<Float32Type>(batch, "observation.force_fields", per)?;
@@ -136,6 +165,7 @@ impl TrainBatch {
         Ok(TrainBatch {
             observation: Observation {
                 images,
+                embeddings,
                 force,
                 batch: b,
             },

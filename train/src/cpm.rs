@@ -51,6 +51,9 @@ pub struct CpmConfig {
     pub embed_dim: usize,
     /// Channels of the small image encoder's three stride-2 convolutions.
     pub cnn_channels: [usize; 3],
+    /// Width of precomputed frozen-encoder embeddings the image tokens are projected from
+    /// (`touchline embed`; the pair spec's `embeddings`); 0: pixels through the small CNN.
+    pub embedding_width: usize,
     /// Channels of the action encoder's 1-D convolutions.
     pub action_channels: usize,
     /// Initial temperature `tau` (CLIP: 0.07).
@@ -75,6 +78,7 @@ impl Default for CpmConfig {
             mlp_ratio: 4,
             embed_dim: 64,
             cnn_channels: [16, 32, 64],
+            embedding_width: 0,
             action_channels: 64,
             init_temperature: 0.07,
             max_logit_scale: 100.0,
@@ -105,7 +109,10 @@ impl CpmConfig {
                 self.heads,
             ));
         }
-        if self.image_streams > 0 && (self.image_side < 8 || self.cnn_channels.contains(&0)) {
+        if self.image_streams > 0
+            && self.embedding_width == 0
+            && (self.image_side < 8 || self.cnn_channels.contains(&0))
+        {
             return Err(invalid(
                 "cpm.image_side",
                 "at least 8 pixels and non-zero channels",
@@ -149,7 +156,9 @@ impl CpmConfig {
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                 .init(device)
         };
-        let image = (self.image_streams > 0).then(|| SmallCnn {
+        let embedding = (self.image_streams > 0 && self.embedding_width > 0)
+            .then(|| LinearConfig::new(self.embedding_width, d).init(device));
+        let image = (self.image_streams > 0 && self.embedding_width == 0).then(|| SmallCnn {
             conv1: conv(3, c1),
             conv2: conv(c1, c2),
             conv3: conv(c2, c3),
@@ -180,6 +189,7 @@ impl CpmConfig {
         };
         Ok(Cpm {
             image,
+            embedding,
             force,
             cls: normal([1, 1, d]),
             pos: normal([1, self.tokens() + 1, d]),
@@ -263,6 +273,8 @@ impl ActionEncoder {
 pub struct Cpm {
     /// Image encoder shared by every camera and tactile stream.
     pub image: Option<SmallCnn>,
+    /// Projection of frozen-encoder embeddings to tokens (instead of `image`).
+    pub embedding: Option<Linear>,
     /// Force-field encoder.
     pub force: Option<ForceEncoder>,
     /// The CLS token, `[1, 1, d_model]`.
@@ -288,6 +300,9 @@ pub struct Observation {
     /// Normalised images `[batch * streams * n_obs, 3, side, side]`, ordered by sample, then
     /// stream, then step; `None` without image streams.
     pub images: Option<Tensor<4>>,
+    /// Frozen-encoder embeddings `[batch, streams * n_obs, width]` (stream, then step)
+    /// instead of `images`; `None` otherwise.
+    pub embeddings: Option<Tensor<3>>,
     /// Force fields `[batch, n_obs * sensors, 2100]` (step-major); `None` without.
     pub force: Option<Tensor<3>>,
     /// Samples in the batch.
@@ -304,6 +319,9 @@ impl Cpm {
         if let (Some(encoder), Some(images)) = (&self.image, &obs.images) {
             let [n, _, _, _] = images.dims();
             tokens.push(encoder.forward(images.clone()).reshape([b, n / b.max(1), d]));
+        }
+        if let (Some(projection), Some(embeddings)) = (&self.embedding, &obs.embeddings) {
+            tokens.push(projection.forward(embeddings.clone()));
         }
         if let (Some(encoder), Some(force)) = (&self.force, &obs.force) {
             tokens.push(encoder.fc2.forward(gelu(encoder.fc1.forward(force.clone()))));

@@ -192,6 +192,17 @@ impl Naming for HfDinov2Naming {
 }
 
 impl Dinov2 {
+    /// Pixels per patch side.
+    pub fn patch_size(&self) -> usize {
+        self.patch_size
+    }
+
+    /// Token width (the pooled embedding's).
+    pub fn width(&self) -> usize {
+        let [_, _, d] = self.embeddings.cls_token.val().dims();
+        d
+    }
+
     /// Loads a transformers `Dinov2Model` folder (`config.json`, `model.safetensors`).
     pub fn from_pretrained(dir: &Path, device: &Device) -> Result<(Self, WeightFile)> {
         let config = Dinov2Config::from_json_file(&dir.join("config.json"))?;

@@ -15,7 +15,7 @@
 //! let config = CpmConfig { image_streams: 0, force_sensors: 1, horizon: 4, action_dim: 2,
 //!     d_model: 16, embed_dim: 8, action_channels: 8, ..CpmConfig::default() };
 //! let cpm = config.init(&device).unwrap();
-//! let obs = Observation { images: None, force: Some(Tensor::zeros([3, 2, 2100], &device)), batch: 3 };
+//! let obs = Observation { images: None, embeddings: None, force: Some(Tensor::zeros([3, 2, 2100], &device)), batch: 3 };
 //! let scores = cpm.score(&obs, Tensor::zeros([3, 4, 2], &device));
 //! assert_eq!(scores.dims(), [3]);
 //! // Scores are cosine similarities.
@@ -30,6 +30,7 @@
 mod batch;
 mod cpm;
 mod dinov2;
+mod embed;
 mod error;
 mod guidance;
 mod nn;
@@ -40,12 +41,13 @@ mod source;
 mod trainer;
 mod weights;
 
-pub use batch::{ActionColumn, TrainBatch, image_columns, near_frame_mask};
+pub use batch::{ActionColumn, TrainBatch, embedding_columns, image_columns, near_frame_mask};
 pub use cpm::{
     ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, Observation, SmallCnn,
     info_nce, retrieval_accuracy,
 };
 pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
+pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
 pub use error::{Result, TrainError};
 pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
 pub use nn::{
@@ -104,6 +106,7 @@ mod tests {
             mlp_ratio: 4,
             embed_dim: 16,
             cnn_channels: [8, 16, 32],
+            embedding_width: 0,
             action_channels: 16,
             init_temperature: 0.07,
             max_logit_scale: 100.0,
@@ -123,6 +126,7 @@ mod tests {
         let mask = Tensor::<2>::from_data(TensorData::new(mask, [b, b]), device).greater_elem(0.5);
         let obs = Observation {
             images: Some(images),
+            embeddings: None,
             force: Some(force),
             batch: b,
         };

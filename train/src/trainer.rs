@@ -13,7 +13,7 @@ use burn::store::ModuleRecord;
 use serde::{Deserialize, Serialize};
 use touchline_transforms::PairSpec;
 
-use crate::batch::{ActionColumn, TrainBatch, image_columns};
+use crate::batch::{ActionColumn, TrainBatch, embedding_columns, image_columns};
 use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, info_nce, retrieval_accuracy};
 use crate::error::{Result, TrainError, invalid};
 use crate::nn::values_of;
@@ -205,11 +205,18 @@ pub fn fit_to_batch(config: &mut CpmConfig, batch: &RecordBatch) -> Result<()> {
     config.n_obs = len("observation.is_pad")?;
     config.horizon = len("action_is_pad")?;
     config.action_dim = len("action")? / config.horizon.max(1);
-    let streams = image_columns(batch);
-    config.image_streams = streams.len();
-    if let Some(first) = streams.first() {
-        let per_step = len(first)? / config.n_obs.max(1) / 3;
-        config.image_side = (per_step as f64).sqrt().round() as usize;
+    let embedded = embedding_columns(batch);
+    if let Some(first) = embedded.first() {
+        config.image_streams = embedded.len();
+        config.embedding_width = len(first)? / config.n_obs.max(1);
+    } else {
+        let streams = image_columns(batch);
+        config.image_streams = streams.len();
+        config.embedding_width = 0;
+        if let Some(first) = streams.first() {
+            let per_step = len(first)? / config.n_obs.max(1) / 3;
+            config.image_side = (per_step as f64).sqrt().round() as usize;
+        }
     }
     config.force_sensors = if batch.column_by_name("observation.force_fields").is_some() {
         len("observation.force_fields")? / (config.n_obs.max(1) * FORCE_FIELD_VALUES)

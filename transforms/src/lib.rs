@@ -61,7 +61,7 @@ pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, 
 pub use normalize::{FittedNormalizer, Normalizer};
 pub use pairs::{
     ActionSpace, EpisodeFilter, EpochPlan, Holdout, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec,
-    PlannedSample, SplitPart, plan_epoch, shard_batches,
+    PlannedSample, SplitPart, plan_epoch, resize_rgb, shard_batches,
 };
 pub use parallel::{init_cpu_threads, par_map, par_map_on};
 pub use quality::{

@@ -219,6 +219,10 @@ pub struct PairSpec {
     pub joints: bool,
     /// Square training resolution of images; `None`: the store's training copy as it is.
     pub image_side: Option<u32>,
+    /// Serve each stream's frozen-encoder embeddings (`embeddings.<stream>.<name>`, written
+    /// by `touchline embed`) instead of its pixels: `observation.embeddings.<stream>`.
+    #[schema(value_type = Option<String>)]
+    pub embeddings: Option<StreamName>,
     /// Samples per batch.
     pub batch_size: usize,
     /// Time steps of one episode per group (1: no grouping, in-batch negatives only).
@@ -250,6 +254,7 @@ impl Default for PairSpec {
             force_fields: true,
             joints: false,
             image_side: None,
+            embeddings: None,
             batch_size: 64,
             group_size: 8,
             min_dt: 5,
@@ -506,6 +511,8 @@ pub struct PairLayout {
     pub streams: Vec<StreamName>,
     /// Side of the square images (`None`: the store's 224).
     pub image_side: Option<u32>,
+    /// Values per embedding where the spec asks for embeddings instead of pixels.
+    pub embedding_width: Option<usize>,
 }
 
 /// Draws contrastive pairs from one snapshot. Cheap to clone (clones share the episodes'
@@ -636,6 +643,7 @@ impl PairSampler {
             } else {
                 Vec::new()
             },
+            embedding_width: embedding_width(&snapshot, &spec, &streams)?,
             streams,
             image_side: spec.image_side,
         };
@@ -718,13 +726,26 @@ impl PairSampler {
         let requests = self.requests(samples)?;
         let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
         let mut pixels = Vec::with_capacity(self.layout.streams.len());
+        let mut embedded = Vec::new();
         for stream in &self.layout.streams {
-            let table = TableName::Media(stream.clone());
-            let rows = self
-                .snapshot
-                .take_columns(&table, &requests, &["height", "width", "pixels"])
-                .await?;
-            pixels.push(images(stream, &rows, &requests, side)?);
+            match (&self.spec.embeddings, self.layout.embedding_width) {
+                (Some(encoder), Some(width)) => {
+                    let table = TableName::Embeddings {
+                        stream: stream.clone(),
+                        encoder: encoder.clone(),
+                    };
+                    let rows = self.snapshot.take_columns(&table, &requests, &["embedding"]).await?;
+                    embedded.push(embeddings(&table, &rows, &requests, width)?);
+                }
+                _ => {
+                    let table = TableName::Media(stream.clone());
+                    let rows = self
+                        .snapshot
+                        .take_columns(&table, &requests, &["height", "width", "pixels"])
+                        .await?;
+                    pixels.push(images(stream, &rows, &requests, side)?);
+                }
+            }
         }
         let forces = if self.layout.force_sensors > 0 {
             let rows = self
@@ -735,7 +756,7 @@ impl PairSampler {
         } else {
             Vec::new()
         };
-        self.assemble(plan.epoch, range.start, samples, pixels, forces)
+        self.assemble(plan.epoch, range.start, samples, (pixels, embedded), forces)
     }
 
     /// The (episode, frame) of every observation step of `samples`, sample-major.
@@ -767,7 +788,7 @@ impl PairSampler {
         epoch: u32,
         start: usize,
         samples: &[PlannedSample],
-        images: Vec<Vec<u8>>,
+        (images, embeddings): (Vec<Vec<u8>>, Vec<Vec<f32>>),
         force_fields: Vec<f32>,
     ) -> Result<RecordBatch> {
         let mut parts = self.gather(epoch, start, samples)?;
@@ -776,6 +797,7 @@ impl PairSampler {
         self.normalizer.apply(&mut parts.negative);
         self.add_noise(epoch, start, &mut parts)?;
         parts.images = images;
+        parts.embeddings = embeddings;
         parts.force_fields = force_fields;
         let arrays = pair_columns(&self.spec, &self.layout, parts)?
             .into_iter()
@@ -995,6 +1017,8 @@ struct BatchParts {
     state: Vec<f32>,
     /// Per stream of the layout, in its order.
     images: Vec<Vec<u8>>,
+    /// Per stream, where the spec serves embeddings instead of images.
+    embeddings: Vec<Vec<f32>>,
     obs_joints: Vec<f32>,
     force_fields: Vec<f32>,
     action: Vec<f32>,
@@ -1046,7 +1070,7 @@ fn images(
         if height == side && width == side {
             out.extend_from_slice(pixels);
         } else {
-            out.extend(resize(pixels, width, height, side).ok_or_else(|| {
+            out.extend(resize_rgb(pixels, width, height, side).ok_or_else(|| {
                 invalid(
                     "media pixels",
                     format!(
@@ -1057,6 +1081,77 @@ fn images(
                 )
             })?);
         }
+    }
+    Ok(out)
+}
+
+/// The embedding width of `spec.embeddings` for `streams`: every stream's table must be in
+/// the snapshot, and the `embeddings` attachment must give them one width.
+fn embedding_width(snapshot: &Snapshot, spec: &PairSpec, streams: &[StreamName]) -> Result<Option<usize>> {
+    let Some(encoder) = &spec.embeddings else {
+        return Ok(None);
+    };
+    let attachment = snapshot.manifest().attachments.get("embeddings");
+    let mut width = None;
+    for stream in streams {
+        let table = TableName::Embeddings {
+            stream: stream.clone(),
+            encoder: encoder.clone(),
+        };
+        let entry = attachment
+            .and_then(|a| a.get(table.to_string()))
+            .filter(|_| snapshot.manifest().tables.contains_key(&table));
+        let Some(w) = entry.and_then(|e| e.get("width")).and_then(serde_json::Value::as_u64) else {
+            return Err(invalid(
+                "embeddings",
+                format!(
+                    "table {table} in version {} (run `touchline embed --name {encoder}`)",
+                    snapshot.version()
+                ),
+                "no such table",
+            ));
+        };
+        match width {
+            Some(previous) if previous != w as usize => {
+                return Err(invalid(
+                    "embeddings",
+                    format!("one width for every stream's {encoder} embeddings"),
+                    format!("{previous} and {w}"),
+                ));
+            }
+            _ => width = Some(w as usize),
+        }
+    }
+    Ok(width)
+}
+
+/// Embeddings of the `requests` rows of one embeddings table, request order.
+fn embeddings(
+    table: &TableName,
+    rows: &[Option<RecordBatch>],
+    requests: &[(EpisodeId, FrameIndex)],
+    width: usize,
+) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(requests.len() * width);
+    for (row, (episode, frame)) in rows.iter().zip(requests) {
+        let row = row.as_ref().ok_or_else(|| TransformError::MissingRow {
+            table: table.to_string(),
+            episode: episode.to_string(),
+            frame: frame.0,
+        })?;
+        let list = cell(row, "embedding", |c| c.as_list_opt::<i32>())?;
+        let values = list.value(0);
+        let values = values
+            .as_primitive_opt::<Float32Type>()
+            .ok_or_else(|| wrong_type("embedding"))?;
+        if values.len() != width {
+            return Err(invalid(
+                "embedding",
+                format!("{width} values in {table} for {episode} frame {}", frame.0),
+                values.len().to_string(),
+            ));
+        }
+        out.extend_from_slice(values.values());
     }
     Ok(out)
 }
@@ -1094,7 +1189,9 @@ fn force_fields(
 }
 
 /// Bilinear (triangle filter) resize of an RGB image to `side` x `side`.
-fn resize(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
+/// RGB bytes of a `width` x `height` image resized to `side` x `side` (triangle filter), as
+/// the sampler serves images; `None` where `pixels` is not `width * height * 3` bytes.
+pub fn resize_rgb(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
     let image = image::RgbImage::from_raw(width, height, pixels.to_vec())?;
     Some(image::imageops::resize(&image, side, side, image::imageops::FilterType::Triangle).into_raw())
 }
@@ -1130,6 +1227,34 @@ impl Columns {
     }
 }
 
+/// Each stream's observation column: its images, or its embeddings where the spec asks.
+fn stream_columns(
+    c: &mut Columns,
+    layout: &PairLayout,
+    [n_obs, side]: [usize; 2],
+    images: Vec<Vec<u8>>,
+    embeddings: Vec<Vec<f32>>,
+) -> Result<()> {
+    let (mut images, mut embeddings) = (images.into_iter(), embeddings.into_iter());
+    for stream in &layout.streams {
+        match layout.embedding_width {
+            Some(width) => c.fixed(
+                &format!("observation.embeddings.{stream}"),
+                &[n_obs, width],
+                Arc::new(Float32Array::from(embeddings.next().unwrap_or_default())),
+                None,
+            )?,
+            None => c.fixed(
+                &format!("observation.images.{stream}"),
+                &[n_obs, side, side, 3],
+                Arc::new(UInt8Array::from(images.next().unwrap_or_default())),
+                None,
+            )?,
+        }
+    }
+    Ok(())
+}
+
 /// Every column of a pair batch in wire order (docs/FORMAT.md, "Pair batches").
 fn pair_columns(spec: &PairSpec, layout: &PairLayout, p: BatchParts) -> Result<Vec<(Field, ArrayRef)>> {
     let n_obs = spec.chunk.n_obs_steps;
@@ -1161,15 +1286,7 @@ fn pair_columns(spec: &PairSpec, layout: &PairLayout, p: BatchParts) -> Result<V
         Arc::new(Float32Array::from(p.state)),
         None,
     )?;
-    let mut images = p.images.into_iter();
-    for stream in &layout.streams {
-        c.fixed(
-            &format!("observation.images.{stream}"),
-            &[n_obs, side, side, 3],
-            Arc::new(UInt8Array::from(images.next().unwrap_or_default())),
-            None,
-        )?;
-    }
+    stream_columns(&mut c, layout, [n_obs, side], p.images, p.embeddings)?;
     if n_joints > 0 {
         c.fixed(
             "observation.joints",

@@ -1,0 +1,232 @@
+//! `touchline embed` as a user runs it: a frozen DINOv2 (the tiny transformers-written model
+//! of train/fixtures/dinov2_tiny) embeds every frame into store tables with its weight hash;
+//! the sampler serves those embeddings instead of pixels; the CPM trains from them.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use burn::prelude::*;
+use sha2::Digest as _;
+use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
+use touchline_store::arrow::array::{Array, AsArray};
+use touchline_store::arrow::datatypes::Float32Type;
+use touchline_store::arrow::datatypes::UInt32Type;
+use touchline_store::{FrameIndex, StreamName, TableName};
+use touchline_transforms::{PairSampler, PairSpec};
+
+fn dinov2_tiny() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("train/fixtures/dinov2_tiny")
+}
+
+fn touchline(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = support::new_store(&store_dir).await;
+    ingest_path(
+        &store,
+        &support::fixtures().join("lerobot/v30"),
+        None,
+        &IngestConfig::default(),
+        &NoProgress,
+    )
+    .await
+    .unwrap();
+    let before = store.latest_version().await.unwrap();
+    let encoder = format!("dinov2:{}", dinov2_tiny().display());
+    let store_s = store_dir.to_str().unwrap().to_owned();
+    let run = |args: Vec<String>| {
+        let store_s = store_s.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut all = vec!["--store".to_owned(), store_s, "--json".to_owned()];
+            all.extend(args);
+            touchline(&all.iter().map(String::as_str).collect::<Vec<_>>())
+        })
+    };
+    let embed_args = |side: &str| -> Vec<String> {
+        [
+            "embed",
+            "--encoder",
+            &encoder,
+            "--name",
+            "tiny",
+            "--side",
+            side,
+            "--batch",
+            "8",
+        ]
+        .iter()
+        .map(|s| (*s).to_owned())
+        .collect()
+    };
+    let out = run(embed_args("56")).await.unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["version"], before + 1);
+
+    // One table per stream, each named with its encoder's weights in the attachment.
+    let snapshot = store.snapshot(None).await.unwrap();
+    let streams = snapshot.media_streams();
+    assert!(!streams.is_empty());
+    let weights_sha = hex::encode(sha2::Sha256::digest(
+        std::fs::read(dinov2_tiny().join("model.safetensors")).unwrap(),
+    ));
+    let episodes = snapshot.episodes().await.unwrap();
+    let device = Device::flex();
+    let frozen = touchline_train::FrozenEncoder::open(&encoder, 56, &device).unwrap();
+    for stream in &streams {
+        let table = TableName::Embeddings {
+            stream: stream.clone(),
+            encoder: StreamName::new("tiny").unwrap(),
+        };
+        let info = &snapshot.manifest().attachments["embeddings"][table.to_string()];
+        assert_eq!(info["weights_sha256"], weights_sha.as_str(), "{info}");
+        assert_eq!((info["width"].as_u64(), info["side"].as_u64()), (Some(32), Some(56)));
+        // Every frame has its row, and a row is the encoder's output for that frame's image.
+        for episode in &episodes {
+            let last = FrameIndex(episode.frame_count - 1);
+            let rows = snapshot
+                .take_columns(&table, &[(episode.id.clone(), last)], &["embedding"])
+                .await
+                .unwrap();
+            let row = rows[0].as_ref().expect("a row for the last frame");
+            let list = row.column_by_name("embedding").unwrap().as_list::<i32>().value(0);
+            let stored = list.as_primitive::<Float32Type>().values().to_vec();
+            let media = snapshot.media(stream, &episode.id).await.unwrap();
+            let expected = frozen.embed(&[&media.last().unwrap().image], &device).unwrap();
+            assert_eq!(stored, expected, "{table} {} frame {}", episode.id, last.0);
+        }
+    }
+
+    // Unchanged store, same encoder: nothing to do. The name for another side: refused.
+    let out = run(embed_args("56")).await.unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let again: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (again["version"].clone(), again["images"].clone()),
+        (report["version"].clone(), 0.into())
+    );
+    let out = run(embed_args("28")).await.unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("a name not already used"), "{stderr}");
+
+    // The sampler serves the stored vectors instead of pixels.
+    let spec = PairSpec {
+        embeddings: Some(StreamName::new("tiny").unwrap()),
+        chunk: touchline_transforms::ChunkSpec {
+            n_obs_steps: 2,
+            ..Default::default()
+        },
+        batch_size: 8,
+        group_size: 4,
+        min_dt: 2,
+        max_dt: 6,
+        ..PairSpec::default()
+    };
+    let sampler = PairSampler::new(store.snapshot(None).await.unwrap(), spec)
+        .await
+        .unwrap();
+    let plan = sampler.plan(0).unwrap();
+    let batch = sampler.batch(&plan, 0..plan.samples.len().min(8)).await.unwrap();
+    let schema = batch.schema();
+    assert!(
+        schema
+            .fields()
+            .iter()
+            .all(|f| !f.name().starts_with("observation.images."))
+    );
+    let stream = &streams[0];
+    let column = format!("observation.embeddings.{stream}");
+    let field = schema.field_with_name(&column).unwrap();
+    assert_eq!(field.metadata()["shape"], "[2,32]");
+    let served = batch.column_by_name(&column).unwrap().as_fixed_size_list();
+    let (episode, frame) = (
+        batch
+            .column_by_name("episode_id")
+            .unwrap()
+            .as_string::<i32>()
+            .value(0)
+            .to_owned(),
+        batch
+            .column_by_name("frame_index")
+            .unwrap()
+            .as_primitive::<UInt32Type>()
+            .value(0),
+    );
+    let obs_frames = batch
+        .column_by_name("observation.frame_index")
+        .unwrap()
+        .as_fixed_size_list()
+        .value(0);
+    let last_obs = obs_frames.as_primitive::<UInt32Type>().value(obs_frames.len() - 1);
+    assert_eq!(last_obs, frame, "the last observation step is the sample's frame");
+    let table = TableName::Embeddings {
+        stream: stream.clone(),
+        encoder: StreamName::new("tiny").unwrap(),
+    };
+    let rows = store
+        .snapshot(None)
+        .await
+        .unwrap()
+        .take_columns(
+            &table,
+            &[(touchline_store::EpisodeId::new(episode).unwrap(), FrameIndex(frame))],
+            &["embedding"],
+        )
+        .await
+        .unwrap();
+    let stored = rows[0]
+        .as_ref()
+        .unwrap()
+        .column_by_name("embedding")
+        .unwrap()
+        .as_list::<i32>()
+        .value(0);
+    let first = served.value(0);
+    let served_values = first.as_primitive::<Float32Type>().values();
+    assert_eq!(&served_values[32..64], stored.as_primitive::<Float32Type>().values());
+
+    // And the CPM trains from them: its image tokens are projections of the embeddings.
+    let config = dir.path().join("embedded.toml");
+    std::fs::write(
+        &config,
+        "epochs = 1\nsteps_per_epoch = 3\nvalidation_fraction = 0.0\ncheckpoint_every = 3\n\
+         [spec]\nbatch_size = 8\ngroup_size = 4\nmin_dt = 2\nmax_dt = 6\nembeddings = \"tiny\"\n\
+         [spec.chunk]\nhorizon = 8\n\
+         [cpm]\nd_model = 16\nheads = 2\nlayers = 1\nembed_dim = 8\naction_channels = 8\n",
+    )
+    .unwrap();
+    let out_dir = dir.path().join("run");
+    let out = run(vec![
+        "train".into(),
+        "cpm".into(),
+        "--config".into(),
+        config.to_str().unwrap().into(),
+        "--out".into(),
+        out_dir.to_str().unwrap().into(),
+    ])
+    .await
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("checkpoints/step-00000003/checkpoint.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        meta["config"]["cpm"]["embedding_width"], 32,
+        "{}",
+        meta["config"]["cpm"]
+    );
+    assert_eq!(meta["config"]["cpm"]["image_streams"], streams.len());
+}

@@ -1,0 +1,320 @@
+//! Frozen encoders' embeddings as data (`touchline embed`): a frozen encoder maps an image to
+//! the same vector every time, so each frame of each stream is embedded once and stored as a
+//! table `embeddings.<stream>.<encoder>`, with the encoder's weight hash in the manifest
+//! attachment `embeddings` (lineage). The sampler then serves those vectors instead of
+//! pixels, and CPM training costs only the fusion transformer and the action encoder.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{ListArray, RecordBatch, StringArray, UInt32Array};
+use arrow::datatypes::Float32Type;
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+use touchline_store::{CommitOutcome, EpisodeId, MediaRecord, Store, StreamName, TableName};
+use touchline_transforms::resize_rgb;
+
+use crate::dinov2::Dinov2;
+use crate::error::{Result, invalid};
+use crate::nn::values_of;
+use crate::resnet::ResNet18;
+use crate::weights::WeightFile;
+
+/// The manifest attachment naming each embeddings table's encoder.
+pub const EMBEDDINGS_ATTACHMENT: &str = "embeddings";
+
+/// ImageNet's channel means and deviations: what DINOv2's and torchvision's weights expect.
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// A frozen pretrained image encoder and what identifies it.
+#[derive(Debug)]
+pub struct FrozenEncoder {
+    model: EncoderModel,
+    /// `dinov2` or `resnet18`.
+    pub kind: String,
+    /// SHA-256 of the weights file.
+    pub weights_sha256: String,
+    /// Square input side the images are resized to.
+    pub side: usize,
+}
+
+#[derive(Debug)]
+enum EncoderModel {
+    Dinov2(Dinov2),
+    ResNet18(ResNet18),
+}
+
+/// What one embeddings table holds (the attachment's entry for it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EmbeddingsInfo {
+    /// `dinov2` or `resnet18`.
+    pub kind: String,
+    /// SHA-256 of the encoder's weights.
+    pub weights_sha256: String,
+    /// Input side the images were resized to.
+    pub side: usize,
+    /// Values per embedding.
+    pub width: usize,
+}
+
+impl FrozenEncoder {
+    /// `spec` is `dinov2:DIR` (a transformers `Dinov2Model` folder) or `resnet18:FILE` (a
+    /// torchvision state dict as safetensors); images are fed at `side` x `side`.
+    pub fn open(spec: &str, side: usize, device: &Device) -> Result<Self> {
+        let (kind, path) = spec.split_once(':').ok_or_else(|| {
+            invalid(
+                "encoder",
+                "dinov2:<transformers folder> or resnet18:<safetensors file>",
+                spec,
+            )
+        })?;
+        let path = Path::new(path);
+        let (model, weights) = match kind {
+            "dinov2" => {
+                let (model, weights) = Dinov2::from_pretrained(path, device)?;
+                (EncoderModel::Dinov2(model), weights)
+            }
+            "resnet18" => {
+                let weights = WeightFile::open(path)?;
+                (
+                    EncoderModel::ResNet18(ResNet18::from_torchvision(&weights, device)?),
+                    weights,
+                )
+            }
+            other => return Err(invalid("encoder kind", "dinov2 or resnet18", other)),
+        };
+        let patch = match &model {
+            EncoderModel::Dinov2(m) => m.patch_size(),
+            EncoderModel::ResNet18(_) => 32,
+        };
+        if side < patch || side % patch != 0 {
+            return Err(invalid(
+                "encoder side",
+                format!("a positive multiple of {patch} for {kind}"),
+                side,
+            ));
+        }
+        Ok(FrozenEncoder {
+            model,
+            kind: kind.to_owned(),
+            weights_sha256: weights.sha256().to_owned(),
+            side,
+        })
+    }
+
+    /// Values per embedding.
+    pub fn width(&self) -> usize {
+        match &self.model {
+            EncoderModel::Dinov2(m) => m.width(),
+            EncoderModel::ResNet18(_) => ResNet18::WIDTH,
+        }
+    }
+
+    /// The attachment entry of a table this encoder writes.
+    pub fn info(&self) -> EmbeddingsInfo {
+        EmbeddingsInfo {
+            kind: self.kind.clone(),
+            weights_sha256: self.weights_sha256.clone(),
+            side: self.side,
+            width: self.width(),
+        }
+    }
+
+    /// Pooled embeddings (DINOv2's CLS token, ResNet18's average-pooled `layer4`) of RGB
+    /// images, `[n, width]` row-major: each resized to the encoder's side (as the sampler
+    /// resizes) and
+    /// normalised with ImageNet's statistics.
+    pub fn embed(&self, images: &[&touchline_store::RgbImage], device: &Device) -> Result<Vec<f32>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let s = self.side;
+        let side = u32::try_from(s).map_err(|e| invalid("encoder side", "a u32", e))?;
+        let mut planar = vec![0f32; images.len() * 3 * s * s];
+        for (image, out) in images.iter().zip(planar.chunks_exact_mut(3 * s * s)) {
+            let resized;
+            let pixels = if image.width() == side && image.height() == side {
+                image.pixels()
+            } else {
+                resized = resize_rgb(image.pixels(), image.width(), image.height(), side)
+                    .ok_or_else(|| invalid("image", "RGB bytes of its size", image.pixels().len()))?;
+                resized.as_slice()
+            };
+            let (r, rest) = out.split_at_mut(s * s);
+            let (g, b) = rest.split_at_mut(s * s);
+            for (((rgb, r), g), b) in pixels.chunks_exact(3).zip(r).zip(g).zip(b) {
+                if let [red, green, blue] = rgb {
+                    *r = (f32::from(*red) / 255.0 - MEAN[0]) / STD[0];
+                    *g = (f32::from(*green) / 255.0 - MEAN[1]) / STD[1];
+                    *b = (f32::from(*blue) / 255.0 - MEAN[2]) / STD[2];
+                }
+            }
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(planar, [images.len(), 3, s, s]), device);
+        let pooled = match &self.model {
+            EncoderModel::Dinov2(m) => m.forward(x).pooled,
+            EncoderModel::ResNet18(m) => m.forward(x).pooled,
+        };
+        values_of(pooled, "encoder embeddings")
+    }
+}
+
+/// A name may stand for one encoder (weights and side) only.
+fn check_name(attachment: &serde_json::Value, key: &str, name: &StreamName, info: &EmbeddingsInfo) -> Result<()> {
+    let Some(existing) = attachment.get(key) else {
+        return Ok(());
+    };
+    let existing: EmbeddingsInfo = serde_json::from_value(existing.clone())
+        .map_err(|e| invalid("embeddings attachment", "an encoder entry", e))?;
+    if &existing != info {
+        return Err(invalid(
+            "encoder name",
+            format!("a name not already used by {key} ({existing:?})"),
+            format!("{name} for {info:?}"),
+        ));
+    }
+    Ok(())
+}
+
+/// One episode's embeddings rows, `batch` images per forward pass (`busy` adds the seconds
+/// spent in the encoder).
+fn embedding_rows(
+    encoder: &FrozenEncoder,
+    id: &EpisodeId,
+    media: &[MediaRecord],
+    batch: usize,
+    device: &Device,
+    busy: &mut f64,
+) -> Result<RecordBatch> {
+    let width = encoder.width();
+    let mut rows: Vec<Option<Vec<Option<f32>>>> = Vec::with_capacity(media.len());
+    for chunk in media.chunks(batch.max(1)) {
+        let started = std::time::Instant::now();
+        let refs: Vec<&touchline_store::RgbImage> = chunk.iter().map(|m| &m.image).collect();
+        let values = encoder.embed(&refs, device)?;
+        *busy += started.elapsed().as_secs_f64();
+        rows.extend(
+            values
+                .chunks_exact(width)
+                .map(|v| Some(v.iter().map(|x| Some(*x)).collect())),
+        );
+    }
+    RecordBatch::try_new(
+        touchline_store::embeddings_schema(),
+        vec![
+            Arc::new(StringArray::from(vec![id.as_str(); media.len()])),
+            Arc::new(UInt32Array::from_iter_values(media.iter().map(|m| m.index.0))),
+            Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>(rows)),
+        ],
+    )
+    .map_err(|e| invalid("embeddings batch", "the embeddings schema", e))
+}
+
+/// What [`embed_store`] did.
+#[derive(Debug, Clone, Serialize)]
+pub struct EmbedReport {
+    /// The version holding the embeddings (the new one, or the latest when nothing was new).
+    pub version: u64,
+    /// Tables written or extended.
+    pub tables: Vec<String>,
+    /// Images embedded now.
+    pub images: usize,
+    /// Images per second of the encoder (embedding only, no reading or writing).
+    pub images_per_s: f64,
+}
+
+/// Embeds every frame of `streams` (empty: every media stream) that the latest version's
+/// `embeddings.<stream>.<name>` tables lack, `batch` images at a time, and commits the tables
+/// with their encoder's entry in the `embeddings` attachment. A name that already stands for
+/// other weights or another side is refused; an up-to-date store is left as it is.
+pub async fn embed_store(
+    store: &Store,
+    encoder: &FrozenEncoder,
+    name: &StreamName,
+    streams: &[StreamName],
+    batch: usize,
+    device: &Device,
+) -> Result<EmbedReport> {
+    let snapshot = store.snapshot(None).await?;
+    let mut attachment = snapshot
+        .manifest()
+        .attachments
+        .get(EMBEDDINGS_ATTACHMENT)
+        .cloned()
+        .unwrap_or_else(|| serde_json::json!({}));
+    let streams = if streams.is_empty() {
+        snapshot.media_streams()
+    } else {
+        streams.to_vec()
+    };
+    let episodes = snapshot.episodes().await?;
+    let info = encoder.info();
+    let mut txn = store.begin().await?;
+    let (mut tables, mut images, mut busy) = (Vec::new(), 0usize, 0f64);
+    for stream in &streams {
+        let table = TableName::Embeddings {
+            stream: stream.clone(),
+            encoder: name.clone(),
+        };
+        let key = table.to_string();
+        check_name(&attachment, &key, name, &info)?;
+        let done: std::collections::HashSet<EpisodeId> = match snapshot.manifest().tables.get(&table) {
+            Some(state) => state
+                .files
+                .iter()
+                .flat_map(|f| f.episodes.iter().map(|s| s.episode.clone()))
+                .collect(),
+            None => Default::default(),
+        };
+        let todo: Vec<&EpisodeId> = episodes
+            .iter()
+            .filter(|e| e.media_streams.contains(stream) && !done.contains(&e.id))
+            .map(|e| &e.id)
+            .collect();
+        if todo.is_empty() {
+            continue;
+        }
+        let mut writer = txn.table_writer(table.clone())?;
+        for id in todo {
+            let media: Vec<MediaRecord> = snapshot.media(stream, id).await?;
+            images += media.len();
+            writer.write(&embedding_rows(encoder, id, &media, batch, device, &mut busy)?)?;
+        }
+        txn.finish_file(writer).await?;
+        if let Some(map) = attachment.as_object_mut() {
+            map.insert(
+                key.clone(),
+                serde_json::to_value(&info).map_err(|e| invalid("embeddings attachment", "JSON", e))?,
+            );
+        }
+        tables.push(key);
+    }
+    let images_per_s = if busy > 0.0 { images as f64 / busy } else { 0.0 };
+    if tables.is_empty() {
+        return Ok(EmbedReport {
+            version: snapshot.version(),
+            tables,
+            images,
+            images_per_s,
+        });
+    }
+    txn.attach(EMBEDDINGS_ATTACHMENT, attachment);
+    let outcome = txn
+        .commit(format!(
+            "embeddings by {name} ({} {}) of {}",
+            info.kind,
+            &info.weights_sha256[..12.min(info.weights_sha256.len())],
+            tables.join(", ")
+        ))
+        .await?;
+    let version = match outcome {
+        CommitOutcome::Committed { version } | CommitOutcome::AlreadyPresent { version, .. } => version,
+    };
+    Ok(EmbedReport {
+        version,
+        tables,
+        images,
+        images_per_s,
+    })
+}
