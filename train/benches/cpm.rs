@@ -171,7 +171,7 @@ fn main() {
             sample(&policy, shape, &schedule, flow_steps, None, i).unwrap();
             plain.push(t.elapsed().as_secs_f64());
             let t = Instant::now();
-            let mut guide = CpmGuide::new(model, &one, cpm.horizon, cpm.action_dim);
+            let mut guide = CpmGuide::new(model, &one, cpm.horizon, cpm.action_dim).unwrap();
             sample(&policy, shape, &schedule, flow_steps, Some((&mut guide, guidance)), i).unwrap();
             guided.push(t.elapsed().as_secs_f64());
         }

@@ -243,8 +243,20 @@ pub async fn embed_store(
         .get(EMBEDDINGS_ATTACHMENT)
         .cloned()
         .unwrap_or_else(|| serde_json::json!({}));
+    let available = snapshot.media_streams();
+    if let Some(missing) = streams.iter().find(|s| !available.contains(s)) {
+        return Err(invalid(
+            "streams",
+            format!(
+                "media streams of version {}: {}",
+                snapshot.version(),
+                available.iter().map(StreamName::as_str).collect::<Vec<_>>().join(", ")
+            ),
+            missing.as_str(),
+        ));
+    }
     let streams = if streams.is_empty() {
-        snapshot.media_streams()
+        available
     } else {
         streams.to_vec()
     };

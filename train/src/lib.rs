@@ -27,6 +27,7 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
+mod action_grad;
 mod batch;
 mod cpm;
 mod dinov2;
@@ -221,17 +222,34 @@ mod tests {
             .unwrap();
         let (obs, _, _) = reference_inputs(&file, &device);
         let (_, actions) = values(&file, "input.actions");
-        let guide = CpmGuide::new(&model, &obs, 8, 4);
-        let (scores, gradient) = guide.score_and_gradient(&actions).unwrap();
+        let guide = CpmGuide::new(&model, &obs, 8, 4).unwrap();
         let (_, expected_scores) = values(&file, "expected.scores");
         let diagonal: Vec<f32> = (0..6).map(|i| expected_scores[i * 6 + i]).collect();
-        assert_close("diagonal scores", &scores, &diagonal, 1e-5);
-        assert_close(
-            "expected.grad_actions_score",
-            &gradient,
-            &values(&file, "expected.grad_actions_score").1,
-            1e-5,
+        // The hand-written gradient and burn's autodiff of it, both against PyTorch.
+        for (path, (scores, gradient)) in [
+            ("by hand", guide.score_and_gradient(&actions).unwrap()),
+            ("autodiff", guide.score_and_gradient_autodiff(&actions).unwrap()),
+        ] {
+            assert_close(&format!("diagonal scores ({path})"), &scores, &diagonal, 1e-5);
+            assert_close(
+                &format!("expected.grad_actions_score ({path})"),
+                &gradient,
+                &values(&file, "expected.grad_actions_score").1,
+                1e-5,
+            );
+        }
+        // Away from the fixture's inputs too: the two paths agree on other chunks.
+        let shifted: Vec<f32> = actions
+            .iter()
+            .enumerate()
+            .map(|(i, a)| a * 1.7 + (i as f32 * 0.31).sin())
+            .collect();
+        let (hand, auto) = (
+            guide.score_and_gradient(&shifted).unwrap(),
+            guide.score_and_gradient_autodiff(&shifted).unwrap(),
         );
+        assert_close("scores, shifted", &hand.0, &auto.0, 1e-5);
+        assert_close("gradient, shifted", &hand.1, &auto.1, 1e-5);
         // A chunk count the observation does not have is refused, not guessed.
         assert!(guide.score_and_gradient(&actions[..32]).is_err());
     }

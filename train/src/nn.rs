@@ -154,9 +154,12 @@ fn scaled(h: Tensor<3>, scale: Option<&LayerScale>) -> Tensor<3> {
 
 /// `x / max(||x||, 1e-12)` over the last dimension (PyTorch's `F.normalize`).
 pub fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
-    let norm = x.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-12);
+    let norm = x.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(L2_EPS);
     x / norm
 }
+
+/// The floor of the norm [`l2_normalize`] divides by.
+pub(crate) const L2_EPS: f32 = 1e-12;
 
 /// A tensor's values as f32, or an error naming what was read (instead of an empty vector
 /// that a caller would take for data).

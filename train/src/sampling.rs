@@ -12,6 +12,7 @@
 use burn::prelude::*;
 use touchline_transforms::{DdpmSchedule, DrawKey, DrawStream};
 
+use crate::action_grad::ActionGrad;
 use crate::cpm::{Cpm, Observation};
 use crate::error::{Result, invalid};
 use crate::guidance::{GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
@@ -187,28 +188,43 @@ pub fn sample(
 }
 
 /// The burn CPM as a [`FeasibilityGradient`] for one observation per chunk: `O_t` is computed
-/// once (it does not depend on the action), each call runs the action encoder with autodiff.
+/// once (it does not depend on the action); each call runs the action encoder and its
+/// gradient written out by hand (`action_grad`, the same function as burn's autodiff of it,
+/// which [`CpmGuide::score_and_gradient_autodiff`] keeps as the reference).
 #[derive(Debug)]
 pub struct CpmGuide<'a> {
     cpm: &'a Cpm,
     observation: Tensor<2>,
+    rows: Vec<f32>,
+    grad: ActionGrad,
     horizon: usize,
     action_dim: usize,
 }
 
 impl<'a> CpmGuide<'a> {
-    /// `cpm` on an autodiff device; `obs` holds one observation per chunk to be sampled.
-    pub fn new(cpm: &'a Cpm, obs: &Observation, horizon: usize, action_dim: usize) -> Self {
-        CpmGuide {
+    /// `cpm` (on an autodiff device for the autodiff reference path); `obs` holds one
+    /// observation per chunk to be sampled.
+    pub fn new(cpm: &'a Cpm, obs: &Observation, horizon: usize, action_dim: usize) -> Result<Self> {
+        let observation = cpm.observe(obs).detach();
+        let grad = ActionGrad::new(&cpm.action, horizon)?;
+        if grad.chunk_len() != horizon * action_dim {
+            return Err(invalid(
+                "guided chunk",
+                format!("{} values per chunk (the CPM's)", grad.chunk_len()),
+                format!("{horizon} x {action_dim}"),
+            ));
+        }
+        Ok(CpmGuide {
             cpm,
-            observation: cpm.observe(obs).detach(),
+            rows: values_of(observation.clone(), "observation embeddings")?,
+            observation,
+            grad,
             horizon,
             action_dim,
-        }
+        })
     }
 
-    /// Each chunk's score `O_i . a_i` and its gradient with respect to the chunk.
-    pub fn score_and_gradient(&self, x: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+    fn check(&self, x: &[f32]) -> Result<usize> {
         let [batch, _] = self.observation.dims();
         let per = self.horizon * self.action_dim;
         if x.len() != batch * per {
@@ -218,6 +234,27 @@ impl<'a> CpmGuide<'a> {
                 format!("{} values", x.len()),
             ));
         }
+        Ok(batch)
+    }
+
+    /// Each chunk's score `O_i . a_i` and its gradient with respect to the chunk.
+    pub fn score_and_gradient(&self, x: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let batch = self.check(x)?;
+        let per = self.horizon * self.action_dim;
+        let width = self.rows.len() / batch.max(1);
+        let (mut scores, mut gradient) = (Vec::with_capacity(batch), Vec::with_capacity(x.len()));
+        for (o, chunk) in self.rows.chunks_exact(width.max(1)).zip(x.chunks_exact(per)) {
+            let (s, g) = self.grad.score_and_gradient(o, chunk);
+            scores.push(s);
+            gradient.extend(g);
+        }
+        Ok((scores, gradient))
+    }
+
+    /// The same through burn's autodiff (needs an autodiff device): the reference the
+    /// hand-written gradient is tested against.
+    pub fn score_and_gradient_autodiff(&self, x: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let batch = self.check(x)?;
         let device = self.observation.device();
         let actions: Tensor<3> = Tensor::from_data(
             TensorData::new(x.to_vec(), [batch, self.horizon, self.action_dim]),
