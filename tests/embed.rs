@@ -135,7 +135,7 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
         max_dt: 6,
         ..PairSpec::default()
     };
-    let sampler = PairSampler::new(store.snapshot(None).await.unwrap(), spec)
+    let sampler = PairSampler::new(store.snapshot(None).await.unwrap(), spec.clone())
         .await
         .unwrap();
     let plan = sampler.plan(0).unwrap();
@@ -197,6 +197,43 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
     let first = served.value(0);
     let served_values = first.as_primitive::<Float32Type>().values();
     assert_eq!(&served_values[32..64], stored.as_primitive::<Float32Type>().values());
+
+    // The service serves the same: `POST /v1/batches` with the spec's `embeddings` streams
+    // the bytes the sampler writes itself.
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+    let version = store.latest_version().await.unwrap();
+    let request = touchline_api::BatchRequest {
+        spec: spec.clone(),
+        cursor: touchline_api::Cursor {
+            version: Some(version),
+            ..Default::default()
+        },
+    };
+    let response = server
+        .client(&server.tokens.reader)
+        .batch_bytes(&request)
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    let served = response.bytes().await.unwrap().to_vec();
+    let mut direct = Vec::new();
+    touchline_transforms::draw_pairs(
+        store.snapshot(Some(version)).await.unwrap(),
+        spec.clone(),
+        &touchline_transforms::DrawOptions::default(),
+        Some(&mut direct),
+    )
+    .await
+    .unwrap();
+    assert!(
+        served == direct,
+        "served {} bytes, the sampler {}",
+        served.len(),
+        direct.len()
+    );
+    let first = support::decode(&served).remove(0);
+    assert!(first.column_by_name(&column).is_some(), "{:?}", first.schema());
+    server.stop().await;
 
     // And the CPM trains from them: its image tokens are projections of the embeddings.
     let config = dir.path().join("embedded.toml");
