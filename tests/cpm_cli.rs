@@ -8,7 +8,6 @@ mod support;
 use std::path::Path;
 use std::process::Command;
 
-use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_store::arrow::array::AsArray;
 use touchline_store::{Store, TableName};
 
@@ -38,20 +37,6 @@ cnn_channels = [4, 4, 8]
 action_channels = 8
 "#;
 
-async fn lerobot_store(dir: &Path) -> Store {
-    let store = support::new_store(dir).await;
-    ingest_path(
-        &store,
-        &support::fixtures().join("lerobot/v30"),
-        None,
-        &IngestConfig::default(),
-        &NoProgress,
-    )
-    .await
-    .unwrap();
-    store
-}
-
 fn touchline(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_touchline"))
         .args(args)
@@ -71,7 +56,7 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
 async fn train_from_the_store_then_score_into_a_new_version() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    let store = lerobot_store(&store_dir).await;
+    let store = support::lerobot_store(&store_dir).await;
     let before = store.snapshot(None).await.unwrap().version();
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).unwrap();
@@ -162,7 +147,7 @@ async fn train_from_the_store_then_score_into_a_new_version() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn train_streams_batches_from_the_service() {
     let dir = tempfile::tempdir().unwrap();
-    let store = lerobot_store(&dir.path().join("store")).await;
+    let store = support::lerobot_store(&dir.path().join("store")).await;
     let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).unwrap();
@@ -222,7 +207,7 @@ async fn train_streams_batches_from_the_service() {
 async fn the_service_and_the_store_hold_out_the_same_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    let store = lerobot_store(&store_dir).await;
+    let store = support::lerobot_store(&store_dir).await;
     let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
     let config = dir.path().join("split.toml");
     std::fs::write(

@@ -11,7 +11,6 @@ use std::process::Command;
 
 use burn::prelude::*;
 use sha2::Digest as _;
-use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_store::arrow::array::{Array, AsArray};
 use touchline_store::arrow::datatypes::Float32Type;
 use touchline_store::arrow::datatypes::UInt32Type;
@@ -33,16 +32,7 @@ fn touchline(args: &[&str]) -> std::process::Output {
 async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    let store = support::new_store(&store_dir).await;
-    ingest_path(
-        &store,
-        &support::fixtures().join("lerobot/v30"),
-        None,
-        &IngestConfig::default(),
-        &NoProgress,
-    )
-    .await
-    .unwrap();
+    let store = support::lerobot_store(&store_dir).await;
     let before = store.latest_version().await.unwrap();
     let encoder = format!("dinov2:{}", dinov2_tiny().display());
     let store_s = store_dir.to_str().unwrap().to_owned();

@@ -159,6 +159,21 @@ pub async fn new_store(dir: &Path) -> Store {
     store
 }
 
+/// A new store holding the LeRobot v3.0 fixture (ingest/tests/fixtures/lerobot/v30).
+pub async fn lerobot_store(dir: &Path) -> Store {
+    let store = new_store(dir).await;
+    touchline_ingest::ingest_path(
+        &store,
+        &fixtures().join("lerobot/v30"),
+        None,
+        &touchline_ingest::IngestConfig::default(),
+        &touchline_ingest::NoProgress,
+    )
+    .await
+    .unwrap();
+    store
+}
+
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("ingest/tests/fixtures")
 }

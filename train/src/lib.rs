@@ -332,16 +332,21 @@ mod tests {
             }
         }
         assert_eq!(tensors.len(), 122);
-        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
-            .iter()
-            .map(|(n, d, s, b)| {
-                (
-                    n.clone(),
-                    safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-                )
-            })
-            .collect();
-        let bytes = safetensors::tensor::serialize(views, None).unwrap();
+        // The file of `tensors` less the one named `without` (none: all of them).
+        let file_of = |without: &str| -> Vec<u8> {
+            let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+                .iter()
+                .filter(|(n, ..)| n != without)
+                .map(|(n, d, s, b)| {
+                    (
+                        n.clone(),
+                        safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+                    )
+                })
+                .collect();
+            safetensors::tensor::serialize(views, None).unwrap()
+        };
+        let bytes = file_of("");
         let weights = WeightFile::from_bytes(Path::new("resnet18.safetensors"), &bytes).unwrap();
         let device = Device::flex();
         let model = ResNet18::from_torchvision(&weights, &device).unwrap();
@@ -371,17 +376,7 @@ mod tests {
             );
         }
         // A file missing a tensor is refused naming it and the parameter.
-        let short: Vec<_> = tensors
-            .iter()
-            .filter(|(n, ..)| n != "layer3.1.bn2.running_var")
-            .map(|(n, d, s, b)| {
-                (
-                    n.clone(),
-                    safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-                )
-            })
-            .collect();
-        let bytes = safetensors::tensor::serialize(short, None).unwrap();
+        let bytes = file_of("layer3.1.bn2.running_var");
         let weights = WeightFile::from_bytes(Path::new("short.safetensors"), &bytes).unwrap();
         let error = ResNet18::from_torchvision(&weights, &device).unwrap_err().to_string();
         assert!(error.contains("layer3.1.bn2.running_var"), "{error}");
