@@ -1,5 +1,6 @@
 //! `touchline demo`: sample recordings of all three systems ingested into a store, then
-//! each stage once (quality, statistics, pairs, verify, the dashboard page), printed.
+//! each stage once (quality, statistics, pairs, a small CPM and its scores, verify), then the
+//! comparison recording (Rerun) and the dashboard page, printed.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -103,21 +104,25 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         .ok();
     let info = store.info(None).await?;
     let verify = store.verify(None).await?;
-    let snapshot = store.snapshot(None).await?;
-    let rows = touchline_viz::rows_from_episodes(&snapshot.episodes().await?);
+    // The paper's comparison as a recording (every episode, images of one per system) and
+    // the dashboard, whose drill-downs link the recording.
+    let recording = out.join("comparison.rrd");
+    let selection = touchline_viz::Selection {
+        image_episodes_per_system: 1,
+        ..Default::default()
+    };
+    let recorded = crate::viz_cmd::write_recording(&store, None, &selection, &recording)
+        .await
+        .with_context(|| format!("writing {}", recording.display()))?;
     let dashboard = out.join("dashboard.html");
-    std::fs::write(
-        &dashboard,
-        touchline_viz::dashboard_html(store.location(), snapshot.version(), &rows),
-    )
-    .with_context(|| format!("writing {}", dashboard.display()))?;
+    crate::viz_cmd::write_dashboard(&store, None, &dashboard, Some("comparison.rrd".into())).await?;
     let reports = &ingested.reports;
     if context.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "recordings": ingested.written, "ingested": reports, "errors": failures, "store": info, "verify_ok": verify.ok(),
-                "dashboard": dashboard, "quality": quality, "stats": stats.summaries(),
+                "dashboard": dashboard, "recording": recording, "recorded": recorded, "quality": quality, "stats": stats.summaries(),
                 "pairs": pairs, "cpm": { "checkpoint": checkpoint, "validation": validation, "scores": scores },
             }))?
         );
@@ -188,6 +193,19 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
             info.frames,
             if verify.ok() { "ok" } else { "FAILED" }
         );
+        println!(
+            "recording {}: {} episodes, {} poses ({} lost, {} interpolated, {} jumps), {} images, {} scores; open it with `rerun {}`",
+            recording.display(),
+            recorded.episodes,
+            recorded.poses,
+            recorded.lost,
+            recorded.interpolated,
+            recorded.jumps,
+            recorded.images,
+            recorded.scores,
+            recording.display()
+        );
+        println!("dashboard {}: open it in a browser (no network needed)", dashboard.display());
         for failure in &failures {
             eprintln!("error: {failure}");
         }

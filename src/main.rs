@@ -9,6 +9,7 @@ mod serve_cmd;
 mod stats_cmd;
 mod store_cmd;
 mod train_cmd;
+mod viz_cmd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -97,6 +98,18 @@ enum Command {
         /// Report an older version (read-only; computed in memory where it has none stored).
         #[arg(long)]
         version: Option<u64>,
+    },
+    /// A Rerun recording of episodes (trajectories per system, poses, loss and jumps, images,
+    /// force fields, plots, feasibility scores), to a file or a running viewer.
+    Viz(viz_cmd::VizArgs),
+    /// The dashboard comparing the collection systems, as one static HTML page.
+    Dashboard {
+        /// The store version (default: the latest).
+        #[arg(long)]
+        version: Option<u64>,
+        /// Where to write the page.
+        #[arg(short, long, default_value = "dashboard.html")]
+        out: PathBuf,
     },
     /// Serve the dataset service (uploads, jobs, reads, training batches, dashboard) over --store.
     Serve(serve_cmd::ServeArgs),
@@ -193,6 +206,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Stats { version } => stats_cmd::run(&context, version).await,
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
             Command::Serve(args) => serve_cmd::serve(&context, args).await,
+            Command::Viz(args) => viz_cmd::viz(&context, args).await,
+            Command::Dashboard { version, out } => viz_cmd::dashboard(&context, version, &out).await,
             Command::Token(command) => serve_cmd::token(&context, command).await,
             Command::Train(command) => train_cmd::train(&context, command).await,
             Command::Score(args) => train_cmd::score(&context, args).await,

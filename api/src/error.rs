@@ -65,6 +65,12 @@ pub enum ApiError {
         #[source]
         source: std::io::Error,
     },
+    /// A recording or page could not be built (404 where nothing matched).
+    #[error(transparent)]
+    Viz(#[from] touchline_viz::VizError),
+    /// A worker thread of the request failed (500).
+    #[error("{0}")]
+    Internal(String),
     /// No or an unknown bearer token (401).
     #[error("{0}")]
     Unauthorized(String),
@@ -145,6 +151,8 @@ impl ApiError {
         match self {
             ApiError::Store(e) => store_status(e),
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Viz(touchline_viz::VizError::Store(e)) => store_status(e),
+            ApiError::Viz(touchline_viz::VizError::NothingSelected { .. }) => StatusCode::NOT_FOUND,
             ApiError::Transform(e) => transform_status(e),
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             ApiError::Forbidden(_) => StatusCode::FORBIDDEN,

@@ -40,6 +40,7 @@ mod reads;
 mod routes;
 mod state;
 mod uploads;
+mod views;
 
 pub use batches::{ARROW_STREAM, BatchRequest, Cursor};
 pub use client::Client;

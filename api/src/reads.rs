@@ -10,7 +10,7 @@ use axum::extract::State;
 
 use crate::extract::{Path as UrlPath, Query};
 use axum::http::{HeaderMap, HeaderValue, header};
-use axum::response::{Html, IntoResponse, Response};
+use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use touchline_store::{EpisodeId, EpisodeRecord, FrameIndex, StreamName, TableName, TrackingState};
 use utoipa::{IntoParams, ToSchema};
@@ -129,11 +129,11 @@ pub struct EpisodeDetail {
     pub joint_quality: Option<touchline_store::JointQuality>,
 }
 
-async fn snapshot(service: &Service, version: Option<u64>) -> Result<touchline_store::Snapshot> {
+pub(crate) async fn snapshot(service: &Service, version: Option<u64>) -> Result<touchline_store::Snapshot> {
     Ok(service.0.store.snapshot(version).await?)
 }
 
-fn episode_id(raw: &str) -> Result<EpisodeId> {
+pub(crate) fn episode_id(raw: &str) -> Result<EpisodeId> {
     EpisodeId::new(raw.to_owned()).map_err(|_| ApiError::NotFound(format!("episode {raw:?}")))
 }
 
@@ -540,15 +540,3 @@ pub(crate) async fn stats(
     })))
 }
 
-/// The comparison page of the collection systems.
-#[utoipa::path(get, path = "/dashboard", tag = "reads",
-    responses((status = 200, description = "HTML", content_type = "text/html", body = String)))]
-pub(crate) async fn dashboard(State(service): State<Service>) -> Result<Html<String>> {
-    let snapshot = snapshot(&service, None).await?;
-    let rows = touchline_viz::rows_from_episodes(&snapshot.episodes().await?);
-    Ok(Html(touchline_viz::dashboard_html(
-        service.0.store.location(),
-        snapshot.version(),
-        &rows,
-    )))
-}

@@ -16,7 +16,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ApiError, Result};
 use crate::state::Service;
-use crate::{admin, batches, jobs, metrics, reads, uploads};
+use crate::{admin, batches, jobs, metrics, reads, uploads, views};
 
 /// Whether the service is up (no token needed).
 #[utoipa::path(get, path = "/healthz", tag = "operation",
@@ -53,7 +53,7 @@ impl utoipa::Modify for BearerScheme {
         jobs::list_jobs, jobs::get_job, jobs::job_events,
         batches::batches,
         reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::quality, reads::stats,
-        reads::dashboard,
+        views::dashboard, views::dashboard_episode, views::dashboard_recording, views::recording_v1,
         admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
     ),
     modifiers(&BearerScheme),
@@ -62,6 +62,7 @@ impl utoipa::Modify for BearerScheme {
         (name = "jobs", description = "Ingest jobs"),
         (name = "batches", description = "Training batches out"),
         (name = "reads", description = "The store's contents"),
+        (name = "views", description = "The dashboard and Rerun recordings"),
         (name = "admin", description = "Tokens and the audit log"),
         (name = "operation", description = "Health, metrics, this document"),
     )
@@ -97,7 +98,8 @@ pub fn router(service: Service) -> Router {
         .route("/health", get(healthz))
         .route("/openapi.json", get(openapi_json))
         .route("/metrics", get(metrics::metrics))
-        .route("/dashboard", get(reads::dashboard))
+        .route("/dashboard", get(views::dashboard))
+        .route("/dashboard/episodes/{id}", get(views::dashboard_episode))
         .layer(TimeoutLayer::with_status_code(
             axum::http::StatusCode::REQUEST_TIMEOUT,
             timeout,
@@ -107,6 +109,9 @@ pub fn router(service: Service) -> Router {
     let streams = Router::new()
         .route("/v1/uploads", post(uploads::upload))
         .route("/v1/uploads/{id}", patch(uploads::patch_upload))
+        // A recording with images takes as long as its frames take to encode.
+        .route("/v1/recording", get(views::recording_v1))
+        .route("/dashboard/episodes/{id}/recording.rrd", get(views::dashboard_recording))
         .layer(DefaultBodyLimit::disable())
         .route("/v1/batches", post(batches::batches))
         .route("/v1/jobs/{id}/events", get(jobs::job_events))

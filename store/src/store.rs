@@ -699,6 +699,11 @@ impl Snapshot {
         Ok((file, located.clone()))
     }
 
+    /// Whether `table` exists in this snapshot and holds rows of `episode`.
+    pub fn has_rows(&self, table: &TableName, episode: &EpisodeId) -> bool {
+        self.locate(table, episode).is_ok()
+    }
+
     /// The rows of one episode in one table, reading only the pages that hold them.
     pub async fn scan_episode(&self, table: &TableName, episode: &EpisodeId) -> Result<Vec<RecordBatch>> {
         let (file, at) = self.locate(table, episode)?;

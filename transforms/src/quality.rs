@@ -18,7 +18,7 @@ use nalgebra::{DVector, UnitQuaternion, Vector3};
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 use serde::{Deserialize, Serialize};
-use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, JointQuality, TrackingState};
+use touchline_store::{ArmState, CollectionSystem, EpisodeQuality, EpisodeRecord, JointQuality, TrackingState};
 
 use crate::error::{Result, TransformError};
 use crate::parallel::par_map;
@@ -296,6 +296,36 @@ pub fn infer_tracking_loss(frames: &mut [Vec<ArmState>], fps: f64, config: &Qual
         }
     }
     count
+}
+
+/// The tracking states the metrics see: where a recording has no loss flag
+/// ([`LossEvidence::Inferred`]) the frames [`infer_tracking_loss`] marks, so that a view of an
+/// episode shows as lost exactly what its `lost_fraction` counted.
+pub fn analysed_tracking(frames: &mut [Vec<ArmState>], record: &EpisodeRecord, config: &QualityConfig) -> usize {
+    if LossEvidence::of(record.system, &record.source_name) == LossEvidence::Inferred {
+        infer_tracking_loss(frames, record.fps, config)
+    } else {
+        0
+    }
+}
+
+/// Per frame, whether the first arm's position arrived by a jump: a step from the previous
+/// frame faster than `max_speed_m_s`, the threshold of the speed-outlier count, on the
+/// recording's own frame clock (frame 0 and frames without a pose are never jumps).
+pub fn jump_frames(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfig) -> Vec<bool> {
+    let position = |f: &Vec<ArmState>| -> Option<Vector3<f64>> { f.first().and_then(|a| a.base_from_ee).map(|p| p.translation.vector) };
+    let max_step = config.max_speed_m_s / fps;
+    let mut out = Vec::with_capacity(frames.len());
+    let mut previous: Option<Vector3<f64>> = None;
+    for frame in frames {
+        let now = position(frame);
+        out.push(match (previous, now) {
+            (Some(a), Some(b)) => (b - a).norm() > max_step,
+            _ => false,
+        });
+        previous = now;
+    }
+    out
 }
 
 /// The metrics of one episode from its frames (the first arm's trajectory; tracking counts

@@ -7,7 +7,7 @@ use touchline_store::{ArmState, CommitOutcome, EpisodeRecord, Store, TableName};
 use crate::error::Result;
 use crate::parallel::par_map;
 use crate::quality::{
-    LossEvidence, QualityConfig, dtw_trajectory, episode_quality, has_poses, infer_tracking_loss, joint_dtw_trajectory,
+    QualityConfig, analysed_tracking, dtw_trajectory, episode_quality, has_poses, joint_dtw_trajectory,
     joint_quality,
 };
 
@@ -123,9 +123,7 @@ type Computed = (
 /// The metrics missing in `episodes` and every DTW trajectory, on all cores.
 fn compute(mut episodes: Vec<EpisodeRecord>, mut tracks: Vec<Track>, config: &QualityConfig) -> Result<Computed> {
     for (episode, track) in episodes.iter().zip(&mut tracks) {
-        if LossEvidence::of(episode.system, &episode.source_name) == LossEvidence::Inferred {
-            infer_tracking_loss(&mut track.arms, episode.fps, config);
-        }
+        analysed_tracking(&mut track.arms, episode, config);
     }
     let jobs: Vec<(&EpisodeRecord, &Track)> = episodes.iter().zip(&tracks).collect();
     let results = par_map(&jobs, |&(episode, track)| {

@@ -1,10 +1,14 @@
-//! Visualisation of touchline datasets. For now: the dashboard page that compares the
-//! collection systems side by side (episodes, valid rate, minutes of data, per task).
+//! Seeing touchline datasets: Rerun recordings (.rrd) of episodes per collection system
+//! (trajectories in the robot base frame, gripper poses, tracking loss and jumps, images,
+//! force fields, time series, feasibility scores, with a default blueprint), and the
+//! dashboard page that compares the systems with server-side SVG charts.
 //!
 //! ```
-//! use touchline_viz::{SystemRow, dashboard_html};
-//! let html = dashboard_html("demo", 3, &[SystemRow { system: "tacumi".into(), task: "lock opening".into(), episodes: 2, valid: 2, frames: 300, minutes: 0.17 }]);
-//! assert!(html.contains("<td>tacumi</td>"));
+//! use touchline_viz::{MetricRow, dashboard_html, slug};
+//! assert_eq!(slug("vase wiping"), "vase_wiping");
+//! let page = dashboard_html(&touchline_viz::DashboardData::default());
+//! assert!(page.contains("<h1>touchline"));
+//! # let _ = MetricRow::ALL;
 //! ```
 
 #![warn(unreachable_pub)]
@@ -13,5 +17,14 @@
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod dashboard;
+mod error;
+mod recording;
+mod views;
 
-pub use dashboard::{SystemRow, dashboard_html, rows_from_episodes};
+pub use dashboard::{DashboardData, EpisodeCard, MetricRow, dashboard_data, dashboard_html, episode_html};
+pub use error::{Result, VizError};
+pub use recording::{
+    APPLICATION_ID, FRAME_TIMELINE, OFFSET_TIMELINE, RecordingSummary, TIME_TIMELINE, log_views, rrd_bytes, save_rrd,
+    slug, stream_to, system_rgb,
+};
+pub use views::{EpisodeView, Selection, StoredScores, load_views, stored_scores};

@@ -1,0 +1,134 @@
+//! `touchline viz` (a Rerun recording of episodes, to a file or a running viewer) and
+//! `touchline dashboard` (the comparison page as one static HTML file).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use touchline_store::{CollectionSystem, EpisodeId, Store};
+use touchline_viz::{RecordingSummary, Selection};
+
+use crate::Context;
+
+/// What `touchline viz` draws and where.
+#[derive(Debug, clap::Args)]
+pub struct VizArgs {
+    /// Only these episodes (repeat or comma-separate).
+    #[arg(long, value_delimiter = ',')]
+    pub episodes: Vec<String>,
+    /// Only these collection systems.
+    #[arg(long, value_delimiter = ',')]
+    pub system: Vec<CollectionSystem>,
+    /// Only these tasks.
+    #[arg(long, value_delimiter = ',')]
+    pub task: Vec<String>,
+    /// The store version (default: the latest).
+    #[arg(long)]
+    pub version: Option<u64>,
+    /// Camera and tactile images for this many episodes per system (they are most of the bytes).
+    #[arg(long, default_value_t = 1)]
+    pub images: usize,
+    /// Write the recording here (.rrd).
+    #[arg(short, long, required_unless_present = "connect", conflicts_with = "connect")]
+    pub out: Option<PathBuf>,
+    /// Stream to a running viewer instead (`rerun+http://127.0.0.1:9876/proxy`, or host:port).
+    #[arg(long)]
+    pub connect: Option<String>,
+}
+
+pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    let selection = Selection {
+        episodes: args
+            .episodes
+            .iter()
+            .map(|e| EpisodeId::new(e.clone()))
+            .collect::<Result<_, _>>()?,
+        systems: args.system,
+        tasks: args.task,
+        image_episodes_per_system: args.images,
+    };
+    let summary = match (&args.out, &args.connect) {
+        (Some(out), _) => write_recording(&store, args.version, &selection, out).await?,
+        (None, Some(addr)) => {
+            let url = viewer_url(addr);
+            let snapshot = store.snapshot(args.version).await?;
+            let views = touchline_viz::load_views(&snapshot, &selection, &Default::default()).await?;
+            let target = url.clone();
+            tokio::task::spawn_blocking(move || touchline_viz::stream_to(&target, &views))
+                .await
+                .context("the recording thread")??
+        }
+        (None, None) => anyhow::bail!("give -o FILE.rrd or --connect ADDR"),
+    };
+    print_summary(context, &summary, args.out.as_deref().map(Path::display).map(|d| d.to_string()).or(args.connect));
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `host:port` as the viewer's proxy URL; a full URL as given.
+fn viewer_url(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_owned()
+    } else {
+        format!("rerun+http://{addr}/proxy")
+    }
+}
+
+/// Reads the selection and writes its recording to `out`.
+pub async fn write_recording(
+    store: &Store,
+    version: Option<u64>,
+    selection: &Selection,
+    out: &Path,
+) -> anyhow::Result<RecordingSummary> {
+    let snapshot = store.snapshot(version).await?;
+    let views = touchline_viz::load_views(&snapshot, selection, &Default::default()).await?;
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let path = out.to_owned();
+    Ok(tokio::task::spawn_blocking(move || touchline_viz::save_rrd(&path, &views))
+        .await
+        .context("the recording thread")??)
+}
+
+fn print_summary(context: &Context, summary: &RecordingSummary, target: Option<String>) {
+    let target = target.unwrap_or_default();
+    if context.json {
+        println!("{}", serde_json::json!({ "recording": target, "summary": summary }));
+    } else {
+        println!(
+            "{target}: {} episodes, {} poses ({} interpolated, {} lost, {} jumps), {} images, {} force fields, {} scores; open it with `rerun {target}`",
+            summary.episodes,
+            summary.poses,
+            summary.interpolated,
+            summary.lost,
+            summary.jumps,
+            summary.images,
+            summary.force_fields,
+            summary.scores
+        );
+    }
+}
+
+/// Writes the dashboard of `version` to `out` as one self-contained page (drill-downs are
+/// sections of the same page; `recording` is linked from each, `{id}` replaced).
+pub async fn write_dashboard(store: &Store, version: Option<u64>, out: &Path, recording: Option<String>) -> anyhow::Result<()> {
+    let mut data = touchline_viz::dashboard_data(store, version).await?;
+    data.recording_href = recording;
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    std::fs::write(out, touchline_viz::dashboard_html(&data)).with_context(|| format!("writing {}", out.display()))
+}
+
+pub async fn dashboard(context: &Context, version: Option<u64>, out: &Path) -> anyhow::Result<ExitCode> {
+    let store = context.open_store()?;
+    write_dashboard(&store, version, out, None).await?;
+    if context.json {
+        println!("{}", serde_json::json!({ "dashboard": out }));
+    } else {
+        println!("{}: the dashboard (open it in a browser; it needs no network)", out.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

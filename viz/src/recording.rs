@@ -1,0 +1,556 @@
+//! Rerun recordings of episodes: trajectories in the robot base frame per collection system,
+//! the gripper pose per frame, tracking loss and jumps drawn apart, the same task of every
+//! system overlaid at its start pose, camera and tactile images, force fields as arrows,
+//! time series of gripper width, speed, jerk and feasibility, and a blueprint that lays it out.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use re_sdk::RecordingStream;
+use re_sdk::blueprint::{Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TimeSeriesView, Vertical};
+use re_sdk_types::archetypes::{
+    Arrows3D, EncodedImage, LineStrips3D, Points3D, Scalars, SeriesLines, Transform3D, TransformAxes3D,
+};
+use re_sdk_types::components::Color;
+use re_sdk_types::datatypes::Quaternion;
+use touchline_store::nalgebra::Vector3;
+use touchline_store::{CollectionSystem, FORCE_FIELD_COLS, FORCE_FIELD_ROWS, TrackingState};
+
+use crate::error::{Result, VizError};
+use crate::views::EpisodeView;
+
+/// The Rerun application id of touchline's recordings.
+pub const APPLICATION_ID: &str = "touchline";
+/// The frame-index timeline.
+pub const FRAME_TIMELINE: &str = "frame";
+/// The episode-time timeline (seconds since the episode's first frame).
+pub const TIME_TIMELINE: &str = "time";
+/// The timeline of the appendix view: observation offset (frames) around a chosen frame.
+pub const OFFSET_TIMELINE: &str = "observation_offset";
+
+/// Spacing of the force-field grid when drawn (m): the Xense pad is about 35 x 20 mm.
+const FORCE_GRID_M: f32 = 0.001;
+/// Metres of arrow per newton-ish unit of the stored field, so a press reads at 1 mm pitch.
+const FORCE_ARROW_SCALE: f32 = 0.002;
+
+/// What was written: counts a test or a user can check against the store.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RecordingSummary {
+    /// Episodes drawn.
+    pub episodes: usize,
+    /// Frames with a gripper pose logged.
+    pub poses: usize,
+    /// Frames drawn as interpolated.
+    pub interpolated: usize,
+    /// Frames drawn as lost.
+    pub lost: usize,
+    /// Frames flagged as jumps.
+    pub jumps: usize,
+    /// Images logged.
+    pub images: usize,
+    /// Force fields logged.
+    pub force_fields: usize,
+    /// Feasibility scores logged (time series points).
+    pub scores: usize,
+    /// Entity paths written, sorted.
+    pub entities: Vec<String>,
+}
+
+/// An entity-path part from a free-form label (task names have spaces).
+pub fn slug(label: &str) -> String {
+    let s: String = label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .collect();
+    if s.is_empty() { "_".into() } else { s }
+}
+
+/// The colour each system is drawn in, everywhere (recording and dashboard).
+pub fn system_rgb(system: CollectionSystem) -> [u8; 3] {
+    match system {
+        CollectionSystem::TacUmi => [0x2e, 0x9e, 0x6b],
+        CollectionSystem::SlamUmi => [0x34, 0x6f, 0xc4],
+        CollectionSystem::VrTeleop => [0x9b, 0x59, 0xb6],
+    }
+}
+
+fn color([r, g, b]: [u8; 3]) -> Color {
+    Color::from_rgb(r, g, b)
+}
+
+const LOST_RGB: [u8; 3] = [0xd6, 0x27, 0x28];
+const INTERPOLATED_RGB: [u8; 3] = [0xff, 0x98, 0x1f];
+const JUMP_RGB: [u8; 3] = [0xe3, 0x1a, 0xc8];
+
+/// Where one episode's entities live: `<system>/<task>/<episode>`.
+fn episode_root(view: &EpisodeView) -> String {
+    format!(
+        "{}/{}/{}",
+        view.record.system.as_str(),
+        slug(&view.record.task),
+        view.record.id.as_str()
+    )
+}
+
+/// Logs `views` into `rec` and sends the default blueprint.
+pub fn log_views(rec: &RecordingStream, views: &[EpisodeView]) -> Result<RecordingSummary> {
+    let mut summary = RecordingSummary::default();
+    let mut entities = std::collections::BTreeSet::new();
+    for view in views {
+        log_episode(rec, view, &mut summary, &mut entities)?;
+    }
+    log_comparison(rec, views, &mut entities)?;
+    blueprint(views).send(rec, BlueprintActivation::default())?;
+    summary.episodes = views.len();
+    summary.entities = entities.into_iter().collect();
+    Ok(summary)
+}
+
+type Entities = std::collections::BTreeSet<String>;
+
+fn add(entities: &mut Entities, path: String) -> String {
+    entities.insert(path.clone());
+    path
+}
+
+/// The first arm's position per frame, where it has a pose.
+fn positions(view: &EpisodeView) -> Vec<Option<Vector3<f64>>> {
+    view.frames
+        .iter()
+        .map(|f| f.arms.first().and_then(|a| a.base_from_ee).map(|p| p.translation.vector))
+        .collect()
+}
+
+fn point(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+fn log_episode(rec: &RecordingStream, view: &EpisodeView, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+    let root = episode_root(view);
+    log_trajectory(rec, view, &root, summary, entities)?;
+    log_series(rec, view, &root, summary, entities)?;
+    log_media(rec, view, &root, summary, entities)?;
+    rec.reset_time();
+    log_feasibility_around(rec, view, &root, entities)?;
+    Ok(())
+}
+
+/// An episode's path as drawn: strips of tracked frames and the points apart from them.
+#[derive(Debug, Default, PartialEq)]
+struct PathParts {
+    strips: Vec<Vec<[f32; 3]>>,
+    interpolated: Vec<[f32; 3]>,
+    lost: Vec<[f32; 3]>,
+    jumps: Vec<[f32; 3]>,
+}
+
+fn path_parts(view: &EpisodeView) -> PathParts {
+    let mut parts = PathParts {
+        strips: vec![Vec::new()],
+        ..Default::default()
+    };
+    for (frame, &jump) in view.frames.iter().zip(&view.jumps) {
+        let Some(arm) = frame.arms.first() else { continue };
+        let Some(pose) = arm.base_from_ee else { continue };
+        let p = point(&pose.translation.vector);
+        match arm.tracking {
+            TrackingState::Ok => {
+                if let Some(strip) = parts.strips.last_mut() {
+                    strip.push(p);
+                }
+            }
+            TrackingState::Interpolated => parts.interpolated.push(p),
+            TrackingState::Lost => parts.lost.push(p),
+        }
+        if arm.tracking != TrackingState::Ok && parts.strips.last().is_some_and(|s| !s.is_empty()) {
+            parts.strips.push(Vec::new());
+        }
+        if jump {
+            parts.jumps.push(p);
+        }
+    }
+    parts.strips.retain(|s| s.len() > 1);
+    parts
+}
+
+/// The path as strips of tracked frames (a lost or interpolated stretch breaks the line and
+/// is drawn as its own points, so it never reads as measured motion), the jumps, and the
+/// gripper's pose per frame with its axes.
+fn log_trajectory(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+    let PathParts {
+        strips,
+        interpolated,
+        lost,
+        jumps,
+    } = path_parts(view);
+    let rgb = system_rgb(view.record.system);
+    rec.log_static(
+        add(entities, format!("{root}/trajectory/path")),
+        &LineStrips3D::new(strips).with_colors([color(rgb)]).with_radii([0.0015f32]),
+    )?;
+    summary.interpolated += interpolated.len();
+    summary.lost += lost.len();
+    summary.jumps += jumps.len();
+    for (name, points, rgb, radius) in [
+        ("interpolated", interpolated, INTERPOLATED_RGB, 0.003f32),
+        ("lost", lost, LOST_RGB, 0.004),
+        ("jumps", jumps, JUMP_RGB, 0.007),
+    ] {
+        if !points.is_empty() {
+            rec.log_static(
+                add(entities, format!("{root}/trajectory/{name}")),
+                &Points3D::new(points).with_colors([color(rgb)]).with_radii([radius]),
+            )?;
+        }
+    }
+    let gripper = add(entities, format!("{root}/trajectory/gripper"));
+    rec.log_static(gripper.clone(), &TransformAxes3D::new(0.03))?;
+    for frame in &view.frames {
+        let Some(pose) = frame.arms.first().and_then(|a| a.base_from_ee) else { continue };
+        set_frame_time(rec, frame.index.0, frame.timestamp_s);
+        let q = pose.rotation.quaternion().coords;
+        rec.log(
+            gripper.clone(),
+            &Transform3D::from_translation_rotation(
+                point(&pose.translation.vector),
+                Quaternion::from_xyzw([q.x as f32, q.y as f32, q.z as f32, q.w as f32]),
+            ),
+        )?;
+        summary.poses += 1;
+    }
+    Ok(())
+}
+
+fn set_frame_time(rec: &RecordingStream, frame: u32, seconds: f64) {
+    rec.set_time_sequence(FRAME_TIMELINE, i64::from(frame));
+    rec.set_duration_secs(TIME_TIMELINE, seconds);
+}
+
+/// Gripper width, speed, jerk (finite differences on the frame clock), the jump and tracking
+/// flags, the feasibility score against the frame's own observation, and the force fields.
+fn log_series(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+    let rgb = system_rgb(view.record.system);
+    let plots = format!("{root}/plots");
+    let scored = view.scores.as_ref().map(|s| !s.own().is_empty()).unwrap_or(false);
+    for (name, rgb) in [
+        ("gripper_width_mm", rgb),
+        ("speed_m_s", rgb),
+        ("jerk_m_s3", rgb),
+        ("jump", JUMP_RGB),
+        ("tracking", LOST_RGB),
+        ("feasibility", rgb),
+    ] {
+        if name == "feasibility" && !scored {
+            continue;
+        }
+        rec.log_static(
+            add(entities, format!("{plots}/{name}")),
+            &SeriesLines::new()
+                .with_colors([color(rgb)])
+                .with_names([format!("{} {name}", view.record.id.as_str())]),
+        )?;
+    }
+    let dt = 1.0 / view.record.fps.max(f64::MIN_POSITIVE);
+    let positions = positions(view);
+    let at = |i: Option<usize>| i.and_then(|i| positions.get(i).copied().flatten());
+    let scores: BTreeMap<u32, f32> = view.scores.as_ref().map(|s| s.own().into_iter().collect()).unwrap_or_default();
+    let force_paths: Vec<String> = view
+        .record
+        .force_sensors
+        .iter()
+        .map(|sensor| add(entities, format!("{root}/force/{}", slug(sensor))))
+        .collect();
+    // The grid does not move: its origins once, static; each frame logs only the vectors.
+    let grid = force_arrows(&vec![0.0; FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3]).0;
+    for path in &force_paths {
+        rec.log_static(path.clone(), &Arrows3D::update_fields().with_origins(grid.clone()))?;
+    }
+    for (k, frame) in view.frames.iter().enumerate() {
+        set_frame_time(rec, frame.index.0, frame.timestamp_s);
+        if let Some(arm) = frame.arms.first() {
+            rec.log(format!("{plots}/gripper_width_mm"), &Scalars::single(f64::from(arm.gripper_width) * 1000.0))?;
+            rec.log(format!("{plots}/tracking"), &Scalars::single(f64::from(arm.tracking.code())))?;
+        }
+        if let (Some(a), Some(b)) = (at(k.checked_sub(1)), at(Some(k))) {
+            rec.log(format!("{plots}/speed_m_s"), &Scalars::single((b - a).norm() / dt))?;
+        }
+        if let (Some(p0), Some(p1), Some(p2), Some(p3)) = (at(k.checked_sub(3)), at(k.checked_sub(2)), at(k.checked_sub(1)), at(Some(k))) {
+            let jerk = (p3 - 3.0 * p2 + 3.0 * p1 - p0).norm() / (dt * dt * dt);
+            rec.log(format!("{plots}/jerk_m_s3"), &Scalars::single(jerk))?;
+        }
+        let jump = view.jumps.get(k).copied().unwrap_or(false);
+        rec.log(format!("{plots}/jump"), &Scalars::single(f64::from(u8::from(jump))))?;
+        if let Some(score) = scores.get(&frame.index.0) {
+            rec.log(format!("{plots}/feasibility"), &Scalars::single(f64::from(*score)))?;
+            summary.scores += 1;
+        }
+        for (path, field) in force_paths.iter().zip(&frame.force_fields) {
+            rec.log(path.clone(), &Arrows3D::from_vectors(force_arrows(field.values()).1))?;
+            summary.force_fields += 1;
+        }
+    }
+    Ok(())
+}
+
+/// A 35 x 20 x 3 field as arrows on its grid, in the sensor's own plane (x along the 20
+/// columns, y along the 35 rows, z out of the pad).
+fn force_arrows(values: &[f32]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let mut origins = Vec::with_capacity(FORCE_FIELD_ROWS * FORCE_FIELD_COLS);
+    let mut vectors = Vec::with_capacity(FORCE_FIELD_ROWS * FORCE_FIELD_COLS);
+    for (i, f) in values.chunks_exact(3).enumerate() {
+        let (row, col) = (i / FORCE_FIELD_COLS, i % FORCE_FIELD_COLS);
+        origins.push([col as f32 * FORCE_GRID_M, row as f32 * FORCE_GRID_M, 0.0]);
+        let v = |j: usize| f.get(j).copied().unwrap_or(0.0) * FORCE_ARROW_SCALE;
+        vectors.push([v(0), v(1), v(2)]);
+    }
+    (origins, vectors)
+}
+
+/// Camera and tactile images: the original encoded bytes where Rerun decodes them (JPEG,
+/// PNG), else the training-resolution copy as JPEG (a recording of raw copies is 15x larger).
+fn log_media(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+    for (stream, rows) in &view.media {
+        let path = add(entities, format!("{root}/camera/{}", stream.as_str()));
+        for row in rows {
+            set_frame_time(rec, row.index.0, row.timestamp_s);
+            let bytes = match (&row.encoding, &row.original) {
+                (Some(e), Some(original)) if e == "jpeg" || e == "png" => original.clone(),
+                _ => jpeg(&row.image).map_err(|reason| VizError::Image {
+                    episode: view.record.id.as_str().to_owned(),
+                    stream: stream.as_str().to_owned(),
+                    frame: row.index.0,
+                    reason,
+                })?,
+            };
+            rec.log(path.clone(), &EncodedImage::from_file_contents(bytes))?;
+            summary.images += 1;
+        }
+    }
+    Ok(())
+}
+
+fn jpeg(image: &touchline_store::RgbImage) -> std::result::Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+        .encode(image.pixels(), image.width(), image.height(), image::ExtendedColorType::Rgb8)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// The appendix view: for the scored frame in the middle of the episode, its action's score
+/// against the observation of each frame around it, on the `observation_offset` timeline.
+fn log_feasibility_around(rec: &RecordingStream, view: &EpisodeView, root: &str, entities: &mut Entities) -> Result<()> {
+    let Some(scores) = &view.scores else { return Ok(()) };
+    let Some((frame, row)) = scores.rows.get(scores.rows.len() / 2) else { return Ok(()) };
+    let path = add(entities, format!("{root}/feasibility_around/frame_{frame}"));
+    rec.log_static(
+        path.clone(),
+        &SeriesLines::new()
+            .with_colors([color(system_rgb(view.record.system))])
+            .with_names([format!("{} frame {frame}: action vs observation at offset", view.record.id.as_str())]),
+    )?;
+    for (offset, score) in scores.offsets.iter().zip(row) {
+        if score.is_finite() {
+            rec.set_time_sequence(OFFSET_TIMELINE, i64::from(*offset));
+            rec.log(path.clone(), &Scalars::single(f64::from(*score)))?;
+        }
+    }
+    rec.reset_time();
+    Ok(())
+}
+
+/// The paper's comparison: per task, every system's paths in the frame of their own start
+/// pose (`start_from_ee = start_from_base * base_from_ee`), so they overlay from one origin.
+fn log_comparison(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
+    for view in views {
+        let poses: Vec<_> = view.frames.iter().filter_map(|f| f.arms.first().and_then(|a| a.base_from_ee)).collect();
+        let Some(start_from_base) = poses.first().map(|p| p.inverse()) else { continue };
+        let path: Vec<[f32; 3]> = poses.iter().map(|base_from_ee| point(&(start_from_base * base_from_ee).translation.vector)).collect();
+        rec.log_static(
+            add(entities, format!("compare/{}/{}/{}", slug(&view.record.task), view.record.system.as_str(), view.record.id.as_str())),
+            &LineStrips3D::new([path]).with_colors([color(system_rgb(view.record.system))]).with_radii([0.001f32]),
+        )?;
+    }
+    Ok(())
+}
+
+/// The default layout: trajectories and the aligned comparison on the left, images and the
+/// force field of the first episode that has them in the middle, plots on the right.
+fn blueprint(views: &[EpisodeView]) -> Blueprint {
+    let mut middle: Vec<ContainerLike> = Vec::new();
+    if let Some(view) = views.iter().find(|v| !v.media.is_empty()) {
+        let root = episode_root(view);
+        let tabs: Vec<ContainerLike> = view
+            .media
+            .iter()
+            .map(|(stream, _)| Spatial2DView::new(stream.as_str()).with_origin(format!("{root}/camera/{}", stream.as_str())).into())
+            .collect();
+        middle.push(Tabs::new(tabs).into());
+    }
+    if let Some(view) = views.iter().find(|v| !v.record.force_sensors.is_empty()) {
+        let root = episode_root(view);
+        middle.push(Spatial3DView::new(format!("force fields: {}", view.record.id.as_str())).with_origin(format!("{root}/force")).into());
+    }
+    let left = Vertical::new([
+        Spatial3DView::new("trajectories (robot base frame)")
+            .with_origin("/")
+            .with_contents(["+ /**/trajectory/**"])
+            .into(),
+        Spatial3DView::new("same task, aligned at the start pose").with_origin("/compare").into(),
+    ]);
+    let right = Vertical::new([
+        TimeSeriesView::new("gripper width (mm)").with_contents(["+ /**/plots/gripper_width_mm"]).into(),
+        TimeSeriesView::new("speed (m/s)").with_contents(["+ /**/plots/speed_m_s"]).into(),
+        TimeSeriesView::new("jumps and tracking (0 ok, 1 interpolated, 2 lost)")
+            .with_contents(["+ /**/plots/jump", "+ /**/plots/tracking"])
+            .into(),
+        TimeSeriesView::new("feasibility").with_contents(["+ /**/plots/feasibility"]).into(),
+    ]);
+    let mut columns: Vec<ContainerLike> = vec![left.into()];
+    if !middle.is_empty() {
+        columns.push(Vertical::new(middle).into());
+    }
+    columns.push(right.into());
+    Blueprint::new(Horizontal::new(columns))
+}
+
+/// Writes `views` to an .rrd file.
+pub fn save_rrd(path: &Path, views: &[EpisodeView]) -> Result<RecordingSummary> {
+    let target = path.display().to_string();
+    let rec = re_sdk::RecordingStreamBuilder::new(APPLICATION_ID)
+        .save(path)
+        .map_err(|e| VizError::rerun(&target, e))?;
+    let summary = log_views(&rec, views)?;
+    rec.flush_blocking().map_err(|e| VizError::rerun(&target, e))?;
+    Ok(summary)
+}
+
+/// The .rrd bytes of `views` (what the service sends).
+pub fn rrd_bytes(views: &[EpisodeView]) -> Result<(Vec<u8>, RecordingSummary)> {
+    let rec = re_sdk::RecordingStreamBuilder::new(APPLICATION_ID)
+        .buffered()
+        .map_err(|e| VizError::rerun("memory", e))?;
+    let storage = rec.binary_stream();
+    let summary = log_views(&rec, views)?;
+    storage
+        .flush(std::time::Duration::MAX)
+        .map_err(|e| VizError::rerun("memory", e))?;
+    Ok((storage.read().unwrap_or_default(), summary))
+}
+
+/// Streams `views` to a running viewer at `url` (`rerun+http://host:9876/proxy`).
+pub fn stream_to(url: &str, views: &[EpisodeView]) -> Result<RecordingSummary> {
+    let rec = re_sdk::RecordingStreamBuilder::new(APPLICATION_ID)
+        .connect_grpc_opts(url)
+        .map_err(|e| VizError::rerun(url, e))?;
+    let summary = log_views(&rec, views)?;
+    rec.flush_blocking().map_err(|e| VizError::rerun(url, e))?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use touchline_store::{ArmState, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord};
+
+    /// 12 frames along x at 1 cm per frame (0.3 m/s at 30 fps); frames 4 and 5 lost, frame 8
+    /// 10 cm off the line (3 m/s in, 3 m/s back out), frame 10 interpolated.
+    pub(crate) fn view() -> EpisodeView {
+        let state = |k: usize| match k {
+            4 | 5 => TrackingState::Lost,
+            10 => TrackingState::Interpolated,
+            _ => TrackingState::Ok,
+        };
+        let frames: Vec<FrameRecord> = (0..12)
+            .map(|k| {
+                let y = if k == 8 { 0.1 } else { 0.0 };
+                FrameRecord {
+                    episode: EpisodeId::new("tacumi-test-000".to_owned()).unwrap(),
+                    index: FrameIndex(k as u32),
+                    timestamp_s: k as f64 / 30.0,
+                    arms: vec![ArmState::from_parts([0.01 * k as f64, y, 0.2], [0.0, 0.0, 0.0, 1.0], 0.05, state(k)).unwrap()],
+                    joint_positions: None,
+                    force_fields: vec![],
+                    wrench: vec![],
+                }
+            })
+            .collect();
+        let arms: Vec<_> = frames.iter().map(|f| f.arms.clone()).collect();
+        let jumps = touchline_transforms::jump_frames(&arms, 30.0, &Default::default());
+        EpisodeView {
+            record: EpisodeRecord {
+                id: EpisodeId::new("tacumi-test-000".to_owned()).unwrap(),
+                system: CollectionSystem::TacUmi,
+                task: "vase wiping".into(),
+                operator: None,
+                source_sha256: String::new(),
+                source_name: "test".into(),
+                fps: 30.0,
+                frame_count: 12,
+                duration_s: 0.4,
+                arms: 1,
+                valid: true,
+                invalid_reason: None,
+                success: None,
+                joint_names: vec![],
+                force_sensors: vec![],
+                media_streams: vec![],
+                quality: None,
+                joint_quality: None,
+            },
+            frames,
+            jumps,
+            media: vec![],
+            scores: Some(crate::StoredScores {
+                offsets: vec![-1, 0, 1],
+                rows: (0..12).map(|k| (k, vec![f32::NAN, 0.5 + k as f32 / 100.0, 0.1])).collect(),
+            }),
+        }
+    }
+
+    #[test]
+    fn lost_and_interpolated_frames_break_the_path_and_jumps_are_flagged() {
+        let parts = path_parts(&view());
+        // Tracked runs: 0-3, 6-9, 11 (a lone point is no strip).
+        assert_eq!(parts.strips.len(), 2, "{:?}", parts.strips);
+        assert_eq!(parts.strips[0].len(), 4);
+        assert_eq!(parts.strips[1].len(), 4);
+        assert_eq!(parts.lost.len(), 2);
+        assert_eq!(parts.interpolated.len(), 1);
+        // Into frame 8 and back out of it; the 1 cm steps and the lost frames are not jumps.
+        assert_eq!(parts.jumps, vec![[0.08, 0.1, 0.2], [0.09, 0.0, 0.2]]);
+    }
+
+    #[test]
+    fn the_recording_holds_every_pose_score_and_entity() {
+        let (bytes, summary) = rrd_bytes(&[view()]).unwrap();
+        assert!(bytes.starts_with(b"RRF2"), "{:?}", bytes.get(..4));
+        assert_eq!((summary.poses, summary.lost, summary.interpolated, summary.jumps), (12, 2, 1, 2));
+        assert_eq!(summary.scores, 12);
+        let root = "tacumi/vase_wiping/tacumi-test-000";
+        for entity in ["trajectory/path", "trajectory/lost", "trajectory/jumps", "trajectory/gripper", "plots/feasibility"] {
+            assert!(summary.entities.contains(&format!("{root}/{entity}")), "{entity}: {:?}", summary.entities);
+        }
+        assert!(summary.entities.contains(&format!("{root}/feasibility_around/frame_6")));
+        assert!(summary.entities.contains(&"compare/vase_wiping/tacumi/tacumi-test-000".to_owned()));
+    }
+
+    #[test]
+    fn force_fields_lie_on_their_grid() {
+        let mut values = vec![0.0f32; FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3];
+        values[(FORCE_FIELD_COLS + 2) * 3 + 2] = 1.0; // row 1, column 2, normal
+        let (origins, vectors) = force_arrows(&values);
+        assert_eq!(origins.len(), 700);
+        let i = FORCE_FIELD_COLS + 2;
+        assert_eq!(origins[i], [0.002, 0.001, 0.0]);
+        assert_eq!(vectors[i], [0.0, 0.0, FORCE_ARROW_SCALE]);
+        assert_eq!(origins[699], [19.0 * FORCE_GRID_M, 34.0 * FORCE_GRID_M, 0.0]);
+    }
+
+    #[test]
+    fn labels_become_path_parts() {
+        assert_eq!(slug("vase wiping"), "vase_wiping");
+        assert_eq!(slug("a/b\\c"), "a_b_c");
+        assert_eq!(slug(""), "_");
+    }
+}
