@@ -194,7 +194,7 @@ pub fn dashboard_html(data: &DashboardData) -> String {
     let title = escape(&data.title);
     let _ = write!(
         page,
-        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>touchline: {title}</title><style>{STYLE}</style></head>\n<body><h1>touchline: {title}</h1><p>store version <span id=\"version\">{}</span>; every motion metric on the same 30 Hz analysis clock, so the systems compare.</p>\n",
+        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><link rel=\"icon\" href=\"data:,\"><title>touchline: {title}</title><style>{STYLE}</style></head>\n<body><h1>touchline: {title}</h1><p>store version <span id=\"version\">{}</span>; every motion metric on the same 30 Hz analysis clock, so the systems compare.</p>\n",
         data.version
     );
     page.push_str(&legend());
@@ -240,7 +240,7 @@ pub fn dashboard_html(data: &DashboardData) -> String {
 /// The drill-down page of one episode (the service's `/dashboard/episodes/{id}`).
 pub fn episode_html(data: &DashboardData, card: &EpisodeCard) -> String {
     format!(
-        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>touchline: {id}</title><style>{STYLE}</style></head>\n<body><p><a href=\"../../dashboard\">all systems</a></p>{}</body></html>\n",
+        "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><link rel=\"icon\" href=\"data:,\"><title>touchline: {id}</title><style>{STYLE}</style></head>\n<body><p><a href=\"../../dashboard\">all systems</a></p>{}</body></html>\n",
         episode_section(data, card),
         id = escape(card.record.id.as_str()),
     )

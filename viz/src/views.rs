@@ -123,7 +123,8 @@ pub async fn load_views(snapshot: &Snapshot, selection: &Selection, config: &Qua
         );
         let taken = with_images.iter().find(|(s, _)| *s == record.system).map_or(0, |(_, n)| *n);
         let mut media = Vec::new();
-        if taken < selection.image_episodes_per_system {
+        // An episode without media does not use up its system's share.
+        if taken < selection.image_episodes_per_system && !record.media_streams.is_empty() {
             for stream in &record.media_streams {
                 media.push((stream.clone(), snapshot.media(stream, &record.id).await?));
             }
