@@ -205,7 +205,10 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
             recorded.scores,
             recording.display()
         );
-        println!("dashboard {}: open it in a browser (no network needed)", dashboard.display());
+        println!(
+            "dashboard {}: open it in a browser (no network needed)",
+            dashboard.display()
+        );
         for failure in &failures {
             eprintln!("error: {failure}");
         }

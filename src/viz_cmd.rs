@@ -61,7 +61,15 @@ pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
         }
         (None, None) => anyhow::bail!("give -o FILE.rrd or --connect ADDR"),
     };
-    print_summary(context, &summary, args.out.as_deref().map(Path::display).map(|d| d.to_string()).or(args.connect));
+    print_summary(
+        context,
+        &summary,
+        args.out
+            .as_deref()
+            .map(Path::display)
+            .map(|d| d.to_string())
+            .or(args.connect),
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -87,9 +95,11 @@ pub async fn write_recording(
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     let path = out.to_owned();
-    Ok(tokio::task::spawn_blocking(move || touchline_viz::save_rrd(&path, &views))
-        .await
-        .context("the recording thread")??)
+    Ok(
+        tokio::task::spawn_blocking(move || touchline_viz::save_rrd(&path, &views))
+            .await
+            .context("the recording thread")??,
+    )
 }
 
 fn print_summary(context: &Context, summary: &RecordingSummary, target: Option<String>) {
@@ -113,7 +123,12 @@ fn print_summary(context: &Context, summary: &RecordingSummary, target: Option<S
 
 /// Writes the dashboard of `version` to `out` as one self-contained page (drill-downs are
 /// sections of the same page; `recording` is linked from each, `{id}` replaced).
-pub async fn write_dashboard(store: &Store, version: Option<u64>, out: &Path, recording: Option<String>) -> anyhow::Result<()> {
+pub async fn write_dashboard(
+    store: &Store,
+    version: Option<u64>,
+    out: &Path,
+    recording: Option<String>,
+) -> anyhow::Result<()> {
     let mut data = touchline_viz::dashboard_data(store, version).await?;
     data.recording_href = recording;
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -128,7 +143,10 @@ pub async fn dashboard(context: &Context, version: Option<u64>, out: &Path) -> a
     if context.json {
         println!("{}", serde_json::json!({ "dashboard": out }));
     } else {
-        println!("{}: the dashboard (open it in a browser; it needs no network)", out.display());
+        println!(
+            "{}: the dashboard (open it in a browser; it needs no network)",
+            out.display()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -42,7 +42,9 @@ async fn viz_store(dir: &Path) -> Store {
             .await
             .unwrap();
     }
-    touchline_transforms::quality_metrics(&store, &Default::default()).await.unwrap();
+    touchline_transforms::quality_metrics(&store, &Default::default())
+        .await
+        .unwrap();
     let snapshot = store.snapshot(None).await.unwrap();
     let tacumi = snapshot
         .episodes()
@@ -61,9 +63,9 @@ async fn viz_store(dir: &Path) -> Store {
             Arc::new(ListArray::from_iter_primitive::<Int32Type, _, _>(
                 (0..n).map(|_| Some(offsets.iter().map(|&o| Some(o)).collect::<Vec<_>>())),
             )),
-            Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>((0..n).map(|k| {
-                Some(vec![Some(0.1), Some(0.5 + k as f32 / 1000.0), Some(0.2)])
-            }))),
+            Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>(
+                (0..n).map(|k| Some(vec![Some(0.1), Some(0.5 + k as f32 / 1000.0), Some(0.2)])),
+            )),
             Arc::new(StringArray::from(vec!["test"; n])),
         ],
     )
@@ -85,7 +87,10 @@ fn runtime() -> tokio::runtime::Runtime {
 /// `python -m rerun_cli ARGS` of an interpreter with rerun-sdk, or a notice and `None`.
 fn rerun_cli(test: &str) -> Option<String> {
     let python = support::python_with("rerun_cli", test)?;
-    let out = Command::new(&python).args(["-m", "rerun_cli", "--version"]).output().unwrap();
+    let out = Command::new(&python)
+        .args(["-m", "rerun_cli", "--version"])
+        .output()
+        .unwrap();
     let version = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         version.starts_with(&format!("rerun-cli {RERUN_VERSION} ")),
@@ -95,7 +100,11 @@ fn rerun_cli(test: &str) -> Option<String> {
 }
 
 fn rrd(python: &str, args: &[&str]) -> String {
-    let out = Command::new(python).args(["-m", "rerun_cli", "rrd"]).args(args).output().unwrap();
+    let out = Command::new(python)
+        .args(["-m", "rerun_cli", "rrd"])
+        .args(args)
+        .output()
+        .unwrap();
     assert!(
         out.status.success(),
         "rerun rrd {args:?}: {}{}",
@@ -109,7 +118,13 @@ fn rrd(python: &str, args: &[&str]) -> String {
 fn rows_by_component(print: &str) -> BTreeMap<(String, String), usize> {
     let mut rows = BTreeMap::new();
     for line in print.lines().filter(|l| l.starts_with("Chunk(")) {
-        let n: usize = line.split(" with ").nth(1).and_then(|s| s.split(' ').next()).unwrap().parse().unwrap();
+        let n: usize = line
+            .split(" with ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .unwrap()
+            .parse()
+            .unwrap();
         let entity = line.split(" - ").nth(1).unwrap().trim().to_owned();
         let columns = line.split("data columns: [").nth(1).unwrap_or("").trim_end_matches(']');
         for component in columns.split(' ').filter(|c| !c.is_empty()) {
@@ -128,7 +143,10 @@ fn timelines_by_entity(print: &str) -> BTreeMap<String, BTreeSet<String>> {
             entity = rest.trim_end_matches(['│', ' ']).trim().to_owned();
         }
         for part in line.split("index_name: ").skip(1) {
-            let name: String = part.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+            let name: String = part
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
             out.entry(entity.clone()).or_default().insert(name);
         }
     }
@@ -165,26 +183,60 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
     for system in CollectionSystem::ALL {
         assert!(episodes.iter().any(|e| e.system == system), "{system}");
     }
-    let count = |entity: &str, component: &str| rows.get(&(entity.to_owned(), component.to_owned())).copied().unwrap_or(0);
+    let count = |entity: &str, component: &str| {
+        rows.get(&(entity.to_owned(), component.to_owned()))
+            .copied()
+            .unwrap_or(0)
+    };
     for e in &episodes {
         let root = format!("/{}/vase_wiping/{}", e.system.as_str(), e.id.as_str());
         let frames = rt.block_on(snapshot.frames(&e.id)).unwrap();
         let posed = frames.iter().filter(|f| f.arms[0].base_from_ee.is_some()).count();
-        assert_eq!(count(&format!("{root}/trajectory/gripper"), "Transform3D:translation"), posed, "{root}");
-        assert_eq!(count(&format!("{root}/trajectory/gripper"), "TransformAxes3D:axis_length"), 1);
-        assert_eq!(count(&format!("{root}/trajectory/path"), "LineStrips3D:strips"), 1, "{root}");
-        assert_eq!(count(&format!("{root}/plots/gripper_width_mm"), "Scalars:scalars"), frames.len());
+        assert_eq!(
+            count(&format!("{root}/trajectory/gripper"), "Transform3D:translation"),
+            posed,
+            "{root}"
+        );
+        assert_eq!(
+            count(&format!("{root}/trajectory/gripper"), "TransformAxes3D:axis_length"),
+            1
+        );
+        assert_eq!(
+            count(&format!("{root}/trajectory/path"), "LineStrips3D:strips"),
+            1,
+            "{root}"
+        );
+        assert_eq!(
+            count(&format!("{root}/plots/gripper_width_mm"), "Scalars:scalars"),
+            frames.len()
+        );
         assert_eq!(count(&format!("{root}/plots/jump"), "Scalars:scalars"), frames.len());
-        assert_eq!(count(&format!("/compare/vase_wiping/{}/{}", e.system.as_str(), e.id.as_str()), "LineStrips3D:strips"), 1);
+        assert_eq!(
+            count(
+                &format!("/compare/vase_wiping/{}/{}", e.system.as_str(), e.id.as_str()),
+                "LineStrips3D:strips"
+            ),
+            1
+        );
         let t = &timelines[&format!("{root}/trajectory/gripper")];
         assert!(t.contains("frame") && t.contains("time"), "{t:?}");
         // `--images 1`: the first episode of each system with media has all its images, one
         // per media row; the others none.
-        let first_with_media = episodes.iter().find(|o| o.system == e.system && !o.media_streams.is_empty());
+        let first_with_media = episodes
+            .iter()
+            .find(|o| o.system == e.system && !o.media_streams.is_empty());
         for stream in &e.media_streams {
             let media = rt.block_on(snapshot.media(stream, &e.id)).unwrap();
-            let expected = if first_with_media.is_some_and(|f| f.id == e.id) { media.len() } else { 0 };
-            assert_eq!(count(&format!("{root}/camera/{}", stream.as_str()), "EncodedImage:blob"), expected, "{root} {stream}");
+            let expected = if first_with_media.is_some_and(|f| f.id == e.id) {
+                media.len()
+            } else {
+                0
+            };
+            assert_eq!(
+                count(&format!("{root}/camera/{}", stream.as_str()), "EncodedImage:blob"),
+                expected,
+                "{root} {stream}"
+            );
         }
         for sensor in &e.force_sensors {
             let path = format!("{root}/force/{sensor}");
@@ -194,18 +246,28 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
     }
     let tacumi = episodes.iter().find(|e| e.system == CollectionSystem::TacUmi).unwrap();
     let root = format!("/tacumi/vase_wiping/{}", tacumi.id.as_str());
-    assert_eq!(count(&format!("{root}/plots/feasibility"), "Scalars:scalars"), tacumi.frame_count as usize);
+    assert_eq!(
+        count(&format!("{root}/plots/feasibility"), "Scalars:scalars"),
+        tacumi.frame_count as usize
+    );
     let around = format!("{root}/feasibility_around/frame_{}", tacumi.frame_count / 2);
     assert_eq!(count(&around, "Scalars:scalars"), 3, "one score per observation offset");
     assert!(timelines[&around].contains("observation_offset"));
     assert!(!tacumi.media_streams.is_empty() && !tacumi.force_sensors.is_empty());
     // The SLAM demo's lost frames are drawn apart from its path.
     let slam = episodes.iter().find(|e| e.system == CollectionSystem::SlamUmi).unwrap();
-    let lost = rows.keys().any(|(entity, _)| entity.starts_with(&format!("/slam-umi/vase_wiping/{}/trajectory/lost", slam.id.as_str())));
+    let lost = rows
+        .keys()
+        .any(|(entity, _)| entity.starts_with(&format!("/slam-umi/vase_wiping/{}/trajectory/lost", slam.id.as_str())));
     assert!(lost, "no lost points for {}", slam.id.as_str());
     // The blueprint travels with the recording.
     assert!(print.contains("Blueprint"), "no blueprint store");
-    assert!(rows.keys().filter(|(_, c)| c == "ViewBlueprint:class_identifier").count() >= 5);
+    assert!(
+        rows.keys()
+            .filter(|(_, c)| c == "ViewBlueprint:class_identifier")
+            .count()
+            >= 5
+    );
 
     // A selection that matches nothing is an error naming it, and writes no file.
     let none = dir.path().join("none.rrd");
@@ -218,7 +280,10 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
         .unwrap();
     assert!(!run.status.success());
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(stderr.contains("no episode of version") && stderr.contains("tasks lock openin"), "{stderr}");
+    assert!(
+        stderr.contains("no episode of version") && stderr.contains("tasks lock openin"),
+        "{stderr}"
+    );
     assert!(!none.exists());
 }
 
@@ -257,7 +322,11 @@ struct Browser {
 
 impl Browser {
     async fn start(driver: &Path, chromium: &Path) -> Browser {
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
         // Its output is not the test's: an inherited stdout would outlive a failed test.
         let child = Command::new(driver)
             .arg(format!("--port={port}"))
@@ -275,7 +344,12 @@ impl Browser {
         for _ in 0..100 {
             if let Ok(r) = http.post(format!("{base}/session")).json(&capabilities).send().await {
                 let body: serde_json::Value = r.json().await.unwrap();
-                session = Some(body["value"]["sessionId"].as_str().unwrap_or_else(|| panic!("{body}")).to_owned());
+                session = Some(
+                    body["value"]["sessionId"]
+                        .as_str()
+                        .unwrap_or_else(|| panic!("{body}"))
+                        .to_owned(),
+                );
                 break;
             }
             tokio::time::sleep(std::time::Duration::from_millis(100)).await;
@@ -299,12 +373,17 @@ impl Browser {
     }
 
     async fn go(&self, url: &str) {
-        self.call(reqwest::Method::POST, "/url", serde_json::json!({ "url": url })).await;
+        self.call(reqwest::Method::POST, "/url", serde_json::json!({ "url": url }))
+            .await;
     }
 
     async fn script(&self, script: &str) -> serde_json::Value {
-        self.call(reqwest::Method::POST, "/execute/sync", serde_json::json!({ "script": script, "args": [] }))
-            .await
+        self.call(
+            reqwest::Method::POST,
+            "/execute/sync",
+            serde_json::json!({ "script": script, "args": [] }),
+        )
+        .await
     }
 
     async fn stop(self) {
@@ -323,7 +402,9 @@ impl Drop for Browser {
 #[test]
 fn the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_down() {
     let test = "the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_down";
-    let Some((driver, chromium)) = chromedriver(test) else { return };
+    let Some((driver, chromium)) = chromedriver(test) else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     runtime().block_on(async {
         let store = viz_store(dir.path()).await;

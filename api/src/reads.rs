@@ -539,4 +539,3 @@ pub(crate) async fn stats(
         "stats": update.stats.summaries(),
     })))
 }
-

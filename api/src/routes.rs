@@ -111,7 +111,10 @@ pub fn router(service: Service) -> Router {
         .route("/v1/uploads/{id}", patch(uploads::patch_upload))
         // A recording with images takes as long as its frames take to encode.
         .route("/v1/recording", get(views::recording_v1))
-        .route("/dashboard/episodes/{id}/recording.rrd", get(views::dashboard_recording))
+        .route(
+            "/dashboard/episodes/{id}/recording.rrd",
+            get(views::dashboard_recording),
+        )
         .layer(DefaultBodyLimit::disable())
         .route("/v1/batches", post(batches::batches))
         .route("/v1/jobs/{id}/events", get(jobs::job_events))

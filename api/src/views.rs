@@ -37,7 +37,10 @@ pub(crate) async fn dashboard(State(service): State<Service>) -> Result<Html<Str
 #[utoipa::path(get, path = "/dashboard/episodes/{id}", tag = "views",
     params(("id" = String, Path, description = "The episode's id")),
     responses((status = 200, description = "HTML", content_type = "text/html", body = String), (status = 404, body = ErrorBody)))]
-pub(crate) async fn dashboard_episode(State(service): State<Service>, UrlPath(id): UrlPath<String>) -> Result<Html<String>> {
+pub(crate) async fn dashboard_episode(
+    State(service): State<Service>,
+    UrlPath(id): UrlPath<String>,
+) -> Result<Html<String>> {
     let id = episode_id(&id)?;
     let data = data(&service).await?;
     let card = data
@@ -52,7 +55,10 @@ pub(crate) async fn dashboard_episode(State(service): State<Service>, UrlPath(id
 #[utoipa::path(get, path = "/dashboard/episodes/{id}/recording.rrd", tag = "views",
     params(("id" = String, Path, description = "The episode's id")),
     responses((status = 200, description = "A Rerun recording", content_type = "application/octet-stream", body = Vec<u8>), (status = 404, body = ErrorBody)))]
-pub(crate) async fn dashboard_recording(State(service): State<Service>, UrlPath(id): UrlPath<String>) -> Result<Response> {
+pub(crate) async fn dashboard_recording(
+    State(service): State<Service>,
+    UrlPath(id): UrlPath<String>,
+) -> Result<Response> {
     let id = episode_id(&id)?;
     let selection = Selection {
         episodes: vec![id.clone()],
@@ -90,7 +96,12 @@ pub(crate) async fn recording_v1(
     let episodes = q
         .episodes
         .as_deref()
-        .map(|list| list.split(',').filter(|s| !s.is_empty()).map(episode_id).collect::<Result<Vec<EpisodeId>>>())
+        .map(|list| {
+            list.split(',')
+                .filter(|s| !s.is_empty())
+                .map(episode_id)
+                .collect::<Result<Vec<EpisodeId>>>()
+        })
         .transpose()?
         .unwrap_or_default();
     let selection = Selection {
@@ -112,7 +123,10 @@ async fn recording(service: &Service, version: Option<u64>, selection: Selection
     let disposition = format!("attachment; filename=\"{name}-v{}.rrd\"", snapshot.version());
     let mut response = bytes.into_response();
     let headers = response.headers_mut();
-    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
     if let Ok(value) = HeaderValue::from_str(&disposition) {
         headers.insert(header::CONTENT_DISPOSITION, value);
     }

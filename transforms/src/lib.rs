@@ -65,8 +65,8 @@ pub use pairs::{
 };
 pub use parallel::{init_cpu_threads, par_map, par_map_on};
 pub use quality::{
-    LossEvidence, QualityConfig, TrajectoryPoint, analysed_tracking, consistency, dtw_distance, dtw_trajectory, episode_quality,
-    has_poses, infer_tracking_loss, joint_dtw_trajectory, jump_frames, joint_quality, sparc,
+    LossEvidence, QualityConfig, TrajectoryPoint, analysed_tracking, consistency, dtw_distance, dtw_trajectory,
+    episode_quality, has_poses, infer_tracking_loss, joint_dtw_trajectory, joint_quality, jump_frames, sparc,
 };
 pub use quality_run::{METRICS_VERSION, QUALITY_ATTACHMENT, QualityOptions, QualityRun, quality_metrics};
 pub use resample::{

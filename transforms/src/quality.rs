@@ -313,7 +313,9 @@ pub fn analysed_tracking(frames: &mut [Vec<ArmState>], record: &EpisodeRecord, c
 /// frame faster than `max_speed_m_s`, the threshold of the speed-outlier count, on the
 /// recording's own frame clock (frame 0 and frames without a pose are never jumps).
 pub fn jump_frames(frames: &[Vec<ArmState>], fps: f64, config: &QualityConfig) -> Vec<bool> {
-    let position = |f: &Vec<ArmState>| -> Option<Vector3<f64>> { f.first().and_then(|a| a.base_from_ee).map(|p| p.translation.vector) };
+    let position = |f: &Vec<ArmState>| -> Option<Vector3<f64>> {
+        f.first().and_then(|a| a.base_from_ee).map(|p| p.translation.vector)
+    };
     let max_step = config.max_speed_m_s / fps;
     let mut out = Vec::with_capacity(frames.len());
     let mut previous: Option<Vector3<f64>> = None;

@@ -7,8 +7,7 @@ use touchline_store::{ArmState, CommitOutcome, EpisodeRecord, Store, TableName};
 use crate::error::Result;
 use crate::parallel::par_map;
 use crate::quality::{
-    QualityConfig, analysed_tracking, dtw_trajectory, episode_quality, has_poses, joint_dtw_trajectory,
-    joint_quality,
+    QualityConfig, analysed_tracking, dtw_trajectory, episode_quality, has_poses, joint_dtw_trajectory, joint_quality,
 };
 
 /// Manifest attachment naming the definitions the stored metrics were computed with.

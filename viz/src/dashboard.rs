@@ -37,7 +37,9 @@ pub struct MetricRow {
 
 impl std::fmt::Debug for MetricRow {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("MetricRow").field("key", &self.key).finish_non_exhaustive()
+        f.debug_struct("MetricRow")
+            .field("key", &self.key)
+            .finish_non_exhaustive()
     }
 }
 
@@ -50,17 +52,109 @@ macro_rules! q {
 impl MetricRow {
     /// Every column of the table, in the order of the paper's user study then the metrics.
     pub const ALL: &'static [MetricRow] = &[
-        MetricRow { key: "attempts", label: "attempts", unit: "episodes", definition: "episodes in the group, failed attempts included: the paper's Attempts", scale: 1.0, group: |g| Some(f64::from(g.attempts)), episode: None },
-        MetricRow { key: "valid", label: "valid data", unit: "episodes", definition: "episodes usable as demonstrations (no tracking loss beyond the ingest gap limit, not a failed attempt): the paper's Valid Data", scale: 1.0, group: |g| Some(f64::from(g.valid)), episode: None },
-        MetricRow { key: "valid_rate", label: "valid rate", unit: "%", definition: "Valid Data / Attempts: the paper's Valid Rate", scale: 100.0, group: |g| Some(g.valid_rate), episode: None },
-        MetricRow { key: "minutes", label: "length", unit: "min", definition: "total duration of the group's episodes: the paper's Length", scale: 1.0, group: |g| Some(g.minutes), episode: None },
-        MetricRow { key: "lost_fraction", label: "tracking lost", unit: "%", definition: "frames whose tracking is lost (measured where the source flags it, inferred from jumps and frozen poses where it does not) / frames; mean over episodes", scale: 100.0, group: |g| Some(g.lost_fraction), episode: Some(|e| e.quality.as_ref().map(|q| q.lost_fraction)) },
-        MetricRow { key: "interpolated_fraction", label: "interpolated", unit: "%", definition: "frames whose pose was interpolated across a short gap / frames; mean over episodes", scale: 100.0, group: |g| Some(g.interpolated_fraction), episode: Some(|e| e.quality.as_ref().map(|q| q.interpolated_fraction)) },
-        MetricRow { key: "speed_outliers_per_min", label: "jump outliers", unit: "1/min", definition: "steps faster than 2 m/s plus steps whose low-passed acceleration exceeds 10 m/s^2 (on the 30 Hz analysis clock), per minute of data", scale: 1.0, group: |g| Some(g.speed_outliers_per_min), episode: Some(|e| e.quality.as_ref().map(|q| f64::from(q.speed_outliers) / (e.duration_s / 60.0).max(f64::MIN_POSITIVE))) },
-        MetricRow { key: "jerk_rms", label: "jerk", unit: "m/s^3", definition: "RMS of the third finite difference of the positions on the 30 Hz analysis clock (Flash and Hogan 1985); mean over episodes", scale: 1.0, group: |g| Some(g.jerk_rms), episode: q!(jerk_rms) },
-        MetricRow { key: "sparc", label: "smoothness (SPARC)", unit: "-", definition: "spectral arc length of the speed profile (Balasubramanian et al. 2015); closer to 0 is smoother; mean over episodes", scale: 1.0, group: |g| Some(g.sparc), episode: q!(sparc) },
-        MetricRow { key: "idle_fraction", label: "hesitation", unit: "%", definition: "frames of the middle 80 % with speed below 1 cm/s and angular speed below 0.05 rad/s; mean over episodes", scale: 100.0, group: |g| Some(g.idle_fraction), episode: Some(|e| e.quality.as_ref().map(|q| q.idle_fraction)) },
-        MetricRow { key: "consistency", label: "consistency", unit: "-", definition: "cross-demo consistency: DTW distance of each task's trajectories to their medoid over the mean path length, averaged over tasks; lower is more consistent", scale: 1.0, group: |g| g.consistency, episode: None },
+        MetricRow {
+            key: "attempts",
+            label: "attempts",
+            unit: "episodes",
+            definition: "episodes in the group, failed attempts included: the paper's Attempts",
+            scale: 1.0,
+            group: |g| Some(f64::from(g.attempts)),
+            episode: None,
+        },
+        MetricRow {
+            key: "valid",
+            label: "valid data",
+            unit: "episodes",
+            definition: "episodes usable as demonstrations (no tracking loss beyond the ingest gap limit, not a failed attempt): the paper's Valid Data",
+            scale: 1.0,
+            group: |g| Some(f64::from(g.valid)),
+            episode: None,
+        },
+        MetricRow {
+            key: "valid_rate",
+            label: "valid rate",
+            unit: "%",
+            definition: "Valid Data / Attempts: the paper's Valid Rate",
+            scale: 100.0,
+            group: |g| Some(g.valid_rate),
+            episode: None,
+        },
+        MetricRow {
+            key: "minutes",
+            label: "length",
+            unit: "min",
+            definition: "total duration of the group's episodes: the paper's Length",
+            scale: 1.0,
+            group: |g| Some(g.minutes),
+            episode: None,
+        },
+        MetricRow {
+            key: "lost_fraction",
+            label: "tracking lost",
+            unit: "%",
+            definition: "frames whose tracking is lost (measured where the source flags it, inferred from jumps and frozen poses where it does not) / frames; mean over episodes",
+            scale: 100.0,
+            group: |g| Some(g.lost_fraction),
+            episode: Some(|e| e.quality.as_ref().map(|q| q.lost_fraction)),
+        },
+        MetricRow {
+            key: "interpolated_fraction",
+            label: "interpolated",
+            unit: "%",
+            definition: "frames whose pose was interpolated across a short gap / frames; mean over episodes",
+            scale: 100.0,
+            group: |g| Some(g.interpolated_fraction),
+            episode: Some(|e| e.quality.as_ref().map(|q| q.interpolated_fraction)),
+        },
+        MetricRow {
+            key: "speed_outliers_per_min",
+            label: "jump outliers",
+            unit: "1/min",
+            definition: "steps faster than 2 m/s plus steps whose low-passed acceleration exceeds 10 m/s^2 (on the 30 Hz analysis clock), per minute of data",
+            scale: 1.0,
+            group: |g| Some(g.speed_outliers_per_min),
+            episode: Some(|e| {
+                e.quality
+                    .as_ref()
+                    .map(|q| f64::from(q.speed_outliers) / (e.duration_s / 60.0).max(f64::MIN_POSITIVE))
+            }),
+        },
+        MetricRow {
+            key: "jerk_rms",
+            label: "jerk",
+            unit: "m/s^3",
+            definition: "RMS of the third finite difference of the positions on the 30 Hz analysis clock (Flash and Hogan 1985); mean over episodes",
+            scale: 1.0,
+            group: |g| Some(g.jerk_rms),
+            episode: q!(jerk_rms),
+        },
+        MetricRow {
+            key: "sparc",
+            label: "smoothness (SPARC)",
+            unit: "-",
+            definition: "spectral arc length of the speed profile (Balasubramanian et al. 2015); closer to 0 is smoother; mean over episodes",
+            scale: 1.0,
+            group: |g| Some(g.sparc),
+            episode: q!(sparc),
+        },
+        MetricRow {
+            key: "idle_fraction",
+            label: "hesitation",
+            unit: "%",
+            definition: "frames of the middle 80 % with speed below 1 cm/s and angular speed below 0.05 rad/s; mean over episodes",
+            scale: 100.0,
+            group: |g| Some(g.idle_fraction),
+            episode: Some(|e| e.quality.as_ref().map(|q| q.idle_fraction)),
+        },
+        MetricRow {
+            key: "consistency",
+            label: "consistency",
+            unit: "-",
+            definition: "cross-demo consistency: DTW distance of each task's trajectories to their medoid over the mean path length, averaged over tasks; lower is more consistent",
+            scale: 1.0,
+            group: |g| g.consistency,
+            episode: None,
+        },
     ];
 }
 
@@ -117,7 +211,10 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
     let mut episodes = Vec::with_capacity(run.episodes.len());
     for record in run.episodes {
         let tracks = snapshot.arm_tracks(&record.id).await?;
-        let poses: Vec<_> = tracks.iter().filter_map(|f| f.first().and_then(|a| a.base_from_ee)).collect();
+        let poses: Vec<_> = tracks
+            .iter()
+            .filter_map(|f| f.first().and_then(|a| a.base_from_ee))
+            .collect();
         let step = poses.len().div_ceil(300).max(1);
         let path = match poses.first().map(|p| p.inverse()) {
             Some(start_from_base) => poses
@@ -130,10 +227,15 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
                 .collect(),
             None => Vec::new(),
         };
-        let scores = stored_scores(&snapshot, &record.id).await?.map(|s| s.own()).unwrap_or_default();
+        let scores = stored_scores(&snapshot, &record.id)
+            .await?
+            .map(|s| s.own())
+            .unwrap_or_default();
         episodes.push(EpisodeCard { record, path, scores });
     }
-    episodes.sort_by(|a, b| (a.record.system, &a.record.task, &a.record.id).cmp(&(b.record.system, &b.record.task, &b.record.id)));
+    episodes.sort_by(|a, b| {
+        (a.record.system, &a.record.task, &a.record.id).cmp(&(b.record.system, &b.record.task, &b.record.id))
+    });
     Ok(DashboardData {
         title: store.location().to_owned(),
         version,
@@ -155,9 +257,8 @@ fn escape(text: &str) -> String {
 fn fmt_value(v: Option<f64>) -> String {
     match v {
         Some(v) if v.is_finite() => {
-            if v.fract() == 0.0 && v.abs() < 1e9 {
-                format!("{v:.0}")
-            } else if v.abs() >= 100.0 {
+            // Counts and anything over 100 need no decimals.
+            if (v.fract() == 0.0 && v.abs() < 1e9) || v.abs() >= 100.0 {
                 format!("{v:.0}")
             } else if v.abs() >= 1.0 {
                 format!("{v:.2}")
@@ -215,7 +316,12 @@ pub fn dashboard_html(data: &DashboardData) -> String {
     }
     for (task, cards) in &tasks {
         for (view, axes) in [("top view (x, y)", (0, 1)), ("side view (x, z)", (0, 2))] {
-            page.push_str(&trajectory_svg(&format!("{task}: {view}"), &format!("trajectory-{}-{}", slug(task), axes.1), cards, axes));
+            page.push_str(&trajectory_svg(
+                &format!("{task}: {view}"),
+                &format!("trajectory-{}-{}", slug(task), axes.1),
+                cards,
+                axes,
+            ));
         }
     }
     page.push_str("</div>\n");
@@ -224,7 +330,11 @@ pub fn dashboard_html(data: &DashboardData) -> String {
     if scored.is_empty() {
         page.push_str("<p id=\"feasibility-none\">No episode of this version has stored scores (<code>touchline score</code>).</p>\n");
     } else {
-        page.push_str(&scores_svg("score of the recorded action against its own observation", "feasibility", &scored));
+        page.push_str(&scores_svg(
+            "score of the recorded action against its own observation",
+            "feasibility",
+            &scored,
+        ));
     }
     page.push_str("<h2>Episodes</h2>\n");
     page.push_str(&episodes_table(data));
@@ -282,14 +392,26 @@ fn groups_table(id: &str, groups: &[GroupQuality], with_task: bool) -> String {
         if with_task {
             let _ = write!(out, " data-task=\"{}\"", escape(g.task.as_deref().unwrap_or("")));
         }
-        let colour = system_of(g.system.as_deref()).map(|s| hex(system_rgb(s))).unwrap_or_else(|| "#999".into());
-        let _ = write!(out, "><td><span class=\"swatch\" style=\"background:{colour}\"></span>{}</td>", escape(system));
+        let colour = system_of(g.system.as_deref())
+            .map(|s| hex(system_rgb(s)))
+            .unwrap_or_else(|| "#999".into());
+        let _ = write!(
+            out,
+            "><td><span class=\"swatch\" style=\"background:{colour}\"></span>{}</td>",
+            escape(system)
+        );
         if with_task {
             let _ = write!(out, "<td>{}</td>", escape(g.task.as_deref().unwrap_or("")));
         }
         for m in MetricRow::ALL {
             let v = (m.group)(g);
-            let _ = write!(out, "<td data-key=\"{}\" data-value=\"{}\">{}</td>", m.key, data_value(v), fmt_value(v.map(|v| v * m.scale)));
+            let _ = write!(
+                out,
+                "<td data-key=\"{}\" data-value=\"{}\">{}</td>",
+                m.key,
+                data_value(v),
+                fmt_value(v.map(|v| v * m.scale))
+            );
         }
         out.push_str("</tr>\n");
     }
@@ -303,13 +425,17 @@ const PAD: f64 = 36.0;
 
 /// Maps `[lo, hi]` onto `[a, b]` (a flat range to its middle).
 fn scale(v: f64, lo: f64, hi: f64, a: f64, b: f64) -> f64 {
-    if hi > lo { a + (v - lo) / (hi - lo) * (b - a) } else { (a + b) / 2.0 }
+    if hi > lo {
+        a + (v - lo) / (hi - lo) * (b - a)
+    } else {
+        (a + b) / 2.0
+    }
 }
 
 fn range(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
-    values
-        .filter(|v| v.is_finite())
-        .fold(None, |acc, v| Some(acc.map_or((v, v), |(lo, hi): (f64, f64)| (lo.min(v), hi.max(v)))))
+    values.filter(|v| v.is_finite()).fold(None, |acc, v| {
+        Some(acc.map_or((v, v), |(lo, hi): (f64, f64)| (lo.min(v), hi.max(v))))
+    })
 }
 
 fn svg_open(id: &str, caption: &str) -> String {
@@ -342,7 +468,11 @@ fn distribution_svg(metric: &MetricRow, value: fn(&EpisodeRecord) -> Option<f64>
     let mut out = svg_open(&id, &caption);
     let points: Vec<(CollectionSystem, f64)> = cards
         .iter()
-        .filter_map(|c| value(&c.record).filter(|v| v.is_finite()).map(|v| (c.record.system, v * metric.scale)))
+        .filter_map(|c| {
+            value(&c.record)
+                .filter(|v| v.is_finite())
+                .map(|v| (c.record.system, v * metric.scale))
+        })
         .collect();
     let (lo, hi) = range(points.iter().map(|p| p.1)).unwrap_or((0.0, 1.0));
     axis_labels(&mut out, lo, hi, metric.unit);
@@ -366,9 +496,19 @@ fn distribution_svg(metric: &MetricRow, value: fn(&EpisodeRecord) -> Option<f64>
         values.sort_by(f64::total_cmp);
         if let Some(median) = values.get(values.len() / 2) {
             let y = scale(*median, lo, hi, H - PAD, PAD);
-            let _ = write!(out, "<line x1=\"{:.1}\" x2=\"{:.1}\" y1=\"{y:.1}\" y2=\"{y:.1}\" stroke=\"{colour}\" stroke-width=\"3\"/>", cx - 20.0, cx + 20.0);
+            let _ = write!(
+                out,
+                "<line x1=\"{:.1}\" x2=\"{:.1}\" y1=\"{y:.1}\" y2=\"{y:.1}\" stroke=\"{colour}\" stroke-width=\"3\"/>",
+                cx - 20.0,
+                cx + 20.0
+            );
         }
-        let _ = write!(out, "<text x=\"{cx:.1}\" y=\"{:.0}\" font-size=\"11\" text-anchor=\"middle\">{}</text>", H - 12.0, system.as_str());
+        let _ = write!(
+            out,
+            "<text x=\"{cx:.1}\" y=\"{:.0}\" font-size=\"11\" text-anchor=\"middle\">{}</text>",
+            H - 12.0,
+            system.as_str()
+        );
     }
     out.push_str(&svg_close(&caption));
     out
@@ -409,7 +549,12 @@ fn trajectory_svg(caption: &str, id: &str, cards: &[&EpisodeCard], (a, b): (usiz
             escape(card.record.id.as_str())
         );
     }
-    let _ = write!(out, "<text x=\"4\" y=\"{:.0}\" font-size=\"10\" fill=\"#777\">{} cm across</text>", H - 6.0, fmt_value(Some(span)));
+    let _ = write!(
+        out,
+        "<text x=\"4\" y=\"{:.0}\" font-size=\"10\" fill=\"#777\">{} cm across</text>",
+        H - 6.0,
+        fmt_value(Some(span * 100.0))
+    );
     out.push_str(&svg_close(caption));
     out
 }
@@ -418,7 +563,12 @@ fn trajectory_svg(caption: &str, id: &str, cards: &[&EpisodeCard], (a, b): (usiz
 fn scores_svg(caption: &str, id: &str, cards: &[&EpisodeCard]) -> String {
     let mut out = svg_open(id, caption);
     let (lo, hi) = range(cards.iter().flat_map(|c| c.scores.iter().map(|s| f64::from(s.1)))).unwrap_or((0.0, 1.0));
-    let last = cards.iter().flat_map(|c| c.scores.iter().map(|s| s.0)).max().unwrap_or(1).max(1);
+    let last = cards
+        .iter()
+        .flat_map(|c| c.scores.iter().map(|s| s.0))
+        .max()
+        .unwrap_or(1)
+        .max(1);
     axis_labels(&mut out, lo, hi, "cosine");
     for card in cards {
         let colour = hex(system_rgb(card.record.system));
@@ -434,7 +584,12 @@ fn scores_svg(caption: &str, id: &str, cards: &[&EpisodeCard]) -> String {
             escape(card.record.id.as_str())
         );
     }
-    let _ = write!(out, "<text x=\"{:.0}\" y=\"{:.0}\" font-size=\"10\" text-anchor=\"end\">frame {last}</text>", W - 8.0, H - 12.0);
+    let _ = write!(
+        out,
+        "<text x=\"{:.0}\" y=\"{:.0}\" font-size=\"10\" text-anchor=\"end\">frame {last}</text>",
+        W - 8.0,
+        H - 12.0
+    );
     out.push_str(&svg_close(caption));
     out
 }
@@ -444,7 +599,9 @@ fn href(template: &str, card: &EpisodeCard) -> String {
 }
 
 fn episodes_table(data: &DashboardData) -> String {
-    let mut out = String::from("<table id=\"episodes\"><thead><tr><th>episode</th><th>system</th><th>task</th><th>valid</th><th>frames</th><th>s</th><th>jerk<span class=\"unit\">m/s^3</span></th><th>SPARC</th><th>lost<span class=\"unit\">%</span></th></tr></thead><tbody>\n");
+    let mut out = String::from(
+        "<table id=\"episodes\"><thead><tr><th>episode</th><th>system</th><th>task</th><th>valid</th><th>frames</th><th>s</th><th>jerk<span class=\"unit\">m/s^3</span></th><th>SPARC</th><th>lost<span class=\"unit\">%</span></th></tr></thead><tbody>\n",
+    );
     for card in &data.episodes {
         let e = &card.record;
         let q = e.quality.as_ref();
@@ -476,10 +633,18 @@ fn episode_section(data: &DashboardData, card: &EpisodeCard) -> String {
         escape(&e.task),
         e.frame_count,
         e.fps,
-        if e.valid { "valid".to_owned() } else { format!("invalid: {}", escape(e.invalid_reason.as_deref().unwrap_or("?"))) }
+        if e.valid {
+            "valid".to_owned()
+        } else {
+            format!("invalid: {}", escape(e.invalid_reason.as_deref().unwrap_or("?")))
+        }
     );
     if let Some(template) = &data.recording_href {
-        let _ = write!(out, "<p><a class=\"recording\" href=\"{}\" download>Rerun recording (.rrd)</a></p>", href(template, card));
+        let _ = write!(
+            out,
+            "<p><a class=\"recording\" href=\"{}\" download>Rerun recording (.rrd)</a></p>",
+            href(template, card)
+        );
     }
     out.push_str("<table class=\"metrics\"><tbody>");
     for m in MetricRow::ALL {
@@ -499,11 +664,25 @@ fn episode_section(data: &DashboardData, card: &EpisodeCard) -> String {
     }
     out.push_str("</tbody></table><div class=\"charts\">");
     if card.path.len() > 1 {
-        out.push_str(&trajectory_svg("top view (x, y)", &format!("episode-{id}-top"), &[card], (0, 1)));
-        out.push_str(&trajectory_svg("side view (x, z)", &format!("episode-{id}-side"), &[card], (0, 2)));
+        out.push_str(&trajectory_svg(
+            "top view (x, y)",
+            &format!("episode-{id}-top"),
+            &[card],
+            (0, 1),
+        ));
+        out.push_str(&trajectory_svg(
+            "side view (x, z)",
+            &format!("episode-{id}-side"),
+            &[card],
+            (0, 2),
+        ));
     }
     if !card.scores.is_empty() {
-        out.push_str(&scores_svg("feasibility score", &format!("episode-{id}-scores"), &[card]));
+        out.push_str(&scores_svg(
+            "feasibility score",
+            &format!("episode-{id}-scores"),
+            &[card],
+        ));
     }
     out.push_str("</div></section>\n");
     out
@@ -593,26 +772,46 @@ mod tests {
         assert!(page.contains("lab &lt;store&gt;") && !page.contains("lab <store>"));
         assert!(page.contains("<span id=\"version\">7</span>"));
         // The API's values verbatim in data-value, scaled only for display.
-        assert!(page.contains("data-key=\"valid_rate\" data-value=\"0.75\">75</td>"), "{page}");
+        assert!(
+            page.contains("data-key=\"valid_rate\" data-value=\"0.75\">75</td>"),
+            "{page}"
+        );
         assert!(page.contains("data-key=\"jerk_rms\" data-value=\"512.25\">512</td>"));
         assert!(page.contains("data-key=\"lost_fraction\" data-value=\"0.0125\">1.25</td>"));
         assert!(page.contains("data-key=\"consistency\" data-value=\"null\">-</td>"));
         assert!(page.contains("data-key=\"attempts\" data-value=\"4\">4</td>"));
         for m in MetricRow::ALL {
-            assert!(page.contains(&format!("<th title=\"{}\" data-key=\"{}\">", escape(m.definition), m.key)), "{}", m.key);
+            assert!(
+                page.contains(&format!(
+                    "<th title=\"{}\" data-key=\"{}\">",
+                    escape(m.definition),
+                    m.key
+                )),
+                "{}",
+                m.key
+            );
         }
     }
 
     #[test]
     fn every_chart_is_drawn_with_one_mark_per_episode() {
         let page = dashboard_html(&data());
-        for id in ["dist-jerk_rms", "dist-sparc", "dist-lost_fraction", "trajectory-vase_wiping-1", "trajectory-vase_wiping-2", "feasibility"] {
+        for id in [
+            "dist-jerk_rms",
+            "dist-sparc",
+            "dist-lost_fraction",
+            "trajectory-vase_wiping-1",
+            "trajectory-vase_wiping-2",
+            "feasibility",
+        ] {
             assert!(page.contains(&format!("<svg id=\"{id}\"")), "{id}");
         }
         let jerk = &page[page.find("<svg id=\"dist-jerk_rms\"").unwrap()..];
         let jerk = &jerk[..jerk.find("</svg>").unwrap()];
         assert_eq!(jerk.matches("<circle class=\"point\"").count(), 2);
         assert!(jerk.contains("data-system=\"tacumi\"") && jerk.contains("data-system=\"slam-umi\""));
+        // Both paths span 20 cm along x; both views share that scale.
+        assert_eq!(page.matches(">20 cm across<").count(), 2);
         // A lost fraction of 0.25 is drawn and labelled as 25 %.
         let lost = &page[page.find("<svg id=\"dist-lost_fraction\"").unwrap()..];
         assert!(lost[..lost.find("</svg>").unwrap()].contains("<title>25</title>"));

@@ -7,7 +7,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use re_sdk::RecordingStream;
-use re_sdk::blueprint::{Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TimeSeriesView, Vertical};
+use re_sdk::blueprint::{
+    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TimeSeriesView,
+    Vertical,
+};
 use re_sdk_types::archetypes::{
     Arrows3D, EncodedImage, LineStrips3D, Points3D, Scalars, SeriesLines, Transform3D, TransformAxes3D,
 };
@@ -60,7 +63,13 @@ pub struct RecordingSummary {
 pub fn slug(label: &str) -> String {
     let s: String = label
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect();
     if s.is_empty() { "_".into() } else { s }
 }
@@ -117,7 +126,12 @@ fn add(entities: &mut Entities, path: String) -> String {
 fn positions(view: &EpisodeView) -> Vec<Option<Vector3<f64>>> {
     view.frames
         .iter()
-        .map(|f| f.arms.first().and_then(|a| a.base_from_ee).map(|p| p.translation.vector))
+        .map(|f| {
+            f.arms
+                .first()
+                .and_then(|a| a.base_from_ee)
+                .map(|p| p.translation.vector)
+        })
         .collect()
 }
 
@@ -125,7 +139,12 @@ fn point(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
 
-fn log_episode(rec: &RecordingStream, view: &EpisodeView, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+fn log_episode(
+    rec: &RecordingStream,
+    view: &EpisodeView,
+    summary: &mut RecordingSummary,
+    entities: &mut Entities,
+) -> Result<()> {
     let root = episode_root(view);
     log_trajectory(rec, view, &root, summary, entities)?;
     log_series(rec, view, &root, summary, entities)?;
@@ -176,7 +195,13 @@ fn path_parts(view: &EpisodeView) -> PathParts {
 /// The path as strips of tracked frames (a lost or interpolated stretch breaks the line and
 /// is drawn as its own points, so it never reads as measured motion), the jumps, and the
 /// gripper's pose per frame with its axes.
-fn log_trajectory(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+fn log_trajectory(
+    rec: &RecordingStream,
+    view: &EpisodeView,
+    root: &str,
+    summary: &mut RecordingSummary,
+    entities: &mut Entities,
+) -> Result<()> {
     let PathParts {
         strips,
         interpolated,
@@ -186,7 +211,9 @@ fn log_trajectory(rec: &RecordingStream, view: &EpisodeView, root: &str, summary
     let rgb = system_rgb(view.record.system);
     rec.log_static(
         add(entities, format!("{root}/trajectory/path")),
-        &LineStrips3D::new(strips).with_colors([color(rgb)]).with_radii([0.0015f32]),
+        &LineStrips3D::new(strips)
+            .with_colors([color(rgb)])
+            .with_radii([0.0015f32]),
     )?;
     summary.interpolated += interpolated.len();
     summary.lost += lost.len();
@@ -206,7 +233,9 @@ fn log_trajectory(rec: &RecordingStream, view: &EpisodeView, root: &str, summary
     let gripper = add(entities, format!("{root}/trajectory/gripper"));
     rec.log_static(gripper.clone(), &TransformAxes3D::new(0.03))?;
     for frame in &view.frames {
-        let Some(pose) = frame.arms.first().and_then(|a| a.base_from_ee) else { continue };
+        let Some(pose) = frame.arms.first().and_then(|a| a.base_from_ee) else {
+            continue;
+        };
         set_frame_time(rec, frame.index.0, frame.timestamp_s);
         let q = pose.rotation.quaternion().coords;
         rec.log(
@@ -228,7 +257,13 @@ fn set_frame_time(rec: &RecordingStream, frame: u32, seconds: f64) {
 
 /// Gripper width, speed, jerk (finite differences on the frame clock), the jump and tracking
 /// flags, the feasibility score against the frame's own observation, and the force fields.
-fn log_series(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+fn log_series(
+    rec: &RecordingStream,
+    view: &EpisodeView,
+    root: &str,
+    summary: &mut RecordingSummary,
+    entities: &mut Entities,
+) -> Result<()> {
     let rgb = system_rgb(view.record.system);
     let plots = format!("{root}/plots");
     let scored = view.scores.as_ref().map(|s| !s.own().is_empty()).unwrap_or(false);
@@ -253,7 +288,11 @@ fn log_series(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &m
     let dt = 1.0 / view.record.fps.max(f64::MIN_POSITIVE);
     let positions = positions(view);
     let at = |i: Option<usize>| i.and_then(|i| positions.get(i).copied().flatten());
-    let scores: BTreeMap<u32, f32> = view.scores.as_ref().map(|s| s.own().into_iter().collect()).unwrap_or_default();
+    let scores: BTreeMap<u32, f32> = view
+        .scores
+        .as_ref()
+        .map(|s| s.own().into_iter().collect())
+        .unwrap_or_default();
     let force_paths: Vec<String> = view
         .record
         .force_sensors
@@ -268,13 +307,24 @@ fn log_series(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &m
     for (k, frame) in view.frames.iter().enumerate() {
         set_frame_time(rec, frame.index.0, frame.timestamp_s);
         if let Some(arm) = frame.arms.first() {
-            rec.log(format!("{plots}/gripper_width_mm"), &Scalars::single(f64::from(arm.gripper_width) * 1000.0))?;
-            rec.log(format!("{plots}/tracking"), &Scalars::single(f64::from(arm.tracking.code())))?;
+            rec.log(
+                format!("{plots}/gripper_width_mm"),
+                &Scalars::single(f64::from(arm.gripper_width) * 1000.0),
+            )?;
+            rec.log(
+                format!("{plots}/tracking"),
+                &Scalars::single(f64::from(arm.tracking.code())),
+            )?;
         }
         if let (Some(a), Some(b)) = (at(k.checked_sub(1)), at(Some(k))) {
             rec.log(format!("{plots}/speed_m_s"), &Scalars::single((b - a).norm() / dt))?;
         }
-        if let (Some(p0), Some(p1), Some(p2), Some(p3)) = (at(k.checked_sub(3)), at(k.checked_sub(2)), at(k.checked_sub(1)), at(Some(k))) {
+        if let (Some(p0), Some(p1), Some(p2), Some(p3)) = (
+            at(k.checked_sub(3)),
+            at(k.checked_sub(2)),
+            at(k.checked_sub(1)),
+            at(Some(k)),
+        ) {
             let jerk = (p3 - 3.0 * p2 + 3.0 * p1 - p0).norm() / (dt * dt * dt);
             rec.log(format!("{plots}/jerk_m_s3"), &Scalars::single(jerk))?;
         }
@@ -308,7 +358,13 @@ fn force_arrows(values: &[f32]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
 
 /// Camera and tactile images: the original encoded bytes where Rerun decodes them (JPEG,
 /// PNG), else the training-resolution copy as JPEG (a recording of raw copies is 15x larger).
-fn log_media(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mut RecordingSummary, entities: &mut Entities) -> Result<()> {
+fn log_media(
+    rec: &RecordingStream,
+    view: &EpisodeView,
+    root: &str,
+    summary: &mut RecordingSummary,
+    entities: &mut Entities,
+) -> Result<()> {
     for (stream, rows) in &view.media {
         let path = add(entities, format!("{root}/camera/{}", stream.as_str()));
         for row in rows {
@@ -332,22 +388,37 @@ fn log_media(rec: &RecordingStream, view: &EpisodeView, root: &str, summary: &mu
 fn jpeg(image: &touchline_store::RgbImage) -> std::result::Result<Vec<u8>, String> {
     let mut out = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
-        .encode(image.pixels(), image.width(), image.height(), image::ExtendedColorType::Rgb8)
+        .encode(
+            image.pixels(),
+            image.width(),
+            image.height(),
+            image::ExtendedColorType::Rgb8,
+        )
         .map_err(|e| e.to_string())?;
     Ok(out)
 }
 
 /// The appendix view: for the scored frame in the middle of the episode, its action's score
 /// against the observation of each frame around it, on the `observation_offset` timeline.
-fn log_feasibility_around(rec: &RecordingStream, view: &EpisodeView, root: &str, entities: &mut Entities) -> Result<()> {
+fn log_feasibility_around(
+    rec: &RecordingStream,
+    view: &EpisodeView,
+    root: &str,
+    entities: &mut Entities,
+) -> Result<()> {
     let Some(scores) = &view.scores else { return Ok(()) };
-    let Some((frame, row)) = scores.rows.get(scores.rows.len() / 2) else { return Ok(()) };
+    let Some((frame, row)) = scores.rows.get(scores.rows.len() / 2) else {
+        return Ok(());
+    };
     let path = add(entities, format!("{root}/feasibility_around/frame_{frame}"));
     rec.log_static(
         path.clone(),
         &SeriesLines::new()
             .with_colors([color(system_rgb(view.record.system))])
-            .with_names([format!("{} frame {frame}: action vs observation at offset", view.record.id.as_str())]),
+            .with_names([format!(
+                "{} frame {frame}: action vs observation at offset",
+                view.record.id.as_str()
+            )]),
     )?;
     for (offset, score) in scores.offsets.iter().zip(row) {
         if score.is_finite() {
@@ -363,12 +434,31 @@ fn log_feasibility_around(rec: &RecordingStream, view: &EpisodeView, root: &str,
 /// pose (`start_from_ee = start_from_base * base_from_ee`), so they overlay from one origin.
 fn log_comparison(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
     for view in views {
-        let poses: Vec<_> = view.frames.iter().filter_map(|f| f.arms.first().and_then(|a| a.base_from_ee)).collect();
-        let Some(start_from_base) = poses.first().map(|p| p.inverse()) else { continue };
-        let path: Vec<[f32; 3]> = poses.iter().map(|base_from_ee| point(&(start_from_base * base_from_ee).translation.vector)).collect();
+        let poses: Vec<_> = view
+            .frames
+            .iter()
+            .filter_map(|f| f.arms.first().and_then(|a| a.base_from_ee))
+            .collect();
+        let Some(start_from_base) = poses.first().map(|p| p.inverse()) else {
+            continue;
+        };
+        let path: Vec<[f32; 3]> = poses
+            .iter()
+            .map(|base_from_ee| point(&(start_from_base * base_from_ee).translation.vector))
+            .collect();
         rec.log_static(
-            add(entities, format!("compare/{}/{}/{}", slug(&view.record.task), view.record.system.as_str(), view.record.id.as_str())),
-            &LineStrips3D::new([path]).with_colors([color(system_rgb(view.record.system))]).with_radii([0.001f32]),
+            add(
+                entities,
+                format!(
+                    "compare/{}/{}/{}",
+                    slug(&view.record.task),
+                    view.record.system.as_str(),
+                    view.record.id.as_str()
+                ),
+            ),
+            &LineStrips3D::new([path])
+                .with_colors([color(system_rgb(view.record.system))])
+                .with_radii([0.001f32]),
         )?;
     }
     Ok(())
@@ -383,28 +473,44 @@ fn blueprint(views: &[EpisodeView]) -> Blueprint {
         let tabs: Vec<ContainerLike> = view
             .media
             .iter()
-            .map(|(stream, _)| Spatial2DView::new(stream.as_str()).with_origin(format!("{root}/camera/{}", stream.as_str())).into())
+            .map(|(stream, _)| {
+                Spatial2DView::new(stream.as_str())
+                    .with_origin(format!("{root}/camera/{}", stream.as_str()))
+                    .into()
+            })
             .collect();
         middle.push(Tabs::new(tabs).into());
     }
     if let Some(view) = views.iter().find(|v| !v.record.force_sensors.is_empty()) {
         let root = episode_root(view);
-        middle.push(Spatial3DView::new(format!("force fields: {}", view.record.id.as_str())).with_origin(format!("{root}/force")).into());
+        middle.push(
+            Spatial3DView::new(format!("force fields: {}", view.record.id.as_str()))
+                .with_origin(format!("{root}/force"))
+                .into(),
+        );
     }
     let left = Vertical::new([
         Spatial3DView::new("trajectories (robot base frame)")
             .with_origin("/")
             .with_contents(["+ /**/trajectory/**"])
             .into(),
-        Spatial3DView::new("same task, aligned at the start pose").with_origin("/compare").into(),
+        Spatial3DView::new("same task, aligned at the start pose")
+            .with_origin("/compare")
+            .into(),
     ]);
     let right = Vertical::new([
-        TimeSeriesView::new("gripper width (mm)").with_contents(["+ /**/plots/gripper_width_mm"]).into(),
-        TimeSeriesView::new("speed (m/s)").with_contents(["+ /**/plots/speed_m_s"]).into(),
+        TimeSeriesView::new("gripper width (mm)")
+            .with_contents(["+ /**/plots/gripper_width_mm"])
+            .into(),
+        TimeSeriesView::new("speed (m/s)")
+            .with_contents(["+ /**/plots/speed_m_s"])
+            .into(),
         TimeSeriesView::new("jumps and tracking (0 ok, 1 interpolated, 2 lost)")
             .with_contents(["+ /**/plots/jump", "+ /**/plots/tracking"])
             .into(),
-        TimeSeriesView::new("feasibility").with_contents(["+ /**/plots/feasibility"]).into(),
+        TimeSeriesView::new("feasibility")
+            .with_contents(["+ /**/plots/feasibility"])
+            .into(),
     ]);
     let mut columns: Vec<ContainerLike> = vec![left.into()];
     if !middle.is_empty() {
@@ -468,7 +574,9 @@ mod tests {
                     episode: EpisodeId::new("tacumi-test-000".to_owned()).unwrap(),
                     index: FrameIndex(k as u32),
                     timestamp_s: k as f64 / 30.0,
-                    arms: vec![ArmState::from_parts([0.01 * k as f64, y, 0.2], [0.0, 0.0, 0.0, 1.0], 0.05, state(k)).unwrap()],
+                    arms: vec![
+                        ArmState::from_parts([0.01 * k as f64, y, 0.2], [0.0, 0.0, 0.0, 1.0], 0.05, state(k)).unwrap(),
+                    ],
                     joint_positions: None,
                     force_fields: vec![],
                     wrench: vec![],
@@ -503,7 +611,9 @@ mod tests {
             media: vec![],
             scores: Some(crate::StoredScores {
                 offsets: vec![-1, 0, 1],
-                rows: (0..12).map(|k| (k, vec![f32::NAN, 0.5 + k as f32 / 100.0, 0.1])).collect(),
+                rows: (0..12)
+                    .map(|k| (k, vec![f32::NAN, 0.5 + k as f32 / 100.0, 0.1]))
+                    .collect(),
             }),
         }
     }
@@ -525,14 +635,31 @@ mod tests {
     fn the_recording_holds_every_pose_score_and_entity() {
         let (bytes, summary) = rrd_bytes(&[view()]).unwrap();
         assert!(bytes.starts_with(b"RRF2"), "{:?}", bytes.get(..4));
-        assert_eq!((summary.poses, summary.lost, summary.interpolated, summary.jumps), (12, 2, 1, 2));
+        assert_eq!(
+            (summary.poses, summary.lost, summary.interpolated, summary.jumps),
+            (12, 2, 1, 2)
+        );
         assert_eq!(summary.scores, 12);
         let root = "tacumi/vase_wiping/tacumi-test-000";
-        for entity in ["trajectory/path", "trajectory/lost", "trajectory/jumps", "trajectory/gripper", "plots/feasibility"] {
-            assert!(summary.entities.contains(&format!("{root}/{entity}")), "{entity}: {:?}", summary.entities);
+        for entity in [
+            "trajectory/path",
+            "trajectory/lost",
+            "trajectory/jumps",
+            "trajectory/gripper",
+            "plots/feasibility",
+        ] {
+            assert!(
+                summary.entities.contains(&format!("{root}/{entity}")),
+                "{entity}: {:?}",
+                summary.entities
+            );
         }
         assert!(summary.entities.contains(&format!("{root}/feasibility_around/frame_6")));
-        assert!(summary.entities.contains(&"compare/vase_wiping/tacumi/tacumi-test-000".to_owned()));
+        assert!(
+            summary
+                .entities
+                .contains(&"compare/vase_wiping/tacumi/tacumi-test-000".to_owned())
+        );
     }
 
     #[test]

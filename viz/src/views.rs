@@ -71,7 +71,10 @@ impl Selection {
     fn describe(&self) -> String {
         let mut parts = Vec::new();
         if !self.episodes.is_empty() {
-            parts.push(format!("episodes {}", join(self.episodes.iter().map(EpisodeId::as_str))));
+            parts.push(format!(
+                "episodes {}",
+                join(self.episodes.iter().map(EpisodeId::as_str))
+            ));
         }
         if !self.systems.is_empty() {
             parts.push(format!("systems {}", join(self.systems.iter().map(|s| s.as_str()))));
@@ -93,7 +96,11 @@ fn join<'a>(items: impl Iterator<Item = &'a str>) -> String {
 
 /// Reads the selected episodes of `snapshot`. An empty selection result is an error that
 /// names the selection, so that a typo in a task is not an empty recording.
-pub async fn load_views(snapshot: &Snapshot, selection: &Selection, config: &QualityConfig) -> Result<Vec<EpisodeView>> {
+pub async fn load_views(
+    snapshot: &Snapshot,
+    selection: &Selection,
+    config: &QualityConfig,
+) -> Result<Vec<EpisodeView>> {
     let mut records: Vec<EpisodeRecord> = snapshot
         .episodes()
         .await?
@@ -121,7 +128,10 @@ pub async fn load_views(snapshot: &Snapshot, selection: &Selection, config: &Qua
             record.fps,
             config,
         );
-        let taken = with_images.iter().find(|(s, _)| *s == record.system).map_or(0, |(_, n)| *n);
+        let taken = with_images
+            .iter()
+            .find(|(s, _)| *s == record.system)
+            .map_or(0, |(_, n)| *n);
         let mut media = Vec::new();
         // An episode without media does not use up its system's share.
         if taken < selection.image_episodes_per_system && !record.media_streams.is_empty() {
@@ -174,12 +184,18 @@ pub async fn stored_scores(snapshot: &Snapshot, episode: &EpisodeId) -> Result<O
         let (offsets, scores) = (list("observation_offsets")?, list("scores")?);
         for row in 0..batch.num_rows() {
             let o = offsets.value(row);
-            let o = o.as_any().downcast_ref::<Int32Array>().ok_or_else(|| column("observation_offsets"))?;
+            let o = o
+                .as_any()
+                .downcast_ref::<Int32Array>()
+                .ok_or_else(|| column("observation_offsets"))?;
             if out.offsets.is_empty() {
                 out.offsets = o.values().to_vec();
             }
             let s = scores.value(row);
-            let s = s.as_any().downcast_ref::<Float32Array>().ok_or_else(|| column("scores"))?;
+            let s = s
+                .as_any()
+                .downcast_ref::<Float32Array>()
+                .ok_or_else(|| column("scores"))?;
             out.rows.push((frames.value(row), s.values().to_vec()));
         }
     }
@@ -195,7 +211,11 @@ mod tests {
     fn own_scores_are_offset_zero_and_finite() {
         let s = StoredScores {
             offsets: vec![-3, 0, 3],
-            rows: vec![(0, vec![f32::NAN, 0.2, 0.1]), (1, vec![0.3, f32::NAN, 0.1]), (2, vec![0.3, 0.4, f32::NAN])],
+            rows: vec![
+                (0, vec![f32::NAN, 0.2, 0.1]),
+                (1, vec![0.3, f32::NAN, 0.1]),
+                (2, vec![0.3, 0.4, f32::NAN]),
+            ],
         };
         assert_eq!(s.own(), vec![(0, 0.2), (2, 0.4)]);
         let none = StoredScores {
