@@ -403,6 +403,50 @@ pub async fn score_with(
     .await?)
 }
 
+/// Scores `episodes` of `snapshot` with a checkpoint in memory (nothing is committed): per
+/// episode, the offsets and `scores[t][k]` (`touchline viz --checkpoint`).
+pub async fn scores_in_memory(
+    snapshot: touchline_store::Snapshot,
+    checkpoint: &Path,
+    episodes: &[EpisodeId],
+    window: i32,
+    hz: f64,
+) -> anyhow::Result<Vec<(EpisodeId, Vec<i32>, Vec<Vec<f32>>)>> {
+    let device = Device::flex().autodiff();
+    let trainer = Trainer::resume(checkpoint, device.clone())?;
+    let config = trainer.config().clone();
+    let model = trainer.model().valid();
+    let mut spec = config.spec.clone();
+    spec.episodes.exclude_ids.clear();
+    spec.episodes.holdout = None;
+    spec.episodes.ids = episodes.to_vec();
+    spec.noise.mode = touchline_transforms::NoiseMode::None;
+    let records = snapshot.episodes().await?;
+    let fps = records.first().map_or(30.0, |e| e.fps);
+    let offsets = touchline_train::window_offsets(window, hz, fps);
+    let sampler = std::sync::Arc::new(touchline_transforms::PairSampler::new(snapshot, spec).await?);
+    let inner = device.inner();
+    let mut out = Vec::new();
+    for (index, id) in sampler.episode_ids().iter().enumerate() {
+        let frames = records.iter().find(|e| &e.id == id).map_or(0, |e| e.frame_count);
+        if frames == 0 {
+            continue;
+        }
+        let scores = touchline_train::episode_scores(
+            &model,
+            &config.cpm,
+            &sampler,
+            (index as u32, frames),
+            &offsets,
+            64,
+            &inner,
+        )
+        .await?;
+        out.push((id.clone(), scores.offsets, scores.scores));
+    }
+    Ok(out)
+}
+
 pub async fn score(context: &Context, args: ScoreArgs) -> anyhow::Result<ExitCode> {
     let store = context.open_store()?;
     let report = score_with(&store, &args.checkpoint, &args.episodes, args.window, args.hz).await?;

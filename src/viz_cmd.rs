@@ -28,6 +28,15 @@ pub struct VizArgs {
     /// Camera and tactile images for this many episodes per system (they are most of the bytes).
     #[arg(long, default_value_t = 1)]
     pub images: usize,
+    /// Score the episodes with this CPM checkpoint (in memory; instead of the stored scores).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// With --checkpoint: observation steps before and after each frame (the appendix: 6).
+    #[arg(long, default_value_t = 6)]
+    pub window: i32,
+    /// With --checkpoint: the rate of those steps (Hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub hz: f64,
     /// Write the recording here (.rrd).
     #[arg(short, long, required_unless_present = "connect", conflicts_with = "connect")]
     pub out: Option<PathBuf>,
@@ -48,13 +57,28 @@ pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
         tasks: args.task,
         image_episodes_per_system: args.images,
     };
+    let snapshot = store.snapshot(args.version).await?;
+    let mut views = touchline_viz::load_views(&snapshot, &selection, &Default::default()).await?;
+    if let Some(checkpoint) = &args.checkpoint {
+        let ids: Vec<EpisodeId> = views.iter().map(|v| v.record.id.clone()).collect();
+        let scored = crate::train_cmd::scores_in_memory(snapshot.clone(), checkpoint, &ids, args.window, args.hz)
+            .await
+            .with_context(|| format!("scoring with {}", checkpoint.display()))?;
+        for view in &mut views {
+            // Episodes the checkpoint's spec does not cover (another system) show no scores.
+            view.scores = scored
+                .iter()
+                .find(|(id, _, _)| *id == view.record.id)
+                .map(|(_, offsets, rows)| touchline_viz::StoredScores {
+                    offsets: offsets.clone(),
+                    rows: rows.iter().enumerate().map(|(t, r)| (t as u32, r.clone())).collect(),
+                });
+        }
+    }
     let summary = match (&args.out, &args.connect) {
-        (Some(out), _) => write_recording(&store, args.version, &selection, out).await?,
+        (Some(out), _) => save(views, out).await?,
         (None, Some(addr)) => {
-            let url = viewer_url(addr);
-            let snapshot = store.snapshot(args.version).await?;
-            let views = touchline_viz::load_views(&snapshot, &selection, &Default::default()).await?;
-            let target = url.clone();
+            let target = viewer_url(addr);
             tokio::task::spawn_blocking(move || touchline_viz::stream_to(&target, &views))
                 .await
                 .context("the recording thread")??
@@ -91,6 +115,10 @@ pub async fn write_recording(
 ) -> anyhow::Result<RecordingSummary> {
     let snapshot = store.snapshot(version).await?;
     let views = touchline_viz::load_views(&snapshot, selection, &Default::default()).await?;
+    save(views, out).await
+}
+
+async fn save(views: Vec<touchline_viz::EpisodeView>, out: &Path) -> anyhow::Result<RecordingSummary> {
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }

@@ -133,6 +133,22 @@ async fn train_from_the_store_then_score_into_a_new_version() {
             }
         }
     }
+    // `touchline viz --checkpoint` scores in memory: every frame's own score in the recording,
+    // the same count as the stored scores give, and no new version.
+    let rrd = dir.path().join("scored.rrd");
+    let latest = store.latest_version().await.unwrap();
+    let (store_arg, rrd_arg, checkpoint_arg) = (s(&store_dir), s(&rrd), s(&checkpoint));
+    let scored = ["--checkpoint", checkpoint_arg.as_str(), "--window", "2", "--hz", "15"];
+    for (args, what) in [(&scored[..], "checkpoint"), (&[][..], "stored")] {
+        let mut argv = vec!["--store", store_arg.as_str(), "--json", "viz", "-o", rrd_arg.as_str()];
+        argv.extend(args.iter().copied());
+        let out = touchline(&argv);
+        assert!(out.status.success(), "{what}: {}", String::from_utf8_lossy(&out.stderr));
+        let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(summary["summary"]["scores"], 35, "{what}: {summary}");
+        assert!(std::fs::metadata(&rrd).unwrap().len() > 1000);
+    }
+    assert_eq!(store.latest_version().await.unwrap(), latest, "viz committed nothing");
     // The version before the scores is unchanged (nothing committed is lost).
     let old = store
         .snapshot(Some(before))

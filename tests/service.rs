@@ -883,10 +883,14 @@ async fn info_versions_and_dashboard_over_http() {
     assert!(error.contains("version 9 does not exist"), "{error}");
     let (status, body) = get(server.addr, "/dashboard").await;
     assert_eq!(status, 200);
-    assert!(
-        body.contains("<td>vr-teleop</td><td>vase wiping</td><td>1</td><td>1</td>"),
-        "{body}"
-    );
+    // The per-task row of the VR bag: one attempt, valid.
+    let row = body
+        .split("<tr data-system=\"vr-teleop\" data-task=\"vase wiping\">")
+        .nth(1)
+        .and_then(|r| r.split("</tr>").next())
+        .unwrap_or_else(|| panic!("{body}"));
+    assert!(row.contains("data-key=\"attempts\" data-value=\"1\">1</td>"), "{row}");
+    assert!(row.contains("data-key=\"valid\" data-value=\"1\">1</td>"), "{row}");
     let response = http.get(server.url("/healthz")).send().await.unwrap();
     assert!(
         response.headers().contains_key("x-request-id"),
