@@ -85,15 +85,15 @@ pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
         }
         (None, None) => anyhow::bail!("give -o FILE.rrd or --connect ADDR"),
     };
-    print_summary(
-        context,
-        &summary,
-        args.out
-            .as_deref()
-            .map(Path::display)
-            .map(|d| d.to_string())
-            .or(args.connect),
-    );
+    match (&args.out, &args.connect) {
+        (Some(out), _) => print_summary(context, &summary, &out.display().to_string(), true),
+        (None, target) => print_summary(
+            context,
+            &summary,
+            &viewer_url(target.as_deref().unwrap_or_default()),
+            false,
+        ),
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -130,22 +130,26 @@ async fn save(views: Vec<touchline_viz::EpisodeView>, out: &Path) -> anyhow::Res
     )
 }
 
-fn print_summary(context: &Context, summary: &RecordingSummary, target: Option<String>) {
-    let target = target.unwrap_or_default();
+fn print_summary(context: &Context, summary: &RecordingSummary, target: &str, file: bool) {
     if context.json {
         println!("{}", serde_json::json!({ "recording": target, "summary": summary }));
+        return;
+    }
+    let what = format!(
+        "{} episodes, {} poses ({} interpolated, {} lost, {} jumps), {} images, {} force fields, {} scores",
+        summary.episodes,
+        summary.poses,
+        summary.interpolated,
+        summary.lost,
+        summary.jumps,
+        summary.images,
+        summary.force_fields,
+        summary.scores
+    );
+    if file {
+        println!("{target}: {what}; open it with `rerun {target}`");
     } else {
-        println!(
-            "{target}: {} episodes, {} poses ({} interpolated, {} lost, {} jumps), {} images, {} force fields, {} scores; open it with `rerun {target}`",
-            summary.episodes,
-            summary.poses,
-            summary.interpolated,
-            summary.lost,
-            summary.jumps,
-            summary.images,
-            summary.force_fields,
-            summary.scores
-        );
+        println!("streamed to {target}: {what}");
     }
 }
 

@@ -269,6 +269,58 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
             >= 5
     );
 
+    // `--connect`: the same recording streamed to a running Rerun server (which saves what it
+    // receives), its gripper poses all arrived.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let received = dir.path().join("received.rrd");
+    let mut viewer = Command::new(&python)
+        .args(["-m", "rerun_cli", "--port", &port.to_string(), "--save"])
+        .arg(&received)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let listening = (0..100).any(|_| {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+    assert!(listening, "the rerun server did not listen on {port}");
+    let teleop = episodes
+        .iter()
+        .find(|e| e.system == CollectionSystem::VrTeleop)
+        .unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(dir.path().join("store"))
+        .args([
+            "viz",
+            "--episodes",
+            teleop.id.as_str(),
+            "--connect",
+            &format!("127.0.0.1:{port}"),
+        ])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let _ = viewer.kill();
+    let _ = viewer.wait();
+    // A server stopped by a signal leaves no footer; the chunks are all there.
+    let streamed = rows_by_component(&rrd(
+        &python,
+        &["print", "--continue-on-error", "true", received.to_str().unwrap()],
+    ));
+    let gripper = format!("/vr-teleop/vase_wiping/{}/trajectory/gripper", teleop.id.as_str());
+    let posed = rt.block_on(snapshot.frames(&teleop.id)).unwrap().len();
+    assert_eq!(
+        streamed.get(&(gripper, "Transform3D:translation".to_owned())).copied(),
+        Some(posed)
+    );
+
     // A selection that matches nothing is an error naming it, and writes no file.
     let none = dir.path().join("none.rrd");
     let run = Command::new(env!("CARGO_BIN_EXE_touchline"))

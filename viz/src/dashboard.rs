@@ -811,7 +811,9 @@ mod tests {
         assert_eq!(jerk.matches("<circle class=\"point\"").count(), 2);
         assert!(jerk.contains("data-system=\"tacumi\"") && jerk.contains("data-system=\"slam-umi\""));
         // Both paths span 20 cm along x; both views share that scale.
-        assert_eq!(page.matches(">20 cm across<").count(), 2);
+        let overview = &page[page.find("id=\"trajectories\"").unwrap()..];
+        let overview = &overview[..overview.find("</div>").unwrap()];
+        assert_eq!(overview.matches(">20 cm across<").count(), 2);
         // A lost fraction of 0.25 is drawn and labelled as 25 %.
         let lost = &page[page.find("<svg id=\"dist-lost_fraction\"").unwrap()..];
         assert!(lost[..lost.find("</svg>").unwrap()].contains("<title>25</title>"));
