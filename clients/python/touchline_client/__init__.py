@@ -6,8 +6,11 @@ Only the standard library, pyarrow and numpy are needed; torch is imported by
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
+import select
+import socket
 import time
 import urllib.error
 import urllib.parse
@@ -73,10 +76,54 @@ class Client:
         """Uploads a recording (MCAP file, or zip/tar of a dataset folder) in one request,
         streamed from disk. Returns ``{"upload", "job", "duplicate"}``."""
         size = os.path.getsize(path)
+        query = urllib.parse.urlencode({k: v for k, v in
+                                        {"filename": os.path.basename(path), "system": system}.items() if v is not None})
         with open(path, "rb") as file:
-            return self._json("POST", "/v1/uploads", body=file,
-                              headers={"Content-Type": "application/octet-stream", "Content-Length": str(size)},
-                              query={"filename": os.path.basename(path), "system": system})
+            return self._send_body("POST", f"/v1/uploads?{query}", file, size)
+
+    def _send_body(self, method: str, path: str, file, size: int) -> Dict[str, Any]:
+        """Sends a large body with ``Expect: 100-continue`` (RFC 9110, 10.1.1): a refusal
+        (a reader's token, a bad query) arrives before any byte of the body is sent, instead
+        of the server closing the connection under a body it will not read."""
+        url = urllib.parse.urlsplit(self.base_url + path)
+        connection_class = http.client.HTTPSConnection if url.scheme == "https" else http.client.HTTPConnection
+        conn = connection_class(url.hostname, url.port, timeout=self.timeout)
+        try:
+            conn.putrequest(method, url.path + (f"?{url.query}" if url.query else ""))
+            for key, value in {"Authorization": f"Bearer {self.token}", "Content-Type": "application/octet-stream",
+                               "Content-Length": str(size), "Expect": "100-continue"}.items():
+                conn.putheader(key, value)
+            conn.endheaders()
+            # The server answers at once: 100 Continue, or the final status of a refusal. One
+            # that ignores Expect says nothing: send the body after a moment anyway.
+            readable, _, _ = select.select([conn.sock], [], [], 5.0)
+            go_on = True
+            if readable:
+                head = conn.sock.recv(64, socket.MSG_PEEK)
+                if head.startswith(b"HTTP/1.1 100") or head.startswith(b"HTTP/1.0 100"):
+                    # Consume the interim response (status line and its empty header block).
+                    buffered = b""
+                    while not buffered.endswith(b"\r\n\r\n"):
+                        buffered += conn.sock.recv(1)
+                else:
+                    go_on = False
+            if go_on:
+                while True:
+                    chunk = file.read(1 << 20)
+                    if not chunk:
+                        break
+                    conn.send(chunk)
+            response = conn.getresponse()
+            body = response.read()
+            if response.status >= 400:
+                try:
+                    message = json.loads(body)["error"]
+                except (ValueError, KeyError, TypeError):
+                    message = body.decode("utf-8", "replace")
+                raise ServiceError(response.status, message)
+            return json.loads(body)
+        finally:
+            conn.close()
 
     def job(self, job_id: str) -> Dict[str, Any]:
         return self._json("GET", f"/v1/jobs/{job_id}")
