@@ -365,6 +365,21 @@ pub struct ScoreArgs {
     pub hz: f64,
 }
 
+type ScoringModel = (burn::tensor::Device, TrainConfig, touchline_train::Cpm, PairSpec);
+
+/// A checkpoint's model for scoring, and its spec widened to every episode of its systems and
+/// tasks (held-out ones included).
+fn scoring_model(checkpoint: &Path) -> anyhow::Result<ScoringModel> {
+    let device = Device::flex().autodiff();
+    let trainer = Trainer::resume(checkpoint, device.clone())?;
+    let config = trainer.config().clone();
+    let model = trainer.model().valid();
+    let mut spec = config.spec.clone();
+    spec.episodes.exclude_ids.clear();
+    spec.episodes.holdout = None;
+    Ok((device, config, model, spec))
+}
+
 /// Scores with a checkpoint and commits them; returns the report.
 pub async fn score_with(
     store: &Store,
@@ -376,14 +391,7 @@ pub async fn score_with(
     let meta_path = checkpoint.join("checkpoint.json");
     let meta_bytes = std::fs::read(&meta_path).with_context(|| format!("reading {}", meta_path.display()))?;
     let hash = hex::encode(sha2::Sha256::digest(&meta_bytes));
-    let device = Device::flex().autodiff();
-    let trainer = Trainer::resume(checkpoint, device.clone())?;
-    let config = trainer.config().clone();
-    let model = trainer.model().valid();
-    let mut spec = config.spec.clone();
-    // Every episode of the spec's systems and tasks, held-out ones included.
-    spec.episodes.exclude_ids.clear();
-    spec.episodes.holdout = None;
+    let (device, config, model, mut spec) = scoring_model(checkpoint)?;
     if !episodes.is_empty() {
         spec.episodes.ids = episodes.iter().map(EpisodeId::new).collect::<Result<_, _>>()?;
     }
@@ -412,13 +420,7 @@ pub async fn scores_in_memory(
     window: i32,
     hz: f64,
 ) -> anyhow::Result<Vec<(EpisodeId, Vec<i32>, Vec<Vec<f32>>)>> {
-    let device = Device::flex().autodiff();
-    let trainer = Trainer::resume(checkpoint, device.clone())?;
-    let config = trainer.config().clone();
-    let model = trainer.model().valid();
-    let mut spec = config.spec.clone();
-    spec.episodes.exclude_ids.clear();
-    spec.episodes.holdout = None;
+    let (device, config, model, mut spec) = scoring_model(checkpoint)?;
     spec.episodes.ids = episodes.to_vec();
     spec.noise.mode = touchline_transforms::NoiseMode::None;
     let records = snapshot.episodes().await?;

@@ -118,16 +118,13 @@ pub async fn load_views(
     let mut views = Vec::with_capacity(records.len());
     for record in records {
         let mut frames = snapshot.frames(&record.id).await?;
-        let mut arms: Vec<Vec<ArmState>> = frames.iter().map(|f| f.arms.clone()).collect();
+        // The arms move out of the frames for the analysis and back in: no copy.
+        let mut arms: Vec<Vec<ArmState>> = frames.iter_mut().map(|f| std::mem::take(&mut f.arms)).collect();
         analysed_tracking(&mut arms, &record, config);
+        let jumps = jump_frames(&arms, record.fps, config);
         for (frame, arms) in frames.iter_mut().zip(arms) {
             frame.arms = arms;
         }
-        let jumps = jump_frames(
-            &frames.iter().map(|f| f.arms.clone()).collect::<Vec<_>>(),
-            record.fps,
-            config,
-        );
         let taken = with_images
             .iter()
             .find(|(s, _)| *s == record.system)
