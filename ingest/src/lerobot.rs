@@ -612,19 +612,21 @@ struct Reader<'a> {
     source: &'a SourceInfo,
 }
 
-/// Where each episode's rows are in one data file.
+/// Where each episode's rows are in one data file, and every row's timestamp (what the
+/// video decoders need before the rest of the rows are read).
 struct EpisodeRowMap {
     total: usize,
     spans: BTreeMap<i64, (usize, usize)>,
+    timestamps: Vec<f64>,
 }
 
-/// Reads only the `episode_index` column of a data file to find each episode's rows, which
-/// must be contiguous.
+/// Reads only the `episode_index` and `timestamp` columns of a data file to find each
+/// episode's rows, which must be contiguous.
 fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
     let file = crate::sink::open_regular(path)?;
     let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| IngestError::codec(path, "parquet", e))?;
-    let mask = parquet::arrow::ProjectionMask::columns(builder.parquet_schema(), ["episode_index"]);
+    let mask = parquet::arrow::ProjectionMask::columns(builder.parquet_schema(), ["episode_index", "timestamp"]);
     let reader = builder
         .with_projection(mask)
         .with_batch_size(8192)
@@ -633,8 +635,10 @@ fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
     let mut spans: BTreeMap<i64, (usize, usize)> = BTreeMap::new();
     let mut total = 0usize;
     let mut previous: Option<i64> = None;
+    let mut timestamps = Vec::new();
     for batch in reader {
         let batch = batch.map_err(|e| IngestError::codec(path, "parquet", e))?;
+        timestamps.extend(f64_values(path, "timestamp", column(path, &batch, "timestamp")?)?);
         for index in i64_values(path, "episode_index", column(path, &batch, "episode_index")?)? {
             if previous != Some(index) {
                 if spans.contains_key(&index) {
@@ -654,7 +658,11 @@ fn episode_rows(path: &Path) -> Result<EpisodeRowMap> {
             total += 1;
         }
     }
-    Ok(EpisodeRowMap { total, spans })
+    Ok(EpisodeRowMap {
+        total,
+        spans,
+        timestamps,
+    })
 }
 
 /// Batches of rows `first .. first + count` of a data file, reading only their pages.
@@ -965,11 +973,7 @@ impl Reader<'_> {
         Ok(arms)
     }
 
-    /// Streams one episode's rows (batches of 256, only this episode's pages) into the sink.
-    #[expect(
-        clippy::too_many_lines,
-        reason = "one episode's assembly from its parquet rows and video frames; to split with the video pipeline"
-    )]
+    /// One episode into the sink: its videos decode while its rows stream in.
     fn episode(
         &self,
         data_path: &Path,
@@ -979,8 +983,6 @@ impl Reader<'_> {
         task: String,
         sink: &mut dyn EpisodeSink,
     ) -> Result<EpisodeRecord> {
-        let side = self.config.image_side;
-        let state_feature = self.feature(&self.state_key)?;
         let Some(&(first_row, count)) = rows.spans.get(&meta.index) else {
             return Err(IngestError::EmptyEpisode {
                 path: data_path.to_owned(),
@@ -995,6 +997,87 @@ impl Reader<'_> {
                 format!("{count} rows"),
             ));
         }
+        let times = rows
+            .timestamps
+            .get(first_row..first_row + count)
+            .ok_or_else(|| IngestError::EmptyEpisode {
+                path: data_path.to_owned(),
+                episode: format!("episode_index {}", meta.index),
+            })?;
+        check_monotonic("timestamp", times.iter().copied()).map_err(|e| IngestError::transform(data_path, e))?;
+        // Every video is opened (headers only) before any work, so that a missing file or
+        // codec is reported first; then the videos decode while the rows are read.
+        let jobs = self
+            .video_keys
+            .iter()
+            .map(|key| self.video_job(key, meta, times))
+            .collect::<Result<Vec<_>>>()?;
+        let frames = self.with_videos(&jobs, id, times, sink, |sink| {
+            self.episode_rows(data_path, rows, meta, id, first_row, count, sink)
+        })?;
+        let mut media_streams: Vec<StreamName> = self
+            .video_keys
+            .iter()
+            .chain(&self.image_keys)
+            .map(|k| stream_name(k))
+            .collect::<Result<_>>()?;
+        media_streams.sort();
+        Ok(EpisodeRecord {
+            id: id.clone(),
+            // A robot recorded in joint space (the fork's bi_arx5, the paper's teleoperated
+            // dual-arm tasks) is the VR-teleop system's data; TacUMI records poses.
+            system: if self.joints.is_some() {
+                CollectionSystem::VrTeleop
+            } else {
+                CollectionSystem::TacUmi
+            },
+            task,
+            operator: self.config.operator.clone(),
+            source_sha256: self.source.sha256.clone(),
+            source_name: self.source.name.clone(),
+            fps: self.info.fps,
+            frame_count: frames as u32,
+            duration_s: frames as f64 / self.info.fps,
+            arms: self.joints.as_ref().map_or(self.layouts.len(), Vec::len) as u8,
+            valid: true,
+            invalid_reason: None,
+            success: None,
+            joint_names: self
+                .joints
+                .iter()
+                .flatten()
+                .flat_map(|arm| arm.joints.iter().map(|(_, name)| name.clone()))
+                .collect(),
+            force_sensors: self
+                .force_keys
+                .iter()
+                .map(|k| k.rsplit('.').next().unwrap_or(k).to_owned())
+                .collect(),
+            media_streams,
+            quality: None,
+            joint_quality: None,
+        })
+    }
+
+    /// Streams an episode's rows (batches of 256, only this episode's pages: poses, force
+    /// fields, image-dtype streams) into `sink`; returns how many frames it has.
+    #[expect(clippy::too_many_arguments, reason = "one episode's place in its data file")]
+    #[expect(
+        clippy::too_many_lines,
+        reason = "one row's poses, joints, force fields and images, each checked against info.json"
+    )]
+    fn episode_rows(
+        &self,
+        data_path: &Path,
+        rows: &EpisodeRowMap,
+        meta: &EpisodeMetaRow,
+        id: &EpisodeId,
+        first_row: usize,
+        count: usize,
+        sink: &mut dyn EpisodeSink,
+    ) -> Result<usize> {
+        let side = self.config.image_side;
+        let state_feature = self.feature(&self.state_key)?;
         let mut timestamps: Vec<f64> = Vec::with_capacity(count);
         let mut images_seen = 0usize;
         let mut rigs = Vec::new();
@@ -1090,84 +1173,34 @@ impl Reader<'_> {
             }
             images_seen += batch.num_rows();
         }
-        let frames = timestamps.len();
-        if frames == 0 {
+        if timestamps.is_empty() {
             return Err(IngestError::EmptyEpisode {
                 path: data_path.to_owned(),
                 episode: format!("episode_index {}", meta.index),
             });
         }
-        check_monotonic("timestamp", timestamps.iter().copied()).map_err(|e| IngestError::transform(data_path, e))?;
-        self.decode_videos(meta, id, &timestamps, sink)?;
-        let mut media_streams: Vec<StreamName> = self
-            .video_keys
-            .iter()
-            .chain(&self.image_keys)
-            .map(|k| stream_name(k))
-            .collect::<Result<_>>()?;
-        media_streams.sort();
-        Ok(EpisodeRecord {
-            id: id.clone(),
-            // A robot recorded in joint space (the fork's bi_arx5, the paper's teleoperated
-            // dual-arm tasks) is the VR-teleop system's data; TacUMI records poses.
-            system: if self.joints.is_some() {
-                CollectionSystem::VrTeleop
-            } else {
-                CollectionSystem::TacUmi
-            },
-            task,
-            operator: self.config.operator.clone(),
-            source_sha256: self.source.sha256.clone(),
-            source_name: self.source.name.clone(),
-            fps: self.info.fps,
-            frame_count: frames as u32,
-            duration_s: frames as f64 / self.info.fps,
-            arms: self.joints.as_ref().map_or(self.layouts.len(), Vec::len) as u8,
-            valid: true,
-            invalid_reason: None,
-            success: None,
-            joint_names: self
-                .joints
-                .iter()
-                .flatten()
-                .flat_map(|arm| arm.joints.iter().map(|(_, name)| name.clone()))
-                .collect(),
-            force_sensors: self
-                .force_keys
-                .iter()
-                .map(|k| k.rsplit('.').next().unwrap_or(k).to_owned())
-                .collect(),
-            media_streams,
-            quality: None,
-            joint_quality: None,
-        })
+        Ok(timestamps.len())
     }
 
-    /// Decodes this episode's frames of every video stream, one thread per stream and
-    /// pipelined with the sink: each stream's training-resolution copies arrive in order, in
-    /// batches of 64, while the other streams keep decoding.
-    fn decode_videos(
+    /// Runs `foreground` (the episode's rows) while every video stream of the episode decodes,
+    /// one thread per stream: each stream's training-resolution copies arrive in order, in
+    /// batches of 64, and go to the sink between the foreground's own writes and after it.
+    fn with_videos<T>(
         &self,
-        meta: &EpisodeMetaRow,
+        jobs: &[VideoJob],
         id: &EpisodeId,
         timestamps: &[f64],
         sink: &mut dyn EpisodeSink,
-    ) -> Result<()> {
-        // Every file is opened (headers only) before any decoding, so that a missing file or
-        // codec is reported before work is done.
-        let jobs = self
-            .video_keys
-            .iter()
-            .map(|key| self.video_job(key, meta, timestamps))
-            .collect::<Result<Vec<_>>>()?;
+        foreground: impl FnOnce(&mut dyn EpisodeSink) -> Result<T>,
+    ) -> Result<T> {
         if jobs.is_empty() {
-            return Ok(());
+            return foreground(sink);
         }
         // Every decoder may use every core: the streams differ in size (a 640 x 480 wrist
         // camera beside 200 x 350 tactile images), and once the small ones are done the
         // large one would otherwise decode on one core alone.
         let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        std::thread::scope(|scope| -> Result<()> {
+        std::thread::scope(|scope| -> Result<T> {
             let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Result<Vec<MediaRecord>>)>(2 * jobs.len());
             for (k, job) in jobs.iter().enumerate() {
                 let tx = tx.clone();
@@ -1179,13 +1212,11 @@ impl Reader<'_> {
                 });
             }
             drop(tx);
-            // Returning early drops `rx`, which stops the other decoders at their next batch.
-            for (k, batch) in rx {
-                if let Some(job) = jobs.get(k) {
-                    sink.media(&job.stream, &batch?)?;
-                }
-            }
-            Ok(())
+            // Returning early drops the receiver, which stops the decoders at their next batch.
+            let mut pump = VideoPump { sink, jobs, rx };
+            let value = foreground(&mut pump)?;
+            pump.finish()?;
+            Ok(value)
         })
     }
 
@@ -1310,6 +1341,56 @@ impl Reader<'_> {
         }
         emit(batch);
         Ok(())
+    }
+}
+
+/// The sink as the rows of an episode see it while its videos decode: after each write of
+/// theirs, the video batches that are ready go to the sink too, so the decoders never wait
+/// for the rows to be done.
+struct VideoPump<'a> {
+    sink: &'a mut dyn EpisodeSink,
+    jobs: &'a [VideoJob],
+    rx: std::sync::mpsc::Receiver<(usize, Result<Vec<MediaRecord>>)>,
+}
+
+impl VideoPump<'_> {
+    fn forward(&mut self, k: usize, batch: Result<Vec<MediaRecord>>) -> Result<()> {
+        let batch = batch?;
+        match self.jobs.get(k) {
+            Some(job) => self.sink.media(&job.stream, &batch),
+            None => Ok(()),
+        }
+    }
+
+    fn drain_ready(&mut self) -> Result<()> {
+        while let Ok((k, batch)) = self.rx.try_recv() {
+            self.forward(k, batch)?;
+        }
+        Ok(())
+    }
+
+    /// Waits for the rest of every stream.
+    fn finish(mut self) -> Result<()> {
+        while let Ok((k, batch)) = self.rx.recv() {
+            self.forward(k, batch)?;
+        }
+        Ok(())
+    }
+}
+
+impl EpisodeSink for VideoPump<'_> {
+    fn frames(&mut self, rows: &[FrameRecord]) -> Result<()> {
+        self.sink.frames(rows)?;
+        self.drain_ready()
+    }
+
+    fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()> {
+        self.sink.media(stream, rows)?;
+        self.drain_ready()
+    }
+
+    fn episode(&mut self, record: EpisodeRecord) -> Result<()> {
+        self.sink.episode(record)
     }
 }
 

@@ -918,13 +918,13 @@ pub(crate) fn media_columns(rows: &[MediaRecord]) -> TableColumns {
     c.push("source_width", false, u32s(|r| r.source_width));
     c.push("height", false, u32s(|r| r.image.height));
     c.push("width", false, u32s(|r| r.image.width));
-    c.push(
-        "pixels",
-        false,
-        Arc::new(BinaryArray::from_iter_values(
-            rows.iter().map(|r| r.image.pixels.as_slice()),
-        )),
-    );
+    // Sized up front: grown by doubling, the copies were 2 % of an ingest's CPU time.
+    let bytes = rows.iter().map(|r| r.image.pixels.len()).sum();
+    let mut pixels = arrow::array::BinaryBuilder::with_capacity(rows.len(), bytes);
+    for r in rows {
+        pixels.append_value(&r.image.pixels);
+    }
+    c.push("pixels", false, Arc::new(pixels.finish()));
     c
 }
 

@@ -24,7 +24,7 @@ use crate::schema::{describe_schema, schema_for, schemas_agree};
 const FRAMES_PAGE_ROWS: usize = 256;
 const FRAMES_PAGE_BYTES: usize = 64 * 1024;
 const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
-const FRAMES_ROW_GROUP_BYTES: usize = 32 * 1024 * 1024;
+const FRAMES_ROW_GROUP_BYTES: usize = 8 * 1024 * 1024;
 /// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
 const MEDIA_ROW_GROUP_ROWS: usize = 64;
 const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
