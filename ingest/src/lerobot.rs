@@ -1184,7 +1184,7 @@ impl Reader<'_> {
 
     /// Runs `foreground` (the episode's rows) while every video stream of the episode decodes,
     /// one thread per stream: each stream's training-resolution copies arrive in order, in
-    /// batches of 64, and go to the sink between the foreground's own writes and after it.
+    /// batches of [`VIDEO_BATCH`], and go to the sink between the foreground's own writes and after it.
     fn with_videos<T>(
         &self,
         jobs: &[VideoJob],
@@ -1308,7 +1308,7 @@ impl Reader<'_> {
         let video_error = |source| IngestError::video(job.key.clone(), source);
         let side = self.config.image_side;
         let mut resizer = Resizer::new();
-        let mut batch = Vec::with_capacity(64);
+        let mut batch = Vec::with_capacity(VIDEO_BATCH);
         let frames = job.video.decode(&job.times, &options).map_err(video_error)?;
         for (k, picture) in frames.enumerate() {
             let picture = picture.map_err(video_error)?;
@@ -1335,7 +1335,7 @@ impl Reader<'_> {
                 source_width: job.width,
                 image: RgbImage::new(side, side, rgb)?,
             });
-            if batch.len() == 64 && !emit(std::mem::take(&mut batch)) {
+            if batch.len() == VIDEO_BATCH && !emit(std::mem::take(&mut batch)) {
                 return Ok(());
             }
         }
@@ -1393,6 +1393,11 @@ impl EpisodeSink for VideoPump<'_> {
         self.sink.episode(record)
     }
 }
+
+/// Training copies per batch of a decoded video stream: a 224 x 224 batch is 4.8 MB, and up to
+/// two per stream wait in the channel and two more at its table writer, so this bounds the
+/// pipeline's memory.
+const VIDEO_BATCH: usize = 32;
 
 /// One video stream of one episode, opened.
 struct VideoJob {
