@@ -21,17 +21,63 @@ pub struct Config {
     pub service: touchline_api::ServiceConfig,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StoreConfig {
-    /// Directory of the store.
+    /// Directory of the store, or `s3://bucket/prefix`.
     pub path: PathBuf,
+    /// S3 endpoint (a server other than AWS), e.g. `http://s3.lab:9000`.
+    #[serde(default)]
+    pub endpoint: Option<String>,
+    /// The bucket's region.
+    #[serde(default)]
+    pub region: Option<String>,
+    /// AWS shared-credentials profile.
+    #[serde(default)]
+    pub profile: Option<String>,
+    /// Plain HTTP (implied by an `http://` endpoint).
+    #[serde(default)]
+    pub allow_http: Option<bool>,
+    /// Static keys (prefer the environment or a profile).
+    #[serde(default)]
+    pub access_key_id: Option<String>,
+    #[serde(default)]
+    pub secret_access_key: Option<String>,
+}
+
+impl std::fmt::Debug for StoreConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StoreConfig")
+            .field("path", &self.path)
+            .field("s3", &self.s3())
+            .finish()
+    }
+}
+
+impl StoreConfig {
+    /// The S3 keys of the section.
+    pub fn s3(&self) -> touchline_store::S3Settings {
+        touchline_store::S3Settings {
+            endpoint: self.endpoint.clone(),
+            region: self.region.clone(),
+            profile: self.profile.clone(),
+            allow_http: self.allow_http,
+            access_key_id: self.access_key_id.clone(),
+            secret_access_key: self.secret_access_key.clone(),
+        }
+    }
 }
 
 impl Default for StoreConfig {
     fn default() -> Self {
         StoreConfig {
             path: PathBuf::from("touchline-store"),
+            endpoint: None,
+            region: None,
+            profile: None,
+            allow_http: None,
+            access_key_id: None,
+            secret_access_key: None,
         }
     }
 }

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use touchline_analytics::{GroupBy, aggregate};
 use touchline_sim::{DemoOptions, SimulateOptions, simulate_and_ingest};
-use touchline_store::{CollectionSystem, Store};
+use touchline_store::CollectionSystem;
 use touchline_transforms::{
     DrawOptions, EpisodeFilter, PairSpec, QualityOptions, draw_pairs, quality_metrics, update_dataset_stats,
 };
@@ -32,7 +32,7 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         recordings.display(),
         context.store_path.display()
     );
-    let store = Store::open_or_init_local(&context.store_path).await?;
+    let store = context.open_or_init_store().await?;
     let ingested = simulate_and_ingest(&recordings, &store, &options, &Bars::new(context.json))
         .await
         .with_context(|| format!("simulating into {}", recordings.display()))?;

@@ -127,7 +127,7 @@ pub async fn ingest(
     operator: Option<String>,
     paths: Vec<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let mut config = context.config.ingest.clone();
     config.task = task.or(config.task);
     config.operator = operator.or(config.operator);

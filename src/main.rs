@@ -26,8 +26,10 @@ use tracing_subscriber::EnvFilter;
 #[derive(Debug, Parser)]
 #[command(name = "touchline", version, about, long_about = None)]
 struct Cli {
-    /// Directory of the store (default: `store.path` of the config, else ./touchline-store).
-    #[arg(long, global = true, env = "TOUCHLINE_STORE", value_name = "PATH")]
+    /// The store: a directory or `s3://bucket/prefix` (default: `store.path` of the config,
+    /// else ./touchline-store). S3 is reached with the config's `[store]` keys, else the AWS
+    /// environment variables or profile.
+    #[arg(long, global = true, env = "TOUCHLINE_STORE", value_name = "PATH|URL")]
     store: Option<PathBuf>,
 
     /// Configuration file (default: ./touchline.toml if present). Given before the command:
@@ -113,6 +115,9 @@ enum Command {
     },
     /// Serve the dataset service (uploads, jobs, reads, training batches, dashboard) over --store.
     Serve(serve_cmd::ServeArgs),
+    /// Run the service's ingest jobs (uploads) from its database, without serving HTTP; as
+    /// many workers on as many hosts as wanted, over one store and one PostgreSQL.
+    Worker(serve_cmd::WorkerArgs),
     /// Create, list and revoke the service's bearer tokens.
     #[command(subcommand)]
     Token(serve_cmd::TokenCommand),
@@ -156,8 +161,33 @@ pub struct Context {
 }
 
 impl Context {
-    pub fn open_store(&self) -> anyhow::Result<touchline_store::Store> {
-        Ok(touchline_store::Store::local(&self.store_path)?)
+    /// Where the store is, parsed (a directory or an S3 bucket and prefix).
+    pub fn store_location(&self) -> anyhow::Result<touchline_store::StoreLocation> {
+        Ok(touchline_store::StoreLocation::parse(&self.store_path.to_string_lossy())?)
+    }
+
+    /// The existing store.
+    pub async fn open_store(&self) -> anyhow::Result<touchline_store::Store> {
+        Ok(touchline_store::Store::open(&self.store_location()?, &self.config.store.s3()).await?)
+    }
+
+    /// The store, initialised where it holds none yet (a local directory is created).
+    pub async fn open_or_init_store(&self) -> anyhow::Result<touchline_store::Store> {
+        Ok(touchline_store::Store::open_or_init(&self.store_location()?, &self.config.store.s3()).await?)
+    }
+
+    /// The service's own files (uploads, jobs, SQLite): `[service] dir`, else beside a local
+    /// store (`<store>.service`), else `./touchline-service` for a store in a bucket.
+    pub fn service_dir(&self) -> PathBuf {
+        match self.store_location() {
+            Ok(touchline_store::StoreLocation::Local(_)) | Err(_) => self.config.service.dir_for(&self.store_path),
+            Ok(touchline_store::StoreLocation::S3 { .. }) => self
+                .config
+                .service
+                .dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("touchline-service")),
+        }
     }
 }
 
@@ -206,6 +236,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Stats { version } => stats_cmd::run(&context, version).await,
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
             Command::Serve(args) => serve_cmd::serve(&context, args).await,
+            Command::Worker(args) => serve_cmd::worker(&context, args).await,
             Command::Viz(args) => viz_cmd::viz(&context, args).await,
             Command::Dashboard { version, out } => viz_cmd::dashboard(&context, version, &out).await,
             Command::Token(command) => serve_cmd::token(&context, command).await,

@@ -96,7 +96,7 @@ pub fn default_threads() -> usize {
 
 pub async fn run(context: &Context, args: PairsArgs) -> anyhow::Result<ExitCode> {
     let spec = spec_from(&args)?;
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let snapshot = store.snapshot(args.version).await?;
     let threads = args.threads.unwrap_or_else(default_threads);
     let options = DrawOptions {

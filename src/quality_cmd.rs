@@ -90,7 +90,7 @@ pub fn print_table(rows: &[GroupQuality]) {
 }
 
 pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let run = quality_metrics(
         &store,
         &QualityOptions {

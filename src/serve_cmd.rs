@@ -18,6 +18,16 @@ pub struct ServeArgs {
     database: Option<String>,
 }
 
+#[derive(Debug, clap::Args)]
+pub struct WorkerArgs {
+    /// Database URL of the service (PostgreSQL when workers run on several hosts).
+    #[arg(long, env = "TOUCHLINE_DATABASE")]
+    database: Option<String>,
+    /// Jobs this worker runs at once (each ingest already uses every core).
+    #[arg(long, default_value_t = 1)]
+    runners: usize,
+}
+
 #[derive(Debug, clap::Subcommand)]
 pub enum TokenCommand {
     /// Make a token and print it (once: only its hash is kept).
@@ -50,13 +60,20 @@ fn parse_role(s: &str) -> Result<Role, String> {
 }
 
 fn database_url(context: &Context, explicit: Option<String>) -> String {
-    explicit.unwrap_or_else(|| context.config.service.database_for(&context.store_path))
+    explicit.unwrap_or_else(|| {
+        context
+            .config
+            .service
+            .database
+            .clone()
+            .unwrap_or_else(|| format!("sqlite://{}", context.service_dir().join("touchline.db").display()))
+    })
 }
 
 async fn open_db(context: &Context, explicit: Option<String>) -> anyhow::Result<Db> {
     let url = database_url(context, explicit);
     if url.starts_with("sqlite:") {
-        let dir = context.config.service.dir_for(&context.store_path);
+        let dir = context.service_dir();
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     Ok(Db::connect(&url).await?)
@@ -118,10 +135,10 @@ pub async fn token(context: &Context, command: TokenCommand) -> anyhow::Result<E
 }
 
 pub async fn serve(context: &Context, args: ServeArgs) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     store.latest_version().await?;
     let config = context.config.service.clone();
-    let dir = config.dir_for(&context.store_path);
+    let dir = context.service_dir();
     let url = database_url(context, args.database);
     let service = Service::open(store.clone(), dir.clone(), &url, config, context.config.ingest.clone()).await?;
     let listener = tokio::net::TcpListener::bind(&args.addr)
@@ -138,6 +155,28 @@ pub async fn serve(context: &Context, args: ServeArgs) -> anyhow::Result<ExitCod
         eprintln!("no tokens yet: make one with `touchline token create --name NAME --role admin`");
     }
     touchline_api::serve(listener, service, shutdown_signal()).await?;
+    eprintln!("stopped");
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `touchline worker`: runs the service's ingest jobs from its database, no HTTP. Any number
+/// of workers on any number of hosts share one store and one database; a job whose worker
+/// dies is taken over once its lease (`[service] job_lease_s`) lapses.
+pub async fn worker(context: &Context, args: WorkerArgs) -> anyhow::Result<ExitCode> {
+    let store = context.open_store().await?;
+    store.latest_version().await?;
+    let config = context.config.service.clone();
+    let dir = context.service_dir();
+    let url = database_url(context, args.database);
+    let service = Service::open(store.clone(), dir.clone(), &url, config, context.config.ingest.clone()).await?;
+    eprintln!(
+        "worker over {} (database {}, files in {}): {} runner(s)",
+        store.location(),
+        service.db().url(),
+        dir.display(),
+        args.runners.max(1)
+    );
+    touchline_api::work(service, args.runners, shutdown_signal()).await;
     eprintln!("stopped");
     Ok(ExitCode::SUCCESS)
 }

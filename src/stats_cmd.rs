@@ -10,7 +10,7 @@ use crate::Context;
 /// Brings the latest version's statistics up to date (a new version when episodes were
 /// added), or with `version`, reports that older version's without writing anything.
 pub async fn run(context: &Context, version: Option<u64>) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let update = match version {
         None => update_dataset_stats(&store).await?,
         Some(v) => dataset_stats(&store.snapshot(Some(v)).await?).await?,

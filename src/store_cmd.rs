@@ -1,4 +1,4 @@
-//! `touchline store init|info|log|verify|gc`.
+//! `touchline store init|info|log|files|verify|gc`.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -20,6 +20,19 @@ pub enum StoreCommand {
     },
     /// Every version with what its commit added.
     Log,
+    /// The exact data files of one version (what a snapshot reads), for DuckDB, Spark,
+    /// polars or pyarrow: reading a table's directory instead takes every version's files.
+    Files {
+        /// The version (default: the latest).
+        #[arg(long)]
+        version: Option<u64>,
+        /// One table (`episodes`, `frames`, `media.<stream>`, ...; default: all).
+        #[arg(long, value_name = "TABLE")]
+        table: Option<String>,
+        /// Print SQL views over those files instead of the list.
+        #[arg(long, value_enum, value_name = "DIALECT")]
+        sql: Option<SqlArg>,
+    },
     /// Check that every referenced file exists, matches its size and sha256, and has its table's schema.
     Verify {
         /// Check one version only (default: every version).
@@ -37,6 +50,15 @@ pub enum StoreCommand {
     },
 }
 
+/// The SQL dialects of `store files --sql`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SqlArg {
+    /// `CREATE OR REPLACE VIEW t AS SELECT * FROM read_parquet([...])`.
+    Duckdb,
+    /// `CREATE OR REPLACE TEMPORARY VIEW t AS SELECT * FROM parquet.`...` UNION ALL ...`.
+    Spark,
+}
+
 fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(value)?);
     Ok(())
@@ -48,7 +70,7 @@ fn mib(bytes: u64) -> String {
 
 pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<ExitCode> {
     if let StoreCommand::Init = command {
-        let store = touchline_store::Store::create_local(&context.store_path)?;
+        let store = touchline_store::Store::open_or_create(&context.store_location()?, &context.config.store.s3()).await?;
         let version = store.init().await?;
         if context.json {
             print_json(&json!({"location": store.location(), "version": version}))?;
@@ -57,7 +79,7 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     match command {
         StoreCommand::Init => {
             let version = store.init().await?;
@@ -89,9 +111,29 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                     );
                 }
                 println!();
-                println!("{:<12} {:>8}", "system", "episodes");
+                println!("{:<12} {:>8} {:>10}", "system", "episodes", "frames");
                 for (system, count) in &info.systems {
-                    println!("{system:<12} {count:>8}");
+                    let frames = info.system_frames.get(system).copied().unwrap_or(0);
+                    println!("{system:<12} {count:>8} {frames:>10}");
+                }
+            }
+        }
+        StoreCommand::Files { version, table, sql } => {
+            let table = table.as_deref().map(touchline_store::TableName::parse).transpose()?;
+            let files = store.files(version, table.as_ref()).await?;
+            match sql {
+                Some(dialect) => {
+                    let dialect = match dialect {
+                        SqlArg::Duckdb => touchline_store::SqlDialect::DuckDb,
+                        SqlArg::Spark => touchline_store::SqlDialect::Spark,
+                    };
+                    print!("{}", touchline_store::sql_views(&files, dialect));
+                }
+                None if context.json => print_json(&files)?,
+                None => {
+                    for file in &files {
+                        println!("{}\t{}\t{}\t{}", file.table, file.rows, file.bytes, file.url);
+                    }
                 }
             }
         }

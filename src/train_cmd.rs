@@ -323,7 +323,7 @@ pub async fn train(context: &Context, command: TrainCommand) -> anyhow::Result<E
     };
     let store = match http {
         Some(_) => None,
-        None => Some(context.open_store()?),
+        None => Some(context.open_store().await?),
     };
     let output = if context.json {
         TrainOutput::JsonLines
@@ -450,7 +450,7 @@ pub async fn scores_in_memory(
 }
 
 pub async fn score(context: &Context, args: ScoreArgs) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let report = score_with(&store, &args.checkpoint, &args.episodes, args.window, args.hz).await?;
     if context.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -491,7 +491,7 @@ pub struct EmbedArgs {
 }
 
 pub async fn embed(context: &Context, args: EmbedArgs) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let device = Device::flex();
     let encoder = touchline_train::FrozenEncoder::open(&args.encoder, args.side, &device)?;
     let name = touchline_store::StreamName::new(args.name.as_str())?;

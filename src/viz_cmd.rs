@@ -46,7 +46,7 @@ pub struct VizArgs {
 }
 
 pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     let selection = Selection {
         episodes: args
             .episodes
@@ -170,7 +170,7 @@ pub async fn write_dashboard(
 }
 
 pub async fn dashboard(context: &Context, version: Option<u64>, out: &Path) -> anyhow::Result<ExitCode> {
-    let store = context.open_store()?;
+    let store = context.open_store().await?;
     write_dashboard(&store, version, out, None).await?;
     if context.json {
         println!("{}", serde_json::json!({ "dashboard": out }));

@@ -149,6 +149,12 @@ impl Service {
         let work = self.0.dir.join("jobs").join(&job.id);
         let _ = tokio::fs::remove_dir_all(&work).await;
         crate::uploads::remove_upload_files(Path::new(&upload.path)).await;
+        if self.shares_uploads() {
+            let key = crate::uploads::shared_upload_key(&upload.id, Path::new(&upload.path));
+            if let Err(e) = self.0.store.remove_blob(&key).await {
+                tracing::warn!(error = %touchline_store::error_line(&e), "cannot remove the shared upload");
+            }
+        }
     }
 
     async fn ingest_upload(
@@ -158,8 +164,16 @@ impl Service {
         progress: &Arc<JobProgress>,
     ) -> Result<(serde_json::Value, Option<i64>)> {
         let (container, system, layout) = parse_kind(upload)?;
-        let source = PathBuf::from(&upload.path);
+        let mut source = PathBuf::from(&upload.path);
         let work = self.0.dir.join("jobs").join(&job.id);
+        if !source.exists() && self.shares_uploads() {
+            // Uploaded to another host: its bytes come through the store.
+            progress.start("fetching", 0);
+            let key = crate::uploads::shared_upload_key(&upload.id, &source);
+            let fetched = work.join("upload").join(source.file_name().unwrap_or_default());
+            self.0.store.get_blob(&key, &fetched).await?;
+            source = fetched;
+        }
         let limits = self.0.ingest.limits.clone();
         let root = match layout {
             Layout::AsIs => source.clone(),

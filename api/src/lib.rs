@@ -47,6 +47,6 @@ pub use client::Client;
 pub use db::{AuditEntry, Caller, Db, JobRow, JobState, NewToken, Role, TokenInfo, UploadRow, UploadState, now_ms};
 pub use error::{ApiError, ErrorBody, Result};
 pub use reads::{ArmJson, EpisodeDetail, EpisodePage, EpisodeSummary, FrameJson, FramePage};
-pub use routes::{openapi, router, serve};
+pub use routes::{openapi, router, serve, work};
 pub use state::{Service, ServiceConfig};
 pub use uploads::UploadAccepted;

@@ -148,7 +148,7 @@ pub async fn serve(
     // The runners live inside this future (not spawned): if it is dropped, as when the
     // process dies, they stop with it and their jobs' leases lapse.
     let runners = futures::future::join_all(
-        (0..service.0.config.job_runners.max(1)).map(|_| service.clone().run_jobs(stop_rx.clone())),
+        (0..service.0.config.job_runners).map(|_| service.clone().run_jobs(stop_rx.clone())),
     );
     let grace = Duration::from_secs(service.0.config.shutdown_grace_s);
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
@@ -172,4 +172,17 @@ pub async fn serve(
     };
     let (served, _) = tokio::join!(server, runners);
     served
+}
+
+/// Runs the service's ingest jobs without serving HTTP (`touchline worker`): `runners` at
+/// once, taken from the database that every replica and worker shares, until `shutdown`;
+/// then running jobs get `shutdown_grace_s` to finish and are parked if they have not.
+pub async fn work(service: Service, runners: usize, shutdown: impl Future<Output = ()> + Send + 'static) {
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let runners = futures::future::join_all((0..runners.max(1)).map(|_| service.clone().run_jobs(stop_rx.clone())));
+    let signal = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    };
+    tokio::join!(signal, runners);
 }

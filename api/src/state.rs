@@ -34,8 +34,13 @@ pub struct ServiceConfig {
     pub request_timeout_s: u64,
     /// How long a job runner holds a job without reporting before another may take it.
     pub job_lease_s: u64,
-    /// Jobs run at once by this server (each ingest uses every core already).
+    /// Jobs run at once by this server (each ingest uses every core already); 0: none, the
+    /// jobs are left to `touchline worker` processes.
     pub job_runners: usize,
+    /// Pass uploads to the job runners through the store's `_uploads/` objects, so that a
+    /// worker on another host can run the job. Always on for a store that is not a local
+    /// directory; set it for workers on other hosts that share a local store's directory.
+    pub share_uploads: bool,
     /// Times a job is started before it is failed (a server stopped during each).
     pub max_job_attempts: i64,
     /// Batches one stream assembles ahead of the client (bounds its memory).
@@ -58,6 +63,7 @@ impl Default for ServiceConfig {
             request_timeout_s: 60,
             job_lease_s: 30,
             job_runners: 1,
+            share_uploads: false,
             max_job_attempts: 3,
             batches_in_flight: 2,
             max_streams: 64,
@@ -159,6 +165,11 @@ impl Service {
     /// The database.
     pub fn db(&self) -> &Db {
         &self.0.db
+    }
+
+    /// Whether uploads reach the job runners through the store (see `share_uploads`).
+    pub(crate) fn shares_uploads(&self) -> bool {
+        self.0.config.share_uploads || !self.0.store.is_local()
     }
 
     /// The sampler of `spec` over `version`, fitted once and kept for the next stream that

@@ -287,10 +287,23 @@ impl Service {
             inspected.system.as_str(),
             inspected.layout.as_str()
         );
+        // A runner on another host reads the bytes from the store: they are there before
+        // the job can be claimed.
+        let shared = shared_upload_key(&upload.id, &path);
+        if self.shares_uploads() {
+            if let Err(e) = self.0.store.put_blob(&shared, &path).await {
+                let e = ApiError::from(e);
+                self.refuse(upload, &e).await?;
+                return Err(e);
+            }
+        }
         let (job, duplicate) = self.0.db.complete_upload(&upload.id, &sha256, &kind).await?;
         self.forget_upload(&upload.id).await;
         if duplicate {
             remove_upload_files(&path).await;
+            if self.shares_uploads() {
+                let _ = self.0.store.remove_blob(&shared).await;
+            }
         } else {
             self.0.jobs_queued.notify_waiters();
         }
@@ -539,4 +552,10 @@ pub(crate) async fn get_upload(
     let mut response = Json(upload).into_response();
     insert_offset(&mut response, have, length);
     Ok(response)
+}
+
+/// The store object that carries an upload's bytes to a runner on another host.
+pub(crate) fn shared_upload_key(upload_id: &str, path: &Path) -> String {
+    let name = path.file_name().map_or_else(|| "upload".into(), |n| n.to_string_lossy().into_owned());
+    format!("_uploads/{upload_id}/{name}")
 }

@@ -13,6 +13,17 @@ pub enum StoreError {
         location: String,
     },
 
+    /// The S3 server does not honour create-if-absent (`If-None-Match: *`), which commits rely on.
+    #[error(
+        "{location}: the S3 server does not honour conditional puts (If-None-Match: *), so two commits could both write one version; refusing to use it ({got}). use AWS S3 or a server that implements them (docs/SCALING.md)"
+    )]
+    NoConditionalPut {
+        /// Where the store is.
+        location: String,
+        /// What the probe saw.
+        got: String,
+    },
+
     /// A touchline store already exists here (latest version `version`).
     #[error("{location}: a touchline store already exists here (latest version {version})")]
     AlreadyInitialized {

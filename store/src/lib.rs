@@ -43,6 +43,7 @@
 mod checksum;
 mod error;
 mod ids;
+mod location;
 mod maintenance;
 mod manifest;
 mod records;
@@ -53,7 +54,8 @@ mod writer;
 pub use checksum::ROW_CHECKSUM;
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
-pub use maintenance::{GcReport, LogEntry, StoreInfo, TableInfo, VerifyReport};
+pub use location::{S3Settings, StoreLocation};
+pub use maintenance::{GcReport, LogEntry, SnapshotFile, SqlDialect, StoreInfo, TableInfo, VerifyReport, sql_views};
 pub use manifest::{
     DATA_DIR, DataFile, EpisodeSpan, Manifest, Operation, OperationKind, SourceRecord, TableState, VERSIONS_DIR,
     manifest_path,

@@ -119,6 +119,8 @@ pub struct StoreInfo {
     pub media: BTreeMap<String, u64>,
     /// Episodes per collection system.
     pub systems: BTreeMap<String, u64>,
+    /// Frames per collection system (the sum of its episodes' frame counts).
+    pub system_frames: BTreeMap<String, u64>,
     /// Recordings ingested.
     pub sources: usize,
 }
@@ -449,8 +451,10 @@ impl Store {
             .iter()
             .map(|s| (s.as_str().to_owned(), 0))
             .collect();
+        let mut system_frames = systems.clone();
         for episode in snapshot.episodes().await? {
             *systems.entry(episode.system.as_str().to_owned()).or_default() += 1;
+            *system_frames.entry(episode.system.as_str().to_owned()).or_default() += u64::from(episode.frame_count);
         }
         Ok(StoreInfo {
             location: self.location().to_owned(),
@@ -461,7 +465,109 @@ impl Store {
             frames: manifest.table_rows(&TableName::Frames),
             media,
             systems,
+            system_frames,
             sources: manifest.sources.len(),
         })
     }
+
+    /// The data files of `version` (the latest when `None`), of one table or all: exactly
+    /// what a snapshot reads, as URLs other engines open (an absolute path or `s3://...`).
+    /// Reading a table's directory instead would take every version's files at once.
+    pub async fn files(&self, version: Option<u64>, table: Option<&TableName>) -> Result<Vec<SnapshotFile>> {
+        let snapshot = self.snapshot(version).await?;
+        let manifest = snapshot.manifest();
+        if let Some(table) = table {
+            if !manifest.tables.contains_key(table) {
+                return Err(StoreError::invalid(
+                    "table",
+                    format!(
+                        "a table of version {}: {}",
+                        manifest.version,
+                        manifest.tables.keys().map(ToString::to_string).collect::<Vec<_>>().join(", ")
+                    ),
+                    table.to_string(),
+                ));
+            }
+        }
+        Ok(manifest
+            .tables
+            .iter()
+            .filter(|(name, _)| table.is_none_or(|t| t == *name))
+            .flat_map(|(name, state)| {
+                state.files.iter().map(move |file| SnapshotFile {
+                    table: name.to_string(),
+                    url: self.url_of(&file.path),
+                    path: file.path.clone(),
+                    rows: file.rows,
+                    bytes: file.size,
+                    sha256: file.sha256.clone(),
+                })
+            })
+            .collect())
+    }
+
+    /// The URL of one of the store's objects.
+    pub fn url_of(&self, path: &str) -> String {
+        match self.local_root() {
+            Some(root) => root.join(path).display().to_string(),
+            None => format!("{}/{path}", self.location().trim_end_matches('/')),
+        }
+    }
+}
+
+/// One data file of a snapshot.
+#[derive(Debug, Clone, Serialize)]
+pub struct SnapshotFile {
+    /// Its table (`episodes`, `frames`, `media.<stream>`, ...).
+    pub table: String,
+    /// Where other engines open it (absolute path or `s3://bucket/prefix/data/...`).
+    pub url: String,
+    /// Its path inside the store.
+    pub path: String,
+    /// Rows.
+    pub rows: u64,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// sha256 of its bytes.
+    pub sha256: String,
+}
+
+/// The SQL dialects [`sql_views`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SqlDialect {
+    /// `CREATE VIEW t AS SELECT * FROM read_parquet([...])`.
+    DuckDb,
+    /// Spark SQL: a temporary view selecting from each file (parquet.`url`), joined by `UNION ALL`.
+    Spark,
+}
+
+/// One view per table over exactly `files` (a snapshot's), named as the table with `.`
+/// as `_` (`media.wrist_cam` -> `media_wrist_cam`).
+pub fn sql_views(files: &[SnapshotFile], dialect: SqlDialect) -> String {
+    let mut tables: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for file in files {
+        tables.entry(file.table.as_str()).or_default().push(file.url.as_str());
+    }
+    let quote = |url: &str| format!("'{}'", url.replace('\'', "''"));
+    let mut out = String::new();
+    for (table, urls) in tables {
+        let view = table.replace('.', "_");
+        let body = match dialect {
+            SqlDialect::DuckDb => format!(
+                "SELECT * FROM read_parquet([{}])",
+                urls.iter().map(|u| quote(u)).collect::<Vec<_>>().join(", ")
+            ),
+            SqlDialect::Spark => urls
+                .iter()
+                .map(|u| format!("SELECT * FROM parquet.`{}`", u.replace('`', "``")))
+                .collect::<Vec<_>>()
+                .join(" UNION ALL "),
+        };
+        let create = match dialect {
+            SqlDialect::DuckDb => "CREATE OR REPLACE VIEW",
+            SqlDialect::Spark => "CREATE OR REPLACE TEMPORARY VIEW",
+        };
+        out.push_str(&format!("{create} {view} AS {body};\n"));
+    }
+    out
 }

@@ -224,6 +224,11 @@ impl Store {
         &self.inner.objects
     }
 
+    /// Whether the store is a directory on this machine (not a bucket).
+    pub fn is_local(&self) -> bool {
+        self.inner.local_root.is_some()
+    }
+
     pub(crate) fn local_root(&self) -> Option<&Path> {
         self.inner.local_root.as_deref()
     }

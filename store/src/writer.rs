@@ -27,7 +27,7 @@ const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
 const FRAMES_ROW_GROUP_BYTES: usize = 8 * 1024 * 1024;
 /// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
 const MEDIA_ROW_GROUP_ROWS: usize = 64;
-const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
+pub(crate) const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
 
 /// Parquet settings of each table (measured in docs/BENCHMARKS.md).
 /// Compression of training-resolution pixels (TOUCHLINE_PIXEL_CODEC=zstd1|lz4|none, for the

@@ -13,9 +13,12 @@ mod common;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use common::backend::{Backend, TestStore, backends, s3};
 use common::{Shape, id, stage, synthetic};
+use futures::TryStreamExt;
+use object_store::ObjectStore;
 use rand::{Rng, SeedableRng};
-use touchline_store::{CommitOutcome, Store};
+use touchline_store::{CommitOutcome, S3Settings, Store, StoreLocation};
 
 /// The two process tests time their kills by a calibration run: they must not share the
 /// machine with each other.
@@ -43,9 +46,9 @@ fn runtime() -> tokio::runtime::Runtime {
 #[test]
 #[ignore = "child process of `killed_writers_never_damage_the_store`"]
 fn crash_child() {
-    let Ok(dir) = std::env::var(CHILD_ENV) else { return };
+    let Ok(location) = std::env::var(CHILD_ENV) else { return };
     runtime().block_on(async {
-        let store = Store::local(&dir).expect("store");
+        let store = open_spec(&location).await;
         for k in 0..SOURCES {
             let episode = synthetic(&format!("ep-{k:02}"), &SHAPE, k);
             if store
@@ -76,21 +79,52 @@ fn kill_points() -> usize {
 
 /// The children's temporary folder: spools must not land there (a killed writer's would be
 /// out of `gc`'s reach), so the test checks it stays empty.
-fn child_tmp(dir: &std::path::Path) -> std::path::PathBuf {
-    dir.with_extension("tmp")
+fn child_tmp(test: &TestStore) -> std::path::PathBuf {
+    match &test.location {
+        StoreLocation::Local(dir) => dir.with_extension("tmp"),
+        StoreLocation::S3 { prefix, .. } => std::env::temp_dir().join(prefix.replace('/', "-")),
+    }
 }
 
-fn spawn_child(dir: &std::path::Path) -> std::process::Child {
-    let tmp = child_tmp(dir);
-    std::fs::create_dir_all(&tmp).expect("child TMPDIR");
-    Command::new(std::env::current_exe().expect("test binary"))
-        .args(["--ignored", "--exact", "crash_child", "--test-threads", "1"])
-        .env(CHILD_ENV, dir)
-        .env("TMPDIR", &tmp)
+/// A child's store, from the location it was given (S3 settings from the AWS environment).
+async fn open_spec(location: &str) -> Store {
+    let location = StoreLocation::parse(location).expect("location");
+    Store::open(&location, &S3Settings::default()).await.expect("store")
+}
+
+/// The command of a child process writing to `test`'s store: its location in `variable`
+/// (with `prefix:` before it), and for S3 the AWS environment that reaches the server.
+fn child_command(test: &TestStore, name: &str, variable: &str, prefix: &str) -> Command {
+    let mut command = Command::new(std::env::current_exe().expect("test binary"));
+    command
+        .args(["--ignored", "--exact", name, "--test-threads", "1"])
+        .env(variable, format!("{prefix}{}", test.location.display()))
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::null());
+    if test.backend == Backend::S3 {
+        command.envs(s3::server(name).expect("server").env());
+    }
+    command
+}
+
+fn spawn_child(test: &TestStore) -> std::process::Child {
+    let tmp = child_tmp(test);
+    std::fs::create_dir_all(&tmp).expect("child TMPDIR");
+    child_command(test, "crash_child", CHILD_ENV, "")
+        .env("TMPDIR", &tmp)
         .spawn()
         .expect("spawn child")
+}
+
+/// The objects under `prefix` (data files; on a local store the directory's files).
+async fn count_objects(test: &TestStore, prefix: &str) -> usize {
+    let listed: Vec<_> = test
+        .raw
+        .list(Some(&object_store::path::Path::from(prefix)))
+        .try_collect()
+        .await
+        .expect("list");
+    listed.len()
 }
 
 async fn assert_consistent(store: &Store) -> usize {
@@ -112,33 +146,33 @@ fn killed_writers_never_damage_the_store() {
     let rt = runtime();
     // Rounds of 20 runs on a fresh store each, until the wanted number of writers were killed
     // mid-run: once a store holds every source a writer has little left to be killed in.
-    let wanted = kill_points();
-    let (mut kills, mut runs, mut debris, mut rounds) = (0, 0, 0, 0);
-    while kills < wanted {
-        let (killed, left) = crash_round(&rt, calibrate(&rt), 7 + rounds as u64);
-        kills += killed;
-        debris += left;
-        runs += 20;
-        rounds += 1;
-        // A fifth of the runs is the floor seen here: fewer means kills stopped landing.
-        assert!(kills * 6 > runs, "only {kills} of {runs} writers were killed mid-run");
+    for backend in backends("killed_writers_never_damage_the_store") {
+        let wanted = kill_points();
+        let (mut kills, mut runs, mut debris, mut rounds) = (0, 0, 0, 0);
+        while kills < wanted {
+            let (killed, left) = crash_round(&rt, backend, calibrate(&rt, backend), 7 + rounds as u64);
+            kills += killed;
+            debris += left;
+            runs += 20;
+            rounds += 1;
+            // A fifth of the runs is the floor seen here: fewer means kills stopped landing.
+            assert!(kills * 6 > runs, "{backend:?}: only {kills} of {runs} writers were killed mid-run");
+        }
+        eprintln!(
+            "{backend:?}: {kills} of {runs} writers killed mid-run over {rounds} rounds, leaving {debris} spool or unreferenced files for gc: 0 corrupt versions, 0 lost episodes"
+        );
     }
-    eprintln!(
-        "{kills} of {runs} writers killed mid-run over {rounds} rounds, leaving {debris} spool or unreferenced files for gc: 0 corrupt versions, 0 lost episodes"
-    );
 }
 
 /// How long a full uninterrupted run of the writer takes here, now (measured per round: the
 /// machine's load moves).
-fn calibrate(rt: &tokio::runtime::Runtime) -> Duration {
-    let calibration_dir = tempfile::tempdir().expect("tempdir");
-    let calibration = Store::create_local(calibration_dir.path()).expect("store");
-    rt.block_on(calibration.init()).expect("init");
+fn calibrate(rt: &tokio::runtime::Runtime, backend: Backend) -> Duration {
+    let (calibration, _store) = rt.block_on(TestStore::new(backend));
     let started = Instant::now();
-    let status = spawn_child(calibration_dir.path()).wait().expect("child runs");
+    let status = spawn_child(&calibration).wait().expect("child runs");
     assert!(status.success());
     let full_run = started.elapsed();
-    let _ = std::fs::remove_dir_all(child_tmp(calibration_dir.path()));
+    let _ = std::fs::remove_dir_all(child_tmp(&calibration));
     full_run
 }
 
@@ -146,15 +180,13 @@ fn calibrate(rt: &tokio::runtime::Runtime) -> Duration {
 /// finished); after each, every version verifies and no committed episode is lost. Then a
 /// re-run converges and `gc` leaves only referenced files. Returns the kills and the files
 /// the killed writers left (spools, unreferenced data files) that `gc` removed.
-fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> (usize, usize) {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::create_local(dir.path()).expect("store");
-    rt.block_on(store.init()).expect("init");
+fn crash_round(rt: &tokio::runtime::Runtime, backend: Backend, full_run: Duration, seed: u64) -> (usize, usize) {
+    let (dir, _store) = rt.block_on(TestStore::new(backend));
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut kills = 0;
     let mut previous = 0;
     for _ in 0..20 {
-        let mut child = spawn_child(dir.path());
+        let mut child = spawn_child(&dir);
         // Kill somewhere inside one run (process start-up included).
         let delay = rng.random_range(0..full_run.as_millis().max(20) as u64 / 2);
         std::thread::sleep(Duration::from_millis(delay));
@@ -163,16 +195,16 @@ fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> (
             kills += 1;
         }
         let _ = child.wait();
-        let fresh = Store::create_local(dir.path()).expect("store");
+        let fresh = rt.block_on(dir.reopen());
         let now = rt.block_on(assert_consistent(&fresh));
         assert!(now >= previous, "committed episodes were lost: {previous} -> {now}");
         previous = now;
     }
 
     // Re-running the same writes converges: every source exactly once.
-    let status = spawn_child(dir.path()).wait().expect("child runs");
+    let status = spawn_child(&dir).wait().expect("child runs");
     assert!(status.success());
-    let fresh = Store::create_local(dir.path()).expect("store");
+    let fresh = rt.block_on(dir.reopen());
     assert_eq!(rt.block_on(assert_consistent(&fresh)), SOURCES as usize);
     let snapshot = rt.block_on(fresh.snapshot(None)).expect("snapshot");
     for k in 0..SOURCES {
@@ -193,20 +225,24 @@ fn crash_round(rt: &tokio::runtime::Runtime, full_run: Duration, seed: u64) -> (
     let verify = rt.block_on(fresh.verify(None)).expect("verify");
     assert!(verify.ok(), "{:?}", verify.problems);
     let referenced: usize = gc.referenced_files;
-    let on_disk = walk(&dir.path().join("data"));
+    let stored = rt.block_on(count_objects(&dir, "data"));
     assert_eq!(
-        on_disk,
+        stored,
         referenced,
-        "after gc only referenced files remain ({} removed)",
+        "{backend:?}: after gc only referenced files remain ({} removed)",
         gc.removed.len()
     );
-    assert_eq!(
-        walk(&dir.path().join("_staging")),
-        0,
-        "gc removes the killed writers' spools"
-    );
-    assert_eq!(walk(&child_tmp(dir.path())), 0, "nothing was spooled outside the store");
-    let _ = std::fs::remove_dir_all(child_tmp(dir.path()));
+    match &dir.location {
+        StoreLocation::Local(root) => {
+            assert_eq!(walk(&root.join("_staging")), 0, "gc removes the killed writers' spools");
+            assert_eq!(walk(&child_tmp(&dir)), 0, "nothing was spooled outside the store");
+        }
+        // A writer to S3 spools in its temporary folder (a killed one's spool stays there for
+        // the OS to clean); an upload killed half-way is an incomplete multipart upload that
+        // no listing shows and no version references (docs/SCALING.md: the lifecycle rule).
+        StoreLocation::S3 { .. } => {}
+    }
+    let _ = std::fs::remove_dir_all(child_tmp(&dir));
     (kills, gc.removed.len())
 }
 
@@ -219,10 +255,10 @@ const SOURCES_PER_WRITER: u32 = 3;
 #[ignore = "child process of `concurrent_writer_processes_and_readers_lose_nothing`"]
 fn writer_child() {
     let Ok(spec) = std::env::var(WRITER_ENV) else { return };
-    let (k, dir) = spec.split_once(':').expect("k:dir");
+    let (k, location) = spec.split_once(':').expect("k:location");
     let k: u32 = k.parse().expect("writer index");
     runtime().block_on(async {
-        let store = Store::local(dir).expect("store");
+        let store = open_spec(location).await;
         for s in 0..SOURCES_PER_WRITER {
             let n = k * SOURCES_PER_WRITER + s;
             let mut txn = store.begin().await.expect("begin");
@@ -246,17 +282,12 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
         .unwrap_or(1);
     let rt = runtime();
     let (mut reads, mut versions_read) = (0usize, 0usize);
+    for backend in backends("concurrent_writer_processes_and_readers_lose_nothing") {
     for _ in 0..rounds {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::create_local(dir.path()).expect("store");
-        rt.block_on(store.init()).expect("init");
+        let (dir, _store) = rt.block_on(TestStore::new(backend));
         let mut children: Vec<_> = (0..WRITERS)
             .map(|k| {
-                Command::new(std::env::current_exe().expect("test binary"))
-                    .args(["--ignored", "--exact", "writer_child", "--test-threads", "1"])
-                    .env(WRITER_ENV, format!("{k}:{}", dir.path().display()))
-                    .stdout(Stdio::null())
-                    .stderr(Stdio::null())
+                child_command(&dir, "writer_child", WRITER_ENV, &format!("{k}:"))
                     .spawn()
                     .expect("spawn writer")
             })
@@ -264,7 +295,7 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
         let mut seen = 0u64;
         loop {
             let running = children.iter_mut().any(|c| c.try_wait().expect("poll").is_none());
-            let reader = Store::local(dir.path()).expect("store");
+            let reader = rt.block_on(dir.reopen());
             let latest = rt.block_on(reader.latest_version()).expect("latest");
             if latest > seen {
                 // A version once visible is whole: its episodes and their frames all read.
@@ -286,12 +317,13 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
         for child in &mut children {
             assert!(child.wait().expect("writer").success(), "a writer failed");
         }
-        let fresh = Store::local(dir.path()).expect("store");
+        let fresh = rt.block_on(dir.reopen());
         assert_eq!(
             rt.block_on(assert_consistent(&fresh)),
             (WRITERS * SOURCES_PER_WRITER) as usize,
-            "every episode landed once"
+            "{backend:?}: every episode landed once"
         );
+    }
     }
     eprintln!(
         "{rounds} rounds of {WRITERS} writer processes: {versions_read} versions read whole, {reads} episode reads, 0 lost"

@@ -12,6 +12,7 @@ mod common;
 use std::sync::Arc;
 use std::time::Duration;
 
+use common::backend::{Backend, TestStore, backends};
 use common::{SMALL, Shape, id, stage, synthetic};
 use touchline_store::{
     CommitOutcome, EpisodeId, FrameIndex, Manifest, OperationKind, Store, StoreError, StreamName, TableName,
@@ -26,11 +27,8 @@ fn runtime() -> tokio::runtime::Runtime {
         .expect("runtime")
 }
 
-async fn new_store() -> (tempfile::TempDir, Store) {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::create_local(dir.path()).expect("store");
-    store.init().await.expect("init");
-    (dir, store)
+async fn new_store(backend: Backend) -> (TestStore, Store) {
+    TestStore::new(backend).await
 }
 
 async fn commit_episodes(store: &Store, names: &[&str], shape: &Shape) -> u64 {
@@ -49,8 +47,9 @@ async fn commit_episodes(store: &Store, names: &[&str], shape: &Shape) -> u64 {
 
 #[test]
 fn every_table_round_trips_through_parquet() {
+    for backend in backends("every_table_round_trips_through_parquet") {
     runtime().block_on(async {
-        let (_dir, store) = new_store().await;
+        let (_dir, store) = new_store(backend).await;
         let dual = Shape {
             frames: 40,
             arms: 2,
@@ -160,16 +159,18 @@ fn every_table_round_trips_through_parquet() {
         assert_eq!(info.systems.values().sum::<u64>(), 2);
         assert!(store.verify(None).await.unwrap().ok());
     });
+    }
 }
 
 #[test]
 fn files_are_plain_parquet_with_page_index_and_statistics() {
+    for backend in backends("files_are_plain_parquet_with_page_index_and_statistics") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let manifest = store.manifest(1).await.unwrap();
         let frames = &manifest.tables[&TableName::Frames].files[0];
-        let file = std::fs::File::open(dir.path().join(&frames.path)).unwrap();
+        let file = bytes::Bytes::from(dir.read(&frames.path).await);
         let options = parquet::arrow::arrow_reader::ArrowReaderOptions::new()
             .with_page_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
         let reader =
@@ -183,12 +184,14 @@ fn files_are_plain_parquet_with_page_index_and_statistics() {
         let rows: usize = reader.build().unwrap().map(|b| b.unwrap().num_rows()).sum();
         assert_eq!(rows, 12);
     });
+    }
 }
 
 #[test]
 fn snapshots_are_isolated_from_later_commits() {
+    for backend in backends("snapshots_are_isolated_from_later_commits") {
     runtime().block_on(async {
-        let (_dir, store) = new_store().await;
+        let (_dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let v1 = store.snapshot(None).await.unwrap();
 
@@ -229,16 +232,18 @@ fn snapshots_are_isolated_from_later_commits() {
         assert_eq!(log[3].removed_files, 2, "the two old episodes files");
         assert_eq!(log[3].added.get("episodes"), Some(&(1, 2)));
     });
+    }
 }
 
 #[test]
 fn concurrent_appends_all_land_and_rewrites_conflict() {
+    for backend in backends("concurrent_appends_all_land_and_rewrites_conflict") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         // Eight writers on separate handles (as separate processes would be) from the same base.
         let mut txns = Vec::new();
         for k in 0..8u32 {
-            let handle = Store::create_local(dir.path()).unwrap();
+            let handle = dir.reopen().await;
             let mut txn = handle.begin().await.unwrap();
             assert_eq!(txn.base_version(), 0);
             stage(&mut txn, &[synthetic(&format!("ep-{k}"), &SMALL, k)])
@@ -310,12 +315,14 @@ fn concurrent_appends_all_land_and_rewrites_conflict() {
         );
         assert!(store.verify(None).await.unwrap().ok());
     });
+    }
 }
 
 #[test]
 fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
+    for backend in backends("duplicate_episode_and_bad_batches_leave_the_store_unchanged") {
     runtime().block_on(async {
-        let (_dir, store) = new_store().await;
+        let (_dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let before = store.manifest(1).await.unwrap();
 
@@ -349,6 +356,7 @@ fn duplicate_episode_and_bad_batches_leave_the_store_unchanged() {
         assert_eq!(store.latest_version().await.unwrap(), 1);
         assert_eq!(store.manifest(1).await.unwrap(), before);
     });
+    }
 }
 
 /// Finds the one data file of `table` in the latest manifest.
@@ -359,16 +367,17 @@ async fn file_of(store: &Store, table: &str) -> touchline_store::DataFile {
 
 #[test]
 fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
+    for backend in backends("truncated_and_corrupt_files_give_typed_errors_naming_the_file") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let frames = file_of(&store, "frames").await;
-        let path = dir.path().join(&frames.path);
-        let bytes = std::fs::read(&path).unwrap();
+        let path = frames.path.clone();
+        let bytes = dir.read(&path).await;
 
         // Truncated.
-        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
-        let fresh = Store::create_local(dir.path()).unwrap();
+        dir.write(&path, bytes[..bytes.len() / 2].to_vec()).await;
+        let fresh = dir.reopen().await;
         let err = fresh
             .snapshot(None)
             .await
@@ -390,8 +399,8 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         for b in &mut corrupt[n - 60..n - 8] {
             *b = 0xA5;
         }
-        std::fs::write(&path, &corrupt).unwrap();
-        let fresh = Store::create_local(dir.path()).unwrap();
+        dir.write(&path, corrupt).await;
+        let fresh = dir.reopen().await;
         let err = fresh
             .snapshot(None)
             .await
@@ -416,8 +425,8 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         );
 
         // Missing.
-        std::fs::remove_file(&path).unwrap();
-        let fresh = Store::create_local(dir.path()).unwrap();
+        dir.remove(&path).await;
+        let fresh = dir.reopen().await;
         let err = fresh
             .snapshot(None)
             .await
@@ -431,8 +440,8 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         );
 
         // Restored: everything reads again.
-        std::fs::write(&path, &bytes).unwrap();
-        let fresh = Store::create_local(dir.path()).unwrap();
+        dir.write(&path, bytes.clone()).await;
+        let fresh = dir.reopen().await;
         assert_eq!(
             fresh
                 .snapshot(None)
@@ -446,23 +455,25 @@ fn truncated_and_corrupt_files_give_typed_errors_naming_the_file() {
         );
         assert!(fresh.verify(None).await.unwrap().ok());
     });
+    }
 }
 
 #[test]
 fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
+    for backend in backends("a_file_of_the_wrong_table_is_a_schema_mismatch") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         let media = file_of(&store, "media.wrist_cam").await;
         // Hand-edit the manifest so that `frames` points at a media file.
-        let manifest_file = dir.path().join(manifest_path(1));
-        let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(&manifest_file).unwrap()).unwrap();
+        let manifest_file = manifest_path(1);
+        let mut manifest: Manifest = serde_json::from_slice(&dir.read(&manifest_file).await).unwrap();
         let frames = manifest.tables.get_mut(&TableName::Frames).unwrap();
         frames.files[0].path = media.path.clone();
         frames.files[0].size = media.size;
-        std::fs::write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).unwrap();
+        dir.write(&manifest_file, serde_json::to_vec(&manifest).unwrap()).await;
 
-        let fresh = Store::create_local(dir.path()).unwrap();
+        let fresh = dir.reopen().await;
         let err = fresh
             .snapshot(None)
             .await
@@ -485,14 +496,16 @@ fn a_file_of_the_wrong_table_is_a_schema_mismatch() {
             other => panic!("expected SchemaMismatch, got {other:?}"),
         }
     });
+    }
 }
 
 #[test]
 fn a_manifest_that_does_not_parse_is_named() {
+    for backend in backends("a_manifest_that_does_not_parse_is_named") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
-        std::fs::write(dir.path().join(manifest_path(1)), b"{\"format_version\": 1, \"vers").unwrap();
+        dir.write(&manifest_path(1), b"{\"format_version\": 1, \"vers".to_vec()).await;
         let err = store.snapshot(None).await.unwrap_err();
         match &err {
             StoreError::ManifestParse { path, .. } => assert_eq!(path, &manifest_path(1)),
@@ -508,12 +521,14 @@ fn a_manifest_that_does_not_parse_is_named() {
             Err(StoreError::ManifestParse { .. })
         ));
     });
+    }
 }
 
 #[test]
 fn gc_removes_only_unreferenced_files_past_the_grace_period() {
+    for backend in backends("gc_removes_only_unreferenced_files_past_the_grace_period") {
     runtime().block_on(async {
-        let (dir, store) = new_store().await;
+        let (dir, store) = new_store(backend).await;
         commit_episodes(&store, &["ep-a"], &SMALL).await;
         // An abandoned transaction leaves orphan data files.
         let mut txn = store.begin().await.unwrap();
@@ -537,7 +552,7 @@ fn gc_removes_only_unreferenced_files_past_the_grace_period() {
         let done = store.gc(Duration::ZERO, false).await.unwrap();
         assert_eq!(done.removed, dry.removed);
         for removed in &done.removed {
-            assert!(!dir.path().join(removed).exists());
+            assert!(!dir.exists(removed).await, "{removed} removed");
         }
         // Every version still verifies and reads, including the one before the rewrite.
         assert!(store.verify(None).await.unwrap().ok());
@@ -547,6 +562,7 @@ fn gc_removes_only_unreferenced_files_past_the_grace_period() {
         );
         assert_eq!(store.gc(Duration::ZERO, false).await.unwrap().removed.len(), 0);
     });
+    }
 }
 
 #[test]
@@ -694,8 +710,9 @@ fn the_latest_of_10000_versions_is_found_without_listing() {
 
 #[test]
 fn the_footer_cache_is_bounded() {
+    for backend in backends("the_footer_cache_is_bounded") {
     runtime().block_on(async {
-        let (_dir, store) = new_store().await;
+        let (_dir, store) = new_store(backend).await;
         let store = store.with_options(touchline_store::StoreOptions::default().with_footer_cache_entries(2));
         for k in 0..4 {
             let name = format!("ep-{k}");
@@ -710,4 +727,5 @@ fn the_footer_cache_is_bounded() {
         }
         assert_eq!(store.cached_footers(), 2);
     });
+    }
 }

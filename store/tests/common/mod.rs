@@ -1,6 +1,8 @@
 //! Synthetic episodes for the store's tests and benchmarks.
 #![allow(dead_code)]
 
+pub mod backend;
+
 use touchline_store::{
     ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
     MediaRecord, Result, RgbImage, SourceRecord, StreamName, TableName, TrackingState, Transaction, episodes_to_batch,
