@@ -163,7 +163,9 @@ pub struct Context {
 impl Context {
     /// Where the store is, parsed (a directory or an S3 bucket and prefix).
     pub fn store_location(&self) -> anyhow::Result<touchline_store::StoreLocation> {
-        Ok(touchline_store::StoreLocation::parse(&self.store_path.to_string_lossy())?)
+        Ok(touchline_store::StoreLocation::parse(
+            &self.store_path.to_string_lossy(),
+        )?)
     }
 
     /// The existing store.

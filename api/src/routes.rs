@@ -147,9 +147,8 @@ pub async fn serve(
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     // The runners live inside this future (not spawned): if it is dropped, as when the
     // process dies, they stop with it and their jobs' leases lapse.
-    let runners = futures::future::join_all(
-        (0..service.0.config.job_runners).map(|_| service.clone().run_jobs(stop_rx.clone())),
-    );
+    let runners =
+        futures::future::join_all((0..service.0.config.job_runners).map(|_| service.clone().run_jobs(stop_rx.clone())));
     let grace = Duration::from_secs(service.0.config.shutdown_grace_s);
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
     let signal = async move {

@@ -556,6 +556,8 @@ pub(crate) async fn get_upload(
 
 /// The store object that carries an upload's bytes to a runner on another host.
 pub(crate) fn shared_upload_key(upload_id: &str, path: &Path) -> String {
-    let name = path.file_name().map_or_else(|| "upload".into(), |n| n.to_string_lossy().into_owned());
+    let name = path
+        .file_name()
+        .map_or_else(|| "upload".into(), |n| n.to_string_lossy().into_owned());
     format!("_uploads/{upload_id}/{name}")
 }

@@ -106,7 +106,10 @@ impl std::fmt::Debug for S3Settings {
             .field("profile", &self.profile)
             .field("allow_http", &self.allow_http)
             .field("access_key_id", &self.access_key_id)
-            .field("secret_access_key", &self.secret_access_key.as_ref().map(|_| "<redacted>"))
+            .field(
+                "secret_access_key",
+                &self.secret_access_key.as_ref().map(|_| "<redacted>"),
+            )
             .finish()
     }
 }
@@ -284,8 +287,12 @@ impl Store {
         let _ = self.objects().delete(&path).await;
         match second {
             Err(object_store::Error::AlreadyExists { .. } | object_store::Error::Precondition { .. }) => Ok(()),
-            Ok(_) => Err(unsupported("a second create-if-absent of the same key succeeded".into())),
-            Err(e) => Err(unsupported(format!("the second create-if-absent failed otherwise: {e}"))),
+            Ok(_) => Err(unsupported(
+                "a second create-if-absent of the same key succeeded".into(),
+            )),
+            Err(e) => Err(unsupported(format!(
+                "the second create-if-absent failed otherwise: {e}"
+            ))),
         }
     }
 
@@ -307,7 +314,9 @@ impl Store {
         let mut buffer = vec![0u8; crate::writer::UPLOAD_CHUNK];
         let mut total = 0u64;
         loop {
-            let n = tokio::io::AsyncReadExt::read(&mut file, &mut buffer).await.map_err(io)?;
+            let n = tokio::io::AsyncReadExt::read(&mut file, &mut buffer)
+                .await
+                .map_err(io)?;
             if n == 0 {
                 break;
             }
@@ -341,7 +350,9 @@ impl Store {
         let mut stream = result.into_stream();
         let mut total = 0u64;
         while let Some(chunk) = stream.try_next().await.map_err(|e| StoreError::object_store(key, e))? {
-            tokio::io::AsyncWriteExt::write_all(&mut file, &chunk).await.map_err(io)?;
+            tokio::io::AsyncWriteExt::write_all(&mut file, &chunk)
+                .await
+                .map_err(io)?;
             total += chunk.len() as u64;
         }
         tokio::io::AsyncWriteExt::flush(&mut file).await.map_err(io)?;
@@ -385,7 +396,13 @@ mod tests {
             StoreLocation::parse("./store").unwrap(),
             StoreLocation::Local(PathBuf::from("./store"))
         );
-        for bad in ["s3://A_B/x", "s3://ab", "gs://bucket/x", "s3://bucket/a/../b", "s3://bucket/a//b"] {
+        for bad in [
+            "s3://A_B/x",
+            "s3://ab",
+            "gs://bucket/x",
+            "s3://bucket/a/../b",
+            "s3://bucket/a//b",
+        ] {
             let err = StoreLocation::parse(bad).unwrap_err().to_string();
             assert!(err.contains(bad), "{err}");
         }

@@ -483,7 +483,12 @@ impl Store {
                     format!(
                         "a table of version {}: {}",
                         manifest.version,
-                        manifest.tables.keys().map(ToString::to_string).collect::<Vec<_>>().join(", ")
+                        manifest
+                            .tables
+                            .keys()
+                            .map(ToString::to_string)
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     ),
                     table.to_string(),
                 ));

@@ -156,7 +156,10 @@ fn killed_writers_never_damage_the_store() {
             runs += 20;
             rounds += 1;
             // A fifth of the runs is the floor seen here: fewer means kills stopped landing.
-            assert!(kills * 6 > runs, "{backend:?}: only {kills} of {runs} writers were killed mid-run");
+            assert!(
+                kills * 6 > runs,
+                "{backend:?}: only {kills} of {runs} writers were killed mid-run"
+            );
         }
         eprintln!(
             "{backend:?}: {kills} of {runs} writers killed mid-run over {rounds} rounds, leaving {debris} spool or unreferenced files for gc: 0 corrupt versions, 0 lost episodes"
@@ -281,53 +284,53 @@ fn concurrent_writer_processes_and_readers_lose_nothing() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(1);
     let rt = runtime();
-    let (mut reads, mut versions_read) = (0usize, 0usize);
     for backend in backends("concurrent_writer_processes_and_readers_lose_nothing") {
-    for _ in 0..rounds {
-        let (dir, _store) = rt.block_on(TestStore::new(backend));
-        let mut children: Vec<_> = (0..WRITERS)
-            .map(|k| {
-                child_command(&dir, "writer_child", WRITER_ENV, &format!("{k}:"))
-                    .spawn()
-                    .expect("spawn writer")
-            })
-            .collect();
-        let mut seen = 0u64;
-        loop {
-            let running = children.iter_mut().any(|c| c.try_wait().expect("poll").is_none());
-            let reader = rt.block_on(dir.reopen());
-            let latest = rt.block_on(reader.latest_version()).expect("latest");
-            if latest > seen {
-                // A version once visible is whole: its episodes and their frames all read.
-                let snapshot = rt.block_on(reader.snapshot(Some(latest))).expect("snapshot");
-                let episodes = rt.block_on(snapshot.episodes()).expect("episodes");
-                assert_eq!(episodes.len() as u64, latest, "one episode per commit");
-                for episode in &episodes {
-                    let frames = rt.block_on(snapshot.frames(&episode.id)).expect("frames");
-                    assert_eq!(frames.len(), SHAPE.frames as usize);
-                    reads += 1;
+        let (mut reads, mut versions_read) = (0usize, 0usize);
+        for _ in 0..rounds {
+            let (dir, _store) = rt.block_on(TestStore::new(backend));
+            let mut children: Vec<_> = (0..WRITERS)
+                .map(|k| {
+                    child_command(&dir, "writer_child", WRITER_ENV, &format!("{k}:"))
+                        .spawn()
+                        .expect("spawn writer")
+                })
+                .collect();
+            let mut seen = 0u64;
+            loop {
+                let running = children.iter_mut().any(|c| c.try_wait().expect("poll").is_none());
+                let reader = rt.block_on(dir.reopen());
+                let latest = rt.block_on(reader.latest_version()).expect("latest");
+                if latest > seen {
+                    // A version once visible is whole: its episodes and their frames all read.
+                    let snapshot = rt.block_on(reader.snapshot(Some(latest))).expect("snapshot");
+                    let episodes = rt.block_on(snapshot.episodes()).expect("episodes");
+                    assert_eq!(episodes.len() as u64, latest, "one episode per commit");
+                    for episode in &episodes {
+                        let frames = rt.block_on(snapshot.frames(&episode.id)).expect("frames");
+                        assert_eq!(frames.len(), SHAPE.frames as usize);
+                        reads += 1;
+                    }
+                    versions_read += 1;
+                    seen = latest;
                 }
-                versions_read += 1;
-                seen = latest;
+                if !running {
+                    break;
+                }
             }
-            if !running {
-                break;
+            for child in &mut children {
+                assert!(child.wait().expect("writer").success(), "a writer failed");
             }
+            let fresh = rt.block_on(dir.reopen());
+            assert_eq!(
+                rt.block_on(assert_consistent(&fresh)),
+                (WRITERS * SOURCES_PER_WRITER) as usize,
+                "{backend:?}: every episode landed once"
+            );
         }
-        for child in &mut children {
-            assert!(child.wait().expect("writer").success(), "a writer failed");
-        }
-        let fresh = rt.block_on(dir.reopen());
-        assert_eq!(
-            rt.block_on(assert_consistent(&fresh)),
-            (WRITERS * SOURCES_PER_WRITER) as usize,
-            "{backend:?}: every episode landed once"
+        eprintln!(
+            "{backend:?}: {rounds} rounds of {WRITERS} writer processes: {versions_read} versions read whole, {reads} episode reads, 0 lost"
         );
     }
-    }
-    eprintln!(
-        "{rounds} rounds of {WRITERS} writer processes: {versions_read} versions read whole, {reads} episode reads, 0 lost"
-    );
 }
 
 fn walk(dir: &std::path::Path) -> usize {

@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 use touchline_api::{Role, Service, ServiceConfig};
 use touchline_store::Store;
 
+pub mod s3;
+
 /// The databases the service tests run against: SQLite always, PostgreSQL when
 /// `TOUCHLINE_TEST_POSTGRES` is set (`.ci/run` starts one); without it a visible notice says
 /// it was skipped, never a silent pass.

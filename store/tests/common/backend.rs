@@ -82,7 +82,9 @@ impl TestStore {
     /// A store at version 0 and a handle on it.
     pub async fn new(backend: Backend) -> (Self, Store) {
         let test = Self::empty(backend);
-        let store = Store::open_or_init(&test.location, &test.settings).await.expect("store");
+        let store = Store::open_or_init(&test.location, &test.settings)
+            .await
+            .expect("store");
         (test, store)
     }
 
@@ -97,10 +99,7 @@ impl TestStore {
     }
 
     pub async fn write(&self, key: &str, bytes: Vec<u8>) {
-        self.raw
-            .put(&ObjectPath::from(key), bytes.into())
-            .await
-            .expect("put");
+        self.raw.put(&ObjectPath::from(key), bytes.into()).await.expect("put");
     }
 
     pub async fn remove(&self, key: &str) {
