@@ -124,6 +124,8 @@ struct Inner {
     local_root: Option<PathBuf>,
     options: StoreOptions,
     footers: Mutex<FooterCache>,
+    /// Commits of this handle that lost the race for their version and re-applied.
+    lost_races: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for Store {
@@ -164,6 +166,7 @@ impl Store {
                 local_root,
                 options,
                 footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
+                lost_races: std::sync::atomic::AtomicU64::new(0),
             }),
         }
     }
@@ -177,6 +180,7 @@ impl Store {
                 local_root: self.inner.local_root.clone(),
                 options,
                 footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
+                lost_races: std::sync::atomic::AtomicU64::new(0),
             }),
         }
     }
@@ -184,6 +188,12 @@ impl Store {
     /// The options of this handle.
     pub fn options(&self) -> &StoreOptions {
         &self.inner.options
+    }
+
+    /// Commits through this handle that lost the race for their version to another writer
+    /// and were re-applied on the winner's (each costs a manifest read and another put).
+    pub fn commit_retries(&self) -> u64 {
+        self.inner.lost_races.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Footers held in the cache now (at most `footer_cache_entries`).
@@ -1034,6 +1044,10 @@ impl Transaction {
                 return Ok(CommitOutcome::Committed { version: next.version });
             }
             let latest = self.store.latest_version().await?;
+            self.store
+                .inner
+                .lost_races
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             tracing::debug!(lost_to = latest, "commit lost a race; re-applying");
             base = Arc::new(self.store.manifest(latest).await?);
         }

@@ -69,8 +69,21 @@ fn moto_python() -> Option<String> {
 /// Starts a server bound to `host` (another process may need its own, e.g. in a network
 /// namespace); `None` without moto.
 pub fn start_on(host: &str) -> Option<S3Server> {
+    start_with(&[], host)
+}
+
+/// As [`start_on`], the interpreter run through `prefix` (`ip netns exec NS`).
+pub fn start_with(prefix: &[&str], host: &str) -> Option<S3Server> {
     let python = moto_python()?;
-    let mut child = Command::new(&python)
+    let mut command = match prefix.split_first() {
+        Some((program, args)) => {
+            let mut c = Command::new(program);
+            c.args(args).arg(&python);
+            c
+        }
+        None => Command::new(&python),
+    };
+    let mut child = command
         .args(["-c", LAUNCHER, host, BUCKET])
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
