@@ -227,7 +227,7 @@ impl Cluster<'_> {
         let service_dir = self.dir.join(format!("{}-service", host.name));
         let log = std::fs::File::create(self.dir.join(format!("{}-{}.log", host.name, args[0]))).unwrap();
         let child = host
-            .command(env!("CARGO_BIN_EXE_touchline"))
+            .command(&touchline_bin())
             .args(["--store", &self.location])
             .args(args)
             .env_remove("TOUCHLINE_CONFIG")
@@ -272,6 +272,12 @@ impl Cluster<'_> {
     fn worker(&self, name: &str) -> Proc {
         self.touchline(self.host(name), &["worker"], &[])
     }
+}
+
+/// The binary the hosts run: `TOUCHLINE_BIN` (a release build, for the figures), else the
+/// one cargo built for this test.
+fn touchline_bin() -> String {
+    std::env::var("TOUCHLINE_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_touchline").to_owned())
 }
 
 /// A free port on loopback (the namespaces' hosts each have their own addresses).
@@ -498,7 +504,11 @@ async fn run_cluster(hosts: &[Host], s3: &s3::S3Server, database: String, dir: &
     while let Some(batch) = resumed.next().await {
         got.push(batch.unwrap());
     }
-    assert_eq!(got.len(), all.len(), "the resumed stream has the whole stream's batches");
+    assert_eq!(
+        got.len(),
+        all.len(),
+        "the resumed stream has the whole stream's batches"
+    );
     assert!(got == all, "the resumed stream is the whole stream");
     eprintln!(
         "cluster ({}): {} uploads landed once ({} episodes), {} batches identical at both replicas, a stream resumed after its replica died",
@@ -564,4 +574,160 @@ fn uploads_land_once_and_streams_complete_when_hosts_die() {
             drop(pg);
         }
     }
+}
+
+/// Distinct copies (one more newline in `meta/info.json` each) of the TacUMI recording that
+/// `touchline simulate` writes, zipped.
+fn tacumi_copies(dir: &Path, count: usize) -> Vec<PathBuf> {
+    let sim = dir.join("sim");
+    let status = Command::new(touchline_bin())
+        .args(["simulate", "--out"])
+        .arg(&sim)
+        .args(["--demos", "4"])
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let lerobot = sim.join("tacumi/tacumi_demos");
+    assert!(lerobot.join("meta/info.json").exists(), "the simulated LeRobot dataset");
+    (0..count)
+        .map(|k| {
+            let copy = dir.join(format!("copy-{k}"));
+            copy_dir(&lerobot, &copy);
+            let info = copy.join("meta/info.json");
+            let mut text = std::fs::read_to_string(&info).unwrap();
+            text.push_str(&"\n".repeat(k + 1));
+            std::fs::write(&info, text).unwrap();
+            let zip = dir.join(format!("copy-{k}.zip"));
+            support::zip_folder(&copy, &format!("copy-{k}"), &zip);
+            zip
+        })
+        .collect()
+}
+
+/// Figures for docs/BENCHMARKS.md: ingest throughput with 1, 2 and 4 workers, and batch
+/// stream throughput with 1 and 2 replicas, over S3 (moto) and PostgreSQL on loopback.
+/// `TOUCHLINE_BIN=target/release/touchline cargo test --workspace --test cluster -- --ignored --nocapture`
+#[test]
+#[ignore = "prints the scaling figures (run with a release TOUCHLINE_BIN)"]
+fn scaling_figures() {
+    let Some(server) = s3::server("scaling_figures") else {
+        return;
+    };
+    if !support::database_kinds().contains(&"postgres") {
+        return;
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(4)
+        .enable_all()
+        .build()
+        .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let uploads = tacumi_copies(dir.path(), 8);
+    let bytes: u64 = uploads.iter().map(|u| std::fs::metadata(u).unwrap().len()).sum();
+    let hosts = loopback_hosts();
+    runtime.block_on(async {
+        let mut last = None;
+        for workers in [1usize, 2, 4] {
+            let run = dir.path().join(format!("ingest-{workers}"));
+            std::fs::create_dir_all(&run).unwrap();
+            let database = support::fresh_database("postgres", &run).await;
+            let location = server.fresh_location();
+            let store = Store::open_or_init(&location, &server.settings()).await.unwrap();
+            let cluster = Cluster {
+                hosts: &hosts,
+                s3: server,
+                location: location.display(),
+                database: database.clone(),
+                dir: &run,
+            };
+            let db = Db::connect(&database).await.unwrap();
+            let token = db.create_token("uploader", Role::Uploader).await.unwrap().token;
+            let (_replica, base) = cluster.replica("r1", free_port()).await;
+            let _workers: Vec<Proc> = (0..workers)
+                .map(|k| cluster.touchline(&hosts[4 + k % 2], &["worker"], &[]))
+                .collect();
+            let client = Client::new(&base, &token).unwrap();
+            let started = Instant::now();
+            let mut jobs = Vec::new();
+            for upload in &uploads {
+                jobs.push(client.upload(upload, None).await.unwrap().job.id);
+            }
+            for job in &jobs {
+                let job = client.wait_job(job, WAIT).await.unwrap();
+                assert_eq!(job.state, JobState::Succeeded, "{:?}", job.error);
+            }
+            let seconds = started.elapsed().as_secs_f64();
+            let frames = store.info(None).await.unwrap().frames;
+            println!(
+                "ingest, {workers} worker(s): {} recordings ({:.1} MB, {frames} frames) in {seconds:.2} s: {:.2} recordings/s, {:.2} MB/s, {:.0} frames/s",
+                uploads.len(),
+                bytes as f64 / 1e6,
+                uploads.len() as f64 / seconds,
+                bytes as f64 / 1e6 / seconds,
+                frames as f64 / seconds
+            );
+            last = Some((location, database, token, run));
+        }
+        // Streams: 4 ranks at once, over 1 replica or spread over 2.
+        let (location, database, _, run) = last.unwrap();
+        let db = Db::connect(&database).await.unwrap();
+        let token = db.create_token("reader", Role::Reader).await.unwrap().token;
+        let cluster = Cluster {
+            hosts: &hosts,
+            s3: server,
+            location: location.display(),
+            database,
+            dir: &run,
+        };
+        let version = Store::open(&location, &server.settings()).await.unwrap().latest_version().await.unwrap();
+        for replicas in [1usize, 2] {
+            let mut running = Vec::new();
+            let mut bases = Vec::new();
+            for name in ["r1", "r2"].into_iter().take(replicas) {
+                let (proc, base) = cluster.replica(name, free_port()).await;
+                running.push(proc);
+                bases.push(base);
+            }
+            let spec = PairSpec {
+                batch_size: 32,
+                image_side: Some(64),
+                ..Default::default()
+            };
+            let world = 4;
+            let started = Instant::now();
+            let streams = (0..world).map(|rank| {
+                let client = Client::new(&bases[rank % bases.len()], &token).unwrap();
+                let request = BatchRequest {
+                    spec: spec.clone(),
+                    cursor: Cursor {
+                        version: Some(version),
+                        rank,
+                        world_size: world,
+                        limit: Some(40),
+                        ..Cursor::default()
+                    },
+                };
+                async move {
+                    let mut stream = client.batches(&request).await.unwrap();
+                    let (mut rows, mut bytes) = (0usize, 0usize);
+                    while let Some(batch) = stream.next().await {
+                        let batch = batch.unwrap();
+                        rows += batch.num_rows();
+                        bytes += batch.get_array_memory_size();
+                    }
+                    (rows, bytes)
+                }
+            });
+            let done = futures::future::join_all(streams).await;
+            let seconds = started.elapsed().as_secs_f64();
+            let rows: usize = done.iter().map(|d| d.0).sum();
+            let bytes: usize = done.iter().map(|d| d.1).sum();
+            println!(
+                "stream, {replicas} replica(s), {world} ranks at once: {rows} samples in {seconds:.2} s: {:.0} samples/s, {:.0} MB/s",
+                rows as f64 / seconds,
+                bytes as f64 / 1e6 / seconds
+            );
+        }
+    });
 }

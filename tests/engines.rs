@@ -175,3 +175,49 @@ fn duckdb_polars_and_pyarrow_read_a_snapshot_as_touchline_does() {
     let location = server.fresh_location().display();
     check_engines(&s3_python, dir.path(), &location, &server.env(), Some(&server.endpoint));
 }
+
+/// `[store]` of touchline.toml reaches a bucket without any AWS variable; a location that is
+/// neither a directory nor `s3://` is one line naming it.
+#[test]
+fn a_store_in_a_bucket_is_chosen_by_the_config() {
+    let Some(server) = s3::server("a_store_in_a_bucket_is_chosen_by_the_config") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let location = server.fresh_location().display();
+    let config = dir.path().join("touchline.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[store]\npath = \"{location}\"\nendpoint = \"{}\"\nregion = \"us-east-1\"\naccess_key_id = \"touchline\"\nsecret_access_key = \"touchline-secret\"\n",
+            server.endpoint
+        ),
+    )
+    .unwrap();
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_touchline"))
+            .arg("--config")
+            .arg(&config)
+            .args(args)
+            .env_remove("TOUCHLINE_STORE")
+            .env_remove("AWS_ENDPOINT_URL")
+            .env_remove("AWS_ACCESS_KEY_ID")
+            .env_remove("AWS_SECRET_ACCESS_KEY")
+            .env("HOME", dir.path())
+            .current_dir(dir.path())
+            .output()
+            .unwrap()
+    };
+    let init = run(&["--json", "store", "init"]);
+    assert!(init.status.success(), "{}", String::from_utf8_lossy(&init.stderr));
+    let info = run(&["--json", "store", "info"]);
+    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    let info = json(&info);
+    assert_eq!(info["location"], location.as_str());
+    assert_eq!(info["version"], 0);
+    let bad = run(&["--store", "gs://bucket/x", "store", "info"]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(stderr.contains("gs://bucket/x") && stderr.contains("s3://bucket/prefix"), "{stderr}");
+}
