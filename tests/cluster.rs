@@ -669,15 +669,34 @@ fn scaling_figures() {
             );
             last = Some((location, database, token, run));
         }
-        // Streams: 4 ranks at once, over 1 replica or spread over 2.
+        // Streams: 4 ranks at once, over 1 replica or spread over 2; the store on S3, then the
+        // same recordings in a local store (to tell moto's share of the time).
         let (location, database, _, run) = last.unwrap();
         let db = Db::connect(&database).await.unwrap();
         let token = db.create_token("reader", Role::Reader).await.unwrap().token;
+        let local = dir.path().join("local-store");
+        Store::open_or_init(&touchline_store::StoreLocation::Local(local.clone()), &server.settings())
+            .await
+            .unwrap();
+        let status = Command::new(touchline_bin())
+            .arg("--store")
+            .arg(&local)
+            .arg("ingest")
+            .args((0..uploads.len()).map(|k| dir.path().join(format!("copy-{k}"))))
+            .stderr(Stdio::null())
+            .stdout(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success());
+        for (label, location) in [
+            ("S3 (moto)", location.clone()),
+            ("local disk", touchline_store::StoreLocation::Local(local.clone())),
+        ] {
         let cluster = Cluster {
             hosts: &hosts,
             s3: server,
             location: location.display(),
-            database,
+            database: database.clone(),
             dir: &run,
         };
         let version = Store::open(&location, &server.settings()).await.unwrap().latest_version().await.unwrap();
@@ -695,28 +714,29 @@ fn scaling_figures() {
                 ..Default::default()
             };
             let world = 4;
+            let request = |rank: usize, limit: usize| BatchRequest {
+                spec: spec.clone(),
+                cursor: Cursor {
+                    version: Some(version),
+                    rank,
+                    world_size: world,
+                    limit: Some(limit),
+                    ..Cursor::default()
+                },
+            };
+            // Each replica fits the spec's normaliser once (it reads every chunk): not timed.
+            for base in &bases {
+                let client = Client::new(base, &token).unwrap();
+                client.batch_bytes(&request(0, 1)).await.unwrap().bytes().await.unwrap();
+            }
             let started = Instant::now();
             let streams = (0..world).map(|rank| {
                 let client = Client::new(&bases[rank % bases.len()], &token).unwrap();
-                let request = BatchRequest {
-                    spec: spec.clone(),
-                    cursor: Cursor {
-                        version: Some(version),
-                        rank,
-                        world_size: world,
-                        limit: Some(40),
-                        ..Cursor::default()
-                    },
-                };
+                let request = request(rank, 40);
                 async move {
-                    let mut stream = client.batches(&request).await.unwrap();
-                    let (mut rows, mut bytes) = (0usize, 0usize);
-                    while let Some(batch) = stream.next().await {
-                        let batch = batch.unwrap();
-                        rows += batch.num_rows();
-                        bytes += batch.get_array_memory_size();
-                    }
-                    (rows, bytes)
+                    let bytes = client.batch_bytes(&request).await.unwrap().bytes().await.unwrap();
+                    let rows: usize = support::decode(&bytes).iter().map(|b| b.num_rows()).sum();
+                    (rows, bytes.len())
                 }
             });
             let done = futures::future::join_all(streams).await;
@@ -724,10 +744,11 @@ fn scaling_figures() {
             let rows: usize = done.iter().map(|d| d.0).sum();
             let bytes: usize = done.iter().map(|d| d.1).sum();
             println!(
-                "stream, {replicas} replica(s), {world} ranks at once: {rows} samples in {seconds:.2} s: {:.0} samples/s, {:.0} MB/s",
+                "stream from {label}, {replicas} replica(s), {world} ranks at once: {rows} samples in {seconds:.2} s: {:.0} samples/s, {:.0} MB/s of Arrow IPC",
                 rows as f64 / seconds,
                 bytes as f64 / 1e6 / seconds
             );
+        }
         }
     });
 }

@@ -219,5 +219,8 @@ fn a_store_in_a_bucket_is_chosen_by_the_config() {
     assert!(!bad.status.success());
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
-    assert!(stderr.contains("gs://bucket/x") && stderr.contains("s3://bucket/prefix"), "{stderr}");
+    assert!(
+        stderr.contains("gs://bucket/x") && stderr.contains("s3://bucket/prefix"),
+        "{stderr}"
+    );
 }

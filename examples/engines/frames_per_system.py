@@ -3,8 +3,14 @@ by Ray Data from the snapshot's own file list, and compared with `touchline stor
 
     touchline --store lab-store store files --json > files.json
     touchline --store lab-store --json store info > info.json
-    pip install pyspark "ray[data]"        # pyspark needs a Java runtime (default-jre-headless)
+    pip install pyspark "ray[data]" aiohttp   # pyspark needs a Java runtime (default-jre-headless)
     python examples/engines/frames_per_system.py files.json info.json [spark|ray ...]
+
+Run here (2026-12-16) with pyspark 4.3.0 on OpenJDK 17 and ray 2.61.0 over a store of the
+three systems' test fixtures: both print the frames per system of `touchline store info`
+({'slam-umi': 21, 'tacumi': 35, 'vr-teleop': 61}) and exit 0. Not part of CI: a JVM and
+Ray are a large install for one aggregate that tests/engines.rs checks with pyarrow, polars
+and DuckDB.
 
 Reading `data/frames/` as a directory would take the files of every version at once (older
 versions' files stay until `store gc`), so both engines get exactly the list of one version.

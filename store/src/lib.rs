@@ -4,7 +4,9 @@
 //!
 //! Data files are immutable and uniquely named; version `N` is the manifest
 //! `_versions/N.json`; a reader holds a [`Snapshot`] of one version whatever is committed
-//! meanwhile. Storage goes through `object_store`, so a bucket is a configuration change.
+//! meanwhile. Storage goes through `object_store`, so a bucket is a configuration change:
+//! [`Store::open`] takes a [`StoreLocation`] (`s3://bucket/prefix` or a directory) and
+//! refuses an S3 server that does not honour conditional puts.
 //!
 //! ```
 //! use touchline_store::{ArmState, EpisodeId, FrameIndex, FrameRecord, Store, TrackingState, frames_to_batch, TableName};
