@@ -143,13 +143,17 @@ impl Drop for Postgres {
     }
 }
 
-fn postgres_on(host: &Host, dir: &Path) -> Postgres {
-    let bin = std::fs::read_dir("/usr/lib/postgresql")
-        .expect("PostgreSQL's binaries in /usr/lib/postgresql (Debian's postgresql package)")
+/// The directory of `initdb` and `postgres` (Debian's postgresql package).
+fn postgres_bin() -> Option<PathBuf> {
+    std::fs::read_dir("/usr/lib/postgresql")
+        .ok()?
         .flatten()
         .map(|e| e.path().join("bin"))
         .find(|b| b.join("initdb").exists())
-        .expect("initdb");
+}
+
+fn postgres_on(host: &Host, dir: &Path) -> Postgres {
+    let bin = postgres_bin().expect("initdb");
     let data = dir.join("pgdata");
     std::fs::create_dir_all(&data).unwrap();
     // The postgres user must reach its directory through the test's temporary ones.
@@ -541,7 +545,11 @@ fn uploads_land_once_and_streams_complete_when_hosts_die() {
         run_cluster(&loopback_hosts(), server, database, &loopback, false).await;
     });
 
-    match namespace_hosts() {
+    let hosts = match postgres_bin() {
+        None => Err("PostgreSQL's server binaries (initdb, postgres) are not in /usr/lib/postgresql".to_owned()),
+        Some(_) => namespace_hosts(),
+    };
+    match hosts {
         Err(why) => {
             use std::io::Write;
             let _ = writeln!(

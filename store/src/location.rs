@@ -170,6 +170,13 @@ impl S3Settings {
             }
         }
         let env_has = |keys: &[&str]| keys.iter().any(|k| std::env::var_os(k).is_some());
+        // An `http://` endpoint from the environment means plain HTTP, as it does in the config.
+        let env_endpoint = ["AWS_ENDPOINT_URL", "AWS_ENDPOINT"]
+            .iter()
+            .find_map(|k| std::env::var(k).ok());
+        if env_endpoint.is_some_and(|e| e.starts_with("http://")) && !env_has(&["AWS_ALLOW_HTTP"]) {
+            builder = builder.with_allow_http(true);
+        }
         for (key, value) in from_profile {
             builder = match key.as_str() {
                 "aws_access_key_id" => builder.with_access_key_id(value),
