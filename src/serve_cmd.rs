@@ -134,13 +134,29 @@ pub async fn token(context: &Context, command: TokenCommand) -> anyhow::Result<E
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn serve(context: &Context, args: ServeArgs) -> anyhow::Result<ExitCode> {
+/// The store (which must hold a version), the service directory and the service over them:
+/// what `serve` and `worker` both start from.
+async fn open_service(
+    context: &Context,
+    database: Option<String>,
+) -> anyhow::Result<(touchline_store::Store, std::path::PathBuf, Service)> {
     let store = context.open_store().await?;
     store.latest_version().await?;
-    let config = context.config.service.clone();
     let dir = context.service_dir();
-    let url = database_url(context, args.database);
-    let service = Service::open(store.clone(), dir.clone(), &url, config, context.config.ingest.clone()).await?;
+    let url = database_url(context, database);
+    let service = Service::open(
+        store.clone(),
+        dir.clone(),
+        &url,
+        context.config.service.clone(),
+        context.config.ingest.clone(),
+    )
+    .await?;
+    Ok((store, dir, service))
+}
+
+pub async fn serve(context: &Context, args: ServeArgs) -> anyhow::Result<ExitCode> {
+    let (store, dir, service) = open_service(context, args.database).await?;
     let listener = tokio::net::TcpListener::bind(&args.addr)
         .await
         .with_context(|| format!("cannot listen on {}", args.addr))?;
@@ -163,12 +179,7 @@ pub async fn serve(context: &Context, args: ServeArgs) -> anyhow::Result<ExitCod
 /// of workers on any number of hosts share one store and one database; a job whose worker
 /// dies is taken over once its lease (`[service] job_lease_s`) lapses.
 pub async fn worker(context: &Context, args: WorkerArgs) -> anyhow::Result<ExitCode> {
-    let store = context.open_store().await?;
-    store.latest_version().await?;
-    let config = context.config.service.clone();
-    let dir = context.service_dir();
-    let url = database_url(context, args.database);
-    let service = Service::open(store.clone(), dir.clone(), &url, config, context.config.ingest.clone()).await?;
+    let (store, dir, service) = open_service(context, args.database).await?;
     eprintln!(
         "worker over {} (database {}, files in {}): {} runner(s)",
         store.location(),

@@ -214,15 +214,8 @@ impl Store {
     /// The store in a local directory, created (directory and version 0) where there is none
     /// yet. An existing store is opened as it is, never re-initialised.
     pub async fn open_or_init_local(dir: impl AsRef<Path>) -> Result<Self> {
-        let store = Self::create_local(dir)?;
-        match store.latest_version().await {
-            Ok(_) => Ok(store),
-            Err(StoreError::NotAStore { .. }) => {
-                store.init().await?;
-                Ok(store)
-            }
-            Err(error) => Err(error),
-        }
+        let location = crate::StoreLocation::Local(dir.as_ref().to_owned());
+        Self::open_or_init(&location, &crate::S3Settings::default()).await
     }
 
     /// Where the store is (a path or URL).
