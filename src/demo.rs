@@ -77,11 +77,8 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         );
         (last_validation(&cpm_dir.join("metrics.jsonl")), None)
     } else {
-        let mut cpm_config = touchline_train::TrainConfig::cpu_small();
+        let mut cpm_config = touchline_train::TrainConfig::demo();
         cpm_config.spec.episodes = pair_spec.episodes.clone();
-        cpm_config.epochs = 2;
-        cpm_config.steps_per_epoch = Some(40);
-        cpm_config.validation_fraction = 0.2;
         eprintln!("training a small CPM on the TacUMI pairs into {}", cpm_dir.display());
         let output = if context.json {
             TrainOutput::Quiet
@@ -133,7 +130,7 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
             "{:<10} {:>8} {:>8} {:>10} {:>8}",
             "system", "episodes", "valid", "frames", "minutes"
         );
-        for system in CollectionSystem::ALL {
+        for system in CollectionSystem::present(reports.iter().map(|r| r.system)) {
             let of: Vec<_> = reports
                 .iter()
                 .filter(|r| r.system == system)
@@ -170,14 +167,14 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         }
         if let Some(scores) = &scores {
             let shown: Vec<String> = scores
-                .offsets
+                .steps
                 .iter()
-                .zip(&scores.mean_by_offset)
-                .filter(|(dt, _)| **dt % 9 == 0)
+                .zip(&scores.mean_by_step)
+                .filter(|(dt, _)| **dt % 3 == 0)
                 .map(|(dt, s)| format!("{dt:+}: {s:.3}"))
                 .collect();
             println!(
-                "feasibility scores (touchline score): {} frames of {} episodes in version {}; mean by offset (frames) {}",
+                "feasibility scores (touchline score): {} frames of {} episodes in version {}; mean by offset (steps at 10 Hz) {}",
                 scores.rows,
                 scores.episodes,
                 scores.version,

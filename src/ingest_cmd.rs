@@ -169,7 +169,7 @@ pub fn simulate_cmd(context: &Context, out: &Path, seed: u64, demos: usize) -> a
 }
 
 pub fn print_written(written: &[Written]) {
-    for system in CollectionSystem::ALL {
+    for system in CollectionSystem::present(written.iter().map(|w| w.system)) {
         let of: Vec<&Written> = written.iter().filter(|w| w.system == system).collect();
         println!(
             "{:<10} {} recordings, {} episodes",

@@ -212,48 +212,54 @@ pub fn train_blocking(
         }
         None => None,
     };
+    if resumed.is_none() {
+        if let Some(note) = config.tie_noise_to_run() {
+            eprintln!("note: {note}");
+        }
+        if let Some(source) = config.use_policy_normalizer()? {
+            eprintln!("training in the base policy's normalised action space: {source}");
+        }
+    }
     // One split rule, carried by the spec (`episodes.holdout`): a server applies it as the
     // local sampler does, so both sides agree on which episodes are held out.
-    let holdout = |part| {
-        (config.validation_fraction > 0.0).then_some(Holdout {
-            fraction: config.validation_fraction,
-            part,
+    let fraction = config.validation_fraction;
+    let holdout = move |part| (fraction > 0.0).then_some(Holdout { fraction, part });
+    config.spec.episodes.holdout = holdout(SplitPart::Train);
+    let with_validation = holdout(SplitPart::Validation).is_some();
+    let http_source = |spec| {
+        http.as_ref().map(|(client, runtime): &(Client, tokio::runtime::Handle)| HttpSource {
+            client: client.clone(),
+            spec,
+            version: None,
+            runtime: runtime.clone(),
         })
     };
-    let mut validation_spec = config.spec.clone();
+    let mut source: Box<dyn BatchSource> = match (&store, http_source(config.spec.clone())) {
+        (_, Some(http)) => Box::new(http),
+        (Some(store), None) => Box::new(LocalSource::new(store, None, config.spec.clone())?),
+        (None, None) => anyhow::bail!("train cpm needs --store or --server"),
+    };
+    let mut trainer = match resumed {
+        Some(trainer) => trainer,
+        None => Trainer::new(config, source.as_mut(), device)?,
+    };
+    // Validation draws with the run's own normaliser (the trainer's spec holds the parameters
+    // fitted on the training split), never one fitted on the held-out episodes.
+    let mut validation_spec = trainer.config().spec.clone();
     validation_spec.episodes.holdout = holdout(SplitPart::Validation);
     validation_spec.noise.max_fraction = 0.0;
-    config.spec.episodes.holdout = holdout(SplitPart::Train);
-    let with_validation = validation_spec.episodes.holdout.is_some();
-    let (mut source, validation): (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>) = match (&store, http) {
-        (_, Some((client, runtime))) => {
-            let http = |spec| HttpSource {
-                client: client.clone(),
-                spec,
-                version: None,
-                runtime: runtime.clone(),
-            };
-            let validation = with_validation.then(|| Box::new(http(validation_spec)) as Box<dyn BatchSource>);
-            (Box::new(http(config.spec.clone())), validation)
-        }
-        (Some(store), None) => {
-            // Fewer than two episodes hold nothing out: the validation side is then empty.
-            let validation = match with_validation {
-                true => match LocalSource::new(store, None, validation_spec) {
-                    Ok(source) => Some(Box::new(source) as Box<dyn BatchSource>),
-                    Err(error) => {
-                        eprintln!("no validation: {}", touchline_store::error_line(&error));
-                        None
-                    }
-                },
-                false => None,
-            };
-            (
-                Box::new(LocalSource::new(store, None, config.spec.clone())?),
-                validation,
-            )
-        }
-        (None, None) => anyhow::bail!("train cpm needs --store or --server"),
+    let validation: Option<Box<dyn BatchSource>> = match (with_validation, &store, http_source(validation_spec.clone())) {
+        (false, _, _) => None,
+        (true, _, Some(http)) => Some(Box::new(http)),
+        // Fewer than two episodes hold nothing out: the validation side is then empty.
+        (true, Some(store), None) => match LocalSource::new(store, None, validation_spec) {
+            Ok(source) => Some(Box::new(source) as Box<dyn BatchSource>),
+            Err(error) => {
+                eprintln!("no validation: {}", touchline_store::error_line(&error));
+                None
+            }
+        },
+        (true, None, None) => None,
     };
     // A server's validation side may be empty too (one episode): asked before training.
     let mut validation = match validation {
@@ -266,10 +272,6 @@ pub fn train_blocking(
             }
         },
         None => None,
-    };
-    let mut trainer = match resumed {
-        Some(trainer) => trainer,
-        None => Trainer::new(config, source.as_mut(), device)?,
     };
     let state = trainer.state();
     eprintln!(
@@ -395,16 +397,13 @@ pub async fn score_with(
     if !episodes.is_empty() {
         spec.episodes.ids = episodes.iter().map(EpisodeId::new).collect::<Result<_, _>>()?;
     }
-    let snapshot = store.snapshot(None).await?;
-    let fps = snapshot.episodes().await?.first().map_or(30.0, |e| e.fps);
-    let offsets = touchline_train::window_offsets(window, hz, fps);
     let checkpoint_name = format!("{}@{}", checkpoint.display(), &hash[..12.min(hash.len())]);
     Ok(touchline_train::score_store(
         store,
         &model,
         &config.cpm,
         spec,
-        &offsets,
+        touchline_train::ScoreWindow { steps: window, hz },
         &checkpoint_name,
         &device.inner(),
     )
@@ -424,16 +423,16 @@ pub async fn scores_in_memory(
     spec.episodes.ids = episodes.to_vec();
     spec.noise.mode = touchline_transforms::NoiseMode::None;
     let records = snapshot.episodes().await?;
-    let fps = records.first().map_or(30.0, |e| e.fps);
-    let offsets = touchline_train::window_offsets(window, hz, fps);
+    let window = touchline_train::ScoreWindow { steps: window, hz };
     let sampler = std::sync::Arc::new(touchline_transforms::PairSampler::new(snapshot, spec).await?);
     let inner = device.inner();
     let mut out = Vec::new();
     for (index, id) in sampler.episode_ids().iter().enumerate() {
-        let frames = records.iter().find(|e| &e.id == id).map_or(0, |e| e.frame_count);
-        if frames == 0 {
+        let Some(record) = records.iter().find(|e| &e.id == id).filter(|e| e.frame_count > 0) else {
             continue;
-        }
+        };
+        // Each episode on its own clock: a 59.94 fps replay buffer beside 30 fps TacUMI.
+        let (frames, offsets) = (record.frame_count, window.offsets(record.fps));
         let scores = touchline_train::episode_scores(
             &model,
             &config.cpm,
@@ -459,8 +458,11 @@ pub async fn score(context: &Context, args: ScoreArgs) -> anyhow::Result<ExitCod
             "scored {} episodes ({} rows) into version {} (table `scores`)",
             report.episodes, report.rows, report.version
         );
-        println!("mean feasibility score by observation offset (frames):");
-        for (dt, s) in report.offsets.iter().zip(&report.mean_by_offset) {
+        println!(
+            "mean feasibility score by observation offset (steps at {} Hz, on each episode's own frame clock):",
+            report.hz
+        );
+        for (dt, s) in report.steps.iter().zip(&report.mean_by_step) {
             println!("  {dt:>+4}  {s:>7.4}");
         }
     }

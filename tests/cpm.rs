@@ -125,9 +125,11 @@ fn a_short_cpu_run_learns_and_its_score_peaks_at_the_true_pair() {
     val_spec.noise.max_fraction = 0.0;
     config.spec = train_spec.clone();
     let mut source = LocalSource::new(store, None, train_spec).unwrap();
-    let mut validation = LocalSource::new(store, None, val_spec).unwrap();
     let device = Device::flex().autodiff();
     let mut trainer = Trainer::new(config, &mut source, device.clone()).unwrap();
+    // Validation is drawn with the run's normaliser (fitted on the training episodes).
+    val_spec.normalizer = trainer.config().spec.normalizer.clone();
+    let mut validation = LocalSource::new(store, None, val_spec).unwrap();
     let before = trainer.validate(&mut validation).unwrap();
     let out = dir.path().join("run");
     let started = std::time::Instant::now();
@@ -284,4 +286,110 @@ fn a_resumed_run_ends_with_the_weights_of_a_straight_run() {
         weights(&resumed),
         "half + resume + half must equal the straight run"
     );
+}
+
+/// The demo's TacUMI data: `touchline demo`'s recordings (seed 0, 3 demos of each task).
+fn demo_store() -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().unwrap();
+    let options = SimulateOptions {
+        demos_per_task: 3,
+        seed: 0,
+        ..Default::default()
+    };
+    let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
+    let store = Store::create_local(dir.path().join("store")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        store.init().await.unwrap();
+        ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
+            .await
+            .unwrap();
+    });
+    (dir, store)
+}
+
+#[test]
+fn the_demos_cpm_learns_visibly() {
+    use touchline_transforms::{Holdout, SplitPart};
+    let (dir, store) = demo_store();
+    // The demo's run, split as `touchline train cpm` splits it.
+    let mut config = TrainConfig::demo();
+    config.spec.episodes.systems = vec![CollectionSystem::TacUmi];
+    let holdout = |part| {
+        Some(Holdout {
+            fraction: config.validation_fraction,
+            part,
+        })
+    };
+    config.spec.episodes.holdout = holdout(SplitPart::Train);
+    let mut val_spec = config.spec.clone();
+    val_spec.episodes.holdout = holdout(SplitPart::Validation);
+    let mut source = LocalSource::new(&store, None, config.spec.clone()).unwrap();
+    let device = Device::flex().autodiff();
+    let mut trainer = Trainer::new(config, &mut source, device).unwrap();
+    val_spec.normalizer = trainer.config().spec.normalizer.clone();
+    val_spec.noise.max_fraction = 0.0;
+    let mut validation = LocalSource::new(&store, None, val_spec).unwrap();
+    let started = std::time::Instant::now();
+    let history = trainer
+        .run(&mut source, Some(&mut validation), &dir.path().join("run"), None, &mut |_| {})
+        .unwrap();
+    let last = history.last().unwrap();
+    eprintln!(
+        "the demo's CPM: {} steps in {:.1} s; {last:?}",
+        trainer.state().step,
+        started.elapsed().as_secs_f64()
+    );
+    let (o2a, a2o, chance) = (
+        last.accuracy_o_to_a.unwrap(),
+        last.accuracy_a_to_o.unwrap(),
+        last.chance.unwrap(),
+    );
+    assert!(
+        o2a >= 5.0 * chance && a2o >= 5.0 * chance,
+        "held-out retrieval {o2a} / {a2o}, chance {chance}"
+    );
+    // The demo's scores: every TacUMI frame, 6 steps of 10 Hz either side (3 frames each).
+    let mut score_spec = trainer.config().spec.clone();
+    score_spec.episodes.holdout = None;
+    score_spec.noise.mode = NoiseMode::None;
+    let scoring = LocalSource::new(&store, None, score_spec).unwrap();
+    let records = scoring.block_on(async { store.snapshot(None).await.unwrap().episodes().await.unwrap() });
+    let offsets = window_offsets(6, 10.0, 30.0);
+    let model = trainer.model().valid();
+    let (mut sums, mut counts) = (vec![0.0; offsets.len()], vec![0usize; offsets.len()]);
+    for (index, id) in scoring.sampler().episode_ids().iter().enumerate() {
+        let frames = records.iter().find(|e| &e.id == id).unwrap().frame_count;
+        let scores = scoring
+            .block_on(episode_scores(
+                &model,
+                &trainer.config().cpm,
+                scoring.sampler(),
+                (index as u32, frames),
+                &offsets,
+                64,
+                &Device::flex(),
+            ))
+            .unwrap();
+        for row in &scores.scores {
+            for (k, s) in row.iter().enumerate() {
+                if s.is_finite() {
+                    sums[k] += f64::from(*s);
+                    counts[k] += 1;
+                }
+            }
+        }
+    }
+    let mean: Vec<f64> = sums.iter().zip(&counts).map(|(s, &n)| s / n.max(1) as f64).collect();
+    eprintln!("the demo's mean score by offset (frames {offsets:?}): {mean:?}");
+    let peak = mean[6];
+    for (k, &dt) in offsets.iter().enumerate() {
+        if dt.abs() >= 9 {
+            assert!(mean[k] <= peak - 0.02, "offset {dt}: {} against the true pair's {peak}", mean[k]);
+        }
+        assert!(mean[k] <= peak, "the curve peaks at 0: offset {dt} {}", mean[k]);
+    }
 }

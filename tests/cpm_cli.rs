@@ -102,7 +102,8 @@ async fn train_from_the_store_then_score_into_a_new_version() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["version"], before + 1);
-    assert_eq!(report["offsets"], serde_json::json!([-4, -2, 0, 2, 4]));
+    assert_eq!(report["steps"], serde_json::json!([-2, -1, 0, 1, 2]));
+    assert_eq!(report["hz"], 15.0);
     // The scores table: one row per frame of both episodes, five scores each, NaN only
     // where the neighbour is outside the episode.
     let store = Store::local(&store_dir).unwrap();
@@ -279,4 +280,98 @@ async fn the_service_and_the_store_hold_out_the_same_episodes() {
     assert_eq!(spec("remote"), serde_json::json!({"fraction": 0.5, "part": "train"}));
     assert_eq!(spec("local"), spec("remote"));
     server.stop().await;
+}
+
+/// The `scores` rows of `episode` in the latest version, frame by frame.
+async fn scores_of(store: &Store, episode: &str) -> Vec<Vec<f32>> {
+    let snapshot = store.snapshot(None).await.unwrap();
+    let mut rows = Vec::new();
+    for batch in snapshot.scan_table(&TableName::Scores).await.unwrap() {
+        let ids = batch.column_by_name("episode_id").unwrap().as_string::<i32>();
+        let scores = batch.column_by_name("scores").unwrap().as_list::<i32>();
+        for row in 0..batch.num_rows() {
+            if ids.value(row) == episode {
+                let v = scores.value(row);
+                rows.push(v.as_primitive::<touchline_store::arrow::datatypes::Float32Type>().values().to_vec());
+            }
+        }
+    }
+    rows
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_normaliser_for_the_run_validation_and_scores() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = support::lerobot_store(&store_dir).await;
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY.replace("validation_fraction = 0.0", "validation_fraction = 0.5")).unwrap();
+    let run = dir.path().join("run");
+    let s = |p: &Path| p.to_str().unwrap().to_owned();
+    let out = touchline(&["--store", &s(&store_dir), "train", "cpm", "--config", &s(&config), "--out", &s(&run)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("validation loss"), "validation ran: {stderr}");
+    let checkpoint = run.join("checkpoints/step-00000004");
+    let meta: touchline_train::CheckpointMeta =
+        serde_json::from_slice(&std::fs::read(checkpoint.join("checkpoint.json")).unwrap()).unwrap();
+    let fitted = meta.normalizer.clone().unwrap();
+    // The run's spec carries the parameters fitted on the training split.
+    assert_eq!(
+        meta.config.spec.normalizer,
+        touchline_transforms::NormalizerSpec::Fitted(fitted.clone())
+    );
+    // The noise ramp is the run's: noise.epochs = epochs.
+    assert_eq!(meta.config.spec.noise.epochs, meta.config.epochs);
+
+    // Validation batches (the held-out side of the checkpoint's spec) carry the checkpoint's
+    // normaliser and invert with it to the raw relative chunk.
+    let mut validation = meta.config.spec.clone();
+    validation.episodes.holdout = Some(touchline_transforms::Holdout {
+        fraction: 0.5,
+        part: touchline_transforms::SplitPart::Validation,
+    });
+    let snapshot = store.snapshot(None).await.unwrap();
+    let sampler = touchline_transforms::PairSampler::new(snapshot.clone(), validation.clone())
+        .await
+        .unwrap();
+    assert_eq!(sampler.normalizer(), &fitted);
+    let held_out = sampler.episode_ids();
+    assert_eq!(held_out.len(), 1);
+    let plan = sampler.plan(0).unwrap();
+    let batch = sampler.batch(&plan, 0..plan.samples.len().min(8)).await.unwrap();
+    let tracks = snapshot.arm_tracks(&held_out[0]).await.unwrap();
+    let frames = batch
+        .column_by_name("frame_index")
+        .unwrap()
+        .as_primitive::<touchline_store::arrow::datatypes::UInt32Type>();
+    let actions = batch.column_by_name("action").unwrap().as_fixed_size_list();
+    for row in 0..batch.num_rows() {
+        let a = actions.value(row);
+        let mut raw = a.as_primitive::<touchline_store::arrow::datatypes::Float32Type>().values().to_vec();
+        fitted.invert(&mut raw);
+        let want = touchline_transforms::relative_chunk(&tracks, frames.value(row) as usize, &validation.chunk).unwrap();
+        for (got, want) in raw.iter().zip(&want.values) {
+            assert!((got - want).abs() < 1e-5, "row {row}: {got} vs {want}");
+        }
+    }
+
+    // `score --episodes A` and `score` of every episode give A the same scores.
+    let episode = held_out[0].as_str().to_owned();
+    let score = |extra: &[&str]| {
+        let mut argv = vec!["--store", store_dir.to_str().unwrap(), "score", "--checkpoint", checkpoint.to_str().unwrap()];
+        argv.extend_from_slice(extra);
+        let out = touchline(&argv);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    score(&["--episodes", &episode]);
+    let alone = scores_of(&store, &episode).await;
+    score(&[]);
+    let beside = scores_of(&store, &episode).await;
+    assert!(!alone.is_empty());
+    let same = alone
+        .iter()
+        .zip(&beside)
+        .all(|(a, b)| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(same && alone.len() == beside.len(), "alone {alone:?}\nbeside {beside:?}");
 }

@@ -39,7 +39,7 @@ async fn simulated_recordings_of_every_system_ingest_and_converge() {
     }
     let snapshot = store.snapshot(None).await.unwrap();
     let episodes = snapshot.episodes().await.unwrap();
-    for system in CollectionSystem::ALL {
+    for system in [CollectionSystem::TacUmi, CollectionSystem::SlamUmi, CollectionSystem::VrTeleop] {
         assert!(episodes.iter().any(|e| e.system == system), "{system} missing");
     }
     assert!(episodes.iter().all(|e| e.task == "vase wiping"));
@@ -100,10 +100,13 @@ async fn simulated_recordings_of_every_system_ingest_and_converge() {
     .await
     .unwrap_err();
     assert!(
-        matches!(err, IngestError::WrongSystem { expected: "tacumi", .. }),
+        matches!(&err, IngestError::WrongSystem { expected, .. } if expected == "tacumi"),
         "{err}"
     );
-    assert!(err.to_string().contains("vr-teleop recording"), "{err}");
+    assert!(
+        err.to_string().contains("a bag recording (vr-teleop's format)") && err.to_string().contains("it records lerobot"),
+        "{err}"
+    );
 
     // A source that fails half-way (a truncated bag) commits nothing.
     let broken = dir.path().join("broken");

@@ -578,6 +578,18 @@ mod determinism {
     static SHARED: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
 }
 
+/// A frame's joints with each arm's gripper after that arm's joints: the sampler's (and the
+/// fork's `bi_arx5`) order.
+fn joints_with_grippers(frame: &touchline_store::FrameRecord) -> Vec<f32> {
+    let joints = frame.joint_positions.clone().unwrap();
+    let per_arm = joints.len() / frame.arms.len();
+    joints
+        .chunks(per_arm)
+        .zip(&frame.arms)
+        .flat_map(|(q, arm)| q.iter().copied().chain([arm.gripper_width]))
+        .collect()
+}
+
 #[test]
 fn joint_space_actions_come_with_the_joints() {
     let dir = tempfile::tempdir().unwrap();
@@ -610,7 +622,7 @@ fn joint_space_actions_come_with_the_joints() {
                 .frames(&EpisodeId::new(episode.value(row)).unwrap())
                 .await
                 .unwrap();
-            let positions: Vec<Vec<f32>> = frames.iter().map(|f| f.joint_positions.clone().unwrap()).collect();
+            let positions: Vec<Vec<f32>> = frames.iter().map(joints_with_grippers).collect();
             let t = frame.value(row) as usize;
             let expected = touchline_transforms::joint_chunk(&positions, t, &spec.chunk).unwrap();
             let got = list_values(&batch, "action.joints").value(row);
@@ -650,7 +662,7 @@ fn joint_space_actions_come_with_the_joints() {
                     .frames(&EpisodeId::new(episode.value(row)).unwrap())
                     .await
                     .unwrap();
-                let positions: Vec<Vec<f32>> = frames.iter().map(|f| f.joint_positions.clone().unwrap()).collect();
+                let positions: Vec<Vec<f32>> = frames.iter().map(joints_with_grippers).collect();
                 let t = frame.value(row) as usize;
                 let mut expected = touchline_transforms::joint_chunk(&positions, t, &spec.chunk)
                     .unwrap()

@@ -49,7 +49,7 @@ fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
         .collect();
     let record = EpisodeRecord {
         id,
-        system: CollectionSystem::ALL[e % 3],
+        system: CollectionSystem::KNOWN[e % 3],
         task: ["lock opening", "chip handover", "vase wiping"][(e / 3) % 3].into(),
         operator: None,
         source_sha256: String::new(),

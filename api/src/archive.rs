@@ -8,6 +8,7 @@ use std::io::{Read, Seek};
 use std::path::{Component, Path, PathBuf};
 
 use touchline_ingest::Limits;
+use touchline_ingest::{SourceKind, Systems};
 use touchline_store::CollectionSystem;
 
 use crate::error::{ApiError, Result};
@@ -74,7 +75,11 @@ impl Layout {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub(crate) struct Inspected {
     pub(crate) container: Container,
-    pub(crate) system: CollectionSystem,
+    /// The system the client named (checked against the format); none: the ingest files the
+    /// episodes by the recording (its format, a LeRobot `robot_type`).
+    pub(crate) system: Option<CollectionSystem>,
+    /// The recording's format.
+    pub(crate) format: SourceKind,
     pub(crate) layout: Layout,
     /// What the system was recognised by.
     pub(crate) evidence: String,
@@ -277,17 +282,19 @@ fn open(path: &Path) -> Result<File> {
 }
 
 /// Checks the upload at `path` (a file whose first bytes sniffed as `container`) and says
-/// which system recorded it; `claimed` is the system the client named, if any.
+/// which format it is; `claimed` is the system the client named, if any, which must record
+/// that format (`systems`: every system alike, a lab's own included).
 pub(crate) fn inspect(
     path: &Path,
     container: Container,
     claimed: Option<CollectionSystem>,
+    systems: Systems<'_>,
     limits: &Limits,
 ) -> Result<Inspected> {
-    let (system, layout, evidence) = match container {
+    let (format, layout, evidence) = match container {
         Container::Mcap => {
             check_mcap_end(path)?;
-            (CollectionSystem::VrTeleop, Layout::AsIs, "an MCAP file".to_owned())
+            (SourceKind::Bag, Layout::AsIs, "an MCAP file".to_owned())
         }
         Container::Zip | Container::Tar => {
             let entries = if container == Container::Zip {
@@ -299,21 +306,22 @@ pub(crate) fn inspect(
         }
     };
     if let Some(claimed) = claimed
-        && claimed != system
+        && let Some(why) = systems.refuse(claimed, format)
     {
         return Err(ApiError::Unprocessable(format!(
-            "system={claimed}, but the upload is a {system} recording ({evidence}); nothing was stored"
+            "system={claimed}, but {why} ({evidence}); nothing was stored"
         )));
     }
     Ok(Inspected {
         container,
-        system,
+        system: claimed,
+        format,
         layout,
         evidence,
     })
 }
 
-fn recognise(container: Container, entries: &[Entry]) -> Result<(CollectionSystem, Layout, String)> {
+fn recognise(container: Container, entries: &[Entry]) -> Result<(SourceKind, Layout, String)> {
     let files = || entries.iter().filter(|e| !e.is_dir);
     let has = |suffix: &str| {
         files().find(|e| {
@@ -327,16 +335,19 @@ fn recognise(container: Container, entries: &[Entry]) -> Result<(CollectionSyste
         && root_zgroup
         && files().any(|e| e.path.starts_with("data") || e.path.starts_with("meta"))
     {
-        return Ok((CollectionSystem::SlamUmi, Layout::AsIs, "a zarr zip store".into()));
+        return Ok((SourceKind::ReplayBuffer, Layout::AsIs, "a zarr zip store".into()));
     }
     if let Some(e) = has("/meta/info.json") {
-        return Ok((CollectionSystem::TacUmi, Layout::Unpack, format!("found {}", e.name)));
+        return Ok((SourceKind::LeRobot, Layout::Unpack, format!("found {}", e.name)));
     }
-    if let Some(e) = has("/camera_trajectory.csv").or_else(|| has("/.zgroup")) {
-        return Ok((CollectionSystem::SlamUmi, Layout::Unpack, format!("found {}", e.name)));
+    if let Some(e) = has("/.zgroup") {
+        return Ok((SourceKind::ReplayBuffer, Layout::Unpack, format!("found {}", e.name)));
+    }
+    if let Some(e) = has("/camera_trajectory.csv") {
+        return Ok((SourceKind::Trajectory, Layout::Unpack, format!("found {}", e.name)));
     }
     if let Some(e) = files().find(|e| e.path.extension().is_some_and(|x| x == "mcap")) {
-        return Ok((CollectionSystem::VrTeleop, Layout::Unpack, format!("found {}", e.name)));
+        return Ok((SourceKind::Bag, Layout::Unpack, format!("found {}", e.name)));
     }
     Err(ApiError::Unprocessable(format!(
         "the {} archive holds no LeRobot dataset (meta/info.json), UMI replay buffer (.zgroup), \
@@ -532,19 +543,19 @@ mod tests {
         };
         assert_eq!(
             check(&[("pick/meta/info.json", b"{}")]).unwrap(),
-            (CollectionSystem::TacUmi, Layout::Unpack)
+            (SourceKind::LeRobot, Layout::Unpack)
         );
         assert_eq!(
             check(&[(".zgroup", b"{}"), ("data/.zgroup", b"{}")]).unwrap(),
-            (CollectionSystem::SlamUmi, Layout::AsIs)
+            (SourceKind::ReplayBuffer, Layout::AsIs)
         );
         assert_eq!(
             check(&[("run/camera_trajectory.csv", b"")]).unwrap(),
-            (CollectionSystem::SlamUmi, Layout::Unpack)
+            (SourceKind::Trajectory, Layout::Unpack)
         );
         assert_eq!(
             check(&[("bag/bag_0.mcap", b"")]).unwrap(),
-            (CollectionSystem::VrTeleop, Layout::Unpack)
+            (SourceKind::Bag, Layout::Unpack)
         );
         let err = check(&[("notes.txt", b"hi")]).unwrap_err();
         assert!(err.to_string().contains("holds no LeRobot dataset"), "{err}");

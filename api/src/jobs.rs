@@ -193,7 +193,7 @@ impl Service {
             }
         };
         let report =
-            touchline_ingest::ingest_path(&self.0.store, &root, Some(system), &self.0.ingest, progress.as_ref())
+            touchline_ingest::ingest_path(&self.0.store, &root, system, &self.0.ingest, progress.as_ref())
                 .await
                 .map_err(|e| {
                     ApiError::BadRequest(strip_prefix(&touchline_store::error_line(&e), &work, &source, upload))
@@ -224,7 +224,7 @@ fn upload_stem(filename: &str) -> String {
 }
 
 /// The upload's `kind` as inspection recorded it: `container:system:layout`.
-fn parse_kind(upload: &UploadRow) -> Result<(Container, CollectionSystem, Layout)> {
+fn parse_kind(upload: &UploadRow) -> Result<(Container, Option<CollectionSystem>, Layout)> {
     let kind = upload.kind.as_deref().unwrap_or("");
     let corrupt = || ApiError::corrupt_row("uploads.kind", kind);
     let mut parts = kind.split(':');
@@ -233,7 +233,10 @@ fn parse_kind(upload: &UploadRow) -> Result<(Container, CollectionSystem, Layout
         return Err(corrupt());
     };
     let container = Container::parse(container).ok_or_else(corrupt)?;
-    let system = serde_json::from_value(serde_json::Value::String(system.to_owned())).map_err(|_| corrupt())?;
+    let system = match system {
+        "*" => None,
+        named => Some(named.parse().map_err(|_| corrupt())?),
+    };
     let layout = Layout::parse(layout).ok_or_else(corrupt)?;
     Ok((container, system, layout))
 }

@@ -75,7 +75,7 @@ fn parse_system(system: Option<&str>) -> Result<Option<CollectionSystem>> {
     system
         .map(|s| {
             serde_json::from_value::<CollectionSystem>(serde_json::Value::String(s.to_owned()))
-                .map_err(|_| ApiError::BadRequest(format!("system={s:?}: expected tacumi, slam-umi or vr-teleop")))
+                .map_err(|e| ApiError::BadRequest(format!("system={s:?}: {e}")))
         })
         .transpose()
 }
@@ -141,12 +141,13 @@ impl Service {
         }
         tokio::fs::File::create(&path).await.map_err(ApiError::io(&path))?;
         let size = size.map(|s| i64::try_from(s).unwrap_or(i64::MAX));
+        let system = system.map(|s| s.to_string());
         self.0
             .db
             .create_upload(
                 &id,
                 &filename,
-                system.map(CollectionSystem::as_str),
+                system.as_deref(),
                 size,
                 &path.to_string_lossy(),
                 caller,
@@ -252,6 +253,7 @@ impl Service {
         let path = PathBuf::from(&upload.path);
         let claimed = parse_system(upload.system.as_deref())?;
         let limits = self.0.ingest.limits.clone();
+        let systems = self.0.ingest.systems.clone();
         let inspected = {
             let path = path.clone();
             tokio::task::spawn_blocking(move || -> Result<archive::Inspected> {
@@ -263,7 +265,7 @@ impl Service {
                             .into(),
                     )
                 })?;
-                archive::inspect(&path, container, claimed, &limits)
+                archive::inspect(&path, container, claimed, touchline_ingest::Systems(&systems), &limits)
             })
             .await
             .map_err(|e| ApiError::BadRequest(format!("inspecting the upload failed: {e}")))?
@@ -284,7 +286,8 @@ impl Service {
         let kind = format!(
             "{}:{}:{}",
             inspected.container.as_str(),
-            inspected.system.as_str(),
+            // `*`: no claim, the ingest files the episodes by the recording.
+            inspected.system.map_or("*".to_owned(), |s| s.to_string()),
             inspected.layout.as_str()
         );
         // A runner on another host reads the bytes from the store: they are there before

@@ -1,7 +1,10 @@
 //! Ingest configuration (the `[ingest]` section of touchline.toml).
 
 use serde::{Deserialize, Serialize};
+use touchline_store::CollectionSystem;
 use touchline_transforms::{Calibration, GapPolicy, RigidTransform, Rot6dConvention};
+
+use crate::systems::{SystemConfig, Systems};
 
 /// Settings shared by every system, plus one section per system.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -35,6 +38,20 @@ pub struct IngestConfig {
     /// end-effector pose is computed from the joints by forward kinematics; where not, such
     /// episodes hold joints and no invented poses.
     pub robot_model: Vec<RobotModel>,
+    /// A lab's own collection systems, or more formats and robot types for known ones
+    /// (`[[ingest.systems]]`).
+    pub systems: Vec<SystemConfig>,
+    /// The system this ingest files its episodes under (`--system`, `?system=`); none: by
+    /// the recording's `robot_type` and format. Not read from the file.
+    #[serde(skip)]
+    pub system: Option<CollectionSystem>,
+}
+
+impl IngestConfig {
+    /// The systems this configuration knows.
+    pub fn systems(&self) -> Systems<'_> {
+        Systems(&self.systems)
+    }
 }
 
 /// A URDF and the chain of it that is the arm (`[[ingest.robot_model]]`).
@@ -64,6 +81,8 @@ impl Default for IngestConfig {
             vr_teleop: VrTeleopConfig::default(),
             limits: Limits::default(),
             robot_model: Vec::new(),
+            systems: Vec::new(),
+            system: None,
         }
     }
 }

@@ -105,7 +105,7 @@ pub enum IngestError {
         /// The file or object concerned.
         path: PathBuf,
         /// What was expected.
-        expected: &'static str,
+        expected: String,
         /// Why, in words.
         reason: String,
     },

@@ -557,7 +557,7 @@ pub fn dataset_root(path: &Path) -> Option<PathBuf> {
 pub fn dataset_source(path: &Path) -> Result<SourceInfo> {
     let root = dataset_root(path).ok_or_else(|| IngestError::WrongSystem {
         path: path.to_owned(),
-        expected: "tacumi",
+        expected: "tacumi".into(),
         reason: "no meta/info.json (not a LeRobot dataset)".into(),
     })?;
     SourceInfo::hash(&root, files_under(&root)?)
@@ -600,6 +600,8 @@ struct Reader<'a> {
     rig: Rig,
     /// Set for robots recorded in joint space only (`layouts` is then empty).
     joints: Option<Vec<JointArm>>,
+    /// The system its episodes are filed under.
+    system: CollectionSystem,
     /// `robot_model`: each joint-space arm's kinematic chain (empty: no poses computed).
     chains: Vec<SerialChain>,
     /// `tacumi.anchor`, one `base_from_ee` per arm.
@@ -703,7 +705,7 @@ pub fn read_dataset(
 ) -> Result<IngestReport> {
     let root = dataset_root(path).ok_or_else(|| IngestError::WrongSystem {
         path: path.to_owned(),
-        expected: "tacumi",
+        expected: "tacumi".into(),
         reason: "no meta/info.json (not a LeRobot dataset)".into(),
     })?;
     let info_path = root.join("meta/info.json");
@@ -726,12 +728,6 @@ pub fn read_dataset(
         .unwrap_or(1000)
         .max(1);
     let mut report = IngestReport::new(source, CollectionSystem::TacUmi);
-    if !info.robot_type.is_empty() && info.robot_type != "xense_flare" {
-        report.notes.push(format!(
-            "robot_type {} (TacUMI records as xense_flare)",
-            info.robot_type
-        ));
-    }
     let tac = &config.tacumi;
     let state = info.features.get(&tac.state_key).ok_or_else(|| IngestError::Missing {
         path: info_path.clone(),
@@ -744,9 +740,26 @@ pub fn read_dataset(
         Some(_) => Vec::new(),
         None => arm_layouts(&info_path, state)?,
     };
-    if joints.is_some() {
-        report.system = CollectionSystem::VrTeleop;
-    }
+    // Filed under the claimed system, else the one the robot type names, else by what was
+    // recorded: joints only is a robot-side recording (kinesthetic), poses TacUMI's.
+    report.system = match (config.system, config.systems().for_robot_type(&info.robot_type)) {
+        (Some(claimed), _) => claimed,
+        (None, Some(by_robot)) => by_robot,
+        (None, None) => {
+            let fallback = if joints.is_some() {
+                CollectionSystem::Kinesthetic
+            } else {
+                CollectionSystem::TacUmi
+            };
+            if !info.robot_type.is_empty() {
+                report.notes.push(format!(
+                    "robot_type {} names no system: filed as {fallback} (set --system, or robot_types in [[ingest.systems]])",
+                    info.robot_type
+                ));
+            }
+            fallback
+        }
+    };
     let force_keys: Vec<String> = info
         .features
         .values()
@@ -785,6 +798,7 @@ pub fn read_dataset(
         rig: Rig::new(&tac.calibration).map_err(|e| IngestError::transform(&info_path, e))?,
         chains,
         joints,
+        system: report.system,
         anchors,
         root: root.clone(),
         info,
@@ -1024,13 +1038,7 @@ impl Reader<'_> {
         media_streams.sort();
         Ok(EpisodeRecord {
             id: id.clone(),
-            // A robot recorded in joint space (the fork's bi_arx5, the paper's teleoperated
-            // dual-arm tasks) is the VR-teleop system's data; TacUMI records poses.
-            system: if self.joints.is_some() {
-                CollectionSystem::VrTeleop
-            } else {
-                CollectionSystem::TacUmi
-            },
+            system: self.system,
             task,
             operator: self.config.operator.clone(),
             source_sha256: self.source.sha256.clone(),

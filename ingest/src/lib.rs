@@ -20,6 +20,7 @@ mod plausible;
 mod report;
 pub mod ros2;
 mod sink;
+mod systems;
 pub mod slam_umi;
 pub mod vr_teleop;
 pub mod zarr;
@@ -30,6 +31,7 @@ pub use config::{
     XENSE_FLARE_FULL_OPENING_M,
 };
 pub use error::{IngestError, Result};
-pub use pipeline::{SourceKind, detect, ingest_path, ingest_paths};
+pub use pipeline::{detect, ingest_path, ingest_paths};
+pub use systems::{SourceKind, SystemConfig, Systems};
 pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};
 pub use sink::{EpisodeSink, MemorySink, SourceInfo, StoreSink, files_under};

@@ -10,31 +10,8 @@ use crate::error::{IngestError, Result};
 use crate::plausible::Plausible;
 use crate::report::{IngestReport, Progress};
 use crate::sink::{SourceInfo, StoreSink};
+use crate::systems::SourceKind;
 use crate::{lerobot, slam_umi, vr_teleop};
-
-/// The recording formats touchline reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SourceKind {
-    /// LeRobot dataset folder (TacUMI).
-    LeRobot,
-    /// UMI replay buffer, `.zarr.zip` or `.zarr` (SLAM-UMI).
-    ReplayBuffer,
-    /// Raw ORB-SLAM3 `camera_trajectory.csv` of one demo (SLAM-UMI).
-    Trajectory,
-    /// ROS 2 bag in MCAP (VR teleop).
-    Bag,
-}
-
-impl SourceKind {
-    /// The system that writes this format.
-    pub fn system(self) -> CollectionSystem {
-        match self {
-            SourceKind::LeRobot => CollectionSystem::TacUmi,
-            SourceKind::ReplayBuffer | SourceKind::Trajectory => CollectionSystem::SlamUmi,
-            SourceKind::Bag => CollectionSystem::VrTeleop,
-        }
-    }
-}
 
 /// What a path is, from its layout (never its name alone).
 pub fn detect(path: &Path) -> Result<SourceKind> {
@@ -170,16 +147,22 @@ pub async fn ingest_path(
         Ok((kind, source, mcaps))
     })
     .await?;
-    if let Some(expected) = system {
-        if expected != kind.system() {
-            return Err(IngestError::WrongSystem {
-                path: path.to_owned(),
-                expected: expected.as_str(),
-                reason: format!("its layout is a {} recording ({kind:?})", kind.system()),
-            });
-        }
+    if let Some(claimed) = system
+        && let Some(reason) = config.systems().refuse(claimed, kind)
+    {
+        return Err(IngestError::WrongSystem {
+            path: path.to_owned(),
+            expected: claimed.to_string(),
+            reason,
+        });
     }
-    let system = kind.system();
+    // The readers file episodes under the claimed system, else by the recording itself.
+    let config = IngestConfig {
+        system,
+        ..config.clone()
+    };
+    let config = &config;
+    let system = system.unwrap_or(kind.system());
     let latest = store.snapshot(None).await?;
     if let Some(existing) = latest.manifest().source(&source.sha256) {
         let mut report = IngestReport::new(&source, system);
@@ -222,6 +205,7 @@ pub async fn ingest_path(
         report.add_episode(record);
     }
     let ids = sink.episodes().iter().map(|e| e.id.clone()).collect();
+    let system = report.system;
     let message = format!("ingest {} {} ({} episodes)", system, source.name, report.episodes.len());
     match sink.commit(source.record(system, ids), message).await? {
         CommitOutcome::Committed { version } => report.version = Some(version),

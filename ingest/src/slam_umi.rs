@@ -52,7 +52,7 @@ pub fn read_replay_buffer(
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
     let mut store = ZarrStore::open(path, &config.limits)?;
-    let mut report = IngestReport::new(source, CollectionSystem::SlamUmi);
+    let mut report = IngestReport::new(source, config.system.unwrap_or(CollectionSystem::SlamUmi));
     let ends = episode_ends(&mut store, path)?;
     let total = *ends.last().unwrap_or(&0);
     let arrays = store.arrays("data")?;
@@ -62,7 +62,7 @@ pub fn read_replay_buffer(
     if robots.is_empty() {
         return Err(IngestError::WrongSystem {
             path: path.to_owned(),
-            expected: "slam-umi",
+            expected: "slam-umi".into(),
             reason: format!("no data/robot0_eef_pos (arrays: {})", arrays.join(", ")),
         });
     }
@@ -106,7 +106,7 @@ pub fn read_replay_buffer(
         }
         let record = EpisodeRecord {
             id: id.clone(),
-            system: CollectionSystem::SlamUmi,
+            system: config.system.unwrap_or(CollectionSystem::SlamUmi),
             task: task
                 .clone()
                 .or_else(|| config.task.clone())
@@ -347,7 +347,7 @@ pub fn trajectory_source(path: &Path) -> Result<(PathBuf, SourceInfo)> {
     if !csv.exists() {
         return Err(IngestError::WrongSystem {
             path: path.to_owned(),
-            expected: "slam-umi",
+            expected: "slam-umi".into(),
             reason: "no camera_trajectory.csv".into(),
         });
     }
@@ -480,7 +480,7 @@ pub fn read_trajectory(
     config: &IngestConfig,
     sink: &mut dyn EpisodeSink,
 ) -> Result<IngestReport> {
-    let mut report = IngestReport::new(source, CollectionSystem::SlamUmi);
+    let mut report = IngestReport::new(source, config.system.unwrap_or(CollectionSystem::SlamUmi));
     let csv_path = dir.join("camera_trajectory.csv");
     let text = crate::sink::read_regular_text(&csv_path, crate::sink::METADATA_BYTES)?;
     let rig = Rig::new(&config.slam_umi.calibration).map_err(|e| IngestError::transform(&csv_path, e))?;
@@ -521,7 +521,7 @@ pub fn read_trajectory(
         .and_then(|b| serde_json::from_slice(&b).ok());
     let (task, operator, success) = labels(json);
     let meta = EpisodeMeta {
-        system: CollectionSystem::SlamUmi,
+        system: config.system.unwrap_or(CollectionSystem::SlamUmi),
         task: task
             .or_else(|| config.task.clone())
             .unwrap_or_else(|| "unspecified".into()),

@@ -70,7 +70,7 @@ pub(crate) fn bag_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
     if mcaps.is_empty() {
         return Err(IngestError::WrongSystem {
             path: path.to_owned(),
-            expected: "vr-teleop",
+            expected: "vr-teleop".into(),
             reason: "no .mcap files".into(),
         });
     }
@@ -555,7 +555,7 @@ pub fn read_bag_source(
     sink: &mut dyn EpisodeSink,
     progress: &dyn Progress,
 ) -> Result<IngestReport> {
-    let mut report = IngestReport::new(source, CollectionSystem::VrTeleop);
+    let mut report = IngestReport::new(source, config.system.unwrap_or(CollectionSystem::VrTeleop));
     let rig = Rig::new(&config.vr_teleop.calibration.clone()).map_err(|e| IngestError::transform(input, e))?;
 
     let BagScan {
@@ -618,7 +618,7 @@ pub fn read_bag_source(
     let pieces = segments(&table, config);
     let stream = StreamName::new(WRIST_STREAM)?;
     let meta = EpisodeMeta {
-        system: CollectionSystem::VrTeleop,
+        system: config.system.unwrap_or(CollectionSystem::VrTeleop),
         task: metadata
             .get("task")
             .cloned()

@@ -365,7 +365,7 @@ fn broken_datasets_give_one_error_naming_file_and_field() {
     // Not a LeRobot dataset at all.
     let err = read(dir.path(), &IngestConfig::default()).unwrap_err();
     assert!(
-        matches!(err, IngestError::WrongSystem { expected: "tacumi", .. }),
+        matches!(&err, IngestError::WrongSystem { expected, .. } if expected == "tacumi"),
         "{err}"
     );
 }

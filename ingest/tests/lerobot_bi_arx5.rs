@@ -33,14 +33,15 @@ fn a_bi_arx5_dataset_ingests_in_joint_space_without_poses() {
     let source = lerobot::dataset_source(&root()).unwrap();
     let mut sink = MemorySink::default();
     let report = lerobot::read_dataset(&root(), &source, &IngestConfig::default(), &mut sink, &NoProgress).unwrap();
-    assert_eq!(report.system, CollectionSystem::VrTeleop);
+    // The fork records bi_arx5 by hand guiding (TEACH_MODE, `--teleop.type=mock_teleop`).
+    assert_eq!(report.system, CollectionSystem::Kinesthetic);
     assert_eq!(sink.episodes.len(), 2);
     let names: Vec<String> = ["left", "right"]
         .iter()
         .flat_map(|side| (1..=6).map(move |j| format!("{side}_joint_{j}")))
         .collect();
     for (e, episode) in sink.episodes.iter().enumerate() {
-        assert_eq!(episode.system, CollectionSystem::VrTeleop);
+        assert_eq!(episode.system, CollectionSystem::Kinesthetic);
         assert_eq!(episode.arms, 2);
         assert_eq!(episode.joint_names, names);
         assert_eq!(episode.frame_count, 10);

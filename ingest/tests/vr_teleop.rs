@@ -165,11 +165,8 @@ fn bad_bags_give_one_clear_error() {
     .unwrap_err();
     assert!(
         matches!(
-            err,
-            IngestError::WrongSystem {
-                expected: "vr-teleop",
-                ..
-            }
+            &err,
+            IngestError::WrongSystem { expected, .. } if expected == "vr-teleop"
         ),
         "{err}"
     );

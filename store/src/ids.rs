@@ -71,45 +71,148 @@ impl fmt::Display for FrameIndex {
     }
 }
 
-/// The collection system a demonstration was recorded with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+/// The collection system a demonstration was recorded with: one of the systems touchline
+/// knows, or a lab's own, named in its configuration. In the store and on the wire, its name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub enum CollectionSystem {
     /// TacUMI handheld gripper: Vive tracker, Xense tactile sensors, LeRobot v3 recordings.
-    #[serde(rename = "tacumi")]
     TacUmi,
     /// SLAM-based UMI (GoPro + ORB-SLAM3), replay buffer and camera trajectories.
-    #[serde(rename = "slam-umi")]
     SlamUmi,
     /// VR teleoperation recorded as ROS 2 MCAP bags.
-    #[serde(rename = "vr-teleop")]
     VrTeleop,
+    /// A handheld gripper tracked by a VR motion tracker (a Meta Quest controller): the
+    /// paper's user-study row "VR Motion Tracker" (exUMI, ViTaMIn-B).
+    VrTracker,
+    /// Kinesthetic teaching: the robot itself moved by hand, gravity-compensated (the TouchGuide
+    /// fork records `bi_arx5` in its default `TEACH_MODE` with `--teleop.type=mock_teleop`, a
+    /// stub whose commands the robot ignores), recorded robot-side in joint space.
+    Kinesthetic,
+    /// A lab's own system.
+    Lab(SystemName),
+}
+
+/// The name of a lab's own collection system: 1 to 31 characters of `a-z`, `0-9`, `-` and
+/// `_`, starting with a letter. Kept inline so that a [`CollectionSystem`] is `Copy`.
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct SystemName {
+    len: u8,
+    bytes: [u8; SystemName::MAX],
+}
+
+impl SystemName {
+    /// The longest name.
+    pub const MAX: usize = 31;
+
+    /// Parses a name.
+    pub fn new(raw: &str) -> Result<Self> {
+        let ok = !raw.is_empty()
+            && raw.len() <= Self::MAX
+            && raw.bytes().next().is_some_and(|b| b.is_ascii_lowercase())
+            && raw
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+        if !ok {
+            return Err(StoreError::invalid(
+                "system",
+                format!(
+                    "a known system ({}) or a lab's own name: 1 to {} of a-z, 0-9, - and _, starting with a letter",
+                    CollectionSystem::KNOWN.map(CollectionSystem::name).join(", "),
+                    Self::MAX
+                ),
+                raw,
+            ));
+        }
+        let mut bytes = [0u8; Self::MAX];
+        bytes
+            .iter_mut()
+            .zip(raw.bytes())
+            .for_each(|(slot, b)| *slot = b);
+        Ok(SystemName {
+            len: raw.len() as u8,
+            bytes,
+        })
+    }
+
+    /// The name.
+    pub fn as_str(&self) -> &str {
+        // Only ASCII is ever stored (checked by `new`).
+        std::str::from_utf8(self.bytes.get(..usize::from(self.len)).unwrap_or_default()).unwrap_or_default()
+    }
+}
+
+impl fmt::Debug for SystemName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:?}", self.as_str())
+    }
 }
 
 impl CollectionSystem {
-    /// Every system, in the paper's order.
-    pub const ALL: [CollectionSystem; 3] = [
+    /// The systems touchline knows, in the paper's order (its user study: VR teleop, SLAM-UMI,
+    /// VR motion tracker, TacUMI), then kinesthetic teaching.
+    pub const KNOWN: [CollectionSystem; 5] = [
         CollectionSystem::TacUmi,
         CollectionSystem::SlamUmi,
         CollectionSystem::VrTeleop,
+        CollectionSystem::VrTracker,
+        CollectionSystem::Kinesthetic,
     ];
 
-    /// The name used in the store and on the command line (`tacumi`, `slam-umi`, `vr-teleop`).
-    pub fn as_str(self) -> &'static str {
+    /// The name of a known system (`tacumi`, `slam-umi`, `vr-teleop`, `vr-tracker`,
+    /// `kinesthetic`); a lab's own: `lab` (see [`Self::as_str`]).
+    pub const fn name(self) -> &'static str {
         match self {
             CollectionSystem::TacUmi => "tacumi",
             CollectionSystem::SlamUmi => "slam-umi",
             CollectionSystem::VrTeleop => "vr-teleop",
+            CollectionSystem::VrTracker => "vr-tracker",
+            CollectionSystem::Kinesthetic => "kinesthetic",
+            CollectionSystem::Lab(_) => "lab",
         }
+    }
+
+    /// The name used in the store and on the command line.
+    pub fn as_str(&self) -> &str {
+        match self {
+            CollectionSystem::Lab(name) => name.as_str(),
+            known => known.name(),
+        }
+    }
+
+    /// Whether it is a lab's own system.
+    pub fn is_lab(&self) -> bool {
+        matches!(self, CollectionSystem::Lab(_))
+    }
+
+    /// The systems of `systems`, each once: known ones in the paper's order, then a lab's
+    /// own by name (what a table or a chart has a column for).
+    pub fn present(systems: impl IntoIterator<Item = CollectionSystem>) -> Vec<CollectionSystem> {
+        let set: std::collections::BTreeSet<CollectionSystem> = systems.into_iter().collect();
+        set.into_iter().collect()
     }
 }
 
 impl FromStr for CollectionSystem {
     type Err = StoreError;
     fn from_str(s: &str) -> Result<Self> {
-        CollectionSystem::ALL
-            .into_iter()
-            .find(|system| system.as_str() == s)
-            .ok_or_else(|| StoreError::invalid("system", "one of tacumi, slam-umi, vr-teleop", s))
+        match CollectionSystem::KNOWN.into_iter().find(|system| system.name() == s) {
+            Some(known) => Ok(known),
+            None => SystemName::new(s).map(CollectionSystem::Lab),
+        }
+    }
+}
+
+impl TryFrom<String> for CollectionSystem {
+    type Error = StoreError;
+    fn try_from(s: String) -> Result<Self> {
+        s.parse()
+    }
+}
+
+impl From<CollectionSystem> for String {
+    fn from(system: CollectionSystem) -> String {
+        system.as_str().to_owned()
     }
 }
 
@@ -118,6 +221,21 @@ impl fmt::Display for CollectionSystem {
         f.write_str(self.as_str())
     }
 }
+
+impl utoipa::PartialSchema for CollectionSystem {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        utoipa::openapi::ObjectBuilder::new()
+            .schema_type(utoipa::openapi::schema::Type::String)
+            .pattern(Some("^[a-z][a-z0-9_-]{0,30}$"))
+            .description(Some(
+                "A collection system: tacumi, slam-umi, vr-teleop, vr-tracker, kinesthetic, or a lab's own (named in \
+                 its configuration)",
+            ))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for CollectionSystem {}
 
 /// How a frame's pose came to be: measured, filled in by interpolation, or not known at all.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -323,10 +441,19 @@ mod tests {
 
     #[test]
     fn systems_parse_and_print() {
-        for system in CollectionSystem::ALL {
+        for system in CollectionSystem::KNOWN {
             assert_eq!(system.as_str().parse::<CollectionSystem>().ok(), Some(system));
         }
-        assert!("umi".parse::<CollectionSystem>().is_err());
+        // A lab's own system is any well-formed name; a known name is never a lab's.
+        let own: CollectionSystem = "quest-umi_2".parse().unwrap();
+        assert!(own.is_lab() && own.as_str() == "quest-umi_2");
+        assert_eq!(serde_json::to_string(&own).unwrap(), "\"quest-umi_2\"");
+        assert_eq!(serde_json::from_str::<CollectionSystem>("\"kinesthetic\"").unwrap(), CollectionSystem::Kinesthetic);
+        for bad in ["", "Umi", "2umi", "umi rig", "a".repeat(32).as_str(), "ümi"] {
+            let error = bad.parse::<CollectionSystem>().unwrap_err().to_string();
+            assert!(error.contains("a lab's own name"), "{bad:?}: {error}");
+        }
+        assert!(serde_json::from_str::<CollectionSystem>("\"Bad Name\"").is_err());
     }
 
     proptest! {

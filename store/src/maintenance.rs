@@ -447,10 +447,15 @@ impl Store {
                 (s.to_string(), rows)
             })
             .collect();
-        let mut systems: BTreeMap<String, u64> = CollectionSystem::ALL
-            .iter()
-            .map(|s| (s.as_str().to_owned(), 0))
-            .collect();
+        // The demo's three systems are always listed (0 where absent); any other where present.
+        let mut systems: BTreeMap<String, u64> = [
+            CollectionSystem::TacUmi,
+            CollectionSystem::SlamUmi,
+            CollectionSystem::VrTeleop,
+        ]
+        .iter()
+        .map(|s| (s.as_str().to_owned(), 0))
+        .collect();
         let mut system_frames = systems.clone();
         for episode in snapshot.episodes().await? {
             *systems.entry(episode.system.as_str().to_owned()).or_default() += 1;

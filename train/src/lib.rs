@@ -55,11 +55,14 @@ pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
 pub use resnet::{BasicBlock, Downsample, ResNet18, ResNetOutput, TorchvisionNaming};
-pub use sampling::{BasePolicy, CpmGuide, FeasibilityGradient, Guidance, SampleShape, ToyGmmPolicy, ddpm_step, sample};
-pub use scores::{EpisodeScores, ScoreReport, episode_scores, score_store, window_offsets};
+pub use sampling::{
+    BasePolicy, CpmGuide, FeasibilityGradient, Guidance, PolicyChunk, SampleShape, ToyGmmPolicy, ddpm_step, sample,
+};
+pub use scores::{EpisodeScores, ScoreReport, ScoreWindow, episode_scores, score_store, window_offsets};
 pub use source::LocalSource;
 pub use trainer::{
-    BatchSource, CheckpointMeta, Metrics, TrainConfig, TrainState, Trainer, fit_to_batch, learning_rate,
+    BatchSource, CheckpointMeta, Metrics, PolicyNormalizer, PolicyStatsFormat, TrainConfig, TrainState, Trainer,
+    fit_to_batch, learning_rate,
 };
 pub use weights::{Naming, SamePaths, WeightFile};
 
@@ -252,6 +255,39 @@ mod tests {
         assert_close("gradient, shifted", &hand.1, &auto.1, 1e-5);
         // A chunk count the observation does not have is refused, not guessed.
         assert!(guide.score_and_gradient(&actions[..32]).is_err());
+
+        // Diffusion Policy with n_obs_steps = 2 and a 10-step chunk: the CPM's 8 steps are the
+        // policy's steps 1..9, the current frame's onwards; steps 0 and 9 get no gradient.
+        let policy = crate::PolicyChunk::diffusion_policy(10, 2);
+        let aligned = CpmGuide::new(&model, &obs, 8, 4).unwrap().aligned_to(policy).unwrap();
+        let chunks: Vec<f32> = actions
+            .chunks_exact(32)
+            .flat_map(|c| {
+                let mut out = vec![9.0; 4];
+                out.extend_from_slice(c);
+                out.extend([-9.0; 4]);
+                out
+            })
+            .collect();
+        let (plain_scores, plain_gradient) = guide.score_and_gradient(&actions).unwrap();
+        for (path, (scores, gradient)) in [
+            ("by hand", aligned.score_and_gradient(&chunks).unwrap()),
+            ("autodiff", aligned.score_and_gradient_autodiff(&chunks).unwrap()),
+        ] {
+            assert_close(&format!("aligned scores ({path})"), &scores, &plain_scores, 1e-6);
+            assert_eq!(gradient.len(), chunks.len());
+            for (i, g) in gradient.chunks_exact(40).enumerate() {
+                assert!(g[..4].iter().chain(&g[36..]).all(|&v| v == 0.0), "{path}: steps 0 and 9 of chunk {i}");
+                assert_close(
+                    &format!("aligned gradient of chunk {i} ({path})"),
+                    &g[4..36],
+                    &plain_gradient[i * 32..(i + 1) * 32],
+                    1e-5,
+                );
+            }
+        }
+        let short = CpmGuide::new(&model, &obs, 8, 4).unwrap().aligned_to(crate::PolicyChunk::diffusion_policy(8, 2));
+        assert!(short.unwrap_err().to_string().contains("start + 8 steps"));
     }
 
     #[test]

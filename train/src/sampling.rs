@@ -199,6 +199,33 @@ pub struct CpmGuide<'a> {
     grad: ActionGrad,
     horizon: usize,
     action_dim: usize,
+    /// The policy's chunk the guide receives: its steps, and the step the CPM's chunk starts at.
+    policy: PolicyChunk,
+}
+
+/// How a policy's action chunk lines up with the CPM's. LeRobot's Diffusion Policy predicts
+/// `horizon` steps starting `n_obs_steps - 1` frames before the current one
+/// (`action_delta_indices = range(1 - n_obs_steps, 1 - n_obs_steps + horizon)`; it executes
+/// `actions[:, n_obs_steps - 1 : ...]`), while the CPM's chunk starts at the current frame:
+/// the guide scores the slice `start .. start + cpm_horizon` and leaves the gradient of the
+/// other steps at zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PolicyChunk {
+    /// Steps of the policy's chunk.
+    pub horizon: usize,
+    /// The policy chunk's step that is the current frame (Diffusion Policy: `n_obs_steps - 1`;
+    /// pi0's chunks start at the current frame: 0).
+    pub start: usize,
+}
+
+impl PolicyChunk {
+    /// Diffusion Policy's alignment: `horizon` steps from `n_obs_steps - 1` frames back.
+    pub fn diffusion_policy(horizon: usize, n_obs_steps: usize) -> Self {
+        PolicyChunk {
+            horizon,
+            start: n_obs_steps.saturating_sub(1),
+        }
+    }
 }
 
 impl<'a> CpmGuide<'a> {
@@ -221,25 +248,67 @@ impl<'a> CpmGuide<'a> {
             grad,
             horizon,
             action_dim,
+            policy: PolicyChunk { horizon, start: 0 },
         })
+    }
+
+    /// Guides a policy whose chunks are laid out as `policy` says: the guide takes and
+    /// returns whole policy chunks (`policy.horizon x action_dim`) and scores the CPM's
+    /// `horizon` steps from `policy.start`.
+    pub fn aligned_to(mut self, policy: PolicyChunk) -> Result<Self> {
+        if policy.start + self.horizon > policy.horizon {
+            return Err(invalid(
+                "policy chunk",
+                format!(
+                    "at least start + {} steps (the CPM's chunk from the current frame)",
+                    self.horizon
+                ),
+                format!("{} steps from start {}", policy.horizon, policy.start),
+            ));
+        }
+        self.policy = policy;
+        Ok(self)
     }
 
     fn check(&self, x: &[f32]) -> Result<usize> {
         let [batch, _] = self.observation.dims();
-        let per = self.horizon * self.action_dim;
+        let per = self.policy.horizon * self.action_dim;
         if x.len() != batch * per {
             return Err(invalid(
                 "guided actions",
-                format!("{batch} chunks of {} x {}", self.horizon, self.action_dim),
+                format!("{batch} chunks of {} x {}", self.policy.horizon, self.action_dim),
                 format!("{} values", x.len()),
             ));
         }
         Ok(batch)
     }
 
+    /// The CPM's slice of each policy chunk, concatenated.
+    fn cpm_slices(&self, x: &[f32]) -> Vec<f32> {
+        let per = self.policy.horizon * self.action_dim;
+        let (from, len) = (self.policy.start * self.action_dim, self.horizon * self.action_dim);
+        x.chunks_exact(per.max(1))
+            .flat_map(|chunk| chunk.get(from..from + len).unwrap_or_default().iter().copied())
+            .collect()
+    }
+
+    /// Spreads per-slice gradients back onto whole policy chunks (zero off the slice).
+    fn to_policy_chunks(&self, slices: &[f32]) -> Vec<f32> {
+        let (per, len) = (self.policy.horizon * self.action_dim, self.horizon * self.action_dim);
+        let from = self.policy.start * self.action_dim;
+        let mut out = Vec::with_capacity(slices.len() / len.max(1) * per);
+        for slice in slices.chunks_exact(len.max(1)) {
+            out.extend(std::iter::repeat_n(0.0, from));
+            out.extend_from_slice(slice);
+            out.extend(std::iter::repeat_n(0.0, per - from - len));
+        }
+        out
+    }
+
     /// Each chunk's score `O_i . a_i` and its gradient with respect to the chunk.
     pub fn score_and_gradient(&self, x: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
         let batch = self.check(x)?;
+        let x = self.cpm_slices(x);
         let per = self.horizon * self.action_dim;
         let width = self.rows.len() / batch.max(1);
         let (mut scores, mut gradient) = (Vec::with_capacity(batch), Vec::with_capacity(x.len()));
@@ -248,7 +317,7 @@ impl<'a> CpmGuide<'a> {
             scores.push(s);
             gradient.extend(g);
         }
-        Ok((scores, gradient))
+        Ok((scores, self.to_policy_chunks(&gradient)))
     }
 
     /// The same through burn's autodiff (needs an autodiff device): the reference the
@@ -257,7 +326,7 @@ impl<'a> CpmGuide<'a> {
         let batch = self.check(x)?;
         let device = self.observation.device();
         let actions: Tensor<3> = Tensor::from_data(
-            TensorData::new(x.to_vec(), [batch, self.horizon, self.action_dim]),
+            TensorData::new(self.cpm_slices(x), [batch, self.horizon, self.action_dim]),
             &device,
         )
         .require_grad();
@@ -272,7 +341,7 @@ impl<'a> CpmGuide<'a> {
                 "a plain one",
             )
         })?;
-        Ok((values, values_of(gradient, "score gradient")?))
+        Ok((values, self.to_policy_chunks(&values_of(gradient, "score gradient")?)))
     }
 }
 

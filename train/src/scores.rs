@@ -126,6 +126,29 @@ pub async fn episode_scores(
     })
 }
 
+/// The observation window of a score: `steps` observations before and after each frame at
+/// `hz` (the appendix: 6 at 10 Hz), on each episode's own frame clock.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ScoreWindow {
+    /// Observation steps on each side.
+    pub steps: i32,
+    /// Their rate (Hz).
+    pub hz: f64,
+}
+
+impl ScoreWindow {
+    /// The window's steps, `-steps..=steps`.
+    pub fn step_list(&self) -> Vec<i32> {
+        (-self.steps..=self.steps).collect()
+    }
+
+    /// The frame offsets of the steps on a clock of `fps` (a 30 fps episode at 10 Hz: 3
+    /// frames per step; a 59.94 fps one: 6).
+    pub fn offsets(&self, fps: f64) -> Vec<i32> {
+        window_offsets(self.steps, self.hz, fps)
+    }
+}
+
 /// What [`score_store`] did.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ScoreReport {
@@ -135,21 +158,25 @@ pub struct ScoreReport {
     pub episodes: usize,
     /// Rows written (one per frame).
     pub rows: usize,
-    /// The observation offsets, in frames.
-    pub offsets: Vec<i32>,
-    /// Mean score per offset over every scored frame.
-    pub mean_by_offset: Vec<f64>,
+    /// The window's observation steps (`-steps..=steps` at `hz`); each episode's rows hold
+    /// them as frame offsets on its own clock.
+    pub steps: Vec<i32>,
+    /// The steps' rate (Hz).
+    pub hz: f64,
+    /// Mean score per step over every scored frame.
+    pub mean_by_step: Vec<f64>,
 }
 
-/// Scores every selected episode of `spec` (noise off) with `cpm` over `offsets` and commits
-/// them as the store's `scores` table (replacing the previous scores) in a new version;
-/// `checkpoint` names the model in every row.
+/// Scores every selected episode of `spec` (noise off) with `cpm` over `window` (each
+/// episode's offsets from its own frame rate) and commits them as the store's `scores` table
+/// (replacing the previous scores) in a new version; `checkpoint` names the model in every
+/// row.
 pub async fn score_store(
     store: &touchline_store::Store,
     cpm: &Cpm,
     config: &CpmConfig,
     mut spec: touchline_transforms::PairSpec,
-    offsets: &[i32],
+    window: ScoreWindow,
     checkpoint: &str,
     device: &Device,
 ) -> Result<ScoreReport> {
@@ -161,19 +188,21 @@ pub async fn score_store(
         .episodes()
         .await?
         .into_iter()
-        .map(|e| (e.id, e.frame_count))
+        .map(|e| (e.id, (e.frame_count, e.fps)))
         .collect();
+    let steps = window.step_list();
     let sampler = Arc::new(PairSampler::new(snapshot, spec).await?);
     let mut txn = store.begin().await?;
     txn.replace_table(&touchline_store::TableName::Scores);
-    let (mut rows, mut sums, mut counts) = (0usize, vec![0f64; offsets.len()], vec![0usize; offsets.len()]);
+    let (mut rows, mut sums, mut counts) = (0usize, vec![0f64; steps.len()], vec![0usize; steps.len()]);
     let ids = sampler.episode_ids();
     for (index, id) in ids.iter().enumerate() {
-        let n = frames.get(id).copied().unwrap_or(0);
+        let (n, fps) = frames.get(id).copied().unwrap_or((0, 0.0));
         if n == 0 {
             continue;
         }
-        let scores = episode_scores(cpm, config, &sampler, (index as u32, n), offsets, 64, device).await?;
+        let offsets = window.offsets(fps);
+        let scores = episode_scores(cpm, config, &sampler, (index as u32, n), &offsets, 64, device).await?;
         for row in &scores.scores {
             for (k, &s) in row.iter().enumerate() {
                 if let (true, Some(sum), Some(count)) = (s.is_finite(), sums.get_mut(k), counts.get_mut(k)) {
@@ -220,7 +249,8 @@ pub async fn score_store(
         version,
         episodes: ids.len(),
         rows,
-        offsets: offsets.to_vec(),
-        mean_by_offset: sums.iter().zip(&counts).map(|(s, &c)| s / c.max(1) as f64).collect(),
+        steps,
+        hz: window.hz,
+        mean_by_step: sums.iter().zip(&counts).map(|(s, &c)| s / c.max(1) as f64).collect(),
     })
 }

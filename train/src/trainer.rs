@@ -11,7 +11,7 @@ use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::store::ModuleRecord;
 use serde::{Deserialize, Serialize};
-use touchline_transforms::PairSpec;
+use touchline_transforms::{FittedNormalizer, NormalizerSpec, PairSpec};
 
 use crate::batch::{ActionColumn, TrainBatch, embedding_columns, image_columns};
 use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, info_nce, retrieval_accuracy};
@@ -46,6 +46,90 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Clip the gradient's global norm (none: no clipping).
     pub grad_clip_norm: Option<f32>,
+    /// Train in the base policy's normalised action space: its statistics file, read once
+    /// into the spec's fitted normaliser before the run (none: fitted on the training split).
+    pub policy_normalizer: Option<PolicyNormalizer>,
+}
+
+/// Where a base policy's action normaliser comes from (`[policy_normalizer]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyNormalizer {
+    /// `lerobot` (a dataset's `meta/stats.json`) or `openpi` (`norm_stats.json`).
+    pub format: PolicyStatsFormat,
+    /// The file.
+    pub path: PathBuf,
+    /// The feature (LeRobot: `action`; openpi: `actions`).
+    pub feature: Option<String>,
+    /// LeRobot: the policy's `normalization_mapping["ACTION"]` (Diffusion Policy: MIN_MAX,
+    /// pi0: MEAN_STD, pi0.5: QUANTILES); openpi: `QUANTILES` (every model but pi0) or
+    /// `MEAN_STD` (pi0).
+    pub mode: touchline_transforms::LerobotMode,
+    /// Metres of the store's gripper per unit of the policy's (the fork records TacUMI's
+    /// gripper in [0, 1] of the full opening: that opening, e.g. 0.08); none: the same unit.
+    pub gripper_unit_m: Option<f64>,
+}
+
+/// The statistics file formats [`PolicyNormalizer`] reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyStatsFormat {
+    /// LeRobot's `meta/stats.json`.
+    Lerobot,
+    /// openpi's `norm_stats.json`.
+    Openpi,
+}
+
+impl PolicyNormalizer {
+    /// Reads the file into fitted parameters. Every `per_arm`-th dimension (the last of each
+    /// arm's values) is a gripper, rescaled by `gripper_unit_m` (none: no gripper rescaling).
+    pub fn load(&self, per_arm: Option<usize>) -> Result<FittedNormalizer> {
+        use touchline_transforms::LerobotMode;
+        let text = std::fs::read_to_string(&self.path).map_err(|e| TrainError::Io {
+            path: self.path.clone(),
+            source: e,
+        })?;
+        let path = self.path.display().to_string();
+        let mut fitted = match self.format {
+            PolicyStatsFormat::Lerobot => FittedNormalizer::from_lerobot_stats(
+                &text,
+                &path,
+                self.feature.as_deref().unwrap_or("action"),
+                self.mode,
+            )?,
+            PolicyStatsFormat::Openpi => {
+                let quantiles = match self.mode {
+                    LerobotMode::Quantiles => true,
+                    LerobotMode::MeanStd => false,
+                    other => {
+                        return Err(invalid(
+                            "policy_normalizer.mode",
+                            "QUANTILES or MEAN_STD (what openpi's Normalize applies)",
+                            format!("{other:?}"),
+                        ));
+                    }
+                };
+                FittedNormalizer::from_openpi_norm_stats(
+                    &text,
+                    &path,
+                    self.feature.as_deref().unwrap_or("actions"),
+                    quantiles,
+                )?
+            }
+        };
+        if let Some(unit) = self.gripper_unit_m {
+            let Some(per_arm) = per_arm.filter(|&n| n > 0) else {
+                return Err(invalid(
+                    "policy_normalizer.gripper_unit_m",
+                    "an end-effector action space (joint spaces keep the recorder's gripper unit)",
+                    unit,
+                ));
+            };
+            let grippers: Vec<usize> = (0..fitted.dim()).filter(|d| d % per_arm == per_arm - 1).collect();
+            fitted.rescale_inputs(&grippers, unit)?;
+        }
+        Ok(fitted)
+    }
 }
 
 impl Default for TrainConfig {
@@ -67,7 +151,9 @@ impl Default for TrainConfig {
             checkpoint_every: 1000,
             seed: 0,
             grad_clip_norm: Some(1.0),
+            policy_normalizer: None,
         }
+        .with_noise_over_the_run()
     }
 }
 
@@ -81,7 +167,8 @@ impl TrainConfig {
             validation_batches: Some(4),
             checkpoint_every: 0,
             ..TrainConfig::default()
-        };
+        }
+        .with_noise_over_the_run();
         config.spec.batch_size = 32;
         config.spec.group_size = 4;
         config.spec.image_side = Some(32);
@@ -95,6 +182,56 @@ impl TrainConfig {
             ..CpmConfig::default()
         };
         config
+    }
+
+    /// The demo's run (`touchline demo`): the small model on the simulated TacUMI episodes,
+    /// long enough that its held-out retrieval and its score-by-offset curve show what it
+    /// learnt, in about a quarter of a minute of a release build on 2 cores.
+    pub fn demo() -> Self {
+        TrainConfig {
+            lr: 2e-3,
+            epochs: 6,
+            steps_per_epoch: Some(50),
+            validation_fraction: 0.2,
+            ..TrainConfig::cpu_small()
+        }
+        .with_noise_over_the_run()
+    }
+
+    /// Reads `policy_normalizer` (if set) into the spec's fitted normaliser; returns where the
+    /// parameters come from. The sampler then checks that they fit the action's dimensions.
+    pub fn use_policy_normalizer(&mut self) -> Result<Option<String>> {
+        let Some(policy) = &self.policy_normalizer else {
+            return Ok(None);
+        };
+        let per_arm = match self.spec.action_space {
+            touchline_transforms::ActionSpace::Joints | touchline_transforms::ActionSpace::JointsRelative => None,
+            _ => Some(self.spec.chunk.action_dim(1)),
+        };
+        let fitted = policy.load(per_arm)?;
+        let source = fitted.source.clone().unwrap_or_else(|| "given parameters".into());
+        self.spec.normalizer = NormalizerSpec::Fitted(fitted);
+        Ok(Some(source))
+    }
+
+    fn with_noise_over_the_run(mut self) -> Self {
+        self.spec.noise.epochs = self.epochs;
+        self
+    }
+
+    /// Ties the noised fraction's ramp to the run: DynaGuide's `min(0.5, epoch / num_epochs)`
+    /// over this run's `epochs` (`train_dynaguide.py`). Returns a note where the spec said
+    /// otherwise (its `noise.epochs` is overridden).
+    pub fn tie_noise_to_run(&mut self) -> Option<String> {
+        let said = self.spec.noise.epochs;
+        self.spec.noise.epochs = self.epochs;
+        (said != self.epochs).then(|| {
+            format!(
+                "spec.noise.epochs = {said} overridden by the run's epochs = {}: the noised fraction ramps as \
+                 min(max_fraction, epoch / epochs) over the whole run (DynaGuide)",
+                self.epochs
+            )
+        })
     }
 
     fn check(&self) -> Result<()> {
@@ -158,9 +295,10 @@ pub struct CheckpointMeta {
     pub state: TrainState,
     /// The store version trained from.
     pub store_version: Option<u64>,
-    /// The action normaliser of the batches (`touchline.normalizer`, JSON): invert a_n =
-    /// scale * a + offset to get actions back.
-    pub normalizer: Option<serde_json::Value>,
+    /// The action normaliser of the batches (`touchline.normalizer`): invert a_n =
+    /// scale * a + offset to get actions back. Fitted once, on the training split (or given),
+    /// and the one validation, scoring and guidance use (`config.spec.normalizer` holds it too).
+    pub normalizer: Option<FittedNormalizer>,
 }
 
 /// One line of `metrics.jsonl`.
@@ -234,7 +372,7 @@ pub struct Trainer {
     state: TrainState,
     device: Device,
     store_version: Option<u64>,
-    normalizer: Option<serde_json::Value>,
+    normalizer: Option<FittedNormalizer>,
     started: Instant,
     samples: u64,
 }
@@ -267,11 +405,17 @@ impl Trainer {
             )
         })??;
         fit_to_batch(&mut config.cpm, &first)?;
-        let normalizer = first
+        config.tie_noise_to_run();
+        let normalizer: Option<FittedNormalizer> = first
             .schema()
             .metadata()
             .get("touchline.normalizer")
             .and_then(|s| serde_json::from_str(s).ok());
+        // The run's normaliser is the one its training batches were drawn with: fixed in the
+        // spec from here on, so validation, scores and guidance use exactly these parameters.
+        if let Some(fitted) = &normalizer {
+            config.spec.normalizer = NormalizerSpec::Fitted(fitted.clone());
+        }
         device.seed(config.seed);
         let model = config.cpm.init(&device)?;
         let per_epoch = source.batches_per_epoch()?;
@@ -299,9 +443,16 @@ impl Trainer {
     /// Continues from a checkpoint folder written by [`Trainer::checkpoint`].
     pub fn resume(dir: &Path, device: Device) -> Result<Self> {
         let meta_path = dir.join("checkpoint.json");
-        let meta: CheckpointMeta =
+        let mut meta: CheckpointMeta =
             serde_json::from_slice(&std::fs::read(&meta_path).map_err(|e| checkpoint_error(&meta_path, e))?)
                 .map_err(|e| checkpoint_error(&meta_path, e))?;
+        // A checkpoint of an earlier build names only the mode: its recorded parameters are
+        // the ones it was trained with.
+        if let (Some(fitted), NormalizerSpec::Kind(_) | NormalizerSpec::Groups(_)) =
+            (&meta.normalizer, &meta.config.spec.normalizer)
+        {
+            meta.config.spec.normalizer = NormalizerSpec::Fitted(fitted.clone());
+        }
         let model = meta.config.cpm.init(&device)?;
         let model_path = dir.join("model.bpk");
         let record = ModuleRecord::load(&model_path).map_err(|e| checkpoint_error(&model_path, e))?;
@@ -334,6 +485,11 @@ impl Trainer {
     /// The configuration (with the input shape filled in).
     pub fn config(&self) -> &TrainConfig {
         &self.config
+    }
+
+    /// The run's action normaliser (fitted on the training split, or given).
+    pub fn normalizer(&self) -> Option<&FittedNormalizer> {
+        self.normalizer.as_ref()
     }
 
     /// Where the run stands.
@@ -570,6 +726,69 @@ impl MetricsLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_noise_ramp_spans_the_run() {
+        // The presets agree with themselves: the ramp reaches its ceiling half-way.
+        for preset in [TrainConfig::default(), TrainConfig::cpu_small()] {
+            assert_eq!(preset.spec.noise.epochs, preset.epochs);
+            let half = preset.spec.noise.fraction(preset.epochs / 2);
+            assert!((half - 0.5).abs() < 1e-12, "{half}");
+        }
+        // A config that changes the run's length without the spec's is overridden, with a note.
+        let mut config = TrainConfig {
+            epochs: 200,
+            ..TrainConfig::cpu_small()
+        };
+        config.spec.noise.epochs = 100;
+        let note = config.tie_noise_to_run().unwrap();
+        assert!(note.contains("100 overridden by the run's epochs = 200"), "{note}");
+        assert_eq!(config.spec.noise.epochs, 200);
+        assert!((config.spec.noise.fraction(50) - 0.25).abs() < 1e-12);
+        assert!(config.tie_noise_to_run().is_none(), "nothing to say the second time");
+    }
+
+    #[test]
+    fn a_policys_statistics_become_the_specs_fitted_normaliser() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("norm_stats.json");
+        // openpi's layout: norm_stats.<key>.{mean, std, q01, q99}; 10 values (one arm).
+        let stats = serde_json::json!({"norm_stats": {"actions": {
+            "mean": vec![0.0; 10], "std": vec![1.0; 10],
+            "q01": vec![-0.5; 10], "q99": vec![0.5; 10]}}});
+        std::fs::write(&path, stats.to_string()).unwrap();
+        let mut config = TrainConfig::cpu_small();
+        config.spec.action_space = touchline_transforms::ActionSpace::EeAbsolute;
+        config.policy_normalizer = Some(PolicyNormalizer {
+            format: PolicyStatsFormat::Openpi,
+            path: path.clone(),
+            feature: None,
+            mode: touchline_transforms::LerobotMode::Quantiles,
+            gripper_unit_m: Some(0.08),
+        });
+        let source = config.use_policy_normalizer().unwrap().unwrap();
+        assert!(source.contains("openpi") && source.contains("quantiles"), "{source}");
+        let NormalizerSpec::Fitted(fitted) = &config.spec.normalizer else {
+            panic!("{:?}", config.spec.normalizer)
+        };
+        // q01..q99 to [-1, 1]; the gripper (the arm's last value) per metre of a 0.08 m opening.
+        assert!((fitted.scale[0] - 2.0 / (1.0 + 1e-6)).abs() < 1e-5);
+        assert!((fitted.scale[9] - 2.0 / (1.0 + 1e-6) / 0.08).abs() < 1e-3);
+        // A joint action space keeps the recorder's gripper unit: a unit is refused.
+        config.spec.action_space = touchline_transforms::ActionSpace::Joints;
+        let error = config.use_policy_normalizer().unwrap_err().to_string();
+        assert!(error.contains("gripper_unit_m"), "{error}");
+        // The mode openpi does not apply is refused naming it.
+        config.policy_normalizer = Some(PolicyNormalizer {
+            format: PolicyStatsFormat::Openpi,
+            path,
+            feature: None,
+            mode: touchline_transforms::LerobotMode::MinMax,
+            gripper_unit_m: None,
+        });
+        let error = config.use_policy_normalizer().unwrap_err().to_string();
+        assert!(error.contains("QUANTILES or MEAN_STD"), "{error}");
+    }
 
     #[test]
     fn the_schedule_warms_up_linearly_then_decays_along_a_cosine() {

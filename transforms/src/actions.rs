@@ -185,6 +185,41 @@ pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> R
     })
 }
 
+/// Absolute end-effector actions of the chunk starting at frame `t`: each arm's pose in the
+/// robot base frame and its gripper width, arms concatenated (what the TouchGuide fork
+/// records as TacUMI's `action`). Padding as [`relative_chunk`].
+pub fn absolute_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> Result<ActionChunk> {
+    spec.check()?;
+    let Some(current) = frames.get(t) else {
+        return Err(TransformError::InvalidInput {
+            field: "frame",
+            expected: format!("< {}", frames.len()),
+            got: t.to_string(),
+        });
+    };
+    let arms = current.len();
+    let mut values = Vec::with_capacity(spec.horizon * spec.action_dim(arms));
+    let mut is_pad = Vec::with_capacity(spec.horizon);
+    for i in 0..spec.horizon {
+        let (index, pad) = frame_at(frames.len(), t + i * spec.action_stride);
+        let future = frames.get(index).map(Vec::as_slice).unwrap_or_default();
+        if future.len() != arms {
+            return Err(TransformError::InvalidInput {
+                field: "arms",
+                expected: format!("{arms} per frame"),
+                got: future.len().to_string(),
+            });
+        }
+        values.extend(absolute_state(future, spec.rotation)?);
+        is_pad.push(pad);
+    }
+    Ok(ActionChunk {
+        dim: spec.action_dim(arms),
+        values,
+        is_pad,
+    })
+}
+
 /// Absolute joint-position actions of the chunk starting at `t` (datasets with joints).
 pub fn joint_chunk(joints: &[Vec<f32>], t: usize, spec: &ChunkSpec) -> Result<ActionChunk> {
     spec.check()?;
@@ -318,6 +353,24 @@ mod tests {
     }
 
     #[test]
+    fn absolute_chunks_are_the_recorded_poses_in_the_base_frame() {
+        let frames: Vec<Vec<ArmState>> = (0..3)
+            .map(|k| vec![arm(0.1 * k as f64, 0.2, 0.3, 0.0, 0.0, 0.2 * k as f64, 0.01 * k as f32)])
+            .collect();
+        let spec = ChunkSpec {
+            horizon: 4,
+            ..Default::default()
+        };
+        let chunk = absolute_chunk(&frames, 1, &spec).unwrap();
+        assert_eq!(chunk.is_pad, vec![false, false, true, true]);
+        for (step, frame) in [(0, 1), (1, 2), (2, 2)] {
+            let want = absolute_state(&frames[frame], spec.rotation).unwrap();
+            assert_eq!(chunk.step(step), want.as_slice(), "step {step}");
+        }
+        assert!((chunk.step(0)[0] - 0.1).abs() < 1e-7 && (chunk.step(0)[9] - 0.01).abs() < 1e-7);
+    }
+
+    #[test]
     fn observation_window_and_joints() {
         let spec = ChunkSpec {
             n_obs_steps: 3,
@@ -332,6 +385,7 @@ mod tests {
         assert_eq!(chunk.values, vec![2.0, 3.0, 2.0, 3.0, 2.0, 3.0]);
         assert_eq!(chunk.is_pad, vec![false, true, true]);
         assert!(relative_chunk(&[], 0, &spec).is_err());
+        assert!(absolute_chunk(&[], 0, &spec).is_err());
         assert!(relative_chunk(&[vec![]], 0, &ChunkSpec { horizon: 0, ..spec }).is_err());
     }
 

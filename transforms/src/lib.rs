@@ -49,18 +49,18 @@ mod rotation;
 mod stats;
 
 pub use actions::{
-    ActionChunk, ChunkSpec, RotationOut, absolute_pose, absolute_state, joint_chunk, observation_frames, pose_action,
-    relative_chunk, relative_pose,
+    ActionChunk, ChunkSpec, RotationOut, absolute_chunk, absolute_pose, absolute_state, joint_chunk, observation_frames,
+    pose_action, relative_chunk, relative_pose,
 };
 pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ};
 pub use dataset_stats::{DatasetStats, STATS_ATTACHMENT, StatsUpdate, dataset_stats, update_dataset_stats};
 pub use draw::{DrawOptions, DrawReport, draw_pairs};
 pub use error::{Result, TransformError};
 pub use kinematics::SerialChain;
-pub use noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric, philox4x32};
-pub use normalize::{FittedNormalizer, Normalizer};
+pub use noise::{DdpmSchedule, DrawKey, DrawStream, beta_draw, flow_interpolate, gamma_draw, geometric, philox4x32};
+pub use normalize::{DimGroup, FittedNormalizer, GroupModes, LerobotMode, Normalizer, NormalizerSpec};
 pub use pairs::{
-    ActionSpace, EpisodeFilter, EpochPlan, Holdout, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec,
+    ActionSpace, EpisodeFilter, EpochPlan, FlowTime, Holdout, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec,
     PlannedSample, SplitPart, plan_epoch, resize_rgb, shard_batches,
 };
 pub use parallel::{init_cpu_threads, par_map, par_map_on};

@@ -103,6 +103,39 @@ impl DrawKey {
     }
 }
 
+/// A `Gamma(shape, 1)` draw by Marsaglia and Tsang's method (2000), from the uniforms in
+/// (0, 1) that `uniform` yields in turn (shape below 1: `Gamma(shape + 1) U^(1 / shape)`).
+/// Deterministic for a deterministic `uniform`; after 64 rejections (probability below
+/// 1e-80 for shape >= 1) it returns the mode's neighbourhood `d`.
+pub fn gamma_draw(shape: f64, uniform: &mut dyn FnMut() -> f64) -> f64 {
+    if shape < 1.0 {
+        let u = uniform();
+        return gamma_draw(shape + 1.0, uniform) * u.powf(1.0 / shape);
+    }
+    let d = shape - 1.0 / 3.0;
+    let c = 1.0 / (9.0 * d).sqrt();
+    for _ in 0..64 {
+        let (u1, u2) = (uniform(), uniform());
+        let x = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        let v = (1.0 + c * x).powi(3);
+        if v <= 0.0 {
+            continue;
+        }
+        let u = uniform();
+        if u.ln() < 0.5 * x * x + d - d * v + d * v.ln() {
+            return d * v;
+        }
+    }
+    d
+}
+
+/// A `Beta(alpha, beta)` draw as `X / (X + Y)` of two Gamma draws.
+pub fn beta_draw(alpha: f64, beta: f64, uniform: &mut dyn FnMut() -> f64) -> f64 {
+    let x = gamma_draw(alpha, uniform);
+    let y = gamma_draw(beta, uniform);
+    if x + y > 0.0 { x / (x + y) } else { 0.5 }
+}
+
 /// `k ~ Geometric(p)`: failures before the first success (torch's convention, support 0, 1, ...),
 /// by inversion of a uniform, then clipped to `[0, max]`.
 pub fn geometric(uniform: f64, p: f64, max: usize) -> Result<usize> {
@@ -256,6 +289,48 @@ mod tests {
         let n = key.normals(DrawStream::Epsilon, 5);
         assert_eq!(n.len(), 5);
         assert_eq!(n, key.normals(DrawStream::Epsilon, 5));
+    }
+
+    #[test]
+    fn beta_draws_follow_pi0s_time_distribution() {
+        // Beta(1.5, 1) has the CDF t^1.5: the empirical CDF of 20,000 Philox-driven draws stays
+        // within the Kolmogorov-Smirnov bound (1.63 / sqrt(n): 1 % level).
+        let n = 20_000u64;
+        let mut draws: Vec<f64> = (0..n)
+            .map(|sample| {
+                let key = DrawKey { seed: 3, epoch: 0, sample };
+                let mut i = 0;
+                beta_draw(1.5, 1.0, &mut || {
+                    i += 1;
+                    key.uniform(DrawStream::NoiseStep, i)
+                })
+            })
+            .collect();
+        draws.sort_by(f64::total_cmp);
+        let ks = draws
+            .iter()
+            .enumerate()
+            .map(|(i, t)| ((i + 1) as f64 / n as f64 - t.powf(1.5)).abs())
+            .fold(0.0, f64::max);
+        assert!(ks < 1.63 / (n as f64).sqrt(), "KS distance {ks}");
+        // Beta(2, 5): mean 2/7, variance 10 / (49 * 8); a shape below 1 too.
+        for (a, b) in [(2.0, 5.0), (0.5, 0.5)] {
+            let draws: Vec<f64> = (0..n)
+                .map(|sample| {
+                    let key = DrawKey { seed: 9, epoch: 1, sample };
+                    let mut i = 0;
+                    beta_draw(a, b, &mut || {
+                        i += 1;
+                        key.uniform(DrawStream::NoiseStep, i)
+                    })
+                })
+                .collect();
+            let mean = draws.iter().sum::<f64>() / n as f64;
+            let var = draws.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+            let (want_mean, want_var) = (a / (a + b), a * b / ((a + b).powi(2) * (a + b + 1.0)));
+            assert!((mean - want_mean).abs() < 0.01 && (var - want_var).abs() < 0.01, "{a} {b}: {mean} {var}");
+            assert!(draws.iter().all(|x| (0.0..=1.0).contains(x)));
+        }
     }
 
     #[test]

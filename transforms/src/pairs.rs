@@ -34,10 +34,12 @@ use touchline_store::{
     TrackingState,
 };
 
-use crate::actions::{ActionChunk, ChunkSpec, absolute_state, joint_chunk, observation_frames, relative_chunk};
+use crate::actions::{
+    ActionChunk, ChunkSpec, absolute_chunk, absolute_state, joint_chunk, observation_frames, relative_chunk,
+};
 use crate::error::{Result, TransformError};
-use crate::noise::{DdpmSchedule, DrawKey, DrawStream, flow_interpolate, geometric};
-use crate::normalize::{FittedNormalizer, Normalizer};
+use crate::noise::{DdpmSchedule, DrawKey, DrawStream, beta_draw, flow_interpolate, geometric};
+use crate::normalize::{DimGroup, FittedNormalizer, Normalizer, NormalizerSpec};
 use crate::stats::{DEFAULT_ALPHA, FeatureStats};
 
 /// How actions are noised.
@@ -48,8 +50,34 @@ pub enum NoiseMode {
     None,
     /// DDPM: `A_k = sqrt(abar_k) A + sqrt(1 - abar_k) eps`, squaredcos_cap_v2 schedule.
     Diffusion,
-    /// Flow matching (pi0: `t = 1` is noise): `x_t = (1 - t) A + t eps`, `t = (k + 1) / steps`.
+    /// Flow matching (pi0: `t = 1` is noise): `x_t = (1 - t) A + t eps`, `t` drawn as
+    /// [`NoiseSpec::flow_time`] says.
     Flow,
+}
+
+/// How a flow-matching sample's `t` is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum FlowTime {
+    /// The policy's training distribution: `t = 0.999 Beta(alpha, beta) + 0.001` (openpi's
+    /// `pi0.py` `compute_loss`: `jax.random.beta(rng, 1.5, 1) * 0.999 + 0.001`; LeRobot's pi0
+    /// and pi0.5: `time_sampling_beta_alpha = 1.5`, `_beta = 1.0`, scale 0.999, offset 0.001).
+    Beta {
+        /// First shape parameter (pi0: 1.5).
+        alpha: f64,
+        /// Second shape parameter (pi0: 1.0).
+        beta: f64,
+    },
+    /// DynaGuide's geometric steps on a grid of `steps` (`t = (k + 1) / steps`, `k ~
+    /// Geometric(p)` clipped): mostly near-clean actions. `steps` is the CPM's resolution of
+    /// `t`, not the policy's number of integration steps: keep it fine (e.g. 100).
+    Geometric,
+}
+
+impl Default for FlowTime {
+    fn default() -> Self {
+        FlowTime::Beta { alpha: 1.5, beta: 1.0 }
+    }
 }
 
 /// Noise augmentation of the action (the paper's "noise pretraining"), applied in the
@@ -67,8 +95,11 @@ pub struct NoiseSpec {
     pub max_fraction: f64,
     /// DynaGuide's ramp (`train_dynaguide.py`: `chance_of_mask = min(0.5, i / num_epochs)`):
     /// epoch `e` noises `min(max_fraction, e / epochs)` of the samples, `epochs` being the
-    /// training run's length; 0 noises `max_fraction` from the first epoch.
+    /// training run's length (`touchline train cpm` sets it to the run's `epochs`); 0 noises
+    /// `max_fraction` from the first epoch.
     pub epochs: u32,
+    /// Flow matching: how `t` is drawn (default: pi0's Beta(1.5, 1)).
+    pub flow_time: FlowTime,
 }
 
 impl Default for NoiseSpec {
@@ -79,6 +110,7 @@ impl Default for NoiseSpec {
             p: 0.05,
             max_fraction: 0.5,
             epochs: 100,
+            flow_time: FlowTime::default(),
         }
     }
 }
@@ -100,6 +132,15 @@ impl NoiseSpec {
                 format!("steps {}, p {}", self.steps, self.p),
             ));
         }
+        if let FlowTime::Beta { alpha, beta } = self.flow_time
+            && !(alpha > 0.0 && beta > 0.0 && alpha.is_finite() && beta.is_finite())
+        {
+            return Err(invalid(
+                "noise flow_time",
+                "beta shape parameters alpha > 0 and beta > 0",
+                format!("alpha {alpha}, beta {beta}"),
+            ));
+        }
         if !(0.0..=1.0).contains(&self.max_fraction) {
             return Err(invalid(
                 "noise max_fraction",
@@ -119,10 +160,15 @@ pub enum ActionSpace {
     /// to its pose at `t`, and gripper width (TacUMI, SLAM-UMI).
     #[default]
     EePose,
-    /// Absolute joint positions (the paper's dual-arm tasks: "the robot's absolute joint
-    /// space"; the fork's `bi_arx5`: 6 joints and a gripper per arm).
+    /// Absolute end-effector poses in the robot base frame, per arm position, rotation and
+    /// gripper width: what the TouchGuide fork records as `action` for TacUMI (`tcp.x ..
+    /// tcp.r6, gripper.pos`), so the space a policy trained on it acts in.
+    EeAbsolute,
+    /// Absolute joint positions with each arm's gripper after its joints, in the recorder's
+    /// order (the paper's dual-arm tasks: "the robot's absolute joint space"; the fork's
+    /// `bi_arx5`: `left_joint_1..6, left_gripper, right_joint_1..6, right_gripper`, 14 values).
     Joints,
-    /// Joint positions minus those at `t`.
+    /// Joint positions (and grippers) minus those at `t`.
     JointsRelative,
 }
 
@@ -130,6 +176,24 @@ impl ActionSpace {
     fn uses_joints(self) -> bool {
         matches!(self, ActionSpace::Joints | ActionSpace::JointsRelative)
     }
+}
+
+/// What each value of an action step is, for per-group normalisation: per arm position,
+/// rotation and gripper (end-effector spaces) or joints and gripper (joint spaces).
+fn dim_groups(action_space: ActionSpace, chunk: &ChunkSpec, arms: usize, joint_values: usize) -> Vec<DimGroup> {
+    let mut groups = Vec::new();
+    for _ in 0..arms {
+        if action_space.uses_joints() {
+            // The arm's joints, then its gripper (see `with_grippers`).
+            let per_arm = joint_values / arms.max(1);
+            groups.extend(std::iter::repeat_n(DimGroup::Joint, per_arm.saturating_sub(1)));
+        } else {
+            groups.extend([DimGroup::Position; 3]);
+            groups.extend(std::iter::repeat_n(DimGroup::Rotation, chunk.rotation.dim()));
+        }
+        groups.push(DimGroup::Gripper);
+    }
+    groups
 }
 
 /// Which episodes a sampler draws from.
@@ -235,9 +299,10 @@ pub struct PairSpec {
     pub noise: NoiseSpec,
     /// What `action` holds.
     pub action_space: ActionSpace,
-    /// How actions are normalised before noise is added (fitted on every chunk of the
-    /// selected episodes under this spec's chunk and action space).
-    pub normalizer: Normalizer,
+    /// How actions are normalised before noise is added: a mode (or modes per group) fitted
+    /// on every chunk of the selected episodes under this spec's chunk and action space, or
+    /// fitted parameters used as given (a checkpoint's or a base policy's).
+    pub normalizer: NormalizerSpec,
     /// Drop the last partial batch and the batches that would give ranks unequal counts.
     pub drop_last: bool,
     /// Frames where an arm's tracking was lost are not used as `t`.
@@ -261,7 +326,7 @@ impl Default for PairSpec {
             max_dt: 30,
             noise: NoiseSpec::default(),
             action_space: ActionSpace::default(),
-            normalizer: Normalizer::default(),
+            normalizer: NormalizerSpec::default(),
             drop_last: false,
             skip_lost: true,
         }
@@ -274,6 +339,7 @@ impl PairSpec {
     pub fn check(&self) -> Result<()> {
         self.chunk.check()?;
         self.noise.check()?;
+        self.normalizer.check()?;
         if let Some(holdout) = self.episodes.holdout {
             if !(holdout.fraction > 0.0 && holdout.fraction < 1.0) {
                 return Err(invalid(
@@ -545,6 +611,7 @@ impl std::ops::Deref for PairSampler {
 fn action_chunk(spec: &PairSpec, episode: &EpisodeTrack, t: usize) -> Result<ActionChunk> {
     match spec.action_space {
         ActionSpace::EePose => relative_chunk(&episode.tracks, t, &spec.chunk),
+        ActionSpace::EeAbsolute => absolute_chunk(&episode.tracks, t, &spec.chunk),
         ActionSpace::Joints => joint_chunk(&episode.joints, t, &spec.chunk),
         ActionSpace::JointsRelative => {
             let mut chunk = joint_chunk(&episode.joints, t, &spec.chunk)?;
@@ -620,29 +687,45 @@ impl PairSampler {
                 format!("{} selected, all too short", excluded.len()),
             ));
         }
-        // Fitting reads every frame's chunk on all cores: off the async runtime's threads.
-        let (spec, episodes, normalizer) = tokio::task::spawn_blocking(move || {
-            let normalizer = fit_normalizer(&spec, &episodes);
-            (spec, episodes, normalizer)
-        })
-        .await?;
-        let normalizer = normalizer?;
+        let joint_values = episodes.first().and_then(|e| e.joints.first()).map_or(0, Vec::len);
+        let groups = dim_groups(spec.action_space, &spec.chunk, arms, joint_values);
+        let modes: Vec<Normalizer> = match &spec.normalizer {
+            NormalizerSpec::Fitted(_) => Vec::new(),
+            NormalizerSpec::Kind(kind) => vec![*kind; groups.len()],
+            NormalizerSpec::Groups(g) => groups.iter().map(|&group| g.mode(group)).collect(),
+        };
+        let (spec, episodes, normalizer) = match &spec.normalizer {
+            // Given parameters (a checkpoint's, a policy's) are used as they are: the batches
+            // do not depend on which episodes are selected beside each other.
+            NormalizerSpec::Fitted(given) => {
+                given.check(Some(groups.len()))?;
+                let given = given.clone();
+                (spec, episodes, given)
+            }
+            // Fitting reads every frame's chunk on all cores: off the async runtime's threads.
+            NormalizerSpec::Kind(_) | NormalizerSpec::Groups(_) => {
+                let (spec, episodes, fitted) = tokio::task::spawn_blocking(move || {
+                    let fitted = fit_normalizer(&spec, &episodes, &modes);
+                    (spec, episodes, fitted)
+                })
+                .await?;
+                (spec, episodes, fitted?)
+            }
+        };
+        let joint_names = match need_joints {
+            true => with_gripper_names(&first.joint_names, arms, &first.id)?,
+            false => Vec::new(),
+        };
+        let step_dim = match spec.action_space {
+            ActionSpace::EePose | ActionSpace::EeAbsolute => spec.chunk.action_dim(arms),
+            ActionSpace::Joints | ActionSpace::JointsRelative => joint_names.len(),
+        };
         let layout = PairLayout {
             arms,
-            action_dim: match spec.action_space {
-                ActionSpace::EePose => spec.chunk.action_dim(arms),
-                ActionSpace::Joints | ActionSpace::JointsRelative => first.joint_names.len(),
-            },
-            state_dim: match spec.action_space {
-                ActionSpace::EePose => spec.chunk.action_dim(arms),
-                ActionSpace::Joints | ActionSpace::JointsRelative => first.joint_names.len(),
-            },
+            action_dim: step_dim,
+            state_dim: step_dim,
             force_sensors,
-            joint_names: if need_joints {
-                first.joint_names.clone()
-            } else {
-                Vec::new()
-            },
+            joint_names,
             embedding_width: embedding_width(&snapshot, &spec, &streams)?,
             streams,
             image_side: spec.image_side,
@@ -851,7 +934,9 @@ impl PairSampler {
                 parts.obs_index.push(frame as u32);
                 parts.obs_pad.push(pad);
                 match spec.action_space {
-                    ActionSpace::EePose => parts.state.extend(absolute_state(arms, spec.chunk.rotation)?),
+                    ActionSpace::EePose | ActionSpace::EeAbsolute => {
+                        parts.state.extend(absolute_state(arms, spec.chunk.rotation)?)
+                    }
                     ActionSpace::Joints | ActionSpace::JointsRelative => parts.state.extend_from_slice(joints),
                 }
                 if n_joints > 0 {
@@ -908,24 +993,38 @@ impl PairSampler {
                 spec.noise.steps - 1,
             )?;
             let eps = key.normals(DrawStream::Epsilon, per_sample);
-            match (&self.schedule, spec.noise.mode) {
-                (Some(schedule), NoiseMode::Diffusion) => {
+            match (&self.schedule, spec.noise.mode, spec.noise.flow_time) {
+                (Some(schedule), NoiseMode::Diffusion, _) => {
                     parts.noised.extend(schedule.add_noise(clean, &eps, step)?);
                     parts
                         .noised_negative
                         .extend(schedule.add_noise(clean_negative, &eps, step)?);
                     parts.flow_t.push(None);
+                    parts.noise_step.push(Some(step as i32));
                 }
-                _ => {
+                (_, _, FlowTime::Beta { alpha, beta }) => {
+                    // Uniforms 1, 2, ... of the step's stream (0 is the geometric's).
+                    let mut index = 0u32;
+                    let draw = beta_draw(alpha, beta, &mut || {
+                        index += 1;
+                        key.uniform(DrawStream::NoiseStep, index)
+                    });
+                    let t = 0.999 * draw + 0.001;
+                    parts.noised.extend(flow_interpolate(clean, &eps, t)?);
+                    parts.noised_negative.extend(flow_interpolate(clean_negative, &eps, t)?);
+                    parts.flow_t.push(Some(t as f32));
+                    parts.noise_step.push(None);
+                }
+                (_, _, FlowTime::Geometric) => {
                     let t = (step + 1) as f64 / spec.noise.steps as f64;
                     parts.noised.extend(flow_interpolate(clean, &eps, t)?);
                     parts.noised_negative.extend(flow_interpolate(clean_negative, &eps, t)?);
                     parts.flow_t.push(Some(t as f32));
+                    parts.noise_step.push(Some(step as i32));
                 }
             }
             parts.noise.extend_from_slice(&eps);
             parts.noise_valid.push(true);
-            parts.noise_step.push(Some(step as i32));
         }
         Ok(())
     }
@@ -1373,6 +1472,59 @@ fn pair_schema(spec: &PairSpec, layout: &PairLayout, normalizer: &FittedNormaliz
     Ok(Arc::new(Schema::new(fields).with_metadata(metadata)))
 }
 
+/// Each frame's joint vector with every arm's gripper after that arm's joints: the recorder's
+/// order (the fork's `bi_arx5._motors_ft`: `left_joint_1..6, left_gripper, right_joint_1..6,
+/// right_gripper`). The store keeps the gripper in the arm state, as recorded.
+fn with_grippers(joints: Vec<Vec<f32>>, tracks: &[Vec<ArmState>], episode: &EpisodeId) -> Result<Vec<Vec<f32>>> {
+    joints
+        .into_iter()
+        .zip(tracks)
+        .enumerate()
+        .map(|(k, (q, arms))| {
+            if arms.is_empty() || q.len() % arms.len() != 0 {
+                return Err(TransformError::EpisodeMismatch {
+                    episode: episode.to_string(),
+                    field: "joint_positions",
+                    expected: format!("the same number of joints per arm ({} arms) at frame {k}", arms.len()),
+                    got: q.len().to_string(),
+                });
+            }
+            let per_arm = q.len() / arms.len();
+            let mut out = Vec::with_capacity(q.len() + arms.len());
+            for (arm, joints) in arms.iter().zip(q.chunks(per_arm.max(1))) {
+                out.extend_from_slice(joints);
+                out.push(arm.gripper_width);
+            }
+            Ok(out)
+        })
+        .collect()
+}
+
+/// The names of [`with_grippers`]' values: each arm's joints, then `<prefix>gripper` where the
+/// arm's joints share a `<prefix>joint_` stem (`left_joint_1` -> `left_gripper`), else
+/// `arm<k>_gripper`.
+fn with_gripper_names(names: &[String], arms: usize, episode: &EpisodeId) -> Result<Vec<String>> {
+    if arms == 0 || names.len() % arms != 0 || names.is_empty() {
+        return Err(TransformError::EpisodeMismatch {
+            episode: episode.to_string(),
+            field: "joint_names",
+            expected: format!("the same number of joints for each of {arms} arms"),
+            got: format!("{names:?}"),
+        });
+    }
+    let per_arm = names.len() / arms;
+    let mut out = Vec::with_capacity(names.len() + arms);
+    for (k, arm) in names.chunks(per_arm).enumerate() {
+        out.extend(arm.iter().cloned());
+        let prefix = arm.first().and_then(|n| n.find("joint").map(|at| &n[..at]));
+        out.push(match prefix {
+            Some(p) if arm.iter().all(|n| n.starts_with(p)) => format!("{p}gripper"),
+            _ => format!("arm{k}_gripper"),
+        });
+    }
+    Ok(out)
+}
+
 /// One selected episode's tracks (and joints where `joint_count` is given) with the frames
 /// that can anchor a sample; `Ok(Err(why))` where it has none (too short for `min_dt`).
 async fn read_episode(
@@ -1383,11 +1535,11 @@ async fn read_episode(
     joint_count: Option<usize>,
 ) -> Result<std::result::Result<EpisodeTrack, String>> {
     let tracks = snapshot.arm_tracks(&e.id).await?;
-    if spec.action_space == ActionSpace::EePose && tracks.iter().flatten().any(|arm| arm.base_from_ee.is_none()) {
+    if !spec.action_space.uses_joints() && tracks.iter().flatten().any(|arm| arm.base_from_ee.is_none()) {
         return Err(TransformError::EpisodeMismatch {
             episode: e.id.to_string(),
             field: "end-effector pose",
-            expected: "poses for `action_space: ee_pose` (recorded in joint space: use `joints`)".into(),
+            expected: "poses for an end-effector action space (recorded in joint space: use `joints`)".into(),
             got: "arms without poses".into(),
         });
     }
@@ -1400,8 +1552,9 @@ async fn read_episode(
         });
     }
     let joints = if let Some(expected) = joint_count {
-        let per_frame = snapshot.joint_tracks(&e.id).await?;
-        per_frame
+        let per_frame = snapshot
+            .joint_tracks(&e.id)
+            .await?
             .into_iter()
             .enumerate()
             .map(|(k, j)| match j {
@@ -1413,7 +1566,8 @@ async fn read_episode(
                     got: other.map_or("none".into(), |j| j.len().to_string()),
                 }),
             })
-            .collect::<Result<Vec<_>>>()?
+            .collect::<Result<Vec<_>>>()?;
+        with_grippers(per_frame, &tracks, &e.id)?
     } else {
         Vec::new()
     };
@@ -1498,9 +1652,10 @@ fn check_shared_layout(
     Ok(())
 }
 
-/// Fits the spec's normaliser on every frame's chunk of `episodes` (padded steps left out),
-/// the same chunks `touchline stats` counts, so the batch is normalised as the policy's data.
-fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack]) -> Result<FittedNormalizer> {
+/// Fits `modes` (one per action dimension) on every frame's chunk of `episodes` (padded
+/// steps left out), the same chunks `touchline stats` counts, so the batch is normalised as
+/// the policy's data.
+fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack], modes: &[Normalizer]) -> Result<FittedNormalizer> {
     let first = episodes
         .first()
         .ok_or_else(|| invalid("normalizer", "at least one episode to fit on", "none"))?;
@@ -1523,7 +1678,14 @@ fn fit_normalizer(spec: &PairSpec, episodes: &[EpisodeTrack]) -> Result<FittedNo
     for stats in per_episode {
         total.merge(&stats?)?;
     }
-    Ok(FittedNormalizer::fit(spec.normalizer, &total))
+    if modes.len() != dim {
+        return Err(invalid(
+            "normalizer",
+            format!("{} values per action step", modes.len()),
+            dim.to_string(),
+        ));
+    }
+    Ok(FittedNormalizer::fit_modes(modes, &total))
 }
 
 #[cfg(test)]

@@ -238,12 +238,17 @@ pub enum LossEvidence {
 }
 
 impl LossEvidence {
-    /// What an episode's source gives: TacUMI (LeRobot) and SLAM-UMI replay buffers have no
-    /// loss flag; raw SLAM trajectories and VR-teleop bags do.
+    /// What an episode's source gives: TacUMI (LeRobot), a VR-tracked gripper's recordings and
+    /// SLAM-UMI replay buffers have no loss flag; raw SLAM trajectories and VR-teleop bags do;
+    /// kinesthetic recordings are read from the robot's encoders, which cannot lose track. A
+    /// lab's own system is judged by its source's format (a bag or a SLAM trajectory flags
+    /// loss, anything else does not).
     pub fn of(system: CollectionSystem, source_name: &str) -> Self {
+        let flags_loss = source_name.ends_with(".mcap") || source_name.contains("camera_trajectory");
         match system {
-            CollectionSystem::TacUmi => LossEvidence::Inferred,
+            CollectionSystem::TacUmi | CollectionSystem::VrTracker => LossEvidence::Inferred,
             CollectionSystem::SlamUmi if source_name.contains(".zarr") => LossEvidence::Inferred,
+            CollectionSystem::Lab(_) if !flags_loss => LossEvidence::Inferred,
             _ => LossEvidence::Measured,
         }
     }

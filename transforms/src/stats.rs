@@ -33,7 +33,7 @@ pub struct Sketch {
 }
 
 /// The summary LeRobot's stats.json holds for one dimension.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Summary {
     /// Smallest value.
     pub min: f64,

@@ -167,6 +167,8 @@ pub struct EpisodeCard {
     pub path: Vec<[f64; 3]>,
     /// Feasibility score against its own observation per scored frame.
     pub scores: Vec<(u32, f32)>,
+    /// Mean feasibility score per observation offset (frames), where scored.
+    pub by_offset: Vec<(i32, f64)>,
 }
 
 /// Everything the page shows, gathered once (the service and the CLI draw the same data).
@@ -227,11 +229,15 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
                 .collect(),
             None => Vec::new(),
         };
-        let scores = stored_scores(&snapshot, &record.id)
-            .await?
-            .map(|s| s.own())
-            .unwrap_or_default();
-        episodes.push(EpisodeCard { record, path, scores });
+        let stored = stored_scores(&snapshot, &record.id).await?;
+        let scores = stored.as_ref().map(|s| s.own()).unwrap_or_default();
+        let by_offset = stored.as_ref().map(|s| s.mean_by_offset()).unwrap_or_default();
+        episodes.push(EpisodeCard {
+            record,
+            path,
+            scores,
+            by_offset,
+        });
     }
     episodes.sort_by(|a, b| {
         (a.record.system, &a.record.task, &a.record.id).cmp(&(b.record.system, &b.record.task, &b.record.id))
@@ -284,7 +290,7 @@ fn hex([r, g, b]: [u8; 3]) -> String {
 }
 
 fn system_of(name: Option<&str>) -> Option<CollectionSystem> {
-    CollectionSystem::ALL.into_iter().find(|s| Some(s.as_str()) == name)
+    name.and_then(|n| n.parse().ok())
 }
 
 const STYLE: &str = "body{font-family:system-ui,sans-serif;margin:2em;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{padding:4px 10px;border-bottom:1px solid #ddd;text-align:right}th{cursor:help;vertical-align:bottom}td:first-child,th:first-child{text-align:left}.unit{display:block;font-weight:normal;color:#777;font-size:85%}.charts{display:flex;flex-wrap:wrap;gap:1em}figure{margin:0}figcaption{font-size:90%;color:#444}.swatch{display:inline-block;width:10px;height:10px;margin-right:4px}section.episode{border-top:2px solid #eee;margin-top:2em}";
@@ -298,7 +304,7 @@ pub fn dashboard_html(data: &DashboardData) -> String {
         "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><link rel=\"icon\" href=\"data:,\"><title>touchline: {title}</title><style>{STYLE}</style></head>\n<body><h1>touchline: {title}</h1><p>store version <span id=\"version\">{}</span>; every motion metric on the same 30 Hz analysis clock, so the systems compare.</p>\n",
         data.version
     );
-    page.push_str(&legend());
+    page.push_str(&legend(data.systems.iter().filter_map(|g| system_of(g.system.as_deref()))));
     page.push_str("<h2>Collection systems</h2>\n");
     page.push_str(&groups_table("systems", &data.systems, false));
     page.push_str("<h2>Per task</h2>\n");
@@ -330,11 +336,18 @@ pub fn dashboard_html(data: &DashboardData) -> String {
     if scored.is_empty() {
         page.push_str("<p id=\"feasibility-none\">No episode of this version has stored scores (<code>touchline score</code>).</p>\n");
     } else {
+        page.push_str("<div class=\"charts\">\n");
+        page.push_str(&offset_svg(
+            "mean score of the recorded action against the observation at each offset (s): the true pairing is 0",
+            "feasibility-by-offset",
+            &scored,
+        ));
         page.push_str(&scores_svg(
             "score of the recorded action against its own observation",
             "feasibility",
             &scored,
         ));
+        page.push_str("</div>\n");
     }
     page.push_str("<h2>Episodes</h2>\n");
     page.push_str(&episodes_table(data));
@@ -356,9 +369,9 @@ pub fn episode_html(data: &DashboardData, card: &EpisodeCard) -> String {
     )
 }
 
-fn legend() -> String {
+fn legend(systems: impl IntoIterator<Item = CollectionSystem>) -> String {
     let mut out = String::from("<p class=\"legend\">");
-    for system in CollectionSystem::ALL {
+    for system in CollectionSystem::present(systems) {
         let _ = write!(
             out,
             "<span class=\"swatch\" style=\"background:{}\"></span>{} &nbsp; ",
@@ -476,8 +489,10 @@ fn distribution_svg(metric: &MetricRow, value: fn(&EpisodeRecord) -> Option<f64>
         .collect();
     let (lo, hi) = range(points.iter().map(|p| p.1)).unwrap_or((0.0, 1.0));
     axis_labels(&mut out, lo, hi, metric.unit);
-    let column = (W - 2.0 * PAD) / CollectionSystem::ALL.len() as f64;
-    for (i, system) in CollectionSystem::ALL.into_iter().enumerate() {
+    // A column per system the data has: every system alike, a lab's own included.
+    let systems = CollectionSystem::present(cards.iter().map(|c| c.record.system));
+    let column = (W - 2.0 * PAD) / systems.len().max(1) as f64;
+    for (i, system) in systems.into_iter().enumerate() {
         let cx = PAD + column * (i as f64 + 0.5);
         let colour = hex(system_rgb(system));
         let mut values: Vec<f64> = points.iter().filter(|p| p.0 == system).map(|p| p.1).collect();
@@ -554,6 +569,62 @@ fn trajectory_svg(caption: &str, id: &str, cards: &[&EpisodeCard], (a, b): (usiz
         "<text x=\"4\" y=\"{:.0}\" font-size=\"10\" fill=\"#777\">{} cm across</text>",
         H - 6.0,
         fmt_value(Some(span * 100.0))
+    );
+    out.push_str(&svg_close(caption));
+    out
+}
+
+/// The appendix figure: per system, the mean score by observation offset (seconds on each
+/// episode's own clock), averaged over its scored episodes.
+fn offset_svg(caption: &str, id: &str, cards: &[&EpisodeCard]) -> String {
+    let mut out = svg_open(id, caption);
+    // Per system: offset (ms, exact per clock) -> (sum, count).
+    let mut by_system: Vec<(CollectionSystem, std::collections::BTreeMap<i64, (f64, usize)>)> = Vec::new();
+    for system in CollectionSystem::present(cards.iter().map(|c| c.record.system)) {
+        let mut curve = std::collections::BTreeMap::new();
+        for card in cards.iter().filter(|c| c.record.system == system) {
+            for &(offset, score) in &card.by_offset {
+                let ms = (1000.0 * f64::from(offset) / card.record.fps.max(1e-9)).round() as i64;
+                let slot = curve.entry(ms).or_insert((0.0, 0));
+                slot.0 += score;
+                slot.1 += 1;
+            }
+        }
+        by_system.push((system, curve));
+    }
+    let means = || {
+        by_system
+            .iter()
+            .flat_map(|(_, c)| c.values().map(|(s, n)| s / (*n).max(1) as f64))
+    };
+    let (lo, hi) = range(means()).unwrap_or((0.0, 1.0));
+    let (first, last) = range(by_system.iter().flat_map(|(_, c)| c.keys().map(|&k| k as f64))).unwrap_or((-1.0, 1.0));
+    axis_labels(&mut out, lo, hi, "cosine");
+    for (system, curve) in &by_system {
+        let colour = hex(system_rgb(*system));
+        let pts = polyline(curve.iter().map(|(&ms, (s, n))| {
+            (
+                scale(ms as f64, first, last, PAD, W - 8.0),
+                scale(s / (*n).max(1) as f64, lo, hi, H - PAD, PAD),
+            )
+        }));
+        let _ = write!(
+            out,
+            "<polyline class=\"by-offset\" data-system=\"{}\" points=\"{pts}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\"/>",
+            escape(system.as_str())
+        );
+    }
+    let zero = scale(0.0, first, last, PAD, W - 8.0);
+    let _ = write!(
+        out,
+        "<line x1=\"{zero:.1}\" y1=\"{PAD:.0}\" x2=\"{zero:.1}\" y2=\"{:.0}\" stroke=\"#bbb\" stroke-dasharray=\"3,3\"/>\
+         <text x=\"{PAD:.0}\" y=\"{:.0}\" font-size=\"10\">{:+.1} s</text><text x=\"{:.0}\" y=\"{:.0}\" font-size=\"10\" text-anchor=\"end\">{:+.1} s</text>",
+        H - PAD,
+        H - 12.0,
+        first / 1000.0,
+        W - 8.0,
+        H - 12.0,
+        last / 1000.0
     );
     out.push_str(&svg_close(caption));
     out
@@ -748,6 +819,7 @@ mod tests {
             },
             path: vec![[0.0, 0.0, 0.0], [0.1, 0.05, 0.02], [0.2, 0.0, 0.04]],
             scores: vec![(0, 0.1), (1, 0.3)],
+            by_offset: vec![(-3, 0.2), (0, 0.6), (3, 0.25)],
         }
     }
 
@@ -803,9 +875,15 @@ mod tests {
             "trajectory-vase_wiping-1",
             "trajectory-vase_wiping-2",
             "feasibility",
+            "feasibility-by-offset",
         ] {
             assert!(page.contains(&format!("<svg id=\"{id}\"")), "{id}");
         }
+        // The score-by-offset curve: one line per system, the true pairing (0 s) marked.
+        let by_offset = &page[page.find("<svg id=\"feasibility-by-offset\"").unwrap()..];
+        let by_offset = &by_offset[..by_offset.find("</svg>").unwrap()];
+        assert_eq!(by_offset.matches("<polyline class=\"by-offset\"").count(), 2);
+        assert!(by_offset.contains("-0.1 s") && by_offset.contains("+0.1 s"), "{by_offset}");
         let jerk = &page[page.find("<svg id=\"dist-jerk_rms\"").unwrap()..];
         let jerk = &jerk[..jerk.find("</svg>").unwrap()];
         assert_eq!(jerk.matches("<circle class=\"point\"").count(), 2);

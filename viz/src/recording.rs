@@ -80,6 +80,13 @@ pub fn system_rgb(system: CollectionSystem) -> [u8; 3] {
         CollectionSystem::TacUmi => [0x2e, 0x9e, 0x6b],
         CollectionSystem::SlamUmi => [0x34, 0x6f, 0xc4],
         CollectionSystem::VrTeleop => [0x9b, 0x59, 0xb6],
+        CollectionSystem::VrTracker => [0xe6, 0x7e, 0x22],
+        CollectionSystem::Kinesthetic => [0x8c, 0x56, 0x4b],
+        // A lab's own system: a colour from its name, the same on every page and recording.
+        CollectionSystem::Lab(name) => {
+            let h = name.as_str().bytes().fold(2166136261u32, |h, b| (h ^ u32::from(b)).wrapping_mul(16777619));
+            [0x40 + (h & 0x7f) as u8, 0x40 + ((h >> 8) & 0x7f) as u8, 0x40 + ((h >> 16) & 0x7f) as u8]
+        }
     }
 }
 
@@ -109,7 +116,8 @@ pub fn log_views(rec: &RecordingStream, views: &[EpisodeView]) -> Result<Recordi
         log_episode(rec, view, &mut summary, &mut entities)?;
     }
     log_comparison(rec, views, &mut entities)?;
-    blueprint(views).send(rec, BlueprintActivation::default())?;
+    log_feasibility_by_offset(rec, views, &mut entities)?;
+    blueprint(views, &entities).send(rec, BlueprintActivation::default())?;
     summary.episodes = views.len();
     summary.entities = entities.into_iter().collect();
     Ok(summary)
@@ -430,6 +438,45 @@ fn log_feasibility_around(
     Ok(())
 }
 
+/// The appendix figure over whole episodes: per system, the mean score of the recorded
+/// actions against the observation at each offset (the true pairing at 0), on the
+/// `observation_offset` timeline in frames of that system's first scored episode.
+fn log_feasibility_by_offset(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
+    for system in CollectionSystem::present(views.iter().map(|v| v.record.system)) {
+        let scored: Vec<&crate::views::StoredScores> = views
+            .iter()
+            .filter(|v| v.record.system == system)
+            .filter_map(|v| v.scores.as_ref())
+            .collect();
+        let Some(first) = scored.first() else { continue };
+        // Averaged by the offset's position: each episode's offsets are its own clock's.
+        let mut sums = vec![(0.0f64, 0usize); first.offsets.len()];
+        for scores in &scored {
+            for (k, (_, mean)) in scores.mean_by_offset().iter().enumerate() {
+                if let Some(slot) = sums.get_mut(k) {
+                    slot.0 += mean;
+                    slot.1 += 1;
+                }
+            }
+        }
+        let path = add(entities, format!("feasibility_by_offset/{}", system.as_str()));
+        rec.log_static(
+            path.clone(),
+            &SeriesLines::new()
+                .with_colors([color(system_rgb(system))])
+                .with_names([format!("{system}: mean score by observation offset")]),
+        )?;
+        for (offset, (sum, n)) in first.offsets.iter().zip(&sums) {
+            if *n > 0 {
+                rec.set_time_sequence(OFFSET_TIMELINE, i64::from(*offset));
+                rec.log(path.clone(), &Scalars::single(sum / *n as f64))?;
+            }
+        }
+        rec.reset_time();
+    }
+    Ok(())
+}
+
 /// The paper's comparison: per task, every system's paths in the frame of their own start
 /// pose (`start_from_ee = start_from_base * base_from_ee`), so they overlay from one origin.
 fn log_comparison(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
@@ -464,9 +511,16 @@ fn log_comparison(rec: &RecordingStream, views: &[EpisodeView], entities: &mut E
     Ok(())
 }
 
+/// Each view's contents: the logged entities `keep` selects, each by its exact path (Rerun's
+/// entity path filters take `**` only at the end of a path, so `/**/plots/x` matches nothing).
+fn contents(entities: &Entities, keep: impl Fn(&str) -> bool) -> Vec<String> {
+    entities.iter().filter(|e| keep(e)).map(|e| format!("+ /{e}")).collect()
+}
+
 /// The default layout: trajectories and the aligned comparison on the left, images and the
-/// force field of the first episode that has them in the middle, plots on the right.
-fn blueprint(views: &[EpisodeView]) -> Blueprint {
+/// force field of the first episode that has them in the middle, plots on the right. Every
+/// view's contents are built from `entities`, the paths actually logged.
+fn blueprint(views: &[EpisodeView], entities: &Entities) -> Blueprint {
     let mut middle: Vec<ContainerLike> = Vec::new();
     if let Some(view) = views.iter().find(|v| !v.media.is_empty()) {
         let root = episode_root(view);
@@ -492,26 +546,39 @@ fn blueprint(views: &[EpisodeView]) -> Blueprint {
     let left = Vertical::new([
         Spatial3DView::new("trajectories (robot base frame)")
             .with_origin("/")
-            .with_contents(["+ /**/trajectory/**"])
+            .with_contents(contents(entities, |e| e.contains("/trajectory/") || e.ends_with("/trajectory")))
             .into(),
         Spatial3DView::new("same task, aligned at the start pose")
             .with_origin("/compare")
             .into(),
     ]);
-    let right = Vertical::new([
+    let plot = |name: &'static str| move |e: &str| e.ends_with(&format!("/plots/{name}"));
+    let mut right: Vec<ContainerLike> = vec![
         TimeSeriesView::new("gripper width (mm)")
-            .with_contents(["+ /**/plots/gripper_width_mm"])
+            .with_contents(contents(entities, plot("gripper_width_mm")))
             .into(),
         TimeSeriesView::new("speed (m/s)")
-            .with_contents(["+ /**/plots/speed_m_s"])
+            .with_contents(contents(entities, plot("speed_m_s")))
             .into(),
         TimeSeriesView::new("jumps and tracking (0 ok, 1 interpolated, 2 lost)")
-            .with_contents(["+ /**/plots/jump", "+ /**/plots/tracking"])
+            .with_contents(contents(entities, |e| plot("jump")(e) || plot("tracking")(e)))
             .into(),
-        TimeSeriesView::new("feasibility")
-            .with_contents(["+ /**/plots/feasibility"])
-            .into(),
-    ]);
+    ];
+    // The feasibility views only where something was scored: an empty view shows nothing.
+    let feasibility = contents(entities, plot("feasibility"));
+    if !feasibility.is_empty() {
+        right.push(
+            TimeSeriesView::new("feasibility (score against its own observation)")
+                .with_contents(feasibility)
+                .into(),
+        );
+        right.push(
+            TimeSeriesView::new("feasibility by observation offset (the true pairing is 0)")
+                .with_contents(contents(entities, |e| e.starts_with("feasibility_by_offset/")))
+                .into(),
+        );
+    }
+    let right = Vertical::new(right);
     let mut columns: Vec<ContainerLike> = vec![left.into()];
     if !middle.is_empty() {
         columns.push(Vertical::new(middle).into());

@@ -19,6 +19,24 @@ pub struct StoredScores {
 }
 
 impl StoredScores {
+    /// Per offset (frames), the mean score over the frames where that neighbour exists: the
+    /// appendix figure's curve, which peaks at 0 for a CPM that learnt the pairing.
+    pub fn mean_by_offset(&self) -> Vec<(i32, f64)> {
+        self.offsets
+            .iter()
+            .enumerate()
+            .filter_map(|(k, &offset)| {
+                let values: Vec<f64> = self
+                    .rows
+                    .iter()
+                    .filter_map(|(_, s)| s.get(k).copied().filter(|v| v.is_finite()))
+                    .map(f64::from)
+                    .collect();
+                (!values.is_empty()).then(|| (offset, values.iter().sum::<f64>() / values.len() as f64))
+            })
+            .collect()
+    }
+
     /// Per scored frame, the score against its own observation (offset 0), where scored.
     pub fn own(&self) -> Vec<(u32, f32)> {
         let Some(k) = self.offsets.iter().position(|&o| o == 0) else {

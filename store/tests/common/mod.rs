@@ -121,7 +121,7 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
         .collect();
     let episode = EpisodeRecord {
         id: episode_id,
-        system: CollectionSystem::ALL[seed as usize % 3],
+        system: CollectionSystem::KNOWN[seed as usize % 3],
         task: "lock opening".into(),
         operator: Some("tester".into()),
         source_sha256: sha_of(name),
