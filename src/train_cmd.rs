@@ -227,12 +227,13 @@ pub fn train_blocking(
     config.spec.episodes.holdout = holdout(SplitPart::Train);
     let with_validation = holdout(SplitPart::Validation).is_some();
     let http_source = |spec| {
-        http.as_ref().map(|(client, runtime): &(Client, tokio::runtime::Handle)| HttpSource {
-            client: client.clone(),
-            spec,
-            version: None,
-            runtime: runtime.clone(),
-        })
+        http.as_ref()
+            .map(|(client, runtime): &(Client, tokio::runtime::Handle)| HttpSource {
+                client: client.clone(),
+                spec,
+                version: None,
+                runtime: runtime.clone(),
+            })
     };
     let mut source: Box<dyn BatchSource> = match (&store, http_source(config.spec.clone())) {
         (_, Some(http)) => Box::new(http),
@@ -248,7 +249,8 @@ pub fn train_blocking(
     let mut validation_spec = trainer.config().spec.clone();
     validation_spec.episodes.holdout = holdout(SplitPart::Validation);
     validation_spec.noise.max_fraction = 0.0;
-    let validation: Option<Box<dyn BatchSource>> = match (with_validation, &store, http_source(validation_spec.clone())) {
+    let validation: Option<Box<dyn BatchSource>> = match (with_validation, &store, http_source(validation_spec.clone()))
+    {
         (false, _, _) => None,
         (true, _, Some(http)) => Some(Box::new(http)),
         // Fewer than two episodes hold nothing out: the validation side is then empty.

@@ -110,7 +110,10 @@ async fn fitted_parameters_give_the_same_batches_whatever_the_selection_and_wher
     let beside = PairSampler::new(snapshot.clone(), given.clone()).await.unwrap();
     assert_eq!(alone.normalizer(), &fitted);
     let frames = records.iter().find(|e| e.id == ids[0]).unwrap().frame_count;
-    let (a, b) = (every_frame(&alone, 0, frames).await, every_frame(&beside, 0, frames).await);
+    let (a, b) = (
+        every_frame(&alone, 0, frames).await,
+        every_frame(&beside, 0, frames).await,
+    );
     for row in 0..frames as usize {
         assert_eq!(values(&a, "action", row), values(&b, "action", row), "frame {row}");
     }
@@ -139,7 +142,12 @@ async fn fitted_parameters_give_the_same_batches_whatever_the_selection_and_wher
     )
     .await
     .unwrap();
-    assert!(served == direct, "served {} bytes, the sampler {}", served.len(), direct.len());
+    assert!(
+        served == direct,
+        "served {} bytes, the sampler {}",
+        served.len(),
+        direct.len()
+    );
 
     // Parameters that do not fit the action are refused, locally and by the service.
     let short = FittedNormalizer {
@@ -151,14 +159,20 @@ async fn fitted_parameters_give_the_same_batches_whatever_the_selection_and_wher
         normalizer: NormalizerSpec::Fitted(short),
         ..base.clone()
     };
-    let error = PairSampler::new(snapshot.clone(), wrong.clone()).await.unwrap_err().to_string();
-    assert!(error.contains("10 values per action step") && error.contains("3 scale"), "{error}");
-    let request = touchline_api::BatchRequest {
-        spec: wrong,
-        ..request
-    };
+    let error = PairSampler::new(snapshot.clone(), wrong.clone())
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("10 values per action step") && error.contains("3 scale"),
+        "{error}"
+    );
+    let request = touchline_api::BatchRequest { spec: wrong, ..request };
     let error = client.batch_bytes(&request).await.unwrap_err().to_string();
-    assert!(error.contains("400") && error.contains("10 values per action step"), "{error}");
+    assert!(
+        error.contains("400") && error.contains("10 values per action step"),
+        "{error}"
+    );
     server.stop().await;
 }
 
@@ -258,14 +272,21 @@ async fn bi_arx5_joint_actions_are_the_forks_14_values_with_the_grippers() {
     let batch = every_frame(&sampler, 0, 10).await;
     let field = batch.schema().field_with_name("action").unwrap().clone();
     assert_eq!(field.metadata()["shape"], "[4,14]");
-    let e = if sampler.episode_ids()[0].as_str().ends_with('0') { 0 } else { 1 };
+    let e = if sampler.episode_ids()[0].as_str().ends_with('0') {
+        0
+    } else {
+        1
+    };
     for k in 0..10 {
         let mut action = values(&batch, "action", k);
         sampler.normalizer().invert(&mut action);
         for step in 0..4 {
             let want = bi_arx5_state(e, (k + step).min(9));
             for (d, (got, want)) in action[step * 14..(step + 1) * 14].iter().zip(&want).enumerate() {
-                assert!((got - want).abs() < 1e-5, "frame {k} step {step} value {d}: {got} vs {want}");
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "frame {k} step {step} value {d}: {got} vs {want}"
+                );
             }
         }
         assert_eq!(values(&batch, "observation.state", k).len(), 14);
@@ -288,7 +309,11 @@ async fn flow_matching_draws_t_from_pi0s_distribution_whatever_the_steps() {
         },
         ..base_spec()
     };
-    let sampler = Arc::new(PairSampler::new(store.snapshot(None).await.unwrap(), spec).await.unwrap());
+    let sampler = Arc::new(
+        PairSampler::new(store.snapshot(None).await.unwrap(), spec)
+            .await
+            .unwrap(),
+    );
     let mut t = Vec::new();
     for epoch in 0..12 {
         let plan = sampler.plan(epoch).unwrap();

@@ -104,9 +104,8 @@ fn a_short_cpu_run_learns_and_its_score_peaks_at_the_true_pair() {
     assert_eq!(ids.len(), 8, "{ids:?}");
     // Two of the eight episodes (one per task) are held out.
     let held_out: Vec<EpisodeId> = vec![ids[0].clone(), ids[7].clone()];
-    let mut config = TrainConfig::cpu_small();
-    config.epochs = 6;
-    config.lr = 2e-3;
+    // The demo's run (`touchline demo` trains with it): the noise ramp over its 6 epochs.
+    let mut config = TrainConfig::demo();
     config.validation_batches = Some(6);
     let train_spec = spec(
         &config,
@@ -204,10 +203,12 @@ fn a_short_cpu_run_learns_and_its_score_peaks_at_the_true_pair() {
     for k in 1..by_shift.len() {
         assert!(by_shift[k] < by_shift[k - 1], "score by |dt|: {by_shift:?}");
     }
-    // And in each direction the true pair beats every shift of 6 frames or more.
+    // And in each direction the true pair beats every shift of 6 frames or more; from 9
+    // frames (3 steps at 10 Hz) on by at least 0.02, the demo's visible peak.
     for dt in [6, 9, 12, 15, 18] {
+        let margin = if dt >= 9 { 0.02 } else { 0.0 };
         assert!(
-            at(0) > at(dt) && at(0) > at(-dt),
+            at(0) > at(dt) + margin && at(0) > at(-dt) + margin,
             "true pair {} vs +-{dt}: {} / {}",
             at(0),
             at(dt),
@@ -311,7 +312,13 @@ fn demo_store() -> (tempfile::TempDir, Store) {
     (dir, store)
 }
 
+/// The demo's run on the demo's own recordings: what `cargo run --release -- demo` prints.
+/// 14 minutes in a debug build (most of it simulating and training unoptimised), so not in the
+/// default run: `cargo test --release --test cpm -- --ignored`. Measured: held-out retrieval
+/// 17.2 % both ways against 3.1 % chance; mean score 0.702 at 0, 0.567 / 0.600 at -9 / +9
+/// frames.
 #[test]
+#[ignore = "the demo's full data: 14 min in a debug build; run with --release -- --ignored"]
 fn the_demos_cpm_learns_visibly() {
     use touchline_transforms::{Holdout, SplitPart};
     let (dir, store) = demo_store();
@@ -335,7 +342,13 @@ fn the_demos_cpm_learns_visibly() {
     let mut validation = LocalSource::new(&store, None, val_spec).unwrap();
     let started = std::time::Instant::now();
     let history = trainer
-        .run(&mut source, Some(&mut validation), &dir.path().join("run"), None, &mut |_| {})
+        .run(
+            &mut source,
+            Some(&mut validation),
+            &dir.path().join("run"),
+            None,
+            &mut |_| {},
+        )
         .unwrap();
     let last = history.last().unwrap();
     eprintln!(
@@ -388,7 +401,11 @@ fn the_demos_cpm_learns_visibly() {
     let peak = mean[6];
     for (k, &dt) in offsets.iter().enumerate() {
         if dt.abs() >= 9 {
-            assert!(mean[k] <= peak - 0.02, "offset {dt}: {} against the true pair's {peak}", mean[k]);
+            assert!(
+                mean[k] <= peak - 0.02,
+                "offset {dt}: {} against the true pair's {peak}",
+                mean[k]
+            );
         }
         assert!(mean[k] <= peak, "the curve peaks at 0: offset {dt} {}", mean[k]);
     }

@@ -292,7 +292,11 @@ async fn scores_of(store: &Store, episode: &str) -> Vec<Vec<f32>> {
         for row in 0..batch.num_rows() {
             if ids.value(row) == episode {
                 let v = scores.value(row);
-                rows.push(v.as_primitive::<touchline_store::arrow::datatypes::Float32Type>().values().to_vec());
+                rows.push(
+                    v.as_primitive::<touchline_store::arrow::datatypes::Float32Type>()
+                        .values()
+                        .to_vec(),
+                );
             }
         }
     }
@@ -305,14 +309,28 @@ async fn one_normaliser_for_the_run_validation_and_scores() {
     let store_dir = dir.path().join("store");
     let store = support::lerobot_store(&store_dir).await;
     let config = dir.path().join("tiny.toml");
-    std::fs::write(&config, TINY.replace("validation_fraction = 0.0", "validation_fraction = 0.5")).unwrap();
+    std::fs::write(
+        &config,
+        TINY.replace("validation_fraction = 0.0", "validation_fraction = 0.5"),
+    )
+    .unwrap();
     let run = dir.path().join("run");
     let s = |p: &Path| p.to_str().unwrap().to_owned();
-    let out = touchline(&["--store", &s(&store_dir), "train", "cpm", "--config", &s(&config), "--out", &s(&run)]);
+    let out = touchline(&[
+        "--store",
+        &s(&store_dir),
+        "train",
+        "cpm",
+        "--config",
+        &s(&config),
+        "--out",
+        &s(&run),
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("validation loss"), "validation ran: {stderr}");
-    let checkpoint = run.join("checkpoints/step-00000004");
+    assert!(stderr.contains("validation: loss"), "validation ran: {stderr}");
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    let checkpoint = run.join("checkpoints").join(latest.trim());
     let meta: touchline_train::CheckpointMeta =
         serde_json::from_slice(&std::fs::read(checkpoint.join("checkpoint.json")).unwrap()).unwrap();
     let fitted = meta.normalizer.clone().unwrap();
@@ -348,9 +366,13 @@ async fn one_normaliser_for_the_run_validation_and_scores() {
     let actions = batch.column_by_name("action").unwrap().as_fixed_size_list();
     for row in 0..batch.num_rows() {
         let a = actions.value(row);
-        let mut raw = a.as_primitive::<touchline_store::arrow::datatypes::Float32Type>().values().to_vec();
+        let mut raw = a
+            .as_primitive::<touchline_store::arrow::datatypes::Float32Type>()
+            .values()
+            .to_vec();
         fitted.invert(&mut raw);
-        let want = touchline_transforms::relative_chunk(&tracks, frames.value(row) as usize, &validation.chunk).unwrap();
+        let want =
+            touchline_transforms::relative_chunk(&tracks, frames.value(row) as usize, &validation.chunk).unwrap();
         for (got, want) in raw.iter().zip(&want.values) {
             assert!((got - want).abs() < 1e-5, "row {row}: {got} vs {want}");
         }
@@ -359,7 +381,13 @@ async fn one_normaliser_for_the_run_validation_and_scores() {
     // `score --episodes A` and `score` of every episode give A the same scores.
     let episode = held_out[0].as_str().to_owned();
     let score = |extra: &[&str]| {
-        let mut argv = vec!["--store", store_dir.to_str().unwrap(), "score", "--checkpoint", checkpoint.to_str().unwrap()];
+        let mut argv = vec![
+            "--store",
+            store_dir.to_str().unwrap(),
+            "score",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+        ];
         argv.extend_from_slice(extra);
         let out = touchline(&argv);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -373,5 +401,8 @@ async fn one_normaliser_for_the_run_validation_and_scores() {
         .iter()
         .zip(&beside)
         .all(|(a, b)| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()));
-    assert!(same && alone.len() == beside.len(), "alone {alone:?}\nbeside {beside:?}");
+    assert!(
+        same && alone.len() == beside.len(),
+        "alone {alone:?}\nbeside {beside:?}"
+    );
 }

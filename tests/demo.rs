@@ -39,7 +39,11 @@ async fn simulated_recordings_of_every_system_ingest_and_converge() {
     }
     let snapshot = store.snapshot(None).await.unwrap();
     let episodes = snapshot.episodes().await.unwrap();
-    for system in [CollectionSystem::TacUmi, CollectionSystem::SlamUmi, CollectionSystem::VrTeleop] {
+    for system in [
+        CollectionSystem::TacUmi,
+        CollectionSystem::SlamUmi,
+        CollectionSystem::VrTeleop,
+    ] {
         assert!(episodes.iter().any(|e| e.system == system), "{system} missing");
     }
     assert!(episodes.iter().all(|e| e.task == "vase wiping"));
@@ -104,7 +108,8 @@ async fn simulated_recordings_of_every_system_ingest_and_converge() {
         "{err}"
     );
     assert!(
-        err.to_string().contains("a bag recording (vr-teleop's format)") && err.to_string().contains("it records lerobot"),
+        err.to_string().contains("a bag recording (vr-teleop's format)")
+            && err.to_string().contains("it records lerobot"),
         "{err}"
     );
 

@@ -270,12 +270,14 @@ fn a_batch_holds_what_the_spec_asks_for() {
             "about 60% of 35 noised, got {noised_count}"
         );
 
-        // Flow matching: x_t = (1 - t) A + t eps with t = (k + 1) / T.
+        // Flow matching on DynaGuide's geometric grid: x_t = (1 - t) A + t eps with t = (k + 1) / T
+        // (the default, pi0's Beta time distribution, is tests/action_space.rs').
         let flow = PairSpec {
             noise: NoiseSpec {
                 mode: NoiseMode::Flow,
                 max_fraction: 1.0,
                 epochs: 0,
+                flow_time: touchline_transforms::FlowTime::Geometric,
                 ..NoiseSpec::default()
             },
             ..tacumi_spec()
@@ -829,8 +831,9 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
     runtime(2).block_on(async {
         ingest_into(&store, &["lerobot_bi_arx5"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
+        // The fork's hand-guided bi_arx5 recordings are kinesthetic demonstrations.
         let episodes = EpisodeFilter {
-            systems: vec![CollectionSystem::VrTeleop],
+            systems: vec![CollectionSystem::Kinesthetic],
             ..EpisodeFilter::default()
         };
         // Relative end-effector actions need poses: refused by name.
@@ -852,19 +855,19 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
             ),
             "{err:?}"
         );
-        // Joint space: the 12 joints, state and actions.
+        // Joint space: the 12 joints and 2 grippers (the paper's 14 values), state and actions.
         let spec = PairSpec {
             action_space: ActionSpace::Joints,
             ..pose_spec
         };
         let sampler = PairSampler::new(snapshot, spec).await.unwrap();
-        assert_eq!(sampler.layout().action_dim, 12);
-        assert_eq!(sampler.layout().state_dim, 12);
+        assert_eq!(sampler.layout().action_dim, 14);
+        assert_eq!(sampler.layout().state_dim, 14);
         let plan = sampler.plan(0).unwrap();
         let batch = sampler.batch(&plan, 0..plan.samples.len().min(8)).await.unwrap();
         assert_eq!(
             batch.schema().field_with_name("action").unwrap().metadata()["shape"],
-            "[16,12]"
+            "[16,14]"
         );
     });
     // The trajectory metrics are of an end-effector path: not available, not invented.
@@ -877,7 +880,7 @@ fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let group = &report["groups"][0];
-    assert_eq!(group["system"], "vr-teleop");
+    assert_eq!(group["system"], "kinesthetic");
     assert_eq!(group["attempts"], 2);
     assert!(
         group["jerk_rms"].is_null() || group["jerk_rms"].as_f64().is_some_and(f64::is_nan),

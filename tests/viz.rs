@@ -180,7 +180,11 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
     episodes.sort_by(|a, b| (a.system, &a.task, &a.id).cmp(&(b.system, &b.task, &b.id)));
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(stdout.contains(&format!("{} episodes", episodes.len())), "{stdout}");
-    for system in [CollectionSystem::TacUmi, CollectionSystem::SlamUmi, CollectionSystem::VrTeleop] {
+    for system in [
+        CollectionSystem::TacUmi,
+        CollectionSystem::SlamUmi,
+        CollectionSystem::VrTeleop,
+    ] {
         assert!(episodes.iter().any(|e| e.system == system), "{system}");
     }
     let count = |entity: &str, component: &str| {

@@ -192,12 +192,11 @@ impl Service {
                 .map_err(|e| ApiError::BadRequest(format!("unpacking the upload failed: {e}")))??
             }
         };
-        let report =
-            touchline_ingest::ingest_path(&self.0.store, &root, system, &self.0.ingest, progress.as_ref())
-                .await
-                .map_err(|e| {
-                    ApiError::BadRequest(strip_prefix(&touchline_store::error_line(&e), &work, &source, upload))
-                })?;
+        let report = touchline_ingest::ingest_path(&self.0.store, &root, system, &self.0.ingest, progress.as_ref())
+            .await
+            .map_err(|e| {
+                ApiError::BadRequest(strip_prefix(&touchline_store::error_line(&e), &work, &source, upload))
+            })?;
         let version = report.version.map(as_i64);
         let json = serde_json::to_value(&report).map_err(|e| ApiError::BadRequest(format!("ingest report: {e}")))?;
         Ok((json, version))

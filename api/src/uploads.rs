@@ -144,14 +144,7 @@ impl Service {
         let system = system.map(|s| s.to_string());
         self.0
             .db
-            .create_upload(
-                &id,
-                &filename,
-                system.as_deref(),
-                size,
-                &path.to_string_lossy(),
-                caller,
-            )
+            .create_upload(&id, &filename, system.as_deref(), size, &path.to_string_lossy(), caller)
             .await
     }
 

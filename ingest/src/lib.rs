@@ -20,8 +20,8 @@ mod plausible;
 mod report;
 pub mod ros2;
 mod sink;
-mod systems;
 pub mod slam_umi;
+mod systems;
 pub mod vr_teleop;
 pub mod zarr;
 
@@ -32,6 +32,6 @@ pub use config::{
 };
 pub use error::{IngestError, Result};
 pub use pipeline::{detect, ingest_path, ingest_paths};
-pub use systems::{SourceKind, SystemConfig, Systems};
 pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};
 pub use sink::{EpisodeSink, MemorySink, SourceInfo, StoreSink, files_under};
+pub use systems::{SourceKind, SystemConfig, Systems};

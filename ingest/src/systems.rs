@@ -162,17 +162,33 @@ mod tests {
         let quest: CollectionSystem = "quest-umi".parse().unwrap();
         assert!(systems.refuse(quest, SourceKind::ReplayBuffer).is_none());
         let why = systems.refuse(quest, SourceKind::Bag).unwrap();
-        assert!(why.contains("a bag recording") && why.contains("records replay_buffer"), "{why}");
-        assert!(systems.refuse(CollectionSystem::Kinesthetic, SourceKind::LeRobot).is_none());
+        assert!(
+            why.contains("a bag recording") && why.contains("records replay_buffer"),
+            "{why}"
+        );
+        assert!(
+            systems
+                .refuse(CollectionSystem::Kinesthetic, SourceKind::LeRobot)
+                .is_none()
+        );
         assert!(systems.refuse(CollectionSystem::TacUmi, SourceKind::Bag).is_some());
         let unknown = systems.refuse("my-rig".parse().unwrap(), SourceKind::LeRobot).unwrap();
-        assert!(unknown.contains("[[ingest.systems]]") && unknown.contains("quest-umi"), "{unknown}");
+        assert!(
+            unknown.contains("[[ingest.systems]]") && unknown.contains("quest-umi"),
+            "{unknown}"
+        );
     }
 
     #[test]
     fn robot_types_file_recordings_with_the_configuration_first() {
-        assert_eq!(Systems(&[]).for_robot_type("bi_arx5"), Some(CollectionSystem::Kinesthetic));
-        assert_eq!(Systems(&[]).for_robot_type("xense_flare"), Some(CollectionSystem::TacUmi));
+        assert_eq!(
+            Systems(&[]).for_robot_type("bi_arx5"),
+            Some(CollectionSystem::Kinesthetic)
+        );
+        assert_eq!(
+            Systems(&[]).for_robot_type("xense_flare"),
+            Some(CollectionSystem::TacUmi)
+        );
         assert_eq!(Systems(&[]).for_robot_type("so100"), None);
         let configured = lab();
         assert_eq!(

@@ -125,10 +125,7 @@ impl SystemName {
             ));
         }
         let mut bytes = [0u8; Self::MAX];
-        bytes
-            .iter_mut()
-            .zip(raw.bytes())
-            .for_each(|(slot, b)| *slot = b);
+        bytes.iter_mut().zip(raw.bytes()).for_each(|(slot, b)| *slot = b);
         Ok(SystemName {
             len: raw.len() as u8,
             bytes,
@@ -448,7 +445,10 @@ mod tests {
         let own: CollectionSystem = "quest-umi_2".parse().unwrap();
         assert!(own.is_lab() && own.as_str() == "quest-umi_2");
         assert_eq!(serde_json::to_string(&own).unwrap(), "\"quest-umi_2\"");
-        assert_eq!(serde_json::from_str::<CollectionSystem>("\"kinesthetic\"").unwrap(), CollectionSystem::Kinesthetic);
+        assert_eq!(
+            serde_json::from_str::<CollectionSystem>("\"kinesthetic\"").unwrap(),
+            CollectionSystem::Kinesthetic
+        );
         for bad in ["", "Umi", "2umi", "umi rig", "a".repeat(32).as_str(), "ümi"] {
             let error = bad.parse::<CollectionSystem>().unwrap_err().to_string();
             assert!(error.contains("a lab's own name"), "{bad:?}: {error}");

@@ -277,7 +277,10 @@ mod tests {
             assert_close(&format!("aligned scores ({path})"), &scores, &plain_scores, 1e-6);
             assert_eq!(gradient.len(), chunks.len());
             for (i, g) in gradient.chunks_exact(40).enumerate() {
-                assert!(g[..4].iter().chain(&g[36..]).all(|&v| v == 0.0), "{path}: steps 0 and 9 of chunk {i}");
+                assert!(
+                    g[..4].iter().chain(&g[36..]).all(|&v| v == 0.0),
+                    "{path}: steps 0 and 9 of chunk {i}"
+                );
                 assert_close(
                     &format!("aligned gradient of chunk {i} ({path})"),
                     &g[4..36],
@@ -286,7 +289,9 @@ mod tests {
                 );
             }
         }
-        let short = CpmGuide::new(&model, &obs, 8, 4).unwrap().aligned_to(crate::PolicyChunk::diffusion_policy(8, 2));
+        let short = CpmGuide::new(&model, &obs, 8, 4)
+            .unwrap()
+            .aligned_to(crate::PolicyChunk::diffusion_policy(8, 2));
         assert!(short.unwrap_err().to_string().contains("start + 8 steps"));
     }
 

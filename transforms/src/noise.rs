@@ -298,7 +298,11 @@ mod tests {
         let n = 20_000u64;
         let mut draws: Vec<f64> = (0..n)
             .map(|sample| {
-                let key = DrawKey { seed: 3, epoch: 0, sample };
+                let key = DrawKey {
+                    seed: 3,
+                    epoch: 0,
+                    sample,
+                };
                 let mut i = 0;
                 beta_draw(1.5, 1.0, &mut || {
                     i += 1;
@@ -317,7 +321,11 @@ mod tests {
         for (a, b) in [(2.0, 5.0), (0.5, 0.5)] {
             let draws: Vec<f64> = (0..n)
                 .map(|sample| {
-                    let key = DrawKey { seed: 9, epoch: 1, sample };
+                    let key = DrawKey {
+                        seed: 9,
+                        epoch: 1,
+                        sample,
+                    };
                     let mut i = 0;
                     beta_draw(a, b, &mut || {
                         i += 1;
@@ -328,7 +336,10 @@ mod tests {
             let mean = draws.iter().sum::<f64>() / n as f64;
             let var = draws.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
             let (want_mean, want_var) = (a / (a + b), a * b / ((a + b).powi(2) * (a + b + 1.0)));
-            assert!((mean - want_mean).abs() < 0.01 && (var - want_var).abs() < 0.01, "{a} {b}: {mean} {var}");
+            assert!(
+                (mean - want_mean).abs() < 0.01 && (var - want_var).abs() < 0.01,
+                "{a} {b}: {mean} {var}"
+            );
             assert!(draws.iter().all(|x| (0.0..=1.0).contains(x)));
         }
     }

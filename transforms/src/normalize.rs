@@ -356,10 +356,18 @@ impl FittedNormalizer {
     /// `q01`/`q99` (QUANTILES), `q10`/`q90` (QUANTILE10); a zero denominator becomes 1e-8 as
     /// LeRobot's does. `path` names the file in errors.
     pub fn from_lerobot_stats(text: &str, path: &str, feature: &str, mode: LerobotMode) -> Result<Self> {
-        let json: serde_json::Value = serde_json::from_str(text)
-            .map_err(|e| import_error("policy statistics", format!("{path}: JSON (LeRobot meta/stats.json)"), e.to_string()))?;
+        let json: serde_json::Value = serde_json::from_str(text).map_err(|e| {
+            import_error(
+                "policy statistics",
+                format!("{path}: JSON (LeRobot meta/stats.json)"),
+                e.to_string(),
+            )
+        })?;
         let stats = json.get(feature).ok_or_else(|| {
-            let keys: Vec<&str> = json.as_object().map(|o| o.keys().map(String::as_str).collect()).unwrap_or_default();
+            let keys: Vec<&str> = json
+                .as_object()
+                .map(|o| o.keys().map(String::as_str).collect())
+                .unwrap_or_default();
             import_error(
                 "policy statistics",
                 format!("{path}: a feature `{feature}`"),
@@ -387,7 +395,10 @@ impl FittedNormalizer {
             LerobotMode::Quantiles => (Normalizer::Quantile, range("q01", "q99")?),
             LerobotMode::Quantile10 => (Normalizer::Quantile, range("q10", "q90")?),
             LerobotMode::MeanStd => {
-                let (mean, std) = (stat_vector(stats, "mean", &context)?, stat_vector(stats, "std", &context)?);
+                let (mean, std) = (
+                    stat_vector(stats, "mean", &context)?,
+                    stat_vector(stats, "std", &context)?,
+                );
                 same_len(&mean, &std, &context)?;
                 (
                     Normalizer::MeanStd,
@@ -424,8 +435,13 @@ impl FittedNormalizer {
     /// (`(x - q01) / (q99 - q01 + 1e-6) * 2 - 1`, every model but pi0) or z-scores
     /// (`(x - mean) / (std + 1e-6)`, pi0).
     pub fn from_openpi_norm_stats(text: &str, path: &str, key: &str, quantiles: bool) -> Result<Self> {
-        let json: serde_json::Value = serde_json::from_str(text)
-            .map_err(|e| import_error("policy statistics", format!("{path}: JSON (openpi norm_stats.json)"), e.to_string()))?;
+        let json: serde_json::Value = serde_json::from_str(text).map_err(|e| {
+            import_error(
+                "policy statistics",
+                format!("{path}: JSON (openpi norm_stats.json)"),
+                e.to_string(),
+            )
+        })?;
         let stats = json.get("norm_stats").and_then(|n| n.get(key)).ok_or_else(|| {
             let keys: Vec<&str> = json
                 .get("norm_stats")
@@ -440,7 +456,10 @@ impl FittedNormalizer {
         })?;
         let context = format!("{path} `norm_stats.{key}`");
         let (kind, (scale, offset)): (Normalizer, (Vec<f32>, Vec<f32>)) = if quantiles {
-            let (q01, q99) = (stat_vector(stats, "q01", &context)?, stat_vector(stats, "q99", &context)?);
+            let (q01, q99) = (
+                stat_vector(stats, "q01", &context)?,
+                stat_vector(stats, "q99", &context)?,
+            );
             same_len(&q01, &q99, &context)?;
             (
                 Normalizer::Quantile,
@@ -453,7 +472,10 @@ impl FittedNormalizer {
                     .unzip(),
             )
         } else {
-            let (mean, std) = (stat_vector(stats, "mean", &context)?, stat_vector(stats, "std", &context)?);
+            let (mean, std) = (
+                stat_vector(stats, "mean", &context)?,
+                stat_vector(stats, "std", &context)?,
+            );
             same_len(&mean, &std, &context)?;
             (
                 Normalizer::MeanStd,
@@ -627,7 +649,10 @@ mod tests {
         let NormalizerSpec::Fitted(given) = given else {
             panic!("not fitted parameters: {given:?}")
         };
-        assert_eq!((given.scale.as_slice(), given.offset.as_slice()), (&[2.0, 0.5][..], &[-1.0, 0.25][..]));
+        assert_eq!(
+            (given.scale.as_slice(), given.offset.as_slice()),
+            (&[2.0, 0.5][..], &[-1.0, 0.25][..])
+        );
         // A batch's `touchline.normalizer` (with its statistics) is a spec's fitted form as it is.
         let batch_meta = serde_json::to_string(&fitted(Normalizer::MinMax)).unwrap();
         let back: NormalizerSpec = serde_json::from_str(&batch_meta).unwrap();
@@ -646,7 +671,8 @@ mod tests {
                 .to_string()
                 .contains("per_group is only a fitted kind")
         );
-        let zero: NormalizerSpec = serde_json::from_str(r#"{"kind": "min_max", "scale": [0.0], "offset": [0.0]}"#).unwrap();
+        let zero: NormalizerSpec =
+            serde_json::from_str(r#"{"kind": "min_max", "scale": [0.0], "offset": [0.0]}"#).unwrap();
         assert!(zero.check().unwrap_err().to_string().contains("dimension 0"));
     }
 
@@ -655,7 +681,10 @@ mod tests {
         let n = fitted(Normalizer::MinMax);
         n.check(Some(2)).unwrap();
         let error = n.check(Some(14)).unwrap_err().to_string();
-        assert!(error.contains("14 values per action step") && error.contains("2 scale"), "{error}");
+        assert!(
+            error.contains("14 values per action step") && error.contains("2 scale"),
+            "{error}"
+        );
     }
 
     const LEROBOT_STATS: &str = r#"{
@@ -715,7 +744,10 @@ mod tests {
                 for (d, ((g, w), x)) in got.iter().zip(want).zip(x).enumerate() {
                     // f32 rounding of `scale x + offset` (the constant dimension's scale is 2e8).
                     let bound = 1e-5 * ((x * n.scale[d]).abs() + n.offset[d].abs() + 1.0);
-                    assert!((g - w).abs() <= bound, "{name} dimension {d}: {g} against lerobot's {w}");
+                    assert!(
+                        (g - w).abs() <= bound,
+                        "{name} dimension {d}: {g} against lerobot's {w}"
+                    );
                 }
             }
         }
@@ -723,14 +755,22 @@ mod tests {
 
     #[test]
     fn lerobot_import_errors_name_the_file_and_feature() {
-        let error = FittedNormalizer::from_lerobot_stats(LEROBOT_STATS, "ds/meta/stats.json", "actions", LerobotMode::MinMax)
+        let error =
+            FittedNormalizer::from_lerobot_stats(LEROBOT_STATS, "ds/meta/stats.json", "actions", LerobotMode::MinMax)
+                .unwrap_err()
+                .to_string();
+        assert!(
+            error.contains("ds/meta/stats.json") && error.contains("`actions`") && error.contains("\"action\""),
+            "{error}"
+        );
+        let bad = r#"{"action": {"min": [0.0, "x"], "max": [1.0, 1.0]}}"#;
+        let error = FittedNormalizer::from_lerobot_stats(bad, "s.json", "action", LerobotMode::MinMax)
             .unwrap_err()
             .to_string();
-        assert!(error.contains("ds/meta/stats.json") && error.contains("`actions`") && error.contains("\"action\""), "{error}");
-        let bad = r#"{"action": {"min": [0.0, "x"], "max": [1.0, 1.0]}}"#;
-        let error = FittedNormalizer::from_lerobot_stats(bad, "s.json", "action", LerobotMode::MinMax).unwrap_err().to_string();
         assert!(error.contains("`min`[1]"), "{error}");
-        let error = FittedNormalizer::from_lerobot_stats("{", "s.json", "action", LerobotMode::MinMax).unwrap_err().to_string();
+        let error = FittedNormalizer::from_lerobot_stats("{", "s.json", "action", LerobotMode::MinMax)
+            .unwrap_err()
+            .to_string();
         assert!(error.contains("s.json: JSON"), "{error}");
     }
 
@@ -742,18 +782,27 @@ mod tests {
         q.apply(&mut v);
         let want0 = (1.0 + 1.0) / (4.0 + 1e-6) * 2.0 - 1.0;
         let want1 = (0.5 + 0.5) / (1.0 + 1e-6) * 2.0 - 1.0;
-        assert!((f64::from(v[0]) - want0).abs() < 1e-6 && (f64::from(v[1]) - want1).abs() < 1e-6, "{v:?}");
+        assert!(
+            (f64::from(v[0]) - want0).abs() < 1e-6 && (f64::from(v[1]) - want1).abs() < 1e-6,
+            "{v:?}"
+        );
         let z = FittedNormalizer::from_openpi_norm_stats(text, "norm_stats.json", "actions", false).unwrap();
         let mut v = vec![3.0f32, 0.25];
         z.apply(&mut v);
         assert!((f64::from(v[0]) - 2.0 / (2.0 + 1e-6)).abs() < 1e-6, "{v:?}");
-        let error = FittedNormalizer::from_openpi_norm_stats(text, "n.json", "state", true).unwrap_err().to_string();
-        assert!(error.contains("norm_stats.state") && error.contains("\"actions\""), "{error}");
+        let error = FittedNormalizer::from_openpi_norm_stats(text, "n.json", "state", true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.contains("norm_stats.state") && error.contains("\"actions\""),
+            "{error}"
+        );
     }
 
     #[test]
     fn a_gripper_in_policy_units_rescales_onto_metres() {
-        let mut n = FittedNormalizer::from_lerobot_stats(LEROBOT_STATS, "s.json", "action", LerobotMode::MinMax).unwrap();
+        let mut n =
+            FittedNormalizer::from_lerobot_stats(LEROBOT_STATS, "s.json", "action", LerobotMode::MinMax).unwrap();
         // The policy's dimension 1 is in [0, 1] of a 0.08 m opening; the store holds metres.
         n.rescale_inputs(&[1], 0.08).unwrap();
         let mut v = vec![0.0f32, 0.06, 2.0];

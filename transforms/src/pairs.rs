@@ -689,29 +689,7 @@ impl PairSampler {
         }
         let joint_values = episodes.first().and_then(|e| e.joints.first()).map_or(0, Vec::len);
         let groups = dim_groups(spec.action_space, &spec.chunk, arms, joint_values);
-        let modes: Vec<Normalizer> = match &spec.normalizer {
-            NormalizerSpec::Fitted(_) => Vec::new(),
-            NormalizerSpec::Kind(kind) => vec![*kind; groups.len()],
-            NormalizerSpec::Groups(g) => groups.iter().map(|&group| g.mode(group)).collect(),
-        };
-        let (spec, episodes, normalizer) = match &spec.normalizer {
-            // Given parameters (a checkpoint's, a policy's) are used as they are: the batches
-            // do not depend on which episodes are selected beside each other.
-            NormalizerSpec::Fitted(given) => {
-                given.check(Some(groups.len()))?;
-                let given = given.clone();
-                (spec, episodes, given)
-            }
-            // Fitting reads every frame's chunk on all cores: off the async runtime's threads.
-            NormalizerSpec::Kind(_) | NormalizerSpec::Groups(_) => {
-                let (spec, episodes, fitted) = tokio::task::spawn_blocking(move || {
-                    let fitted = fit_normalizer(&spec, &episodes, &modes);
-                    (spec, episodes, fitted)
-                })
-                .await?;
-                (spec, episodes, fitted?)
-            }
-        };
+        let (spec, episodes, normalizer) = resolve_normalizer(spec, episodes, &groups).await?;
         let joint_names = match need_joints {
             true => with_gripper_names(&first.joint_names, arms, &first.id)?,
             false => Vec::new(),
@@ -1650,6 +1628,34 @@ fn check_shared_layout(
         }
     }
     Ok(())
+}
+
+/// The spec's normaliser: given parameters as they are (checked against the action's
+/// dimensions), else fitted with a mode per dimension (one for all, or per group) on every
+/// chunk of `episodes`, off the async runtime's threads. The spec and tracks move to the
+/// blocking thread and back.
+async fn resolve_normalizer(
+    spec: PairSpec,
+    episodes: Vec<EpisodeTrack>,
+    groups: &[DimGroup],
+) -> Result<(PairSpec, Vec<EpisodeTrack>, FittedNormalizer)> {
+    let modes: Vec<Normalizer> = match &spec.normalizer {
+        // Given parameters (a checkpoint's, a policy's) are used as they are: the batches do
+        // not depend on which episodes are selected beside each other.
+        NormalizerSpec::Fitted(given) => {
+            given.check(Some(groups.len()))?;
+            let given = given.clone();
+            return Ok((spec, episodes, given));
+        }
+        NormalizerSpec::Kind(kind) => vec![*kind; groups.len()],
+        NormalizerSpec::Groups(g) => groups.iter().map(|&group| g.mode(group)).collect(),
+    };
+    let (spec, episodes, fitted) = tokio::task::spawn_blocking(move || {
+        let fitted = fit_normalizer(&spec, &episodes, &modes);
+        (spec, episodes, fitted)
+    })
+    .await?;
+    Ok((spec, episodes, fitted?))
 }
 
 /// Fits `modes` (one per action dimension) on every frame's chunk of `episodes` (padded

@@ -304,7 +304,9 @@ pub fn dashboard_html(data: &DashboardData) -> String {
         "<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><link rel=\"icon\" href=\"data:,\"><title>touchline: {title}</title><style>{STYLE}</style></head>\n<body><h1>touchline: {title}</h1><p>store version <span id=\"version\">{}</span>; every motion metric on the same 30 Hz analysis clock, so the systems compare.</p>\n",
         data.version
     );
-    page.push_str(&legend(data.systems.iter().filter_map(|g| system_of(g.system.as_deref()))));
+    page.push_str(&legend(
+        data.systems.iter().filter_map(|g| system_of(g.system.as_deref())),
+    ));
     page.push_str("<h2>Collection systems</h2>\n");
     page.push_str(&groups_table("systems", &data.systems, false));
     page.push_str("<h2>Per task</h2>\n");
@@ -579,7 +581,8 @@ fn trajectory_svg(caption: &str, id: &str, cards: &[&EpisodeCard], (a, b): (usiz
 fn offset_svg(caption: &str, id: &str, cards: &[&EpisodeCard]) -> String {
     let mut out = svg_open(id, caption);
     // Per system: offset (ms, exact per clock) -> (sum, count).
-    let mut by_system: Vec<(CollectionSystem, std::collections::BTreeMap<i64, (f64, usize)>)> = Vec::new();
+    type Curve = std::collections::BTreeMap<i64, (f64, usize)>;
+    let mut by_system: Vec<(CollectionSystem, Curve)> = Vec::new();
     for system in CollectionSystem::present(cards.iter().map(|c| c.record.system)) {
         let mut curve = std::collections::BTreeMap::new();
         for card in cards.iter().filter(|c| c.record.system == system) {
@@ -883,7 +886,10 @@ mod tests {
         let by_offset = &page[page.find("<svg id=\"feasibility-by-offset\"").unwrap()..];
         let by_offset = &by_offset[..by_offset.find("</svg>").unwrap()];
         assert_eq!(by_offset.matches("<polyline class=\"by-offset\"").count(), 2);
-        assert!(by_offset.contains("-0.1 s") && by_offset.contains("+0.1 s"), "{by_offset}");
+        assert!(
+            by_offset.contains("-0.1 s") && by_offset.contains("+0.1 s"),
+            "{by_offset}"
+        );
         let jerk = &page[page.find("<svg id=\"dist-jerk_rms\"").unwrap()..];
         let jerk = &jerk[..jerk.find("</svg>").unwrap()];
         assert_eq!(jerk.matches("<circle class=\"point\"").count(), 2);

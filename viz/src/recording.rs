@@ -84,8 +84,15 @@ pub fn system_rgb(system: CollectionSystem) -> [u8; 3] {
         CollectionSystem::Kinesthetic => [0x8c, 0x56, 0x4b],
         // A lab's own system: a colour from its name, the same on every page and recording.
         CollectionSystem::Lab(name) => {
-            let h = name.as_str().bytes().fold(2166136261u32, |h, b| (h ^ u32::from(b)).wrapping_mul(16777619));
-            [0x40 + (h & 0x7f) as u8, 0x40 + ((h >> 8) & 0x7f) as u8, 0x40 + ((h >> 16) & 0x7f) as u8]
+            let h = name
+                .as_str()
+                .bytes()
+                .fold(2166136261u32, |h, b| (h ^ u32::from(b)).wrapping_mul(16777619));
+            [
+                0x40 + (h & 0x7f) as u8,
+                0x40 + ((h >> 8) & 0x7f) as u8,
+                0x40 + ((h >> 16) & 0x7f) as u8,
+            ]
         }
     }
 }
@@ -517,73 +524,155 @@ fn contents(entities: &Entities, keep: impl Fn(&str) -> bool) -> Vec<String> {
     entities.iter().filter(|e| keep(e)).map(|e| format!("+ /{e}")).collect()
 }
 
-/// The default layout: trajectories and the aligned comparison on the left, images and the
-/// force field of the first episode that has them in the middle, plots on the right. Every
-/// view's contents are built from `entities`, the paths actually logged.
-fn blueprint(views: &[EpisodeView], entities: &Entities) -> Blueprint {
-    let mut middle: Vec<ContainerLike> = Vec::new();
-    if let Some(view) = views.iter().find(|v| !v.media.is_empty()) {
-        let root = episode_root(view);
-        let tabs: Vec<ContainerLike> = view
-            .media
-            .iter()
-            .map(|(stream, _)| {
-                Spatial2DView::new(stream.as_str())
-                    .with_origin(format!("{root}/camera/{}", stream.as_str()))
-                    .into()
-            })
-            .collect();
-        middle.push(Tabs::new(tabs).into());
-    }
-    if let Some(view) = views.iter().find(|v| !v.record.force_sensors.is_empty()) {
-        let root = episode_root(view);
-        middle.push(
-            Spatial3DView::new(format!("force fields: {}", view.record.id.as_str()))
-                .with_origin(format!("{root}/force"))
-                .into(),
-        );
-    }
-    let left = Vertical::new([
-        Spatial3DView::new("trajectories (robot base frame)")
-            .with_origin("/")
-            .with_contents(contents(entities, |e| e.contains("/trajectory/") || e.ends_with("/trajectory")))
-            .into(),
-        Spatial3DView::new("same task, aligned at the start pose")
-            .with_origin("/compare")
-            .into(),
-    ]);
-    let plot = |name: &'static str| move |e: &str| e.ends_with(&format!("/plots/{name}"));
-    let mut right: Vec<ContainerLike> = vec![
-        TimeSeriesView::new("gripper width (mm)")
-            .with_contents(contents(entities, plot("gripper_width_mm")))
-            .into(),
-        TimeSeriesView::new("speed (m/s)")
-            .with_contents(contents(entities, plot("speed_m_s")))
-            .into(),
-        TimeSeriesView::new("jumps and tracking (0 ok, 1 interpolated, 2 lost)")
-            .with_contents(contents(entities, |e| plot("jump")(e) || plot("tracking")(e)))
-            .into(),
+/// What a view of the default blueprint draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ViewKind {
+    /// Images.
+    Spatial2D,
+    /// Paths and force fields.
+    Spatial3D,
+    /// Plots over a timeline.
+    TimeSeries,
+}
+
+/// One view of the default blueprint: where it sits, what it is, its origin and its contents
+/// as Rerun entity path filter rules (`+ /path`, `+ /path/**`), every one of which matches a
+/// logged entity.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ViewSpec {
+    /// Column of the layout (0 left, 1 middle, 2 right).
+    pub column: usize,
+    /// Part of the middle column's tabs (the camera images).
+    pub tab: bool,
+    /// What it draws.
+    pub kind: ViewKind,
+    /// Its title.
+    pub name: String,
+    /// Its space origin.
+    pub origin: String,
+    /// Its contents.
+    pub contents: Vec<String>,
+}
+
+/// The views of the default blueprint for `views` whose logged entities are `entities`:
+/// trajectories and the aligned comparison on the left, images and the force field of the
+/// first episode that has them in the middle, plots on the right. A view is laid out only
+/// where it has something to show.
+pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
+    let entities: Entities = entities.iter().cloned().collect();
+    let entities = &entities;
+    let view = |column, tab, kind, name: String, origin: String, contents: Vec<String>| ViewSpec {
+        column,
+        tab,
+        kind,
+        name,
+        origin,
+        contents,
+    };
+    let under = |root: &str| contents(entities, |e| e.starts_with(&format!("{root}/")));
+    let mut out = vec![
+        view(
+            0,
+            false,
+            ViewKind::Spatial3D,
+            "trajectories (robot base frame)".into(),
+            "/".into(),
+            contents(entities, |e| e.contains("/trajectory/") || e.ends_with("/trajectory")),
+        ),
+        view(
+            0,
+            false,
+            ViewKind::Spatial3D,
+            "same task, aligned at the start pose".into(),
+            "/compare".into(),
+            under("compare"),
+        ),
     ];
-    // The feasibility views only where something was scored: an empty view shows nothing.
-    let feasibility = contents(entities, plot("feasibility"));
-    if !feasibility.is_empty() {
-        right.push(
-            TimeSeriesView::new("feasibility (score against its own observation)")
-                .with_contents(feasibility)
-                .into(),
-        );
-        right.push(
-            TimeSeriesView::new("feasibility by observation offset (the true pairing is 0)")
-                .with_contents(contents(entities, |e| e.starts_with("feasibility_by_offset/")))
-                .into(),
-        );
+    if let Some(v) = views.iter().find(|v| !v.media.is_empty()) {
+        let root = episode_root(v);
+        for (stream, _) in &v.media {
+            let origin = format!("{root}/camera/{}", stream.as_str());
+            out.push(view(
+                1,
+                true,
+                ViewKind::Spatial2D,
+                stream.as_str().to_owned(),
+                format!("/{origin}"),
+                contents(entities, |e| e == origin || e.starts_with(&format!("{origin}/"))),
+            ));
+        }
     }
-    let right = Vertical::new(right);
-    let mut columns: Vec<ContainerLike> = vec![left.into()];
-    if !middle.is_empty() {
-        columns.push(Vertical::new(middle).into());
+    if let Some(v) = views.iter().find(|v| !v.record.force_sensors.is_empty()) {
+        let root = format!("{}/force", episode_root(v));
+        out.push(view(
+            1,
+            false,
+            ViewKind::Spatial3D,
+            format!("force fields: {}", v.record.id.as_str()),
+            format!("/{root}"),
+            under(&root),
+        ));
     }
-    columns.push(right.into());
+    let plot = |name: &'static str| move |e: &str| e.ends_with(&format!("/plots/{name}"));
+    let plots = [
+        ("gripper width (mm)", contents(entities, plot("gripper_width_mm"))),
+        ("speed (m/s)", contents(entities, plot("speed_m_s"))),
+        (
+            "jumps and tracking (0 ok, 1 interpolated, 2 lost)",
+            contents(entities, |e| plot("jump")(e) || plot("tracking")(e)),
+        ),
+        (
+            "feasibility (score against its own observation)",
+            contents(entities, plot("feasibility")),
+        ),
+        (
+            "feasibility by observation offset (the true pairing is 0)",
+            contents(entities, |e| e.starts_with("feasibility_by_offset/")),
+        ),
+    ];
+    for (name, rules) in plots {
+        out.push(view(2, false, ViewKind::TimeSeries, name.into(), "/".into(), rules));
+    }
+    // A view without contents would be an empty rectangle: left out.
+    out.retain(|v| !v.contents.is_empty());
+    out
+}
+
+/// The default layout of [`view_specs`].
+fn blueprint(views: &[EpisodeView], entities: &Entities) -> Blueprint {
+    let entities: Vec<String> = entities.iter().cloned().collect();
+    let specs = view_specs(views, &entities);
+    let make = |spec: &ViewSpec| -> ContainerLike {
+        let contents = spec.contents.clone();
+        match spec.kind {
+            ViewKind::Spatial2D => Spatial2DView::new(spec.name.as_str())
+                .with_origin(spec.origin.as_str())
+                .with_contents(contents)
+                .into(),
+            ViewKind::Spatial3D => Spatial3DView::new(spec.name.as_str())
+                .with_origin(spec.origin.as_str())
+                .with_contents(contents)
+                .into(),
+            ViewKind::TimeSeries => TimeSeriesView::new(spec.name.as_str())
+                .with_origin(spec.origin.as_str())
+                .with_contents(contents)
+                .into(),
+        }
+    };
+    let mut columns: Vec<ContainerLike> = Vec::new();
+    for column in 0..3 {
+        let of: Vec<&ViewSpec> = specs.iter().filter(|s| s.column == column).collect();
+        if of.is_empty() {
+            continue;
+        }
+        let tabs: Vec<ContainerLike> = of.iter().filter(|s| s.tab).map(|s| make(s)).collect();
+        let mut items: Vec<ContainerLike> = Vec::new();
+        if !tabs.is_empty() {
+            items.push(Tabs::new(tabs).into());
+        }
+        items.extend(of.iter().filter(|s| !s.tab).map(|s| make(s)));
+        columns.push(Vertical::new(items).into());
+    }
     Blueprint::new(Horizontal::new(columns))
 }
 
@@ -696,6 +785,60 @@ mod tests {
         assert_eq!(parts.interpolated.len(), 1);
         // Into frame 8 and back out of it; the 1 cm steps and the lost frames are not jumps.
         assert_eq!(parts.jumps, vec![[0.08, 0.1, 0.2], [0.09, 0.0, 0.2]]);
+    }
+
+    /// Whether Rerun's own entity path filter of `rules` (parsed strictly) matches `path`.
+    fn rerun_matches(rules: &[String], path: &str) -> std::result::Result<bool, String> {
+        let filter = re_sdk::EntityPathFilter::parse_strict(rules.join("\n")).map_err(|e| e.to_string())?;
+        Ok(filter
+            .resolve_without_substitutions()
+            .matches(&re_sdk::EntityPath::from(path)))
+    }
+
+    #[test]
+    fn every_view_of_the_blueprint_shows_logged_entities_by_rerun_semantics() {
+        let views = [view()];
+        let (_, summary) = rrd_bytes(&views).unwrap();
+        let logged: Vec<String> = summary.entities.iter().map(|e| format!("/{e}")).collect();
+        let specs = view_specs(&views, &summary.entities);
+        let names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+        for wanted in [
+            "trajectories",
+            "aligned",
+            "gripper",
+            "speed",
+            "jumps",
+            "feasibility (",
+            "by observation offset",
+        ] {
+            assert!(names.iter().any(|n| n.contains(wanted)), "{wanted}: {names:?}");
+        }
+        for spec in &specs {
+            let shown = logged
+                .iter()
+                .filter(|path| rerun_matches(&spec.contents, path).unwrap())
+                .count();
+            assert!(
+                shown > 0,
+                "view {:?} ({:?}) matches no logged entity",
+                spec.name,
+                spec.contents
+            );
+        }
+        // The filters the blueprint had before: a leading `**` is no Rerun filter at all.
+        for old in ["+ /**/trajectory/**", "+ /**/plots/feasibility"] {
+            let matched = rerun_matches(
+                &[old.to_owned()],
+                "/tacumi/vase_wiping/tacumi-test-000/plots/feasibility",
+            );
+            assert!(!matched.unwrap_or(false), "{old}");
+        }
+        // Without scores there is no feasibility view to leave empty.
+        let mut unscored = view();
+        unscored.scores = None;
+        let (_, summary) = rrd_bytes(std::slice::from_ref(&unscored)).unwrap();
+        let specs = view_specs(&[unscored], &summary.entities);
+        assert!(specs.iter().all(|s| !s.name.contains("feasibility")), "{specs:?}");
     }
 
     #[test]
