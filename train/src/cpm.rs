@@ -87,6 +87,22 @@ impl Default for CpmConfig {
 }
 
 impl CpmConfig {
+    /// The paper's model size (118 M trainable parameters over frozen DINOv2 embeddings):
+    /// 16 fusion blocks of width 768 with 12 heads, a 256-channel action encoder, `O_t` and
+    /// `a_t` of width 512. The input shape (streams, steps, horizon, action and embedding
+    /// widths) still comes from the batches.
+    pub fn paper() -> Self {
+        CpmConfig {
+            d_model: 768,
+            heads: 12,
+            layers: 16,
+            mlp_ratio: 4,
+            embed_dim: 512,
+            action_channels: 256,
+            ..CpmConfig::default()
+        }
+    }
+
     /// Refuses shapes the model cannot be built with.
     pub fn check(&self) -> Result<()> {
         let positive = [
@@ -434,6 +450,27 @@ mod tests {
         let sim = [0.9, 0.1, 0.95, 0.2];
         assert_eq!(retrieval_accuracy(&sim, 2), (0.5, 0.5));
         assert_eq!(retrieval_accuracy(&[1.0, 0.0, 0.0, 1.0], 2), (1.0, 1.0));
+    }
+
+    #[test]
+    fn the_paper_preset_has_the_papers_trainable_parameter_count() {
+        // The paper's setting: wrist camera and two tactile images as frozen DINOv2-S/14
+        // embeddings (width 384), two force sensors, two observation steps, one TacUMI arm's
+        // 16 x 10 chunk. The paper: 118 M trainable parameters (its encoder ablation table).
+        let config = CpmConfig {
+            image_streams: 3,
+            embedding_width: 384,
+            force_sensors: 2,
+            n_obs: 2,
+            horizon: 16,
+            action_dim: 10,
+            ..CpmConfig::paper()
+        };
+        let model = config.init(&Device::flex()).unwrap();
+        let params = model.num_params() as f64;
+        eprintln!("the paper preset: {params} trainable parameters");
+        assert!((params / 118e6 - 1.0).abs() < 0.10, "{params} trainable parameters");
+        assert!(model.image.is_none(), "frozen embeddings, no image encoder trained");
     }
 
     #[test]

@@ -133,12 +133,19 @@ impl PolicyNormalizer {
 }
 
 impl Default for TrainConfig {
-    /// The paper's CPM table: lr 1e-5, warm-up ratio 0.05, batch 64, 200 epochs.
+    /// The paper's CPM: its table's optimiser (lr 1e-5, warm-up ratio 0.05, batch 64, 200
+    /// epochs) and its model, a fusion transformer over frozen DINOv2 embeddings (the pair
+    /// spec's `embeddings = "dinov2"`: `touchline embed --encoder dinov2:DIR --name dinov2`
+    /// first) with 118 M trainable parameters. The paper gives the count, not the shape: 16
+    /// blocks of ViT-B's shape (width 768, 12 heads of 64, MLP 4x; the shape of the DINOv2
+    /// family's base model) with the action encoder (256 channels) and a 512-wide `O_t`/`a_t`
+    /// give 120 M for one TacUMI arm (docs/TRAINING.md).
     fn default() -> Self {
         TrainConfig {
-            cpm: CpmConfig::default(),
+            cpm: CpmConfig::paper(),
             spec: PairSpec {
                 batch_size: 64,
+                embeddings: touchline_store::StreamName::new("dinov2").ok(),
                 ..PairSpec::default()
             },
             lr: 1e-5,
@@ -172,6 +179,8 @@ impl TrainConfig {
         config.spec.batch_size = 32;
         config.spec.group_size = 4;
         config.spec.image_side = Some(32);
+        // Pixels through the small CNN: no embeddings to compute first.
+        config.spec.embeddings = None;
         config.cpm = CpmConfig {
             d_model: 64,
             heads: 4,
