@@ -18,7 +18,7 @@ use touchline_store::arrow::datatypes::{Float32Type, Int32Type};
 use touchline_store::{CollectionSystem, EpisodeId, Store, TableName};
 use touchline_transforms::{
     ActionSpace, ChunkSpec, EpisodeFilter, EpochPlan, FittedNormalizer, LerobotMode, NoiseMode, NoiseSpec,
-    NormalizerSpec, PairSampler, PairSpec, PlannedSample, absolute_state,
+    NormalizerSpec, PairSampler, PairSpec, absolute_state,
 };
 
 fn base_spec() -> PairSpec {
@@ -59,17 +59,7 @@ fn values(batch: &RecordBatch, column: &str, row: usize) -> Vec<f32> {
 
 /// Every frame of the sampler's `episode`-th episode, as one batch.
 async fn every_frame(sampler: &PairSampler, episode: u32, frames: u32) -> RecordBatch {
-    let plan = EpochPlan {
-        epoch: 0,
-        samples: (0..frames)
-            .map(|frame| PlannedSample {
-                episode,
-                frame,
-                group: frame,
-            })
-            .collect(),
-        shortened: Vec::new(),
-    };
+    let plan = EpochPlan::every_frame(episode, frames);
     sampler.batch(&plan, 0..frames as usize).await.unwrap()
 }
 

@@ -16,31 +16,35 @@ use touchline_store::{CollectionSystem, EpisodeId, Store};
 use touchline_train::{BatchSource, LocalSource, TrainConfig, Trainer, episode_scores, window_offsets};
 use touchline_transforms::{EpisodeFilter, NoiseMode, PairSpec};
 
+/// A store holding one simulated TacUMI recording of `options`.
+fn simulated_store(options: &SimulateOptions) -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().unwrap();
+    let written = simulate_tacumi(&dir.path().join("rec"), options).unwrap();
+    let store = Store::create_local(dir.path().join("store")).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        store.init().await.unwrap();
+        ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
+            .await
+            .unwrap();
+    });
+    (dir, store)
+}
+
 /// One simulated TacUMI store for every test of this file: 4 demos of two tasks.
 fn tacumi_store() -> &'static Store {
     static STORE: OnceLock<(tempfile::TempDir, Store)> = OnceLock::new();
     &STORE
         .get_or_init(|| {
-            let dir = tempfile::tempdir().unwrap();
-            let options = SimulateOptions {
+            simulated_store(&SimulateOptions {
                 demos_per_task: 4,
                 tasks: vec![Task::LockOpening, Task::VaseWiping],
                 seed: 5,
                 ..Default::default()
-            };
-            let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
-            let store = Store::create_local(dir.path().join("store")).unwrap();
-            let rt = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-                .unwrap();
-            rt.block_on(async {
-                store.init().await.unwrap();
-                ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
-                    .await
-                    .unwrap();
-            });
-            (dir, store)
+            })
         })
         .1
 }
@@ -291,25 +295,11 @@ fn a_resumed_run_ends_with_the_weights_of_a_straight_run() {
 
 /// The demo's TacUMI data: `touchline demo`'s recordings (seed 0, 3 demos of each task).
 fn demo_store() -> (tempfile::TempDir, Store) {
-    let dir = tempfile::tempdir().unwrap();
-    let options = SimulateOptions {
+    simulated_store(&SimulateOptions {
         demos_per_task: 3,
         seed: 0,
         ..Default::default()
-    };
-    let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
-    let store = Store::create_local(dir.path().join("store")).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        store.init().await.unwrap();
-        ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
-            .await
-            .unwrap();
-    });
-    (dir, store)
+    })
 }
 
 /// The demo's run on the demo's own recordings: what `cargo run --release -- demo` prints.

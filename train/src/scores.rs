@@ -7,7 +7,7 @@ use std::sync::Arc;
 use arrow::array::RecordBatch;
 use burn::prelude::*;
 use futures::StreamExt;
-use touchline_transforms::{EpochPlan, NoiseMode, PairSampler, PlannedSample};
+use touchline_transforms::{EpochPlan, NoiseMode, PairSampler};
 
 use crate::batch::{ActionColumn, TrainBatch};
 use crate::cpm::{Cpm, CpmConfig};
@@ -72,17 +72,7 @@ pub async fn episode_scores(
             format!("{:?}", sampler.spec().noise.mode),
         ));
     }
-    let plan = Arc::new(EpochPlan {
-        epoch: 0,
-        samples: (0..frames)
-            .map(|frame| PlannedSample {
-                episode,
-                frame,
-                group: frame,
-            })
-            .collect(),
-        shortened: Vec::new(),
-    });
+    let plan = Arc::new(EpochPlan::every_frame(episode, frames));
     let ranges: Vec<_> = (0..frames as usize)
         .step_by(batch_size.max(1))
         .map(|start| start..(start + batch_size.max(1)).min(frames as usize))

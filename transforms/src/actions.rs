@@ -144,10 +144,14 @@ fn frame_at(frames: usize, index: usize) -> (usize, bool) {
     }
 }
 
-/// Relative end-effector actions of the chunk starting at frame `t`: each arm relative to its
-/// own pose at `t`, arms concatenated (one arm with rot6d: the paper's 10 values; two arms:
-/// 20). Steps past the episode end repeat the last frame and are marked `is_pad`.
-pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> Result<ActionChunk> {
+/// The chunk of `horizon` steps from frame `t`: `push` writes each step's values from the
+/// frame at `t` and the step's frame (the last frame repeated past the end, `is_pad`).
+fn pose_chunk(
+    frames: &[Vec<ArmState>],
+    t: usize,
+    spec: &ChunkSpec,
+    mut push: impl FnMut(&[ArmState], &[ArmState], &mut Vec<f32>) -> Result<()>,
+) -> Result<ActionChunk> {
     spec.check()?;
     let Some(current) = frames.get(t) else {
         return Err(TransformError::InvalidInput {
@@ -169,13 +173,7 @@ pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> R
                 got: future.len().to_string(),
             });
         }
-        for (base, arm) in current.iter().zip(future) {
-            let (Some(base_pose), Some(pose)) = (base.base_from_ee.as_ref(), arm.base_from_ee.as_ref()) else {
-                return Err(no_pose());
-            };
-            let rel = relative_pose(base_pose, pose);
-            pose_action(&rel, arm.gripper_width, spec.rotation, &mut values);
-        }
+        push(current, future, &mut values)?;
         is_pad.push(pad);
     }
     Ok(ActionChunk {
@@ -185,38 +183,33 @@ pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> R
     })
 }
 
+/// Relative end-effector actions of the chunk starting at frame `t`: each arm relative to its
+/// own pose at `t`, arms concatenated (one arm with rot6d: the paper's 10 values; two arms:
+/// 20). Steps past the episode end repeat the last frame and are marked `is_pad`.
+pub fn relative_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> Result<ActionChunk> {
+    pose_chunk(frames, t, spec, |current, future, values| {
+        for (base, arm) in current.iter().zip(future) {
+            let (Some(base_pose), Some(pose)) = (base.base_from_ee.as_ref(), arm.base_from_ee.as_ref()) else {
+                return Err(no_pose());
+            };
+            pose_action(
+                &relative_pose(base_pose, pose),
+                arm.gripper_width,
+                spec.rotation,
+                values,
+            );
+        }
+        Ok(())
+    })
+}
+
 /// Absolute end-effector actions of the chunk starting at frame `t`: each arm's pose in the
 /// robot base frame and its gripper width, arms concatenated (what the TouchGuide fork
 /// records as TacUMI's `action`). Padding as [`relative_chunk`].
 pub fn absolute_chunk(frames: &[Vec<ArmState>], t: usize, spec: &ChunkSpec) -> Result<ActionChunk> {
-    spec.check()?;
-    let Some(current) = frames.get(t) else {
-        return Err(TransformError::InvalidInput {
-            field: "frame",
-            expected: format!("< {}", frames.len()),
-            got: t.to_string(),
-        });
-    };
-    let arms = current.len();
-    let mut values = Vec::with_capacity(spec.horizon * spec.action_dim(arms));
-    let mut is_pad = Vec::with_capacity(spec.horizon);
-    for i in 0..spec.horizon {
-        let (index, pad) = frame_at(frames.len(), t + i * spec.action_stride);
-        let future = frames.get(index).map(Vec::as_slice).unwrap_or_default();
-        if future.len() != arms {
-            return Err(TransformError::InvalidInput {
-                field: "arms",
-                expected: format!("{arms} per frame"),
-                got: future.len().to_string(),
-            });
-        }
+    pose_chunk(frames, t, spec, |_, future, values| {
         values.extend(absolute_state(future, spec.rotation)?);
-        is_pad.push(pad);
-    }
-    Ok(ActionChunk {
-        dim: spec.action_dim(arms),
-        values,
-        is_pad,
+        Ok(())
     })
 }
 

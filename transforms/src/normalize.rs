@@ -394,23 +394,7 @@ impl FittedNormalizer {
             LerobotMode::MinMax => (Normalizer::MinMax, range("min", "max")?),
             LerobotMode::Quantiles => (Normalizer::Quantile, range("q01", "q99")?),
             LerobotMode::Quantile10 => (Normalizer::Quantile, range("q10", "q90")?),
-            LerobotMode::MeanStd => {
-                let (mean, std) = (
-                    stat_vector(stats, "mean", &context)?,
-                    stat_vector(stats, "std", &context)?,
-                );
-                same_len(&mean, &std, &context)?;
-                (
-                    Normalizer::MeanStd,
-                    mean.iter()
-                        .zip(&std)
-                        .map(|(&m, &s)| {
-                            let denom = s as f32 + LEROBOT_EPS as f32;
-                            (1.0 / denom, -(m as f32) / denom)
-                        })
-                        .unzip(),
-                )
-            }
+            LerobotMode::MeanStd => (Normalizer::MeanStd, z_scores(stats, &context, LEROBOT_EPS)?),
             LerobotMode::Identity => {
                 let n = stat_vector(stats, "min", &context)
                     .or_else(|_| stat_vector(stats, "mean", &context))?
@@ -418,16 +402,7 @@ impl FittedNormalizer {
                 (Normalizer::None, (vec![1.0; n], vec![0.0; n]))
             }
         };
-        let fitted = FittedNormalizer {
-            kind,
-            scale,
-            offset,
-            modes: Vec::new(),
-            stats: Vec::new(),
-            source: Some(format!("lerobot {path} `{feature}` {mode:?}")),
-        };
-        fitted.check(None)?;
-        Ok(fitted)
+        imported(kind, scale, offset, format!("lerobot {path} `{feature}` {mode:?}"))
     }
 
     /// The normaliser openpi's `transforms.Normalize` applies to `key` (e.g. `actions`) of a
@@ -472,32 +447,10 @@ impl FittedNormalizer {
                     .unzip(),
             )
         } else {
-            let (mean, std) = (
-                stat_vector(stats, "mean", &context)?,
-                stat_vector(stats, "std", &context)?,
-            );
-            same_len(&mean, &std, &context)?;
-            (
-                Normalizer::MeanStd,
-                mean.iter()
-                    .zip(&std)
-                    .map(|(m, s)| ((1.0 / (s + OPENPI_EPS)) as f32, (-m / (s + OPENPI_EPS)) as f32))
-                    .unzip(),
-            )
+            (Normalizer::MeanStd, z_scores(stats, &context, OPENPI_EPS)?)
         };
-        let fitted = FittedNormalizer {
-            kind,
-            scale,
-            offset,
-            modes: Vec::new(),
-            stats: Vec::new(),
-            source: Some(format!(
-                "openpi {path} `{key}` {}",
-                if quantiles { "quantiles" } else { "z-score" }
-            )),
-        };
-        fitted.check(None)?;
-        Ok(fitted)
+        let how = if quantiles { "quantiles" } else { "z-score" };
+        imported(kind, scale, offset, format!("openpi {path} `{key}` {how}"))
     }
 
     /// Divides the scale of `dims` by `unit` (the store's value per unit of the policy's):
@@ -539,6 +492,37 @@ impl FittedNormalizer {
             }
         }
     }
+}
+
+/// `(x - mean) / (std + eps)` as `scale`/`offset`, in f32 as the policies compute it.
+fn z_scores(stats: &serde_json::Value, context: &str, eps: f64) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (mean, std) = (
+        stat_vector(stats, "mean", context)?,
+        stat_vector(stats, "std", context)?,
+    );
+    same_len(&mean, &std, context)?;
+    Ok(mean
+        .iter()
+        .zip(&std)
+        .map(|(&m, &s)| {
+            let denom = s as f32 + eps as f32;
+            (1.0 / denom, -(m as f32) / denom)
+        })
+        .unzip())
+}
+
+/// Imported parameters, checked.
+fn imported(kind: Normalizer, scale: Vec<f32>, offset: Vec<f32>, source: String) -> Result<FittedNormalizer> {
+    let fitted = FittedNormalizer {
+        kind,
+        scale,
+        offset,
+        modes: Vec::new(),
+        stats: Vec::new(),
+        source: Some(source),
+    };
+    fitted.check(None)?;
+    Ok(fitted)
 }
 
 fn same_len(a: &[f64], b: &[f64], context: &str) -> Result<()> {

@@ -429,6 +429,24 @@ pub struct EpochPlan {
     pub shortened: Vec<u32>,
 }
 
+impl EpochPlan {
+    /// Every frame of the `episode`-th episode in order, each its own group: what scoring
+    /// an episode's every frame reads.
+    pub fn every_frame(episode: u32, frames: u32) -> Self {
+        EpochPlan {
+            epoch: 0,
+            samples: (0..frames)
+                .map(|frame| PlannedSample {
+                    episode,
+                    frame,
+                    group: frame,
+                })
+                .collect(),
+            shortened: Vec::new(),
+        }
+    }
+}
+
 /// A uniform integer in `0..n` (n >= 1) from one draw.
 fn below(key: &DrawKey, stream: DrawStream, index: u32, n: usize) -> usize {
     ((key.uniform(stream, index) * n as f64) as usize).min(n.saturating_sub(1))
