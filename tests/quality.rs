@@ -160,6 +160,15 @@ fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
         let episodes = old.episodes().await.unwrap();
         assert_eq!(episodes.len(), 3);
         assert!(episodes.iter().all(|e| e.joint_quality.is_none()));
+        // The old build filed the fork's bi_arx5 recordings as vr-teleop (this build files
+        // them as kinesthetic): the stored label reads as written.
+        assert!(
+            episodes
+                .iter()
+                .all(|e| e.system == touchline_store::CollectionSystem::VrTeleop),
+            "{:?}",
+            episodes.iter().map(|e| e.system).collect::<Vec<_>>()
+        );
         // The MCAP episode has poses, and their metrics were stored by the old build.
         assert_eq!(episodes.iter().filter(|e| e.quality.is_some()).count(), 1);
         let report = store.verify(None).await.unwrap();

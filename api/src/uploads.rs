@@ -125,6 +125,16 @@ impl Service {
         system: Option<CollectionSystem>,
         size: Option<u64>,
     ) -> Result<UploadRow> {
+        // A system no one configured is refused before a byte is stored (a lab names its
+        // own in [[ingest.systems]]).
+        if let Some(system) = system
+            && !self.0.ingest.systems().knows(system)
+        {
+            return Err(ApiError::BadRequest(format!(
+                "system={system}: not a known system (known: {}); a lab names its own in [[ingest.systems]]",
+                self.0.ingest.systems().names().join(", ")
+            )));
+        }
         let max = self.0.config.max_upload_bytes;
         if let Some(size) = size
             && size > max
