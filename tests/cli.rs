@@ -7,6 +7,8 @@
     clippy::field_reassign_with_default
 )] // tests and benches may fail loudly
 
+mod support;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -146,6 +148,49 @@ fn the_demo_runs_every_stage_and_a_second_run_changes_nothing() {
     assert!(validation["chance"].as_f64().unwrap() > 0.0);
     assert_eq!(first["cpm"]["scores"]["version"].as_u64(), Some(version));
     assert!(first["cpm"]["checkpoint"].as_str().unwrap().contains("step-"));
+
+    // The demo's recording opened in Rerun's own web viewer of the pinned version draws
+    // something in every view of its blueprint on first load.
+    let test = "the_demo_runs_every_stage_and_a_second_run_changes_nothing";
+    let recorded = &first["recorded"];
+    let views = support::browser::ViewCheck::from_json(&recorded["views"]);
+    let names: Vec<&str> = views.iter().map(|v| v.name.as_str()).collect();
+    for wanted in [
+        "trajectories",
+        "aligned",
+        "force fields",
+        "gripper",
+        "speed",
+        "jumps",
+        "feasibility (",
+        "by observation offset",
+    ] {
+        assert!(names.iter().any(|n| n.contains(wanted)), "{wanted} in {names:?}");
+    }
+    if let (Some((driver, chromium)), Some(python)) = (
+        support::browser::chromedriver(test),
+        support::python_with("rerun_cli", test),
+    ) {
+        let entities: Vec<String> = recorded["entities"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e.as_str().unwrap().to_owned())
+            .collect();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(support::browser::assert_every_view_draws(
+            &python,
+            (&driver, &chromium),
+            &out.join("comparison.rrd"),
+            &entities,
+            &views,
+            "demo-recording",
+        ));
+    }
 
     let second = stdout_json(&demo());
     assert!(

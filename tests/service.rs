@@ -24,7 +24,8 @@ use touchline_store::arrow::record_batch::RecordBatch;
 use touchline_transforms::{DrawOptions, PairSpec, draw_pairs};
 
 use support::{
-    Server, database_kinds, decode, fixtures, fresh_database, new_store, serve_fresh, tar_folder, zip_folder,
+    Server, database_kinds, decode, fixtures, fresh_database, lerobot_store, new_store, serve_fresh, tar_folder,
+    zip_folder,
 };
 
 const WAIT: Duration = Duration::from_secs(120);
@@ -895,6 +896,75 @@ async fn info_versions_and_dashboard_over_http() {
     assert!(
         response.headers().contains_key("x-request-id"),
         "every answer carries a request id"
+    );
+    server.stop().await;
+}
+
+/// A selection of episodes that cannot share a batch is the client's to narrow (422 with the
+/// sentence naming the episode and field); a server error's answer names the request, not
+/// the server's paths or cause chain, which go to the log.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn server_errors_name_the_request_and_unbatchable_selections_get_422() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    let store = lerobot_store(&store_dir).await;
+    ingest_path(
+        &store,
+        &fixtures().join("lerobot_bi_arx5"),
+        None,
+        &IngestConfig::default(),
+        &NoProgress,
+    )
+    .await
+    .unwrap();
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
+    let http = reqwest::Client::new();
+    // The one-arm TacUMI fixture beside bi_arx5's two arms, with the default spec.
+    let response = http
+        .post(server.url("/v1/batches"))
+        .bearer_auth(&server.tokens.reader)
+        .json(&serde_json::json!({}))
+        .send()
+        .await
+        .unwrap();
+    let (status, error) = status_and_error(response).await;
+    assert_eq!(status, 422, "{error}");
+    assert!(
+        error.contains("arms: expected 2") && error.contains("select episodes by system or task"),
+        "{error}"
+    );
+    // A server error: the store's frames files gone under the running server.
+    let episodes: serde_json::Value = http
+        .get(server.url("/v1/episodes"))
+        .bearer_auth(&server.tokens.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = episodes["episodes"][0]["id"].as_str().unwrap().to_owned();
+    for file in walk(&store_dir) {
+        if file.to_string_lossy().contains("frames") && file.extension().is_some_and(|e| e == "parquet") {
+            std::fs::remove_file(&file).unwrap();
+        }
+    }
+    let response = http
+        .get(server.url(&format!("/v1/episodes/{id}/frames")))
+        .bearer_auth(&server.tokens.reader)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status().as_u16(), 500);
+    let header = response.headers()["x-request-id"].to_str().unwrap().to_owned();
+    let body: serde_json::Value = response.json().await.unwrap();
+    let error = body["error"].as_str().unwrap();
+    assert_eq!(body["request_id"], header.as_str(), "{body}");
+    assert!(error.contains(&header), "{error}");
+    let root = dir.path().to_string_lossy().into_owned();
+    assert!(
+        !error.contains(&root) && !error.contains("frames") && !error.contains('/'),
+        "{error}"
     );
     server.stop().await;
 }

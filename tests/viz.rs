@@ -1,7 +1,8 @@
 //! Seeing the data, end to end: `touchline viz` writes a recording that the Rerun SDK of the
 //! same version verifies and reads back with the entities, timelines and row counts of the
 //! store; the service's dashboard, loaded in headless Chromium, shows the table and every
-//! chart, with the numbers of `/v1/quality`, and its drill-down serves a recording.
+//! chart, with the numbers of `/v1/quality`, and its drill-down serves a recording. (The
+//! demo's recording opened in Rerun's own web viewer is checked in tests/cli.rs.)
 
 #![allow(
     clippy::unwrap_used,
@@ -13,8 +14,10 @@
 
 mod support;
 
+use support::browser::{Browser, PAGE_ARGS, chromedriver, rerun_binary};
+
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::sync::Arc;
 
@@ -242,10 +245,22 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
                 "{root} {stream}"
             );
         }
-        for sensor in &e.force_sensors {
+        for (i, sensor) in e.force_sensors.iter().enumerate() {
             let path = format!("{root}/force/{sensor}");
             assert_eq!(count(&path, "Arrows3D:vectors"), frames.len());
             assert_eq!(count(&path, "Arrows3D:origins"), 1, "the grid once, static");
+            // The strongest contact of a pad that touched something, once, static.
+            let touched = frames.iter().any(|f| {
+                f.force_fields
+                    .get(i)
+                    .is_some_and(|field| field.values().iter().any(|v| *v != 0.0))
+            });
+            let strongest = format!("{path}/strongest_contact");
+            assert_eq!(
+                count(&strongest, "Arrows3D:vectors"),
+                usize::from(touched),
+                "{strongest}"
+            );
         }
     }
     let tacumi = episodes.iter().find(|e| e.system == CollectionSystem::TacUmi).unwrap();
@@ -281,8 +296,8 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
         .unwrap()
         .port();
     let received = dir.path().join("received.rrd");
-    let mut viewer = Command::new(&python)
-        .args(["-m", "rerun_cli", "--port", &port.to_string(), "--save"])
+    let mut viewer = Command::new(rerun_binary(&python))
+        .args(["--port", &port.to_string(), "--save"])
         .arg(&received)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -343,118 +358,6 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
     assert!(!none.exists());
 }
 
-/// chromedriver and a Chromium it can drive, or a notice and `None` (CI must have them).
-fn chromedriver(test: &str) -> Option<(PathBuf, PathBuf)> {
-    let find = |var: &str, names: &[&str]| {
-        std::env::var_os(var).map(PathBuf::from).or_else(|| {
-            names
-                .iter()
-                .flat_map(|n| ["/usr/bin", "/usr/local/bin", "/usr/lib/chromium"].map(|d| Path::new(d).join(n)))
-                .find(|p| p.is_file())
-        })
-    };
-    let driver = find("TOUCHLINE_CHROMEDRIVER", &["chromedriver"]);
-    let browser = find("TOUCHLINE_CHROMIUM", &["chromium", "chromium-browser", "google-chrome"]);
-    if let (Some(d), Some(b)) = (&driver, &browser) {
-        return Some((d.clone(), b.clone()));
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "no chromedriver/chromium (found {driver:?}, {browser:?}); CI installs them: see .ci/run"
-    );
-    eprintln!(
-        "NOTICE: {test} SKIPPED: no chromedriver and chromium; enable it with `apt-get install chromium chromium-driver` \
-         or TOUCHLINE_CHROMEDRIVER / TOUCHLINE_CHROMIUM"
-    );
-    None
-}
-
-/// A W3C WebDriver session over plain HTTP.
-struct Browser {
-    http: reqwest::Client,
-    session: String,
-    driver: std::process::Child,
-}
-
-impl Browser {
-    async fn start(driver: &Path, chromium: &Path) -> Browser {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        // Its output is not the test's: an inherited stdout would outlive a failed test.
-        let child = Command::new(driver)
-            .arg(format!("--port={port}"))
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        let base = format!("http://127.0.0.1:{port}");
-        let http = reqwest::Client::new();
-        let capabilities = serde_json::json!({"capabilities": {"alwaysMatch": {
-            "browserName": "chrome",
-            "goog:chromeOptions": {"binary": chromium, "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,2600"]},
-        }}});
-        let mut session = None;
-        for _ in 0..100 {
-            if let Ok(r) = http.post(format!("{base}/session")).json(&capabilities).send().await {
-                let body: serde_json::Value = r.json().await.unwrap();
-                session = Some(
-                    body["value"]["sessionId"]
-                        .as_str()
-                        .unwrap_or_else(|| panic!("{body}"))
-                        .to_owned(),
-                );
-                break;
-            }
-            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-        }
-        Browser {
-            http,
-            session: format!("{base}/session/{}", session.expect("chromedriver did not answer")),
-            driver: child,
-        }
-    }
-
-    async fn call(&self, method: reqwest::Method, path: &str, body: serde_json::Value) -> serde_json::Value {
-        let mut request = self.http.request(method, format!("{}{path}", self.session));
-        if !body.is_null() {
-            request = request.json(&body);
-        }
-        let r = request.send().await.unwrap();
-        let body: serde_json::Value = r.json().await.unwrap();
-        assert!(body["value"].get("error").is_none(), "webdriver {path}: {body}");
-        body["value"].clone()
-    }
-
-    async fn go(&self, url: &str) {
-        self.call(reqwest::Method::POST, "/url", serde_json::json!({ "url": url }))
-            .await;
-    }
-
-    async fn script(&self, script: &str) -> serde_json::Value {
-        self.call(
-            reqwest::Method::POST,
-            "/execute/sync",
-            serde_json::json!({ "script": script, "args": [] }),
-        )
-        .await
-    }
-
-    async fn stop(self) {
-        let _ = self.http.delete(&self.session).send().await;
-    }
-}
-
-impl Drop for Browser {
-    /// The driver (and its browser) go with the test, passed or failed.
-    fn drop(&mut self) {
-        let _ = self.driver.kill();
-        let _ = self.driver.wait();
-    }
-}
-
 #[test]
 fn the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_down() {
     let test = "the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_down";
@@ -465,7 +368,7 @@ fn the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_dow
     runtime().block_on(async {
         let store = viz_store(dir.path()).await;
         let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
-        let browser = Browser::start(&driver, &chromium).await;
+        let browser = Browser::start(&driver, &chromium, &PAGE_ARGS).await;
         browser.go(&server.url("/dashboard")).await;
         let page = browser
             .script(

@@ -129,8 +129,48 @@ pub type Result<T, E = ApiError> = std::result::Result<T, E>;
 /// The body of every error answer.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorBody {
-    /// One sentence: what was wrong, naming the field, file or entry.
+    /// One sentence: what was wrong, naming the field, file or entry. A server error (5xx)
+    /// says only that the server failed: its cause (paths, the cause chain) goes to the
+    /// server's log, under `request_id`.
     pub error: String,
+    /// The request's id (also its `x-request-id` header), on server errors: what to quote to
+    /// the lab's administrator, who finds the cause in the log by it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub request_id: Option<String>,
+}
+
+/// Marks an answer whose body hides a server error's cause, for [`name_the_request`].
+#[derive(Debug, Clone, Copy)]
+struct HiddenCause;
+
+/// The client's sentence for a server error.
+fn server_failed(request_id: Option<&str>) -> String {
+    match request_id {
+        Some(id) => format!("the server failed to answer this request; its log has the cause under request id {id}"),
+        None => "the server failed to answer this request; its log has the cause".to_owned(),
+    }
+}
+
+/// Puts the request's id into the body of a server error (the id is set by the request-id
+/// layer, which an error answer, made without the request, does not see).
+pub(crate) async fn name_the_request(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let id = request
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned);
+    let response = next.run(request).await;
+    if response.extensions().get::<HiddenCause>().is_none() {
+        return response;
+    }
+    let (mut parts, _) = response.into_parts();
+    parts.headers.remove(axum::http::header::CONTENT_LENGTH);
+    let body = ErrorBody {
+        error: server_failed(id.as_deref()),
+        request_id: id,
+    };
+    let json = serde_json::to_vec(&body).unwrap_or_default();
+    Response::from_parts(parts, axum::body::Body::from(json))
 }
 
 impl ApiError {
@@ -187,6 +227,9 @@ fn store_status(e: &StoreError) -> StatusCode {
 fn transform_status(e: &TransformError) -> StatusCode {
     match e {
         TransformError::InvalidInput { .. } => StatusCode::BAD_REQUEST,
+        // Episodes the selection put together that cannot share a batch (mixed arm counts,
+        // joint layouts, action spaces): a well-formed request the client must narrow.
+        TransformError::EpisodeMismatch { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         TransformError::InEpisode { source, .. } => transform_status(source),
         TransformError::Store(e) => store_status(e),
         _ => StatusCode::INTERNAL_SERVER_ERROR,
@@ -197,10 +240,27 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
         let line = touchline_store::error_line(&self);
-        if status.is_server_error() {
+        // A server error's cause names the server's paths and internals: it goes to the log
+        // (inside the request's span, so with its id), the client gets the id. A peer's
+        // answer relayed as it came (`Remote`) was already made so by that peer.
+        if status.is_server_error() && !matches!(self, ApiError::Remote { .. }) {
             tracing::error!(error = %line, "request failed");
+            let body = ErrorBody {
+                error: server_failed(None),
+                request_id: None,
+            };
+            let mut response = (status, axum::Json(body)).into_response();
+            response.extensions_mut().insert(HiddenCause);
+            return response;
         }
-        let mut response = (status, axum::Json(ErrorBody { error: line })).into_response();
+        let mut response = (
+            status,
+            axum::Json(ErrorBody {
+                error: line,
+                request_id: None,
+            }),
+        )
+            .into_response();
         if status == StatusCode::UNAUTHORIZED {
             response.headers_mut().insert(
                 axum::http::header::WWW_AUTHENTICATE,

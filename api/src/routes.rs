@@ -124,6 +124,7 @@ pub fn router(service: Service) -> Router {
         .merge(streams)
         .route_layer(axum::middleware::from_fn_with_state(service.clone(), metrics::track))
         .with_state(service)
+        .layer(axum::middleware::from_fn(crate::error::name_the_request))
         .layer(TraceLayer::new_for_http().make_span_with(|request: &Request<_>| {
             let id = request
                 .headers()

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use touchline_api::{Role, Service, ServiceConfig};
 use touchline_store::Store;
 
+pub mod browser;
 pub mod s3;
 
 /// The databases the service tests run against: SQLite always, PostgreSQL when

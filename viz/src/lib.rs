@@ -24,7 +24,7 @@ mod views;
 pub use dashboard::{DashboardData, EpisodeCard, MetricRow, dashboard_data, dashboard_html, episode_html};
 pub use error::{Result, VizError};
 pub use recording::{
-    APPLICATION_ID, FRAME_TIMELINE, OFFSET_TIMELINE, RecordingSummary, TIME_TIMELINE, ViewKind, ViewSpec, log_views,
-    rrd_bytes, save_rrd, slug, stream_to, system_rgb, view_specs,
+    APPLICATION_ID, FRAME_TIMELINE, OFFSET_TIMELINE, RecordingSummary, TIME_TIMELINE, ViewArea, ViewKind, ViewSpec,
+    log_views, rrd_bytes, save_rrd, slug, stream_to, system_rgb, view_specs,
 };
 pub use views::{EpisodeView, Selection, StoredScores, load_views, stored_scores};

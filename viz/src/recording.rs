@@ -7,12 +7,13 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use re_sdk::RecordingStream;
+use re_sdk::blueprint::components::{PanelState, PlayState};
 use re_sdk::blueprint::{
-    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TimeSeriesView,
-    Vertical,
+    BarChartView, Blueprint, BlueprintActivation, BlueprintPanel, ContainerLike, Horizontal, SelectionPanel,
+    Spatial2DView, Spatial3DView, TimePanel, TimeSeriesView, Vertical,
 };
 use re_sdk_types::archetypes::{
-    Arrows3D, EncodedImage, LineStrips3D, Points3D, Scalars, SeriesLines, Transform3D, TransformAxes3D,
+    Arrows3D, BarChart, EncodedImage, LineStrips3D, Points3D, Scalars, SeriesLines, Transform3D, TransformAxes3D,
 };
 use re_sdk_types::components::Color;
 use re_sdk_types::datatypes::Quaternion;
@@ -35,9 +36,17 @@ pub const OFFSET_TIMELINE: &str = "observation_offset";
 const FORCE_GRID_M: f32 = 0.001;
 /// Metres of arrow per newton-ish unit of the stored field, so a press reads at 1 mm pitch.
 const FORCE_ARROW_SCALE: f32 = 0.002;
+/// From one pad's drawing to the next (x, the sensors side by side) and to its strongest
+/// contact (y, below it): the pad's extent and a 5 mm gap.
+const FORCE_PAD_PITCH_M: [f32; 2] = [
+    FORCE_FIELD_COLS as f32 * FORCE_GRID_M + 0.005,
+    FORCE_FIELD_ROWS as f32 * FORCE_GRID_M + 0.005,
+];
+/// The strongest contact's arrows: grey, apart from the live field's default colour.
+const STRONGEST_RGB: [u8; 3] = [0x80, 0x80, 0x80];
 
 /// What was written: counts a test or a user can check against the store.
-#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct RecordingSummary {
     /// Episodes drawn.
     pub episodes: usize,
@@ -57,6 +66,8 @@ pub struct RecordingSummary {
     pub scores: usize,
     /// Entity paths written, sorted.
     pub entities: Vec<String>,
+    /// The views of the blueprint sent with it, where each sits and what it shows.
+    pub views: Vec<ViewSpec>,
 }
 
 /// An entity-path part from a free-form label (task names have spaces).
@@ -124,9 +135,10 @@ pub fn log_views(rec: &RecordingStream, views: &[EpisodeView]) -> Result<Recordi
     }
     log_comparison(rec, views, &mut entities)?;
     log_feasibility_by_offset(rec, views, &mut entities)?;
-    blueprint(views, &entities).send(rec, BlueprintActivation::default())?;
     summary.episodes = views.len();
     summary.entities = entities.into_iter().collect();
+    summary.views = view_specs(views, &summary.entities);
+    blueprint(&summary.views).send(rec, BlueprintActivation::default())?;
     Ok(summary)
 }
 
@@ -293,11 +305,14 @@ fn log_series(
         if name == "feasibility" && !scored {
             continue;
         }
+        // Named by system, not by episode: the viewer's legend merges series of one name, so
+        // a recording of 45 episodes has one entry per system (the colour's key) instead of
+        // 45 entries covering the plot; the episode is the entity path under the cursor.
         rec.log_static(
             add(entities, format!("{plots}/{name}")),
             &SeriesLines::new()
                 .with_colors([color(rgb)])
-                .with_names([format!("{} {name}", view.record.id.as_str())]),
+                .with_names([format!("{} {name}", view.record.system)]),
         )?;
     }
     let dt = 1.0 / view.record.fps.max(f64::MIN_POSITIVE);
@@ -315,9 +330,26 @@ fn log_series(
         .map(|sensor| add(entities, format!("{root}/force/{}", slug(sensor))))
         .collect();
     // The grid does not move: its origins once, static; each frame logs only the vectors.
+    // The pads lie side by side (as they face each other across the gripper), not on top of
+    // each other, and under each lies its strongest contact of the episode, static, so the
+    // view shows a field at every time (before the first touch the live field is all zero).
     let grid = force_arrows(&vec![0.0; FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3]).0;
-    for path in &force_paths {
-        rec.log_static(path.clone(), &Arrows3D::update_fields().with_origins(grid.clone()))?;
+    for (i, path) in force_paths.iter().enumerate() {
+        let place = Transform3D::from_translation([i as f32 * FORCE_PAD_PITCH_M[0], 0.0, 0.0]);
+        let origins = Arrows3D::update_fields().with_origins(grid.clone());
+        // One static row holds both (two would be two rows of the entity's static chunk).
+        let row: [&dyn re_sdk::AsComponents; 2] = [&place, &origins];
+        rec.log_static(path.clone(), &row)?;
+        if let Some((frame, field)) = strongest_contact(view, i) {
+            let strongest = add(entities, format!("{path}/strongest_contact"));
+            let place = Transform3D::from_translation([0.0, -FORCE_PAD_PITCH_M[1], 0.0]);
+            let arrows = Arrows3D::from_vectors(force_arrows(field).1)
+                .with_origins(grid.clone())
+                .with_colors([color(STRONGEST_RGB)])
+                .with_labels([format!("strongest contact: frame {frame}")]);
+            let row: [&dyn re_sdk::AsComponents; 2] = [&place, &arrows];
+            rec.log_static(strongest, &row)?;
+        }
     }
     for (k, frame) in view.frames.iter().enumerate() {
         set_frame_time(rec, frame.index.0, frame.timestamp_s);
@@ -355,6 +387,26 @@ fn log_series(
         }
     }
     Ok(())
+}
+
+/// The frame of `view` whose field of sensor `sensor` presses hardest (the largest sum of
+/// arrow lengths), with that field; `None` where the sensor never touches anything.
+fn strongest_contact(view: &EpisodeView, sensor: usize) -> Option<(u32, &[f32])> {
+    let strength = |values: &[f32]| -> f32 {
+        values
+            .chunks_exact(3)
+            .map(|f| f.iter().map(|v| v * v).sum::<f32>().sqrt())
+            .sum()
+    };
+    view.frames
+        .iter()
+        .filter_map(|frame| {
+            let values = frame.force_fields.get(sensor)?.values();
+            Some((frame.index.0, values, strength(values)))
+        })
+        .filter(|(_, _, s)| *s > 0.0)
+        .max_by(|a, b| a.2.total_cmp(&b.2))
+        .map(|(frame, values, _)| (frame, values))
 }
 
 /// A 35 x 20 x 3 field as arrows on its grid, in the sensor's own plane (x along the 20
@@ -449,6 +501,7 @@ fn log_feasibility_around(
 /// actions against the observation at each offset (the true pairing at 0), on the
 /// `observation_offset` timeline in frames of that system's first scored episode.
 fn log_feasibility_by_offset(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
+    let mut curves = Vec::new();
     for system in CollectionSystem::present(views.iter().map(|v| v.record.system)) {
         let scored: Vec<&crate::views::StoredScores> = views
             .iter()
@@ -466,20 +519,41 @@ fn log_feasibility_by_offset(rec: &RecordingStream, views: &[EpisodeView], entit
                 }
             }
         }
-        let path = add(entities, format!("feasibility_by_offset/{}", system.as_str()));
+        let (offsets, means): (Vec<f64>, Vec<f64>) = first
+            .offsets
+            .iter()
+            .zip(&sums)
+            .filter(|(_, (_, n))| *n > 0)
+            .map(|(offset, (sum, n))| (f64::from(*offset), sum / *n as f64))
+            .unzip();
+        curves.push((system, offsets, means));
+    }
+    // A bar chart, static, rather than a plot over the offset timeline: a time series view
+    // draws only the timeline the viewer has selected (the episode clock when it opens), so
+    // the curve would be hidden until the user switched. The systems' bars stand side by side
+    // around each offset.
+    let spacing = curves
+        .iter()
+        .flat_map(|(_, offsets, _)| {
+            offsets
+                .windows(2)
+                .filter_map(|w| w.get(1).zip(w.first()).map(|(b, a)| b - a))
+        })
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let spacing = if spacing.is_finite() { spacing } else { 1.0 };
+    let width = 0.8 * spacing / curves.len().max(1) as f64;
+    let centre = (curves.len().max(1) - 1) as f64 / 2.0;
+    for (i, (system, offsets, means)) in curves.iter().enumerate() {
+        let shift = (i as f64 - centre) * width;
+        let abscissa: Vec<f64> = offsets.iter().map(|o| o + shift).collect();
         rec.log_static(
-            path.clone(),
-            &SeriesLines::new()
-                .with_colors([color(system_rgb(system))])
-                .with_names([format!("{system}: mean score by observation offset")]),
+            add(entities, format!("feasibility_by_offset/{}", system.as_str())),
+            &BarChart::new(means.as_slice())
+                .with_abscissa(abscissa.as_slice())
+                .with_widths([width as f32])
+                .with_color(color(system_rgb(*system))),
         )?;
-        for (offset, (sum, n)) in first.offsets.iter().zip(&sums) {
-            if *n > 0 {
-                rec.set_time_sequence(OFFSET_TIMELINE, i64::from(*offset));
-                rec.log(path.clone(), &Scalars::single(sum / *n as f64))?;
-            }
-        }
-        rec.reset_time();
     }
     Ok(())
 }
@@ -525,25 +599,50 @@ fn contents(entities: &Entities, keep: impl Fn(&str) -> bool) -> Vec<String> {
 }
 
 /// What a view of the default blueprint draws.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum ViewKind {
     /// Images.
+    #[serde(rename = "spatial_2d")]
     Spatial2D,
     /// Paths and force fields.
+    #[serde(rename = "spatial_3d")]
     Spatial3D,
     /// Plots over a timeline.
     TimeSeries,
+    /// Bars over an axis of their own (not a timeline).
+    BarChart,
+}
+
+/// Where a view sits in the viewport, as fractions of its width and height (0 at the left and
+/// top edges, 1 at the right and bottom): the blueprint's container shares are built from it,
+/// so a test can find each view in a screenshot.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ViewArea {
+    /// Left edge.
+    pub x0: f32,
+    /// Top edge.
+    pub y0: f32,
+    /// Right edge.
+    pub x1: f32,
+    /// Bottom edge.
+    pub y1: f32,
 }
 
 /// One view of the default blueprint: where it sits, what it is, its origin and its contents
 /// as Rerun entity path filter rules (`+ /path`, `+ /path/**`), every one of which matches a
 /// logged entity.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ViewSpec {
-    /// Column of the layout (0 left, 1 middle, 2 right).
+    /// Column of the layout: 0 the paths, 1 images and force fields, 2 the recording's
+    /// plots, 3 the feasibility plots (where there are scores).
     pub column: usize,
-    /// Part of the middle column's tabs (the camera images).
-    pub tab: bool,
+    /// Part of the middle column's row of images (camera and tactile, side by side, so that
+    /// every stream is in sight at once rather than behind a tab).
+    pub image_row: bool,
+    /// Where it sits: columns of equal width, the views of a column (the image row counting
+    /// as one) of equal height, the images of the row of equal width.
+    pub area: ViewArea,
     /// What it draws.
     pub kind: ViewKind,
     /// Its title.
@@ -554,21 +653,38 @@ pub struct ViewSpec {
     pub contents: Vec<String>,
 }
 
-/// The views of the default blueprint for `views` whose logged entities are `entities`:
-/// trajectories and the aligned comparison on the left, images and the force field of the
-/// first episode that has them in the middle, plots on the right. A view is laid out only
-/// where it has something to show.
-pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
-    let entities: Entities = entities.iter().cloned().collect();
-    let entities = &entities;
-    let view = |column, tab, kind, name: String, origin: String, contents: Vec<String>| ViewSpec {
+/// A view before [`lay_out`] places it.
+fn view(
+    column: usize,
+    image_row: bool,
+    kind: ViewKind,
+    name: String,
+    origin: String,
+    contents: Vec<String>,
+) -> ViewSpec {
+    ViewSpec {
         column,
-        tab,
+        image_row,
+        area: ViewArea {
+            x0: 0.0,
+            y0: 0.0,
+            x1: 1.0,
+            y1: 1.0,
+        },
         kind,
         name,
         origin,
         contents,
-    };
+    }
+}
+
+/// The views of the default blueprint for `views` whose logged entities are `entities`:
+/// trajectories and the aligned comparison on the left, images and the force field of the
+/// first episode that has them next, then the plots of the recording and, where there are
+/// scores, the feasibility plots. A view is laid out only where it has something to show.
+pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
+    let entities: Entities = entities.iter().cloned().collect();
+    let entities = &entities;
     let under = |root: &str| contents(entities, |e| e.starts_with(&format!("{root}/")));
     let mut out = vec![
         view(
@@ -615,33 +731,93 @@ pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
     }
     let plot = |name: &'static str| move |e: &str| e.ends_with(&format!("/plots/{name}"));
     let plots = [
-        ("gripper width (mm)", contents(entities, plot("gripper_width_mm"))),
-        ("speed (m/s)", contents(entities, plot("speed_m_s"))),
+        (
+            "gripper width (mm)",
+            ViewKind::TimeSeries,
+            contents(entities, plot("gripper_width_mm")),
+        ),
+        (
+            "speed (m/s)",
+            ViewKind::TimeSeries,
+            contents(entities, plot("speed_m_s")),
+        ),
         (
             "jumps and tracking (0 ok, 1 interpolated, 2 lost)",
+            ViewKind::TimeSeries,
             contents(entities, |e| plot("jump")(e) || plot("tracking")(e)),
         ),
         (
             "feasibility (score against its own observation)",
+            ViewKind::TimeSeries,
             contents(entities, plot("feasibility")),
         ),
         (
-            "feasibility by observation offset (the true pairing is 0)",
+            "mean feasibility by observation offset in frames (the true pairing is 0)",
+            ViewKind::BarChart,
             contents(entities, |e| e.starts_with("feasibility_by_offset/")),
         ),
     ];
-    for (name, rules) in plots {
-        out.push(view(2, false, ViewKind::TimeSeries, name.into(), "/".into(), rules));
+    // The feasibility plots get a column of their own: five plots stacked in one column
+    // leave each too short to read on a laptop's screen.
+    for (i, (name, kind, rules)) in plots.into_iter().enumerate() {
+        out.push(view(
+            if i < 3 { 2 } else { 3 },
+            false,
+            kind,
+            name.into(),
+            "/".into(),
+            rules,
+        ));
     }
     // A view without contents would be an empty rectangle: left out.
     out.retain(|v| !v.contents.is_empty());
+    lay_out(&mut out);
     out
 }
 
-/// The default layout of [`view_specs`].
-fn blueprint(views: &[EpisodeView], entities: &Entities) -> Blueprint {
-    let entities: Vec<String> = entities.iter().cloned().collect();
-    let specs = view_specs(views, &entities);
+/// Fills in each view's [`ViewArea`]: the columns that have views share the width equally,
+/// the rows of a column (the image row is one) its height, the images of the row its width.
+fn lay_out(specs: &mut [ViewSpec]) {
+    let columns: Vec<usize> = {
+        let mut c: Vec<usize> = specs.iter().map(|s| s.column).collect();
+        c.dedup();
+        c
+    };
+    let width = 1.0 / columns.len().max(1) as f32;
+    for (ci, &column) in columns.iter().enumerate() {
+        let images = specs.iter().filter(|s| s.column == column && s.image_row).count();
+        let singles = specs.iter().filter(|s| s.column == column && !s.image_row).count();
+        let rows = singles + usize::from(images > 0);
+        let height = 1.0 / rows.max(1) as f32;
+        let x0 = ci as f32 * width;
+        let (mut row, mut image) = (usize::from(images > 0), 0);
+        for spec in specs.iter_mut().filter(|s| s.column == column) {
+            spec.area = if spec.image_row {
+                let w = width / images as f32;
+                image += 1;
+                ViewArea {
+                    x0: x0 + (image - 1) as f32 * w,
+                    y0: 0.0,
+                    x1: x0 + image as f32 * w,
+                    y1: height,
+                }
+            } else {
+                row += 1;
+                ViewArea {
+                    x0,
+                    y0: (row - 1) as f32 * height,
+                    x1: x0 + width,
+                    y1: row as f32 * height,
+                }
+            };
+        }
+    }
+}
+
+/// The default layout of [`view_specs`], with equal shares as [`ViewArea`] states them. The
+/// side panels start collapsed, so that the views have the window, and time stands paused on
+/// the episode clock, so that the images and force fields hold still where they are drawn.
+fn blueprint(specs: &[ViewSpec]) -> Blueprint {
     let make = |spec: &ViewSpec| -> ContainerLike {
         let contents = spec.contents.clone();
         match spec.kind {
@@ -657,23 +833,40 @@ fn blueprint(views: &[EpisodeView], entities: &Entities) -> Blueprint {
                 .with_origin(spec.origin.as_str())
                 .with_contents(contents)
                 .into(),
+            ViewKind::BarChart => BarChartView::new(spec.name.as_str())
+                .with_origin(spec.origin.as_str())
+                .with_contents(contents)
+                .into(),
         }
     };
     let mut columns: Vec<ContainerLike> = Vec::new();
-    for column in 0..3 {
+    for column in 0..4 {
         let of: Vec<&ViewSpec> = specs.iter().filter(|s| s.column == column).collect();
         if of.is_empty() {
             continue;
         }
-        let tabs: Vec<ContainerLike> = of.iter().filter(|s| s.tab).map(|s| make(s)).collect();
+        let images: Vec<ContainerLike> = of.iter().filter(|s| s.image_row).map(|s| make(s)).collect();
         let mut items: Vec<ContainerLike> = Vec::new();
-        if !tabs.is_empty() {
-            items.push(Tabs::new(tabs).into());
+        if !images.is_empty() {
+            let shares = vec![1.0; images.len()];
+            items.push(Horizontal::new(images).with_column_shares(shares).into());
         }
-        items.extend(of.iter().filter(|s| !s.tab).map(|s| make(s)));
-        columns.push(Vertical::new(items).into());
+        items.extend(of.iter().filter(|s| !s.image_row).map(|s| make(s)));
+        let shares = vec![1.0; items.len()];
+        columns.push(Vertical::new(items).with_row_shares(shares).into());
     }
-    Blueprint::new(Horizontal::new(columns))
+    let shares = vec![1.0; columns.len()];
+    Blueprint::new(Horizontal::new(columns).with_column_shares(shares))
+        .with_auto_layout(false)
+        .with_auto_views(false)
+        .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+        .with_time_panel(
+            TimePanel::new()
+                .with_state(PanelState::Collapsed)
+                .with_timeline(TIME_TIMELINE)
+                .with_play_state(PlayState::Paused),
+        )
 }
 
 /// Writes `views` to an .rrd file.
@@ -882,6 +1075,61 @@ mod tests {
         assert_eq!(origins[i], [0.002, 0.001, 0.0]);
         assert_eq!(vectors[i], [0.0, 0.0, FORCE_ARROW_SCALE]);
         assert_eq!(origins[699], [19.0 * FORCE_GRID_M, 34.0 * FORCE_GRID_M, 0.0]);
+    }
+
+    #[test]
+    fn the_strongest_contact_is_the_frame_that_presses_hardest_on_that_pad() {
+        let field = |k: usize, at: usize, v: f32| {
+            let mut values = vec![0.0f32; FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3];
+            values[at * 3 + 2] = v * k as f32;
+            touchline_store::ForceField::new(values).unwrap()
+        };
+        let mut v = view();
+        for (k, frame) in v.frames.iter_mut().enumerate() {
+            // Left presses hardest at frame 3 (3 x 2 N), right hardest at the last frame.
+            let left = if k == 3 {
+                field(3, 7, 2.0)
+            } else {
+                field(k.min(2), 7, 1.0)
+            };
+            frame.force_fields = vec![left, field(k, 9, 1.0)];
+        }
+        v.record.force_sensors = vec!["left".into(), "right".into()];
+        assert_eq!(
+            strongest_contact(&v, 0).map(|(f, values)| (f, values[7 * 3 + 2])),
+            Some((3, 6.0))
+        );
+        assert_eq!(strongest_contact(&v, 1).map(|(f, _)| f), Some(11));
+        assert_eq!(strongest_contact(&v, 2), None, "no third pad");
+        let (_, summary) = rrd_bytes(std::slice::from_ref(&v)).unwrap();
+        for pad in ["left", "right"] {
+            let path = format!("tacumi/vase_wiping/tacumi-test-000/force/{pad}/strongest_contact");
+            assert!(summary.entities.contains(&path), "{path}");
+        }
+        // Untouched pads have no strongest contact to draw.
+        for frame in &mut v.frames {
+            frame.force_fields = vec![field(0, 0, 0.0), field(0, 0, 0.0)];
+        }
+        assert_eq!(strongest_contact(&v, 0), None);
+    }
+
+    #[test]
+    fn views_tile_the_viewport_without_overlap() {
+        let views = [view()];
+        let (_, summary) = rrd_bytes(&views).unwrap();
+        let specs = view_specs(&views, &summary.entities);
+        let area: f32 = specs
+            .iter()
+            .map(|s| (s.area.x1 - s.area.x0) * (s.area.y1 - s.area.y0))
+            .sum();
+        assert!((area - 1.0).abs() < 1e-5, "the views cover the viewport once: {area}");
+        for (i, a) in specs.iter().enumerate() {
+            for b in &specs[i + 1..] {
+                let (a, b) = (a.area, b.area);
+                let overlap = (a.x1.min(b.x1) - a.x0.max(b.x0)).max(0.0) * (a.y1.min(b.y1) - a.y0.max(b.y0)).max(0.0);
+                assert!(overlap < 1e-6, "{a:?} and {b:?} overlap");
+            }
+        }
     }
 
     #[test]
