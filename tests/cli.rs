@@ -153,7 +153,7 @@ fn the_demo_runs_every_stage_and_a_second_run_changes_nothing() {
     // something in every view of its blueprint on first load.
     let test = "the_demo_runs_every_stage_and_a_second_run_changes_nothing";
     let recorded = &first["recorded"];
-    let views = support::browser::ViewCheck::from_json(&recorded["views"]);
+    let views: Vec<touchline_viz::ViewSpec> = serde_json::from_value(recorded["views"].clone()).unwrap();
     let names: Vec<&str> = views.iter().map(|v| v.name.as_str()).collect();
     for wanted in [
         "trajectories",

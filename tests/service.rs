@@ -852,15 +852,7 @@ async fn info_versions_and_dashboard_over_http() {
     let http = reqwest::Client::new();
     let (status, body) = get(server.addr, "/healthz").await;
     assert_eq!((status, body.as_str()), (200, "ok"));
-    let info: serde_json::Value = http
-        .get(server.url("/v1/info"))
-        .bearer_auth(&server.tokens.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info = server.get_json("/v1/info", &server.tokens.reader).await;
     assert_eq!(info["episodes"], 1);
     assert_eq!(info["frames"], 61);
     assert_eq!(info["systems"]["vr-teleop"], 1);
@@ -934,15 +926,7 @@ async fn server_errors_name_the_request_and_unbatchable_selections_get_422() {
         "{error}"
     );
     // A server error: the store's frames files gone under the running server.
-    let episodes: serde_json::Value = http
-        .get(server.url("/v1/episodes"))
-        .bearer_auth(&server.tokens.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let episodes = server.get_json("/v1/episodes", &server.tokens.reader).await;
     let id = episodes["episodes"][0]["id"].as_str().unwrap().to_owned();
     for file in walk(&store_dir) {
         if file.to_string_lossy().contains("frames") && file.extension().is_some_and(|e| e == "parquet") {

@@ -4,49 +4,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-/// One view of a recording's blueprint, as `touchline_viz::view_specs` lays it out.
-#[derive(Debug, Clone)]
-pub struct ViewCheck {
-    /// Its title.
-    pub name: String,
-    /// A plot (time series or bars): drawn pixels must be coloured.
-    pub plot: bool,
-    /// Images: they fill their view once decoded, so 5 % must differ (the viewer's loading
-    /// dots alone are about 0.5 %).
-    pub image: bool,
-    /// Where it sits in the viewport.
-    pub area: touchline_viz::ViewArea,
-}
+use touchline_viz::{ViewKind, ViewSpec};
 
-impl ViewCheck {
-    /// The share of a view's pixels that must differ from the empty recording's.
-    fn needed(&self) -> f64 {
-        if self.image { 0.05 } else { 0.0025 }
-    }
-
-    /// From the `views` of a `RecordingSummary` as JSON (`touchline --json viz`, the demo's
-    /// `recorded`).
-    pub fn from_json(views: &serde_json::Value) -> Vec<ViewCheck> {
-        views
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| {
-                let f = |k: &str| v["area"][k].as_f64().unwrap() as f32;
-                ViewCheck {
-                    name: v["name"].as_str().unwrap().to_owned(),
-                    plot: matches!(v["kind"].as_str(), Some("time_series" | "bar_chart")),
-                    image: v["kind"].as_str() == Some("spatial_2d"),
-                    area: touchline_viz::ViewArea {
-                        x0: f("x0"),
-                        y0: f("y0"),
-                        x1: f("x1"),
-                        y1: f("y1"),
-                    },
-                }
-            })
-            .collect()
-    }
+/// The share of a view's pixels that must differ from the empty recording's: images fill
+/// their view once decoded, so 5 % (the viewer's loading dots alone are about 0.5 %).
+fn needed(view: &ViewSpec) -> f64 {
+    if view.kind == ViewKind::Spatial2D { 0.05 } else { 0.0025 }
 }
 
 /// Opens `rrd` (whose data entities are `entities`, its views `views`) in the pinned Rerun's
@@ -60,7 +23,7 @@ pub async fn assert_every_view_draws(
     (driver, chromium): (&Path, &Path),
     rrd: &Path,
     entities: &[String],
-    views: &[ViewCheck],
+    views: &[ViewSpec],
     name: &str,
 ) {
     // The same blueprint without data, by Rerun's own filter: what each view looks like
@@ -104,7 +67,7 @@ pub async fn assert_every_view_draws(
         let shares: Vec<f64> = views
             .iter()
             .map(|spec| {
-                let plot = spec.plot;
+                let plot = matches!(spec.kind, ViewKind::TimeSeries | ViewKind::BarChart);
                 drawn_share(
                     &shot,
                     &blank,
@@ -113,7 +76,7 @@ pub async fn assert_every_view_draws(
                 )
             })
             .collect();
-        if views.iter().zip(&shares).all(|(v, s)| *s >= v.needed())
+        if views.iter().zip(&shares).all(|(v, s)| *s >= needed(v))
             || start.elapsed() > std::time::Duration::from_secs(480)
         {
             break (shot, shares);
@@ -132,7 +95,7 @@ pub async fn assert_every_view_draws(
     let mut empty_views = Vec::new();
     for (spec, share) in views.iter().zip(&shares) {
         eprintln!("{:>6.2} % drawn: {}", share * 100.0, spec.name);
-        if *share < spec.needed() {
+        if *share < needed(spec) {
             empty_views.push(format!("{} ({:.2} %)", spec.name, share * 100.0));
         }
     }

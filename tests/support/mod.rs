@@ -120,6 +120,19 @@ impl Server {
         touchline_api::Client::new(&self.base, token).unwrap()
     }
 
+    /// `GET path` with `token`, its body as JSON (whatever the status: tests assert on it).
+    pub async fn get_json(&self, path: &str, token: &str) -> serde_json::Value {
+        reqwest::Client::new()
+            .get(self.url(path))
+            .bearer_auth(token)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }

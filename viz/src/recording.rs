@@ -599,7 +599,7 @@ fn contents(entities: &Entities, keep: impl Fn(&str) -> bool) -> Vec<String> {
 }
 
 /// What a view of the default blueprint draws.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ViewKind {
     /// Images.
@@ -617,7 +617,7 @@ pub enum ViewKind {
 /// Where a view sits in the viewport, as fractions of its width and height (0 at the left and
 /// top edges, 1 at the right and bottom): the blueprint's container shares are built from it,
 /// so a test can find each view in a screenshot.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ViewArea {
     /// Left edge.
     pub x0: f32,
@@ -632,7 +632,7 @@ pub struct ViewArea {
 /// One view of the default blueprint: where it sits, what it is, its origin and its contents
 /// as Rerun entity path filter rules (`+ /path`, `+ /path/**`), every one of which matches a
 /// logged entity.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ViewSpec {
     /// Column of the layout: 0 the paths, 1 images and force fields, 2 the recording's
     /// plots, 3 the feasibility plots (where there are scores).
@@ -775,14 +775,17 @@ pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
     out
 }
 
+/// The columns that have views, left to right (`view_specs` pushes them in column order).
+fn columns(specs: &[ViewSpec]) -> Vec<usize> {
+    let mut c: Vec<usize> = specs.iter().map(|s| s.column).collect();
+    c.dedup();
+    c
+}
+
 /// Fills in each view's [`ViewArea`]: the columns that have views share the width equally,
 /// the rows of a column (the image row is one) its height, the images of the row its width.
 fn lay_out(specs: &mut [ViewSpec]) {
-    let columns: Vec<usize> = {
-        let mut c: Vec<usize> = specs.iter().map(|s| s.column).collect();
-        c.dedup();
-        c
-    };
+    let columns = columns(specs);
     let width = 1.0 / columns.len().max(1) as f32;
     for (ci, &column) in columns.iter().enumerate() {
         let images = specs.iter().filter(|s| s.column == column && s.image_row).count();
@@ -839,12 +842,9 @@ fn blueprint(specs: &[ViewSpec]) -> Blueprint {
                 .into(),
         }
     };
-    let mut columns: Vec<ContainerLike> = Vec::new();
-    for column in 0..4 {
+    let mut stacks: Vec<ContainerLike> = Vec::new();
+    for column in columns(specs) {
         let of: Vec<&ViewSpec> = specs.iter().filter(|s| s.column == column).collect();
-        if of.is_empty() {
-            continue;
-        }
         let images: Vec<ContainerLike> = of.iter().filter(|s| s.image_row).map(|s| make(s)).collect();
         let mut items: Vec<ContainerLike> = Vec::new();
         if !images.is_empty() {
@@ -853,10 +853,10 @@ fn blueprint(specs: &[ViewSpec]) -> Blueprint {
         }
         items.extend(of.iter().filter(|s| !s.image_row).map(|s| make(s)));
         let shares = vec![1.0; items.len()];
-        columns.push(Vertical::new(items).with_row_shares(shares).into());
+        stacks.push(Vertical::new(items).with_row_shares(shares).into());
     }
-    let shares = vec![1.0; columns.len()];
-    Blueprint::new(Horizontal::new(columns).with_column_shares(shares))
+    let shares = vec![1.0; stacks.len()];
+    Blueprint::new(Horizontal::new(stacks).with_column_shares(shares))
         .with_auto_layout(false)
         .with_auto_views(false)
         .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
