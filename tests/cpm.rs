@@ -400,3 +400,38 @@ fn the_demos_cpm_learns_visibly() {
         assert!(mean[k] <= peak, "the curve peaks at 0: offset {dt} {}", mean[k]);
     }
 }
+
+/// A checkpoint written by an earlier build (ef929fd: one small CNN shared by every image
+/// stream, before per-stream encoders) still loads and scores its batch as that build did.
+#[test]
+fn a_checkpoint_of_an_earlier_build_scores_as_it_did() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cpm_checkpoint_ef929fd");
+    let trainer = Trainer::resume(&dir, Device::flex()).unwrap();
+    let file = std::fs::File::open(dir.join("batch.arrows")).unwrap();
+    let batch = touchline_store::arrow::ipc::reader::StreamReader::try_new(file, None)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let t = touchline_train::TrainBatch::from_record_batch(
+        &batch,
+        &trainer.config().cpm,
+        touchline_train::ActionColumn::Clean,
+        1,
+        &Device::flex(),
+    )
+    .unwrap();
+    let model = trainer.model();
+    let o = model.observe(&t.observation);
+    let a = model.act(t.actions);
+    let similarity: Vec<f32> = o.matmul(a.transpose()).into_data().try_to_vec().unwrap();
+    let path = dir.join("similarity.json");
+    if std::env::var_os("TOUCHLINE_WRITE_FIXTURES").is_some() {
+        std::fs::write(&path, serde_json::to_string_pretty(&similarity).unwrap()).unwrap();
+    }
+    let expected: Vec<f32> = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(similarity.len(), 16);
+    for (got, want) in similarity.iter().zip(&expected) {
+        assert!((got - want).abs() < 1e-6, "{similarity:?} vs {expected:?}");
+    }
+}
