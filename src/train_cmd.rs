@@ -492,12 +492,19 @@ pub struct EmbedArgs {
     /// Images per forward pass.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
+    /// Keep each image's patch tokens too, average-pooled to this grid (e.g. 4: 16 tokens
+    /// beside the pooled one); the fusion transformer takes them as tokens.
+    #[arg(long)]
+    pub patch_grid: Option<usize>,
 }
 
 pub async fn embed(context: &Context, args: EmbedArgs) -> anyhow::Result<ExitCode> {
     let store = context.open_store().await?;
     let device = Device::flex();
-    let encoder = touchline_train::FrozenEncoder::open(&args.encoder, args.side, &device)?;
+    let mut encoder = touchline_train::FrozenEncoder::open(&args.encoder, args.side, &device)?;
+    if let Some(grid) = args.patch_grid {
+        encoder = encoder.with_patch_grid(grid)?;
+    }
     let name = touchline_store::StreamName::new(args.name.as_str())?;
     let streams = args
         .streams

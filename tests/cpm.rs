@@ -274,7 +274,8 @@ fn a_resumed_run_ends_with_the_weights_of_a_straight_run() {
             m.logit_scale.val().into_data().try_to_vec().unwrap(),
             m.blocks[0].attn.query.weight.val().into_data().try_to_vec().unwrap(),
             m.action.fc2.weight.val().into_data().try_to_vec().unwrap(),
-            m.image
+            m.encoders[0]
+                .cnn
                 .as_ref()
                 .unwrap()
                 .conv1

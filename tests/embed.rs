@@ -114,7 +114,7 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
 
     // The sampler serves the stored vectors instead of pixels.
     let spec = PairSpec {
-        embeddings: Some(StreamName::new("tiny").unwrap()),
+        embeddings: Some(StreamName::new("tiny").unwrap().into()),
         chunk: touchline_transforms::ChunkSpec {
             n_obs_steps: 2,
             ..Default::default()
@@ -250,10 +250,150 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out_dir.join("checkpoints/step-00000003/checkpoint.json")).unwrap())
             .unwrap();
-    assert_eq!(
-        meta["config"]["cpm"]["embedding_width"], 32,
-        "{}",
-        meta["config"]["cpm"]
+    // Each stream with its own projection of its 32-wide pooled embedding.
+    let cpm = &meta["config"]["cpm"];
+    assert_eq!(cpm["image_streams"], streams.len());
+    for (entry, stream) in cpm["streams"].as_array().unwrap().iter().zip(&streams) {
+        assert_eq!(
+            entry,
+            &serde_json::json!({"name": stream.as_str(), "input": {"kind": "embeddings", "width": 32, "tokens": 1}}),
+            "{cpm}"
+        );
+    }
+    assert_eq!(cpm["streams"].as_array().unwrap().len(), streams.len());
+
+    // Patch tokens: the pooled embedding, then the 4 x 4 patches of a 56-pixel image pooled
+    // to 2 x 2, under another name (a grid is another encoder output: the name `tiny` for it
+    // is refused, as for another side).
+    let grid_args = |name: &str, grid: &str| -> Vec<String> {
+        let mut args = embed_args("56");
+        args[4] = name.to_owned();
+        args.extend(["--patch-grid".to_owned(), grid.to_owned()]);
+        args
+    };
+    let out = run(grid_args("tiny", "2")).await.unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("a name not already used"),
+        "{stderr}"
     );
-    assert_eq!(meta["config"]["cpm"]["image_streams"], streams.len());
+    let out = run(grid_args("tiny_grid", "5")).await.unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("1 to 4"), "{stderr}");
+    let out = run(grid_args("tiny_grid", "2")).await.unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let snapshot = store.snapshot(None).await.unwrap();
+    let grid_table = TableName::Embeddings {
+        stream: stream.clone(),
+        encoder: StreamName::new("tiny_grid").unwrap(),
+    };
+    let info = &snapshot.manifest().attachments["embeddings"][grid_table.to_string()];
+    assert_eq!(
+        (info["width"].as_u64(), info["tokens"].as_u64(), info["grid"].as_u64()),
+        (Some(32), Some(5), Some(2)),
+        "{info}"
+    );
+    let episode = &episodes[0];
+    let media = snapshot.media(stream, &episode.id).await.unwrap();
+    let row = snapshot
+        .take_columns(&grid_table, &[(episode.id.clone(), FrameIndex(0))], &["embedding"])
+        .await
+        .unwrap();
+    let list = row[0]
+        .as_ref()
+        .unwrap()
+        .column_by_name("embedding")
+        .unwrap()
+        .as_list::<i32>()
+        .value(0);
+    let tokens = list.as_primitive::<Float32Type>().values().to_vec();
+    assert_eq!(tokens.len(), 5 * 32);
+    // Checked against the encoder's own last hidden state, pooled here by hand.
+    let pooled = frozen.embed(&[&media[0].image], &device).unwrap();
+    assert_eq!(&tokens[..32], pooled.as_slice(), "token 0 is the pooled embedding");
+    let (dinov2, _) = touchline_train::Dinov2::from_pretrained(&dinov2_tiny(), &device).unwrap();
+    let resized = touchline_transforms::resize_rgb(
+        media[0].image.pixels(),
+        media[0].image.width(),
+        media[0].image.height(),
+        56,
+    )
+    .unwrap();
+    let (mean, std) = ([0.485f32, 0.456, 0.406], [0.229f32, 0.224, 0.225]);
+    let mut planar = vec![0f32; 3 * 56 * 56];
+    for (i, rgb) in resized.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            planar[c * 56 * 56 + i] = (f32::from(rgb[c]) / 255.0 - mean[c]) / std[c];
+        }
+    }
+    let hidden: Vec<f32> = dinov2
+        .forward(Tensor::from_data(TensorData::new(planar, [1, 3, 56, 56]), &device))
+        .last_hidden_state
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for (cell, token) in tokens[32..].chunks_exact(32).enumerate() {
+        let (gy, gx) = (cell / 2, cell % 2);
+        for d in 0..32 {
+            let mut sum = 0.0;
+            for (py, px) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                let patch = (2 * gy + py) * 4 + (2 * gx + px);
+                sum += hidden[(1 + patch) * 32 + d];
+            }
+            assert!(
+                (token[d] - sum / 4.0).abs() < 1e-5,
+                "cell {cell} value {d}: {} vs {}",
+                token[d],
+                sum / 4.0
+            );
+        }
+    }
+    // What a grid costs in the store: the tables' bytes per frame, pooled and 2 x 2.
+    let bytes = |table: &TableName| -> u64 { snapshot.manifest().tables[table].files.iter().map(|f| f.size).sum() };
+    let frames: u64 = episodes.iter().map(|e| u64::from(e.frame_count)).sum();
+    let (pooled_bytes, grid_bytes) = (bytes(&table), bytes(&grid_table));
+    eprintln!(
+        "store cost per frame and stream: pooled {} B, 2 x 2 grid {} B (tiny DINOv2, width 32)",
+        pooled_bytes / frames,
+        grid_bytes / frames
+    );
+    assert!(grid_bytes > 3 * pooled_bytes, "{grid_bytes} vs {pooled_bytes}");
+
+    // Per stream: the first stream's patch tokens, the others as pixels.
+    let mut mixed = spec.clone();
+    mixed.embeddings = Some(touchline_transforms::EmbeddingChoice::PerStream(
+        [(stream.clone(), StreamName::new("tiny_grid").unwrap())].into(),
+    ));
+    mixed.image_side = Some(32);
+    let sampler = PairSampler::new(store.snapshot(None).await.unwrap(), mixed.clone())
+        .await
+        .unwrap();
+    let plan = sampler.plan(0).unwrap();
+    let batch = sampler.batch(&plan, 0..plan.samples.len().min(8)).await.unwrap();
+    let schema = batch.schema();
+    assert_eq!(schema.field_with_name(&column).unwrap().metadata()["shape"], "[2,5,32]");
+    for other in &streams[1..] {
+        let images = format!("observation.images.{other}");
+        assert_eq!(
+            schema.field_with_name(&images).unwrap().metadata()["shape"],
+            "[2,32,32,3]"
+        );
+    }
+    // A stream the observation does not have is refused naming it.
+    let mut unknown = mixed.clone();
+    unknown.embeddings = Some(touchline_transforms::EmbeddingChoice::PerStream(
+        [(
+            StreamName::new("no_such_cam").unwrap(),
+            StreamName::new("tiny").unwrap(),
+        )]
+        .into(),
+    ));
+    let error = PairSampler::new(store.snapshot(None).await.unwrap(), unknown)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("no_such_cam") && error.contains("streams of the observation"),
+        "{error}"
+    );
 }

@@ -14,8 +14,8 @@ use touchline_sim::{SimulateOptions, Task, simulate_tacumi};
 use touchline_store::arrow::array::RecordBatch;
 use touchline_store::{CollectionSystem, Store};
 use touchline_train::{
-    BatchSource, CpmGuide, Guidance, GuidanceSteps, LocalSource, Observation, SampleShape, Sampler, ToyGmmPolicy,
-    TrainConfig, Trainer, sample,
+    BatchSource, CpmGuide, Guidance, GuidanceSteps, LocalSource, SampleShape, Sampler, ToyGmmPolicy, TrainConfig,
+    Trainer, sample,
 };
 use touchline_transforms::{DdpmSchedule, EpisodeFilter};
 
@@ -122,15 +122,7 @@ fn main() {
         &device,
     )
     .unwrap();
-    let one = Observation {
-        images: first
-            .observation
-            .images
-            .map(|i| i.narrow(0, 0, cpm.image_streams * cpm.n_obs)),
-        embeddings: first.observation.embeddings.map(|e| e.narrow(0, 0, 1)),
-        force: first.observation.force.map(|f| f.narrow(0, 0, 1)),
-        batch: 1,
-    };
+    let one = first.observation.samples(0, 1, cpm.image_streams * cpm.n_obs);
     let schedule = DdpmSchedule::squaredcos_cap_v2(100).unwrap();
     let per = cpm.horizon * cpm.action_dim;
     let shape = SampleShape {

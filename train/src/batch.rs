@@ -4,7 +4,7 @@ use arrow::array::{Array, AsArray, FixedSizeListArray, RecordBatch};
 use arrow::datatypes::{ArrowPrimitiveType, Float32Type, UInt8Type, UInt32Type};
 use burn::prelude::*;
 
-use crate::cpm::{CpmConfig, FORCE_FIELD_VALUES, Observation};
+use crate::cpm::{CpmConfig, FORCE_FIELD_VALUES, Observation, StreamData, StreamInput};
 use crate::error::{Result, TrainError};
 use crate::nn::images_to_tensor;
 
@@ -105,12 +105,19 @@ impl TrainBatch {
     ) -> Result<Self> {
         let b = batch.num_rows();
         let side = config.image_side;
-        let (prefix, streams) = if config.embedding_width > 0 {
+        let per_stream = if config.streams.is_empty() {
+            Vec::new()
+        } else {
+            stream_data(batch, config, device)?
+        };
+        let (prefix, streams) = if !config.streams.is_empty() {
+            ("", Vec::new())
+        } else if config.embedding_width > 0 {
             ("observation.embeddings.*", embedding_columns(batch))
         } else {
             ("observation.images.*", image_columns(batch))
         };
-        if streams.len() != config.image_streams {
+        if config.streams.is_empty() && streams.len() != config.image_streams {
             return Err(batch_error(
                 prefix,
                 format!("{} image streams (the model's)", config.image_streams),
@@ -166,6 +173,7 @@ impl TrainBatch {
             observation: Observation {
                 images,
                 embeddings,
+                streams: per_stream,
                 force,
                 batch: b,
             },
@@ -174,6 +182,59 @@ impl TrainBatch {
             len: b,
         })
     }
+}
+
+/// Each of `config.streams` from its column: pixels (`observation.images.<name>`) or embedding
+/// tokens (`observation.embeddings.<name>`); the batch must hold exactly those streams.
+fn stream_data(batch: &RecordBatch, config: &CpmConfig, device: &Device) -> Result<Vec<StreamData>> {
+    let b = batch.num_rows();
+    let given: Vec<String> = image_columns(batch)
+        .into_iter()
+        .chain(embedding_columns(batch))
+        .collect();
+    let wanted: Vec<String> = config
+        .streams
+        .iter()
+        .map(|s| match s.input {
+            StreamInput::Pixels { .. } => format!("observation.images.{}", s.name),
+            StreamInput::Embeddings { .. } => format!("observation.embeddings.{}", s.name),
+        })
+        .collect();
+    let mut sorted = (given.clone(), wanted.clone());
+    sorted.0.sort();
+    sorted.1.sort();
+    if sorted.0 != sorted.1 {
+        return Err(batch_error(
+            "observation.images.* / observation.embeddings.*",
+            format!("the model's streams: {}", wanted.join(", ")),
+            given.join(", "),
+        ));
+    }
+    config
+        .streams
+        .iter()
+        .zip(&wanted)
+        .map(|(stream, column)| match stream.input {
+            StreamInput::Pixels { .. } => {
+                let side = config.image_side;
+                let pixels = list_values::<UInt8Type>(batch, column, config.n_obs * side * side * 3)?;
+                Ok(StreamData::Pixels(images_to_tensor(
+                    &pixels,
+                    b * config.n_obs,
+                    side,
+                    side,
+                    device,
+                )))
+            }
+            StreamInput::Embeddings { width, tokens } => {
+                let values = list_values::<Float32Type>(batch, column, config.n_obs * tokens * width)?;
+                Ok(StreamData::Embeddings(Tensor::from_data(
+                    TensorData::new(values, [b, config.n_obs * tokens, width]),
+                    device,
+                )))
+            }
+        })
+        .collect()
 }
 
 /// docs/FORMAT.md's false-negative mask: same episode, `|frame_i - frame_j| < min_dt`, `i != j`.

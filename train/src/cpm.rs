@@ -1,12 +1,16 @@
 //! The Contact Physical Model (the paper's Sec. "Contact Physical Model", Fig. 3a).
 //!
-//! Observation tokens (one per camera or tactile image and observation step, from a shared
-//! image encoder; one per force-field sensor and step, from an MLP) are concatenated after a
-//! CLS token, given learned position embeddings, fused by `layers` pre-norm transformer blocks,
+//! Observation tokens (per camera or tactile stream and observation step: one token from the
+//! stream's own trainable encoder, a small CNN or a co-trained ResNet18, or the stream's frozen
+//! embeddings projected, one pooled token or a patch grid's; one per force-field sensor and
+//! step, from an MLP) are concatenated after a CLS token, given learned position embeddings, fused by `layers` pre-norm transformer blocks,
 //! and the CLS output, normalised and projected, is L2-normalised: `O_t`. The action chunk goes
 //! through a 1-D CNN over time and an MLP, L2-normalised: `a_t`. The feasibility score is
 //! `s = O_t . a_t`; training minimises the symmetric InfoNCE loss with CLIP's temperature
 //! (`logit_scale = ln(1 / tau)`, initialised to `ln(1 / 0.07)`, kept in `[0, ln 100]`).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use burn::module::Param;
 use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
@@ -17,9 +21,62 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, invalid};
 use crate::nn::{Block, BlockShape, l2_normalize};
+use crate::resnet::ResNet18;
+use crate::weights::WeightFile;
 
 /// Values in one force field: 35 x 20 taxels, 3-D force each.
 pub const FORCE_FIELD_VALUES: usize = 35 * 20 * 3;
+
+/// The trainable encoder of an image stream served as pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageEncoder {
+    /// Three stride-2 convolutions, average pooling, a projection ([`SmallCnn`]).
+    #[default]
+    SmallCnn,
+    /// torchvision's ResNet18 trunk co-trained with the CPM (batch norm in training mode),
+    /// its pooled `layer4` projected; from random initialisation or `resnet18_weights` (the
+    /// paper's encoder ablation).
+    Resnet18,
+}
+
+/// How one image stream enters the CPM.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum StreamInput {
+    /// Pixels through the stream's own trainable encoder.
+    Pixels {
+        /// That encoder.
+        encoder: ImageEncoder,
+    },
+    /// A frozen encoder's stored embeddings, each token projected to `d_model`.
+    Embeddings {
+        /// Values per token.
+        width: usize,
+        /// Tokens per image (1: pooled; 1 + grid x grid: with patch tokens).
+        tokens: usize,
+    },
+}
+
+impl StreamInput {
+    /// Tokens per image.
+    pub fn tokens(&self) -> usize {
+        match self {
+            StreamInput::Pixels { .. } => 1,
+            StreamInput::Embeddings { tokens, .. } => *tokens,
+        }
+    }
+}
+
+/// One image stream of the observation, in the batches' order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamConfig {
+    /// The stream (`observation.images.<name>` or `observation.embeddings.<name>`).
+    pub name: String,
+    /// How it enters.
+    pub input: StreamInput,
+}
 
 /// The shape of a CPM: what it reads and how wide it is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -60,6 +117,19 @@ pub struct CpmConfig {
     pub init_temperature: f64,
     /// Ceiling of `1 / tau` (CLIP: 100).
     pub max_logit_scale: f64,
+    /// The trainable encoder of the streams served as pixels (`stream_encoders` overrides it
+    /// per stream).
+    pub image_encoder: ImageEncoder,
+    /// Per stream name, another trainable encoder than `image_encoder` (e.g. ResNet18 for the
+    /// tactile streams, the small CNN for the wrist camera).
+    pub stream_encoders: BTreeMap<String, ImageEncoder>,
+    /// torchvision `resnet18` weights (safetensors) a co-trained ResNet18 starts from; none:
+    /// random initialisation.
+    pub resnet18_weights: Option<PathBuf>,
+    /// The image streams as the batches give them, each with its own encoder (filled from the
+    /// first batch). Empty in checkpoints of earlier builds: `image_streams` streams through
+    /// one shared small CNN (or one shared projection of `embedding_width`-wide embeddings).
+    pub streams: Vec<StreamConfig>,
 }
 
 impl Default for CpmConfig {
@@ -82,6 +152,10 @@ impl Default for CpmConfig {
             action_channels: 64,
             init_temperature: 0.07,
             max_logit_scale: 100.0,
+            image_encoder: ImageEncoder::SmallCnn,
+            stream_encoders: BTreeMap::new(),
+            resnet18_weights: None,
+            streams: Vec::new(),
         }
     }
 }
@@ -125,10 +199,24 @@ impl CpmConfig {
                 self.heads,
             ));
         }
-        if self.image_streams > 0
-            && self.embedding_width == 0
-            && (self.image_side < 8 || self.cnn_channels.contains(&0))
-        {
+        let pixels = if self.streams.is_empty() {
+            self.image_streams > 0 && self.embedding_width == 0
+        } else {
+            self.streams
+                .iter()
+                .any(|s| matches!(s.input, StreamInput::Pixels { .. }))
+        };
+        if let Some(bad) = self.streams.iter().find(|s| match s.input {
+            StreamInput::Embeddings { width, tokens } => width == 0 || tokens == 0,
+            StreamInput::Pixels { .. } => false,
+        }) {
+            return Err(invalid(
+                "cpm.streams",
+                "embeddings of at least one value and one token",
+                format!("{}: {:?}", bad.name, bad.input),
+            ));
+        }
+        if pixels && (self.image_side < 8 || self.cnn_channels.contains(&0)) {
             return Err(invalid(
                 "cpm.image_side",
                 "at least 8 pixels and non-zero channels",
@@ -158,7 +246,17 @@ impl CpmConfig {
 
     /// Observation tokens per sample (without the CLS token).
     pub fn tokens(&self) -> usize {
-        self.image_streams * self.n_obs + self.force_tokens()
+        let per_step: usize = if self.streams.is_empty() {
+            self.image_streams
+        } else {
+            self.streams.iter().map(|s| s.input.tokens()).sum()
+        };
+        per_step * self.n_obs + self.force_tokens()
+    }
+
+    /// The trainable encoder of the pixel stream `name`.
+    pub fn encoder_of(&self, name: &str) -> ImageEncoder {
+        self.stream_encoders.get(name).copied().unwrap_or(self.image_encoder)
     }
 
     /// Builds a randomly initialised model.
@@ -172,14 +270,41 @@ impl CpmConfig {
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                 .init(device)
         };
-        let embedding = (self.image_streams > 0 && self.embedding_width > 0)
-            .then(|| LinearConfig::new(self.embedding_width, d).init(device));
-        let image = (self.image_streams > 0 && self.embedding_width == 0).then(|| SmallCnn {
+        let small_cnn = || SmallCnn {
             conv1: conv(3, c1),
             conv2: conv(c1, c2),
             conv3: conv(c2, c3),
             proj: LinearConfig::new(c3, d).init(device),
-        });
+        };
+        let legacy = self.streams.is_empty();
+        let embedding = (legacy && self.image_streams > 0 && self.embedding_width > 0)
+            .then(|| LinearConfig::new(self.embedding_width, d).init(device));
+        let image = (legacy && self.image_streams > 0 && self.embedding_width == 0).then(small_cnn);
+        let encoders = self
+            .streams
+            .iter()
+            .map(|stream| match stream.input {
+                StreamInput::Pixels {
+                    encoder: ImageEncoder::SmallCnn,
+                } => StreamEncoder {
+                    cnn: Some(small_cnn()),
+                    resnet: None,
+                    projection: None,
+                },
+                StreamInput::Pixels {
+                    encoder: ImageEncoder::Resnet18,
+                } => StreamEncoder {
+                    cnn: None,
+                    resnet: Some(ResNet18::new(device)),
+                    projection: Some(LinearConfig::new(ResNet18::WIDTH, d).init(device)),
+                },
+                StreamInput::Embeddings { width, .. } => StreamEncoder {
+                    cnn: None,
+                    resnet: None,
+                    projection: Some(LinearConfig::new(width, d).init(device)),
+                },
+            })
+            .collect();
         let force = (self.force_tokens() > 0).then(|| ForceEncoder {
             fc1: LinearConfig::new(FORCE_FIELD_VALUES, d).init(device),
             fc2: LinearConfig::new(d, d).init(device),
@@ -206,6 +331,7 @@ impl CpmConfig {
         Ok(Cpm {
             image,
             embedding,
+            encoders,
             force,
             cls: normal([1, 1, d]),
             pos: normal([1, self.tokens() + 1, d]),
@@ -252,6 +378,46 @@ impl SmallCnn {
     }
 }
 
+/// One image stream's own encoder: a small CNN, a co-trained ResNet18 and its projection, or
+/// the projection of a frozen encoder's embeddings.
+#[derive(Module, Debug)]
+pub struct StreamEncoder {
+    /// The small CNN (with its projection).
+    pub cnn: Option<SmallCnn>,
+    /// The co-trained ResNet18 trunk.
+    pub resnet: Option<ResNet18>,
+    /// ResNet18's pooled 512 values, or each embedding token, to `d_model`.
+    pub projection: Option<Linear>,
+}
+
+/// One image stream of a batch as the model reads it.
+#[derive(Debug, Clone)]
+pub enum StreamData {
+    /// Normalised images `[batch * n_obs, 3, side, side]` (sample, then step).
+    Pixels(Tensor<4>),
+    /// Embedding tokens `[batch, n_obs * tokens, width]` (step, then token).
+    Embeddings(Tensor<3>),
+}
+
+impl StreamEncoder {
+    /// The stream's tokens, `[batch, n_obs * tokens, d_model]`; `None` where the data is not
+    /// what the encoder reads (pixels for a projection of embeddings, or the reverse).
+    pub fn forward(&self, data: &StreamData, batch: usize) -> Option<Tensor<3>> {
+        let tokens = match (data, &self.cnn, &self.resnet, &self.projection) {
+            (StreamData::Pixels(images), Some(cnn), _, _) => cnn.forward(images.clone()),
+            (StreamData::Pixels(images), None, Some(resnet), Some(projection)) => {
+                projection.forward(resnet.forward(images.clone()).pooled)
+            }
+            (StreamData::Embeddings(embeddings), None, None, Some(projection)) => {
+                return Some(projection.forward(embeddings.clone()));
+            }
+            _ => return None,
+        };
+        let [n, d] = tokens.dims();
+        Some(tokens.reshape([batch, n / batch.max(1), d]))
+    }
+}
+
 /// One force field (35 x 20 x 3) to a token: Linear, GELU, Linear.
 #[derive(Module, Debug)]
 pub struct ForceEncoder {
@@ -287,10 +453,14 @@ impl ActionEncoder {
 /// The CPM.
 #[derive(Module, Debug)]
 pub struct Cpm {
-    /// Image encoder shared by every camera and tactile stream.
+    /// Image encoder shared by every camera and tactile stream (checkpoints of earlier
+    /// builds; `encoders` otherwise).
     pub image: Option<SmallCnn>,
-    /// Projection of frozen-encoder embeddings to tokens (instead of `image`).
+    /// Projection of frozen-encoder embeddings to tokens, shared by every stream (earlier
+    /// builds).
     pub embedding: Option<Linear>,
+    /// Each image stream's own encoder, in the batches' stream order.
+    pub encoders: Vec<StreamEncoder>,
     /// Force-field encoder.
     pub force: Option<ForceEncoder>,
     /// The CLS token, `[1, 1, d_model]`.
@@ -319,10 +489,44 @@ pub struct Observation {
     /// Frozen-encoder embeddings `[batch, streams * n_obs, width]` (stream, then step)
     /// instead of `images`; `None` otherwise.
     pub embeddings: Option<Tensor<3>>,
+    /// Each image stream (the model's `encoders`, in order); empty for a model of an earlier
+    /// build, which reads `images` or `embeddings`.
+    pub streams: Vec<StreamData>,
     /// Force fields `[batch, n_obs * sensors, 2100]` (step-major); `None` without.
     pub force: Option<Tensor<3>>,
     /// Samples in the batch.
     pub batch: usize,
+}
+
+impl Observation {
+    /// Samples `start..start + len` of the batch (`per_sample` images per sample in `images`:
+    /// a legacy model's streams x steps).
+    pub fn samples(&self, start: usize, len: usize, per_sample: usize) -> Observation {
+        let per_image_row = |t: &Tensor<4>| {
+            let [n, _, _, _] = t.dims();
+            n / self.batch.max(1)
+        };
+        Observation {
+            images: self
+                .images
+                .as_ref()
+                .map(|i| i.clone().narrow(0, start * per_sample, len * per_sample)),
+            embeddings: self.embeddings.as_ref().map(|e| e.clone().narrow(0, start, len)),
+            streams: self
+                .streams
+                .iter()
+                .map(|data| match data {
+                    StreamData::Pixels(t) => {
+                        let rows = per_image_row(t);
+                        StreamData::Pixels(t.clone().narrow(0, start * rows, len * rows))
+                    }
+                    StreamData::Embeddings(t) => StreamData::Embeddings(t.clone().narrow(0, start, len)),
+                })
+                .collect(),
+            force: self.force.as_ref().map(|f| f.clone().narrow(0, start, len)),
+            batch: len,
+        }
+    }
 }
 
 impl Cpm {
@@ -339,6 +543,12 @@ impl Cpm {
         if let (Some(projection), Some(embeddings)) = (&self.embedding, &obs.embeddings) {
             tokens.push(projection.forward(embeddings.clone()));
         }
+        tokens.extend(
+            self.encoders
+                .iter()
+                .zip(&obs.streams)
+                .filter_map(|(encoder, data)| encoder.forward(data, b)),
+        );
         if let (Some(encoder), Some(force)) = (&self.force, &obs.force) {
             tokens.push(encoder.fc2.forward(gelu(encoder.fc1.forward(force.clone()))));
         }
@@ -348,6 +558,16 @@ impl Cpm {
         }
         let cls_out = self.norm.forward(x).narrow(1, 0, 1).reshape([b, d]);
         l2_normalize(self.obs_proj.forward(cls_out))
+    }
+
+    /// Starts every co-trained ResNet18 from torchvision's weights (`fc.*` not read).
+    pub fn with_resnet18_weights(mut self, weights: &WeightFile) -> Result<Self> {
+        for encoder in &mut self.encoders {
+            if let Some(resnet) = encoder.resnet.take() {
+                encoder.resnet = Some(weights.load(resnet, &crate::resnet::TorchvisionNaming)?);
+            }
+        }
+        Ok(self)
     }
 
     /// `a_t`, L2-normalised, `[batch, embed_dim]`.
@@ -457,9 +677,16 @@ mod tests {
         // The paper's setting: wrist camera and two tactile images as frozen DINOv2-S/14
         // embeddings (width 384), two force sensors, two observation steps, one TacUMI arm's
         // 16 x 10 chunk. The paper: 118 M trainable parameters (its encoder ablation table).
+        // Each stream has its own projection of the pooled embedding.
+        let streams = ["wrist_cam", "left_tactile", "right_tactile"]
+            .map(|name| StreamConfig {
+                name: name.into(),
+                input: StreamInput::Embeddings { width: 384, tokens: 1 },
+            })
+            .to_vec();
         let config = CpmConfig {
             image_streams: 3,
-            embedding_width: 384,
+            streams,
             force_sensors: 2,
             n_obs: 2,
             horizon: 16,
@@ -470,7 +697,11 @@ mod tests {
         let params = model.num_params() as f64;
         eprintln!("the paper preset: {params} trainable parameters");
         assert!((params / 118e6 - 1.0).abs() < 0.10, "{params} trainable parameters");
-        assert!(model.image.is_none(), "frozen embeddings, no image encoder trained");
+        assert!(model.image.is_none() && model.encoders.len() == 3);
+        assert!(
+            model.encoders.iter().all(|e| e.cnn.is_none() && e.resnet.is_none()),
+            "frozen embeddings, no image encoder trained"
+        );
     }
 
     #[test]

@@ -37,6 +37,9 @@ pub struct FrozenEncoder {
     pub weights_sha256: String,
     /// Square input side the images are resized to.
     pub side: usize,
+    /// Patch tokens kept per image, average-pooled to `grid` x `grid` (none: the pooled
+    /// embedding alone).
+    pub grid: Option<usize>,
 }
 
 #[derive(Debug)]
@@ -54,8 +57,19 @@ pub struct EmbeddingsInfo {
     pub weights_sha256: String,
     /// Input side the images were resized to.
     pub side: usize,
-    /// Values per embedding.
+    /// Values per token.
     pub width: usize,
+    /// Tokens per image: 1 (the pooled embedding) or `1 + grid * grid` (it, then the patch
+    /// tokens pooled to the grid, row-major). Entries of earlier builds have none: 1.
+    #[serde(default = "one")]
+    pub tokens: usize,
+    /// The patch grid's side, where patch tokens are kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid: Option<usize>,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl FrozenEncoder {
@@ -100,10 +114,42 @@ impl FrozenEncoder {
             kind: kind.to_owned(),
             weights_sha256: weights.sha256().to_owned(),
             side,
+            grid: None,
         })
     }
 
-    /// Values per embedding.
+    /// Keeps each image's patch tokens too, average-pooled to `grid` x `grid` (DINOv2's 16 x 16
+    /// patches of a 224-pixel image, ResNet18's 7 x 7 `layer4` map): the fusion transformer
+    /// then attends to where in the image something is, not only to the pooled summary.
+    pub fn with_patch_grid(mut self, grid: usize) -> Result<Self> {
+        let patches = self.side / self.patch_size();
+        if grid == 0 || grid > patches {
+            return Err(invalid(
+                "patch grid",
+                format!(
+                    "1 to {patches} (the {} patches per side at {} px)",
+                    self.kind, self.side
+                ),
+                grid,
+            ));
+        }
+        self.grid = Some(grid);
+        Ok(self)
+    }
+
+    fn patch_size(&self) -> usize {
+        match &self.model {
+            EncoderModel::Dinov2(m) => m.patch_size(),
+            EncoderModel::ResNet18(_) => 32,
+        }
+    }
+
+    /// Tokens per image.
+    pub fn tokens(&self) -> usize {
+        1 + self.grid.map_or(0, |g| g * g)
+    }
+
+    /// Values per token.
     pub fn width(&self) -> usize {
         match &self.model {
             EncoderModel::Dinov2(m) => m.width(),
@@ -118,13 +164,15 @@ impl FrozenEncoder {
             weights_sha256: self.weights_sha256.clone(),
             side: self.side,
             width: self.width(),
+            tokens: self.tokens(),
+            grid: self.grid,
         }
     }
 
-    /// Pooled embeddings (DINOv2's CLS token, ResNet18's average-pooled `layer4`) of RGB
-    /// images, `[n, width]` row-major: each resized to the encoder's side (as the sampler
-    /// resizes) and
-    /// normalised with ImageNet's statistics.
+    /// Embeddings of RGB images, `[n, tokens, width]` row-major: the pooled embedding
+    /// (DINOv2's CLS token, ResNet18's average-pooled `layer4`), then with a patch grid the
+    /// patch tokens average-pooled to it. Each image is resized to the encoder's side (as the
+    /// sampler resizes) and normalised with ImageNet's statistics.
     pub fn embed(&self, images: &[&touchline_store::RgbImage], device: &Device) -> Result<Vec<f32>> {
         if images.is_empty() {
             return Ok(Vec::new());
@@ -152,11 +200,31 @@ impl FrozenEncoder {
             }
         }
         let x = Tensor::<4>::from_data(TensorData::new(planar, [images.len(), 3, s, s]), device);
-        let pooled = match &self.model {
-            EncoderModel::Dinov2(m) => m.forward(x).pooled,
-            EncoderModel::ResNet18(m) => m.forward(x).pooled,
+        let (pooled, patches) = match &self.model {
+            EncoderModel::Dinov2(m) => {
+                let out = m.forward(x);
+                let [b, t, d] = out.last_hidden_state.dims();
+                (
+                    out.pooled,
+                    out.last_hidden_state.narrow(1, 1, t - 1).reshape([b, t - 1, d]),
+                )
+            }
+            EncoderModel::ResNet18(m) => {
+                let out = m.forward(x);
+                (out.pooled, out.tokens)
+            }
         };
-        values_of(pooled, "encoder embeddings")
+        let Some(grid) = self.grid else {
+            return values_of(pooled, "encoder embeddings");
+        };
+        let [b, p, d] = patches.dims();
+        let side = (p as f64).sqrt().round() as usize;
+        let map = patches.swap_dims(1, 2).reshape([b, d, side, side]);
+        let pooled_patches = burn::tensor::module::adaptive_avg_pool2d(map, [grid, grid])
+            .reshape([b, d, grid * grid])
+            .swap_dims(1, 2);
+        let tokens = Tensor::cat(vec![pooled.reshape([b, 1, d]), pooled_patches], 1);
+        values_of(tokens, "encoder embeddings")
     }
 }
 
@@ -187,7 +255,7 @@ fn embedding_rows(
     device: &Device,
     busy: &mut f64,
 ) -> Result<RecordBatch> {
-    let width = encoder.width();
+    let width = encoder.width() * encoder.tokens();
     let mut rows: Vec<Option<Vec<Option<f32>>>> = Vec::with_capacity(media.len());
     for chunk in media.chunks(batch.max(1)) {
         let started = std::time::Instant::now();

@@ -15,7 +15,7 @@
 //! let config = CpmConfig { image_streams: 0, force_sensors: 1, horizon: 4, action_dim: 2,
 //!     d_model: 16, embed_dim: 8, action_channels: 8, ..CpmConfig::default() };
 //! let cpm = config.init(&device).unwrap();
-//! let obs = Observation { images: None, embeddings: None, force: Some(Tensor::zeros([3, 2, 2100], &device)), batch: 3 };
+//! let obs = Observation { images: None, embeddings: None, streams: Vec::new(), force: Some(Tensor::zeros([3, 2, 2100], &device)), batch: 3 };
 //! let scores = cpm.score(&obs, Tensor::zeros([3, 4, 2], &device));
 //! assert_eq!(scores.dims(), [3]);
 //! // Scores are cosine similarities.
@@ -44,8 +44,8 @@ mod weights;
 
 pub use batch::{ActionColumn, TrainBatch, embedding_columns, image_columns, near_frame_mask};
 pub use cpm::{
-    ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, Observation, SmallCnn,
-    info_nce, retrieval_accuracy,
+    ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, ImageEncoder, Observation,
+    SmallCnn, StreamConfig, StreamData, StreamEncoder, StreamInput, info_nce, retrieval_accuracy,
 };
 pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
 pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
@@ -114,6 +114,8 @@ mod tests {
             action_channels: 16,
             init_temperature: 0.07,
             max_logit_scale: 100.0,
+            // The reference's layout: one small CNN shared by both streams.
+            ..CpmConfig::default()
         }
     }
 
@@ -131,6 +133,7 @@ mod tests {
         let obs = Observation {
             images: Some(images),
             embeddings: None,
+            streams: Vec::new(),
             force: Some(force),
             batch: b,
         };

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use touchline_transforms::{FittedNormalizer, NormalizerSpec, PairSpec};
 
 use crate::batch::{ActionColumn, TrainBatch, embedding_columns, image_columns};
-use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, info_nce, retrieval_accuracy};
+use crate::cpm::{Cpm, CpmConfig, FORCE_FIELD_VALUES, StreamConfig, StreamInput, info_nce, retrieval_accuracy};
 use crate::error::{Result, TrainError, invalid};
 use crate::nn::values_of;
 
@@ -145,7 +145,7 @@ impl Default for TrainConfig {
             cpm: CpmConfig::paper(),
             spec: PairSpec {
                 batch_size: 64,
-                embeddings: touchline_store::StreamName::new("dinov2").ok(),
+                embeddings: touchline_store::StreamName::new("dinov2").ok().map(Into::into),
                 ..PairSpec::default()
             },
             lr: 1e-5,
@@ -352,8 +352,16 @@ pub fn fit_to_batch(config: &mut CpmConfig, batch: &RecordBatch) -> Result<()> {
     config.n_obs = len("observation.is_pad")?;
     config.horizon = len("action_is_pad")?;
     config.action_dim = len("action")? / config.horizon.max(1);
+    config.streams = stream_configs(config, batch)?;
     let embedded = embedding_columns(batch);
-    if let Some(first) = embedded.first() {
+    if !config.streams.is_empty() {
+        config.image_streams = config.streams.len();
+        config.embedding_width = 0;
+        if let Some(first) = image_columns(batch).first() {
+            let per_step = len(first)? / config.n_obs.max(1) / 3;
+            config.image_side = (per_step as f64).sqrt().round() as usize;
+        }
+    } else if let Some(first) = embedded.first() {
         config.image_streams = embedded.len();
         config.embedding_width = len(first)? / config.n_obs.max(1);
     } else {
@@ -371,6 +379,70 @@ pub fn fit_to_batch(config: &mut CpmConfig, batch: &RecordBatch) -> Result<()> {
         0
     };
     Ok(())
+}
+
+/// The image streams of `batch` in its column order, each with its encoder: embeddings (their
+/// width and tokens from the column's `shape`, `[n_obs, width]` or `[n_obs, tokens, width]`),
+/// or pixels through `config`'s encoder for that stream.
+fn stream_configs(config: &CpmConfig, batch: &RecordBatch) -> Result<Vec<StreamConfig>> {
+    let schema = batch.schema();
+    let mut streams = Vec::new();
+    for field in schema.fields() {
+        let name = field.name();
+        if let Some(stream) = name.strip_prefix("observation.images.") {
+            streams.push(StreamConfig {
+                name: stream.to_owned(),
+                input: StreamInput::Pixels {
+                    encoder: config.encoder_of(stream),
+                },
+            });
+        } else if let Some(stream) = name.strip_prefix("observation.embeddings.") {
+            let shape: Vec<usize> = field
+                .metadata()
+                .get("shape")
+                .and_then(|s| serde_json::from_str(s).ok())
+                .ok_or_else(|| TrainError::Batch {
+                    column: name.clone(),
+                    expected: "a `shape` in the field's metadata ([n_obs, width] or [n_obs, tokens, width])".into(),
+                    got: "none".into(),
+                })?;
+            let (tokens, width) = match shape.as_slice() {
+                [_, width] => (1, *width),
+                [_, tokens, width] => (*tokens, *width),
+                other => {
+                    return Err(TrainError::Batch {
+                        column: name.clone(),
+                        expected: "shape [n_obs, width] or [n_obs, tokens, width]".into(),
+                        got: format!("{other:?}"),
+                    });
+                }
+            };
+            streams.push(StreamConfig {
+                name: stream.to_owned(),
+                input: StreamInput::Embeddings { width, tokens },
+            });
+        }
+    }
+    if let Some(unknown) = config.stream_encoders.keys().find(|k| {
+        !streams
+            .iter()
+            .any(|s| &s.name == *k && matches!(s.input, StreamInput::Pixels { .. }))
+    }) {
+        return Err(invalid(
+            "cpm.stream_encoders",
+            format!(
+                "streams the batches serve as pixels: {}",
+                streams
+                    .iter()
+                    .filter(|s| matches!(s.input, StreamInput::Pixels { .. }))
+                    .map(|s| s.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            unknown,
+        ));
+    }
+    Ok(streams)
 }
 
 /// A training run in progress.
@@ -426,7 +498,10 @@ impl Trainer {
             config.spec.normalizer = NormalizerSpec::Fitted(fitted.clone());
         }
         device.seed(config.seed);
-        let model = config.cpm.init(&device)?;
+        let mut model = config.cpm.init(&device)?;
+        if let Some(path) = &config.cpm.resnet18_weights {
+            model = model.with_resnet18_weights(&crate::weights::WeightFile::open(path)?)?;
+        }
         let per_epoch = source.batches_per_epoch()?;
         let per_epoch = config.steps_per_epoch.map_or(per_epoch, |cap| cap.min(per_epoch)) as u64;
         let state = TrainState {

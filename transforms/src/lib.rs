@@ -60,8 +60,9 @@ pub use kinematics::SerialChain;
 pub use noise::{DdpmSchedule, DrawKey, DrawStream, beta_draw, flow_interpolate, gamma_draw, geometric, philox4x32};
 pub use normalize::{DimGroup, FittedNormalizer, GroupModes, LerobotMode, Normalizer, NormalizerSpec};
 pub use pairs::{
-    ActionSpace, EpisodeFilter, EpochPlan, FlowTime, Holdout, NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec,
-    PlannedSample, SplitPart, plan_epoch, resize_rgb, shard_batches,
+    ActionSpace, EmbeddingChoice, EmbeddingChoiceSchema, EmbeddingShape, EpisodeFilter, EpochPlan, FlowTime, Holdout,
+    NoiseMode, NoiseSpec, PairLayout, PairSampler, PairSpec, PlannedSample, SplitPart, plan_epoch, resize_rgb,
+    shard_batches,
 };
 pub use parallel::{init_cpu_threads, par_map, par_map_on};
 pub use quality::{

@@ -17,7 +17,7 @@
 //! the rows a batch needs from a [`Snapshot`] and assembles an Arrow [`RecordBatch`] in the
 //! schema of [`PairSampler::schema`] (documented in docs/FORMAT.md, "Pair batches").
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -264,6 +264,76 @@ impl EpisodeFilter {
     }
 }
 
+/// Which streams the sampler serves as a frozen encoder's embeddings instead of pixels (the
+/// pair spec's `embeddings`): `"dinov2"`, or `{"wrist_cam": "dinov2"}`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(untagged)]
+pub enum EmbeddingChoice {
+    /// Every stream, as the embeddings of this encoder name.
+    Every(StreamName),
+    /// The streams named, each as its encoder name's embeddings; the others as pixels.
+    PerStream(BTreeMap<StreamName, StreamName>),
+}
+
+impl EmbeddingChoice {
+    /// The encoder name `stream` is served by, if any.
+    pub fn for_stream(&self, stream: &StreamName) -> Option<&StreamName> {
+        match self {
+            EmbeddingChoice::Every(name) => Some(name),
+            EmbeddingChoice::PerStream(map) => map.get(stream),
+        }
+    }
+}
+
+impl From<StreamName> for EmbeddingChoice {
+    fn from(name: StreamName) -> Self {
+        EmbeddingChoice::Every(name)
+    }
+}
+
+// By hand, not `untagged`: serde's untagged error ("did not match any variant") names neither
+// the field's forms nor the bad stream name.
+impl<'de> Deserialize<'de> for EmbeddingChoice {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> std::result::Result<Self, D::Error> {
+        struct Choice;
+        impl<'de> serde::de::Visitor<'de> for Choice {
+            type Value = EmbeddingChoice;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("an encoder name for every stream, or a map from stream name to encoder name")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<Self::Value, E> {
+                StreamName::new(v).map(EmbeddingChoice::Every).map_err(E::custom)
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> std::result::Result<Self::Value, A::Error> {
+                BTreeMap::deserialize(serde::de::value::MapAccessDeserializer::new(map)).map(EmbeddingChoice::PerStream)
+            }
+        }
+        deserializer.deserialize_any(Choice)
+    }
+}
+
+/// The OpenAPI shape of [`EmbeddingChoice`] (no stream name's pattern: the service answers a
+/// bad one with a 422 naming it).
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum EmbeddingChoiceSchema {
+    /// One encoder name for every stream.
+    Every(String),
+    /// Stream name to encoder name.
+    PerStream(BTreeMap<String, String>),
+}
+
+/// The frozen-encoder embeddings one stream is served as.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct EmbeddingShape {
+    /// The encoder name (`embeddings.<stream>.<encoder>`).
+    pub encoder: StreamName,
+    /// Values per token.
+    pub width: usize,
+    /// Tokens per image: 1 (the pooled embedding) or 1 + grid x grid (with patch tokens).
+    pub tokens: usize,
+}
+
 /// Everything that defines the samples of an epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
@@ -283,10 +353,13 @@ pub struct PairSpec {
     pub joints: bool,
     /// Square training resolution of images; `None`: the store's training copy as it is.
     pub image_side: Option<u32>,
-    /// Serve each stream's frozen-encoder embeddings (`embeddings.<stream>.<name>`, written
-    /// by `touchline embed`) instead of its pixels: `observation.embeddings.<stream>`.
-    #[schema(value_type = Option<String>)]
-    pub embeddings: Option<StreamName>,
+    /// Serve frozen-encoder embeddings (`embeddings.<stream>.<name>`, written by `touchline
+    /// embed`) instead of pixels, as `observation.embeddings.<stream>`: one encoder name for
+    /// every stream, or a map from stream to encoder name (the streams it leaves out are
+    /// served as pixels, e.g. DINOv2 for the wrist camera and pixels for a co-trained ResNet18
+    /// on touch).
+    #[schema(value_type = Option<EmbeddingChoiceSchema>)]
+    pub embeddings: Option<EmbeddingChoice>,
     /// Samples per batch.
     pub batch_size: usize,
     /// Time steps of one episode per group (1: no grouping, in-batch negatives only).
@@ -595,8 +668,9 @@ pub struct PairLayout {
     pub streams: Vec<StreamName>,
     /// Side of the square images (`None`: the store's 224).
     pub image_side: Option<u32>,
-    /// Values per embedding where the spec asks for embeddings instead of pixels.
-    pub embedding_width: Option<usize>,
+    /// Per stream (the order of `streams`): its embeddings where the spec serves them
+    /// instead of pixels.
+    pub embeddings: Vec<Option<EmbeddingShape>>,
 }
 
 /// Draws contrastive pairs from one snapshot. Cheap to clone (clones share the episodes'
@@ -722,7 +796,7 @@ impl PairSampler {
             state_dim: step_dim,
             force_sensors,
             joint_names,
-            embedding_width: embedding_width(&snapshot, &spec, &streams)?,
+            embeddings: embedding_shapes(&snapshot, &spec, &streams)?,
             streams,
             image_side: spec.image_side,
         };
@@ -806,17 +880,17 @@ impl PairSampler {
         let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
         let mut pixels = Vec::with_capacity(self.layout.streams.len());
         let mut embedded = Vec::new();
-        for stream in &self.layout.streams {
-            match (&self.spec.embeddings, self.layout.embedding_width) {
-                (Some(encoder), Some(width)) => {
+        for (stream, shape) in self.layout.streams.iter().zip(&self.layout.embeddings) {
+            match shape {
+                Some(shape) => {
                     let table = TableName::Embeddings {
                         stream: stream.clone(),
-                        encoder: encoder.clone(),
+                        encoder: shape.encoder.clone(),
                     };
                     let rows = self.snapshot.take_columns(&table, &requests, &["embedding"]).await?;
-                    embedded.push(embeddings(&table, &rows, &requests, width)?);
+                    embedded.push(embeddings(&table, &rows, &requests, shape.width * shape.tokens)?);
                 }
-                _ => {
+                None => {
                     let table = TableName::Media(stream.clone());
                     let rows = self
                         .snapshot
@@ -1180,15 +1254,36 @@ fn images(
     Ok(out)
 }
 
-/// The embedding width of `spec.embeddings` for `streams`: every stream's table must be in
-/// the snapshot, and the `embeddings` attachment must give them one width.
-fn embedding_width(snapshot: &Snapshot, spec: &PairSpec, streams: &[StreamName]) -> Result<Option<usize>> {
-    let Some(encoder) = &spec.embeddings else {
-        return Ok(None);
+/// The embeddings each of `streams` is served as under `spec.embeddings`: every table named
+/// must be in the snapshot with its entry in the `embeddings` attachment (`width` values per
+/// token, `tokens` per image; an entry of an earlier build has no `tokens`: one).
+fn embedding_shapes(
+    snapshot: &Snapshot,
+    spec: &PairSpec,
+    streams: &[StreamName],
+) -> Result<Vec<Option<EmbeddingShape>>> {
+    let Some(choice) = &spec.embeddings else {
+        return Ok(vec![None; streams.len()]);
     };
+    if let EmbeddingChoice::PerStream(map) = choice
+        && let Some(unknown) = map.keys().find(|s| !streams.contains(s))
+    {
+        return Err(invalid(
+            "embeddings",
+            format!(
+                "streams of the observation: {}",
+                streams.iter().map(StreamName::as_str).collect::<Vec<_>>().join(", ")
+            ),
+            unknown.as_str(),
+        ));
+    }
     let attachment = snapshot.manifest().attachments.get("embeddings");
-    let mut width = None;
+    let mut shapes = Vec::with_capacity(streams.len());
     for stream in streams {
+        let Some(encoder) = choice.for_stream(stream) else {
+            shapes.push(None);
+            continue;
+        };
         let table = TableName::Embeddings {
             stream: stream.clone(),
             encoder: encoder.clone(),
@@ -1196,7 +1291,7 @@ fn embedding_width(snapshot: &Snapshot, spec: &PairSpec, streams: &[StreamName])
         let entry = attachment
             .and_then(|a| a.get(table.to_string()))
             .filter(|_| snapshot.manifest().tables.contains_key(&table));
-        let Some(w) = entry.and_then(|e| e.get("width")).and_then(serde_json::Value::as_u64) else {
+        let Some(width) = entry.and_then(|e| e.get("width")).and_then(serde_json::Value::as_u64) else {
             return Err(invalid(
                 "embeddings",
                 format!(
@@ -1206,18 +1301,17 @@ fn embedding_width(snapshot: &Snapshot, spec: &PairSpec, streams: &[StreamName])
                 "no such table",
             ));
         };
-        match width {
-            Some(previous) if previous != w as usize => {
-                return Err(invalid(
-                    "embeddings",
-                    format!("one width for every stream's {encoder} embeddings"),
-                    format!("{previous} and {w}"),
-                ));
-            }
-            _ => width = Some(w as usize),
-        }
+        let tokens = entry
+            .and_then(|e| e.get("tokens"))
+            .and_then(serde_json::Value::as_u64)
+            .unwrap_or(1);
+        shapes.push(Some(EmbeddingShape {
+            encoder: encoder.clone(),
+            width: width as usize,
+            tokens: tokens.max(1) as usize,
+        }));
     }
-    Ok(width)
+    Ok(shapes)
 }
 
 /// Embeddings of the `requests` rows of one embeddings table, request order.
@@ -1331,11 +1425,16 @@ fn stream_columns(
     embeddings: Vec<Vec<f32>>,
 ) -> Result<()> {
     let (mut images, mut embeddings) = (images.into_iter(), embeddings.into_iter());
-    for stream in &layout.streams {
-        match layout.embedding_width {
-            Some(width) => c.fixed(
+    for (stream, shape) in layout.streams.iter().zip(&layout.embeddings) {
+        match shape {
+            // A pooled embedding is a vector per step, patch tokens a matrix per step.
+            Some(shape) => c.fixed(
                 &format!("observation.embeddings.{stream}"),
-                &[n_obs, width],
+                &if shape.tokens > 1 {
+                    vec![n_obs, shape.tokens, shape.width]
+                } else {
+                    vec![n_obs, shape.width]
+                },
                 Arc::new(Float32Array::from(embeddings.next().unwrap_or_default())),
                 None,
             )?,
