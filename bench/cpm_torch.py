@@ -63,7 +63,7 @@ if args.preset == "cpu_small":
     images = torch.randint(0, 256, (ref.B, ref.STREAMS, ref.N_OBS, ref.SIDE, ref.SIDE, 3), dtype=torch.uint8)
     force = torch.randn(ref.B, ref.N_OBS, ref.SENSORS, 35, 20, 3)
     observe = lambda: model.observe(images, force)  # noqa: E731
-    label = "PyTorch"
+    label, rate = "PyTorch", "{:.0f}"
 else:
     import cpm_torch_streams as streams_mod
 
@@ -85,7 +85,7 @@ else:
     trainable = [p for p in model.parameters() if p.requires_grad]
     n_tokens = model.pos.shape[1]
     print(f"PyTorch {torch.__version__}, {args.threads} threads; preset {args.preset}, streams "
-          f"{', '.join(map(repr, streams))}, {ref.N_OBS} steps, {n_tokens} tokens, batch {ref.B}; "
+          f"{', '.join(map(repr, streams))}, n_obs {ref.N_OBS}, {n_tokens} tokens, batch {ref.B}; "
           f"{sum(p.numel() for p in trainable)} trainable parameters")
     if args.breakdown:
         parts = streams_mod.parameter_breakdown(model)
@@ -94,7 +94,7 @@ else:
     inputs = model.random_inputs(ref.B, ref.SIDE)
     force = torch.randn(ref.B, ref.N_OBS, ref.SENSORS, 35, 20, 3)
     observe = lambda: model.observe(inputs, force)  # noqa: E731
-    label = f"PyTorch, {args.preset}"
+    label, rate = f"PyTorch, {args.preset}", "{:.1f}"
 actions = torch.randn(ref.B, ref.H, ref.A)
 mask = torch.zeros(ref.B, ref.B, dtype=torch.bool)
 times = []
@@ -108,4 +108,4 @@ for step in range(args.steps + args.warmup):
     if step >= args.warmup:
         times.append(time.perf_counter() - t)
 median = statistics.median(times)
-print(f"training step ({label}): median {1e3 * median:.1f} ms, {ref.B / median:.0f} samples/s")
+print(f"training step ({label}): median {1e3 * median:.1f} ms, {rate.format(ref.B / median)} samples/s")

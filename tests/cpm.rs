@@ -436,3 +436,175 @@ fn a_checkpoint_of_an_earlier_build_scores_as_it_did() {
         assert!((got - want).abs() < 1e-6, "{similarity:?} vs {expected:?}");
     }
 }
+
+/// The simulated TacUMI store of [`tacumi_store`] (its own copy) with the tiny DINOv2's
+/// embeddings of every stream at 56 px: pooled (`tiny`) and with a 2 x 2 patch grid
+/// (`tiny_grid`).
+fn embedded_store() -> &'static Store {
+    static STORE: OnceLock<(tempfile::TempDir, Store)> = OnceLock::new();
+    &STORE
+        .get_or_init(|| {
+            let (dir, store) = simulated_store(&SimulateOptions {
+                demos_per_task: 4,
+                tasks: vec![Task::LockOpening, Task::VaseWiping],
+                seed: 5,
+                ..Default::default()
+            });
+            let folder = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("train/fixtures/dinov2_tiny");
+            let spec = format!("dinov2:{}", folder.display());
+            let device = Device::flex();
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            for (name, grid) in [("tiny", None), ("tiny_grid", Some(2))] {
+                let mut encoder = touchline_train::FrozenEncoder::open(&spec, 56, &device).unwrap();
+                if let Some(grid) = grid {
+                    encoder = encoder.with_patch_grid(grid).unwrap();
+                }
+                let name = touchline_store::StreamName::new(name).unwrap();
+                rt.block_on(touchline_train::embed_store(&store, &encoder, &name, &[], 32, &device))
+                    .unwrap();
+            }
+            (dir, store)
+        })
+        .1
+}
+
+/// Held-out retrieval after the demo's run of `config` (force fields off: the images are
+/// the whole observation, so the configuration's image path must carry what is learnt),
+/// two of the eight episodes (one per task) held out.
+fn held_out_retrieval(store: &Store, mut config: TrainConfig, steps: usize) -> (f64, f64, f64, TrainConfig) {
+    let ids = episode_ids(store);
+    let held_out: Vec<EpisodeId> = vec![ids[0].clone(), ids[7].clone()];
+    config.validation_batches = Some(6);
+    config.steps_per_epoch = Some(steps / config.epochs as usize);
+    config.spec.force_fields = false;
+    let train_spec = spec(
+        &config,
+        EpisodeFilter {
+            exclude_ids: held_out.clone(),
+            ..Default::default()
+        },
+    );
+    let mut val_spec = spec(
+        &config,
+        EpisodeFilter {
+            ids: held_out,
+            ..Default::default()
+        },
+    );
+    val_spec.noise.max_fraction = 0.0;
+    config.spec = train_spec.clone();
+    let mut source = LocalSource::new(store, None, train_spec).unwrap();
+    let mut trainer = Trainer::new(config, &mut source, Device::flex().autodiff()).unwrap();
+    val_spec.normalizer = trainer.config().spec.normalizer.clone();
+    let mut validation = LocalSource::new(store, None, val_spec).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let started = std::time::Instant::now();
+    let history = trainer
+        .run(&mut source, Some(&mut validation), dir.path(), None, &mut |_| {})
+        .unwrap();
+    let last = history.last().unwrap();
+    eprintln!(
+        "{:?}: {} steps in {:.1} s, {last:?}",
+        trainer.config().cpm.streams,
+        trainer.state().step,
+        started.elapsed().as_secs_f64()
+    );
+    (
+        last.accuracy_o_to_a.unwrap(),
+        last.accuracy_a_to_o.unwrap(),
+        last.chance.unwrap(),
+        trainer.config().clone(),
+    )
+}
+
+fn assert_learns((o2a, a2o, chance, _): &(f64, f64, f64, TrainConfig)) {
+    assert!(
+        *o2a >= 5.0 * chance && *a2o >= 5.0 * chance,
+        "held-out retrieval {o2a} / {a2o}, chance {chance}"
+    );
+}
+
+fn encoders(config: &TrainConfig) -> Vec<(String, touchline_train::StreamInput)> {
+    config.cpm.streams.iter().map(|s| (s.name.clone(), s.input)).collect()
+}
+
+/// ResNet18 co-trained on two 32-pixel streams: over 20 minutes in a debug build (an
+/// unoptimised ResNet18 backward per step), so not in the default run:
+/// `cargo test --release --workspace --test cpm -- --ignored`. The default run checks the
+/// co-training itself (`cpm::tests::a_co_trained_resnet18_trains_its_batch_norm`).
+#[test]
+#[ignore = "ResNet18 co-trained: over 20 min in a debug build; run with --release -- --ignored"]
+fn a_cpm_with_resnet18_co_trained_for_touch_learns() {
+    use touchline_train::{ImageEncoder, StreamInput};
+    let mut config = TrainConfig::demo();
+    for stream in ["left_tactile", "right_tactile"] {
+        config.cpm.stream_encoders.insert(stream.into(), ImageEncoder::Resnet18);
+    }
+    let out = held_out_retrieval(tacumi_store(), config, 300);
+    let pixels = |encoder| StreamInput::Pixels { encoder };
+    assert_eq!(
+        encoders(&out.3),
+        vec![
+            ("left_tactile".into(), pixels(ImageEncoder::Resnet18)),
+            ("right_tactile".into(), pixels(ImageEncoder::Resnet18)),
+            ("wrist_cam".into(), pixels(ImageEncoder::SmallCnn)),
+        ]
+    );
+    assert_learns(&out);
+}
+
+/// ResNet18 co-trained on two 32-pixel streams: over 20 minutes in a debug build (an
+/// unoptimised ResNet18 backward per step), so not in the default run:
+/// `cargo test --release --workspace --test cpm -- --ignored`. The default run checks the
+/// co-training itself (`cpm::tests::a_co_trained_resnet18_trains_its_batch_norm`).
+#[test]
+#[ignore = "ResNet18 co-trained: over 20 min in a debug build; run with --release -- --ignored"]
+fn a_cpm_with_frozen_dinov2_for_the_camera_and_resnet18_for_touch_learns() {
+    use touchline_train::{ImageEncoder, StreamInput};
+    use touchline_transforms::EmbeddingChoice;
+    let mut config = TrainConfig::demo();
+    config.cpm.image_encoder = ImageEncoder::Resnet18;
+    config.spec.embeddings = Some(EmbeddingChoice::PerStream(
+        [(
+            touchline_store::StreamName::new("wrist_cam").unwrap(),
+            touchline_store::StreamName::new("tiny").unwrap(),
+        )]
+        .into(),
+    ));
+    let out = held_out_retrieval(embedded_store(), config, 300);
+    let resnet = StreamInput::Pixels {
+        encoder: ImageEncoder::Resnet18,
+    };
+    assert_eq!(
+        encoders(&out.3),
+        vec![
+            ("left_tactile".into(), resnet),
+            ("right_tactile".into(), resnet),
+            ("wrist_cam".into(), StreamInput::Embeddings { width: 32, tokens: 1 }),
+        ]
+    );
+    assert_learns(&out);
+}
+
+/// Measured: held-out retrieval 0.29 / 0.31 against 0.031 chance after 162 steps. The same
+/// run over the same random DINOv2's pooled (CLS) embeddings alone stays at chance (0.031 /
+/// 0.031, loss 3.43 against ln 32 = 3.47): a random ViT's CLS token carries too little of the
+/// image, its patch tokens carry where things are (the pooled path is exercised by the
+/// camera stream of the ResNet18 test above).
+#[test]
+fn a_cpm_over_frozen_dinov2_patch_tokens_learns() {
+    let mut config = TrainConfig::demo();
+    config.spec.embeddings = touchline_store::StreamName::new("tiny_grid").ok().map(Into::into);
+    let out = held_out_retrieval(embedded_store(), config, 300);
+    // The CLS token, then per stream and step the pooled token and the 2 x 2 grid's four.
+    assert!(
+        encoders(&out.3)
+            .iter()
+            .all(|(_, input)| *input == touchline_train::StreamInput::Embeddings { width: 32, tokens: 5 })
+    );
+    assert_eq!(out.3.cpm.tokens(), 3 * 5 * out.3.cpm.n_obs);
+    assert_learns(&out);
+}

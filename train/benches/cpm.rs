@@ -2,7 +2,8 @@
 //! alone on batches drawn beforehand), and the cost of TouchGuide's guidance per sampling
 //! call with the toy policy and a CPM of the `cpu_small` size.
 //!
-//! `cargo bench --workspace --bench cpm` (release); `-- --steps N` changes the timed steps.
+//! `cargo bench --workspace --bench cpm` (release); `-- --steps N` changes the timed steps;
+//! `-- --paper [--patch-grid G]` times the paper preset's training step instead.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
 
@@ -24,12 +25,87 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The paper preset's training step on inputs drawn once (as `bench/cpm_torch.py --preset
+/// paper` times PyTorch's): three streams of frozen DINOv2-S/14 embeddings (384 wide; with
+/// `grid`, `1 + grid^2` tokens each), two steps, two force sensors, one TacUMI arm's 16 x 10
+/// chunk, batch 64, AdamW with clipping at 1.0.
+fn paper_step(steps: usize, grid: Option<usize>) {
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use touchline_train::{CpmConfig, StreamConfig, StreamData, StreamInput, info_nce};
+    let tokens = 1 + grid.map_or(0, |g| g * g);
+    let (b, n_obs, width) = (64, 2, 384);
+    let config = CpmConfig {
+        streams: ["wrist_cam", "left_tactile", "right_tactile"]
+            .map(|name| StreamConfig {
+                name: name.into(),
+                input: StreamInput::Embeddings { width, tokens },
+            })
+            .to_vec(),
+        image_streams: 3,
+        n_obs,
+        force_sensors: 2,
+        horizon: 16,
+        action_dim: 10,
+        ..CpmConfig::paper()
+    };
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    let mut model = config.init(&device).unwrap();
+    println!(
+        "CPM paper preset: {} trainable parameters; batch {b}: 3 streams x {n_obs} steps x {tokens} tokens of 384, 2 force sensors, {} tokens in all",
+        model.num_params(),
+        config.tokens() + 1
+    );
+    let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+    let obs = touchline_train::Observation {
+        images: None,
+        embeddings: None,
+        streams: (0..3)
+            .map(|_| StreamData::Embeddings(Tensor::random([b, n_obs * tokens, width], normal, &device)))
+            .collect(),
+        force: Some(Tensor::random(
+            [b, n_obs * 2, touchline_train::FORCE_FIELD_VALUES],
+            normal,
+            &device,
+        )),
+        batch: b,
+    };
+    let actions = Tensor::<3>::random([b, 16, 10], normal, &device);
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(1e-4)
+        .with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Norm(1.0)))
+        .init();
+    let mut per_step = Vec::new();
+    for i in 0..steps + 2 {
+        let t = Instant::now();
+        let out = info_nce(
+            model.observe(&obs),
+            model.act(actions.clone()),
+            model.logit_scale.val(),
+            None,
+        );
+        let grads = GradientsParams::from_grads(out.loss.backward(), &model);
+        model = optim.step(1e-5, model, grads);
+        // The first two steps allocate the optimiser's state: not timed.
+        if i >= 2 {
+            per_step.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let step = median(per_step);
+    println!(
+        "training step alone (paper preset, frozen embeddings): median {:.0} ms, {:.1} samples/s",
+        1e3 * step,
+        b as f64 / step
+    );
+}
+
 fn main() {
-    let steps: usize = std::env::args()
-        .skip_while(|a| a != "--steps")
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(30);
+    let arg = |name: &str| std::env::args().skip_while(|a| a != name).nth(1);
+    let steps: usize = arg("--steps").and_then(|s| s.parse().ok()).unwrap_or(30);
+    if std::env::args().any(|a| a == "--paper") {
+        paper_step(steps, arg("--patch-grid").and_then(|s| s.parse().ok()));
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let options = SimulateOptions {
         demos_per_task: 3,

@@ -705,6 +705,93 @@ mod tests {
     }
 
     #[test]
+    fn a_co_trained_resnet18_trains_its_batch_norm() {
+        use burn::optim::{AdamWConfig, GradientsParams};
+        let config = CpmConfig {
+            streams: vec![StreamConfig {
+                name: "left_tactile".into(),
+                input: StreamInput::Pixels {
+                    encoder: ImageEncoder::Resnet18,
+                },
+            }],
+            image_streams: 1,
+            n_obs: 1,
+            image_side: 16,
+            force_sensors: 0,
+            horizon: 4,
+            action_dim: 2,
+            d_model: 16,
+            heads: 2,
+            layers: 1,
+            embed_dim: 8,
+            action_channels: 8,
+            ..CpmConfig::default()
+        };
+        let device = Device::flex().autodiff();
+        let model = config.init(&device).unwrap();
+        let resnet = |m: &Cpm| m.encoders[0].resnet.clone().unwrap();
+        let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        let before = resnet(&model);
+        // Read now: a clone shares the running state with the model it came from.
+        let (weight_before, mean_before) = (
+            values(before.conv1.weight.val()),
+            before.bn1.running_mean.value().into_data().try_to_vec::<f32>().unwrap(),
+        );
+        let b = 4;
+        let images = Tensor::<4>::random([b, 3, 16, 16], burn::tensor::Distribution::Normal(0.5, 1.0), &device);
+        let obs = Observation {
+            images: None,
+            embeddings: None,
+            streams: vec![StreamData::Pixels(images)],
+            force: None,
+            batch: b,
+        };
+        let actions = Tensor::<3>::random([b, 4, 2], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        // Inference (no autodiff): the batch norms read their running statistics, so one
+        // image's score does not depend on the others in its batch.
+        let valid = model.valid();
+        let inner = |t: Tensor<4>| Tensor::<4>::from_data(t.into_data(), &Device::flex());
+        let alone = StreamData::Pixels(match &obs.streams[0] {
+            StreamData::Pixels(t) => inner(t.clone().narrow(0, 0, 1)),
+            StreamData::Embeddings(_) => unreachable!(),
+        });
+        let all = StreamData::Pixels(match &obs.streams[0] {
+            StreamData::Pixels(t) => inner(t.clone()),
+            StreamData::Embeddings(_) => unreachable!(),
+        });
+        let observe = |data: StreamData, n: usize| {
+            let o = valid.observe(&Observation {
+                images: None,
+                embeddings: None,
+                streams: vec![data],
+                force: None,
+                batch: n,
+            });
+            o.narrow(0, 0, 1).into_data().try_to_vec::<f32>().unwrap()
+        };
+        let (one, first_of_four) = (observe(alone, 1), observe(all, b));
+        for (x, y) in one.iter().zip(&first_of_four) {
+            assert!((x - y).abs() < 1e-5, "{one:?} vs {first_of_four:?}");
+        }
+        // Training: gradients reach the trunk, and its batch norms update their running mean.
+        let out = info_nce(model.observe(&obs), model.act(actions), model.logit_scale.val(), None);
+        let grads = GradientsParams::from_grads(out.loss.backward(), &model);
+        let mut optim = AdamWConfig::new().init();
+        let model = optim.step(1e-3, model, grads);
+        let after = resnet(&model);
+        assert_ne!(weight_before, values(after.conv1.weight.val()));
+        // `value_sync`: the update is per thread until synchronised.
+        let mean_after = after
+            .bn1
+            .running_mean
+            .value_sync()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_ne!(mean_before, mean_after, "running statistics updated in training mode");
+    }
+
+    #[test]
     fn configs_that_cannot_build_are_refused() {
         let bad_heads = CpmConfig {
             heads: 3,

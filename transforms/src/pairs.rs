@@ -1377,7 +1377,6 @@ fn force_fields(
     Ok(out)
 }
 
-/// Bilinear (triangle filter) resize of an RGB image to `side` x `side`.
 /// RGB bytes of a `width` x `height` image resized to `side` x `side` (triangle filter), as
 /// the sampler serves images; `None` where `pixels` is not `width * height * 3` bytes.
 pub fn resize_rgb(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
