@@ -518,11 +518,12 @@ pub async fn embed(context: &Context, args: EmbedArgs) -> anyhow::Result<ExitCod
         println!("embeddings by {name} are up to date in version {}", report.version);
     } else {
         println!(
-            "embedded {} images ({:.1} images/s, {} {} of width {}) into version {}: {}",
+            "embedded {} images ({:.1} images/s, {} {}: {} tokens of width {} each) into version {}: {}",
             report.images,
             report.images_per_s,
             encoder.kind,
             &encoder.weights_sha256[..12],
+            encoder.tokens(),
             encoder.width(),
             report.version,
             report.tables.join(", ")

@@ -98,10 +98,14 @@ impl FrozenEncoder {
             }
             other => return Err(invalid("encoder kind", "dinov2 or resnet18", other)),
         };
-        let patch = match &model {
-            EncoderModel::Dinov2(m) => m.patch_size(),
-            EncoderModel::ResNet18(_) => 32,
+        let encoder = FrozenEncoder {
+            model,
+            kind: kind.to_owned(),
+            weights_sha256: weights.sha256().to_owned(),
+            side,
+            grid: None,
         };
+        let patch = encoder.patch_size();
         if side < patch || side % patch != 0 {
             return Err(invalid(
                 "encoder side",
@@ -109,13 +113,7 @@ impl FrozenEncoder {
                 side,
             ));
         }
-        Ok(FrozenEncoder {
-            model,
-            kind: kind.to_owned(),
-            weights_sha256: weights.sha256().to_owned(),
-            side,
-            grid: None,
-        })
+        Ok(encoder)
     }
 
     /// Keeps each image's patch tokens too, average-pooled to `grid` x `grid` (DINOv2's 16 x 16
