@@ -122,6 +122,45 @@ fn list_values<'a>(batch: &'a RecordBatch, name: &str) -> &'a FixedSizeListArray
         .as_fixed_size_list()
 }
 
+/// The frame cache changes where a batch's images and force fields come from, never its
+/// bytes: two epochs with it (a budget for everything, and one too small for a frame) equal
+/// the epochs without it, and the second epoch reads nothing the first read.
+#[test]
+fn the_frame_cache_serves_the_same_bytes_and_reads_each_frame_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    let rt = runtime(2);
+    rt.block_on(async {
+        let snapshot = store.snapshot(None).await.unwrap();
+        let spec = tacumi_spec();
+        let mut expected = Vec::new();
+        for epoch in 0..2 {
+            expected.push(ipc_bytes(&epoch_batches(snapshot.clone(), spec.clone(), epoch, 0, 1, 2).await));
+        }
+        for budget in [1usize << 30, 1] {
+            let sampler = Arc::new(PairSampler::new(snapshot.clone(), spec.clone()).await.unwrap());
+            sampler.set_frame_cache(budget);
+            let mut stats = Vec::new();
+            for (epoch, expected) in expected.iter().enumerate() {
+                let plan = Arc::new(sampler.plan(epoch as u32).unwrap());
+                let batches = sampler.shard(&plan, 0, 1).unwrap();
+                let drawn: Vec<RecordBatch> = sampler.stream(plan, batches, 2).try_collect().await.unwrap();
+                assert!(ipc_bytes(&drawn) == *expected, "epoch {epoch}, budget {budget}");
+                stats.push(sampler.frame_cache_stats());
+            }
+            let [first, second] = [stats[0], stats[1]];
+            if budget == 1 {
+                assert_eq!((second.bytes, second.hits), (0, 0), "{second:?}");
+            } else {
+                // Every observed frame of the first epoch (each frame is a positive once).
+                assert!(first.misses > 0 && first.bytes > 0, "{first:?}");
+                assert_eq!(second.misses, first.misses, "{second:?}");
+                assert_eq!(second.hits - first.hits, first.hits + first.misses, "{second:?}");
+            }
+        }
+    });
+}
+
 #[test]
 fn a_batch_holds_what_the_spec_asks_for() {
     let dir = tempfile::tempdir().unwrap();

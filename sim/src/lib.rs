@@ -269,31 +269,57 @@ pub fn simulate_tacumi(out: &Path, options: &SimulateOptions) -> Result<Written>
 
 /// Writes sample recordings of every system under `out`.
 pub fn simulate(out: &Path, options: &SimulateOptions) -> Result<Vec<Written>> {
+    use rayon::prelude::*;
     create_dir(out)?;
-    let mut written = Vec::new();
-    written.push(lerobot_writer::write_dataset(
-        &out.join("tacumi").join("tacumi_demos"),
-        options,
-    )?);
-    let slam = out.join("slam-umi");
-    for task in &options.tasks {
-        for demo in 0..options.demos_per_task {
-            let dir = slam.join("raw").join(format!("{}_{demo:02}", task.slug()));
-            written.push(umi_writer::write_raw_demo(&dir, options, *task, demo)?);
-        }
-        written.push(umi_writer::write_replay_buffer(
-            &slam.join(format!("{}.zarr.zip", task.slug())),
-            options,
-            *task,
-        )?);
+    let mut jobs = vec![Recording::LeRobot];
+    for &task in &options.tasks {
+        jobs.extend((0..options.demos_per_task).map(|demo| Recording::UmiRaw(task, demo)));
+        jobs.push(Recording::UmiReplayBuffer(task));
     }
-    for task in &options.tasks {
-        for demo in 0..options.demos_per_task {
-            let dir = out.join("vr-teleop").join(format!("{}_{demo:02}", task.slug()));
-            written.push(mcap_writer::write_bag(&dir, options, *task, demo)?);
+    for &task in &options.tasks {
+        jobs.extend((0..options.demos_per_task).map(|demo| Recording::Bag(task, demo)));
+    }
+    // Each recording is seeded by its own (seed, task, demo) and written to its own path, so
+    // they are written in parallel (video and JPEG XL encoding are most of a demo's
+    // simulation) and come back in this order whatever the threads did.
+    jobs.into_par_iter().map(|job| job.write(out, options)).collect()
+}
+
+/// One recording of [`simulate`].
+#[derive(Debug, Clone, Copy)]
+enum Recording {
+    /// The TacUMI LeRobot dataset (every task and demo).
+    LeRobot,
+    /// A SLAM-UMI demo as the gripper's camera and SLAM write it.
+    UmiRaw(Task, usize),
+    /// A task's SLAM-UMI replay buffer.
+    UmiReplayBuffer(Task),
+    /// A VR-teleop ROS 2 bag.
+    Bag(Task, usize),
+}
+
+impl Recording {
+    fn write(self, out: &Path, options: &SimulateOptions) -> Result<Written> {
+        let slam = out.join("slam-umi");
+        match self {
+            Recording::LeRobot => lerobot_writer::write_dataset(&out.join("tacumi").join("tacumi_demos"), options),
+            Recording::UmiRaw(task, demo) => umi_writer::write_raw_demo(
+                &slam.join("raw").join(format!("{}_{demo:02}", task.slug())),
+                options,
+                task,
+                demo,
+            ),
+            Recording::UmiReplayBuffer(task) => {
+                umi_writer::write_replay_buffer(&slam.join(format!("{}.zarr.zip", task.slug())), options, task)
+            }
+            Recording::Bag(task, demo) => mcap_writer::write_bag(
+                &out.join("vr-teleop").join(format!("{}_{demo:02}", task.slug())),
+                options,
+                task,
+                demo,
+            ),
         }
     }
-    Ok(written)
 }
 
 #[cfg(test)]

@@ -126,6 +126,10 @@ pub struct CpmConfig {
     /// torchvision `resnet18` weights (safetensors) a co-trained ResNet18 starts from; none:
     /// random initialisation.
     pub resnet18_weights: Option<PathBuf>,
+    /// Channels of a co-trained ResNet18's stem (torchvision: 64; its stages 1, 2, 4 and 8
+    /// times that). Narrower trunks keep ResNet18's layers for tests and small machines;
+    /// torchvision's weights need 64.
+    pub resnet18_width: usize,
     /// The image streams as the batches give them, each with its own encoder (filled from the
     /// first batch). Empty in checkpoints of earlier builds: `image_streams` streams through
     /// one shared small CNN (or one shared projection of `embedding_width`-wide embeddings).
@@ -155,6 +159,7 @@ impl Default for CpmConfig {
             image_encoder: ImageEncoder::SmallCnn,
             stream_encoders: BTreeMap::new(),
             resnet18_weights: None,
+            resnet18_width: ResNet18::BASE_WIDTH,
             streams: Vec::new(),
         }
     }
@@ -221,6 +226,25 @@ impl CpmConfig {
                 "cpm.image_side",
                 "at least 8 pixels and non-zero channels",
                 format!("{} / {:?}", self.image_side, self.cnn_channels),
+            ));
+        }
+        let resnet = self.streams.iter().any(|s| {
+            s.input
+                == StreamInput::Pixels {
+                    encoder: ImageEncoder::Resnet18,
+                }
+        });
+        if resnet && self.resnet18_width == 0 {
+            return Err(invalid("cpm.resnet18_width", "at least 1 channel", 0));
+        }
+        if resnet && self.resnet18_weights.is_some() && self.resnet18_width != ResNet18::BASE_WIDTH {
+            return Err(invalid(
+                "cpm.resnet18_width",
+                format!(
+                    "{} (torchvision's, as cpm.resnet18_weights holds)",
+                    ResNet18::BASE_WIDTH
+                ),
+                self.resnet18_width,
             ));
         }
         if self.tokens() == 0 {
@@ -295,8 +319,8 @@ impl CpmConfig {
                     encoder: ImageEncoder::Resnet18,
                 } => StreamEncoder {
                     cnn: None,
-                    resnet: Some(ResNet18::new(device)),
-                    projection: Some(LinearConfig::new(ResNet18::WIDTH, d).init(device)),
+                    resnet: Some(ResNet18::with_base_width(self.resnet18_width, device)),
+                    projection: Some(LinearConfig::new(8 * self.resnet18_width, d).init(device)),
                 },
                 StreamInput::Embeddings { width, .. } => StreamEncoder {
                     cnn: None,

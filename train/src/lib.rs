@@ -59,7 +59,7 @@ pub use sampling::{
     BasePolicy, CpmGuide, FeasibilityGradient, Guidance, PolicyChunk, SampleShape, ToyGmmPolicy, ddpm_step, sample,
 };
 pub use scores::{EpisodeScores, ScoreReport, ScoreWindow, episode_scores, score_store, window_offsets};
-pub use source::LocalSource;
+pub use source::{FRAME_CACHE_BYTES, LocalSource};
 pub use trainer::{
     BatchSource, CheckpointMeta, Metrics, PolicyNormalizer, PolicyStatsFormat, TrainConfig, TrainState, Trainer,
     fit_to_batch, learning_rate,

@@ -131,11 +131,21 @@ impl Naming for TorchvisionNaming {
 }
 
 impl ResNet18 {
-    /// Output width of the trunk.
+    /// Output width of torchvision's trunk.
     pub const WIDTH: usize = 512;
 
-    /// A randomly initialised trunk.
+    /// torchvision's stem width (`layer1`'s channels; the stages double it).
+    pub const BASE_WIDTH: usize = 64;
+
+    /// A randomly initialised trunk of torchvision's widths.
     pub fn new(device: &Device) -> Self {
+        Self::with_base_width(Self::BASE_WIDTH, device)
+    }
+
+    /// A randomly initialised trunk whose stem has `base` channels (torchvision: 64), the
+    /// stages `base`, `2 base`, `4 base` and `8 base`: the same layers, narrower, for tests
+    /// and small machines. Only `base = 64` takes torchvision's weights.
+    pub fn with_base_width(base: usize, device: &Device) -> Self {
         let stage = |input: usize, output: usize, stride: usize| {
             vec![
                 BasicBlock::new(input, output, stride, device),
@@ -143,12 +153,12 @@ impl ResNet18 {
             ]
         };
         ResNet18 {
-            conv1: conv(3, 64, 7, 2, device),
-            bn1: batch_norm(64, device),
-            layer1: stage(64, 64, 1),
-            layer2: stage(64, 128, 2),
-            layer3: stage(128, 256, 2),
-            layer4: stage(256, 512, 2),
+            conv1: conv(3, base, 7, 2, device),
+            bn1: batch_norm(base, device),
+            layer1: stage(base, base, 1),
+            layer2: stage(base, 2 * base, 2),
+            layer3: stage(2 * base, 4 * base, 2),
+            layer4: stage(4 * base, 8 * base, 2),
             maxpool: MaxPool2dConfig::new([3, 3])
                 .with_strides([2, 2])
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))

@@ -10,6 +10,10 @@ use touchline_transforms::{PairSampler, PairSpec};
 use crate::error::{Result, TrainError, invalid};
 use crate::trainer::BatchSource;
 
+/// What a [`LocalSource`]'s sampler keeps of decoded frames (1 GiB: the demo's TacUMI
+/// images at 64 px are 44 MB; 7,000 images at 224 px).
+pub const FRAME_CACHE_BYTES: usize = 1 << 30;
+
 /// Pair batches drawn in process from a store snapshot.
 #[derive(Debug)]
 pub struct LocalSource {
@@ -30,6 +34,9 @@ impl LocalSource {
             let version = snapshot.version();
             Ok::<_, TrainError>((PairSampler::new(snapshot, spec).await?, version))
         })?;
+        // A run draws every frame once an epoch: its images, embeddings and force fields
+        // are read and decoded once, not once per epoch (most of a small CPM's step).
+        sampler.set_frame_cache(FRAME_CACHE_BYTES);
         Ok(LocalSource {
             sampler: Arc::new(sampler),
             runtime,

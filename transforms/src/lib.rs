@@ -37,6 +37,7 @@ mod calibration;
 mod dataset_stats;
 mod draw;
 mod error;
+mod frame_cache;
 mod kinematics;
 mod noise;
 mod normalize;
@@ -56,6 +57,7 @@ pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, 
 pub use dataset_stats::{DatasetStats, STATS_ATTACHMENT, StatsUpdate, dataset_stats, update_dataset_stats};
 pub use draw::{DrawOptions, DrawReport, draw_pairs};
 pub use error::{Result, TransformError};
+pub use frame_cache::FrameCacheStats;
 pub use kinematics::SerialChain;
 pub use noise::{DdpmSchedule, DrawKey, DrawStream, beta_draw, flow_interpolate, gamma_draw, geometric, philox4x32};
 pub use normalize::{DimGroup, FittedNormalizer, GroupModes, LerobotMode, Normalizer, NormalizerSpec};

@@ -38,6 +38,7 @@ use crate::actions::{
     ActionChunk, ChunkSpec, absolute_chunk, absolute_state, joint_chunk, observation_frames, relative_chunk,
 };
 use crate::error::{Result, TransformError};
+use crate::frame_cache::{Cacheable, FrameCache, FrameCacheStats};
 use crate::noise::{DdpmSchedule, DrawKey, DrawStream, beta_draw, flow_interpolate, geometric};
 use crate::normalize::{DimGroup, FittedNormalizer, Normalizer, NormalizerSpec};
 use crate::stats::{DEFAULT_ALPHA, FeatureStats};
@@ -690,6 +691,7 @@ pub struct SamplerState {
     /// Selected episodes left out, and why.
     excluded: Vec<(EpisodeId, String)>,
     schema: SchemaRef,
+    cache: FrameCache,
 }
 
 impl std::ops::Deref for PairSampler {
@@ -814,6 +816,7 @@ impl PairSampler {
             normalizer,
             excluded,
             schema,
+            cache: FrameCache::default(),
         })))
     }
 
@@ -880,36 +883,100 @@ impl PairSampler {
         let side = self.spec.image_side.unwrap_or(touchline_store::TRAIN_IMAGE_SIDE);
         let mut pixels = Vec::with_capacity(self.layout.streams.len());
         let mut embedded = Vec::new();
-        for (stream, shape) in self.layout.streams.iter().zip(&self.layout.embeddings) {
+        for (slot, (stream, shape)) in self.layout.streams.iter().zip(&self.layout.embeddings).enumerate() {
             match shape {
                 Some(shape) => {
                     let table = TableName::Embeddings {
                         stream: stream.clone(),
                         encoder: shape.encoder.clone(),
                     };
-                    let rows = self.snapshot.take_columns(&table, &requests, &["embedding"]).await?;
-                    embedded.push(embeddings(&table, &rows, &requests, shape.width * shape.tokens)?);
+                    let len = shape.width * shape.tokens;
+                    embedded.push(
+                        self.frame_values(slot, &table, &["embedding"], &requests, len, |rows, asked| {
+                            embeddings(&table, rows, asked, len)
+                        })
+                        .await?,
+                    );
                 }
                 None => {
                     let table = TableName::Media(stream.clone());
-                    let rows = self
-                        .snapshot
-                        .take_columns(&table, &requests, &["height", "width", "pixels"])
-                        .await?;
-                    pixels.push(images(stream, &rows, &requests, side)?);
+                    let columns = ["height", "width", "pixels"];
+                    pixels.push(
+                        self.frame_values(slot, &table, &columns, &requests, image_len(side), |rows, asked| {
+                            images(stream, rows, asked, side)
+                        })
+                        .await?,
+                    );
                 }
             }
         }
         let forces = if self.layout.force_sensors > 0 {
-            let rows = self
-                .snapshot
-                .take_columns(&TableName::Frames, &requests, &["force_fields"])
-                .await?;
-            force_fields(self.layout.force_sensors, &rows, &requests)?
+            let sensors = self.layout.force_sensors;
+            let len = sensors * FORCE_FIELD_LEN;
+            self.frame_values(usize::MAX, &TableName::Frames, &["force_fields"], &requests, len, |rows, asked| {
+                force_fields(sensors, rows, asked)
+            })
+            .await?
         } else {
             Vec::new()
         };
         self.assemble(plan.epoch, range.start, samples, (pixels, embedded), forces)
+    }
+
+    /// Per request, the `len` values of its frame in `table` that `decode` makes of the rows:
+    /// from the frame cache where it holds them, the others read in one take (only
+    /// `columns`), decoded and kept while the cache's budget allows.
+    async fn frame_values<T: Cacheable>(
+        &self,
+        slot: usize,
+        table: &TableName,
+        columns: &[&str],
+        requests: &[(EpisodeId, FrameIndex)],
+        len: usize,
+        decode: impl FnOnce(&[Option<RecordBatch>], &[(EpisodeId, FrameIndex)]) -> Result<Vec<T>>,
+    ) -> Result<Vec<T>> {
+        let found = self.cache.lookup::<T>(slot, requests);
+        let missing: Vec<(EpisodeId, FrameIndex)> = requests
+            .iter()
+            .zip(&found)
+            .filter(|(_, found)| found.is_none())
+            .map(|(request, _)| request.clone())
+            .collect();
+        let fresh = if missing.is_empty() {
+            Vec::new()
+        } else {
+            let rows = self.snapshot.take_columns(table, &missing, columns).await?;
+            decode(&rows, &missing)?
+        };
+        if fresh.len() != missing.len() * len {
+            return Err(invalid(
+                "decoded frame values",
+                format!("{len} per frame of {table}"),
+                format!("{} for {} frames", fresh.len(), missing.len()),
+            ));
+        }
+        self.cache.keep(slot, &missing, &fresh, len);
+        let mut fresh = fresh.chunks_exact(len.max(1));
+        let mut out = Vec::with_capacity(requests.len() * len);
+        for found in &found {
+            match found.as_ref().and_then(T::unwrap) {
+                Some(values) => out.extend_from_slice(values),
+                None => out.extend_from_slice(fresh.next().unwrap_or_default()),
+            }
+        }
+        Ok(out)
+    }
+
+    /// Keeps up to `bytes` of decoded frame values (images at the spec's side, embeddings,
+    /// force fields) for later batches: a training run's epochs after the first then read
+    /// nothing the cache holds. Off (0) by default: a service stream draws each batch once.
+    pub fn set_frame_cache(&self, bytes: usize) {
+        self.cache.set_budget(bytes);
+    }
+
+    /// What the frame cache did so far.
+    pub fn frame_cache_stats(&self) -> FrameCacheStats {
+        self.cache.stats()
     }
 
     /// The (episode, frame) of every observation step of `samples`, sample-major.
@@ -1377,11 +1444,30 @@ fn force_fields(
     Ok(out)
 }
 
-/// RGB bytes of a `width` x `height` image resized to `side` x `side` (triangle filter), as
-/// the sampler serves images; `None` where `pixels` is not `width * height * 3` bytes.
+/// RGB bytes of a `width` x `height` image resized to `side` x `side` by a bilinear
+/// convolution whose support widens with the reduction (Pillow's `BILINEAR`, `image`'s
+/// Triangle filter), as the sampler serves images; `None` where `pixels` is not
+/// `width * height * 3` bytes. SIMD (fast_image_resize): `image`'s scalar resize was over a
+/// third of a demo training step.
 pub fn resize_rgb(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
-    let image = image::RgbImage::from_raw(width, height, pixels.to_vec())?;
-    Some(image::imageops::resize(&image, side, side, image::imageops::FilterType::Triangle).into_raw())
+    use fast_image_resize::images::{TypedImage, TypedImageRef};
+    use fast_image_resize::pixels::U8x3;
+    use fast_image_resize::{FilterType, ResizeAlg, ResizeOptions, Resizer};
+    thread_local! {
+        // The resizer keeps its scratch buffers between calls.
+        static RESIZER: std::cell::RefCell<Resizer> = std::cell::RefCell::new(Resizer::new());
+    }
+    if (width, height) == (side, side) {
+        return (pixels.len() == width as usize * height as usize * 3).then(|| pixels.to_vec());
+    }
+    let source = TypedImageRef::<U8x3>::from_buffer(width, height, pixels).ok()?;
+    let mut out = vec![0u8; side as usize * side as usize * 3];
+    let mut target = TypedImage::<U8x3>::from_buffer(side, side, &mut out).ok()?;
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    RESIZER
+        .with_borrow_mut(|resizer| resizer.resize_typed(&source, &mut target, &options))
+        .ok()?;
+    Some(out)
 }
 
 /// A batch's columns, each field beside its array so that the schema and the arrays cannot
@@ -2062,5 +2148,25 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn resize_is_the_triangle_filter_within_a_grey_level() {
+        // A 96 x 72 gradient with texture, down to 32 and up to 128.
+        let (w, h) = (96u32, 72u32);
+        let pixels: Vec<u8> = (0..w * h * 3)
+            .map(|i| ((i / 3 % w) * 2 + (i / 3 / w) * 3 + (i % 3) * 40 + (i * 7919 % 13)) as u8)
+            .collect();
+        for side in [32u32, 128] {
+            let ours = resize_rgb(&pixels, w, h, side).unwrap();
+            let image = image::RgbImage::from_raw(w, h, pixels.clone()).unwrap();
+            let theirs = image::imageops::resize(&image, side, side, image::imageops::FilterType::Triangle).into_raw();
+            assert_eq!(ours.len(), theirs.len());
+            let worst = ours.iter().zip(&theirs).map(|(a, b)| a.abs_diff(*b)).max().unwrap();
+            assert!(worst <= 1, "side {side}: differs by {worst} grey levels");
+        }
+        assert_eq!(resize_rgb(&pixels, w, h, 0), None);
+        assert_eq!(resize_rgb(&pixels[1..], w, h, 32), None);
+        assert_eq!(resize_rgb(&pixels[..(32 * 32 * 3)], 32, 32, 32).unwrap(), pixels[..(32 * 32 * 3)]);
     }
 }
