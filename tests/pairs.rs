@@ -135,7 +135,9 @@ fn the_frame_cache_serves_the_same_bytes_and_reads_each_frame_once() {
         let spec = tacumi_spec();
         let mut expected = Vec::new();
         for epoch in 0..2 {
-            expected.push(ipc_bytes(&epoch_batches(snapshot.clone(), spec.clone(), epoch, 0, 1, 2).await));
+            expected.push(ipc_bytes(
+                &epoch_batches(snapshot.clone(), spec.clone(), epoch, 0, 1, 2).await,
+            ));
         }
         for budget in [1usize << 30, 1] {
             let sampler = Arc::new(PairSampler::new(snapshot.clone(), spec.clone()).await.unwrap());

@@ -87,7 +87,11 @@ impl FrameCache {
     }
 
     /// Per request, its cached values (`None`: to be read).
-    pub(crate) fn lookup<T: Cacheable>(&self, slot: usize, requests: &[(EpisodeId, FrameIndex)]) -> Vec<Option<Cached>> {
+    pub(crate) fn lookup<T: Cacheable>(
+        &self,
+        slot: usize,
+        requests: &[(EpisodeId, FrameIndex)],
+    ) -> Vec<Option<Cached>> {
         if !self.on() {
             return vec![None; requests.len()];
         }
@@ -110,7 +114,13 @@ impl FrameCache {
     }
 
     /// Keeps `values` (`len` per request of `requests`) while the budget allows.
-    pub(crate) fn keep<T: Cacheable>(&self, slot: usize, requests: &[(EpisodeId, FrameIndex)], values: &[T], len: usize) {
+    pub(crate) fn keep<T: Cacheable>(
+        &self,
+        slot: usize,
+        requests: &[(EpisodeId, FrameIndex)],
+        values: &[T],
+        len: usize,
+    ) {
         if !self.on() || len == 0 {
             return;
         }
@@ -170,6 +180,7 @@ mod tests {
         assert!(cache.lookup::<u8>(0, &asked).iter().all(Option::is_none));
         let stats = cache.stats();
         assert_eq!((stats.bytes, stats.budget, stats.hits), (16, 16, 2));
-        assert_eq!(stats.misses, 3 + 1 + 3 + 3);
+        // Lookups while off count nothing.
+        assert_eq!(stats.misses, 1 + 3 + 3);
     }
 }

@@ -913,9 +913,14 @@ impl PairSampler {
         let forces = if self.layout.force_sensors > 0 {
             let sensors = self.layout.force_sensors;
             let len = sensors * FORCE_FIELD_LEN;
-            self.frame_values(usize::MAX, &TableName::Frames, &["force_fields"], &requests, len, |rows, asked| {
-                force_fields(sensors, rows, asked)
-            })
+            self.frame_values(
+                usize::MAX,
+                &TableName::Frames,
+                &["force_fields"],
+                &requests,
+                len,
+                |rows, asked| force_fields(sensors, rows, asked),
+            )
             .await?
         } else {
             Vec::new()
@@ -1447,7 +1452,7 @@ fn force_fields(
 /// RGB bytes of a `width` x `height` image resized to `side` x `side` by a bilinear
 /// convolution whose support widens with the reduction (Pillow's `BILINEAR`, `image`'s
 /// Triangle filter), as the sampler serves images; `None` where `pixels` is not
-/// `width * height * 3` bytes. SIMD (fast_image_resize): `image`'s scalar resize was over a
+/// `width * height * 3` bytes or `side` is 0. SIMD (fast_image_resize): `image`'s scalar resize was over a
 /// third of a demo training step.
 pub fn resize_rgb(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<Vec<u8>> {
     use fast_image_resize::images::{TypedImage, TypedImageRef};
@@ -1456,6 +1461,9 @@ pub fn resize_rgb(pixels: &[u8], width: u32, height: u32, side: u32) -> Option<V
     thread_local! {
         // The resizer keeps its scratch buffers between calls.
         static RESIZER: std::cell::RefCell<Resizer> = std::cell::RefCell::new(Resizer::new());
+    }
+    if side == 0 {
+        return None;
     }
     if (width, height) == (side, side) {
         return (pixels.len() == width as usize * height as usize * 3).then(|| pixels.to_vec());
@@ -2167,6 +2175,9 @@ mod tests {
         }
         assert_eq!(resize_rgb(&pixels, w, h, 0), None);
         assert_eq!(resize_rgb(&pixels[1..], w, h, 32), None);
-        assert_eq!(resize_rgb(&pixels[..(32 * 32 * 3)], 32, 32, 32).unwrap(), pixels[..(32 * 32 * 3)]);
+        assert_eq!(
+            resize_rgb(&pixels[..(32 * 32 * 3)], 32, 32, 32).unwrap(),
+            pixels[..(32 * 32 * 3)]
+        );
     }
 }
