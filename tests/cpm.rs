@@ -531,15 +531,15 @@ fn encoders(config: &TrainConfig) -> Vec<(String, touchline_train::StreamInput)>
     config.cpm.streams.iter().map(|s| (s.name.clone(), s.input)).collect()
 }
 
-/// ResNet18 co-trained on two 32-pixel streams: over 20 minutes in a debug build (an
-/// unoptimised ResNet18 backward per step), so not in the default run:
-/// `cargo test --release --workspace --test cpm -- --ignored`. The default run checks the
-/// co-training itself (`cpm::tests::a_co_trained_resnet18_trains_its_batch_norm`).
+/// ResNet18's layers at an eighth of its widths (`cpm.resnet18_width = 8`: stages of 8 to
+/// 64 channels) co-trained on two 32-pixel streams: the full widths take over 20 minutes in
+/// a debug build. `cpm::tests::a_co_trained_resnet18_trains_its_batch_norm` checks the
+/// co-training itself at torchvision's widths.
 #[test]
-#[ignore = "ResNet18 co-trained: over 20 min in a debug build; run with --release -- --ignored"]
 fn a_cpm_with_resnet18_co_trained_for_touch_learns() {
     use touchline_train::{ImageEncoder, StreamInput};
     let mut config = TrainConfig::demo();
+    config.cpm.resnet18_width = 8;
     for stream in ["left_tactile", "right_tactile"] {
         config.cpm.stream_encoders.insert(stream.into(), ImageEncoder::Resnet18);
     }
@@ -556,16 +556,16 @@ fn a_cpm_with_resnet18_co_trained_for_touch_learns() {
     assert_learns(&out);
 }
 
-/// ResNet18 co-trained on two 32-pixel streams: over 20 minutes in a debug build (an
-/// unoptimised ResNet18 backward per step), so not in the default run:
-/// `cargo test --release --workspace --test cpm -- --ignored`. The default run checks the
-/// co-training itself (`cpm::tests::a_co_trained_resnet18_trains_its_batch_norm`).
+/// ResNet18's layers at an eighth of its widths (`cpm.resnet18_width = 8`: stages of 8 to
+/// 64 channels) co-trained on two 32-pixel streams: the full widths take over 20 minutes in
+/// a debug build. `cpm::tests::a_co_trained_resnet18_trains_its_batch_norm` checks the
+/// co-training itself at torchvision's widths.
 #[test]
-#[ignore = "ResNet18 co-trained: over 20 min in a debug build; run with --release -- --ignored"]
 fn a_cpm_with_frozen_dinov2_for_the_camera_and_resnet18_for_touch_learns() {
     use touchline_train::{ImageEncoder, StreamInput};
     use touchline_transforms::EmbeddingChoice;
     let mut config = TrainConfig::demo();
+    config.cpm.resnet18_width = 8;
     config.cpm.image_encoder = ImageEncoder::Resnet18;
     config.spec.embeddings = Some(EmbeddingChoice::PerStream(
         [(
