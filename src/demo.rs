@@ -7,25 +7,23 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use touchline_analytics::{GroupBy, aggregate};
-use touchline_sim::{DemoOptions, SimulateOptions, simulate_and_ingest};
+use touchline_sim::SimulateOptions;
 use touchline_store::CollectionSystem;
 use touchline_transforms::{
     DrawOptions, EpisodeFilter, PairSpec, QualityOptions, draw_pairs, quality_metrics, update_dataset_stats,
 };
 
 use crate::Context;
+use crate::demo_recordings::simulate_and_ingest;
 use crate::ingest_cmd::{Bars, print_reports};
 use crate::train_cmd::TrainOutput;
 
 pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyhow::Result<ExitCode> {
     let recordings = out.join("recordings");
-    let options = DemoOptions {
-        simulate: SimulateOptions {
-            seed,
-            demos_per_task: demos,
-            ..Default::default()
-        },
-        ingest: context.config.ingest.clone(),
+    let options = SimulateOptions {
+        seed,
+        demos_per_task: demos,
+        ..Default::default()
     };
     eprintln!(
         "simulating {demos} demos per task for every system into {}, ingesting into {}",
@@ -33,7 +31,8 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         context.store_path.display()
     );
     let store = context.open_or_init_store().await?;
-    let ingested = simulate_and_ingest(&recordings, &store, &options, &Bars::new(context.json))
+    let ingest = &context.config.ingest;
+    let ingested = simulate_and_ingest(&recordings, &store, &options, ingest, &Bars::new(context.json))
         .await
         .with_context(|| format!("simulating into {}", recordings.display()))?;
     let failures: Vec<String> = ingested

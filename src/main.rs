@@ -2,6 +2,7 @@
 
 mod config;
 mod demo;
+mod demo_recordings;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;

@@ -2,11 +2,6 @@
 //! the time to assemble a batch, batch streams open, and jobs by state (counted from the
 //! database at scrape time, so every replica reports the same).
 
-use std::time::Instant;
-
-use axum::extract::{MatchedPath, Request, State};
-use axum::middleware::Next;
-use axum::response::{IntoResponse, Response};
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
@@ -15,7 +10,6 @@ use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
 use crate::error::Result;
-use crate::state::Service;
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct RequestLabels {
@@ -84,50 +78,24 @@ impl Metrics {
     }
 }
 
-/// Counts every request by its route pattern (not its path: ids would explode the labels).
-pub(crate) async fn track(State(service): State<Service>, request: Request, next: Next) -> Response {
-    let method = request.method().to_string();
-    let route = request
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
-    let started = Instant::now();
-    let response = next.run(request).await;
-    let metrics = &service.0.metrics;
-    metrics.request_seconds.observe(started.elapsed().as_secs_f64());
-    metrics
-        .requests
-        .get_or_create(&RequestLabels {
-            method,
-            route,
-            status: response.status().as_u16(),
-        })
-        .inc();
-    response
-}
-
-/// Prometheus metrics (text exposition format).
-#[utoipa::path(get, path = "/metrics", tag = "operation",
-    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
-pub(crate) async fn metrics(State(service): State<Service>) -> Result<Response> {
-    let metrics = &service.0.metrics;
-    for (state, n) in service.0.db.job_counts().await? {
-        metrics
-            .jobs
-            .get_or_create(&JobLabels {
-                state: state.as_str().to_owned(),
-            })
-            .set(n);
+impl Metrics {
+    /// Counts one answered request by its route pattern (not its path: ids would explode
+    /// the labels) and its status, and the time to its response's head.
+    pub(crate) fn record_request(&self, method: String, route: String, status: u16, seconds: f64) {
+        self.request_seconds.observe(seconds);
+        self.requests
+            .get_or_create(&RequestLabels { method, route, status })
+            .inc();
     }
-    let mut text = String::new();
-    prometheus_client::encoding::text::encode(&mut text, &metrics.registry)
-        .map_err(|_| crate::error::ApiError::BadRequest("metrics could not be encoded".into()))?;
-    Ok((
-        [(
-            axum::http::header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
-        )],
-        text,
-    )
-        .into_response())
+
+    /// The text exposition of every metric, with the jobs by state as `job_counts` gives them.
+    pub(crate) fn render(&self, job_counts: impl IntoIterator<Item = (String, i64)>) -> Result<String> {
+        for (state, n) in job_counts {
+            self.jobs.get_or_create(&JobLabels { state }).set(n);
+        }
+        let mut text = String::new();
+        prometheus_client::encoding::text::encode(&mut text, &self.registry)
+            .map_err(|_| crate::error::ApiError::BadRequest("metrics could not be encoded".into()))?;
+        Ok(text)
+    }
 }

@@ -16,7 +16,49 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ApiError, Result};
 use crate::state::Service;
-use crate::{admin, batches, jobs, metrics, reads, uploads, views};
+use crate::{admin, batches, jobs, reads, uploads, views};
+
+/// Counts every request by its route pattern and status (`/metrics`).
+async fn track(
+    axum::extract::State(service): axum::extract::State<Service>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let method = request.method().to_string();
+    let route = request
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
+    let started = std::time::Instant::now();
+    let response = next.run(request).await;
+    let seconds = started.elapsed().as_secs_f64();
+    service
+        .0
+        .metrics
+        .record_request(method, route, response.status().as_u16(), seconds);
+    response
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "operation",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+async fn metrics(axum::extract::State(service): axum::extract::State<Service>) -> Result<axum::response::Response> {
+    use axum::response::IntoResponse as _;
+    // Counted from the database at scrape time, so every replica reports the same.
+    let counts = service.0.db.job_counts().await?;
+    let text = service
+        .0
+        .metrics
+        .render(counts.into_iter().map(|(state, n)| (state.as_str().to_owned(), n)))?;
+    Ok((
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response())
+}
 
 /// Whether the service is up (no token needed).
 #[utoipa::path(get, path = "/healthz", tag = "operation",
@@ -48,7 +90,7 @@ impl utoipa::Modify for BearerScheme {
 #[openapi(
     info(title = "touchline", description = "Uploads of visuo-tactile demonstrations, ingest jobs, reads of the versioned store, and training batches as Arrow IPC streams. Every /v1 route needs `Authorization: Bearer <token>` (roles reader < uploader < admin)."),
     paths(
-        healthz, openapi_json, metrics::metrics,
+        healthz, openapi_json, metrics,
         uploads::upload, uploads::create_resumable, uploads::patch_upload, uploads::get_upload,
         jobs::list_jobs, jobs::get_job, jobs::job_events,
         batches::batches,
@@ -97,7 +139,7 @@ pub fn router(service: Service) -> Router {
         .route("/healthz", get(healthz))
         .route("/health", get(healthz))
         .route("/openapi.json", get(openapi_json))
-        .route("/metrics", get(metrics::metrics))
+        .route("/metrics", get(metrics))
         .route("/dashboard", get(views::dashboard))
         .route("/dashboard/episodes/{id}", get(views::dashboard_episode))
         .layer(TimeoutLayer::with_status_code(
@@ -122,7 +164,7 @@ pub fn router(service: Service) -> Router {
     let request_id = HeaderName::from_static("x-request-id");
     quick
         .merge(streams)
-        .route_layer(axum::middleware::from_fn_with_state(service.clone(), metrics::track))
+        .route_layer(axum::middleware::from_fn_with_state(service.clone(), track))
         .with_state(service)
         .layer(axum::middleware::from_fn(crate::error::name_the_request))
         .layer(TraceLayer::new_for_http().make_span_with(|request: &Request<_>| {

@@ -118,7 +118,7 @@ pub(crate) struct Inner {
     pub(crate) streams: Arc<tokio::sync::Semaphore>,
     /// Per upload, a lock so that two requests never append to one file at once, and the
     /// hash state of the bytes so far (recomputed from the file after a restart).
-    pub(crate) upload_locks: Mutex<HashMap<String, Arc<Mutex<Option<crate::uploads::Partial>>>>>,
+    pub(crate) upload_locks: Mutex<HashMap<String, Arc<Mutex<Option<Partial>>>>>,
 }
 
 impl Service {
@@ -262,3 +262,11 @@ macro_rules! role_extractor {
 role_extractor!(Reader, Role::Reader, "A caller whose token may read.");
 role_extractor!(Uploader, Role::Uploader, "A caller whose token may upload.");
 role_extractor!(Admin, Role::Admin, "A caller whose token is an admin's.");
+
+/// The bytes of an unfinished upload hashed so far (kept per upload id while the service
+/// runs, so that an appended piece continues the hash instead of rereading the file).
+#[derive(Debug, Clone)]
+pub(crate) struct Partial {
+    pub(crate) hasher: sha2::Sha256,
+    pub(crate) offset: u64,
+}

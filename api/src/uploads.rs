@@ -27,14 +27,7 @@ use utoipa::{IntoParams, ToSchema};
 use crate::archive::{self, Container};
 use crate::db::{JobRow, UploadRow, UploadState};
 use crate::error::{ApiError, ErrorBody, Result};
-use crate::state::{Reader, Service, Uploader};
-
-/// The bytes of an unfinished upload hashed so far.
-#[derive(Debug, Clone)]
-pub(crate) struct Partial {
-    hasher: Sha256,
-    offset: u64,
-}
+use crate::state::{Partial, Reader, Service, Uploader};
 
 /// Where a recording is from.
 #[derive(Debug, Deserialize, IntoParams)]

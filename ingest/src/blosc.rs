@@ -205,7 +205,7 @@ fn unshuffle(typesize: usize, src: &[u8], dest: &mut [u8]) {
 }
 
 /// A valid Blosc 1 frame that stores `data` uncompressed (the memcpyed flag), which every
-/// Blosc reader accepts. Used by the simulator, which has no Blosc compressor.
+/// Blosc reader accepts (the hostile-input tests build frames with it).
 pub fn store_uncompressed(data: &[u8], typesize: u8) -> Vec<u8> {
     let mut frame = Vec::with_capacity(HEADER + data.len());
     let size = data.len() as u32;

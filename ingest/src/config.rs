@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 use touchline_store::CollectionSystem;
+use touchline_transforms::XENSE_FLARE_FULL_OPENING_M;
 use touchline_transforms::{Calibration, GapPolicy, RigidTransform, Rot6dConvention};
 
 use crate::systems::{SystemConfig, Systems};
@@ -157,9 +158,6 @@ pub enum StateFrame {
     /// `calibration` (or `anchor`) brings it into the base at ingest.
     WorldFromTracker,
 }
-
-/// The Xense Flare gripper's full opening (the fork's `gripper_max_pos`, 85 mm).
-pub const XENSE_FLARE_FULL_OPENING_M: f64 = 0.085;
 
 /// How TacUMI's LeRobot datasets are read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

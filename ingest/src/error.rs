@@ -49,7 +49,7 @@ pub enum IngestError {
         index: usize,
         /// The underlying error.
         #[source]
-        source: crate::mcap_file::DecodeError,
+        source: DecodeError,
     },
 
     /// Compressed or encoded bytes (a Blosc or zstd chunk, an image) that did not decode.
@@ -296,4 +296,21 @@ impl IngestError {
             source,
         }
     }
+}
+
+/// Why one MCAP message did not decode.
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    /// The CDR bytes do not match the schema.
+    #[error(transparent)]
+    Cdr(#[from] crate::ros2::CdrError),
+    /// The JSON does not parse.
+    #[error("JSON")]
+    Json(#[from] serde_json::Error),
+    /// The channel's schema could not be used (the reason names it).
+    #[error("{0}")]
+    Schema(String),
+    /// The channel's encoding is not read.
+    #[error("unsupported message encoding `{0}`")]
+    UnsupportedEncoding(String),
 }

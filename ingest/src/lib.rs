@@ -26,12 +26,10 @@ pub mod vr_teleop;
 pub mod zarr;
 
 pub use assemble::{ArmTrack, EpisodeMeta, FrameTable, JointTrack};
-pub use config::{
-    IngestConfig, Limits, RobotModel, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig,
-    XENSE_FLARE_FULL_OPENING_M,
-};
+pub use config::{IngestConfig, Limits, RobotModel, SlamUmiConfig, StateFrame, TacUmiConfig, TopicMap, VrTeleopConfig};
 pub use error::{IngestError, Result};
 pub use pipeline::{detect, ingest_path, ingest_paths};
 pub use report::{EpisodeSummary, IngestReport, NoProgress, Progress};
 pub use sink::{EpisodeSink, MemorySink, SourceInfo, StoreSink, files_under};
 pub use systems::{SourceKind, SystemConfig, Systems};
+pub use touchline_transforms::XENSE_FLARE_FULL_OPENING_M;

@@ -54,22 +54,9 @@ impl ChannelInfo {
     }
 }
 
-/// Why one message did not decode.
-#[derive(Debug, thiserror::Error)]
-pub enum DecodeError {
-    /// The CDR bytes do not match the schema.
-    #[error(transparent)]
-    Cdr(#[from] ros2::CdrError),
-    /// The JSON does not parse.
-    #[error("JSON")]
-    Json(#[from] serde_json::Error),
-    /// The channel's schema could not be used (the reason names it).
-    #[error("{0}")]
-    Schema(String),
-    /// The channel's encoding is not read.
-    #[error("unsupported message encoding `{0}`")]
-    UnsupportedEncoding(String),
-}
+// In the error module, which names it in `IngestError`, so that the two modules do not
+// depend on each other.
+pub use crate::error::DecodeError;
 
 /// What the reader reports, in file order.
 #[derive(Debug)]

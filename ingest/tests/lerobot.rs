@@ -188,6 +188,13 @@ fn ffmpeg_or_notice(test: &str) -> bool {
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false);
+    // As the workspace's tests/support does: under CI a missing tool fails, never skips.
+    assert!(
+        found
+            || (std::env::var_os("CI").is_none()
+                && !std::env::var("TOUCHLINE_REQUIRE_OPTIONAL").is_ok_and(|v| v == "1")),
+        "{test}: no ffmpeg (.ci/run installs it)"
+    );
     if !found {
         use std::io::Write;
         let _ = writeln!(

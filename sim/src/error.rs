@@ -38,16 +38,6 @@ pub enum SimError {
         #[source]
         source: Box<touchline_video::VideoError>,
     },
-
-    /// The blocking task that wrote the recordings stopped without an answer.
-    #[error("{}: the simulator task stopped", path.display())]
-    Worker {
-        /// Where the recordings were going.
-        path: PathBuf,
-        /// Why the task stopped.
-        #[source]
-        source: tokio::task::JoinError,
-    },
 }
 
 /// The simulator's result.

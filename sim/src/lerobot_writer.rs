@@ -16,7 +16,7 @@ use touchline_transforms::{Rot6dConvention, rot6d_from_rotation};
 
 use super::render::{encode_png, force_field, tactile_image, wrist_image};
 use super::{SimulateOptions, Written, expert_for, gaussian, rng_for};
-use touchline_ingest::XENSE_FLARE_FULL_OPENING_M;
+use touchline_transforms::XENSE_FLARE_FULL_OPENING_M;
 
 use crate::error::{Result, SimError};
 

@@ -13,7 +13,6 @@
 #![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
-mod demo;
 mod lerobot_writer;
 mod mcap_writer;
 mod render;
@@ -29,7 +28,6 @@ use touchline_store::CollectionSystem;
 
 mod error;
 
-pub use demo::{DemoIngest, DemoOptions, simulate_and_ingest};
 pub use error::{Result, SimError};
 
 /// Tasks of the paper the simulator knows.

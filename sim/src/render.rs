@@ -6,9 +6,18 @@ use touchline_store::{FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS};
 use super::ExpertState;
 use std::path::Path;
 
-use touchline_ingest::media::DecodedFrame;
-
 use crate::error::{Result, SimError};
+
+/// A rendered RGB8 image.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct DecodedFrame {
+    /// Columns.
+    pub(crate) width: u32,
+    /// Rows.
+    pub(crate) height: u32,
+    /// RGB bytes, row-major.
+    pub(crate) rgb: Vec<u8>,
+}
 
 /// The wrist camera: a table gradient, the target as a disk whose place and size follow the
 /// end effector, and the two fingers at the bottom whose gap follows the gripper.

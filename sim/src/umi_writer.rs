@@ -13,7 +13,6 @@ use touchline_transforms::axis_angle_from_rotation;
 
 use super::render::wrist_image;
 use super::{Expert, SimulateOptions, Task, Written, expert_for, gaussian, rng_for};
-use touchline_ingest::blosc;
 
 use crate::error::{Result, SimError};
 
@@ -244,7 +243,7 @@ pub(crate) fn write_replay_buffer(path: &Path, options: &SimulateOptions, task: 
             blosc_meta(),
         )?;
         let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        out.entry(&format!("data/{name}/0.0"), &blosc::store_uncompressed(&bytes, 4))?;
+        out.entry(&format!("data/{name}/0.0"), &blosc_uncompressed(&bytes, 4))?;
     }
     let c = CAMERA as usize;
     out.array(
@@ -275,4 +274,38 @@ fn encode_jxl(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8
         .encode(&mut out)
         .map_err(|e| SimError::encode(path, "JPEG XL image", format!("{e:?}")))?;
     Ok(out)
+}
+
+/// A Blosc 1 frame holding `data` uncompressed (the memcpyed flag, which every Blosc reader
+/// accepts; zarr's Blosc codec writes such frames where compression does not pay): version
+/// 2, format 1, flags, type size, then the uncompressed size, block size and frame size
+/// (little-endian u32s) and the bytes. The simulator has no Blosc compressor.
+fn blosc_uncompressed(data: &[u8], typesize: u8) -> Vec<u8> {
+    const HEADER: u32 = 16;
+    const MEMCPYED: u8 = 0x02;
+    const DONT_SPLIT: u8 = 0x10;
+    let size = data.len() as u32;
+    let mut frame = Vec::with_capacity(HEADER as usize + data.len());
+    frame.extend_from_slice(&[2, 1, MEMCPYED | DONT_SPLIT, typesize]);
+    frame.extend_from_slice(&size.to_le_bytes());
+    frame.extend_from_slice(&size.max(1).to_le_bytes());
+    frame.extend_from_slice(&(size + HEADER).to_le_bytes());
+    frame.extend_from_slice(data);
+    frame
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_blosc_frame_is_what_ingests_reader_decodes() {
+        let data: Vec<u8> = (0..=255u8).cycle().take(1000).collect();
+        let frame = blosc_uncompressed(&data, 4);
+        assert_eq!(touchline_ingest::blosc::decompress(&frame).ok(), Some(data));
+        assert_eq!(
+            touchline_ingest::blosc::decompress(&blosc_uncompressed(&[], 1)).ok(),
+            Some(Vec::new())
+        );
+    }
 }

@@ -63,13 +63,14 @@ pub use manifest::{
     manifest_path,
 };
 pub use records::{
-    ARM_COLUMNS, ArmState, EpisodeQuality, EpisodeRecord, ForceField, FrameRecord, JointQuality, MediaRecord,
-    QUATERNION_NORM_TOLERANCE, RgbImage, arms_from_batch, episodes_from_batch, episodes_to_batch, frames_from_batch,
-    frames_to_batch, joints_from_batch, media_from_batch, media_to_batch,
+    ARM_COLUMNS, ArmState, EpisodeEmbeddings, EpisodeQuality, EpisodeRecord, EpisodeScores, FORCE_FIELD_COLS,
+    FORCE_FIELD_LEN, FORCE_FIELD_ROWS, ForceField, FrameRecord, JointQuality, MediaRecord, QUATERNION_NORM_TOLERANCE,
+    RgbImage, arms_from_batch, embeddings_to_batch, episodes_from_batch, episodes_to_batch, frames_from_batch,
+    frames_to_batch, joints_from_batch, media_from_batch, media_to_batch, scores_to_batch,
 };
 pub use schema::{
-    FORCE_FIELD_COLS, FORCE_FIELD_LEN, FORCE_FIELD_ROWS, FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema,
-    episodes_schema, frames_schema, media_schema, schema_fingerprint, schema_for, scores_schema,
+    FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema, episodes_schema, frames_schema, media_schema,
+    schema_fingerprint, schema_for, scores_schema,
 };
 pub use store::{CommitOutcome, FrameSample, Snapshot, Store, StoreOptions, Transaction};
 pub use writer::{TableWriter, writer_properties};

@@ -44,10 +44,6 @@ fn remove_if_old(
     Ok(())
 }
 
-/// A local store's folder for the spool files of writers in flight (removed by `gc` once
-/// older than its grace period: a killed writer's).
-pub(crate) const STAGING_DIR: &str = "_staging";
-
 /// What `verify` found.
 #[derive(Debug, Clone, Serialize)]
 pub struct VerifyReport {
@@ -361,7 +357,7 @@ impl Store {
         };
         let mut pending = vec![root.join(DATA_DIR), root.join(crate::manifest::VERSIONS_DIR)];
         // Every file of `_staging/` is a spool; elsewhere only `name#N` files are staging.
-        let spools = root.join(STAGING_DIR);
+        let spools = root.join(crate::manifest::STAGING_DIR);
         if let Ok(entries) = std::fs::read_dir(&spools) {
             for entry in entries.flatten() {
                 if let Some(meta) = entry.metadata().ok().filter(std::fs::Metadata::is_file) {

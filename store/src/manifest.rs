@@ -12,6 +12,9 @@ use crate::ids::{CollectionSystem, EpisodeId, TableName};
 pub const VERSIONS_DIR: &str = "_versions";
 /// Folder of the data files, relative to the store root.
 pub const DATA_DIR: &str = "data";
+/// A local store's folder for the spool files of writers in flight (removed by `gc` once
+/// older than its grace period: a killed writer's).
+pub(crate) const STAGING_DIR: &str = "_staging";
 
 /// Object path of the manifest of `version`. Zero-padded so that names sort by version.
 pub fn manifest_path(version: u64) -> String {

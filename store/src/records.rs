@@ -11,12 +11,20 @@ use arrow::array::{
     Float64Array, ListArray, PrimitiveArray, RecordBatch, StringArray, UInt8Array, UInt32Array,
 };
 use arrow::buffer::{NullBuffer, OffsetBuffer};
-use arrow::datatypes::{Field, FieldRef, Float32Type, Float64Type, Schema, SchemaRef, UInt8Type, UInt32Type};
+use arrow::datatypes::{
+    Field, FieldRef, Float32Type, Float64Type, Int32Type, Schema, SchemaRef, UInt8Type, UInt32Type,
+};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::error::{Result, StoreError};
 use crate::ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TrackingState};
-use crate::schema::FORCE_FIELD_LEN;
+
+/// Values per Xense force field: a 3-D force vector on a 35 x 20 grid.
+pub const FORCE_FIELD_ROWS: usize = 35;
+/// Columns of the force grid.
+pub const FORCE_FIELD_COLS: usize = 20;
+/// Values per force field.
+pub const FORCE_FIELD_LEN: usize = FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3;
 
 /// How far from 1 a quaternion's norm may be before it is rejected rather than normalised.
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
@@ -962,6 +970,147 @@ pub fn media_from_batch(batch: &RecordBatch) -> Result<Vec<MediaRecord>> {
         .collect()
 }
 
+// ---------------------------------------------------------------------------------------------
+// scores and embeddings
+
+/// One episode's feasibility scores by one checkpoint (rows of the `scores` table):
+/// `scores[frame][k]` is the score of frame `frame`'s recorded action against the observation
+/// `offsets[k]` frames away (NaN where that frame is outside the episode).
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeScores<'a> {
+    /// The episode.
+    pub episode: &'a EpisodeId,
+    /// Observation offsets in frames, the same for every frame.
+    pub offsets: &'a [i32],
+    /// Per frame from 0, one score per offset.
+    pub scores: &'a [Vec<f32>],
+    /// The checkpoint that scored them.
+    pub checkpoint: &'a str,
+}
+
+fn scores_columns(rows: &[EpisodeScores<'_>]) -> TableColumns {
+    let mut c = TableColumns::default();
+    let repeat = |value: for<'b> fn(&'b EpisodeScores<'b>) -> &'b str| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(
+            rows.iter().flat_map(|r| std::iter::repeat_n(value(r), r.scores.len())),
+        ))
+    };
+    c.push("episode_id", false, repeat(|r| r.episode.as_str()));
+    c.push(
+        "frame_index",
+        false,
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().flat_map(|r| (0..r.scores.len()).map(|f| f as u32)),
+        )),
+    );
+    c.push(
+        "observation_offsets",
+        false,
+        Arc::new(ListArray::from_iter_primitive::<Int32Type, _, _>(rows.iter().flat_map(
+            |r| {
+                std::iter::repeat_n(
+                    Some(r.offsets.iter().map(|&o| Some(o)).collect::<Vec<_>>()),
+                    r.scores.len(),
+                )
+            },
+        ))),
+    );
+    c.push(
+        "scores",
+        false,
+        Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>(
+            rows.iter().flat_map(|r| {
+                r.scores
+                    .iter()
+                    .map(|frame| Some(frame.iter().map(|&s| Some(s)).collect::<Vec<_>>()))
+            }),
+        )),
+    );
+    c.push("checkpoint", false, repeat(|r| r.checkpoint));
+    c
+}
+
+/// Converts episodes' scores into a batch of the `scores` schema.
+pub fn scores_to_batch(rows: &[EpisodeScores<'_>]) -> Result<RecordBatch> {
+    scores_columns(rows).into_batch()
+}
+
+/// One episode's frozen-encoder embeddings of one stream (rows of an
+/// `embeddings.<stream>.<encoder>` table): `values` holds the same number of values for each
+/// of `frames`, in their order.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeEmbeddings<'a> {
+    /// The episode.
+    pub episode: &'a EpisodeId,
+    /// The frames embedded.
+    pub frames: &'a [FrameIndex],
+    /// Their embeddings, frame-major.
+    pub values: &'a [f32],
+}
+
+fn embeddings_columns(rows: &[EpisodeEmbeddings<'_>]) -> Result<TableColumns> {
+    let mut c = TableColumns::default();
+    let mut lists: Vec<Option<Vec<Option<f32>>>> = Vec::new();
+    for r in rows {
+        let frames = r.frames.len();
+        if frames == 0 {
+            continue;
+        }
+        if r.values.len() % frames != 0 {
+            return Err(StoreError::invalid(
+                "embedding values",
+                format!("the same number for each of the {frames} frames of {}", r.episode),
+                r.values.len().to_string(),
+            ));
+        }
+        let width = r.values.len() / frames;
+        lists.extend(
+            r.values
+                .chunks_exact(width.max(1))
+                .map(|v| Some(v.iter().map(|x| Some(*x)).collect())),
+        );
+        if width == 0 {
+            lists.extend(std::iter::repeat_n(Some(Vec::new()), frames));
+        }
+    }
+    c.push(
+        "episode_id",
+        false,
+        Arc::new(StringArray::from_iter_values(
+            rows.iter()
+                .flat_map(|r| std::iter::repeat_n(r.episode.as_str(), r.frames.len())),
+        )),
+    );
+    c.push(
+        "frame_index",
+        false,
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().flat_map(|r| r.frames.iter().map(|f| f.0)),
+        )),
+    );
+    c.push(
+        "embedding",
+        false,
+        Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>(lists)),
+    );
+    Ok(c)
+}
+
+/// Converts episodes' embeddings into a batch of the embeddings schema.
+pub fn embeddings_to_batch(rows: &[EpisodeEmbeddings<'_>]) -> Result<RecordBatch> {
+    embeddings_columns(rows)?.into_batch()
+}
+
+/// The `scores` schema: the fields of [`scores_to_batch`]'s columns.
+pub(crate) fn scores_schema() -> SchemaRef {
+    scores_columns(&[]).schema()
+}
+
+/// The embeddings schema: the fields of [`embeddings_to_batch`]'s columns.
+pub(crate) fn embeddings_schema() -> crate::error::Result<SchemaRef> {
+    embeddings_columns(&[]).map(|c| c.schema())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1142,5 +1291,64 @@ mod tests {
         let err = frames_to_batch(&[mixed]).unwrap_err().to_string();
         assert!(err.contains("a pose for every arm of a frame or for none"), "{err}");
         Ok(())
+    }
+
+    #[test]
+    fn scores_and_embeddings_rows_become_their_tables() {
+        let (a, b) = (episode("ep-a"), episode("ep-b"));
+        let scores = [vec![0.5, f32::NAN], vec![0.25, 0.75]];
+        let batch = scores_to_batch(&[
+            EpisodeScores {
+                episode: &a,
+                offsets: &[0, 3],
+                scores: &scores,
+                checkpoint: "step-1",
+            },
+            EpisodeScores {
+                episode: &b,
+                offsets: &[0, 3],
+                scores: &scores[..1],
+                checkpoint: "step-1",
+            },
+        ])
+        .unwrap_or_else(|e| unreachable!("{e}"));
+        assert_eq!(batch.schema(), scores_schema());
+        assert_eq!(batch.num_rows(), 3);
+        let frames = batch.column(1).as_primitive::<UInt32Type>().values().to_vec();
+        assert_eq!(frames, vec![0, 1, 0]);
+        let row = |k: usize| {
+            batch
+                .column(3)
+                .as_list::<i32>()
+                .value(k)
+                .as_primitive::<Float32Type>()
+                .values()
+                .to_vec()
+        };
+        assert_eq!(row(1), vec![0.25, 0.75]);
+        assert!(row(2)[1].is_nan());
+
+        let frames = [FrameIndex(4), FrameIndex(9)];
+        let batch = embeddings_to_batch(&[EpisodeEmbeddings {
+            episode: &a,
+            frames: &frames,
+            values: &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        }])
+        .unwrap_or_else(|e| unreachable!("{e}"));
+        assert_eq!(Ok(batch.schema()), embeddings_schema().map_err(|e| e.to_string()));
+        let embedding = batch.column(2).as_list::<i32>().value(1);
+        assert_eq!(
+            embedding.as_primitive::<Float32Type>().values().to_vec(),
+            vec![4.0, 5.0, 6.0]
+        );
+        let error = embeddings_to_batch(&[EpisodeEmbeddings {
+            episode: &a,
+            frames: &frames,
+            values: &[1.0; 5],
+        }])
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+        assert!(error.contains("ep-a") && error.contains('5'), "{error}");
     }
 }

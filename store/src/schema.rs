@@ -7,13 +7,6 @@ use sha2::{Digest, Sha256};
 
 use crate::ids::TableName;
 
-/// Values per Xense force field: a 3-D force vector on a 35 x 20 grid.
-pub const FORCE_FIELD_ROWS: usize = 35;
-/// Columns of the force grid.
-pub const FORCE_FIELD_COLS: usize = 20;
-/// Values per force field.
-pub const FORCE_FIELD_LEN: usize = FORCE_FIELD_ROWS * FORCE_FIELD_COLS * 3;
-
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
@@ -31,35 +24,13 @@ fn schema_of(columns: crate::error::Result<crate::records::TableColumns>) -> Sch
 static EPISODES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::episodes_columns(&[])));
 static FRAMES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::frames_columns(&[])));
 static MEDIA: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(Ok(crate::records::media_columns(&[]))));
-static SCORES: LazyLock<SchemaRef> = LazyLock::new(|| {
-    Arc::new(Schema::new(vec![
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt32, false),
-        Field::new(
-            "observation_offsets",
-            DataType::List(Arc::new(Field::new("item", DataType::Int32, true))),
-            false,
-        ),
-        Field::new(
-            "scores",
-            DataType::List(Arc::new(Field::new("item", DataType::Float32, true))),
-            false,
-        ),
-        Field::new("checkpoint", DataType::Utf8, false),
-    ]))
-});
+static SCORES: LazyLock<SchemaRef> = LazyLock::new(crate::records::scores_schema);
+static EMBEDDINGS: LazyLock<SchemaRef> = LazyLock::new(|| schema_of_result(crate::records::embeddings_schema()));
 
-static EMBEDDINGS: LazyLock<SchemaRef> = LazyLock::new(|| {
-    Arc::new(Schema::new(vec![
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt32, false),
-        Field::new(
-            "embedding",
-            DataType::List(Arc::new(Field::new("item", DataType::Float32, true))),
-            false,
-        ),
-    ]))
-});
+/// A schema built from no rows, which cannot fail (see [`schema_of`]).
+fn schema_of_result(schema: crate::error::Result<SchemaRef>) -> SchemaRef {
+    schema.unwrap_or_else(|_| Arc::new(Schema::empty()))
+}
 
 /// `embeddings.<stream>.<encoder>`: one row per frame of the stream, its frozen encoder's
 /// pooled embedding (the width is the encoder's, named in the manifest attachment
@@ -187,6 +158,27 @@ mod tests {
     }
 
     #[test]
+    fn scores_and_embeddings_keep_the_layout_their_files_were_written_with() {
+        // The fields these tables had when they were written field by field: the column
+        // lists must give exactly these (list items nullable, named "item").
+        let list = |item: DataType| DataType::List(Arc::new(Field::new("item", item, true)));
+        let scores = Schema::new(vec![
+            Field::new("episode_id", DataType::Utf8, false),
+            Field::new("frame_index", DataType::UInt32, false),
+            Field::new("observation_offsets", list(DataType::Int32), false),
+            Field::new("scores", list(DataType::Float32), false),
+            Field::new("checkpoint", DataType::Utf8, false),
+        ]);
+        let embeddings = Schema::new(vec![
+            Field::new("episode_id", DataType::Utf8, false),
+            Field::new("frame_index", DataType::UInt32, false),
+            Field::new("embedding", list(DataType::Float32), false),
+        ]);
+        assert_eq!(*scores_schema(), scores);
+        assert_eq!(*embeddings_schema(), embeddings);
+    }
+
+    #[test]
     fn files_of_an_earlier_layout_agree_and_others_do_not() {
         let episodes = episodes_schema();
         let earlier = Schema::new(
@@ -232,6 +224,6 @@ mod tests {
 
     #[test]
     fn force_field_is_xense_shape() {
-        assert_eq!(FORCE_FIELD_LEN, 2100);
+        assert_eq!(crate::records::FORCE_FIELD_LEN, 2100);
     }
 }

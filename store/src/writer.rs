@@ -147,7 +147,7 @@ impl TableWriter {
     /// for any other store.
     pub(crate) fn new(table: TableName, local_root: Option<&std::path::Path>) -> Result<Self> {
         let path = format!("{DATA_DIR}/{table}/{}.parquet", uuid::Uuid::new_v4().simple());
-        let dir = local_root.map_or_else(std::env::temp_dir, |root| root.join(crate::maintenance::STAGING_DIR));
+        let dir = local_root.map_or_else(std::env::temp_dir, |root| root.join(crate::manifest::STAGING_DIR));
         std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
             path: dir.clone(),
             source,

@@ -136,7 +136,7 @@ pub fn chromedriver(test: &str) -> Option<(PathBuf, PathBuf)> {
         return Some((d.clone(), b.clone()));
     }
     assert!(
-        std::env::var_os("CI").is_none(),
+        !super::optional_tools_required(),
         "no chromedriver/chromium (found {driver:?}, {browser:?}); CI installs them: see .ci/run"
     );
     eprintln!(

@@ -12,6 +12,13 @@ use touchline_store::Store;
 pub mod browser;
 pub mod s3;
 
+/// Whether a missing optional tool (PostgreSQL, a Python module, Chromium, moto) fails the
+/// test instead of skipping it with a notice: under CI (`CI` set) or with
+/// `TOUCHLINE_REQUIRE_OPTIONAL=1` (.ci/run sets it).
+pub fn optional_tools_required() -> bool {
+    std::env::var_os("CI").is_some() || std::env::var("TOUCHLINE_REQUIRE_OPTIONAL").is_ok_and(|v| v == "1")
+}
+
 /// The databases the service tests run against: SQLite always, PostgreSQL when
 /// `TOUCHLINE_TEST_POSTGRES` is set (`.ci/run` starts one); without it a visible notice says
 /// it was skipped, never a silent pass.
@@ -20,7 +27,7 @@ pub fn database_kinds() -> Vec<&'static str> {
         vec!["sqlite", "postgres"]
     } else {
         assert!(
-            std::env::var_os("CI").is_none(),
+            !optional_tools_required(),
             "TOUCHLINE_TEST_POSTGRES is not set (CI starts a PostgreSQL server: see .ci/run)"
         );
         use std::io::Write as _;
@@ -262,7 +269,7 @@ pub fn python_with(modules: &str, test: &str) -> Option<String> {
         }
     }
     assert!(
-        std::env::var_os("CI").is_none(),
+        !optional_tools_required(),
         "no interpreter imports {modules} (tried {candidates:?}; CI installs them: see .ci/run)"
     );
     use std::io::Write;

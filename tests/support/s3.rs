@@ -112,7 +112,7 @@ pub fn server(test: &str) -> Option<&'static S3Server> {
     let server = SERVER.get_or_init(|| start_on("127.0.0.1")).as_ref();
     if server.is_none() {
         assert!(
-            std::env::var_os("CI").is_none(),
+            !super::optional_tools_required(),
             "no Python imports moto.server (CI installs it: see .ci/run)"
         );
         use std::io::Write;

@@ -5,10 +5,8 @@
 //! pixels, and CPM training costs only the fusion transformer and the action encoder.
 
 use std::path::Path;
-use std::sync::Arc;
 
-use arrow::array::{ListArray, RecordBatch, StringArray, UInt32Array};
-use arrow::datatypes::Float32Type;
+use arrow::array::RecordBatch;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 use touchline_store::{CommitOutcome, EpisodeId, MediaRecord, Store, StreamName, TableName};
@@ -254,27 +252,28 @@ fn embedding_rows(
     busy: &mut f64,
 ) -> Result<RecordBatch> {
     let width = encoder.width() * encoder.tokens();
-    let mut rows: Vec<Option<Vec<Option<f32>>>> = Vec::with_capacity(media.len());
+    let mut values: Vec<f32> = Vec::with_capacity(media.len() * width);
     for chunk in media.chunks(batch.max(1)) {
         let started = std::time::Instant::now();
         let refs: Vec<&touchline_store::RgbImage> = chunk.iter().map(|m| &m.image).collect();
-        let values = encoder.embed(&refs, device)?;
+        values.extend(encoder.embed(&refs, device)?);
         *busy += started.elapsed().as_secs_f64();
-        rows.extend(
-            values
-                .chunks_exact(width)
-                .map(|v| Some(v.iter().map(|x| Some(*x)).collect())),
-        );
     }
-    RecordBatch::try_new(
-        touchline_store::embeddings_schema(),
-        vec![
-            Arc::new(StringArray::from(vec![id.as_str(); media.len()])),
-            Arc::new(UInt32Array::from_iter_values(media.iter().map(|m| m.index.0))),
-            Arc::new(ListArray::from_iter_primitive::<Float32Type, _, _>(rows)),
-        ],
-    )
-    .map_err(|e| invalid("embeddings batch", "the embeddings schema", e))
+    if values.len() != media.len() * width {
+        return Err(invalid(
+            "embeddings",
+            format!("{width} values per image of {id}"),
+            format!("{} for {} images", values.len(), media.len()),
+        ));
+    }
+    let frames: Vec<touchline_store::FrameIndex> = media.iter().map(|m| m.index).collect();
+    Ok(touchline_store::embeddings_to_batch(&[
+        touchline_store::EpisodeEmbeddings {
+            episode: id,
+            frames: &frames,
+            values: &values,
+        },
+    ])?)
 }
 
 /// What [`embed_store`] did.

@@ -170,8 +170,6 @@ pub async fn score_store(
     checkpoint: &str,
     device: &Device,
 ) -> Result<ScoreReport> {
-    use arrow::array::{ListArray, StringArray, UInt32Array};
-    use arrow::datatypes::{Float32Type, Int32Type};
     spec.noise.mode = NoiseMode::None;
     let snapshot = store.snapshot(None).await?;
     let frames: std::collections::HashMap<_, _> = snapshot
@@ -201,28 +199,13 @@ pub async fn score_store(
                 }
             }
         }
-        let len = scores.scores.len();
-        rows += len;
-        let offsets_col = ListArray::from_iter_primitive::<Int32Type, _, _>(
-            (0..len).map(|_| Some(offsets.iter().map(|&o| Some(o)).collect::<Vec<_>>())),
-        );
-        let scores_col = ListArray::from_iter_primitive::<Float32Type, _, _>(
-            scores
-                .scores
-                .iter()
-                .map(|row| Some(row.iter().map(|&s| Some(s)).collect::<Vec<_>>())),
-        );
-        let batch = RecordBatch::try_new(
-            touchline_store::scores_schema(),
-            vec![
-                Arc::new(StringArray::from(vec![id.as_str(); len])),
-                Arc::new(UInt32Array::from_iter_values(0..len as u32)),
-                Arc::new(offsets_col),
-                Arc::new(scores_col),
-                Arc::new(StringArray::from(vec![checkpoint; len])),
-            ],
-        )
-        .map_err(|e| invalid("scores batch", "the scores schema", e))?;
+        rows += scores.scores.len();
+        let batch = touchline_store::scores_to_batch(&[touchline_store::EpisodeScores {
+            episode: id,
+            offsets: &offsets,
+            scores: &scores.scores,
+            checkpoint,
+        }])?;
         txn.write_table(touchline_store::TableName::Scores, &[batch]).await?;
     }
     let outcome = txn

@@ -94,6 +94,11 @@ impl RigidTransform {
     }
 }
 
+/// The Xense Flare gripper's full opening (the fork's `gripper_max_pos`, 85 mm): TacUMI's
+/// recorded gripper value is the opening over it. Here, below ingest and the simulator, so
+/// that both read the same value.
+pub const XENSE_FLARE_FULL_OPENING_M: f64 = 0.085;
+
 /// The TouchGuide fork's tracker-to-TCP transform (`vive_to_ee_pos`, `vive_to_ee_quat` of
 /// `teleoperators/vive_tracker/config_vive_tracker.py`): 16 cm along the tracker's z axis and
 /// the tracker's mounting rotation.

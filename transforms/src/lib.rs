@@ -53,7 +53,10 @@ pub use actions::{
     ActionChunk, ChunkSpec, RotationOut, absolute_chunk, absolute_pose, absolute_state, joint_chunk,
     observation_frames, pose_action, relative_chunk, relative_pose,
 };
-pub use calibration::{Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ};
+pub use calibration::{
+    Calibration, Rig, RigidTransform, TACUMI_TRACKER_FROM_EE, TACUMI_TRACKER_FROM_EE_QUAT_WXYZ,
+    XENSE_FLARE_FULL_OPENING_M,
+};
 pub use dataset_stats::{DatasetStats, STATS_ATTACHMENT, StatsUpdate, dataset_stats, update_dataset_stats};
 pub use draw::{DrawOptions, DrawReport, draw_pairs};
 pub use error::{Result, TransformError};

@@ -1,22 +1,13 @@
-//! The demo's recordings: every system's sample recordings written, then ingested into a
-//! store, each failure kept beside the reports of the sources that went in.
+//! The demo's recordings: every system's sample recordings written by the simulator, then
+//! ingested into the store, each failure kept beside the reports of the sources that went in.
+//! Here, above both crates, so that the simulator does not depend on ingest.
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context as _;
 use touchline_ingest::{IngestConfig, IngestError, IngestReport, Progress, ingest_paths};
+use touchline_sim::{SimulateOptions, Written, simulate};
 use touchline_store::Store;
-
-use crate::error::{Result, SimError};
-use crate::{SimulateOptions, Written, simulate};
-
-/// What the demo simulates and how it ingests.
-#[derive(Debug, Clone, Default)]
-pub struct DemoOptions {
-    /// The recordings to write.
-    pub simulate: SimulateOptions,
-    /// How to ingest them.
-    pub ingest: IngestConfig,
-}
 
 /// The recordings written and what their ingest did.
 #[derive(Debug)]
@@ -29,27 +20,25 @@ pub struct DemoIngest {
     pub failures: Vec<(PathBuf, IngestError)>,
 }
 
-/// Writes sample recordings of every system under `recordings` (on a blocking thread: the
-/// encoders are CPU work) and ingests each into `store`.
+/// Writes the sample recordings of `options` under `recordings` (on a blocking thread: the
+/// encoders are CPU work) and ingests each into `store` with `ingest`.
 pub async fn simulate_and_ingest(
     recordings: &Path,
     store: &Store,
-    options: &DemoOptions,
+    options: &SimulateOptions,
+    ingest: &IngestConfig,
     progress: &dyn Progress,
-) -> Result<DemoIngest> {
-    let (dir, simulate_options) = (recordings.to_owned(), options.simulate.clone());
+) -> anyhow::Result<DemoIngest> {
+    let (dir, simulate_options) = (recordings.to_owned(), options.clone());
     let written = tokio::task::spawn_blocking(move || simulate(&dir, &simulate_options))
         .await
-        .map_err(|source| SimError::Worker {
-            path: recordings.to_owned(),
-            source,
-        })??;
+        .with_context(|| format!("the simulator's thread writing {}", recordings.display()))??;
     let paths: Vec<PathBuf> = written.iter().map(|w| w.path.clone()).collect();
     let mut reports = Vec::new();
     let mut failures = Vec::new();
     for (path, outcome) in paths
         .iter()
-        .zip(ingest_paths(store, &paths, None, &options.ingest, progress).await)
+        .zip(ingest_paths(store, &paths, None, ingest, progress).await)
     {
         match outcome {
             Ok(report) => reports.push(report),
