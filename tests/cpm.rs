@@ -246,8 +246,8 @@ fn a_resumed_run_ends_with_the_weights_of_a_straight_run() {
     config.epochs = 2000_u64.div_ceil(per_epoch) as u32;
     config.steps_per_epoch = None;
     let total = per_epoch * u64::from(config.epochs);
-    let half = total / 2 + u64::from((total / 2) % per_epoch == 0);
-    assert!(half % per_epoch != 0, "{half} of {per_epoch} per epoch");
+    let half = total / 2 + u64::from((total / 2).is_multiple_of(per_epoch));
+    assert!(!half.is_multiple_of(per_epoch), "{half} of {per_epoch} per epoch");
 
     // Both runs start from one checkpoint of the initial weights (so that no other test's
     // use of the random generator can make their starts differ).

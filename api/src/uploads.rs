@@ -289,12 +289,12 @@ impl Service {
         // A runner on another host reads the bytes from the store: they are there before
         // the job can be claimed.
         let shared = shared_upload_key(&upload.id, &path);
-        if self.shares_uploads() {
-            if let Err(e) = self.0.store.put_blob(&shared, &path).await {
-                let e = ApiError::from(e);
-                self.refuse(upload, &e).await?;
-                return Err(e);
-            }
+        if self.shares_uploads()
+            && let Err(e) = self.0.store.put_blob(&shared, &path).await
+        {
+            let e = ApiError::from(e);
+            self.refuse(upload, &e).await?;
+            return Err(e);
         }
         let (job, duplicate) = self.0.db.complete_upload(&upload.id, &sha256, &kind).await?;
         self.forget_upload(&upload.id).await;

@@ -447,10 +447,10 @@ fn joint_layout(state: &Feature) -> Option<Vec<JointArm>> {
     };
     let mut prefixes: Vec<String> = Vec::new();
     for n in names {
-        if let Some((prefix, _)) = joint_of(n) {
-            if !prefixes.contains(&prefix) {
-                prefixes.push(prefix);
-            }
+        if let Some((prefix, _)) = joint_of(n)
+            && !prefixes.contains(&prefix)
+        {
+            prefixes.push(prefix);
         }
     }
     if prefixes.is_empty() || names.iter().any(|n| n.ends_with("tcp.x")) {
@@ -482,7 +482,7 @@ fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
     let names = &state.names;
     if names.is_empty() {
         // Unnamed: the fork's order, one arm per 10 values.
-        if state.len() % 10 != 0 || state.len() == 0 {
+        if !state.len().is_multiple_of(10) || state.len() == 0 {
             return Err(IngestError::field(
                 path,
                 format!("features.{}.names", state.key),

@@ -193,10 +193,10 @@ impl ZarrStore {
             }
             ZarrStore::Zip { names, .. } => {
                 for key in names.keys() {
-                    if let Some(rest) = key.strip_prefix(&prefix) {
-                        if let Some(name) = rest.strip_suffix("/.zarray") {
-                            out.push(name.to_owned());
-                        }
+                    if let Some(rest) = key.strip_prefix(&prefix)
+                        && let Some(name) = rest.strip_suffix("/.zarray")
+                    {
+                        out.push(name.to_owned());
                     }
                 }
             }

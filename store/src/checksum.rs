@@ -92,11 +92,9 @@ fn hash_range(
     start: usize,
     len: usize,
 ) -> std::result::Result<(), String> {
-    if !nullable {
-        if let Some(bytes) = fixed_width(array, start, len) {
-            hasher.update(bytes.ok_or("values past the array's end")?);
-            return Ok(());
-        }
+    if !nullable && let Some(bytes) = fixed_width(array, start, len) {
+        hasher.update(bytes.ok_or("values past the array's end")?);
+        return Ok(());
     }
     for i in start..start + len {
         hash_one(hasher, array, nullable, i)?;

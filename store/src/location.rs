@@ -131,10 +131,10 @@ fn profile_entries(file: &Path, section: &str) -> Vec<(String, String)> {
             current = name.trim().trim_start_matches("profile ").trim().to_owned();
             continue;
         }
-        if current == section {
-            if let Some((key, value)) = line.split_once('=') {
-                out.push((key.trim().to_ascii_lowercase(), value.trim().to_owned()));
-            }
+        if current == section
+            && let Some((key, value)) = line.split_once('=')
+        {
+            out.push((key.trim().to_ascii_lowercase(), value.trim().to_owned()));
         }
     }
     out
@@ -164,10 +164,10 @@ impl S3Settings {
         if let Some(file) = aws_file("AWS_CONFIG_FILE", "config") {
             from_profile.extend(profile_entries(&file, &profile));
         }
-        if std::env::var_os("AWS_ACCESS_KEY_ID").is_none() {
-            if let Some(file) = aws_file("AWS_SHARED_CREDENTIALS_FILE", "credentials") {
-                from_profile.extend(profile_entries(&file, &profile));
-            }
+        if std::env::var_os("AWS_ACCESS_KEY_ID").is_none()
+            && let Some(file) = aws_file("AWS_SHARED_CREDENTIALS_FILE", "credentials")
+        {
+            from_profile.extend(profile_entries(&file, &profile));
         }
         let env_has = |keys: &[&str]| keys.iter().any(|k| std::env::var_os(k).is_some());
         // An `http://` endpoint from the environment means plain HTTP, as it does in the config.

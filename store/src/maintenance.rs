@@ -477,23 +477,23 @@ impl Store {
     pub async fn files(&self, version: Option<u64>, table: Option<&TableName>) -> Result<Vec<SnapshotFile>> {
         let snapshot = self.snapshot(version).await?;
         let manifest = snapshot.manifest();
-        if let Some(table) = table {
-            if !manifest.tables.contains_key(table) {
-                return Err(StoreError::invalid(
-                    "table",
-                    format!(
-                        "a table of version {}: {}",
-                        manifest.version,
-                        manifest
-                            .tables
-                            .keys()
-                            .map(ToString::to_string)
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                    table.to_string(),
-                ));
-            }
+        if let Some(table) = table
+            && !manifest.tables.contains_key(table)
+        {
+            return Err(StoreError::invalid(
+                "table",
+                format!(
+                    "a table of version {}: {}",
+                    manifest.version,
+                    manifest
+                        .tables
+                        .keys()
+                        .map(ToString::to_string)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+                table.to_string(),
+            ));
         }
         Ok(manifest
             .tables

@@ -1129,7 +1129,7 @@ mod tests {
                     [0.1 * f64::from(k), -0.2 * a as f64, 0.3],
                     [0.0, 0.0, half.sin(), half.cos()],
                     0.05,
-                    if k % 3 == 0 {
+                    if k.is_multiple_of(3) {
                         TrackingState::Interpolated
                     } else {
                         TrackingState::Ok

@@ -288,12 +288,12 @@ impl Store {
     /// versions after it (commits whose hint update was lost) are found by probing forward.
     /// A missing, unreadable or far-behind hint falls back to listing.
     pub async fn latest_version(&self) -> Result<u64> {
-        if let Some(hint) = self.latest_hint().await {
-            if self.manifest_exists(hint).await? {
-                for version in hint..hint + LATEST_PROBES as u64 {
-                    if !self.manifest_exists(version + 1).await? {
-                        return Ok(version);
-                    }
+        if let Some(hint) = self.latest_hint().await
+            && self.manifest_exists(hint).await?
+        {
+            for version in hint..hint + LATEST_PROBES as u64 {
+                if !self.manifest_exists(version + 1).await? {
+                    return Ok(version);
                 }
             }
         }
@@ -777,10 +777,10 @@ impl Snapshot {
         for (k, frame) in frames.into_iter().enumerate() {
             let mut media = Vec::new();
             for (stream, rows) in &mut media_per_stream {
-                if let Some(Some(batch)) = rows.get(k) {
-                    if let Some(record) = media_from_batch(batch)?.into_iter().next() {
-                        media.push((stream.clone(), record));
-                    }
+                if let Some(Some(batch)) = rows.get(k)
+                    && let Some(record) = media_from_batch(batch)?.into_iter().next()
+                {
+                    media.push((stream.clone(), record));
                 }
             }
             out.push(FrameSample { frame, media });

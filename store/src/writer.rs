@@ -250,17 +250,17 @@ impl TableWriter {
             let Some(span) = self.spans.last_mut() else {
                 continue;
             };
-            if let Some(frames) = frame_index {
-                if frames.is_null(row) || u64::from(frames.value(row)) != span.rows {
-                    return Err(StoreError::invalid(
-                        "frame_index",
-                        format!(
-                            "frame {} of episode {id} in table {table} (frames numbered from 0 without gaps)",
-                            span.rows
-                        ),
-                        frames.value(row).to_string(),
-                    ));
-                }
+            if let Some(frames) = frame_index
+                && (frames.is_null(row) || u64::from(frames.value(row)) != span.rows)
+            {
+                return Err(StoreError::invalid(
+                    "frame_index",
+                    format!(
+                        "frame {} of episode {id} in table {table} (frames numbered from 0 without gaps)",
+                        span.rows
+                    ),
+                    frames.value(row).to_string(),
+                ));
             }
             span.rows += 1;
         }

@@ -112,7 +112,9 @@ pub fn server(test: &str) -> Option<&'static S3Server> {
     let server = SERVER.get_or_init(|| start_on("127.0.0.1")).as_ref();
     if server.is_none() {
         assert!(
-            !super::optional_tools_required(),
+            // Also included by path from store/tests (without tests/support/mod.rs): the check is
+            // spelled out, as `support::optional_tools_required` does.
+            std::env::var_os("CI").is_none() && !std::env::var("TOUCHLINE_REQUIRE_OPTIONAL").is_ok_and(|v| v == "1"),
             "no Python imports moto.server (CI installs it: see .ci/run)"
         );
         use std::io::Write;

@@ -197,7 +197,7 @@ impl CpmConfig {
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(invalid("cpm", "every size at least 1", format!("{name} = 0")));
         }
-        if self.d_model % self.heads != 0 {
+        if !self.d_model.is_multiple_of(self.heads) {
             return Err(invalid(
                 "cpm.heads",
                 format!("a divisor of d_model {}", self.d_model),

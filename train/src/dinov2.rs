@@ -88,7 +88,7 @@ impl Dinov2Config {
                 true,
             ));
         }
-        if config.hidden_size % config.num_attention_heads.max(1) != 0 || config.patch_size == 0 {
+        if !config.hidden_size.is_multiple_of(config.num_attention_heads.max(1)) || config.patch_size == 0 {
             return Err(invalid(
                 "hidden_size",
                 "a multiple of num_attention_heads, and a patch size",

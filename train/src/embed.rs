@@ -104,7 +104,7 @@ impl FrozenEncoder {
             grid: None,
         };
         let patch = encoder.patch_size();
-        if side < patch || side % patch != 0 {
+        if side < patch || !side.is_multiple_of(patch) {
             return Err(invalid(
                 "encoder side",
                 format!("a positive multiple of {patch} for {kind}"),

@@ -409,7 +409,7 @@ impl BasePolicy for ToyGmmPolicy {
 
     fn predict(&self, x: &[f32], step: &SamplingStep) -> Result<Vec<f32>> {
         let per = self.means.first().map_or(0, Vec::len);
-        if per == 0 || x.len() % per != 0 {
+        if per == 0 || !x.len().is_multiple_of(per) {
             return Err(invalid(
                 "toy policy input",
                 format!("whole chunks of {per} values"),

@@ -4,7 +4,6 @@
 
 use std::sync::Arc;
 
-use arrow::array::RecordBatch;
 use burn::prelude::*;
 use futures::StreamExt;
 use touchline_transforms::{EpochPlan, NoiseMode, PairSampler};

@@ -744,7 +744,8 @@ impl Trainer {
                     self.state.batch = taken;
                     log.write(&metrics)?;
                     progress(&metrics);
-                    if self.config.checkpoint_every > 0 && self.state.step % self.config.checkpoint_every == 0 {
+                    if self.config.checkpoint_every > 0 && self.state.step.is_multiple_of(self.config.checkpoint_every)
+                    {
                         self.checkpoint(&checkpoints)?;
                     }
                 }

@@ -90,10 +90,10 @@ impl DatasetStats {
                     }
                 }
             }
-            if let Some(j) = &frame.joint_positions {
-                if j.len() == episode.joint_names.len() {
-                    joints.add(j)?;
-                }
+            if let Some(j) = &frame.joint_positions
+                && j.len() == episode.joint_names.len()
+            {
+                joints.add(j)?;
             }
         }
         for group in ["all", episode.system.as_str()] {

@@ -132,8 +132,8 @@ impl FrameCache {
                 break;
             }
             let key = (slot, episode.clone(), frame.0);
-            if !inner.map.contains_key(&key) {
-                inner.map.insert(key, T::wrap(values));
+            if let std::collections::hash_map::Entry::Vacant(e) = inner.map.entry(key) {
+                e.insert(T::wrap(values));
                 inner.bytes += size;
             }
         }

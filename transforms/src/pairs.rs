@@ -249,7 +249,7 @@ impl Holdout {
     /// Whether the episode at `index` of `count` admitted ones (sorted by id) is on `part`.
     pub fn keeps(&self, index: usize, count: usize) -> bool {
         let every = (1.0 / self.fraction).round().max(2.0) as usize;
-        let held_out = count >= 2 && index % every == 0;
+        let held_out = count >= 2 && index.is_multiple_of(every);
         held_out == (self.part == SplitPart::Validation)
     }
 }
@@ -414,14 +414,14 @@ impl PairSpec {
         self.chunk.check()?;
         self.noise.check()?;
         self.normalizer.check()?;
-        if let Some(holdout) = self.episodes.holdout {
-            if !(holdout.fraction > 0.0 && holdout.fraction < 1.0) {
-                return Err(invalid(
-                    "episodes holdout fraction",
-                    "in (0, 1)",
-                    holdout.fraction.to_string(),
-                ));
-            }
+        if let Some(holdout) = self.episodes.holdout
+            && !(holdout.fraction > 0.0 && holdout.fraction < 1.0)
+        {
+            return Err(invalid(
+                "episodes holdout fraction",
+                "in (0, 1)",
+                holdout.fraction.to_string(),
+            ));
         }
         if self.batch_size == 0 || self.group_size == 0 {
             return Err(invalid(
@@ -1692,7 +1692,7 @@ fn with_grippers(joints: Vec<Vec<f32>>, tracks: &[Vec<ArmState>], episode: &Epis
 /// arm's joints share a `<prefix>joint_` stem (`left_joint_1` -> `left_gripper`), else
 /// `arm<k>_gripper`.
 fn with_gripper_names(names: &[String], arms: usize, episode: &EpisodeId) -> Result<Vec<String>> {
-    if arms == 0 || names.len() % arms != 0 || names.is_empty() {
+    if arms == 0 || !names.len().is_multiple_of(arms) || names.is_empty() {
         return Err(TransformError::EpisodeMismatch {
             episode: episode.to_string(),
             field: "joint_names",

@@ -118,7 +118,13 @@ pub fn encode_av1_mp4<'a>(
     frames: impl IntoIterator<Item = &'a [u8]>,
     options: &EncodeOptions,
 ) -> Result<EncodeReport> {
-    if width == 0 || height == 0 || !width.is_multiple_of(2) || !height.is_multiple_of(2) || width > 8192 || height > 8192 {
+    if width == 0
+        || height == 0
+        || !width.is_multiple_of(2)
+        || !height.is_multiple_of(2)
+        || width > 8192
+        || height > 8192
+    {
         return Err(encode_error(
             path,
             format!("{width} x {height}: sizes must be even, 2 ..= 8192"),

@@ -83,17 +83,17 @@ fn corrupt_media_data_is_an_error_not_a_wrong_frame_or_a_panic() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("noisy.mp4");
     std::fs::write(&path, &bytes).unwrap();
-    if let Ok(video) = VideoFile::open(&path) {
-        if let Ok(frames) = video.decode(&video.frame_times(), &DecodeOptions::default()) {
-            let decoded: Vec<_> = frames.collect();
-            let all_ok = decoded.iter().all(Result::is_ok);
-            if all_ok {
-                let same = decoded
-                    .iter()
-                    .zip(&clean)
-                    .all(|(p, c)| p.as_ref().map(|p| &p.to_rgb() == c).unwrap_or(false));
-                assert!(!same, "noise in the samples cannot decode to the clean frames");
-            }
+    if let Ok(video) = VideoFile::open(&path)
+        && let Ok(frames) = video.decode(&video.frame_times(), &DecodeOptions::default())
+    {
+        let decoded: Vec<_> = frames.collect();
+        let all_ok = decoded.iter().all(Result::is_ok);
+        if all_ok {
+            let same = decoded
+                .iter()
+                .zip(&clean)
+                .all(|(p, c)| p.as_ref().map(|p| &p.to_rgb() == c).unwrap_or(false));
+            assert!(!same, "noise in the samples cannot decode to the clean frames");
         }
     }
 }
@@ -109,12 +109,11 @@ proptest! {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("flipped.mp4");
         std::fs::write(&path, &bytes).unwrap();
-        if let Ok(video) = VideoFile::open(&path) {
-            if let Ok(frames) = video.decode(&video.frame_times(), &DecodeOptions::default()) {
+        if let Ok(video) = VideoFile::open(&path)
+            && let Ok(frames) = video.decode(&video.frame_times(), &DecodeOptions::default()) {
                 for frame in frames {
                     let _ = frame.map(|p| p.to_rgb());
                 }
             }
-        }
     }
 }
