@@ -39,7 +39,7 @@ pub struct CpmArgs {
     /// Bearer token for --server (reader role).
     #[arg(long, env = "TOUCHLINE_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
-    /// Training configuration (TOML: [cpm], [spec], lr, epochs, ...; see docs/TRAINING.md).
+    /// Training configuration (TOML: tables `[cpm]` and `[spec]`, lr, epochs, ...; see docs/TRAINING.md).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Defaults the config file overrides.
