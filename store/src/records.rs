@@ -990,10 +990,14 @@ pub struct EpisodeScores<'a> {
 
 fn scores_columns(rows: &[EpisodeScores<'_>]) -> TableColumns {
     let mut c = TableColumns::default();
+    // Collected first: `StringArray::from_iter_values` needs an iterator that knows its
+    // length, which a flat map does not.
     let repeat = |value: for<'b> fn(&'b EpisodeScores<'b>) -> &'b str| -> ArrayRef {
-        Arc::new(StringArray::from_iter_values(
-            rows.iter().flat_map(|r| std::iter::repeat_n(value(r), r.scores.len())),
-        ))
+        let values: Vec<&str> = rows
+            .iter()
+            .flat_map(|r| std::iter::repeat_n(value(r), r.scores.len()))
+            .collect();
+        Arc::new(StringArray::from(values))
     };
     c.push("episode_id", false, repeat(|r| r.episode.as_str()));
     c.push(
@@ -1073,14 +1077,11 @@ fn embeddings_columns(rows: &[EpisodeEmbeddings<'_>]) -> Result<TableColumns> {
             lists.extend(std::iter::repeat_n(Some(Vec::new()), frames));
         }
     }
-    c.push(
-        "episode_id",
-        false,
-        Arc::new(StringArray::from_iter_values(
-            rows.iter()
-                .flat_map(|r| std::iter::repeat_n(r.episode.as_str(), r.frames.len())),
-        )),
-    );
+    let episodes: Vec<&str> = rows
+        .iter()
+        .flat_map(|r| std::iter::repeat_n(r.episode.as_str(), r.frames.len()))
+        .collect();
+    c.push("episode_id", false, Arc::new(StringArray::from(episodes)));
     c.push(
         "frame_index",
         false,
