@@ -110,6 +110,16 @@ async fn epoch_batches(
     concurrency: usize,
 ) -> Vec<RecordBatch> {
     let sampler = Arc::new(PairSampler::new(snapshot, spec).await.unwrap());
+    draw_epoch(&sampler, epoch, rank, world, concurrency).await
+}
+
+async fn draw_epoch(
+    sampler: &Arc<PairSampler>,
+    epoch: u32,
+    rank: usize,
+    world: usize,
+    concurrency: usize,
+) -> Vec<RecordBatch> {
     let plan = Arc::new(sampler.plan(epoch).unwrap());
     let batches = sampler.shard(&plan, rank, world).unwrap();
     sampler.stream(plan, batches, concurrency).try_collect().await.unwrap()
@@ -144,9 +154,7 @@ fn the_frame_cache_serves_the_same_bytes_and_reads_each_frame_once() {
             sampler.set_frame_cache(budget);
             let mut stats = Vec::new();
             for (epoch, expected) in expected.iter().enumerate() {
-                let plan = Arc::new(sampler.plan(epoch as u32).unwrap());
-                let batches = sampler.shard(&plan, 0, 1).unwrap();
-                let drawn: Vec<RecordBatch> = sampler.stream(plan, batches, 2).try_collect().await.unwrap();
+                let drawn = draw_epoch(&sampler, epoch as u32, 0, 1, 2).await;
                 assert!(ipc_bytes(&drawn) == *expected, "epoch {epoch}, budget {budget}");
                 stats.push(sampler.frame_cache_stats());
             }

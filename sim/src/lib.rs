@@ -278,36 +278,12 @@ pub fn simulate(out: &Path, options: &SimulateOptions) -> Result<Vec<Written>> {
     }
     // Each recording is seeded by its own (seed, task, demo) and written to its own path, so
     // they are written in parallel (video and JPEG XL encoding are most of a demo's
-    // simulation) and come back in this order whatever the threads did. Plain threads, not
-    // rayon's: a rayon worker waiting on the video encoder's own pool runs other queued
-    // recordings meanwhile, and the longest one (the LeRobot video) then waits for them.
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism()
-        .map_or(1, usize::from)
-        .min(jobs.len())
-        .max(1);
-    let mut done: Vec<(usize, Result<Written>)> = std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..threads)
-            .map(|_| {
-                scope.spawn(|| {
-                    let mut done = Vec::new();
-                    loop {
-                        let index = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let Some(job) = jobs.get(index) else {
-                            return done;
-                        };
-                        done.push((index, job.write(out, options)));
-                    }
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .flat_map(|worker| worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
-            .collect()
-    });
-    done.sort_by_key(|(index, _)| *index);
-    done.into_iter().map(|(_, written)| written).collect()
+    // simulation) and come back in this order whatever the threads did. `par_map`'s plain
+    // threads, not rayon's: a rayon worker waiting on the video encoder's own pool runs other
+    // queued recordings meanwhile, and the longest one (the LeRobot video) then waits.
+    touchline_transforms::par_map(&jobs, |job| job.write(out, options))
+        .into_iter()
+        .collect()
 }
 
 /// One recording of [`simulate`].
