@@ -11,10 +11,16 @@ fuzz_target!(|data: &[u8]| {
         ..Limits::default()
     };
     let reader = std::io::BufReader::new(std::io::Cursor::new(data));
-    let _ = read_mcap_from(std::path::Path::new("fuzz.mcap"), reader, data.len() as u64, &limits, |event| {
-        if let McapEvent::Message { channel, data, .. } = event {
-            let _ = channel.decode(data);
-        }
-        Ok(())
-    });
+    let _ = read_mcap_from(
+        std::path::Path::new("fuzz.mcap"),
+        reader,
+        data.len() as u64,
+        &limits,
+        |event| {
+            if let McapEvent::Message { channel, data, .. } = event {
+                let _ = channel.decode(data);
+            }
+            Ok(())
+        },
+    );
 });

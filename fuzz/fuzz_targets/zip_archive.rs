@@ -7,7 +7,9 @@ use touchline_ingest::Limits;
 use touchline_ingest::zarr::ZarrStore;
 
 fuzz_target!(|data: &[u8]| {
-    let Ok(mut file) = tempfile::NamedTempFile::new() else { return };
+    let Ok(mut file) = tempfile::NamedTempFile::new() else {
+        return;
+    };
     if file.write_all(data).is_err() {
         return;
     }
@@ -15,7 +17,9 @@ fuzz_target!(|data: &[u8]| {
         max_record_bytes: 1 << 20,
         ..Limits::default()
     };
-    let Ok(mut store) = ZarrStore::open(file.path(), &limits) else { return };
+    let Ok(mut store) = ZarrStore::open(file.path(), &limits) else {
+        return;
+    };
     for group in ["data", "meta"] {
         for name in store.arrays(group).unwrap_or_default() {
             let key = format!("{group}/{name}/.zarray");
