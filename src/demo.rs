@@ -84,15 +84,21 @@ pub async fn run(context: &Context, out: &Path, seed: u64, demos: usize) -> anyh
         } else {
             TrainOutput::Bar
         };
-        let (train_store, train_dir) = (store.clone(), cpm_dir.clone());
+        let (batches, train_dir) = (touchline_train::Batches::Store(store.clone()), cpm_dir.clone());
         let validation = tokio::task::spawn_blocking(move || {
-            crate::train_cmd::train_blocking(Some(train_store), None, cpm_config, &train_dir, None, None, output)
+            let plan = touchline_train::RunPlan {
+                out: &train_dir,
+                resume: None,
+                max_steps: None,
+            };
+            crate::train_cmd::train_blocking(&batches, cpm_config, plan, output)
         })
         .await
         .context("the training thread")??;
         let latest = std::fs::read_to_string(&latest_path).context("the CPM's last checkpoint")?;
         let checkpoint = cpm_dir.join("checkpoints").join(latest.trim());
-        let scores = crate::train_cmd::score_with(&store, &checkpoint, &[], 6, 10.0).await?;
+        let window = touchline_train::ScoreWindow { steps: 6, hz: 10.0 };
+        let scores = crate::train_cmd::score_with(&store, &checkpoint, &[], window).await?;
         (validation, Some(scores))
     };
     let checkpoint = std::fs::read_to_string(&latest_path)

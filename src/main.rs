@@ -3,6 +3,7 @@
 mod config;
 mod demo;
 mod demo_recordings;
+mod embed_cmd;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;
@@ -133,7 +134,7 @@ enum Command {
     Score(train_cmd::ScoreArgs),
     /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
     /// written into the store as tables a pair spec can serve instead of pixels.
-    Embed(train_cmd::EmbedArgs),
+    Embed(embed_cmd::EmbedArgs),
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -245,7 +246,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Token(command) => serve_cmd::token(&context, command).await,
             Command::Train(command) => train_cmd::train(&context, command).await,
             Command::Score(args) => train_cmd::score(&context, args).await,
-            Command::Embed(args) => train_cmd::embed(&context, args).await,
+            Command::Embed(args) => embed_cmd::embed(&context, args).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -61,18 +61,28 @@ pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
     let mut views = touchline_viz::load_views(&snapshot, &selection, &Default::default()).await?;
     if let Some(checkpoint) = &args.checkpoint {
         let ids: Vec<EpisodeId> = views.iter().map(|v| v.record.id.clone()).collect();
-        let scored = crate::train_cmd::scores_in_memory(snapshot.clone(), checkpoint, &ids, args.window, args.hz)
+        let window = touchline_train::ScoreWindow {
+            steps: args.window,
+            hz: args.hz,
+        };
+        let scored = touchline_train::score_checkpoint_in_memory(snapshot.clone(), checkpoint, &ids, window)
             .await
             .with_context(|| format!("scoring with {}", checkpoint.display()))?;
         for view in &mut views {
             // Episodes the checkpoint's spec does not cover (another system) show no scores.
-            view.scores = scored
-                .iter()
-                .find(|(id, _, _)| *id == view.record.id)
-                .map(|(_, offsets, rows)| touchline_viz::StoredScores {
-                    offsets: offsets.clone(),
-                    rows: rows.iter().enumerate().map(|(t, r)| (t as u32, r.clone())).collect(),
-                });
+            view.scores =
+                scored
+                    .iter()
+                    .find(|(id, _)| *id == view.record.id)
+                    .map(|(_, scores)| touchline_viz::StoredScores {
+                        offsets: scores.offsets.clone(),
+                        rows: scores
+                            .scores
+                            .iter()
+                            .enumerate()
+                            .map(|(t, r)| (t as u32, r.clone()))
+                            .collect(),
+                    });
         }
     }
     let summary = match (&args.out, &args.connect) {

@@ -20,7 +20,8 @@ use std::time::{Duration, Instant};
 
 use futures::StreamExt;
 use support::s3;
-use touchline_api::{BatchRequest, Client, Cursor, Db, JobState, Role};
+use touchline_api::{BatchRequest, Cursor, Db, JobState, Role};
+use touchline_client::Client;
 use touchline_store::{CollectionSystem, Store};
 use touchline_transforms::PairSpec;
 

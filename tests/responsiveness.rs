@@ -1,5 +1,6 @@
-//! The service stays responsive while ingests and batch streams run: its own test binary,
-//! so that no other test competes for the cores while it measures.
+//! The service stays responsive while ingests and batch streams run, and slow or idle
+//! clients cannot hold its connections: its own test binary, so that no other test competes
+//! for the cores while it measures.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
@@ -11,6 +12,10 @@ use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_transforms::PairSpec;
 
 use support::{fixtures, new_store, serve_fresh};
+
+/// One test at a time: each measures how the server answers, and another test's load would
+/// be in its figures.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// One `GET /healthz` on a fresh connection from a plain thread (outside the runtime, as a
 /// load balancer probes): how long until the whole answer is in.
@@ -36,6 +41,7 @@ fn probe(addr: std::net::SocketAddr) -> std::time::Duration {
 /// held for whole episodes and batches (hundreds of milliseconds to seconds).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_runtime_answers_while_an_ingest_and_a_batch_stream_run() {
+    let _serial = SERIAL.lock().await;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
@@ -143,5 +149,141 @@ async fn the_runtime_answers_while_an_ingest_and_a_batch_stream_run() {
         "health probes took median {median:?}, p95 {p95:?} (max {max:?}) over {} probes",
         latencies.len()
     );
+    server.stop().await;
+}
+
+/// Reads until the peer closes the connection (or resets it), at most `limit`: when it closed,
+/// or `None` if it was still open at the limit.
+async fn closed_within(mut stream: tokio::net::TcpStream, limit: std::time::Duration) -> Option<std::time::Instant> {
+    use tokio::io::AsyncReadExt as _;
+    let mut sink = [0u8; 1024];
+    let read_to_close = async {
+        loop {
+            match stream.read(&mut sink).await {
+                Ok(0) | Err(_) => return std::time::Instant::now(),
+                Ok(_) => {}
+            }
+        }
+    };
+    tokio::time::timeout(limit, read_to_close).await.ok()
+}
+
+/// Slow and idle clients: 2,000 connections that sent half a request line, and one idle
+/// keep-alive connection, are closed once `header_timeout_s` has passed, not before, while
+/// `/healthz` answers on a fresh connection the whole time.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_sent_and_idle_connections_are_closed_after_the_header_timeout() {
+    let _serial = SERIAL.lock().await;
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let dir = tempfile::tempdir().unwrap();
+    let store = new_store(&dir.path().join("store")).await;
+    let timeout = std::time::Duration::from_secs(3);
+    let config = ServiceConfig {
+        header_timeout_s: timeout.as_secs(),
+        ..Default::default()
+    };
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", config).await;
+    let addr = server.addr;
+    let opened = std::time::Instant::now();
+    let mut slow = Vec::new();
+    for _ in 0..2000 {
+        let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+        stream.write_all(b"GET /heal").await.unwrap();
+        slow.push(stream);
+    }
+    // An idle keep-alive connection: one whole request and answer, then nothing.
+    let mut idle = tokio::net::TcpStream::connect(addr).await.unwrap();
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
+        .await
+        .unwrap();
+    let mut answer = Vec::new();
+    while !answer.ends_with(b"\r\n\r\nok") {
+        let mut chunk = [0u8; 512];
+        let n = idle.read(&mut chunk).await.unwrap();
+        assert!(n > 0, "closed before answering: {}", String::from_utf8_lossy(&answer));
+        answer.extend_from_slice(&chunk[..n]);
+    }
+    let answered = std::time::Instant::now();
+    let held = opened.elapsed();
+    assert!(
+        held < timeout,
+        "opening the connections took {held:?}, past the timeout"
+    );
+    // While all of them are held, a health probe on a fresh connection answers at once.
+    let latency = tokio::task::spawn_blocking(move || probe(addr)).await.unwrap();
+    assert!(
+        latency < std::time::Duration::from_secs(1),
+        "healthz took {latency:?} beside 2,000 slow connections"
+    );
+    let limit = timeout * 4;
+    let idle_closed = tokio::spawn(closed_within(idle, limit));
+    let closes: Vec<_> = slow
+        .into_iter()
+        .map(|s| tokio::spawn(closed_within(s, limit)))
+        .collect();
+    let mut closed = Vec::new();
+    for close in closes {
+        closed.push(close.await.unwrap());
+    }
+    let open = closed.iter().filter(|c| c.is_none()).count();
+    assert_eq!(
+        open, 0,
+        "{open} of 2,000 half-sent connections still open {limit:?} after opening"
+    );
+    let earliest = closed.iter().flatten().min().unwrap();
+    // Closed by the timeout, not refused: none before most of it had passed (the first
+    // connection opened at `opened`).
+    assert!(
+        earliest.duration_since(opened) >= timeout.mul_f64(0.8),
+        "a half-sent connection was closed after {:?}, before the {timeout:?} timeout",
+        earliest.duration_since(opened)
+    );
+    let idle_closed = idle_closed
+        .await
+        .unwrap()
+        .expect("the idle keep-alive connection stayed open");
+    assert!(
+        idle_closed.duration_since(answered) >= timeout.mul_f64(0.8),
+        "the idle connection was closed {:?} after its answer",
+        idle_closed.duration_since(answered)
+    );
+    // The server is still itself.
+    tokio::task::spawn_blocking(move || probe(addr)).await.unwrap();
+    server.stop().await;
+}
+
+/// At most `max_connections` are open: one more waits in the listener's backlog (its
+/// connect succeeds, its request is not read) until one closes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_past_the_bound_wait_for_a_free_slot() {
+    let _serial = SERIAL.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let store = new_store(&dir.path().join("store")).await;
+    let timeout = std::time::Duration::from_secs(2);
+    let config = ServiceConfig {
+        header_timeout_s: timeout.as_secs(),
+        max_connections: 4,
+        ..Default::default()
+    };
+    let (_, server) = serve_fresh(&store, dir.path(), "sqlite", config).await;
+    let addr = server.addr;
+    let mut held = Vec::new();
+    for _ in 0..4 {
+        held.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    // Give the server time to accept the four before the fifth arrives.
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let opened = std::time::Instant::now();
+    let waited = tokio::task::spawn_blocking(move || probe(addr)).await.unwrap();
+    assert!(
+        waited >= timeout.mul_f64(0.5),
+        "the fifth connection was answered after {waited:?}, beside four that hold every slot"
+    );
+    assert!(
+        opened.elapsed() < timeout * 3,
+        "the fifth connection waited {:?}, past the held ones' timeout",
+        opened.elapsed()
+    );
+    drop(held);
     server.stop().await;
 }

@@ -3,9 +3,16 @@
 //! must end with no failure (no 5xx, every status, content type and body as documented,
 //! invalid input refused).
 //!
-//! `positive_data_acceptance` is left out: the document cannot say everything the server
-//! checks (a recording's bytes, an existing episode id, `min_dt <= max_dt`, episodes that
-//! share a layout), so a schema-valid request may rightly get a 4xx.
+//! Every check runs, every phase (examples, coverage, fuzzing, stateful). For
+//! `positive_data_acceptance` (a schema-valid request must not be refused) the statuses a
+//! valid request may still get are stated in `schemathesis.toml` below: schemathesis's own
+//! defaults (2xx, 3xx, 401, 403, 404, 409, 429 and 5xx, which `not_a_server_error` covers),
+//! and three the document cannot rule out by its schemas, each described on the operations
+//! that answer it: 413 (an upload past the configured size), 415 (bytes that are not a
+//! recording touchline reads: the body is binary) and 422 (well-formed but refused by
+//! content: episodes that cannot share a batch, an unsafe archive entry, `start` past `end`).
+//! 400 is not among them: a 400 for a schema-valid request means the document allows what
+//! the server refuses, and the document is what has to change.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
@@ -33,13 +40,22 @@ async fn schemathesis_finds_no_failure() {
     .await
     .unwrap();
     let (_, server) = serve_fresh(&store, dir.path(), "sqlite", ServiceConfig::default()).await;
+    let config = dir.path().join("schemathesis.toml");
+    std::fs::write(
+        &config,
+        "[checks.positive_data_acceptance]\n\
+         expected-statuses = [\"2xx\", \"3xx\", \"401\", \"403\", \"404\", \"409\", \"413\", \"415\", \"422\", \"429\", \"5xx\"]\n",
+    )
+    .unwrap();
     let mut command = std::process::Command::new(&python);
     command
         .args([
             "-c",
             "import sys; from schemathesis.cli import schemathesis; sys.argv[0] = 'schemathesis'; schemathesis()",
-            "run",
+            "--config-file",
         ])
+        .arg(&config)
+        .arg("run")
         .arg(server.url("/openapi.json"))
         .arg("--header")
         .arg(format!("Authorization: Bearer {}", server.tokens.admin))
@@ -48,8 +64,10 @@ async fn schemathesis_finds_no_failure() {
             "25",
             "--seed",
             "20261215",
-            "--exclude-checks",
-            "positive_data_acceptance",
+            "--checks",
+            "all",
+            "--phases",
+            "examples,coverage,fuzzing,stateful",
         ])
         .env("NO_COLOR", "1")
         .current_dir(dir.path());

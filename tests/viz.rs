@@ -1,8 +1,9 @@
 //! Seeing the data, end to end: `touchline viz` writes a recording that the Rerun SDK of the
 //! same version verifies and reads back with the entities, timelines and row counts of the
-//! store; the service's dashboard, loaded in headless Chromium, shows the table and every
-//! chart, with the numbers of `/v1/quality`, and its drill-down serves a recording. (The
-//! demo's recording opened in Rerun's own web viewer is checked in tests/cli.rs.)
+//! store; the service streams the same recording within its bounds; the service's dashboard,
+//! loaded in headless Chromium, shows the table and every chart, with the numbers of
+//! `/v1/quality`, and its drill-down serves a recording. (The demo's recording opened in
+//! Rerun's own web viewer is checked in tests/cli.rs.)
 
 #![allow(
     clippy::unwrap_used,
@@ -25,7 +26,7 @@ use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_sim::{SimulateOptions, Task, simulate};
 use touchline_store::arrow::array::{ListArray, RecordBatch, StringArray, UInt32Array};
 use touchline_store::arrow::datatypes::{Float32Type, Int32Type};
-use touchline_store::{CollectionSystem, Store, TableName};
+use touchline_store::{CollectionSystem, EpisodeId, EpisodeRecord, Store, TableName};
 
 /// The rerun-sdk version `.ci/run` installs: the same as the crate's (Cargo.toml pins it).
 const RERUN_VERSION: &str = "0.36.3";
@@ -356,6 +357,141 @@ fn the_recording_verifies_with_the_sdk_and_reads_back_as_the_store_holds_it() {
         "{stderr}"
     );
     assert!(!none.exists());
+}
+
+/// `GET /v1/recording` with `query`, as the reader.
+async fn get_recording(server: &support::Server, query: &[(&str, &str)]) -> reqwest::Response {
+    reqwest::Client::new()
+        .get(server.url("/v1/recording"))
+        .query(query)
+        .bearer_auth(&server.tokens.reader)
+        .send()
+        .await
+        .unwrap()
+}
+
+/// An error answer's status and sentence.
+async fn refusal(response: reqwest::Response) -> (u16, String) {
+    let status = response.status().as_u16();
+    let body: serde_json::Value = response.json().await.unwrap();
+    (status, body["error"].as_str().unwrap_or_default().to_owned())
+}
+
+#[test]
+fn the_service_streams_a_bounded_recording_that_reads_as_the_clis() {
+    let test = "the_service_streams_a_bounded_recording_that_reads_as_the_clis";
+    let dir = tempfile::tempdir().unwrap();
+    let rt = runtime();
+    let store = rt.block_on(viz_store(dir.path()));
+    // The CLI's recording of the same selection, written whole (`rrd_bytes`' way, to a file).
+    let cli = dir.path().join("cli.rrd");
+    let run = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(dir.path().join("store"))
+        .args(["--json", "viz", "--images", "1", "-o"])
+        .arg(&cli)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let entities: BTreeSet<String> = printed["summary"]["entities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| format!("/{}", e.as_str().unwrap()))
+        .collect();
+    assert!(!entities.is_empty());
+    let streamed = dir.path().join("streamed.rrd");
+    rt.block_on(async {
+        let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+        // Images past the bound: refused before anything is read, naming the bound.
+        let (status, error) = refusal(get_recording(&server, &[("images", "9")]).await).await;
+        assert_eq!(status, 400, "{error}");
+        assert!(error.contains("images=9") && error.contains("at most 8"), "{error}");
+        // The recording streams: an answer of no stated length whose first piece (the .rrd
+        // header) comes before the rest is written.
+        let asked = std::time::Instant::now();
+        let mut response = get_recording(&server, &[("images", "1")]).await;
+        assert_eq!(response.status(), 200);
+        assert!(
+            response.headers().get("content-length").is_none(),
+            "{:?}",
+            response.headers()
+        );
+        let first = response.chunk().await.unwrap().unwrap();
+        let first_at = asked.elapsed();
+        assert!(first.starts_with(b"RRF2"), "{:?}", first.get(..8));
+        let mut bytes = first.to_vec();
+        while let Some(piece) = response.chunk().await.unwrap() {
+            bytes.extend_from_slice(&piece);
+        }
+        eprintln!(
+            "recording: first bytes after {:.3} s, all {} bytes after {:.3} s",
+            first_at.as_secs_f64(),
+            bytes.len(),
+            asked.elapsed().as_secs_f64()
+        );
+        // Generous for a debug build on a busy machine; the header is sent before any
+        // episode is read (docs/SERVICE.md).
+        assert!(first_at.as_secs_f64() < 5.0, "first bytes after {first_at:?}");
+        std::fs::write(&streamed, &bytes).unwrap();
+
+        // Past the episode bound: 201 more episode rows (no frames: the bound is checked on
+        // the episode table, before any frame is read).
+        let snapshot = store.snapshot(None).await.unwrap();
+        let mut stored = snapshot.episodes().await.unwrap();
+        let before = stored.len();
+        let template = stored.remove(0);
+        let ghosts: Vec<EpisodeRecord> = (0..201)
+            .map(|k| EpisodeRecord {
+                id: EpisodeId::new(format!("ghost-{k:03}")).unwrap(),
+                task: "ghost wiping".into(),
+                source_sha256: format!("{k:064x}"),
+                ..template.clone()
+            })
+            .collect();
+        let mut txn = store.begin().await.unwrap();
+        txn.write_episodes(&ghosts).await.unwrap();
+        txn.commit("episode rows past the recording bound").await.unwrap();
+        let (status, error) = refusal(get_recording(&server, &[("task", "ghost wiping")]).await).await;
+        assert_eq!(status, 422, "{error}");
+        assert!(
+            error.contains("matches 201 episodes") && error.contains("at most 200"),
+            "{error}"
+        );
+        let (status, error) = refusal(get_recording(&server, &[]).await).await;
+        assert_eq!(status, 422, "{error}");
+        assert!(error.contains(&format!("matches {} episodes", before + 201)), "{error}");
+        server.stop().await;
+    });
+
+    let Some(python) = rerun_cli(test) else {
+        return;
+    };
+    rrd(&python, &["verify", streamed.to_str().unwrap()]);
+    let from_service = rows_by_component(&rrd(&python, &["print", streamed.to_str().unwrap()]));
+    let from_cli = rows_by_component(&rrd(&python, &["print", cli.to_str().unwrap()]));
+    // The recording's entities row for row (the blueprint's entities are named by ids of
+    // their own: compared by count).
+    let recorded = |rows: &BTreeMap<(String, String), usize>| -> BTreeMap<(String, String), usize> {
+        rows.iter()
+            .filter(|((entity, _), _)| entities.contains(entity))
+            .map(|(key, n)| (key.clone(), *n))
+            .collect()
+    };
+    let service_rows = recorded(&from_service);
+    assert!(
+        service_rows.keys().any(|(e, _)| e.contains("/camera/")),
+        "{service_rows:?}"
+    );
+    assert_eq!(service_rows, recorded(&from_cli));
+    let views = |rows: &BTreeMap<(String, String), usize>| {
+        rows.keys()
+            .filter(|(_, c)| c == "ViewBlueprint:class_identifier")
+            .count()
+    };
+    assert!(views(&from_service) >= 5);
+    assert_eq!(views(&from_service), views(&from_cli));
 }
 
 #[test]

@@ -164,7 +164,7 @@ async fn main() {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
     tokio::spawn(touchline_api::serve(listener, service.clone(), std::future::pending()));
-    let client = touchline_api::Client::new(&base, &token).unwrap();
+    let client = touchline_client::Client::new(&base, &token).unwrap();
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     println!(
         "store: {frames} TacUMI frames; {cores} cores; batches of 64: wrist + 2 tactile at 224 x 224, 16-step chunk, force fields, negatives"

@@ -14,113 +14,13 @@ use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt as _;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
+use touchline_client::{ARROW_STREAM, BatchRequest, Cursor};
 use touchline_transforms::PairSpec;
 use utoipa::ToSchema;
 
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::state::{Reader, Service};
-
-/// The media type of the answer.
-pub const ARROW_STREAM: &str = "application/vnd.apache.arrow.stream";
-
-/// Where in which epoch a stream of batches starts, beside the pair spec.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-pub struct Cursor {
-    /// The store version to draw from (default: the latest when the request arrives; give
-    /// it for byte-identical answers across time).
-    #[serde(default)]
-    pub version: Option<u64>,
-    /// The epoch (draws and the noising fraction depend on it).
-    #[serde(default)]
-    pub epoch: u32,
-    /// This rank: it gets the batches b with b mod world_size = rank.
-    #[serde(default)]
-    pub rank: usize,
-    /// Ranks sharing the epoch.
-    #[serde(default = "one")]
-    pub world_size: usize,
-    /// The first batch of this rank's shard to send (resume after a dropped connection).
-    #[serde(default)]
-    pub start_batch: usize,
-    /// At most this many batches.
-    #[serde(default)]
-    pub limit: Option<usize>,
-}
-
-fn one() -> usize {
-    1
-}
-
-impl Default for Cursor {
-    fn default() -> Self {
-        Cursor {
-            version: None,
-            epoch: 0,
-            rank: 0,
-            world_size: 1,
-            start_batch: 0,
-            limit: None,
-        }
-    }
-}
-
-/// A batch request: a pair spec and a cursor, as one JSON object.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct BatchRequest {
-    /// What to sample.
-    pub spec: PairSpec,
-    /// Where to start.
-    pub cursor: Cursor,
-}
-
-const CURSOR_FIELDS: [&str; 6] = ["version", "epoch", "rank", "world_size", "start_batch", "limit"];
-
-impl BatchRequest {
-    /// Parses the JSON object: the cursor's fields, and every other field into the pair spec
-    /// (which refuses fields it does not know).
-    pub fn from_json(bytes: &[u8]) -> Result<Self> {
-        let value: serde_json::Value =
-            serde_json::from_slice(bytes).map_err(|e| ApiError::BadRequest(format!("batch request: not JSON: {e}")))?;
-        let serde_json::Value::Object(mut fields) = value else {
-            return Err(ApiError::BadRequest(
-                "batch request: expected a JSON object (a pair spec)".into(),
-            ));
-        };
-        let mut cursor = serde_json::Map::new();
-        for name in CURSOR_FIELDS {
-            if let Some(v) = fields.remove(name) {
-                cursor.insert(name.to_owned(), v);
-            }
-        }
-        let cursor: Cursor = serde_json::from_value(serde_json::Value::Object(cursor))
-            .map_err(|e| ApiError::BadRequest(format!("batch request: {e}")))?;
-        let spec: PairSpec = serde_json::from_value(serde_json::Value::Object(fields))
-            .map_err(|e| ApiError::BadRequest(format!("batch request: pair spec: {e}")))?;
-        if cursor.world_size == 0 || cursor.rank >= cursor.world_size {
-            return Err(ApiError::BadRequest(format!(
-                "batch request: rank {} of world_size {}: expected 0 <= rank < world_size",
-                cursor.rank, cursor.world_size
-            )));
-        }
-        Ok(BatchRequest { spec, cursor })
-    }
-
-    /// The JSON object [`Self::from_json`] reads.
-    pub fn to_json(&self) -> Result<serde_json::Value> {
-        let mut value =
-            serde_json::to_value(&self.spec).map_err(|e| ApiError::BadRequest(format!("pair spec: {e}")))?;
-        let cursor = serde_json::to_value(&self.cursor).map_err(|e| ApiError::BadRequest(format!("cursor: {e}")))?;
-        if let (serde_json::Value::Object(spec), serde_json::Value::Object(cursor)) = (&mut value, cursor) {
-            for (k, v) in cursor {
-                if !v.is_null() {
-                    spec.insert(k, v);
-                }
-            }
-        }
-        Ok(value)
-    }
-}
 
 /// The request body as the OpenAPI document shows it: the pair spec's fields and the
 /// cursor's side by side in one object.
@@ -224,7 +124,7 @@ fn arrow_error(context: &'static str) -> impl FnOnce(arrow::error::ArrowError) -
         (status = 422, description = "The selected episodes cannot share a batch (arm counts, joint layouts, an end-effector action space over joint-space recordings): narrow the selection", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn batches(State(service): State<Service>, Reader(_caller): Reader, body: Bytes) -> Result<Response> {
-    let request = BatchRequest::from_json(&body)?;
+    let request = BatchRequest::from_json(&body).map_err(|e| ApiError::BadRequest(e.to_string()))?;
     request.spec.check()?;
     let version = match request.cursor.version {
         Some(v) => v,
@@ -316,32 +216,4 @@ async fn stream_batches(
 
 fn tokio_stream<T>(mut rx: tokio::sync::mpsc::Receiver<T>) -> impl futures::Stream<Item = T> {
     futures::stream::poll_fn(move |cx| rx.poll_recv(cx))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_body_is_a_pair_spec_with_a_cursor_beside_it() {
-        let request =
-            BatchRequest::from_json(br#"{"seed": 7, "batch_size": 4, "start_batch": 3, "rank": 1, "world_size": 2}"#)
-                .unwrap();
-        assert_eq!(request.spec.seed, 7);
-        assert_eq!(request.spec.batch_size, 4);
-        assert_eq!(request.cursor.start_batch, 3);
-        assert_eq!((request.cursor.rank, request.cursor.world_size), (1, 2));
-        let again = BatchRequest::from_json(request.to_json().unwrap().to_string().as_bytes()).unwrap();
-        assert_eq!(again, request);
-    }
-
-    #[test]
-    fn unknown_fields_and_bad_ranks_are_refused_by_name() {
-        let err = BatchRequest::from_json(br#"{"batchsize": 4}"#).unwrap_err();
-        assert!(err.to_string().contains("batchsize"), "{err}");
-        let err = BatchRequest::from_json(br#"{"rank": 2, "world_size": 2}"#).unwrap_err();
-        assert!(err.to_string().contains("rank 2 of world_size 2"), "{err}");
-        let err = BatchRequest::from_json(b"[1]").unwrap_err();
-        assert!(err.to_string().contains("expected a JSON object"), "{err}");
-    }
 }

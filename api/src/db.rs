@@ -15,6 +15,8 @@ use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
 use sqlx::{AnyPool, Row as _};
 use utoipa::ToSchema;
 
+pub(crate) use touchline_client::{JobRow, JobState, UploadRow, UploadState};
+
 use crate::error::{ApiError, Result};
 
 /// The migrations, compiled in: the binary needs no files beside it.
@@ -109,133 +111,12 @@ pub struct Caller {
     pub role: Role,
 }
 
-/// The state of an upload.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum UploadState {
-    /// Bytes are still arriving.
-    Receiving,
-    /// Every byte is in and a job was made (or the same bytes' job found).
-    Complete,
-    /// The bytes were refused (not a recording, unsafe archive, too large).
-    Refused,
+fn upload_state(s: &str) -> Result<UploadState> {
+    UploadState::from_name(s).ok_or_else(|| ApiError::corrupt_row("uploads.state", s))
 }
 
-impl UploadState {
-    fn parse(s: &str) -> Result<Self> {
-        match s {
-            "receiving" => Ok(UploadState::Receiving),
-            "complete" => Ok(UploadState::Complete),
-            "refused" => Ok(UploadState::Refused),
-            other => Err(ApiError::corrupt_row("uploads.state", other)),
-        }
-    }
-}
-
-/// One upload's row.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-pub struct UploadRow {
-    /// Its id.
-    pub id: String,
-    /// The file name the client gave.
-    pub filename: String,
-    /// The collection system the client named, if any.
-    pub system: Option<String>,
-    /// The total size the client announced (resumable uploads).
-    pub declared_size: Option<i64>,
-    /// Bytes the server has.
-    pub received: i64,
-    /// The sha256 of the bytes, once all are in.
-    pub sha256: Option<String>,
-    /// `mcap`, `zip` or `tar`, once known.
-    pub kind: Option<String>,
-    /// Where it stands.
-    pub state: UploadState,
-    /// Where its bytes are, in the service directory.
-    #[serde(skip, default)]
-    pub path: String,
-    /// The ingest job of its bytes.
-    pub job_id: Option<String>,
-    /// The token that made it.
-    pub created_by: String,
-    /// When it was made (ms since the Unix epoch).
-    pub created_ms: i64,
-}
-
-/// The state of an ingest job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobState {
-    /// Waiting for a runner.
-    Queued,
-    /// A runner holds it.
-    Running,
-    /// Its recording is in the store.
-    Succeeded,
-    /// It stopped; `error` says why and the store is unchanged.
-    Failed,
-}
-
-impl JobState {
-    /// The state's name as stored and shown.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobState::Queued => "queued",
-            JobState::Running => "running",
-            JobState::Succeeded => "succeeded",
-            JobState::Failed => "failed",
-        }
-    }
-    fn parse(s: &str) -> Result<Self> {
-        match s {
-            "queued" => Ok(JobState::Queued),
-            "running" => Ok(JobState::Running),
-            "succeeded" => Ok(JobState::Succeeded),
-            "failed" => Ok(JobState::Failed),
-            other => Err(ApiError::corrupt_row("jobs.state", other)),
-        }
-    }
-    /// Whether the job is over.
-    pub fn is_final(self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed)
-    }
-    /// Every state, in order.
-    pub const ALL: [JobState; 4] = [
-        JobState::Queued,
-        JobState::Running,
-        JobState::Succeeded,
-        JobState::Failed,
-    ];
-}
-
-/// One job as `GET /v1/jobs/{id}` shows it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct JobRow {
-    /// Its id.
-    pub id: String,
-    /// The upload it ingests.
-    pub upload_id: String,
-    /// Where it stands.
-    pub state: JobState,
-    /// The step it is in (`queued`, `unpacking`, an ingest step, `done`).
-    pub stage: String,
-    /// Units of the step done.
-    pub done: i64,
-    /// Units of the step in all (0 where unknown).
-    pub total: i64,
-    /// On failure, one sentence why.
-    pub error: Option<String>,
-    /// On success, the ingest report (JSON).
-    #[schema(value_type = Option<Object>)]
-    pub report: Option<serde_json::Value>,
-    /// On success, the store version that holds the recording.
-    pub version: Option<i64>,
-    /// Times a runner took it (more than one: a server stopped during it).
-    pub attempts: i64,
-    /// When it was made (ms since the Unix epoch).
-    pub created_ms: i64,
-    /// When it last changed.
-    pub updated_ms: i64,
+fn job_state(s: &str) -> Result<JobState> {
+    JobState::from_name(s).ok_or_else(|| ApiError::corrupt_row("jobs.state", s))
 }
 
 /// One entry of the audit log.
@@ -283,7 +164,7 @@ fn upload_from(row: &AnyRow) -> Result<UploadRow> {
         received: row.try_get("received").map_err(get)?,
         sha256: row.try_get("sha256").map_err(get)?,
         kind: row.try_get("kind").map_err(get)?,
-        state: UploadState::parse(&row.try_get::<String, _>("state").map_err(get)?)?,
+        state: upload_state(&row.try_get::<String, _>("state").map_err(get)?)?,
         path: row.try_get("path").map_err(get)?,
         job_id: row.try_get("job_id").map_err(get)?,
         created_by: row.try_get("created_by").map_err(get)?,
@@ -300,7 +181,7 @@ fn job_from(row: &AnyRow) -> Result<JobRow> {
     Ok(JobRow {
         id: row.try_get("id").map_err(get)?,
         upload_id: row.try_get("upload_id").map_err(get)?,
-        state: JobState::parse(&row.try_get::<String, _>("state").map_err(get)?)?,
+        state: job_state(&row.try_get::<String, _>("state").map_err(get)?)?,
         stage: row.try_get("stage").map_err(get)?,
         done: row.try_get("done").map_err(get)?,
         total: row.try_get("total").map_err(get)?,
@@ -666,7 +547,7 @@ impl Db {
             .map_err(db_error("counting jobs"))?;
         let mut counts: Vec<(JobState, i64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
         for row in &rows {
-            let state = JobState::parse(&row.try_get::<String, _>("state").map_err(db_error("counting jobs"))?)?;
+            let state = job_state(&row.try_get::<String, _>("state").map_err(db_error("counting jobs"))?)?;
             let n: i64 = row.try_get("n").map_err(db_error("counting jobs"))?;
             if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == state) {
                 slot.1 = n;

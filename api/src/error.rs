@@ -66,6 +66,7 @@ pub enum ApiError {
         source: std::io::Error,
     },
     /// A recording or page could not be built (404 where nothing matched).
+    #[cfg(feature = "dashboard")]
     #[error(transparent)]
     Viz(#[from] touchline_viz::VizError),
     /// A worker thread of the request failed (500).
@@ -95,24 +96,7 @@ pub enum ApiError {
     /// The body is well-formed but refused (an unsafe archive entry, the wrong system; 422).
     #[error("{0}")]
     Unprocessable(String),
-    /// An HTTP exchange of the client failed.
-    #[error("{context}")]
-    Client {
-        /// What the client was doing.
-        context: String,
-        /// Why.
-        #[source]
-        source: reqwest::Error,
-    },
-    /// The server answered an error status to the client.
-    #[error("{status}: {message}")]
-    Remote {
-        /// The status.
-        status: u16,
-        /// The server's sentence.
-        message: String,
-    },
-    /// The Arrow stream of batches could not be written or read.
+    /// The Arrow stream of batches could not be written.
     #[error("{context}")]
     Arrow {
         /// What was being done.
@@ -191,7 +175,9 @@ impl ApiError {
         match self {
             ApiError::Store(e) => store_status(e),
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            #[cfg(feature = "dashboard")]
             ApiError::Viz(touchline_viz::VizError::Store(e)) => store_status(e),
+            #[cfg(feature = "dashboard")]
             ApiError::Viz(touchline_viz::VizError::NothingSelected { .. }) => StatusCode::NOT_FOUND,
             ApiError::Transform(e) => transform_status(e),
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
@@ -201,9 +187,6 @@ impl ApiError {
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Unsupported(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::Remote { status, .. } => {
-                StatusCode::from_u16(*status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
-            }
             _ => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -243,7 +226,7 @@ impl IntoResponse for ApiError {
         // A server error's cause names the server's paths and internals: it goes to the log
         // (inside the request's span, so with its id), the client gets the id. A peer's
         // answer relayed as it came (`Remote`) was already made so by that peer.
-        if status.is_server_error() && !matches!(self, ApiError::Remote { .. }) {
+        if status.is_server_error() {
             tracing::error!(error = %line, "request failed");
             let body = ErrorBody {
                 error: server_failed(None),

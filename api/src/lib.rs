@@ -1,4 +1,4 @@
-//! The touchline dataset service and its Rust client. Lab members upload recordings
+//! The touchline dataset service (its Rust client is touchline-client). Lab members upload recordings
 //! (`POST /v1/uploads`, resumable with `PATCH`), which become ingest jobs run by the server
 //! (`GET /v1/jobs/{id}`, `/events` as server-sent events); training jobs stream batches of
 //! the pair sampler as Arrow IPC (`POST /v1/batches`, deterministic, sharded, resumable from a
@@ -30,23 +30,27 @@
 mod admin;
 mod archive;
 mod batches;
-mod client;
 mod db;
 mod error;
 mod extract;
 mod jobs;
 mod metrics;
+#[cfg(feature = "quality")]
+mod quality;
 mod reads;
 mod routes;
+mod server;
 mod state;
 mod uploads;
+#[cfg(feature = "dashboard")]
 mod views;
 
-pub use batches::{ARROW_STREAM, BatchRequest, Cursor};
-pub use client::Client;
-pub use db::{AuditEntry, Caller, Db, JobRow, JobState, NewToken, Role, TokenInfo, UploadRow, UploadState, now_ms};
+// The wire types are touchline-client's (the server answers what the client reads).
+pub use db::{AuditEntry, Caller, Db, NewToken, Role, TokenInfo, now_ms};
 pub use error::{ApiError, ErrorBody, Result};
 pub use reads::{ArmJson, EpisodeDetail, EpisodePage, EpisodeSummary, FrameJson, FramePage};
 pub use routes::{openapi, router, serve, work};
 pub use state::{Service, ServiceConfig};
-pub use uploads::UploadAccepted;
+pub use touchline_client::{
+    ARROW_STREAM, BatchRequest, Cursor, JobRow, JobState, UploadAccepted, UploadRow, UploadState,
+};

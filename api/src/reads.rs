@@ -1,7 +1,7 @@
 //! Reads of the store: info, episodes (filtered, paginated), one episode with its quality
 //! metrics, an episode's frames (JSON for a small range, Arrow IPC for any), a frame's
-//! media (the original encoded bytes, or the training copy as PNG), quality aggregates and
-//! normalisation statistics. Every read takes `?version=N`.
+//! media (the original encoded bytes, or the training copy as PNG) and normalisation
+//! statistics (the quality aggregate is `quality.rs`, behind its feature). Every read takes `?version=N`.
 
 use arrow::ipc::writer::StreamWriter;
 use arrow::record_batch::RecordBatch;
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use touchline_store::{EpisodeId, EpisodeRecord, FrameIndex, StreamName, TableName, TrackingState};
 use utoipa::{IntoParams, ToSchema};
 
-use crate::batches::ARROW_STREAM;
+use touchline_client::ARROW_STREAM;
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::state::{Reader, Service};
 
@@ -476,49 +476,6 @@ pub(crate) async fn media(
     )
     .map_err(|e| ApiError::BadRequest(format!("encoding the frame as PNG: {e}")))?;
     Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("image/png"))], png).into_response())
-}
-
-/// How to group the quality table.
-#[derive(Debug, Deserialize, IntoParams)]
-#[into_params(parameter_in = Query)]
-pub(crate) struct QualityQuery {
-    /// The store version (default: the latest).
-    version: Option<u64>,
-    /// `system`, `task` or `system_and_task` (default `system`).
-    #[param(inline)]
-    by: Option<touchline_analytics::GroupBy>,
-}
-
-/// Quality aggregates per collection system and task (the paper's comparison table; metric
-/// definitions in docs/METRICS.md). Metrics the version lacks are computed, not stored.
-#[utoipa::path(get, path = "/v1/quality", tag = "reads", params(QualityQuery),
-    responses((status = 200, body = Object), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
-        (status = 404, body = ErrorBody)),
-    security(("bearer" = [])))]
-pub(crate) async fn quality(
-    State(service): State<Service>,
-    Reader(_caller): Reader,
-    Query(q): Query<QualityQuery>,
-) -> Result<Json<serde_json::Value>> {
-    let version = match q.version {
-        Some(v) => v,
-        None => service.0.store.latest_version().await?,
-    };
-    // A read never commits: the version is always given.
-    let run = touchline_transforms::quality_metrics(
-        &service.0.store,
-        &touchline_transforms::QualityOptions {
-            version: Some(version),
-            ..Default::default()
-        },
-    )
-    .await?;
-    let by = q.by.unwrap_or(touchline_analytics::GroupBy::System);
-    let groups = touchline_analytics::aggregate(&run, by)
-        .map_err(|e| ApiError::BadRequest(format!("quality aggregate: {}", touchline_store::error_line(&e))))?;
-    Ok(Json(
-        serde_json::json!({"version": run.version, "by": by, "groups": groups}),
-    ))
 }
 
 /// Normalisation statistics per feature, overall and per system (computed in memory where

@@ -16,7 +16,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ApiError, Result};
 use crate::state::Service;
-use crate::{admin, batches, jobs, reads, uploads, views};
+use crate::{admin, batches, jobs, reads, uploads};
 
 /// Counts every request by its route pattern and status (`/metrics`).
 async fn track(
@@ -94,8 +94,7 @@ impl utoipa::Modify for BearerScheme {
         uploads::upload, uploads::create_resumable, uploads::patch_upload, uploads::get_upload,
         jobs::list_jobs, jobs::get_job, jobs::job_events,
         batches::batches,
-        reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::quality, reads::stats,
-        views::dashboard, views::dashboard_episode, views::dashboard_recording, views::recording_v1,
+        reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::stats,
         admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
     ),
     modifiers(&BearerScheme),
@@ -111,9 +110,16 @@ impl utoipa::Modify for BearerScheme {
 )]
 struct ApiDoc;
 
-/// The OpenAPI 3 document of every route.
+/// The OpenAPI 3 document of every route this build serves (the quality and dashboard routes
+/// with their features).
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
+    #[allow(unused_mut)]
+    let mut doc = ApiDoc::openapi();
+    #[cfg(feature = "quality")]
+    doc.merge(crate::quality::QualityDoc::openapi());
+    #[cfg(feature = "dashboard")]
+    doc.merge(crate::views::ViewsDoc::openapi());
+    doc
 }
 
 /// The service's routes.
@@ -127,7 +133,6 @@ pub fn router(service: Service) -> Router {
         .route("/v1/episodes/{id}", get(reads::episode))
         .route("/v1/episodes/{id}/frames", get(reads::frames))
         .route("/v1/episodes/{id}/media/{stream}/{frame}", get(reads::media))
-        .route("/v1/quality", get(reads::quality))
         .route("/v1/stats", get(reads::stats))
         .route("/v1/jobs", get(jobs::list_jobs))
         .route("/v1/jobs/{id}", get(jobs::get_job))
@@ -139,9 +144,14 @@ pub fn router(service: Service) -> Router {
         .route("/healthz", get(healthz))
         .route("/health", get(healthz))
         .route("/openapi.json", get(openapi_json))
-        .route("/metrics", get(metrics))
-        .route("/dashboard", get(views::dashboard))
-        .route("/dashboard/episodes/{id}", get(views::dashboard_episode))
+        .route("/metrics", get(metrics));
+    #[cfg(feature = "quality")]
+    let quick = quick.route("/v1/quality", get(crate::quality::quality));
+    #[cfg(feature = "dashboard")]
+    let quick = quick
+        .route("/dashboard", get(crate::views::dashboard))
+        .route("/dashboard/episodes/{id}", get(crate::views::dashboard_episode));
+    let quick = quick
         .layer(TimeoutLayer::with_status_code(
             axum::http::StatusCode::REQUEST_TIMEOUT,
             timeout,
@@ -150,13 +160,14 @@ pub fn router(service: Service) -> Router {
     // Streams: as long as the bytes flow. Uploads bound their size themselves.
     let streams = Router::new()
         .route("/v1/uploads", post(uploads::upload))
-        .route("/v1/uploads/{id}", patch(uploads::patch_upload))
-        // A recording with images takes as long as its frames take to encode.
-        .route("/v1/recording", get(views::recording_v1))
-        .route(
-            "/dashboard/episodes/{id}/recording.rrd",
-            get(views::dashboard_recording),
-        )
+        .route("/v1/uploads/{id}", patch(uploads::patch_upload));
+    // A recording with images takes as long as its frames take to encode.
+    #[cfg(feature = "dashboard")]
+    let streams = streams.route("/v1/recording", get(crate::views::recording_v1)).route(
+        "/dashboard/episodes/{id}/recording.rrd",
+        get(crate::views::dashboard_recording),
+    );
+    let streams = streams
         .layer(DefaultBodyLimit::disable())
         .route("/v1/batches", post(batches::batches))
         .route("/v1/jobs/{id}/events", get(jobs::job_events))
@@ -199,8 +210,15 @@ pub async fn serve(
         let _ = stop_tx.send(true);
         let _ = stopping_tx.send(());
     };
-    let server = axum::serve(listener, router(service.clone())).with_graceful_shutdown(signal);
-    let server = async move { server.await.map_err(ApiError::Serve) };
+    let limits = crate::server::ConnectionLimits {
+        header_timeout: Duration::from_secs(service.0.config.header_timeout_s.max(1)),
+        max_connections: service.0.config.max_connections,
+    };
+    let server = crate::server::serve_connections(listener, router(service.clone()), limits, signal);
+    let server = async move {
+        server.await;
+        Ok::<(), ApiError>(())
+    };
     // Once asked to stop, connections get `grace` to finish (a batch stream may run long).
     let server = async move {
         tokio::pin!(server);

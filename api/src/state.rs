@@ -32,6 +32,11 @@ pub struct ServiceConfig {
     pub max_json_bytes: usize,
     /// Time limit of a request that is not a stream (uploads, batches and events are).
     pub request_timeout_s: u64,
+    /// Time a connection has to send a request's head (request line and headers), from when
+    /// it opens or its previous answer ends: also the idle keep-alive timeout.
+    pub header_timeout_s: u64,
+    /// Connections open at once; more wait in the listener's backlog until one closes.
+    pub max_connections: usize,
     /// How long a job runner holds a job without reporting before another may take it.
     pub job_lease_s: u64,
     /// Jobs run at once by this server (each ingest uses every core already); 0: none, the
@@ -61,6 +66,8 @@ impl Default for ServiceConfig {
             max_upload_bytes: 64 << 30,
             max_json_bytes: 1 << 20,
             request_timeout_s: 60,
+            header_timeout_s: 10,
+            max_connections: 4096,
             job_lease_s: 30,
             job_runners: 1,
             share_uploads: false,

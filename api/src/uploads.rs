@@ -17,15 +17,16 @@ use crate::extract::{Path as UrlPath, Query};
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt as _;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use sha2::{Digest as _, Sha256};
 use tokio::io::AsyncWriteExt as _;
 use tokio::sync::Mutex;
 use touchline_store::CollectionSystem;
-use utoipa::{IntoParams, ToSchema};
+use touchline_client::UploadAccepted;
+use utoipa::IntoParams;
 
 use crate::archive::{self, Container};
-use crate::db::{JobRow, UploadRow, UploadState};
+use crate::db::{UploadRow, UploadState};
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::state::{Partial, Reader, Service, Uploader};
 
@@ -51,17 +52,6 @@ pub(crate) struct ResumableQuery {
     system: Option<CollectionSystem>,
     /// The total size in bytes.
     size: u64,
-}
-
-/// An upload that has all its bytes, and the job that ingests them.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct UploadAccepted {
-    /// The upload.
-    pub upload: UploadRow,
-    /// Its ingest job (the first upload's where the same bytes came before).
-    pub job: JobRow,
-    /// Whether the same bytes were uploaded before (nothing new is ingested).
-    pub duplicate: bool,
 }
 
 fn parse_system(system: Option<&str>) -> Result<Option<CollectionSystem>> {

@@ -1,19 +1,39 @@
 //! What people look at: the dashboard page (public, like `/metrics`: aggregates, paths and
 //! scores, no images), an episode's drill-down page, and Rerun recordings (.rrd) of episodes:
 //! from the dashboard without camera images, from `/v1/recording` (a reader's token) with them.
+//! A recording streams as it is written, one episode at a time on a blocking thread, and a
+//! request may select at most [`MAX_RECORDING_EPISODES`] episodes and images of at most
+//! [`MAX_IMAGE_EPISODES`] per system (docs/SERVICE.md, "Recordings").
 
+use axum::body::{Body, Bytes};
 use axum::extract::State;
-use axum::http::{HeaderValue, header};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
 use serde::Deserialize;
 use touchline_store::{CollectionSystem, EpisodeId};
-use touchline_viz::{DashboardData, Selection};
+use touchline_viz::{DashboardData, Selection, VizError};
+use tracing::Instrument as _;
 use utoipa::IntoParams;
 
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::extract::{Path as UrlPath, Query};
 use crate::reads::{episode_id, snapshot};
 use crate::state::{Reader, Service};
+
+/// The most episodes one recording may select: what is held while it streams does not grow
+/// with them (one episode at a time), but its bytes and time do (the demo's 45 episodes are
+/// 8.6 MB); a larger selection is refused (422) before anything is read but the episode table.
+/// The OpenAPI document states it in `recording_v1`'s responses: keep them equal.
+pub(crate) const MAX_RECORDING_EPISODES: usize = 200;
+
+/// The most episodes per system one recording draws with images (`images`): images are most
+/// of a recording's bytes. More is refused (400); `RecordingQuery::images` states it as the
+/// parameter's maximum: keep them equal.
+pub(crate) const MAX_IMAGE_EPISODES: usize = 8;
+
+/// Pieces of a recording (about 1 MiB each) encoded ahead of the client: a slow client holds
+/// the writing back, not the server's memory.
+const PIECES_IN_FLIGHT: usize = 2;
 
 /// Where the service's pages link.
 const EPISODE_HREF: &str = "/dashboard/episodes/{id}";
@@ -73,20 +93,27 @@ pub(crate) async fn dashboard_recording(
 pub(crate) struct RecordingQuery {
     /// The store version (default: the latest).
     version: Option<u64>,
-    /// Episode ids, comma-separated (default: all that match the other filters).
+    /// Episode ids, comma-separated (default: all that match the other filters). At most 200
+    /// episodes may match (422 past it).
     episodes: Option<String>,
     /// Only this collection system.
     #[param(inline)]
     system: Option<CollectionSystem>,
     /// Only this task.
     task: Option<String>,
-    /// Camera and tactile images for this many episodes per system (default 1).
+    /// Camera and tactile images for this many episodes per system (default 1, at most 8:
+    /// images are most of a recording's bytes).
+    #[param(minimum = 0, maximum = 8)]
     images: Option<usize>,
 }
 
-/// A Rerun recording of the selected episodes, with the default blueprint.
+/// A Rerun recording of the selected episodes, with the default blueprint, streamed as it is
+/// written (one episode at a time: the server's memory for it does not grow with the
+/// selection). At most 200 episodes may match, images of at most 8 per system.
 #[utoipa::path(get, path = "/v1/recording", tag = "views", params(RecordingQuery),
-    responses((status = 200, description = "A Rerun recording (.rrd)", content_type = "application/octet-stream", body = Vec<u8>), (status = 400, description = "A malformed parameter", body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+    responses((status = 200, description = "A Rerun recording (.rrd), streamed: its first bytes come at once, and a stream cut short (an error while writing) ends without the .rrd footer", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 400, description = "A malformed parameter, or `images` above 8", body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 422, description = "The selection matches more than 200 episodes (a recording's most): narrow it with `episodes`, `system` or `task`", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn recording_v1(
     State(service): State<Service>,
@@ -104,24 +131,73 @@ pub(crate) async fn recording_v1(
         })
         .transpose()?
         .unwrap_or_default();
+    let images = q.images.unwrap_or(1);
+    if images > MAX_IMAGE_EPISODES {
+        return Err(ApiError::BadRequest(format!(
+            "images={images}: a recording draws images of at most {MAX_IMAGE_EPISODES} episodes per system \
+             (they are most of its bytes)"
+        )));
+    }
     let selection = Selection {
         episodes,
         systems: q.system.into_iter().collect(),
         tasks: q.task.into_iter().collect(),
-        image_episodes_per_system: q.images.unwrap_or(1),
+        image_episodes_per_system: images,
     };
     recording(&service, q.version, selection, "touchline").await
 }
 
+/// The service's runtime, waited on from a recording's blocking thread (where a future can be
+/// waited for, not awaited).
+struct Runtime(tokio::runtime::Handle);
+
+impl touchline_viz::BlockOn for Runtime {
+    fn block_on<F: std::future::Future>(&self, future: F) -> F::Output {
+        self.0.block_on(future)
+    }
+}
+
+/// Streams the recording of `selection`: the episodes are counted from the episode table and
+/// the bound checked before anything else is read; then one blocking thread reads, logs and
+/// encodes one episode at a time (all CPU work, off the runtime's threads) and sends the
+/// pieces as they are encoded. A client that goes away makes the next send fail, which stops
+/// the writing; an error once the answer has begun cuts the stream (the client sees a broken
+/// body, never a short recording that looks whole).
 async fn recording(service: &Service, version: Option<u64>, selection: Selection, name: &str) -> Result<Response> {
     let snapshot = snapshot(service, version).await?;
-    let views = touchline_viz::load_views(&snapshot, &selection, &Default::default()).await?;
-    // Logging and encoding is CPU work: off the runtime's threads.
-    let (bytes, _) = tokio::task::spawn_blocking(move || touchline_viz::rrd_bytes(&views))
-        .await
-        .map_err(|e| ApiError::Internal(format!("the recording thread: {e}")))??;
+    let plan = touchline_viz::plan_recording(&snapshot, &selection).await?;
+    if plan.len() > MAX_RECORDING_EPISODES {
+        return Err(ApiError::Unprocessable(format!(
+            "the selection matches {} episodes, and a recording holds at most {MAX_RECORDING_EPISODES}: \
+             narrow it with `episodes`, `system` or `task`",
+            plan.len()
+        )));
+    }
     let disposition = format!("attachment; filename=\"{name}-v{}.rrd\"", snapshot.version());
-    let mut response = bytes.into_response();
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<std::io::Result<Bytes>>(PIECES_IN_FLIGHT);
+    let cut = tx.clone();
+    let runtime = Runtime(tokio::runtime::Handle::current());
+    let writing = tokio::task::spawn_blocking(move || {
+        // `blocking_send` on this thread (a blocking-pool thread, outside any `block_on`) and
+        // on the SDK's own: it waits while the client catches up.
+        let emit = move |piece: Vec<u8>| tx.blocking_send(Ok(Bytes::from(piece))).is_ok();
+        touchline_viz::stream_rrd(&snapshot, &plan, &Default::default(), &runtime, emit)
+    });
+    tokio::spawn(
+        async move {
+            let line = match writing.await {
+                Ok(Ok(_)) | Ok(Err(VizError::ReaderGone)) => return,
+                Ok(Err(e)) => touchline_store::error_line(&e),
+                Err(e) => format!("the recording thread: {e}"),
+            };
+            tracing::error!(error = %line, "recording stream failed");
+            // The body ends with this error, which the client sees as a broken answer.
+            let _ = cut.send(Err(std::io::Error::other(line))).await;
+        }
+        .in_current_span(),
+    );
+    let body = Body::from_stream(futures::stream::poll_fn(move |cx| rx.poll_recv(cx)));
+    let mut response = (StatusCode::OK, body).into_response();
     let headers = response.headers_mut();
     headers.insert(
         header::CONTENT_TYPE,
@@ -132,3 +208,8 @@ async fn recording(service: &Service, version: Option<u64>, selection: Selection
     }
     Ok(response)
 }
+
+/// The views' part of the OpenAPI document.
+#[derive(utoipa::OpenApi)]
+#[openapi(paths(dashboard, dashboard_episode, dashboard_recording, recording_v1))]
+pub(crate) struct ViewsDoc;

@@ -1,5 +1,6 @@
-//! Write throughput of frames and media, and latency of taking one random frame with all its
-//! streams from a store of 100 episodes. `cargo bench -p touchline-store --bench store`.
+//! Write throughput of frames and media, latency of taking one random frame with all its
+//! streams from a store of 100 episodes, and what checking a pair batch's projected reads
+//! against their value checksums costs. `cargo bench -p touchline-store --bench store`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
 
@@ -14,7 +15,11 @@ use criterion::{Criterion, Throughput, criterion_group};
 use parquet::file::reader::FileReader;
 use parquet::file::serialized_reader::{ReadOptionsBuilder, SerializedFileReader};
 use rand::{Rng, SeedableRng};
-use touchline_store::{FrameIndex, Store, StreamName, TableName, frames_to_batch, media_to_batch};
+use touchline_store::arrow::array::{AsArray, RecordBatch};
+use touchline_store::arrow::datatypes::Float32Type;
+use touchline_store::{
+    EpisodeId, FrameIndex, Snapshot, Store, StreamName, TableName, VALUE_CHECKSUMS, frames_to_batch, media_to_batch,
+};
 
 const FRAMES_SHAPE: Shape = Shape {
     frames: 1000,
@@ -203,6 +208,15 @@ fn locate(
 }
 
 fn floor_read(files: &HashMap<String, FloorFile>, located: &[(String, u64)]) -> usize {
+    floor_read_columns(files, located, |_| true)
+}
+
+/// [`floor_read`] of the columns whose top-level name `keep` accepts.
+fn floor_read_columns(
+    files: &HashMap<String, FloorFile>,
+    located: &[(String, u64)],
+    keep: impl Fn(&str) -> bool,
+) -> usize {
     let mut bytes = 0;
     for (path, row) in located {
         let file = &files[path];
@@ -211,6 +225,10 @@ fn floor_read(files: &HashMap<String, FloorFile>, located: &[(String, u64)]) -> 
         let group = file.reader.get_row_group(rg).expect("row group");
         let offsets = &file.reader.metadata().offset_index().expect("offset index")[rg];
         for (column, index) in offsets.iter().enumerate().take(group.num_columns()) {
+            let root = group.metadata().column(column).column_path().parts()[0].as_str();
+            if !keep(root) {
+                continue;
+            }
             let mut pages = group.get_column_page_reader(column).expect("pages");
             let locations = index.page_locations();
             let target = locations.partition_point(|p| p.first_row_index <= row_in_group) - 1;
@@ -288,7 +306,121 @@ fn take_against_floor(_: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, writes, take, take_against_floor);
+/// Frames of one pair batch (the sampler's default `batch_size`).
+const PAIR_BATCH: usize = 64;
+
+fn pair_requests(rng: &mut impl Rng) -> Vec<(EpisodeId, FrameIndex)> {
+    (0..PAIR_BATCH).map(|_| random_request(rng)).collect()
+}
+
+/// What `PairSampler::batch` reads from the store for one batch of `requests`: each stream's
+/// pixels and the force fields, each a projection (`take_columns`) checked against the value
+/// checksums.
+async fn pair_batch_reads(
+    snapshot: &Snapshot,
+    streams: &[StreamName],
+    requests: &[(EpisodeId, FrameIndex)],
+) -> Vec<Option<RecordBatch>> {
+    let mut out = Vec::new();
+    for stream in streams {
+        let table = TableName::Media(stream.clone());
+        out.extend(
+            snapshot
+                .take_columns(&table, requests, &["height", "width", "pixels"])
+                .await
+                .expect("pixels"),
+        );
+    }
+    out.extend(
+        snapshot
+            .take_columns(&TableName::Frames, requests, &["force_fields"])
+            .await
+            .expect("force fields"),
+    );
+    out
+}
+
+/// One CRC-32 pass over the values `rows` hold (pixels, force fields): the hashing the
+/// checks add to a read.
+fn hash_values(rows: &[Option<RecordBatch>]) -> u32 {
+    let mut hasher = crc32fast::Hasher::new();
+    for batch in rows.iter().flatten() {
+        if let Some(pixels) = batch.column_by_name("pixels") {
+            hasher.update(pixels.as_binary::<i32>().value(0));
+        }
+        if let Some(fields) = batch.column_by_name("force_fields") {
+            let fields = fields.as_list::<i32>().value(0);
+            let values = fields.as_fixed_size_list().values().as_primitive::<Float32Type>();
+            hasher.update(values.values().inner().as_slice());
+        }
+    }
+    hasher.finalize()
+}
+
+/// The share of a pair batch's reads that the value checksums take, in one run: the reads
+/// (which include the checks) against, interleaved batch by batch, the two things the checks
+/// add: the `_value_crc32` pages of the same rows read by parquet's page reader (as the floor
+/// of `take`) and one CRC-32 pass over the values served. The bound is 5 %; the reads
+/// are only part of a batch (actions, noise and assembly come on top), so the share of a
+/// whole batch is smaller still. For `take` compare `take_against_floor` of this build and
+/// of the build before, alternating.
+fn pair_batch_checks(c: &mut Criterion) {
+    let rt = runtime();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = build_take_store(&rt, dir.path());
+    let snapshot = rt.block_on(store.snapshot(None)).expect("snapshot");
+    let streams = vec![
+        StreamName::new("wrist_cam").expect("s"),
+        StreamName::new("left_tactile").expect("s"),
+    ];
+    let tables: Vec<String> = std::iter::once("frames".to_owned())
+        .chain(streams.iter().map(|s| TableName::Media(s.clone()).to_string()))
+        .collect();
+    let files = floor_files(dir.path(), &snapshot);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for _ in 0..20 {
+        rt.block_on(pair_batch_reads(&snapshot, &streams, &pair_requests(&mut rng)));
+    }
+    let mut group = c.benchmark_group("pair_batch_reads");
+    group.sample_size(20);
+    group.bench_function("64_random_frames_2_streams_and_force_fields", |b| {
+        b.iter(|| rt.block_on(pair_batch_reads(&snapshot, &streams, &pair_requests(&mut rng))))
+    });
+    group.finish();
+
+    let (mut reads, mut pages, mut hashes) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..200 {
+        let requests = pair_requests(&mut rng);
+        let located: Vec<(String, u64)> = requests
+            .iter()
+            .flat_map(|request| locate(&snapshot, &tables, request))
+            .collect();
+        let started = Instant::now();
+        let rows = rt.block_on(pair_batch_reads(&snapshot, &streams, &requests));
+        reads.push(started.elapsed());
+        let started = Instant::now();
+        let bytes = floor_read_columns(&files, &located, |name| name == VALUE_CHECKSUMS);
+        pages.push(started.elapsed());
+        assert!(bytes > 0, "the files have value checksums");
+        let started = Instant::now();
+        std::hint::black_box(hash_values(&rows));
+        hashes.push(started.elapsed());
+    }
+    for v in [&mut reads, &mut pages, &mut hashes] {
+        v.sort_unstable();
+    }
+    let p50 = |v: &[Duration]| v[v.len() / 2];
+    let share = (p50(&pages) + p50(&hashes)).as_secs_f64() / p50(&reads).as_secs_f64();
+    println!(
+        "pair batch reads ({PAIR_BATCH} random frames: 2 streams' pixels + force fields), 200 interleaved: reads p50 {:?}; value-checksum pages p50 {:?}, CRC-32 of the values p50 {:?}: the checks {:.1} % of the reads",
+        p50(&reads),
+        p50(&pages),
+        p50(&hashes),
+        share * 100.0
+    );
+}
+
+criterion_group!(benches, writes, take, take_against_floor, pair_batch_checks);
 
 fn main() {
     benches();

@@ -91,6 +91,26 @@ pub enum StoreError {
         row: String,
     },
 
+    /// A value read back differs from the value written: the CRC-32 stored beside it in the
+    /// file does not match (any read that decodes the column, projections included).
+    #[error(
+        "{path}: column `{column}` of table `{table}` at {row} does not match its checksum (written {expected:08x}, read {got:08x}): the file changed after it was written"
+    )]
+    ValueChecksum {
+        /// The data file.
+        path: String,
+        /// The table.
+        table: String,
+        /// The column whose value changed.
+        column: String,
+        /// Which row: its episode and frame, and its row in the file.
+        row: String,
+        /// The CRC-32 written beside the value.
+        expected: u32,
+        /// The CRC-32 of the value as read.
+        got: u32,
+    },
+
     /// `what` mismatch: manifest says `expected`, file has `got`.
     #[error("{path}: {what} mismatch: manifest says {expected}, file has {got}")]
     IntegrityMismatch {

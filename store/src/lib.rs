@@ -53,7 +53,7 @@ mod schema;
 mod store;
 mod writer;
 
-pub use checksum::ROW_CHECKSUM;
+pub use checksum::{ROW_CHECKSUM, VALUE_CHECKSUMS};
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
 pub use location::{S3Settings, StoreLocation};

@@ -408,8 +408,8 @@ impl Store {
         };
         let table_name = TableName::parse(table)?;
         let expected = schema_for(&table_name);
-        // Files carry the row checksum column after the table's own (older ones do not).
-        let agree = schemas_agree(&expected, &crate::checksum::without_checksum(meta.schema()));
+        // Files carry the checksum columns after the table's own (older ones fewer or none).
+        let agree = schemas_agree(&expected, &crate::checksum::without_checksums(meta.schema()));
         if !agree {
             return Err(StoreError::SchemaMismatch {
                 path: file.path.clone(),
@@ -458,7 +458,10 @@ impl Store {
         self.read_file_columns(table, file, selection, None).await
     }
 
-    /// Like `read_file`, decoding only the named top-level columns (in schema order).
+    /// Like `read_file`, decoding only the named top-level columns (in schema order). Every
+    /// value returned is checked against the checksums stored with it (whole rows against
+    /// their row checksum, the values of a projection against their value checksums), where
+    /// the file has them.
     pub(crate) async fn read_file_columns(
         &self,
         table: &str,
@@ -467,22 +470,36 @@ impl Store {
         columns: Option<&[&str]>,
     ) -> Result<Vec<RecordBatch>> {
         let meta = self.footer(table, file).await?;
+        let file_schema = Arc::clone(meta.schema());
         let projection = match columns {
             Some(names) => {
-                let schema = meta.schema();
-                let roots = names
+                let mut roots = names
                     .iter()
                     .map(|name| {
-                        schema.index_of(name).map_err(|_| StoreError::UnknownColumn {
-                            table: table.to_string(),
-                            column: (*name).to_string(),
-                        })
+                        file_schema
+                            .index_of(name)
+                            .ok()
+                            // The checksum columns are the store's, not the table's.
+                            .filter(|_| !crate::checksum::is_checksum_column(name))
+                            .ok_or_else(|| StoreError::UnknownColumn {
+                                table: table.to_string(),
+                                column: (*name).to_string(),
+                            })
                     })
                     .collect::<Result<Vec<_>>>()?;
+                // The value checksums are read with any column, so that a projection checks
+                // what it serves; files written before them have none and read unchecked.
+                if !roots.is_empty()
+                    && let Some(sums) = crate::checksum::value_checksums_at(&file_schema)
+                {
+                    roots.push(sums);
+                }
                 Some(ProjectionMask::roots(meta.parquet_schema(), roots))
             }
             None => None,
         };
+        // Where each row read is in the file, to name one whose checksum fails.
+        let selected: Option<Vec<RowSelector>> = selection.as_ref().map(|s| s.iter().copied().collect());
         let mut builder = ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta)
             .with_batch_size(self.inner.options.read_batch_size);
         if let Some(projection) = projection {
@@ -499,12 +516,63 @@ impl Store {
             Ok(batches) => batches,
             Err(e) => return Err(self.classify_read_error(file, e).await),
         };
-        // A projection leaves the checksum out; a read of whole rows checks it.
-        batches
-            .into_iter()
-            .map(|batch| crate::checksum::verify_and_strip(&file.path, batch))
-            .collect()
+        let describe = |k: usize| describe_read_row(table, file, selected.as_deref(), k);
+        let check = crate::checksum::ReadCheck {
+            path: &file.path,
+            table,
+            file_schema: &file_schema,
+            describe: &describe,
+        };
+        let mut first = 0;
+        let mut out = Vec::with_capacity(batches.len());
+        for batch in batches {
+            let rows = batch.num_rows();
+            out.push(crate::checksum::verify_and_strip(&check, batch, first)?);
+            first += rows;
+        }
+        Ok(out)
     }
+}
+
+/// Row `k` of the rows a read of `file` returned (`selection` is the read's row selection,
+/// `None` for all rows), in words: "episode E frame F (row R of the file)".
+fn describe_read_row(table: &str, file: &DataFile, selection: Option<&[RowSelector]>, k: usize) -> String {
+    let row = match selection {
+        None => Some(k as u64),
+        Some(selectors) => selected_row(selectors, k),
+    };
+    let Some(row) = row else {
+        return format!("row {k} of the rows read");
+    };
+    let span = file
+        .episodes
+        .iter()
+        .find(|s| s.first_row <= row && row < s.first_row.saturating_add(s.rows));
+    match span {
+        Some(span) if table == "episodes" => format!("the row of episode {} (row {row} of the file)", span.episode),
+        // Rows of an episode are its frames from 0 in every other table (`TableWriter`).
+        Some(span) => format!(
+            "episode {} frame {} (row {row} of the file)",
+            span.episode,
+            row - span.first_row
+        ),
+        None => format!("row {row} of the file"),
+    }
+}
+
+/// The file row of the `k`-th row (from 0) that `selectors` select.
+fn selected_row(selectors: &[RowSelector], k: usize) -> Option<u64> {
+    let (mut row, mut left) = (0u64, k);
+    for selector in selectors {
+        if !selector.skip {
+            if left < selector.row_count {
+                return Some(row + left as u64);
+            }
+            left -= selector.row_count;
+        }
+        row += selector.row_count as u64;
+    }
+    None
 }
 
 /// A decoding error of rows read from `file`, named with the file: values that do not
@@ -1132,6 +1200,11 @@ impl Transaction {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use arrow::array::AsArray;
+
+    use crate::ids::TrackingState;
+    use crate::manifest::EpisodeSpan;
+    use crate::records::{FORCE_FIELD_LEN, ForceField, RgbImage, frames_to_batch, media_to_batch};
 
     #[test]
     fn row_selection_covers_the_whole_file() {
@@ -1141,5 +1214,308 @@ mod tests {
         assert_eq!(total, 12);
         let selected: usize = selectors.iter().filter(|s| !s.skip).map(|s| s.row_count).sum();
         assert_eq!(selected, 4);
+    }
+
+    #[test]
+    fn rows_read_are_named_by_their_episode_frame_and_place_in_the_file() {
+        let selectors: Vec<RowSelector> = select_rows(&[5, 6, 9], 12).into();
+        assert_eq!(selected_row(&selectors, 0), Some(5));
+        assert_eq!(selected_row(&selectors, 2), Some(9));
+        assert_eq!(selected_row(&selectors, 3), None);
+        let span = |episode: &str, first_row, rows| EpisodeSpan {
+            episode: EpisodeId::new(episode).unwrap(),
+            first_row,
+            rows,
+        };
+        let file = DataFile {
+            path: "data/media.cam/x.parquet".into(),
+            size: 0,
+            sha256: String::new(),
+            rows: 12,
+            added_in: 1,
+            episodes: vec![span("ep-a", 0, 8), span("ep-b", 8, 4)],
+        };
+        assert_eq!(
+            describe_read_row("media.cam", &file, Some(selectors.as_slice()), 2),
+            "episode ep-b frame 1 (row 9 of the file)"
+        );
+        assert_eq!(
+            describe_read_row("episodes", &file, None, 3),
+            "the row of episode ep-a (row 3 of the file)"
+        );
+        assert_eq!(
+            describe_read_row("frames", &file, Some(selectors.as_slice()), 3),
+            "row 3 of the rows read"
+        );
+    }
+
+    fn runtime() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+    }
+
+    /// Pseudo-random bytes (xorshift64): zstd finds nothing to compress in them and stores
+    /// them as they are, so that a test finds a value's bytes in the file.
+    fn noise(seed: u64, len: usize) -> Vec<u8> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 32) as u8
+            })
+            .collect()
+    }
+
+    /// Media rows of `episode` with noise for pixels (`side` x `side`) and for originals.
+    fn media_rows(episode: &EpisodeId, frames: u32, side: u32) -> Vec<MediaRecord> {
+        (0..frames)
+            .map(|k| MediaRecord {
+                episode: episode.clone(),
+                index: FrameIndex(k),
+                timestamp_s: f64::from(k) / 30.0,
+                encoding: Some("png".into()),
+                original: Some(noise(u64::from(k) + 100, 2000)),
+                source_height: 480,
+                source_width: 640,
+                image: RgbImage::new(side, side, noise(u64::from(k) + 1, (side * side * 3) as usize)).unwrap(),
+            })
+            .collect()
+    }
+
+    /// Flips one bit inside `value`'s bytes in the file at `local` (where the file holds
+    /// them as they are: pages of noise are stored uncompressed).
+    fn flip_inside(local: &Path, value: &[u8]) {
+        let mut bytes = std::fs::read(local).unwrap();
+        let needle = &value[value.len() / 2..value.len() / 2 + 32];
+        assert_eq!(
+            bytes.windows(needle.len()).filter(|w| *w == needle).count(),
+            1,
+            "the value's bytes once in {}",
+            local.display()
+        );
+        let at = bytes.windows(needle.len()).position(|w| w == needle).unwrap();
+        bytes[at + 5] ^= 0x10;
+        std::fs::write(local, bytes).unwrap();
+    }
+
+    fn pixels_of(batch: &Option<RecordBatch>) -> Vec<u8> {
+        let batch = batch.as_ref().unwrap();
+        batch
+            .column_by_name("pixels")
+            .unwrap()
+            .as_binary::<i32>()
+            .value(0)
+            .to_vec()
+    }
+
+    #[test]
+    fn a_changed_byte_of_a_media_value_fails_the_projections_that_read_it() {
+        let dir = tempfile::tempdir().unwrap();
+        runtime().block_on(async {
+            let store = Store::create_local(dir.path()).unwrap();
+            store.init().await.unwrap();
+            let stream = StreamName::new("wrist_cam").unwrap();
+            let table = TableName::Media(stream.clone());
+            let episode = EpisodeId::new("ep-a").unwrap();
+            let rows = media_rows(&episode, 4, 32);
+            let mut txn = store.begin().await.unwrap();
+            txn.write_table(table.clone(), &[media_to_batch(&rows).unwrap()])
+                .await
+                .unwrap();
+            txn.commit("media").await.unwrap();
+            let snapshot = store.snapshot(None).await.unwrap();
+            let file = snapshot.manifest().tables[&table].files[0].clone();
+            let at = |k: u32| vec![(episode.clone(), FrameIndex(k))];
+            let columns = ["height", "width", "pixels"];
+
+            // Unchanged, a projection holds the columns asked for (no checksums), as written.
+            let taken = snapshot.take_columns(&table, &at(2), &columns).await.unwrap();
+            let schema = taken[0].as_ref().unwrap().schema();
+            let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+            assert_eq!(names, columns);
+            assert_eq!(pixels_of(&taken[0]), rows[2].image.pixels());
+            assert_eq!(snapshot.media(&stream, &episode).await.unwrap(), rows);
+            let own = snapshot
+                .take_columns(&table, &at(2), &[crate::checksum::VALUE_CHECKSUMS])
+                .await;
+            assert!(matches!(own, Err(StoreError::UnknownColumn { .. })), "{own:?}");
+
+            flip_inside(&dir.path().join(&file.path), rows[2].image.pixels());
+            let err = snapshot.take_columns(&table, &at(2), &columns).await.unwrap_err();
+            match &err {
+                StoreError::ValueChecksum {
+                    path,
+                    table: name,
+                    column,
+                    row,
+                    expected,
+                    got,
+                } => {
+                    assert_eq!(
+                        (path, name.as_str(), column.as_str()),
+                        (&file.path, "media.wrist_cam", "pixels")
+                    );
+                    assert_eq!(row, "episode ep-a frame 2 (row 2 of the file)");
+                    assert_ne!(expected, got);
+                }
+                other => panic!("expected a value checksum error, got {other:?}"),
+            }
+            // The other frames and the changed row's other columns read as before; whole
+            // rows fail on their row checksum.
+            let other = snapshot.take_columns(&table, &at(1), &columns).await.unwrap();
+            assert_eq!(pixels_of(&other[0]), rows[1].image.pixels());
+            assert!(
+                snapshot
+                    .take_columns(&table, &at(2), &["height", "width"])
+                    .await
+                    .is_ok()
+            );
+            let whole = snapshot.media(&stream, &episode).await.unwrap_err();
+            assert!(matches!(whole, StoreError::RowChecksum { .. }), "{whole}");
+
+            // The encoded original, a nullable column, likewise.
+            flip_inside(&dir.path().join(&file.path), rows[1].original.as_deref().unwrap());
+            let err = snapshot.take_columns(&table, &at(1), &["original"]).await.unwrap_err();
+            assert!(
+                matches!(&err, StoreError::ValueChecksum { column, row, .. }
+                    if column == "original" && row.starts_with("episode ep-a frame 1 ")),
+                "{err}"
+            );
+            assert_eq!(
+                pixels_of(&snapshot.take_columns(&table, &at(1), &columns).await.unwrap()[0]),
+                rows[1].image.pixels()
+            );
+        });
+    }
+
+    /// Frames of one arm and one force field of noise (finite floats of random bits).
+    fn noisy_frames(episode: &EpisodeId, frames: u32) -> Vec<FrameRecord> {
+        (0..frames)
+            .map(|k| {
+                let bits = noise(u64::from(k) + 7, FORCE_FIELD_LEN * 4);
+                let values: Vec<f32> = bits
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .map(|v| if v.is_finite() { v } else { 1.0 })
+                    .collect();
+                let arm = ArmState::from_parts([0.4, 0.0, 0.2], [0.0, 0.0, 0.0, 1.0], 0.08, TrackingState::Ok).unwrap();
+                FrameRecord {
+                    episode: episode.clone(),
+                    index: FrameIndex(k),
+                    timestamp_s: f64::from(k) / 30.0,
+                    arms: vec![arm],
+                    joint_positions: None,
+                    force_fields: vec![ForceField::new(values).unwrap()],
+                    wrench: vec![],
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_changed_byte_of_a_force_field_fails_the_projection_that_reads_it() {
+        let dir = tempfile::tempdir().unwrap();
+        runtime().block_on(async {
+            let store = Store::create_local(dir.path()).unwrap();
+            store.init().await.unwrap();
+            let episode = EpisodeId::new("ep-f").unwrap();
+            let frames = noisy_frames(&episode, 3);
+            let mut txn = store.begin().await.unwrap();
+            txn.write_table(TableName::Frames, &[frames_to_batch(&frames).unwrap()])
+                .await
+                .unwrap();
+            txn.commit("frames").await.unwrap();
+            let snapshot = store.snapshot(None).await.unwrap();
+            let file = snapshot.manifest().tables[&TableName::Frames].files[0].clone();
+            let request = [(episode.clone(), FrameIndex(1))];
+            assert!(
+                snapshot
+                    .take_columns(&TableName::Frames, &request, &["force_fields"])
+                    .await
+                    .is_ok()
+            );
+
+            let field: Vec<u8> = frames[1].force_fields[0]
+                .values()
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            flip_inside(&dir.path().join(&file.path), &field);
+            let err = snapshot
+                .take_columns(&TableName::Frames, &request, &["force_fields"])
+                .await
+                .unwrap_err();
+            let named = "episode ep-f frame 1 (row 1 of the file)";
+            assert!(
+                matches!(&err, StoreError::ValueChecksum { table, column, row, .. }
+                    if table == "frames" && column == "force_fields" && row == named),
+                "{err}"
+            );
+            // The poses of the episode read as before; its whole frames do not.
+            let tracks = snapshot.arm_tracks(&episode).await.unwrap();
+            assert_eq!(tracks, frames.iter().map(|f| f.arms.clone()).collect::<Vec<_>>());
+            let whole = snapshot.frames(&episode).await.unwrap_err();
+            assert!(matches!(whole, StoreError::RowChecksum { .. }), "{whole}");
+        });
+    }
+
+    #[test]
+    fn files_of_the_previous_layout_read_as_before() {
+        let dir = tempfile::tempdir().unwrap();
+        runtime().block_on(async {
+            let store = Store::create_local(dir.path()).unwrap();
+            store.init().await.unwrap();
+            let stream = StreamName::new("cam").unwrap();
+            let table = TableName::Media(stream.clone());
+            let episode = EpisodeId::new("ep-old").unwrap();
+            let rows = media_rows(&episode, 3, 16);
+            // A data file as format 3 wrote it: the table's columns and the row checksum.
+            let batch = crate::checksum::append_row_checksum_only("old", &media_to_batch(&rows).unwrap()).unwrap();
+            let path = format!("{}/{table}/old.parquet", crate::manifest::DATA_DIR);
+            let local = dir.path().join(&path);
+            std::fs::create_dir_all(local.parent().unwrap()).unwrap();
+            let mut writer = parquet::arrow::ArrowWriter::try_new(
+                std::fs::File::create(&local).unwrap(),
+                batch.schema(),
+                Some(crate::writer::writer_properties(&table)),
+            )
+            .unwrap();
+            writer.write(&batch).unwrap();
+            writer.close().unwrap();
+            let bytes = std::fs::read(&local).unwrap();
+            let file = DataFile {
+                path,
+                size: bytes.len() as u64,
+                sha256: hex::encode(<sha2::Sha256 as sha2::Digest>::digest(&bytes)),
+                rows: 3,
+                added_in: 0,
+                episodes: vec![EpisodeSpan {
+                    episode: episode.clone(),
+                    first_row: 0,
+                    rows: 3,
+                }],
+            };
+            let mut txn = store.begin().await.unwrap();
+            txn.added.entry(table.clone()).or_default().push(file);
+            txn.commit("a file of format 3").await.unwrap();
+
+            let snapshot = store.snapshot(None).await.unwrap();
+            let at = [(episode.clone(), FrameIndex(1))];
+            let taken = snapshot.take_columns(&table, &at, &["pixels"]).await.unwrap();
+            assert_eq!(pixels_of(&taken[0]), rows[1].image.pixels());
+            assert_eq!(snapshot.media(&stream, &episode).await.unwrap(), rows);
+            assert!(store.verify(None).await.unwrap().ok());
+            // Its projections have nothing to check against (read unchecked, as that build
+            // did); its whole rows are checked as before.
+            flip_inside(&local, rows[1].image.pixels());
+            let taken = snapshot.take_columns(&table, &at, &["pixels"]).await.unwrap();
+            assert_ne!(pixels_of(&taken[0]), rows[1].image.pixels());
+            let whole = snapshot.media(&stream, &episode).await.unwrap_err();
+            assert!(matches!(whole, StoreError::RowChecksum { .. }), "{whole}");
+        });
     }
 }

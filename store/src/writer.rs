@@ -27,6 +27,9 @@ const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
 const FRAMES_ROW_GROUP_BYTES: usize = 8 * 1024 * 1024;
 /// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
 const MEDIA_ROW_GROUP_ROWS: usize = 64;
+/// Pages of `frames`' value checksums (40 bytes a row): a take of one frame's force fields
+/// then reads about a kilobyte of checksums beside its 64 KiB page, not the 10 KiB of 256 rows.
+const FRAMES_CHECKSUM_PAGE_BYTES: usize = 1024;
 pub(crate) const UPLOAD_CHUNK: usize = 8 * 1024 * 1024;
 
 /// Parquet settings of each table (measured in docs/BENCHMARKS.md).
@@ -40,6 +43,15 @@ fn pixel_compression() -> Compression {
     }
 }
 
+/// The leaf of the value checksums (`_value_crc32`, a list of uint32) in the Parquet schema.
+fn value_checksums_leaf() -> ColumnPath {
+    ColumnPath::from(vec![
+        crate::checksum::VALUE_CHECKSUMS.to_owned(),
+        "list".to_owned(),
+        "item".to_owned(),
+    ])
+}
+
 /// The Parquet writer settings of `table` (compression, page index, statistics).
 pub fn writer_properties(table: &TableName) -> WriterProperties {
     let zstd = |level| Compression::ZSTD(ZstdLevel::try_new(level).unwrap_or_default());
@@ -47,9 +59,13 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
         .set_created_by(format!("touchline {}", env!("CARGO_PKG_VERSION")))
         .set_statistics_enabled(EnabledStatistics::Page)
         .set_compression(zstd(3))
-        // Checksums are random: no dictionary, no min/max worth keeping.
+        // Checksums are random: no dictionary, no min/max worth keeping, and nothing for
+        // compression to gain (the value checksums are read beside every projection).
         .set_column_dictionary_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), false)
-        .set_column_statistics_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), EnabledStatistics::None);
+        .set_column_statistics_enabled(ColumnPath::from(crate::checksum::ROW_CHECKSUM), EnabledStatistics::None)
+        .set_column_dictionary_enabled(value_checksums_leaf(), false)
+        .set_column_statistics_enabled(value_checksums_leaf(), EnabledStatistics::None)
+        .set_column_compression(value_checksums_leaf(), Compression::UNCOMPRESSED);
     match table {
         TableName::Episodes | TableName::Scores => base.build(),
         // Embeddings are read a frame at a time, like media: small pages.
@@ -69,6 +85,7 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
             .set_data_page_row_count_limit(FRAMES_PAGE_ROWS)
             .set_write_batch_size(FRAMES_PAGE_ROWS)
             .set_data_page_size_limit(FRAMES_PAGE_BYTES)
+            .set_column_data_page_size_limit(value_checksums_leaf(), FRAMES_CHECKSUM_PAGE_BYTES)
             .set_column_dictionary_enabled(
                 ColumnPath::from(vec![
                     "force_fields".into(),
@@ -168,7 +185,7 @@ impl TableWriter {
         };
         let writer = ArrowWriter::try_new(
             sink,
-            crate::checksum::with_checksum(&schema_for(&table)),
+            crate::checksum::with_checksums(&schema_for(&table)),
             Some(writer_properties(&table)),
         )
         .map_err(|source| StoreError::Parquet {

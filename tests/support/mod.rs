@@ -123,8 +123,8 @@ impl Server {
         }
     }
 
-    pub fn client(&self, token: &str) -> touchline_api::Client {
-        touchline_api::Client::new(&self.base, token).unwrap()
+    pub fn client(&self, token: &str) -> touchline_client::Client {
+        touchline_client::Client::new(&self.base, token).unwrap()
     }
 
     /// `GET path` with `token`, its body as JSON (whatever the status: tests assert on it).

@@ -70,6 +70,9 @@ pub enum TrainError {
     /// The store or the sampler refused.
     #[error(transparent)]
     Transform(#[from] touchline_transforms::TransformError),
+    /// The service answered an error or could not be reached (an [`crate::HttpSource`]).
+    #[error("the service: {0}")]
+    Service(#[from] touchline_client::ClientError),
     /// The store refused.
     #[error(transparent)]
     Store(#[from] touchline_store::StoreError),

@@ -34,8 +34,10 @@ mod dinov2;
 mod embed;
 mod error;
 mod guidance;
+mod http_source;
 mod nn;
 mod resnet;
+mod run;
 mod sampling;
 mod scores;
 mod source;
@@ -51,10 +53,12 @@ pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDino
 pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
 pub use error::{Result, TrainError};
 pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
+pub use http_source::HttpSource;
 pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };
 pub use resnet::{BasicBlock, Downsample, ResNet18, ResNetOutput, TorchvisionNaming};
+pub use run::{Batches, RunEvent, RunPlan, score_checkpoint, score_checkpoint_in_memory, train_cpm};
 pub use sampling::{
     BasePolicy, CpmGuide, FeasibilityGradient, Guidance, PolicyChunk, SampleShape, ToyGmmPolicy, ddpm_step, sample,
 };

@@ -61,6 +61,11 @@ pub enum VizError {
         source: std::io::Error,
     },
 
+    /// The reader of a streamed recording went away (its bytes could no longer be handed
+    /// out); the rest was not written.
+    #[error("the reader of the recording went away; the rest was not written")]
+    ReaderGone,
+
     /// Nothing matched the selection.
     #[error("no episode of version {version} matches {selection}")]
     NothingSelected {

@@ -1,7 +1,8 @@
 //! Seeing touchline datasets: Rerun recordings (.rrd) of episodes per collection system
 //! (trajectories in the robot base frame, gripper poses, tracking loss and jumps, images,
-//! force fields, time series, feasibility scores, with a default blueprint), and the
-//! dashboard page that compares the systems with server-side SVG charts.
+//! force fields, time series, feasibility scores, with a default blueprint), whole or
+//! streamed episode by episode ([`stream_rrd`]: what the service sends, in bounded memory),
+//! and the dashboard page that compares the systems with server-side SVG charts.
 //!
 //! ```
 //! use touchline_viz::{MetricRow, dashboard_html, slug};
@@ -19,6 +20,7 @@
 mod dashboard;
 mod error;
 mod recording;
+mod stream;
 mod views;
 
 pub use dashboard::{DashboardData, EpisodeCard, MetricRow, dashboard_data, dashboard_html, episode_html};
@@ -27,4 +29,7 @@ pub use recording::{
     APPLICATION_ID, FRAME_TIMELINE, OFFSET_TIMELINE, RecordingSummary, TIME_TIMELINE, ViewArea, ViewKind, ViewSpec,
     log_views, rrd_bytes, save_rrd, slug, stream_to, system_rgb, view_specs,
 };
-pub use views::{EpisodeView, Selection, StoredScores, load_views, stored_scores};
+pub use stream::{BlockOn, RrdStream, stream_rrd};
+pub use views::{
+    EpisodeView, PlannedEpisode, Selection, StoredScores, load_view, load_views, plan_recording, stored_scores,
+};

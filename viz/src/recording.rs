@@ -18,7 +18,9 @@ use re_sdk_types::archetypes::{
 use re_sdk_types::components::Color;
 use re_sdk_types::datatypes::Quaternion;
 use touchline_store::nalgebra::Vector3;
-use touchline_store::{CollectionSystem, FORCE_FIELD_COLS, FORCE_FIELD_ROWS, TrackingState};
+use touchline_store::{
+    CollectionSystem, EpisodeRecord, FORCE_FIELD_COLS, FORCE_FIELD_ROWS, MediaRecord, StreamName, TrackingState,
+};
 
 use crate::error::{Result, VizError};
 use crate::views::EpisodeView;
@@ -118,31 +120,128 @@ const JUMP_RGB: [u8; 3] = [0xe3, 0x1a, 0xc8];
 
 /// Where one episode's entities live: `<system>/<task>/<episode>`.
 fn episode_root(view: &EpisodeView) -> String {
+    record_root(&view.record)
+}
+
+pub(crate) fn record_root(record: &EpisodeRecord) -> String {
     format!(
         "{}/{}/{}",
-        view.record.system.as_str(),
-        slug(&view.record.task),
-        view.record.id.as_str()
+        record.system.as_str(),
+        slug(&record.task),
+        record.id.as_str()
     )
 }
 
 /// Logs `views` into `rec` and sends the default blueprint.
 pub fn log_views(rec: &RecordingStream, views: &[EpisodeView]) -> Result<RecordingSummary> {
-    let mut summary = RecordingSummary::default();
-    let mut entities = std::collections::BTreeSet::new();
+    let mut logged = Logged::default();
     for view in views {
-        log_episode(rec, view, &mut summary, &mut entities)?;
+        log_episode(rec, view, &mut logged.summary, &mut logged.entities)?;
+        logged.note(view);
     }
-    log_comparison(rec, views, &mut entities)?;
-    log_feasibility_by_offset(rec, views, &mut entities)?;
-    summary.episodes = views.len();
+    for view in views {
+        log_comparison(rec, view, &mut logged.entities)?;
+    }
+    finish_views(rec, logged)
+}
+
+/// What the views after the episodes need of the episodes logged, kept while the next ones
+/// are: the counts and entities, each scored episode's means by offset, and where the first
+/// images and force fields are. None of it grows with an episode's frames, so a recording
+/// written episode by episode ([`crate::RrdStream`]) holds one episode's frames at a time.
+#[derive(Debug, Default)]
+pub(crate) struct Logged {
+    pub(crate) summary: RecordingSummary,
+    pub(crate) entities: Entities,
+    offsets: Vec<OffsetMeans>,
+    firsts: Firsts,
+}
+
+impl Logged {
+    /// Keeps what the closing views need of `view`, once it is logged.
+    pub(crate) fn note(&mut self, view: &EpisodeView) {
+        self.summary.episodes += 1;
+        self.offsets.extend(OffsetMeans::of(view));
+        self.firsts.note(view);
+    }
+
+    /// Keeps where `stream` of the episode at `root` is, once its images are logged apart
+    /// from the episode (the first episode with images gets the image views).
+    pub(crate) fn note_images(&mut self, root: &str, stream: &StreamName) {
+        if let Some((first, streams)) = self.firsts.images.as_mut() {
+            if first.as_str() == root && !streams.contains(stream) {
+                streams.push(stream.clone());
+            }
+        } else {
+            self.firsts.images = Some((root.to_owned(), vec![stream.clone()]));
+        }
+    }
+}
+
+/// One scored episode's share of the appendix figure over whole episodes
+/// ([`log_feasibility_by_offset`]): its system, its offsets and its means by offset.
+#[derive(Debug, Clone)]
+struct OffsetMeans {
+    system: CollectionSystem,
+    offsets: Vec<i32>,
+    means: Vec<(i32, f64)>,
+}
+
+impl OffsetMeans {
+    fn of(view: &EpisodeView) -> Option<Self> {
+        view.scores.as_ref().map(|scores| OffsetMeans {
+            system: view.record.system,
+            offsets: scores.offsets.clone(),
+            means: scores.mean_by_offset(),
+        })
+    }
+}
+
+/// Where the blueprint's image and force views look: the first episode drawn with images (its
+/// root and streams) and the first with force sensors (its root and id).
+#[derive(Debug, Clone, Default)]
+struct Firsts {
+    images: Option<(String, Vec<StreamName>)>,
+    force: Option<(String, String)>,
+}
+
+impl Firsts {
+    fn of(views: &[EpisodeView]) -> Self {
+        let mut firsts = Firsts::default();
+        for view in views {
+            firsts.note(view);
+        }
+        firsts
+    }
+
+    fn note(&mut self, view: &EpisodeView) {
+        if self.images.is_none() && !view.media.is_empty() {
+            let streams = view.media.iter().map(|(stream, _)| stream.clone()).collect();
+            self.images = Some((episode_root(view), streams));
+        }
+        if self.force.is_none() && !view.record.force_sensors.is_empty() {
+            self.force = Some((episode_root(view), view.record.id.as_str().to_owned()));
+        }
+    }
+}
+
+/// After the episodes: the figure over whole episodes, the summary, and the blueprint of its
+/// views.
+pub(crate) fn finish_views(rec: &RecordingStream, logged: Logged) -> Result<RecordingSummary> {
+    let Logged {
+        mut summary,
+        mut entities,
+        offsets,
+        firsts,
+    } = logged;
+    log_feasibility_by_offset(rec, &offsets, &mut entities)?;
     summary.entities = entities.into_iter().collect();
-    summary.views = view_specs(views, &summary.entities);
+    summary.views = specs(&firsts, &summary.entities);
     blueprint(&summary.views).send(rec, BlueprintActivation::default())?;
     Ok(summary)
 }
 
-type Entities = std::collections::BTreeSet<String>;
+pub(crate) type Entities = std::collections::BTreeSet<String>;
 
 fn add(entities: &mut Entities, path: String) -> String {
     entities.insert(path.clone());
@@ -166,7 +265,7 @@ fn point(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
 
-fn log_episode(
+pub(crate) fn log_episode(
     rec: &RecordingStream,
     view: &EpisodeView,
     summary: &mut RecordingSummary,
@@ -435,20 +534,53 @@ fn log_media(
     for (stream, rows) in &view.media {
         let path = add(entities, format!("{root}/camera/{}", stream.as_str()));
         for row in rows {
-            set_frame_time(rec, row.index.0, row.timestamp_s);
-            let bytes = match (&row.encoding, &row.original) {
-                (Some(e), Some(original)) if e == "jpeg" || e == "png" => original.clone(),
-                _ => jpeg(&row.image).map_err(|reason| VizError::Image {
-                    episode: view.record.id.as_str().to_owned(),
-                    stream: stream.as_str().to_owned(),
-                    frame: row.index.0,
-                    reason,
-                })?,
-            };
-            rec.log(path.clone(), &EncodedImage::from_file_contents(bytes))?;
+            log_image(rec, &path, &view.record, stream, row, row.original.clone())?;
             summary.images += 1;
         }
     }
+    Ok(())
+}
+
+/// One image stream of an episode, logged apart from the episode ([`crate::RrdStream::images`]):
+/// each row is dropped once logged, and its original bytes move into the recording uncopied.
+pub(crate) fn log_stream(
+    rec: &RecordingStream,
+    record: &EpisodeRecord,
+    stream: &StreamName,
+    rows: Vec<MediaRecord>,
+    summary: &mut RecordingSummary,
+    entities: &mut Entities,
+) -> Result<()> {
+    let path = add(entities, format!("{}/camera/{}", record_root(record), stream.as_str()));
+    for mut row in rows {
+        let original = row.original.take();
+        log_image(rec, &path, record, stream, &row, original)?;
+        summary.images += 1;
+    }
+    Ok(())
+}
+
+/// `row` at its frame's time: `original` (the recorded bytes) where Rerun decodes it (JPEG,
+/// PNG), else the training-resolution copy as JPEG.
+fn log_image(
+    rec: &RecordingStream,
+    path: &str,
+    record: &EpisodeRecord,
+    stream: &StreamName,
+    row: &MediaRecord,
+    original: Option<Vec<u8>>,
+) -> Result<()> {
+    set_frame_time(rec, row.index.0, row.timestamp_s);
+    let bytes = match (row.encoding.as_deref(), original) {
+        (Some("jpeg" | "png"), Some(original)) => original,
+        _ => jpeg(&row.image).map_err(|reason| VizError::Image {
+            episode: record.id.as_str().to_owned(),
+            stream: stream.as_str().to_owned(),
+            frame: row.index.0,
+            reason,
+        })?,
+    };
+    rec.log(path, &EncodedImage::from_file_contents(bytes))?;
     Ok(())
 }
 
@@ -500,19 +632,15 @@ fn log_feasibility_around(
 /// The appendix figure over whole episodes: per system, the mean score of the recorded
 /// actions against the observation at each offset (the true pairing at 0), on the
 /// `observation_offset` timeline in frames of that system's first scored episode.
-fn log_feasibility_by_offset(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
+fn log_feasibility_by_offset(rec: &RecordingStream, scored: &[OffsetMeans], entities: &mut Entities) -> Result<()> {
     let mut curves = Vec::new();
-    for system in CollectionSystem::present(views.iter().map(|v| v.record.system)) {
-        let scored: Vec<&crate::views::StoredScores> = views
-            .iter()
-            .filter(|v| v.record.system == system)
-            .filter_map(|v| v.scores.as_ref())
-            .collect();
-        let Some(first) = scored.first() else { continue };
+    for system in CollectionSystem::present(scored.iter().map(|s| s.system)) {
+        let of_system: Vec<&OffsetMeans> = scored.iter().filter(|s| s.system == system).collect();
+        let Some(first) = of_system.first() else { continue };
         // Averaged by the offset's position: each episode's offsets are its own clock's.
         let mut sums = vec![(0.0f64, 0usize); first.offsets.len()];
-        for scores in &scored {
-            for (k, (_, mean)) in scores.mean_by_offset().iter().enumerate() {
+        for scores in &of_system {
+            for (k, (_, mean)) in scores.means.iter().enumerate() {
                 if let Some(slot) = sums.get_mut(k) {
                     slot.0 += mean;
                     slot.1 += 1;
@@ -558,37 +686,37 @@ fn log_feasibility_by_offset(rec: &RecordingStream, views: &[EpisodeView], entit
     Ok(())
 }
 
-/// The paper's comparison: per task, every system's paths in the frame of their own start
-/// pose (`start_from_ee = start_from_base * base_from_ee`), so they overlay from one origin.
-fn log_comparison(rec: &RecordingStream, views: &[EpisodeView], entities: &mut Entities) -> Result<()> {
-    for view in views {
-        let poses: Vec<_> = view
-            .frames
-            .iter()
-            .filter_map(|f| f.arms.first().and_then(|a| a.base_from_ee))
-            .collect();
-        let Some(start_from_base) = poses.first().map(|p| p.inverse()) else {
-            continue;
-        };
-        let path: Vec<[f32; 3]> = poses
-            .iter()
-            .map(|base_from_ee| point(&(start_from_base * base_from_ee).translation.vector))
-            .collect();
-        rec.log_static(
-            add(
-                entities,
-                format!(
-                    "compare/{}/{}/{}",
-                    slug(&view.record.task),
-                    view.record.system.as_str(),
-                    view.record.id.as_str()
-                ),
+/// The paper's comparison, one episode's part: per task, every system's paths in the frame of
+/// their own start pose (`start_from_ee = start_from_base * base_from_ee`), so they overlay
+/// from one origin. Each path is its own static entity, so it is logged with its episode's
+/// frames at hand and needs nothing of the others.
+pub(crate) fn log_comparison(rec: &RecordingStream, view: &EpisodeView, entities: &mut Entities) -> Result<()> {
+    let poses: Vec<_> = view
+        .frames
+        .iter()
+        .filter_map(|f| f.arms.first().and_then(|a| a.base_from_ee))
+        .collect();
+    let Some(start_from_base) = poses.first().map(|p| p.inverse()) else {
+        return Ok(());
+    };
+    let path: Vec<[f32; 3]> = poses
+        .iter()
+        .map(|base_from_ee| point(&(start_from_base * base_from_ee).translation.vector))
+        .collect();
+    rec.log_static(
+        add(
+            entities,
+            format!(
+                "compare/{}/{}/{}",
+                slug(&view.record.task),
+                view.record.system.as_str(),
+                view.record.id.as_str()
             ),
-            &LineStrips3D::new([path])
-                .with_colors([color(system_rgb(view.record.system))])
-                .with_radii([0.001f32]),
-        )?;
-    }
+        ),
+        &LineStrips3D::new([path])
+            .with_colors([color(system_rgb(view.record.system))])
+            .with_radii([0.001f32]),
+    )?;
     Ok(())
 }
 
@@ -683,6 +811,12 @@ fn view(
 /// first episode that has them next, then the plots of the recording and, where there are
 /// scores, the feasibility plots. A view is laid out only where it has something to show.
 pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
+    specs(&Firsts::of(views), entities)
+}
+
+/// [`view_specs`] from what it needs of the episodes: where the first images and force fields
+/// are.
+fn specs(firsts: &Firsts, entities: &[String]) -> Vec<ViewSpec> {
     let entities: Entities = entities.iter().cloned().collect();
     let entities = &entities;
     let under = |root: &str| contents(entities, |e| e.starts_with(&format!("{root}/")));
@@ -704,9 +838,8 @@ pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
             under("compare"),
         ),
     ];
-    if let Some(v) = views.iter().find(|v| !v.media.is_empty()) {
-        let root = episode_root(v);
-        for (stream, _) in &v.media {
+    if let Some((root, streams)) = &firsts.images {
+        for stream in streams {
             let origin = format!("{root}/camera/{}", stream.as_str());
             out.push(view(
                 1,
@@ -718,13 +851,13 @@ pub fn view_specs(views: &[EpisodeView], entities: &[String]) -> Vec<ViewSpec> {
             ));
         }
     }
-    if let Some(v) = views.iter().find(|v| !v.record.force_sensors.is_empty()) {
-        let root = format!("{}/force", episode_root(v));
+    if let Some((root, id)) = &firsts.force {
+        let root = format!("{root}/force");
         out.push(view(
             1,
             false,
             ViewKind::Spatial3D,
-            format!("force fields: {}", v.record.id.as_str()),
+            format!("force fields: {id}"),
             format!("/{root}"),
             under(&root),
         ));
@@ -904,9 +1037,9 @@ pub fn stream_to(url: &str, views: &[EpisodeView]) -> Result<RecordingSummary> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
-    use touchline_store::{ArmState, EpisodeId, EpisodeRecord, FrameIndex, FrameRecord};
+    use touchline_store::{ArmState, EpisodeId, FrameIndex, FrameRecord};
 
     /// 12 frames along x at 1 cm per frame (0.3 m/s at 30 fps); frames 4 and 5 lost, frame 8
     /// 10 cm off the line (3 m/s in, 3 m/s back out), frame 10 interpolated.

@@ -112,13 +112,21 @@ fn join<'a>(items: impl Iterator<Item = &'a str>) -> String {
     items.collect::<Vec<_>>().join(", ")
 }
 
-/// Reads the selected episodes of `snapshot`. An empty selection result is an error that
-/// names the selection, so that a typo in a task is not an empty recording.
-pub async fn load_views(
-    snapshot: &Snapshot,
-    selection: &Selection,
-    config: &QualityConfig,
-) -> Result<Vec<EpisodeView>> {
+/// One episode of a recording as planned from the episode table alone, before any of its
+/// frames is read: its row, and whether its images are drawn.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedEpisode {
+    /// The episode's row.
+    pub record: EpisodeRecord,
+    /// Its images are read and drawn (`Selection::image_episodes_per_system`).
+    pub images: bool,
+}
+
+/// The episodes of `snapshot` that `selection` draws, in the recording's order (by system,
+/// task and id), each with whether its images are drawn; only the episode table is read, so
+/// a caller can count them before reading any frame. An empty result is an error that names
+/// the selection, so that a typo in a task is not an empty recording.
+pub async fn plan_recording(snapshot: &Snapshot, selection: &Selection) -> Result<Vec<PlannedEpisode>> {
     let mut records: Vec<EpisodeRecord> = snapshot
         .episodes()
         .await?
@@ -133,39 +141,69 @@ pub async fn load_views(
     }
     records.sort_by(|a, b| (a.system, &a.task, &a.id).cmp(&(b.system, &b.task, &b.id)));
     let mut with_images: Vec<(CollectionSystem, usize)> = Vec::new();
-    let mut views = Vec::with_capacity(records.len());
+    let mut plan = Vec::with_capacity(records.len());
     for record in records {
-        let mut frames = snapshot.frames(&record.id).await?;
-        // The arms move out of the frames for the analysis and back in: no copy.
-        let mut arms: Vec<Vec<ArmState>> = frames.iter_mut().map(|f| std::mem::take(&mut f.arms)).collect();
-        analysed_tracking(&mut arms, &record, config);
-        let jumps = jump_frames(&arms, record.fps, config);
-        for (frame, arms) in frames.iter_mut().zip(arms) {
-            frame.arms = arms;
-        }
         let taken = with_images
             .iter()
             .find(|(s, _)| *s == record.system)
             .map_or(0, |(_, n)| *n);
-        let mut media = Vec::new();
         // An episode without media does not use up its system's share.
-        if taken < selection.image_episodes_per_system && !record.media_streams.is_empty() {
-            for stream in &record.media_streams {
-                media.push((stream.clone(), snapshot.media(stream, &record.id).await?));
-            }
+        let images = taken < selection.image_episodes_per_system && !record.media_streams.is_empty();
+        if images {
             match with_images.iter_mut().find(|(s, _)| *s == record.system) {
                 Some((_, n)) => *n += 1,
                 None => with_images.push((record.system, 1)),
             }
         }
-        let scores = stored_scores(snapshot, &record.id).await?;
-        views.push(EpisodeView {
-            record,
-            frames,
-            jumps,
-            media,
-            scores,
-        });
+        plan.push(PlannedEpisode { record, images });
+    }
+    Ok(plan)
+}
+
+/// Reads one episode of `snapshot`: its frames with the tracking states and jumps the
+/// quality metrics see, its stored scores, and, with `images`, every media stream's rows.
+pub async fn load_view(
+    snapshot: &Snapshot,
+    record: EpisodeRecord,
+    images: bool,
+    config: &QualityConfig,
+) -> Result<EpisodeView> {
+    let mut frames = snapshot.frames(&record.id).await?;
+    // The arms move out of the frames for the analysis and back in: no copy.
+    let mut arms: Vec<Vec<ArmState>> = frames.iter_mut().map(|f| std::mem::take(&mut f.arms)).collect();
+    analysed_tracking(&mut arms, &record, config);
+    let jumps = jump_frames(&arms, record.fps, config);
+    for (frame, arms) in frames.iter_mut().zip(arms) {
+        frame.arms = arms;
+    }
+    let mut media = Vec::new();
+    if images {
+        for stream in &record.media_streams {
+            media.push((stream.clone(), snapshot.media(stream, &record.id).await?));
+        }
+    }
+    let scores = stored_scores(snapshot, &record.id).await?;
+    Ok(EpisodeView {
+        record,
+        frames,
+        jumps,
+        media,
+        scores,
+    })
+}
+
+/// Reads the selected episodes of `snapshot` ([`plan_recording`], then [`load_view`] each),
+/// all of them into memory: for a recording of bounded size (the CLI's; the service streams
+/// with [`crate::stream_rrd`], one episode at a time).
+pub async fn load_views(
+    snapshot: &Snapshot,
+    selection: &Selection,
+    config: &QualityConfig,
+) -> Result<Vec<EpisodeView>> {
+    let plan = plan_recording(snapshot, selection).await?;
+    let mut views = Vec::with_capacity(plan.len());
+    for PlannedEpisode { record, images } in plan {
+        views.push(load_view(snapshot, record, images, config).await?);
     }
     Ok(views)
 }

@@ -1,0 +1,59 @@
+//! `GET /v1/quality`: the quality aggregate per collection system and task (feature
+//! `quality`, which brings touchline-analytics and polars).
+
+use axum::Json;
+use axum::extract::State;
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use crate::error::{ApiError, ErrorBody, Result};
+use crate::extract::Query;
+use crate::state::{Reader, Service};
+
+/// How to group the quality table.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub(crate) struct QualityQuery {
+    /// The store version (default: the latest).
+    version: Option<u64>,
+    /// `system`, `task` or `system_and_task` (default `system`).
+    #[param(inline)]
+    by: Option<touchline_analytics::GroupBy>,
+}
+
+/// Quality aggregates per collection system and task (the paper's comparison table; metric
+/// definitions in docs/METRICS.md). Metrics the version lacks are computed, not stored.
+#[utoipa::path(get, path = "/v1/quality", tag = "reads", params(QualityQuery),
+    responses((status = 200, body = Object), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn quality(
+    State(service): State<Service>,
+    Reader(_caller): Reader,
+    Query(q): Query<QualityQuery>,
+) -> Result<Json<serde_json::Value>> {
+    let version = match q.version {
+        Some(v) => v,
+        None => service.0.store.latest_version().await?,
+    };
+    // A read never commits: the version is always given.
+    let run = touchline_transforms::quality_metrics(
+        &service.0.store,
+        &touchline_transforms::QualityOptions {
+            version: Some(version),
+            ..Default::default()
+        },
+    )
+    .await?;
+    let by = q.by.unwrap_or(touchline_analytics::GroupBy::System);
+    let groups = touchline_analytics::aggregate(&run, by)
+        .map_err(|e| ApiError::BadRequest(format!("quality aggregate: {}", touchline_store::error_line(&e))))?;
+    Ok(Json(
+        serde_json::json!({"version": run.version, "by": by, "groups": groups}),
+    ))
+}
+
+/// The quality route's part of the OpenAPI document.
+#[derive(utoipa::OpenApi)]
+#[openapi(paths(quality))]
+pub(crate) struct QualityDoc;

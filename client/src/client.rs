@@ -1,0 +1,276 @@
+//! The client of one server: uploads (whole or resumable), jobs, and batch streams decoded
+//! as they arrive.
+
+use std::path::Path;
+use std::time::Duration;
+
+use arrow::buffer::Buffer;
+use arrow::ipc::reader::StreamDecoder;
+use arrow::record_batch::RecordBatch;
+use futures::StreamExt as _;
+use futures::stream::BoxStream;
+
+use crate::error::{ClientError, Result};
+use crate::wire::{BatchRequest, JobRow, UploadAccepted, UploadRow};
+
+/// A client of one server, with one bearer token.
+#[derive(Debug, Clone)]
+pub struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: String,
+}
+
+async fn check(response: reqwest::Response) -> Result<reqwest::Response> {
+    let status = response.status();
+    if status.is_success() {
+        return Ok(response);
+    }
+    let body = response.text().await.unwrap_or_default();
+    let message = serde_json::from_str::<serde_json::Value>(&body)
+        .ok()
+        .and_then(|v| v.get("error").and_then(|e| e.as_str()).map(str::to_owned))
+        .unwrap_or(body);
+    Err(ClientError::Remote {
+        status: status.as_u16(),
+        message,
+    })
+}
+
+impl Client {
+    /// A client of the server at `base` (`http://host:port`) using `token`.
+    pub fn new(base: &str, token: &str) -> Result<Self> {
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(10))
+            .build()
+            .map_err(ClientError::http("building the HTTP client"))?;
+        Ok(Client {
+            http,
+            base: base.trim_end_matches('/').to_owned(),
+            token: token.to_owned(),
+        })
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    async fn json<T: serde::de::DeserializeOwned>(&self, request: reqwest::RequestBuilder, what: &str) -> Result<T> {
+        let response = request
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .map_err(ClientError::http(what.to_owned()))?;
+        check(response)
+            .await?
+            .json()
+            .await
+            .map_err(ClientError::http(format!("{what}: reading the answer")))
+    }
+
+    /// Uploads the recording at `path` (an MCAP file, a zip or a tar) in one request,
+    /// streaming it from disk.
+    pub async fn upload(&self, path: &Path, system: Option<&str>) -> Result<UploadAccepted> {
+        let file = tokio::fs::File::open(path).await.map_err(ClientError::io(path))?;
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut query = vec![("filename", name)];
+        if let Some(system) = system {
+            query.push(("system", system.to_owned()));
+        }
+        let request = self.http.post(self.url("/v1/uploads")).query(&query).body(file);
+        self.json(request, &format!("uploading {}", path.display())).await
+    }
+
+    /// Uploads `path` in pieces of `piece` bytes, continuing from the server's offset after
+    /// a failed piece (up to `retries` times in a row).
+    pub async fn upload_resumable(
+        &self,
+        path: &Path,
+        system: Option<&str>,
+        piece: usize,
+        retries: usize,
+    ) -> Result<UploadAccepted> {
+        let bytes = tokio::fs::metadata(path).await.map_err(ClientError::io(path))?.len();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut query = vec![("filename", name), ("size", bytes.to_string())];
+        if let Some(system) = system {
+            query.push(("system", system.to_owned()));
+        }
+        let created: UploadRow = self
+            .json(
+                self.http.post(self.url("/v1/uploads/resumable")).query(&query),
+                "announcing an upload",
+            )
+            .await?;
+        self.resume(path, &created.id, piece, retries).await
+    }
+
+    /// Sends the rest of upload `id` from `path`, from the offset the server has.
+    pub async fn resume(&self, path: &Path, id: &str, piece: usize, retries: usize) -> Result<UploadAccepted> {
+        use tokio::io::{AsyncReadExt as _, AsyncSeekExt as _};
+        let total = tokio::fs::metadata(path).await.map_err(ClientError::io(path))?.len();
+        let mut failures = 0;
+        loop {
+            let offset = self.upload_offset(id).await?;
+            let mut file = tokio::fs::File::open(path).await.map_err(ClientError::io(path))?;
+            file.seek(std::io::SeekFrom::Start(offset))
+                .await
+                .map_err(ClientError::io(path))?;
+            let mut buffer = vec![
+                0u8;
+                piece
+                    .max(1)
+                    .min(usize::try_from(total - offset.min(total)).unwrap_or(usize::MAX))
+                    .max(1)
+            ];
+            let n = file.read(&mut buffer).await.map_err(ClientError::io(path))?;
+            buffer.truncate(n);
+            let response = self
+                .http
+                .patch(self.url(&format!("/v1/uploads/{id}")))
+                .bearer_auth(&self.token)
+                .header("upload-offset", offset)
+                .header("content-type", "application/offset+octet-stream")
+                .body(buffer)
+                .send()
+                .await;
+            match response {
+                Ok(response) if response.status() == reqwest::StatusCode::NO_CONTENT => failures = 0,
+                Ok(response) => {
+                    let response = check(response).await?;
+                    return response
+                        .json()
+                        .await
+                        .map_err(ClientError::http("reading the upload's answer"));
+                }
+                Err(e) if failures < retries => {
+                    failures += 1;
+                    tracing::warn!(error = %e, "upload piece failed; resuming from the server's offset");
+                }
+                Err(e) => return Err(ClientError::http(format!("uploading {}", path.display()))(e)),
+            }
+        }
+    }
+
+    /// The bytes the server has of upload `id`.
+    pub async fn upload_offset(&self, id: &str) -> Result<u64> {
+        let response = self
+            .http
+            .get(self.url(&format!("/v1/uploads/{id}")))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .map_err(ClientError::http("asking an upload's offset"))?;
+        let response = check(response).await?;
+        response
+            .headers()
+            .get("upload-offset")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| ClientError::Remote {
+                status: 502,
+                message: "the answer has no Upload-Offset".into(),
+            })
+    }
+
+    /// The job `id`.
+    pub async fn job(&self, id: &str) -> Result<JobRow> {
+        self.json(self.http.get(self.url(&format!("/v1/jobs/{id}"))), "reading a job")
+            .await
+    }
+
+    /// Waits until job `id` is over (polling), at most `timeout`.
+    pub async fn wait_job(&self, id: &str, timeout: Duration) -> Result<JobRow> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let job = self.job(id).await?;
+            if job.state.is_final() {
+                return Ok(job);
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Err(ClientError::Remote {
+                    status: 504,
+                    message: format!("job {id} is still {:?} after {timeout:?}", job.state),
+                });
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// The raw Arrow IPC answer of `POST /v1/batches`.
+    pub async fn batch_bytes(&self, request: &BatchRequest) -> Result<reqwest::Response> {
+        let response = self
+            .http
+            .post(self.url("/v1/batches"))
+            .bearer_auth(&self.token)
+            .json(&request.to_json()?)
+            .send()
+            .await
+            .map_err(ClientError::http("asking for batches"))?;
+        check(response).await
+    }
+
+    /// The batches of `request`, decoded as they arrive.
+    pub async fn batches(&self, request: &BatchRequest) -> Result<BoxStream<'static, Result<RecordBatch>>> {
+        let response = self.batch_bytes(request).await?;
+        let bytes = response.bytes_stream();
+        let state = (
+            Box::pin(bytes),
+            StreamDecoder::new(),
+            Buffer::from(Vec::<u8>::new()),
+            false,
+        );
+        Ok(
+            futures::stream::unfold(state, |(mut bytes, mut decoder, mut pending, mut done)| async move {
+                loop {
+                    if !pending.is_empty() {
+                        match decoder.decode(&mut pending) {
+                            Ok(Some(batch)) => return Some((Ok(batch), (bytes, decoder, pending, done))),
+                            Ok(None) => {}
+                            Err(source) => {
+                                let e = ClientError::Arrow {
+                                    context: "decoding the batch stream",
+                                    source,
+                                };
+                                return Some((Err(e), (bytes, decoder, Buffer::from(Vec::<u8>::new()), true)));
+                            }
+                        }
+                    }
+                    if done {
+                        return None;
+                    }
+                    match bytes.next().await {
+                        Some(Ok(chunk)) => pending = Buffer::from(chunk.to_vec()),
+                        Some(Err(e)) => {
+                            done = true;
+                            return Some((
+                                Err(ClientError::http("reading the batch stream")(e)),
+                                (bytes, decoder, pending, done),
+                            ));
+                        }
+                        None => {
+                            done = true;
+                            if let Err(source) = decoder.finish() {
+                                return Some((
+                                    Err(ClientError::Arrow {
+                                        context: "the batch stream ended inside a message",
+                                        source,
+                                    }),
+                                    (bytes, decoder, pending, done),
+                                ));
+                            }
+                            return None;
+                        }
+                    }
+                }
+            })
+            .boxed(),
+        )
+    }
+}

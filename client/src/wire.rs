@@ -1,0 +1,312 @@
+//! The wire types the server and its clients share: what `POST /v1/batches` takes, and what
+//! uploads and jobs answer. With feature `openapi` they carry utoipa schemas, from which the
+//! server's OpenAPI document is generated.
+
+use serde::{Deserialize, Serialize};
+use touchline_transforms::PairSpec;
+
+use crate::error::{ClientError, Result};
+
+/// The media type of a batch stream.
+pub const ARROW_STREAM: &str = "application/vnd.apache.arrow.stream";
+
+/// Where in which epoch a stream of batches starts, beside the pair spec.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Cursor {
+    /// The store version to draw from (default: the latest when the request arrives; give
+    /// it for byte-identical answers across time).
+    #[serde(default)]
+    pub version: Option<u64>,
+    /// The epoch (draws and the noising fraction depend on it).
+    #[serde(default)]
+    pub epoch: u32,
+    /// This rank: it gets the batches b with b mod world_size = rank.
+    #[serde(default)]
+    pub rank: usize,
+    /// Ranks sharing the epoch.
+    #[serde(default = "one")]
+    pub world_size: usize,
+    /// The first batch of this rank's shard to send (resume after a dropped connection).
+    #[serde(default)]
+    pub start_batch: usize,
+    /// At most this many batches.
+    #[serde(default)]
+    pub limit: Option<usize>,
+}
+
+fn one() -> usize {
+    1
+}
+
+impl Default for Cursor {
+    fn default() -> Self {
+        Cursor {
+            version: None,
+            epoch: 0,
+            rank: 0,
+            world_size: 1,
+            start_batch: 0,
+            limit: None,
+        }
+    }
+}
+
+/// A batch request: a pair spec and a cursor, as one JSON object.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct BatchRequest {
+    /// What to sample.
+    pub spec: PairSpec,
+    /// Where to start.
+    pub cursor: Cursor,
+}
+
+const CURSOR_FIELDS: [&str; 6] = ["version", "epoch", "rank", "world_size", "start_batch", "limit"];
+
+impl BatchRequest {
+    /// Parses the JSON object: the cursor's fields, and every other field into the pair spec
+    /// (which refuses fields it does not know).
+    pub fn from_json(bytes: &[u8]) -> Result<Self> {
+        let value: serde_json::Value =
+            serde_json::from_slice(bytes).map_err(|e| ClientError::InvalidRequest(format!("not JSON: {e}")))?;
+        let serde_json::Value::Object(mut fields) = value else {
+            return Err(ClientError::InvalidRequest(
+                "expected a JSON object (a pair spec)".into(),
+            ));
+        };
+        let mut cursor = serde_json::Map::new();
+        for name in CURSOR_FIELDS {
+            if let Some(v) = fields.remove(name) {
+                cursor.insert(name.to_owned(), v);
+            }
+        }
+        let cursor: Cursor = serde_json::from_value(serde_json::Value::Object(cursor))
+            .map_err(|e| ClientError::InvalidRequest(e.to_string()))?;
+        let spec: PairSpec = serde_json::from_value(serde_json::Value::Object(fields))
+            .map_err(|e| ClientError::InvalidRequest(format!("pair spec: {e}")))?;
+        if cursor.world_size == 0 || cursor.rank >= cursor.world_size {
+            return Err(ClientError::InvalidRequest(format!(
+                "rank {} of world_size {}: expected 0 <= rank < world_size",
+                cursor.rank, cursor.world_size
+            )));
+        }
+        Ok(BatchRequest { spec, cursor })
+    }
+
+    /// The JSON object [`Self::from_json`] reads.
+    pub fn to_json(&self) -> Result<serde_json::Value> {
+        let mut value =
+            serde_json::to_value(&self.spec).map_err(|e| ClientError::InvalidRequest(format!("pair spec: {e}")))?;
+        let cursor =
+            serde_json::to_value(&self.cursor).map_err(|e| ClientError::InvalidRequest(format!("cursor: {e}")))?;
+        if let (serde_json::Value::Object(spec), serde_json::Value::Object(cursor)) = (&mut value, cursor) {
+            for (k, v) in cursor {
+                if !v.is_null() {
+                    spec.insert(k, v);
+                }
+            }
+        }
+        Ok(value)
+    }
+}
+
+/// The state of an upload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum UploadState {
+    /// Bytes are still arriving.
+    Receiving,
+    /// Every byte is in and a job was made (or the same bytes' job found).
+    Complete,
+    /// The bytes were refused (not a recording, unsafe archive, too large).
+    Refused,
+}
+
+impl UploadState {
+    /// The state's name as stored and shown.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            UploadState::Receiving => "receiving",
+            UploadState::Complete => "complete",
+            UploadState::Refused => "refused",
+        }
+    }
+
+    /// The state named `s`, if it is one.
+    pub fn from_name(s: &str) -> Option<Self> {
+        [UploadState::Receiving, UploadState::Complete, UploadState::Refused]
+            .into_iter()
+            .find(|state| state.as_str() == s)
+    }
+}
+
+/// One upload's row.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UploadRow {
+    /// Its id.
+    pub id: String,
+    /// The file name the client gave.
+    pub filename: String,
+    /// The collection system the client named, if any.
+    pub system: Option<String>,
+    /// The total size the client announced (resumable uploads).
+    pub declared_size: Option<i64>,
+    /// Bytes the server has.
+    pub received: i64,
+    /// The sha256 of the bytes, once all are in.
+    pub sha256: Option<String>,
+    /// `mcap`, `zip` or `tar`, once known.
+    pub kind: Option<String>,
+    /// Where it stands.
+    pub state: UploadState,
+    /// Where its bytes are, in the service directory (the server's own; never sent).
+    #[serde(skip, default)]
+    pub path: String,
+    /// The ingest job of its bytes.
+    pub job_id: Option<String>,
+    /// The token that made it.
+    pub created_by: String,
+    /// When it was made (ms since the Unix epoch).
+    pub created_ms: i64,
+}
+
+/// The state of an ingest job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum JobState {
+    /// Waiting for a runner.
+    Queued,
+    /// A runner holds it.
+    Running,
+    /// Its recording is in the store.
+    Succeeded,
+    /// It stopped; `error` says why and the store is unchanged.
+    Failed,
+}
+
+impl JobState {
+    /// The state's name as stored and shown.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+        }
+    }
+
+    /// The state named `s`, if it is one.
+    pub fn from_name(s: &str) -> Option<Self> {
+        JobState::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
+    /// Whether the job is over.
+    pub fn is_final(self) -> bool {
+        matches!(self, JobState::Succeeded | JobState::Failed)
+    }
+
+    /// Every state, in order.
+    pub const ALL: [JobState; 4] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+    ];
+}
+
+/// One job as `GET /v1/jobs/{id}` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct JobRow {
+    /// Its id.
+    pub id: String,
+    /// The upload it ingests.
+    pub upload_id: String,
+    /// Where it stands.
+    pub state: JobState,
+    /// The step it is in (`queued`, `unpacking`, an ingest step, `done`).
+    pub stage: String,
+    /// Units of the step done.
+    pub done: i64,
+    /// Units of the step in all (0 where unknown).
+    pub total: i64,
+    /// On failure, one sentence why.
+    pub error: Option<String>,
+    /// On success, the ingest report (JSON).
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
+    pub report: Option<serde_json::Value>,
+    /// On success, the store version that holds the recording.
+    pub version: Option<i64>,
+    /// Times a runner took it (more than one: a server stopped during it).
+    pub attempts: i64,
+    /// When it was made (ms since the Unix epoch).
+    pub created_ms: i64,
+    /// When it last changed.
+    pub updated_ms: i64,
+}
+
+/// An upload that has all its bytes, and the job that ingests them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UploadAccepted {
+    /// The upload.
+    pub upload: UploadRow,
+    /// Its ingest job (the first upload's where the same bytes came before).
+    pub job: JobRow,
+    /// Whether the same bytes were uploaded before (nothing new is ingested).
+    pub duplicate: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batch_request_round_trips_through_its_json() {
+        let request = BatchRequest {
+            spec: PairSpec::default(),
+            cursor: Cursor {
+                version: Some(7),
+                epoch: 3,
+                rank: 1,
+                world_size: 4,
+                start_batch: 12,
+                limit: Some(2),
+            },
+        };
+        let json = request.to_json().unwrap();
+        assert_eq!(json["world_size"], 4);
+        assert_eq!(json["start_batch"], 12);
+        let back = BatchRequest::from_json(json.to_string().as_bytes()).unwrap();
+        assert_eq!(back, request);
+    }
+
+    #[test]
+    fn bad_requests_say_what_is_wrong() {
+        let error = |body: &str| BatchRequest::from_json(body.as_bytes()).unwrap_err().to_string();
+        assert!(error("[]").contains("expected a JSON object"), "{}", error("[]"));
+        assert!(error(r#"{"rank": 2, "world_size": 2}"#).contains("0 <= rank < world_size"));
+        assert!(
+            error(r#"{"batchsize": 4}"#).contains("batchsize"),
+            "{}",
+            error(r#"{"batchsize": 4}"#)
+        );
+        assert!(error("{").contains("not JSON"));
+    }
+
+    #[test]
+    fn states_are_named_as_stored() {
+        for state in JobState::ALL {
+            assert_eq!(JobState::from_name(state.as_str()), Some(state));
+            assert_eq!(serde_json::to_value(state).unwrap(), state.as_str());
+        }
+        for state in [UploadState::Receiving, UploadState::Complete, UploadState::Refused] {
+            assert_eq!(UploadState::from_name(state.as_str()), Some(state));
+            assert_eq!(serde_json::to_value(state).unwrap(), state.as_str());
+        }
+        assert_eq!(JobState::from_name("done"), None);
+    }
+}
