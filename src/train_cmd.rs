@@ -117,7 +117,7 @@ pub fn train_blocking(
 ) -> anyhow::Result<Option<Metrics>> {
     let mut bar = ProgressBar::hidden();
     let last = touchline_train::train_cpm(batches, config, plan, &mut |event| match event {
-        RunEvent::Note(note) => eprintln!("note: {note}"),
+        RunEvent::Note(note) => eprintln!("{note}"),
         RunEvent::Started {
             total_steps,
             epochs,
@@ -137,7 +137,7 @@ pub fn train_blocking(
                 bar.set_position(m.step);
                 bar.set_message(format!("loss {:.3}", m.loss));
             } else {
-                bar.println(format!("epoch {}: {}", m.epoch, validation_line(m)));
+                bar.println(format!("epoch {}: validation {}", m.epoch, validation_line(m)));
             }
             if output == TrainOutput::JsonLines
                 && let Ok(line) = serde_json::to_string(m)
@@ -152,7 +152,7 @@ pub fn train_blocking(
 
 fn validation_line(m: &Metrics) -> String {
     format!(
-        "validation loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",
+        "loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",
         m.loss,
         100.0 * m.accuracy_o_to_a.unwrap_or(0.0),
         100.0 * m.accuracy_a_to_o.unwrap_or(0.0),
@@ -187,7 +187,7 @@ pub async fn train(context: &Context, command: TrainCommand) -> anyhow::Result<E
     .await
     .context("the training thread")??;
     if let Some(m) = result {
-        eprintln!("{}", validation_line(&m));
+        eprintln!("validation: {}", validation_line(&m));
     }
     eprintln!("checkpoints in {}", args.out.join("checkpoints").display());
     Ok(ExitCode::SUCCESS)

@@ -160,7 +160,7 @@ async fn fitted_parameters_give_the_same_batches_whatever_the_selection_and_wher
     let request = touchline_api::BatchRequest { spec: wrong, ..request };
     let error = client.batch_bytes(&request).await.unwrap_err().to_string();
     assert!(
-        error.contains("400") && error.contains("10 values per action step"),
+        error.contains("422") && error.contains("10 values per action step"),
         "{error}"
     );
     server.stop().await;

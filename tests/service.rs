@@ -475,7 +475,7 @@ async fn bad_uploads_get_a_clear_4xx_and_change_nothing() {
             "{error}"
         );
         let (status, error) = upload("system=lab-arm", b"x".to_vec()).await;
-        assert_eq!(status, 400, "{error}");
+        assert_eq!(status, 422, "{error}");
         assert!(error.contains("lab-arm"), "{error}");
         let slip = {
             use std::io::Write as _;

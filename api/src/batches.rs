@@ -121,7 +121,7 @@ fn arrow_error(context: &'static str) -> impl FnOnce(arrow::error::ArrowError) -
                     ("x-touchline-shard-batches" = u64, description = "Batches in this rank's whole shard"))),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 413, body = ErrorBody),
-        (status = 422, description = "The selected episodes cannot share a batch (arm counts, joint layouts, an end-effector action space over joint-space recordings): narrow the selection", body = ErrorBody)),
+        (status = 422, description = "The spec parsed but cannot be drawn: the selected episodes cannot share a batch (arm counts, joint layouts, an end-effector action space over joint-space recordings; narrow the selection), or its values contradict each other or the data (`min_dt` past `max_dt`, fitted normaliser parameters of another width)", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn batches(State(service): State<Service>, Reader(_caller): Reader, body: Bytes) -> Result<Response> {
     let request = BatchRequest::from_json(&body).map_err(|e| ApiError::BadRequest(e.to_string()))?;

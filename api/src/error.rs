@@ -205,11 +205,14 @@ fn store_status(e: &StoreError) -> StatusCode {
     }
 }
 
-/// A spec the sampler refuses (a bad field, episodes that cannot share a batch) is the
-/// client's to fix: 400, wherever in an episode it was found.
+/// A spec the sampler refuses (a bad value, episodes that cannot share a batch) is the
+/// client's to fix: 422, wherever in an episode it was found.
 fn transform_status(e: &TransformError) -> StatusCode {
     match e {
-        TransformError::InvalidInput { .. } => StatusCode::BAD_REQUEST,
+        // A spec that parsed (so the document's schemas allowed it) but whose values the
+        // sampler refuses (`min_dt` past `max_dt`, fitted parameters of another width): the
+        // request is well-formed, its content is not usable.
+        TransformError::InvalidInput { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         // Episodes the selection put together that cannot share a batch (mixed arm counts,
         // joint layouts, action spaces): a well-formed request the client must narrow.
         TransformError::EpisodeMismatch { .. } => StatusCode::UNPROCESSABLE_ENTITY,

@@ -15,6 +15,7 @@ use crate::state::{Reader, Service};
 #[into_params(parameter_in = Query)]
 pub(crate) struct QualityQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
     /// `system`, `task` or `system_and_task` (default `system`).
     #[param(inline)]

@@ -15,15 +15,20 @@ use serde::{Deserialize, Serialize};
 use touchline_store::{EpisodeId, EpisodeRecord, FrameIndex, StreamName, TableName, TrackingState};
 use utoipa::{IntoParams, ToSchema};
 
-use touchline_client::ARROW_STREAM;
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::state::{Reader, Service};
+use touchline_client::ARROW_STREAM;
+
+/// 2^53 - 1: the bound the document states for counts and versions, the largest integer a
+/// JSON number holds exactly in every client.
+const MAX_JSON_INTEGER: u64 = (1 << 53) - 1;
 
 /// Which version to read.
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub(crate) struct VersionQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
 }
 
@@ -32,6 +37,7 @@ pub(crate) struct VersionQuery {
 #[into_params(parameter_in = Query)]
 pub(crate) struct EpisodesQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
     /// Only this collection system.
     #[param(inline)]
@@ -41,6 +47,7 @@ pub(crate) struct EpisodesQuery {
     /// Only valid (`true`) or invalid (`false`) episodes.
     valid: Option<bool>,
     /// Skip this many (default 0).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     offset: Option<u64>,
     /// At most this many (default 100).
     #[param(minimum = 1, maximum = 1000)]
@@ -170,6 +177,12 @@ pub(crate) async fn episodes(
         .filter(|e| q.valid.is_none_or(|v| e.valid == v))
         .collect();
     let offset = q.offset.unwrap_or(0);
+    // The document's bound (the largest integer every JSON client reads exactly).
+    if offset > MAX_JSON_INTEGER {
+        return Err(ApiError::BadRequest(format!(
+            "offset={offset}: at most {MAX_JSON_INTEGER}"
+        )));
+    }
     let limit = crate::extract::limit(q.limit, 100, 1000)?;
     let page = matching
         .iter()
@@ -219,10 +232,13 @@ pub(crate) async fn episode(
 #[into_params(parameter_in = Query)]
 pub(crate) struct FramesQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
-    /// The first frame (default 0).
+    /// The first frame (default 0; past the episode's end: no frames).
+    #[param(minimum = 0, maximum = 4294967295.0)]
     start: Option<u32>,
-    /// One past the last frame (default: the episode's end).
+    /// One past the last frame (default: the episode's end; at least `start`, 422 otherwise).
+    #[param(minimum = 0, maximum = 4294967295.0)]
     end: Option<u32>,
     /// `json` (at most 1000 frames) or `arrow` (any range; also chosen by
     /// `Accept: application/vnd.apache.arrow.stream`).
@@ -302,7 +318,8 @@ fn tracking_name(t: TrackingState) -> String {
     params(("id" = String, Path, description = "The episode's id"), FramesQuery),
     responses((status = 200, description = "JSON (format=json, the default) or an Arrow IPC stream (format=arrow)",
             content((FramePage = "application/json"), (Vec<u8> = "application/vnd.apache.arrow.stream"))),
-        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 422, description = "`start` past `end`", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn frames(
     State(service): State<Service>,
@@ -315,11 +332,15 @@ pub(crate) async fn frames(
     let snapshot = snapshot(&service, q.version).await?;
     let id = episode_id(&id)?;
     let record = snapshot.episode(&id).await?;
-    let start = q.start.unwrap_or(0);
-    let end = q.end.unwrap_or(record.frame_count).min(record.frame_count);
-    if start > end {
-        return Err(ApiError::BadRequest(format!("start={start} is past end={end}")));
+    if let (Some(start), Some(end)) = (q.start, q.end)
+        && start > end
+    {
+        // Well-formed numbers that make no range: the document cannot say `start <= end`.
+        return Err(ApiError::Unprocessable(format!("start={start} is past end={end}")));
     }
+    // A range past the episode's end holds no frames, as a slice past a list's end does.
+    let end = q.end.unwrap_or(record.frame_count).min(record.frame_count);
+    let start = q.start.unwrap_or(0).min(end);
     if arrow {
         let batches = snapshot.scan_episode(&TableName::Frames, &id).await?;
         let schema = batches
@@ -398,6 +419,7 @@ pub(crate) async fn frames(
 #[into_params(parameter_in = Query)]
 pub(crate) struct MediaQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
     /// `original` (the recorded encoded bytes, where the store keeps them) or `training`
     /// (the training-resolution copy as PNG; the default).
@@ -426,7 +448,7 @@ fn content_type(encoding: &str) -> &'static str {
 /// One frame's image of one stream.
 #[utoipa::path(get, path = "/v1/episodes/{id}/media/{stream}/{frame}", tag = "reads",
     params(("id" = String, Path, description = "The episode's id"), ("stream" = String, Path, description = "The image stream"),
-        ("frame" = u32, Path, description = "The frame index"), MediaQuery),
+        ("frame" = u32, Path, description = "The frame index", minimum = 0, maximum = 4294967295.0), MediaQuery),
     responses((status = 200, description = "The image", content_type = "image/png", body = Vec<u8>),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = [])))]

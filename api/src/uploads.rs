@@ -21,8 +21,8 @@ use serde::Deserialize;
 use sha2::{Digest as _, Sha256};
 use tokio::io::AsyncWriteExt as _;
 use tokio::sync::Mutex;
-use touchline_store::CollectionSystem;
 use touchline_client::UploadAccepted;
+use touchline_store::CollectionSystem;
 use utoipa::IntoParams;
 
 use crate::archive::{self, Container};
@@ -50,7 +50,8 @@ pub(crate) struct ResumableQuery {
     /// The collection system (detected when absent).
     #[param(inline)]
     system: Option<CollectionSystem>,
-    /// The total size in bytes.
+    /// The total size in bytes (at most `max_upload_bytes`, 413 past it).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     size: u64,
 }
 
@@ -113,7 +114,9 @@ impl Service {
         if let Some(system) = system
             && !self.0.ingest.systems().knows(system)
         {
-            return Err(ApiError::BadRequest(format!(
+            // Well-formed (the pattern of a system's name) but not one this service knows:
+            // which systems it knows is its configuration, not the document's.
+            return Err(ApiError::Unprocessable(format!(
                 "system={system}: not a known system (known: {}); a lab names its own in [[ingest.systems]]",
                 self.0.ingest.systems().names().join(", ")
             )));
@@ -390,7 +393,9 @@ fn accepted(accepted: UploadAccepted) -> Response {
         (status = 202, description = "Queued for ingest", body = UploadAccepted),
         (status = 200, description = "The same bytes were uploaded before: their job", body = UploadAccepted),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
+        (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
+        (status = 415, description = "The bytes are not a recording touchline reads: an MCAP file, or a zip or tar of a LeRobot dataset, a UMI replay buffer or a SLAM-UMI folder (the body is binary, so the document cannot say more)", body = ErrorBody),
+        (status = 422, description = "Well-formed but refused: an unknown collection system, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn upload(
     State(service): State<Service>,
@@ -423,7 +428,8 @@ pub(crate) async fn upload(
     responses(
         (status = 201, description = "Send the bytes with PATCH from Upload-Offset 0", body = UploadRow),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
-        (status = 413, body = ErrorBody)),
+        (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
+        (status = 422, description = "An unknown collection system", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn create_resumable(
     State(service): State<Service>,
@@ -483,7 +489,7 @@ async fn upload_row(service: &Service, id: &str) -> Result<UploadRow> {
 /// ingest job.
 #[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads",
     params(("id" = String, Path, description = "The upload's id"),
-           ("Upload-Offset" = u64, Header, description = "Bytes the server has (from HEAD)")),
+           ("Upload-Offset" = u64, Header, description = "Bytes the server has (from HEAD)", minimum = 0, maximum = 9007199254740991.0)),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The next bytes (tus clients send application/offset+octet-stream, also accepted)"),
     responses(
         (status = 202, description = "Every byte is in: queued for ingest", body = UploadAccepted),
@@ -491,7 +497,9 @@ async fn upload_row(service: &Service, id: &str) -> Result<UploadRow> {
         (status = 204, description = "Appended; more bytes to come (Upload-Offset says how many the server has)"),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 409, description = "Upload-Offset is not what the server has", body = ErrorBody),
-        (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
+        (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
+        (status = 415, description = "The bytes are not a recording touchline reads: an MCAP file, or a zip or tar of a LeRobot dataset, a UMI replay buffer or a SLAM-UMI folder (the body is binary, so the document cannot say more)", body = ErrorBody),
+        (status = 422, description = "Well-formed but refused: an unknown collection system, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn patch_upload(
     State(service): State<Service>,

@@ -92,6 +92,7 @@ pub(crate) async fn dashboard_recording(
 #[into_params(parameter_in = Query)]
 pub(crate) struct RecordingQuery {
     /// The store version (default: the latest).
+    #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
     /// Episode ids, comma-separated (default: all that match the other filters). At most 200
     /// episodes may match (422 past it).

@@ -17,21 +17,27 @@ pub struct Cursor {
     /// The store version to draw from (default: the latest when the request arrives; give
     /// it for byte-identical answers across time).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 9007199254740991.0))]
     pub version: Option<u64>,
     /// The epoch (draws and the noising fraction depend on it).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 4294967295.0))]
     pub epoch: u32,
     /// This rank: it gets the batches b with b mod world_size = rank.
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 9007199254740991.0))]
     pub rank: usize,
     /// Ranks sharing the epoch.
     #[serde(default = "one")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 9007199254740991.0))]
     pub world_size: usize,
     /// The first batch of this rank's shard to send (resume after a dropped connection).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 9007199254740991.0))]
     pub start_batch: usize,
     /// At most this many batches.
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 9007199254740991.0))]
     pub limit: Option<usize>,
 }
 
@@ -84,6 +90,18 @@ impl BatchRequest {
             .map_err(|e| ClientError::InvalidRequest(e.to_string()))?;
         let spec: PairSpec = serde_json::from_value(serde_json::Value::Object(fields))
             .map_err(|e| ClientError::InvalidRequest(format!("pair spec: {e}")))?;
+        // The bounds the document states (2^53 - 1, what every JSON client reads exactly).
+        const MAX: usize = (1 << 53) - 1;
+        for (name, value) in [
+            ("rank", cursor.rank),
+            ("world_size", cursor.world_size),
+            ("start_batch", cursor.start_batch),
+            ("limit", cursor.limit.unwrap_or(0)),
+        ] {
+            if value > MAX {
+                return Err(ClientError::InvalidRequest(format!("{name}={value}: at most {MAX}")));
+            }
+        }
         if cursor.world_size == 0 || cursor.rank >= cursor.world_size {
             return Err(ClientError::InvalidRequest(format!(
                 "rank {} of world_size {}: expected 0 <= rank < world_size",

@@ -12,6 +12,19 @@ use crate::error::{Result, StoreError};
 #[serde(try_from = "String", into = "String")]
 pub struct EpisodeId(String);
 
+/// The OpenAPI schema states what [`EpisodeId::new`] accepts.
+impl utoipa::PartialSchema for EpisodeId {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        utoipa::openapi::ObjectBuilder::new()
+            .schema_type(utoipa::openapi::schema::Type::String)
+            .pattern(Some("^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$"))
+            .description(Some("An episode id"))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for EpisodeId {}
+
 impl EpisodeId {
     /// Parses an episode id.
     pub fn new(raw: impl Into<String>) -> Result<Self> {
@@ -268,9 +281,23 @@ impl TrackingState {
 }
 
 /// Name of a media stream (`wrist_cam`, `left_tactile`, ...): 1-64 characters of `[a-z0-9_]`.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub struct StreamName(String);
+
+/// The OpenAPI schema states what [`StreamName::new`] accepts, so that a schema-valid name
+/// is never refused.
+impl utoipa::PartialSchema for StreamName {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        utoipa::openapi::ObjectBuilder::new()
+            .schema_type(utoipa::openapi::schema::Type::String)
+            .pattern(Some("^[a-z0-9_]{1,64}$"))
+            .description(Some("A media stream's name (`wrist_cam`, `left_tactile`)"))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for StreamName {}
 
 impl StreamName {
     /// A stream name: lower-case letters, digits and `_`, not empty.

@@ -98,7 +98,7 @@ pub fn train_cpm(
     };
     if resumed.is_none() {
         if let Some(note) = config.tie_noise_to_run() {
-            events(RunEvent::Note(note));
+            events(RunEvent::Note(format!("note: {note}")));
         }
         if let Some(source) = config.use_policy_normalizer()? {
             events(RunEvent::Note(format!(

@@ -211,10 +211,8 @@ pub struct EpisodeFilter {
     /// expert demonstrations are trained on.
     pub include_failed: bool,
     /// Only these episodes; empty: all (a validation split names its held-out episodes here).
-    #[schema(value_type = Vec<String>)]
     pub ids: Vec<EpisodeId>,
     /// Never these episodes (the training side of a split).
-    #[schema(value_type = Vec<String>)]
     pub exclude_ids: Vec<EpisodeId>,
     /// A deterministic train/validation split of the episodes the rest of the filter admits:
     /// the same rule on every machine, so a trainer and a server agree on it by the spec alone.
@@ -319,9 +317,9 @@ impl<'de> Deserialize<'de> for EmbeddingChoice {
 #[serde(untagged)]
 pub enum EmbeddingChoiceSchema {
     /// One encoder name for every stream.
-    Every(String),
+    Every(StreamName),
     /// Stream name to encoder name.
-    PerStream(BTreeMap<String, String>),
+    PerStream(BTreeMap<StreamName, StreamName>),
 }
 
 /// The frozen-encoder embeddings one stream is served as.
