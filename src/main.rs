@@ -1,6 +1,7 @@
 //! `touchline`: the command line of the touchline data pipeline.
 
 mod config;
+mod context;
 mod demo;
 mod demo_recordings;
 mod embed_cmd;
@@ -17,6 +18,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+pub use context::Context;
 
 // Batches are tens of MB each: glibc hands such blocks back to the kernel on free, and every
 // new batch then pays for zeroed pages (a third of the sampler's time); mimalloc reuses them.
@@ -150,47 +152,6 @@ impl From<QualityGroup> for touchline_analytics::GroupBy {
             QualityGroup::System => touchline_analytics::GroupBy::System,
             QualityGroup::Task => touchline_analytics::GroupBy::Task,
             QualityGroup::SystemAndTask => touchline_analytics::GroupBy::SystemAndTask,
-        }
-    }
-}
-
-/// What every command gets: the resolved store location, output mode and config.
-#[derive(Debug)]
-pub struct Context {
-    pub store_path: PathBuf,
-    pub json: bool,
-    pub config: config::Config,
-}
-
-impl Context {
-    /// Where the store is, parsed (a directory or an S3 bucket and prefix).
-    pub fn store_location(&self) -> anyhow::Result<touchline_store::StoreLocation> {
-        Ok(touchline_store::StoreLocation::parse(
-            &self.store_path.to_string_lossy(),
-        )?)
-    }
-
-    /// The existing store.
-    pub async fn open_store(&self) -> anyhow::Result<touchline_store::Store> {
-        Ok(touchline_store::Store::open(&self.store_location()?, &self.config.store.s3()).await?)
-    }
-
-    /// The store, initialised where it holds none yet (a local directory is created).
-    pub async fn open_or_init_store(&self) -> anyhow::Result<touchline_store::Store> {
-        Ok(touchline_store::Store::open_or_init(&self.store_location()?, &self.config.store.s3()).await?)
-    }
-
-    /// The service's own files (uploads, jobs, SQLite): `[service] dir`, else beside a local
-    /// store (`<store>.service`), else `./touchline-service` for a store in a bucket.
-    pub fn service_dir(&self) -> PathBuf {
-        match self.store_location() {
-            Ok(touchline_store::StoreLocation::Local(_)) | Err(_) => self.config.service.dir_for(&self.store_path),
-            Ok(touchline_store::StoreLocation::S3 { .. }) => self
-                .config
-                .service
-                .dir
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("touchline-service")),
         }
     }
 }
