@@ -1,5 +1,9 @@
 //! `touchline`: the command line of the touchline data pipeline.
 
+// A binary exports nothing: its modules' `pub` items are for each other, and the command
+// functions that print a report stay whole (the 250-line limit per file holds).
+#![allow(unreachable_pub, missing_docs, clippy::too_many_lines)]
+
 mod config;
 mod context;
 mod demo;

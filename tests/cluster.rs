@@ -10,7 +10,7 @@
 //! the network (its link brought down) while it holds a job. Without the rights to create
 //! namespaces it says so and runs the loopback part only.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(clippy::too_many_lines, clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
 mod support;
 

@@ -3,7 +3,7 @@
 //! with the time shift (the paper's appendix figure), and a run resumed from a checkpoint
 //! ends with exactly the weights of a straight run.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(clippy::too_many_lines, clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
 use std::sync::OnceLock;
 

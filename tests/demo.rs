@@ -2,6 +2,7 @@
 //! and idempotently; wrong-system and broken sources change nothing.
 
 #![allow(
+    clippy::too_many_lines,
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,

@@ -2,7 +2,7 @@
 //! of train/fixtures/dinov2_tiny) embeds every frame into store tables with its weight hash;
 //! the sampler serves those embeddings instead of pixels; the CPM trains from them.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+#![allow(clippy::too_many_lines, clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
 mod support;
 

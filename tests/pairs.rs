@@ -2,6 +2,7 @@
 //! threads, sharding byte for byte, and the Arrow IPC wire format.
 
 #![allow(
+    clippy::too_many_lines,
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,

@@ -6,6 +6,7 @@
 //! Rerun's own web viewer is checked in tests/cli.rs.)
 
 #![allow(
+    clippy::too_many_lines,
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,

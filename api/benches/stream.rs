@@ -10,7 +10,13 @@
 //! 3. with `--load S`: 16 concurrent batch streams and 4 uploads for S seconds (60 in the
 //!    issue): errors and the process's peak memory.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)] // a bench may fail loudly
+#![allow(
+    clippy::too_many_lines,
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    missing_docs
+)] // a bench may fail loudly
 
 use std::time::{Duration, Instant};
 

@@ -18,9 +18,6 @@
 //! # Ok(()) }
 //! ```
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod client;

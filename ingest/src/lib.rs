@@ -2,9 +2,6 @@
 //! LeRobot datasets, SLAM-UMI replay buffers and camera trajectories, VR teleoperation as
 //! ROS 2 MCAP bags), and the pipeline that turns them into one store commit per source.
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod arrow_util;

@@ -8,9 +8,6 @@
 //!   widths (raw `camera_trajectory.csv` per demo, and UMI replay buffers per task).
 //! - VR teleop: latency, hesitation pauses and longer episodes (ROS 2 bags in MCAP).
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod lerobot_writer;

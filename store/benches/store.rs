@@ -2,7 +2,13 @@
 //! streams from a store of 100 episodes, and what checking a pair batch's projected reads
 //! against their value checksums costs. `cargo bench -p touchline-store --bench store`.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests and benches may fail loudly
+#![allow(
+    clippy::too_many_lines,
+    missing_docs,
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic
+)] // tests and benches may fail loudly
 
 #[path = "../tests/common/mod.rs"]
 mod common;

@@ -1,6 +1,7 @@
 //! Store behaviour across commits: round trips, snapshots, races, corrupt files, maintenance.
 
 #![allow(
+    clippy::too_many_lines,
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,

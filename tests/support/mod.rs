@@ -1,6 +1,7 @@
 //! A real server on a loopback port over a real store and a real database (SQLite, and
 //! PostgreSQL where `TOUCHLINE_TEST_POSTGRES` names a server), for the service tests.
-
+// Helpers for the test files that include this module: `pub` for them, not an API.
+#![allow(unreachable_pub)]
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
 
 use std::net::SocketAddr;

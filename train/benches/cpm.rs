@@ -5,7 +5,7 @@
 //! `cargo bench --workspace --bench cpm` (release); `-- --steps N` changes the timed steps;
 //! `-- --paper [--patch-grid G]` times the paper preset's training step instead.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
+#![allow(clippy::too_many_lines, clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a bench may fail loudly
 
 use std::time::Instant;
 

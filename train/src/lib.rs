@@ -22,9 +22,6 @@
 //! assert!(scores.into_data().try_to_vec::<f32>().unwrap().iter().all(|s| s.abs() <= 1.0 + 1e-6));
 //! ```
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod action_grad;

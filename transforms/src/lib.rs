@@ -27,9 +27,6 @@
 //! # }
 //! ```
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod actions;

@@ -12,9 +12,6 @@
 //! # let _ = MetricRow::ALL;
 //! ```
 
-#![warn(unreachable_pub)]
-#![warn(missing_docs)]
-#![warn(clippy::too_many_lines)]
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod dashboard;

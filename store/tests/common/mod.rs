@@ -1,5 +1,7 @@
 //! Synthetic episodes for the store's tests and benchmarks.
 #![allow(dead_code)]
+// Helpers shared by test and bench crates: `pub` for the files that include them.
+#![allow(unreachable_pub)]
 
 pub mod backend;
 
