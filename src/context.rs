@@ -22,12 +22,19 @@ impl Context {
 
     /// The existing store.
     pub async fn open_store(&self) -> anyhow::Result<touchline_store::Store> {
-        Ok(touchline_store::Store::open(&self.store_location()?, &self.config.store.s3()).await?)
+        Ok(touchline_store::Store::builder(self.store_location()?)
+            .with_s3(self.config.store.s3())
+            .open()
+            .await?)
     }
 
     /// The store, initialised where it holds none yet (a local directory is created).
     pub async fn open_or_init_store(&self) -> anyhow::Result<touchline_store::Store> {
-        Ok(touchline_store::Store::open_or_init(&self.store_location()?, &self.config.store.s3()).await?)
+        Ok(touchline_store::Store::builder(self.store_location()?)
+            .with_s3(self.config.store.s3())
+            .init_if_missing()
+            .open()
+            .await?)
     }
 
     /// The service's own files (uploads, jobs, SQLite): `[service] dir`, else beside a local

@@ -7,8 +7,8 @@
 mod config;
 mod context;
 mod demo;
-mod demo_recordings;
 mod embed_cmd;
+mod episodes_cmd;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;
@@ -16,6 +16,7 @@ mod serve_cmd;
 mod stats_cmd;
 mod store_cmd;
 mod train_cmd;
+mod train_display;
 mod viz_cmd;
 
 use std::path::PathBuf;
@@ -138,6 +139,8 @@ enum Command {
     /// Feasibility scores of recorded actions against the observations around them, by a CPM
     /// checkpoint, written into the store as a new version.
     Score(train_cmd::ScoreArgs),
+    /// The episodes of a version, all or those a `--where` selection picks (docs/QUERY.md).
+    Episodes(episodes_cmd::EpisodesArgs),
     /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
     /// written into the store as tables a pair spec can serve instead of pixels.
     Embed(embed_cmd::EmbedArgs),
@@ -212,6 +215,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Train(command) => train_cmd::train(&context, command).await,
             Command::Score(args) => train_cmd::score(&context, args).await,
             Command::Embed(args) => embed_cmd::embed(&context, args).await,
+            Command::Episodes(args) => episodes_cmd::run(&context, args).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -70,8 +70,11 @@ fn mib(bytes: u64) -> String {
 
 pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<ExitCode> {
     if let StoreCommand::Init = command {
-        let store =
-            touchline_store::Store::open_or_create(&context.store_location()?, &context.config.store.s3()).await?;
+        let store = touchline_store::Store::builder(context.store_location()?)
+            .with_s3(context.config.store.s3())
+            .create_if_missing()
+            .open()
+            .await?;
         let version = store.init().await?;
         if context.json {
             print_json(&json!({"location": store.location(), "version": version}))?;

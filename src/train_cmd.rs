@@ -4,12 +4,12 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context as _;
-use indicatif::{ProgressBar, ProgressStyle};
 use touchline_client::Client;
 use touchline_store::{EpisodeId, Store};
-use touchline_train::{Batches, Metrics, RunEvent, RunPlan, ScoreWindow, TrainConfig};
+use touchline_train::{Batches, RunPlan, ScoreWindow, TrainConfig};
 
 use crate::Context;
+use crate::train_display::{TrainOutput, train_blocking, validation_line};
 
 #[derive(Debug, clap::Subcommand)]
 pub enum TrainCommand {
@@ -83,81 +83,6 @@ fn merge(base: &mut toml::Value, overrides: toml::Value) {
         }
         (slot, value) => *slot = value,
     }
-}
-
-/// What a training run prints while it runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TrainOutput {
-    /// A progress bar and a line per validation (a terminal).
-    Bar,
-    /// One JSON line of metrics per step and validation (`--json`).
-    JsonLines,
-    /// Nothing (inside `demo --json`, whose one document comes at the end).
-    Quiet,
-}
-
-fn progress_bar(total: u64, output: TrainOutput) -> ProgressBar {
-    if output != TrainOutput::Bar {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar
-}
-
-/// Runs a training job, printing as `output` says; returns the last validation metrics.
-pub fn train_blocking(
-    batches: &Batches,
-    config: TrainConfig,
-    plan: RunPlan<'_>,
-    output: TrainOutput,
-) -> anyhow::Result<Option<Metrics>> {
-    let mut bar = ProgressBar::hidden();
-    let last = touchline_train::train_cpm(batches, config, plan, &mut |event| match event {
-        RunEvent::Note(note) => eprintln!("{note}"),
-        RunEvent::Started {
-            total_steps,
-            epochs,
-            steps_per_epoch,
-            parameters,
-            step,
-        } => {
-            eprintln!(
-                "training the CPM: {total_steps} steps ({epochs} epochs of {steps_per_epoch}), {parameters} parameters, into {}",
-                plan.out.display()
-            );
-            bar = progress_bar(total_steps, output);
-            bar.set_position(step);
-        }
-        RunEvent::Metrics(m) => {
-            if m.kind == "train" {
-                bar.set_position(m.step);
-                bar.set_message(format!("loss {:.3}", m.loss));
-            } else {
-                bar.println(format!("epoch {}: validation {}", m.epoch, validation_line(m)));
-            }
-            if output == TrainOutput::JsonLines
-                && let Ok(line) = serde_json::to_string(m)
-            {
-                println!("{line}");
-            }
-        }
-    })?;
-    bar.finish_and_clear();
-    Ok(last)
-}
-
-fn validation_line(m: &Metrics) -> String {
-    format!(
-        "loss {:.3}, retrieval O->a {:.1} %, a->O {:.1} % (chance {:.1} %)",
-        m.loss,
-        100.0 * m.accuracy_o_to_a.unwrap_or(0.0),
-        100.0 * m.accuracy_a_to_o.unwrap_or(0.0),
-        100.0 * m.chance.unwrap_or(0.0)
-    )
 }
 
 pub async fn train(context: &Context, command: TrainCommand) -> anyhow::Result<ExitCode> {

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context as _;
-use touchline_store::{CollectionSystem, EpisodeId, Store};
+use touchline_store::{CollectionSystem, EpisodeId};
 use touchline_viz::{RecordingSummary, Selection};
 
 use crate::Context;
@@ -86,7 +86,7 @@ pub async fn viz(context: &Context, args: VizArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let summary = match (&args.out, &args.connect) {
-        (Some(out), _) => save(views, out).await?,
+        (Some(out), _) => touchline_viz::save_views(views, out).await?,
         (None, Some(addr)) => {
             let target = viewer_url(addr);
             tokio::task::spawn_blocking(move || touchline_viz::stream_to(&target, &views))
@@ -116,30 +116,6 @@ fn viewer_url(addr: &str) -> String {
     }
 }
 
-/// Reads the selection and writes its recording to `out`.
-pub async fn write_recording(
-    store: &Store,
-    version: Option<u64>,
-    selection: &Selection,
-    out: &Path,
-) -> anyhow::Result<RecordingSummary> {
-    let snapshot = store.snapshot(version).await?;
-    let views = touchline_viz::load_views(&snapshot, selection, &Default::default()).await?;
-    save(views, out).await
-}
-
-async fn save(views: Vec<touchline_viz::EpisodeView>, out: &Path) -> anyhow::Result<RecordingSummary> {
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    let path = out.to_owned();
-    Ok(
-        tokio::task::spawn_blocking(move || touchline_viz::save_rrd(&path, &views))
-            .await
-            .context("the recording thread")??,
-    )
-}
-
 fn print_summary(context: &Context, summary: &RecordingSummary, target: &str, file: bool) {
     if context.json {
         println!("{}", serde_json::json!({ "recording": target, "summary": summary }));
@@ -163,25 +139,9 @@ fn print_summary(context: &Context, summary: &RecordingSummary, target: &str, fi
     }
 }
 
-/// Writes the dashboard of `version` to `out` as one self-contained page (drill-downs are
-/// sections of the same page; `recording` is linked from each, `{id}` replaced).
-pub async fn write_dashboard(
-    store: &Store,
-    version: Option<u64>,
-    out: &Path,
-    recording: Option<String>,
-) -> anyhow::Result<()> {
-    let mut data = touchline_viz::dashboard_data(store, version).await?;
-    data.recording_href = recording;
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    std::fs::write(out, touchline_viz::dashboard_html(&data)).with_context(|| format!("writing {}", out.display()))
-}
-
 pub async fn dashboard(context: &Context, version: Option<u64>, out: &Path) -> anyhow::Result<ExitCode> {
     let store = context.open_store().await?;
-    write_dashboard(&store, version, out, None).await?;
+    touchline_viz::write_dashboard(&store, version, out, None).await?;
     if context.json {
         println!("{}", serde_json::json!({ "dashboard": out }));
     } else {

@@ -85,8 +85,7 @@ fn a_changed_pixel_byte_fails_the_pair_batch_that_would_serve_it() {
     let dir = tempfile::tempdir().unwrap();
     let runtime = touchline_testkit::current_thread_runtime();
     runtime.block_on(async {
-        let store = Store::create_local(dir.path()).unwrap();
-        store.init().await.unwrap();
+        let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
         let id = EpisodeId::new("ep-0").unwrap();
         let stream = StreamName::new("wrist_cam").unwrap();
         let media = media_rows(&id);

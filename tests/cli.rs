@@ -344,3 +344,57 @@ fn tokens_are_made_listed_revoked_and_served_with() {
     let again = touchline(&store, &["token", "revoke", "trainer"]);
     assert!(!again.status.success() && stderr(&again).contains("no live token named"));
 }
+
+#[test]
+fn episodes_are_listed_and_selected_with_where() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let fixtures = support::fixtures();
+    assert!(touchline(&store, &["store", "init"]).status.success());
+    for source in ["lerobot/v30", "vr_teleop/clean"] {
+        let path = fixtures.join(source);
+        let ingest = touchline(&store, &["ingest", path.to_str().unwrap()]);
+        assert!(ingest.status.success(), "{}", stderr(&ingest));
+    }
+    let all = stdout_json(&touchline(&store, &["--json", "episodes"]));
+    let total = all["episodes_in_version"].as_u64().unwrap();
+    assert_eq!(all["selected"].as_u64(), Some(total));
+    let systems: std::collections::BTreeSet<String> = all["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["system"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(systems.len(), 2, "{systems:?}");
+
+    let tacumi = stdout_json(&touchline(
+        &store,
+        &[
+            "--json",
+            "episodes",
+            "--where",
+            "system = 'tacumi' and frame_count > 15",
+        ],
+    ));
+    // The fixture's two TacUMI episodes have 20 and 15 frames.
+    let picked = tacumi["episodes"].as_array().unwrap();
+    assert_eq!(picked.len(), 1, "{tacumi}");
+    assert_eq!(
+        (picked[0]["system"].as_str(), picked[0]["frame_count"].as_u64()),
+        (Some("tacumi"), Some(20))
+    );
+    assert_eq!(tacumi["where"], "system = 'tacumi' and frame_count > 15");
+
+    // A selection that does not parse names the character; one that selects nothing says so.
+    let bad = touchline(&store, &["episodes", "--where", "fps = 'thirty'"]);
+    assert!(!bad.status.success());
+    assert!(stderr(&bad).contains("character 7"), "{}", stderr(&bad));
+    let none = touchline(&store, &["episodes", "--where", "task = 'no such task'"]);
+    assert!(!none.status.success());
+    let message = stderr(&none);
+    assert!(
+        message.contains("selects none of the") && message.contains("no such task"),
+        "{message}"
+    );
+    assert_said_once(&message);
+}

@@ -407,7 +407,12 @@ async fn take_over(
 
 async fn run_cluster(hosts: &[Host], s3: &s3::S3Server, database: String, dir: &Path, namespaces: bool) {
     let location = s3.fresh_location();
-    let store = Store::open_or_init(&location, &s3.settings()).await.unwrap();
+    let store = Store::builder(&location)
+        .with_s3(s3.settings())
+        .init_if_missing()
+        .open()
+        .await
+        .unwrap();
     let cluster = Cluster {
         hosts,
         s3,
@@ -642,7 +647,7 @@ fn scaling_figures() {
             std::fs::create_dir_all(&run).unwrap();
             let database = support::fresh_database("postgres", &run).await;
             let location = server.fresh_location();
-            let store = Store::open_or_init(&location, &server.settings()).await.unwrap();
+            let store = Store::builder(&location).with_s3(server.settings()).init_if_missing().open().await.unwrap();
             let cluster = Cluster {
                 hosts: &hosts,
                 s3: server,
@@ -684,7 +689,7 @@ fn scaling_figures() {
         let db = Db::connect(&database).await.unwrap();
         let token = db.create_token("reader", Role::Reader).await.unwrap().token;
         let local = dir.path().join("local-store");
-        Store::open_or_init(&touchline_store::StoreLocation::Local(local.clone()), &server.settings())
+        Store::builder(&local).init_if_missing().open()
             .await
             .unwrap();
         let status = Command::new(touchline_bin())
@@ -708,7 +713,7 @@ fn scaling_figures() {
             database: database.clone(),
             dir: &run,
         };
-        let version = Store::open(&location, &server.settings()).await.unwrap().latest_version().await.unwrap();
+        let version = Store::builder(&location).with_s3(server.settings()).open().await.unwrap().latest_version().await.unwrap();
         for replicas in [1usize, 2] {
             let mut running = Vec::new();
             let mut bases = Vec::new();

@@ -20,16 +20,20 @@ use touchline_transforms::{EpisodeFilter, NoiseMode, PairSpec};
 fn simulated_store(options: &SimulateOptions) -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
     let written = simulate_tacumi(&dir.path().join("rec"), options).unwrap();
-    let store = Store::create_local(dir.path().join("store")).unwrap();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(async {
-        store.init().await.unwrap();
+    let store = rt.block_on(async {
+        let store = Store::builder(dir.path().join("store"))
+            .init_if_missing()
+            .open()
+            .await
+            .unwrap();
         ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
             .await
             .unwrap();
+        store
     });
     (dir, store)
 }
@@ -496,14 +500,19 @@ fn held_out_retrieval(store: &Store, mut config: TrainConfig, steps: usize) -> (
     );
     val_spec.noise.max_fraction = 0.0;
     config.spec = train_spec.clone();
+    // burn-flex splits its reductions over the current rayon pool as work is stolen: on the
+    // process's shared pool, the tests that train beside each other change each other's
+    // sums. A pool of one thread per run makes a run a function of its inputs (the tests run
+    // two at a time on two cores, so the cores stay busy).
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let mut source = LocalSource::new(store, None, train_spec).unwrap();
-    let mut trainer = Trainer::new(config, &mut source, Device::flex().autodiff()).unwrap();
+    let mut trainer = pool.install(|| Trainer::new(config, &mut source, Device::flex().autodiff()).unwrap());
     val_spec.normalizer = trainer.config().spec.normalizer.clone();
     let mut validation = LocalSource::new(store, None, val_spec).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let started = std::time::Instant::now();
-    let history = trainer
-        .run(&mut source, Some(&mut validation), dir.path(), None, &mut |_| {})
+    let history = pool
+        .install(|| trainer.run(&mut source, Some(&mut validation), dir.path(), None, &mut |_| {}))
         .unwrap();
     let last = history.last().unwrap();
     eprintln!(

@@ -106,7 +106,7 @@ async fn train_from_the_store_then_score_into_a_new_version() {
     assert_eq!(report["hz"], 15.0);
     // The scores table: one row per frame of both episodes, five scores each, NaN only
     // where the neighbour is outside the episode.
-    let store = Store::local(&store_dir).unwrap();
+    let store = Store::builder(&store_dir).open().await.unwrap();
     let snapshot = store.snapshot(None).await.unwrap();
     let batches = snapshot.scan_table(&TableName::Scores).await.unwrap();
     let rows: usize = batches.iter().map(|b| b.num_rows()).sum();

@@ -24,8 +24,11 @@ async fn simulated_recordings_of_every_system_ingest_and_converge() {
     let written = simulate(&dir.path().join("rec"), &options).unwrap();
     // TacUMI dataset, raw SLAM demo, replay buffer, VR bag.
     assert_eq!(written.len(), 4);
-    let store = Store::create_local(dir.path().join("store")).unwrap();
-    store.init().await.unwrap();
+    let store = Store::builder(dir.path().join("store"))
+        .init_if_missing()
+        .open()
+        .await
+        .unwrap();
     for w in &written {
         let report = ingest_path(&store, &w.path, Some(w.system), &IngestConfig::default(), &NoProgress)
             .await

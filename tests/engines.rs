@@ -41,7 +41,7 @@ const RECORDINGS: [&str; 3] = ["lerobot/v30", "slam_umi/dataset.zarr.zip", "vr_t
 
 /// What touchline itself says of the latest version: the sum of every frame's timestamp.
 async fn timestamp_sum(location: &StoreLocation, settings: &S3Settings) -> f64 {
-    let store = Store::open(location, settings).await.unwrap();
+    let store = Store::builder(location).with_s3(settings.clone()).open().await.unwrap();
     let snapshot = store.snapshot(None).await.unwrap();
     let mut sum = 0.0;
     for episode in snapshot.episodes().await.unwrap() {

@@ -35,7 +35,7 @@ fn fixture(rel: &str) -> PathBuf {
 /// A store with the TacUMI LeRobot v3 fixture (wrist camera, tactile images, force fields)
 /// and the SLAM-UMI replay buffer (two arms).
 fn store(dir: &Path) -> Store {
-    let store = Store::create_local(dir).unwrap();
+    let store = touchline_testkit::local_store(dir);
     touchline_testkit::runtime(2).block_on(ingest_into(&store, &["lerobot/v30", "slam_umi/dataset.zarr.zip"]));
     store
 }
@@ -581,7 +581,7 @@ mod determinism {
                 store(dir.path());
                 dir
             });
-            let store = Store::local(dir.path()).unwrap();
+            let store = touchline_testkit::local_store(dir.path());
             let spec = PairSpec {
                 seed,
                 batch_size,
@@ -630,7 +630,7 @@ fn joints_with_grippers(frame: &touchline_store::FrameRecord) -> Vec<f32> {
 #[test]
 fn joint_space_actions_come_with_the_joints() {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::create_local(dir.path()).unwrap();
+    let store = touchline_testkit::local_store(dir.path());
     touchline_testkit::runtime(2).block_on(async {
         ingest_into(&store, &["vr_teleop/clean", "lerobot/v30"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
@@ -815,7 +815,7 @@ fn pyarrow_reads_the_wire_format() {
 #[test]
 fn short_episodes_are_left_out_and_reported() {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::create_local(dir.path()).unwrap();
+    let store = touchline_testkit::local_store(dir.path());
     touchline_testkit::runtime(2).block_on(async {
         ingest_into(&store, &["lerobot/v30"]).await;
         let snapshot = store.snapshot(None).await.unwrap();
@@ -862,7 +862,7 @@ fn short_episodes_are_left_out_and_reported() {
 fn a_joint_space_only_dataset_trains_in_joint_space_and_has_no_pose_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    let store = Store::create_local(&store_dir).unwrap();
+    let store = touchline_testkit::local_store(&store_dir);
     touchline_testkit::runtime(2).block_on(async {
         ingest_into(&store, &["lerobot_bi_arx5"]).await;
         let snapshot = store.snapshot(None).await.unwrap();

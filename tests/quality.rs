@@ -32,8 +32,7 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
             ..Default::default()
         };
         let written = simulate(&dir.path().join("rec"), &options).unwrap();
-        let store = Store::create_local(&store_dir).unwrap();
-        store.init().await.unwrap();
+        let store = Store::builder(&store_dir).init_if_missing().open().await.unwrap();
         for w in &written {
             ingest_path(&store, &w.path, None, &IngestConfig::default(), &NoProgress)
                 .await
@@ -99,7 +98,7 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
     assert_eq!(again["version"].as_u64(), Some(version));
     // Metrics stored under older definitions are recomputed (one new version), not reused.
     rt.block_on(async {
-        let store = Store::local(&store_dir).unwrap();
+        let store = Store::builder(&store_dir).open().await.unwrap();
         let mut txn = store.begin().await.unwrap();
         txn.attach("quality", serde_json::json!({"metrics_version": 1}));
         txn.commit("metrics of an older touchline").await.unwrap();
@@ -154,7 +153,7 @@ fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
         .build()
         .unwrap();
     rt.block_on(async {
-        let store = Store::create_local(&store_dir).unwrap();
+        let store = Store::builder(&store_dir).create_if_missing().open().await.unwrap();
         let old = store.snapshot(None).await.unwrap();
         assert_eq!(old.version(), 3);
         let episodes = old.episodes().await.unwrap();

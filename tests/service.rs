@@ -650,7 +650,7 @@ async fn two_servers_over_one_store_and_database_serve_identical_batches() {
         )
         .await;
         let two = Server::start(
-            &Store::local(dir.path().join("store")).unwrap(),
+            &Store::builder(dir.path().join("store")).open().await.unwrap(),
             &dir.path().join("service"),
             &database,
             ServiceConfig::default(),

@@ -72,8 +72,7 @@ fn incremental_statistics_equal_a_single_pass() {
     ];
     let make = |name: &str| {
         let path = dir.path().join(name);
-        let store = Store::create_local(&path).unwrap();
-        rt.block_on(store.init()).unwrap();
+        let store = rt.block_on(Store::builder(&path).init_if_missing().open()).unwrap();
         (path, store)
     };
     // Incremental: stats after each ingest.

@@ -126,8 +126,7 @@ async fn main() {
         .and_then(|v| v.parse().ok());
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    let store = Store::create_local(&store_dir).unwrap();
-    store.init().await.unwrap();
+    let store = Store::builder(&store_dir).init_if_missing().open().await.unwrap();
     let recordings = dir.path().join("recordings");
     let options = touchline_sim::SimulateOptions {
         demos_per_task: 2,

@@ -10,7 +10,7 @@
 //! ```no_run
 //! # async fn run() -> Result<(), touchline_api::ApiError> {
 //! use touchline_api::{Service, ServiceConfig, serve};
-//! let store = touchline_store::Store::local("touchline-store")?;
+//! let store = touchline_store::Store::builder(std::path::Path::new("touchline-store")).open().await?;
 //! let config = ServiceConfig::default();
 //! let dir = config.dir_for(std::path::Path::new("touchline-store"));
 //! let database = config.database_for(std::path::Path::new("touchline-store"));

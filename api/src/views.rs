@@ -77,6 +77,7 @@ pub(crate) async fn keep_fresh(
     every: std::time::Duration,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
+    let mut failures = FailureLog::default();
     loop {
         tokio::select! {
             () = tokio::time::sleep(every) => {}
@@ -85,9 +86,52 @@ pub(crate) async fn keep_fresh(
         if !service.0.dashboard.viewed() {
             continue;
         }
-        if let Err(error) = rendered(&service).await {
-            tracing::warn!(error = %touchline_store::error_line(&error), "refreshing the dashboard");
+        match rendered(&service).await {
+            Ok(_) => {
+                if let Some(attempts) = failures.succeeded() {
+                    tracing::info!(failed_attempts = attempts, "refreshing the dashboard works again");
+                }
+            }
+            Err(error) => {
+                let line = touchline_store::error_line(&error);
+                if let Some(attempts) = failures.failed(&line, tokio::time::Instant::now()) {
+                    tracing::warn!(error = %line, failed_attempts = attempts, "refreshing the dashboard");
+                }
+            }
         }
+    }
+}
+
+/// When a repeated failure is worth a log line: when it starts, when its cause changes and
+/// every [`FailureLog::REPEAT`] while it lasts (the store unreachable for an hour is 12
+/// lines, not 720).
+#[derive(Debug, Default)]
+struct FailureLog {
+    /// The last cause logged, when, and the failed attempts so far.
+    failing: Option<(String, tokio::time::Instant, u64)>,
+}
+
+impl FailureLog {
+    const REPEAT: std::time::Duration = std::time::Duration::from_secs(300);
+
+    /// A failure with cause `line` at `now`: the attempts so far where it is to be logged.
+    fn failed(&mut self, line: &str, now: tokio::time::Instant) -> Option<u64> {
+        let attempts = self.failing.as_ref().map_or(0, |f| f.2) + 1;
+        match &mut self.failing {
+            Some((last, logged, count)) if last == line && now.duration_since(*logged) < Self::REPEAT => {
+                *count = attempts;
+                None
+            }
+            _ => {
+                self.failing = Some((line.to_owned(), now, attempts));
+                Some(attempts)
+            }
+        }
+    }
+
+    /// A success: the failed attempts before it, where there were any.
+    fn succeeded(&mut self) -> Option<u64> {
+        self.failing.take().map(|f| f.2)
     }
 }
 
@@ -274,3 +318,21 @@ async fn recording(service: &Service, version: Option<u64>, selection: Selection
 #[derive(utoipa::OpenApi)]
 #[openapi(paths(dashboard, dashboard_episode, dashboard_recording, recording_v1))]
 pub(crate) struct ViewsDoc;
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_lasting_failure_is_logged_when_it_starts_changes_and_every_five_minutes() {
+        let start = tokio::time::Instant::now();
+        let at = |s: u64| start + std::time::Duration::from_secs(s);
+        let mut log = super::FailureLog::default();
+        assert_eq!(log.failed("store unreachable", at(0)), Some(1));
+        assert_eq!(log.failed("store unreachable", at(5)), None);
+        assert_eq!(log.failed("store unreachable", at(299)), None);
+        assert_eq!(log.failed("store unreachable", at(300)), Some(4));
+        assert_eq!(log.failed("a corrupt file", at(305)), Some(5));
+        assert_eq!(log.succeeded(), Some(5));
+        assert_eq!(log.succeeded(), None);
+        assert_eq!(log.failed("store unreachable", at(310)), Some(1));
+    }
+}

@@ -64,17 +64,17 @@ fn source_of(kind: SourceKind, path: &Path) -> Result<(SourceInfo, Vec<PathBuf>)
     })
 }
 
-/// Runs `work` (file reading, hashing, decoding: CPU and blocking I/O) as a CPU task
-/// ([`touchline_store::spawn_cpu`]: at most one per core at once, beside the service's other
-/// CPU work), so the async runtime's workers stay free for requests, forwarding its progress
-/// events to `progress` on the caller's task.
+/// Runs `work` (file reading, hashing, decoding: CPU and blocking I/O) as a long CPU task
+/// ([`touchline_store::spawn_cpu_long`]: at most one fewer at once than the cores, so that a
+/// server's short CPU work always finds a core), off the async runtime's workers, forwarding
+/// its progress events to `progress` on the caller's task.
 async fn off_runtime<T: Send + 'static>(
     path: &Path,
     progress: &dyn Progress,
     work: impl FnOnce(&dyn Progress) -> Result<T> + Send + 'static,
 ) -> Result<T> {
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-    let mut task = touchline_store::spawn_cpu("reading a recording", move || work(&Forward(tx)));
+    let mut task = touchline_store::spawn_cpu_long("reading a recording", move || work(&Forward(tx)));
     let joined = loop {
         tokio::select! {
             Some(event) = rx.recv() => event.apply(progress),

@@ -47,7 +47,7 @@ fn ingest_within(
     std::thread::spawn(move || {
         let path = owned;
         let outcome = touchline_testkit::runtime(2).block_on(async {
-            let store = Store::open_or_init_local(&store_dir).await.unwrap();
+            let store = Store::builder(&store_dir).init_if_missing().open().await.unwrap();
             ingest_path(&store, &path, None, &config, &NoProgress).await
         });
         let _ = tx.send(outcome);
@@ -66,7 +66,7 @@ fn refused_with(path: &Path, config: IngestConfig) -> IngestError {
     let store_dir = dir.path().join("store");
     let err = ingest_within(&store_dir, path, config, Duration::from_secs(120)).unwrap_err();
     touchline_testkit::runtime(2).block_on(async {
-        let store = Store::local(&store_dir).unwrap();
+        let store = Store::builder(&store_dir).open().await.unwrap();
         assert_eq!(store.latest_version().await.unwrap(), 0, "nothing committed: {err}");
         assert!(store.verify(None).await.unwrap().ok());
     });
@@ -405,7 +405,7 @@ fn ingested(dir: &Path, table: &TableName) -> (Store, PathBuf, String) {
         Duration::from_secs(300),
     )
     .unwrap();
-    let store = Store::local(&store_dir).unwrap();
+    let store = touchline_testkit::local_store(&store_dir);
     let manifest = touchline_testkit::runtime(2).block_on(store.manifest(1)).unwrap();
     let file = manifest.tables[table].files[0].path.clone();
     (store, store_dir, file)

@@ -35,8 +35,7 @@ fn child(store_dir: &Path, source: &Path) {
         .build()
         .unwrap();
     rt.block_on(async {
-        let store = Store::create_local(store_dir).unwrap();
-        store.init().await.unwrap();
+        let store = Store::builder(store_dir).init_if_missing().open().await.unwrap();
         let started = Instant::now();
         let report = ingest_path(&store, source, None, &IngestConfig::default(), &NoProgress)
             .await

@@ -60,8 +60,9 @@ fn runtime() -> tokio::runtime::Runtime {
 fn writes(c: &mut Criterion) {
     let rt = runtime();
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::create_local(dir.path()).expect("store");
-    rt.block_on(store.init()).expect("init");
+    let store = rt
+        .block_on(Store::builder(dir.path()).init_if_missing().open())
+        .expect("store");
 
     let frames = frames_to_batch(&synthetic("bench-frames", &FRAMES_SHAPE, 1).frames).expect("batch");
     let mut group = c.benchmark_group("write");
@@ -97,9 +98,10 @@ fn writes(c: &mut Criterion) {
 }
 
 fn build_take_store(rt: &tokio::runtime::Runtime, dir: &std::path::Path) -> Store {
-    let store = Store::create_local(dir).expect("store");
+    let store = rt
+        .block_on(Store::builder(dir).init_if_missing().open())
+        .expect("store");
     rt.block_on(async {
-        store.init().await.expect("init");
         for commit in 0..10u32 {
             let episodes: Vec<_> = (0..10u32)
                 .map(|k| synthetic(&format!("ep-{commit:02}-{k:02}"), &TAKE_SHAPE, commit * 10 + k))

@@ -6,6 +6,9 @@
 //!   reading) on the runtime's blocking threads, one permit per core: a request's CPU work
 //!   queues behind the others (first come, first served) instead of taking a thread of the
 //!   runtime that serves requests or oversubscribing the cores.
+//! - [`spawn_cpu_long`] is [`spawn_cpu`] for work of minutes (an ingest's reading): at most
+//!   one fewer at once than the cores (at least one), so that on any machine with two cores
+//!   or more a permit stays free for the short tasks a server answers requests with.
 //! - [`spawn_cpu_future`] runs a future that mixes reads with CPU work (a store read decodes
 //!   its pages as they arrive, the pair sampler assembles a batch) on the runtime's workers.
 //! - [`par_map`] splits one CPU task's items over the cores (scoped threads, results in input
@@ -33,6 +36,7 @@ use crate::error::{Result, StoreError};
 static RUNTIME: OnceLock<Option<tokio::runtime::Runtime>> = OnceLock::new();
 static THREADS: OnceLock<usize> = OnceLock::new();
 static PERMITS: OnceLock<Arc<tokio::sync::Semaphore>> = OnceLock::new();
+static LONG_PERMITS: OnceLock<Arc<tokio::sync::Semaphore>> = OnceLock::new();
 
 thread_local! {
     /// Whether this thread is one of the CPU runtime's: a future started here already runs
@@ -41,10 +45,13 @@ thread_local! {
 }
 
 /// Sizes the CPU pool (before its first use; later calls change nothing). Returns whether
-/// this size is the one in effect.
+/// this size is the one in effect (also when it was already, by an earlier call or by
+/// default).
 pub fn init_cpu_threads(threads: usize) -> bool {
     let threads = threads.max(1);
-    *THREADS.get_or_init(|| threads) == threads && RUNTIME.get().is_none()
+    // The runtime and the permits are both sized from `THREADS` when first used, so the size
+    // set here is the one in effect exactly when `THREADS` holds it.
+    *THREADS.get_or_init(|| threads) == threads
 }
 
 /// The CPU pool's size: CPU tasks that run at once.
@@ -54,6 +61,13 @@ pub fn cpu_threads() -> usize {
 
 fn permits() -> Arc<tokio::sync::Semaphore> {
     Arc::clone(PERMITS.get_or_init(|| Arc::new(tokio::sync::Semaphore::new(cpu_threads()))))
+}
+
+/// Long tasks running at once: one fewer than the cores, at least one.
+fn long_permits() -> Arc<tokio::sync::Semaphore> {
+    Arc::clone(
+        LONG_PERMITS.get_or_init(|| Arc::new(tokio::sync::Semaphore::new(cpu_threads().saturating_sub(1).max(1)))),
+    )
 }
 
 /// The CPU runtime; `None` if it could not be started (then work runs on the caller's
@@ -116,16 +130,40 @@ where
     R: Send + 'static,
     F: FnOnce() -> R + Send + 'static,
 {
+    spawn_with(task, None, work)
+}
+
+/// [`spawn_cpu`] for work that holds its permit for minutes (an ingest's reading): it first
+/// waits for one of `cores - 1` long-task permits (at least one), so that long tasks never
+/// hold every core's permit and a request's short CPU task finds one free.
+pub fn spawn_cpu_long<R, F>(task: &'static str, work: F) -> CpuTask<R>
+where
+    R: Send + 'static,
+    F: FnOnce() -> R + Send + 'static,
+{
+    spawn_with(task, Some(long_permits()), work)
+}
+
+fn spawn_with<R, F>(task: &'static str, long: Option<Arc<tokio::sync::Semaphore>>, work: F) -> CpuTask<R>
+where
+    R: Send + 'static,
+    F: FnOnce() -> R + Send + 'static,
+{
     let span = tracing::Span::current();
     let permits = permits();
     // Started at once (its permit is awaited on the CPU runtime, not by the caller), so the
     // work goes on whether or not the task is awaited.
     let start = async move {
-        // The semaphore is never closed, so the acquire cannot fail; a failure would only
-        // drop the bound, not the work.
+        // The semaphores are never closed, so the acquires cannot fail; a failure would only
+        // drop the bound, not the work. A long task takes its long permit first, so that it
+        // never holds a core's permit while it waits.
+        let long_permit = match long {
+            Some(long) => long.acquire_owned().await.ok(),
+            None => None,
+        };
         let permit = permits.acquire_owned().await.ok();
         let run = move || {
-            let _permit = permit;
+            let _permits = (permit, long_permit);
             let _entered = span.enter();
             work()
         };
@@ -213,6 +251,10 @@ pub fn par_map_on<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) 
 mod tests {
     use super::*;
 
+    /// The tests that hold the shared pool's permits on purpose run one at a time: each
+    /// counts how many of its own tasks run at once.
+    static POOL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
     #[test]
     fn results_keep_input_order_on_any_thread_count() {
         let items: Vec<u64> = (0..1001).collect();
@@ -224,7 +266,60 @@ mod tests {
     }
 
     #[tokio::test(flavor = "current_thread")]
+    async fn long_tasks_leave_a_core_for_short_ones() {
+        let _serial = POOL.lock().await;
+        use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+        let cores = cpu_threads();
+        let allowed = cores.saturating_sub(1).max(1);
+        let release = Arc::new(AtomicBool::new(false));
+        let (running, most) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+        let longs: Vec<_> = (0..cores + 2)
+            .map(|_| {
+                let (release, running, most) = (Arc::clone(&release), Arc::clone(&running), Arc::clone(&most));
+                spawn_cpu_long("test long", move || {
+                    let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+                    most.fetch_max(now, Ordering::SeqCst);
+                    // Held until released (a bound in case the test fails before that).
+                    let until = std::time::Instant::now() + std::time::Duration::from_secs(20);
+                    while !release.load(Ordering::SeqCst) && std::time::Instant::now() < until {
+                        std::thread::sleep(std::time::Duration::from_millis(1));
+                    }
+                    running.fetch_sub(1, Ordering::SeqCst);
+                })
+            })
+            .collect();
+        let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while running.load(Ordering::SeqCst) < allowed && std::time::Instant::now() < until {
+            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        }
+        assert_eq!(running.load(Ordering::SeqCst), allowed, "{cores} cores");
+        if cores >= 2 {
+            // Every long permit is held, and still a short task runs.
+            assert_eq!(spawn_cpu("test short", || 7).await.unwrap(), 7);
+            assert_eq!(
+                running.load(Ordering::SeqCst),
+                allowed,
+                "the long tasks still hold theirs"
+            );
+        }
+        release.store(true, Ordering::SeqCst);
+        for long in longs {
+            long.await.unwrap();
+        }
+        assert_eq!(most.load(Ordering::SeqCst), allowed);
+    }
+
+    #[test]
+    fn sizing_the_pool_says_whether_the_size_asked_for_is_in_effect() {
+        let size = cpu_threads();
+        assert!(init_cpu_threads(size), "the size in effect, asked for again");
+        assert!(!init_cpu_threads(size + 1), "a later call changes nothing");
+        assert_eq!(cpu_threads(), size);
+    }
+
+    #[tokio::test(flavor = "current_thread")]
     async fn cpu_tasks_run_on_the_cpu_pool_and_never_more_than_its_size_at_once() {
+        let _serial = POOL.lock().await;
         let running = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let most = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let tasks: Vec<_> = (0..4 * cpu_threads() + 3)

@@ -33,6 +33,30 @@ pub enum StoreError {
         version: u64,
     },
 
+    /// An episode selection (`--where`) does not parse.
+    #[error("the selection {expression:?} at character {position}: expected {expected}, got {got}")]
+    Query {
+        /// The selection as given.
+        expression: String,
+        /// Where (1-based character).
+        position: usize,
+        /// What was expected there.
+        expected: String,
+        /// What came.
+        got: String,
+    },
+
+    /// An episode selection selects nothing.
+    #[error("the selection {expression:?} selects none of the {episodes} episodes of version {version}")]
+    EmptySelection {
+        /// The selection as given.
+        expression: String,
+        /// The store version.
+        version: u64,
+        /// Episodes it was evaluated on.
+        episodes: usize,
+    },
+
     /// A CPU task (`task`) stopped without a result.
     #[error("the CPU task {task:?} stopped without a result: {reason}")]
     CpuTask {

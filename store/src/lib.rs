@@ -5,7 +5,7 @@
 //! Data files are immutable and uniquely named; version `N` is the manifest
 //! `_versions/N.json`; a reader holds a [`Snapshot`] of one version whatever is committed
 //! meanwhile. Storage goes through `object_store`, so a bucket is a configuration change:
-//! [`Store::open`] takes a [`StoreLocation`] (`s3://bucket/prefix` or a directory) and
+//! [`Store::builder`] takes a [`StoreLocation`] (`s3://bucket/prefix` or a directory) and
 //! refuses an S3 server that does not honour conditional puts.
 //!
 //! ```
@@ -14,8 +14,7 @@
 //! # let dir = tempfile::tempdir()?;
 //! let runtime = tokio::runtime::Runtime::new()?;
 //! runtime.block_on(async {
-//!     let store = Store::create_local(dir.path())?;
-//!     store.init().await?;
+//!     let store = Store::builder(dir.path()).init_if_missing().open().await?;
 //!     let episode = EpisodeId::new("demo-0")?;
 //!     let frame = FrameRecord {
 //!         episode: episode.clone(),
@@ -46,13 +45,16 @@ mod ids;
 mod location;
 mod maintenance;
 mod manifest;
+mod query;
 mod records;
 mod schema;
 mod store;
 mod writer;
 
 pub use checksum::{ROW_CHECKSUM, VALUE_CHECKSUMS};
-pub use cpu::{CpuTask, cpu_threads, init_cpu_threads, par_map, par_map_on, spawn_cpu, spawn_cpu_future};
+pub use cpu::{
+    CpuTask, cpu_threads, init_cpu_threads, par_map, par_map_on, spawn_cpu, spawn_cpu_future, spawn_cpu_long,
+};
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
 pub use location::{S3Settings, StoreLocation};
@@ -60,6 +62,10 @@ pub use maintenance::{GcReport, LogEntry, SnapshotFile, SqlDialect, StoreInfo, T
 pub use manifest::{
     DATA_DIR, DataFile, EpisodeSpan, Manifest, Operation, OperationKind, SourceRecord, TableState, VERSIONS_DIR,
     manifest_path,
+};
+pub use query::{
+    Column as QueryColumn, ColumnKind as QueryColumnKind, Comparison as QueryComparison, EpisodeQuery,
+    Expr as QueryExpr, Literal as QueryLiteral,
 };
 pub use records::{
     ARM_COLUMNS, ArmState, EpisodeEmbeddings, EpisodeQuality, EpisodeRecord, EpisodeScores, FORCE_FIELD_COLS,
@@ -71,7 +77,7 @@ pub use schema::{
     FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema, episodes_schema, frames_schema, media_schema,
     schema_fingerprint, schema_for, scores_schema,
 };
-pub use store::{CommitOutcome, FrameSample, Snapshot, Store, StoreOptions, Transaction};
+pub use store::{CommitOutcome, FrameSample, Snapshot, Store, StoreBuilder, StoreOptions, Transaction};
 pub use writer::{TableWriter, writer_properties};
 
 /// Re-exported so that callers build batches with the same arrow version.

@@ -1,19 +1,14 @@
 //! Where a store lives: a local directory or an S3 bucket and prefix, and how to reach S3
 //! (endpoint, region, credentials from the AWS environment variables or a shared-credentials
 //! profile). Opening an S3 store checks that the server honours conditional puts, which the
-//! commit protocol is built on.
+//! commit protocol is built on (`store::remote`).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use object_store::aws::{AmazonS3Builder, S3ConditionalPut};
-use object_store::path::Path as ObjectPath;
-use object_store::prefix::PrefixStore;
-use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
 use serde::Deserialize;
 
 use crate::error::{Result, StoreError};
-use crate::store::Store;
 
 /// A store's location as the user writes it: `s3://bucket/prefix` or a directory.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -149,11 +144,11 @@ fn aws_file(variable: &str, name: &str) -> Option<PathBuf> {
 impl S3Settings {
     /// The object store for `bucket`, configured from these settings, the environment and
     /// the profile (in that order of precedence).
-    fn builder(&self, bucket: &str) -> AmazonS3Builder {
+    pub(crate) fn builder(&self, bucket: &str) -> AmazonS3Builder {
         let mut builder = AmazonS3Builder::from_env()
             .with_bucket_name(bucket)
             // `If-None-Match: *` on PUT and on CompleteMultipartUpload: S3 has honoured it
-            // since August 2024; the probe in `Store::open` refuses a server that ignores it.
+            // since August 2024; the probe in `StoreBuilder::open` refuses a server that ignores it.
             .with_conditional_put(S3ConditionalPut::ETagMatch);
         let profile = self
             .profile
@@ -207,180 +202,29 @@ impl S3Settings {
     }
 }
 
-impl Store {
-    /// Opens the store at `location` (a directory that exists, or an S3 bucket and prefix;
-    /// see [`StoreLocation`]). An S3 store is first checked for conditional puts.
-    pub async fn open(location: &StoreLocation, s3: &S3Settings) -> Result<Self> {
-        match location {
-            StoreLocation::Local(dir) => Self::local(dir),
-            StoreLocation::S3 { bucket, prefix } => {
-                let url = location.display();
-                let bucket_store = s3
-                    .builder(bucket)
-                    .build()
-                    .map_err(|e| StoreError::object_store(&url, e))?;
-                let objects: Arc<dyn ObjectStore> = if prefix.is_empty() {
-                    Arc::new(bucket_store)
-                } else {
-                    Arc::new(PrefixStore::new(bucket_store, prefix.as_str()))
-                };
-                let store = Self::from_object_store(objects, url);
-                // Once per bucket and endpoint in a process: handles are opened per request.
-                let key = format!("{:?} {bucket}", s3.endpoint);
-                let known = PROBED.lock().map(|set| set.contains(&key)).unwrap_or(false);
-                if !known {
-                    store.check_conditional_put().await?;
-                    if let Ok(mut set) = PROBED.lock() {
-                        set.insert(key);
-                    }
-                }
-                Ok(store)
-            }
-        }
-    }
-
-    /// As [`Store::open`], creating a local directory where there is none (a bucket must
-    /// exist: touchline never creates buckets).
-    pub async fn open_or_create(location: &StoreLocation, s3: &S3Settings) -> Result<Self> {
-        match location {
-            StoreLocation::Local(dir) => Self::create_local(dir),
-            StoreLocation::S3 { .. } => Self::open(location, s3).await,
-        }
-    }
-
-    /// The store at `location`, initialised (version 0) where it holds none yet.
-    pub async fn open_or_init(location: &StoreLocation, s3: &S3Settings) -> Result<Self> {
-        let store = Self::open_or_create(location, s3).await?;
-        match store.latest_version().await {
-            Ok(_) => Ok(store),
-            Err(StoreError::NotAStore { .. }) => {
-                store.init().await?;
-                Ok(store)
-            }
-            Err(error) => Err(error),
-        }
-    }
-
-    /// Creates a probe object twice with create-if-absent: the second must be refused.
-    /// A server that accepts it would let two commits both create the same version, so
-    /// the store refuses to work there instead of racing silently.
-    pub async fn check_conditional_put(&self) -> Result<()> {
-        let key = format!("{PROBE_DIR}/conditional-put-{}", uuid::Uuid::new_v4().simple());
-        let path = ObjectPath::from(key.as_str());
-        let create = PutOptions {
-            mode: PutMode::Create,
-            ..Default::default()
-        };
-        let unsupported = |got: String| StoreError::NoConditionalPut {
-            location: self.location().to_owned(),
-            got,
-        };
-        match self
-            .objects()
-            .put_opts(&path, PutPayload::from_static(b"1"), create.clone())
-            .await
-        {
-            Ok(_) => {}
-            Err(object_store::Error::NotImplemented { .. }) => {
-                return Err(unsupported("conditional puts disabled in the client".into()));
-            }
-            Err(e) => return Err(StoreError::object_store(key, e)),
-        }
-        let second = self
-            .objects()
-            .put_opts(&path, PutPayload::from_static(b"2"), create)
-            .await;
-        // Best effort: a leftover probe is one tiny object that `gc` does not touch.
-        let _ = self.objects().delete(&path).await;
-        match second {
-            Err(object_store::Error::AlreadyExists { .. } | object_store::Error::Precondition { .. }) => Ok(()),
-            Ok(_) => Err(unsupported(
-                "a second create-if-absent of the same key succeeded".into(),
-            )),
-            Err(e) => Err(unsupported(format!(
-                "the second create-if-absent failed otherwise: {e}"
-            ))),
-        }
-    }
-
-    /// Uploads the local file `from` as the object `key` (outside the store's tables: the
-    /// service's uploads, shared with workers on other hosts), in parts.
-    pub async fn put_blob(&self, key: &str, from: &Path) -> Result<u64> {
-        let location = ObjectPath::from(key);
-        let upload = self
-            .objects()
-            .put_multipart(&location)
-            .await
-            .map_err(|e| StoreError::object_store(key, e))?;
-        let mut upload = object_store::WriteMultipart::new_with_chunk_size(upload, crate::writer::UPLOAD_CHUNK);
-        let io = |source| StoreError::Io {
-            path: from.to_owned(),
-            source,
-        };
-        let mut file = tokio::fs::File::open(from).await.map_err(io)?;
-        let mut buffer = vec![0u8; crate::writer::UPLOAD_CHUNK];
-        let mut total = 0u64;
-        loop {
-            let n = tokio::io::AsyncReadExt::read(&mut file, &mut buffer)
-                .await
-                .map_err(io)?;
-            if n == 0 {
-                break;
-            }
-            upload
-                .wait_for_capacity(4)
-                .await
-                .map_err(|e| StoreError::object_store(key, e))?;
-            upload.write(buffer.get(..n).unwrap_or(&buffer));
-            total += n as u64;
-        }
-        upload.finish().await.map_err(|e| StoreError::object_store(key, e))?;
-        Ok(total)
-    }
-
-    /// Downloads the object `key` into the local file `to` (replaced if present).
-    pub async fn get_blob(&self, key: &str, to: &Path) -> Result<u64> {
-        use futures::TryStreamExt;
-        let io = |source| StoreError::Io {
-            path: to.to_owned(),
-            source,
-        };
-        let result = self
-            .objects()
-            .get(&ObjectPath::from(key))
-            .await
-            .map_err(|e| StoreError::object_store(key, e))?;
-        if let Some(parent) = to.parent() {
-            tokio::fs::create_dir_all(parent).await.map_err(io)?;
-        }
-        let mut file = tokio::fs::File::create(to).await.map_err(io)?;
-        let mut stream = result.into_stream();
-        let mut total = 0u64;
-        while let Some(chunk) = stream.try_next().await.map_err(|e| StoreError::object_store(key, e))? {
-            tokio::io::AsyncWriteExt::write_all(&mut file, &chunk)
-                .await
-                .map_err(io)?;
-            total += chunk.len() as u64;
-        }
-        tokio::io::AsyncWriteExt::flush(&mut file).await.map_err(io)?;
-        Ok(total)
-    }
-
-    /// Removes the object `key`; one that is not there is not an error.
-    pub async fn remove_blob(&self, key: &str) -> Result<()> {
-        match self.objects().delete(&ObjectPath::from(key)).await {
-            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
-            Err(e) => Err(StoreError::object_store(key, e)),
-        }
+impl From<PathBuf> for StoreLocation {
+    fn from(dir: PathBuf) -> Self {
+        StoreLocation::Local(dir)
     }
 }
 
-/// The buckets this process has seen refuse a second create-if-absent.
-static PROBED: std::sync::Mutex<std::collections::BTreeSet<String>> =
-    std::sync::Mutex::new(std::collections::BTreeSet::new());
+impl From<&Path> for StoreLocation {
+    fn from(dir: &Path) -> Self {
+        StoreLocation::Local(dir.to_owned())
+    }
+}
 
-/// Where the conditional-put probe writes.
-const PROBE_DIR: &str = "_probe";
+impl From<&PathBuf> for StoreLocation {
+    fn from(dir: &PathBuf) -> Self {
+        StoreLocation::Local(dir.clone())
+    }
+}
+
+impl From<&StoreLocation> for StoreLocation {
+    fn from(location: &StoreLocation) -> Self {
+        location.clone()
+    }
+}
 
 #[cfg(test)]
 mod tests {

@@ -82,7 +82,11 @@ fn child_tmp(test: &TestStore) -> std::path::PathBuf {
 /// A child's store, from the location it was given (S3 settings from the AWS environment).
 async fn open_spec(location: &str) -> Store {
     let location = StoreLocation::parse(location).expect("location");
-    Store::open(&location, &S3Settings::default()).await.expect("store")
+    Store::builder(&location)
+        .with_s3(S3Settings::default())
+        .open()
+        .await
+        .expect("store")
 }
 
 /// The command of a child process writing to `test`'s store: its location in `variable`

@@ -566,7 +566,11 @@ fn gc_removes_only_unreferenced_files_past_the_grace_period() {
 fn a_store_on_another_object_store_backend_works_the_same() {
     touchline_testkit::runtime(2).block_on(async {
         let memory = Arc::new(object_store::memory::InMemory::new());
-        let store = Store::from_object_store(memory, "memory://test");
+        let store = Store::builder(std::path::Path::new("memory"))
+            .with_backend(memory)
+            .open()
+            .await
+            .unwrap();
         assert!(matches!(
             store.latest_version().await,
             Err(StoreError::NotAStore { .. })
@@ -668,8 +672,12 @@ fn the_latest_of_10000_versions_is_found_without_listing() {
         ignores_create: false,
     });
     let lists = || counting.lists.load(std::sync::atomic::Ordering::SeqCst);
-    let store = Store::from_object_store(counting.clone(), dir.path().display().to_string());
     touchline_testkit::runtime(2).block_on(async {
+        let store = Store::builder(dir.path())
+            .with_backend(counting.clone())
+            .open()
+            .await
+            .unwrap();
         store.init().await.unwrap();
         // 10,000 versions as an older touchline left them: manifests, no `_latest` hint.
         let zero: serde_json::Value =
@@ -715,8 +723,10 @@ fn the_latest_of_10000_versions_is_found_without_listing() {
 fn the_footer_cache_is_bounded() {
     for backend in backends("the_footer_cache_is_bounded") {
         touchline_testkit::runtime(2).block_on(async {
-            let (_dir, store) = new_store(backend).await;
-            let store = store.with_options(touchline_store::StoreOptions::default().with_footer_cache_entries(2));
+            let (test, _) = new_store(backend).await;
+            let store = test
+                .reopen_with(touchline_store::StoreOptions::default().with_footer_cache_entries(2))
+                .await;
             for k in 0..4 {
                 let name = format!("ep-{k}");
                 commit_episodes(&store, &[name.as_str()], &SMALL).await;
@@ -741,9 +751,16 @@ fn a_server_that_ignores_conditional_puts_is_refused() {
         lists: std::sync::atomic::AtomicUsize::new(0),
         ignores_create: true,
     });
-    let store = Store::from_object_store(racy, "s3://racy/store");
+    let location = touchline_store::StoreLocation::parse("s3://racy/store").unwrap();
     let err = touchline_testkit::runtime(2)
-        .block_on(store.check_conditional_put())
+        .block_on(async {
+            Store::builder(location)
+                .with_backend(racy)
+                .open()
+                .await?
+                .check_conditional_put()
+                .await
+        })
         .unwrap_err();
     assert!(matches!(err, StoreError::NoConditionalPut { .. }), "{err:?}");
     let line = touchline_store::error_line(&err);

@@ -10,8 +10,7 @@
 //! assert_eq!(episode.frames.len(), 12);
 //! runtime.block_on(async {
 //!     let dir = std::env::temp_dir().join(format!("testkit-doc-{}", std::process::id()));
-//!     let store = touchline_store::Store::create_local(&dir)?;
-//!     store.init().await?;
+//!     let store = touchline_store::Store::builder(&dir).init_if_missing().open().await?;
 //!     let mut txn = store.begin().await?;
 //!     touchline_testkit::stage(&mut txn, &[episode]).await?;
 //!     txn.commit("one synthetic episode").await?;
@@ -116,6 +115,15 @@ pub fn current_thread_runtime() -> tokio::runtime::Runtime {
         .enable_all()
         .build()
         .expect("a tokio runtime")
+}
+
+/// The store in the local directory `dir`, the directory created where missing and the store
+/// left as it is (not initialised), for a test that is not async itself.
+pub fn local_store(dir: impl AsRef<std::path::Path>) -> touchline_store::Store {
+    let dir = dir.as_ref();
+    current_thread_runtime()
+        .block_on(touchline_store::Store::builder(dir).create_if_missing().open())
+        .unwrap_or_else(|e| panic!("a store in {}: {e}", dir.display()))
 }
 
 /// Pseudo-random bytes (xorshift64) that zstd cannot compress, so that a test finds a

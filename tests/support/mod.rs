@@ -175,9 +175,7 @@ pub fn decode(bytes: &[u8]) -> Vec<touchline_store::arrow::record_batch::RecordB
 
 /// A new, initialised store in `dir`.
 pub async fn new_store(dir: &Path) -> Store {
-    let store = Store::create_local(dir).unwrap();
-    store.init().await.unwrap();
-    store
+    Store::builder(dir).init_if_missing().open().await.unwrap()
 }
 
 /// A new store holding the LeRobot v3.0 fixture (ingest/tests/fixtures/lerobot/v30).

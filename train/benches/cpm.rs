@@ -114,16 +114,20 @@ fn main() {
         ..Default::default()
     };
     let written = simulate_tacumi(&dir.path().join("rec"), &options).unwrap();
-    let store = Store::create_local(dir.path().join("store")).unwrap();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(async {
-        store.init().await.unwrap();
+    let store = rt.block_on(async {
+        let store = Store::builder(dir.path().join("store"))
+            .init_if_missing()
+            .open()
+            .await
+            .unwrap();
         ingest_path(&store, &written.path, None, &IngestConfig::default(), &NoProgress)
             .await
             .unwrap();
+        store
     });
     drop(rt);
 

@@ -16,12 +16,14 @@
 
 mod dashboard;
 mod error;
+mod files;
 mod recording;
 mod stream;
 mod views;
 
 pub use dashboard::{DashboardData, EpisodeCard, MetricRow, dashboard_data, dashboard_html, episode_html};
 pub use error::{Result, VizError};
+pub use files::{save_views, write_dashboard, write_recording};
 pub use recording::{
     APPLICATION_ID, FRAME_TIMELINE, OFFSET_TIMELINE, RecordingSummary, TIME_TIMELINE, ViewArea, ViewKind, ViewSpec,
     log_views, rrd_bytes, save_rrd, slug, stream_to, system_rgb, view_specs,

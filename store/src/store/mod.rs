@@ -8,7 +8,6 @@ use std::sync::{Arc, Mutex};
 use arrow::array::RecordBatch;
 use chrono::Utc;
 use futures::TryStreamExt;
-use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
 use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, RowSelection, RowSelector};
@@ -21,9 +20,12 @@ use crate::ids::TableName;
 use crate::manifest::{DataFile, Manifest, Operation, OperationKind, VERSIONS_DIR, manifest_path, parse_manifest_name};
 use crate::schema::{FORMAT_VERSION, describe_schema, schema_for, schemas_agree};
 
+mod builder;
+mod remote;
 mod snapshot;
 mod transaction;
 
+pub use builder::StoreBuilder;
 pub use snapshot::{FrameSample, Snapshot};
 pub use transaction::{CommitOutcome, Transaction};
 
@@ -134,49 +136,17 @@ impl std::fmt::Debug for Store {
 }
 
 impl Store {
-    /// A store in an existing local directory.
-    pub fn local(dir: impl AsRef<Path>) -> Result<Self> {
-        let dir = dir.as_ref();
-        if !dir.is_dir() {
-            return Err(StoreError::NotAStore {
-                location: dir.display().to_string(),
-            });
-        }
-        let root = dir.canonicalize().map_err(|source| StoreError::Io {
-            path: dir.to_owned(),
-            source,
-        })?;
-        let objects = LocalFileSystem::new_with_prefix(&root)
-            .map_err(|e| StoreError::object_store(root.display().to_string(), e))?;
-        Ok(Self::build(Arc::new(objects), root.display().to_string(), Some(root)))
-    }
-
-    /// A store on any `object_store` backend (S3-compatible buckets, memory for tests, ...).
-    pub fn from_object_store(objects: Arc<dyn ObjectStore>, location: impl Into<String>) -> Self {
-        Self::build(objects, location.into(), None)
-    }
-
-    fn build(objects: Arc<dyn ObjectStore>, location: String, local_root: Option<PathBuf>) -> Self {
-        let options = StoreOptions::default();
+    pub(crate) fn build(
+        objects: Arc<dyn ObjectStore>,
+        location: String,
+        local_root: Option<PathBuf>,
+        options: StoreOptions,
+    ) -> Self {
         Store {
             inner: Arc::new(Inner {
                 objects,
                 location,
                 local_root,
-                options,
-                footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
-                lost_races: std::sync::atomic::AtomicU64::new(0),
-            }),
-        }
-    }
-
-    /// The same store with other options (a new handle: its footer cache starts empty).
-    pub fn with_options(&self, options: StoreOptions) -> Self {
-        Store {
-            inner: Arc::new(Inner {
-                objects: self.inner.objects.clone(),
-                location: self.inner.location.clone(),
-                local_root: self.inner.local_root.clone(),
                 options,
                 footers: Mutex::new(FooterCache::new(options.footer_cache_entries)),
                 lost_races: std::sync::atomic::AtomicU64::new(0),
@@ -198,23 +168,6 @@ impl Store {
     /// Footers held in the cache now (at most `footer_cache_entries`).
     pub fn cached_footers(&self) -> usize {
         self.inner.footers.lock().map_or(0, |cache| cache.entries.len())
-    }
-
-    /// A store in a local directory, creating the directory if needed (then [`Store::init`] it).
-    pub fn create_local(dir: impl AsRef<Path>) -> Result<Self> {
-        let dir = dir.as_ref();
-        std::fs::create_dir_all(dir).map_err(|source| StoreError::Io {
-            path: dir.to_owned(),
-            source,
-        })?;
-        Self::local(dir)
-    }
-
-    /// The store in a local directory, created (directory and version 0) where there is none
-    /// yet. An existing store is opened as it is, never re-initialised.
-    pub async fn open_or_init_local(dir: impl AsRef<Path>) -> Result<Self> {
-        let location = crate::StoreLocation::Local(dir.as_ref().to_owned());
-        Self::open_or_init(&location, &crate::S3Settings::default()).await
     }
 
     /// Where the store is (a path or URL).
@@ -706,8 +659,7 @@ mod tests {
     fn a_changed_byte_of_a_media_value_fails_the_projections_that_read_it() {
         let dir = tempfile::tempdir().unwrap();
         runtime().block_on(async {
-            let store = Store::create_local(dir.path()).unwrap();
-            store.init().await.unwrap();
+            let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
             let stream = StreamName::new("wrist_cam").unwrap();
             let table = TableName::Media(stream.clone());
             let episode = EpisodeId::new("ep-a").unwrap();
@@ -810,8 +762,7 @@ mod tests {
     fn a_changed_byte_of_a_force_field_fails_the_projection_that_reads_it() {
         let dir = tempfile::tempdir().unwrap();
         runtime().block_on(async {
-            let store = Store::create_local(dir.path()).unwrap();
-            store.init().await.unwrap();
+            let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
             let episode = EpisodeId::new("ep-f").unwrap();
             let frames = noisy_frames(&episode, 3);
             let mut txn = store.begin().await.unwrap();
@@ -857,8 +808,7 @@ mod tests {
     fn files_of_the_previous_layout_read_as_before() {
         let dir = tempfile::tempdir().unwrap();
         runtime().block_on(async {
-            let store = Store::create_local(dir.path()).unwrap();
-            store.init().await.unwrap();
+            let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
             let stream = StreamName::new("cam").unwrap();
             let table = TableName::Media(stream.clone());
             let episode = EpisodeId::new("ep-old").unwrap();

@@ -82,7 +82,10 @@ impl TestStore {
     /// A store at version 0 and a handle on it.
     pub async fn new(backend: Backend) -> (Self, Store) {
         let test = Self::empty(backend);
-        let store = Store::open_or_init(&test.location, &test.settings)
+        let store = Store::builder(&test.location)
+            .with_s3(test.settings.clone())
+            .init_if_missing()
+            .open()
             .await
             .expect("store");
         (test, store)
@@ -90,7 +93,17 @@ impl TestStore {
 
     /// Another handle on the same store (as another process would open it).
     pub async fn reopen(&self) -> Store {
-        Store::open(&self.location, &self.settings).await.expect("reopen")
+        self.reopen_with(touchline_store::StoreOptions::default()).await
+    }
+
+    /// Another handle with other options.
+    pub async fn reopen_with(&self, options: touchline_store::StoreOptions) -> Store {
+        Store::builder(&self.location)
+            .with_s3(self.settings.clone())
+            .with_options(options)
+            .open()
+            .await
+            .expect("reopen")
     }
 
     pub async fn read(&self, key: &str) -> Vec<u8> {

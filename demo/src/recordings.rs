@@ -4,10 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context as _;
 use touchline_ingest::{IngestConfig, IngestError, IngestReport, Progress, ingest_paths};
 use touchline_sim::{SimulateOptions, Written, simulate};
 use touchline_store::Store;
+
+use crate::error::{DemoError, Result};
 
 /// The recordings written and what their ingest did.
 #[derive(Debug)]
@@ -20,19 +21,26 @@ pub struct DemoIngest {
     pub failures: Vec<(PathBuf, IngestError)>,
 }
 
-/// Writes the sample recordings of `options` under `recordings` (on a blocking thread: the
-/// encoders are CPU work) and ingests each into `store` with `ingest`.
+/// Writes the sample recordings of `options` under `recordings` (on a thread of its own: the
+/// simulator runs its encoders on one plain thread per core) and ingests each into `store`.
 pub async fn simulate_and_ingest(
     recordings: &Path,
     store: &Store,
     options: &SimulateOptions,
     ingest: &IngestConfig,
     progress: &dyn Progress,
-) -> anyhow::Result<DemoIngest> {
+) -> Result<DemoIngest> {
     let (dir, simulate_options) = (recordings.to_owned(), options.clone());
     let written = tokio::task::spawn_blocking(move || simulate(&dir, &simulate_options))
         .await
-        .with_context(|| format!("the simulator's thread writing {}", recordings.display()))??;
+        .map_err(|e| DemoError::Thread {
+            stage: "the simulator",
+            reason: e.to_string(),
+        })?
+        .map_err(|source| DemoError::Simulate {
+            path: recordings.to_owned(),
+            source,
+        })?;
     let paths: Vec<PathBuf> = written.iter().map(|w| w.path.clone()).collect();
     let mut reports = Vec::new();
     let mut failures = Vec::new();
