@@ -467,7 +467,10 @@ fn embedded_store() -> &'static Store {
                     encoder = encoder.with_patch_grid(grid).unwrap();
                 }
                 let name = touchline_store::StreamName::new(name).unwrap();
-                rt.block_on(touchline_train::embed_store(&store, &encoder, &name, &[], 32, &device))
+                // On a pool of its own, as the runs (`held_out_retrieval`): the embeddings are
+                // then the same in every run of the tests.
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+                pool.install(|| rt.block_on(touchline_train::embed_store(&store, &encoder, &name, &[], 32, &device)))
                     .unwrap();
             }
             (dir, store)
@@ -529,16 +532,19 @@ fn held_out_retrieval(store: &Store, mut config: TrainConfig, steps: usize) -> (
     )
 }
 
-/// Held-out retrieval at least three times chance in both directions. Validation asks 192
-/// queries (6 batches of 32): at chance (1/32) about 6 hits with a standard deviation of 2.4,
-/// so three times chance (18 hits) is five deviations above it and cannot come by chance.
-/// Five times chance was asked before; the run with frozen DINOv2 for the camera and ResNet18
-/// for touch measured 4.0x (0.125 / 0.141) beside other tests in CI and 4.5x alone (0.141 /
-/// 0.167): burn's multi-threaded reductions make a run depend on how its threads were
-/// scheduled, and 162 steps amplify that.
+/// Held-out retrieval at least five times chance in both directions (the bound).
+/// Validation asks 192 queries (6 batches of 32): at chance (1/32) about 6 hits with a
+/// standard deviation of 2.4, so five times chance (30 hits) cannot come by chance. Each run
+/// trains on a rayon pool of its own (`held_out_retrieval`), so it no longer depends on the
+/// tests beside it: on the shared pool the DINOv2 + ResNet18 run measured 4.0x to 7.5x from
+/// run to run. Measured on pools of their own (2026-12-22, four runs each): ResNet18 for
+/// touch 0.219 / 0.219 every run; patch tokens 0.21-0.30 / 0.23-0.32; DINOv2 + ResNet18
+/// 0.18-0.21 / 0.22-0.25, the lowest 5.8x. The two runs over stored embeddings still vary
+/// from process to process (their batches do not, within one:
+/// `batches_of_stored_embeddings_are_a_function_of_the_spec`).
 fn assert_learns((o2a, a2o, chance, _): &(f64, f64, f64, TrainConfig)) {
     assert!(
-        *o2a >= 3.0 * chance && *a2o >= 3.0 * chance,
+        *o2a >= 5.0 * chance && *a2o >= 5.0 * chance,
         "held-out retrieval {o2a} / {a2o}, chance {chance}"
     );
 }
@@ -624,4 +630,23 @@ fn a_cpm_over_frozen_dinov2_patch_tokens_learns() {
     );
     assert_eq!(out.3.cpm.tokens(), 3 * 5 * out.3.cpm.n_obs);
     assert_learns(&out);
+}
+
+/// A pair spec that serves frozen embeddings (patch tokens) gives the same batches from two
+/// samplers: the runs over embeddings depend only on their inputs, as the pixel runs do.
+#[test]
+fn batches_of_stored_embeddings_are_a_function_of_the_spec() {
+    let store = embedded_store();
+    let mut config = TrainConfig::demo();
+    config.spec.embeddings = touchline_store::StreamName::new("tiny_grid").ok().map(Into::into);
+    let pair_spec = spec(&config, EpisodeFilter::default());
+    let draw = |epoch: u32| -> Vec<RecordBatch> {
+        let mut source = LocalSource::new(store, None, pair_spec.clone()).unwrap();
+        source.epoch(epoch, 0).unwrap().take(4).map(Result::unwrap).collect()
+    };
+    for epoch in [0, 3] {
+        let (first, second) = (draw(epoch), draw(epoch));
+        assert_eq!(first.len(), 4);
+        assert_eq!(first, second, "epoch {epoch}");
+    }
 }
