@@ -9,7 +9,6 @@ enum Value<'a> {
     Text(&'a str),
     Number(f64),
     Bool(bool),
-    List(Vec<&'a str>),
 }
 
 fn value(column: Column, e: &EpisodeRecord) -> Value<'_> {
@@ -30,9 +29,8 @@ fn value(column: Column, e: &EpisodeRecord) -> Value<'_> {
         Column::Valid => Value::Bool(e.valid),
         Column::InvalidReason => e.invalid_reason.as_deref().map_or(Value::Null, Value::Text),
         Column::Success => e.success.map_or(Value::Null, Value::Bool),
-        Column::JointNames => Value::List(e.joint_names.iter().map(String::as_str).collect()),
-        Column::ForceSensors => Value::List(e.force_sensors.iter().map(String::as_str).collect()),
-        Column::MediaStreams => Value::List(e.media_streams.iter().map(|s| s.as_str()).collect()),
+        // List columns take only `contains` (the parser checks), answered by `contains`.
+        Column::JointNames | Column::ForceSensors | Column::MediaStreams => Value::Null,
         Column::LostFraction => quality(|q| q.lost_fraction),
         Column::InterpolatedFraction => quality(|q| q.interpolated_fraction),
         Column::LongestGapS => quality(|q| q.longest_gap_s),
@@ -115,9 +113,16 @@ pub(super) fn evaluate(expr: &Expr, episode: &EpisodeRecord) -> Option<bool> {
             column,
             value: name,
             negated,
-        } => match value(*column, episode) {
-            Value::List(items) => Some(items.contains(&name.as_str()) != *negated),
-            _ => None,
-        },
+        } => contains(*column, episode, name).map(|c| c != *negated),
     }
+}
+
+/// Whether the list column holds `name`, without collecting it (`None`: not a list column).
+fn contains(column: Column, e: &EpisodeRecord, name: &str) -> Option<bool> {
+    Some(match column {
+        Column::JointNames => e.joint_names.iter().any(|n| n == name),
+        Column::ForceSensors => e.force_sensors.iter().any(|n| n == name),
+        Column::MediaStreams => e.media_streams.iter().any(|s| s.as_str() == name),
+        _ => return None,
+    })
 }
