@@ -9,6 +9,7 @@ mod context;
 mod demo;
 mod embed_cmd;
 mod episodes_cmd;
+mod export_cmd;
 mod ingest_cmd;
 mod pairs_cmd;
 mod quality_cmd;
@@ -141,6 +142,9 @@ enum Command {
     Score(train_cmd::ScoreArgs),
     /// The episodes of a version, all or those a `--where` selection picks (docs/QUERY.md).
     Episodes(episodes_cmd::EpisodesArgs),
+    /// A selection of a version written as a dataset other tools train on (LeRobot v3.0).
+    #[command(subcommand)]
+    Export(export_cmd::ExportCommand),
     /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
     /// written into the store as tables a pair spec can serve instead of pixels.
     Embed(embed_cmd::EmbedArgs),
@@ -216,6 +220,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Score(args) => train_cmd::score(&context, args).await,
             Command::Embed(args) => embed_cmd::embed(&context, args).await,
             Command::Episodes(args) => episodes_cmd::run(&context, args).await,
+            Command::Export(command) => export_cmd::run(&context, command).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

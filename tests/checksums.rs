@@ -40,6 +40,8 @@ fn frame_rows(id: &EpisodeId) -> Vec<FrameRecord> {
                 joint_positions: None,
                 force_fields: Vec::new(),
                 wrench: Vec::new(),
+                recorded_state: None,
+                recorded_action: None,
             }
         })
         .collect()

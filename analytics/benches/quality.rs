@@ -46,6 +46,8 @@ fn episode(e: usize) -> (EpisodeRecord, Vec<FrameRecord>) {
                 joint_positions: None,
                 force_fields: vec![],
                 wrench: vec![],
+                recorded_state: None,
+                recorded_action: None,
             }
         })
         .collect();

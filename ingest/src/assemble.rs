@@ -222,6 +222,8 @@ pub(crate) fn write_segment_frames(
                 },
                 force_fields: table.force_fields.get(frame).ok_or_else(|| outside(frame))?.clone(),
                 wrench: table.wrench.get(frame).ok_or_else(|| outside(frame))?.clone(),
+                recorded_state: None,
+                recorded_action: None,
             })
         })
         .collect::<Result<_>>()?;
@@ -247,5 +249,8 @@ pub(crate) fn write_segment_frames(
         media_streams: meta.media_streams.clone(),
         quality: None,
         joint_quality: None,
+        robot_type: None,
+        recorded_state_names: None,
+        recorded_action_names: None,
     })
 }

@@ -33,6 +33,9 @@ pub enum Version {
     V30,
 }
 
+/// LeRobot's key of the recorded action.
+const ACTION_KEY: &str = "action";
+
 /// One feature of meta/info.json.
 #[derive(Debug, Clone)]
 pub struct Feature {
@@ -51,6 +54,15 @@ pub struct Feature {
 impl Feature {
     fn len(&self) -> usize {
         self.shape.iter().product()
+    }
+
+    /// Its names where there is one per value (LeRobot lets `names` be null or per axis).
+    fn names_or_empty(&self) -> Vec<String> {
+        if self.names.len() == self.len() {
+            self.names.clone()
+        } else {
+            Vec::new()
+        }
     }
 
     /// (height, width) of an image feature whether stored as (H, W, C) or (C, H, W).
@@ -608,6 +620,8 @@ struct Reader<'a> {
     anchors: Option<Vec<Isometry3<f64>>>,
     layouts: Vec<ArmLayout>,
     state_key: String,
+    /// LeRobot's `action` feature, where recorded as a flat vector: kept as recorded.
+    action_key: Option<String>,
     force_keys: Vec<String>,
     image_keys: Vec<String>,
     video_keys: Vec<String>,
@@ -786,6 +800,11 @@ pub fn read_dataset(
         .filter(|f| f.dtype == "video")
         .map(|f| f.key.clone())
         .collect();
+    let action_key = info
+        .features
+        .get(ACTION_KEY)
+        .filter(|f| f.dtype.starts_with("float") && f.shape.len() == 1)
+        .map(|f| f.key.clone());
     let anchors = match &tac.anchor {
         None => None,
         Some(poses) => Some(anchor_poses(&info_path, poses, layouts.len())?),
@@ -805,6 +824,7 @@ pub fn read_dataset(
         config,
         layouts,
         state_key: tac.state_key.clone(),
+        action_key,
         force_keys,
         image_keys,
         video_keys,
@@ -1064,6 +1084,12 @@ impl Reader<'_> {
             media_streams,
             quality: None,
             joint_quality: None,
+            robot_type: (!self.info.robot_type.is_empty()).then(|| self.info.robot_type.clone()),
+            recorded_state_names: Some(self.feature(&self.state_key)?.names_or_empty()),
+            recorded_action_names: match &self.action_key {
+                Some(key) => Some(self.feature(key)?.names_or_empty()),
+                None => None,
+            },
         })
     }
 
@@ -1094,6 +1120,10 @@ impl Reader<'_> {
             let batch_times = f64_values(data_path, "timestamp", column(data_path, &batch, "timestamp")?)?;
             let frame_index = i64_values(data_path, "frame_index", column(data_path, &batch, "frame_index")?)?;
             let state_column = column(data_path, &batch, &self.state_key)?;
+            let action = match &self.action_key {
+                Some(key) => Some((key, self.feature(key)?.len(), column(data_path, &batch, key)?)),
+                None => None,
+            };
             let mut frames = Vec::with_capacity(batch.num_rows());
             for (r, (&index, &time)) in frame_index.iter().zip(&batch_times).enumerate() {
                 let k = timestamps.len();
@@ -1119,6 +1149,21 @@ impl Reader<'_> {
                         format!("{} values", state.len()),
                     ));
                 }
+                let recorded_action = match action {
+                    Some((key, len, column)) => {
+                        let values = flat_row(data_path, key, column, r)?;
+                        if values.len() != len {
+                            return Err(IngestError::field(
+                                data_path,
+                                format!("{key} row {row}"),
+                                format!("{len} values (info.json shape)"),
+                                format!("{} values", values.len()),
+                            ));
+                        }
+                        Some(values)
+                    }
+                    None => None,
+                };
                 let (arms, joint_positions) = match &self.joints {
                     Some(joint_arms) => {
                         let (arms, joints) = self.joint_states(data_path, row, &state, joint_arms)?;
@@ -1153,6 +1198,8 @@ impl Reader<'_> {
                     joint_positions,
                     force_fields: forces,
                     wrench: Vec::new(),
+                    recorded_state: Some(state),
+                    recorded_action,
                 });
             }
             sink.frames(&frames)?;

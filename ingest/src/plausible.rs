@@ -206,6 +206,8 @@ mod tests {
             joint_positions: None,
             force_fields: Vec::new(),
             wrench: Vec::new(),
+            recorded_state: None,
+            recorded_action: None,
         }
     }
 
@@ -229,6 +231,9 @@ mod tests {
             media_streams: Vec::new(),
             quality: None,
             joint_quality: None,
+            robot_type: None,
+            recorded_state_names: None,
+            recorded_action_names: None,
         }
     }
 

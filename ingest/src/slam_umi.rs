@@ -126,6 +126,9 @@ pub fn read_replay_buffer(
             media_streams: camera_meta.iter().map(|(s, _)| s.clone()).collect(),
             quality: None,
             joint_quality: None,
+            robot_type: None,
+            recorded_state_names: None,
+            recorded_action_names: None,
         };
         report.add_episode(&record);
         sink.episode(record)?;
@@ -329,6 +332,8 @@ impl ReplayEpisode<'_> {
                     joint_positions: None,
                     force_fields: Vec::new(),
                     wrench: Vec::new(),
+                    recorded_state: None,
+                    recorded_action: None,
                 })
             })
             .collect()

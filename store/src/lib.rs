@@ -24,6 +24,8 @@
 //!         joint_positions: None,
 //!         force_fields: vec![],
 //!         wrench: vec![],
+//!         recorded_state: None,
+//!         recorded_action: None,
 //!     };
 //!     let mut txn = store.begin().await?;
 //!     txn.write_table(TableName::Frames, &[frames_to_batch(&[frame.clone()])?]).await?;

@@ -176,6 +176,13 @@ pub struct FrameRecord {
     pub force_fields: Vec<ForceField>,
     /// One per arm where a wrench was recorded (else empty): fx, fy, fz, tx, ty, tz.
     pub wrench: Vec<[f32; 6]>,
+    /// The source's state vector exactly as recorded (a LeRobot dataset's `observation.state`,
+    /// in its `names` order, which the episode's `recorded_state_names` keeps), where the
+    /// source has one: what an export writes back bit for bit, beside the poses parsed from it.
+    pub recorded_state: Option<Vec<f64>>,
+    /// The source's action vector exactly as recorded (LeRobot `action`; names in the
+    /// episode's `recorded_action_names`), where the source has one.
+    pub recorded_action: Option<Vec<f64>>,
 }
 
 /// One row of `episodes`.
@@ -218,6 +225,12 @@ pub struct EpisodeRecord {
     pub quality: Option<EpisodeQuality>,
     /// The joint-space metrics, once computed, for an episode that recorded joint positions.
     pub joint_quality: Option<JointQuality>,
+    /// The robot type the source names (LeRobot `robot_type`: `xense_flare`, `bi_arx5`).
+    pub robot_type: Option<String>,
+    /// Names of the frames' `recorded_state` entries, where the source recorded a state vector.
+    pub recorded_state_names: Option<Vec<String>>,
+    /// Names of the frames' `recorded_action` entries, where the source recorded actions.
+    pub recorded_action_names: Option<Vec<String>>,
 }
 
 /// Per-episode metrics of the joint-space trajectory (all arms' joints as one vector; rad for
@@ -372,6 +385,36 @@ fn utf8_lists(rows: impl Iterator<Item = Vec<String>>) -> Result<ArrayRef> {
     list(rows.iter().map(Vec::len), Arc::new(values), None)
 }
 
+/// A nullable `list<utf8>` column: null where a row has no list.
+fn opt_utf8_lists<'r>(rows: impl Iterator<Item = Option<&'r Vec<String>>>) -> Result<ArrayRef> {
+    let rows: Vec<Option<&Vec<String>>> = rows.collect();
+    let values = StringArray::from(
+        rows.iter()
+            .flatten()
+            .flat_map(|r| r.iter())
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    let nulls = NullBuffer::from(rows.iter().map(Option::is_some).collect::<Vec<_>>());
+    list(
+        rows.iter().map(|r| r.map_or(0, |v| v.len())),
+        Arc::new(values),
+        Some(nulls),
+    )
+}
+
+/// A nullable `list<float64>` column: null where a row has no list.
+fn opt_f64_lists<'r>(rows: impl Iterator<Item = Option<&'r Vec<f64>>>) -> Result<ArrayRef> {
+    let rows: Vec<Option<&Vec<f64>>> = rows.collect();
+    let values = Float64Array::from_iter_values(rows.iter().flatten().flat_map(|r| r.iter().copied()));
+    let nulls = NullBuffer::from(rows.iter().map(Option::is_some).collect::<Vec<_>>());
+    list(
+        rows.iter().map(|r| r.map_or(0, |v| v.len())),
+        Arc::new(values),
+        Some(nulls),
+    )
+}
+
 /// The rows `row` of `list` covers in its values.
 fn span(list: &ListArray, row: usize) -> Option<Range<usize>> {
     let offsets = list.value_offsets();
@@ -426,6 +469,36 @@ impl<'a> Columns<'a> {
             None => Ok(None),
             Some(_) => self.primitive(name, expected).map(Some),
         }
+    }
+
+    /// An appended nullable `list<utf8>` column's value at `row`: `None` where the file lacks
+    /// the column or the row is null.
+    fn appended_strings_at(&self, name: &str, row: usize) -> Result<Option<Vec<String>>> {
+        match self.batch.column_by_name(name) {
+            Some(column) if column.is_valid(row) => self.strings_at(name, row).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    /// An appended nullable `list<float64>` column, parsed per row (`None`: absent or null).
+    fn appended_f64_lists(&self, name: &str) -> Result<Vec<Option<Vec<f64>>>> {
+        let rows = self.batch.num_rows();
+        if self.batch.column_by_name(name).is_none() {
+            return Ok(vec![None; rows]);
+        }
+        let (lists, values) = self.list_of::<Float64Type>(name, "list<float64>")?;
+        (0..rows)
+            .map(|row| {
+                if !lists.is_valid(row) {
+                    return Ok(None);
+                }
+                let range = self.span(lists, name, row)?;
+                values
+                    .get(range)
+                    .map(|v| Some(v.to_vec()))
+                    .ok_or_else(|| self.bad(name, "list offsets within the values"))
+            })
+            .collect()
     }
 
     fn booleans(&self, name: &str) -> Result<&'a BooleanArray> {
@@ -584,6 +657,18 @@ pub(crate) fn episodes_columns(rows: &[EpisodeRecord]) -> Result<TableColumns> {
     c.push("joint_sparc", true, j(|m| m.sparc));
     c.push("joint_idle_fraction", true, j(|m| m.idle_fraction));
     c.push("joint_path_length_rad", true, j(|m| m.path_length_rad));
+    // Appended with the recorded vectors (FORMAT_VERSION 5): files written before lack them.
+    c.push("robot_type", true, utf8_opt(|r| r.robot_type.as_deref()));
+    c.push(
+        "recorded_state_names",
+        true,
+        opt_utf8_lists(rows.iter().map(|r| r.recorded_state_names.as_ref()))?,
+    );
+    c.push(
+        "recorded_action_names",
+        true,
+        opt_utf8_lists(rows.iter().map(|r| r.recorded_action_names.as_ref()))?,
+    );
     Ok(c)
 }
 
@@ -669,6 +754,14 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
                     idle_fraction: value(joint_idle, row).unwrap_or(f64::NAN),
                     path_length_rad: value(joint_path, row).unwrap_or(f64::NAN),
                 }),
+                robot_type: c
+                    .batch
+                    .column_by_name("robot_type")
+                    .map(|_| c.strings("robot_type"))
+                    .transpose()?
+                    .and_then(|types| opt_string(types, row)),
+                recorded_state_names: c.appended_strings_at("recorded_state_names", row)?,
+                recorded_action_names: c.appended_strings_at("recorded_action_names", row)?,
             })
         })
         .collect()
@@ -769,6 +862,17 @@ pub(crate) fn frames_columns(rows: &[FrameRecord]) -> Result<TableColumns> {
         false,
         list(rows.iter().map(|r| r.wrench.len()), fixed(6, Arc::new(wrenches))?, None)?,
     );
+    // Appended with FORMAT_VERSION 5: the source's vectors as recorded, where it has them.
+    c.push(
+        "recorded_state",
+        true,
+        opt_f64_lists(rows.iter().map(|r| r.recorded_state.as_ref()))?,
+    );
+    c.push(
+        "recorded_action",
+        true,
+        opt_f64_lists(rows.iter().map(|r| r.recorded_action.as_ref()))?,
+    );
     Ok(c)
 }
 
@@ -866,8 +970,12 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
     let joints = joints_from_batch(batch)?;
     let (forces, force_values) = c.list_of_fixed::<Float32Type>("force_fields", "list<float32[2100]>")?;
     let (wrench, wrench_values) = c.list_of_fixed::<Float32Type>("wrench", "list<float32[6]>")?;
+    let states = c.appended_f64_lists("recorded_state")?;
+    let actions = c.appended_f64_lists("recorded_action")?;
     let mut out = Vec::with_capacity(batch.num_rows());
-    for (row, (arms, joint_positions)) in arms.into_iter().zip(joints).enumerate() {
+    for (row, (((arms, joint_positions), recorded_state), recorded_action)) in
+        arms.into_iter().zip(joints).zip(states).zip(actions).enumerate()
+    {
         let force_fields = c
             .span(forces, "force_fields", row)?
             .map(|f| {
@@ -889,6 +997,8 @@ pub fn frames_from_batch(batch: &RecordBatch) -> Result<Vec<FrameRecord>> {
             joint_positions,
             force_fields,
             wrench,
+            recorded_state,
+            recorded_action,
         });
     }
     Ok(out)
@@ -1152,6 +1262,9 @@ mod tests {
             } else {
                 vec![]
             },
+            // f32 values recorded by LeRobot survive the f64 column exactly; 0.1 does too.
+            recorded_state: with_joints.then(|| vec![f64::from(0.3f32), 0.1, -1e-300]),
+            recorded_action: (k % 2 == 0).then(|| vec![f64::from(k); 2]),
         })
     }
 
@@ -1221,6 +1334,9 @@ mod tests {
                 idle_fraction: 0.25,
                 path_length_rad: 3.0,
             }),
+            robot_type: Some("xense_flare".into()),
+            recorded_state_names: Some(vec!["tcp.x".into(), "gripper.pos".into()]),
+            recorded_action_names: None,
         }];
         assert_eq!(episodes_from_batch(&episodes_to_batch(&episodes)?)?, episodes);
 
@@ -1257,6 +1373,8 @@ mod tests {
                 joint_positions: None,
                 force_fields: vec![],
                 wrench: vec![],
+                recorded_state: None,
+                recorded_action: None,
             };
             let back = frames_to_batch(std::slice::from_ref(&row)).and_then(|b| frames_from_batch(&b)).map_err(|e| TestCaseError::fail(e.to_string()))?;
             prop_assert_eq!(back.len(), 1);
@@ -1280,6 +1398,8 @@ mod tests {
                 joint_positions: Some((0..12).map(|j| j as f32 * 0.1).collect()),
                 force_fields: vec![],
                 wrench: vec![],
+                recorded_state: None,
+                recorded_action: None,
             })
             .collect();
         let batch = frames_to_batch(&rows)?;

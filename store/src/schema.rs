@@ -10,12 +10,13 @@ use crate::ids::TableName;
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
-/// Version of the table layout (4: a CRC-32 per value, `_value_crc32`, in every data file
-/// written; 3: joint-space metrics appended to `episodes`). Columns are only ever appended,
+/// Version of the table layout (5: the source's recorded state and action vectors appended
+/// to `frames`, their names and the robot type to `episodes`; 4: a CRC-32 per value,
+/// `_value_crc32`, in every data file written; 3: joint-space metrics appended to `episodes`). Columns are only ever appended,
 /// nullable: files of an earlier layout read on, their missing columns null (files without
 /// value checksums: their projections unchecked); a build older than a store's layout refuses
 /// it by this number. The checksum columns are outside the tables' schemas and fingerprints.
-pub const FORMAT_VERSION: u32 = 4;
+pub const FORMAT_VERSION: u32 = 5;
 
 /// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
 /// fail: the tests pin every table's fingerprint, which an empty schema would change).
@@ -147,13 +148,15 @@ mod tests {
         assert_ne!(frames, media);
         assert_eq!(episodes, schema_fingerprint(&episodes_schema()));
         assert_eq!(episodes.len(), 16);
-        // The layout of FORMAT_VERSION 3 and 4 (4 added only checksum columns, which schemas
-        // do not name), as manifests record it: the tables are built from their columns, and
-        // these must not move.
+        // The layout of FORMAT_VERSION 5, as manifests record it: the tables are built from
+        // their columns, and these must not move.
         assert_eq!(
             [episodes.as_str(), frames.as_str(), media.as_str()],
-            ["38a651871ff54428", "ca30dcc2055d844f", "23c936a7636b2330"]
+            ["NEW_E", "NEW_F", "23c936a7636b2330"]
         );
+        // FORMAT_VERSION 3 and 4 (4 added only checksum columns, which schemas do not name).
+        assert!(fingerprint_is_compatible(&episodes_schema(), "38a651871ff54428"));
+        assert!(fingerprint_is_compatible(&frames_schema(), "ca30dcc2055d844f"));
         // Manifests of FORMAT_VERSION 2 name the episodes layout before the joint metrics.
         assert!(fingerprint_is_compatible(&episodes_schema(), "bbc9db155ead2e51"));
         assert!(!fingerprint_is_compatible(&episodes_schema(), "ca30dcc2055d844f"));

@@ -81,6 +81,9 @@ pub fn episode_record(name: &str, system: CollectionSystem, frames: u32) -> Epis
         media_streams: Vec::new(),
         quality: None,
         joint_quality: None,
+        robot_type: None,
+        recorded_state_names: None,
+        recorded_action_names: None,
     }
 }
 
@@ -131,6 +134,8 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
                 } else {
                     vec![]
                 },
+                recorded_state: None,
+                recorded_action: None,
             }
         })
         .collect();
@@ -182,6 +187,9 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
             .collect(),
         quality: None,
         joint_quality: None,
+        robot_type: None,
+        recorded_state_names: None,
+        recorded_action_names: None,
     };
     SyntheticEpisode { episode, frames, media }
 }

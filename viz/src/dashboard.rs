@@ -825,6 +825,9 @@ mod tests {
                     ..Default::default()
                 }),
                 joint_quality: None,
+                robot_type: None,
+                recorded_state_names: None,
+                recorded_action_names: None,
             },
             path: vec![[0.0, 0.0, 0.0], [0.1, 0.05, 0.02], [0.2, 0.0, 0.04]],
             scores: vec![(0, 0.1), (1, 0.3)],

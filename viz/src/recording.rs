@@ -1062,6 +1062,8 @@ pub(crate) mod tests {
                     joint_positions: None,
                     force_fields: vec![],
                     wrench: vec![],
+                    recorded_state: None,
+                    recorded_action: None,
                 }
             })
             .collect();
@@ -1087,6 +1089,9 @@ pub(crate) mod tests {
                 media_streams: vec![],
                 quality: None,
                 joint_quality: None,
+                robot_type: None,
+                recorded_state_names: None,
+                recorded_action_names: None,
             },
             frames,
             jumps,

@@ -143,6 +143,9 @@ mod tests {
                 ..Default::default()
             }),
             joint_quality: None,
+            robot_type: None,
+            recorded_state_names: None,
+            recorded_action_names: None,
         }
     }
 

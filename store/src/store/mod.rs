@@ -753,6 +753,8 @@ mod tests {
                     joint_positions: None,
                     force_fields: vec![ForceField::new(values).unwrap()],
                     wrench: vec![],
+                    recorded_state: None,
+                    recorded_action: None,
                 }
             })
             .collect()

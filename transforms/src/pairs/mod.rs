@@ -142,6 +142,9 @@ mod tests {
             media_streams: Vec::new(),
             quality: None,
             joint_quality: None,
+            robot_type: None,
+            recorded_state_names: None,
+            recorded_action_names: None,
         };
         let filter = EpisodeFilter::default();
         assert!(

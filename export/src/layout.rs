@@ -1,0 +1,642 @@
+//! What a LeRobot dataset of the selection holds: its features (in the recorder's names where
+//! the store kept the recorded vectors), checked to be the same for every selected episode,
+//! and one episode's frames as a record batch of those features.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch,
+    StringArray, StructArray,
+};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Fields, Schema, SchemaRef};
+use serde_json::{Value as Json, json};
+use touchline_store::nalgebra::Rotation3;
+use touchline_store::{EpisodeRecord, FORCE_FIELD_LEN, FrameRecord, MediaRecord, StreamName};
+
+use crate::error::{ExportError, Result};
+use crate::stats::{FeatureStats, StatsShape, downsample_step, sample_indices};
+
+/// LeRobot's key of the state vector.
+pub(crate) const STATE: &str = "observation.state";
+/// LeRobot's key of the action vector.
+pub(crate) const ACTION: &str = "action";
+
+/// Which resolution image features are written at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageSize {
+    /// The recorded bytes where the store kept them (PNG, JPEG as recorded), else the training copy.
+    #[default]
+    Original,
+    /// The store's training copies (224 x 224 by default), PNG-encoded, for every stream.
+    Training,
+}
+
+/// Where an episode's state and action vectors come from.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum Vectors {
+    /// The source's vectors as recorded, with their names (empty: the source named none).
+    Recorded {
+        state: Vec<String>,
+        action: Option<Vec<String>>,
+    },
+    /// Built from the stored poses (docs/EXPORT.md): per arm x, y, z, the first two columns of
+    /// R, the gripper width in metres; the action is the same vector (UMI's convention: the
+    /// action of a frame is the pose it reached).
+    FromPoses { arms: usize },
+    /// Built from the stored joints: every joint, then every arm's gripper width.
+    FromJoints { joints: Vec<String>, arms: usize },
+}
+
+impl Vectors {
+    fn of(e: &EpisodeRecord) -> Self {
+        match &e.recorded_state_names {
+            Some(state) => Vectors::Recorded {
+                state: state.clone(),
+                action: e.recorded_action_names.clone(),
+            },
+            None if !e.joint_names.is_empty() => Vectors::FromJoints {
+                joints: e.joint_names.clone(),
+                arms: usize::from(e.arms),
+            },
+            None => Vectors::FromPoses {
+                arms: usize::from(e.arms),
+            },
+        }
+    }
+
+    fn state_names(&self) -> Vec<String> {
+        match self {
+            Vectors::Recorded { state, .. } => state.clone(),
+            Vectors::FromPoses { arms } => (0..*arms)
+                .flat_map(|a| {
+                    let prefix = if *arms == 1 {
+                        String::new()
+                    } else {
+                        format!("robot{a}.")
+                    };
+                    [
+                        "eef.x",
+                        "eef.y",
+                        "eef.z",
+                        "eef.r1",
+                        "eef.r2",
+                        "eef.r3",
+                        "eef.r4",
+                        "eef.r5",
+                        "eef.r6",
+                        "gripper.width",
+                    ]
+                    .map(|n| format!("{prefix}{n}"))
+                })
+                .collect(),
+            Vectors::FromJoints { joints, arms } => joints
+                .iter()
+                .cloned()
+                .chain((0..*arms).map(|a| format!("gripper{a}.width")))
+                .collect(),
+        }
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            Vectors::Recorded { state, .. } => format!("recorded state [{}]", state.join(", ")),
+            Vectors::FromPoses { arms } => format!("poses of {arms} arm(s)"),
+            Vectors::FromJoints { joints, .. } => format!("joints [{}]", joints.join(", ")),
+        }
+    }
+}
+
+/// The features every selected episode shares.
+#[derive(Debug, Clone)]
+pub(crate) struct Layout {
+    pub(crate) fps: u32,
+    pub(crate) vectors: Vectors,
+    pub(crate) force_sensors: Vec<String>,
+    pub(crate) streams: Vec<StreamName>,
+    /// float64 where a recorded value is not exactly a float32 (nothing is rounded).
+    pub(crate) wide: bool,
+    pub(crate) state_len: usize,
+    pub(crate) action_len: usize,
+    /// Each stream's image (height, width), set from the first episode written.
+    pub(crate) image_sizes: Vec<Option<(u32, u32)>>,
+}
+
+/// The value a layout field compares by, and its description for an error.
+fn differ(first: &EpisodeRecord, other: &EpisodeRecord, what: &'static str, a: String, b: String) -> ExportError {
+    ExportError::MixedLayouts {
+        first: first.id.to_string(),
+        second: other.id.to_string(),
+        what,
+        first_has: a,
+        second_has: b,
+    }
+}
+
+impl Layout {
+    /// The layout of `episodes`, or the first pair of episodes whose layouts differ.
+    pub(crate) fn of(episodes: &[&EpisodeRecord]) -> Result<Self> {
+        let Some(first) = episodes.first() else {
+            return Err(ExportError::Inconsistent {
+                episode: "(none)".into(),
+                field: "selection".into(),
+                expected: "at least one episode".into(),
+                got: "none".into(),
+            });
+        };
+        let fps = whole_fps(first)?;
+        let vectors = Vectors::of(first);
+        for e in episodes {
+            if whole_fps(e)? != fps {
+                return Err(differ(
+                    first,
+                    e,
+                    "frame rates",
+                    first.fps.to_string(),
+                    e.fps.to_string(),
+                ));
+            }
+            let other = Vectors::of(e);
+            if other != vectors {
+                return Err(differ(first, e, "state vectors", vectors.describe(), other.describe()));
+            }
+            if e.force_sensors != first.force_sensors {
+                return Err(differ(
+                    first,
+                    e,
+                    "force sensors",
+                    first.force_sensors.join(", "),
+                    e.force_sensors.join(", "),
+                ));
+            }
+            if e.media_streams != first.media_streams {
+                let names = |r: &EpisodeRecord| {
+                    r.media_streams
+                        .iter()
+                        .map(|s| s.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                return Err(differ(first, e, "image streams", names(first), names(e)));
+            }
+        }
+        let state_len = vectors.state_names().len();
+        let action_len = match &vectors {
+            Vectors::Recorded {
+                action: Some(names), ..
+            } => names.len(),
+            _ => state_len,
+        };
+        Ok(Layout {
+            fps,
+            force_sensors: first.force_sensors.clone(),
+            streams: first.media_streams.clone(),
+            image_sizes: vec![None; first.media_streams.len()],
+            vectors,
+            wide: false,
+            state_len,
+            action_len,
+        })
+    }
+
+    /// Whether an episode recorded an action vector of its own.
+    fn recorded_action(&self) -> bool {
+        matches!(self.vectors, Vectors::Recorded { action: Some(_), .. })
+    }
+
+    /// The feature key of a media stream.
+    pub(crate) fn image_key(stream: &StreamName) -> String {
+        format!("observation.images.{}", stream.as_str())
+    }
+
+    /// The feature key of a force sensor.
+    pub(crate) fn force_key(sensor: &str) -> String {
+        format!("observation.force.{sensor}")
+    }
+
+    fn float(&self) -> &'static str {
+        if self.wide { "float64" } else { "float32" }
+    }
+
+    /// `features` of info.json, in the column order of the data files.
+    pub(crate) fn features(&self) -> Json {
+        let mut out = serde_json::Map::new();
+        let names = |n: Vec<String>| if n.is_empty() { Json::Null } else { json!(n) };
+        let state_names = self.vectors.state_names();
+        out.insert(
+            STATE.into(),
+            json!({"dtype": self.float(), "shape": [self.state_len], "names": names(state_names.clone())}),
+        );
+        let action_names = match &self.vectors {
+            Vectors::Recorded { action: Some(a), .. } => a.clone(),
+            _ => state_names,
+        };
+        out.insert(
+            ACTION.into(),
+            json!({"dtype": self.float(), "shape": [self.action_len], "names": names(action_names)}),
+        );
+        for sensor in &self.force_sensors {
+            out.insert(
+                Self::force_key(sensor),
+                json!({"dtype": "float32", "shape": [35, 20, 3], "names": null}),
+            );
+        }
+        for (stream, size) in self.streams.iter().zip(&self.image_sizes) {
+            let (h, w) = size.unwrap_or((0, 0));
+            out.insert(
+                Self::image_key(stream),
+                json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]}),
+            );
+        }
+        for (key, dtype) in INDEX_COLUMNS {
+            out.insert(key.into(), json!({"dtype": dtype, "shape": [1], "names": null}));
+        }
+        Json::Object(out)
+    }
+
+    /// The Arrow schema of the data files (what `datasets` casts these features to).
+    pub(crate) fn schema(&self) -> SchemaRef {
+        let float = if self.wide {
+            DataType::Float64
+        } else {
+            DataType::Float32
+        };
+        let vector =
+            |len: usize| DataType::FixedSizeList(Arc::new(Field::new("item", float.clone(), true)), len as i32);
+        let mut fields = vec![
+            Field::new(STATE, vector(self.state_len), true),
+            Field::new(ACTION, vector(self.action_len), true),
+        ];
+        for sensor in &self.force_sensors {
+            fields.push(Field::new(Self::force_key(sensor), force_type(), true));
+        }
+        for stream in &self.streams {
+            fields.push(Field::new(
+                Self::image_key(stream),
+                DataType::Struct(image_fields()),
+                true,
+            ));
+        }
+        fields.push(Field::new("timestamp", DataType::Float32, true));
+        for (key, _) in INDEX_COLUMNS.iter().skip(1) {
+            fields.push(Field::new(*key, DataType::Int64, true));
+        }
+        Arc::new(Schema::new(fields))
+    }
+
+    /// Widens the vectors to float64 if a recorded value of `frames` is not a float32.
+    pub(crate) fn widen_for(&mut self, frames: &[FrameRecord]) {
+        let narrow = |v: &f64| f64::from(*v as f32).to_bits() == v.to_bits() || v.is_nan();
+        self.wide |= frames.iter().any(|f| {
+            f.recorded_state.iter().flatten().any(|v| !narrow(v))
+                || f.recorded_action.iter().flatten().any(|v| !narrow(v))
+        });
+    }
+}
+
+/// The columns every LeRobot dataset has after its features, with their dtypes.
+const INDEX_COLUMNS: [(&str, &str); 5] = [
+    ("timestamp", "float32"),
+    ("frame_index", "int64"),
+    ("episode_index", "int64"),
+    ("index", "int64"),
+    ("task_index", "int64"),
+];
+
+fn whole_fps(e: &EpisodeRecord) -> Result<u32> {
+    let rounded = e.fps.round();
+    if (e.fps - rounded).abs() > 1e-6 || !(1.0..=10_000.0).contains(&rounded) {
+        return Err(ExportError::FractionalFps {
+            episode: e.id.to_string(),
+            fps: e.fps,
+        });
+    }
+    Ok(rounded as u32)
+}
+
+fn force_type() -> DataType {
+    let item = |t: DataType| Arc::new(Field::new("item", t, true));
+    DataType::List(item(DataType::List(item(DataType::List(item(DataType::Float32))))))
+}
+
+fn image_fields() -> Fields {
+    Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ])
+}
+
+/// One episode's frames and images, read from the store, ready to become a batch.
+#[derive(Debug)]
+pub(crate) struct EpisodeRows {
+    pub(crate) episode: EpisodeRecord,
+    pub(crate) frames: Vec<FrameRecord>,
+    pub(crate) media: Vec<Vec<MediaRecord>>,
+    pub(crate) episode_index: i64,
+    pub(crate) first_index: i64,
+    pub(crate) task_index: i64,
+}
+
+/// An episode as a batch of the data files' schema, with its per-feature statistics.
+#[derive(Debug)]
+pub(crate) struct EpisodeBatch {
+    pub(crate) batch: RecordBatch,
+    pub(crate) stats: Vec<(String, StatsShape, FeatureStats)>,
+    /// Each stream's image size and whether the recorded bytes were written.
+    pub(crate) images: Vec<((u32, u32), bool)>,
+}
+
+impl EpisodeRows {
+    fn inconsistent(&self, field: &str, expected: impl ToString, got: impl ToString) -> ExportError {
+        ExportError::Inconsistent {
+            episode: self.episode.id.to_string(),
+            field: field.into(),
+            expected: expected.to_string(),
+            got: got.to_string(),
+        }
+    }
+
+    /// The state and action vectors of every frame, row-major.
+    fn vectors(&self, layout: &Layout) -> Result<(Vec<f64>, Vec<f64>)> {
+        let mut state = Vec::with_capacity(self.frames.len() * layout.state_len);
+        let mut action = Vec::with_capacity(self.frames.len() * layout.action_len);
+        for f in &self.frames {
+            let at = |what: &str| format!("frames.{what} of frame {}", f.index.0);
+            match &layout.vectors {
+                Vectors::Recorded { .. } => {
+                    let s = f
+                        .recorded_state
+                        .as_ref()
+                        .ok_or_else(|| self.inconsistent(&at("recorded_state"), "a recorded state", "null"))?;
+                    if s.len() != layout.state_len {
+                        return Err(self.inconsistent(&at("recorded_state"), layout.state_len, s.len()));
+                    }
+                    state.extend_from_slice(s);
+                    if layout.recorded_action() {
+                        let a = f
+                            .recorded_action
+                            .as_ref()
+                            .ok_or_else(|| self.inconsistent(&at("recorded_action"), "a recorded action", "null"))?;
+                        if a.len() != layout.action_len {
+                            return Err(self.inconsistent(&at("recorded_action"), layout.action_len, a.len()));
+                        }
+                        action.extend_from_slice(a);
+                    } else {
+                        action.extend_from_slice(s);
+                    }
+                }
+                Vectors::FromPoses { arms } => {
+                    if f.arms.len() != *arms {
+                        return Err(self.inconsistent(&at("arms"), arms, f.arms.len()));
+                    }
+                    for arm in &f.arms {
+                        let pose = arm
+                            .base_from_ee
+                            .ok_or_else(|| self.inconsistent(&at("position"), "a pose per arm", "none"))?;
+                        let r: Rotation3<f64> = pose.rotation.to_rotation_matrix();
+                        let m = r.matrix();
+                        let t = pose.translation.vector;
+                        state.extend_from_slice(&[
+                            t.x,
+                            t.y,
+                            t.z,
+                            m[(0, 0)],
+                            m[(1, 0)],
+                            m[(2, 0)],
+                            m[(0, 1)],
+                            m[(1, 1)],
+                            m[(2, 1)],
+                        ]);
+                        state.push(f64::from(arm.gripper_width));
+                    }
+                }
+                Vectors::FromJoints { joints, .. } => {
+                    let j = f
+                        .joint_positions
+                        .as_ref()
+                        .ok_or_else(|| self.inconsistent(&at("joint_positions"), "joints", "null"))?;
+                    if j.len() != joints.len() {
+                        return Err(self.inconsistent(&at("joint_positions"), joints.len(), j.len()));
+                    }
+                    state.extend(j.iter().map(|v| f64::from(*v)));
+                    state.extend(f.arms.iter().map(|a| f64::from(a.gripper_width)));
+                }
+            }
+            if state.len() % layout.state_len.max(1) != 0 {
+                return Err(self.inconsistent(&at("arms"), layout.state_len, state.len() % layout.state_len.max(1)));
+            }
+        }
+        if !matches!(layout.vectors, Vectors::Recorded { .. }) {
+            action.clone_from(&state);
+        }
+        Ok((state, action))
+    }
+
+    /// The episode as a batch, its images encoded (CPU work: run off the async runtime).
+    pub(crate) fn into_batch(self, layout: &Layout, size: crate::ImageSize) -> Result<EpisodeBatch> {
+        let n = self.frames.len();
+        let schema = layout.schema();
+        let (state, action) = self.vectors(layout)?;
+        let mut stats = Vec::new();
+        let mut columns: Vec<ArrayRef> = Vec::with_capacity(schema.fields().len());
+        let count = n as u64;
+        for (key, values, len) in [(STATE, &state, layout.state_len), (ACTION, &action, layout.action_len)] {
+            if let Some(s) = FeatureStats::of_rows(&narrowed(values, layout.wide), len, count) {
+                stats.push((key.to_owned(), StatsShape::Vector, s));
+            }
+            columns.push(vector_column(values, len, layout.wide)?);
+        }
+        for (k, sensor) in layout.force_sensors.iter().enumerate() {
+            let mut values = Vec::with_capacity(n * FORCE_FIELD_LEN);
+            for f in &self.frames {
+                let field = f.force_fields.get(k).ok_or_else(|| {
+                    self.inconsistent(
+                        &format!("force_fields of frame {}", f.index.0),
+                        layout.force_sensors.len(),
+                        f.force_fields.len(),
+                    )
+                })?;
+                values.extend_from_slice(field.values());
+            }
+            let rows: Vec<f64> = values.iter().map(|v| f64::from(*v)).collect();
+            if let Some(s) = FeatureStats::of_rows(&rows, 3, count) {
+                stats.push((Layout::force_key(sensor), StatsShape::Vector, s));
+            }
+            columns.push(force_column(values, n)?);
+        }
+        let mut images = Vec::with_capacity(layout.streams.len());
+        for (stream, rows) in layout.streams.iter().zip(&self.media) {
+            if rows.len() != n {
+                return Err(self.inconsistent(&format!("media.{stream} rows"), n, rows.len()));
+            }
+            let (column, size, original, image_stats) = self.image_column(stream, rows, size)?;
+            if let Some(s) = image_stats {
+                stats.push((Layout::image_key(stream), StatsShape::Image, s));
+            }
+            columns.push(column);
+            images.push((size, original));
+        }
+        let timestamps: Vec<f64> = self.frames.iter().map(|f| f.timestamp_s).collect();
+        let frame_index: Vec<i64> = self.frames.iter().map(|f| i64::from(f.index.0)).collect();
+        let index: Vec<i64> = (0..n as i64).map(|k| self.first_index + k).collect();
+        let scalars: [(&str, Vec<f64>); 5] = [
+            ("timestamp", timestamps.iter().map(|t| f64::from(*t as f32)).collect()),
+            ("frame_index", frame_index.iter().map(|v| *v as f64).collect()),
+            ("episode_index", vec![self.episode_index as f64; n]),
+            ("index", index.iter().map(|v| *v as f64).collect()),
+            ("task_index", vec![self.task_index as f64; n]),
+        ];
+        for (key, values) in &scalars {
+            if let Some(s) = FeatureStats::of_rows(values, 1, count) {
+                stats.push(((*key).to_owned(), StatsShape::Scalar, s));
+            }
+        }
+        columns.push(Arc::new(Float32Array::from_iter_values(
+            timestamps.iter().map(|t| *t as f32),
+        )));
+        columns.push(Arc::new(Int64Array::from(frame_index)));
+        columns.push(Arc::new(Int64Array::from(vec![self.episode_index; n])));
+        columns.push(Arc::new(Int64Array::from(index)));
+        columns.push(Arc::new(Int64Array::from(vec![self.task_index; n])));
+        let batch =
+            RecordBatch::try_new(schema, columns).map_err(|e| self.inconsistent("data batch", "the data schema", e))?;
+        Ok(EpisodeBatch { batch, stats, images })
+    }
+
+    /// A stream's image column: the recorded bytes where kept and readable by lerobot
+    /// (PNG, JPEG), else the training copy as PNG; and the statistics of lerobot's samples.
+    fn image_column(
+        &self,
+        stream: &StreamName,
+        rows: &[MediaRecord],
+        size: crate::ImageSize,
+    ) -> Result<(ArrayRef, (u32, u32), bool, Option<FeatureStats>)> {
+        let bad = |frame: u32, reason: String| ExportError::Image {
+            episode: self.episode.id.to_string(),
+            stream: stream.to_string(),
+            frame,
+            reason,
+        };
+        let original = size == crate::ImageSize::Original
+            && rows
+                .iter()
+                .all(|r| r.original.is_some() && matches!(r.encoding.as_deref(), Some("png" | "jpeg")));
+        let mut bytes = Vec::with_capacity(rows.len());
+        let mut dims = None;
+        for r in rows {
+            let (encoded, h, w) = match (&r.original, original) {
+                (Some(o), true) => (o.clone(), r.source_height, r.source_width),
+                _ => (
+                    png(r).map_err(|e| bad(r.index.0, e))?,
+                    r.image.height(),
+                    r.image.width(),
+                ),
+            };
+            if *dims.get_or_insert((h, w)) != (h, w) {
+                return Err(bad(r.index.0, format!("{h} x {w} pixels, frame 0 had {:?}", dims)));
+            }
+            bytes.push(encoded);
+        }
+        let samples = sample_indices(bytes.len());
+        let mut pixels = Vec::new();
+        for &k in &samples {
+            let Some(encoded) = bytes.get(k) else { continue };
+            let rgb = image::load_from_memory(encoded)
+                .map_err(|e| bad(k as u32, e.to_string()))?
+                .to_rgb8();
+            let step = downsample_step(rgb.height() as usize, rgb.width() as usize);
+            for (x, y, p) in rgb.enumerate_pixels() {
+                if (x as usize).is_multiple_of(step) && (y as usize).is_multiple_of(step) {
+                    pixels.extend(p.0.iter().map(|c| f64::from(*c)));
+                }
+            }
+        }
+        let stats = FeatureStats::of_rows(&pixels, 3, samples.len() as u64);
+        let values = BinaryArray::from_iter_values(bytes.iter());
+        let paths = StringArray::new_null(rows.len());
+        let column = StructArray::try_new(image_fields(), vec![Arc::new(values), Arc::new(paths)], None)
+            .map_err(|e| bad(0, e.to_string()))?;
+        Ok((Arc::new(column), dims.unwrap_or((0, 0)), original, stats))
+    }
+}
+
+/// The values as their column stores them (float32 unless the layout is wide).
+fn narrowed(values: &[f64], wide: bool) -> Vec<f64> {
+    if wide {
+        values.to_vec()
+    } else {
+        values.iter().map(|v| f64::from(*v as f32)).collect()
+    }
+}
+
+fn vector_column(values: &[f64], len: usize, wide: bool) -> Result<ArrayRef> {
+    let (item, array): (DataType, ArrayRef) = if wide {
+        (DataType::Float64, Arc::new(Float64Array::from(values.to_vec())))
+    } else {
+        (
+            DataType::Float32,
+            Arc::new(Float32Array::from_iter_values(values.iter().map(|v| *v as f32))),
+        )
+    };
+    FixedSizeListArray::try_new(Arc::new(Field::new("item", item, true)), len as i32, array, None)
+        .map(|a| Arc::new(a) as ArrayRef)
+        .map_err(|e| ExportError::Inconsistent {
+            episode: "(batch)".into(),
+            field: "state/action".into(),
+            expected: format!("{len} values per frame"),
+            got: e.to_string(),
+        })
+}
+
+/// A (35, 20, 3) force field per row as `datasets`' Array3D storage (nested lists).
+fn force_column(values: Vec<f32>, rows: usize) -> Result<ArrayRef> {
+    let item = |t: DataType| Arc::new(Field::new("item", t, true));
+    let build = || -> std::result::Result<ArrayRef, arrow::error::ArrowError> {
+        let inner = ListArray::try_new(
+            item(DataType::Float32),
+            OffsetBuffer::from_lengths(std::iter::repeat_n(3, rows * 700)),
+            Arc::new(Float32Array::from(values)),
+            None,
+        )?;
+        let middle = ListArray::try_new(
+            item(inner.data_type().clone()),
+            OffsetBuffer::from_lengths(std::iter::repeat_n(20, rows * 35)),
+            Arc::new(inner),
+            None,
+        )?;
+        let outer = ListArray::try_new(
+            item(middle.data_type().clone()),
+            OffsetBuffer::from_lengths(std::iter::repeat_n(35, rows)),
+            Arc::new(middle),
+            None,
+        )?;
+        Ok(Arc::new(outer))
+    };
+    build().map_err(|e| ExportError::Inconsistent {
+        episode: "(batch)".into(),
+        field: "force_fields".into(),
+        expected: "35 x 20 x 3 values per field".into(),
+        got: e.to_string(),
+    })
+}
+
+/// The training copy of a frame as PNG.
+fn png(r: &MediaRecord) -> std::result::Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(
+        r.image.pixels(),
+        r.image.width(),
+        r.image.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+use image::ImageEncoder as _;

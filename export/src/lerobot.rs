@@ -1,0 +1,558 @@
+//! `export_lerobot`: a selection of a store version as a LeRobot v3.0 dataset.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, Int64Array, ListArray, RecordBatch, StringArray};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde_json::json;
+use touchline_store::{EpisodeQuery, EpisodeRecord, Snapshot, StoreError, spawn_cpu};
+
+use crate::error::{ExportError, Result};
+use crate::layout::{EpisodeBatch, EpisodeRows, ImageSize, Layout};
+use crate::stats::{FeatureStats, StatsShape};
+
+/// lerobot's `DEFAULT_CHUNK_SIZE`: files per chunk directory.
+const CHUNKS_SIZE: u64 = 1000;
+/// lerobot's `DEFAULT_DATA_FILE_SIZE_IN_MB`: a data file is closed once it is this large.
+const DATA_FILE_MB: u64 = 100;
+/// lerobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB` (no video features are written yet).
+const VIDEO_FILE_MB: u64 = 200;
+
+/// What to export and where.
+#[derive(Debug, Clone, Default)]
+pub struct LerobotOptions {
+    /// The dataset directory to create.
+    pub out: PathBuf,
+    /// Replace `out` if it exists and is not empty.
+    pub overwrite: bool,
+    /// Only episodes this selection picks (docs/QUERY.md).
+    pub selection: Option<EpisodeQuery>,
+    /// Only these systems (empty: all).
+    pub systems: Vec<String>,
+    /// Only these tasks (empty: all).
+    pub tasks: Vec<String>,
+    /// Only these episode ids (empty: all).
+    pub episodes: Vec<String>,
+    /// The resolution of image features.
+    pub image_size: ImageSize,
+}
+
+/// What an export wrote.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ExportReport {
+    /// The dataset directory.
+    pub out: PathBuf,
+    /// The store version exported.
+    pub version: u64,
+    /// Episodes written.
+    pub episodes: usize,
+    /// Frames written.
+    pub frames: u64,
+    /// Bytes of all files written.
+    pub bytes: u64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Tasks, in task_index order.
+    pub tasks: Vec<String>,
+    /// info.json's `robot_type`.
+    pub robot_type: Option<String>,
+    /// The feature keys of info.json.
+    pub features: Vec<String>,
+    /// What a user should know: streams exported from training copies, derived vectors.
+    pub notes: Vec<String>,
+}
+
+/// The selected episodes of `snapshot`, in the store's order.
+pub fn select_episodes(
+    snapshot_episodes: &[EpisodeRecord],
+    version: u64,
+    options: &LerobotOptions,
+) -> Result<Vec<EpisodeRecord>> {
+    let picked: Vec<&EpisodeRecord> = match &options.selection {
+        Some(query) => query.select(snapshot_episodes, version)?,
+        None => snapshot_episodes.iter().collect(),
+    };
+    let keep = |e: &&EpisodeRecord| {
+        (options.systems.is_empty() || options.systems.iter().any(|s| s == e.system.as_str()))
+            && (options.tasks.is_empty() || options.tasks.contains(&e.task))
+            && (options.episodes.is_empty() || options.episodes.iter().any(|id| id == e.id.as_str()))
+    };
+    let selected: Vec<EpisodeRecord> = picked.into_iter().filter(keep).cloned().collect();
+    if selected.is_empty() {
+        let mut what = Vec::new();
+        if let Some(q) = &options.selection {
+            what.push(format!("--where {}", q.text()));
+        }
+        for (flag, values) in [
+            ("--system", &options.systems),
+            ("--task", &options.tasks),
+            ("--episodes", &options.episodes),
+        ] {
+            if !values.is_empty() {
+                what.push(format!("{flag} {}", values.join(",")));
+            }
+        }
+        return Err(StoreError::EmptySelection {
+            expression: if what.is_empty() {
+                "(all episodes)".into()
+            } else {
+                what.join(" ")
+            },
+            version,
+            episodes: snapshot_episodes.len(),
+        }
+        .into());
+    }
+    Ok(selected)
+}
+
+/// Writes the selected episodes of `snapshot` as a LeRobot v3.0 dataset at `options.out`:
+/// under a temporary name beside it, renamed into place once every file is written, so an
+/// export that fails or is killed leaves nothing that looks like a dataset. `progress` is
+/// called with (episodes written, episodes selected).
+pub async fn export_lerobot(
+    snapshot: &Snapshot,
+    options: &LerobotOptions,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+) -> Result<ExportReport> {
+    let started = Instant::now();
+    let all = snapshot.episodes().await?;
+    let selected = select_episodes(&all, snapshot.version(), options)?;
+    let refs: Vec<&EpisodeRecord> = selected.iter().collect();
+    let mut layout = Layout::of(&refs)?;
+    check_out(&options.out, options.overwrite)?;
+    let staging = staging_dir(&options.out)?;
+    let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, progress).await;
+    let (frames, tasks, notes) = match result {
+        Ok(done) => done,
+        Err(e) => {
+            // Nothing half-written stays behind.
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e);
+        }
+    };
+    let bytes = dir_bytes(&staging);
+    publish(&staging, &options.out)?;
+    let robot_type = robot_type(&selected);
+    Ok(ExportReport {
+        out: options.out.clone(),
+        version: snapshot.version(),
+        episodes: selected.len(),
+        frames,
+        bytes,
+        seconds: started.elapsed().as_secs_f64(),
+        tasks,
+        robot_type,
+        features: layout
+            .features()
+            .as_object()
+            .map(|o| o.keys().cloned().collect())
+            .unwrap_or_default(),
+        notes,
+    })
+}
+
+fn robot_type(selected: &[EpisodeRecord]) -> Option<String> {
+    let first = selected.first().and_then(|e| e.robot_type.clone());
+    selected
+        .iter()
+        .all(|e| e.robot_type == first)
+        .then_some(first)
+        .flatten()
+}
+
+/// Refuses an existing, non-empty output directory unless overwriting.
+fn check_out(out: &Path, overwrite: bool) -> Result<()> {
+    match std::fs::read_dir(out) {
+        Ok(entries) => {
+            let mut entries = entries;
+            if entries.next().is_some() && !overwrite {
+                return Err(ExportError::OutputExists { path: out.to_owned() });
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) if out.is_file() => Err(ExportError::io(out, "the output is a file, not a directory")(e)),
+        Err(e) => Err(ExportError::io(out, "reading the output directory")(e)),
+    }
+}
+
+/// A fresh directory beside `out` to write into.
+fn staging_dir(out: &Path) -> Result<PathBuf> {
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(ExportError::io(parent, "creating the output's parent"))?;
+    let name = out
+        .file_name()
+        .map_or_else(|| "export".into(), |n| n.to_string_lossy().into_owned());
+    let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(ExportError::io(&staging, "removing an earlier partial export"))?;
+    }
+    std::fs::create_dir(&staging).map_err(ExportError::io(&staging, "creating the staging directory"))?;
+    Ok(staging)
+}
+
+/// Moves the finished dataset into place (replacing an earlier one only now).
+fn publish(staging: &Path, out: &Path) -> Result<()> {
+    if out.exists() {
+        let old = staging.with_extension("replaced");
+        std::fs::rename(out, &old).map_err(ExportError::io(out, "moving the earlier export aside"))?;
+        std::fs::rename(staging, out).map_err(ExportError::io(out, "renaming the export into place"))?;
+        std::fs::remove_dir_all(&old).map_err(ExportError::io(&old, "removing the earlier export"))?;
+        return Ok(());
+    }
+    std::fs::rename(staging, out).map_err(ExportError::io(out, "renaming the export into place"))
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    entries
+        .flatten()
+        .map(|e| match e.metadata() {
+            Ok(m) if m.is_dir() => dir_bytes(&e.path()),
+            Ok(m) => m.len(),
+            Err(_) => 0,
+        })
+        .sum()
+}
+
+/// One data file being written.
+struct DataFile {
+    path: PathBuf,
+    chunk: u64,
+    file: u64,
+    writer: ArrowWriter<File>,
+}
+
+/// Where each episode went, for meta/episodes.
+struct EpisodeMeta {
+    record: EpisodeRecord,
+    index: i64,
+    task: String,
+    length: i64,
+    chunk: u64,
+    file: u64,
+    from: i64,
+}
+
+async fn write_dataset(
+    snapshot: &Snapshot,
+    options: &LerobotOptions,
+    selected: &[EpisodeRecord],
+    layout: &mut Layout,
+    root: &Path,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+) -> Result<(u64, Vec<String>, Vec<String>)> {
+    let mut notes = Vec::new();
+    if matches!(layout.vectors, crate::layout::Vectors::Recorded { .. }) {
+        // A recorded float64 vector stays float64 (the pass reads the frames table only).
+        for e in selected {
+            layout.widen_for(&snapshot.frames(&e.id).await?);
+        }
+        notes.push("observation.state and action: the source's vectors as recorded".into());
+    } else {
+        notes.push("observation.state and action: built from the stored poses/joints (docs/EXPORT.md); no action was recorded, so action = state".into());
+    }
+    let mut tasks: Vec<String> = Vec::new();
+    let mut metas: Vec<EpisodeMeta> = Vec::new();
+    let mut stats: Vec<(String, StatsShape, Vec<FeatureStats>)> = Vec::new();
+    let mut data: Option<DataFile> = None;
+    let mut next_file = 0u64;
+    let mut total: i64 = 0;
+    let mut from_training: Vec<String> = Vec::new();
+    for (k, e) in selected.iter().enumerate() {
+        let task_index = match tasks.iter().position(|t| *t == e.task) {
+            Some(i) => i,
+            None => {
+                tasks.push(e.task.clone());
+                tasks.len() - 1
+            }
+        } as i64;
+        let frames = snapshot.frames(&e.id).await?;
+        if frames.len() != e.frame_count as usize {
+            return Err(ExportError::Inconsistent {
+                episode: e.id.to_string(),
+                field: "frames rows".into(),
+                expected: e.frame_count.to_string(),
+                got: frames.len().to_string(),
+            });
+        }
+        let mut media = Vec::with_capacity(layout.streams.len());
+        for stream in &layout.streams {
+            media.push(snapshot.media(stream, &e.id).await?);
+        }
+        let rows = EpisodeRows {
+            episode: e.clone(),
+            frames,
+            media,
+            episode_index: k as i64,
+            first_index: total,
+            task_index,
+        };
+        let size = options.image_size;
+        let layout_now = layout.clone();
+        let built: EpisodeBatch = spawn_cpu("export episode", move || rows.into_batch(&layout_now, size)).await??;
+        for (s, ((h, w), original)) in built.images.iter().enumerate() {
+            match layout.image_sizes.get(s).copied().flatten() {
+                None => layout.image_sizes[s] = Some((*h, *w)),
+                Some(first) if first != (*h, *w) => {
+                    return Err(ExportError::MixedLayouts {
+                        first: selected[0].id.to_string(),
+                        second: e.id.to_string(),
+                        what: "image sizes",
+                        first_has: format!("{} {}x{}", layout.streams[s], first.0, first.1),
+                        second_has: format!("{} {h}x{w}", layout.streams[s]),
+                    });
+                }
+                Some(_) => {}
+            }
+            if !original && !from_training.contains(&layout.streams[s].to_string()) {
+                from_training.push(layout.streams[s].to_string());
+            }
+        }
+        for (key, shape, s) in built.stats {
+            match stats.iter_mut().find(|(k, _, _)| *k == key) {
+                Some((_, _, parts)) => parts.push(s),
+                None => stats.push((key, shape, vec![s])),
+            }
+        }
+        let length = built.batch.num_rows() as i64;
+        let current = match data.take() {
+            Some(open) if file_mb(&open) < DATA_FILE_MB => open,
+            Some(full) => {
+                close(full)?;
+                open_data(root, next_file, built.batch.schema())?
+            }
+            None => open_data(root, next_file, built.batch.schema())?,
+        };
+        if current.file + current.chunk * CHUNKS_SIZE == next_file {
+            next_file += 1;
+        }
+        let mut current = current;
+        current
+            .writer
+            .write(&built.batch)
+            .map_err(|e| parquet_error(&current.path, e))?;
+        // One row group per episode, so lerobot's episode filter reads only its own.
+        current.writer.flush().map_err(|e| parquet_error(&current.path, e))?;
+        metas.push(EpisodeMeta {
+            record: e.clone(),
+            index: k as i64,
+            task: e.task.clone(),
+            length,
+            chunk: current.chunk,
+            file: current.file,
+            from: total,
+        });
+        total += length;
+        data = Some(current);
+        progress(k + 1, selected.len());
+    }
+    if let Some(open) = data {
+        close(open)?;
+    }
+    for stream in &from_training {
+        notes.push(format!(
+            "observation.images.{stream}: the store keeps no recorded image bytes lerobot reads for it; written from the training copies as PNG"
+        ));
+    }
+    write_episodes(root, &metas)?;
+    write_tasks(root, &tasks)?;
+    write_info(root, layout, selected, total, tasks.len())?;
+    let stats_json: serde_json::Map<String, serde_json::Value> = stats
+        .iter()
+        .filter_map(|(key, shape, parts)| FeatureStats::aggregate(parts).map(|s| (key.clone(), s.to_json(*shape))))
+        .collect();
+    write_json(&root.join("meta/stats.json"), &serde_json::Value::Object(stats_json))?;
+    Ok((total as u64, tasks, notes))
+}
+
+fn file_mb(open: &DataFile) -> u64 {
+    (open.writer.bytes_written() + open.writer.in_progress_size()) as u64 / (1024 * 1024)
+}
+
+fn parquet_error(path: &Path, e: impl std::fmt::Display) -> ExportError {
+    ExportError::Parquet {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    }
+}
+
+fn open_data(root: &Path, ordinal: u64, schema: arrow::datatypes::SchemaRef) -> Result<DataFile> {
+    let (chunk, file) = (ordinal / CHUNKS_SIZE, ordinal % CHUNKS_SIZE);
+    let path = root.join(format!("data/chunk-{chunk:03}/file-{file:03}.parquet"));
+    let writer = parquet_writer(&path, schema)?;
+    Ok(DataFile {
+        path,
+        chunk,
+        file,
+        writer,
+    })
+}
+
+fn parquet_writer(path: &Path, schema: arrow::datatypes::SchemaRef) -> Result<ArrowWriter<File>> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(ExportError::io(parent, "creating a directory"))?;
+    }
+    let file = File::create(path).map_err(ExportError::io(path, "creating a file"))?;
+    // Snappy, as lerobot (pandas/pyarrow's default) writes: the images are PNG already.
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_created_by(format!("touchline {}", env!("CARGO_PKG_VERSION")))
+        .build();
+    ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| parquet_error(path, e))
+}
+
+fn close(open: DataFile) -> Result<()> {
+    open.writer
+        .close()
+        .map(|_| ())
+        .map_err(|e| parquet_error(&open.path, e))
+}
+
+fn write_batch(path: &Path, batch: &RecordBatch) -> Result<()> {
+    let mut writer = parquet_writer(path, batch.schema())?;
+    writer.write(batch).map_err(|e| parquet_error(path, e))?;
+    writer.close().map(|_| ()).map_err(|e| parquet_error(path, e))
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(ExportError::io(parent, "creating a directory"))?;
+    }
+    let text = serde_json::to_string_pretty(value).map_err(|e| ExportError::Io {
+        path: path.to_owned(),
+        action: "serialising JSON",
+        source: std::io::Error::other(e),
+    })?;
+    std::fs::write(path, text).map_err(ExportError::io(path, "writing"))
+}
+
+/// meta/episodes/chunk-000/file-000.parquet: lerobot's columns, then touchline's own
+/// (`touchline/...`: the store's episode id, system, operator, validity, quality metrics),
+/// which lerobot loads beside its own and otherwise ignores.
+fn write_episodes(root: &Path, metas: &[EpisodeMeta]) -> Result<()> {
+    let int =
+        |f: &dyn Fn(&EpisodeMeta) -> i64| -> ArrayRef { Arc::new(Int64Array::from_iter_values(metas.iter().map(f))) };
+    let text = |f: &dyn Fn(&EpisodeRecord) -> Option<String>| -> ArrayRef {
+        Arc::new(StringArray::from_iter(metas.iter().map(|m| f(&m.record))))
+    };
+    let metric = |f: &dyn Fn(&EpisodeRecord) -> Option<f64>| -> ArrayRef {
+        Arc::new(Float64Array::from_iter(metas.iter().map(|m| f(&m.record))))
+    };
+    let tasks = ListArray::try_new(
+        Arc::new(Field::new("item", DataType::Utf8, true)),
+        OffsetBuffer::from_lengths(metas.iter().map(|_| 1)),
+        Arc::new(StringArray::from_iter_values(metas.iter().map(|m| m.task.as_str()))),
+        None,
+    )
+    .map_err(|e| parquet_error(&root.join("meta/episodes"), e))?;
+    let mut columns: Vec<(&str, ArrayRef)> = vec![
+        ("episode_index", int(&|m| m.index)),
+        ("tasks", Arc::new(tasks)),
+        ("length", int(&|m| m.length)),
+        ("data/chunk_index", int(&|m| m.chunk as i64)),
+        ("data/file_index", int(&|m| m.file as i64)),
+        ("dataset_from_index", int(&|m| m.from)),
+        ("dataset_to_index", int(&|m| m.from + m.length)),
+        ("meta/episodes/chunk_index", int(&|_| 0)),
+        ("meta/episodes/file_index", int(&|_| 0)),
+        ("touchline/episode_id", text(&|e| Some(e.id.to_string()))),
+        ("touchline/system", text(&|e| Some(e.system.to_string()))),
+        ("touchline/operator", text(&|e| e.operator.clone())),
+        ("touchline/source_name", text(&|e| Some(e.source_name.clone()))),
+        ("touchline/source_sha256", text(&|e| Some(e.source_sha256.clone()))),
+        ("touchline/invalid_reason", text(&|e| e.invalid_reason.clone())),
+        (
+            "touchline/valid",
+            Arc::new(BooleanArray::from_iter(metas.iter().map(|m| Some(m.record.valid)))),
+        ),
+        (
+            "touchline/success",
+            Arc::new(BooleanArray::from_iter(metas.iter().map(|m| m.record.success))),
+        ),
+    ];
+    type Metric = fn(&touchline_store::EpisodeQuality) -> f64;
+    let metrics: [(&str, Metric); 10] = [
+        ("touchline/lost_fraction", |q| q.lost_fraction),
+        ("touchline/interpolated_fraction", |q| q.interpolated_fraction),
+        ("touchline/longest_gap_s", |q| q.longest_gap_s),
+        ("touchline/speed_outliers", |q| f64::from(q.speed_outliers)),
+        ("touchline/hampel_outliers", |q| f64::from(q.hampel_outliers)),
+        ("touchline/jerk_rms", |q| q.jerk_rms),
+        ("touchline/sparc", |q| q.sparc),
+        ("touchline/idle_fraction", |q| q.idle_fraction),
+        ("touchline/gripper_noise_mm", |q| q.gripper_noise_mm),
+        ("touchline/path_length_m", |q| q.path_length_m),
+    ];
+    for (name, f) in metrics {
+        columns.push((name, metric(&|e| e.quality.as_ref().map(f))));
+    }
+    let schema = Schema::new(
+        columns
+            .iter()
+            .map(|(name, array)| Field::new(*name, array.data_type().clone(), true))
+            .collect::<Vec<_>>(),
+    );
+    let batch = RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|(_, a)| a).collect())
+        .map_err(|e| parquet_error(&root.join("meta/episodes"), e))?;
+    write_batch(&root.join("meta/episodes/chunk-000/file-000.parquet"), &batch)
+}
+
+/// meta/tasks.parquet as pandas writes lerobot's tasks frame: `task_index`, indexed by the
+/// task text (the `pandas` schema metadata makes `pd.read_parquet` restore that index).
+fn write_tasks(root: &Path, tasks: &[String]) -> Result<()> {
+    let pandas = json!({
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+            {"name": null, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+        ],
+        "creator": {"library": "touchline", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "2.2.0"
+    });
+    let schema = Schema::new(vec![
+        Field::new("task_index", DataType::Int64, true),
+        Field::new("__index_level_0__", DataType::Utf8, true),
+    ])
+    .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
+    let batch = RecordBatch::try_new(
+        Arc::new(schema),
+        vec![
+            Arc::new(Int64Array::from_iter_values(0..tasks.len() as i64)),
+            Arc::new(StringArray::from_iter_values(tasks.iter())),
+        ],
+    )
+    .map_err(|e| parquet_error(&root.join("meta/tasks.parquet"), e))?;
+    write_batch(&root.join("meta/tasks.parquet"), &batch)
+}
+
+fn write_info(root: &Path, layout: &Layout, selected: &[EpisodeRecord], frames: i64, tasks: usize) -> Result<()> {
+    let info = json!({
+        "codebase_version": "v3.0",
+        "robot_type": robot_type(selected),
+        "total_episodes": selected.len(),
+        "total_frames": frames,
+        "total_tasks": tasks,
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "fps": layout.fps,
+        "splits": {"train": format!("0:{}", selected.len())},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": layout.features(),
+    });
+    write_json(&root.join("meta/info.json"), &info)
+}

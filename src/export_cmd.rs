@@ -1,0 +1,109 @@
+//! `touchline export lerobot`: a selection of a version as a LeRobot v3.0 dataset
+//! (docs/EXPORT.md), with a progress bar and a `--json` report.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use touchline_export::{ImageSize, LerobotOptions, export_lerobot};
+use touchline_store::EpisodeQuery;
+
+use crate::Context;
+
+/// The formats an export writes.
+#[derive(Debug, clap::Subcommand)]
+pub enum ExportCommand {
+    /// A LeRobot v3.0 dataset, as the real `lerobot` 0.6 opens it with `LeRobotDataset`.
+    Lerobot(LerobotArgs),
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ImageSizeArg {
+    /// The recorded PNG/JPEG bytes where the store kept them, else the training copies.
+    Original,
+    /// The store's training copies (224 x 224 by default) for every stream.
+    Training,
+}
+
+/// Which episodes go where.
+#[derive(Debug, clap::Args)]
+pub struct LerobotArgs {
+    /// The dataset directory to create (refused if it exists and is not empty, unless --overwrite).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace --out if it exists (only once the new export is complete).
+    #[arg(long)]
+    pub overwrite: bool,
+    /// The store version (default: the latest).
+    #[arg(long)]
+    pub version: Option<u64>,
+    /// Only episodes this selection picks (docs/QUERY.md), e.g. `valid and jerk_rms < 40`.
+    #[arg(long = "where", value_name = "EXPR")]
+    pub selection: Option<EpisodeQuery>,
+    /// Only these systems (repeat or comma-separate).
+    #[arg(long = "system", value_delimiter = ',')]
+    pub systems: Vec<String>,
+    /// Only these tasks (repeat or comma-separate).
+    #[arg(long = "task", value_delimiter = ',')]
+    pub tasks: Vec<String>,
+    /// Only these episode ids (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub episodes: Vec<String>,
+    /// The resolution of image features.
+    #[arg(long, value_enum, default_value = "original")]
+    pub image_size: ImageSizeArg,
+}
+
+pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<ExitCode> {
+    let ExportCommand::Lerobot(args) = command;
+    let store = context.open_store().await?;
+    let snapshot = store.snapshot(args.version).await?;
+    let options = LerobotOptions {
+        out: args.out,
+        overwrite: args.overwrite,
+        selection: args.selection,
+        systems: args.systems,
+        tasks: args.tasks,
+        episodes: args.episodes,
+        image_size: match args.image_size {
+            ImageSizeArg::Original => ImageSize::Original,
+            ImageSizeArg::Training => ImageSize::Training,
+        },
+    };
+    let bar = if context.json || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0)
+    };
+    if let Ok(style) = ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} ({eta})") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message("exporting episodes");
+    bar.enable_steady_tick(Duration::from_millis(200));
+    let progress = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    };
+    let report = export_lerobot(&snapshot, &options, &progress).await;
+    bar.finish_and_clear();
+    let report = report?;
+    if context.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{}: {} episodes, {} frames, {} tasks of version {} ({:.1} MB in {:.1} s)",
+        report.out.display(),
+        report.episodes,
+        report.frames,
+        report.tasks.len(),
+        report.version,
+        report.bytes as f64 / 1e6,
+        report.seconds
+    );
+    for note in &report.notes {
+        println!("  {note}");
+    }
+    Ok(ExitCode::SUCCESS)
+}

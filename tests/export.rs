@@ -1,0 +1,252 @@
+//! `touchline export lerobot`, checked by the other side's own library: datasets written by
+//! lerobot (and one by pyarrow/PyAV) are ingested, exported, and opened by the real lerobot
+//! 0.6 (tests/python/lerobot_export.py: `LeRobotDataset`, a DataLoader with a 16-step action
+//! chunk, state and action bit for bit against the source, recorded images pixel for pixel,
+//! meta/stats.json against lerobot's own statistics). Then the export goes back in, and what
+//! an export must refuse.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use touchline_export::{ExportError, LerobotOptions, export_lerobot};
+use touchline_store::{EpisodeQuery, Store};
+
+/// The Python 3.12 interpreter with lerobot 0.6 (`TOUCHLINE_LEROBOT_PYTHON`, as .ci/run
+/// installs it); `None` (the test skips) only outside CI and without TOUCHLINE_REQUIRE_OPTIONAL.
+fn lerobot_python() -> Option<PathBuf> {
+    if let Some(python) = std::env::var_os("TOUCHLINE_LEROBOT_PYTHON") {
+        return Some(PathBuf::from(python));
+    }
+    let required =
+        std::env::var_os("CI").is_some() || std::env::var("TOUCHLINE_REQUIRE_OPTIONAL").is_ok_and(|v| v == "1");
+    assert!(
+        !required,
+        "TOUCHLINE_LEROBOT_PYTHON is not set: a Python 3.12 with `pip install 'lerobot[dataset]==0.6.1'` (.ci/run installs one)"
+    );
+    eprintln!("skipping: TOUCHLINE_LEROBOT_PYTHON is not set (a Python 3.12 venv with lerobot[dataset] 0.6.1)");
+    None
+}
+
+fn touchline(store: &Path, args: &[&str]) -> std::process::Output {
+    let output = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(store)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "touchline {args:?}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+fn source_frames(dataset: &Path) -> u64 {
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dataset.join("meta/info.json")).unwrap()).unwrap();
+    info["total_frames"].as_u64().unwrap()
+}
+
+#[tokio::test]
+async fn lerobot_datasets_export_and_load_in_lerobot_with_the_sources_values() {
+    let Some(python) = lerobot_python() else { return };
+    let fixtures = support::fixtures();
+    // Written by lerobot 0.6.1 itself (TacUMI's xense_flare, the fork's bi_arx5), and the
+    // pyarrow/PyAV one with a PNG tactile stream (its images are compared pixel for pixel).
+    for (name, state_len, image_source) in [
+        ("lerobot_real", 10, false),
+        ("lerobot_bi_arx5", 14, false),
+        ("lerobot/v30", 10, true),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let store_dir = dir.path().join("store");
+        let store = support::new_store(&store_dir).await;
+        let source = fixtures.join(name);
+        support::ingest(&store, &source).await;
+        let out = dir.path().join("export");
+        let output = touchline(
+            &store_dir,
+            &["--json", "export", "lerobot", "--out", out.to_str().unwrap()],
+        );
+        let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        let frames = source_frames(&source);
+        assert_eq!(report["frames"].as_u64(), Some(frames), "{name}: {report}");
+        assert_eq!(report["episodes"].as_u64(), Some(2), "{name}");
+        let checked = dir.path().join("checked.json");
+        let run = Command::new(&python)
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
+            .arg(&out)
+            .arg(&source)
+            .arg(&checked)
+            .env("HF_HUB_OFFLINE", "1")
+            .env("HF_DATASETS_CACHE", dir.path().join("hf-cache"))
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{name}: lerobot_export.py: {}\n{}",
+            String::from_utf8_lossy(&run.stdout),
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+        assert_eq!(seen["frames"].as_u64(), Some(frames), "{name}: {seen}");
+        assert_eq!(
+            seen["action_chunk_shape"],
+            serde_json::json!([8, 16, state_len]),
+            "{name}"
+        );
+        assert_eq!(
+            seen["observation.state_bit_exact_values"].as_u64(),
+            Some(frames * state_len),
+            "{name}"
+        );
+        assert_eq!(
+            seen["action_bit_exact_values"].as_u64(),
+            Some(frames * state_len),
+            "{name}"
+        );
+        assert_eq!(
+            seen["touchline_episode_ids"].as_array().map(Vec::len),
+            Some(2),
+            "{name}"
+        );
+        assert!(seen["stats_compared"].as_u64().unwrap() >= 10 * 5, "{name}: {seen}");
+        if image_source {
+            assert_eq!(
+                seen["images_equal_to_source"]["observation.images.left_tactile"].as_u64(),
+                Some(frames)
+            );
+        }
+    }
+}
+
+#[tokio::test]
+async fn an_export_goes_back_in_with_the_same_poses_and_is_recognised() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = support::lerobot_store(&dir.path().join("first")).await;
+    let out = dir.path().join("export");
+    let snapshot = first.snapshot(None).await.unwrap();
+    let options = LerobotOptions {
+        out: out.clone(),
+        ..Default::default()
+    };
+    let report = export_lerobot(&snapshot, &options, &|_, _| {}).await.unwrap();
+    assert_eq!((report.episodes, report.frames), (2, 35));
+    assert_eq!(report.robot_type.as_deref(), Some("xense_flare"));
+
+    let second = support::new_store(&dir.path().join("second")).await;
+    let ingested = support::ingest(&second, &out).await;
+    assert_eq!(ingested.episodes.len(), 2);
+    assert!(!ingested.already_present);
+    let again = support::ingest(&second, &out).await;
+    assert!(again.already_present, "the same export again is recognised: {again:?}");
+    let (a, b) = (snapshot.episodes().await.unwrap(), second.snapshot(None).await.unwrap());
+    let b_episodes = b.episodes().await.unwrap();
+    assert_eq!(a.len(), b_episodes.len());
+    for (x, y) in a.iter().zip(&b_episodes) {
+        assert_eq!(
+            (x.frame_count, &x.task, x.robot_type.as_deref()),
+            (y.frame_count, &y.task, y.robot_type.as_deref())
+        );
+        let (fx, fy) = (snapshot.frames(&x.id).await.unwrap(), b.frames(&y.id).await.unwrap());
+        for (p, q) in fx.iter().zip(&fy) {
+            assert_eq!(
+                p.recorded_state, q.recorded_state,
+                "recorded vectors go back in bit for bit"
+            );
+            for (ap, aq) in p.arms.iter().zip(&q.arms) {
+                let (tp, tq) = (ap.base_from_ee.unwrap(), aq.base_from_ee.unwrap());
+                assert!((tp.translation.vector - tq.translation.vector).norm() < 1e-6);
+                assert!(tp.rotation.angle_to(&tq.rotation) < 1e-6);
+                assert!((ap.gripper_width - aq.gripper_width).abs() < 1e-6);
+            }
+        }
+    }
+}
+
+fn leftovers(parent: &Path) -> Vec<String> {
+    std::fs::read_dir(parent)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial") || n.contains("replaced"))
+        .collect()
+}
+
+#[tokio::test]
+async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leaving_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let store: Store = support::lerobot_store(&dir.path().join("store")).await;
+    // A bimanual episode of another layout beside the TacUMI ones.
+    let mut txn = store.begin().await.unwrap();
+    let shape = touchline_testkit::Shape {
+        arms: 2,
+        ..touchline_testkit::SMALL
+    };
+    let other = touchline_testkit::synthetic("bimanual", &shape, 3);
+    let other_id = other.episode.id.to_string();
+    touchline_testkit::stage(&mut txn, &[other]).await.unwrap();
+    txn.commit("another layout").await.unwrap();
+    let snapshot = store.snapshot(None).await.unwrap();
+    let exports = dir.path().join("exports");
+    std::fs::create_dir_all(&exports).unwrap();
+
+    let out = exports.join("mixed");
+    let options = LerobotOptions {
+        out: out.clone(),
+        ..Default::default()
+    };
+    let err = export_lerobot(&snapshot, &options, &|_, _| {}).await.unwrap_err();
+    let text = err.to_string();
+    assert!(matches!(err, ExportError::MixedLayouts { .. }), "{text}");
+    assert!(
+        text.contains(&other_id) && text.contains("tacumi-"),
+        "names both episodes: {text}"
+    );
+    assert!(!out.exists() && leftovers(&exports).is_empty());
+
+    // The TacUMI episodes alone, by selection.
+    let tacumi = LerobotOptions {
+        selection: Some(EpisodeQuery::parse("arms = 1").unwrap()),
+        ..options.clone()
+    };
+    assert_eq!(
+        export_lerobot(&snapshot, &tacumi, &|_, _| {}).await.unwrap().episodes,
+        2
+    );
+    let info = std::fs::read(out.join("meta/info.json")).unwrap();
+
+    // An existing export is refused, and kept as it was.
+    let err = export_lerobot(&snapshot, &tacumi, &|_, _| {}).await.unwrap_err();
+    assert!(
+        matches!(err, ExportError::OutputExists { .. }) && err.to_string().contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("meta/info.json")).unwrap(), info);
+    // --overwrite replaces it, once the new one is complete.
+    let one = LerobotOptions {
+        overwrite: true,
+        episodes: vec![snapshot.episodes().await.unwrap()[0].id.to_string()],
+        ..tacumi.clone()
+    };
+    assert_eq!(export_lerobot(&snapshot, &one, &|_, _| {}).await.unwrap().episodes, 1);
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+    assert_eq!(info["total_episodes"], 1);
+    assert!(leftovers(&exports).is_empty());
+
+    // A selection of nothing names itself.
+    let none = LerobotOptions {
+        out: exports.join("none"),
+        selection: Some(EpisodeQuery::parse("jerk_rms > 1e9").unwrap()),
+        ..Default::default()
+    };
+    let err = export_lerobot(&snapshot, &none, &|_, _| {})
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("jerk_rms > 1e9") && err.contains("selects none"), "{err}");
+    assert!(!exports.join("none").exists());
+}
