@@ -250,3 +250,107 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     assert!(err.contains("jerk_rms > 1e9") && err.contains("selects none"), "{err}");
     assert!(!exports.join("none").exists());
 }
+
+#[tokio::test]
+async fn simulated_slam_umi_and_vr_teleop_episodes_export_and_load_in_lerobot() {
+    let Some(python) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let options = touchline_sim::SimulateOptions {
+        demos_per_task: 1,
+        tasks: vec![touchline_sim::Task::VaseWiping],
+        seed: 4,
+        ..Default::default()
+    };
+    let written = touchline_sim::simulate(&dir.path().join("rec"), &options).unwrap();
+    let store_dir = dir.path().join("store");
+    let store = support::new_store(&store_dir).await;
+    for w in &written {
+        let replay_buffer = w.path.to_string_lossy().contains(".zarr");
+        if replay_buffer || w.system == touchline_store::CollectionSystem::VrTeleop {
+            support::ingest(&store, &w.path).await;
+        }
+    }
+    for (system, fps) in [("slam-umi", 60), ("vr-teleop", 30)] {
+        let out = dir.path().join(format!("export-{system}"));
+        let output = touchline(
+            &store_dir,
+            &[
+                "--json",
+                "export",
+                "lerobot",
+                "--out",
+                out.to_str().unwrap(),
+                "--system",
+                system,
+            ],
+        );
+        let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        assert!(report["episodes"].as_u64().unwrap() >= 1, "{system}: {report}");
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+        // UMI's GoPro clock (59.94 Hz) is LeRobot's integer 60, and the report says so.
+        assert_eq!(info["fps"], fps, "{system}");
+        if fps == 60 {
+            assert!(report["notes"].to_string().contains("59.94"), "{report}");
+        }
+        let first_name = info["features"]["observation.state"]["names"][0]
+            .as_str()
+            .unwrap()
+            .to_owned();
+        assert!(
+            first_name.ends_with("tcp.x"),
+            "{system}: the poses' layout, not joints: {first_name}"
+        );
+        let checked = dir.path().join(format!("checked-{system}.json"));
+        let run = Command::new(&python)
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
+            .arg(&out)
+            .arg("-")
+            .arg(&checked)
+            .env("HF_HUB_OFFLINE", "1")
+            .env("HF_DATASETS_CACHE", dir.path().join("hf-cache"))
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{system}: lerobot_export.py: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+        assert_eq!(seen["frames"], report["frames"], "{system}");
+        assert_eq!(seen["action_chunk_shape"][1], 16, "{system}");
+
+        // The export reads back (as a LeRobot dataset, so filed as TacUMI unless claimed)
+        // with the poses and gripper widths of the first store.
+        let again = support::new_store(&dir.path().join(format!("again-{system}"))).await;
+        support::ingest(&again, &out).await;
+        let (first, second) = (store.snapshot(None).await.unwrap(), again.snapshot(None).await.unwrap());
+        let originals: Vec<_> = first
+            .episodes()
+            .await
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.system.as_str() == system)
+            .collect();
+        let copies = second.episodes().await.unwrap();
+        assert_eq!(originals.len(), copies.len(), "{system}");
+        for (x, y) in originals.iter().zip(&copies) {
+            assert_eq!(x.frame_count, y.frame_count);
+            let (fx, fy) = (
+                first.arm_tracks(&x.id).await.unwrap(),
+                second.arm_tracks(&y.id).await.unwrap(),
+            );
+            for (p, q) in fx.iter().zip(&fy) {
+                for (a, b) in p.iter().zip(q) {
+                    let (ta, tb) = (a.base_from_ee.unwrap(), b.base_from_ee.unwrap());
+                    assert!(
+                        (ta.translation.vector - tb.translation.vector).norm() < 1e-6,
+                        "{system}"
+                    );
+                    assert!(ta.rotation.angle_to(&tb.rotation) < 1e-6, "{system}");
+                    assert!((a.gripper_width - b.gripper_width).abs() < 1e-6, "{system}");
+                }
+            }
+        }
+    }
+}

@@ -50,13 +50,15 @@ pub(crate) enum Vectors {
 }
 
 impl Vectors {
-    fn of(e: &EpisodeRecord) -> Self {
+    /// `posed`: whether the episodes' frames hold end-effector poses (joints are the state
+    /// only where they do not: arms recorded in joint space, stored by an earlier build).
+    fn of(e: &EpisodeRecord, posed: bool) -> Self {
         match &e.recorded_state_names {
             Some(state) => Vectors::Recorded {
                 state: state.clone(),
                 action: e.recorded_action_names.clone(),
             },
-            None if !e.joint_names.is_empty() => Vectors::FromJoints {
+            None if !posed && !e.joint_names.is_empty() => Vectors::FromJoints {
                 joints: e.joint_names.clone(),
                 arms: usize::from(e.arms),
             },
@@ -69,24 +71,26 @@ impl Vectors {
     fn state_names(&self) -> Vec<String> {
         match self {
             Vectors::Recorded { state, .. } => state.clone(),
+            // The fork's names (tcp = the end effector in the robot base, r1..r6 the first two
+            // columns of R), with the gripper in metres: what touchline's ingest reads back.
             Vectors::FromPoses { arms } => (0..*arms)
                 .flat_map(|a| {
                     let prefix = if *arms == 1 {
                         String::new()
                     } else {
-                        format!("robot{a}.")
+                        format!("robot{a}_")
                     };
                     [
-                        "eef.x",
-                        "eef.y",
-                        "eef.z",
-                        "eef.r1",
-                        "eef.r2",
-                        "eef.r3",
-                        "eef.r4",
-                        "eef.r5",
-                        "eef.r6",
-                        "gripper.width",
+                        "tcp.x",
+                        "tcp.y",
+                        "tcp.z",
+                        "tcp.r1",
+                        "tcp.r2",
+                        "tcp.r3",
+                        "tcp.r4",
+                        "tcp.r5",
+                        "tcp.r6",
+                        "gripper.width_m",
                     ]
                     .map(|n| format!("{prefix}{n}"))
                 })
@@ -94,7 +98,7 @@ impl Vectors {
             Vectors::FromJoints { joints, arms } => joints
                 .iter()
                 .cloned()
-                .chain((0..*arms).map(|a| format!("gripper{a}.width")))
+                .chain((0..*arms).map(|a| format!("gripper{a}.width_m")))
                 .collect(),
         }
     }
@@ -135,8 +139,9 @@ fn differ(first: &EpisodeRecord, other: &EpisodeRecord, what: &'static str, a: S
 }
 
 impl Layout {
-    /// The layout of `episodes`, or the first pair of episodes whose layouts differ.
-    pub(crate) fn of(episodes: &[&EpisodeRecord]) -> Result<Self> {
+    /// The layout of `episodes` (`posed`: whether their frames hold poses), or the first pair
+    /// of episodes whose layouts differ.
+    pub(crate) fn of(episodes: &[&EpisodeRecord], posed: bool) -> Result<Self> {
         let Some(first) = episodes.first() else {
             return Err(ExportError::Inconsistent {
                 episode: "(none)".into(),
@@ -146,7 +151,7 @@ impl Layout {
             });
         };
         let fps = whole_fps(first)?;
-        let vectors = Vectors::of(first);
+        let vectors = Vectors::of(first, posed);
         for e in episodes {
             if whole_fps(e)? != fps {
                 return Err(differ(
@@ -157,7 +162,7 @@ impl Layout {
                     e.fps.to_string(),
                 ));
             }
-            let other = Vectors::of(e);
+            let other = Vectors::of(e, posed);
             if other != vectors {
                 return Err(differ(first, e, "state vectors", vectors.describe(), other.describe()));
             }
@@ -304,9 +309,12 @@ const INDEX_COLUMNS: [(&str, &str); 5] = [
     ("task_index", "int64"),
 ];
 
-fn whole_fps(e: &EpisodeRecord) -> Result<u32> {
+/// LeRobot's integer `fps` for an episode: its frame rate rounded, where that is within 0.2 %
+/// (NTSC's 59.94 and 29.97 Hz, the GoPro's, become 60 and 30; the `timestamp` column keeps
+/// the recorded clock, which is what lerobot's video queries use).
+pub(crate) fn whole_fps(e: &EpisodeRecord) -> Result<u32> {
     let rounded = e.fps.round();
-    if (e.fps - rounded).abs() > 1e-6 || !(1.0..=10_000.0).contains(&rounded) {
+    if !(1.0..=10_000.0).contains(&rounded) || (e.fps - rounded).abs() > 0.002 * e.fps {
         return Err(ExportError::FractionalFps {
             episode: e.id.to_string(),
             fps: e.fps,
@@ -538,21 +546,44 @@ impl EpisodeRows {
             }
             bytes.push(encoded);
         }
+        // lerobot's samples, as value counts per channel (the training copies' pixels are at
+        // hand; recorded bytes are decoded).
         let samples = sample_indices(bytes.len());
-        let mut pixels = Vec::new();
+        let mut counts = [[0u64; 256]; 3];
         for &k in &samples {
-            let Some(encoded) = bytes.get(k) else { continue };
-            let rgb = image::load_from_memory(encoded)
-                .map_err(|e| bad(k as u32, e.to_string()))?
-                .to_rgb8();
-            let step = downsample_step(rgb.height() as usize, rgb.width() as usize);
-            for (x, y, p) in rgb.enumerate_pixels() {
-                if (x as usize).is_multiple_of(step) && (y as usize).is_multiple_of(step) {
-                    pixels.extend(p.0.iter().map(|c| f64::from(*c)));
+            let (Some(encoded), Some(row)) = (bytes.get(k), rows.get(k)) else {
+                continue;
+            };
+            let decoded;
+            let (pixels, height, width) = if original {
+                decoded = image::load_from_memory(encoded)
+                    .map_err(|e| bad(k as u32, e.to_string()))?
+                    .to_rgb8();
+                (
+                    decoded.as_raw().as_slice(),
+                    decoded.height() as usize,
+                    decoded.width() as usize,
+                )
+            } else {
+                (
+                    row.image.pixels(),
+                    row.image.height() as usize,
+                    row.image.width() as usize,
+                )
+            };
+            let step = downsample_step(height, width);
+            for (y, line) in pixels.chunks_exact(width * 3).enumerate() {
+                if !y.is_multiple_of(step) {
+                    continue;
+                }
+                for pixel in line.chunks_exact(3).step_by(step) {
+                    for (c, v) in pixel.iter().enumerate() {
+                        counts[c][usize::from(*v)] += 1;
+                    }
                 }
             }
         }
-        let stats = FeatureStats::of_rows(&pixels, 3, samples.len() as u64);
+        let stats = FeatureStats::of_u8_counts(&counts, samples.len() as u64);
         let values = BinaryArray::from_iter_values(bytes.iter());
         let paths = StringArray::new_null(rows.len());
         let column = StructArray::try_new(image_fields(), vec![Arc::new(values), Arc::new(paths)], None)
@@ -640,3 +671,85 @@ fn png(r: &MediaRecord) -> std::result::Result<Vec<u8>, String> {
 }
 
 use image::ImageEncoder as _;
+
+#[cfg(test)]
+mod tests {
+    use touchline_store::nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    use touchline_store::{ArmState, EpisodeId, FrameIndex, TrackingState};
+
+    use super::*;
+
+    fn episode(arms: u8) -> EpisodeRecord {
+        let mut e = touchline_testkit::episode_record("pose-0", touchline_store::CollectionSystem::VrTeleop, 1);
+        e.arms = arms;
+        e
+    }
+
+    #[test]
+    fn vectors_from_poses_are_position_the_first_two_columns_of_r_and_the_width() {
+        let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3)
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -0.7);
+        let pose = Isometry3::from_parts(Translation3::new(0.4, -0.1, 0.25), rotation);
+        let frame = FrameRecord {
+            episode: EpisodeId::new("pose-0").unwrap(),
+            index: FrameIndex(0),
+            timestamp_s: 0.0,
+            arms: vec![ArmState::new(pose, 0.042, TrackingState::Ok).unwrap()],
+            joint_positions: None,
+            force_fields: vec![],
+            wrench: vec![],
+            recorded_state: None,
+            recorded_action: None,
+        };
+        let e = episode(1);
+        let layout = Layout::of(&[&e], true).unwrap();
+        assert_eq!(layout.vectors.state_names()[9], "gripper.width_m");
+        let rows = EpisodeRows {
+            episode: e,
+            frames: vec![frame],
+            media: vec![],
+            episode_index: 0,
+            first_index: 0,
+            task_index: 0,
+        };
+        let (state, action) = rows.vectors(&layout).unwrap();
+        let r = rotation.to_rotation_matrix();
+        let m = r.matrix();
+        let want = [
+            0.4,
+            -0.1,
+            0.25,
+            m[(0, 0)],
+            m[(1, 0)],
+            m[(2, 0)],
+            m[(0, 1)],
+            m[(1, 1)],
+            m[(2, 1)],
+            f64::from(0.042f32),
+        ];
+        assert_eq!(state.len(), 10);
+        for (got, want) in state.iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "{state:?}");
+        }
+        assert_eq!(action, state, "no recorded action: the action is the pose reached");
+    }
+
+    #[test]
+    fn layouts_that_differ_name_both_episodes_and_fractional_clocks_are_refused() {
+        let (one, mut two) = (episode(1), episode(2));
+        two.id = EpisodeId::new("pose-1").unwrap();
+        let err = Layout::of(&[&one, &two], true).unwrap_err().to_string();
+        assert!(
+            err.contains("pose-0") && err.contains("pose-1") && err.contains("state vectors"),
+            "{err}"
+        );
+        let mut odd = episode(1);
+        odd.fps = 12.5;
+        assert!(matches!(
+            Layout::of(&[&odd], true),
+            Err(ExportError::FractionalFps { .. })
+        ));
+        odd.fps = 59.94;
+        assert_eq!(Layout::of(&[&odd], true).unwrap().fps, 60);
+    }
+}

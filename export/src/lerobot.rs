@@ -126,7 +126,17 @@ pub async fn export_lerobot(
     let all = snapshot.episodes().await?;
     let selected = select_episodes(&all, snapshot.version(), options)?;
     let refs: Vec<&EpisodeRecord> = selected.iter().collect();
-    let mut layout = Layout::of(&refs)?;
+    // Poses where the frames have them (the first frame of the first episode tells: a frame
+    // has poses for all of its arms or for none).
+    let posed = match selected.first() {
+        Some(e) => snapshot
+            .arm_tracks(&e.id)
+            .await?
+            .first()
+            .is_some_and(|arms| arms.iter().all(|a| a.base_from_ee.is_some())),
+        None => false,
+    };
+    let mut layout = Layout::of(&refs, posed)?;
     check_out(&options.out, options.overwrite)?;
     let staging = staging_dir(&options.out)?;
     let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, progress).await;
@@ -262,6 +272,12 @@ async fn write_dataset(
         notes.push("observation.state and action: the source's vectors as recorded".into());
     } else {
         notes.push("observation.state and action: built from the stored poses/joints (docs/EXPORT.md); no action was recorded, so action = state".into());
+    }
+    if let Some(e) = selected.iter().find(|e| (e.fps - f64::from(layout.fps)).abs() > 1e-9) {
+        notes.push(format!(
+            "fps: {} Hz recorded (episode {}), written as {} (LeRobot's fps is an integer); timestamp keeps the recorded clock",
+            e.fps, e.id, layout.fps
+        ));
     }
     let mut tasks: Vec<String> = Vec::new();
     let mut metas: Vec<EpisodeMeta> = Vec::new();

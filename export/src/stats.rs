@@ -77,7 +77,52 @@ impl FeatureStats {
             }
             let mean_of_squares = column(c).map(|v| v * v).sum::<f64>() / n as f64;
             stats.std.push((mean_of_squares - mean * mean).max(0.0).sqrt());
-            let histogram = Histogram::new(stats.min[c], stats.max[c], column(c));
+            let histogram = Histogram::new(stats.min[c], stats.max[c], column(c).map(|v| (v, 1.0)));
+            for (slot, (q, _)) in stats.quantiles.iter_mut().zip(QUANTILES) {
+                slot.push(histogram.quantile(q * n as f64));
+            }
+        }
+        Some(stats)
+    }
+
+    /// The statistics of 8-bit channels given as value counts (`counts[c][v]`: how many
+    /// pixels of channel `c` have value `v`), over `samples` images: the same numbers as
+    /// [`FeatureStats::of_rows`] of the pixels, in time proportional to 256 per channel.
+    pub(crate) fn of_u8_counts(counts: &[[u64; 256]], samples: u64) -> Option<Self> {
+        let width = counts.len();
+        let mut stats = FeatureStats {
+            min: Vec::with_capacity(width),
+            max: Vec::with_capacity(width),
+            mean: Vec::with_capacity(width),
+            std: Vec::with_capacity(width),
+            count: samples,
+            quantiles: Default::default(),
+        };
+        for channel in counts {
+            let n: u64 = channel.iter().sum();
+            let present = || {
+                channel
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, c)| **c > 0)
+                    .map(|(v, _)| v as f64)
+            };
+            let (min, max) = (present().next()?, present().last()?);
+            let weighted = || channel.iter().enumerate().map(|(v, c)| (v as f64, *c as f64));
+            let mean = weighted().map(|(v, c)| v * c).sum::<f64>() / n as f64;
+            let mean_of_squares = weighted().map(|(v, c)| v * v * c).sum::<f64>() / n as f64;
+            stats.min.push(min);
+            stats.max.push(max);
+            stats.mean.push(mean);
+            if n < 2 {
+                stats.std.push(0.0);
+                for q in &mut stats.quantiles {
+                    q.push(mean);
+                }
+                continue;
+            }
+            stats.std.push((mean_of_squares - mean * mean).max(0.0).sqrt());
+            let histogram = Histogram::new(min, max, weighted().filter(|(_, c)| *c > 0.0));
             for (slot, (q, _)) in stats.quantiles.iter_mut().zip(QUANTILES) {
                 slot.push(histogram.quantile(q * n as f64));
             }
@@ -146,23 +191,42 @@ struct Histogram {
 }
 
 impl Histogram {
-    fn new(min: f64, max: f64, values: impl Iterator<Item = f64>) -> Self {
+    /// The histogram of `(value, weight)` pairs.
+    fn new(min: f64, max: f64, values: impl Iterator<Item = (f64, f64)>) -> Self {
         let (start, stop) = (min - 1e-10, max + 1e-10);
         let step = (stop - start) / BINS as f64;
         let mut edges: Vec<f64> = (0..=BINS).map(|i| start + step * i as f64).collect();
         if let Some(last) = edges.last_mut() {
             *last = stop;
         }
-        let mut counts = vec![0.0; BINS];
-        for v in values {
-            // np.histogram: bins are half-open but the last, which holds its right edge.
-            let at = edges.partition_point(|e| *e <= v);
-            if at == 0 || v > stop {
-                continue;
+        let mut histogram = Histogram {
+            counts: vec![0.0; BINS],
+            edges,
+        };
+        for (v, weight) in values {
+            if let Some(bin) = histogram.bin_of(v, start, step) {
+                histogram.counts[bin] += weight;
             }
-            counts[(at - 1).min(BINS - 1)] += 1.0;
         }
-        Histogram { edges, counts }
+        histogram
+    }
+
+    /// np.histogram's bin of `v`: bins are half-open but the last, which holds its right
+    /// edge. The edges are uniform, so the bin is computed, then moved to agree with the
+    /// edges as rounded.
+    fn bin_of(&self, v: f64, start: f64, step: f64) -> Option<usize> {
+        let (first, last) = (*self.edges.first()?, *self.edges.last()?);
+        if !(first..=last).contains(&v) {
+            return None;
+        }
+        let mut bin = (((v - start) / step) as usize).min(BINS - 1);
+        while bin > 0 && v < self.edges[bin] {
+            bin -= 1;
+        }
+        while bin + 1 < BINS && v >= self.edges[bin + 1] {
+            bin += 1;
+        }
+        Some(bin)
     }
 
     /// `_compute_single_quantile`.
@@ -259,6 +323,25 @@ mod tests {
         assert!((whole.mean[0] - 500.0).abs() < 1e-9);
         assert!((whole.std[0] - stats.std[0]).abs() < 1e-9);
         assert_eq!(whole.count, 1001);
+        // Pixels as value counts give what the pixels themselves give.
+        let pixels: Vec<f64> = (0..3000).map(|k| f64::from((k * 7 % 251) as u8)).collect();
+        let mut counts = [[0u64; 256]; 1];
+        for p in &pixels {
+            counts[0][*p as usize] += 1;
+        }
+        let by_counts = FeatureStats::of_u8_counts(&counts, 3).unwrap();
+        let by_rows = FeatureStats::of_rows(&pixels, 1, 3).unwrap();
+        assert_eq!(
+            (by_counts.min.clone(), by_counts.max.clone()),
+            (by_rows.min.clone(), by_rows.max.clone())
+        );
+        assert!((by_counts.mean[0] - by_rows.mean[0]).abs() < 1e-9 && (by_counts.std[0] - by_rows.std[0]).abs() < 1e-9);
+        for k in 0..5 {
+            assert!(
+                (by_counts.quantiles[k][0] - by_rows.quantiles[k][0]).abs() < 1e-9,
+                "{k}"
+            );
+        }
         // A single sample: lerobot's basic statistics, every quantile the mean.
         let one = FeatureStats::of_rows(&[2.0, 3.0], 2, 1).unwrap();
         assert_eq!(one.quantiles[4], vec![2.0, 3.0]);

@@ -390,6 +390,9 @@ struct ArmLayout {
     position: [usize; 3],
     rot6d: [usize; 6],
     gripper: Option<usize>,
+    /// `gripper.width_m` (metres, as touchline's export writes it) rather than the fork's
+    /// `gripper.pos` (normalised by the full opening).
+    gripper_in_metres: bool,
 }
 
 /// Where one arm's joints sit in a joint-space state vector (the fork's `bi_arx5`:
@@ -509,6 +512,7 @@ fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
                     position: [o, o + 1, o + 2],
                     rot6d: [o + 3, o + 4, o + 5, o + 6, o + 7, o + 8],
                     gripper: Some(o + 9),
+                    gripper_in_metres: false,
                 }
             })
             .collect());
@@ -549,7 +553,12 @@ fn arm_layouts(path: &Path, state: &Feature) -> Result<Vec<ArmLayout>> {
                     find("tcp.r5")?,
                     find("tcp.r6")?,
                 ],
-                gripper: names.iter().position(|x| x == &format!("{prefix}gripper.pos")),
+                gripper: names
+                    .iter()
+                    .position(|x| x == &format!("{prefix}gripper.pos"))
+                    .or_else(|| names.iter().position(|x| x == &format!("{prefix}gripper.width_m"))),
+                gripper_in_metres: !names.contains(&format!("{prefix}gripper.pos"))
+                    && names.contains(&format!("{prefix}gripper.width_m")),
             })
         })
         .collect()
@@ -1001,7 +1010,11 @@ impl Reader<'_> {
                     rigs.get(a).unwrap_or(&self.rig).base_from_ee(&pose)
                 }
             };
-            let width = gripper * self.config.tacumi.gripper_full_opening_m;
+            let width = if layout.gripper_in_metres {
+                gripper
+            } else {
+                gripper * self.config.tacumi.gripper_full_opening_m
+            };
             arms.push(ArmState::new(base_from_ee, width as f32, TrackingState::Ok)?);
         }
         Ok(arms)

@@ -6,7 +6,8 @@ pixels, and meta/stats.json agrees with lerobot's own `compute_episode_stats` +
 
     python lerobot_export.py EXPORT SOURCE_DATASET REPORT.json
 
-SOURCE_DATASET is the LeRobot dataset that was ingested (its parquet is read with pyarrow).
+SOURCE_DATASET is the LeRobot dataset that was ingested (its parquet is read with pyarrow), or
+`-` for an export of another format's episodes (nothing to compare bit for bit).
 The checks write what they compared to REPORT.json; any failed check raises.
 """
 import json
@@ -23,6 +24,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
 
 export, source, report_path = (pathlib.Path(p) for p in sys.argv[1:4])
+has_source = sys.argv[2] != "-"
 report = {}
 
 ds = LeRobotDataset("touchline/export", root=export)
@@ -39,14 +41,14 @@ assert batch["action"].shape == (8, 16, ds.meta.shapes["action"][0]), batch["act
 assert batch["action_is_pad"].shape == (8, 16)
 
 # State and action against the source, frame by frame, bit for bit.
-src_files = sorted((source / "data").rglob("*.parquet"))
+src_files = sorted((source / "data").rglob("*.parquet")) if has_source else []
 src = {}
 for f in src_files:
     t = pq.read_table(f)
     for key in ("observation.state", "action"):
         src.setdefault(key, []).extend(t.column(key).to_pylist())
 got = ds.hf_dataset.with_format(None)
-for key in ("observation.state", "action"):
+for key in ("observation.state", "action") if has_source else ():
     want = np.array(src[key], dtype=np.float32)
     have = np.array([np.asarray(v, dtype=np.float32) for v in got[key]])
     assert want.shape == have.shape, (key, want.shape, have.shape)
