@@ -5,6 +5,8 @@
 //! meta/stats.json against lerobot's own statistics). Then the export goes back in, and what
 //! an export must refuse.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests may fail loudly
+
 mod support;
 
 use std::path::{Path, PathBuf};

@@ -346,6 +346,17 @@ pub(crate) struct EpisodeRows {
     pub(crate) task_index: i64,
 }
 
+/// One stream's image column of an episode.
+struct ImageColumn {
+    column: ArrayRef,
+    /// (height, width) of its images.
+    size: (u32, u32),
+    /// Whether the recorded bytes were written (else the training copies).
+    original: bool,
+    /// Statistics of lerobot's samples.
+    stats: Option<FeatureStats>,
+}
+
 /// An episode as a batch of the data files' schema, with its per-feature statistics.
 #[derive(Debug)]
 pub(crate) struct EpisodeBatch {
@@ -478,12 +489,12 @@ impl EpisodeRows {
             if rows.len() != n {
                 return Err(self.inconsistent(&format!("media.{stream} rows"), n, rows.len()));
             }
-            let (column, size, original, image_stats) = self.image_column(stream, rows, size)?;
-            if let Some(s) = image_stats {
+            let image = self.image_column(stream, rows, size)?;
+            if let Some(s) = image.stats {
                 stats.push((Layout::image_key(stream), StatsShape::Image, s));
             }
-            columns.push(column);
-            images.push((size, original));
+            columns.push(image.column);
+            images.push((image.size, image.original));
         }
         let timestamps: Vec<f64> = self.frames.iter().map(|f| f.timestamp_s).collect();
         let frame_index: Vec<i64> = self.frames.iter().map(|f| i64::from(f.index.0)).collect();
@@ -514,12 +525,7 @@ impl EpisodeRows {
 
     /// A stream's image column: the recorded bytes where kept and readable by lerobot
     /// (PNG, JPEG), else the training copy as PNG; and the statistics of lerobot's samples.
-    fn image_column(
-        &self,
-        stream: &StreamName,
-        rows: &[MediaRecord],
-        size: crate::ImageSize,
-    ) -> Result<(ArrayRef, (u32, u32), bool, Option<FeatureStats>)> {
+    fn image_column(&self, stream: &StreamName, rows: &[MediaRecord], size: crate::ImageSize) -> Result<ImageColumn> {
         let bad = |frame: u32, reason: String| ExportError::Image {
             episode: self.episode.id.to_string(),
             stream: stream.to_string(),
@@ -588,7 +594,12 @@ impl EpisodeRows {
         let paths = StringArray::new_null(rows.len());
         let column = StructArray::try_new(image_fields(), vec![Arc::new(values), Arc::new(paths)], None)
             .map_err(|e| bad(0, e.to_string()))?;
-        Ok((Arc::new(column), dims.unwrap_or((0, 0)), original, stats))
+        Ok(ImageColumn {
+            column: Arc::new(column),
+            size: dims.unwrap_or((0, 0)),
+            original,
+            stats,
+        })
     }
 }
 

@@ -255,6 +255,152 @@ struct EpisodeMeta {
     from: i64,
 }
 
+/// The dataset being written: what the metadata files need once every episode is in.
+struct DatasetWriter<'a> {
+    root: &'a Path,
+    layout: &'a mut Layout,
+    first_episode: String,
+    tasks: Vec<String>,
+    metas: Vec<EpisodeMeta>,
+    stats: Vec<(String, StatsShape, Vec<FeatureStats>)>,
+    data: Option<DataFile>,
+    next_file: u64,
+    frames: i64,
+    /// Streams written from the training copies (no recorded bytes lerobot reads).
+    from_training: Vec<String>,
+}
+
+impl DatasetWriter<'_> {
+    fn task_index(&mut self, task: &str) -> i64 {
+        let index = match self.tasks.iter().position(|t| t == task) {
+            Some(i) => i,
+            None => {
+                self.tasks.push(task.to_owned());
+                self.tasks.len() - 1
+            }
+        };
+        index as i64
+    }
+
+    /// Reads one episode, builds its batch off the runtime, and appends it to the current
+    /// data file (a new one once that holds `DATA_FILE_MB`).
+    async fn episode(&mut self, snapshot: &Snapshot, e: &EpisodeRecord, ordinal: usize, size: ImageSize) -> Result<()> {
+        let task_index = self.task_index(&e.task);
+        let frames = snapshot.frames(&e.id).await?;
+        if frames.len() != e.frame_count as usize {
+            return Err(ExportError::Inconsistent {
+                episode: e.id.to_string(),
+                field: "frames rows".into(),
+                expected: e.frame_count.to_string(),
+                got: frames.len().to_string(),
+            });
+        }
+        let mut media = Vec::with_capacity(self.layout.streams.len());
+        for stream in &self.layout.streams {
+            media.push(snapshot.media(stream, &e.id).await?);
+        }
+        let rows = EpisodeRows {
+            episode: e.clone(),
+            frames,
+            media,
+            episode_index: ordinal as i64,
+            first_index: self.frames,
+            task_index,
+        };
+        let layout = self.layout.clone();
+        let built: EpisodeBatch = spawn_cpu("export episode", move || rows.into_batch(&layout, size)).await??;
+        self.check_images(e, &built)?;
+        for (key, shape, s) in built.stats {
+            match self.stats.iter_mut().find(|(k, _, _)| *k == key) {
+                Some((_, _, parts)) => parts.push(s),
+                None => self.stats.push((key, shape, vec![s])),
+            }
+        }
+        let mut current = match self.data.take() {
+            Some(open) if file_mb(&open) < DATA_FILE_MB => open,
+            full => {
+                if let Some(full) = full {
+                    close(full)?;
+                }
+                self.next_file += 1;
+                open_data(self.root, self.next_file - 1, built.batch.schema())?
+            }
+        };
+        current
+            .writer
+            .write(&built.batch)
+            .map_err(|err| parquet_error(&current.path, err))?;
+        // One row group per episode, so lerobot's episode filter reads only its own.
+        current
+            .writer
+            .flush()
+            .map_err(|err| parquet_error(&current.path, err))?;
+        let length = built.batch.num_rows() as i64;
+        self.metas.push(EpisodeMeta {
+            record: e.clone(),
+            index: ordinal as i64,
+            task: e.task.clone(),
+            length,
+            chunk: current.chunk,
+            file: current.file,
+            from: self.frames,
+        });
+        self.frames += length;
+        self.data = Some(current);
+        Ok(())
+    }
+
+    /// Every stream's images have one size across the dataset (the first episode's).
+    fn check_images(&mut self, e: &EpisodeRecord, built: &EpisodeBatch) -> Result<()> {
+        for (s, ((h, w), original)) in built.images.iter().enumerate() {
+            let stream = self.layout.streams.get(s).map(ToString::to_string).unwrap_or_default();
+            match self.layout.image_sizes.get(s).copied().flatten() {
+                None => {
+                    if let Some(slot) = self.layout.image_sizes.get_mut(s) {
+                        *slot = Some((*h, *w));
+                    }
+                }
+                Some(first) if first != (*h, *w) => {
+                    return Err(ExportError::MixedLayouts {
+                        first: self.first_episode.clone(),
+                        second: e.id.to_string(),
+                        what: "image sizes",
+                        first_has: format!("{stream} {}x{}", first.0, first.1),
+                        second_has: format!("{stream} {h}x{w}"),
+                    });
+                }
+                Some(_) => {}
+            }
+            if !original && !self.from_training.contains(&stream) {
+                self.from_training.push(stream);
+            }
+        }
+        Ok(())
+    }
+
+    /// Closes the data file and writes the metadata: episodes, tasks, info, stats.
+    fn finish(mut self, selected: &[EpisodeRecord], notes: &mut Vec<String>) -> Result<(u64, Vec<String>)> {
+        if let Some(open) = self.data.take() {
+            close(open)?;
+        }
+        for stream in &self.from_training {
+            notes.push(format!(
+                "observation.images.{stream}: the store keeps no recorded image bytes lerobot reads for it; written from the training copies as PNG"
+            ));
+        }
+        write_episodes(self.root, &self.metas)?;
+        write_tasks(self.root, &self.tasks)?;
+        write_info(self.root, self.layout, selected, self.frames, self.tasks.len())?;
+        let stats: serde_json::Map<String, serde_json::Value> = self
+            .stats
+            .iter()
+            .filter_map(|(key, shape, parts)| FeatureStats::aggregate(parts).map(|s| (key.clone(), s.to_json(*shape))))
+            .collect();
+        write_json(&self.root.join("meta/stats.json"), &serde_json::Value::Object(stats))?;
+        Ok((self.frames as u64, self.tasks))
+    }
+}
+
 async fn write_dataset(
     snapshot: &Snapshot,
     options: &LerobotOptions,
@@ -279,118 +425,24 @@ async fn write_dataset(
             e.fps, e.id, layout.fps
         ));
     }
-    let mut tasks: Vec<String> = Vec::new();
-    let mut metas: Vec<EpisodeMeta> = Vec::new();
-    let mut stats: Vec<(String, StatsShape, Vec<FeatureStats>)> = Vec::new();
-    let mut data: Option<DataFile> = None;
-    let mut next_file = 0u64;
-    let mut total: i64 = 0;
-    let mut from_training: Vec<String> = Vec::new();
+    let mut writer = DatasetWriter {
+        root,
+        layout,
+        first_episode: selected.first().map(|e| e.id.to_string()).unwrap_or_default(),
+        tasks: Vec::new(),
+        metas: Vec::new(),
+        stats: Vec::new(),
+        data: None,
+        next_file: 0,
+        frames: 0,
+        from_training: Vec::new(),
+    };
     for (k, e) in selected.iter().enumerate() {
-        let task_index = match tasks.iter().position(|t| *t == e.task) {
-            Some(i) => i,
-            None => {
-                tasks.push(e.task.clone());
-                tasks.len() - 1
-            }
-        } as i64;
-        let frames = snapshot.frames(&e.id).await?;
-        if frames.len() != e.frame_count as usize {
-            return Err(ExportError::Inconsistent {
-                episode: e.id.to_string(),
-                field: "frames rows".into(),
-                expected: e.frame_count.to_string(),
-                got: frames.len().to_string(),
-            });
-        }
-        let mut media = Vec::with_capacity(layout.streams.len());
-        for stream in &layout.streams {
-            media.push(snapshot.media(stream, &e.id).await?);
-        }
-        let rows = EpisodeRows {
-            episode: e.clone(),
-            frames,
-            media,
-            episode_index: k as i64,
-            first_index: total,
-            task_index,
-        };
-        let size = options.image_size;
-        let layout_now = layout.clone();
-        let built: EpisodeBatch = spawn_cpu("export episode", move || rows.into_batch(&layout_now, size)).await??;
-        for (s, ((h, w), original)) in built.images.iter().enumerate() {
-            match layout.image_sizes.get(s).copied().flatten() {
-                None => layout.image_sizes[s] = Some((*h, *w)),
-                Some(first) if first != (*h, *w) => {
-                    return Err(ExportError::MixedLayouts {
-                        first: selected[0].id.to_string(),
-                        second: e.id.to_string(),
-                        what: "image sizes",
-                        first_has: format!("{} {}x{}", layout.streams[s], first.0, first.1),
-                        second_has: format!("{} {h}x{w}", layout.streams[s]),
-                    });
-                }
-                Some(_) => {}
-            }
-            if !original && !from_training.contains(&layout.streams[s].to_string()) {
-                from_training.push(layout.streams[s].to_string());
-            }
-        }
-        for (key, shape, s) in built.stats {
-            match stats.iter_mut().find(|(k, _, _)| *k == key) {
-                Some((_, _, parts)) => parts.push(s),
-                None => stats.push((key, shape, vec![s])),
-            }
-        }
-        let length = built.batch.num_rows() as i64;
-        let current = match data.take() {
-            Some(open) if file_mb(&open) < DATA_FILE_MB => open,
-            Some(full) => {
-                close(full)?;
-                open_data(root, next_file, built.batch.schema())?
-            }
-            None => open_data(root, next_file, built.batch.schema())?,
-        };
-        if current.file + current.chunk * CHUNKS_SIZE == next_file {
-            next_file += 1;
-        }
-        let mut current = current;
-        current
-            .writer
-            .write(&built.batch)
-            .map_err(|e| parquet_error(&current.path, e))?;
-        // One row group per episode, so lerobot's episode filter reads only its own.
-        current.writer.flush().map_err(|e| parquet_error(&current.path, e))?;
-        metas.push(EpisodeMeta {
-            record: e.clone(),
-            index: k as i64,
-            task: e.task.clone(),
-            length,
-            chunk: current.chunk,
-            file: current.file,
-            from: total,
-        });
-        total += length;
-        data = Some(current);
+        writer.episode(snapshot, e, k, options.image_size).await?;
         progress(k + 1, selected.len());
     }
-    if let Some(open) = data {
-        close(open)?;
-    }
-    for stream in &from_training {
-        notes.push(format!(
-            "observation.images.{stream}: the store keeps no recorded image bytes lerobot reads for it; written from the training copies as PNG"
-        ));
-    }
-    write_episodes(root, &metas)?;
-    write_tasks(root, &tasks)?;
-    write_info(root, layout, selected, total, tasks.len())?;
-    let stats_json: serde_json::Map<String, serde_json::Value> = stats
-        .iter()
-        .filter_map(|(key, shape, parts)| FeatureStats::aggregate(parts).map(|s| (key.clone(), s.to_json(*shape))))
-        .collect();
-    write_json(&root.join("meta/stats.json"), &serde_json::Value::Object(stats_json))?;
-    Ok((total as u64, tasks, notes))
+    let (frames, tasks) = writer.finish(selected, &mut notes)?;
+    Ok((frames, tasks, notes))
 }
 
 fn file_mb(open: &DataFile) -> u64 {

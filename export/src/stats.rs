@@ -107,7 +107,7 @@ impl FeatureStats {
                     .filter(|(_, c)| **c > 0)
                     .map(|(v, _)| v as f64)
             };
-            let (min, max) = (present().next()?, present().last()?);
+            let (min, max) = (present().next()?, present().next_back()?);
             let weighted = || channel.iter().enumerate().map(|(v, c)| (v as f64, *c as f64));
             let mean = weighted().map(|(v, c)| v * c).sum::<f64>() / n as f64;
             let mean_of_squares = weighted().map(|(v, c)| v * v * c).sum::<f64>() / n as f64;

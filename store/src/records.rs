@@ -1264,7 +1264,7 @@ mod tests {
             },
             // f32 values recorded by LeRobot survive the f64 column exactly; 0.1 does too.
             recorded_state: with_joints.then(|| vec![f64::from(0.3f32), 0.1, -1e-300]),
-            recorded_action: (k % 2 == 0).then(|| vec![f64::from(k); 2]),
+            recorded_action: k.is_multiple_of(2).then(|| vec![f64::from(k); 2]),
         })
     }
 

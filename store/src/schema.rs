@@ -152,7 +152,7 @@ mod tests {
         // their columns, and these must not move.
         assert_eq!(
             [episodes.as_str(), frames.as_str(), media.as_str()],
-            ["NEW_E", "NEW_F", "23c936a7636b2330"]
+            ["ee44a74af0137e81", "9fe86c1076f5dba6", "23c936a7636b2330"]
         );
         // FORMAT_VERSION 3 and 4 (4 added only checksum columns, which schemas do not name).
         assert!(fingerprint_is_compatible(&episodes_schema(), "38a651871ff54428"));

@@ -87,6 +87,16 @@ pub fn episode_record(name: &str, system: CollectionSystem, frames: u32) -> Epis
     }
 }
 
+/// A force field whose values cycle from `offset`.
+fn force_field(offset: u32) -> ForceField {
+    ForceField::new(
+        (0..FORCE_FIELD_LEN)
+            .map(|i| ((i as u32 + offset) % 97) as f32 * 0.01)
+            .collect(),
+    )
+    .expect("valid force field")
+}
+
 /// The episode `name` of `shape`; `seed` varies its values and collection system.
 pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
     let episode_id = id(name);
@@ -120,14 +130,7 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
                 arms,
                 joint_positions: (shape.arms == 2).then(|| vec![0.1 * k as f32; 12]),
                 force_fields: (0..shape.force_sensors)
-                    .map(|s| {
-                        ForceField::new(
-                            (0..FORCE_FIELD_LEN)
-                                .map(|i| ((i as u32 + k + seed + s as u32) % 97) as f32 * 0.01)
-                                .collect(),
-                        )
-                        .expect("valid force field")
-                    })
+                    .map(|s| force_field(k + seed + s as u32))
                     .collect(),
                 wrench: if shape.arms == 2 {
                     vec![[0.5, -0.5, 9.81, 0.0, 0.01, 0.0]; 2]
