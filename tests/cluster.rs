@@ -320,25 +320,13 @@ fn recordings(dir: &Path) -> [PathBuf; 2] {
     let (first, second) = (dir.join("tacumi-a.zip"), dir.join("tacumi-b.zip"));
     support::zip_folder(&fixture, "tacumi-a", &first);
     let copy = dir.join("tacumi-b");
-    copy_dir(&fixture, &copy);
+    support::copy_dir(&fixture, &copy);
     let info = copy.join("meta/info.json");
     let mut text = std::fs::read_to_string(&info).unwrap();
     text.push('\n');
     std::fs::write(&info, text).unwrap();
     support::zip_folder(&copy, "tacumi-b", &second);
     [first, second]
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap().flatten() {
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), &target).unwrap();
-        }
-    }
 }
 
 fn signal(proc: &Proc, name: &str) {
@@ -607,7 +595,7 @@ fn tacumi_copies(dir: &Path, count: usize) -> Vec<PathBuf> {
     (0..count)
         .map(|k| {
             let copy = dir.join(format!("copy-{k}"));
-            copy_dir(&lerobot, &copy);
+            support::copy_dir(&lerobot, &copy);
             let info = copy.join("meta/info.json");
             let mut text = std::fs::read_to_string(&info).unwrap();
             text.push_str(&"\n".repeat(k + 1));

@@ -356,3 +356,44 @@ async fn simulated_slam_umi_and_vr_teleop_episodes_export_and_load_in_lerobot() 
         }
     }
 }
+
+/// A store of an earlier layout (tests/fixtures/store_format_v2: no recorded vectors) exports
+/// each of its layouts from what it stored, and the report says where the vectors came from.
+#[tokio::test]
+async fn a_store_of_an_earlier_layout_exports_from_its_poses_and_joints() {
+    let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
+    support::copy_dir(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_format_v2/store"),
+        &store_dir,
+    );
+    let store = Store::builder(&store_dir).open().await.unwrap();
+    let snapshot = store.snapshot(None).await.unwrap();
+    let episodes = snapshot.episodes().await.unwrap();
+    assert!(episodes.iter().all(|e| e.recorded_state_names.is_none()));
+    let mut layouts = Vec::new();
+    for e in &episodes {
+        let out = dir.path().join(format!("export-{}", e.id));
+        let options = LerobotOptions {
+            out: out.clone(),
+            episodes: vec![e.id.to_string()],
+            ..Default::default()
+        };
+        let report = export_lerobot(&snapshot, &options, &|_, _| {}).await.unwrap();
+        assert_eq!(report.frames, u64::from(e.frame_count));
+        assert!(
+            report.notes[0].contains("built from the stored poses/joints"),
+            "{:?}",
+            report.notes
+        );
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+        let names = info["features"]["observation.state"]["names"].clone();
+        let len = info["features"]["observation.state"]["shape"][0].as_u64().unwrap();
+        assert_eq!(names.as_array().map(|n| n.len() as u64), Some(len));
+        layouts.push(names[0].as_str().unwrap().to_owned());
+    }
+    // The MCAP episode exports its poses, the joint-space ones their joints.
+    assert!(layouts.iter().any(|n| n == "tcp.x"), "{layouts:?}");
+    assert!(layouts.iter().any(|n| n != "tcp.x"), "{layouts:?}");
+}

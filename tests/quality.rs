@@ -9,6 +9,8 @@
     clippy::field_reassign_with_default
 )] // tests may fail loudly
 
+mod support;
+
 use std::process::Command;
 
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
@@ -124,19 +126,6 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
     assert!(verify.status.success());
 }
 
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// A store written by the last build of table layout 2 (tests/fixtures/store_format_v2) reads,
 /// verifies and takes this build's metrics: the joint-space columns appended to `episodes`
 /// are null in its files, then computed and committed beside them.
@@ -144,7 +133,7 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
 fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");
-    copy_dir(
+    support::copy_dir(
         &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_format_v2/store"),
         &store_dir,
     );

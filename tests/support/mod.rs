@@ -238,3 +238,17 @@ pub fn tar_folder(root: &Path, prefix: &str, out: &Path) {
     tar.append_dir_all(prefix, root).unwrap();
     tar.finish().unwrap();
 }
+
+/// A copy of the folder `from` at `to` (a store fixture the test may then change).
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
