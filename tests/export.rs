@@ -46,6 +46,34 @@ fn touchline(store: &Path, args: &[&str]) -> std::process::Output {
     output
 }
 
+/// Runs tests/python/lerobot_export.py on an export (against the LeRobot dataset it came
+/// from, if any) and returns what it compared.
+fn lerobot_check(
+    python: &Path,
+    export: &Path,
+    source: Option<&Path>,
+    scratch: &Path,
+    label: &str,
+) -> serde_json::Value {
+    let checked = scratch.join(format!("checked-{}.json", label.replace('/', "-")));
+    let run = Command::new(python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
+        .arg(export)
+        .arg(source.unwrap_or(Path::new("-")))
+        .arg(&checked)
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_DATASETS_CACHE", scratch.join("hf-cache"))
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{label}: lerobot_export.py: {}\n{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap()
+}
+
 fn source_frames(dataset: &Path) -> u64 {
     let info: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dataset.join("meta/info.json")).unwrap()).unwrap();
@@ -77,23 +105,7 @@ async fn lerobot_datasets_export_and_load_in_lerobot_with_the_sources_values() {
         let frames = source_frames(&source);
         assert_eq!(report["frames"].as_u64(), Some(frames), "{name}: {report}");
         assert_eq!(report["episodes"].as_u64(), Some(2), "{name}");
-        let checked = dir.path().join("checked.json");
-        let run = Command::new(&python)
-            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
-            .arg(&out)
-            .arg(&source)
-            .arg(&checked)
-            .env("HF_HUB_OFFLINE", "1")
-            .env("HF_DATASETS_CACHE", dir.path().join("hf-cache"))
-            .output()
-            .unwrap();
-        assert!(
-            run.status.success(),
-            "{name}: lerobot_export.py: {}\n{}",
-            String::from_utf8_lossy(&run.stdout),
-            String::from_utf8_lossy(&run.stderr)
-        );
-        let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+        let seen = lerobot_check(&python, &out, Some(&source), dir.path(), name);
         assert_eq!(seen["frames"].as_u64(), Some(frames), "{name}: {seen}");
         assert_eq!(
             seen["action_chunk_shape"],
@@ -303,22 +315,7 @@ async fn simulated_slam_umi_and_vr_teleop_episodes_export_and_load_in_lerobot() 
             first_name.ends_with("tcp.x"),
             "{system}: the poses' layout, not joints: {first_name}"
         );
-        let checked = dir.path().join(format!("checked-{system}.json"));
-        let run = Command::new(&python)
-            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
-            .arg(&out)
-            .arg("-")
-            .arg(&checked)
-            .env("HF_HUB_OFFLINE", "1")
-            .env("HF_DATASETS_CACHE", dir.path().join("hf-cache"))
-            .output()
-            .unwrap();
-        assert!(
-            run.status.success(),
-            "{system}: lerobot_export.py: {}",
-            String::from_utf8_lossy(&run.stderr)
-        );
-        let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+        let seen = lerobot_check(&python, &out, None, dir.path(), system);
         assert_eq!(seen["frames"], report["frames"], "{system}");
         assert_eq!(seen["action_chunk_shape"][1], 16, "{system}");
 
