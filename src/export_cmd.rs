@@ -1,12 +1,12 @@
-//! `touchline export lerobot`: a selection of a version as a LeRobot v3.0 dataset
-//! (docs/EXPORT.md), with a progress bar and a `--json` report.
+//! `touchline export lerobot|umi`: a selection of a version as a LeRobot v3.0 dataset or a
+//! UMI replay buffer (docs/EXPORT.md), with a progress bar and a `--json` report.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use touchline_export::{ImageSize, LerobotOptions, export_lerobot};
+use touchline_export::{ExportOptions, ImageSize, export_lerobot, export_umi};
 use touchline_store::EpisodeQuery;
 
 use crate::Context;
@@ -16,6 +16,8 @@ use crate::Context;
 pub enum ExportCommand {
     /// A LeRobot v3.0 dataset, as the real `lerobot` 0.6 opens it with `LeRobotDataset`.
     Lerobot(LerobotArgs),
+    /// A UMI replay buffer (`dataset.zarr.zip`), as UMI's `ReplayBuffer` and zarr v2 read it.
+    Umi(UmiArgs),
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -26,10 +28,28 @@ pub enum ImageSizeArg {
     Training,
 }
 
-/// Which episodes go where.
+/// A LeRobot export.
 #[derive(Debug, clap::Args)]
 pub struct LerobotArgs {
-    /// The dataset directory to create (refused if it exists and is not empty, unless --overwrite).
+    #[command(flatten)]
+    pub select: SelectArgs,
+    /// The resolution of image features.
+    #[arg(long, value_enum, default_value = "original")]
+    pub image_size: ImageSizeArg,
+}
+
+/// A UMI export.
+#[derive(Debug, clap::Args)]
+pub struct UmiArgs {
+    #[command(flatten)]
+    pub select: SelectArgs,
+}
+
+/// Which episodes go where.
+#[derive(Debug, clap::Args)]
+pub struct SelectArgs {
+    /// The dataset directory (LeRobot) or `.zarr.zip` file (UMI) to create (refused if it
+    /// exists and is not empty, unless --overwrite).
     #[arg(long)]
     pub out: PathBuf,
     /// Replace --out if it exists (only once the new export is complete).
@@ -50,23 +70,23 @@ pub struct LerobotArgs {
     /// Only these episode ids (comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub episodes: Vec<String>,
-    /// The resolution of image features.
-    #[arg(long, value_enum, default_value = "original")]
-    pub image_size: ImageSizeArg,
 }
 
 pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<ExitCode> {
-    let ExportCommand::Lerobot(args) = command;
+    let (select, image_size, umi) = match command {
+        ExportCommand::Lerobot(args) => (args.select, args.image_size, false),
+        ExportCommand::Umi(args) => (args.select, ImageSizeArg::Original, true),
+    };
     let store = context.open_store().await?;
-    let snapshot = store.snapshot(args.version).await?;
-    let options = LerobotOptions {
-        out: args.out,
-        overwrite: args.overwrite,
-        selection: args.selection,
-        systems: args.systems,
-        tasks: args.tasks,
-        episodes: args.episodes,
-        image_size: match args.image_size {
+    let snapshot = store.snapshot(select.version).await?;
+    let options = ExportOptions {
+        out: select.out,
+        overwrite: select.overwrite,
+        selection: select.selection,
+        systems: select.systems,
+        tasks: select.tasks,
+        episodes: select.episodes,
+        image_size: match image_size {
             ImageSizeArg::Original => ImageSize::Original,
             ImageSizeArg::Training => ImageSize::Training,
         },
@@ -85,7 +105,11 @@ pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<Ex
         bar.set_length(total as u64);
         bar.set_position(done as u64);
     };
-    let report = export_lerobot(&snapshot, &options, &progress).await;
+    let report = if umi {
+        export_umi(&snapshot, &options, &progress).await
+    } else {
+        export_lerobot(&snapshot, &options, &progress).await
+    };
     bar.finish_and_clear();
     let report = report?;
     if context.json {

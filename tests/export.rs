@@ -12,7 +12,7 @@ mod support;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use touchline_export::{ExportError, LerobotOptions, export_lerobot};
+use touchline_export::{ExportError, ExportOptions, export_lerobot, export_umi};
 use touchline_store::{EpisodeQuery, Store};
 
 /// The Python 3.12 interpreter with lerobot 0.6 (`TOUCHLINE_LEROBOT_PYTHON`, as .ci/run
@@ -21,13 +21,10 @@ fn lerobot_python() -> Option<PathBuf> {
     if let Some(python) = std::env::var_os("TOUCHLINE_LEROBOT_PYTHON") {
         return Some(PathBuf::from(python));
     }
-    let required =
-        std::env::var_os("CI").is_some() || std::env::var("TOUCHLINE_REQUIRE_OPTIONAL").is_ok_and(|v| v == "1");
-    assert!(
-        !required,
-        "TOUCHLINE_LEROBOT_PYTHON is not set: a Python 3.12 with `pip install 'lerobot[dataset]==0.6.1'` (.ci/run installs one)"
+    touchline_testkit::skipped(
+        "tests/export.rs",
+        "TOUCHLINE_LEROBOT_PYTHON is not set: a Python 3.12 with `pip install 'lerobot[dataset]==0.6.1'`",
     );
-    eprintln!("skipping: TOUCHLINE_LEROBOT_PYTHON is not set (a Python 3.12 venv with lerobot[dataset] 0.6.1)");
     None
 }
 
@@ -143,7 +140,7 @@ async fn an_export_goes_back_in_with_the_same_poses_and_is_recognised() {
     let first = support::lerobot_store(&dir.path().join("first")).await;
     let out = dir.path().join("export");
     let snapshot = first.snapshot(None).await.unwrap();
-    let options = LerobotOptions {
+    let options = ExportOptions {
         out: out.clone(),
         ..Default::default()
     };
@@ -209,7 +206,7 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     std::fs::create_dir_all(&exports).unwrap();
 
     let out = exports.join("mixed");
-    let options = LerobotOptions {
+    let options = ExportOptions {
         out: out.clone(),
         ..Default::default()
     };
@@ -223,7 +220,7 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     assert!(!out.exists() && leftovers(&exports).is_empty());
 
     // The TacUMI episodes alone, by selection.
-    let tacumi = LerobotOptions {
+    let tacumi = ExportOptions {
         selection: Some(EpisodeQuery::parse("arms = 1").unwrap()),
         ..options.clone()
     };
@@ -241,7 +238,7 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     );
     assert_eq!(std::fs::read(out.join("meta/info.json")).unwrap(), info);
     // --overwrite replaces it, once the new one is complete.
-    let one = LerobotOptions {
+    let one = ExportOptions {
         overwrite: true,
         episodes: vec![snapshot.episodes().await.unwrap()[0].id.to_string()],
         ..tacumi.clone()
@@ -252,7 +249,7 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     assert!(leftovers(&exports).is_empty());
 
     // A selection of nothing names itself.
-    let none = LerobotOptions {
+    let none = ExportOptions {
         out: exports.join("none"),
         selection: Some(EpisodeQuery::parse("jerk_rms > 1e9").unwrap()),
         ..Default::default()
@@ -371,7 +368,7 @@ async fn a_store_of_an_earlier_layout_exports_from_its_poses_and_joints() {
     let mut layouts = Vec::new();
     for e in &episodes {
         let out = dir.path().join(format!("export-{}", e.id));
-        let options = LerobotOptions {
+        let options = ExportOptions {
             out: out.clone(),
             episodes: vec![e.id.to_string()],
             ..Default::default()
@@ -393,4 +390,100 @@ async fn a_store_of_an_earlier_layout_exports_from_its_poses_and_joints() {
     // The MCAP episode exports its poses, the joint-space ones their joints.
     assert!(layouts.iter().any(|n| n == "tcp.x"), "{layouts:?}");
     assert!(layouts.iter().any(|n| n != "tcp.x"), "{layouts:?}");
+}
+
+/// A UMI replay buffer, ingested and exported as one: zarr v2 and a reader that opens it as
+/// UMI's ReplayBuffer does (tests/python/umi_export.py) find UMI's arrays with the source's
+/// values (positions and widths bit for bit, the JPEG XL frames verbatim); the export goes
+/// back in with the same poses; an episode recorded in joint space is refused by name.
+#[tokio::test]
+async fn a_umi_replay_buffer_exports_as_one_that_zarr_and_umis_reader_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = support::fixtures().join("slam_umi/dataset.zarr.zip");
+    let store_dir = dir.path().join("store");
+    let store = support::new_store(&store_dir).await;
+    support::ingest(&store, &source).await;
+    let out = dir.path().join("out.zarr.zip");
+    let output = touchline(&store_dir, &["--json", "export", "umi", "--out", out.to_str().unwrap()]);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(
+        (report["episodes"].as_u64(), report["frames"].as_u64()),
+        (Some(2), Some(21)),
+        "{report}"
+    );
+
+    if let Some(python) = touchline_testkit::python_with("zarr, numcodecs, imagecodecs", "tests/export.rs umi") {
+        let checked = dir.path().join("umi.json");
+        let run = Command::new(python)
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/umi_export.py"))
+            .arg(&out)
+            .arg(&source)
+            .arg(&checked)
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "umi_export.py: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+        assert_eq!(seen["episode_ends"], serde_json::json!([12, 21]));
+        assert_eq!(seen["compared"]["camera0_rgb"], "pixels equal");
+        assert_eq!(seen["compared"]["robot1_eef_pos"], "bit for bit");
+    }
+
+    // Back in: the same poses and widths; the same export again is recognised.
+    let again = support::new_store(&dir.path().join("again")).await;
+    assert_eq!(support::ingest(&again, &out).await.episodes.len(), 2);
+    assert!(support::ingest(&again, &out).await.already_present);
+    let (first, second) = (store.snapshot(None).await.unwrap(), again.snapshot(None).await.unwrap());
+    for (x, y) in first
+        .episodes()
+        .await
+        .unwrap()
+        .iter()
+        .zip(&second.episodes().await.unwrap())
+    {
+        let (a, b) = (
+            first.arm_tracks(&x.id).await.unwrap(),
+            second.arm_tracks(&y.id).await.unwrap(),
+        );
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.iter().flatten().zip(b.iter().flatten()) {
+            let (tp, tq) = (p.base_from_ee.unwrap(), q.base_from_ee.unwrap());
+            assert!((tp.translation.vector - tq.translation.vector).norm() < 1e-6);
+            assert!(tp.rotation.angle_to(&tq.rotation) < 1e-6);
+            assert_eq!(p.gripper_width, q.gripper_width);
+        }
+    }
+
+    // Joint-space episodes have no poses for a replay buffer: refused by name, nothing left.
+    let old_dir = dir.path().join("old");
+    support::copy_dir(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_format_v2/store"),
+        &old_dir,
+    );
+    let old = Store::builder(&old_dir)
+        .open()
+        .await
+        .unwrap()
+        .snapshot(None)
+        .await
+        .unwrap();
+    let joints = old
+        .episodes()
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|e| !e.joint_names.is_empty())
+        .unwrap();
+    let refused = dir.path().join("joints.zarr.zip");
+    let options = ExportOptions {
+        out: refused.clone(),
+        episodes: vec![joints.id.to_string()],
+        ..Default::default()
+    };
+    let err = export_umi(&old, &options, &|_, _| {}).await.unwrap_err().to_string();
+    assert!(err.contains(joints.id.as_str()) && err.contains("joint space"), "{err}");
+    assert!(!refused.exists() && leftovers(dir.path()).is_empty());
 }

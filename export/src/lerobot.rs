@@ -12,10 +12,12 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::json;
-use touchline_store::{EpisodeQuery, EpisodeRecord, Snapshot, StoreError, spawn_cpu};
+use touchline_store::{EpisodeRecord, Snapshot, spawn_cpu};
 
 use crate::error::{ExportError, Result};
 use crate::layout::{EpisodeBatch, EpisodeRows, ImageSize, Layout};
+use crate::options::{ExportOptions, ExportReport, select_episodes};
+use crate::output::{check_out, dir_bytes, publish, staging_dir};
 use crate::stats::{FeatureStats, StatsShape};
 
 /// lerobot's `DEFAULT_CHUNK_SIZE`: files per chunk directory.
@@ -25,101 +27,13 @@ const DATA_FILE_MB: u64 = 100;
 /// lerobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB` (no video features are written yet).
 const VIDEO_FILE_MB: u64 = 200;
 
-/// What to export and where.
-#[derive(Debug, Clone, Default)]
-pub struct LerobotOptions {
-    /// The dataset directory to create.
-    pub out: PathBuf,
-    /// Replace `out` if it exists and is not empty.
-    pub overwrite: bool,
-    /// Only episodes this selection picks (docs/QUERY.md).
-    pub selection: Option<EpisodeQuery>,
-    /// Only these systems (empty: all).
-    pub systems: Vec<String>,
-    /// Only these tasks (empty: all).
-    pub tasks: Vec<String>,
-    /// Only these episode ids (empty: all).
-    pub episodes: Vec<String>,
-    /// The resolution of image features.
-    pub image_size: ImageSize,
-}
-
-/// What an export wrote.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct ExportReport {
-    /// The dataset directory.
-    pub out: PathBuf,
-    /// The store version exported.
-    pub version: u64,
-    /// Episodes written.
-    pub episodes: usize,
-    /// Frames written.
-    pub frames: u64,
-    /// Bytes of all files written.
-    pub bytes: u64,
-    /// Wall-clock seconds.
-    pub seconds: f64,
-    /// Tasks, in task_index order.
-    pub tasks: Vec<String>,
-    /// info.json's `robot_type`.
-    pub robot_type: Option<String>,
-    /// The feature keys of info.json.
-    pub features: Vec<String>,
-    /// What a user should know: streams exported from training copies, derived vectors.
-    pub notes: Vec<String>,
-}
-
-/// The selected episodes of `snapshot`, in the store's order.
-pub fn select_episodes(
-    snapshot_episodes: &[EpisodeRecord],
-    version: u64,
-    options: &LerobotOptions,
-) -> Result<Vec<EpisodeRecord>> {
-    let picked: Vec<&EpisodeRecord> = match &options.selection {
-        Some(query) => query.select(snapshot_episodes, version)?,
-        None => snapshot_episodes.iter().collect(),
-    };
-    let keep = |e: &&EpisodeRecord| {
-        (options.systems.is_empty() || options.systems.iter().any(|s| s == e.system.as_str()))
-            && (options.tasks.is_empty() || options.tasks.contains(&e.task))
-            && (options.episodes.is_empty() || options.episodes.iter().any(|id| id == e.id.as_str()))
-    };
-    let selected: Vec<EpisodeRecord> = picked.into_iter().filter(keep).cloned().collect();
-    if selected.is_empty() {
-        let mut what = Vec::new();
-        if let Some(q) = &options.selection {
-            what.push(format!("--where {}", q.text()));
-        }
-        for (flag, values) in [
-            ("--system", &options.systems),
-            ("--task", &options.tasks),
-            ("--episodes", &options.episodes),
-        ] {
-            if !values.is_empty() {
-                what.push(format!("{flag} {}", values.join(",")));
-            }
-        }
-        return Err(StoreError::EmptySelection {
-            expression: if what.is_empty() {
-                "(all episodes)".into()
-            } else {
-                what.join(" ")
-            },
-            version,
-            episodes: snapshot_episodes.len(),
-        }
-        .into());
-    }
-    Ok(selected)
-}
-
 /// Writes the selected episodes of `snapshot` as a LeRobot v3.0 dataset at `options.out`:
 /// under a temporary name beside it, renamed into place once every file is written, so an
 /// export that fails or is killed leaves nothing that looks like a dataset. `progress` is
 /// called with (episodes written, episodes selected).
 pub async fn export_lerobot(
     snapshot: &Snapshot,
-    options: &LerobotOptions,
+    options: &ExportOptions,
     progress: &(dyn Fn(usize, usize) + Send + Sync),
 ) -> Result<ExportReport> {
     let started = Instant::now();
@@ -176,64 +90,6 @@ fn robot_type(selected: &[EpisodeRecord]) -> Option<String> {
         .all(|e| e.robot_type == first)
         .then_some(first)
         .flatten()
-}
-
-/// Refuses an existing, non-empty output directory unless overwriting.
-fn check_out(out: &Path, overwrite: bool) -> Result<()> {
-    match std::fs::read_dir(out) {
-        Ok(entries) => {
-            let mut entries = entries;
-            if entries.next().is_some() && !overwrite {
-                return Err(ExportError::OutputExists { path: out.to_owned() });
-            }
-            Ok(())
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-        Err(e) if out.is_file() => Err(ExportError::io(out, "the output is a file, not a directory")(e)),
-        Err(e) => Err(ExportError::io(out, "reading the output directory")(e)),
-    }
-}
-
-/// A fresh directory beside `out` to write into.
-fn staging_dir(out: &Path) -> Result<PathBuf> {
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(ExportError::io(parent, "creating the output's parent"))?;
-    let name = out
-        .file_name()
-        .map_or_else(|| "export".into(), |n| n.to_string_lossy().into_owned());
-    let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(ExportError::io(&staging, "removing an earlier partial export"))?;
-    }
-    std::fs::create_dir(&staging).map_err(ExportError::io(&staging, "creating the staging directory"))?;
-    Ok(staging)
-}
-
-/// Moves the finished dataset into place (replacing an earlier one only now).
-fn publish(staging: &Path, out: &Path) -> Result<()> {
-    if out.exists() {
-        let old = staging.with_extension("replaced");
-        std::fs::rename(out, &old).map_err(ExportError::io(out, "moving the earlier export aside"))?;
-        std::fs::rename(staging, out).map_err(ExportError::io(out, "renaming the export into place"))?;
-        std::fs::remove_dir_all(&old).map_err(ExportError::io(&old, "removing the earlier export"))?;
-        return Ok(());
-    }
-    std::fs::rename(staging, out).map_err(ExportError::io(out, "renaming the export into place"))
-}
-
-fn dir_bytes(dir: &Path) -> u64 {
-    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
-    entries
-        .flatten()
-        .map(|e| match e.metadata() {
-            Ok(m) if m.is_dir() => dir_bytes(&e.path()),
-            Ok(m) => m.len(),
-            Err(_) => 0,
-        })
-        .sum()
 }
 
 /// One data file being written.
@@ -403,7 +259,7 @@ impl DatasetWriter<'_> {
 
 async fn write_dataset(
     snapshot: &Snapshot,
-    options: &LerobotOptions,
+    options: &ExportOptions,
     selected: &[EpisodeRecord],
     layout: &mut Layout,
     root: &Path,

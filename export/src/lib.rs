@@ -7,7 +7,7 @@
 //!
 //! ```
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! use touchline_export::{LerobotOptions, export_lerobot};
+//! use touchline_export::{ExportOptions, export_lerobot};
 //! use touchline_store::Store;
 //! use touchline_testkit::{SMALL, stage, synthetic};
 //!
@@ -18,7 +18,7 @@
 //!     let mut txn = store.begin().await?;
 //!     stage(&mut txn, &[synthetic("a", &SMALL, 0)]).await?;
 //!     txn.commit("one episode").await?;
-//!     let options = LerobotOptions { out: dir.path().join("dataset"), ..Default::default() };
+//!     let options = ExportOptions { out: dir.path().join("dataset"), ..Default::default() };
 //!     let report = export_lerobot(&store.snapshot(None).await?, &options, &|_, _| {}).await?;
 //!     assert_eq!(report.episodes, 1);
 //!     assert!(dir.path().join("dataset/meta/info.json").is_file());
@@ -31,8 +31,13 @@
 mod error;
 mod layout;
 mod lerobot;
+mod options;
+mod output;
 mod stats;
+mod umi;
 
 pub use error::{ExportError, Result};
 pub use layout::ImageSize;
-pub use lerobot::{ExportReport, LerobotOptions, export_lerobot, select_episodes};
+pub use lerobot::export_lerobot;
+pub use options::{ExportOptions, ExportReport, select_episodes};
+pub use umi::export_umi;

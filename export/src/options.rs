@@ -1,0 +1,97 @@
+//! What an export takes (the selection, where it goes) and what it reports; the selection
+//! itself, shared by every format.
+
+use std::path::PathBuf;
+
+use touchline_store::{EpisodeQuery, EpisodeRecord, StoreError};
+
+use crate::error::Result;
+use crate::layout::ImageSize;
+
+/// What to export and where.
+#[derive(Debug, Clone, Default)]
+pub struct ExportOptions {
+    /// The dataset directory to create.
+    pub out: PathBuf,
+    /// Replace `out` if it exists and is not empty.
+    pub overwrite: bool,
+    /// Only episodes this selection picks (docs/QUERY.md).
+    pub selection: Option<EpisodeQuery>,
+    /// Only these systems (empty: all).
+    pub systems: Vec<String>,
+    /// Only these tasks (empty: all).
+    pub tasks: Vec<String>,
+    /// Only these episode ids (empty: all).
+    pub episodes: Vec<String>,
+    /// The resolution of image features.
+    pub image_size: ImageSize,
+}
+
+/// What an export wrote.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ExportReport {
+    /// The dataset directory.
+    pub out: PathBuf,
+    /// The store version exported.
+    pub version: u64,
+    /// Episodes written.
+    pub episodes: usize,
+    /// Frames written.
+    pub frames: u64,
+    /// Bytes of all files written.
+    pub bytes: u64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Tasks, in task_index order.
+    pub tasks: Vec<String>,
+    /// info.json's `robot_type`.
+    pub robot_type: Option<String>,
+    /// The feature keys of info.json.
+    pub features: Vec<String>,
+    /// What a user should know: streams exported from training copies, derived vectors.
+    pub notes: Vec<String>,
+}
+
+/// The selected episodes of `snapshot`, in the store's order.
+pub fn select_episodes(
+    snapshot_episodes: &[EpisodeRecord],
+    version: u64,
+    options: &ExportOptions,
+) -> Result<Vec<EpisodeRecord>> {
+    let picked: Vec<&EpisodeRecord> = match &options.selection {
+        Some(query) => query.select(snapshot_episodes, version)?,
+        None => snapshot_episodes.iter().collect(),
+    };
+    let keep = |e: &&EpisodeRecord| {
+        (options.systems.is_empty() || options.systems.iter().any(|s| s == e.system.as_str()))
+            && (options.tasks.is_empty() || options.tasks.contains(&e.task))
+            && (options.episodes.is_empty() || options.episodes.iter().any(|id| id == e.id.as_str()))
+    };
+    let selected: Vec<EpisodeRecord> = picked.into_iter().filter(keep).cloned().collect();
+    if selected.is_empty() {
+        let mut what = Vec::new();
+        if let Some(q) = &options.selection {
+            what.push(format!("--where {}", q.text()));
+        }
+        for (flag, values) in [
+            ("--system", &options.systems),
+            ("--task", &options.tasks),
+            ("--episodes", &options.episodes),
+        ] {
+            if !values.is_empty() {
+                what.push(format!("{flag} {}", values.join(",")));
+            }
+        }
+        return Err(StoreError::EmptySelection {
+            expression: if what.is_empty() {
+                "(all episodes)".into()
+            } else {
+                what.join(" ")
+            },
+            version,
+            episodes: snapshot_episodes.len(),
+        }
+        .into());
+    }
+    Ok(selected)
+}
