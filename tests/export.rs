@@ -248,6 +248,29 @@ async fn exports_refuse_mixed_layouts_existing_outputs_and_empty_selections_leav
     assert_eq!(info["total_episodes"], 1);
     assert!(leftovers(&exports).is_empty());
 
+    // --overwrite replaces only an earlier export: not a folder of something else, and never
+    // the store or a folder holding it.
+    let other = exports.join("notes");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("keep.txt"), "mine").unwrap();
+    let onto = ExportOptions {
+        out: other.clone(),
+        ..one.clone()
+    };
+    let err = export_lerobot(&snapshot, &onto, &|_, _| {}).await.unwrap_err();
+    assert!(matches!(err, ExportError::NotAnExport { .. }), "{err}");
+    assert_eq!(std::fs::read_to_string(other.join("keep.txt")).unwrap(), "mine");
+    for out in [
+        dir.path().join("store"),
+        dir.path().to_owned(),
+        dir.path().join("store/inside"),
+    ] {
+        let into = ExportOptions { out, ..one.clone() };
+        let err = export_lerobot(&snapshot, &into, &|_, _| {}).await.unwrap_err();
+        assert!(matches!(err, ExportError::OutputIsStore { .. }), "{err}");
+    }
+    assert!(store.verify(None).await.unwrap().problems.is_empty());
+
     // A selection of nothing names itself.
     let none = ExportOptions {
         out: exports.join("none"),

@@ -17,6 +17,24 @@ pub enum ExportError {
         path: PathBuf,
     },
 
+    /// `--overwrite` names something that is not an earlier export of this format.
+    #[error("{path}: --overwrite replaces only an earlier export, and this is not {expected}; choose another --out")]
+    NotAnExport {
+        /// The output path.
+        path: PathBuf,
+        /// What an earlier export would be.
+        expected: &'static str,
+    },
+
+    /// The output path is the store, holds it, or lies inside it.
+    #[error("{path}: holds or lies inside the store at {store}; export somewhere else")]
+    OutputIsStore {
+        /// The output path.
+        path: PathBuf,
+        /// The store's directory.
+        store: PathBuf,
+    },
+
     /// A file or directory of the export could not be written.
     #[error("{path}: {action}: {source}")]
     Io {

@@ -206,7 +206,7 @@ impl Layout {
     }
 
     /// Whether an episode recorded an action vector of its own.
-    fn recorded_action(&self) -> bool {
+    pub(crate) fn recorded_action(&self) -> bool {
         matches!(self.vectors, Vectors::Recorded { action: Some(_), .. })
     }
 
@@ -291,7 +291,22 @@ impl Layout {
     }
 
     /// Widens the vectors to float64 if a recorded value of `frames` is not a float32.
+    /// Also sets the vectors' lengths where the source named none of their values (the
+    /// names are then empty): the first frame's recorded lengths, which every other frame
+    /// must match (checked as the batches are built).
     pub(crate) fn widen_for(&mut self, frames: &[FrameRecord]) {
+        if let (Vectors::Recorded { state, action }, Some(first)) = (&self.vectors, frames.first()) {
+            if state.is_empty() && self.state_len == 0 {
+                self.state_len = first.recorded_state.as_ref().map_or(0, Vec::len);
+            }
+            match action {
+                Some(names) if names.is_empty() && self.action_len == 0 => {
+                    self.action_len = first.recorded_action.as_ref().map_or(0, Vec::len);
+                }
+                None => self.action_len = self.state_len,
+                Some(_) => {}
+            }
+        }
         let narrow = |v: &f64| f64::from(*v as f32).to_bits() == v.to_bits() || v.is_nan();
         self.wide |= frames.iter().any(|f| {
             f.recorded_state.iter().flatten().any(|v| !narrow(v))
@@ -430,7 +445,10 @@ impl EpisodeRows {
                         state.push(f64::from(arm.gripper_width));
                     }
                 }
-                Vectors::FromJoints { joints, .. } => {
+                Vectors::FromJoints { joints, arms } => {
+                    if f.arms.len() != *arms {
+                        return Err(self.inconsistent(&at("arms"), arms, f.arms.len()));
+                    }
                     let j = f
                         .joint_positions
                         .as_ref()
@@ -743,6 +761,33 @@ mod tests {
             assert!((got - want).abs() < 1e-12, "{state:?}");
         }
         assert_eq!(action, state, "no recorded action: the action is the pose reached");
+    }
+
+    #[test]
+    fn recorded_vectors_without_names_take_their_length_from_the_frames() {
+        let mut e = episode(1);
+        e.recorded_state_names = Some(vec![]);
+        e.recorded_action_names = Some(vec![]);
+        let mut layout = Layout::of(&[&e], true).unwrap();
+        assert_eq!(layout.state_len, 0);
+        let frame = FrameRecord {
+            episode: EpisodeId::new("pose-0").unwrap(),
+            index: FrameIndex(0),
+            timestamp_s: 0.0,
+            arms: vec![],
+            joint_positions: None,
+            force_fields: vec![],
+            wrench: vec![],
+            recorded_state: Some(vec![0.5; 10]),
+            recorded_action: Some(vec![0.25; 7]),
+        };
+        layout.widen_for(std::slice::from_ref(&frame));
+        assert_eq!((layout.state_len, layout.action_len, layout.wide), (10, 7, false));
+        assert_eq!(layout.features()["observation.state"]["names"], serde_json::Value::Null);
+        let mut wide = frame;
+        wide.recorded_state = Some(vec![0.1; 10]);
+        layout.widen_for(&[wide]);
+        assert!(layout.wide, "0.1 is not a float32: the vectors stay float64");
     }
 
     #[test]

@@ -17,7 +17,7 @@ use touchline_store::{EpisodeRecord, Snapshot, spawn_cpu};
 use crate::error::{ExportError, Result};
 use crate::layout::{EpisodeBatch, EpisodeRows, ImageSize, Layout};
 use crate::options::{ExportOptions, ExportReport, select_episodes};
-use crate::output::{check_out, dir_bytes, publish, staging_dir};
+use crate::output::{OutputKind, check_out, dir_bytes, publish, staging_dir};
 use crate::stats::{FeatureStats, StatsShape};
 
 /// lerobot's `DEFAULT_CHUNK_SIZE`: files per chunk directory.
@@ -51,7 +51,7 @@ pub async fn export_lerobot(
         None => false,
     };
     let mut layout = Layout::of(&refs, posed)?;
-    check_out(&options.out, options.overwrite)?;
+    check_out(&options.out, options.overwrite, OutputKind::Dataset, snapshot.store())?;
     let staging = staging_dir(&options.out)?;
     let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, progress).await;
     let (frames, tasks, notes) = match result {
@@ -271,7 +271,12 @@ async fn write_dataset(
         for e in selected {
             layout.widen_for(&snapshot.frames(&e.id).await?);
         }
-        notes.push("observation.state and action: the source's vectors as recorded".into());
+        notes.push(if layout.recorded_action() {
+            "observation.state and action: the source's vectors as recorded".into()
+        } else {
+            "observation.state: the source's vector as recorded; the source recorded no action, so action = state"
+                .into()
+        });
     } else {
         notes.push("observation.state and action: built from the stored poses/joints (docs/EXPORT.md); no action was recorded, so action = state".into());
     }

@@ -263,9 +263,14 @@ pub(crate) fn sample_indices(len: usize) -> Vec<usize> {
     if samples <= 1 {
         return vec![0];
     }
+    // np.linspace(0, last, samples): start + i * step, its last value exactly `last`.
     let last = (len - 1) as f64;
+    let step = last / (samples - 1) as f64;
     (0..samples)
-        .map(|i| (last * i as f64 / (samples - 1) as f64).round_ties_even() as usize)
+        .map(|i| {
+            let value = if i == samples - 1 { last } else { i as f64 * step };
+            value.round_ties_even() as usize
+        })
         .collect()
 }
 
@@ -298,6 +303,9 @@ mod tests {
         assert_eq!(many.len(), 177);
         assert_eq!((many[0], many[176]), (0, 999));
         assert_eq!(sample_indices(1), vec![0]);
+        // np.round(np.linspace(0, 473, 474 ** 0.75 -> 101 samples))[50] is 237 (step first,
+        // then the multiple; computing 473 * 50 / 100 first rounds 236.5 down to 236).
+        assert_eq!(sample_indices(474)[50], 237);
         assert_eq!(downsample_step(224, 224), 1);
         assert_eq!(downsample_step(480, 640), 4);
     }

@@ -13,7 +13,7 @@ use touchline_store::{EpisodeRecord, Snapshot, StreamName};
 
 use crate::error::{ExportError, Result};
 use crate::options::{ExportOptions, ExportReport, select_episodes};
-use crate::output::{check_out, publish, remove, staging_path};
+use crate::output::{OutputKind, check_out, publish, remove, staging_path};
 
 /// How a stream's images go into its `camera{j}_rgb` array.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +69,9 @@ impl ZipOut {
     }
 }
 
+/// One arm at one frame: position, rotation vector, gripper width.
+type ArmRow = ([f32; 3], [f32; 3], f32);
+
 /// One arm's arrays over the whole buffer.
 #[derive(Debug, Default)]
 struct RobotArrays {
@@ -121,7 +124,7 @@ pub async fn export_umi(
             return Err(differ("frame rates", first.fps.to_string(), e.fps.to_string()));
         }
     }
-    check_out(&options.out, options.overwrite)?;
+    check_out(&options.out, options.overwrite, OutputKind::ZipFile, snapshot.store())?;
     let staging = staging_path(&options.out)?;
     let written = write_buffer(snapshot, &selected, &staging, progress).await;
     let (frames, notes) = match written {
@@ -169,40 +172,51 @@ impl BufferWriter<'_> {
     /// One episode's poses and widths, with UMI's demo start and end poses.
     fn robots(&mut self, e: &EpisodeRecord, tracks: &[Vec<touchline_store::ArmState>]) -> Result<()> {
         let arms = self.robots.len();
+        let mut poses = Vec::with_capacity(tracks.len());
         for (f, arms_now) in tracks.iter().enumerate() {
-            for (r, arm) in arms_now.iter().enumerate() {
+            // Every array must have a row for every frame of the buffer.
+            if arms_now.len() != arms {
+                return Err(ExportError::Inconsistent {
+                    episode: e.id.to_string(),
+                    field: format!("frames.arms of frame {f}"),
+                    expected: arms.to_string(),
+                    got: arms_now.len().to_string(),
+                });
+            }
+            let mut frame = Vec::with_capacity(arms);
+            for arm in arms_now {
                 let pose = arm.base_from_ee.ok_or_else(|| ExportError::Inconsistent {
                     episode: e.id.to_string(),
                     field: format!("frames.position of frame {f}"),
                     expected: "an end-effector pose per arm (a UMI replay buffer holds poses, not joints)".into(),
                     got: "none (recorded in joint space)".into(),
                 })?;
-                let robot = self.robots.get_mut(r).ok_or_else(|| ExportError::Inconsistent {
-                    episode: e.id.to_string(),
-                    field: format!("frames.arms of frame {f}"),
-                    expected: arms.to_string(),
-                    got: arms_now.len().to_string(),
-                })?;
-                let t = pose.translation.vector;
-                robot.pos.extend([t.x as f32, t.y as f32, t.z as f32]);
-                let aa = pose.rotation.scaled_axis();
-                robot.rot.extend([aa.x as f32, aa.y as f32, aa.z as f32]);
-                robot.width.push(arm.gripper_width);
+                let (t, aa) = (pose.translation.vector, pose.rotation.scaled_axis());
+                frame.push((
+                    [t.x as f32, t.y as f32, t.z as f32],
+                    [aa.x as f32, aa.y as f32, aa.z as f32],
+                    arm.gripper_width,
+                ));
             }
+            poses.push(frame);
         }
-        // UMI's demo start/end poses: the episode's first and last pose, on every frame.
-        let n = tracks.len();
-        for robot in &mut self.robots {
-            let at = |values: &[f32], frame: usize| -> Vec<f32> {
-                let base = values.len() - 3 * n + 3 * frame;
-                values.get(base..base + 3).map(<[f32]>::to_vec).unwrap_or_default()
+        for (r, robot) in self.robots.iter_mut().enumerate() {
+            let at = |frame: Option<&Vec<ArmRow>>| -> Vec<f32> {
+                frame
+                    .and_then(|arms| arms.get(r))
+                    .map(|(p, a, _)| p.iter().chain(a).copied().collect())
+                    .unwrap_or_default()
             };
-            let last = n.saturating_sub(1);
-            let start: Vec<f32> = at(&robot.pos, 0).into_iter().chain(at(&robot.rot, 0)).collect();
-            let end: Vec<f32> = at(&robot.pos, last).into_iter().chain(at(&robot.rot, last)).collect();
-            for _ in 0..n {
-                robot.start.extend(&start);
-                robot.end.extend(&end);
+            // UMI's demo start/end poses: the episode's first and last pose, on every frame.
+            let (start, end) = (at(poses.first()), at(poses.last()));
+            for frame in &poses {
+                if let Some((p, a, w)) = frame.get(r) {
+                    robot.pos.extend(p);
+                    robot.rot.extend(a);
+                    robot.width.push(*w);
+                    robot.start.extend(&start);
+                    robot.end.extend(&end);
+                }
             }
         }
         Ok(())
@@ -255,7 +269,9 @@ impl BufferWriter<'_> {
                 {
                     self.zip.entry(&name, bytes)?;
                 }
-                (Images::Training { .. }, _) => self.zip.entry(&name, r.image.pixels())?,
+                (Images::Training { height, width }, _) if (r.image.height(), r.image.width()) == (height, width) => {
+                    self.zip.entry(&name, r.image.pixels())?;
+                }
                 _ => {
                     return Err(ExportError::Image {
                         episode: e.id.to_string(),
