@@ -176,14 +176,13 @@ impl Layout {
                 ));
             }
             if e.media_streams != first.media_streams {
-                let names = |r: &EpisodeRecord| {
-                    r.media_streams
-                        .iter()
-                        .map(|s| s.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                };
-                return Err(differ(first, e, "image streams", names(first), names(e)));
+                return Err(differ(
+                    first,
+                    e,
+                    "image streams",
+                    crate::options::stream_list(first),
+                    crate::options::stream_list(e),
+                ));
             }
         }
         let state_len = vectors.state_names().len();
@@ -391,6 +390,15 @@ impl EpisodeRows {
         }
     }
 
+    /// A frame's recorded vector, which must be there with `len` values.
+    fn recorded<'v>(&self, values: Option<&'v Vec<f64>>, field: &str, len: usize) -> Result<&'v [f64]> {
+        let values = values.ok_or_else(|| self.inconsistent(field, "a recorded vector", "null"))?;
+        if values.len() != len {
+            return Err(self.inconsistent(field, len, values.len()));
+        }
+        Ok(values)
+    }
+
     /// The state and action vectors of every frame, row-major.
     fn vectors(&self, layout: &Layout) -> Result<(Vec<f64>, Vec<f64>)> {
         let mut state = Vec::with_capacity(self.frames.len() * layout.state_len);
@@ -399,22 +407,10 @@ impl EpisodeRows {
             let at = |what: &str| format!("frames.{what} of frame {}", f.index.0);
             match &layout.vectors {
                 Vectors::Recorded { .. } => {
-                    let s = f
-                        .recorded_state
-                        .as_ref()
-                        .ok_or_else(|| self.inconsistent(&at("recorded_state"), "a recorded state", "null"))?;
-                    if s.len() != layout.state_len {
-                        return Err(self.inconsistent(&at("recorded_state"), layout.state_len, s.len()));
-                    }
+                    let s = self.recorded(f.recorded_state.as_ref(), &at("recorded_state"), layout.state_len)?;
                     state.extend_from_slice(s);
                     if layout.recorded_action() {
-                        let a = f
-                            .recorded_action
-                            .as_ref()
-                            .ok_or_else(|| self.inconsistent(&at("recorded_action"), "a recorded action", "null"))?;
-                        if a.len() != layout.action_len {
-                            return Err(self.inconsistent(&at("recorded_action"), layout.action_len, a.len()));
-                        }
+                        let a = self.recorded(f.recorded_action.as_ref(), &at("recorded_action"), layout.action_len)?;
                         action.extend_from_slice(a);
                     } else {
                         action.extend_from_slice(s);

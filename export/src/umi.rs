@@ -111,14 +111,11 @@ pub async fn export_umi(
             return Err(differ("arm counts", first.arms.to_string(), e.arms.to_string()));
         }
         if e.media_streams != first.media_streams {
-            let names = |r: &EpisodeRecord| {
-                r.media_streams
-                    .iter()
-                    .map(|s| s.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            };
-            return Err(differ("image streams", names(first), names(e)));
+            return Err(differ(
+                "image streams",
+                crate::options::stream_list(first),
+                crate::options::stream_list(e),
+            ));
         }
         if (e.fps - first.fps).abs() > 1e-9 {
             return Err(differ("frame rates", first.fps.to_string(), e.fps.to_string()));
