@@ -176,13 +176,7 @@ impl Layout {
                 ));
             }
             if e.media_streams != first.media_streams {
-                return Err(differ(
-                    first,
-                    e,
-                    "image streams",
-                    crate::options::stream_list(first),
-                    crate::options::stream_list(e),
-                ));
+                return Err(differ(first, e, "image streams", stream_list(first), stream_list(e)));
             }
         }
         let state_len = vectors.state_names().len();
@@ -696,6 +690,15 @@ fn png(r: &MediaRecord) -> std::result::Result<Vec<u8>, String> {
 }
 
 use image::ImageEncoder as _;
+
+/// An episode's image streams, for an error that says how two episodes differ.
+pub(crate) fn stream_list(e: &EpisodeRecord) -> String {
+    e.media_streams
+        .iter()
+        .map(|s| s.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
 
 #[cfg(test)]
 mod tests {

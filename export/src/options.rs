@@ -95,12 +95,3 @@ pub fn select_episodes(
     }
     Ok(selected)
 }
-
-/// An episode's image streams, for an error that says how two episodes differ.
-pub(crate) fn stream_list(e: &EpisodeRecord) -> String {
-    e.media_streams
-        .iter()
-        .map(|s| s.as_str())
-        .collect::<Vec<_>>()
-        .join(", ")
-}

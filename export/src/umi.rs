@@ -113,8 +113,8 @@ pub async fn export_umi(
         if e.media_streams != first.media_streams {
             return Err(differ(
                 "image streams",
-                crate::options::stream_list(first),
-                crate::options::stream_list(e),
+                crate::layout::stream_list(first),
+                crate::layout::stream_list(e),
             ));
         }
         if (e.fps - first.fps).abs() > 1e-9 {
