@@ -54,6 +54,11 @@ pub(crate) struct SampleRef {
     pub size: u64,
     pub pts_s: f64,
     pub sync: bool,
+    /// Decode and presentation times in the track's timescale, as the file has them
+    /// (re_mp4 shifts both so that the first presentation is at 0).
+    pub dts: i64,
+    pub pts: i64,
+    pub duration: u32,
 }
 
 /// What a video file holds.
@@ -82,6 +87,74 @@ pub struct VideoFile {
     pub(crate) samples: Vec<SampleRef>,
     /// Decode order: `decode_order[i]` is the presentation index of the i-th sample to decode.
     pub(crate) decode_order: Vec<usize>,
+    /// Ticks a second of the video track.
+    pub(crate) timescale: u32,
+    /// The track's sample entry (`av01` with its `av1C`, `avc1` with its `avcC`, ...) as
+    /// written; `None` where the boxes could not be walked (the samples still decode).
+    pub(crate) sample_entry: Option<std::sync::Arc<[u8]>>,
+}
+
+/// One compressed sample as a file holds it: its bytes and its times in the track's timescale.
+#[derive(Clone, PartialEq, Eq)]
+pub struct EncodedSample {
+    /// The sample's bytes (an AV1 temporal unit, an H.264 / HEVC access unit, ...).
+    pub data: Vec<u8>,
+    /// Decode time (ticks).
+    pub dts: i64,
+    /// Presentation time (ticks).
+    pub pts: i64,
+    /// Duration (ticks).
+    pub duration: u32,
+    /// A sync sample (decodable on its own).
+    pub sync: bool,
+}
+
+impl std::fmt::Debug for EncodedSample {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EncodedSample")
+            .field("bytes", &self.data.len())
+            .field("dts", &self.dts)
+            .field("pts", &self.pts)
+            .field("duration", &self.duration)
+            .field("sync", &self.sync)
+            .finish()
+    }
+}
+
+/// Largest `moov` read for its sample entry (a long recording's sample tables are a few MB).
+const MAX_MOOV_BYTES: u64 = 256 << 20;
+
+/// The video track's sample entry, from the file's top-level `moov` (found by walking the
+/// top-level box headers). `None` where there is no such box or entry.
+fn read_sample_entry(path: &Path, size: u64) -> Result<Option<Vec<u8>>> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = File::open(path).map_err(|e| VideoError::io(path, e))?;
+    let mut at = 0u64;
+    let mut head = [0u8; 16];
+    while at < size {
+        let len = usize::try_from((size - at).min(16)).unwrap_or(16);
+        file.seek(SeekFrom::Start(at)).map_err(|e| VideoError::io(path, e))?;
+        let head = head.get_mut(..len).unwrap_or_default();
+        file.read_exact(head).map_err(|e| VideoError::io(path, e))?;
+        let Some((kind, header, box_size)) = crate::boxes::top_level_header(head, size, at) else {
+            return Ok(None);
+        };
+        if &kind == b"moov" {
+            if box_size > MAX_MOOV_BYTES {
+                return Err(container(
+                    path,
+                    format!("moov of {box_size} bytes (at most {MAX_MOOV_BYTES})"),
+                ));
+            }
+            let mut body = vec![0u8; usize::try_from(box_size - header).unwrap_or(0)];
+            file.seek(SeekFrom::Start(at + header))
+                .map_err(|e| VideoError::io(path, e))?;
+            file.read_exact(&mut body).map_err(|e| VideoError::io(path, e))?;
+            return Ok(crate::boxes::video_sample_entry(&body));
+        }
+        at += box_size;
+    }
+    Ok(None)
 }
 
 /// The samples that requested timestamps select: presentation indices, strictly increasing.
@@ -113,7 +186,9 @@ impl VideoFile {
         let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| re_mp4::Mp4::read(reader, size)))
             .map_err(|_| container(path, "the MP4 parser failed on this file"))?
             .map_err(|e| container(path, e))?;
-        Self::from_mp4(path, &parsed, size)
+        let mut video = Self::from_mp4(path, &parsed, size)?;
+        video.sample_entry = read_sample_entry(path, size)?.map(Into::into);
+        Ok(video)
     }
 
     fn from_mp4(path: &Path, mp4: &re_mp4::Mp4, file_size: u64) -> Result<Self> {
@@ -140,9 +215,9 @@ impl VideoFile {
             re_mp4::StsdBoxContent::Vp09(_) => Codec::Vp9,
             other => Codec::Other(format!("{other:?}").chars().take(24).collect()),
         };
-        if track.timescale == 0 {
-            return Err(container(path, "video track timescale 0"));
-        }
+        let Some(timescale_ticks) = u32::try_from(track.timescale).ok().filter(|&t| t > 0) else {
+            return Err(container(path, format!("video track timescale {}", track.timescale)));
+        };
         let timescale = track.timescale as f64;
         let mut samples = Vec::with_capacity(track.samples.len());
         for (i, s) in track.samples.iter().enumerate() {
@@ -164,6 +239,9 @@ impl VideoFile {
                     size: s.size,
                     pts_s: s.composition_timestamp as f64 / timescale,
                     sync: s.is_sync,
+                    dts: s.decode_timestamp,
+                    pts: s.composition_timestamp,
+                    duration: u32::try_from(s.duration).unwrap_or(u32::MAX),
                 },
             ));
         }
@@ -200,6 +278,8 @@ impl VideoFile {
             },
             samples: by_presentation,
             decode_order: presentation_of_decode,
+            timescale: timescale_ticks,
+            sample_entry: None,
         })
     }
 
@@ -211,6 +291,62 @@ impl VideoFile {
     /// Its video track.
     pub fn info(&self) -> &VideoInfo {
         &self.info
+    }
+
+    /// Ticks a second of the video track (its `mdhd` timescale).
+    pub fn timescale(&self) -> u32 {
+        self.timescale
+    }
+
+    /// The video track's sample entry as written (its codec configuration: `av1C`, `avcC`,
+    /// `hvcC`, ... and the rest of the entry), what a re-mux copies.
+    pub fn sample_entry(&self) -> Option<&[u8]> {
+        self.sample_entry.as_deref()
+    }
+
+    /// The compressed samples that show frames `first..=last` (presentation indices), in
+    /// decode order, read from the file: from the sync sample before `first` to the last
+    /// sample any of those frames needs. Each comes with its presentation index.
+    pub fn encoded_run(&self, first: usize, last: usize) -> Result<Vec<(usize, EncodedSample)>> {
+        if first > last || last >= self.samples.len() {
+            return Err(container(
+                &self.path,
+                format!("frames {first}..={last} of a track of {}", self.samples.len()),
+            ));
+        }
+        let mut position = vec![0usize; self.samples.len()];
+        for (d, &p) in self.decode_order.iter().enumerate() {
+            if let Some(slot) = position.get_mut(p) {
+                *slot = d;
+            }
+        }
+        let end = position
+            .get(first..=last)
+            .and_then(|p| p.iter().max().copied())
+            .unwrap_or(0);
+        let start = self.decode_start(first);
+        let mut file = File::open(&self.path).map_err(|e| VideoError::io(&self.path, e))?;
+        let mut out = Vec::with_capacity(end.saturating_sub(start) + 1);
+        for d in start..=end {
+            let Some((p, s)) = self.decode_order.get(d).and_then(|&p| Some((p, self.samples.get(p)?))) else {
+                continue;
+            };
+            let mut data = vec![0u8; usize::try_from(s.size).unwrap_or(0)];
+            std::io::Seek::seek(&mut file, std::io::SeekFrom::Start(s.offset))
+                .map_err(|e| VideoError::io(&self.path, e))?;
+            std::io::Read::read_exact(&mut file, &mut data).map_err(|e| VideoError::io(&self.path, e))?;
+            out.push((
+                p,
+                EncodedSample {
+                    data,
+                    dts: s.dts,
+                    pts: s.pts,
+                    duration: s.duration,
+                    sync: s.sync,
+                },
+            ));
+        }
+        Ok(out)
     }
 
     /// Presentation time of every frame, seconds.
@@ -311,9 +447,14 @@ mod tests {
                     size: 1,
                     pts_s: t,
                     sync: i % sync_every == 0,
+                    dts: i as i64,
+                    pts: i as i64,
+                    duration: 1,
                 })
                 .collect(),
             decode_order: (0..times.len()).collect(),
+            timescale: 30,
+            sample_entry: None,
         }
     }
 

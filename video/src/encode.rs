@@ -1,22 +1,19 @@
-//! AV1 encoding into MP4 (the simulator's videos): rav1e for the bitstream, mp4-atom for the
-//! boxes. The file looks like what LeRobot's `encode_video_frames` writes through FFmpeg and
+//! AV1 encoding into MP4 (the simulator's videos, exports without a kept stream): rav1e for
+//! the bitstream, [`Mp4Writer`] for the boxes. The file looks like what LeRobot's `encode_video_frames` writes through FFmpeg and
 //! libsvtav1: one `av01` track, yuv420p (BT.601, limited range), a keyframe every `gop`
 //! frames (LeRobot's `g=2`), constant frame rate.
 
-use std::fs::File;
-use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
 
-use mp4_atom::{
-    Av01, Av1c, Co64, Colr, Dinf, Dref, Encode, Ftyp, Hdlr, Mdhd, Mdia, Minf, Moov, Mvhd, Stbl, Stco, Stsc, StscEntry,
-    Stsd, Stss, Stsz, StszSamples, Stts, SttsEntry, Tkhd, Trak, Url, Visual, Vmhd,
-};
+use mp4_atom::{Av01, Av1c, Colr, Encode, Visual};
 use rav1e::color::{ColorDescription, ColorPrimaries, MatrixCoefficients, PixelRange, TransferCharacteristics};
 use rav1e::prelude::{
     ChromaSampling, Config, Context, EncoderConfig, EncoderStatus, FrameType, Rational, SpeedSettings,
 };
 
+use crate::demux::EncodedSample;
 use crate::error::{Result, VideoError};
+use crate::mux::{Mp4Writer, TrackFormat};
 use crate::yuv::rgb_to_yuv420;
 
 /// How to encode.
@@ -100,16 +97,10 @@ fn strip_temporal_delimiters(data: &[u8]) -> Vec<u8> {
     out
 }
 
-struct Sample {
-    offset: u64,
-    size: u32,
-    key: bool,
-}
-
 /// Encodes RGB24 frames of `width` x `height` (even sizes) into an AV1 MP4 at `path`.
 #[expect(
     clippy::too_many_lines,
-    reason = "one sequence of MP4 boxes, in file order; split, it would pass the same dozen values around"
+    reason = "the encoder's configuration, the sample entry and the frame loop, in order"
 )]
 pub fn encode_av1_mp4<'a>(
     path: &Path,
@@ -155,41 +146,69 @@ pub fn encode_av1_mp4<'a>(
     let config = Config::new().with_encoder_config(encoder).with_threads(options.threads);
     let mut context: Context<u8> = config.new_context().map_err(|e| encode_error(path, e))?;
 
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| VideoError::io(dir, e))?;
-    }
-    let file = File::create(path).map_err(|e| VideoError::io(path, e))?;
-    let mut out = BufWriter::new(file);
-    let io = |e: std::io::Error| VideoError::io(path, e);
-    let mut head = Vec::new();
-    Ftyp {
-        major_brand: b"isom".into(),
-        minor_version: 512,
-        compatible_brands: vec![b"isom".into(), b"iso6".into(), b"av01".into(), b"mp41".into()],
-    }
-    .encode(&mut head)
-    .map_err(|e| encode_error(path, e))?;
-    let mdat_start = head.len() as u64;
-    // 64-bit mdat header, its size patched at the end.
-    head.extend_from_slice(&1u32.to_be_bytes());
-    head.extend_from_slice(b"mdat");
-    head.extend_from_slice(&0u64.to_be_bytes());
-    out.write_all(&head).map_err(io)?;
-    let mut offset = head.len() as u64;
-    let mut samples: Vec<Sample> = Vec::new();
+    // Available from the configuration alone: the sequence header goes into `av1C`.
+    let config_obus = context.container_sequence_header();
+    let av01 = Av01 {
+        visual: Visual {
+            data_reference_index: 1,
+            width: width as u16,
+            height: height as u16,
+            horizresolution: 72.into(),
+            vertresolution: 72.into(),
+            frame_count: 1,
+            compressor: "".into(),
+            depth: 24,
+        },
+        av1c: Av1c {
+            seq_profile: 0,
+            seq_level_idx_0: config_obus.get(1).map(|b| b & 0x1f).unwrap_or(31),
+            seq_tier_0: false,
+            high_bitdepth: false,
+            twelve_bit: false,
+            monochrome: false,
+            chroma_subsampling_x: true,
+            chroma_subsampling_y: true,
+            chroma_sample_position: 0,
+            initial_presentation_delay: None,
+            config_obus: config_obus.get(4..).map(<[u8]>::to_vec).unwrap_or_default(),
+        },
+        colr: Some(Colr::Nclx {
+            colour_primaries: 1,
+            transfer_characteristics: 1,
+            matrix_coefficients: 6,
+            full_range_flag: false,
+        }),
+        ..Default::default()
+    };
+    let mut sample_entry = Vec::new();
+    av01.encode(&mut sample_entry).map_err(|e| encode_error(path, e))?;
+    let ticks = timescale(options.fps);
+    let delta = ticks / options.fps;
+    let mut writer = Mp4Writer::create(
+        path,
+        TrackFormat {
+            sample_entry,
+            timescale: ticks,
+            width,
+            height,
+        },
+    )?;
+    let mut keyframes = 0usize;
 
-    let mut write_packets = |context: &mut Context<u8>, out: &mut BufWriter<File>, flushing: bool| -> Result<()> {
+    let mut write_packets = |context: &mut Context<u8>, writer: &mut Mp4Writer, flushing: bool| -> Result<()> {
         loop {
             match context.receive_packet() {
                 Ok(packet) => {
-                    let data = strip_temporal_delimiters(&packet.data);
-                    out.write_all(&data).map_err(io)?;
-                    samples.push(Sample {
-                        offset,
-                        size: data.len() as u32,
-                        key: packet.frame_type == FrameType::KEY,
-                    });
-                    offset += data.len() as u64;
+                    let key = packet.frame_type == FrameType::KEY;
+                    keyframes += usize::from(key);
+                    let at = i64::try_from(writer.samples()).unwrap_or(i64::MAX) * i64::from(delta);
+                    writer.append(&[EncodedSample {
+                        data: strip_temporal_delimiters(&packet.data),
+                        dts: at,
+                        pts: at,
+                        duration: delta,
+                        sync: key,
+                    }])?;
                 }
                 Err(EncoderStatus::Encoded) => {}
                 Err(EncoderStatus::NeedMoreData) if !flushing => return Ok(()),
@@ -220,153 +239,22 @@ pub fn encode_av1_mp4<'a>(
         frame.planes[2].copy_from_raw_u8(&v, w.div_ceil(2), 1);
         context.send_frame(frame).map_err(|e| encode_error(path, e))?;
         count += 1;
-        write_packets(&mut context, &mut out, false)?;
+        write_packets(&mut context, &mut writer, false)?;
     }
     context.flush();
-    write_packets(&mut context, &mut out, true)?;
-    if samples.len() != count {
+    write_packets(&mut context, &mut writer, true)?;
+    let frames_out = writer.samples();
+    if frames_out != count {
         return Err(encode_error(
             path,
-            format!("{count} frames in, {} packets out", samples.len()),
+            format!("{count} frames in, {frames_out} packets out"),
         ));
     }
-
-    let config_obus = context.container_sequence_header();
-    let seq_header = config_obus.get(4..).map(<[u8]>::to_vec).unwrap_or_default();
-    let ticks = timescale(options.fps);
-    let delta = ticks / options.fps;
-    let duration = u64::from(delta) * samples.len() as u64;
-    let movie_duration = duration * 1000 / u64::from(ticks);
-    let needs_co64 = samples.last().map(|s| s.offset > u64::from(u32::MAX)).unwrap_or(false);
-    let av01 = Av01 {
-        visual: Visual {
-            data_reference_index: 1,
-            width: width as u16,
-            height: height as u16,
-            horizresolution: 72.into(),
-            vertresolution: 72.into(),
-            frame_count: 1,
-            compressor: "".into(),
-            depth: 24,
-        },
-        av1c: Av1c {
-            seq_profile: 0,
-            seq_level_idx_0: config_obus.get(1).map(|b| b & 0x1f).unwrap_or(31),
-            seq_tier_0: false,
-            high_bitdepth: false,
-            twelve_bit: false,
-            monochrome: false,
-            chroma_subsampling_x: true,
-            chroma_subsampling_y: true,
-            chroma_sample_position: 0,
-            initial_presentation_delay: None,
-            config_obus: seq_header,
-        },
-        colr: Some(Colr::Nclx {
-            colour_primaries: 1,
-            transfer_characteristics: 1,
-            matrix_coefficients: 6,
-            full_range_flag: false,
-        }),
-        ..Default::default()
-    };
-    let stbl = Stbl {
-        stsd: Stsd {
-            codecs: vec![av01.into()],
-        },
-        stts: Stts {
-            entries: vec![SttsEntry {
-                sample_count: samples.len() as u32,
-                sample_delta: delta,
-            }],
-        },
-        stss: Some(Stss {
-            entries: samples
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| s.key)
-                .map(|(i, _)| i as u32 + 1)
-                .collect(),
-        }),
-        stsc: Stsc {
-            entries: vec![StscEntry {
-                first_chunk: 1,
-                samples_per_chunk: 1,
-                sample_description_index: 1,
-            }],
-        },
-        stsz: Stsz {
-            samples: StszSamples::Different {
-                sizes: samples.iter().map(|s| s.size).collect(),
-            },
-        },
-        stco: (!needs_co64).then(|| Stco {
-            entries: samples.iter().map(|s| s.offset as u32).collect(),
-        }),
-        co64: needs_co64.then(|| Co64 {
-            entries: samples.iter().map(|s| s.offset).collect(),
-        }),
-        ..Default::default()
-    };
-    let moov = Moov {
-        mvhd: Mvhd {
-            creation_time: 0,
-            modification_time: 0,
-            timescale: 1000,
-            duration: movie_duration,
-            rate: 1.into(),
-            volume: 1.into(),
-            matrix: Default::default(),
-            next_track_id: 2,
-        },
-        trak: vec![Trak {
-            tkhd: Tkhd {
-                track_id: 1,
-                duration: movie_duration,
-                enabled: true,
-                in_movie: true,
-                width: (width as u16).into(),
-                height: (height as u16).into(),
-                ..Default::default()
-            },
-            mdia: Mdia {
-                mdhd: Mdhd {
-                    creation_time: 0,
-                    modification_time: 0,
-                    timescale: ticks,
-                    duration,
-                    language: "und".into(),
-                },
-                hdlr: Hdlr {
-                    handler: b"vide".into(),
-                    name: "VideoHandler".into(),
-                },
-                minf: Minf {
-                    vmhd: Some(Vmhd::default()),
-                    dinf: Dinf {
-                        dref: Dref {
-                            entries: vec![Url { location: "".into() }.into()],
-                        },
-                    },
-                    stbl,
-                    ..Default::default()
-                },
-            },
-            ..Default::default()
-        }],
-        ..Default::default()
-    };
-    let mut tail = Vec::new();
-    moov.encode(&mut tail).map_err(|e| encode_error(path, e))?;
-    out.write_all(&tail).map_err(io)?;
-    let mdat_size = offset - mdat_start;
-    out.seek(SeekFrom::Start(mdat_start + 8)).map_err(io)?;
-    out.write_all(&mdat_size.to_be_bytes()).map_err(io)?;
-    out.flush().map_err(io)?;
+    let bytes = writer.finish()?;
     Ok(EncodeReport {
-        frames: samples.len(),
-        keyframes: samples.iter().filter(|s| s.key).count(),
-        bytes: offset + tail.len() as u64,
+        frames: frames_out,
+        keyframes,
+        bytes,
     })
 }
 

@@ -1,7 +1,7 @@
 //! Video of touchline: MP4 demuxing (re_mp4), AV1 decoding in process (rav1d, the Rust port
 //! of dav1d), YUV -> RGB at full size or straight to the training resolution, FFmpeg as an
-//! optional backend for H.264 / HEVC found at run time, and (feature `encode`) AV1 encoding
-//! into MP4 with rav1e for the simulator. Nothing here needs a system package.
+//! optional backend for H.264 / HEVC found at run time, re-muxing of compressed samples as
+//! they were recorded ([`Mp4Writer`]), and (feature `encode`) AV1 encoding into MP4 with rav1e. Nothing here needs a system package.
 //!
 //! A request names the times of the frames it wants (LeRobot's `from_timestamp + timestamp`);
 //! only the samples from the keyframe before the first of them to the last are read.
@@ -32,19 +32,22 @@
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod av1;
+mod boxes;
 mod decode;
 mod demux;
 #[cfg(feature = "encode")]
 mod encode;
 mod error;
+mod mux;
 mod yuv;
 
 pub use decode::{DecodeOptions, Frames, Picture, resize_rgb};
-pub use demux::{Codec, Selection, VideoFile, VideoInfo};
+pub use demux::{Codec, EncodedSample, Selection, VideoFile, VideoInfo};
 #[cfg(feature = "encode")]
 pub use encode::{EncodeOptions, EncodeReport, encode_av1_mp4};
 pub use error::{Result, VideoError};
 pub use fast_image_resize::Resizer;
+pub use mux::{Mp4Writer, TrackFormat};
 pub use yuv::{ChromaLayout, ColorMatrix, YuvFrame};
 
 /// Whether this build decodes AV1 with rav1d's assembly (feature `asm`, needs nasm to build).
