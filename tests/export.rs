@@ -131,6 +131,35 @@ async fn lerobot_datasets_export_and_load_in_lerobot_with_the_sources_values() {
                 Some(frames)
             );
         }
+        // Every video of the source is a video of the export, re-muxed: each frame as lerobot
+        // decodes it equals the source's.
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(source.join("meta/info.json")).unwrap()).unwrap();
+        let videos: Vec<&String> = info["features"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .filter(|(_, f)| f["dtype"] == "video")
+            .map(|(k, _)| k)
+            .collect();
+        assert!(!videos.is_empty(), "{name}");
+        assert_eq!(
+            seen["video_keys"].as_array().map(Vec::len),
+            Some(videos.len()),
+            "{name}: {seen}"
+        );
+        for key in videos {
+            assert_eq!(
+                seen["video_frames_equal_to_source"][key].as_u64(),
+                Some(frames),
+                "{name} {key}: {seen}"
+            );
+            let notes = report["notes"].to_string();
+            assert!(
+                notes.contains(&format!("{key}: the recorded av1 stream re-muxed")),
+                "{notes}"
+            );
+        }
     }
 }
 
@@ -162,6 +191,23 @@ async fn an_export_goes_back_in_with_the_same_poses_and_is_recognised() {
             (x.frame_count, &x.task, x.robot_type.as_deref()),
             (y.frame_count, &y.task, y.robot_type.as_deref())
         );
+        // The recorded video goes back in as it came out: the same compressed samples.
+        assert!(!snapshot.video_streams().is_empty());
+        assert_eq!(snapshot.video_streams(), b.video_streams());
+        for stream in snapshot.video_streams() {
+            let (vx, vy) = (
+                snapshot.video_samples(&stream, &x.id).await.unwrap(),
+                b.video_samples(&stream, &y.id).await.unwrap(),
+            );
+            assert_eq!(vx.len(), vy.len(), "{stream}");
+            for (p, q) in vx.iter().zip(&vy) {
+                assert_eq!(
+                    (&p.data, p.frame_index, p.keyframe, &p.sample_entry),
+                    (&q.data, q.frame_index, q.keyframe, &q.sample_entry),
+                    "{stream}"
+                );
+            }
+        }
         let (fx, fy) = (snapshot.frames(&x.id).await.unwrap(), b.frames(&y.id).await.unwrap());
         for (p, q) in fx.iter().zip(&fy) {
             assert_eq!(

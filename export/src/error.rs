@@ -108,6 +108,17 @@ pub enum ExportError {
         /// What failed.
         reason: String,
     },
+
+    /// A video file of the export could not be written or read back.
+    #[error("{}: stream {stream}: {source}", path.display())]
+    Video {
+        /// The video file.
+        path: PathBuf,
+        /// The media stream.
+        stream: String,
+        /// What failed (boxed: the video error is large beside the others).
+        source: Box<touchline_video::VideoError>,
+    },
 }
 
 impl ExportError {

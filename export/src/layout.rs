@@ -15,7 +15,10 @@ use touchline_store::nalgebra::Rotation3;
 use touchline_store::{EpisodeRecord, FORCE_FIELD_LEN, FrameRecord, MediaRecord, StreamName};
 
 use crate::error::{ExportError, Result};
-use crate::stats::{FeatureStats, StatsShape, downsample_step, sample_indices};
+use crate::stats::{FeatureStats, StatsShape, count_pixels, sample_indices};
+
+/// lerobot's `DEFAULT_CHUNK_SIZE`: files per chunk directory.
+pub(crate) const CHUNKS_SIZE: u64 = 1000;
 
 /// LeRobot's key of the state vector.
 pub(crate) const STATE: &str = "observation.state";
@@ -112,6 +115,30 @@ impl Vectors {
     }
 }
 
+/// A stream written as a LeRobot video feature (its recording re-muxed).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct VideoFeature {
+    /// FFmpeg's codec name (`av1`, `h264`, ...).
+    pub(crate) codec: &'static str,
+    /// FFmpeg's pixel format name.
+    pub(crate) pix_fmt: String,
+    pub(crate) height: u32,
+    pub(crate) width: u32,
+}
+
+impl VideoFeature {
+    /// The feature of a stream whose first kept sample carries `sample_entry`.
+    pub(crate) fn of(sample_entry: &[u8]) -> Option<Self> {
+        let info = touchline_video::TrackFormat::describe(sample_entry)?;
+        Some(VideoFeature {
+            codec: info.codec,
+            pix_fmt: info.pix_fmt,
+            height: info.height,
+            width: info.width,
+        })
+    }
+}
+
 /// The features every selected episode shares.
 #[derive(Debug, Clone)]
 pub(crate) struct Layout {
@@ -125,6 +152,9 @@ pub(crate) struct Layout {
     pub(crate) action_len: usize,
     /// Each stream's image (height, width), set from the first episode written.
     pub(crate) image_sizes: Vec<Option<(u32, u32)>>,
+    /// The streams written as video features (their recordings re-muxed), by position in
+    /// `streams`; `None`: an image feature.
+    pub(crate) videos: Vec<Option<VideoFeature>>,
 }
 
 /// The value a layout field compares by, and its description for an error.
@@ -191,6 +221,7 @@ impl Layout {
             force_sensors: first.force_sensors.clone(),
             streams: first.media_streams.clone(),
             image_sizes: vec![None; first.media_streams.len()],
+            videos: vec![None; first.media_streams.len()],
             vectors,
             wide: false,
             state_len,
@@ -240,12 +271,26 @@ impl Layout {
                 json!({"dtype": "float32", "shape": [35, 20, 3], "names": null}),
             );
         }
-        for (stream, size) in self.streams.iter().zip(&self.image_sizes) {
-            let (h, w) = size.unwrap_or((0, 0));
-            out.insert(
-                Self::image_key(stream),
-                json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]}),
-            );
+        for ((stream, size), video) in self.streams.iter().zip(&self.image_sizes).zip(&self.videos) {
+            let names = json!(["height", "width", "channels"]);
+            let feature = match video {
+                // lerobot's `get_video_info` keys, as it writes them.
+                Some(v) => json!({"dtype": "video", "shape": [v.height, v.width, 3], "names": names, "info": {
+                    "video.height": v.height,
+                    "video.width": v.width,
+                    "video.codec": v.codec,
+                    "video.pix_fmt": v.pix_fmt,
+                    "video.is_depth_map": false,
+                    "video.fps": self.fps,
+                    "video.channels": 3,
+                    "has_audio": false,
+                }}),
+                None => {
+                    let (h, w) = size.unwrap_or((0, 0));
+                    json!({"dtype": "image", "shape": [h, w, 3], "names": names})
+                }
+            };
+            out.insert(Self::image_key(stream), feature);
         }
         for (key, dtype) in INDEX_COLUMNS {
             out.insert(key.into(), json!({"dtype": dtype, "shape": [1], "names": null}));
@@ -269,12 +314,15 @@ impl Layout {
         for sensor in &self.force_sensors {
             fields.push(Field::new(Self::force_key(sensor), force_type(), true));
         }
-        for stream in &self.streams {
-            fields.push(Field::new(
-                Self::image_key(stream),
-                DataType::Struct(image_fields()),
-                true,
-            ));
+        // Video features live in videos/, not in the data files.
+        for (stream, video) in self.streams.iter().zip(&self.videos) {
+            if video.is_none() {
+                fields.push(Field::new(
+                    Self::image_key(stream),
+                    DataType::Struct(image_fields()),
+                    true,
+                ));
+            }
         }
         fields.push(Field::new("timestamp", DataType::Float32, true));
         for (key, _) in INDEX_COLUMNS.iter().skip(1) {
@@ -348,6 +396,7 @@ fn image_fields() -> Fields {
 pub(crate) struct EpisodeRows {
     pub(crate) episode: EpisodeRecord,
     pub(crate) frames: Vec<FrameRecord>,
+    /// Per stream of the layout (empty for a video stream).
     pub(crate) media: Vec<Vec<MediaRecord>>,
     pub(crate) episode_index: i64,
     pub(crate) first_index: i64,
@@ -370,8 +419,9 @@ struct ImageColumn {
 pub(crate) struct EpisodeBatch {
     pub(crate) batch: RecordBatch,
     pub(crate) stats: Vec<(String, StatsShape, FeatureStats)>,
-    /// Each stream's image size and whether the recorded bytes were written.
-    pub(crate) images: Vec<((u32, u32), bool)>,
+    /// Each image stream's position in the layout's streams, its image size and whether the
+    /// recorded bytes were written.
+    pub(crate) images: Vec<(usize, (u32, u32), bool)>,
 }
 
 impl EpisodeRows {
@@ -493,7 +543,10 @@ impl EpisodeRows {
             columns.push(force_column(values, n)?);
         }
         let mut images = Vec::with_capacity(layout.streams.len());
-        for (stream, rows) in layout.streams.iter().zip(&self.media) {
+        for (s, ((stream, rows), video)) in layout.streams.iter().zip(&self.media).zip(&layout.videos).enumerate() {
+            if video.is_some() {
+                continue;
+            }
             if rows.len() != n {
                 return Err(self.inconsistent(&format!("media.{stream} rows"), n, rows.len()));
             }
@@ -502,7 +555,7 @@ impl EpisodeRows {
                 stats.push((Layout::image_key(stream), StatsShape::Image, s));
             }
             columns.push(image.column);
-            images.push((image.size, image.original));
+            images.push((s, image.size, image.original));
         }
         let timestamps: Vec<f64> = self.frames.iter().map(|f| f.timestamp_s).collect();
         let frame_index: Vec<i64> = self.frames.iter().map(|f| i64::from(f.index.0)).collect();
@@ -585,17 +638,7 @@ impl EpisodeRows {
                     row.image.width() as usize,
                 )
             };
-            let step = downsample_step(height, width);
-            for (y, line) in pixels.chunks_exact(width * 3).enumerate() {
-                if !y.is_multiple_of(step) {
-                    continue;
-                }
-                for pixel in line.chunks_exact(3).step_by(step) {
-                    for (c, v) in pixel.iter().enumerate() {
-                        counts[c][usize::from(*v)] += 1;
-                    }
-                }
-            }
+            count_pixels(&mut counts, pixels, height, width);
         }
         let stats = FeatureStats::of_u8_counts(&counts, samples.len() as u64);
         let values = BinaryArray::from_iter_values(bytes.iter());

@@ -12,20 +12,17 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::json;
-use touchline_store::{EpisodeRecord, Snapshot, spawn_cpu};
+use touchline_store::{EpisodeRecord, Snapshot, TableName, spawn_cpu};
 
 use crate::error::{ExportError, Result};
-use crate::layout::{EpisodeBatch, EpisodeRows, ImageSize, Layout};
+use crate::layout::{CHUNKS_SIZE, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature};
 use crate::options::{ExportOptions, ExportReport, select_episodes};
 use crate::output::{OutputKind, check_out, dir_bytes, publish, staging_dir};
-use crate::stats::{FeatureStats, StatsShape};
+use crate::stats::{FeatureStats, StatsShape, count_pixels, sample_indices};
+use crate::video::{ClosedFile, Placed, StreamVideos, VIDEO_FILE_MB};
 
-/// lerobot's `DEFAULT_CHUNK_SIZE`: files per chunk directory.
-const CHUNKS_SIZE: u64 = 1000;
 /// lerobot's `DEFAULT_DATA_FILE_SIZE_IN_MB`: a data file is closed once it is this large.
 const DATA_FILE_MB: u64 = 100;
-/// lerobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB` (no video features are written yet).
-const VIDEO_FILE_MB: u64 = 200;
 
 /// Writes the selected episodes of `snapshot` as a LeRobot v3.0 dataset at `options.out`:
 /// under a temporary name beside it, renamed into place once every file is written, so an
@@ -51,6 +48,9 @@ pub async fn export_lerobot(
         None => false,
     };
     let mut layout = Layout::of(&refs, posed)?;
+    if options.image_size == ImageSize::Original {
+        choose_videos(snapshot, &selected, &mut layout).await?;
+    }
     check_out(&options.out, options.overwrite, OutputKind::Dataset, snapshot.store())?;
     let staging = staging_dir(&options.out)?;
     let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, progress).await;
@@ -83,6 +83,25 @@ pub async fn export_lerobot(
     })
 }
 
+/// The streams whose recordings every selected episode kept become video features (the
+/// recorded stream re-muxed); the others stay image features.
+async fn choose_videos(snapshot: &Snapshot, selected: &[EpisodeRecord], layout: &mut Layout) -> Result<()> {
+    let streams = layout.streams.clone();
+    for (s, stream) in streams.iter().enumerate() {
+        let table = TableName::Video(stream.clone());
+        if selected.is_empty() || !selected.iter().all(|e| snapshot.has_rows(&table, &e.id)) {
+            continue;
+        }
+        let Some(first) = selected.first() else { continue };
+        let samples = snapshot.video_samples(stream, &first.id).await?;
+        let feature = samples.first().and_then(|f| VideoFeature::of(&f.sample_entry));
+        if let Some(slot) = layout.videos.get_mut(s) {
+            *slot = feature;
+        }
+    }
+    Ok(())
+}
+
 fn robot_type(selected: &[EpisodeRecord]) -> Option<String> {
     let first = selected.first().and_then(|e| e.robot_type.clone());
     selected
@@ -109,6 +128,8 @@ struct EpisodeMeta {
     chunk: u64,
     file: u64,
     from: i64,
+    /// Where each video feature's frames went (feature key, place).
+    videos: Vec<(String, Placed)>,
 }
 
 /// The dataset being written: what the metadata files need once every episode is in.
@@ -124,6 +145,10 @@ struct DatasetWriter<'a> {
     frames: i64,
     /// Streams written from the training copies (no recorded bytes lerobot reads).
     from_training: Vec<String>,
+    /// Per stream of the layout, its video files where it is a video feature.
+    videos: Vec<Option<StreamVideos>>,
+    /// Video features whose statistics came from the training copies (no decoder here).
+    video_stats_from_training: Vec<String>,
 }
 
 impl DatasetWriter<'_> {
@@ -152,8 +177,40 @@ impl DatasetWriter<'_> {
             });
         }
         let mut media = Vec::with_capacity(self.layout.streams.len());
-        for stream in &self.layout.streams {
-            media.push(snapshot.media(stream, &e.id).await?);
+        let mut videos = Vec::new();
+        for s in 0..self.layout.streams.len() {
+            let Some(stream) = self.layout.streams.get(s).cloned() else {
+                continue;
+            };
+            let wanted = self.layout.videos.get(s).cloned().flatten();
+            let Some(wanted) = wanted else {
+                media.push(snapshot.media(&stream, &e.id).await?);
+                continue;
+            };
+            media.push(Vec::new());
+            let samples = snapshot.video_samples(&stream, &e.id).await?;
+            let got = samples.first().and_then(|f| VideoFeature::of(&f.sample_entry));
+            if got.as_ref().map(|g| (g.height, g.width)) != Some((wanted.height, wanted.width)) {
+                return Err(ExportError::MixedLayouts {
+                    first: self.first_episode.clone(),
+                    second: e.id.to_string(),
+                    what: "video frame sizes",
+                    first_has: format!("{stream} {}x{}", wanted.height, wanted.width),
+                    second_has: got.map_or_else(
+                        || format!("{stream}: no readable sample entry"),
+                        |g| format!("{stream} {}x{}", g.height, g.width),
+                    ),
+                });
+            }
+            let fps = self.layout.fps;
+            let Some(Some(files)) = self.videos.get_mut(s) else {
+                continue;
+            };
+            let (placed, closed) = files.append(&e.id, samples, e.frame_count as usize, fps)?;
+            videos.push((Layout::image_key(&stream), placed));
+            if let Some(closed) = closed {
+                self.video_stats(snapshot, closed).await?;
+            }
         }
         let rows = EpisodeRows {
             episode: e.clone(),
@@ -200,6 +257,7 @@ impl DatasetWriter<'_> {
             chunk: current.chunk,
             file: current.file,
             from: self.frames,
+            videos,
         });
         self.frames += length;
         self.data = Some(current);
@@ -208,7 +266,8 @@ impl DatasetWriter<'_> {
 
     /// Every stream's images have one size across the dataset (the first episode's).
     fn check_images(&mut self, e: &EpisodeRecord, built: &EpisodeBatch) -> Result<()> {
-        for (s, ((h, w), original)) in built.images.iter().enumerate() {
+        for &(s, (h, w), original) in &built.images {
+            let (h, w) = (&h, &w);
             let stream = self.layout.streams.get(s).map(ToString::to_string).unwrap_or_default();
             match self.layout.image_sizes.get(s).copied().flatten() {
                 None => {
@@ -234,10 +293,68 @@ impl DatasetWriter<'_> {
         Ok(())
     }
 
+    /// lerobot's statistics of a closed video file's episodes: decoded from the file, or
+    /// where this build has no decoder for its codec, from the training copies.
+    async fn video_stats(&mut self, snapshot: &Snapshot, closed: ClosedFile) -> Result<()> {
+        let (closed, decoded) = spawn_cpu("export video statistics", move || {
+            let stats = closed.stats();
+            stats.map(|s| (closed, s))
+        })
+        .await??;
+        let key = Layout::image_key(&closed.stream);
+        let parts = match decoded {
+            Some(parts) => parts,
+            None => {
+                if !self.video_stats_from_training.contains(&key) {
+                    self.video_stats_from_training.push(key.clone());
+                }
+                let mut parts = Vec::new();
+                for e in &closed.episodes {
+                    let rows = snapshot.media(&closed.stream, &e.episode).await?;
+                    parts.extend(training_copy_stats(&rows));
+                }
+                parts
+            }
+        };
+        match self.stats.iter_mut().find(|(k, _, _)| *k == key) {
+            Some((_, _, all)) => all.extend(parts),
+            None => self.stats.push((key, StatsShape::Image, parts)),
+        }
+        Ok(())
+    }
+
+    /// Closes every stream's open video file and takes its statistics.
+    async fn finish_videos(&mut self, snapshot: &Snapshot) -> Result<()> {
+        let mut closed = Vec::new();
+        for files in self.videos.iter_mut().flatten() {
+            closed.extend(files.finish()?);
+        }
+        for file in closed {
+            self.video_stats(snapshot, file).await?;
+        }
+        Ok(())
+    }
+
     /// Closes the data file and writes the metadata: episodes, tasks, info, stats.
     fn finish(mut self, selected: &[EpisodeRecord], notes: &mut Vec<String>) -> Result<(u64, Vec<String>)> {
         if let Some(open) = self.data.take() {
             close(open)?;
+        }
+        for (stream, video) in self.layout.streams.iter().zip(&self.layout.videos) {
+            if let Some(v) = video {
+                notes.push(format!(
+                    "{}: the recorded {} stream re-muxed as recorded (no re-encoding), {} x {} pixels",
+                    Layout::image_key(stream),
+                    v.codec,
+                    v.width,
+                    v.height
+                ));
+            }
+        }
+        for key in &self.video_stats_from_training {
+            notes.push(format!(
+                "{key}: statistics from the store's training copies (this build cannot decode the stream's codec)"
+            ));
         }
         for stream in &self.from_training {
             notes.push(format!(
@@ -297,13 +414,43 @@ async fn write_dataset(
         next_file: 0,
         frames: 0,
         from_training: Vec::new(),
+        videos: Vec::new(),
+        video_stats_from_training: Vec::new(),
     };
+    writer.videos = writer
+        .layout
+        .streams
+        .iter()
+        .zip(&writer.layout.videos)
+        .map(|(stream, video)| {
+            video
+                .as_ref()
+                .map(|_| StreamVideos::new(root, &Layout::image_key(stream), stream))
+        })
+        .collect();
     for (k, e) in selected.iter().enumerate() {
         writer.episode(snapshot, e, k, options.image_size).await?;
         progress(k + 1, selected.len());
     }
+    writer.finish_videos(snapshot).await?;
     let (frames, tasks) = writer.finish(selected, &mut notes)?;
     Ok((frames, tasks, notes))
+}
+
+/// lerobot's statistics of an episode's frames from the store's training copies.
+fn training_copy_stats(rows: &[touchline_store::MediaRecord]) -> Option<FeatureStats> {
+    let samples = sample_indices(rows.len());
+    let mut counts = [[0u64; 256]; 3];
+    for row in samples.iter().filter_map(|&k| rows.get(k)) {
+        let image = &row.image;
+        count_pixels(
+            &mut counts,
+            image.pixels(),
+            image.height() as usize,
+            image.width() as usize,
+        );
+    }
+    FeatureStats::of_u8_counts(&counts, samples.len() as u64)
 }
 
 fn file_mb(open: &DataFile) -> u64 {
@@ -427,10 +574,38 @@ fn write_episodes(root: &Path, metas: &[EpisodeMeta]) -> Result<()> {
     for (name, f) in metrics {
         columns.push((name, metric(&|e| e.quality.as_ref().map(f))));
     }
+    // lerobot's per-video-feature columns: which file, and where in it the episode is.
+    let keys: Vec<String> = metas
+        .first()
+        .map(|m| m.videos.iter().map(|(k, _)| k.clone()).collect())
+        .unwrap_or_default();
+    let mut video_columns: Vec<(String, ArrayRef)> = Vec::new();
+    for (v, key) in keys.iter().enumerate() {
+        let placed = |m: &EpisodeMeta| m.videos.get(v).map(|(_, p)| *p);
+        let index = |f: fn(&Placed) -> u64| -> ArrayRef {
+            Arc::new(Int64Array::from_iter(
+                metas.iter().map(|m| placed(m).map(|p| f(&p) as i64)),
+            ))
+        };
+        let time = |f: fn(&Placed) -> f64| -> ArrayRef {
+            Arc::new(Float64Array::from_iter(metas.iter().map(|m| placed(m).map(|p| f(&p)))))
+        };
+        video_columns.push((format!("videos/{key}/chunk_index"), index(|p| p.chunk)));
+        video_columns.push((format!("videos/{key}/file_index"), index(|p| p.file)));
+        video_columns.push((format!("videos/{key}/from_timestamp"), time(|p| p.from_s)));
+        video_columns.push((format!("videos/{key}/to_timestamp"), time(|p| p.to_s)));
+    }
+    let mut columns: Vec<(String, ArrayRef)> = columns.into_iter().map(|(n, a)| (n.to_owned(), a)).collect();
+    // After lerobot's own columns, before touchline's.
+    let at = columns
+        .iter()
+        .position(|(n, _)| n.starts_with("touchline/"))
+        .unwrap_or(columns.len());
+    columns.splice(at..at, video_columns);
     let schema = Schema::new(
         columns
             .iter()
-            .map(|(name, array)| Field::new(*name, array.data_type().clone(), true))
+            .map(|(name, array)| Field::new(name.as_str(), array.data_type().clone(), true))
             .collect::<Vec<_>>(),
     );
     let batch = RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|(_, a)| a).collect())

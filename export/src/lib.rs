@@ -35,6 +35,7 @@ mod options;
 mod output;
 mod stats;
 mod umi;
+mod video;
 
 pub use error::{ExportError, Result};
 pub use layout::ImageSize;

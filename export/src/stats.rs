@@ -291,6 +291,22 @@ pub(crate) fn downsample_step(height: usize, width: usize) -> usize {
     (side / 150).max(1)
 }
 
+/// Adds an RGB image's pixels to per-channel value counts, as lerobot samples them: every
+/// `downsample_step`-th row and column.
+pub(crate) fn count_pixels(counts: &mut [[u64; 256]; 3], rgb: &[u8], height: usize, width: usize) {
+    let step = downsample_step(height, width);
+    for (y, line) in rgb.chunks_exact(width.max(1) * 3).enumerate() {
+        if !y.is_multiple_of(step) {
+            continue;
+        }
+        for pixel in line.chunks_exact(3).step_by(step) {
+            for (channel, v) in counts.iter_mut().zip(pixel) {
+                channel[usize::from(*v)] += 1;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,7 +10,7 @@ use serde_json::Value as Json;
 use touchline_store::arrow::array::RecordBatch;
 use touchline_store::{
     ArmState, CollectionSystem, EpisodeId, EpisodeRecord, FORCE_FIELD_LEN, ForceField, FrameIndex, FrameRecord,
-    MediaRecord, RgbImage, StreamName, TrackingState,
+    MediaRecord, RgbImage, StreamName, TrackingState, VideoSampleRecord,
 };
 use touchline_transforms::{Rig, SerialChain, check_monotonic, rotation_from_rot6d};
 use touchline_video::{DecodeOptions, Resizer, VideoFile};
@@ -1062,6 +1062,10 @@ impl Reader<'_> {
         let frames = self.with_videos(&jobs, id, times, sink, |sink| {
             self.episode_rows(data_path, rows, meta, id, first_row, count, sink)
         })?;
+        for job in &jobs {
+            let samples = self.recorded_samples(job, id)?;
+            sink.video(&job.stream, &samples)?;
+        }
         let mut media_streams: Vec<StreamName> = self
             .video_keys
             .iter()
@@ -1358,6 +1362,51 @@ impl Reader<'_> {
         })
     }
 
+    /// The compressed samples of an episode's frames in its video file, as written: from the
+    /// keyframe before its first frame to the last sample its frames need (an episode of a
+    /// LeRobot v3.0 file shares the file with others). Empty where the file's sample entry
+    /// could not be read (the training copies are then all the store keeps of it).
+    fn recorded_samples(&self, job: &VideoJob, id: &EpisodeId) -> Result<Vec<VideoSampleRecord>> {
+        let video_error = |source| IngestError::video(job.key.clone(), source);
+        let Some(entry) = job.video.sample_entry() else {
+            return Ok(Vec::new());
+        };
+        let selection = job
+            .video
+            .select(&job.times, self.config.tacumi.video_tolerance_s)
+            .map_err(video_error)?;
+        let (Some(&first), Some(&last)) = (selection.frames.first(), selection.frames.last()) else {
+            return Ok(Vec::new());
+        };
+        let entry: std::sync::Arc<[u8]> = entry.into();
+        let run = job.video.encoded_run(first, last).map_err(video_error)?;
+        run.into_iter()
+            .enumerate()
+            .map(|(k, (shown, sample))| {
+                let frame = selection.frames.binary_search(&shown).ok();
+                Ok(VideoSampleRecord {
+                    episode: id.clone(),
+                    sample_index: u32::try_from(k).map_err(|_| {
+                        IngestError::field(
+                            job.video.path(),
+                            &job.key,
+                            "at most 2^32 samples an episode",
+                            k.to_string(),
+                        )
+                    })?,
+                    frame_index: frame.map(|f| FrameIndex(f as u32)),
+                    dts: sample.dts,
+                    pts: sample.pts,
+                    duration: sample.duration,
+                    keyframe: sample.sync,
+                    timescale: job.video.timescale(),
+                    sample_entry: entry.clone(),
+                    data: sample.data,
+                })
+            })
+            .collect()
+    }
+
     fn decode_stream(
         &self,
         job: &VideoJob,
@@ -1455,6 +1504,11 @@ impl EpisodeSink for VideoPump<'_> {
 
     fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()> {
         self.sink.media(stream, rows)?;
+        self.drain_ready()
+    }
+
+    fn video(&mut self, stream: &StreamName, rows: &[VideoSampleRecord]) -> Result<()> {
+        self.sink.video(stream, rows)?;
         self.drain_ready()
     }
 

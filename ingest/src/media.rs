@@ -63,6 +63,23 @@ pub(crate) fn decode_encoded(path: &Path, what: &str, bytes: &[u8]) -> Result<(&
     ))
 }
 
+/// A raw frame kept losslessly: its pixels as PNG (RGB: `rgb8`, `bgr8` and `mono8` pixels
+/// exactly; the alpha of `rgba8` / `bgra8` is not kept), so that nothing recorded is lost
+/// while the store holds a tenth of the raw bytes. Fast compression: this runs on every frame
+/// of an ingest.
+pub(crate) fn lossless_png(path: &Path, what: &str, frame: &DecodedFrame) -> Result<Vec<u8>> {
+    use image::ImageEncoder as _;
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+    .map_err(|e| image_error(path, what, format!("keeping the raw frame as PNG: {e}")))?;
+    Ok(out)
+}
+
 /// Converts a raw `sensor_msgs/Image` payload to RGB8.
 pub(crate) fn raw_to_rgb(
     path: &Path,

@@ -182,6 +182,10 @@ impl EpisodeSink for Plausible<'_> {
         self.inner.media(stream, rows)
     }
 
+    fn video(&mut self, stream: &StreamName, rows: &[touchline_store::VideoSampleRecord]) -> Result<()> {
+        self.inner.video(stream, rows)
+    }
+
     fn episode(&mut self, mut record: EpisodeRecord) -> Result<()> {
         self.check_episode(&mut record)?;
         self.current = Motion::default();

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 use touchline_store::{
     CollectionSystem, CommitOutcome, EpisodeId, EpisodeRecord, FrameRecord, MediaRecord, SourceRecord, Store,
-    StreamName, TableName, TableWriter, Transaction, frames_to_batch, media_to_batch,
+    StreamName, TableName, TableWriter, Transaction, VideoSampleRecord, frames_to_batch, media_to_batch,
+    video_to_batch,
 };
 
 use crate::error::{IngestError, Result};
@@ -18,6 +19,9 @@ pub trait EpisodeSink {
     fn frames(&mut self, rows: &[FrameRecord]) -> Result<()>;
     /// Media rows of one stream of the current episode.
     fn media(&mut self, stream: &StreamName, rows: &[MediaRecord]) -> Result<()>;
+    /// The recorded video samples of one stream of the current episode (decode order,
+    /// `sample_index` from 0), as the recorder wrote them.
+    fn video(&mut self, stream: &StreamName, rows: &[VideoSampleRecord]) -> Result<()>;
     /// The episode row, after its frames and media.
     fn episode(&mut self, record: EpisodeRecord) -> Result<()>;
 }
@@ -29,6 +33,8 @@ pub struct MemorySink {
     pub frames: Vec<FrameRecord>,
     /// Media rows per stream.
     pub media: BTreeMap<StreamName, Vec<MediaRecord>>,
+    /// Recorded video samples per stream.
+    pub video: BTreeMap<StreamName, Vec<VideoSampleRecord>>,
     /// Every episode row.
     pub episodes: Vec<EpisodeRecord>,
 }
@@ -44,6 +50,11 @@ impl EpisodeSink for MemorySink {
         Ok(())
     }
 
+    fn video(&mut self, stream: &StreamName, rows: &[VideoSampleRecord]) -> Result<()> {
+        self.video.entry(stream.clone()).or_default().extend_from_slice(rows);
+        Ok(())
+    }
+
     fn episode(&mut self, record: EpisodeRecord) -> Result<()> {
         self.episodes.push(record);
         Ok(())
@@ -56,6 +67,8 @@ pub struct StoreSink {
     txn: Transaction,
     frames: Option<TableWriter>,
     media: BTreeMap<StreamName, BackgroundWriter>,
+    /// Compressed samples are small beside the training copies: written where they arrive.
+    video: BTreeMap<StreamName, TableWriter>,
     episodes: Vec<EpisodeRecord>,
 }
 
@@ -123,6 +136,7 @@ impl StoreSink {
             txn,
             frames: None,
             media: BTreeMap::new(),
+            video: BTreeMap::new(),
             episodes: Vec::new(),
         })
     }
@@ -144,6 +158,9 @@ impl StoreSink {
         }
         for (_, mut writer) in std::mem::take(&mut self.media) {
             let writer = writer.join()?;
+            self.txn.finish_file(writer).await?;
+        }
+        for (_, writer) in std::mem::take(&mut self.video) {
             self.txn.finish_file(writer).await?;
         }
         self.txn.write_episodes(&self.episodes).await?;
@@ -176,6 +193,20 @@ impl EpisodeSink for StoreSink {
         if let Some(writer) = self.media.get_mut(stream) {
             writer.write(media_to_batch(rows)?)?;
         }
+        Ok(())
+    }
+
+    fn video(&mut self, stream: &StreamName, rows: &[VideoSampleRecord]) -> Result<()> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let writer = match self.video.entry(stream.clone()) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(self.txn.table_writer(TableName::Video(stream.clone()))?)
+            }
+        };
+        writer.write(&video_to_batch(rows)?)?;
         Ok(())
     }
 

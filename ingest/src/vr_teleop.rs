@@ -947,7 +947,11 @@ fn decode_image(path: &Path, what: &str, type_name: &str, value: &Value) -> Resu
             ));
         };
         let encoding = value.get("encoding").and_then(Value::as_str).unwrap_or("");
-        Ok((None, None, raw_to_rgb(path, what, encoding, width, height, step, data)?))
+        // Kept as lossless PNG: the export hands it on as an image feature as it does a
+        // recorded PNG.
+        let frame = raw_to_rgb(path, what, encoding, width, height, step, data)?;
+        let png = crate::media::lossless_png(path, what, &frame)?;
+        Ok((Some("png"), Some(png), frame))
     }
 }
 

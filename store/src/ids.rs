@@ -354,6 +354,8 @@ pub enum TableName {
     Frames,
     /// One row per frame of one image stream.
     Media(StreamName),
+    /// One row per compressed sample of one recorded video stream, as the recorder wrote it.
+    Video(StreamName),
     /// CPM feasibility scores: one row per frame and observation offset (`touchline score`).
     Scores,
     /// Frozen-encoder embeddings of one image stream: one row per frame (`touchline embed`).
@@ -372,6 +374,7 @@ impl TableName {
             TableName::Episodes => "episodes".to_owned(),
             TableName::Frames => "frames".to_owned(),
             TableName::Media(stream) => format!("media.{stream}"),
+            TableName::Video(stream) => format!("video.{stream}"),
             TableName::Scores => "scores".to_owned(),
             TableName::Embeddings { stream, encoder } => format!("embeddings.{stream}.{encoder}"),
         }
@@ -387,6 +390,9 @@ impl TableName {
                 if let Some(stream) = other.strip_prefix("media.") {
                     return Ok(TableName::Media(StreamName::new(stream)?));
                 }
+                if let Some(stream) = other.strip_prefix("video.") {
+                    return Ok(TableName::Video(StreamName::new(stream)?));
+                }
                 // Stream and encoder names hold no dots.
                 if let Some((stream, encoder)) = other.strip_prefix("embeddings.").and_then(|r| r.split_once('.')) {
                     return Ok(TableName::Embeddings {
@@ -396,7 +402,7 @@ impl TableName {
                 }
                 Err(StoreError::invalid(
                     "table",
-                    "episodes, frames, scores, media.<stream> or embeddings.<stream>.<encoder>",
+                    "episodes, frames, scores, media.<stream>, video.<stream> or embeddings.<stream>.<encoder>",
                     other,
                 ))
             }

@@ -72,12 +72,13 @@ pub use query::{
 pub use records::{
     ARM_COLUMNS, ArmState, EpisodeEmbeddings, EpisodeQuality, EpisodeRecord, EpisodeScores, FORCE_FIELD_COLS,
     FORCE_FIELD_LEN, FORCE_FIELD_ROWS, ForceField, FrameRecord, JointQuality, MediaRecord, QUATERNION_NORM_TOLERANCE,
-    RgbImage, arms_from_batch, embeddings_to_batch, episodes_from_batch, episodes_to_batch, frames_from_batch,
-    frames_to_batch, joints_from_batch, media_from_batch, media_to_batch, scores_to_batch,
+    RgbImage, VideoSampleRecord, arms_from_batch, embeddings_to_batch, episodes_from_batch, episodes_to_batch,
+    frames_from_batch, frames_to_batch, joints_from_batch, media_from_batch, media_to_batch, scores_to_batch,
+    video_from_batch, video_to_batch,
 };
 pub use schema::{
     FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema, episodes_schema, frames_schema, media_schema,
-    schema_fingerprint, schema_for, scores_schema,
+    schema_fingerprint, schema_for, scores_schema, video_schema,
 };
 pub use store::{CommitOutcome, FrameSample, Snapshot, Store, StoreBuilder, StoreOptions, Transaction};
 pub use writer::{TableWriter, writer_properties};

@@ -8,11 +8,11 @@ use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, ArrowPrimitiveType, AsArray, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array,
-    Float64Array, ListArray, PrimitiveArray, RecordBatch, StringArray, UInt8Array, UInt32Array,
+    Float64Array, Int64Array, ListArray, PrimitiveArray, RecordBatch, StringArray, UInt8Array, UInt32Array,
 };
 use arrow::buffer::{NullBuffer, OffsetBuffer};
 use arrow::datatypes::{
-    Field, FieldRef, Float32Type, Float64Type, Int32Type, Schema, SchemaRef, UInt8Type, UInt32Type,
+    Field, FieldRef, Float32Type, Float64Type, Int32Type, Int64Type, Schema, SchemaRef, UInt8Type, UInt32Type,
 };
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
@@ -1075,6 +1075,137 @@ pub fn media_from_batch(batch: &RecordBatch) -> Result<Vec<MediaRecord>> {
                 source_height: source_height.value(row),
                 source_width: source_width.value(row),
                 image: RgbImage::new(height.value(row), width.value(row), pixels.value(row).to_vec())?,
+            })
+        })
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// video.<stream>
+
+/// One row of a `video.<stream>` table: one compressed sample of an episode's recorded video
+/// stream, as the recorder wrote it (the MP4 sample's bytes and times, the track's sample
+/// entry), so that an export re-muxes the recording without re-encoding it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct VideoSampleRecord {
+    /// The episode.
+    pub episode: EpisodeId,
+    /// Position in decode order within the episode's run, from 0.
+    pub sample_index: u32,
+    /// The episode frame this sample shows; `None` for a sample outside the episode that
+    /// decoding its frames needs (from the keyframe before its first frame).
+    pub frame_index: Option<FrameIndex>,
+    /// Decode time in the source track's timescale.
+    pub dts: i64,
+    /// Presentation time in the source track's timescale.
+    pub pts: i64,
+    /// Duration in the source track's timescale.
+    pub duration: u32,
+    /// A sync sample (decodable on its own).
+    pub keyframe: bool,
+    /// Ticks a second of the source track.
+    pub timescale: u32,
+    /// The source track's sample entry box (`av01` + `av1C`, `avc1` + `avcC`, ...), as written.
+    pub sample_entry: Arc<[u8]>,
+    /// The sample's bytes.
+    pub data: Vec<u8>,
+}
+
+impl std::fmt::Debug for VideoSampleRecord {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VideoSampleRecord")
+            .field("episode", &self.episode)
+            .field("sample_index", &self.sample_index)
+            .field("frame_index", &self.frame_index)
+            .field("dts", &self.dts)
+            .field("pts", &self.pts)
+            .field("keyframe", &self.keyframe)
+            .field("bytes", &self.data.len())
+            .finish_non_exhaustive()
+    }
+}
+
+pub(crate) fn video_columns(rows: &[VideoSampleRecord]) -> TableColumns {
+    let mut c = TableColumns::default();
+    let u32s =
+        |f: fn(&VideoSampleRecord) -> u32| -> ArrayRef { Arc::new(UInt32Array::from_iter_values(rows.iter().map(f))) };
+    let i64s =
+        |f: fn(&VideoSampleRecord) -> i64| -> ArrayRef { Arc::new(Int64Array::from_iter_values(rows.iter().map(f))) };
+    c.push(
+        "episode_id",
+        false,
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.episode.as_str()))),
+    );
+    c.push("sample_index", false, u32s(|r| r.sample_index));
+    c.push(
+        "frame_index",
+        true,
+        Arc::new(UInt32Array::from_iter(rows.iter().map(|r| r.frame_index.map(|k| k.0)))),
+    );
+    c.push("dts", false, i64s(|r| r.dts));
+    c.push("pts", false, i64s(|r| r.pts));
+    c.push("duration", false, u32s(|r| r.duration));
+    c.push(
+        "keyframe",
+        false,
+        Arc::new(BooleanArray::from_iter(rows.iter().map(|r| Some(r.keyframe)))),
+    );
+    c.push("timescale", false, u32s(|r| r.timescale));
+    c.push(
+        "sample_entry",
+        false,
+        Arc::new(BinaryArray::from_iter_values(rows.iter().map(|r| &*r.sample_entry))),
+    );
+    c.push(
+        "data",
+        false,
+        Arc::new(BinaryArray::from_iter_values(rows.iter().map(|r| r.data.as_slice()))),
+    );
+    c
+}
+
+/// Converts video sample rows into a batch of the `video.<stream>` schema.
+pub fn video_to_batch(rows: &[VideoSampleRecord]) -> Result<RecordBatch> {
+    video_columns(rows).into_batch()
+}
+
+/// Parses a batch of the `video.<stream>` schema into rows (one sample entry shared by the
+/// rows that repeat it).
+pub fn video_from_batch(batch: &RecordBatch) -> Result<Vec<VideoSampleRecord>> {
+    let c = Columns { table: "video", batch };
+    let episode = c.strings("episode_id")?;
+    let sample_index = c.primitive::<UInt32Type>("sample_index", "uint32")?;
+    let frame_index = c.primitive::<UInt32Type>("frame_index", "uint32")?;
+    let dts = c.primitive::<Int64Type>("dts", "int64")?;
+    let pts = c.primitive::<Int64Type>("pts", "int64")?;
+    let duration = c.primitive::<UInt32Type>("duration", "uint32")?;
+    let keyframe = c.booleans("keyframe")?;
+    let timescale = c.primitive::<UInt32Type>("timescale", "uint32")?;
+    let sample_entry = c.binary("sample_entry")?;
+    let data = c.binary("data")?;
+    let mut entry: Option<Arc<[u8]>> = None;
+    (0..batch.num_rows())
+        .map(|row| {
+            let bytes = sample_entry.value(row);
+            let shared = match &entry {
+                Some(e) if **e == *bytes => e.clone(),
+                _ => {
+                    let e: Arc<[u8]> = bytes.into();
+                    entry = Some(e.clone());
+                    e
+                }
+            };
+            Ok(VideoSampleRecord {
+                episode: EpisodeId::new(episode.value(row))?,
+                sample_index: sample_index.value(row),
+                frame_index: frame_index.is_valid(row).then(|| FrameIndex(frame_index.value(row))),
+                dts: dts.value(row),
+                pts: pts.value(row),
+                duration: duration.value(row),
+                keyframe: keyframe.value(row),
+                timescale: timescale.value(row),
+                sample_entry: shared,
+                data: data.value(row).to_vec(),
             })
         })
         .collect()

@@ -10,13 +10,14 @@ use crate::ids::TableName;
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
-/// Version of the table layout (5: the source's recorded state and action vectors appended
+/// Version of the table layout (6: `video.<stream>` tables, the recorded video streams' samples;
+/// 5: the source's recorded state and action vectors appended
 /// to `frames`, their names and the robot type to `episodes`; 4: a CRC-32 per value,
 /// `_value_crc32`, in every data file written; 3: joint-space metrics appended to `episodes`). Columns are only ever appended,
 /// nullable: files of an earlier layout read on, their missing columns null (files without
 /// value checksums: their projections unchecked); a build older than a store's layout refuses
 /// it by this number. The checksum columns are outside the tables' schemas and fingerprints.
-pub const FORMAT_VERSION: u32 = 5;
+pub const FORMAT_VERSION: u32 = 6;
 
 /// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
 /// fail: the tests pin every table's fingerprint, which an empty schema would change).
@@ -27,6 +28,7 @@ fn schema_of(columns: crate::error::Result<crate::records::TableColumns>) -> Sch
 static EPISODES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::episodes_columns(&[])));
 static FRAMES: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(crate::records::frames_columns(&[])));
 static MEDIA: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(Ok(crate::records::media_columns(&[]))));
+static VIDEO: LazyLock<SchemaRef> = LazyLock::new(|| schema_of(Ok(crate::records::video_columns(&[]))));
 static SCORES: LazyLock<SchemaRef> = LazyLock::new(crate::records::scores_schema);
 static EMBEDDINGS: LazyLock<SchemaRef> = LazyLock::new(|| schema_of_result(crate::records::embeddings_schema()));
 
@@ -64,12 +66,18 @@ pub fn media_schema() -> SchemaRef {
     MEDIA.clone()
 }
 
+/// `video.<stream>`: one row per compressed sample of an episode's recorded video stream.
+pub fn video_schema() -> SchemaRef {
+    VIDEO.clone()
+}
+
 /// The schema every file of `table` must have.
 pub fn schema_for(table: &TableName) -> SchemaRef {
     match table {
         TableName::Episodes => episodes_schema(),
         TableName::Frames => frames_schema(),
         TableName::Media(_) => media_schema(),
+        TableName::Video(_) => video_schema(),
         TableName::Scores => scores_schema(),
         TableName::Embeddings { .. } => embeddings_schema(),
     }

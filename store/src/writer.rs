@@ -27,6 +27,9 @@ const FRAMES_ROW_GROUP_ROWS: usize = 16 * 1024;
 const FRAMES_ROW_GROUP_BYTES: usize = 8 * 1024 * 1024;
 /// Media rows are 100+ KiB each: one row per page, so a random take reads one image only.
 const MEDIA_ROW_GROUP_ROWS: usize = 64;
+/// Samples per row group of a video table: a row group is what a reader decompresses to reach
+/// one episode's run, and compressed samples are small (a few kB each at lerobot's sizes).
+const VIDEO_ROW_GROUP_ROWS: usize = 1024;
 /// Pages of `frames`' value checksums (40 bytes a row): a take of one frame's force fields
 /// then reads about a kilobyte of checksums beside its 64 KiB page, not the 10 KiB of 256 rows.
 const FRAMES_CHECKSUM_PAGE_BYTES: usize = 1024;
@@ -106,6 +109,15 @@ pub fn writer_properties(table: &TableName) -> WriterProperties {
             .set_column_dictionary_enabled(ColumnPath::from("original"), false)
             .set_column_statistics_enabled(ColumnPath::from("pixels"), EnabledStatistics::None)
             .set_column_statistics_enabled(ColumnPath::from("original"), EnabledStatistics::None)
+            .build(),
+        // Samples are compressed already; the sample entry repeats on every row (a dictionary
+        // holds it once).
+        TableName::Video(_) => base
+            .set_max_row_group_row_count(Some(VIDEO_ROW_GROUP_ROWS))
+            .set_column_compression(ColumnPath::from("data"), Compression::UNCOMPRESSED)
+            .set_column_dictionary_enabled(ColumnPath::from("data"), false)
+            .set_column_statistics_enabled(ColumnPath::from("data"), EnabledStatistics::None)
+            .set_column_statistics_enabled(ColumnPath::from("sample_entry"), EnabledStatistics::None)
             .build(),
     }
 }
@@ -238,13 +250,20 @@ impl TableWriter {
             .column_by_name("episode_id")
             .and_then(|c| c.as_string_opt::<i32>())
             .ok_or_else(|| bad("episode_id", "utf8"))?;
-        let frame_index = match self.table {
+        // The column that numbers an episode's rows from 0: frames in every per-frame table,
+        // samples in decode order in a video table.
+        let sequence = match self.table {
             TableName::Episodes => None,
-            _ => Some(
+            TableName::Video(_) => Some("sample_index"),
+            _ => Some("frame_index"),
+        };
+        let frame_index = match sequence {
+            None => None,
+            Some(name) => Some(
                 batch
-                    .column_by_name("frame_index")
+                    .column_by_name(name)
                     .and_then(|c| c.as_primitive_opt::<UInt32Type>())
-                    .ok_or_else(|| bad("frame_index", "uint32"))?,
+                    .ok_or_else(|| bad(name, "uint32"))?,
             ),
         };
         for row in 0..batch.num_rows() {
@@ -271,9 +290,9 @@ impl TableWriter {
                 && (frames.is_null(row) || u64::from(frames.value(row)) != span.rows)
             {
                 return Err(StoreError::invalid(
-                    "frame_index",
+                    sequence.unwrap_or("frame_index"),
                     format!(
-                        "frame {} of episode {id} in table {table} (frames numbered from 0 without gaps)",
+                        "row {} of episode {id} in table {table} (numbered from 0 without gaps)",
                         span.rows
                     ),
                     frames.value(row).to_string(),

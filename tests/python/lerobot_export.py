@@ -24,6 +24,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
 
 export, source, report_path = (pathlib.Path(p) for p in sys.argv[1:4])
+# How far (in 8-bit levels) a video feature's statistics may be from lerobot's (see below).
+VIDEO_LEVELS = 4.0
 has_source = sys.argv[2] != "-"
 report = {}
 
@@ -55,9 +57,10 @@ for key in ("observation.state", "action") if has_source else ():
     assert (want.view(np.uint32) == have.view(np.uint32)).all(), f"{key} differs from the source"
     report[f"{key}_bit_exact_values"] = int(want.size)
 
-# The image features decode (lerobot's own path: item access gives CHW float tensors in [0, 1]).
+# The image and video features decode (lerobot's own path: item access gives CHW float
+# tensors in [0, 1]).
 item = ds[0]
-for key in ds.meta.image_keys:
+for key in ds.meta.camera_keys:
     report.setdefault("image_shapes", {})[key] = list(item[key].shape)
     assert item[key].dtype == torch.float32 and float(item[key].max()) <= 1.0
 
@@ -75,6 +78,20 @@ for f in src_files:
             assert (a == b).all(), f"{key} frame {k} differs"
         report.setdefault("images_equal_to_source", {})[key] = len(source_images)
 
+# Video features re-muxed from the recording: every frame, as lerobot decodes it, equals the
+# source's frame as lerobot decodes that (the same compressed samples).
+if has_source:
+    src_ds = LeRobotDataset("touchline/source", root=source)
+    for key in ds.meta.video_keys:
+        assert key in src_ds.meta.video_keys, f"{key} is a video in the export, not in the source"
+        assert len(src_ds) == len(ds)
+        for k in range(len(ds)):
+            a, b = ds[k][key], src_ds[k][key]
+            assert a.shape == b.shape, (key, k, a.shape, b.shape)
+            assert torch.equal(a, b), f"{key} frame {k} differs from the source's (max {float((a - b).abs().max())})"
+        report.setdefault("video_frames_equal_to_source", {})[key] = len(ds)
+report["video_keys"] = list(ds.meta.video_keys)
+
 # Episode extras are loaded beside lerobot's own columns.
 report["touchline_episode_ids"] = list(ds.meta.episodes["touchline/episode_id"])
 
@@ -91,7 +108,13 @@ for e in range(ds.meta.total_episodes):
             tmp = export / ".stats_images" / key / str(e)
             tmp.mkdir(parents=True, exist_ok=True)
             paths = []
-            for k, img in enumerate(rows[key]):
+            if ft["dtype"] == "video":
+                # Decoded by lerobot, back to the 8-bit frames they were.
+                frames = [ds[k][key] for k in range(lo, hi)]
+                images = [Image.fromarray((f.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)) for f in frames]
+            else:
+                images = rows[key]
+            for k, img in enumerate(images):
                 p = tmp / f"{k:06d}.png"
                 img.convert("RGB").save(p)
                 paths.append(str(p))
@@ -117,7 +140,16 @@ for key, stats in theirs.items():
         # (a force field's 24 500 rows: 2.7e-6 of E[x^2]); ours is the same formula in
         # float64, so the variances agree to 1e-5 of E[x^2]. The rest within 1e-4 of the range.
         image = features[key]["dtype"] in ("image", "video")
-        if image and name == "mean":
+        video = features[key]["dtype"] == "video"
+        if video and name != "count":
+            # touchline decodes a video's sampled frames itself (rav1d, its own BT.601
+            # conversion); lerobot decodes through FFmpeg (torchcodec or PyAV), whose YUV to RGB
+            # conversion rounds differently: values within a few levels of 255.
+            err = float(np.max(np.abs(a - b))) if a.size else 0.0
+            if name == "std":
+                err = float(np.max(np.abs(a - b)))
+            tol = VIDEO_LEVELS / 255.0
+        elif image and name == "mean":
             # lerobot sums an image's pixels (about 10^6 per channel here) in float32 along a
             # strided axis, without pairwise summation: its means drift by up to a few 1e-3
             # of the value (seen: 3.1e-3). Ours are float64 sums of the same samples.
@@ -136,6 +168,7 @@ for key, stats in theirs.items():
         assert err <= tol, f"{key} {name}: ours {a.ravel()[:4]} lerobot {b.ravel()[:4]} (relative to range {err:.2e} > {tol})"
 report["stats_worst_relative_error"] = max(worst.values())
 report["stats_compared"] = len(worst)
+report["stats_worst"] = worst
 import shutil
 shutil.rmtree(export / ".stats_images", ignore_errors=True)
 report_path.write_text(json.dumps(report, indent=2))

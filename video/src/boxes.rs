@@ -76,6 +76,70 @@ pub(crate) fn video_sample_entry(moov_body: &[u8]) -> Option<Vec<u8>> {
         })
 }
 
+/// What a visual sample entry says of its stream: the codec's FFmpeg name, the frame size
+/// and (AV1: from `av1C`) the pixel format; `None` where the entry is too short to hold
+/// the visual fields.
+pub(crate) fn describe_entry(entry: &[u8]) -> Option<EntryInfo> {
+    let kind: [u8; 4] = entry.get(4..8)?.try_into().ok()?;
+    // Visual sample entry: 8 header, 6 reserved, 2 data_reference_index, 16 pre-defined and
+    // reserved, then width and height (16 bits each), ... 78 bytes of fields in all.
+    let width = u16::from_be_bytes(entry.get(32..34)?.try_into().ok()?);
+    let height = u16::from_be_bytes(entry.get(34..36)?.try_into().ok()?);
+    let codec = match &kind {
+        b"av01" => "av1",
+        b"avc1" | b"avc3" => "h264",
+        b"hvc1" | b"hev1" => "hevc",
+        b"vp09" => "vp9",
+        b"vp08" => "vp8",
+        _ => "unknown",
+    };
+    let mut pix_fmt = "yuv420p".to_owned();
+    if &kind == b"av01"
+        && let Some(config) = entry.get(86..).and_then(|rest| child(rest, b"av1C"))
+        && let Some(&flags) = config.get(2)
+    {
+        // av1C byte 2: high_bitdepth, twelve_bit, monochrome, subsampling x, y, position.
+        let (high, twelve, mono, x, y) = (
+            flags & 0x40 != 0,
+            flags & 0x20 != 0,
+            flags & 0x10 != 0,
+            flags & 0x08 != 0,
+            flags & 0x04 != 0,
+        );
+        let depth = match (high, twelve) {
+            (false, _) => "",
+            (true, false) => "10le",
+            (true, true) => "12le",
+        };
+        let layout = match (mono, x, y) {
+            (true, _, _) => "gray",
+            (false, true, true) => "yuv420p",
+            (false, true, false) => "yuv422p",
+            (false, false, _) => "yuv444p",
+        };
+        pix_fmt = format!("{layout}{depth}");
+    }
+    Some(EntryInfo {
+        codec,
+        width: u32::from(width),
+        height: u32::from(height),
+        pix_fmt,
+    })
+}
+
+/// See [`describe_entry`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EntryInfo {
+    /// FFmpeg's name of the codec (`av1`, `h264`, `hevc`, ...), as lerobot's info.json has it.
+    pub codec: &'static str,
+    /// Columns.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// FFmpeg's name of the pixel format (`yuv420p`, ...).
+    pub pix_fmt: String,
+}
+
 /// A box of `kind` with `body`, its size in a 32-bit header (a 64-bit one past 4 GiB).
 pub(crate) fn boxed(kind: &[u8; 4], body: &[&[u8]]) -> Vec<u8> {
     let len: usize = body.iter().map(|b| b.len()).sum();
@@ -124,6 +188,24 @@ mod tests {
             let _ = video_sample_entry(&moov[..cut]);
         }
         assert_eq!(video_sample_entry(b"\0\0\0\x08trak"), None);
+    }
+
+    #[test]
+    fn an_entry_tells_codec_size_and_pixel_format() {
+        let mut visual = [0u8; 78];
+        visual[24..26].copy_from_slice(&64u16.to_be_bytes());
+        visual[26..28].copy_from_slice(&48u16.to_be_bytes());
+        // av1C: marker/version, profile/level, then 8-bit 4:2:0 (x and y subsampled).
+        let entry = boxed(b"av01", &[&visual, &boxed(b"av1C", &[&[0x81, 0x04, 0x0c, 0x00]])]);
+        let info = describe_entry(&entry).unwrap();
+        assert_eq!(
+            (info.codec, info.width, info.height, info.pix_fmt.as_str()),
+            ("av1", 64, 48, "yuv420p")
+        );
+        let ten_bit_444 = boxed(b"av01", &[&visual, &boxed(b"av1C", &[&[0x81, 0x04, 0x40, 0x00]])]);
+        assert_eq!(describe_entry(&ten_bit_444).unwrap().pix_fmt, "yuv444p10le");
+        assert_eq!(describe_entry(&boxed(b"avc1", &[&visual])).unwrap().codec, "h264");
+        assert_eq!(describe_entry(&entry[..20]), None);
     }
 
     #[test]

@@ -41,6 +41,7 @@ mod error;
 mod mux;
 mod yuv;
 
+pub use boxes::EntryInfo;
 pub use decode::{DecodeOptions, Frames, Picture, resize_rgb};
 pub use demux::{Codec, EncodedSample, Selection, VideoFile, VideoInfo};
 #[cfg(feature = "encode")]

@@ -61,6 +61,13 @@ fn mux_error(path: &Path, reason: impl std::fmt::Display) -> VideoError {
     }
 }
 
+impl TrackFormat {
+    /// What the sample entry says of the stream (codec, size, pixel format).
+    pub fn describe(sample_entry: &[u8]) -> Option<crate::EntryInfo> {
+        crate::boxes::describe_entry(sample_entry)
+    }
+}
+
 impl Mp4Writer {
     /// Creates `path` (its folder too) and writes `ftyp` and the start of `mdat`.
     pub fn create(path: &Path, format: TrackFormat) -> Result<Self> {

@@ -11,8 +11,8 @@ use crate::error::{Result, StoreError};
 use crate::ids::{EpisodeId, FrameIndex, StreamName, TableName};
 use crate::manifest::{DataFile, Manifest, TableState};
 use crate::records::{
-    ARM_COLUMNS, ArmState, EpisodeRecord, FrameRecord, MediaRecord, arms_from_batch, episodes_from_batch,
-    frames_from_batch, joints_from_batch, media_from_batch,
+    ARM_COLUMNS, ArmState, EpisodeRecord, FrameRecord, MediaRecord, VideoSampleRecord, arms_from_batch,
+    episodes_from_batch, frames_from_batch, joints_from_batch, media_from_batch, video_from_batch,
 };
 
 /// A decoding error of rows read from `file`, named with the file: values that do not
@@ -152,6 +152,18 @@ impl Snapshot {
             .collect()
     }
 
+    /// Names of the streams whose recorded video samples this version keeps.
+    pub fn video_streams(&self) -> Vec<StreamName> {
+        self.manifest
+            .tables
+            .keys()
+            .filter_map(|t| match t {
+                TableName::Video(stream) => Some(stream.clone()),
+                _ => None,
+            })
+            .collect()
+    }
+
     fn table(&self, table: &TableName) -> Result<(&TableState, &HashMap<EpisodeId, Located>)> {
         match (self.manifest.tables.get(table), self.index.get(table)) {
             (Some(state), Some(index)) => Ok((state, index)),
@@ -243,6 +255,22 @@ impl Snapshot {
         let mut out = Vec::new();
         for batch in self.scan_episode(&TableName::Media(stream.clone()), episode).await? {
             out.extend(media_from_batch(&batch)?);
+        }
+        Ok(out)
+    }
+
+    /// The recorded video stream of one episode: its compressed samples in decode order, as
+    /// the recorder wrote them; empty where this version holds none for it (image sources,
+    /// stores written before layout 6).
+    pub async fn video_samples(&self, stream: &StreamName, episode: &EpisodeId) -> Result<Vec<VideoSampleRecord>> {
+        let table = TableName::Video(stream.clone());
+        if !self.has_rows(&table, episode) {
+            return Ok(Vec::new());
+        }
+        let (file, _) = self.locate(&table, episode)?;
+        let mut out = Vec::new();
+        for batch in self.scan_episode(&table, episode).await? {
+            out.extend(in_file(file, video_from_batch(&batch))?);
         }
         Ok(out)
     }
