@@ -172,6 +172,21 @@ mod tests {
     }
 
     #[test]
+    fn video_tables_keep_the_layout_of_format_6() {
+        let fields = describe_schema(&video_schema());
+        assert_eq!(
+            fields,
+            "episode_id: Utf8, sample_index: UInt32, frame_index: UInt32?, dts: Int64, pts: Int64, \
+             duration: UInt32, keyframe: Boolean, timescale: UInt32, sample_entry: Binary, data: Binary"
+        );
+        assert_eq!(schema_fingerprint(&video_schema()), VIDEO_FINGERPRINT);
+        assert!(!schemas_agree(&video_schema(), &media_schema()));
+    }
+
+    /// What manifests of layout 6 record for a video table.
+    const VIDEO_FINGERPRINT: &str = "885cbb472f778786";
+
+    #[test]
     fn scores_and_embeddings_keep_the_layout_their_files_were_written_with() {
         // The fields these tables had when they were written field by field: the column
         // lists must give exactly these (list items nullable, named "item").

@@ -806,6 +806,67 @@ mod tests {
         });
     }
 
+    fn video_rows(episode: &EpisodeId, samples: u32) -> Vec<crate::records::VideoSampleRecord> {
+        let entry: std::sync::Arc<[u8]> = std::sync::Arc::from(&b"\0\0\0\x10av01 sample entry"[..]);
+        (0..samples)
+            .map(|k| crate::records::VideoSampleRecord {
+                episode: episode.clone(),
+                sample_index: k,
+                // The first sample is the keyframe before the episode's first frame.
+                frame_index: k.checked_sub(1).map(FrameIndex),
+                dts: i64::from(k) * 512 - 512,
+                pts: i64::from(k) * 512 - 512,
+                duration: 512,
+                keyframe: k % 2 == 0,
+                timescale: 15360,
+                sample_entry: entry.clone(),
+                data: vec![k as u8; 10 + k as usize],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn video_samples_are_kept_as_written_and_numbered_without_gaps() {
+        let dir = tempfile::tempdir().unwrap();
+        runtime().block_on(async {
+            let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
+            let stream = StreamName::new("wrist_cam").unwrap();
+            let table = TableName::Video(stream.clone());
+            let (a, b) = (EpisodeId::new("ep-a").unwrap(), EpisodeId::new("ep-b").unwrap());
+            let rows = video_rows(&a, 5);
+            let mut txn = store.begin().await.unwrap();
+            let batch = crate::records::video_to_batch(&[rows.clone(), video_rows(&b, 3)].concat()).unwrap();
+            txn.write_table(table.clone(), &[batch]).await.unwrap();
+            txn.commit("video").await.unwrap();
+            let snapshot = store.snapshot(None).await.unwrap();
+            assert_eq!(snapshot.video_streams(), vec![stream.clone()]);
+            let back = snapshot.video_samples(&stream, &a).await.unwrap();
+            assert_eq!(back, rows);
+            assert!(
+                std::sync::Arc::ptr_eq(&back[0].sample_entry, &back[4].sample_entry),
+                "one entry shared"
+            );
+            assert_eq!(snapshot.video_samples(&stream, &b).await.unwrap().len(), 3);
+            let none = snapshot
+                .video_samples(&StreamName::new("other").unwrap(), &a)
+                .await
+                .unwrap();
+            assert!(none.is_empty());
+            let report = store.verify(None).await.unwrap();
+            assert!(report.ok(), "{report:?}");
+
+            // A sample missing from the run is refused before anything is written.
+            let mut gap = video_rows(&b, 4);
+            gap.remove(2);
+            let mut txn = store.begin().await.unwrap();
+            let err = txn
+                .write_table(table, &[crate::records::video_to_batch(&gap).unwrap()])
+                .await
+                .unwrap_err();
+            assert!(err.to_string().contains("sample_index"), "{err}");
+        });
+    }
+
     #[test]
     fn files_of_the_previous_layout_read_as_before() {
         let dir = tempfile::tempdir().unwrap();
