@@ -202,13 +202,13 @@ pub fn encode_av1_mp4<'a>(
                     let key = packet.frame_type == FrameType::KEY;
                     keyframes += usize::from(key);
                     let at = i64::try_from(writer.samples()).unwrap_or(i64::MAX) * i64::from(delta);
-                    writer.append(&[EncodedSample {
+                    writer.push(&EncodedSample {
                         data: strip_temporal_delimiters(&packet.data),
                         dts: at,
                         pts: at,
                         duration: delta,
                         sync: key,
-                    }])?;
+                    })?;
                 }
                 Err(EncoderStatus::Encoded) => {}
                 Err(EncoderStatus::NeedMoreData) if !flushing => return Ok(()),

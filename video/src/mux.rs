@@ -157,25 +157,43 @@ impl Mp4Writer {
                 ));
             }
             last_dts = Some(s.dts);
-            let size = u32::try_from(s.data.len())
-                .ok()
-                .filter(|&n| n > 0)
-                .ok_or_else(|| mux_error(&self.path, format!("a sample of {} bytes", s.data.len())))?;
-            self.out.write_all(&s.data).map_err(|e| VideoError::io(&self.path, e))?;
-            let written = Written {
-                offset: self.offset,
-                size,
-                dts: s.dts + shift,
-                pts: s.pts + shift,
-                duration: s.duration.max(1),
-                sync: s.sync,
-            };
-            self.offset += u64::from(size);
-            self.end_pts = self.end_pts.max(written.pts + i64::from(written.duration));
-            self.end_dts = written.dts + i64::from(written.duration);
-            self.samples.push(written);
+            self.write(s, shift)?;
         }
         Ok(shift)
+    }
+
+    /// Appends one sample that continues what was written, its times already in the file's
+    /// timeline: an encoder's packets as they come, non-sync ones included.
+    pub fn push(&mut self, sample: &EncodedSample) -> Result<()> {
+        match self.samples.last() {
+            None if !sample.sync => Err(mux_error(&self.path, "a file must start with a sync sample")),
+            Some(last) if sample.dts <= last.dts => Err(mux_error(
+                &self.path,
+                format!("decode times not increasing ({} after {})", sample.dts, last.dts),
+            )),
+            _ => self.write(sample, 0),
+        }
+    }
+
+    fn write(&mut self, s: &EncodedSample, shift: i64) -> Result<()> {
+        let size = u32::try_from(s.data.len())
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| mux_error(&self.path, format!("a sample of {} bytes", s.data.len())))?;
+        self.out.write_all(&s.data).map_err(|e| VideoError::io(&self.path, e))?;
+        let written = Written {
+            offset: self.offset,
+            size,
+            dts: s.dts + shift,
+            pts: s.pts + shift,
+            duration: s.duration.max(1),
+            sync: s.sync,
+        };
+        self.offset += u64::from(size);
+        self.end_pts = self.end_pts.max(written.pts + i64::from(written.duration));
+        self.end_dts = written.dts + i64::from(written.duration);
+        self.samples.push(written);
+        Ok(())
     }
 
     /// Writes `moov` and the `mdat` size; returns the file's size.
@@ -444,5 +462,32 @@ mod tests {
         let tail = video.encoded_run(4, 4).unwrap();
         assert_eq!(tail.iter().map(|(p, _)| *p).collect::<Vec<_>>(), vec![3, 4]);
         assert!(video.encoded_run(3, 9).is_err());
+    }
+
+    #[test]
+    fn pushed_packets_continue_the_timeline_and_need_a_sync_sample_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pushed.mp4");
+        let mut writer = Mp4Writer::create(&path, format()).unwrap();
+        assert!(
+            writer.push(&sample(0, 0, false, 1)).is_err(),
+            "a file starts with a sync sample"
+        );
+        writer.push(&sample(0, 0, true, 1)).unwrap();
+        // An encoder's inter frames, one packet at a time: not runs of their own.
+        writer.push(&sample(512, 512, false, 2)).unwrap();
+        writer.push(&sample(1024, 1024, false, 3)).unwrap();
+        assert!(
+            writer.push(&sample(1024, 1024, false, 4)).is_err(),
+            "decode time repeated"
+        );
+        assert_eq!(writer.samples(), 3);
+        writer.finish().unwrap();
+        let video = VideoFile::open(&path).unwrap();
+        let seconds: Vec<f64> = (0..3).map(|k| f64::from(k * 512) / 15360.0).collect();
+        assert_eq!(video.frame_times(), seconds);
+        let run = video.encoded_run(0, 2).unwrap();
+        assert_eq!(run.iter().map(|(_, s)| s.data[0]).collect::<Vec<_>>(), vec![1, 2, 3]);
+        assert_eq!(run.iter().filter(|(_, s)| s.sync).count(), 1);
     }
 }
