@@ -12,7 +12,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::json;
-use touchline_store::{EpisodeRecord, Snapshot, TableName, spawn_cpu};
+use touchline_store::{CpuTask, EpisodeRecord, Snapshot, TableName, spawn_cpu};
 
 use crate::error::{ExportError, Result};
 use crate::layout::{CHUNKS_SIZE, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature};
@@ -132,6 +132,9 @@ struct EpisodeMeta {
     videos: Vec<(String, Placed)>,
 }
 
+/// A closed video file and its episodes' statistics as decoded (`None`: no decoder here).
+type DecodedStats = (ClosedFile, Option<Vec<FeatureStats>>);
+
 /// The dataset being written: what the metadata files need once every episode is in.
 struct DatasetWriter<'a> {
     root: &'a Path,
@@ -149,6 +152,8 @@ struct DatasetWriter<'a> {
     videos: Vec<Option<StreamVideos>>,
     /// Video features whose statistics came from the training copies (no decoder here).
     video_stats_from_training: Vec<String>,
+    /// Closed video files whose statistics are being decoded, in the order they closed.
+    pending_stats: Vec<CpuTask<Result<DecodedStats>>>,
 }
 
 impl DatasetWriter<'_> {
@@ -209,7 +214,7 @@ impl DatasetWriter<'_> {
             let (placed, closed) = files.append(&e.id, samples, e.frame_count as usize, fps)?;
             videos.push((Layout::image_key(&stream), placed));
             if let Some(closed) = closed {
-                self.video_stats(snapshot, closed).await?;
+                self.start_video_stats(closed);
             }
         }
         let rows = EpisodeRows {
@@ -293,14 +298,24 @@ impl DatasetWriter<'_> {
         Ok(())
     }
 
-    /// lerobot's statistics of a closed video file's episodes: decoded from the file, or
-    /// where this build has no decoder for its codec, from the training copies.
-    async fn video_stats(&mut self, snapshot: &Snapshot, closed: ClosedFile) -> Result<()> {
-        let (closed, decoded) = spawn_cpu("export video statistics", move || {
+    /// Starts decoding a closed video file's sampled frames for lerobot's statistics (CPU
+    /// work, each file on its own: the streams' files decode side by side, and beside the
+    /// episodes still being written).
+    fn start_video_stats(&mut self, closed: ClosedFile) {
+        self.pending_stats.push(spawn_cpu("export video statistics", move || {
             let stats = closed.stats();
             stats.map(|s| (closed, s))
-        })
-        .await??;
+        }));
+    }
+
+    /// Takes the statistics of a file's episodes: as decoded from the file, or where this
+    /// build has no decoder for its codec, from the training copies.
+    async fn video_stats(
+        &mut self,
+        snapshot: &Snapshot,
+        closed: ClosedFile,
+        decoded: Option<Vec<FeatureStats>>,
+    ) -> Result<()> {
         let key = Layout::image_key(&closed.stream);
         let parts = match decoded {
             Some(parts) => parts,
@@ -330,7 +345,13 @@ impl DatasetWriter<'_> {
             closed.extend(files.finish()?);
         }
         for file in closed {
-            self.video_stats(snapshot, file).await?;
+            self.start_video_stats(file);
+        }
+        // In the order the files were closed, so that each stream's episodes aggregate in
+        // episode order.
+        for task in std::mem::take(&mut self.pending_stats) {
+            let (closed, decoded) = task.await??;
+            self.video_stats(snapshot, closed, decoded).await?;
         }
         Ok(())
     }
@@ -416,6 +437,7 @@ async fn write_dataset(
         from_training: Vec::new(),
         videos: Vec::new(),
         video_stats_from_training: Vec::new(),
+        pending_stats: Vec::new(),
     };
     writer.videos = writer
         .layout

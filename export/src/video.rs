@@ -5,8 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use touchline_store::{EpisodeId, StreamName, VideoSampleRecord};
-use touchline_video::{DecodeOptions, EncodedSample, Mp4Writer, TrackFormat, VideoFile};
+use touchline_store::{EpisodeId, StreamName, VideoSampleRecord, cpu_threads, par_map};
+use touchline_video::{DecodeOptions, EncodedSample, Mp4Writer, TrackFormat, VideoError, VideoFile};
 
 use crate::error::{ExportError, Result};
 use crate::layout::CHUNKS_SIZE;
@@ -232,30 +232,61 @@ impl ClosedFile {
         };
         let video = VideoFile::open(&self.path).map_err(video_error)?;
         let times: Vec<f64> = self.episodes.iter().flat_map(|e| e.sampled.iter().copied()).collect();
-        let mut pictures = match video.decode(&times, &DecodeOptions::default()) {
-            Ok(p) => p,
-            Err(_) if !video.info().codec.in_process() => return Ok(None),
-            Err(e) => return Err(video_error(e)),
-        };
+        // Each sampled frame decodes from its own keyframe, so the request splits into
+        // contiguous pieces that decode side by side (a file of one long episode would
+        // otherwise be one core's work).
+        let piece = times.len().div_ceil(cpu_threads().max(1)).max(1);
+        let pieces: Vec<&[f64]> = times.chunks(piece).collect();
+        let decoded = par_map(
+            &pieces,
+            |times| -> std::result::Result<Vec<[[u64; 256]; 3]>, VideoError> {
+                let mut counts = Vec::with_capacity(times.len());
+                for picture in video.decode(
+                    times,
+                    &DecodeOptions {
+                        threads: 1,
+                        ..Default::default()
+                    },
+                )? {
+                    let picture = picture?;
+                    let mut c = [[0u64; 256]; 3];
+                    count_pixels(
+                        &mut c,
+                        &picture.to_rgb(),
+                        picture.height() as usize,
+                        picture.width() as usize,
+                    );
+                    counts.push(c);
+                }
+                Ok(counts)
+            },
+        );
+        let mut frames = Vec::with_capacity(times.len());
+        for piece in decoded {
+            match piece {
+                Ok(counts) => frames.extend(counts),
+                Err(_) if !video.info().codec.in_process() => return Ok(None),
+                Err(e) => return Err(video_error(e)),
+            }
+        }
+        let mut frames = frames.into_iter();
         let mut out = Vec::with_capacity(self.episodes.len());
         for e in &self.episodes {
             let mut counts = [[0u64; 256]; 3];
             for _ in &e.sampled {
-                let picture = match pictures.next() {
-                    Some(Ok(p)) => p,
-                    Some(Err(_)) | None if !video.info().codec.in_process() => return Ok(None),
-                    Some(Err(err)) => return Err(video_error(err)),
-                    None => {
-                        return Err(ExportError::Inconsistent {
-                            episode: e.episode.to_string(),
-                            field: format!("{} frames", self.path.display()),
-                            expected: format!("{} sampled frames", e.sampled.len()),
-                            got: "fewer".into(),
-                        });
-                    }
+                let Some(c) = frames.next() else {
+                    return Err(ExportError::Inconsistent {
+                        episode: e.episode.to_string(),
+                        field: format!("{} frames", self.path.display()),
+                        expected: format!("{} sampled frames", e.sampled.len()),
+                        got: "fewer".into(),
+                    });
                 };
-                let rgb = picture.to_rgb();
-                count_pixels(&mut counts, &rgb, picture.height() as usize, picture.width() as usize);
+                for (total, channel) in counts.iter_mut().zip(c) {
+                    for (t, n) in total.iter_mut().zip(channel) {
+                        *t += n;
+                    }
+                }
             }
             if let Some(s) = FeatureStats::of_u8_counts(&counts, e.sampled.len() as u64) {
                 out.push(s);

@@ -115,7 +115,8 @@ pub fn resize_rgb(resizer: &mut Resizer, w: u32, h: u32, rgb: &[u8], width: u32,
 
 impl VideoFile {
     /// Decodes the frames nearest `times` (seconds in the file), in order. Only the samples
-    /// from the keyframe before the first of them to the last of them are read.
+    /// they need are read: from the keyframe before each to the frame itself (what lies
+    /// between a wanted frame and the next one's keyframe is skipped).
     pub fn decode(&self, times: &[f64], options: &DecodeOptions) -> Result<Frames<'_>> {
         let selection = self.select(times, options.tolerance_s)?;
         self.decode_selection(selection, options)
@@ -132,18 +133,19 @@ impl VideoFile {
                         reason,
                     })?;
                 let reader = File::open(&self.path).map_err(|e| VideoError::io(&self.path, e))?;
-                let end = wanted
-                    .iter()
-                    .map(|&p| self.decode_position(p))
-                    .max()
-                    .unwrap_or(0)
-                    .max(self.decode_position(last))
-                    + 1;
+                let positions = self.decode_positions();
+                let at = |p: usize| positions.get(p).copied().unwrap_or(0);
+                let end = wanted.iter().map(|&p| at(p)).max().unwrap_or(0).max(at(last)) + 1;
+                // Where decoding may start for each wanted frame: a request for scattered
+                // frames (lerobot's statistics sample) skips the samples between them.
+                let starts = wanted.iter().map(|&p| self.sync_at_or_before(at(p))).collect();
                 Backend::Av1(Box::new(Av1State {
                     decoder,
                     reader,
                     position: self.decode_start(first),
                     end,
+                    starts,
+                    read: 0,
                     pending: None,
                     buffer: Vec::new(),
                     idle: 0,
@@ -184,6 +186,10 @@ struct Av1State {
     /// Next decode position to send, and one past the last that is needed.
     position: usize,
     end: usize,
+    /// Per wanted frame, the decode position of the sync sample before it.
+    starts: Vec<usize>,
+    /// Samples read so far.
+    read: usize,
     pending: Option<Data>,
     buffer: Vec<u8>,
     /// Empty answers since the last data was sent: dav1d enters drain mode on the first
@@ -201,6 +207,15 @@ impl Frames<'_> {
     /// Whether the request selected no frame.
     pub fn is_empty(&self) -> bool {
         self.wanted.is_empty()
+    }
+
+    /// Compressed samples this request has sent to the in-process decoder so far: the frames
+    /// it yields and their references, from the keyframe before each (0 for FFmpeg).
+    pub fn samples_read(&self) -> usize {
+        match &self.backend {
+            Backend::Av1(state) => state.read,
+            _ => 0,
+        }
     }
 
     fn next_av1(&mut self) -> Result<Option<Picture>> {
@@ -244,6 +259,11 @@ impl Frames<'_> {
                 }
                 continue;
             }
+            // Everything wanted before `want` was produced, so when its keyframe lies ahead
+            // the samples up to it feed no wanted frame: a sync sample decodes without them.
+            if let Some(&start) = state.starts.get(self.next) {
+                state.position = state.position.max(start);
+            }
             if state.position < state.end {
                 let Some((frame, sample)) = self
                     .file
@@ -255,6 +275,7 @@ impl Frames<'_> {
                     continue;
                 };
                 state.position += 1;
+                state.read += 1;
                 state.buffer.resize(sample.size as usize, 0);
                 let read = state
                     .reader

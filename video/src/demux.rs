@@ -314,12 +314,7 @@ impl VideoFile {
                 format!("frames {first}..={last} of a track of {}", self.samples.len()),
             ));
         }
-        let mut position = vec![0usize; self.samples.len()];
-        for (d, &p) in self.decode_order.iter().enumerate() {
-            if let Some(slot) = position.get_mut(p) {
-                *slot = d;
-            }
-        }
+        let position = self.decode_positions();
         let end = position
             .get(first..=last)
             .and_then(|p| p.iter().max().copied())
@@ -384,18 +379,35 @@ impl VideoFile {
     /// The decode position decoding must start from to output frame `first` (a presentation
     /// index): the last sync sample at or before it in decode order.
     pub(crate) fn decode_start(&self, first: usize) -> usize {
-        let target = self.decode_position(first);
-        let mut start = target;
+        self.sync_at_or_before(self.decode_position(first))
+    }
+
+    /// The decode position of the sync sample at or before decode position `target` (0 where
+    /// none is marked).
+    pub(crate) fn sync_at_or_before(&self, target: usize) -> usize {
         let sync = |d: usize| {
             self.decode_order
                 .get(d)
                 .and_then(|&p| self.samples.get(p))
                 .is_some_and(|s| s.sync)
         };
+        let mut start = target;
         while start > 0 && !sync(start) {
             start -= 1;
         }
         start
+    }
+
+    /// Each presentation index's decode position (the inverse of `decode_order`), for requests
+    /// that look up many frames.
+    pub(crate) fn decode_positions(&self) -> Vec<usize> {
+        let mut position = vec![0usize; self.samples.len()];
+        for (d, &p) in self.decode_order.iter().enumerate() {
+            if let Some(slot) = position.get_mut(p) {
+                *slot = d;
+            }
+        }
+        position
     }
 }
 

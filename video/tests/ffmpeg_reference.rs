@@ -127,6 +127,37 @@ fn seeking_to_an_episode_decodes_only_its_frames_and_the_same_pixels() {
     assert_eq!(yuv_sha(yuv(&one[0])), expected[7].as_str().unwrap());
 }
 
+#[test]
+fn scattered_frames_skip_the_samples_between_them_and_decode_the_same_pixels() {
+    // lerobot's statistics sample frames spread over an episode: each decodes from its own
+    // keyframe (these files have one every second frame), not through every sample between.
+    let (json, _) = reference("wrist_cam");
+    let video = VideoFile::open(&root().join(json["video"].as_str().unwrap())).unwrap();
+    let expected = json["yuv420p_sha256"].as_array().unwrap();
+    let wanted = [1usize, 5, 6, 11, 17, 22];
+    let times: Vec<f64> = wanted.iter().map(|&k| k as f64 / 30.0).collect();
+    for threads in [1, 2] {
+        let options = DecodeOptions {
+            threads,
+            ..Default::default()
+        };
+        let mut frames = video.decode(&times, &options).unwrap();
+        let mut got = Vec::new();
+        for picture in frames.by_ref() {
+            got.push(yuv_sha(yuv(&picture.unwrap())));
+        }
+        let want: Vec<&str> = wanted.iter().map(|&k| expected[k].as_str().unwrap()).collect();
+        assert_eq!(got, want, "threads {threads}");
+        // Frames 0..=22 are 23 samples; the keyframes before 1, 5, 11, 17, 22 and the frames
+        // themselves are at most 11 (more only where the decoder asked ahead for its threads).
+        assert!(
+            frames.samples_read() < 23,
+            "threads {threads}: read {}",
+            frames.samples_read()
+        );
+    }
+}
+
 #[cfg(feature = "encode")]
 #[test]
 fn the_encoders_files_decode_the_same_in_ffmpeg() {
