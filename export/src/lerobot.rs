@@ -364,7 +364,7 @@ impl DatasetWriter<'_> {
         for (stream, video) in self.layout.streams.iter().zip(&self.layout.videos) {
             if let Some(v) = video {
                 notes.push(format!(
-                    "{}: the recorded {} stream re-muxed as recorded (no re-encoding), {} x {} pixels",
+                    "{}: the recorded {} stream re-muxed as recorded (no re-encoding), {} x {} pixels (width x height)",
                     Layout::image_key(stream),
                     v.codec,
                     v.width,
