@@ -127,7 +127,7 @@ pub(crate) fn describe_entry(entry: &[u8]) -> Option<EntryInfo> {
     })
 }
 
-/// See [`describe_entry`].
+/// What a sample entry says of its stream (`TrackFormat::describe`): codec, size, pixel format.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct EntryInfo {
     /// FFmpeg's name of the codec (`av1`, `h264`, `hevc`, ...), as lerobot's info.json has it.
