@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use touchline_export::{ExportOptions, ImageSize, export_lerobot, export_umi};
+use touchline_export::{Encode, ExportOptions, ImageSize, export_lerobot, export_umi};
 use touchline_store::EpisodeQuery;
 
 use crate::Context;
@@ -28,6 +28,14 @@ pub enum ImageSizeArg {
     Training,
 }
 
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum EncodeArg {
+    /// Image features, each frame a PNG (or its recorded PNG/JPEG bytes): lossless.
+    Png,
+    /// Video features encoded in process (AV1, rav1e): at least 40 dB PSNR, far smaller.
+    Av1,
+}
+
 /// A LeRobot export.
 #[derive(Debug, clap::Args)]
 pub struct LerobotArgs {
@@ -36,6 +44,9 @@ pub struct LerobotArgs {
     /// The resolution of image features.
     #[arg(long, value_enum, default_value = "original")]
     pub image_size: ImageSizeArg,
+    /// How streams without a recorded video are written (recorded videos are always re-muxed).
+    #[arg(long, value_enum, default_value = "png")]
+    pub encode: EncodeArg,
 }
 
 /// A UMI export.
@@ -73,9 +84,9 @@ pub struct SelectArgs {
 }
 
 pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<ExitCode> {
-    let (select, image_size, umi) = match command {
-        ExportCommand::Lerobot(args) => (args.select, args.image_size, false),
-        ExportCommand::Umi(args) => (args.select, ImageSizeArg::Original, true),
+    let (select, image_size, encode, umi) = match command {
+        ExportCommand::Lerobot(args) => (args.select, args.image_size, args.encode, false),
+        ExportCommand::Umi(args) => (args.select, ImageSizeArg::Original, EncodeArg::Png, true),
     };
     let store = context.open_store().await?;
     let snapshot = store.snapshot(select.version).await?;
@@ -89,6 +100,10 @@ pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<Ex
         image_size: match image_size {
             ImageSizeArg::Original => ImageSize::Original,
             ImageSizeArg::Training => ImageSize::Training,
+        },
+        encode: match encode {
+            EncodeArg::Png => Encode::Png,
+            EncodeArg::Av1 => Encode::Av1,
         },
     };
     let bar = if context.json || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {

@@ -384,6 +384,8 @@ async fn simulated_slam_umi_and_vr_teleop_episodes_export_and_load_in_lerobot() 
         let seen = lerobot_check(&python, &out, None, dir.path(), system);
         assert_eq!(seen["frames"], report["frames"], "{system}");
         assert_eq!(seen["action_chunk_shape"][1], 16, "{system}");
+        let png_bytes = report["bytes"].as_u64().unwrap();
+        encoded_export_matches_the_lossless_one(&python, &store_dir, (&out, png_bytes), system, dir.path());
 
         // The export reads back (as a LeRobot dataset, so filed as TacUMI unless claimed)
         // with the poses and gripper widths of the first store.
@@ -418,6 +420,91 @@ async fn simulated_slam_umi_and_vr_teleop_episodes_export_and_load_in_lerobot() 
             }
         }
     }
+}
+
+/// `--encode av1` of the same selection as the lossless export `png`: every image feature of
+/// that one is an AV1 video feature here, which lerobot loads (and whose statistics agree with
+/// lerobot's over the decoded frames), and every frame as lerobot decodes it is within 40 dB
+/// PSNR of the lossless frame.
+fn encoded_export_matches_the_lossless_one(
+    python: &Path,
+    store: &Path,
+    (png, lossless_bytes): (&Path, u64),
+    system: &str,
+    scratch: &Path,
+) {
+    let out = scratch.join(format!("export-{system}-av1"));
+    let output = touchline(
+        store,
+        &[
+            "--json",
+            "export",
+            "lerobot",
+            "--out",
+            out.to_str().unwrap(),
+            "--system",
+            system,
+            "--encode",
+            "av1",
+        ],
+    );
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let features = |root: &Path| -> serde_json::Value {
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(root.join("meta/info.json")).unwrap()).unwrap();
+        info["features"].clone()
+    };
+    let (lossless, encoded) = (features(png), features(&out));
+    let images: Vec<&String> = lossless
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(_, f)| f["dtype"] == "image")
+        .map(|(k, _)| k)
+        .collect();
+    assert!(!images.is_empty(), "{system}: {lossless}");
+    for key in &images {
+        assert_eq!(encoded[key.as_str()]["dtype"], "video", "{system} {key}: {encoded}");
+        assert_eq!(encoded[key.as_str()]["info"]["video.codec"], "av1", "{system} {key}");
+        assert_eq!(
+            encoded[key.as_str()]["shape"],
+            lossless[key.as_str()]["shape"],
+            "{system} {key}"
+        );
+        assert!(
+            report["notes"].to_string().contains(&format!("{key}: encoded as AV1")),
+            "{report}"
+        );
+    }
+    let seen = lerobot_check(python, &out, None, scratch, &format!("{system}-av1"));
+    assert_eq!(
+        seen["video_keys"].as_array().map(Vec::len),
+        Some(images.len()),
+        "{seen}"
+    );
+    let checked = scratch.join(format!("psnr-{system}.json"));
+    let run = Command::new(python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_psnr.py"))
+        .arg(&out)
+        .arg(png)
+        .arg(&checked)
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_DATASETS_CACHE", scratch.join("hf-cache"))
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{system}: lerobot_psnr.py: {}\n{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let psnr: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+    for key in &images {
+        let worst = psnr["keys"][key.as_str()]["worst_db"].as_f64().unwrap();
+        assert!(worst >= 40.0, "{system} {key}: worst frame {worst:.2} dB: {psnr}");
+    }
+    let encoded_bytes = report["bytes"].as_u64().unwrap();
+    eprintln!("{system}: --encode av1 {encoded_bytes} bytes, png {lossless_bytes} bytes; PSNR {psnr}");
 }
 
 /// A store of an earlier layout (tests/fixtures/store_format_v2: no recorded vectors) exports

@@ -1,6 +1,7 @@
 //! Export throughput: a LeRobot recording ingested into a fresh store, then exported back as a
-//! LeRobot v3.0 dataset, with the recorded videos re-muxed (the default) and with the training
-//! copies as PNG images (`--image-size training`). Prints the store bytes each table took,
+//! LeRobot v3.0 dataset, with the recorded videos re-muxed (the default), with the training
+//! copies as PNG images (`--image-size training`) and with them encoded as AV1 in process
+//! (`--image-size training --encode av1`: the encode path). Prints the store bytes each table took,
 //! the ingest time, and per export the seconds, the real-time factor (recording seconds /
 //! export seconds), frames/s and the bytes of the exported videos against the source's.
 //!
@@ -15,7 +16,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use touchline_export::{ExportOptions, ImageSize, export_lerobot};
+use touchline_export::{Encode, ExportOptions, ImageSize, export_lerobot};
 use touchline_ingest::{IngestConfig, NoProgress, ingest_path};
 use touchline_store::Store;
 
@@ -101,9 +102,10 @@ fn main() {
                 mb(other)
             );
             let snapshot = store.snapshot(None).await.unwrap();
-            for (label, image_size) in [
-                ("videos re-muxed", ImageSize::Original),
-                ("training copies as PNG", ImageSize::Training),
+            for (label, image_size, encode) in [
+                ("videos re-muxed", ImageSize::Original, Encode::Png),
+                ("training copies as PNG", ImageSize::Training, Encode::Png),
+                ("training copies encoded as AV1", ImageSize::Training, Encode::Av1),
             ] {
                 let mut seconds = Vec::new();
                 let mut last = None;
@@ -113,6 +115,7 @@ fn main() {
                         out: out.clone(),
                         overwrite: true,
                         image_size,
+                        encode,
                         ..Default::default()
                     };
                     let started = Instant::now();

@@ -36,6 +36,24 @@ pub enum ImageSize {
     Training,
 }
 
+/// How a stream without a recorded video (raw ROS images, JPEG or JPEG XL frames, a store of
+/// an earlier layout, `--image-size training`) is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Encode {
+    /// An `image` feature: each frame a PNG (or its recorded PNG/JPEG bytes), lossless.
+    #[default]
+    Png,
+    /// A `video` feature encoded in process (AV1 by rav1e, yuv444p, a keyframe every 2
+    /// frames as lerobot's encoder writes them) at [`AV1_QUANTIZER`]: at least 40 dB PSNR
+    /// against the frames the PNG export writes (tests/export.rs).
+    Av1,
+}
+
+/// rav1e's base quantizer of `Encode::Av1` (0 ..= 255, lower is better). The worst frame of
+/// tests/export.rs's exports must reach 40 dB PSNR against the PNG export's frames.
+pub const AV1_QUANTIZER: usize = 60;
+
 /// Where an episode's state and action vectors come from.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Vectors {
@@ -124,6 +142,8 @@ pub(crate) struct VideoFeature {
     pub(crate) pix_fmt: String,
     pub(crate) height: u32,
     pub(crate) width: u32,
+    /// Encoded by the export (`Encode::Av1`), not re-muxed from a recording.
+    pub(crate) encoded: bool,
 }
 
 impl VideoFeature {
@@ -135,7 +155,19 @@ impl VideoFeature {
             pix_fmt: info.pix_fmt,
             height: info.height,
             width: info.width,
+            encoded: false,
         })
+    }
+
+    /// The feature of a stream the export encodes (AV1, yuv444p) at `height` x `width`.
+    pub(crate) fn encoded(height: u32, width: u32) -> Self {
+        VideoFeature {
+            codec: "av1",
+            pix_fmt: "yuv444p".into(),
+            height,
+            width,
+            encoded: true,
+        }
     }
 }
 
@@ -593,10 +625,7 @@ impl EpisodeRows {
             frame,
             reason,
         };
-        let original = size == crate::ImageSize::Original
-            && rows
-                .iter()
-                .all(|r| r.original.is_some() && matches!(r.encoding.as_deref(), Some("png" | "jpeg")));
+        let original = keeps_recorded(rows, size);
         let mut bytes = Vec::with_capacity(rows.len());
         let mut dims = None;
         for r in rows {
@@ -651,6 +680,44 @@ impl EpisodeRows {
             original,
             stats,
         })
+    }
+}
+
+/// Whether an episode's stream is written from the bytes it was recorded as: the export wants
+/// the original size and every frame kept PNG or JPEG bytes (what lerobot reads); else from
+/// the training copies.
+pub(crate) fn keeps_recorded(rows: &[MediaRecord], size: crate::ImageSize) -> bool {
+    size == crate::ImageSize::Original
+        && rows
+            .iter()
+            .all(|r| r.original.is_some() && matches!(r.encoding.as_deref(), Some("png" | "jpeg")))
+}
+
+/// The (height, width) a frame is written at (see [`keeps_recorded`]).
+pub(crate) fn frame_size(r: &MediaRecord, recorded: bool) -> (u32, u32) {
+    if recorded {
+        (r.source_height, r.source_width)
+    } else {
+        (r.image.height(), r.image.width())
+    }
+}
+
+/// A frame's RGB24 pixels and their (height, width).
+pub(crate) type FramePixels<'a> = (std::borrow::Cow<'a, [u8]>, (u32, u32));
+
+/// A frame's RGB24 pixels as the export writes them: its recorded bytes decoded, or its
+/// training copy; and their (height, width).
+pub(crate) fn frame_rgb(r: &MediaRecord, recorded: bool) -> std::result::Result<FramePixels<'_>, String> {
+    match (&r.original, recorded) {
+        (Some(bytes), true) => {
+            let decoded = image::load_from_memory(bytes).map_err(|e| e.to_string())?.to_rgb8();
+            let size = (decoded.height(), decoded.width());
+            Ok((std::borrow::Cow::Owned(decoded.into_raw()), size))
+        }
+        _ => Ok((
+            std::borrow::Cow::Borrowed(r.image.pixels()),
+            (r.image.height(), r.image.width()),
+        )),
     }
 }
 

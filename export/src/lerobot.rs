@@ -15,7 +15,10 @@ use serde_json::json;
 use touchline_store::{CpuTask, EpisodeRecord, Snapshot, TableName, spawn_cpu};
 
 use crate::error::{ExportError, Result};
-use crate::layout::{CHUNKS_SIZE, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature};
+use crate::layout::{
+    AV1_QUANTIZER, CHUNKS_SIZE, Encode, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature, frame_size,
+    keeps_recorded,
+};
 use crate::options::{ExportOptions, ExportReport, select_episodes};
 use crate::output::{OutputKind, check_out, dir_bytes, publish, staging_dir};
 use crate::stats::{FeatureStats, StatsShape, count_pixels, sample_indices};
@@ -51,9 +54,13 @@ pub async fn export_lerobot(
     if options.image_size == ImageSize::Original {
         choose_videos(snapshot, &selected, &mut layout).await?;
     }
+    let mut notes = Vec::new();
+    if options.encode == Encode::Av1 {
+        notes.extend(choose_encoded(snapshot, &selected, &mut layout, options.image_size).await?);
+    }
     check_out(&options.out, options.overwrite, OutputKind::Dataset, snapshot.store())?;
     let staging = staging_dir(&options.out)?;
-    let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, progress).await;
+    let result = write_dataset(snapshot, options, &selected, &mut layout, &staging, notes, progress).await;
     let (frames, tasks, notes) = match result {
         Ok(done) => done,
         Err(e) => {
@@ -102,6 +109,41 @@ async fn choose_videos(snapshot: &Snapshot, selected: &[EpisodeRecord], layout: 
     Ok(())
 }
 
+/// `--encode av1`: the streams that are not re-muxed become video features the export
+/// encodes, at the size of the first episode's frames (the encoder takes even sizes only: a
+/// stream of odd size stays an image feature, and a note says so).
+async fn choose_encoded(
+    snapshot: &Snapshot,
+    selected: &[EpisodeRecord],
+    layout: &mut Layout,
+    size: ImageSize,
+) -> Result<Vec<String>> {
+    let mut notes = Vec::new();
+    let Some(first) = selected.first() else {
+        return Ok(notes);
+    };
+    let streams = layout.streams.clone();
+    for (s, stream) in streams.iter().enumerate() {
+        if layout.videos.get(s).is_some_and(Option::is_some) {
+            continue;
+        }
+        let rows = snapshot.media(stream, &first.id).await?;
+        let Some(row) = rows.first() else { continue };
+        let (h, w) = frame_size(row, keeps_recorded(&rows, size));
+        if h % 2 == 1 || w % 2 == 1 {
+            notes.push(format!(
+                "{}: {h} x {w} pixels (height x width) an odd size the AV1 encoder does not take; written as PNG images",
+                Layout::image_key(stream)
+            ));
+            continue;
+        }
+        if let Some(slot) = layout.videos.get_mut(s) {
+            *slot = Some(VideoFeature::encoded(h, w));
+        }
+    }
+    Ok(notes)
+}
+
 fn robot_type(selected: &[EpisodeRecord]) -> Option<String> {
     let first = selected.first().and_then(|e| e.robot_type.clone());
     selected
@@ -134,6 +176,14 @@ struct EpisodeMeta {
 
 /// A closed video file and its episodes' statistics as decoded (`None`: no decoder here).
 type DecodedStats = (ClosedFile, Option<Vec<FeatureStats>>);
+
+/// A stream's episode being encoded: the stream's position, its feature key, and the task
+/// that gives its files back with where the episode went.
+type Encoding = (
+    usize,
+    String,
+    CpuTask<(StreamVideos, Result<(Placed, Option<ClosedFile>)>)>,
+);
 
 /// The dataset being written: what the metadata files need once every episode is in.
 struct DatasetWriter<'a> {
@@ -183,6 +233,7 @@ impl DatasetWriter<'_> {
         }
         let mut media = Vec::with_capacity(self.layout.streams.len());
         let mut videos = Vec::new();
+        let mut encoding = Vec::new();
         for s in 0..self.layout.streams.len() {
             let Some(stream) = self.layout.streams.get(s).cloned() else {
                 continue;
@@ -193,29 +244,11 @@ impl DatasetWriter<'_> {
                 continue;
             };
             media.push(Vec::new());
-            let samples = snapshot.video_samples(&stream, &e.id).await?;
-            let got = samples.first().and_then(|f| VideoFeature::of(&f.sample_entry));
-            if got.as_ref().map(|g| (g.height, g.width)) != Some((wanted.height, wanted.width)) {
-                return Err(ExportError::MixedLayouts {
-                    first: self.first_episode.clone(),
-                    second: e.id.to_string(),
-                    what: "video frame sizes",
-                    first_has: format!("{stream} {}x{}", wanted.height, wanted.width),
-                    second_has: got.map_or_else(
-                        || format!("{stream}: no readable sample entry"),
-                        |g| format!("{stream} {}x{}", g.height, g.width),
-                    ),
-                });
-            }
-            let fps = self.layout.fps;
-            let Some(Some(files)) = self.videos.get_mut(s) else {
+            if wanted.encoded {
+                encoding.extend(self.start_encoding(snapshot, e, s, &wanted, &frames, size).await?);
                 continue;
-            };
-            let (placed, closed) = files.append(&e.id, samples, e.frame_count as usize, fps)?;
-            videos.push((Layout::image_key(&stream), placed));
-            if let Some(closed) = closed {
-                self.start_video_stats(closed);
             }
+            videos.extend(self.remux(snapshot, e, s, &wanted).await?);
         }
         let rows = EpisodeRows {
             episode: e.clone(),
@@ -227,6 +260,17 @@ impl DatasetWriter<'_> {
         };
         let layout = self.layout.clone();
         let built: EpisodeBatch = spawn_cpu("export episode", move || rows.into_batch(&layout, size)).await??;
+        for (s, key, task) in encoding {
+            let (files, placed) = task.await?;
+            if let Some(slot) = self.videos.get_mut(s) {
+                *slot = Some(files);
+            }
+            let (placed, closed) = placed?;
+            videos.push((key, placed));
+            if let Some(closed) = closed {
+                self.start_video_stats(closed);
+            }
+        }
         self.check_images(e, &built)?;
         for (key, shape, s) in built.stats {
             match self.stats.iter_mut().find(|(k, _, _)| *k == key) {
@@ -267,6 +311,86 @@ impl DatasetWriter<'_> {
         self.frames += length;
         self.data = Some(current);
         Ok(())
+    }
+
+    /// Appends an episode's recorded samples of stream `s` to the stream's open video file,
+    /// once its frames are known to have the video's size; gives where the episode went.
+    async fn remux(
+        &mut self,
+        snapshot: &Snapshot,
+        e: &EpisodeRecord,
+        s: usize,
+        wanted: &VideoFeature,
+    ) -> Result<Option<(String, Placed)>> {
+        let Some(stream) = self.layout.streams.get(s).cloned() else {
+            return Ok(None);
+        };
+        let samples = snapshot.video_samples(&stream, &e.id).await?;
+        let got = samples.first().and_then(|f| VideoFeature::of(&f.sample_entry));
+        if got.as_ref().map(|g| (g.height, g.width)) != Some((wanted.height, wanted.width)) {
+            return Err(ExportError::MixedLayouts {
+                first: self.first_episode.clone(),
+                second: e.id.to_string(),
+                what: "video frame sizes",
+                first_has: format!("{stream} {}x{}", wanted.height, wanted.width),
+                second_has: got.map_or_else(
+                    || format!("{stream}: no readable sample entry"),
+                    |g| format!("{stream} {}x{}", g.height, g.width),
+                ),
+            });
+        }
+        let fps = self.layout.fps;
+        let Some(Some(files)) = self.videos.get_mut(s) else {
+            return Ok(None);
+        };
+        let (placed, closed) = files.append(&e.id, samples, e.frame_count as usize, fps)?;
+        if let Some(closed) = closed {
+            self.start_video_stats(closed);
+        }
+        Ok(Some((Layout::image_key(&stream), placed)))
+    }
+
+    /// Starts encoding an episode's frames of stream `s` (`--encode av1`) off the runtime,
+    /// once its frames are known to have the video's size: the task gives the stream's files
+    /// back with where the episode went.
+    async fn start_encoding(
+        &mut self,
+        snapshot: &Snapshot,
+        e: &EpisodeRecord,
+        s: usize,
+        wanted: &VideoFeature,
+        frames: &[touchline_store::FrameRecord],
+        size: ImageSize,
+    ) -> Result<Option<Encoding>> {
+        let Some(stream) = self.layout.streams.get(s).cloned() else {
+            return Ok(None);
+        };
+        let rows = snapshot.media(&stream, &e.id).await?;
+        let recorded = keeps_recorded(&rows, size);
+        let got = rows.first().map(|r| frame_size(r, recorded));
+        if got != Some((wanted.height, wanted.width)) {
+            return Err(ExportError::MixedLayouts {
+                first: self.first_episode.clone(),
+                second: e.id.to_string(),
+                what: "video frame sizes",
+                first_has: format!("{stream} {}x{}", wanted.height, wanted.width),
+                second_has: got.map_or_else(|| format!("{stream}: no frames"), |(h, w)| format!("{stream} {h}x{w}")),
+            });
+        }
+        if !recorded && !self.from_training.contains(&stream.to_string()) {
+            self.from_training.push(stream.to_string());
+        }
+        let Some(mut files) = self.videos.get_mut(s).and_then(Option::take) else {
+            return Ok(None);
+        };
+        let (id, fps) = (e.id.clone(), self.layout.fps);
+        let timestamps: Vec<f64> = frames.iter().map(|f| f.timestamp_s).collect();
+        // Each stream's encoder on its own core, beside the episode's data batch.
+        let task = spawn_cpu("export video encoding", move || {
+            let placed = files.encode(&id, &timestamps, &rows, size, fps);
+            (files, placed)
+        });
+        Ok(Some((s, Layout::image_key(&stream), task)))
     }
 
     /// Every stream's images have one size across the dataset (the first episode's).
@@ -362,7 +486,14 @@ impl DatasetWriter<'_> {
             close(open)?;
         }
         for (stream, video) in self.layout.streams.iter().zip(&self.layout.videos) {
-            if let Some(v) = video {
+            if let Some(v) = video.as_ref().filter(|v| v.encoded) {
+                notes.push(format!(
+                    "{}: encoded as AV1 in process (rav1e, quantizer {AV1_QUANTIZER}, yuv444p, a keyframe every 2 frames), {} x {} pixels (width x height)",
+                    Layout::image_key(stream),
+                    v.width,
+                    v.height
+                ));
+            } else if let Some(v) = video {
                 notes.push(format!(
                     "{}: the recorded {} stream re-muxed as recorded (no re-encoding), {} x {} pixels (width x height)",
                     Layout::image_key(stream),
@@ -378,8 +509,15 @@ impl DatasetWriter<'_> {
             ));
         }
         for stream in &self.from_training {
+            let encoded = self
+                .layout
+                .streams
+                .iter()
+                .zip(&self.layout.videos)
+                .any(|(s, v)| s.as_str() == stream && v.as_ref().is_some_and(|v| v.encoded));
             notes.push(format!(
-                "observation.images.{stream}: the store keeps no recorded image bytes lerobot reads for it; written from the training copies as PNG"
+                "observation.images.{stream}: the store keeps no recorded image bytes lerobot reads for it; written from the training copies{}",
+                if encoded { "" } else { " as PNG" }
             ));
         }
         write_episodes(self.root, &self.metas)?;
@@ -401,9 +539,9 @@ async fn write_dataset(
     selected: &[EpisodeRecord],
     layout: &mut Layout,
     root: &Path,
+    mut notes: Vec<String>,
     progress: &(dyn Fn(usize, usize) + Send + Sync),
 ) -> Result<(u64, Vec<String>, Vec<String>)> {
-    let mut notes = Vec::new();
     if matches!(layout.vectors, crate::layout::Vectors::Recorded { .. }) {
         // A recorded float64 vector stays float64 (the pass reads the frames table only).
         for e in selected {

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use touchline_store::{EpisodeQuery, EpisodeRecord, StoreError};
 
 use crate::error::Result;
-use crate::layout::ImageSize;
+use crate::layout::{Encode, ImageSize};
 
 /// What to export and where.
 #[derive(Debug, Clone, Default)]
@@ -25,6 +25,8 @@ pub struct ExportOptions {
     pub episodes: Vec<String>,
     /// The resolution of image features.
     pub image_size: ImageSize,
+    /// How streams without a recorded video are written (PNG images or AV1 video).
+    pub encode: Encode,
 }
 
 /// What an export wrote.

@@ -5,11 +5,13 @@
 
 use std::path::{Path, PathBuf};
 
-use touchline_store::{EpisodeId, StreamName, VideoSampleRecord, cpu_threads, par_map};
-use touchline_video::{DecodeOptions, EncodedSample, Mp4Writer, TrackFormat, VideoError, VideoFile};
+use touchline_store::{EpisodeId, MediaRecord, StreamName, VideoSampleRecord, cpu_threads, par_map};
+use touchline_video::{
+    Av1Encoder, DecodeOptions, EncodeOptions, EncodedSample, Mp4Writer, TrackFormat, VideoError, VideoFile,
+};
 
 use crate::error::{ExportError, Result};
-use crate::layout::CHUNKS_SIZE;
+use crate::layout::{AV1_QUANTIZER, CHUNKS_SIZE, frame_rgb, frame_size, keeps_recorded};
 use crate::stats::{FeatureStats, count_pixels, sample_indices};
 
 /// lerobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB`: a video file is closed once it is this large.
@@ -33,9 +35,16 @@ pub(crate) struct StreamVideos {
     next_file: u64,
 }
 
+/// What writes an open file: a re-muxer of recorded samples, or an encoder of frames.
+#[derive(Debug)]
+enum Sink {
+    Remux(Mp4Writer),
+    Encode(Box<Av1Encoder>),
+}
+
 #[derive(Debug)]
 struct OpenFile {
-    writer: Mp4Writer,
+    sink: Sink,
     path: PathBuf,
     chunk: u64,
     file: u64,
@@ -123,10 +132,13 @@ impl StreamVideos {
         {
             return Err(self.inconsistent(episode, "one sample entry and timescale", "several"));
         }
-        let full = |open: &OpenFile| {
-            open.writer.bytes() / (1024 * 1024) >= VIDEO_FILE_MB
-                || open.writer.format().sample_entry != format.sample_entry
-                || open.writer.format().timescale != format.timescale
+        let full = |open: &OpenFile| match &open.sink {
+            Sink::Remux(writer) => {
+                writer.bytes() / (1024 * 1024) >= VIDEO_FILE_MB
+                    || writer.format().sample_entry != format.sample_entry
+                    || writer.format().timescale != format.timescale
+            }
+            Sink::Encode(_) => true,
         };
         let closed = match self.open.take() {
             Some(open) if !full(&open) => {
@@ -139,10 +151,18 @@ impl StreamVideos {
                 closed
             }
         };
-        let Some(open) = self.open.as_mut() else {
+        let stream = self.stream.to_string();
+        let Some(OpenFile {
+            sink: Sink::Remux(writer),
+            path,
+            chunk,
+            file,
+            episodes,
+        }) = self.open.as_mut()
+        else {
             return Err(self.inconsistent(episode, "an open video file", "none"));
         };
-        let timescale = f64::from(open.writer.format().timescale);
+        let timescale = f64::from(writer.format().timescale);
         let pts: Vec<i64> = samples.iter().map(|s| s.pts).collect();
         let run: Vec<EncodedSample> = samples
             .into_iter()
@@ -154,9 +174,9 @@ impl StreamVideos {
                 sync: s.keyframe,
             })
             .collect();
-        let shift = open.writer.append(&run).map_err(|source| ExportError::Video {
-            path: open.path.clone(),
-            stream: self.stream.to_string(),
+        let shift = writer.append(&run).map_err(|source| ExportError::Video {
+            path: path.clone(),
+            stream,
             source: Box::new(source),
         })?;
         let time = |frame: usize| {
@@ -166,15 +186,114 @@ impl StreamVideos {
                 .map_or(0.0, |&p| (p + shift) as f64 / timescale)
         };
         let from_s = time(0);
-        open.episodes.push(EpisodeTimes {
+        episodes.push(EpisodeTimes {
             episode: episode.clone(),
             sampled: sample_indices(frames).into_iter().map(time).collect(),
         });
         let placed = Placed {
-            chunk: open.chunk,
-            file: open.file,
+            chunk: *chunk,
+            file: *file,
             from_s,
             to_s: from_s + frames as f64 / f64::from(fps.max(1)),
+        };
+        Ok((placed, closed))
+    }
+
+    /// Encodes an episode's frames (AV1, rav1e; CPU work, for a task off the runtime) onto
+    /// the open file, or a new one where that holds `VIDEO_FILE_MB`. Frame `k` is shown at
+    /// the episode's start in the file plus its recorded `timestamp`, as lerobot looks it up
+    /// (`from_timestamp + timestamp`). Returns where the episode went and the file closed to
+    /// make room, if one was.
+    pub(crate) fn encode(
+        &mut self,
+        episode: &EpisodeId,
+        timestamps: &[f64],
+        rows: &[MediaRecord],
+        size: crate::ImageSize,
+        fps: u32,
+    ) -> Result<(Placed, Option<ClosedFile>)> {
+        if rows.len() != timestamps.len() {
+            return Err(ExportError::Inconsistent {
+                episode: episode.to_string(),
+                field: format!("media.{} rows", self.stream),
+                expected: timestamps.len().to_string(),
+                got: rows.len().to_string(),
+            });
+        }
+        let recorded = keeps_recorded(rows, size);
+        let Some(first) = rows.first() else {
+            return Err(self.inconsistent(episode, "frames", "none"));
+        };
+        let (height, width) = frame_size(first, recorded);
+        let full = |open: &OpenFile| match &open.sink {
+            Sink::Encode(e) => e.bytes() / (1024 * 1024) >= VIDEO_FILE_MB,
+            Sink::Remux(_) => true,
+        };
+        let closed = match self.open.take() {
+            Some(open) if !full(&open) => {
+                self.open = Some(open);
+                None
+            }
+            other => {
+                let closed = other.map(|open| self.close(open)).transpose()?;
+                self.open = Some(self.create_encoder(height, width, fps)?);
+                closed
+            }
+        };
+        let stream = self.stream.to_string();
+        let Some(OpenFile {
+            sink: Sink::Encode(encoder),
+            path,
+            chunk,
+            file,
+            episodes,
+        }) = self.open.as_mut()
+        else {
+            return Err(self.inconsistent(episode, "an open video file", "none"));
+        };
+        let video_error = |source| ExportError::Video {
+            path: path.clone(),
+            stream: stream.clone(),
+            source: Box::new(source),
+        };
+        let timescale = f64::from(encoder.timescale());
+        let start = encoder.end_pts();
+        // lerobot's timestamps are the data column's float32 values.
+        let recorded_s = |t: &f64| f64::from(*t as f32);
+        let t0 = timestamps.first().map_or(0.0, recorded_s);
+        let mut times = Vec::with_capacity(timestamps.len());
+        for (f, r) in timestamps.iter().zip(rows) {
+            let (rgb, got) = frame_rgb(r, recorded).map_err(|reason| ExportError::Image {
+                episode: episode.to_string(),
+                stream: stream.clone(),
+                frame: r.index.0,
+                reason,
+            })?;
+            if got != (height, width) {
+                return Err(ExportError::Image {
+                    episode: episode.to_string(),
+                    stream: stream.clone(),
+                    frame: r.index.0,
+                    reason: format!("{} x {} pixels, the video is {height} x {width}", got.0, got.1),
+                });
+            }
+            let pts = start + ((recorded_s(f) - t0) * timescale).round() as i64;
+            encoder.push_rgb_at(&rgb, pts).map_err(video_error)?;
+            times.push(pts as f64 / timescale);
+        }
+        let from_s = start as f64 / timescale - t0;
+        episodes.push(EpisodeTimes {
+            episode: episode.clone(),
+            sampled: sample_indices(times.len())
+                .into_iter()
+                .filter_map(|k| times.get(k).copied())
+                .collect(),
+        });
+        let placed = Placed {
+            chunk: *chunk,
+            file: *file,
+            from_s,
+            to_s: from_s + timestamps.len() as f64 / f64::from(fps.max(1)),
         };
         Ok((placed, closed))
     }
@@ -184,11 +303,44 @@ impl StreamVideos {
         self.open.take().map(|open| self.close(open)).transpose()
     }
 
-    fn create(&mut self, mut format: TrackFormat) -> Result<OpenFile> {
+    /// The next file's place and path.
+    fn next_path(&mut self) -> (u64, u64, PathBuf) {
         let ordinal = self.next_file;
         self.next_file += 1;
         let (chunk, file) = (ordinal / CHUNKS_SIZE, ordinal % CHUNKS_SIZE);
-        let path = self.dir.join(format!("chunk-{chunk:03}/file-{file:03}.mp4"));
+        (
+            chunk,
+            file,
+            self.dir.join(format!("chunk-{chunk:03}/file-{file:03}.mp4")),
+        )
+    }
+
+    fn create_encoder(&mut self, height: u32, width: u32, fps: u32) -> Result<OpenFile> {
+        let (chunk, file, path) = self.next_path();
+        let options = EncodeOptions {
+            fps,
+            quantizer: AV1_QUANTIZER,
+            // 4:2:0 cannot hold the colour edges of small frames (a VR-teleop wrist camera's
+            // 128 x 96 frames came out at 38.7 dB at any quantizer).
+            full_chroma: true,
+            ..Default::default()
+        };
+        let encoder = Av1Encoder::create(&path, width, height, &options).map_err(|source| ExportError::Video {
+            path: path.clone(),
+            stream: self.stream.to_string(),
+            source: Box::new(source),
+        })?;
+        Ok(OpenFile {
+            sink: Sink::Encode(Box::new(encoder)),
+            path,
+            chunk,
+            file,
+            episodes: Vec::new(),
+        })
+    }
+
+    fn create(&mut self, mut format: TrackFormat) -> Result<OpenFile> {
+        let (chunk, file, path) = self.next_path();
         if let Some(info) = TrackFormat::describe(&format.sample_entry) {
             (format.width, format.height) = (info.width, info.height);
         }
@@ -198,7 +350,7 @@ impl StreamVideos {
             source: Box::new(source),
         })?;
         Ok(OpenFile {
-            writer,
+            sink: Sink::Remux(writer),
             path,
             chunk,
             file,
@@ -207,7 +359,11 @@ impl StreamVideos {
     }
 
     fn close(&self, open: OpenFile) -> Result<ClosedFile> {
-        open.writer.finish().map_err(|source| ExportError::Video {
+        let finished = match open.sink {
+            Sink::Remux(writer) => writer.finish().map(|_| ()),
+            Sink::Encode(encoder) => encoder.finish().map(|_| ()),
+        };
+        finished.map_err(|source| ExportError::Video {
             path: open.path.clone(),
             stream: self.stream.to_string(),
             source: Box::new(source),

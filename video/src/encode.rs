@@ -3,7 +3,7 @@
 //! libsvtav1: one `av01` track, yuv420p (BT.601, limited range), a keyframe every `gop`
 //! frames (LeRobot's `g=2`), constant frame rate.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use mp4_atom::{Av01, Av1c, Colr, Encode, Visual};
 use rav1e::color::{ColorDescription, ColorPrimaries, MatrixCoefficients, PixelRange, TransferCharacteristics};
@@ -14,7 +14,7 @@ use rav1e::prelude::{
 use crate::demux::EncodedSample;
 use crate::error::{Result, VideoError};
 use crate::mux::{Mp4Writer, TrackFormat};
-use crate::yuv::rgb_to_yuv420;
+use crate::yuv::{rgb_to_yuv420, rgb_to_yuv444};
 
 /// How to encode.
 #[derive(Debug, Clone)]
@@ -29,6 +29,9 @@ pub struct EncodeOptions {
     pub quantizer: usize,
     /// Encoder threads (0: rayon's default).
     pub threads: usize,
+    /// 4:4:4 chroma (AV1's High profile, `yuv444p`) instead of 4:2:0 (`yuv420p`, what
+    /// LeRobot's encoder writes): colour edges a pixel wide survive, at about twice the bytes.
+    pub full_chroma: bool,
 }
 
 impl Default for EncodeOptions {
@@ -39,6 +42,7 @@ impl Default for EncodeOptions {
             speed: 10,
             quantizer: 80,
             threads: 1,
+            full_chroma: false,
         }
     }
 }
@@ -98,10 +102,6 @@ fn strip_temporal_delimiters(data: &[u8]) -> Vec<u8> {
 }
 
 /// Encodes RGB24 frames of `width` x `height` (even sizes) into an AV1 MP4 at `path`.
-#[expect(
-    clippy::too_many_lines,
-    reason = "the encoder's configuration, the sample entry and the frame loop, in order"
-)]
 pub fn encode_av1_mp4<'a>(
     path: &Path,
     width: u32,
@@ -109,44 +109,245 @@ pub fn encode_av1_mp4<'a>(
     frames: impl IntoIterator<Item = &'a [u8]>,
     options: &EncodeOptions,
 ) -> Result<EncodeReport> {
-    if width == 0
-        || height == 0
-        || !width.is_multiple_of(2)
-        || !height.is_multiple_of(2)
-        || width > 8192
-        || height > 8192
-    {
-        return Err(encode_error(
-            path,
-            format!("{width} x {height}: sizes must be even, 2 ..= 8192"),
-        ));
+    let mut encoder = Av1Encoder::create(path, width, height, options)?;
+    for rgb in frames {
+        encoder.push_rgb(rgb)?;
     }
-    if options.fps == 0 {
-        return Err(encode_error(path, "fps 0"));
-    }
-    let encoder = EncoderConfig {
-        width: width as usize,
-        height: height as usize,
-        bit_depth: 8,
-        chroma_sampling: ChromaSampling::Cs420,
-        pixel_range: PixelRange::Limited,
-        color_description: Some(ColorDescription {
-            color_primaries: ColorPrimaries::BT709,
-            transfer_characteristics: TransferCharacteristics::BT709,
-            matrix_coefficients: MatrixCoefficients::BT601,
-        }),
-        time_base: Rational::new(1, u64::from(options.fps)),
-        min_key_frame_interval: options.gop.max(1),
-        max_key_frame_interval: options.gop.max(1),
-        low_latency: true,
-        quantizer: options.quantizer.min(255),
-        speed_settings: SpeedSettings::from_preset(options.speed.min(10)),
-        ..Default::default()
-    };
-    let config = Config::new().with_encoder_config(encoder).with_threads(options.threads);
-    let mut context: Context<u8> = config.new_context().map_err(|e| encode_error(path, e))?;
+    encoder.finish()
+}
 
-    // Available from the configuration alone: the sequence header goes into `av1C`.
+/// An AV1 MP4 file being encoded frame by frame: for a caller whose frames arrive in pieces
+/// (an export writes many episodes into one file), and one that moves the encoder between
+/// threads between pieces. [`Av1Encoder::push_rgb`] shows frame `k` at `k / fps` seconds;
+/// [`Av1Encoder::push_rgb_at`] at a time of the caller's (a recorded clock).
+pub struct Av1Encoder {
+    path: PathBuf,
+    context: Context<u8>,
+    writer: Mp4Writer,
+    width: usize,
+    height: usize,
+    full_chroma: bool,
+    /// Ticks a frame lasts in the track's timescale.
+    delta: u32,
+    sent: usize,
+    keyframes: usize,
+    /// Presentation times of the frames sent and not yet out of the encoder.
+    pending: std::collections::VecDeque<i64>,
+    /// Presentation time of the last frame sent.
+    last_pts: Option<i64>,
+}
+
+impl std::fmt::Debug for Av1Encoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Av1Encoder")
+            .field("path", &self.path)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("sent", &self.sent)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Av1Encoder {
+    /// Configures rav1e for `width` x `height` (even sizes) and creates `path` with the
+    /// sample entry the sequence header gives.
+    pub fn create(path: &Path, width: u32, height: u32, options: &EncodeOptions) -> Result<Self> {
+        if width == 0
+            || height == 0
+            || !width.is_multiple_of(2)
+            || !height.is_multiple_of(2)
+            || width > 8192
+            || height > 8192
+        {
+            return Err(encode_error(
+                path,
+                format!("{width} x {height}: sizes must be even, 2 ..= 8192"),
+            ));
+        }
+        if options.fps == 0 {
+            return Err(encode_error(path, "fps 0"));
+        }
+        let encoder = EncoderConfig {
+            width: width as usize,
+            height: height as usize,
+            bit_depth: 8,
+            chroma_sampling: if options.full_chroma {
+                ChromaSampling::Cs444
+            } else {
+                ChromaSampling::Cs420
+            },
+            pixel_range: PixelRange::Limited,
+            color_description: Some(ColorDescription {
+                color_primaries: ColorPrimaries::BT709,
+                transfer_characteristics: TransferCharacteristics::BT709,
+                matrix_coefficients: MatrixCoefficients::BT601,
+            }),
+            time_base: Rational::new(1, u64::from(options.fps)),
+            min_key_frame_interval: options.gop.max(1),
+            max_key_frame_interval: options.gop.max(1),
+            low_latency: true,
+            quantizer: options.quantizer.min(255),
+            speed_settings: SpeedSettings::from_preset(options.speed.min(10)),
+            ..Default::default()
+        };
+        let config = Config::new().with_encoder_config(encoder).with_threads(options.threads);
+        let context: Context<u8> = config.new_context().map_err(|e| encode_error(path, e))?;
+        let sample_entry = av01_entry(path, &context, width, height, options.full_chroma)?;
+        let ticks = timescale(options.fps);
+        let writer = Mp4Writer::create(
+            path,
+            TrackFormat {
+                sample_entry,
+                timescale: ticks,
+                width,
+                height,
+            },
+        )?;
+        Ok(Av1Encoder {
+            path: path.to_owned(),
+            context,
+            writer,
+            width: width as usize,
+            height: height as usize,
+            full_chroma: options.full_chroma,
+            delta: ticks / options.fps,
+            sent: 0,
+            keyframes: 0,
+            pending: std::collections::VecDeque::new(),
+            last_pts: None,
+        })
+    }
+
+    /// Frames sent so far.
+    pub fn frames(&self) -> usize {
+        self.sent
+    }
+
+    /// Ticks a second of the track (`fps * 512`, as FFmpeg chooses).
+    pub fn timescale(&self) -> u32 {
+        self.writer.format().timescale
+    }
+
+    /// Where the file's timeline ends so far: the last frame's time plus one frame at the
+    /// nominal rate (0 before the first frame), in the track's timescale.
+    pub fn end_pts(&self) -> i64 {
+        self.last_pts.map_or(0, |p| p + i64::from(self.delta))
+    }
+
+    /// Bytes written so far (the encoder holds a few frames back until `finish`).
+    pub fn bytes(&self) -> u64 {
+        self.writer.bytes()
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Encodes the next frame (`width * height * 3` bytes of RGB24), shown one frame at the
+    /// nominal rate after the last.
+    pub fn push_rgb(&mut self, rgb: &[u8]) -> Result<()> {
+        self.push_rgb_at(rgb, self.end_pts())
+    }
+
+    /// Encodes the next frame, shown at `pts` (the track's timescale): after the last frame's
+    /// time, and at 0 for the file's first frame (an MP4's timeline starts at its first sample).
+    pub fn push_rgb_at(&mut self, rgb: &[u8], pts: i64) -> Result<()> {
+        match self.last_pts {
+            None if pts != 0 => {
+                return Err(encode_error(&self.path, format!("the first frame at {pts}, not 0")));
+            }
+            Some(last) if pts <= last => {
+                return Err(encode_error(
+                    &self.path,
+                    format!("frame {} at {pts}, not after the last frame's {last}", self.sent),
+                ));
+            }
+            _ => {}
+        }
+        let (w, h) = (self.width, self.height);
+        if rgb.len() != w * h * 3 {
+            return Err(encode_error(
+                &self.path,
+                format!(
+                    "frame {}: {} bytes, expected {} ({w} x {h} RGB)",
+                    self.sent,
+                    rgb.len(),
+                    w * h * 3
+                ),
+            ));
+        }
+        let (y, u, v, chroma_width) = if self.full_chroma {
+            let (y, u, v) = rgb_to_yuv444(w, h, rgb);
+            (y, u, v, w)
+        } else {
+            let (y, u, v) = rgb_to_yuv420(w, h, rgb);
+            (y, u, v, w.div_ceil(2))
+        };
+        let mut frame = self.context.new_frame();
+        frame.planes[0].copy_from_raw_u8(&y, w, 1);
+        frame.planes[1].copy_from_raw_u8(&u, chroma_width, 1);
+        frame.planes[2].copy_from_raw_u8(&v, chroma_width, 1);
+        self.context
+            .send_frame(frame)
+            .map_err(|e| encode_error(&self.path, e))?;
+        self.pending.push_back(pts);
+        self.last_pts = Some(pts);
+        self.sent += 1;
+        self.write_packets(false)
+    }
+
+    /// Flushes the encoder, writes `moov`, and says what the file holds.
+    pub fn finish(mut self) -> Result<EncodeReport> {
+        self.context.flush();
+        self.write_packets(true)?;
+        let frames_out = self.writer.samples();
+        if frames_out != self.sent {
+            return Err(encode_error(
+                &self.path,
+                format!("{} frames in, {frames_out} packets out", self.sent),
+            ));
+        }
+        let keyframes = self.keyframes;
+        let bytes = self.writer.finish()?;
+        Ok(EncodeReport {
+            frames: frames_out,
+            keyframes,
+            bytes,
+        })
+    }
+
+    /// Moves the packets the encoder has ready into the file (no reordering: `low_latency`,
+    /// so the n-th packet is the n-th frame).
+    fn write_packets(&mut self, flushing: bool) -> Result<()> {
+        loop {
+            match self.context.receive_packet() {
+                Ok(packet) => {
+                    let key = packet.frame_type == FrameType::KEY;
+                    self.keyframes += usize::from(key);
+                    let Some(at) = self.pending.pop_front() else {
+                        return Err(encode_error(&self.path, "a packet for no frame sent"));
+                    };
+                    self.writer.push(&EncodedSample {
+                        data: strip_temporal_delimiters(&packet.data),
+                        dts: at,
+                        pts: at,
+                        duration: self.delta,
+                        sync: key,
+                    })?;
+                }
+                Err(EncoderStatus::Encoded) => {}
+                Err(EncoderStatus::NeedMoreData) if !flushing => return Ok(()),
+                Err(EncoderStatus::LimitReached | EncoderStatus::NeedMoreData) => return Ok(()),
+                Err(e) => return Err(encode_error(&self.path, e)),
+            }
+        }
+    }
+}
+
+/// The `av01` sample entry of what `context` encodes: the sequence header goes into `av1C`
+/// (available from the configuration alone, before any frame).
+fn av01_entry(path: &Path, context: &Context<u8>, width: u32, height: u32, full_chroma: bool) -> Result<Vec<u8>> {
     let config_obus = context.container_sequence_header();
     let av01 = Av01 {
         visual: Visual {
@@ -160,14 +361,15 @@ pub fn encode_av1_mp4<'a>(
             depth: 24,
         },
         av1c: Av1c {
-            seq_profile: 0,
+            // High profile for 4:4:4 8-bit, Main for 4:2:0.
+            seq_profile: u8::from(full_chroma),
             seq_level_idx_0: config_obus.get(1).map(|b| b & 0x1f).unwrap_or(31),
             seq_tier_0: false,
             high_bitdepth: false,
             twelve_bit: false,
             monochrome: false,
-            chroma_subsampling_x: true,
-            chroma_subsampling_y: true,
+            chroma_subsampling_x: !full_chroma,
+            chroma_subsampling_y: !full_chroma,
             chroma_sample_position: 0,
             initial_presentation_delay: None,
             config_obus: config_obus.get(4..).map(<[u8]>::to_vec).unwrap_or_default(),
@@ -182,80 +384,7 @@ pub fn encode_av1_mp4<'a>(
     };
     let mut sample_entry = Vec::new();
     av01.encode(&mut sample_entry).map_err(|e| encode_error(path, e))?;
-    let ticks = timescale(options.fps);
-    let delta = ticks / options.fps;
-    let mut writer = Mp4Writer::create(
-        path,
-        TrackFormat {
-            sample_entry,
-            timescale: ticks,
-            width,
-            height,
-        },
-    )?;
-    let mut keyframes = 0usize;
-
-    let mut write_packets = |context: &mut Context<u8>, writer: &mut Mp4Writer, flushing: bool| -> Result<()> {
-        loop {
-            match context.receive_packet() {
-                Ok(packet) => {
-                    let key = packet.frame_type == FrameType::KEY;
-                    keyframes += usize::from(key);
-                    let at = i64::try_from(writer.samples()).unwrap_or(i64::MAX) * i64::from(delta);
-                    writer.push(&EncodedSample {
-                        data: strip_temporal_delimiters(&packet.data),
-                        dts: at,
-                        pts: at,
-                        duration: delta,
-                        sync: key,
-                    })?;
-                }
-                Err(EncoderStatus::Encoded) => {}
-                Err(EncoderStatus::NeedMoreData) if !flushing => return Ok(()),
-                Err(EncoderStatus::LimitReached) => return Ok(()),
-                Err(EncoderStatus::NeedMoreData) => return Ok(()),
-                Err(e) => return Err(encode_error(path, e)),
-            }
-        }
-    };
-
-    let (w, h) = (width as usize, height as usize);
-    let mut count = 0usize;
-    for rgb in frames {
-        if rgb.len() != w * h * 3 {
-            return Err(encode_error(
-                path,
-                format!(
-                    "frame {count}: {} bytes, expected {} ({w} x {h} RGB)",
-                    rgb.len(),
-                    w * h * 3
-                ),
-            ));
-        }
-        let (y, u, v) = rgb_to_yuv420(w, h, rgb);
-        let mut frame = context.new_frame();
-        frame.planes[0].copy_from_raw_u8(&y, w, 1);
-        frame.planes[1].copy_from_raw_u8(&u, w.div_ceil(2), 1);
-        frame.planes[2].copy_from_raw_u8(&v, w.div_ceil(2), 1);
-        context.send_frame(frame).map_err(|e| encode_error(path, e))?;
-        count += 1;
-        write_packets(&mut context, &mut writer, false)?;
-    }
-    context.flush();
-    write_packets(&mut context, &mut writer, true)?;
-    let frames_out = writer.samples();
-    if frames_out != count {
-        return Err(encode_error(
-            path,
-            format!("{count} frames in, {frames_out} packets out"),
-        ));
-    }
-    let bytes = writer.finish()?;
-    Ok(EncodeReport {
-        frames: frames_out,
-        keyframes,
-        bytes,
-    })
+    Ok(sample_entry)
 }
 
 #[cfg(test)]
@@ -269,5 +398,98 @@ mod tests {
         assert_eq!(strip_temporal_delimiters(&data), vec![0x0a, 0x03, 1, 2, 3]);
         // Truncated size field: kept as is, no panic.
         assert_eq!(strip_temporal_delimiters(&[0x0a, 0x85]), vec![0x0a, 0x85]);
+    }
+
+    fn frames(n: usize) -> Vec<Vec<u8>> {
+        (0..n)
+            .map(|k| (0..32 * 16 * 3).map(|i| ((i * 7 + k * 29) % 251) as u8).collect())
+            .collect()
+    }
+
+    #[test]
+    fn an_encoder_fed_in_pieces_on_other_threads_writes_the_file_of_one_call() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames = frames(7);
+        let options = EncodeOptions::default();
+        let whole = dir.path().join("whole.mp4");
+        encode_av1_mp4(&whole, 32, 16, frames.iter().map(Vec::as_slice), &options).unwrap();
+        let pieces = dir.path().join("pieces.mp4");
+        let mut encoder = Av1Encoder::create(&pieces, 32, 16, &options).unwrap();
+        for piece in frames.chunks(3) {
+            let piece = piece.to_vec();
+            // Moved to another thread and back, as an export does between episodes.
+            encoder = std::thread::spawn(move || {
+                for f in &piece {
+                    encoder.push_rgb(f).unwrap();
+                }
+                encoder
+            })
+            .join()
+            .unwrap();
+        }
+        assert_eq!(encoder.end_pts(), 7 * 512);
+        let report = encoder.finish().unwrap();
+        assert_eq!(report.frames, 7);
+        assert_eq!(std::fs::read(&whole).unwrap(), std::fs::read(&pieces).unwrap());
+    }
+
+    #[test]
+    fn full_chroma_keeps_a_one_pixel_colour_stripe_that_4_2_0_smears() {
+        // Red and blue columns one pixel wide: 4:2:0 averages them into one chroma sample.
+        let (w, h) = (32usize, 16usize);
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| if i % 2 == 0 { [200, 30, 30] } else { [30, 30, 200] })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let psnr = |full_chroma: bool| {
+            let path = dir.path().join(format!("stripes-{full_chroma}.mp4"));
+            let options = EncodeOptions {
+                quantizer: 20,
+                full_chroma,
+                ..Default::default()
+            };
+            encode_av1_mp4(&path, w as u32, h as u32, [rgb.as_slice(); 2], &options).unwrap();
+            let video = crate::VideoFile::open(&path).unwrap();
+            let picture = video
+                .decode(&[0.0], &crate::DecodeOptions::default())
+                .unwrap()
+                .next()
+                .unwrap()
+                .unwrap();
+            let back = picture.to_rgb();
+            let mse: f64 = back
+                .iter()
+                .zip(&rgb)
+                .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
+                .sum::<f64>()
+                / rgb.len() as f64;
+            10.0 * (255.0f64 * 255.0 / mse.max(1e-9)).log10()
+        };
+        let (full, sub) = (psnr(true), psnr(false));
+        assert!(full >= 40.0, "4:4:4 {full:.1} dB");
+        assert!(
+            sub < 30.0,
+            "4:2:0 {sub:.1} dB: the stripes should not survive subsampling"
+        );
+    }
+
+    #[test]
+    fn frames_at_recorded_times_are_shown_then_and_times_that_step_back_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("clock.mp4");
+        let frames = frames(4);
+        let mut encoder = Av1Encoder::create(&path, 32, 16, &EncodeOptions::default()).unwrap();
+        assert!(encoder.push_rgb_at(&frames[0], 5).is_err(), "a file starts at 0");
+        // A recorded clock with jitter and a dropped frame.
+        let times: [i64; 4] = [0, 530, 1500, 2040];
+        for (f, t) in frames.iter().zip(times) {
+            encoder.push_rgb_at(f, t).unwrap();
+        }
+        let refused = encoder.push_rgb_at(&frames[0], 2040).unwrap_err();
+        assert!(refused.to_string().contains("not after"), "{refused}");
+        encoder.finish().unwrap();
+        let video = crate::VideoFile::open(&path).unwrap();
+        let want: Vec<f64> = times.iter().map(|t| *t as f64 / f64::from(30 * 512)).collect();
+        assert_eq!(video.frame_times(), want);
     }
 }

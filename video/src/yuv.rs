@@ -276,6 +276,27 @@ pub(crate) fn rgb_to_yuv420(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>
     (y, u, v)
 }
 
+/// RGB24 to BT.601 limited-range YUV 4:4:4 planes (the encoder's input for `full_chroma`).
+pub(crate) fn rgb_to_yuv444(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>, Vec<u8>, Vec<u8>) {
+    let (kr, kb) = (0.299, 0.114);
+    let kg = 1.0 - kr - kb;
+    let n = width * height;
+    let (mut y, mut u, mut v) = (vec![16u8; n], vec![128u8; n], vec![128u8; n]);
+    for (((px, y), u), v) in rgb.chunks_exact(3).zip(&mut y).zip(&mut u).zip(&mut v) {
+        let &[r, g, b] = px else { continue };
+        let (r, g, b) = (f64::from(r), f64::from(g), f64::from(b));
+        let l = kr * r + kg * g + kb * b;
+        *y = (16.0 + l * 219.0 / 255.0).round().clamp(0.0, 255.0) as u8;
+        *u = (128.0 + (b - l) / (2.0 * (1.0 - kb)) * 224.0 / 255.0)
+            .round()
+            .clamp(0.0, 255.0) as u8;
+        *v = (128.0 + (r - l) / (2.0 * (1.0 - kr)) * 224.0 / 255.0)
+            .round()
+            .clamp(0.0, 255.0) as u8;
+    }
+    (y, u, v)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
