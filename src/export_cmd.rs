@@ -32,7 +32,7 @@ pub enum ImageSizeArg {
 pub enum EncodeArg {
     /// Image features, each frame a PNG (or its recorded PNG/JPEG bytes): lossless.
     Png,
-    /// Video features encoded in process (AV1, rav1e): at least 40 dB PSNR, far smaller.
+    /// Video features encoded in process (AV1, rav1e, 4:4:4, quantizer 60): lossy, smaller for camera frames.
     Av1,
 }
 

@@ -46,12 +46,14 @@ pub enum Encode {
     Png,
     /// A `video` feature encoded in process (AV1 by rav1e, yuv444p, a keyframe every 2
     /// frames as lerobot's encoder writes them) at [`AV1_QUANTIZER`]: at least 40 dB PSNR
-    /// against the frames the PNG export writes (tests/export.rs).
+    /// against the frames the PNG export writes for the simulator's streams (tests/export.rs),
+    /// less for small or busy frames (docs/EXPORT.md).
     Av1,
 }
 
 /// rav1e's base quantizer of `Encode::Av1` (0 ..= 255, lower is better). The worst frame of
-/// tests/export.rs's exports must reach 40 dB PSNR against the PNG export's frames.
+/// tests/export.rs's exports must reach 40 dB PSNR against the PNG export's frames; small or
+/// busy frames need a lower one (docs/EXPORT.md).
 pub const AV1_QUANTIZER: usize = 60;
 
 /// Where an episode's state and action vectors come from.
