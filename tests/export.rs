@@ -53,22 +53,41 @@ fn lerobot_check(
     label: &str,
 ) -> serde_json::Value {
     let checked = scratch.join(format!("checked-{}.json", label.replace('/', "-")));
+    python_check(
+        python,
+        "lerobot_export.py",
+        &[export, source.unwrap_or(Path::new("-"))],
+        &checked,
+        scratch,
+        label,
+    )
+}
+
+/// Runs tests/python/`script` with `args` and then the report path `checked` (offline, the
+/// Hugging Face cache in `scratch`), and returns the report it wrote.
+fn python_check(
+    python: &Path,
+    script: &str,
+    args: &[&Path],
+    checked: &Path,
+    scratch: &Path,
+    label: &str,
+) -> serde_json::Value {
     let run = Command::new(python)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_export.py"))
-        .arg(export)
-        .arg(source.unwrap_or(Path::new("-")))
-        .arg(&checked)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python").join(script))
+        .args(args)
+        .arg(checked)
         .env("HF_HUB_OFFLINE", "1")
         .env("HF_DATASETS_CACHE", scratch.join("hf-cache"))
         .output()
         .unwrap();
     assert!(
         run.status.success(),
-        "{label}: lerobot_export.py: {}\n{}",
+        "{label}: {script}: {}\n{}",
         String::from_utf8_lossy(&run.stdout),
         String::from_utf8_lossy(&run.stderr)
     );
-    serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap()
+    serde_json::from_slice(&std::fs::read(checked).unwrap()).unwrap()
 }
 
 fn source_frames(dataset: &Path) -> u64 {
@@ -483,22 +502,7 @@ fn encoded_export_matches_the_lossless_one(
         "{seen}"
     );
     let checked = scratch.join(format!("psnr-{system}.json"));
-    let run = Command::new(python)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/lerobot_psnr.py"))
-        .arg(&out)
-        .arg(png)
-        .arg(&checked)
-        .env("HF_HUB_OFFLINE", "1")
-        .env("HF_DATASETS_CACHE", scratch.join("hf-cache"))
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{system}: lerobot_psnr.py: {}\n{}",
-        String::from_utf8_lossy(&run.stdout),
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let psnr: serde_json::Value = serde_json::from_slice(&std::fs::read(&checked).unwrap()).unwrap();
+    let psnr = python_check(python, "lerobot_psnr.py", &[&out, png], &checked, scratch, system);
     for key in &images {
         let worst = psnr["keys"][key.as_str()]["worst_db"].as_f64().unwrap();
         assert!(worst >= 40.0, "{system} {key}: worst frame {worst:.2} dB: {psnr}");

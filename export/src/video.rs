@@ -140,17 +140,8 @@ impl StreamVideos {
             }
             Sink::Encode(_) => true,
         };
-        let closed = match self.open.take() {
-            Some(open) if !full(&open) => {
-                self.open = Some(open);
-                None
-            }
-            other => {
-                let closed = other.map(|open| self.close(open)).transpose()?;
-                self.open = Some(self.create(format)?);
-                closed
-            }
-        };
+        let keep = self.open.as_ref().is_some_and(|open| !full(open));
+        let closed = self.make_room(keep, |me| me.create(format))?;
         let stream = self.stream.to_string();
         let Some(OpenFile {
             sink: Sink::Remux(writer),
@@ -229,17 +220,8 @@ impl StreamVideos {
             Sink::Encode(e) => e.bytes() / (1024 * 1024) >= VIDEO_FILE_MB,
             Sink::Remux(_) => true,
         };
-        let closed = match self.open.take() {
-            Some(open) if !full(&open) => {
-                self.open = Some(open);
-                None
-            }
-            other => {
-                let closed = other.map(|open| self.close(open)).transpose()?;
-                self.open = Some(self.create_encoder(height, width, fps)?);
-                closed
-            }
-        };
+        let keep = self.open.as_ref().is_some_and(|open| !full(open));
+        let closed = self.make_room(keep, |me| me.create_encoder(height, width, fps))?;
         let stream = self.stream.to_string();
         let Some(OpenFile {
             sink: Sink::Encode(encoder),
@@ -301,6 +283,22 @@ impl StreamVideos {
     /// Closes the open file, if any.
     pub(crate) fn finish(&mut self) -> Result<Option<ClosedFile>> {
         self.open.take().map(|open| self.close(open)).transpose()
+    }
+
+    /// Keeps the open file where `keep`, else closes it (if any) and opens `create`'s: the
+    /// one place a stream's files roll over, for re-muxed and encoded episodes alike. Returns
+    /// the file closed, if one was.
+    fn make_room(
+        &mut self,
+        keep: bool,
+        create: impl FnOnce(&mut Self) -> Result<OpenFile>,
+    ) -> Result<Option<ClosedFile>> {
+        if keep && self.open.is_some() {
+            return Ok(None);
+        }
+        let closed = self.open.take().map(|open| self.close(open)).transpose()?;
+        self.open = Some(create(self)?);
+        Ok(closed)
     }
 
     /// The next file's place and path.
