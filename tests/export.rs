@@ -647,3 +647,206 @@ async fn a_umi_replay_buffer_exports_as_one_that_zarr_and_umis_reader_open() {
     assert!(err.contains(joints.id.as_str()) && err.contains("joint space"), "{err}");
     assert!(!refused.exists() && leftovers(dir.path()).is_empty());
 }
+
+/// POSTs `body` to `/v1/exports` with `token`: the status and the answer's JSON.
+async fn ask_export(server: &support::Server, token: &str, body: serde_json::Value) -> (u16, serde_json::Value) {
+    let response = reqwest::Client::new()
+        .post(server.url("/v1/exports"))
+        .bearer_auth(token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    let status = response.status().as_u16();
+    (status, response.json().await.unwrap_or_default())
+}
+
+/// Polls the export until `state` (at most `seconds`).
+async fn wait_export(server: &support::Server, token: &str, id: &str, state: &str, seconds: u64) -> serde_json::Value {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(seconds);
+    loop {
+        let row = server.get_json(&format!("/v1/exports/{id}"), token).await;
+        if row["state"] == state || std::time::Instant::now() > deadline {
+            assert_eq!(row["state"], state, "export {id} did not become {state}: {row}");
+            return row;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}
+
+/// `GET /v1/exports/{id}/dataset.tar` with `token`.
+async fn download(server: &support::Server, token: &str, id: &str) -> reqwest::Response {
+    reqwest::Client::new()
+        .get(server.url(&format!("/v1/exports/{id}/dataset.tar")))
+        .bearer_auth(token)
+        .send()
+        .await
+        .unwrap()
+}
+
+/// A store holding the LeRobot v3.0 fixture, in `dir/store`.
+async fn fixture_store(dir: &Path) -> Store {
+    let store = support::new_store(&dir.join("store")).await;
+    support::ingest(&store, &support::fixtures().join("lerobot/v30")).await;
+    store
+}
+
+/// `POST /v1/exports` answers at once what it cannot export: an expression that does not
+/// parse or selects nothing (422 naming it), LeRobot options for UMI (422), unknown fields
+/// (400), no token (401), a selection past `export_max_episodes` (422), exports past
+/// `export_max_pending` (429); a queued export's dataset is not ready (409).
+#[tokio::test]
+async fn export_requests_that_cannot_be_served_are_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = fixture_store(dir.path()).await;
+    let config = touchline_api::ServiceConfig {
+        export_runners: 0,
+        export_max_episodes: 1,
+        export_max_pending: 1,
+        ..Default::default()
+    };
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", config).await;
+    let reader = server.tokens.reader.clone();
+    let refused = |body: serde_json::Value| {
+        let (server, reader) = (&server, &reader);
+        async move { ask_export(server, reader, body).await }
+    };
+    let (status, body) = refused(serde_json::json!({"format": "lerobot", "where": "valid and ("})).await;
+    assert_eq!(status, 422, "{body}");
+    assert!(body["error"].as_str().unwrap().starts_with("where: "), "{body}");
+    let (status, body) = refused(serde_json::json!({"format": "lerobot", "where": "frame_count > 100000"})).await;
+    assert_eq!(status, 422, "{body}");
+    assert!(
+        body["error"].as_str().unwrap().contains("frame_count > 100000"),
+        "{body}"
+    );
+    let (status, body) = refused(serde_json::json!({"format": "umi", "encode": "av1"})).await;
+    assert_eq!(status, 422, "{body}");
+    let (status, _) = refused(serde_json::json!({"format": "lerobot", "colour": "red"})).await;
+    assert_eq!(status, 400);
+    let (status, _) = ask_export(&server, "not-a-token", serde_json::json!({"format": "lerobot"})).await;
+    assert_eq!(status, 401);
+    let (status, body) = refused(serde_json::json!({"format": "lerobot"})).await;
+    assert_eq!(status, 422, "{body}");
+    assert!(
+        body["error"]
+            .as_str()
+            .unwrap()
+            .contains("at most 1 (export_max_episodes)"),
+        "{body}"
+    );
+    let first = store.snapshot(None).await.unwrap().episodes().await.unwrap()[0]
+        .id
+        .to_string();
+    let one = serde_json::json!({"format": "lerobot", "episodes": [first]});
+    let (status, queued) = refused(one.clone()).await;
+    assert_eq!(status, 202, "{queued}");
+    assert_eq!(queued["state"], "queued", "{queued}");
+    let (status, body) = refused(one).await;
+    assert_eq!(status, 429, "{body}");
+    let early = download(&server, &reader, queued["id"].as_str().unwrap()).await;
+    assert_eq!(early.status(), 409);
+    server.stop().await;
+}
+
+/// A queued export is written by the server's runner, downloads as a tar that unpacks to a
+/// dataset the real lerobot loads with the source's values bit for bit and the same files as
+/// `touchline export lerobot`; once its time is up its files are gone (410).
+#[tokio::test]
+async fn the_service_exports_a_selection_as_a_tar_that_lerobot_loads_then_removes_it() {
+    let Some(python) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let source = support::fixtures().join("lerobot/v30");
+    let store = fixture_store(dir.path()).await;
+    let config = touchline_api::ServiceConfig {
+        export_keep_s: 4,
+        ..Default::default()
+    };
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", config).await;
+    let reader = server.tokens.reader.clone();
+    let (status, queued) = ask_export(&server, &reader, serde_json::json!({"format": "lerobot"})).await;
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_str().unwrap().to_owned();
+    assert_eq!(queued["episodes"], 2, "{queued}");
+    let version = queued["version"].as_i64().unwrap();
+    assert_eq!(version, store.latest_version().await.unwrap() as i64);
+    let done = wait_export(&server, &reader, &id, "succeeded", 120).await;
+    assert_eq!(done["download"], format!("/v1/exports/{id}/dataset.tar"), "{done}");
+    assert_eq!(done["report"]["episodes"], 2, "{done}");
+    assert!(
+        done["report"].get("out").is_none(),
+        "the server's paths stay on the server: {done}"
+    );
+    assert!(
+        done["bytes"].as_i64().unwrap() > 0 && done["expires_ms"].as_i64().is_some(),
+        "{done}"
+    );
+    let listed = server.get_json("/v1/exports", &reader).await;
+    assert_eq!(listed[0]["id"], id.as_str(), "{listed}");
+
+    let response = download(&server, &reader, &id).await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "application/x-tar");
+    let tar_bytes = response.bytes().await.unwrap();
+    let unpacked = dir.path().join("downloaded");
+    tar::Archive::new(tar_bytes.as_ref()).unpack(&unpacked).unwrap();
+    let dataset = unpacked.join(format!("touchline-v{version}-{}", &id[..8]));
+    assert!(dataset.join("meta/info.json").is_file(), "{}", dataset.display());
+
+    // The same files as the CLI's export of the same selection.
+    let cli = dir.path().join("cli-export");
+    let options = ExportOptions {
+        out: cli.clone(),
+        ..Default::default()
+    };
+    export_lerobot(&store.snapshot(None).await.unwrap(), &options, &|_, _| {})
+        .await
+        .unwrap();
+    let files = |root: &Path| {
+        let mut out: Vec<String> = walk(root)
+            .into_iter()
+            .map(|p| p.strip_prefix(root).unwrap().display().to_string())
+            .collect();
+        out.sort();
+        out
+    };
+    assert_eq!(files(&dataset), files(&cli));
+    for file in files(&cli)
+        .iter()
+        .filter(|f| f.starts_with("data/") || f.starts_with("videos/"))
+    {
+        assert_eq!(
+            std::fs::read(dataset.join(file)).unwrap(),
+            std::fs::read(cli.join(file)).unwrap(),
+            "{file}"
+        );
+    }
+    let seen = lerobot_check(&python, &dataset, Some(&source), dir.path(), "service export");
+    let frames = source_frames(&source);
+    assert_eq!(
+        seen["observation.state_bit_exact_values"].as_u64(),
+        Some(frames * 10),
+        "{seen}"
+    );
+
+    // Its time is up: the files go, the download is refused as gone.
+    let expired = wait_export(&server, &reader, &id, "expired", 30).await;
+    assert!(expired["download"].is_null(), "{expired}");
+    assert_eq!(download(&server, &reader, &id).await.status(), 410);
+    assert!(!dir.path().join("service/exports").join(&id).exists());
+    server.stop().await;
+}
+
+/// Every file under `root`.
+fn walk(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(root).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(walk(&path));
+        } else {
+            out.push(path);
+        }
+    }
+    out
+}

@@ -87,6 +87,12 @@ pub enum ApiError {
     /// The request clashes with the state (409).
     #[error("{0}")]
     Conflict(String),
+    /// Something that was there and is no longer (an export whose files expired).
+    #[error("{0}")]
+    Gone(String),
+    /// More work asked of the service than it takes at once; ask again later.
+    #[error("{0}")]
+    TooMany(String),
     /// The body is larger than allowed (413).
     #[error("{0}")]
     TooLarge(String),
@@ -184,6 +190,8 @@ impl ApiError {
             ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Gone(_) => StatusCode::GONE,
+            ApiError::TooMany(_) => StatusCode::TOO_MANY_REQUESTS,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Unsupported(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,

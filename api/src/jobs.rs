@@ -32,25 +32,37 @@ struct Step {
     total: u64,
 }
 
-/// Ingest's progress, kept for the reporter task to write to the job.
+/// A job's or an export's progress, kept for the reporter task to write to its row.
 #[derive(Debug, Default)]
-struct JobProgress(Mutex<Step>);
+pub(crate) struct JobProgress(Mutex<Step>);
 
 impl JobProgress {
     fn get(&self) -> Step {
         self.0.lock().map(|s| s.clone()).unwrap_or_default()
     }
+
+    /// Now in `stage`, `done` of `total` units.
+    pub(crate) fn set(&self, stage: &str, done: u64, total: u64) {
+        if let Ok(mut step) = self.0.lock() {
+            *step = Step {
+                stage: stage.to_owned(),
+                done,
+                total,
+            };
+        }
+    }
+}
+
+/// What a runner holds a lease on: an ingest job or an export.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Leased {
+    Job,
+    Export,
 }
 
 impl Progress for JobProgress {
     fn start(&self, label: &str, total: u64) {
-        if let Ok(mut step) = self.0.lock() {
-            *step = Step {
-                stage: label.to_owned(),
-                done: 0,
-                total,
-            };
-        }
+        self.set(label, 0, total);
     }
     fn advance(&self, n: u64) {
         if let Ok(mut step) = self.0.lock() {
@@ -128,6 +140,7 @@ impl Service {
         let (done_tx, done_rx) = watch::channel(false);
         let reporter = tokio::spawn(report_progress(
             self.clone(),
+            Leased::Job,
             job.id.clone(),
             Arc::clone(&progress),
             lease_ms,
@@ -239,7 +252,7 @@ fn parse_kind(upload: &UploadRow) -> Result<(Container, Option<CollectionSystem>
     Ok((container, system, layout))
 }
 
-async fn wait_true(mut flag: watch::Receiver<bool>) {
+pub(crate) async fn wait_true(mut flag: watch::Receiver<bool>) {
     while !*flag.borrow() {
         if flag.changed().await.is_err() {
             // The sender is gone: nobody will ever ask to stop.
@@ -248,10 +261,11 @@ async fn wait_true(mut flag: watch::Receiver<bool>) {
     }
 }
 
-/// Writes the job's progress to the database every quarter second while it changes, and
-/// renews its lease; stops when `done` turns true.
-async fn report_progress(
+/// Writes the job's (or export's) progress to the database every quarter second while it
+/// changes, and renews its lease; stops when `done` turns true.
+pub(crate) async fn report_progress(
     service: Service,
+    leased: Leased,
     id: String,
     progress: Arc<JobProgress>,
     lease_ms: i64,
@@ -264,21 +278,15 @@ async fn report_progress(
         let step = progress.get();
         let changed = last.as_ref() != Some(&step);
         if !step.stage.is_empty() && (changed || renewed.elapsed() >= renew_every) {
-            match service
-                .0
-                .db
-                .job_progress(
-                    &id,
-                    &service.0.owner,
-                    &step.stage,
-                    as_i64(step.done),
-                    as_i64(step.total),
-                    lease_ms,
-                )
-                .await
-            {
+            let (db, owner) = (&service.0.db, &service.0.owner);
+            let (stage, done, total) = (&step.stage, as_i64(step.done), as_i64(step.total));
+            let recorded = match leased {
+                Leased::Job => db.job_progress(&id, owner, stage, done, total, lease_ms).await,
+                Leased::Export => db.export_progress(&id, owner, stage, done, total, lease_ms).await,
+            };
+            match recorded {
                 Ok(true) => {}
-                Ok(false) => tracing::warn!(job = %id, "the job's lease lapsed; another runner may hold it"),
+                Ok(false) => tracing::warn!(id = %id, "the lease lapsed; another runner may hold it"),
                 Err(e) => tracing::warn!(error = %touchline_store::error_line(&e), "cannot record progress"),
             }
             renewed = tokio::time::Instant::now();

@@ -2,7 +2,9 @@
 //! (`POST /v1/uploads`, resumable with `PATCH`), which become ingest jobs run by the server
 //! (`GET /v1/jobs/{id}`, `/events` as server-sent events); training jobs stream batches of
 //! the pair sampler as Arrow IPC (`POST /v1/batches`, deterministic, sharded, resumable from a
-//! cursor); everyone reads episodes, frames, media, quality and statistics at any version.
+//! cursor); everyone reads episodes, frames, media, quality and statistics at any version,
+//! and exports a selection as a LeRobot dataset or UMI replay buffer (`POST /v1/exports`, a
+//! job whose dataset downloads as a tar stream).
 //! Tokens with roles (reader < uploader < admin), uploads, jobs and an audit log live in
 //! SQLite (default) or PostgreSQL (replicas sharing a store) through one code path; the
 //! OpenAPI document is generated from the handlers (`/openapi.json`).
@@ -31,6 +33,7 @@ mod batches;
 mod dashboard_cache;
 mod db;
 mod error;
+mod exports;
 mod extract;
 mod jobs;
 mod metrics;
@@ -51,5 +54,6 @@ pub use reads::{ArmJson, EpisodeDetail, EpisodePage, EpisodeSummary, FrameJson, 
 pub use routes::{openapi, router, serve, work};
 pub use state::{Service, ServiceConfig};
 pub use touchline_client::{
-    ARROW_STREAM, BatchRequest, Cursor, JobRow, JobState, UploadAccepted, UploadRow, UploadState,
+    ARROW_STREAM, BatchRequest, Cursor, ExportRequest, ExportRow, ExportState, JobRow, JobState, UploadAccepted,
+    UploadRow, UploadState,
 };

@@ -16,7 +16,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::{ApiError, Result};
 use crate::state::Service;
-use crate::{admin, batches, jobs, reads, uploads};
+use crate::{admin, batches, exports, jobs, reads, uploads};
 
 /// Counts every request by its route pattern and status (`/metrics`).
 async fn track(
@@ -93,6 +93,7 @@ impl utoipa::Modify for BearerScheme {
         healthz, openapi_json, metrics,
         uploads::upload, uploads::create_resumable, uploads::patch_upload, uploads::get_upload,
         jobs::list_jobs, jobs::get_job, jobs::job_events,
+        exports::create_export, exports::list_exports, exports::get_export, exports::download_export,
         batches::batches,
         reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::stats,
         admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
@@ -101,6 +102,7 @@ impl utoipa::Modify for BearerScheme {
     tags(
         (name = "uploads", description = "Recordings in"),
         (name = "jobs", description = "Ingest jobs"),
+        (name = "exports", description = "Datasets out: LeRobot and UMI exports of a selection"),
         (name = "batches", description = "Training batches out"),
         (name = "reads", description = "The store's contents"),
         (name = "views", description = "The dashboard and Rerun recordings"),
@@ -136,6 +138,8 @@ pub fn router(service: Service) -> Router {
         .route("/v1/stats", get(reads::stats))
         .route("/v1/jobs", get(jobs::list_jobs))
         .route("/v1/jobs/{id}", get(jobs::get_job))
+        .route("/v1/exports", get(exports::list_exports).post(exports::create_export))
+        .route("/v1/exports/{id}", get(exports::get_export))
         .route("/v1/uploads/resumable", post(uploads::create_resumable))
         .route("/v1/uploads/{id}", get(uploads::get_upload))
         .route("/v1/tokens", get(admin::list_tokens).post(admin::create_token))
@@ -171,6 +175,7 @@ pub fn router(service: Service) -> Router {
         .layer(DefaultBodyLimit::disable())
         .route("/v1/batches", post(batches::batches))
         .route("/v1/jobs/{id}/events", get(jobs::job_events))
+        .route("/v1/exports/{id}/dataset.tar", get(exports::download_export))
         .layer(DefaultBodyLimit::max(config.max_json_bytes));
     let request_id = HeaderName::from_static("x-request-id");
     quick
@@ -201,8 +206,7 @@ pub async fn serve(
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     // The runners live inside this future (not spawned): if it is dropped, as when the
     // process dies, they stop with it and their jobs' leases lapse.
-    let runners =
-        futures::future::join_all((0..service.0.config.job_runners).map(|_| service.clone().run_jobs(stop_rx.clone())));
+    let runners = run_everything(&service, service.0.config.job_runners, &stop_rx);
     let grace = Duration::from_secs(service.0.config.shutdown_grace_s);
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
     let signal = async move {
@@ -245,15 +249,35 @@ pub async fn serve(
     served
 }
 
-/// Runs the service's ingest jobs without serving HTTP (`touchline worker`): `runners` at
-/// once, taken from the database that every replica and worker shares, until `shutdown`;
-/// then running jobs get `shutdown_grace_s` to finish and are parked if they have not.
+/// Runs the service's ingest jobs and exports without serving HTTP (`touchline worker`):
+/// `runners` ingest jobs and `export_runners` exports at once, taken from the database that
+/// every replica and worker shares, until `shutdown`; then running jobs get
+/// `shutdown_grace_s` to finish and are parked if they have not.
 pub async fn work(service: Service, runners: usize, shutdown: impl Future<Output = ()> + Send + 'static) {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let runners = futures::future::join_all((0..runners.max(1)).map(|_| service.clone().run_jobs(stop_rx.clone())));
+    let runners = run_everything(&service, runners.max(1), &stop_rx);
     let signal = async move {
         shutdown.await;
         let _ = stop_tx.send(true);
     };
     tokio::join!(signal, runners);
+}
+
+/// The background work of a server or worker until `stop`: `job_runners` ingest runners,
+/// `export_runners` export runners, and the removal of expired exports (checked every
+/// minute, or every `export_keep_s` where that is shorter).
+fn run_everything(
+    service: &Service,
+    job_runners: usize,
+    stop: &tokio::sync::watch::Receiver<bool>,
+) -> impl Future<Output = ()> + Send + 'static {
+    let jobs = futures::future::join_all((0..job_runners).map(|_| service.clone().run_jobs(stop.clone())));
+    let exports = futures::future::join_all(
+        (0..service.0.config.export_runners).map(|_| service.clone().run_exports(stop.clone())),
+    );
+    let every = Duration::from_secs(service.0.config.export_keep_s.clamp(1, 60));
+    let expiry = service.clone().expire_exports(every, stop.clone());
+    async move {
+        tokio::join!(jobs, exports, expiry);
+    }
 }

@@ -64,6 +64,18 @@ pub struct ServiceConfig {
     /// How often a viewed dashboard checks for a new store version and computes its page
     /// ahead of the next viewer, in seconds (0: only when a viewer asks).
     pub dashboard_refresh_s: u64,
+    /// Exports written at once by this server (each uses every core); 0: none, left to
+    /// `touchline worker` processes.
+    pub export_runners: usize,
+    /// How long a written export is kept for download, in seconds; then its files are removed.
+    pub export_keep_s: u64,
+    /// Episodes one export may select (`POST /v1/exports` answers 422 past it).
+    pub export_max_episodes: usize,
+    /// Exports waiting or being written at once (429 past it).
+    pub export_max_pending: usize,
+    /// Bytes the kept exports' files may take, on the service's disk or in the store's
+    /// bucket (429 for a new export while they take more).
+    pub export_max_bytes: u64,
 }
 
 impl Default for ServiceConfig {
@@ -86,6 +98,11 @@ impl Default for ServiceConfig {
             shutdown_grace_s: 30,
             dashboard_needs_token: false,
             dashboard_refresh_s: 5,
+            export_runners: 1,
+            export_keep_s: 24 * 3600,
+            export_max_episodes: 10_000,
+            export_max_pending: 4,
+            export_max_bytes: 100 << 30,
         }
     }
 }
@@ -131,6 +148,8 @@ pub(crate) struct Inner {
     pub(crate) owner: String,
     /// Wakes the job runners when a job is queued here.
     pub(crate) jobs_queued: Notify,
+    /// Wakes the export runners when an export is asked for here.
+    pub(crate) exports_queued: Notify,
     samplers: Mutex<Vec<(SamplerKey, SamplerCell)>>,
     pub(crate) streams: Arc<tokio::sync::Semaphore>,
     /// Per upload, a lock so that two requests never append to one file at once, and the
@@ -158,7 +177,7 @@ impl Service {
 
     /// A service over `store` with its state in `db`, its files in `dir`.
     pub fn new(store: Store, db: Db, dir: PathBuf, config: ServiceConfig, ingest: IngestConfig) -> Result<Self> {
-        for sub in ["uploads", "jobs"] {
+        for sub in ["uploads", "jobs", "exports"] {
             let path = dir.join(sub);
             std::fs::create_dir_all(&path).map_err(ApiError::io(path))?;
         }
@@ -171,6 +190,7 @@ impl Service {
             metrics: Metrics::new(),
             owner: format!("{}-{}", std::process::id(), uuid::Uuid::new_v4()),
             jobs_queued: Notify::new(),
+            exports_queued: Notify::new(),
             samplers: Mutex::new(Vec::new()),
             upload_locks: Mutex::new(HashMap::new()),
             #[cfg(feature = "dashboard")]

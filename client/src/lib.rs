@@ -26,4 +26,7 @@ mod wire;
 
 pub use client::Client;
 pub use error::{ClientError, Result};
-pub use wire::{ARROW_STREAM, BatchRequest, Cursor, JobRow, JobState, UploadAccepted, UploadRow, UploadState};
+pub use wire::{
+    ARROW_STREAM, BatchRequest, Cursor, ExportEncode, ExportFormat, ExportImageSize, ExportRequest, ExportRow,
+    ExportState, JobRow, JobState, UploadAccepted, UploadRow, UploadState,
+};

@@ -288,6 +288,186 @@ pub struct UploadAccepted {
     pub duplicate: bool,
 }
 
+/// The dataset format of an export.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum ExportFormat {
+    /// A LeRobot v3.0 dataset (docs/EXPORT.md), as a tar of its directory.
+    Lerobot,
+    /// A UMI replay buffer (`dataset.zarr.zip`), as a tar holding that one file.
+    Umi,
+}
+
+impl ExportFormat {
+    /// The format's name as stored and typed.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ExportFormat::Lerobot => "lerobot",
+            ExportFormat::Umi => "umi",
+        }
+    }
+
+    /// The format named `s`, if it is one.
+    pub fn from_name(s: &str) -> Option<Self> {
+        [ExportFormat::Lerobot, ExportFormat::Umi]
+            .into_iter()
+            .find(|f| f.as_str() == s)
+    }
+}
+
+/// The resolution of a LeRobot export's image features (`--image-size`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum ExportImageSize {
+    /// The recorded frames where the store kept them, else the training copies.
+    #[default]
+    Original,
+    /// The store's training copies for every stream.
+    Training,
+}
+
+/// How a LeRobot export writes streams without a recorded video (`--encode`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum ExportEncode {
+    /// Image features, PNG: lossless.
+    #[default]
+    Png,
+    /// Video features encoded in process (AV1): lossy, smaller.
+    Av1,
+}
+
+/// `POST /v1/exports`: what to export. The selection is the CLI's (`touchline export`):
+/// every field narrows it, none selects every episode of the version.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ExportRequest {
+    /// The dataset format.
+    pub format: ExportFormat,
+    /// The store version (default: the latest when the export is asked for).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 9_007_199_254_740_991_u64))]
+    pub version: Option<u64>,
+    /// Only episodes this expression selects (docs/QUERY.md), e.g. `valid and jerk_rms < 40`.
+    #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(max_length = 4096))]
+    pub selection: Option<String>,
+    /// Only these collection systems (empty: all).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[cfg_attr(feature = "openapi", schema(max_items = 64))]
+    pub systems: Vec<String>,
+    /// Only these tasks (empty: all).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[cfg_attr(feature = "openapi", schema(max_items = 1024))]
+    pub tasks: Vec<String>,
+    /// Only these episode ids (empty: all).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[cfg_attr(feature = "openapi", schema(max_items = 100_000))]
+    pub episodes: Vec<String>,
+    /// LeRobot only: the resolution of image features.
+    #[serde(default)]
+    pub image_size: ExportImageSize,
+    /// LeRobot only: how streams without a recorded video are written.
+    #[serde(default)]
+    pub encode: ExportEncode,
+}
+
+/// The state of an export.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum ExportState {
+    /// Waiting for a runner.
+    Queued,
+    /// A runner is writing the dataset.
+    Running,
+    /// The dataset is ready to download (until `expires_ms`).
+    Succeeded,
+    /// It stopped; `error` says why.
+    Failed,
+    /// It succeeded, and its files were removed after the configured time.
+    Expired,
+}
+
+impl ExportState {
+    /// The state's name as stored and shown.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ExportState::Queued => "queued",
+            ExportState::Running => "running",
+            ExportState::Succeeded => "succeeded",
+            ExportState::Failed => "failed",
+            ExportState::Expired => "expired",
+        }
+    }
+
+    /// The state named `s`, if it is one.
+    pub fn from_name(s: &str) -> Option<Self> {
+        ExportState::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
+    /// Whether the export is over (its runner is done with it).
+    pub fn is_final(self) -> bool {
+        !matches!(self, ExportState::Queued | ExportState::Running)
+    }
+
+    /// Every state, in order.
+    pub const ALL: [ExportState; 5] = [
+        ExportState::Queued,
+        ExportState::Running,
+        ExportState::Succeeded,
+        ExportState::Failed,
+        ExportState::Expired,
+    ];
+}
+
+/// One export as `GET /v1/exports/{id}` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ExportRow {
+    /// Its id.
+    pub id: String,
+    /// What was asked for.
+    pub request: ExportRequest,
+    /// Where it stands.
+    pub state: ExportState,
+    /// The step it is in (`queued`, `exporting episodes`, `uploading`, `done`).
+    pub stage: String,
+    /// Units of the step done.
+    pub done: i64,
+    /// Units of the step in all (0 where unknown).
+    pub total: i64,
+    /// On failure, one sentence why.
+    pub error: Option<String>,
+    /// On success, the export's report (episodes, frames, bytes, notes; JSON).
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
+    pub report: Option<serde_json::Value>,
+    /// The store version exported (fixed when the export was asked for).
+    pub version: i64,
+    /// Episodes selected.
+    pub episodes: i64,
+    /// Bytes the export's files take (on the server's disk, or in the bucket), once written.
+    pub bytes: Option<i64>,
+    /// On success, where to download the dataset as a tar stream (a path of this service).
+    pub download: Option<String>,
+    /// On success for a store in a bucket: the tar's object URL there (`s3://...`).
+    pub location: Option<String>,
+    /// Times a runner took it (more than one: a server stopped during it).
+    pub attempts: i64,
+    /// The token that asked for it.
+    pub created_by: String,
+    /// When it was asked for (ms since the Unix epoch).
+    pub created_ms: i64,
+    /// When it last changed.
+    pub updated_ms: i64,
+    /// When its files are removed (set once it succeeded).
+    pub expires_ms: Option<i64>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

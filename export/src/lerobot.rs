@@ -109,9 +109,12 @@ async fn choose_videos(snapshot: &Snapshot, selected: &[EpisodeRecord], layout: 
     Ok(())
 }
 
+/// The smallest side rav1e encodes (its configuration refuses less).
+const MIN_AV1_SIDE: u32 = 16;
+
 /// `--encode av1`: the streams that are not re-muxed become video features the export
-/// encodes, at the size of the first episode's frames (the encoder takes even sizes only: a
-/// stream of odd size stays an image feature, and a note says so).
+/// encodes, at the size of the first episode's frames (the encoder takes even sizes of at
+/// least 16 pixels a side only: another stream stays an image feature, and a note says so).
 async fn choose_encoded(
     snapshot: &Snapshot,
     selected: &[EpisodeRecord],
@@ -130,9 +133,17 @@ async fn choose_encoded(
         let rows = snapshot.media(stream, &first.id).await?;
         let Some(row) = rows.first() else { continue };
         let (h, w) = frame_size(row, keeps_recorded(&rows, size));
-        if h % 2 == 1 || w % 2 == 1 {
+        // rav1e takes even sizes of at least 16 pixels a side.
+        let refused = if h % 2 == 1 || w % 2 == 1 {
+            Some("an odd size")
+        } else if h < MIN_AV1_SIDE || w < MIN_AV1_SIDE {
+            Some("smaller than 16 x 16")
+        } else {
+            None
+        };
+        if let Some(why) = refused {
             notes.push(format!(
-                "{}: {h} x {w} pixels (height x width) an odd size the AV1 encoder does not take; written as PNG images",
+                "{}: {h} x {w} pixels (height x width) is {why}, which the AV1 encoder does not take; written as PNG images",
                 Layout::image_key(stream)
             ));
             continue;
@@ -819,4 +830,85 @@ fn write_info(root: &Path, layout: &Layout, selected: &[EpisodeRecord], frames: 
         "features": layout.features(),
     });
     write_json(&root.join("meta/info.json"), &info)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use touchline_store::Store;
+    use touchline_testkit::{SMALL, Shape, stage, synthetic};
+
+    /// The dtype of each image feature of the export's info.json.
+    fn dtypes(out: &std::path::Path) -> Vec<(String, String)> {
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+        let mut found: Vec<(String, String)> = info["features"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| k.starts_with("observation.images."))
+            .map(|(k, f)| (k.clone(), f["dtype"].as_str().unwrap().to_owned()))
+            .collect();
+        found.sort();
+        found
+    }
+
+    async fn export_av1(side: u32) -> (ExportReport, Vec<(String, String)>) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::builder(dir.path().join("store"))
+            .init_if_missing()
+            .open()
+            .await
+            .unwrap();
+        let shape = Shape {
+            image_side: side,
+            ..SMALL
+        };
+        let mut txn = store.begin().await.unwrap();
+        stage(&mut txn, &[synthetic("ep-0", &shape, 0)]).await.unwrap();
+        txn.commit("one episode").await.unwrap();
+        let options = ExportOptions {
+            out: dir.path().join("dataset"),
+            encode: Encode::Av1,
+            ..Default::default()
+        };
+        let report = export_lerobot(&store.snapshot(None).await.unwrap(), &options, &|_, _| {})
+            .await
+            .unwrap();
+        let found = dtypes(&options.out);
+        (report, found)
+    }
+
+    /// `--encode av1` encodes streams of even size from 16 x 16 and leaves a stream of odd or
+    /// smaller size as PNG images (it failed the export before), with a note naming it and
+    /// its size.
+    #[tokio::test]
+    async fn an_odd_size_stream_stays_png_under_av1_with_a_note() {
+        let (report, found) = export_av1(9).await;
+        assert_eq!(
+            found,
+            vec![
+                ("observation.images.left_tactile".to_owned(), "image".to_owned()),
+                ("observation.images.wrist_cam".to_owned(), "image".to_owned()),
+            ]
+        );
+        for key in ["observation.images.left_tactile", "observation.images.wrist_cam"] {
+            let note = format!(
+                "{key}: 9 x 9 pixels (height x width) is an odd size, which the AV1 encoder does not take; written as PNG images"
+            );
+            assert!(report.notes.contains(&note), "{:?}", report.notes);
+        }
+        let (report, found) = export_av1(8).await;
+        assert!(found.iter().all(|(_, dtype)| dtype == "image"), "{found:?}");
+        let note = "observation.images.wrist_cam: 8 x 8 pixels (height x width) is smaller than 16 x 16, which the AV1 encoder does not take; written as PNG images";
+        assert!(report.notes.iter().any(|n| n == note), "{:?}", report.notes);
+        let (report, found) = export_av1(16).await;
+        assert_eq!(found.len(), 2);
+        assert!(found.iter().all(|(_, dtype)| dtype == "video"), "{found:?}");
+        assert!(
+            !report.notes.iter().any(|n| n.contains("odd size")),
+            "{:?}",
+            report.notes
+        );
+    }
 }

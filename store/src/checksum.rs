@@ -293,7 +293,7 @@ pub(crate) struct ReadCheck<'a> {
     pub(crate) file_schema: &'a Schema,
     /// Row `k` of the rows the read returned (all batches counted) in words, for errors:
     /// called only when a value does not match.
-    pub(crate) describe: &'a dyn Fn(usize) -> String,
+    pub(crate) describe: &'a (dyn Fn(usize) -> String + Sync),
 }
 
 /// Checks a batch read from a data file and returns it without the checksum columns. A read
@@ -461,7 +461,7 @@ mod tests {
         RecordBatch::try_new(batch.schema(), columns).unwrap()
     }
 
-    fn read_check<'a>(schema: &'a Schema, describe: &'a dyn Fn(usize) -> String) -> ReadCheck<'a> {
+    fn read_check<'a>(schema: &'a Schema, describe: &'a (dyn Fn(usize) -> String + Sync)) -> ReadCheck<'a> {
         ReadCheck {
             path: "f.parquet",
             table: "media.cam",

@@ -44,6 +44,11 @@ pub struct StoreOptions {
     /// Parquet footers (with page indexes) kept in memory, oldest evicted first: a server over
     /// a large store must not grow without limit.
     pub footer_cache_entries: usize,
+    /// Whether projections are checked against their value checksums (whole rows always are
+    /// against their row checksum). On unless turned off for the benchmark that measures what
+    /// the checks cost (`cargo bench --workspace --bench pair_checks`): nothing else may turn
+    /// it off, and neither the CLI nor the service configuration can.
+    pub check_projections: bool,
 }
 
 impl Default for StoreOptions {
@@ -52,6 +57,7 @@ impl Default for StoreOptions {
             read_batch_size: 8192,
             commit_retries: 64,
             footer_cache_entries: 1024,
+            check_projections: true,
         }
     }
 }
@@ -74,7 +80,18 @@ impl StoreOptions {
         self.footer_cache_entries = entries;
         self
     }
+
+    /// Projections read without their value checksums: only for measuring what the checks
+    /// cost beside a checked handle on the same files (a changed byte is then served).
+    #[doc(hidden)]
+    pub fn without_projection_checks_for_benchmarks(mut self) -> Self {
+        self.check_projections = false;
+        self
+    }
 }
+
+/// Rows of a media file read as single-row batches, checked one by one (a take's).
+const TAKE_ROWS_ONE_BY_ONE: usize = 64;
 
 /// Footers by data-file path, at most `capacity`, evicting in insertion order.
 struct FooterCache {
@@ -442,6 +459,7 @@ impl Store {
                 // The value checksums are read with any column, so that a projection checks
                 // what it serves; files written before them have none and read unchecked.
                 if !roots.is_empty()
+                    && self.inner.options.check_projections
                     && let Some(sums) = crate::checksum::value_checksums_at(&file_schema)
                 {
                     roots.push(sums);
@@ -452,8 +470,19 @@ impl Store {
         };
         // Where each row read is in the file, to name one whose checksum fails.
         let selected: Option<Vec<RowSelector>> = selection.as_ref().map(|s| s.iter().copied().collect());
-        let mut builder = ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta)
-            .with_batch_size(self.inner.options.read_batch_size);
+        // A take of a few images checks each image just decoded, while it is in the core's
+        // cache (a batch of many 150 KiB images is out of it by the time its checks run:
+        // docs/BENCHMARKS.md, "Value checksums").
+        let few = selection
+            .as_ref()
+            .is_some_and(|s| s.row_count() <= TAKE_ROWS_ONE_BY_ONE);
+        let batch_rows = if few && table.starts_with("media.") {
+            1
+        } else {
+            self.inner.options.read_batch_size
+        };
+        let mut builder =
+            ParquetRecordBatchStreamBuilder::new_with_metadata(self.reader(file), meta).with_batch_size(batch_rows);
         if let Some(projection) = projection {
             builder = builder.with_projection(projection);
         }
@@ -468,7 +497,7 @@ impl Store {
         // once when the caller is already there, as the pair sampler is).
         let (table_name, data_file) = (table.to_owned(), file.clone());
         let decoded = crate::cpu::spawn_cpu_future("decoding a data file's pages", async move {
-            let batches: Vec<RecordBatch> = stream.try_collect().await?;
+            let mut stream = stream;
             let describe = |k: usize| describe_read_row(&table_name, &data_file, selected.as_deref(), k);
             let check = crate::checksum::ReadCheck {
                 path: &data_file.path,
@@ -477,8 +506,8 @@ impl Store {
                 describe: &describe,
             };
             let mut first = 0;
-            let mut out = Vec::with_capacity(batches.len());
-            for batch in batches {
+            let mut out = Vec::new();
+            while let Some(batch) = stream.try_next().await? {
                 let rows = batch.num_rows();
                 match crate::checksum::verify_and_strip(&check, batch, first) {
                     Ok(batch) => out.push(batch),

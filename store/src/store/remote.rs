@@ -149,6 +149,25 @@ impl Store {
         Ok(total)
     }
 
+    /// The object `key`'s bytes as they arrive (the service sends an export's tar on from a
+    /// bucket this way, without a copy on its disk).
+    pub async fn blob_stream(
+        &self,
+        key: &str,
+    ) -> Result<futures::stream::BoxStream<'static, std::io::Result<bytes::Bytes>>> {
+        use futures::StreamExt as _;
+        let result = self
+            .objects()
+            .get(&ObjectPath::from(key))
+            .await
+            .map_err(|e| StoreError::object_store(key, e))?;
+        let key = key.to_owned();
+        Ok(result
+            .into_stream()
+            .map(move |piece| piece.map_err(|e| std::io::Error::other(format!("{key}: {e}"))))
+            .boxed())
+    }
+
     /// Removes the object `key`; one that is not there is not an error.
     pub async fn remove_blob(&self, key: &str) -> Result<()> {
         match self.objects().delete(&ObjectPath::from(key)).await {

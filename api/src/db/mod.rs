@@ -2,6 +2,10 @@
 //! default) or PostgreSQL (several replicas over one store) through sqlx's `Any` driver and
 //! one set of portable migrations, so both run the same statements.
 
+mod exports;
+
+pub(crate) use exports::{ExportOutcome, ExportRecord};
+
 use std::borrow::Cow;
 use std::fmt;
 use std::str::FromStr;
@@ -26,13 +30,22 @@ struct Embedded;
 impl MigrationSource<'static> for Embedded {
     fn resolve(self) -> BoxFuture<'static, std::result::Result<Vec<Migration>, sqlx::error::BoxDynError>> {
         Box::pin(async {
-            Ok(vec![Migration::new(
-                1,
-                Cow::Borrowed("service"),
-                MigrationType::Simple,
-                Cow::Borrowed(include_str!("../migrations/0001_service.sql")),
-                false,
-            )])
+            Ok(vec![
+                Migration::new(
+                    1,
+                    Cow::Borrowed("service"),
+                    MigrationType::Simple,
+                    Cow::Borrowed(include_str!("../../migrations/0001_service.sql")),
+                    false,
+                ),
+                Migration::new(
+                    2,
+                    Cow::Borrowed("exports"),
+                    MigrationType::Simple,
+                    Cow::Borrowed(include_str!("../../migrations/0002_exports.sql")),
+                    false,
+                ),
+            ])
         })
     }
 }
