@@ -7,7 +7,12 @@
 //!
 //! `cargo bench --workspace --bench pair_checks [-- ROUNDS]`
 
-#![allow(clippy::expect_used, clippy::cast_possible_truncation, clippy::cast_sign_loss, clippy::cast_precision_loss)] // a benchmark fails loudly
+#![allow(
+    clippy::expect_used,
+    clippy::cast_possible_truncation,
+    clippy::cast_sign_loss,
+    clippy::cast_precision_loss
+)] // a benchmark fails loudly
 
 use std::time::Instant;
 

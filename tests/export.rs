@@ -697,6 +697,12 @@ async fn fixture_store(dir: &Path) -> Store {
 /// `export_max_pending` (429); a queued export's dataset is not ready (409).
 #[tokio::test]
 async fn export_requests_that_cannot_be_served_are_refused_at_once() {
+    for kind in support::database_kinds() {
+        refused_at_once(kind).await;
+    }
+}
+
+async fn refused_at_once(kind: &str) {
     let dir = tempfile::tempdir().unwrap();
     let store = fixture_store(dir.path()).await;
     let config = touchline_api::ServiceConfig {
@@ -705,7 +711,7 @@ async fn export_requests_that_cannot_be_served_are_refused_at_once() {
         export_max_pending: 1,
         ..Default::default()
     };
-    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", config).await;
+    let (_, server) = support::serve_fresh(&store, dir.path(), kind, config).await;
     let reader = server.tokens.reader.clone();
     let refused = |body: serde_json::Value| {
         let (server, reader) = (&server, &reader);

@@ -350,7 +350,8 @@ pub struct ExportRequest {
     pub format: ExportFormat,
     /// The store version (default: the latest when the export is asked for).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 9_007_199_254_740_991_u64))]
+    #[serde(deserialize_with = "touchline_transforms::serde_optional_integer")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 9007199254740991.0))]
     pub version: Option<u64>,
     /// Only episodes this expression selects (docs/QUERY.md), e.g. `valid and jerk_rms < 40`.
     #[serde(default, rename = "where", skip_serializing_if = "Option::is_none")]
@@ -503,6 +504,45 @@ mod tests {
             error(r#"{"batchsize": 4}"#)
         );
         assert!(error("{").contains("not JSON"));
+    }
+
+    #[test]
+    fn an_export_request_takes_the_clis_selection_and_refuses_what_it_does_not_know() {
+        let asked: ExportRequest =
+            serde_json::from_str(r#"{"format": "lerobot", "version": 3.0, "where": "valid", "systems": ["tacumi"]}"#)
+                .unwrap();
+        assert_eq!(asked.version, Some(3));
+        assert_eq!(asked.selection.as_deref(), Some("valid"));
+        assert_eq!(
+            (asked.image_size, asked.encode),
+            (ExportImageSize::Original, ExportEncode::Png)
+        );
+        let back: ExportRequest = serde_json::from_value(serde_json::to_value(&asked).unwrap()).unwrap();
+        assert_eq!(back, asked);
+        let minimal = serde_json::to_value(ExportRequest {
+            version: None,
+            selection: None,
+            ..asked
+        })
+        .unwrap();
+        assert!(
+            minimal.get("version").is_none() && minimal.get("where").is_none(),
+            "{minimal}"
+        );
+        for bad in [
+            r#"{"format": "lerobot", "colour": 1}"#,
+            r#"{"format": "hdf5"}"#,
+            r#"{"version": 3}"#,
+            r#"{"format": "umi", "version": 2.5}"#,
+        ] {
+            assert!(serde_json::from_str::<ExportRequest>(bad).is_err(), "{bad}");
+        }
+        for state in ExportState::ALL {
+            assert_eq!(ExportState::from_name(state.as_str()), Some(state));
+            assert_eq!(serde_json::to_value(state).unwrap(), state.as_str());
+        }
+        assert!(ExportState::Expired.is_final() && !ExportState::Running.is_final());
+        assert_eq!(ExportFormat::from_name("umi"), Some(ExportFormat::Umi));
     }
 
     #[test]

@@ -147,9 +147,10 @@ impl Db {
     /// export is refused over.
     pub(crate) async fn export_load(&self) -> Result<(i64, i64)> {
         let row = sqlx::query(
+            // PostgreSQL's SUM of BIGINT is NUMERIC: cast back, as SQLite's already is.
             "SELECT \
-             COALESCE(SUM(CASE WHEN state IN ('queued', 'running') THEN 1 ELSE 0 END), 0) AS pending, \
-             COALESCE(SUM(CASE WHEN state = 'succeeded' THEN bytes ELSE 0 END), 0) AS kept \
+             CAST(COALESCE(SUM(CASE WHEN state IN ('queued', 'running') THEN 1 ELSE 0 END), 0) AS BIGINT) AS pending, \
+             CAST(COALESCE(SUM(CASE WHEN state = 'succeeded' THEN bytes ELSE 0 END), 0) AS BIGINT) AS kept \
              FROM exports",
         )
         .fetch_one(&self.pool)
