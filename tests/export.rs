@@ -843,6 +843,66 @@ async fn the_service_exports_a_selection_as_a_tar_that_lerobot_loads_then_remove
     server.stop().await;
 }
 
+/// A store in a bucket: the runner puts the export's tar beside the store (`_exports/<id>.tar`,
+/// named by `location`) and leaves nothing on the server's disk; `dataset.tar` streams it
+/// from the bucket.
+#[tokio::test]
+async fn an_export_of_a_store_in_a_bucket_goes_beside_it_and_downloads_from_there() {
+    let Some(s3) = support::s3::server("an_export_of_a_store_in_a_bucket_goes_beside_it_and_downloads_from_there")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let location = s3.fresh_location();
+    let store = Store::builder(&location)
+        .with_s3(s3.settings())
+        .init_if_missing()
+        .open()
+        .await
+        .unwrap();
+    support::ingest(&store, &support::fixtures().join("lerobot/v30")).await;
+    let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+    // Through touchline-client, as a lab's script would.
+    let client = server.client(&server.tokens.reader);
+    let request = touchline_client::ExportRequest {
+        format: touchline_client::ExportFormat::Lerobot,
+        version: None,
+        selection: Some("valid".into()),
+        systems: Vec::new(),
+        tasks: Vec::new(),
+        episodes: Vec::new(),
+        image_size: touchline_client::ExportImageSize::Original,
+        encode: touchline_client::ExportEncode::Png,
+    };
+    let queued = client.create_export(&request).await.unwrap();
+    let id = queued.id.clone();
+    let done = client
+        .wait_export(&id, std::time::Duration::from_secs(120))
+        .await
+        .unwrap();
+    assert_eq!(done.state, touchline_client::ExportState::Succeeded, "{done:?}");
+    let expected = format!("{}/_exports/{id}.tar", location.display().trim_end_matches('/'));
+    assert_eq!(done.location.as_deref(), Some(expected.as_str()), "{done:?}");
+    assert!(
+        !dir.path().join("service/exports").join(&id).exists(),
+        "the local copy is removed"
+    );
+    let tar_path = dir.path().join("dataset.tar");
+    let written = client.download_export(&id, &tar_path).await.unwrap();
+    assert_eq!(Some(written as i64), done.bytes, "{done:?}");
+    let unpacked = dir.path().join("downloaded");
+    tar::Archive::new(std::fs::File::open(&tar_path).unwrap())
+        .unpack(&unpacked)
+        .unwrap();
+    let version = done.version;
+    let info: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(unpacked.join(format!("touchline-v{version}-{}/meta/info.json", &id[..8]))).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(info["total_episodes"], 2, "{info}");
+    server.stop().await;
+}
+
 /// Every file under `root`.
 fn walk(root: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();

@@ -11,7 +11,7 @@ use futures::StreamExt as _;
 use futures::stream::BoxStream;
 
 use crate::error::{ClientError, Result};
-use crate::wire::{BatchRequest, JobRow, UploadAccepted, UploadRow};
+use crate::wire::{BatchRequest, ExportRequest, ExportRow, JobRow, UploadAccepted, UploadRow};
 
 /// A client of one server, with one bearer token.
 #[derive(Debug, Clone)]
@@ -201,6 +201,66 @@ impl Client {
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
+    }
+
+    /// Asks for an export (`POST /v1/exports`): the queued export, or the server's refusal
+    /// (422 with the selection's problem, 429 when it takes no more now).
+    pub async fn create_export(&self, request: &ExportRequest) -> Result<ExportRow> {
+        self.json(
+            self.http.post(self.url("/v1/exports")).json(request),
+            "asking for an export",
+        )
+        .await
+    }
+
+    /// The export `id`.
+    pub async fn export(&self, id: &str) -> Result<ExportRow> {
+        self.json(
+            self.http.get(self.url(&format!("/v1/exports/{id}"))),
+            "reading an export",
+        )
+        .await
+    }
+
+    /// Waits until export `id` is over (polling), at most `timeout`.
+    pub async fn wait_export(&self, id: &str, timeout: Duration) -> Result<ExportRow> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let export = self.export(id).await?;
+            if export.state.is_final() {
+                return Ok(export);
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Err(ClientError::Remote {
+                    status: 504,
+                    message: format!("export {id} is still {} after {timeout:?}", export.state.as_str()),
+                });
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+    }
+
+    /// Downloads the dataset of export `id` as its tar into the file `to` (replaced),
+    /// streaming; the bytes written.
+    pub async fn download_export(&self, id: &str, to: &Path) -> Result<u64> {
+        use tokio::io::AsyncWriteExt as _;
+        let response = self
+            .http
+            .get(self.url(&format!("/v1/exports/{id}/dataset.tar")))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .map_err(ClientError::http(format!("downloading export {id}")))?;
+        let mut body = check(response).await?.bytes_stream();
+        let mut file = tokio::fs::File::create(to).await.map_err(ClientError::io(to))?;
+        let mut written = 0u64;
+        while let Some(piece) = body.next().await {
+            let piece = piece.map_err(ClientError::http(format!("downloading export {id}")))?;
+            file.write_all(&piece).await.map_err(ClientError::io(to))?;
+            written += piece.len() as u64;
+        }
+        file.flush().await.map_err(ClientError::io(to))?;
+        Ok(written)
     }
 
     /// The raw Arrow IPC answer of `POST /v1/batches`.

@@ -1,8 +1,9 @@
 //! The Rust client of the touchline service, and the wire types it shares with the server.
 //! A training job streams pair batches (`POST /v1/batches`, decoded as Arrow record batches as
 //! they arrive); a collector uploads a recording, whole or resumably, and waits for its ingest
-//! job. The server (`touchline-api`) parses the same [`BatchRequest`] and answers the same
-//! [`JobRow`] and [`UploadAccepted`], so the two cannot drift apart.
+//! job; a curator asks for an export ([`ExportRequest`]) and downloads its tar. The server
+//! (`touchline-api`) parses the same [`BatchRequest`] and answers the same [`JobRow`],
+//! [`UploadAccepted`] and [`ExportRow`], so the two cannot drift apart.
 //!
 //! ```no_run
 //! # async fn run() -> touchline_client::Result<()> {

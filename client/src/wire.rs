@@ -453,9 +453,11 @@ pub struct ExportRow {
     pub episodes: i64,
     /// Bytes the export's files take (on the server's disk, or in the bucket), once written.
     pub bytes: Option<i64>,
-    /// On success, where to download the dataset as a tar stream (a path of this service).
+    /// On success, where to download the dataset as a tar stream (a path of this service,
+    /// which reads it from the bucket for a store in one).
     pub download: Option<String>,
-    /// On success for a store in a bucket: the tar's object URL there (`s3://...`).
+    /// On success for a store in a bucket: the tar's object URL there (`s3://...`), for
+    /// clients with the bucket's credentials.
     pub location: Option<String>,
     /// Times a runner took it (more than one: a server stopped during it).
     pub attempts: i64,

@@ -42,8 +42,8 @@ fn export_from(row: &AnyRow) -> Result<ExportRecord> {
     let report: Option<String> = row.try_get("report").map_err(get)?;
     let id: String = row.try_get("id").map_err(get)?;
     let location: Option<String> = row.try_get("location").map_err(get)?;
-    // A bucket's export is read from the bucket; a host's through this service.
-    let download = (state == ExportState::Succeeded && location.is_none()).then(|| download_path(&id));
+    // Through the service in either case (from the bucket for a store in one).
+    let download = (state == ExportState::Succeeded).then(|| download_path(&id));
     Ok(ExportRecord {
         row: ExportRow {
             request,
