@@ -764,8 +764,9 @@ async fn the_service_exports_a_selection_as_a_tar_that_lerobot_loads_then_remove
     let dir = tempfile::tempdir().unwrap();
     let source = support::fixtures().join("lerobot/v30");
     let store = fixture_store(dir.path()).await;
+    // Long enough for the download below on a loaded machine; the expiry is waited for.
     let config = touchline_api::ServiceConfig {
-        export_keep_s: 4,
+        export_keep_s: 8,
         ..Default::default()
     };
     let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", config).await;

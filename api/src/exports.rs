@@ -53,7 +53,7 @@ fn check_bounds(request: &ExportRequest) -> Result<()> {
     for (field, len, max) in [
         ("systems", request.systems.len(), 64),
         ("tasks", request.tasks.len(), 1024),
-        ("episodes", request.episodes.len(), 100_000),
+        ("episodes", request.episodes.len(), 10_000),
     ] {
         if len > max {
             return Err(ApiError::BadRequest(format!(
@@ -113,7 +113,9 @@ fn as_i64(n: u64) -> i64 {
 #[utoipa::path(post, path = "/v1/exports", tag = "exports", request_body = ExportRequest,
     responses((status = 202, description = "Queued", body = ExportRow),
         (status = 400, description = "A malformed body", body = ErrorBody), (status = 401, body = ErrorBody),
-        (status = 404, description = "No such version", body = ErrorBody), (status = 415, description = "The body is not JSON", body = ErrorBody),
+        (status = 404, description = "No such version", body = ErrorBody),
+        (status = 413, description = "The body is larger than `max_json_bytes`", body = ErrorBody),
+        (status = 415, description = "The body is not JSON", body = ErrorBody),
         (status = 422, description = "The selection is empty, too large, or does not parse", body = ErrorBody),
         (status = 429, description = "Too many exports waiting or kept", body = ErrorBody)),
     security(("bearer" = [])))]
@@ -123,6 +125,7 @@ pub(crate) async fn create_export(
     Json(mut request): Json<ExportRequest>,
 ) -> Result<Response> {
     let config = &service.0.config;
+    check_bounds(&request)?;
     let snapshot = service.0.store.snapshot(request.version).await?;
     let version = snapshot.version();
     let options = options(&request, PathBuf::new())?;
@@ -316,11 +319,19 @@ pub(crate) async fn download_export(
         .unwrap_or(HeaderValue::from_static("attachment"));
     let body = if let Some(location) = &row.location {
         let key = format!("{BUCKET_PREFIX}/{id}.tar");
-        let stream = service.0.store.blob_stream(&key).await.map_err(|e| {
-            tracing::error!(location = %location, error = %touchline_store::error_line(&e), "cannot read an export");
-            ApiError::Store(e)
-        })?;
-        Body::from_stream(stream)
+        match service.0.store.blob_stream(&key).await {
+            Ok(stream) => Body::from_stream(stream),
+            // Removed between the row's read and this one: its time is up.
+            Err(_) if row.expires_ms.is_some_and(|t| t <= now_ms()) => {
+                return Err(ApiError::Gone(format!(
+                    "export {id}: its files were removed (export_keep_s)"
+                )));
+            }
+            Err(e) => {
+                tracing::error!(location = %location, error = %touchline_store::error_line(&e), "cannot read an export");
+                return Err(ApiError::Store(e));
+            }
+        }
     } else {
         let path = PathBuf::from(record.path.as_deref().unwrap_or_default());
         if !path.exists() {
@@ -328,6 +339,12 @@ pub(crate) async fn download_export(
                 "export {id}: its files are not on this server (another replica wrote them); ask that one, or use a store in a bucket"
             )));
         }
+        // Each download holds a blocking thread while it is read: as many at once as batch
+        // streams (`max_streams`), the rest wait for a slot.
+        let permit = Arc::clone(&service.0.streams)
+            .acquire_owned()
+            .await
+            .map_err(|_| ApiError::Internal("the stream slots are closed".into()))?;
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let writer = BodyWriter {
             tx: tx.clone(),
@@ -335,6 +352,7 @@ pub(crate) async fn download_export(
         };
         // Reading files and framing them is blocking I/O: off the runtime's threads.
         tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             if let Err(e) = write_tar(&path, &name, writer) {
                 if e.kind() != std::io::ErrorKind::BrokenPipe {
                     tracing::error!(path = %path.display(), error = %e, "cannot send an export");
@@ -415,9 +433,14 @@ impl Service {
         }
     }
 
-    /// Where an export's files are written on this host.
+    /// Where an export's files are written on this host: one directory per attempt, so that
+    /// a runner whose lease lapsed never writes into (or removes) its successor's files.
     fn export_dir(&self, id: &str) -> PathBuf {
         self.0.dir.join("exports").join(id)
+    }
+
+    fn attempt_dir(&self, row: &ExportRow) -> PathBuf {
+        self.export_dir(&row.id).join(row.attempts.to_string())
     }
 
     async fn run_export(self, record: ExportRecord, lease_ms: i64) {
@@ -438,7 +461,7 @@ impl Service {
         let (done_tx, done_rx) = watch::channel(false);
         let reporter = tokio::spawn(report_progress(
             self.clone(),
-            Leased::Export,
+            Leased::Export { attempt: row.attempts },
             row.id.clone(),
             Arc::clone(&progress),
             lease_ms,
@@ -447,13 +470,13 @@ impl Service {
         let outcome = self.write_export(&row, &progress).await;
         let _ = done_tx.send(true);
         let _ = reporter.await;
+        let work = self.attempt_dir(&row);
         let outcome = match outcome {
             Ok(done) => done,
             Err(e) => {
-                let _ = tokio::fs::remove_dir_all(self.export_dir(&row.id)).await;
-                let why =
-                    touchline_store::error_line(&e).replace(&format!("{}/", self.export_dir(&row.id).display()), "");
-                ExportOutcome::Failed(why)
+                let _ = tokio::fs::remove_dir_all(&work).await;
+                let _ = tokio::fs::remove_dir(self.export_dir(&row.id)).await;
+                ExportOutcome::Failed(touchline_store::error_line(&e).replace(&format!("{}/", work.display()), ""))
             }
         };
         let result = match &outcome {
@@ -461,15 +484,27 @@ impl Service {
             ExportOutcome::Failed(why) => why.clone(),
         };
         tracing::info!(result = %result, "export over");
-        if let Err(e) = self.0.db.finish_export(&row.id, &self.0.owner, outcome).await {
-            tracing::error!(error = %touchline_store::error_line(&e), "cannot record the export's outcome");
+        let lease = crate::db::ExportLease {
+            id: &row.id,
+            owner: &self.0.owner,
+            attempt: row.attempts,
+        };
+        match self.0.db.finish_export(&lease, outcome).await {
+            Ok(true) => {}
+            Ok(false) => {
+                // Another runner took the export over: the row and its files are that one's.
+                tracing::warn!("the export's lease lapsed before it was written; its files are removed");
+                let _ = tokio::fs::remove_dir_all(&work).await;
+                return;
+            }
+            Err(e) => tracing::error!(error = %touchline_store::error_line(&e), "cannot record the export's outcome"),
         }
         let _ = self.0.db.audit(&row.created_by, "export.done", &row.id, &result).await;
     }
 
     async fn write_export(&self, row: &ExportRow, progress: &Arc<JobProgress>) -> Result<ExportOutcome> {
-        let work = self.export_dir(&row.id);
-        // A run again (its server stopped) starts from scratch.
+        let work = self.attempt_dir(row);
+        // An attempt starts from scratch (an earlier one's files go when the export expires).
         let _ = tokio::fs::remove_dir_all(&work).await;
         tokio::fs::create_dir_all(&work).await.map_err(ApiError::io(&work))?;
         let out = match row.request.format {
@@ -519,6 +554,8 @@ impl Service {
         let key = format!("{BUCKET_PREFIX}/{}.tar", row.id);
         let bytes = self.0.store.put_blob(&key, &tar).await?;
         let _ = tokio::fs::remove_dir_all(&work).await;
+        // The export's directory too, unless another attempt still writes there.
+        let _ = tokio::fs::remove_dir(self.export_dir(&row.id)).await;
         Ok(ExportOutcome::Succeeded {
             report: json,
             bytes: as_i64(bytes),
@@ -531,10 +568,10 @@ impl Service {
     /// Removes the files of exports whose time is up, every `every` until `shutdown`.
     pub(crate) async fn expire_exports(self, every: Duration, mut shutdown: watch::Receiver<bool>) {
         loop {
-            match self.0.db.expire_exports(now_ms()).await {
-                Ok(expired) => {
-                    for record in expired {
-                        self.remove_export_files(&record).await;
+            match self.0.db.expirable_exports(now_ms()).await {
+                Ok(due) => {
+                    for record in due {
+                        self.expire(&record).await;
                     }
                 }
                 Err(e) => tracing::warn!(error = %touchline_store::error_line(&e), "cannot look for expired exports"),
@@ -546,18 +583,37 @@ impl Service {
         }
     }
 
-    async fn remove_export_files(&self, record: &ExportRecord) {
+    /// Removes an expired export's files, then marks it: a removal that fails is tried again
+    /// at the next sweep, and the kept bytes count it until it is gone. A bucket's export is
+    /// removed by any server; a host's only by the servers that share its service directory
+    /// (another host's sweeper leaves it to that host's).
+    async fn expire(&self, record: &ExportRecord) {
         let id = &record.row.id;
-        if record.row.location.is_some()
-            && let Err(e) = self.0.store.remove_blob(&format!("{BUCKET_PREFIX}/{id}.tar")).await
+        if record.row.location.is_some() {
+            if let Err(e) = self.0.store.remove_blob(&format!("{BUCKET_PREFIX}/{id}.tar")).await {
+                tracing::warn!(export = %id, error = %touchline_store::error_line(&e), "cannot remove an expired export");
+                return;
+            }
+        } else if !record
+            .path
+            .as_deref()
+            .is_some_and(|p| Path::new(p).starts_with(&self.0.dir))
         {
-            tracing::warn!(export = %id, error = %touchline_store::error_line(&e), "cannot remove an expired export");
+            return;
         }
-        let work = self.export_dir(id);
-        match tokio::fs::remove_dir_all(&work).await {
-            Ok(()) => tracing::info!(export = %id, "expired export removed"),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => tracing::warn!(export = %id, error = %e, "cannot remove an expired export"),
+        match tokio::fs::remove_dir_all(self.export_dir(id)).await {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                tracing::warn!(export = %id, error = %e, "cannot remove an expired export");
+                return;
+            }
+            _ => {}
+        }
+        match self.0.db.mark_expired(id).await {
+            Ok(true) => tracing::info!(export = %id, "expired export removed"),
+            Ok(false) => {}
+            Err(e) => {
+                tracing::warn!(export = %id, error = %touchline_store::error_line(&e), "cannot mark an export expired")
+            }
         }
     }
 }

@@ -53,11 +53,11 @@ impl JobProgress {
     }
 }
 
-/// What a runner holds a lease on: an ingest job or an export.
+/// What a runner holds a lease on: an ingest job, or an export on one attempt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Leased {
     Job,
-    Export,
+    Export { attempt: i64 },
 }
 
 impl Progress for JobProgress {
@@ -282,7 +282,14 @@ pub(crate) async fn report_progress(
             let (stage, done, total) = (&step.stage, as_i64(step.done), as_i64(step.total));
             let recorded = match leased {
                 Leased::Job => db.job_progress(&id, owner, stage, done, total, lease_ms).await,
-                Leased::Export => db.export_progress(&id, owner, stage, done, total, lease_ms).await,
+                Leased::Export { attempt } => {
+                    let lease = crate::db::ExportLease {
+                        id: &id,
+                        owner,
+                        attempt,
+                    };
+                    db.export_progress(&lease, stage, done, total, lease_ms).await
+                }
             };
             match recorded {
                 Ok(true) => {}

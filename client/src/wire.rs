@@ -367,7 +367,7 @@ pub struct ExportRequest {
     pub tasks: Vec<String>,
     /// Only these episode ids (empty: all).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    #[cfg_attr(feature = "openapi", schema(max_items = 100_000))]
+    #[cfg_attr(feature = "openapi", schema(max_items = 10_000))]
     pub episodes: Vec<String>,
     /// LeRobot only: the resolution of image features.
     #[serde(default)]

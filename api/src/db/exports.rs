@@ -69,6 +69,16 @@ fn export_from(row: &AnyRow) -> Result<ExportRecord> {
     })
 }
 
+/// What a runner holds: the export, as claimed by `owner` on attempt `attempt`. Updates
+/// match all three, so a runner whose lease lapsed (and whose export another runner, maybe of
+/// the same process, took over) changes nothing.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ExportLease<'a> {
+    pub(crate) id: &'a str,
+    pub(crate) owner: &'a str,
+    pub(crate) attempt: i64,
+}
+
 /// How a runner's export ended.
 #[derive(Debug, Clone)]
 pub(crate) enum ExportOutcome {
@@ -198,8 +208,7 @@ impl Db {
     /// longer holds it.
     pub(crate) async fn export_progress(
         &self,
-        id: &str,
-        owner: &str,
+        lease: &ExportLease<'_>,
         stage: &str,
         done: i64,
         total: i64,
@@ -208,23 +217,25 @@ impl Db {
         let now = now_ms();
         let updated = sqlx::query(
             "UPDATE exports SET stage = $1, done = $2, total = $3, lease_until_ms = $4, updated_ms = $5 \
-             WHERE id = $6 AND owner = $7 AND state = 'running'",
+             WHERE id = $6 AND owner = $7 AND attempts = $8 AND state = 'running'",
         )
         .bind(stage)
         .bind(done)
         .bind(total)
         .bind(now + lease_ms)
         .bind(now)
-        .bind(id)
-        .bind(owner)
+        .bind(lease.id)
+        .bind(lease.owner)
+        .bind(lease.attempt)
         .execute(&self.pool)
         .await
         .map_err(db_error("recording export progress"))?;
         Ok(updated.rows_affected() == 1)
     }
 
-    /// Ends an export held by `owner`.
-    pub(crate) async fn finish_export(&self, id: &str, owner: &str, outcome: ExportOutcome) -> Result<()> {
+    /// Ends the export `lease` holds; false when it no longer holds it (its lease lapsed and
+    /// another runner, maybe of this process, took the export over: the row is that one's).
+    pub(crate) async fn finish_export(&self, lease: &ExportLease<'_>, outcome: ExportOutcome) -> Result<bool> {
         let now = now_ms();
         let query = match outcome {
             ExportOutcome::Succeeded {
@@ -236,7 +247,7 @@ impl Db {
             } => sqlx::query(
                 "UPDATE exports SET state = 'succeeded', stage = 'done', report = $1, bytes = $2, path = $3, \
                  location = $4, expires_ms = $5, error = NULL, updated_ms = $6 \
-                 WHERE id = $7 AND state = 'running' AND owner = $8",
+                 WHERE id = $7 AND state = 'running' AND owner = $8 AND attempts = $9",
             )
             .bind(report.to_string())
             .bind(bytes)
@@ -246,7 +257,7 @@ impl Db {
             ExportOutcome::Failed(why) => sqlx::query(
                 "UPDATE exports SET state = 'failed', error = $1, bytes = $2, path = $3, location = $4, \
                  expires_ms = $5, updated_ms = $6 \
-                 WHERE id = $7 AND state = 'running' AND owner = $8",
+                 WHERE id = $7 AND state = 'running' AND owner = $8 AND attempts = $9",
             )
             .bind(why)
             .bind(None::<i64>)
@@ -254,14 +265,15 @@ impl Db {
             .bind(None::<String>)
             .bind(None::<i64>),
         };
-        query
+        let finished = query
             .bind(now)
-            .bind(id)
-            .bind(owner)
+            .bind(lease.id)
+            .bind(lease.owner)
+            .bind(lease.attempt)
             .execute(&self.pool)
             .await
             .map_err(db_error("finishing an export"))?;
-        Ok(())
+        Ok(finished.rows_affected() == 1)
     }
 
     /// Fails an export whatever its owner (one that ran out of attempts).
@@ -276,9 +288,9 @@ impl Db {
         Ok(())
     }
 
-    /// Succeeded exports whose time is up at `now`, marked `expired`: the caller removes their
-    /// files. Each is returned once, to the one caller whose update marked it.
-    pub(crate) async fn expire_exports(&self, now: i64) -> Result<Vec<ExportRecord>> {
+    /// Succeeded exports whose time is up at `now` (a row this build cannot read is logged
+    /// and skipped, not a reason to stop expiring the others).
+    pub(crate) async fn expirable_exports(&self, now: i64) -> Result<Vec<ExportRecord>> {
         let rows = sqlx::query(&format!(
             "SELECT {EXPORT_COLUMNS} FROM exports WHERE state = 'succeeded' AND expires_ms <= $1"
         ))
@@ -286,23 +298,30 @@ impl Db {
         .fetch_all(&self.pool)
         .await
         .map_err(db_error("looking for expired exports"))?;
-        let mut expired = Vec::new();
-        for row in &rows {
-            let record = export_from(row)?;
-            let marked = sqlx::query(
-                "UPDATE exports SET state = 'expired', stage = 'expired', updated_ms = $1 \
-                 WHERE id = $2 AND state = 'succeeded'",
-            )
-            .bind(now)
-            .bind(&record.row.id)
-            .execute(&self.pool)
-            .await
-            .map_err(db_error("expiring an export"))?;
-            if marked.rows_affected() == 1 {
-                expired.push(record);
-            }
-        }
-        Ok(expired)
+        Ok(rows
+            .iter()
+            .filter_map(|row| match export_from(row) {
+                Ok(record) => Some(record),
+                Err(e) => {
+                    tracing::warn!(error = %touchline_store::error_line(&e), "an export row this build cannot read");
+                    None
+                }
+            })
+            .collect())
+    }
+
+    /// Marks a succeeded export `expired` once its files are removed; false when another
+    /// sweeper marked it first.
+    pub(crate) async fn mark_expired(&self, id: &str) -> Result<bool> {
+        let marked = sqlx::query(
+            "UPDATE exports SET state = 'expired', stage = 'expired', updated_ms = $1 WHERE id = $2 AND state = 'succeeded'",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await
+        .map_err(db_error("expiring an export"))?;
+        Ok(marked.rows_affected() == 1)
     }
 
     /// Hands `owner`'s running exports back to the queue (graceful shutdown parks them).

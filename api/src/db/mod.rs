@@ -4,7 +4,7 @@
 
 mod exports;
 
-pub(crate) use exports::{ExportOutcome, ExportRecord};
+pub(crate) use exports::{ExportLease, ExportOutcome, ExportRecord};
 
 use std::borrow::Cow;
 use std::fmt;
