@@ -29,7 +29,7 @@
 
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, RecordBatch, UInt32Array};
+use arrow::array::{Array, ArrayRef, AsArray, FixedSizeBinaryArray, RecordBatch, UInt32Array};
 use arrow::datatypes::{ArrowPrimitiveType, DataType, Field, FieldRef, Schema, SchemaRef, UInt32Type};
 
 use crate::error::{Result, StoreError};
@@ -46,12 +46,15 @@ pub(crate) fn is_checksum_column(name: &str) -> bool {
     name == ROW_CHECKSUM || name == VALUE_CHECKSUMS
 }
 
-/// The item of the value checksum list: one uint32 per table column, never null.
+/// The item of the value checksum list of layouts 4 to 6: one uint32 per table column, never
+/// null.
+#[cfg(test)]
 fn value_item() -> FieldRef {
     Arc::new(Field::new("item", DataType::UInt32, false))
 }
 
-/// The list size of `_value_crc32` for `columns` table columns (a table has a few dozen).
+/// The number of entries of `_value_crc32` for `columns` table columns (a table has a few
+/// dozen).
 fn list_size(columns: usize) -> i32 {
     i32::try_from(columns).unwrap_or(i32::MAX)
 }
@@ -60,9 +63,12 @@ fn list_size(columns: usize) -> i32 {
 pub(crate) fn with_checksums(schema: &Schema) -> SchemaRef {
     let mut fields: Vec<FieldRef> = schema.fields().iter().cloned().collect();
     let width = list_size(schema.fields().len());
+    // One fixed-size binary of little-endian u32s, not a list of them (layouts 4 to 6): a flat
+    // column has no repetition levels to decode, which made reading it beside a take's
+    // pixels a third of the checks' cost (docs/BENCHMARKS.md, "Value checksums").
     fields.push(Arc::new(Field::new(
         VALUE_CHECKSUMS,
-        DataType::FixedSizeList(value_item(), width),
+        DataType::FixedSizeBinary(width.saturating_mul(4)),
         false,
     )));
     fields.push(Arc::new(Field::new(ROW_CHECKSUM, DataType::UInt32, false)));
@@ -200,6 +206,14 @@ fn hash_one(
             hasher.update(&length(value.len()));
             hasher.update(value);
         }
+        // Fixed-size binaries (the value checksums of layout 7) are their bytes, as
+        // fixed-width values are.
+        DataType::FixedSizeBinary(_) => {
+            let value = array
+                .as_fixed_size_binary_opt()
+                .ok_or("not a fixed-size binary array")?;
+            hasher.update(value.value(i));
+        }
         DataType::Binary => {
             let value = array.as_binary_opt::<i32>().ok_or("not a binary array")?.value(i);
             hasher.update(&length(value.len()));
@@ -257,13 +271,39 @@ pub(crate) fn append(path: &str, batch: &RecordBatch) -> Result<RecordBatch> {
         }
         row_sums.push(whole.finalize());
     }
-    let values: ArrayRef = Arc::new(UInt32Array::from(values));
-    let sums = FixedSizeListArray::try_new(value_item(), list_size(width), values, None)
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let sums = FixedSizeBinaryArray::try_new(list_size(width).saturating_mul(4), bytes.into(), None)
         .map_err(|e| StoreError::arrow(format!("{path}: value checksums"), e))?;
     let mut columns = batch.columns().to_vec();
     columns.push(Arc::new(sums));
     columns.push(Arc::new(UInt32Array::from(row_sums)));
     RecordBatch::try_new(with_checksums(&schema), columns)
+        .map_err(|e| StoreError::arrow(format!("{path}: checksums"), e))
+}
+
+/// What files of layouts 4 to 6 held: `append`'s value checksums as a list of uint32 (the
+/// same values, so the same row checksums).
+#[cfg(test)]
+pub(crate) fn append_list_checksums(path: &str, batch: &RecordBatch) -> Result<RecordBatch> {
+    let written = append(path, batch)?;
+    let at = batch.num_columns();
+    let bytes = written.column(at).as_fixed_size_binary();
+    let values: Vec<u32> = bytes
+        .value_data()
+        .chunks_exact(4)
+        .filter_map(|b| b.try_into().ok().map(u32::from_le_bytes))
+        .collect();
+    let list = arrow::array::FixedSizeListArray::try_new(value_item(), list_size(at), Arc::new(UInt32Array::from(values)), None)
+        .map_err(|e| StoreError::arrow(format!("{path}: value checksums"), e))?;
+    let mut fields: Vec<FieldRef> = written.schema().fields().iter().cloned().collect();
+    fields[at] = Arc::new(Field::new(
+        VALUE_CHECKSUMS,
+        DataType::FixedSizeList(value_item(), list_size(at)),
+        false,
+    ));
+    let mut columns = written.columns().to_vec();
+    columns[at] = Arc::new(list);
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
         .map_err(|e| StoreError::arrow(format!("{path}: checksums"), e))
 }
 
@@ -362,22 +402,8 @@ fn verify_values(check: &ReadCheck<'_>, batch: &RecordBatch, at: usize, first: u
         path: check.path.to_owned(),
         reason,
     };
-    let sums = batch
-        .column(at)
-        .as_fixed_size_list_opt()
-        .ok_or_else(|| corrupt(format!("column {VALUE_CHECKSUMS} is not a fixed-size list")))?;
     let width = table_columns(check.file_schema);
-    if usize::try_from(sums.value_length()).ok() != Some(width) {
-        return Err(corrupt(format!(
-            "column {VALUE_CHECKSUMS} holds {} checksums per row for {width} table columns",
-            sums.value_length()
-        )));
-    }
-    let stored = sums
-        .values()
-        .as_primitive_opt::<UInt32Type>()
-        .ok_or_else(|| corrupt(format!("column {VALUE_CHECKSUMS} does not hold uint32")))?
-        .values();
+    let stored = stored_value_checksums(batch.column(at).as_ref(), width).map_err(corrupt)?;
     let schema = batch.schema();
     for (column, field) in batch.columns().iter().zip(schema.fields()) {
         if is_checksum_column(field.name()) {
@@ -396,7 +422,6 @@ fn verify_values(check: &ReadCheck<'_>, batch: &RecordBatch, at: usize, first: u
             let got = hasher.finalize();
             let expected = stored
                 .get(row * width + entry)
-                .copied()
                 .ok_or_else(|| corrupt(format!("column {VALUE_CHECKSUMS} ends before row {row} of the batch")))?;
             if got != expected {
                 return Err(StoreError::ValueChecksum {
@@ -411,6 +436,54 @@ fn verify_values(check: &ReadCheck<'_>, batch: &RecordBatch, at: usize, first: u
         }
     }
     Ok(())
+}
+
+/// The value checksums of a batch, `width` per row, in either layout: `fixed_size_binary(4n)`
+/// (little-endian u32s, layout 7) or `uint32[n]` (layouts 4 to 6).
+enum StoredSums<'a> {
+    Bytes(&'a [u8]),
+    List(&'a [u32]),
+}
+
+impl StoredSums<'_> {
+    fn get(&self, k: usize) -> Option<u32> {
+        match self {
+            Self::Bytes(bytes) => {
+                let b: [u8; 4] = bytes.get(k * 4..k * 4 + 4)?.try_into().ok()?;
+                Some(u32::from_le_bytes(b))
+            }
+            Self::List(values) => values.get(k).copied(),
+        }
+    }
+}
+
+fn stored_value_checksums(column: &dyn Array, width: usize) -> std::result::Result<StoredSums<'_>, String> {
+    if let Some(bytes) = column.as_fixed_size_binary_opt() {
+        if usize::try_from(bytes.value_length()).ok() != Some(width * 4) {
+            return Err(format!(
+                "column {VALUE_CHECKSUMS} holds {} bytes per row for {width} table columns",
+                bytes.value_length()
+            ));
+        }
+        let first = usize::try_from(bytes.value_offset(0)).unwrap_or(0);
+        return Ok(StoredSums::Bytes(bytes.value_data().get(first..).unwrap_or_default()));
+    }
+    let sums = column
+        .as_fixed_size_list_opt()
+        .ok_or_else(|| format!("column {VALUE_CHECKSUMS} is neither fixed-size binary nor a fixed-size list"))?;
+    if usize::try_from(sums.value_length()).ok() != Some(width) {
+        return Err(format!(
+            "column {VALUE_CHECKSUMS} holds {} checksums per row for {width} table columns",
+            sums.value_length()
+        ));
+    }
+    let values = sums
+        .values()
+        .as_primitive_opt::<UInt32Type>()
+        .ok_or_else(|| format!("column {VALUE_CHECKSUMS} does not hold uint32"))?
+        .values();
+    let first = usize::try_from(sums.value_offset(0)).unwrap_or(0);
+    Ok(StoredSums::List(values.get(first..).unwrap_or_default()))
 }
 
 /// `episode E frame K` where the columns say so, else the row's place in the batch read.
@@ -526,14 +599,20 @@ mod tests {
         let stored = written.column(last).as_primitive::<UInt32Type>().values().to_vec();
         assert_eq!(in_one_pass, stored);
         // Each value's checksum is the CRC-32 of that value's encoding alone.
-        let sums = written.column(3).as_fixed_size_list();
-        assert_eq!(sums.value_length(), 3);
-        let sums = sums.values().as_primitive::<UInt32Type>();
-        assert_eq!(sums.value(0), crc32fast::hash(&[1, 0, 0, 0, b'a']));
-        assert_eq!(sums.value(1), crc32fast::hash(&0u32.to_le_bytes()));
-        assert_eq!(sums.value(2), crc32fast::hash(&[3, 0, 0, 0, b'o', b'n', b'e']));
-        assert_eq!(sums.value(4), crc32fast::hash(&1u32.to_le_bytes()));
-        assert_eq!(sums.value(5), crc32fast::hash(&[3, 0, 0, 0, b't', b'w', b'o']));
+        // Each value's checksum is the CRC-32 of that value's encoding alone, as
+        // little-endian u32s, one row's after the other.
+        let sums = written.column(3).as_fixed_size_binary();
+        assert_eq!(sums.value_length(), 12);
+        let sums: Vec<u32> = sums
+            .value_data()
+            .chunks_exact(4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        assert_eq!(sums[0], crc32fast::hash(&[1, 0, 0, 0, b'a']));
+        assert_eq!(sums[1], crc32fast::hash(&0u32.to_le_bytes()));
+        assert_eq!(sums[2], crc32fast::hash(&[3, 0, 0, 0, b'o', b'n', b'e']));
+        assert_eq!(sums[4], crc32fast::hash(&1u32.to_le_bytes()));
+        assert_eq!(sums[5], crc32fast::hash(&[3, 0, 0, 0, b't', b'w', b'o']));
     }
 
     #[test]
@@ -607,5 +686,50 @@ mod tests {
         );
         let err = verify_and_strip(&check, with_changed_byte(&format3, 2), 0).unwrap_err();
         assert!(matches!(err, StoreError::RowChecksum { .. }), "{err}");
+    }
+
+    #[test]
+    fn files_of_layouts_4_to_6_check_their_list_of_value_checksums() {
+        let describe = |k: usize| format!("row {k}");
+        let listed = append_list_checksums("f.parquet", &batch()).unwrap();
+        let schema = listed.schema();
+        assert!(matches!(schema.field(3).data_type(), DataType::FixedSizeList(_, 3)));
+        let check = read_check(&schema, &describe);
+        // Whole rows: the same row checksums as layout 7 writes (the same bytes hashed).
+        assert_eq!(
+            listed.column(4).as_ref(),
+            append("f.parquet", &batch()).unwrap().column(4).as_ref()
+        );
+        assert_eq!(verify_and_strip(&check, listed.clone(), 0).unwrap(), batch());
+        // A projection, from a later batch too, checks its values against the list.
+        let bytes = listed.project(&[2, 3]).unwrap();
+        assert_eq!(
+            verify_and_strip(&check, bytes.slice(1, 1), 1).unwrap(),
+            batch().project(&[2]).unwrap().slice(1, 1)
+        );
+        let err = verify_and_strip(&check, with_changed_byte(&bytes, 0), 0).unwrap_err();
+        assert!(
+            matches!(&err, StoreError::ValueChecksum { column, row, .. } if column == "bytes" && row == "row 1"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn value_checksums_of_the_wrong_width_are_a_corrupt_file_not_a_panic() {
+        let written = append("f.parquet", &batch()).unwrap();
+        let describe = |k: usize| format!("row {k}");
+        // A file whose schema claims two table columns while its checksums hold three.
+        let schema = Schema::new(vec![
+            written.schema().field(1).clone(),
+            written.schema().field(2).clone(),
+            written.schema().field(3).clone(),
+            written.schema().field(4).clone(),
+        ]);
+        let check = read_check(&schema, &describe);
+        let err = verify_and_strip(&check, written.project(&[2, 3]).unwrap(), 0).unwrap_err();
+        assert!(
+            matches!(&err, StoreError::CorruptDataFile { reason, .. } if reason.contains("12 bytes per row for 2 table columns")),
+            "{err}"
+        );
     }
 }

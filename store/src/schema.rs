@@ -10,14 +10,15 @@ use crate::ids::TableName;
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
-/// Version of the table layout (6: `video.<stream>` tables, the recorded video streams' samples;
+/// Version of the table layout (7: `_value_crc32` a fixed-size binary of little-endian u32s
+/// instead of a list of uint32, the same values; 6: `video.<stream>` tables, the recorded video streams' samples;
 /// 5: the source's recorded state and action vectors appended
 /// to `frames`, their names and the robot type to `episodes`; 4: a CRC-32 per value,
 /// `_value_crc32`, in every data file written; 3: joint-space metrics appended to `episodes`). Columns are only ever appended,
 /// nullable: files of an earlier layout read on, their missing columns null (files without
 /// value checksums: their projections unchecked); a build older than a store's layout refuses
 /// it by this number. The checksum columns are outside the tables' schemas and fingerprints.
-pub const FORMAT_VERSION: u32 = 6;
+pub const FORMAT_VERSION: u32 = 7;
 
 /// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
 /// fail: the tests pin every table's fingerprint, which an empty schema would change).

@@ -48,11 +48,7 @@ fn pixel_compression() -> Compression {
 
 /// The leaf of the value checksums (`_value_crc32`, a list of uint32) in the Parquet schema.
 fn value_checksums_leaf() -> ColumnPath {
-    ColumnPath::from(vec![
-        crate::checksum::VALUE_CHECKSUMS.to_owned(),
-        "list".to_owned(),
-        "item".to_owned(),
-    ])
+    ColumnPath::from(crate::checksum::VALUE_CHECKSUMS)
 }
 
 /// The Parquet writer settings of `table` (compression, page index, statistics).

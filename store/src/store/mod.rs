@@ -896,6 +896,78 @@ mod tests {
         });
     }
 
+    /// Writes `batch` (a data file's columns, checksums included) as one data file of `table`
+    /// holding `rows` rows of `episode`, and commits it: a file as an earlier build wrote it.
+    async fn commit_handwritten_file(
+        store: &Store,
+        root: &std::path::Path,
+        table: &TableName,
+        episode: &EpisodeId,
+        batch: &RecordBatch,
+    ) -> std::path::PathBuf {
+        let path = format!(
+            "{}/{table}/old-{}.parquet",
+            crate::manifest::DATA_DIR,
+            batch.num_columns()
+        );
+        let local = root.join(&path);
+        std::fs::create_dir_all(local.parent().unwrap()).unwrap();
+        let mut writer = parquet::arrow::ArrowWriter::try_new(
+            std::fs::File::create(&local).unwrap(),
+            batch.schema(),
+            Some(crate::writer::writer_properties(table)),
+        )
+        .unwrap();
+        writer.write(batch).unwrap();
+        writer.close().unwrap();
+        let bytes = std::fs::read(&local).unwrap();
+        let rows = batch.num_rows() as u64;
+        let file = DataFile {
+            path,
+            size: bytes.len() as u64,
+            sha256: hex::encode(<sha2::Sha256 as sha2::Digest>::digest(&bytes)),
+            rows,
+            added_in: 0,
+            episodes: vec![EpisodeSpan {
+                episode: episode.clone(),
+                first_row: 0,
+                rows,
+            }],
+        };
+        let mut txn = store.begin().await.unwrap();
+        txn.added.entry(table.clone()).or_default().push(file);
+        txn.commit("a file of an earlier layout").await.unwrap();
+        local
+    }
+
+    #[test]
+    fn files_of_layouts_4_to_6_check_their_projections_against_the_list() {
+        let dir = tempfile::tempdir().unwrap();
+        runtime().block_on(async {
+            let store = Store::builder(dir.path()).init_if_missing().open().await.unwrap();
+            let stream = StreamName::new("cam").unwrap();
+            let table = TableName::Media(stream.clone());
+            let episode = EpisodeId::new("ep-6").unwrap();
+            let rows = media_rows(&episode, 3, 16);
+            // `_value_crc32` as the list of uint32 that layouts 4 to 6 wrote.
+            let batch = crate::checksum::append_list_checksums("old", &media_to_batch(&rows).unwrap()).unwrap();
+            let local = commit_handwritten_file(&store, dir.path(), &table, &episode, &batch).await;
+
+            let snapshot = store.snapshot(None).await.unwrap();
+            let at = [(episode.clone(), FrameIndex(1))];
+            let taken = snapshot.take_columns(&table, &at, &["pixels"]).await.unwrap();
+            assert_eq!(pixels_of(&taken[0]), rows[1].image.pixels());
+            assert_eq!(snapshot.media(&stream, &episode).await.unwrap(), rows);
+            assert!(store.verify(None).await.unwrap().ok());
+            flip_inside(&local, rows[1].image.pixels());
+            let err = snapshot.take_columns(&table, &at, &["pixels"]).await.unwrap_err();
+            assert!(
+                matches!(&err, StoreError::ValueChecksum { column, .. } if column == "pixels"),
+                "{err}"
+            );
+        });
+    }
+
     #[test]
     fn files_of_the_previous_layout_read_as_before() {
         let dir = tempfile::tempdir().unwrap();
@@ -907,33 +979,7 @@ mod tests {
             let rows = media_rows(&episode, 3, 16);
             // A data file as format 3 wrote it: the table's columns and the row checksum.
             let batch = crate::checksum::append_row_checksum_only("old", &media_to_batch(&rows).unwrap()).unwrap();
-            let path = format!("{}/{table}/old.parquet", crate::manifest::DATA_DIR);
-            let local = dir.path().join(&path);
-            std::fs::create_dir_all(local.parent().unwrap()).unwrap();
-            let mut writer = parquet::arrow::ArrowWriter::try_new(
-                std::fs::File::create(&local).unwrap(),
-                batch.schema(),
-                Some(crate::writer::writer_properties(&table)),
-            )
-            .unwrap();
-            writer.write(&batch).unwrap();
-            writer.close().unwrap();
-            let bytes = std::fs::read(&local).unwrap();
-            let file = DataFile {
-                path,
-                size: bytes.len() as u64,
-                sha256: hex::encode(<sha2::Sha256 as sha2::Digest>::digest(&bytes)),
-                rows: 3,
-                added_in: 0,
-                episodes: vec![EpisodeSpan {
-                    episode: episode.clone(),
-                    first_row: 0,
-                    rows: 3,
-                }],
-            };
-            let mut txn = store.begin().await.unwrap();
-            txn.added.entry(table.clone()).or_default().push(file);
-            txn.commit("a file of format 3").await.unwrap();
+            let local = commit_handwritten_file(&store, dir.path(), &table, &episode, &batch).await;
 
             let snapshot = store.snapshot(None).await.unwrap();
             let at = [(episode.clone(), FrameIndex(1))];
