@@ -708,7 +708,7 @@ async fn refused_at_once(kind: &str) {
     let config = touchline_api::ServiceConfig {
         export_runners: 0,
         export_max_episodes: 1,
-        export_max_pending: 1,
+        export_max_pending: 3,
         ..Default::default()
     };
     let (_, server) = support::serve_fresh(&store, dir.path(), kind, config).await;
@@ -745,11 +745,20 @@ async fn refused_at_once(kind: &str) {
         .id
         .to_string();
     let one = serde_json::json!({"format": "lerobot", "episodes": [first]});
-    let (status, queued) = refused(one.clone()).await;
-    assert_eq!(status, 202, "{queued}");
+    // Eight requests at once against a bound of three waiting: three are queued, whatever
+    // the order they reach the database in.
+    let answers = futures::future::join_all((0..8).map(|_| refused(one.clone()))).await;
+    let queued: Vec<&serde_json::Value> = answers.iter().filter(|(s, _)| *s == 202).map(|(_, b)| b).collect();
+    assert_eq!(queued.len(), 3, "{answers:?}");
+    for (status, body) in answers.iter().filter(|(s, _)| *s != 202) {
+        assert_eq!(*status, 429, "{body}");
+        assert!(
+            body["error"].as_str().unwrap().starts_with("3 exports are waiting"),
+            "{body}"
+        );
+    }
+    let queued = queued[0];
     assert_eq!(queued["state"], "queued", "{queued}");
-    let (status, body) = refused(one).await;
-    assert_eq!(status, 429, "{body}");
     let early = download(&server, &reader, queued["id"].as_str().unwrap()).await;
     assert_eq!(early.status(), 409);
     server.stop().await;
@@ -916,4 +925,64 @@ fn walk(root: &Path) -> Vec<PathBuf> {
         }
     }
     out
+}
+
+/// Busy frames (the testkit's sawtooth pixels, about 33 dB at quantizer 60 alone) exported
+/// with `--encode av1`: the per-frame check encodes the pairs that fall short again, and every
+/// frame as lerobot decodes it reaches 40 dB against the same frame of the PNG export.
+#[tokio::test]
+async fn an_av1_export_of_busy_frames_reaches_40_db_in_every_frame_as_lerobot_decodes_it() {
+    let Some(python) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let store = support::new_store(&dir.path().join("store")).await;
+    let shape = touchline_testkit::Shape {
+        frames: 24,
+        image_side: 32,
+        ..touchline_testkit::SMALL
+    };
+    // Seeds 0 and 3: the same collection system, so one layout.
+    let episodes = [
+        touchline_testkit::synthetic("busy-a", &shape, 0),
+        touchline_testkit::synthetic("busy-b", &shape, 3),
+    ];
+    let mut txn = store.begin().await.unwrap();
+    touchline_testkit::stage(&mut txn, &episodes).await.unwrap();
+    txn.commit("busy frames").await.unwrap();
+    let snapshot = store.snapshot(None).await.unwrap();
+    let export = |name: &str, encode| ExportOptions {
+        out: dir.path().join(name),
+        encode,
+        ..Default::default()
+    };
+    let png = export("png", touchline_export::Encode::Png);
+    export_lerobot(&snapshot, &png, &|_, _| {}).await.unwrap();
+    let av1 = export("av1", touchline_export::Encode::Av1);
+    let report = export_lerobot(&snapshot, &av1, &|_, _| {}).await.unwrap();
+    let keys = ["observation.images.wrist_cam", "observation.images.left_tactile"];
+    for key in keys {
+        let note = report
+            .notes
+            .iter()
+            .find(|n| n.starts_with(&format!("{key}: encoded as AV1")))
+            .unwrap_or_else(|| panic!("{key}: {:?}", report.notes));
+        assert!(
+            note.contains("every frame at least 40 dB PSNR") && note.contains("encoded again, down to quantizer"),
+            "{note}"
+        );
+    }
+    let checked = dir.path().join("psnr-busy.json");
+    let psnr = python_check(
+        &python,
+        "lerobot_psnr.py",
+        &[&av1.out, &png.out],
+        &checked,
+        dir.path(),
+        "busy",
+    );
+    for key in keys {
+        assert_eq!(psnr["keys"][key]["frames"], 48, "{psnr}");
+        let worst = psnr["keys"][key]["worst_db"].as_f64().unwrap();
+        assert!(worst >= 40.0, "{key}: worst frame {worst:.2} dB: {psnr}");
+    }
+    eprintln!("busy frames: {:?}; PSNR as lerobot decodes {psnr}", report.notes);
 }

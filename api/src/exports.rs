@@ -21,7 +21,7 @@ use touchline_export::{Encode, ExportOptions, ImageSize};
 use touchline_store::EpisodeQuery;
 use utoipa::IntoParams;
 
-use crate::db::{ExportOutcome, ExportRecord, now_ms};
+use crate::db::{Created, ExportLimits, ExportOutcome, ExportRecord, now_ms};
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::extract::{Json, Path as UrlPath, Query};
 use crate::jobs::{JobProgress, Leased, report_progress, wait_true};
@@ -139,24 +139,35 @@ pub(crate) async fn create_export(
             config.export_max_episodes
         )));
     }
-    let (pending, kept) = service.0.db.export_load().await?;
-    if usize::try_from(pending).unwrap_or(usize::MAX) >= config.export_max_pending {
-        return Err(ApiError::TooMany(format!(
-            "{pending} exports are waiting or being written, the most this service takes (export_max_pending); ask again when one is done"
-        )));
-    }
-    if u64::try_from(kept).unwrap_or(0) >= config.export_max_bytes {
-        return Err(ApiError::TooMany(format!(
-            "the exports kept for download take {kept} bytes, the most this service keeps (export_max_bytes); ask again when one expires"
-        )));
-    }
     // The version is fixed now: the export is of what was asked for, whatever lands meanwhile.
     request.version = Some(version);
-    let row = service
+    let limits = ExportLimits {
+        pending: i64::try_from(config.export_max_pending).unwrap_or(i64::MAX),
+        bytes: i64::try_from(config.export_max_bytes).unwrap_or(i64::MAX),
+    };
+    let created = service
         .0
         .db
-        .create_export(&request, as_i64(version), as_i64(selected.len() as u64), &caller.name)
+        .create_export(
+            &request,
+            (as_i64(version), as_i64(selected.len() as u64)),
+            &caller.name,
+            limits,
+        )
         .await?;
+    let row = match created {
+        Created::Queued(row) => *row,
+        Created::TooManyPending(pending) => {
+            return Err(ApiError::TooMany(format!(
+                "{pending} exports are waiting or being written, the most this service takes (export_max_pending); ask again when one is done"
+            )));
+        }
+        Created::TooManyBytes(kept) => {
+            return Err(ApiError::TooMany(format!(
+                "the exports kept for download take {kept} bytes, the most this service keeps (export_max_bytes); ask again when one expires"
+            )));
+        }
+    };
     let _ = service.0.db.audit(&caller.name, "export", &row.id, "queued").await;
     service.0.exports_queued.notify_waiters();
     let mut response = (StatusCode::ACCEPTED, axum::Json(&row)).into_response();
@@ -376,19 +387,6 @@ fn tokio_stream_of(
     futures::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|item| (item, rx)) })
 }
 
-/// The bytes of the files under `path` (a file or a directory).
-fn disk_bytes(path: &Path) -> u64 {
-    let Ok(meta) = std::fs::symlink_metadata(path) else {
-        return 0;
-    };
-    if !meta.is_dir() {
-        return meta.len();
-    }
-    std::fs::read_dir(path)
-        .map(|entries| entries.flatten().map(|e| disk_bytes(&e.path())).sum())
-        .unwrap_or(0)
-}
-
 impl Service {
     /// Runs exports until `shutdown` turns true; a running one is parked (back to the queue)
     /// if it has not finished within `shutdown_grace_s`.
@@ -414,7 +412,7 @@ impl Service {
                 }
                 continue;
             };
-            let id = record.row.id.clone();
+            let (id, attempt) = (record.row.id.clone(), record.row.attempts);
             let work = self.clone().run_export(record, lease_ms);
             tokio::pin!(work);
             tokio::select! {
@@ -422,8 +420,9 @@ impl Service {
                 _ = wait_true(shutdown.clone()) => {
                     let grace = Duration::from_secs(self.0.config.shutdown_grace_s);
                     if tokio::time::timeout(grace, &mut work).await.is_err() {
-                        match self.0.db.release_exports(&self.0.owner).await {
-                            Ok(n) => tracing::warn!(export = %id, parked = n, "shutdown: export parked for the next start"),
+                        let lease = crate::db::ExportLease { id: &id, owner: &self.0.owner, attempt };
+                        match self.0.db.release_export(&lease).await {
+                            Ok(parked) => tracing::warn!(export = %id, parked, "shutdown: export parked for the next start"),
                             Err(e) => tracing::error!(error = %touchline_store::error_line(&e), "cannot park the export"),
                         }
                     }
@@ -528,13 +527,11 @@ impl Service {
         }
         let expires_ms = now_ms().saturating_add(as_i64(self.0.config.export_keep_s).saturating_mul(1000));
         if self.0.store.is_local() {
-            let measured = out.clone();
-            let bytes = tokio::task::spawn_blocking(move || disk_bytes(&measured))
-                .await
-                .unwrap_or(report.bytes);
+            // The report's bytes are the export's files as published (the export measures
+            // them once, before the rename).
             return Ok(ExportOutcome::Succeeded {
                 report: json,
-                bytes: as_i64(bytes),
+                bytes: as_i64(report.bytes),
                 path: Some(out.display().to_string()),
                 location: None,
                 expires_ms,
@@ -658,7 +655,8 @@ mod tests {
             StatusCode::BAD_REQUEST
         );
         asked.version = Some((1 << 53) - 1);
-        assert!(options(&asked, PathBuf::new()).is_ok());
+        let out = PathBuf::from("out");
+        assert_eq!(options(&asked, out.clone()).unwrap().out, out);
         asked.selection = Some("a".repeat(4097));
         assert!(
             options(&asked, PathBuf::new())
@@ -705,6 +703,5 @@ mod tests {
             names.contains(&"touchline-v3-abc/meta/info.json".to_owned()),
             "{names:?}"
         );
-        assert_eq!(disk_bytes(&dir.path().join("d")), 2);
     }
 }

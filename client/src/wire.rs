@@ -377,6 +377,29 @@ pub struct ExportRequest {
     pub encode: ExportEncode,
 }
 
+impl ExportRequest {
+    /// The request's fields as JSON names them.
+    pub const FIELDS: [&'static str; 8] = [
+        "format",
+        "version",
+        "where",
+        "systems",
+        "tasks",
+        "episodes",
+        "image_size",
+        "encode",
+    ];
+
+    /// A request as an export row holds it: its known fields, any others ignored. A POST is
+    /// parsed strictly (an unknown field there is the caller's mistake); a row written by a
+    /// newer service (or stored by one) still reads.
+    pub fn deserialize_known<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let mut fields = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+        fields.retain(|k, _| Self::FIELDS.contains(&k.as_str()));
+        serde_json::from_value(serde_json::Value::Object(fields)).map_err(serde::de::Error::custom)
+    }
+}
+
 /// The state of an export.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -432,7 +455,9 @@ impl ExportState {
 pub struct ExportRow {
     /// Its id.
     pub id: String,
-    /// What was asked for.
+    /// What was asked for (fields a newer server knows and this client does not are left
+    /// out: a row is read, not refused, whatever the server's version).
+    #[serde(deserialize_with = "ExportRequest::deserialize_known")]
     pub request: ExportRequest,
     /// Where it stands.
     pub state: ExportState,
@@ -545,6 +570,41 @@ mod tests {
         }
         assert!(ExportState::Expired.is_final() && !ExportState::Running.is_final());
         assert_eq!(ExportFormat::from_name("umi"), Some(ExportFormat::Umi));
+    }
+
+    #[test]
+    fn an_export_row_reads_a_request_with_fields_a_newer_service_added() {
+        // Every field a full request writes is one FIELDS names (and so kept by a row).
+        let full = ExportRequest {
+            format: ExportFormat::Lerobot,
+            version: Some(2),
+            selection: Some("valid".into()),
+            systems: vec!["tacumi".into()],
+            tasks: vec!["wipe".into()],
+            episodes: vec!["e1".into()],
+            image_size: ExportImageSize::Training,
+            encode: ExportEncode::Av1,
+        };
+        let written = serde_json::to_value(&full).unwrap();
+        let mut names: Vec<&str> = written.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut known = ExportRequest::FIELDS.to_vec();
+        names.sort_unstable();
+        known.sort_unstable();
+        assert_eq!(names, known);
+
+        let mut request = written;
+        request["fps"] = serde_json::json!(15);
+        let row = serde_json::json!({
+            "id": "x", "request": request, "state": "queued", "stage": "queued", "done": 0, "total": 0,
+            "error": null, "report": null, "version": 2, "episodes": 1, "bytes": null, "download": null,
+            "location": null, "attempts": 0, "created_by": "lab", "created_ms": 0, "updated_ms": 0,
+            "expires_ms": null
+        });
+        let parsed = serde_json::from_value::<ExportRow>(row.clone());
+        let parsed = parsed.unwrap_or_else(|e| panic!("{e}: {row}"));
+        assert_eq!(parsed.request, full);
+        // A POST of the same request is refused: the caller's mistake.
+        assert!(serde_json::from_value::<ExportRequest>(request).is_err());
     }
 
     #[test]

@@ -136,6 +136,10 @@ fn main() {
                     mb(exported.bytes),
                     mb(videos)
                 );
+                // The per-frame PSNR check's figures of the encoded streams.
+                for note in exported.notes.iter().filter(|n| n.contains("dB PSNR")) {
+                    println!("    {note}");
+                }
             }
         }
     });

@@ -45,16 +45,20 @@ pub enum Encode {
     #[default]
     Png,
     /// A `video` feature encoded in process (AV1 by rav1e, yuv444p, a keyframe every 2
-    /// frames as lerobot's encoder writes them) at [`AV1_QUANTIZER`]: at least 40 dB PSNR
-    /// against the frames the PNG export writes for the simulator's streams (tests/export.rs),
-    /// less for small or busy frames (docs/EXPORT.md).
+    /// frames as lerobot's encoder writes them) at [`AV1_QUANTIZER`], every frame at least
+    /// [`AV1_MIN_PSNR_DB`] against the frame the PNG export writes: each frame's
+    /// reconstruction is checked, and a pair of frames short of it encoded again at a lower
+    /// quantizer (docs/EXPORT.md).
     Av1,
 }
 
-/// rav1e's base quantizer of `Encode::Av1` (0 ..= 255, lower is better). The worst frame of
-/// tests/export.rs's exports must reach 40 dB PSNR against the PNG export's frames; small or
-/// busy frames need a lower one (docs/EXPORT.md).
+/// rav1e's base quantizer of `Encode::Av1` (0 ..= 255, lower is better): what most frames
+/// are written at; small or busy ones need a lower one, which the PSNR floor gives them.
 pub const AV1_QUANTIZER: usize = 60;
+
+/// The PSNR (dB, 8-bit peak, over RGB) that every frame of an `Encode::Av1` export reaches
+/// against the frame a PNG export writes (the stated quality).
+pub const AV1_MIN_PSNR_DB: f64 = 40.0;
 
 /// Where an episode's state and action vectors come from.
 #[derive(Debug, Clone, PartialEq)]

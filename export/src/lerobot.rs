@@ -16,8 +16,8 @@ use touchline_store::{CpuTask, EpisodeRecord, Snapshot, TableName, spawn_cpu};
 
 use crate::error::{ExportError, Result};
 use crate::layout::{
-    AV1_QUANTIZER, CHUNKS_SIZE, Encode, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature, frame_size,
-    keeps_recorded,
+    AV1_MIN_PSNR_DB, AV1_QUANTIZER, CHUNKS_SIZE, Encode, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature,
+    frame_size, keeps_recorded,
 };
 use crate::options::{ExportOptions, ExportReport, select_episodes};
 use crate::output::{OutputKind, check_out, dir_bytes, publish, staging_dir};
@@ -213,8 +213,34 @@ struct DatasetWriter<'a> {
     videos: Vec<Option<StreamVideos>>,
     /// Video features whose statistics came from the training copies (no decoder here).
     video_stats_from_training: Vec<String>,
+    /// Per encoded video feature: its frames and what the PSNR check saw, over its files.
+    encoded_quality: std::collections::BTreeMap<String, (usize, touchline_video::EncodeQuality)>,
     /// Closed video files whose statistics are being decoded, in the order they closed.
     pending_stats: Vec<CpuTask<Result<DecodedStats>>>,
+}
+
+/// What an encoded feature's PSNR check saw, for its note: "; every frame at least 40 dB ...".
+fn quality_note(q: &touchline_video::EncodeQuality) -> String {
+    let db = |x: f64| {
+        if x.is_finite() {
+            format!("{x:.1} dB")
+        } else {
+            "exact".to_owned()
+        }
+    };
+    let regrouped = match q.regrouped {
+        0 => "none encoded again".to_owned(),
+        n => format!(
+            "{n} pair{} of frames encoded again, down to quantizer {}",
+            if n == 1 { "" } else { "s" },
+            q.lowest_quantizer
+        ),
+    };
+    format!(
+        "; every frame at least {AV1_MIN_PSNR_DB} dB PSNR against the store's frames (worst {}, mean {}; {regrouped})",
+        db(q.worst_psnr_db),
+        db(q.mean_psnr_db)
+    )
 }
 
 impl DatasetWriter<'_> {
@@ -437,6 +463,14 @@ impl DatasetWriter<'_> {
     /// work, each file on its own: the streams' files decode side by side, and beside the
     /// episodes still being written).
     fn start_video_stats(&mut self, closed: ClosedFile) {
+        if let Some((frames, quality)) = closed.quality {
+            let key = Layout::image_key(&closed.stream);
+            let merged = match self.encoded_quality.get(&key) {
+                Some(&(before, seen)) => (before + frames, seen.merge(quality, (before, frames))),
+                None => (frames, quality),
+            };
+            self.encoded_quality.insert(key, merged);
+        }
         self.pending_stats.push(spawn_cpu("export video statistics", move || {
             let stats = closed.stats();
             stats.map(|s| (closed, s))
@@ -498,9 +532,14 @@ impl DatasetWriter<'_> {
         }
         for (stream, video) in self.layout.streams.iter().zip(&self.layout.videos) {
             if let Some(v) = video.as_ref().filter(|v| v.encoded) {
+                let key = Layout::image_key(stream);
+                let quality = self
+                    .encoded_quality
+                    .get(&key)
+                    .map(|(_, q)| quality_note(q))
+                    .unwrap_or_default();
                 notes.push(format!(
-                    "{}: encoded as AV1 in process (rav1e, quantizer {AV1_QUANTIZER}, yuv444p, a keyframe every 2 frames), {} x {} pixels (width x height)",
-                    Layout::image_key(stream),
+                    "{key}: encoded as AV1 in process (rav1e, quantizer {AV1_QUANTIZER}, yuv444p, a keyframe every 2 frames), {} x {} pixels (width x height){quality}",
                     v.width,
                     v.height
                 ));
@@ -586,6 +625,7 @@ async fn write_dataset(
         from_training: Vec::new(),
         videos: Vec::new(),
         video_stats_from_training: Vec::new(),
+        encoded_quality: std::collections::BTreeMap::new(),
         pending_stats: Vec::new(),
     };
     writer.videos = writer

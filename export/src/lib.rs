@@ -38,7 +38,7 @@ mod umi;
 mod video;
 
 pub use error::{ExportError, Result};
-pub use layout::{AV1_QUANTIZER, Encode, ImageSize};
+pub use layout::{AV1_MIN_PSNR_DB, AV1_QUANTIZER, Encode, ImageSize};
 pub use lerobot::export_lerobot;
 pub use options::{ExportOptions, ExportReport, select_episodes};
 pub use umi::export_umi;

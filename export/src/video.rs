@@ -11,7 +11,7 @@ use touchline_video::{
 };
 
 use crate::error::{ExportError, Result};
-use crate::layout::{AV1_QUANTIZER, CHUNKS_SIZE, frame_rgb, frame_size, keeps_recorded};
+use crate::layout::{AV1_MIN_PSNR_DB, AV1_QUANTIZER, CHUNKS_SIZE, frame_rgb, frame_size, keeps_recorded};
 use crate::stats::{FeatureStats, count_pixels, sample_indices};
 
 /// lerobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB`: a video file is closed once it is this large.
@@ -65,6 +65,8 @@ pub(crate) struct ClosedFile {
     pub(crate) stream: StreamName,
     path: PathBuf,
     pub(crate) episodes: Vec<EpisodeTimes>,
+    /// An encoded file's frames and what its per-frame PSNR check saw (`None`: re-muxed).
+    pub(crate) quality: Option<(usize, touchline_video::EncodeQuality)>,
 }
 
 impl StreamVideos {
@@ -321,6 +323,7 @@ impl StreamVideos {
             // 4:2:0 cannot hold the colour edges of small frames (a VR-teleop wrist camera's
             // 128 x 96 frames came out at 38.7 dB at any quantizer).
             full_chroma: true,
+            min_psnr_db: Some(AV1_MIN_PSNR_DB),
             ..Default::default()
         };
         let encoder = Av1Encoder::create(&path, width, height, &options).map_err(|source| ExportError::Video {
@@ -358,10 +361,12 @@ impl StreamVideos {
 
     fn close(&self, open: OpenFile) -> Result<ClosedFile> {
         let finished = match open.sink {
-            Sink::Remux(writer) => writer.finish().map(|_| ()),
-            Sink::Encode(encoder) => encoder.finish().map(|_| ()),
+            Sink::Remux(writer) => writer.finish().map(|_| None),
+            Sink::Encode(encoder) => encoder
+                .finish()
+                .map(|report| report.quality.map(|q| (report.frames, q))),
         };
-        finished.map_err(|source| ExportError::Video {
+        let quality = finished.map_err(|source| ExportError::Video {
             path: open.path.clone(),
             stream: self.stream.to_string(),
             source: Box::new(source),
@@ -370,6 +375,7 @@ impl StreamVideos {
             stream: self.stream.clone(),
             path: open.path,
             episodes: open.episodes,
+            quality,
         })
     }
 }

@@ -293,8 +293,13 @@ pub(crate) fn append_list_checksums(path: &str, batch: &RecordBatch) -> Result<R
         .chunks_exact(4)
         .filter_map(|b| b.try_into().ok().map(u32::from_le_bytes))
         .collect();
-    let list = arrow::array::FixedSizeListArray::try_new(value_item(), list_size(at), Arc::new(UInt32Array::from(values)), None)
-        .map_err(|e| StoreError::arrow(format!("{path}: value checksums"), e))?;
+    let list = arrow::array::FixedSizeListArray::try_new(
+        value_item(),
+        list_size(at),
+        Arc::new(UInt32Array::from(values)),
+        None,
+    )
+    .map_err(|e| StoreError::arrow(format!("{path}: value checksums"), e))?;
     let mut fields: Vec<FieldRef> = written.schema().fields().iter().cloned().collect();
     fields[at] = Arc::new(Field::new(
         VALUE_CHECKSUMS,

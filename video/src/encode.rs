@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use mp4_atom::{Av01, Av1c, Colr, Encode, Visual};
 use rav1e::color::{ColorDescription, ColorPrimaries, MatrixCoefficients, PixelRange, TransferCharacteristics};
 use rav1e::prelude::{
-    ChromaSampling, Config, Context, EncoderConfig, EncoderStatus, FrameType, Rational, SpeedSettings,
+    ChromaSampling, Config, Context, EncoderConfig, EncoderStatus, FrameType, Packet, Rational, SpeedSettings,
 };
 
 use crate::demux::EncodedSample;
@@ -32,7 +32,18 @@ pub struct EncodeOptions {
     /// 4:4:4 chroma (AV1's High profile, `yuv444p`) instead of 4:2:0 (`yuv420p`, what
     /// LeRobot's encoder writes): colour edges a pixel wide survive, at about twice the bytes.
     pub full_chroma: bool,
+    /// A floor on every frame's PSNR (dB, 8-bit peak, over the RGB bytes) against the frame
+    /// given: rav1e's reconstruction of each frame (what a decoder shows) is converted back
+    /// to RGB and compared, and a group of pictures with a frame below the floor is encoded
+    /// again at [`FALLBACK_QUANTIZERS`] below `quantizer`, ending at 0 (lossless YUV).
+    /// `None`: no check.
+    pub min_psnr_db: Option<f64>,
 }
+
+/// The quantizers a group of pictures below [`EncodeOptions::min_psnr_db`] is encoded again
+/// at, in turn, where below the options' own. At 0 the YUV planes are exact and only the
+/// RGB -> YUV -> RGB rounding remains (at least 45 dB in 4:4:4, see the tests).
+pub const FALLBACK_QUANTIZERS: [usize; 3] = [30, 10, 0];
 
 impl Default for EncodeOptions {
     fn default() -> Self {
@@ -43,12 +54,13 @@ impl Default for EncodeOptions {
             quantizer: 80,
             threads: 1,
             full_chroma: false,
+            min_psnr_db: None,
         }
     }
 }
 
 /// What was written.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EncodeReport {
     /// Frames written.
     pub frames: usize,
@@ -56,6 +68,64 @@ pub struct EncodeReport {
     pub keyframes: usize,
     /// Size of the file.
     pub bytes: u64,
+    /// Where [`EncodeOptions::min_psnr_db`] was set: what the check saw.
+    pub quality: Option<EncodeQuality>,
+}
+
+/// What the per-frame quality check of an encoder saw, over the frames written.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EncodeQuality {
+    /// The lowest PSNR (dB) of a frame as written; infinite where every frame is exact.
+    pub worst_psnr_db: f64,
+    /// The mean of the frames' PSNRs, exact frames left out (infinite where all are exact).
+    pub mean_psnr_db: f64,
+    /// Groups of pictures encoded again at a lower quantizer.
+    pub regrouped: usize,
+    /// The lowest quantizer a group was written at.
+    pub lowest_quantizer: usize,
+}
+
+impl EncodeQuality {
+    fn new(quantizer: usize) -> Self {
+        EncodeQuality {
+            worst_psnr_db: f64::INFINITY,
+            mean_psnr_db: f64::INFINITY,
+            regrouped: 0,
+            lowest_quantizer: quantizer,
+        }
+    }
+
+    /// `self` and `other` over both files' frames; `frames` weigh the means (`self`'s first).
+    pub fn merge(self, other: EncodeQuality, frames: (usize, usize)) -> EncodeQuality {
+        let mean = match (self.mean_psnr_db.is_finite(), other.mean_psnr_db.is_finite()) {
+            (true, true) => {
+                let (a, b) = (frames.0 as f64, frames.1 as f64);
+                (self.mean_psnr_db * a + other.mean_psnr_db * b) / (a + b).max(1.0)
+            }
+            (true, false) => self.mean_psnr_db,
+            _ => other.mean_psnr_db,
+        };
+        EncodeQuality {
+            worst_psnr_db: self.worst_psnr_db.min(other.worst_psnr_db),
+            mean_psnr_db: mean,
+            regrouped: self.regrouped + other.regrouped,
+            lowest_quantizer: self.lowest_quantizer.min(other.lowest_quantizer),
+        }
+    }
+}
+
+/// PSNR (dB, 8-bit peak) of `got` against `want`, RGB bytes; infinite where they are equal.
+fn psnr_db(want: &[u8], got: &[u8]) -> f64 {
+    let n = want.len().min(got.len()).max(1) as f64;
+    let squared: u64 = want
+        .iter()
+        .zip(got)
+        .map(|(&a, &b)| u64::from(a.abs_diff(b)).pow(2))
+        .sum();
+    if squared == 0 {
+        return f64::INFINITY;
+    }
+    10.0 * (255.0f64 * 255.0 / (squared as f64 / n)).log10()
 }
 
 /// MP4 timescale: FFmpeg's choice for 30 fps (512 ticks a frame).
@@ -123,6 +193,9 @@ pub fn encode_av1_mp4<'a>(
 pub struct Av1Encoder {
     path: PathBuf,
     context: Context<u8>,
+    /// What `context` was made from: a group re-encoded gets a context of its own from it.
+    config: EncoderConfig,
+    threads: usize,
     writer: Mp4Writer,
     width: usize,
     height: usize,
@@ -131,10 +204,25 @@ pub struct Av1Encoder {
     delta: u32,
     sent: usize,
     keyframes: usize,
-    /// Presentation times of the frames sent and not yet out of the encoder.
-    pending: std::collections::VecDeque<i64>,
+    /// Presentation times of the frames sent and not yet out of the encoder, and (where the
+    /// quality is checked) their RGB frames.
+    pending: std::collections::VecDeque<(i64, Option<Vec<u8>>)>,
     /// Presentation time of the last frame sent.
     last_pts: Option<i64>,
+    /// The floor of [`EncodeOptions::min_psnr_db`], with the group of pictures out of the
+    /// encoder and not yet written (a group is written once it is whole and checked).
+    check: Option<QualityCheck>,
+}
+
+/// The per-frame check of an encoder with a PSNR floor.
+struct QualityCheck {
+    min_psnr_db: f64,
+    /// The open group: each frame's sample, its RGB frame and PSNR as encoded.
+    group: Vec<(EncodedSample, Vec<u8>, f64)>,
+    seen: EncodeQuality,
+    /// Sum and count of the finite PSNRs written, for the mean.
+    sum_db: f64,
+    finite: usize,
 }
 
 impl std::fmt::Debug for Av1Encoder {
@@ -167,7 +255,12 @@ impl Av1Encoder {
         if options.fps == 0 {
             return Err(encode_error(path, "fps 0"));
         }
-        let encoder = EncoderConfig {
+        if let Some(floor) = options.min_psnr_db
+            && !(floor.is_finite() && floor > 0.0)
+        {
+            return Err(encode_error(path, format!("a PSNR floor of {floor} dB")));
+        }
+        let config = EncoderConfig {
             width: width as usize,
             height: height as usize,
             bit_depth: 8,
@@ -190,8 +283,7 @@ impl Av1Encoder {
             speed_settings: SpeedSettings::from_preset(options.speed.min(10)),
             ..Default::default()
         };
-        let config = Config::new().with_encoder_config(encoder).with_threads(options.threads);
-        let context: Context<u8> = config.new_context().map_err(|e| encode_error(path, e))?;
+        let context = new_context(path, &config, options.threads)?;
         let sample_entry = av01_entry(path, &context, width, height, options.full_chroma)?;
         let ticks = timescale(options.fps);
         let writer = Mp4Writer::create(
@@ -206,6 +298,15 @@ impl Av1Encoder {
         Ok(Av1Encoder {
             path: path.to_owned(),
             context,
+            check: options.min_psnr_db.map(|min_psnr_db| QualityCheck {
+                min_psnr_db,
+                group: Vec::new(),
+                seen: EncodeQuality::new(config.quantizer),
+                sum_db: 0.0,
+                finite: 0,
+            }),
+            config,
+            threads: options.threads,
             writer,
             width: width as usize,
             height: height as usize,
@@ -277,21 +378,11 @@ impl Av1Encoder {
                 ),
             ));
         }
-        let (y, u, v, chroma_width) = if self.full_chroma {
-            let (y, u, v) = rgb_to_yuv444(w, h, rgb);
-            (y, u, v, w)
-        } else {
-            let (y, u, v) = rgb_to_yuv420(w, h, rgb);
-            (y, u, v, w.div_ceil(2))
-        };
-        let mut frame = self.context.new_frame();
-        frame.planes[0].copy_from_raw_u8(&y, w, 1);
-        frame.planes[1].copy_from_raw_u8(&u, chroma_width, 1);
-        frame.planes[2].copy_from_raw_u8(&v, chroma_width, 1);
+        let frame = yuv_frame(&self.context, w, h, self.full_chroma, rgb);
         self.context
             .send_frame(frame)
             .map_err(|e| encode_error(&self.path, e))?;
-        self.pending.push_back(pts);
+        self.pending.push_back((pts, self.check.as_ref().map(|_| rgb.to_vec())));
         self.last_pts = Some(pts);
         self.sent += 1;
         self.write_packets(false)
@@ -301,6 +392,7 @@ impl Av1Encoder {
     pub fn finish(mut self) -> Result<EncodeReport> {
         self.context.flush();
         self.write_packets(true)?;
+        self.settle_group()?;
         let frames_out = self.writer.samples();
         if frames_out != self.sent {
             return Err(encode_error(
@@ -309,32 +401,53 @@ impl Av1Encoder {
             ));
         }
         let keyframes = self.keyframes;
+        let quality = self.check.as_ref().map(|c| EncodeQuality {
+            mean_psnr_db: if c.finite > 0 {
+                c.sum_db / c.finite as f64
+            } else {
+                f64::INFINITY
+            },
+            ..c.seen
+        });
         let bytes = self.writer.finish()?;
         Ok(EncodeReport {
             frames: frames_out,
             keyframes,
             bytes,
+            quality,
         })
     }
 
     /// Moves the packets the encoder has ready into the file (no reordering: `low_latency`,
-    /// so the n-th packet is the n-th frame).
+    /// so the n-th packet is the n-th frame); with a quality floor, into the open group,
+    /// which is written when the next keyframe closes it.
     fn write_packets(&mut self, flushing: bool) -> Result<()> {
         loop {
             match self.context.receive_packet() {
                 Ok(packet) => {
                     let key = packet.frame_type == FrameType::KEY;
-                    self.keyframes += usize::from(key);
-                    let Some(at) = self.pending.pop_front() else {
+                    let Some((at, rgb)) = self.pending.pop_front() else {
                         return Err(encode_error(&self.path, "a packet for no frame sent"));
                     };
-                    self.writer.push(&EncodedSample {
+                    let sample = EncodedSample {
                         data: strip_temporal_delimiters(&packet.data),
                         dts: at,
                         pts: at,
                         duration: self.delta,
                         sync: key,
-                    })?;
+                    };
+                    match (rgb, self.check.is_some()) {
+                        (Some(rgb), true) => {
+                            if key {
+                                self.settle_group()?;
+                            }
+                            let db = self.psnr_of(&packet, &rgb)?;
+                            if let Some(check) = self.check.as_mut() {
+                                check.group.push((sample, rgb, db));
+                            }
+                        }
+                        _ => self.write_sample(&sample)?,
+                    }
                 }
                 Err(EncoderStatus::Encoded) => {}
                 Err(EncoderStatus::NeedMoreData) if !flushing => return Ok(()),
@@ -343,6 +456,176 @@ impl Av1Encoder {
             }
         }
     }
+
+    fn write_sample(&mut self, sample: &EncodedSample) -> Result<()> {
+        self.keyframes += usize::from(sample.sync);
+        self.writer.push(sample)
+    }
+
+    /// PSNR of the frame a packet holds, as a decoder shows it, against `rgb`.
+    fn psnr_of(&self, packet: &Packet<u8>, rgb: &[u8]) -> Result<f64> {
+        let rec = packet
+            .rec
+            .as_ref()
+            .ok_or_else(|| encode_error(&self.path, "rav1e gave a packet without its reconstruction"))?;
+        Ok(psnr_db(
+            rgb,
+            &rec_to_rgb(rec, self.width, self.height, self.full_chroma),
+        ))
+    }
+
+    /// Writes the open group if its worst frame reaches the floor; else encodes its frames
+    /// again at each fallback quantizer in turn (a context of their own: each group starts
+    /// at a keyframe, so it decodes alone) and writes the first that reaches it, or the
+    /// last (quantizer 0).
+    fn settle_group(&mut self) -> Result<()> {
+        let Some(check) = self.check.as_mut() else {
+            return Ok(());
+        };
+        let mut group = std::mem::take(&mut check.group);
+        let floor = check.min_psnr_db;
+        let worst = |g: &[(EncodedSample, Vec<u8>, f64)]| g.iter().map(|f| f.2).fold(f64::INFINITY, f64::min);
+        if !group.is_empty() && worst(&group) < floor {
+            let base = self.config.quantizer;
+            let mut lowest = base;
+            for quantizer in FALLBACK_QUANTIZERS.into_iter().filter(|&q| q < base) {
+                group = self.encode_group_at(quantizer, group)?;
+                lowest = quantizer;
+                if worst(&group) >= floor {
+                    break;
+                }
+            }
+            if let Some(check) = self.check.as_mut() {
+                check.seen.regrouped += 1;
+                check.seen.lowest_quantizer = check.seen.lowest_quantizer.min(lowest);
+            }
+        }
+        for (sample, _, db) in &group {
+            self.write_sample(sample)?;
+            if let Some(check) = self.check.as_mut() {
+                check.seen.worst_psnr_db = check.seen.worst_psnr_db.min(*db);
+                if db.is_finite() {
+                    check.sum_db += db;
+                    check.finite += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// `group`'s frames encoded again at `quantizer`, with their times and new PSNRs.
+    fn encode_group_at(
+        &self,
+        quantizer: usize,
+        group: Vec<(EncodedSample, Vec<u8>, f64)>,
+    ) -> Result<Vec<(EncodedSample, Vec<u8>, f64)>> {
+        let config = EncoderConfig {
+            quantizer,
+            ..self.config.clone()
+        };
+        let mut context = new_context(&self.path, &config, self.threads)?;
+        // The track has one sample entry: the sequence header must be the file's.
+        if context.container_sequence_header() != self.context.container_sequence_header() {
+            return Err(encode_error(
+                &self.path,
+                format!("rav1e's sequence header at quantizer {quantizer} differs from the file's"),
+            ));
+        }
+        for (_, rgb, _) in &group {
+            let frame = yuv_frame(&context, self.width, self.height, self.full_chroma, rgb);
+            context.send_frame(frame).map_err(|e| encode_error(&self.path, e))?;
+        }
+        context.flush();
+        let mut out = Vec::with_capacity(group.len());
+        let mut frames = group.into_iter();
+        loop {
+            match context.receive_packet() {
+                Ok(packet) => {
+                    let Some((old, rgb, _)) = frames.next() else {
+                        return Err(encode_error(&self.path, "a packet for no frame sent"));
+                    };
+                    let db = self.psnr_of(&packet, &rgb)?;
+                    let sample = EncodedSample {
+                        data: strip_temporal_delimiters(&packet.data),
+                        sync: packet.frame_type == FrameType::KEY,
+                        ..old
+                    };
+                    out.push((sample, rgb, db));
+                }
+                Err(EncoderStatus::Encoded) => {}
+                Err(EncoderStatus::LimitReached | EncoderStatus::NeedMoreData) => break,
+                Err(e) => return Err(encode_error(&self.path, e)),
+            }
+        }
+        if frames.next().is_some() || out.first().is_some_and(|(s, _, _)| !s.sync) {
+            return Err(encode_error(
+                &self.path,
+                format!("re-encoding a group at quantizer {quantizer} gave other frames than it was sent"),
+            ));
+        }
+        Ok(out)
+    }
+}
+
+fn new_context(path: &Path, config: &EncoderConfig, threads: usize) -> Result<Context<u8>> {
+    Config::new()
+        .with_encoder_config(config.clone())
+        .with_threads(threads)
+        .new_context()
+        .map_err(|e| encode_error(path, e))
+}
+
+/// `rgb` (`width` x `height` RGB24) as a frame of `context`, BT.601 limited range.
+fn yuv_frame(context: &Context<u8>, w: usize, h: usize, full_chroma: bool, rgb: &[u8]) -> rav1e::Frame<u8> {
+    let (y, u, v, chroma_width) = if full_chroma {
+        let (y, u, v) = rgb_to_yuv444(w, h, rgb);
+        (y, u, v, w)
+    } else {
+        let (y, u, v) = rgb_to_yuv420(w, h, rgb);
+        (y, u, v, w.div_ceil(2))
+    };
+    let mut frame = context.new_frame();
+    frame.planes[0].copy_from_raw_u8(&y, w, 1);
+    frame.planes[1].copy_from_raw_u8(&u, chroma_width, 1);
+    frame.planes[2].copy_from_raw_u8(&v, chroma_width, 1);
+    frame
+}
+
+/// rav1e's reconstruction as RGB24, converted as a decoder of the file would (BT.601,
+/// limited range: what the track signals).
+fn rec_to_rgb(rec: &rav1e::Frame<u8>, width: usize, height: usize, full_chroma: bool) -> Vec<u8> {
+    let (cw, ch) = if full_chroma {
+        (width, height)
+    } else {
+        (width.div_ceil(2), height.div_ceil(2))
+    };
+    let plane = |k: usize, w: usize, h: usize| -> Vec<u8> {
+        rec.planes
+            .get(k)
+            .map(|p| {
+                p.rows_iter()
+                    .take(h)
+                    .flat_map(|row| row.get(..w).unwrap_or_default().iter().copied())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    crate::yuv::YuvFrame {
+        width: width as u32,
+        height: height as u32,
+        layout: if full_chroma {
+            crate::yuv::ChromaLayout::I444
+        } else {
+            crate::yuv::ChromaLayout::I420
+        },
+        matrix: crate::yuv::ColorMatrix::Bt601,
+        full_range: false,
+        y: plane(0, width, height),
+        u: plane(1, cw, ch),
+        v: plane(2, cw, ch),
+        pts_s: 0.0,
+    }
+    .to_rgb()
 }
 
 /// The `av01` sample entry of what `context` encodes: the sequence header goes into `av1C`
@@ -491,5 +774,105 @@ mod tests {
         let video = crate::VideoFile::open(&path).unwrap();
         let want: Vec<f64> = times.iter().map(|t| *t as f64 / f64::from(30 * 512)).collect();
         assert_eq!(video.frame_times(), want);
+    }
+
+    /// Every frame of `path` as the decoder shows it, with its PSNR against `frames`.
+    fn decoded_psnrs(path: &Path, frames: &[Vec<u8>]) -> Vec<f64> {
+        let video = crate::VideoFile::open(path).unwrap();
+        let times = video.frame_times();
+        assert_eq!(times.len(), frames.len());
+        video
+            .decode(&times, &crate::DecodeOptions::default())
+            .unwrap()
+            .zip(frames)
+            .map(|(picture, want)| psnr_db(want, &picture.unwrap().to_rgb()))
+            .collect()
+    }
+
+    #[test]
+    fn a_group_below_the_psnr_floor_is_encoded_again_until_every_frame_reaches_it() {
+        let dir = tempfile::tempdir().unwrap();
+        // Busy synthetic pixels (a sawtooth across the bytes): below 40 dB at quantizer 60.
+        let frames = frames(7);
+        let encode = |name: &str, floor: Option<f64>| {
+            let path = dir.path().join(name);
+            let options = EncodeOptions {
+                quantizer: 60,
+                full_chroma: true,
+                min_psnr_db: floor,
+                ..Default::default()
+            };
+            let report = encode_av1_mp4(&path, 32, 16, frames.iter().map(Vec::as_slice), &options).unwrap();
+            (path, report)
+        };
+        let (plain, unchecked) = encode("plain.mp4", None);
+        assert_eq!(unchecked.quality, None);
+        let plain_worst = decoded_psnrs(&plain, &frames).into_iter().fold(f64::INFINITY, f64::min);
+        assert!(
+            plain_worst < 40.0,
+            "the content must need the check: {plain_worst:.1} dB"
+        );
+
+        let (floored, report) = encode("floored.mp4", Some(40.0));
+        let quality = report.quality.unwrap();
+        let decoded = decoded_psnrs(&floored, &frames);
+        let worst = decoded.iter().copied().fold(f64::INFINITY, f64::min);
+        // What the decoder shows is what the check measured on rav1e's reconstruction.
+        assert!(worst >= 40.0, "worst decoded frame {worst:.2} dB: {decoded:?}");
+        assert!((worst - quality.worst_psnr_db).abs() < 1e-9, "{worst} vs {quality:?}");
+        assert!(quality.regrouped >= 1 && quality.lowest_quantizer < 60, "{quality:?}");
+        // Still one keyframe every 2 frames, every frame there, in one track.
+        assert_eq!((report.frames, report.keyframes), (7, 4));
+        assert!(
+            report.bytes > unchecked.bytes,
+            "{} vs {}",
+            report.bytes,
+            unchecked.bytes
+        );
+    }
+
+    #[test]
+    fn content_that_reaches_the_floor_is_written_as_without_the_check() {
+        let dir = tempfile::tempdir().unwrap();
+        // A flat colour: far above 40 dB at quantizer 60.
+        let flat = vec![vec![90u8; 32 * 16 * 3]; 4];
+        let encode = |name: &str, floor: Option<f64>| {
+            let path = dir.path().join(name);
+            let options = EncodeOptions {
+                quantizer: 60,
+                full_chroma: true,
+                min_psnr_db: floor,
+                ..Default::default()
+            };
+            encode_av1_mp4(&path, 32, 16, flat.iter().map(Vec::as_slice), &options).unwrap();
+            std::fs::read(path).unwrap()
+        };
+        assert_eq!(encode("a.mp4", None), encode("b.mp4", Some(40.0)));
+        let refused = Av1Encoder::create(
+            &dir.path().join("c.mp4"),
+            32,
+            16,
+            &EncodeOptions {
+                min_psnr_db: Some(f64::NAN),
+                ..Default::default()
+            },
+        )
+        .unwrap_err();
+        assert!(refused.to_string().contains("PSNR floor"), "{refused}");
+    }
+
+    #[test]
+    fn quantizer_0_leaves_only_the_colour_conversion_s_rounding() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames = frames(2);
+        let path = dir.path().join("q0.mp4");
+        let options = EncodeOptions {
+            quantizer: 0,
+            full_chroma: true,
+            ..Default::default()
+        };
+        encode_av1_mp4(&path, 32, 16, frames.iter().map(Vec::as_slice), &options).unwrap();
+        let worst = decoded_psnrs(&path, &frames).into_iter().fold(f64::INFINITY, f64::min);
+        assert!(worst >= 45.0, "{worst:.2} dB");
     }
 }

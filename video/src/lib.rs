@@ -45,7 +45,7 @@ pub use boxes::EntryInfo;
 pub use decode::{DecodeOptions, Frames, Picture, resize_rgb};
 pub use demux::{Codec, EncodedSample, Selection, VideoFile, VideoInfo};
 #[cfg(feature = "encode")]
-pub use encode::{Av1Encoder, EncodeOptions, EncodeReport, encode_av1_mp4};
+pub use encode::{Av1Encoder, EncodeOptions, EncodeQuality, EncodeReport, FALLBACK_QUANTIZERS, encode_av1_mp4};
 pub use error::{Result, VideoError};
 pub use fast_image_resize::Resizer;
 pub use mux::{Mp4Writer, TrackFormat};

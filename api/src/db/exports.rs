@@ -31,8 +31,10 @@ fn export_from(row: &AnyRow) -> Result<ExportRecord> {
         source: e,
     };
     let request: String = row.try_get("request").map_err(get)?;
-    let request: ExportRequest =
-        serde_json::from_str(&request).map_err(|_| ApiError::corrupt_row("exports.request", &request))?;
+    // Known fields only: a row a newer build stored reads on.
+    let mut parse = serde_json::Deserializer::from_str(&request);
+    let request =
+        ExportRequest::deserialize_known(&mut parse).map_err(|_| ApiError::corrupt_row("exports.request", &request))?;
     let state: String = row.try_get("state").map_err(get)?;
     let state = ExportState::from_name(&state).ok_or_else(|| ApiError::corrupt_row("exports.state", &state))?;
     let format: String = row.try_get("format").map_err(get)?;
@@ -94,22 +96,47 @@ pub(crate) enum ExportOutcome {
     Failed(String),
 }
 
+/// The bounds a new export is refused over.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ExportLimits {
+    /// Exports waiting or being written.
+    pub(crate) pending: i64,
+    /// Bytes the succeeded exports keep.
+    pub(crate) bytes: i64,
+}
+
+/// What asking for a new export gave.
+#[derive(Debug)]
+pub(crate) enum Created {
+    /// Queued.
+    Queued(Box<ExportRow>),
+    /// Refused: this many exports are waiting or being written.
+    TooManyPending(i64),
+    /// Refused: the kept exports take this many bytes.
+    TooManyBytes(i64),
+}
+
 impl Db {
-    /// Records a new export of `episodes` episodes of `version`, queued.
+    /// Records a new export of `episodes` episodes of `version`, queued, unless `limits`
+    /// are reached: the count and the insert are one statement (and on PostgreSQL one
+    /// transaction under an advisory lock), so that requests at once cannot all pass a count
+    /// that each read before the others inserted.
     pub(crate) async fn create_export(
         &self,
         request: &ExportRequest,
-        version: i64,
-        episodes: i64,
+        (version, episodes): (i64, i64),
         created_by: &str,
-    ) -> Result<ExportRow> {
+        limits: ExportLimits,
+    ) -> Result<Created> {
         let id = uuid::Uuid::new_v4().to_string();
         let now = now_ms();
         let text = serde_json::to_string(request).map_err(|e| ApiError::BadRequest(format!("export request: {e}")))?;
-        sqlx::query(
+        let insert = sqlx::query(
             "INSERT INTO exports (id, request, format, version, episodes, state, stage, done, total, lease_until_ms, \
              attempts, created_by, created_ms, updated_ms) \
-             VALUES ($1, $2, $3, $4, $5, 'queued', 'queued', 0, 0, 0, 0, $6, $7, $7)",
+             SELECT $1, $2, $3, $4, $5, 'queued', 'queued', 0, 0, 0, 0, $6, $7, $7 \
+             WHERE (SELECT COUNT(*) FROM exports WHERE state IN ('queued', 'running')) < $8 \
+             AND (SELECT COALESCE(SUM(CASE WHEN state = 'succeeded' THEN bytes ELSE 0 END), 0) FROM exports) < $9",
         )
         .bind(&id)
         .bind(text)
@@ -118,14 +145,43 @@ impl Db {
         .bind(episodes)
         .bind(created_by)
         .bind(now)
-        .execute(&self.pool)
-        .await
-        .map_err(db_error("recording an export"))?;
-        Ok(self
-            .export(&id)
-            .await?
-            .ok_or_else(|| ApiError::NotFound(format!("export {id}")))?
-            .row)
+        .bind(limits.pending)
+        .bind(limits.bytes);
+        let inserted = if self.is_postgres() {
+            let mut txn = self.pool.begin().await.map_err(db_error("recording an export"))?;
+            // One lock for every export insert (the key is arbitrary, fixed): PostgreSQL's
+            // statements read the table as it was when they began.
+            sqlx::query("SELECT pg_advisory_xact_lock(7305416911)")
+                .execute(&mut *txn)
+                .await
+                .map_err(db_error("recording an export"))?;
+            let done = insert
+                .execute(&mut *txn)
+                .await
+                .map_err(db_error("recording an export"))?;
+            txn.commit().await.map_err(db_error("recording an export"))?;
+            done
+        } else {
+            // SQLite runs one writing statement at a time.
+            insert
+                .execute(&self.pool)
+                .await
+                .map_err(db_error("recording an export"))?
+        };
+        if inserted.rows_affected() != 1 {
+            let (pending, kept) = self.export_load().await?;
+            return Ok(if pending >= limits.pending {
+                Created::TooManyPending(pending)
+            } else {
+                Created::TooManyBytes(kept)
+            });
+        }
+        Ok(Created::Queued(Box::new(
+            self.export(&id)
+                .await?
+                .ok_or_else(|| ApiError::NotFound(format!("export {id}")))?
+                .row,
+        )))
     }
 
     /// The export `id`.
@@ -155,7 +211,7 @@ impl Db {
 
     /// Exports waiting or being written, and the bytes the succeeded ones keep: what a new
     /// export is refused over.
-    pub(crate) async fn export_load(&self) -> Result<(i64, i64)> {
+    async fn export_load(&self) -> Result<(i64, i64)> {
         let row = sqlx::query(
             // PostgreSQL's SUM of BIGINT is NUMERIC: cast back, as SQLite's already is.
             "SELECT \
@@ -236,37 +292,53 @@ impl Db {
     /// Ends the export `lease` holds; false when it no longer holds it (its lease lapsed and
     /// another runner, maybe of this process, took the export over: the row is that one's).
     pub(crate) async fn finish_export(&self, lease: &ExportLease<'_>, outcome: ExportOutcome) -> Result<bool> {
-        let now = now_ms();
-        let query = match outcome {
+        // (state, stage, report, error, bytes, path, location, expires_ms)
+        type Columns = (
+            &'static str,
+            Option<&'static str>,
+            Option<String>,
+            Option<String>,
+            Option<i64>,
+            Option<String>,
+            Option<String>,
+            Option<i64>,
+        );
+        let columns: Columns = match outcome {
             ExportOutcome::Succeeded {
                 report,
                 bytes,
                 path,
                 location,
                 expires_ms,
-            } => sqlx::query(
-                "UPDATE exports SET state = 'succeeded', stage = 'done', report = $1, bytes = $2, path = $3, \
-                 location = $4, expires_ms = $5, error = NULL, updated_ms = $6 \
-                 WHERE id = $7 AND state = 'running' AND owner = $8 AND attempts = $9",
-            )
-            .bind(report.to_string())
-            .bind(bytes)
-            .bind(path)
-            .bind(location)
-            .bind(expires_ms),
-            ExportOutcome::Failed(why) => sqlx::query(
-                "UPDATE exports SET state = 'failed', error = $1, bytes = $2, path = $3, location = $4, \
-                 expires_ms = $5, updated_ms = $6 \
-                 WHERE id = $7 AND state = 'running' AND owner = $8 AND attempts = $9",
-            )
-            .bind(why)
-            .bind(None::<i64>)
-            .bind(None::<String>)
-            .bind(None::<String>)
-            .bind(None::<i64>),
+            } => (
+                "succeeded",
+                Some("done"),
+                Some(report.to_string()),
+                None,
+                Some(bytes),
+                path,
+                location,
+                Some(expires_ms),
+            ),
+            // A failure keeps the stage it failed in.
+            ExportOutcome::Failed(why) => ("failed", None, None, Some(why), None, None, None, None),
         };
+        let (state, stage, report, error, bytes, path, location, expires_ms) = columns;
+        let query = sqlx::query(
+            "UPDATE exports SET state = $1, stage = COALESCE($2, stage), report = $3, error = $4, bytes = $5, \
+             path = $6, location = $7, expires_ms = $8, updated_ms = $9 \
+             WHERE id = $10 AND state = 'running' AND owner = $11 AND attempts = $12",
+        )
+        .bind(state)
+        .bind(stage)
+        .bind(report)
+        .bind(error)
+        .bind(bytes)
+        .bind(path)
+        .bind(location)
+        .bind(expires_ms);
         let finished = query
-            .bind(now)
+            .bind(now_ms())
             .bind(lease.id)
             .bind(lease.owner)
             .bind(lease.attempt)
@@ -324,17 +396,87 @@ impl Db {
         Ok(marked.rows_affected() == 1)
     }
 
-    /// Hands `owner`'s running exports back to the queue (graceful shutdown parks them).
-    pub(crate) async fn release_exports(&self, owner: &str) -> Result<u64> {
+    /// Hands the export `lease` holds back to the queue (graceful shutdown parks it): that
+    /// one only, so that another runner of this process finishing its own within the grace
+    /// keeps it.
+    pub(crate) async fn release_export(&self, lease: &ExportLease<'_>) -> Result<bool> {
         let done = sqlx::query(
             "UPDATE exports SET state = 'queued', stage = 'queued', owner = NULL, lease_until_ms = 0, updated_ms = $1 \
-             WHERE owner = $2 AND state = 'running'",
+             WHERE id = $2 AND owner = $3 AND attempts = $4 AND state = 'running'",
         )
         .bind(now_ms())
-        .bind(owner)
+        .bind(lease.id)
+        .bind(lease.owner)
+        .bind(lease.attempt)
         .execute(&self.pool)
         .await
-        .map_err(db_error("parking exports"))?;
-        Ok(done.rows_affected())
+        .map_err(db_error("parking an export"))?;
+        Ok(done.rows_affected() == 1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request() -> ExportRequest {
+        serde_json::from_str(r#"{"format": "lerobot"}"#).unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_parked_export_is_the_one_its_runner_held_and_bounds_hold_in_the_insert() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Db::connect(&format!("sqlite://{}", dir.path().join("t.db").display()))
+            .await
+            .unwrap();
+        let limits = ExportLimits {
+            pending: 2,
+            bytes: 1 << 40,
+        };
+        let mut ids = Vec::new();
+        for _ in 0..2 {
+            match db.create_export(&request(), (1, 1), "lab", limits).await.unwrap() {
+                Created::Queued(row) => ids.push(row.id),
+                other => panic!("{other:?}"),
+            }
+        }
+        assert!(matches!(
+            db.create_export(&request(), (1, 1), "lab", limits).await.unwrap(),
+            Created::TooManyPending(2)
+        ));
+        // Two runners of one process (one owner) hold one export each.
+        let (a, b) = (
+            db.claim_export("proc", 60_000).await.unwrap().unwrap(),
+            db.claim_export("proc", 60_000).await.unwrap().unwrap(),
+        );
+        let lease = |r: &ExportRecord| (r.row.id.clone(), r.row.attempts);
+        let ((a_id, a_attempt), (b_id, b_attempt)) = (lease(&a), lease(&b));
+        let parked = db
+            .release_export(&ExportLease {
+                id: &a_id,
+                owner: "proc",
+                attempt: a_attempt,
+            })
+            .await
+            .unwrap();
+        assert!(parked);
+        let state = |id: String| {
+            let db = db.clone();
+            async move { db.export(&id).await.unwrap().unwrap().row.state }
+        };
+        assert_eq!(state(a_id.clone()).await, ExportState::Queued);
+        assert_eq!(
+            state(b_id.clone()).await,
+            ExportState::Running,
+            "the other runner's export is kept"
+        );
+        // A lease of an earlier attempt parks nothing.
+        let stale = ExportLease {
+            id: &b_id,
+            owner: "proc",
+            attempt: b_attempt - 1,
+        };
+        assert!(!db.release_export(&stale).await.unwrap());
+        assert_eq!(state(b_id).await, ExportState::Running);
     }
 }

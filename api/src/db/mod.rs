@@ -4,7 +4,7 @@
 
 mod exports;
 
-pub(crate) use exports::{ExportLease, ExportOutcome, ExportRecord};
+pub(crate) use exports::{Created, ExportLease, ExportLimits, ExportOutcome, ExportRecord};
 
 use std::borrow::Cow;
 use std::fmt;
@@ -256,6 +256,11 @@ impl Db {
             .await
             .map_err(|source| ApiError::Migrate { source })?;
         Ok(Db { pool, url: redact(url) })
+    }
+
+    /// Whether the database is PostgreSQL (else SQLite): the few statements that differ.
+    pub(crate) fn is_postgres(&self) -> bool {
+        self.url.starts_with("postgres")
     }
 
     /// The database's URL without its password.
