@@ -1,5 +1,6 @@
-//! `touchline export lerobot|umi`: a selection of a version as a LeRobot v3.0 dataset or a
-//! UMI replay buffer (docs/EXPORT.md), with a progress bar and a `--json` report.
+//! `touchline export lerobot|umi|cpm`: a selection of a version as a LeRobot v3.0 dataset or a
+//! UMI replay buffer (docs/EXPORT.md), with a progress bar and a `--json` report; a trained
+//! CPM checkpoint as a PyTorch state dict (docs/CPM_EXPORT.md).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -18,6 +19,19 @@ pub enum ExportCommand {
     Lerobot(LerobotArgs),
     /// A UMI replay buffer (`dataset.zarr.zip`), as UMI's `ReplayBuffer` and zarr v2 read it.
     Umi(UmiArgs),
+    /// A CPM checkpoint as PyTorch reads it: `model.safetensors` (a state dict) and `cpm.json`.
+    Cpm(CpmArgs),
+}
+
+/// A CPM export (no store needed).
+#[derive(Debug, clap::Args)]
+pub struct CpmArgs {
+    /// The checkpoint folder (`<run>/checkpoints/step-NNNNNNNN`).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The folder to create (refused if it exists and is not empty).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -87,6 +101,7 @@ pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<Ex
     let (select, image_size, encode, umi) = match command {
         ExportCommand::Lerobot(args) => (args.select, args.image_size, args.encode, false),
         ExportCommand::Umi(args) => (args.select, ImageSizeArg::Original, EncodeArg::Png, true),
+        ExportCommand::Cpm(args) => return export_cpm(context, args).await,
     };
     let store = context.open_store().await?;
     let snapshot = store.snapshot(select.version).await?;
@@ -143,6 +158,25 @@ pub async fn run(context: &Context, command: ExportCommand) -> anyhow::Result<Ex
     );
     for note in &report.notes {
         println!("  {note}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn export_cpm(context: &Context, args: CpmArgs) -> anyhow::Result<ExitCode> {
+    let report = touchline_store::spawn_cpu("exporting a CPM", move || {
+        touchline_train::export_cpm(&args.checkpoint, &args.out)
+    })
+    .await??;
+    if context.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: {} tensors, {} parameters (checkpoint.json sha256 {})",
+            report.out.display(),
+            report.tensors,
+            report.parameters,
+            report.checkpoint_sha256.get(..12).unwrap_or(&report.checkpoint_sha256)
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -398,3 +398,33 @@ fn episodes_are_listed_and_selected_with_where() {
     );
     assert_said_once(&message);
 }
+
+/// `touchline export cpm` of a checkpoint an earlier build wrote (no store needed): the
+/// report counts the state dict's tensors, `cpm.json` names the checkpoint's hash, and a
+/// second export into the same folder is refused with the folder named.
+#[test]
+fn export_cpm_writes_a_state_dict_and_its_configuration() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cpm_checkpoint_ef929fd");
+    let out = dir.path().join("cpm");
+    let args = [
+        "--json",
+        "export",
+        "cpm",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let output = touchline(&dir.path().join("no-store"), &args);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(report["tensors"].as_u64().unwrap() > 10, "{report}");
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cpm.json")).unwrap()).unwrap();
+    assert_eq!(doc["checkpoint"]["sha256"], report["checkpoint_sha256"]);
+    assert!(out.join("model.safetensors").is_file());
+    let again = touchline(&dir.path().join("no-store"), &args);
+    assert!(!again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(stderr.contains("not empty") && stderr.contains("cpm"), "{stderr}");
+}

@@ -650,3 +650,59 @@ fn batches_of_stored_embeddings_are_a_function_of_the_spec() {
         assert_eq!(first, second, "epoch {epoch}");
     }
 }
+
+/// `touchline export cpm`'s library call: a checkpoint's parameters as a PyTorch state dict
+/// (the twin's names and layout) beside a `cpm.json` naming the checkpoint; the tensors load
+/// back into the same model, value for value.
+#[test]
+fn a_checkpoint_exports_as_a_torch_state_dict_that_loads_back_to_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = tacumi_store();
+    let mut config = TrainConfig::cpu_small();
+    config.spec = spec(&config, EpisodeFilter::default());
+    config.spec.batch_size = 8;
+    config.spec.group_size = 4;
+    config.spec.image_side = Some(16);
+    config.cpm.d_model = 16;
+    config.cpm.heads = 2;
+    config.cpm.layers = 1;
+    config.cpm.embed_dim = 8;
+    config.cpm.cnn_channels = [4, 4, 8];
+    config.cpm.action_channels = 8;
+    let device = Device::flex();
+    let mut local = LocalSource::new(store, None, config.spec.clone()).unwrap();
+    let batches: Vec<RecordBatch> = local.epoch(0, 0).unwrap().take(2).map(Result::unwrap).collect();
+    let mut source = Replay(batches.clone());
+    let trainer = Trainer::new(config, &mut source, device.clone().autodiff()).unwrap();
+    let checkpoint = trainer.checkpoint(&dir.path().join("run")).unwrap();
+
+    let out = dir.path().join("cpm");
+    let report = touchline_train::export_cpm(&checkpoint, &out).unwrap();
+    assert!(report.tensors > 10 && report.parameters > 1000, "{report:?}");
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cpm.json")).unwrap()).unwrap();
+    assert_eq!(doc["format"], "touchline-cpm");
+    assert_eq!(doc["checkpoint"]["sha256"], report.checkpoint_sha256.as_str());
+    assert_eq!(doc["cpm"]["d_model"], 16);
+    assert_eq!(doc["spec"]["batch_size"], 8);
+    let weights = touchline_train::WeightFile::open(&out.join("model.safetensors")).unwrap();
+    let names: Vec<&str> = weights.names().collect();
+    // PyTorch's names and layouts: a norm's weight (not gamma), Linear weights [out, in].
+    assert!(
+        names.contains(&"norm.weight") && names.contains(&"norm.bias"),
+        "{names:?}"
+    );
+    assert!(!names.iter().any(|n| n.ends_with("gamma")), "{names:?}");
+    let model = trainer.model().clone().valid();
+    let loaded = weights
+        .load(
+            trainer.config().cpm.init(&device).unwrap(),
+            &touchline_train::SamePaths::default(),
+        )
+        .unwrap();
+    assert_eq!(
+        touchline_train::torch_tensors(&loaded, &touchline_train::SamePaths::default()).unwrap(),
+        touchline_train::torch_tensors(&model, &touchline_train::SamePaths::default()).unwrap()
+    );
+    let refused = touchline_train::export_cpm(&checkpoint, &out).unwrap_err();
+    assert!(refused.to_string().contains("not empty"), "{refused}");
+}

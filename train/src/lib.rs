@@ -27,6 +27,7 @@
 mod action_grad;
 mod batch;
 mod cpm;
+mod cpm_export;
 mod dinov2;
 mod embed;
 mod error;
@@ -46,6 +47,7 @@ pub use cpm::{
     ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, ImageEncoder, Observation,
     SmallCnn, StreamConfig, StreamData, StreamEncoder, StreamInput, info_nce, retrieval_accuracy,
 };
+pub use cpm_export::{CPM_CONFIG_FILE, CPM_EXPORT_VERSION, CPM_WEIGHTS_FILE, CpmExport, export_cpm};
 pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
 pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
 pub use error::{Result, TrainError};
@@ -65,7 +67,7 @@ pub use trainer::{
     BatchSource, CheckpointMeta, Metrics, PolicyNormalizer, PolicyStatsFormat, TrainConfig, TrainState, Trainer,
     fit_to_batch, learning_rate,
 };
-pub use weights::{Naming, SamePaths, WeightFile};
+pub use weights::{Naming, SamePaths, TorchTensor, WeightFile, torch_tensors, write_safetensors};
 
 #[cfg(test)]
 mod tests {
@@ -139,6 +141,36 @@ mod tests {
             batch: b,
         };
         (obs, actions, mask)
+    }
+
+    #[test]
+    fn a_model_written_as_a_torch_state_dict_is_pytorchs_own_and_loads_back() {
+        let file = fixture();
+        let device = Device::flex();
+        let naming = SamePaths {
+            prefix: "weight.".into(),
+        };
+        let model = file.load(reference_config().init(&device).unwrap(), &naming).unwrap();
+        let tensors = torch_tensors(&model, &naming).unwrap();
+        // Every parameter, under PyTorch's name and in its layout, with PyTorch's values.
+        let mut names: Vec<&str> = tensors.iter().map(|(n, _, _)| n.as_str()).collect();
+        let mut torch: Vec<&str> = file.names().filter(|n| n.starts_with("weight.")).collect();
+        names.sort_unstable();
+        torch.sort_unstable();
+        assert_eq!(names, torch);
+        for (name, shape, got) in &tensors {
+            let (want_shape, want) = values(&file, name);
+            assert_eq!((shape, got), (&want_shape, &want), "{name}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        let meta = std::collections::HashMap::from([("format".to_owned(), "pt".to_owned())]);
+        write_safetensors(&path, &tensors, Some(meta)).unwrap();
+        let written = WeightFile::open(&path).unwrap();
+        let again = written
+            .load(reference_config().init(&device).unwrap(), &naming)
+            .unwrap();
+        assert_eq!(torch_tensors(&again, &naming).unwrap(), tensors);
     }
 
     #[test]

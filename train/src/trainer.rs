@@ -525,7 +525,7 @@ impl Trainer {
     }
 
     /// A checkpoint's `checkpoint.json`, parsed, and its bytes' sha256.
-    fn read_meta(dir: &Path) -> Result<(CheckpointMeta, String)> {
+    pub(crate) fn read_meta(dir: &Path) -> Result<(CheckpointMeta, String)> {
         use sha2::Digest as _;
         let meta_path = dir.join("checkpoint.json");
         let bytes = std::fs::read(&meta_path).map_err(|e| checkpoint_error(&meta_path, e))?;
@@ -541,7 +541,7 @@ impl Trainer {
     }
 
     /// The model of a checkpoint folder, as `meta` describes it.
-    fn read_model(meta: &CheckpointMeta, dir: &Path, device: &Device) -> Result<Cpm> {
+    pub(crate) fn read_model(meta: &CheckpointMeta, dir: &Path, device: &Device) -> Result<Cpm> {
         let model = meta.config.cpm.init(device)?;
         let model_path = dir.join("model.bpk");
         let record = ModuleRecord::load(&model_path).map_err(|e| checkpoint_error(&model_path, e))?;

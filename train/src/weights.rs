@@ -12,7 +12,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 use sha2::{Digest, Sha256};
@@ -78,6 +78,11 @@ impl WeightFile {
     }
 
     /// A tensor's shape and values.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.tensors.keys().map(String::as_str)
+    }
+
+    /// The tensor `name`: its shape and values.
     pub fn get(&self, name: &str) -> Option<(&[usize], &[f32])> {
         self.tensors
             .get(name)
@@ -129,24 +134,122 @@ struct Loader<'a> {
     errors: Vec<TrainError>,
 }
 
+/// PyTorch's name of a parameter (its path with PyTorch's leaf: `weight`/`bias` for a norm's
+/// `gamma`/`beta`) and whether PyTorch holds it transposed (a `Linear` weight: `[out, in]`).
+fn torch_path(path: &[String], containers: &[String]) -> (String, bool) {
+    let container = containers.last().map(String::as_str).unwrap_or("");
+    let leaf = path.last().map(String::as_str).unwrap_or("");
+    let (torch_leaf, transpose) = match (container, leaf) {
+        ("Struct:LayerNorm" | "Struct:BatchNorm", "gamma") => ("weight", false),
+        ("Struct:LayerNorm" | "Struct:BatchNorm", "beta") => ("bias", false),
+        ("Struct:Linear", "weight") => ("weight", true),
+        (_, leaf) => (leaf, false),
+    };
+    let mut torch = path.to_vec();
+    if let Some(last) = torch.last_mut() {
+        *last = torch_leaf.to_string();
+    }
+    (torch.join("."), transpose)
+}
+
+/// One tensor of a PyTorch `state_dict`: its name, shape (PyTorch's) and values (row-major).
+pub type TorchTensor = (String, Vec<usize>, Vec<f32>);
+
+/// `module`'s float parameters as PyTorch's `state_dict` holds them: named by `naming` from
+/// their paths with PyTorch's leaf names, `Linear` weights transposed to `[out, in]`. The
+/// inverse of [`WeightFile::load`]: a file of these loads back into the same module unchanged.
+pub fn torch_tensors<M: Module>(module: &M, naming: &dyn Naming) -> Result<Vec<TorchTensor>> {
+    let mut visitor = Collector {
+        naming,
+        path: Vec::new(),
+        containers: Vec::new(),
+        tensors: Vec::new(),
+        error: None,
+    };
+    module.visit(&mut visitor);
+    match visitor.error {
+        Some(error) => Err(error),
+        None => Ok(visitor.tensors),
+    }
+}
+
+/// Writes `tensors` as a safetensors file (F32, little-endian) with `metadata` in its header.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &[TorchTensor],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, values)| values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), data)| {
+            safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
+                .map(|view| (name.clone(), view))
+                .map_err(|e| TrainError::WeightsFile {
+                    path: path.to_path_buf(),
+                    reason: format!("tensor {name}: {e}"),
+                })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let serialized = safetensors::tensor::serialize(views, metadata).map_err(|e| TrainError::WeightsFile {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    std::fs::write(path, serialized).map_err(|source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+struct Collector<'a> {
+    naming: &'a dyn Naming,
+    path: Vec<String>,
+    containers: Vec<String>,
+    tensors: Vec<TorchTensor>,
+    error: Option<TrainError>,
+}
+
+impl ModuleVisitor for Collector<'_> {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.path.push(name.to_string());
+        self.containers.push(container_type.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+        self.containers.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let (torch, transpose) = torch_path(&self.path, &self.containers);
+        let tensor = param.val();
+        let tensor = if transpose && D == 2 {
+            tensor.swap_dims(0, 1)
+        } else {
+            tensor
+        };
+        let shape = tensor.dims().to_vec();
+        match tensor.into_data().try_to_vec::<f32>() {
+            Ok(values) => self.tensors.push((self.naming.name(&torch), shape, values)),
+            Err(e) => {
+                self.error.get_or_insert(TrainError::WeightsFile {
+                    path: PathBuf::from(self.naming.name(&torch)),
+                    reason: format!("parameter {}: {e:?}", self.path.join(".")),
+                });
+            }
+        }
+    }
+}
+
 impl Loader<'_> {
     fn lookup<const D: usize>(&mut self, param: &Param<Tensor<D>>) -> Option<Tensor<D>> {
         let burn_path = self.path.join(".");
-        let container = self.containers.last().map(String::as_str).unwrap_or("");
-        let leaf = self.path.last().map(String::as_str).unwrap_or("");
-        let (torch_leaf, transpose) = match (container, leaf) {
-            ("Struct:LayerNorm", "gamma") => ("weight", false),
-            ("Struct:LayerNorm", "beta") => ("bias", false),
-            ("Struct:BatchNorm", "gamma") => ("weight", false),
-            ("Struct:BatchNorm", "beta") => ("bias", false),
-            ("Struct:Linear", "weight") => ("weight", true),
-            (_, leaf) => (leaf, false),
-        };
-        let mut torch_path = self.path.clone();
-        if let Some(last) = torch_path.last_mut() {
-            *last = torch_leaf.to_string();
-        }
-        let name = self.naming.name(&torch_path.join("."));
+        let (torch, transpose) = torch_path(&self.path, &self.containers);
+        let name = self.naming.name(&torch);
         let Some((shape, values)) = self.file.get(&name) else {
             self.errors.push(TrainError::MissingTensor {
                 path: self.file.path.clone(),
