@@ -175,7 +175,10 @@ async fn export_cpm(context: &Context, args: CpmArgs) -> anyhow::Result<ExitCode
             report.out.display(),
             report.tensors,
             report.parameters,
-            report.checkpoint_sha256.get(..12).unwrap_or(&report.checkpoint_sha256)
+            report
+                .checkpoint_sha256
+                .as_deref()
+                .map_or("", |s| s.get(..12).unwrap_or(s))
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -681,7 +681,10 @@ fn a_checkpoint_exports_as_a_torch_state_dict_that_loads_back_to_the_same_weight
     assert!(report.tensors > 10 && report.parameters > 1000, "{report:?}");
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cpm.json")).unwrap()).unwrap();
     assert_eq!(doc["format"], "touchline-cpm");
-    assert_eq!(doc["checkpoint"]["sha256"], report.checkpoint_sha256.as_str());
+    assert_eq!(
+        doc["checkpoint"]["sha256"],
+        report.checkpoint_sha256.as_deref().unwrap()
+    );
     assert_eq!(doc["cpm"]["d_model"], 16);
     assert_eq!(doc["spec"]["batch_size"], 8);
     let weights = touchline_train::WeightFile::open(&out.join("model.safetensors")).unwrap();

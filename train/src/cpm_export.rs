@@ -30,8 +30,9 @@ pub struct CpmExport {
     pub tensors: usize,
     /// Parameters (values) written.
     pub parameters: usize,
-    /// The sha256 of the checkpoint's `checkpoint.json`, which `cpm.json` names too.
-    pub checkpoint_sha256: String,
+    /// The sha256 of the checkpoint's `checkpoint.json`, which `cpm.json` names too (none
+    /// for a model exported from memory).
+    pub checkpoint_sha256: Option<String>,
 }
 
 /// `cpm.json`: the model's configuration, the action normaliser and pair spec of its batches,
@@ -43,21 +44,40 @@ struct CpmDocument<'a> {
     /// The burn model's configuration (widths, layers, streams, temperature bounds).
     cpm: &'a crate::CpmConfig,
     /// `a_n = scale * a + offset` per action value, as the batches were normalised.
-    normalizer: &'a Option<touchline_transforms::FittedNormalizer>,
+    normalizer: Option<&'a touchline_transforms::FittedNormalizer>,
     /// The pair spec (chunk, rotation convention, action space, streams, the frozen encoders
     /// the streams were embedded by).
     spec: &'a touchline_transforms::PairSpec,
-    checkpoint: CheckpointIdentity<'a>,
+    checkpoint: Option<&'a CheckpointIdentity>,
     /// The tensors' file and how its names are made.
     weights: WeightsIdentity,
 }
 
-#[derive(Debug, Serialize)]
-struct CheckpointIdentity<'a> {
-    path: String,
-    sha256: &'a str,
-    step: u64,
-    store_version: Option<u64>,
+/// Which checkpoint an export came from (`cpm.json`'s `checkpoint`).
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckpointIdentity {
+    /// The checkpoint folder.
+    pub path: String,
+    /// The sha256 of its `checkpoint.json`.
+    pub sha256: String,
+    /// Its optimiser step.
+    pub step: u64,
+    /// The store version it was trained from.
+    pub store_version: Option<u64>,
+}
+
+/// What an export is made of: the model, the configuration of its run, the action normaliser
+/// of its batches, and the checkpoint it came from (none for a model made in memory).
+#[derive(Debug, Clone, Copy)]
+pub struct CpmExportSource<'a> {
+    /// The model.
+    pub model: &'a crate::Cpm,
+    /// Its run's configuration (the model's and the pair spec).
+    pub config: &'a crate::TrainConfig,
+    /// The batches' action normaliser.
+    pub normalizer: Option<&'a touchline_transforms::FittedNormalizer>,
+    /// Where it came from.
+    pub checkpoint: Option<&'a CheckpointIdentity>,
 }
 
 #[derive(Debug, Serialize)]
@@ -73,20 +93,39 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
-/// Writes the checkpoint folder `checkpoint` as `out/model.safetensors` and `out/cpm.json`.
-/// `out` must not exist or be empty; the files are written under a temporary name and
-/// renamed, so that a crash leaves no export that looks complete.
+/// Writes the checkpoint folder `checkpoint` as `out/model.safetensors` and `out/cpm.json`
+/// ([`write_cpm_export`]).
 pub fn export_cpm(checkpoint: &Path, out: &Path) -> Result<CpmExport> {
+    let (meta, sha256) = Trainer::read_meta(checkpoint)?;
+    let model = Trainer::read_model(&meta, checkpoint, &Device::flex())?;
+    let identity = CheckpointIdentity {
+        path: checkpoint.display().to_string(),
+        sha256,
+        step: meta.state.step,
+        store_version: meta.store_version,
+    };
+    write_cpm_export(
+        &CpmExportSource {
+            model: &model,
+            config: &meta.config,
+            normalizer: meta.normalizer.as_ref(),
+            checkpoint: Some(&identity),
+        },
+        out,
+    )
+}
+
+/// Writes `source` as `out/model.safetensors` and `out/cpm.json`. `out` must not exist or be
+/// empty; the files are written under a temporary name and renamed, so that a crash leaves
+/// no export that looks complete.
+pub fn write_cpm_export(source: &CpmExportSource<'_>, out: &Path) -> Result<CpmExport> {
     if std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some()) {
         return Err(TrainError::Checkpoint {
             path: out.to_path_buf(),
             reason: "the export folder exists and is not empty".into(),
         });
     }
-    let (meta, sha256) = Trainer::read_meta(checkpoint)?;
-    let device = Device::flex();
-    let model = Trainer::read_model(&meta, checkpoint, &device)?;
-    let tensors = torch_tensors(&model, &SamePaths::default())?;
+    let tensors = torch_tensors(source.model, &SamePaths::default())?;
     let parameters = tensors.iter().map(|(_, _, v)| v.len()).sum();
     let partial = out.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
@@ -99,15 +138,10 @@ pub fn export_cpm(checkpoint: &Path, out: &Path) -> Result<CpmExport> {
     let document = CpmDocument {
         format: "touchline-cpm",
         format_version: CPM_EXPORT_VERSION,
-        cpm: &meta.config.cpm,
-        normalizer: &meta.normalizer,
-        spec: &meta.config.spec,
-        checkpoint: CheckpointIdentity {
-            path: checkpoint.display().to_string(),
-            sha256: &sha256,
-            step: meta.state.step,
-            store_version: meta.store_version,
-        },
+        cpm: &source.config.cpm,
+        normalizer: source.normalizer,
+        spec: &source.config.spec,
+        checkpoint: source.checkpoint,
         weights: WeightsIdentity {
             file: CPM_WEIGHTS_FILE,
             naming: "burn parameter paths with PyTorch's leaf names (LayerNorm gamma/beta as weight/bias), Linear weights [out, in]",
@@ -127,6 +161,6 @@ pub fn export_cpm(checkpoint: &Path, out: &Path) -> Result<CpmExport> {
         out: out.to_path_buf(),
         tensors: tensors.len(),
         parameters,
-        checkpoint_sha256: sha256,
+        checkpoint_sha256: source.checkpoint.map(|c| c.sha256.clone()),
     })
 }

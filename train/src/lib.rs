@@ -47,7 +47,10 @@ pub use cpm::{
     ActionEncoder, ContrastiveOutput, Cpm, CpmConfig, FORCE_FIELD_VALUES, ForceEncoder, ImageEncoder, Observation,
     SmallCnn, StreamConfig, StreamData, StreamEncoder, StreamInput, info_nce, retrieval_accuracy,
 };
-pub use cpm_export::{CPM_CONFIG_FILE, CPM_EXPORT_VERSION, CPM_WEIGHTS_FILE, CpmExport, export_cpm};
+pub use cpm_export::{
+    CPM_CONFIG_FILE, CPM_EXPORT_VERSION, CPM_WEIGHTS_FILE, CheckpointIdentity, CpmExport, CpmExportSource, export_cpm,
+    write_cpm_export,
+};
 pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
 pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
 pub use error::{Result, TrainError};

@@ -1,0 +1,270 @@
+//! The PyTorch CPM (`clients/python/touchline_client/cpm.py`, from `touchline export cpm`)
+//! against burn's on the same weights and inputs, for each way the burn model can be built:
+//! a model of an earlier build (one small CNN shared by every stream, or one projection of
+//! frozen embeddings), per-stream encoders (the small CNN, a co-trained ResNet18, pooled and
+//! patch-token embeddings) with force fields, and pixels without force. Burn's scores and its
+//! hand-written guidance gradient (`CpmGuide::score_and_gradient`) must equal PyTorch's
+//! forward pass and autograd to 1e-5 (tests/python/cpm_against_burn.py).
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use burn::prelude::*;
+use touchline_train::{
+    CpmConfig, CpmExportSource, CpmGuide, FORCE_FIELD_VALUES, ImageEncoder, Observation, StreamConfig, StreamData,
+    StreamInput, TorchTensor, TrainConfig, write_cpm_export, write_safetensors,
+};
+
+const BATCH: usize = 3;
+
+/// An interpreter with torch and safetensors: lerobot's venv (.ci/run installs it), else any
+/// Python that imports both.
+fn torch_python() -> Option<String> {
+    if let Ok(python) = std::env::var("TOUCHLINE_LEROBOT_PYTHON") {
+        return Some(python);
+    }
+    touchline_testkit::python_with("torch, safetensors", "tests/cpm_torch.rs")
+}
+
+fn base(streams: Vec<StreamConfig>, use_force: bool) -> CpmConfig {
+    CpmConfig {
+        image_streams: streams.len(),
+        n_obs: 2,
+        image_side: 32,
+        force_sensors: 2,
+        use_force,
+        horizon: 6,
+        action_dim: 5,
+        d_model: 24,
+        heads: 3,
+        layers: 2,
+        mlp_ratio: 2,
+        embed_dim: 12,
+        cnn_channels: [4, 6, 8],
+        action_channels: 10,
+        resnet18_width: 4,
+        streams,
+        ..CpmConfig::default()
+    }
+}
+
+fn stream(name: &str, input: StreamInput) -> StreamConfig {
+    StreamConfig {
+        name: name.into(),
+        input,
+    }
+}
+
+fn random<const D: usize>(shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), device)
+}
+
+fn values<const D: usize>(name: &str, tensor: &Tensor<D>) -> TorchTensor {
+    (
+        name.to_owned(),
+        tensor.dims().to_vec(),
+        tensor.clone().into_data().try_to_vec::<f32>().unwrap(),
+    )
+}
+
+/// The observation `config` reads, random, with its tensors as the Python side gets them.
+fn observation(config: &CpmConfig, device: &Device) -> (Observation, Vec<TorchTensor>) {
+    let (n_obs, side) = (config.n_obs, config.image_side);
+    let mut tensors = Vec::new();
+    let mut obs = Observation {
+        images: None,
+        embeddings: None,
+        streams: Vec::new(),
+        force: None,
+        batch: BATCH,
+    };
+    if config.streams.is_empty() {
+        if config.embedding_width == 0 {
+            let images = random([BATCH * config.image_streams * n_obs, 3, side, side], device);
+            tensors.push(values("images", &images));
+            obs.images = Some(images);
+        } else {
+            let embeddings = random([BATCH, config.image_streams * n_obs, config.embedding_width], device);
+            tensors.push(values("embeddings", &embeddings));
+            obs.embeddings = Some(embeddings);
+        }
+    }
+    for (k, s) in config.streams.iter().enumerate() {
+        let name = format!("stream.{k}");
+        match s.input {
+            StreamInput::Pixels { .. } => {
+                let pixels = random([BATCH * n_obs, 3, side, side], device);
+                tensors.push(values(&name, &pixels));
+                obs.streams.push(StreamData::Pixels(pixels));
+            }
+            StreamInput::Embeddings { width, tokens } => {
+                let embeddings = random([BATCH, n_obs * tokens, width], device);
+                tensors.push(values(&name, &embeddings));
+                obs.streams.push(StreamData::Embeddings(embeddings));
+            }
+        }
+    }
+    if config.use_force && config.force_sensors > 0 {
+        let force = random([BATCH, n_obs * config.force_sensors, FORCE_FIELD_VALUES], device).mul_scalar(0.1);
+        tensors.push(values("force", &force));
+        obs.force = Some(force);
+    }
+    (obs, tensors)
+}
+
+/// Exports a random model of `config`, runs PyTorch on the same inputs, and returns its report.
+fn against_torch(python: &str, label: &str, config: CpmConfig, scratch: &Path) -> serde_json::Value {
+    let device = Device::flex();
+    let model = config.init(&device).unwrap();
+    let (obs, mut inputs) = observation(&config, &device);
+    let actions = random([BATCH, config.horizon, config.action_dim], &device);
+    let flat = actions.clone().into_data().try_to_vec::<f32>().unwrap();
+    let guide = CpmGuide::new(&model, &obs, config.horizon, config.action_dim).unwrap();
+    let (scores, gradient) = guide.score_and_gradient(&flat).unwrap();
+    inputs.push(values("actions", &actions));
+    inputs.push(("expected.scores".into(), vec![BATCH], scores));
+    inputs.push(("expected.gradient".into(), vec![gradient.len()], gradient));
+
+    let run = TrainConfig {
+        cpm: config,
+        ..TrainConfig::cpu_small()
+    };
+    let export = scratch.join(format!("export-{label}"));
+    let source = CpmExportSource {
+        model: &model,
+        config: &run,
+        normalizer: None,
+        checkpoint: None,
+    };
+    let written = write_cpm_export(&source, &export).unwrap();
+    assert!(
+        written.tensors > 0 && written.checkpoint_sha256.is_none(),
+        "{written:?}"
+    );
+    let inputs_path = scratch.join(format!("inputs-{label}.safetensors"));
+    write_safetensors(&inputs_path, &inputs, None).unwrap();
+    let report_path = scratch.join(format!("report-{label}.json"));
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let output = Command::new(python)
+        .arg(root.join("tests/python/cpm_against_burn.py"))
+        .args([&export, &inputs_path, &report_path])
+        .env("PYTHONPATH", root.join("clients/python"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{label}: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+    let parameters: usize = model.num_params();
+    assert_eq!(report["parameters"], parameters, "{label}: {report}");
+    report
+}
+
+#[test]
+fn the_pytorch_cpm_scores_and_differentiates_as_burn_does_in_every_configuration() {
+    let Some(python) = torch_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let pixels = |encoder| StreamInput::Pixels { encoder };
+    let configurations = [
+        // An earlier build's: one small CNN for both streams, force fields.
+        ("legacy-cnn", base(Vec::new(), true)),
+        // An earlier build's over frozen embeddings: one shared projection.
+        (
+            "legacy-embeddings",
+            CpmConfig {
+                embedding_width: 20,
+                ..base(Vec::new(), true)
+            },
+        ),
+        (
+            "per-stream",
+            base(
+                vec![
+                    stream("wrist_cam", pixels(ImageEncoder::SmallCnn)),
+                    stream("left_tactile", pixels(ImageEncoder::Resnet18)),
+                    stream("scene", StreamInput::Embeddings { width: 20, tokens: 1 }),
+                    stream("right_tactile", StreamInput::Embeddings { width: 16, tokens: 5 }),
+                ],
+                true,
+            ),
+        ),
+        (
+            "pixels-without-force",
+            base(
+                vec![
+                    stream("wrist_cam", pixels(ImageEncoder::Resnet18)),
+                    stream("left_tactile", pixels(ImageEncoder::SmallCnn)),
+                ],
+                false,
+            ),
+        ),
+    ];
+    for (label, mut config) in configurations {
+        if config.streams.is_empty() {
+            config.image_streams = 2;
+        }
+        let report = against_torch(&python, label, config, dir.path());
+        let (score, gradient) = (
+            report["max_score_diff"].as_f64().unwrap(),
+            report["max_gradient_diff"].as_f64().unwrap(),
+        );
+        assert!(score <= 1e-5 && gradient <= 1e-5, "{label}: {report}");
+        // A gradient of zeros would match trivially.
+        assert!(report["max_gradient"].as_f64().unwrap() > 1e-3, "{label}: {report}");
+        eprintln!("{label}: {report}");
+    }
+}
+
+#[test]
+fn an_export_that_does_not_fit_its_configuration_is_refused_naming_the_file() {
+    let Some(python) = torch_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let config = base(Vec::new(), true);
+    let model = CpmConfig {
+        image_streams: 2,
+        ..config.clone()
+    }
+    .init(&device)
+    .unwrap();
+    // cpm.json says 4 layers; the tensors are of a model with 2.
+    let run = TrainConfig {
+        cpm: CpmConfig {
+            image_streams: 2,
+            layers: 4,
+            ..config
+        },
+        ..TrainConfig::cpu_small()
+    };
+    let export = dir.path().join("export");
+    let source = CpmExportSource {
+        model: &model,
+        config: &run,
+        normalizer: None,
+        checkpoint: None,
+    };
+    write_cpm_export(&source, &export).unwrap();
+    let output = Command::new(&python)
+        .args([
+            "-c",
+            "import sys; from touchline_client.cpm import Cpm; Cpm.from_export(sys.argv[1])",
+        ])
+        .arg(&export)
+        .env(
+            "PYTHONPATH",
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("clients/python"),
+        )
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("CpmExportError") && stderr.contains("model.safetensors") && stderr.contains("blocks.2"),
+        "{stderr}"
+    );
+}
