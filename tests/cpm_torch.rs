@@ -268,3 +268,77 @@ fn an_export_that_does_not_fit_its_configuration_is_refused_naming_the_file() {
         "{stderr}"
     );
 }
+
+/// TouchGuide on lerobot 0.6.1's own loops (tests/python/guidance_check.py): a random
+/// Diffusion Policy (DDPM and DDIM) and a flow model integrated by lerobot's `euler_integrate`,
+/// guided by an exported CPM that reads the policy's environment state. `k_tg = 0` is the policy
+/// bit for bit (chunks and `select_action`), guidance raises the CPM's score, a linear score
+/// moves the chunk along its gradient, the flow loop is never guided at t = 1, and a raw chunk
+/// scores the same through the policy's lerobot normaliser and the action map.
+#[test]
+fn touchguide_steers_lerobots_diffusion_policy_and_flow_loop() {
+    let Ok(python) = std::env::var("TOUCHLINE_LEROBOT_PYTHON") else {
+        touchline_testkit::skipped(
+            "tests/cpm_torch.rs guidance",
+            "TOUCHLINE_LEROBOT_PYTHON is not set: a Python 3.12 with lerobot 0.6.1 and diffusers (.ci/run installs both)",
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    // A fixed CPM, so that the figures (and the margins the script checks) are the same each run.
+    device.seed(29);
+    let config = CpmConfig {
+        horizon: 8,
+        ..base(
+            vec![stream("environment", StreamInput::Embeddings { width: 6, tokens: 1 })],
+            false,
+        )
+    };
+    let model = config.init(&device).unwrap();
+    let mut run = TrainConfig {
+        cpm: config,
+        ..TrainConfig::cpu_small()
+    };
+    run.spec.action_space = touchline_transforms::ActionSpace::EeAbsolute;
+    let normalizer = touchline_transforms::FittedNormalizer {
+        kind: touchline_transforms::Normalizer::MinMax,
+        scale: vec![0.8, 1.2, 0.5, 2.0, 1.0],
+        offset: vec![0.1, -0.2, 0.0, 0.3, -0.1],
+        modes: Vec::new(),
+        stats: Vec::new(),
+        source: None,
+    };
+    let export = dir.path().join("export");
+    let source = CpmExportSource {
+        model: &model,
+        config: &run,
+        normalizer: Some(&normalizer),
+        checkpoint: None,
+    };
+    write_cpm_export(&source, &export).unwrap();
+    let report_path = dir.path().join("guidance.json");
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let output = Command::new(&python)
+        .arg(root.join("tests/python/guidance_check.py"))
+        .args([&export, &report_path])
+        .env("PYTHONPATH", root.join("clients/python"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+    for scheduler in ["DDPM", "DDIM"] {
+        let figures = &report[scheduler];
+        assert!(
+            figures["guided_score_k3"].as_f64().unwrap() > figures["unguided_score"].as_f64().unwrap(),
+            "{report}"
+        );
+    }
+    assert_eq!(report["flow"]["gradient_calls_k10"], 9, "{report}");
+    eprintln!("guidance: {report}");
+}
