@@ -247,6 +247,14 @@ class TouchGuide(nn.Module):
     def sample_chunk(self, batch: Dict[str, torch.Tensor], noise: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The whole denoised chunk (``horizon`` steps from ``n_obs_steps - 1`` frames back), as
         ``DiffusionModel.conditional_sample`` returns it: what the CPM scores."""
+        batch = dict(batch)
+        image_features = getattr(self.policy.config, "image_features", None)
+        if image_features:
+            # As predict_action_chunk stacks a batch's cameras (lerobot 0.6.1).
+            for key in image_features:
+                if batch[key].ndim == 4:
+                    batch[key] = batch[key].unsqueeze(1)
+            batch["observation.images"] = torch.stack([batch[key] for key in image_features], dim=-4)
         with self._guiding(batch):
             model = self.policy.diffusion
             global_cond = model._prepare_global_conditioning(batch)  # noqa: SLF001 (lerobot's own)
