@@ -23,6 +23,39 @@ pub enum ExportCommand {
     Cpm(CpmArgs),
 }
 
+/// What `touchline import` brings back.
+#[derive(Debug, clap::Subcommand)]
+pub enum ImportCommand {
+    /// A `touchline export cpm` folder (trained on in PyTorch, `Cpm.save_export`) as a
+    /// checkpoint that `score`, `viz --checkpoint` and `export cpm` read (no optimiser state).
+    Cpm(ImportCpmArgs),
+}
+
+/// A CPM import (no store needed).
+#[derive(Debug, clap::Args)]
+pub struct ImportCpmArgs {
+    /// The export folder (`model.safetensors`, `cpm.json`).
+    #[arg(long)]
+    pub export: PathBuf,
+    /// The checkpoints folder to write `step-NNNNNNNN` into.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub async fn import(context: &Context, command: ImportCommand) -> anyhow::Result<ExitCode> {
+    let ImportCommand::Cpm(args) = command;
+    let checkpoint = touchline_store::spawn_cpu("importing a CPM", move || {
+        touchline_train::import_cpm(&args.export, &args.out)
+    })
+    .await??;
+    if context.json {
+        println!("{}", serde_json::json!({ "checkpoint": checkpoint }));
+    } else {
+        println!("{}", checkpoint.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// A CPM export (no store needed).
 #[derive(Debug, clap::Args)]
 pub struct CpmArgs {

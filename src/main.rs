@@ -98,7 +98,7 @@ enum Command {
     Quality {
         /// Group by collection system, by task, or both.
         #[arg(long, value_enum, default_value = "system")]
-        by: QualityGroup,
+        by: quality_cmd::QualityGroup,
         /// Report an older version (read-only).
         #[arg(long)]
         version: Option<u64>,
@@ -145,26 +145,12 @@ enum Command {
     /// A selection of a version written as a dataset other tools train on (LeRobot v3.0).
     #[command(subcommand)]
     Export(export_cmd::ExportCommand),
+    /// A model trained elsewhere brought back as a checkpoint (`import cpm`).
+    #[command(subcommand)]
+    Import(export_cmd::ImportCommand),
     /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
     /// written into the store as tables a pair spec can serve instead of pixels.
     Embed(embed_cmd::EmbedArgs),
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum QualityGroup {
-    System,
-    Task,
-    SystemAndTask,
-}
-
-impl From<QualityGroup> for touchline_analytics::GroupBy {
-    fn from(group: QualityGroup) -> Self {
-        match group {
-            QualityGroup::System => touchline_analytics::GroupBy::System,
-            QualityGroup::Task => touchline_analytics::GroupBy::Task,
-            QualityGroup::SystemAndTask => touchline_analytics::GroupBy::SystemAndTask,
-        }
-    }
 }
 
 fn init_tracing(verbose: u8) {
@@ -221,6 +207,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Embed(args) => embed_cmd::embed(&context, args).await,
             Command::Episodes(args) => episodes_cmd::run(&context, args).await,
             Command::Export(command) => export_cmd::run(&context, command).await,
+            Command::Import(command) => export_cmd::import(&context, command).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -112,3 +112,21 @@ pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow
     }
     Ok(ExitCode::SUCCESS)
 }
+
+/// How `touchline quality` groups its table.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum QualityGroup {
+    System,
+    Task,
+    SystemAndTask,
+}
+
+impl From<QualityGroup> for touchline_analytics::GroupBy {
+    fn from(group: QualityGroup) -> Self {
+        match group {
+            QualityGroup::System => touchline_analytics::GroupBy::System,
+            QualityGroup::Task => touchline_analytics::GroupBy::Task,
+            QualityGroup::SystemAndTask => touchline_analytics::GroupBy::SystemAndTask,
+        }
+    }
+}

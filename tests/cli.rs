@@ -427,4 +427,45 @@ fn export_cpm_writes_a_state_dict_and_its_configuration() {
     assert!(!again.status.success());
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(stderr.contains("not empty") && stderr.contains("cpm"), "{stderr}");
+
+    // And back: `touchline import cpm` writes a checkpoint of the same step, which exports the
+    // same tensors again.
+    let checkpoints = dir.path().join("imported");
+    let imported = touchline(
+        &dir.path().join("no-store"),
+        &[
+            "--json",
+            "import",
+            "cpm",
+            "--export",
+            out.to_str().unwrap(),
+            "--out",
+            checkpoints.to_str().unwrap(),
+        ],
+    );
+    let answer = stdout_json(&imported);
+    let step = doc["checkpoint"]["step"].as_u64().unwrap();
+    let folder = std::path::PathBuf::from(answer["checkpoint"].as_str().unwrap());
+    assert!(folder.ends_with(format!("step-{step:08}")), "{answer}");
+    let round = dir.path().join("round");
+    let exported = touchline(
+        &dir.path().join("no-store"),
+        &[
+            "export",
+            "cpm",
+            "--checkpoint",
+            folder.to_str().unwrap(),
+            "--out",
+            round.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        exported.status.success(),
+        "{}",
+        String::from_utf8_lossy(&exported.stderr)
+    );
+    assert_eq!(
+        std::fs::read(round.join("model.safetensors")).unwrap(),
+        std::fs::read(out.join("model.safetensors")).unwrap()
+    );
 }

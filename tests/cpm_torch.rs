@@ -28,6 +28,24 @@ fn torch_python() -> Option<String> {
     touchline_testkit::python_with("torch, safetensors", "tests/cpm_torch.rs")
 }
 
+/// Runs `tests/python/<script>` with `args` and clients/python on the path; fails the test
+/// with its output where it fails.
+fn run_script(python: &str, script: &str, args: &[&Path]) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let output = Command::new(python)
+        .arg(root.join("tests/python").join(script))
+        .args(args)
+        .env("PYTHONPATH", root.join("clients/python"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{script}: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
 fn base(streams: Vec<StreamConfig>, use_force: bool) -> CpmConfig {
     CpmConfig {
         image_streams: streams.len(),
@@ -146,19 +164,7 @@ fn against_torch(python: &str, label: &str, config: CpmConfig, scratch: &Path) -
     let inputs_path = scratch.join(format!("inputs-{label}.safetensors"));
     write_safetensors(&inputs_path, &inputs, None).unwrap();
     let report_path = scratch.join(format!("report-{label}.json"));
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let output = Command::new(python)
-        .arg(root.join("tests/python/cpm_against_burn.py"))
-        .args([&export, &inputs_path, &report_path])
-        .env("PYTHONPATH", root.join("clients/python"))
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{label}: {}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
+    run_script(python, "cpm_against_burn.py", &[&export, &inputs_path, &report_path]);
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
     let parameters: usize = model.num_params();
     assert_eq!(report["parameters"], parameters, "{label}: {report}");
@@ -318,19 +324,7 @@ fn touchguide_steers_lerobots_diffusion_policy_and_flow_loop() {
     };
     write_cpm_export(&source, &export).unwrap();
     let report_path = dir.path().join("guidance.json");
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let output = Command::new(&python)
-        .arg(root.join("tests/python/guidance_check.py"))
-        .args([&export, &report_path])
-        .env("PYTHONPATH", root.join("clients/python"))
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
+    run_script(&python, "guidance_check.py", &[&export, &report_path]);
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
     for scheduler in ["DDPM", "DDIM"] {
         let figures = &report[scheduler];
@@ -341,4 +335,109 @@ fn touchguide_steers_lerobots_diffusion_policy_and_flow_loop() {
     }
     assert_eq!(report["flow"]["gradient_calls_k10"], 9, "{report}");
     eprintln!("guidance: {report}");
+}
+
+/// Training where the GPUs are: an exported CPM trained three steps in PyTorch
+/// (tests/python/cpm_train_roundtrip.py, touchline's loss checked against burn's first), saved
+/// with `Cpm.save_export`, and brought back by `import_cpm`: the checkpoint's scores equal
+/// PyTorch's after its training, its step counts the steps taken, and exporting it again gives
+/// PyTorch's tensors bit for bit.
+#[test]
+fn a_cpm_trained_in_pytorch_comes_back_as_a_checkpoint_with_pytorchs_scores() {
+    let Some(python) = torch_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    device.seed(31);
+    let config = base(
+        vec![
+            stream(
+                "wrist_cam",
+                StreamInput::Pixels {
+                    encoder: ImageEncoder::SmallCnn,
+                },
+            ),
+            stream("left_tactile", StreamInput::Embeddings { width: 20, tokens: 1 }),
+        ],
+        true,
+    );
+    let model = config.init(&device).unwrap();
+    let (obs, mut inputs) = observation(&config, &device);
+    let actions = random([BATCH, config.horizon, config.action_dim], &device);
+    let loss = touchline_train::info_nce(
+        model.observe(&obs),
+        model.act(actions.clone()),
+        model.logit_scale.val(),
+        None,
+    )
+    .loss;
+    inputs.push(values("actions", &actions));
+    inputs.push(values("expected.loss", &loss));
+    let run = TrainConfig {
+        cpm: config.clone(),
+        ..TrainConfig::cpu_small()
+    };
+    let export = dir.path().join("export");
+    let source = CpmExportSource {
+        model: &model,
+        config: &run,
+        normalizer: None,
+        checkpoint: None,
+    };
+    write_cpm_export(&source, &export).unwrap();
+    let inputs_path = dir.path().join("inputs.safetensors");
+    write_safetensors(&inputs_path, &inputs, None).unwrap();
+    let trained = dir.path().join("trained");
+    let report_path = dir.path().join("report.json");
+    run_script(
+        &python,
+        "cpm_train_roundtrip.py",
+        &[&export, &inputs_path, &trained, &report_path],
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+    assert!(report["loss_diff"].as_f64().unwrap() <= 1e-5, "{report}");
+
+    let checkpoints = dir.path().join("checkpoints");
+    let checkpoint = touchline_train::import_cpm(&trained, &checkpoints).unwrap();
+    assert!(checkpoint.ends_with("step-00000003"), "{}", checkpoint.display());
+    let (imported_config, imported) = touchline_train::load_checkpoint(&checkpoint, &device).unwrap();
+    assert_eq!(imported_config.cpm, config);
+    let flat = actions.into_data().try_to_vec::<f32>().unwrap();
+    let guide = CpmGuide::new(&imported, &obs, config.horizon, config.action_dim).unwrap();
+    let (scores, _) = guide.score_and_gradient(&flat).unwrap();
+    let theirs: Vec<f64> = report["scores"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let worst = scores
+        .iter()
+        .zip(&theirs)
+        .map(|(a, b)| (f64::from(*a) - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst <= 1e-5, "scores {scores:?} against PyTorch's {theirs:?}");
+    // The model changed in PyTorch (the scores are not the exported model's).
+    let before = CpmGuide::new(&model, &obs, config.horizon, config.action_dim)
+        .unwrap()
+        .score_and_gradient(&flat)
+        .unwrap()
+        .0;
+    assert_ne!(before, scores);
+    let again = dir.path().join("again");
+    touchline_train::export_cpm(&checkpoint, &again).unwrap();
+    let (ours, pytorch) = (
+        touchline_train::WeightFile::open(&again.join("model.safetensors")).unwrap(),
+        touchline_train::WeightFile::open(&trained.join("model.safetensors")).unwrap(),
+    );
+    let mut names: Vec<&str> = ours.names().collect();
+    names.sort_unstable();
+    let mut theirs_names: Vec<&str> = pytorch.names().collect();
+    theirs_names.sort_unstable();
+    assert_eq!(names, theirs_names);
+    for name in names {
+        assert_eq!(ours.get(name), pytorch.get(name), "{name}");
+    }
+    // A second import into the same folder is refused, naming the checkpoint.
+    let err = touchline_train::import_cpm(&trained, &checkpoints).unwrap_err();
+    assert!(err.to_string().contains("step-00000003"), "{err}");
 }

@@ -49,6 +49,9 @@ struct CpmDocument<'a> {
     /// the streams were embedded by).
     spec: &'a touchline_transforms::PairSpec,
     checkpoint: Option<&'a CheckpointIdentity>,
+    /// The whole run configuration (the two above and the optimiser's), for `touchline import
+    /// cpm` to write a checkpoint of the same run.
+    train: &'a crate::TrainConfig,
     /// The tensors' file and how its names are made.
     weights: WeightsIdentity,
 }
@@ -142,6 +145,7 @@ pub fn write_cpm_export(source: &CpmExportSource<'_>, out: &Path) -> Result<CpmE
         normalizer: source.normalizer,
         spec: &source.config.spec,
         checkpoint: source.checkpoint,
+        train: source.config,
         weights: WeightsIdentity {
             file: CPM_WEIGHTS_FILE,
             naming: "burn parameter paths with PyTorch's leaf names (LayerNorm gamma/beta as weight/bias), Linear weights [out, in]",

@@ -28,6 +28,7 @@ mod action_grad;
 mod batch;
 mod cpm;
 mod cpm_export;
+mod cpm_import;
 mod dinov2;
 mod embed;
 mod error;
@@ -51,6 +52,7 @@ pub use cpm_export::{
     CPM_CONFIG_FILE, CPM_EXPORT_VERSION, CPM_WEIGHTS_FILE, CheckpointIdentity, CpmExport, CpmExportSource, export_cpm,
     write_cpm_export,
 };
+pub use cpm_import::{import_cpm, load_checkpoint};
 pub use dinov2::{Dinov2, Dinov2Config, Dinov2Output, Embeddings, Encoder, HfDinov2Naming, PatchEmbeddings};
 pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncoder, embed_store};
 pub use error::{Result, TrainError};

@@ -724,6 +724,37 @@ impl Trainer {
         Ok(target)
     }
 
+    /// Writes `dir/step-NNNNNNNN/` with `model`'s record and `meta` but no optimiser state
+    /// (an imported model: `touchline import cpm`), and points `dir/latest` at it.
+    pub(crate) fn write_model_checkpoint(model: &Cpm, meta: &CheckpointMeta, dir: &Path) -> Result<PathBuf> {
+        let name = format!("step-{:08}", meta.state.step);
+        let target = dir.join(&name);
+        let partial = dir.join(format!(".{name}.partial"));
+        let io = |path: &Path, e: std::io::Error| TrainError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        };
+        if target.exists() {
+            return Err(checkpoint_error(&target, "exists: import into another folder"));
+        }
+        std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
+        let model_path = partial.join("model.bpk");
+        model
+            .clone()
+            .into_record()
+            .save(&model_path)
+            .map_err(|e| checkpoint_error(&model_path, e))?;
+        let meta_path = partial.join("checkpoint.json");
+        let json = serde_json::to_vec_pretty(meta).map_err(|e| checkpoint_error(&meta_path, e))?;
+        std::fs::write(&meta_path, json).map_err(|e| io(&meta_path, e))?;
+        std::fs::rename(&partial, &target).map_err(|e| io(&target, e))?;
+        let latest = dir.join("latest");
+        let tmp = dir.join(".latest.partial");
+        std::fs::write(&tmp, &name).map_err(|e| io(&tmp, e))?;
+        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+        Ok(target)
+    }
+
     /// Trains until `config.epochs` are done (or `max_steps` more steps), validating after
     /// each epoch when `validation` is given, checkpointing into `out/checkpoints`, appending
     /// metrics to `out/metrics.jsonl`, and telling `progress` after every step.

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["Cpm", "CpmExportError", "FORCE_FIELD_VALUES"]
+__all__ = ["Cpm", "CpmExportError", "FORCE_FIELD_VALUES", "info_nce"]
 
 #: Values of one force field: 35 x 20 taxels, 3-D force each.
 FORCE_FIELD_VALUES = 35 * 20 * 3
@@ -52,6 +52,24 @@ class CpmExportError(ValueError):
 
 def l2_normalize(x: torch.Tensor) -> torch.Tensor:
     return x / x.pow(2).sum(dim=1, keepdim=True).sqrt().clamp_min(L2_EPS)
+
+
+def info_nce(
+    o: torch.Tensor, a: torch.Tensor, logit_scale: torch.Tensor, mask: Optional[torch.Tensor] = None
+) -> "tuple[torch.Tensor, torch.Tensor]":
+    """touchline's training loss (``touchline_train::info_nce``): symmetric InfoNCE over a
+    batch, ``logits = exp(logit_scale) O a^T``, entries where ``mask`` is true (same episode,
+    nearer than the spec's ``min_dt``: not a true negative) left out of both softmaxes, the
+    diagonal never. Returns the loss and the cosine similarities."""
+    b = o.shape[0]
+    similarity = o @ a.T
+    logits = similarity * logit_scale.exp().reshape(1, 1)
+    if mask is not None:
+        eye = torch.eye(b, dtype=torch.bool, device=o.device)
+        logits = logits.masked_fill(mask.bool() & ~eye, -1e9)
+    forward = torch.log_softmax(logits, dim=1).diagonal()
+    backward = torch.log_softmax(logits.T, dim=1).diagonal()
+    return (-forward.mean() - backward.mean()) / 2, similarity
 
 
 class SmallCnn(nn.Module):
@@ -296,6 +314,45 @@ class Cpm(nn.Module):
             )
         model.export = {k: v for k, v in document.items() if k != "cpm"}
         return model
+
+    def clamp_temperature(self) -> None:
+        """Keeps ``logit_scale`` in ``[0, ln(max_logit_scale)]``, as touchline's trainer does
+        after every optimiser step (OpenCLIP's clamp)."""
+        with torch.no_grad():
+            self.logit_scale.clamp_(0.0, math.log(float(self.config.get("max_logit_scale", 100.0))))
+
+    def save_export(self, folder: "str | pathlib.Path", trained_steps: int) -> pathlib.Path:
+        """Writes the model as a ``touchline export cpm`` folder (``touchline import cpm``
+        brings it back as a checkpoint): its tensors (batch norms' update counts left out) and
+        ``cpm.json`` as read, with ``trained_steps`` added to the steps taken since the
+        checkpoint. ``folder`` must not exist or be empty; written under a temporary name."""
+        from safetensors.torch import save_file
+        import shutil
+
+        folder = pathlib.Path(folder)
+        if folder.exists() and any(folder.iterdir()):
+            raise CpmExportError(f"{folder}: exists and is not empty")
+        partial = folder.with_name(folder.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        state = {
+            k: v.detach().to(torch.float32).contiguous()
+            for k, v in self.state_dict().items()
+            if not k.endswith("num_batches_tracked")
+        }
+        save_file(state, str(partial / "model.safetensors"), metadata={"format": "pt", "touchline": "cpm export 1"})
+        document = dict(self.export)
+        document.update(
+            format="touchline-cpm",
+            format_version=EXPORT_VERSION,
+            cpm=self.config,
+            trained_steps=int(document.get("trained_steps", 0)) + int(trained_steps),
+        )
+        (partial / "cpm.json").write_text(json.dumps(document, indent=2))
+        if folder.exists():
+            folder.rmdir()
+        partial.rename(folder)
+        return folder
 
     def observe(
         self,
