@@ -963,5 +963,7 @@ fn pyarrow_recomputes_the_row_checksums_from_the_documented_encoding() {
     for (path, rows) in &files {
         assert_eq!(seen[path]["rows"], *rows, "{path}");
         assert_eq!(seen[path]["mismatches"], 0, "{path}");
+        assert_eq!(seen[path]["value_checked"], true, "{path}");
+        assert_eq!(seen[path]["value_mismatches"], 0, "{path}");
     }
 }
