@@ -133,10 +133,9 @@ pub fn write_cpm_export(source: &CpmExportSource<'_>, out: &Path) -> Result<CpmE
     let partial = out.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
     std::fs::create_dir_all(&partial).map_err(io_error(&partial))?;
-    let header = HashMap::from([
-        ("format".to_owned(), "pt".to_owned()),
-        ("touchline".to_owned(), format!("cpm export {CPM_EXPORT_VERSION}")),
-    ]);
+    // One entry: safetensors writes the header's metadata from a HashMap, in no fixed order,
+    // and the same checkpoint should always give the same bytes (cpm.json says the rest).
+    let header = HashMap::from([("format".to_owned(), "pt".to_owned())]);
     write_safetensors(&partial.join(CPM_WEIGHTS_FILE), &tensors, Some(header))?;
     let document = CpmDocument {
         format: "touchline-cpm",

@@ -340,7 +340,7 @@ class Cpm(nn.Module):
             for k, v in self.state_dict().items()
             if not k.endswith("num_batches_tracked")
         }
-        save_file(state, str(partial / "model.safetensors"), metadata={"format": "pt", "touchline": "cpm export 1"})
+        save_file(state, str(partial / "model.safetensors"), metadata={"format": "pt"})
         document = dict(self.export)
         document.update(
             format="touchline-cpm",
