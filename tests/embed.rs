@@ -83,6 +83,8 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
         let info = &snapshot.manifest().attachments["embeddings"][table.to_string()];
         assert_eq!(info["weights_sha256"], weights_sha.as_str(), "{info}");
         assert_eq!((info["width"].as_u64(), info["side"].as_u64()), (Some(32), Some(56)));
+        // The stored images it was fed: ingest's square training copies.
+        assert_eq!(info["input_side"].as_u64(), Some(224), "{info}");
         // Every frame has its row, and a row is the encoder's output for that frame's image.
         for episode in &episodes {
             let last = FrameIndex(episode.frame_count - 1);
@@ -141,6 +143,12 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
     let column = format!("observation.embeddings.{stream}");
     let field = schema.field_with_name(&column).unwrap();
     assert_eq!(field.metadata()["shape"], "[2,32]");
+    // The column names the encoder that made it, for a model trained on it to record.
+    let identity: serde_json::Value = serde_json::from_str(&field.metadata()["encoder"]).unwrap();
+    assert_eq!(
+        (identity["kind"].as_str(), identity["weights_sha256"].as_str()),
+        (Some("dinov2"), Some(weights_sha.as_str()))
+    );
     let served = batch.column_by_name(&column).unwrap().as_fixed_size_list();
     let (episode, frame) = (
         batch
@@ -256,7 +264,12 @@ async fn frozen_embeddings_are_stored_once_served_and_trained_on() {
     for (entry, stream) in cpm["streams"].as_array().unwrap().iter().zip(&streams) {
         assert_eq!(
             entry,
-            &serde_json::json!({"name": stream.as_str(), "input": {"kind": "embeddings", "width": 32, "tokens": 1}}),
+            &serde_json::json!({
+                "name": stream.as_str(),
+                "input": {"kind": "embeddings", "width": 32, "tokens": 1},
+                "frozen_encoder": {"kind": "dinov2", "weights_sha256": weights_sha, "side": 56, "width": 32,
+                                   "tokens": 1, "input_side": 224},
+            }),
             "{cpm}"
         );
     }

@@ -39,6 +39,7 @@ fn paper_step(steps: usize, grid: Option<usize>) {
             .map(|name| StreamConfig {
                 name: name.into(),
                 input: StreamInput::Embeddings { width, tokens },
+                frozen_encoder: None,
             })
             .to_vec(),
         image_streams: 3,

@@ -76,6 +76,12 @@ pub struct StreamConfig {
     pub name: String,
     /// How it enters.
     pub input: StreamInput,
+    /// For embeddings: the frozen encoder that made them (its weights' sha256, its input
+    /// sides), from the batches' column metadata; `touchline export cpm` passes it on so that
+    /// PyTorch embeds a sensor's images with the same weights (none: pixels, or checkpoints
+    /// of earlier builds).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frozen_encoder: Option<crate::embed::EmbeddingsInfo>,
 }
 
 /// The shape of a CPM: what it reads and how wide it is.
@@ -706,6 +712,7 @@ mod tests {
             .map(|name| StreamConfig {
                 name: name.into(),
                 input: StreamInput::Embeddings { width: 384, tokens: 1 },
+                frozen_encoder: None,
             })
             .to_vec();
         let config = CpmConfig {
@@ -737,6 +744,7 @@ mod tests {
                 input: StreamInput::Pixels {
                     encoder: ImageEncoder::Resnet18,
                 },
+                frozen_encoder: None,
             }],
             image_streams: 1,
             n_obs: 1,

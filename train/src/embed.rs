@@ -64,6 +64,12 @@ pub struct EmbeddingsInfo {
     /// The patch grid's side, where patch tokens are kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grid: Option<usize>,
+    /// The side of the stored images it embedded (the store's square training copies, which
+    /// ingest resized the sensor's images to): a PyTorch user resizes to it, then to `side`,
+    /// to get the same inputs from a sensor's image. None: entries of earlier builds, or
+    /// images of more than one size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_side: Option<u32>,
 }
 
 fn one() -> usize {
@@ -162,6 +168,7 @@ impl FrozenEncoder {
             width: self.width(),
             tokens: self.tokens(),
             grid: self.grid,
+            input_side: None,
         }
     }
 
@@ -224,6 +231,28 @@ impl FrozenEncoder {
     }
 }
 
+/// The one square side of every image a table's embeddings came from: those embedded now
+/// (`sizes`) and, for a table extended, those its entry recorded (an entry without a side, of
+/// an earlier build, leaves it unknown).
+fn input_side(
+    sizes: &std::collections::BTreeSet<(u32, u32)>,
+    existing: Option<&serde_json::Value>,
+    extended: bool,
+) -> Option<u32> {
+    let mut sizes = sizes.iter();
+    let (w, h) = *sizes.next()?;
+    if w != h || sizes.next().is_some() {
+        return None;
+    }
+    if !extended {
+        return Some(w);
+    }
+    let before = existing
+        .and_then(|e| e.get("input_side"))
+        .and_then(serde_json::Value::as_u64);
+    (before == Some(u64::from(w))).then_some(w)
+}
+
 /// A name may stand for one encoder (weights and side) only.
 fn check_name(attachment: &serde_json::Value, key: &str, name: &StreamName, info: &EmbeddingsInfo) -> Result<()> {
     let Some(existing) = attachment.get(key) else {
@@ -231,7 +260,13 @@ fn check_name(attachment: &serde_json::Value, key: &str, name: &StreamName, info
     };
     let existing: EmbeddingsInfo = serde_json::from_value(existing.clone())
         .map_err(|e| invalid("embeddings attachment", "an encoder entry", e))?;
-    if &existing != info {
+    // The images' side says what the encoder was fed, not which encoder it is: a table
+    // extended with images of another size keeps the encoder and loses `input_side`.
+    let same = EmbeddingsInfo {
+        input_side: info.input_side,
+        ..existing.clone()
+    };
+    if &same != info {
         return Err(invalid(
             "encoder name",
             format!("a name not already used by {key} ({existing:?})"),
@@ -289,6 +324,27 @@ pub struct EmbedReport {
     pub images_per_s: f64,
 }
 
+/// `streams` (empty: every media stream of `snapshot`), each of them one of its media streams.
+fn selected_streams(snapshot: &touchline_store::Snapshot, streams: &[StreamName]) -> Result<Vec<StreamName>> {
+    let available = snapshot.media_streams();
+    if let Some(missing) = streams.iter().find(|s| !available.contains(s)) {
+        return Err(invalid(
+            "streams",
+            format!(
+                "media streams of version {}: {}",
+                snapshot.version(),
+                available.iter().map(StreamName::as_str).collect::<Vec<_>>().join(", ")
+            ),
+            missing.as_str(),
+        ));
+    }
+    Ok(if streams.is_empty() {
+        available
+    } else {
+        streams.to_vec()
+    })
+}
+
 /// Embeds every frame of `streams` (empty: every media stream) that the latest version's
 /// `embeddings.<stream>.<name>` tables lack, `batch` images at a time, and commits the tables
 /// with their encoder's entry in the `embeddings` attachment. A name that already stands for
@@ -308,23 +364,7 @@ pub async fn embed_store(
         .get(EMBEDDINGS_ATTACHMENT)
         .cloned()
         .unwrap_or_else(|| serde_json::json!({}));
-    let available = snapshot.media_streams();
-    if let Some(missing) = streams.iter().find(|s| !available.contains(s)) {
-        return Err(invalid(
-            "streams",
-            format!(
-                "media streams of version {}: {}",
-                snapshot.version(),
-                available.iter().map(StreamName::as_str).collect::<Vec<_>>().join(", ")
-            ),
-            missing.as_str(),
-        ));
-    }
-    let streams = if streams.is_empty() {
-        available
-    } else {
-        streams.to_vec()
-    };
+    let streams = selected_streams(&snapshot, streams)?;
     let episodes = snapshot.episodes().await?;
     let info = encoder.info();
     let mut txn = store.begin().await?;
@@ -353,16 +393,26 @@ pub async fn embed_store(
             continue;
         }
         let mut writer = txn.table_writer(table.clone())?;
+        let mut sizes = std::collections::BTreeSet::new();
         for id in todo {
             let media: Vec<MediaRecord> = snapshot.media(stream, id).await?;
             images += media.len();
+            sizes.extend(media.iter().map(|m| (m.image.width(), m.image.height())));
             writer.write(&embedding_rows(encoder, id, &media, batch, device, &mut busy)?)?;
         }
         txn.finish_file(writer).await?;
+        let entry = EmbeddingsInfo {
+            input_side: input_side(
+                &sizes,
+                attachment.get(&key),
+                snapshot.manifest().tables.contains_key(&table),
+            ),
+            ..info.clone()
+        };
         if let Some(map) = attachment.as_object_mut() {
             map.insert(
                 key.clone(),
-                serde_json::to_value(&info).map_err(|e| invalid("embeddings attachment", "JSON", e))?,
+                serde_json::to_value(&entry).map_err(|e| invalid("embeddings attachment", "JSON", e))?,
             );
         }
         tables.push(key);

@@ -44,7 +44,8 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Seed of the model's initialisation.
     pub seed: u64,
-    /// Clip the gradient's global norm (none: no clipping).
+    /// Clip each parameter's gradient to this L2 norm, on its own (burn's
+    /// `GradientClipping::Norm`; not one global norm over all of them; none: no clipping).
     pub grad_clip_norm: Option<f32>,
     /// Train in the base policy's normalised action space: its statistics file, read once
     /// into the spec's fitted normaliser before the run (none: fitted on the training split).
@@ -395,6 +396,7 @@ fn stream_configs(config: &CpmConfig, batch: &RecordBatch) -> Result<Vec<StreamC
                 input: StreamInput::Pixels {
                     encoder: config.encoder_of(stream),
                 },
+                frozen_encoder: None,
             });
         } else if let Some(stream) = name.strip_prefix("observation.embeddings.") {
             let shape: Vec<usize> = field
@@ -420,6 +422,10 @@ fn stream_configs(config: &CpmConfig, batch: &RecordBatch) -> Result<Vec<StreamC
             streams.push(StreamConfig {
                 name: stream.to_owned(),
                 input: StreamInput::Embeddings { width, tokens },
+                frozen_encoder: field
+                    .metadata()
+                    .get("encoder")
+                    .and_then(|s| serde_json::from_str(s).ok()),
             });
         }
     }
@@ -443,6 +449,47 @@ fn stream_configs(config: &CpmConfig, batch: &RecordBatch) -> Result<Vec<StreamC
         ));
     }
     Ok(streams)
+}
+
+/// Writes `dir/step-NNNNNNNN/` (`model.bpk`, `optimizer.bpk` where given, `checkpoint.json`)
+/// under a temporary name, renames it into place (replacing a folder of that step: a resumed
+/// run writes the step it stopped at again) and points `dir/latest` at it.
+fn write_checkpoint_folder(
+    model: &Cpm,
+    meta: &CheckpointMeta,
+    optimizer: Option<&[u8]>,
+    dir: &Path,
+) -> Result<PathBuf> {
+    let name = format!("step-{:08}", meta.state.step);
+    let target = dir.join(&name);
+    let partial = dir.join(format!(".{name}.partial"));
+    let io = |path: &Path, e: std::io::Error| TrainError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    };
+    std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
+    let model_path = partial.join("model.bpk");
+    model
+        .clone()
+        .into_record()
+        .save(&model_path)
+        .map_err(|e| checkpoint_error(&model_path, e))?;
+    if let Some(bytes) = optimizer {
+        let optim_path = partial.join("optimizer.bpk");
+        std::fs::write(&optim_path, bytes).map_err(|e| io(&optim_path, e))?;
+    }
+    let meta_path = partial.join("checkpoint.json");
+    let json = serde_json::to_vec_pretty(meta).map_err(|e| checkpoint_error(&meta_path, e))?;
+    std::fs::write(&meta_path, json).map_err(|e| io(&meta_path, e))?;
+    if target.exists() {
+        std::fs::remove_dir_all(&target).map_err(|e| io(&target, e))?;
+    }
+    std::fs::rename(&partial, &target).map_err(|e| io(&target, e))?;
+    let latest = dir.join("latest");
+    let tmp = dir.join(".latest.partial");
+    std::fs::write(&tmp, &name).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
+    Ok(target)
 }
 
 /// A training run in progress.
@@ -688,71 +735,28 @@ impl Trainer {
     /// points `dir/latest` at it. A folder is complete before its name appears.
     pub fn checkpoint(&self, dir: &Path) -> Result<PathBuf> {
         let name = format!("step-{:08}", self.state.step);
-        let target = dir.join(&name);
-        let partial = dir.join(format!(".{name}.partial"));
-        let io = |path: &Path, e: std::io::Error| TrainError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        };
-        std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
-        let model_path = partial.join("model.bpk");
-        self.model
-            .clone()
-            .into_record()
-            .save(&model_path)
-            .map_err(|e| checkpoint_error(&model_path, e))?;
-        let optim_path = partial.join("optimizer.bpk");
-        let bytes = self.optim.into_bytes().map_err(|e| checkpoint_error(&optim_path, e))?;
-        std::fs::write(&optim_path, &bytes[..]).map_err(|e| io(&optim_path, e))?;
+        let optimizer = self
+            .optim
+            .into_bytes()
+            .map_err(|e| checkpoint_error(&dir.join(&name).join("optimizer.bpk"), e))?;
         let meta = CheckpointMeta {
             config: self.config.clone(),
             state: self.state,
             store_version: self.store_version,
             normalizer: self.normalizer.clone(),
         };
-        let meta_path = partial.join("checkpoint.json");
-        let json = serde_json::to_vec_pretty(&meta).map_err(|e| checkpoint_error(&meta_path, e))?;
-        std::fs::write(&meta_path, json).map_err(|e| io(&meta_path, e))?;
-        if target.exists() {
-            std::fs::remove_dir_all(&target).map_err(|e| io(&target, e))?;
-        }
-        std::fs::rename(&partial, &target).map_err(|e| io(&target, e))?;
-        let latest = dir.join("latest");
-        let tmp = dir.join(".latest.partial");
-        std::fs::write(&tmp, &name).map_err(|e| io(&tmp, e))?;
-        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
-        Ok(target)
+        write_checkpoint_folder(&self.model, &meta, Some(&optimizer[..]), dir)
     }
 
     /// Writes `dir/step-NNNNNNNN/` with `model`'s record and `meta` but no optimiser state
-    /// (an imported model: `touchline import cpm`), and points `dir/latest` at it.
+    /// (an imported model: `touchline import cpm`), and points `dir/latest` at it. A folder
+    /// of that step already there is refused (a run's own checkpoints are not overwritten).
     pub(crate) fn write_model_checkpoint(model: &Cpm, meta: &CheckpointMeta, dir: &Path) -> Result<PathBuf> {
-        let name = format!("step-{:08}", meta.state.step);
-        let target = dir.join(&name);
-        let partial = dir.join(format!(".{name}.partial"));
-        let io = |path: &Path, e: std::io::Error| TrainError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        };
+        let target = dir.join(format!("step-{:08}", meta.state.step));
         if target.exists() {
             return Err(checkpoint_error(&target, "exists: import into another folder"));
         }
-        std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
-        let model_path = partial.join("model.bpk");
-        model
-            .clone()
-            .into_record()
-            .save(&model_path)
-            .map_err(|e| checkpoint_error(&model_path, e))?;
-        let meta_path = partial.join("checkpoint.json");
-        let json = serde_json::to_vec_pretty(meta).map_err(|e| checkpoint_error(&meta_path, e))?;
-        std::fs::write(&meta_path, json).map_err(|e| io(&meta_path, e))?;
-        std::fs::rename(&partial, &target).map_err(|e| io(&target, e))?;
-        let latest = dir.join("latest");
-        let tmp = dir.join(".latest.partial");
-        std::fs::write(&tmp, &name).map_err(|e| io(&tmp, e))?;
-        std::fs::rename(&tmp, &latest).map_err(|e| io(&latest, e))?;
-        Ok(target)
+        write_checkpoint_folder(model, meta, None, dir)
     }
 
     /// Trains until `config.epochs` are done (or `max_steps` more steps), validating after

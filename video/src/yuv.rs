@@ -277,6 +277,7 @@ pub(crate) fn rgb_to_yuv420(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>
 }
 
 /// RGB24 to BT.601 limited-range YUV 4:4:4 planes (the encoder's input for `full_chroma`).
+#[cfg(feature = "encode")]
 pub(crate) fn rgb_to_yuv444(width: usize, height: usize, rgb: &[u8]) -> (Vec<u8>, Vec<u8>, Vec<u8>) {
     let (kr, kb) = (0.299, 0.114);
     let kg = 1.0 - kr - kb;

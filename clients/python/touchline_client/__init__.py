@@ -160,6 +160,19 @@ class Client:
                                  headers={"Content-Type": "application/json", "Accept": ARROW_STREAM})
         return pa.ipc.open_stream(response)
 
+    def shard_batches(self, spec: Dict[str, Any], *, version: Optional[int] = None, epoch: int = 0,
+                      rank: int = 0, world_size: int = 1) -> int:
+        """Batches in one rank's shard of an epoch (the ``x-touchline-shard-batches`` header
+        of an answer asked for none of them): what a learning-rate schedule is made for."""
+        body = dict(spec)
+        body.update({"epoch": epoch, "rank": rank, "world_size": world_size, "limit": 0})
+        if version is not None:
+            body["version"] = version
+        with self._request("POST", "/v1/batches", body=json.dumps(body).encode(),
+                           headers={"Content-Type": "application/json", "Accept": ARROW_STREAM}) as response:
+            response.read()
+            return int(response.headers["x-touchline-shard-batches"])
+
     def batches(self, spec: Dict[str, Any], **cursor) -> Iterator[pa.RecordBatch]:
         """The batches of ``batch_stream``, one ``pyarrow.RecordBatch`` at a time."""
         reader = self.batch_stream(spec, **cursor)

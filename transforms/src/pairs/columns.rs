@@ -180,6 +180,7 @@ pub(crate) fn embedding_shapes(
             encoder: encoder.clone(),
             width: width as usize,
             tokens: tokens.max(1) as usize,
+            identity: entry.cloned(),
         }));
     }
     Ok(shapes)
@@ -306,6 +307,15 @@ impl Columns {
         self.0.push((field, Arc::new(array)));
         Ok(())
     }
+
+    /// Adds `key` to the metadata of the column pushed last.
+    fn annotate_last(&mut self, key: &str, value: String) {
+        if let Some((field, _)) = self.0.last_mut() {
+            let mut metadata = field.metadata().clone();
+            metadata.insert(key.to_owned(), value);
+            *field = field.clone().with_metadata(metadata);
+        }
+    }
 }
 
 /// Each stream's observation column: its images, or its embeddings where the spec asks.
@@ -320,16 +330,21 @@ pub(crate) fn stream_columns(
     for (stream, shape) in layout.streams.iter().zip(&layout.embeddings) {
         match shape {
             // A pooled embedding is a vector per step, patch tokens a matrix per step.
-            Some(shape) => c.fixed(
-                &format!("observation.embeddings.{stream}"),
-                &if shape.tokens > 1 {
-                    vec![n_obs, shape.tokens, shape.width]
-                } else {
-                    vec![n_obs, shape.width]
-                },
-                Arc::new(Float32Array::from(embeddings.next().unwrap_or_default())),
-                None,
-            )?,
+            Some(shape) => {
+                c.fixed(
+                    &format!("observation.embeddings.{stream}"),
+                    &if shape.tokens > 1 {
+                        vec![n_obs, shape.tokens, shape.width]
+                    } else {
+                        vec![n_obs, shape.width]
+                    },
+                    Arc::new(Float32Array::from(embeddings.next().unwrap_or_default())),
+                    None,
+                )?;
+                if let Some(identity) = &shape.identity {
+                    c.annotate_last("encoder", identity.to_string());
+                }
+            }
             None => c.fixed(
                 &format!("observation.images.{stream}"),
                 &[n_obs, side, side, 3],

@@ -379,6 +379,11 @@ pub struct EmbeddingShape {
     pub width: usize,
     /// Tokens per image: 1 (the pooled embedding) or 1 + grid x grid (with patch tokens).
     pub tokens: usize,
+    /// The encoder's entry in the `embeddings` attachment (kind, weights' sha256, sides),
+    /// given to the batch column as field metadata `encoder`: what a model trained on these
+    /// embeddings needs to embed a sensor's images the same way.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub identity: Option<serde_json::Value>,
 }
 
 /// Everything that defines the samples of an epoch.
