@@ -93,7 +93,7 @@ fn print_text(report: &DemoReport) {
         );
     }
     println!();
-    crate::quality_cmd::print_table(&report.quality);
+    crate::quality_cmd::print_table(&report.quality, touchline_analytics::GroupBy::System);
     println!(
         "statistics of {} episodes stored with the version (touchline stats)",
         report.stats.episodes.len()

@@ -25,11 +25,23 @@ fn number(v: f64, digits: usize) -> String {
     }
 }
 
-pub fn print_table(rows: &[GroupQuality]) {
+/// The second column: the group's task, else its operator (`(none)` for the episodes that
+/// recorded no operator, where the rows are per operator), else `(all)`.
+fn group_label(r: &GroupQuality, by: touchline_analytics::GroupBy) -> &str {
+    use touchline_analytics::GroupBy;
+    match (&r.task, &r.operator, by) {
+        (Some(task), _, _) => task,
+        (None, Some(operator), _) => operator,
+        (None, None, GroupBy::Operator | GroupBy::SystemAndOperator) => "(none)",
+        (None, None, _) => "(all)",
+    }
+}
+
+pub fn print_table(rows: &[GroupQuality], by: touchline_analytics::GroupBy) {
     println!(
         "{:<10} {:<14} {:>8} {:>5} {:>6} {:>7} {:>8} {:>6} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6} {:>7} {:>7}",
         "system",
-        "task",
+        "task/operator",
         "attempts",
         "valid",
         "valid%",
@@ -50,7 +62,7 @@ pub fn print_table(rows: &[GroupQuality]) {
         println!(
             "{:<10} {:<14} {:>8} {:>5} {:>6} {:>7.2} {:>8.1} {:>6} {:>7} {:>6.2} {:>8.1} {:>8.1} {:>8.0} {:>7} {:>6} {:>7} {:>7}",
             r.system.as_deref().unwrap_or("(all)"),
-            r.task.as_deref().unwrap_or("(all)"),
+            group_label(r, by),
             r.attempts,
             r.valid,
             percent(r.valid_rate),
@@ -79,7 +91,7 @@ pub fn print_table(rows: &[GroupQuality]) {
             println!(
                 "{:<10} {:<14} {:>12} {:>7} {:>6} {:>7}",
                 r.system.as_deref().unwrap_or("(all)"),
-                r.task.as_deref().unwrap_or("(all)"),
+                group_label(r, by),
                 number(r.joint_jerk_rms, 1),
                 number(r.joint_sparc, 2),
                 percent(r.joint_idle_fraction),
@@ -108,7 +120,7 @@ pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow
         );
     } else {
         println!("quality of version {at} ({} episodes)", episodes.len());
-        print_table(&rows);
+        print_table(&rows, by);
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -119,6 +131,8 @@ pub enum QualityGroup {
     System,
     Task,
     SystemAndTask,
+    Operator,
+    SystemAndOperator,
 }
 
 impl From<QualityGroup> for touchline_analytics::GroupBy {
@@ -127,6 +141,8 @@ impl From<QualityGroup> for touchline_analytics::GroupBy {
             QualityGroup::System => touchline_analytics::GroupBy::System,
             QualityGroup::Task => touchline_analytics::GroupBy::Task,
             QualityGroup::SystemAndTask => touchline_analytics::GroupBy::SystemAndTask,
+            QualityGroup::Operator => touchline_analytics::GroupBy::Operator,
+            QualityGroup::SystemAndOperator => touchline_analytics::GroupBy::SystemAndOperator,
         }
     }
 }

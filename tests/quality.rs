@@ -49,15 +49,7 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
         .unwrap();
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    let group = |system: &str| {
-        report["groups"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|g| g["system"] == system)
-            .unwrap()
-            .clone()
-    };
+    let group = |system: &str| group_of(&report, system);
     let (tacumi, slam, teleop) = (group("tacumi"), group("slam-umi"), group("vr-teleop"));
     let f = |g: &serde_json::Value, k: &str| g[k].as_f64().unwrap();
 
@@ -88,6 +80,7 @@ fn quality_ranks_the_collection_systems_like_the_paper() {
         f(&teleop, "idle_fraction") > f(&tacumi, "idle_fraction") + 0.1,
         "{teleop}\n{tacumi}"
     );
+    operators_add_up_to_their_systems(&store_dir, &report);
     // The metrics were written back as a new version; a second run reuses them.
     let version = report["version"].as_u64().unwrap();
     let again = Command::new(env!("CARGO_BIN_EXE_touchline"))
@@ -185,4 +178,54 @@ fn a_store_of_the_previous_layout_reads_verifies_and_gains_joint_metrics() {
         assert!(report.problems.is_empty(), "{:?}", report.problems);
         assert_eq!(report.versions, vec![0, 1, 2, 3, 4]);
     });
+}
+
+/// `quality --by system-and-operator` on `store_dir` against the per-system `report`: the
+/// simulated SLAM-UMI and VR-teleop recordings name their operator, the TacUMI ones (LeRobot
+/// datasets, which have no such field) none; a system's operators add up to the system's
+/// attempts and valid data.
+fn operators_add_up_to_their_systems(store_dir: &std::path::Path, report: &serde_json::Value) {
+    let group = |system: &str| group_of(report, system);
+    let output = Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(store_dir)
+        .args(["--json", "quality", "--by", "system-and-operator"])
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let by_operator: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(by_operator["by"], "system_and_operator");
+    let groups = by_operator["groups"].as_array().unwrap();
+    let operator_of = |system: &str| groups.iter().find(|g| g["system"] == system).unwrap()["operator"].clone();
+    assert_eq!(operator_of("slam-umi"), "simulator", "{by_operator}");
+    assert!(operator_of("tacumi").is_null(), "{by_operator}");
+    for system in ["tacumi", "slam-umi", "vr-teleop"] {
+        let sum = |key: &str| -> u64 {
+            groups
+                .iter()
+                .filter(|g| g["system"] == system)
+                .map(|g| g[key].as_u64().unwrap())
+                .sum()
+        };
+        let per_system = group(system);
+        assert_eq!(
+            (sum("attempts"), sum("valid")),
+            (
+                per_system["attempts"].as_u64().unwrap(),
+                per_system["valid"].as_u64().unwrap()
+            ),
+            "{system}: {by_operator}"
+        );
+    }
+}
+
+/// The group of `system` in a `quality --json` report.
+fn group_of(report: &serde_json::Value, system: &str) -> serde_json::Value {
+    report["groups"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|g| g["system"] == system)
+        .unwrap()
+        .clone()
 }

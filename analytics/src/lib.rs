@@ -44,16 +44,36 @@ pub enum GroupBy {
     Task,
     /// One row per (system, task).
     SystemAndTask,
+    /// One row per operator (the episodes with none recorded: one row, operator null).
+    Operator,
+    /// One row per (system, operator): each operator on each system, as the paper's user
+    /// study reports them.
+    SystemAndOperator,
+}
+
+impl GroupBy {
+    fn keys(self) -> &'static [&'static str] {
+        match self {
+            GroupBy::System => &["system"],
+            GroupBy::Task => &["task"],
+            GroupBy::SystemAndTask => &["system", "task"],
+            GroupBy::Operator => &["operator"],
+            GroupBy::SystemAndOperator => &["system", "operator"],
+        }
+    }
 }
 
 /// One line of the comparison table (the paper's Table "User study" and Fig. "Trajectory
 /// visualization" as numbers).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct GroupQuality {
-    /// The group's system (`None`: grouped by task only).
+    /// The group's system (`None`: not grouped by system).
     pub system: Option<String>,
-    /// The group's task (`None`: grouped by system only).
+    /// The group's task (`None`: not grouped by task).
     pub task: Option<String>,
+    /// The group's operator (`None`: not grouped by operator, or the group of episodes that
+    /// recorded none).
+    pub operator: Option<String>,
     /// Demonstrations attempted (episodes, failed ones included).
     pub attempts: u32,
     /// Attempts the operator marked failed.
@@ -139,6 +159,7 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
     let frame = df!(
         "system" => episodes.iter().map(|e| e.system.as_str()).collect::<Vec<_>>(),
         "task" => episodes.iter().map(|e| e.task.as_str()).collect::<Vec<_>>(),
+        "operator" => episodes.iter().map(|e| e.operator.as_deref()).collect::<Vec<_>>(),
         // The paper's "Valid Data": usable demonstrations, so neither invalid tracking nor a
         // failed attempt; Valid Rate = Valid Data / Attempts (user-study table).
         "valid" => episodes.iter().map(|e| u32::from(e.valid && e.success != Some(false))).collect::<Vec<_>>(),
@@ -158,11 +179,7 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
         "joint_idle_fraction" => j(|m| m.idle_fraction),
     )
     .map_err(polars_error)?;
-    let keys: Vec<&str> = match by {
-        GroupBy::System => vec!["system"],
-        GroupBy::Task => vec!["task"],
-        GroupBy::SystemAndTask => vec!["system", "task"],
-    };
+    let keys: Vec<&str> = by.keys().to_vec();
     let minutes = col("duration_s").sum() / lit(60.0);
     let out = frame
         .lazy()
@@ -205,7 +222,8 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
         let values = column.f64().map_err(polars_error)?;
         Ok((0..values.len()).map(|i| values.get(i).unwrap_or(f64::NAN)).collect())
     };
-    let (systems, tasks) = (text("system")?, text("task")?);
+    let (systems, tasks, operators) = (text("system")?, text("task")?, text("operator")?);
+    let by_operator = keys.contains(&"operator");
     let columns: Vec<Vec<f64>> = [
         "attempts",
         "failed",
@@ -229,9 +247,17 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
     .map(|c| number(c))
     .collect::<Result<_>>()?;
     let mut rows = Vec::with_capacity(out.height());
-    for (i, (system, task)) in systems.iter().zip(&tasks).enumerate().take(out.height()) {
+    for (i, ((system, task), operator)) in systems
+        .iter()
+        .zip(&tasks)
+        .zip(&operators)
+        .enumerate()
+        .take(out.height())
+    {
         let member = |e: &EpisodeRecord| {
-            system.as_deref().is_none_or(|s| s == e.system.as_str()) && task.as_deref().is_none_or(|t| t == e.task)
+            system.as_deref().is_none_or(|s| s == e.system.as_str())
+                && task.as_deref().is_none_or(|t| t == e.task)
+                && (!by_operator || e.operator.as_deref() == operator.as_deref())
         };
         let members = || episodes.iter().enumerate().filter(|(_, e)| member(e));
         // Every aggregate column has one value per group row.
@@ -245,6 +271,7 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
         rows.push(GroupQuality {
             system: system.clone(),
             task: task.clone(),
+            operator: operator.clone(),
             attempts: c(0) as u32,
             failed_attempts: c(1) as u32,
             valid: c(2) as u32,
@@ -272,4 +299,63 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
         });
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use touchline_store::CollectionSystem;
+    use touchline_testkit::episode_record;
+
+    fn run_of(episodes: Vec<EpisodeRecord>) -> QualityRun {
+        QualityRun {
+            trajectories: vec![Vec::new(); episodes.len()],
+            joint_trajectories: vec![Vec::new(); episodes.len()],
+            episodes,
+            ..QualityRun::default()
+        }
+    }
+
+    #[test]
+    fn operators_are_counted_per_system_as_the_user_study_reports_them() {
+        let with = |name: &str, system, operator: Option<&str>, valid: bool, success: Option<bool>| EpisodeRecord {
+            operator: operator.map(str::to_owned),
+            valid,
+            success,
+            ..episode_record(name, system, 60)
+        };
+        let run = run_of(vec![
+            with("a1", CollectionSystem::TacUmi, Some("ana"), true, Some(true)),
+            with("a2", CollectionSystem::TacUmi, Some("ana"), false, Some(true)),
+            with("a3", CollectionSystem::SlamUmi, Some("ana"), true, Some(false)),
+            with("b1", CollectionSystem::TacUmi, Some("ben"), true, Some(true)),
+            with("n1", CollectionSystem::TacUmi, None, true, Some(true)),
+        ]);
+        let rows = aggregate(&run, GroupBy::Operator).unwrap();
+        let summary: Vec<(Option<&str>, u32, u32)> = rows
+            .iter()
+            .map(|r| (r.operator.as_deref(), r.attempts, r.valid))
+            .collect();
+        // Attempts count every episode, the invalid and the failed ones too; valid data is
+        // valid and not failed. The episodes without an operator are one group of their own.
+        assert_eq!(summary, vec![(None, 1, 1), (Some("ana"), 3, 1), (Some("ben"), 1, 1)]);
+        assert!(rows.iter().all(|r| r.system.is_none() && r.task.is_none()));
+        let rows = aggregate(&run, GroupBy::SystemAndOperator).unwrap();
+        let ana_tacumi = rows
+            .iter()
+            .find(|r| r.operator.as_deref() == Some("ana") && r.system.as_deref() == Some("tacumi"))
+            .unwrap();
+        assert_eq!(
+            (ana_tacumi.attempts, ana_tacumi.valid, ana_tacumi.valid_rate),
+            (2, 1, 0.5)
+        );
+        assert_eq!(rows.len(), 4, "{rows:?}");
+        // Grouped by system, the operator is not a key.
+        assert!(
+            aggregate(&run, GroupBy::System)
+                .unwrap()
+                .iter()
+                .all(|r| r.operator.is_none())
+        );
+    }
 }

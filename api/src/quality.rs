@@ -17,7 +17,8 @@ pub(crate) struct QualityQuery {
     /// The store version (default: the latest).
     #[param(minimum = 0, maximum = 9007199254740991.0)]
     version: Option<u64>,
-    /// `system`, `task` or `system_and_task` (default `system`).
+    /// `system`, `task`, `system_and_task`, `operator` or `system_and_operator` (default
+    /// `system`).
     #[param(inline)]
     by: Option<touchline_analytics::GroupBy>,
 }

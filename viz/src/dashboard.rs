@@ -777,6 +777,7 @@ mod tests {
         GroupQuality {
             system: Some(system.into()),
             task: None,
+            operator: None,
             attempts: 4,
             failed_attempts: 0,
             valid: 3,
