@@ -7,6 +7,7 @@
 mod config;
 mod context;
 mod demo;
+mod edit_cmd;
 mod embed_cmd;
 mod episodes_cmd;
 mod export_cmd;
@@ -140,7 +141,8 @@ enum Command {
     /// Feasibility scores of recorded actions against the observations around them, by a CPM
     /// checkpoint, written into the store as a new version.
     Score(train_cmd::ScoreArgs),
-    /// The episodes of a version, all or those a `--where` selection picks (docs/QUERY.md).
+    /// The episodes of a version, all or those a selection picks (docs/QUERY.md); `show` one,
+    /// or edit a selection as one commit: `delete`, `restore`, `set`, `tag` (docs/CURATION.md).
     Episodes(episodes_cmd::EpisodesArgs),
     /// A selection of a version written as a dataset other tools train on (LeRobot v3.0).
     #[command(subcommand)]

@@ -131,7 +131,13 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                         SqlArg::Duckdb => touchline_store::SqlDialect::DuckDb,
                         SqlArg::Spark => touchline_store::SqlDialect::Spark,
                     };
-                    print!("{}", touchline_store::sql_views(&files, dialect));
+                    let deleted: Vec<String> = store
+                        .snapshot(version)
+                        .await?
+                        .deleted_episodes()
+                        .map(|(id, _)| id.to_string())
+                        .collect();
+                    print!("{}", touchline_store::sql_views(&files, &deleted, dialect));
                 }
                 None if context.json => print_json(&files)?,
                 None => {
@@ -152,11 +158,18 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                         .iter()
                         .map(|(table, (files, rows))| format!("{table} +{rows} rows/{files} files"))
                         .collect();
-                    let removed = if entry.removed_files > 0 {
+                    let mut removed = if entry.removed_files > 0 {
                         format!(", -{} files", entry.removed_files)
                     } else {
                         String::new()
                     };
+                    if entry.edited_episodes > 0 {
+                        removed.push_str(&format!(
+                            "{}{} episodes edited",
+                            if added.is_empty() { "" } else { ", " },
+                            entry.edited_episodes
+                        ));
+                    }
                     println!(
                         "v{:<5} {}  {:<8} {}  [{}{}]",
                         entry.version,

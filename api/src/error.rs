@@ -204,6 +204,8 @@ fn store_status(e: &StoreError) -> StatusCode {
     match e {
         StoreError::VersionNotFound { .. }
         | StoreError::EpisodeNotFound { .. }
+        // A deleted episode is not in the version read (earlier versions still have it).
+        | StoreError::EpisodeDeleted { .. }
         | StoreError::FrameOutOfRange { .. }
         // An older version without the table (version 0 has none) holds no such episode.
         | StoreError::UnknownTable { .. } => StatusCode::NOT_FOUND,

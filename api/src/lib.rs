@@ -32,6 +32,7 @@ mod batches;
 #[cfg(feature = "dashboard")]
 mod dashboard_cache;
 mod db;
+mod edits;
 mod error;
 mod exports;
 mod extract;

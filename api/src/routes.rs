@@ -96,6 +96,7 @@ impl utoipa::Modify for BearerScheme {
         exports::create_export, exports::list_exports, exports::get_export, exports::download_export,
         batches::batches,
         reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::stats,
+        crate::edits::patch_episode, crate::edits::edit_selection,
         admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
     ),
     modifiers(&BearerScheme),
@@ -105,6 +106,7 @@ impl utoipa::Modify for BearerScheme {
         (name = "exports", description = "Datasets out: LeRobot and UMI exports of a selection"),
         (name = "batches", description = "Training batches out"),
         (name = "reads", description = "The store's contents"),
+        (name = "curation", description = "Edits of episodes, each one commit (docs/CURATION.md)"),
         (name = "views", description = "The dashboard and Rerun recordings"),
         (name = "admin", description = "Tokens and the audit log"),
         (name = "operation", description = "Health, metrics, this document"),
@@ -132,7 +134,11 @@ pub fn router(service: Service) -> Router {
     let quick = Router::new()
         .route("/v1/info", get(reads::info))
         .route("/v1/episodes", get(reads::episodes))
-        .route("/v1/episodes/{id}", get(reads::episode))
+        .route(
+            "/v1/episodes/{id}",
+            get(reads::episode).patch(crate::edits::patch_episode),
+        )
+        .route("/v1/episodes/edit", post(crate::edits::edit_selection))
         .route("/v1/episodes/{id}/frames", get(reads::frames))
         .route("/v1/episodes/{id}/media/{stream}/{frame}", get(reads::media))
         .route("/v1/stats", get(reads::stats))

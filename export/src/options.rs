@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use touchline_store::{EpisodeQuery, EpisodeRecord, StoreError};
+use touchline_store::{EpisodeQuery, EpisodeRecord, EpisodeSelection};
 
 use crate::error::Result;
 use crate::layout::{Encode, ImageSize};
@@ -54,46 +54,22 @@ pub struct ExportReport {
     pub notes: Vec<String>,
 }
 
-/// The selected episodes of `snapshot`, in the store's order.
+/// The selected episodes of `snapshot`, in the store's order (the selection every command
+/// shares, [`touchline_store::EpisodeSelection`]).
 pub fn select_episodes(
     snapshot_episodes: &[EpisodeRecord],
     version: u64,
     options: &ExportOptions,
 ) -> Result<Vec<EpisodeRecord>> {
-    let picked: Vec<&EpisodeRecord> = match &options.selection {
-        Some(query) => query.select(snapshot_episodes, version)?,
-        None => snapshot_episodes.iter().collect(),
+    let selection = EpisodeSelection {
+        query: options.selection.clone(),
+        systems: options.systems.clone(),
+        tasks: options.tasks.clone(),
+        episodes: options.episodes.clone(),
     };
-    let keep = |e: &&EpisodeRecord| {
-        (options.systems.is_empty() || options.systems.iter().any(|s| s == e.system.as_str()))
-            && (options.tasks.is_empty() || options.tasks.contains(&e.task))
-            && (options.episodes.is_empty() || options.episodes.iter().any(|id| id == e.id.as_str()))
-    };
-    let selected: Vec<EpisodeRecord> = picked.into_iter().filter(keep).cloned().collect();
-    if selected.is_empty() {
-        let mut what = Vec::new();
-        if let Some(q) = &options.selection {
-            what.push(format!("--where {}", q.text()));
-        }
-        for (flag, values) in [
-            ("--system", &options.systems),
-            ("--task", &options.tasks),
-            ("--episodes", &options.episodes),
-        ] {
-            if !values.is_empty() {
-                what.push(format!("{flag} {}", values.join(",")));
-            }
-        }
-        return Err(StoreError::EmptySelection {
-            expression: if what.is_empty() {
-                "(all episodes)".into()
-            } else {
-                what.join(" ")
-            },
-            version,
-            episodes: snapshot_episodes.len(),
-        }
-        .into());
-    }
-    Ok(selected)
+    Ok(selection
+        .select(snapshot_episodes, version)?
+        .into_iter()
+        .cloned()
+        .collect())
 }

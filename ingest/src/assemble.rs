@@ -252,5 +252,6 @@ pub(crate) fn write_segment_frames(
         robot_type: None,
         recorded_state_names: None,
         recorded_action_names: None,
+        tags: Vec::new(),
     })
 }

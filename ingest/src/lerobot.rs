@@ -1107,6 +1107,7 @@ impl Reader<'_> {
                 Some(key) => Some(self.feature(key)?.names_or_empty()),
                 None => None,
             },
+            tags: Vec::new(),
         })
     }
 

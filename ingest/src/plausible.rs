@@ -238,6 +238,7 @@ mod tests {
             robot_type: None,
             recorded_state_names: None,
             recorded_action_names: None,
+            tags: Vec::new(),
         }
     }
 

@@ -129,6 +129,7 @@ pub fn read_replay_buffer(
             robot_type: None,
             recorded_state_names: None,
             recorded_action_names: None,
+            tags: Vec::new(),
         };
         report.add_episode(&record);
         sink.episode(record)?;

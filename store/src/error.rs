@@ -197,6 +197,30 @@ pub enum StoreError {
         version: u64,
     },
 
+    /// The edit `edit` on version `version` is refused: `reason`.
+    #[error("episodes {edit} on version {version} refused: {reason}")]
+    EditRefused {
+        /// The edit's name (`delete`, `set task`).
+        edit: &'static str,
+        /// The version the selection was made on.
+        version: u64,
+        /// Why, and what to do instead.
+        reason: String,
+    },
+
+    /// Episode `episode` was deleted (a tombstone) in version `deleted_in`.
+    #[error("episode {episode} was deleted in version {deleted_in}{}; `touchline episodes restore --episodes {episode}` brings it back, `--version` reads earlier versions", reason.as_ref().map(|r| format!(" ({r})")).unwrap_or_default())]
+    EpisodeDeleted {
+        /// The episode.
+        episode: String,
+        /// The version read.
+        version: u64,
+        /// The version whose edit deleted it.
+        deleted_in: u64,
+        /// The reason the edit gave.
+        reason: Option<String>,
+    },
+
     /// Episode `episode`: frame `frame` out of range (episode has `frames` frames).
     #[error("episode {episode}: frame {frame} out of range (episode has {frames} frames)")]
     FrameOutOfRange {

@@ -42,6 +42,8 @@
 
 mod checksum;
 mod cpu;
+mod curate;
+mod edits;
 mod error;
 mod ids;
 mod location;
@@ -57,6 +59,8 @@ pub use checksum::{ROW_CHECKSUM, VALUE_CHECKSUMS};
 pub use cpu::{
     CpuTask, cpu_threads, init_cpu_threads, par_map, par_map_on, spawn_cpu, spawn_cpu_future, spawn_cpu_long,
 };
+pub use curate::{EditReport, EditRequest, EpisodeChange, EpisodeSelection, edit_episodes};
+pub use edits::{EditEntry, EpisodeCuration, EpisodeEdit, Outcome, Tag};
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
 pub use location::{S3Settings, StoreLocation};

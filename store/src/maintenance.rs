@@ -94,6 +94,8 @@ pub struct LogEntry {
     pub added: BTreeMap<String, (usize, u64)>,
     /// Data files the previous version had and this one does not.
     pub removed_files: usize,
+    /// Episodes whose edits this version changed.
+    pub edited_episodes: usize,
 }
 
 /// `store info`.
@@ -119,6 +121,9 @@ pub struct StoreInfo {
     pub system_frames: BTreeMap<String, u64>,
     /// Recordings ingested.
     pub sources: usize,
+    /// Episodes deleted by edits (tombstones; their rows stay in the files and in
+    /// `frames`/media counts until compaction).
+    pub deleted_episodes: usize,
 }
 
 /// Size of one table in one version.
@@ -193,6 +198,22 @@ impl Store {
                         report.problems.push(format!("version {v}: {e}"));
                     }
                 }
+            }
+            // Every edit names an episode the version holds.
+            let stored: BTreeSet<&crate::ids::EpisodeId> = manifest
+                .tables
+                .get(&TableName::Episodes)
+                .map(|t| {
+                    t.files
+                        .iter()
+                        .flat_map(|f| f.episodes.iter().map(|s| &s.episode))
+                        .collect()
+                })
+                .unwrap_or_default();
+            for episode in manifest.episode_edits.keys().filter(|e| !stored.contains(e)) {
+                report.problems.push(format!(
+                    "version {v}: episode_edits names episode {episode}, which the version does not hold"
+                ));
             }
         }
         Ok(report)
@@ -410,6 +431,11 @@ impl Store {
                 message: manifest.operation.message.clone(),
                 added,
                 removed_files: previous.difference(&current).count(),
+                edited_episodes: manifest
+                    .episode_edits
+                    .values()
+                    .filter(|c| c.history.last().is_some_and(|e| e.version == v))
+                    .count(),
             });
             previous = current;
         }
@@ -453,6 +479,7 @@ impl Store {
         .map(|s| (s.as_str().to_owned(), 0))
         .collect();
         let mut system_frames = systems.clone();
+        let deleted = snapshot.deleted_episodes().count();
         for episode in snapshot.episodes().await? {
             *systems.entry(episode.system.as_str().to_owned()).or_default() += 1;
             *system_frames.entry(episode.system.as_str().to_owned()).or_default() += u64::from(episode.frame_count);
@@ -462,12 +489,13 @@ impl Store {
             version: manifest.version,
             versions: versions.len(),
             tables,
-            episodes: manifest.table_rows(&TableName::Episodes),
+            episodes: manifest.table_rows(&TableName::Episodes).saturating_sub(deleted as u64),
             frames: manifest.table_rows(&TableName::Frames),
             media,
             systems,
             system_frames,
             sources: manifest.sources.len(),
+            deleted_episodes: deleted,
         })
     }
 
@@ -548,8 +576,10 @@ pub enum SqlDialect {
 }
 
 /// One view per table over exactly `files` (a snapshot's), named as the table with `.`
-/// as `_` (`media.wrist_cam` -> `media_wrist_cam`).
-pub fn sql_views(files: &[SnapshotFile], dialect: SqlDialect) -> String {
+/// as `_` (`media.wrist_cam` -> `media_wrist_cam`), without the rows of the `deleted`
+/// episodes (the snapshot's tombstones; the other edits, relabelled tasks say, are the
+/// snapshot's to apply: the views show the columns as ingested).
+pub fn sql_views(files: &[SnapshotFile], deleted: &[String], dialect: SqlDialect) -> String {
     let mut tables: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
     for file in files {
         tables.entry(file.table.as_str()).or_default().push(file.url.as_str());
@@ -568,6 +598,14 @@ pub fn sql_views(files: &[SnapshotFile], dialect: SqlDialect) -> String {
                 .map(|u| format!("SELECT * FROM parquet.`{}`", u.replace('`', "``")))
                 .collect::<Vec<_>>()
                 .join(" UNION ALL "),
+        };
+        let body = if deleted.is_empty() {
+            body
+        } else {
+            format!(
+                "SELECT * FROM ({body}) AS files WHERE episode_id NOT IN ({})",
+                deleted.iter().map(|d| quote(d)).collect::<Vec<_>>().join(", ")
+            )
         };
         let create = match dialect {
             SqlDialect::DuckDb => "CREATE OR REPLACE VIEW",

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
+use crate::edits::EpisodeCuration;
 use crate::error::{Result, StoreError};
 use crate::ids::{CollectionSystem, EpisodeId, TableName};
 
@@ -40,6 +41,9 @@ pub enum OperationKind {
     /// Files replaced (e.g. the episodes table rewritten with metrics): fails on a lost race
     /// if a file it replaces is gone.
     Rewrite,
+    /// Episodes edited (deleted, restored, relabelled, tagged), no file added or removed:
+    /// re-applies itself on a newer version after a lost race, as an append does.
+    Edit,
 }
 
 /// What a commit did.
@@ -124,6 +128,10 @@ pub struct Manifest {
     /// Named JSON documents attached to the version by later stages (e.g. statistics).
     #[serde(default)]
     pub attachments: BTreeMap<String, serde_json::Value>,
+    /// Per edited episode, what its edits add up to in this version (a tombstone, fields
+    /// set, tags, history): applied by every read of a snapshot (layout 8).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub episode_edits: BTreeMap<EpisodeId, EpisodeCuration>,
 }
 
 impl Manifest {

@@ -231,6 +231,9 @@ pub struct EpisodeRecord {
     pub recorded_state_names: Option<Vec<String>>,
     /// Names of the frames' `recorded_action` entries, where the source recorded actions.
     pub recorded_action_names: Option<Vec<String>>,
+    /// Tags curation gave the episode (edits, not a column of the table: empty as read from
+    /// a file, filled by a snapshot's reads).
+    pub tags: Vec<String>,
 }
 
 /// Per-episode metrics of the joint-space trajectory (all arms' joints as one vector; rad for
@@ -762,6 +765,7 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>> {
                     .and_then(|types| opt_string(types, row)),
                 recorded_state_names: c.appended_strings_at("recorded_state_names", row)?,
                 recorded_action_names: c.appended_strings_at("recorded_action_names", row)?,
+                tags: Vec::new(),
             })
         })
         .collect()
@@ -1468,6 +1472,7 @@ mod tests {
             robot_type: Some("xense_flare".into()),
             recorded_state_names: Some(vec!["tcp.x".into(), "gripper.pos".into()]),
             recorded_action_names: None,
+            tags: Vec::new(),
         }];
         assert_eq!(episodes_from_batch(&episodes_to_batch(&episodes)?)?, episodes);
 

@@ -10,7 +10,8 @@ use crate::ids::TableName;
 /// Default side of the training-resolution copy of every image (224 x 224 x 3, uint8).
 pub const TRAIN_IMAGE_SIDE: u32 = 224;
 
-/// Version of the table layout (7: `_value_crc32` a fixed-size binary of little-endian u32s
+/// Version of the table layout (8: episode edits, `episode_edits` in the manifest, no table
+/// changed; 7: `_value_crc32` a fixed-size binary of little-endian u32s
 /// instead of a list of uint32, the same values; 6: `video.<stream>` tables, the recorded video streams' samples;
 /// 5: the source's recorded state and action vectors appended
 /// to `frames`, their names and the robot type to `episodes`; 4: a CRC-32 per value,
@@ -18,7 +19,7 @@ pub const TRAIN_IMAGE_SIDE: u32 = 224;
 /// nullable: files of an earlier layout read on, their missing columns null (files without
 /// value checksums: their projections unchecked); a build older than a store's layout refuses
 /// it by this number. The checksum columns are outside the tables' schemas and fingerprints.
-pub const FORMAT_VERSION: u32 = 7;
+pub const FORMAT_VERSION: u32 = 8;
 
 /// The schema of built-in columns: the fields of `columns` built from no rows (which cannot
 /// fail: the tests pin every table's fingerprint, which an empty schema would change).

@@ -84,6 +84,7 @@ pub fn episode_record(name: &str, system: CollectionSystem, frames: u32) -> Epis
         robot_type: None,
         recorded_state_names: None,
         recorded_action_names: None,
+        tags: Vec::new(),
     }
 }
 
@@ -193,6 +194,7 @@ pub fn synthetic(name: &str, shape: &Shape, seed: u32) -> SyntheticEpisode {
         robot_type: None,
         recorded_state_names: None,
         recorded_action_names: None,
+        tags: Vec::new(),
     };
     SyntheticEpisode { episode, frames, media }
 }

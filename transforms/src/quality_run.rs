@@ -47,7 +47,11 @@ pub struct QualityRun {
 /// Computes the metrics `options.version` lacks (all of them where they were stored under
 /// another [`METRICS_VERSION`]); for the latest version, commits them as a new version.
 pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<QualityRun> {
-    let snapshot = store.snapshot(options.version).await?;
+    let curated = store.snapshot(options.version).await?;
+    // The episodes table is rewritten whole with the metrics: read it as written (deleted
+    // episodes and the values edits override included), so the rewrite keeps every row as
+    // ingested; what the run reports is the curated view.
+    let snapshot = curated.as_recorded();
     let mut episodes = snapshot.episodes().await?;
     let stored_definitions = snapshot
         .manifest()
@@ -97,6 +101,8 @@ pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<
             }
         }
     }
+    let (episodes, trajectories, joint_trajectories) =
+        curated_view(&curated, episodes, trajectories, joint_trajectories);
     Ok(QualityRun {
         version,
         episodes,
@@ -104,6 +110,30 @@ pub async fn quality_metrics(store: &Store, options: &QualityOptions) -> Result<
         joint_trajectories,
         computed,
     })
+}
+
+/// Episodes with their DTW trajectories, in step.
+type RunRows = (Vec<EpisodeRecord>, Vec<Vec<Vector3<f64>>>, Vec<Vec<DVector<f64>>>);
+
+/// The run's rows as the curated snapshot shows them: deleted episodes (and their
+/// trajectories) left out, edited fields applied.
+fn curated_view(
+    curated: &touchline_store::Snapshot,
+    episodes: Vec<EpisodeRecord>,
+    trajectories: Vec<Vec<Vector3<f64>>>,
+    joint_trajectories: Vec<Vec<DVector<f64>>>,
+) -> RunRows {
+    let mut out = (Vec::new(), Vec::new(), Vec::new());
+    for ((episode, trajectory), joints) in episodes.into_iter().zip(trajectories).zip(joint_trajectories) {
+        if curated.is_deleted(&episode.id) {
+            continue;
+        }
+        out.0.push(episode);
+        out.1.push(trajectory);
+        out.2.push(joints);
+    }
+    out.0 = curated.curate(out.0);
+    out
 }
 
 /// One episode's arm states and joint positions (empty where none were recorded).

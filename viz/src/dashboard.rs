@@ -829,6 +829,7 @@ mod tests {
                 robot_type: None,
                 recorded_state_names: None,
                 recorded_action_names: None,
+                tags: Vec::new(),
             },
             path: vec![[0.0, 0.0, 0.0], [0.1, 0.05, 0.02], [0.2, 0.0, 0.04]],
             scores: vec![(0, 0.1), (1, 0.3)],

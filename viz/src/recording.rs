@@ -1092,6 +1092,7 @@ pub(crate) mod tests {
                 robot_type: None,
                 recorded_state_names: None,
                 recorded_action_names: None,
+                tags: Vec::new(),
             },
             frames,
             jumps,

@@ -543,6 +543,29 @@ impl Db {
         row.as_ref().map(job_from).transpose()
     }
 
+    /// The sources (their sha256, as the ingest report names them) that jobs of `uploader`'s
+    /// uploads ingested: what an uploader may edit.
+    pub async fn uploaded_sources(&self, uploader: &str) -> Result<std::collections::BTreeSet<String>> {
+        let rows = sqlx::query(
+            "SELECT j.report FROM jobs j JOIN uploads u ON u.id = j.upload_id \
+             WHERE u.created_by = $1 AND j.state = 'succeeded' AND j.report IS NOT NULL",
+        )
+        .bind(uploader)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("reading an uploader's jobs"))?;
+        let mut out = std::collections::BTreeSet::new();
+        for row in &rows {
+            let text: String = row.try_get(0).map_err(db_error("reading a job's report"))?;
+            let report: serde_json::Value =
+                serde_json::from_str(&text).map_err(|_| ApiError::corrupt_row("jobs.report", &text))?;
+            if let Some(sha) = report.get("sha256").and_then(serde_json::Value::as_str) {
+                out.insert(sha.to_owned());
+            }
+        }
+        Ok(out)
+    }
+
     /// The newest `limit` jobs, newest first, optionally in one state.
     pub async fn jobs(&self, state: Option<JobState>, limit: i64) -> Result<Vec<JobRow>> {
         let by_state = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE state = $1 ORDER BY created_ms DESC, id LIMIT $2");

@@ -30,7 +30,7 @@ fn value(column: Column, e: &EpisodeRecord) -> Value<'_> {
         Column::InvalidReason => e.invalid_reason.as_deref().map_or(Value::Null, Value::Text),
         Column::Success => e.success.map_or(Value::Null, Value::Bool),
         // List columns take only `contains` (the parser checks), answered by `contains`.
-        Column::JointNames | Column::ForceSensors | Column::MediaStreams => Value::Null,
+        Column::JointNames | Column::ForceSensors | Column::MediaStreams | Column::Tags => Value::Null,
         Column::LostFraction => quality(|q| q.lost_fraction),
         Column::InterpolatedFraction => quality(|q| q.interpolated_fraction),
         Column::LongestGapS => quality(|q| q.longest_gap_s),
@@ -123,6 +123,7 @@ fn contains(column: Column, e: &EpisodeRecord, name: &str) -> Option<bool> {
         Column::JointNames => e.joint_names.iter().any(|n| n == name),
         Column::ForceSensors => e.force_sensors.iter().any(|n| n == name),
         Column::MediaStreams => e.media_streams.iter().any(|s| s.as_str() == name),
+        Column::Tags => e.tags.iter().any(|t| t == name),
         _ => return None,
     })
 }

@@ -87,6 +87,9 @@ impl EpisodeQuery {
     }
 }
 
+// The numbers of an expression are parsed from decimal text, never NaN: equality is total.
+impl Eq for EpisodeQuery {}
+
 impl std::str::FromStr for EpisodeQuery {
     type Err = StoreError;
 
@@ -146,6 +149,7 @@ mod tests {
             robot_type: None,
             recorded_state_names: None,
             recorded_action_names: None,
+            tags: Vec::new(),
         }
     }
 

@@ -83,6 +83,7 @@ columns! {
     JointSparc => "joint_sparc", Number, true;
     JointIdleFraction => "joint_idle_fraction", Number, true;
     JointPathLengthRad => "joint_path_length_rad", Number, true;
+    Tags => "tags", TextList, false;
 }
 
 impl Column {

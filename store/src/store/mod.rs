@@ -225,6 +225,7 @@ impl Store {
             tables: BTreeMap::new(),
             sources: Vec::new(),
             attachments: BTreeMap::new(),
+            episode_edits: BTreeMap::new(),
         };
         match self.put_manifest(&manifest).await? {
             true => Ok(0),
@@ -339,6 +340,7 @@ impl Store {
             removed: BTreeMap::new(),
             sources: Vec::new(),
             attachments: BTreeMap::new(),
+            edits: Vec::new(),
         })
     }
 

@@ -7,6 +7,7 @@ use arrow::array::RecordBatch;
 use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
 
 use super::*;
+use crate::edits::EpisodeCuration;
 use crate::error::{Result, StoreError};
 use crate::ids::{EpisodeId, FrameIndex, StreamName, TableName};
 use crate::manifest::{DataFile, Manifest, TableState};
@@ -82,6 +83,8 @@ pub struct Snapshot {
     pub(super) store: Store,
     pub(super) manifest: Arc<Manifest>,
     pub(super) index: Arc<BTreeMap<TableName, HashMap<EpisodeId, Located>>>,
+    /// Whether reads apply the version's episode edits (see [`Snapshot::as_recorded`]).
+    pub(super) curated: bool,
 }
 
 impl std::fmt::Debug for Snapshot {
@@ -122,7 +125,70 @@ impl Snapshot {
             store,
             manifest,
             index: Arc::new(index),
+            curated: true,
         }
+    }
+
+    /// The same version as written, without its episode edits: deleted episodes readable,
+    /// fields as ingested. For stages that rewrite the episodes table (metrics), `verify`
+    /// and `restore`; every other reader keeps the curated view.
+    pub fn as_recorded(&self) -> Snapshot {
+        Snapshot {
+            curated: false,
+            ..self.clone()
+        }
+    }
+
+    /// What the edits of `episode` add up to in this version (none where it was never edited).
+    pub fn curation(&self, episode: &EpisodeId) -> Option<&EpisodeCuration> {
+        self.manifest.episode_edits.get(episode)
+    }
+
+    /// Whether reads of this snapshot leave `episode` out (a tombstone in a curated view).
+    pub fn is_deleted(&self, episode: &EpisodeId) -> bool {
+        self.curated && self.curation(episode).is_some_and(|c| c.deleted)
+    }
+
+    /// The episodes deleted in this version, with their curation.
+    pub fn deleted_episodes(&self) -> impl Iterator<Item = (&EpisodeId, &EpisodeCuration)> {
+        self.manifest.episode_edits.iter().filter(|(_, c)| c.deleted)
+    }
+
+    /// Records as read from the table, made what this view shows: deleted ones left out,
+    /// edited fields applied (as written where the view is [`Snapshot::as_recorded`]).
+    pub fn curate(&self, records: Vec<EpisodeRecord>) -> Vec<EpisodeRecord> {
+        if !self.curated || self.manifest.episode_edits.is_empty() {
+            return records;
+        }
+        records
+            .into_iter()
+            .filter_map(|mut record| match self.curation(&record.id) {
+                Some(c) if c.deleted => None,
+                Some(c) => {
+                    c.apply(&mut record);
+                    Some(record)
+                }
+                None => Some(record),
+            })
+            .collect()
+    }
+
+    fn deleted_error(&self, episode: &EpisodeId) -> Option<StoreError> {
+        if !self.is_deleted(episode) {
+            return None;
+        }
+        let last = self.curation(episode).and_then(|c| {
+            c.history
+                .iter()
+                .rev()
+                .find(|e| e.edit == crate::edits::EpisodeEdit::Delete)
+        });
+        Some(StoreError::EpisodeDeleted {
+            episode: episode.to_string(),
+            version: self.version(),
+            deleted_in: last.map_or(self.version(), |e| e.version),
+            reason: last.and_then(|e| e.reason.clone()),
+        })
     }
 
     /// The version this snapshot reads.
@@ -181,7 +247,39 @@ impl Snapshot {
         };
         let mut out = Vec::new();
         for file in &state.files {
-            out.extend(self.store.read_file(&table.to_string(), file, None).await?);
+            let batches = self.store.read_file(&table.to_string(), file, None).await?;
+            out.extend(self.without_deleted(file, batches)?);
+        }
+        Ok(out)
+    }
+
+    /// A whole file's batches without the rows of deleted episodes (found by the file's
+    /// episode spans, so no column is decoded for it).
+    fn without_deleted(&self, file: &DataFile, batches: Vec<RecordBatch>) -> Result<Vec<RecordBatch>> {
+        if !file.episodes.iter().any(|s| self.is_deleted(&s.episode)) {
+            return Ok(batches);
+        }
+        let dropped: Vec<std::ops::Range<u64>> = file
+            .episodes
+            .iter()
+            .filter(|s| self.is_deleted(&s.episode))
+            .map(|s| s.first_row..s.first_row + s.rows)
+            .collect();
+        let mut out = Vec::with_capacity(batches.len());
+        let mut offset = 0u64;
+        for batch in batches {
+            let rows = batch.num_rows() as u64;
+            let mask: arrow::array::BooleanArray = (offset..offset + rows)
+                .map(|r| Some(!dropped.iter().any(|d| d.contains(&r))))
+                .collect();
+            offset += rows;
+            let kept = arrow::compute::filter_record_batch(&batch, &mask).map_err(|e| StoreError::CorruptDataFile {
+                path: file.path.clone(),
+                reason: e.to_string(),
+            })?;
+            if kept.num_rows() > 0 {
+                out.push(kept);
+            }
         }
         Ok(out)
     }
@@ -197,11 +295,14 @@ impl Snapshot {
                 out.extend(in_file(file, episodes_from_batch(&batch))?);
             }
         }
-        Ok(out)
+        Ok(self.curate(out))
     }
 
     /// The episode row of `episode`.
     pub async fn episode(&self, episode: &EpisodeId) -> Result<EpisodeRecord> {
+        if let Some(deleted) = self.deleted_error(episode) {
+            return Err(deleted);
+        }
         let batches = self.scan_episode(&TableName::Episodes, episode).await?;
         batches
             .iter()
@@ -210,6 +311,12 @@ impl Snapshot {
             .into_iter()
             .flatten()
             .next()
+            .map(|mut record| {
+                if let Some(c) = self.curation(episode).filter(|_| self.curated) {
+                    c.apply(&mut record);
+                }
+                record
+            })
             .ok_or_else(|| self.not_found(episode))
     }
 
@@ -221,6 +328,9 @@ impl Snapshot {
     }
 
     fn locate(&self, table: &TableName, episode: &EpisodeId) -> Result<(&DataFile, Located)> {
+        if let Some(deleted) = self.deleted_error(episode) {
+            return Err(deleted);
+        }
         let (state, index) = self.table(table)?;
         let located = index.get(episode).ok_or_else(|| self.not_found(episode))?;
         let file = state.files.get(located.file).ok_or_else(|| self.not_found(episode))?;

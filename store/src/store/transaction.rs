@@ -7,6 +7,7 @@ use arrow::array::RecordBatch;
 use chrono::Utc;
 
 use super::*;
+use crate::edits::{EditEntry, EpisodeEdit};
 use crate::error::{Result, StoreError};
 use crate::ids::{EpisodeId, TableName};
 use crate::manifest::{DataFile, Manifest, Operation, OperationKind, SourceRecord, TableState};
@@ -41,6 +42,16 @@ pub struct Transaction {
     pub(super) removed: BTreeMap<TableName, BTreeSet<String>>,
     pub(super) sources: Vec<SourceRecord>,
     pub(super) attachments: BTreeMap<String, serde_json::Value>,
+    pub(super) edits: Vec<PendingEdit>,
+}
+
+/// An edit staged for some episodes, applied on whichever version the commit lands on.
+#[derive(Debug, Clone)]
+pub(super) struct PendingEdit {
+    episodes: Vec<EpisodeId>,
+    edit: EpisodeEdit,
+    author: Option<String>,
+    reason: Option<String>,
 }
 
 impl std::fmt::Debug for Transaction {
@@ -114,6 +125,27 @@ impl Transaction {
     /// Attaches a named JSON document to the new version (replacing one of the same name).
     pub fn attach(&mut self, name: impl Into<String>, value: serde_json::Value) {
         self.attachments.insert(name.into(), value);
+    }
+
+    /// Stages `edit` for `episodes` (each must be in the version the commit lands on): no data
+    /// file is written; the manifest records what the episode's edits add up to, and every
+    /// snapshot of it applies them. On a lost race the edit re-applies itself on the winner's
+    /// version, so two editors never lose each other's edits.
+    pub fn edit_episodes(
+        &mut self,
+        episodes: Vec<EpisodeId>,
+        edit: EpisodeEdit,
+        author: Option<String>,
+        reason: Option<String>,
+    ) -> Result<()> {
+        edit.check()?;
+        self.edits.push(PendingEdit {
+            episodes,
+            edit,
+            author,
+            reason,
+        });
+        Ok(())
     }
 
     /// Commits: creates manifest `base + 1` if absent. On a lost race, an append re-applies
@@ -202,11 +234,14 @@ impl Transaction {
                 f
             }));
         }
-        let kind = if self.removed.is_empty() {
-            OperationKind::Append
-        } else {
+        let kind = if !self.removed.is_empty() {
             OperationKind::Rewrite
+        } else if self.added.is_empty() && self.sources.is_empty() && !self.edits.is_empty() {
+            OperationKind::Edit
+        } else {
+            OperationKind::Append
         };
+        let episode_edits = self.apply_edits(base, &tables, version)?;
         let mut sources = base.sources.clone();
         sources.extend(self.sources.iter().cloned().map(|mut s| {
             s.added_in = version;
@@ -226,6 +261,52 @@ impl Transaction {
             tables,
             sources,
             attachments,
+            episode_edits,
         })
+    }
+
+    /// The base's episode edits with this commit's applied; an episode the version does not
+    /// hold is a conflict naming it.
+    fn apply_edits(
+        &self,
+        base: &Manifest,
+        tables: &BTreeMap<TableName, TableState>,
+        version: u64,
+    ) -> Result<BTreeMap<EpisodeId, crate::edits::EpisodeCuration>> {
+        let mut out = base.episode_edits.clone();
+        if self.edits.is_empty() {
+            return Ok(out);
+        }
+        let stored: BTreeSet<&EpisodeId> = tables
+            .get(&TableName::Episodes)
+            .map(|t| {
+                t.files
+                    .iter()
+                    .flat_map(|f| f.episodes.iter().map(|s| &s.episode))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let at = Utc::now();
+        for pending in &self.edits {
+            for episode in &pending.episodes {
+                if !stored.contains(episode) {
+                    return Err(StoreError::CommitConflict {
+                        version,
+                        reason: format!(
+                            "episode {episode}, which this edit changes, is not in version {}",
+                            base.version
+                        ),
+                    });
+                }
+                out.entry(episode.clone()).or_default().record(EditEntry {
+                    version,
+                    at,
+                    author: pending.author.clone(),
+                    reason: pending.reason.clone(),
+                    edit: pending.edit.clone(),
+                });
+            }
+        }
+        Ok(out)
     }
 }

@@ -454,12 +454,13 @@ pub(crate) fn pair_columns(spec: &PairSpec, layout: &PairLayout, p: BatchParts) 
 
 /// The schema of pair batches: the fields of an empty batch's columns. Field metadata
 /// `shape` gives each fixed-size list's row-major shape; schema metadata `touchline.pairs`
-/// the spec, layout and store version as JSON, `touchline.normalizer` the fitted normaliser.
+/// the spec, layout, store version and the sampled episode ids as JSON, `touchline.normalizer` the fitted normaliser.
 pub(crate) fn pair_schema(
     spec: &PairSpec,
     layout: &PairLayout,
     normalizer: &FittedNormalizer,
     version: u64,
+    episodes: &[&str],
 ) -> Result<SchemaRef> {
     let fields: Vec<Field> = pair_columns(spec, layout, BatchParts::default())?
         .into_iter()
@@ -469,6 +470,8 @@ pub(crate) fn pair_schema(
         "spec": spec,
         "layout": layout,
         "store_version": version,
+        // The spec's episode filter as resolved on that version: the ids sampled.
+        "episodes": episodes,
     });
     let normalizer =
         serde_json::to_string(normalizer).map_err(|e| invalid("normalizer", "serialisable", e.to_string()))?;

@@ -166,7 +166,8 @@ impl PairSampler {
             NoiseMode::Diffusion => Some(DdpmSchedule::squaredcos_cap_v2(spec.noise.steps)?),
             NoiseMode::None | NoiseMode::Flow => None,
         };
-        let schema = pair_schema(&spec, &layout, &normalizer, snapshot.version())?;
+        let ids: Vec<&str> = episodes.iter().map(|e| e.id.as_str()).collect();
+        let schema = pair_schema(&spec, &layout, &normalizer, snapshot.version(), &ids)?;
         Ok(PairSampler(Arc::new(SamplerState {
             snapshot,
             spec,

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
-use touchline_store::{CollectionSystem, EpisodeId, EpisodeRecord, StreamName};
+use touchline_store::{CollectionSystem, EpisodeId, EpisodeQuery, EpisodeRecord, StreamName};
 
 use crate::actions::ChunkSpec;
 use crate::error::{Result, TransformError};
@@ -240,6 +240,15 @@ pub struct EpisodeFilter {
     pub ids: Vec<EpisodeId>,
     /// Never these episodes (the training side of a split).
     pub exclude_ids: Vec<EpisodeId>,
+    /// Only the episodes this selection picks (docs/QUERY.md, the CLI's `--where`), e.g.
+    /// `lost_fraction < 0.02 and tags contains 'week-50'`; evaluated on the curated episodes
+    /// of the version sampled. The ids it resolved to are in the batches' metadata.
+    #[serde(rename = "where", skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<String>))]
+    pub selection: Option<EpisodeQuery>,
+    /// Only episodes carrying every one of these tags (curation's `episodes tag`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tags: Vec<String>,
     /// A deterministic train/validation split of the episodes the rest of the filter admits:
     /// the same rule on every machine, so a trainer and a server agree on it by the spec alone.
     pub holdout: Option<Holdout>,
@@ -289,6 +298,8 @@ impl EpisodeFilter {
             && (self.tasks.is_empty() || self.tasks.contains(&episode.task))
             && (self.ids.is_empty() || self.ids.contains(&episode.id))
             && !self.exclude_ids.contains(&episode.id)
+            && self.tags.iter().all(|t| episode.tags.contains(t))
+            && self.selection.as_ref().is_none_or(|q| q.matches(episode))
     }
 }
 
