@@ -391,7 +391,7 @@ fn edits_relabel_and_tag_episodes_and_selections_see_them() {
     };
     assert_eq!(rt.block_on(sampled(&store, by_tag)), vec![first.clone()]);
     let by_where = EpisodeFilter {
-        selection: Some("task = 'relabelled' or not valid".parse().unwrap()),
+        selection: Some("task = 'relabelled' or not valid".into()),
         include_invalid: true,
         ..EpisodeFilter::default()
     };

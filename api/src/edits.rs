@@ -24,7 +24,7 @@ pub(crate) struct EpisodePatch {
     /// "task": "..."}`, `{"op": "set_valid", "valid": false, "reason": "..."}`,
     /// `{"op": "tag", "add": ["week-50"]}`, ...
     #[schema(value_type = Object)]
-    edit: EpisodeEdit,
+    edit: serde_json::Value,
     /// Why (kept in the episode's history and in `store log`).
     reason: Option<String>,
     /// Report what would change; commit nothing.
@@ -47,11 +47,10 @@ pub(crate) struct EditBody {
     tasks: Vec<String>,
     /// Only the episodes this expression picks (docs/QUERY.md).
     #[serde(default, rename = "where")]
-    #[schema(value_type = Option<String>)]
-    selection: Option<EpisodeQuery>,
+    selection: Option<String>,
     /// The edit (see `PATCH /v1/episodes/{id}`).
     #[schema(value_type = Object)]
-    edit: EpisodeEdit,
+    edit: serde_json::Value,
     /// Why.
     reason: Option<String>,
     /// Allows an edit without a filter, and a delete of every episode.
@@ -85,7 +84,7 @@ pub(crate) async fn patch_episode(
             episodes: vec![id],
             ..EpisodeSelection::default()
         },
-        edit: patch.edit,
+        edit: parse_edit(patch.edit)?,
         reason: patch.reason,
         author: Some(caller.name.clone()),
         all: false,
@@ -113,12 +112,17 @@ pub(crate) async fn edit_selection(
 ) -> Result<axum::Json<EditReport>> {
     let request = EditRequest {
         selection: EpisodeSelection {
-            query: body.selection,
+            query: body
+                .selection
+                .as_deref()
+                .map(EpisodeQuery::parse)
+                .transpose()
+                .map_err(|e| ApiError::Unprocessable(touchline_store::error_line(&e)))?,
             systems: body.systems,
             tasks: body.tasks,
             episodes: body.episodes,
         },
-        edit: body.edit,
+        edit: parse_edit(body.edit)?,
         reason: body.reason,
         author: Some(caller.name.clone()),
         all: body.all,
@@ -183,6 +187,16 @@ async fn edit(service: &Service, caller: &Caller, mut request: EditRequest) -> R
     let action = format!("episodes.{}", request.edit.name().replace(' ', "_"));
     let _ = service.0.db.audit(&caller.name, &action, &target, &result).await;
     outcome
+}
+
+/// The edit of a body: a JSON document the schema allows (any object) but that names no
+/// edit this service knows is refused as such (422), not as a malformed body.
+fn parse_edit(value: serde_json::Value) -> Result<EpisodeEdit> {
+    serde_json::from_value(value).map_err(|e| {
+        ApiError::Unprocessable(format!(
+            "edit: {e}; expected one of delete, restore, set_task, set_system, set_operator, set_valid, set_success, tag, note as \"op\" (docs/CURATION.md)"
+        ))
+    })
 }
 
 /// The statuses of the refusals a caller can act on.

@@ -149,7 +149,7 @@ mod tests {
         };
         let filter = EpisodeFilter::default();
         assert!(
-            !filter.admits(&episode),
+            !filter.admits(&episode, None),
             "a failed attempt is not an expert demonstration"
         );
         assert!(
@@ -157,12 +157,12 @@ mod tests {
                 include_failed: true,
                 ..EpisodeFilter::default()
             }
-            .admits(&episode)
+            .admits(&episode, None)
         );
         episode.success = None; // the source does not say: kept
-        assert!(filter.admits(&episode));
+        assert!(filter.admits(&episode, None));
         episode.success = Some(true);
-        assert!(filter.admits(&episode));
+        assert!(filter.admits(&episode, None));
         // A split: named episodes only, or all but the named ones.
         let named = |ids: Vec<EpisodeId>, exclude_ids: Vec<EpisodeId>| EpisodeFilter {
             ids,
@@ -170,10 +170,10 @@ mod tests {
             ..EpisodeFilter::default()
         };
         let other = EpisodeId::new("someone-else").unwrap();
-        assert!(named(vec![episode.id.clone()], Vec::new()).admits(&episode));
-        assert!(!named(vec![other.clone()], Vec::new()).admits(&episode));
-        assert!(!named(Vec::new(), vec![episode.id.clone()]).admits(&episode));
-        assert!(named(Vec::new(), vec![other]).admits(&episode));
+        assert!(named(vec![episode.id.clone()], Vec::new()).admits(&episode, None));
+        assert!(!named(vec![other.clone()], Vec::new()).admits(&episode, None));
+        assert!(!named(Vec::new(), vec![episode.id.clone()]).admits(&episode, None));
+        assert!(named(Vec::new(), vec![other]).admits(&episode, None));
         // A hold-out splits the admitted episodes in two disjoint parts that cover them all.
         for count in 0..25 {
             for fraction in [0.1, 0.25, 0.5, 0.9] {

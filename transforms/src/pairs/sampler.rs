@@ -85,11 +85,12 @@ impl PairSampler {
     /// All of them must share arms, force sensors and the chosen image streams.
     pub async fn new(snapshot: Snapshot, spec: PairSpec) -> Result<Self> {
         spec.check()?;
+        let query = spec.episodes.query()?;
         let mut selected: Vec<EpisodeRecord> = snapshot
             .episodes()
             .await?
             .into_iter()
-            .filter(|e| spec.episodes.admits(e))
+            .filter(|e| spec.episodes.admits(e, query.as_ref()))
             .collect();
         selected.sort_by(|a, b| a.id.cmp(&b.id));
         if let Some(holdout) = spec.episodes.holdout {

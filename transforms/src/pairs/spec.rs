@@ -243,9 +243,10 @@ pub struct EpisodeFilter {
     /// Only the episodes this selection picks (docs/QUERY.md, the CLI's `--where`), e.g.
     /// `lost_fraction < 0.02 and tags contains 'week-50'`; evaluated on the curated episodes
     /// of the version sampled. The ids it resolved to are in the batches' metadata.
+    /// Kept as text and parsed by [`PairSpec::check`], so that an expression that does not
+    /// parse is a refused spec (naming the position) rather than a malformed document.
     #[serde(rename = "where", skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", schema(value_type = Option<String>))]
-    pub selection: Option<EpisodeQuery>,
+    pub selection: Option<String>,
     /// Only episodes carrying every one of these tags (curation's `episodes tag`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub tags: Vec<String>,
@@ -291,7 +292,24 @@ impl Holdout {
 }
 
 impl EpisodeFilter {
-    pub(crate) fn admits(&self, episode: &EpisodeRecord) -> bool {
+    /// The `where` selection, parsed.
+    pub fn query(&self) -> Result<Option<EpisodeQuery>> {
+        self.selection
+            .as_deref()
+            .map(|text| {
+                EpisodeQuery::parse(text).map_err(|e| {
+                    invalid(
+                        "episodes.where",
+                        "a selection (docs/QUERY.md)",
+                        touchline_store::error_line(&e),
+                    )
+                })
+            })
+            .transpose()
+    }
+
+    /// Whether the filter admits `episode`, `query` being [`Self::query`]'s.
+    pub(crate) fn admits(&self, episode: &EpisodeRecord, query: Option<&EpisodeQuery>) -> bool {
         (self.include_invalid || episode.valid)
             && (self.include_failed || episode.success != Some(false))
             && (self.systems.is_empty() || self.systems.contains(&episode.system))
@@ -299,7 +317,7 @@ impl EpisodeFilter {
             && (self.ids.is_empty() || self.ids.contains(&episode.id))
             && !self.exclude_ids.contains(&episode.id)
             && self.tags.iter().all(|t| episode.tags.contains(t))
-            && self.selection.as_ref().is_none_or(|q| q.matches(episode))
+            && query.is_none_or(|q| q.matches(episode))
     }
 }
 
@@ -485,6 +503,7 @@ impl PairSpec {
     /// Refuses specs that cannot be drawn: a bad chunk or noise spec, empty batches or
     /// groups, `min_dt` of 0 or above `max_dt`, and sizes past the limits one request may ask.
     pub fn check(&self) -> Result<()> {
+        self.episodes.query()?;
         self.chunk.check()?;
         self.noise.check()?;
         self.normalizer.check()?;
