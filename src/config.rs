@@ -87,11 +87,22 @@ impl Default for StoreConfig {
 pub struct GcConfig {
     /// Unreferenced files younger than this are kept (a commit may still be on its way).
     pub grace_seconds: u64,
+    /// How long a version replaced by a later commit stays readable, in days (30; absent in
+    /// the file: 30; `store gc --retention forever` keeps every version).
+    #[serde(default = "default_retention_days")]
+    pub retention_days: Option<f64>,
+}
+
+fn default_retention_days() -> Option<f64> {
+    Some(touchline_store::DEFAULT_RETENTION.as_secs_f64() / 86_400.0)
 }
 
 impl Default for GcConfig {
     fn default() -> Self {
-        GcConfig { grace_seconds: 3600 }
+        GcConfig {
+            grace_seconds: 3600,
+            retention_days: default_retention_days(),
+        }
     }
 }
 

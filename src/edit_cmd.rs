@@ -147,6 +147,16 @@ fn print_report(report: &EditReport) {
     for change in &report.changed {
         println!("{}: {}", change.episode, change.changes.join("; "));
     }
+    for used in &report.used_by {
+        eprintln!(
+            "note: {} at {}{} used {} of these episodes ({}); it keeps what it was made from",
+            used.kind.as_str().replace('_', " "),
+            used.location,
+            used.detail.as_deref().map(|d| format!(" ({d})")).unwrap_or_default(),
+            used.episodes.len(),
+            used.episodes.join(", ")
+        );
+    }
     let unchanged = report.selected - report.changed.len();
     let left = if unchanged > 0 {
         format!(", {unchanged} already so")

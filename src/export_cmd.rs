@@ -48,6 +48,14 @@ pub async fn import(context: &Context, command: ImportCommand) -> anyhow::Result
         touchline_train::import_cpm(&args.export, &args.out)
     })
     .await??;
+    let lineage = touchline_train::artifact_lineage(&checkpoint)?.and_then(|found| found.lineage);
+    crate::lineage_cmd::register(
+        context,
+        touchline_store::UseKind::ImportedCheckpoint,
+        &checkpoint,
+        lineage,
+    )
+    .await;
     if context.json {
         println!("{}", serde_json::json!({ "checkpoint": checkpoint }));
     } else {
@@ -200,6 +208,13 @@ async fn export_cpm(context: &Context, args: CpmArgs) -> anyhow::Result<ExitCode
         touchline_train::export_cpm(&args.checkpoint, &args.out)
     })
     .await??;
+    crate::lineage_cmd::register(
+        context,
+        touchline_store::UseKind::CpmExport,
+        &report.out,
+        report.lineage.clone(),
+    )
+    .await;
     if context.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

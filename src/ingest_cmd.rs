@@ -120,6 +120,22 @@ pub async fn ingest_all(
     (reports, failures)
 }
 
+/// `touchline ingest`'s arguments.
+#[derive(Debug, clap::Args)]
+pub struct IngestArgs {
+    /// Collection system (detected from the files when omitted).
+    #[arg(long)]
+    pub system: Option<touchline_store::CollectionSystem>,
+    /// Task label where the recording carries none.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Who collected the recordings, where they name no one (docs/CURATION.md).
+    #[arg(long)]
+    pub operator: Option<String>,
+    #[arg(required = true)]
+    pub paths: Vec<std::path::PathBuf>,
+}
+
 pub async fn ingest(
     context: &Context,
     system: Option<CollectionSystem>,

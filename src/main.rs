@@ -4,6 +4,7 @@
 // functions that print a report stay whole (the 250-line limit per file holds).
 #![allow(unreachable_pub, missing_docs, clippy::too_many_lines)]
 
+mod compact_cmd;
 mod config;
 mod context;
 mod demo;
@@ -12,6 +13,9 @@ mod embed_cmd;
 mod episodes_cmd;
 mod export_cmd;
 mod ingest_cmd;
+mod lineage_cmd;
+mod merge_cmd;
+mod operators_cmd;
 mod pairs_cmd;
 mod quality_cmd;
 mod serve_cmd;
@@ -74,18 +78,7 @@ enum Command {
         demos: usize,
     },
     /// Ingest recordings (LeRobot folders, UMI replay buffers or camera_trajectory.csv, ROS 2 MCAP bags).
-    Ingest {
-        /// Collection system (detected from the files when omitted).
-        #[arg(long)]
-        system: Option<touchline_store::CollectionSystem>,
-        /// Task label where the recording carries none.
-        #[arg(long)]
-        task: Option<String>,
-        #[arg(long)]
-        operator: Option<String>,
-        #[arg(required = true)]
-        paths: Vec<PathBuf>,
-    },
+    Ingest(ingest_cmd::IngestArgs),
     /// Write sample recordings of all three systems in their native formats.
     Simulate {
         #[arg(long, default_value = "touchline-recordings")]
@@ -150,6 +143,15 @@ enum Command {
     /// A model trained elsewhere brought back as a checkpoint (`import cpm`).
     #[command(subcommand)]
     Import(export_cmd::ImportCommand),
+    /// Where a checkpoint's or export's episodes came from, or what used an episode
+    /// (`--episode ID`): sources, uploads, registered checkpoints and exports.
+    Lineage(lineage_cmd::LineageArgs),
+    /// Another store's episodes brought into this one as one commit (sources already here
+    /// are recognised by their hash; streams renamed with --map-stream).
+    Merge(merge_cmd::MergeArgs),
+    /// Operators' ratings of the collection systems (the user study's satisfaction, 0 to 10).
+    #[command(subcommand)]
+    Operators(operators_cmd::OperatorsCommand),
     /// Frozen-encoder embeddings (DINOv2, ResNet18) of every frame of the media streams,
     /// written into the store as tables a pair spec can serve instead of pixels.
     Embed(embed_cmd::EmbedArgs),
@@ -190,12 +192,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     runtime.block_on(async move {
         match cli.command {
             Command::Store(command) => store_cmd::run(&context, command).await,
-            Command::Ingest {
-                system,
-                task,
-                operator,
-                paths,
-            } => ingest_cmd::ingest(&context, system, task, operator, paths).await,
+            Command::Ingest(a) => ingest_cmd::ingest(&context, a.system, a.task, a.operator, a.paths).await,
             Command::Quality { by, version } => quality_cmd::run(&context, by.into(), version).await,
             Command::Stats { version } => stats_cmd::run(&context, version).await,
             Command::Pairs(args) => pairs_cmd::run(&context, args).await,
@@ -210,6 +207,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Command::Episodes(args) => episodes_cmd::run(&context, args).await,
             Command::Export(command) => export_cmd::run(&context, command).await,
             Command::Import(command) => export_cmd::import(&context, command).await,
+            Command::Lineage(args) => lineage_cmd::run(&context, args).await,
+            Command::Merge(args) => merge_cmd::run(&context, args).await,
+            Command::Operators(command) => operators_cmd::run(&context, command).await,
             Command::Simulate { out, seed, demos } => ingest_cmd::simulate_cmd(&context, &out, seed, demos),
             Command::Demo { out, seed, demos } => {
                 let context = Context {

@@ -112,7 +112,8 @@ pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow
     )
     .await?;
     let (at, episodes) = (run.version, &run.episodes);
-    let rows = aggregate(&run, by)?;
+    let mut rows = aggregate(&run, by)?;
+    touchline_analytics::add_ratings(&mut rows, &store.snapshot(Some(at)).await?.operator_ratings()?);
     if context.json {
         println!(
             "{}",
@@ -121,6 +122,17 @@ pub async fn run(context: &Context, by: GroupBy, version: Option<u64>) -> anyhow
     } else {
         println!("quality of version {at} ({} episodes)", episodes.len());
         print_table(&rows, by);
+        let rated: Vec<String> = rows
+            .iter()
+            .filter_map(|r| {
+                let who = r.operator.as_deref()?;
+                let on = r.system.as_deref().map(|s| format!(" on {s}")).unwrap_or_default();
+                r.satisfaction.map(|s| format!("{who}{on} {s:.1}"))
+            })
+            .collect();
+        if !rated.is_empty() {
+            println!("satisfaction (0 to 10): {}", rated.join(", "));
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,7 +1,6 @@
-//! `touchline store init|info|log|files|verify|gc`.
+//! `touchline store init|info|log|files|verify|gc|compact`.
 
 use std::process::ExitCode;
-use std::time::Duration;
 
 use clap::Subcommand;
 use serde_json::json;
@@ -39,15 +38,11 @@ pub enum StoreCommand {
         #[arg(long)]
         version: Option<u64>,
     },
-    /// Delete data files that no version references.
-    Gc {
-        /// Keep unreferenced files younger than this many seconds (default from config: 3600).
-        #[arg(long, value_name = "SECONDS")]
-        grace: Option<u64>,
-        /// List what would be deleted, delete nothing.
-        #[arg(long)]
-        dry_run: bool,
-    },
+    /// Delete data files that no retained version references (versions replaced longer ago
+    /// than the retention expire first; docs/CURATION.md).
+    Gc(crate::compact_cmd::GcArgs),
+    /// Rewrite the files whose rows are mostly deleted episodes' without them, as a commit.
+    Compact(crate::compact_cmd::CompactArgs),
 }
 
 /// The SQL dialects of `store files --sql`.
@@ -115,11 +110,30 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                     );
                 }
                 println!();
-                println!("{:<12} {:>8} {:>10}", "system", "episodes", "frames");
+                println!("{:<12} {:>8} {:>10} {:>12}", "system", "episodes", "frames", "size");
+                let sizes = &info.sizes;
                 for (system, count) in &info.systems {
                     let frames = info.system_frames.get(system).copied().unwrap_or(0);
-                    println!("{system:<12} {count:>8} {frames:>10}");
+                    let bytes = mib(sizes.per_system.get(system).copied().unwrap_or(0));
+                    println!("{system:<12} {count:>8} {frames:>10} {bytes:>12}");
                 }
+                println!();
+                for (operator, bytes) in &sizes.per_operator {
+                    println!("operator {operator:<22} {:>12}", mib(*bytes));
+                }
+                println!(
+                    "training copies (media/*) {}, recorded video (video/*) {}, recordings as ingested {} ({} of {} sources sized)",
+                    mib(sizes.training_copy_bytes),
+                    mib(sizes.recorded_video_bytes),
+                    mib(sizes.source_bytes),
+                    sizes.sources_sized,
+                    info.sources
+                );
+                println!(
+                    "deleted episodes: {} ({}, kept until compaction)",
+                    info.deleted_episodes,
+                    mib(sizes.deleted_bytes)
+                );
             }
         }
         StoreCommand::Files { version, table, sql } => {
@@ -170,8 +184,13 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                             entry.edited_episodes
                         ));
                     }
+                    let expired = if entry.expired {
+                        "  (expired: past the retention, gc frees its data)"
+                    } else {
+                        ""
+                    };
                     println!(
-                        "v{:<5} {}  {:<8} {}  [{}{}]",
+                        "v{:<5} {}  {:<8} {}  [{}{}]{expired}",
                         entry.version,
                         entry.committed_at.format("%Y-%m-%d %H:%M:%S"),
                         format!("{:?}", entry.kind).to_lowercase(),
@@ -211,26 +230,8 @@ pub async fn run(context: &Context, command: StoreCommand) -> anyhow::Result<Exi
                 return Ok(ExitCode::FAILURE);
             }
         }
-        StoreCommand::Gc { grace, dry_run } => {
-            let grace = Duration::from_secs(grace.unwrap_or(context.config.gc.grace_seconds));
-            let report = store.gc(grace, dry_run).await?;
-            if context.json {
-                print_json(&report)?;
-            } else {
-                let verb = if dry_run { "would remove" } else { "removed" };
-                for path in &report.removed {
-                    println!("{verb} {path}");
-                }
-                println!(
-                    "{verb} {} files ({}); {} referenced, {} unreferenced kept (younger than {}s)",
-                    report.removed.len(),
-                    mib(report.removed_bytes),
-                    report.referenced_files,
-                    report.kept_recent,
-                    grace.as_secs()
-                );
-            }
-        }
+        StoreCommand::Gc(args) => return crate::compact_cmd::gc(context, args).await,
+        StoreCommand::Compact(args) => return crate::compact_cmd::compact(context, args).await,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -189,6 +189,21 @@ async fn train_streams_batches_from_the_service() {
         (Some(0), Some(3))
     );
     assert_eq!(meta["store_version"], store.snapshot(None).await.unwrap().version());
+    // The lineage of a run over HTTP: the server, its version and the episodes it sampled.
+    let mut ids: Vec<String> = store
+        .snapshot(None)
+        .await
+        .unwrap()
+        .episodes()
+        .await
+        .unwrap()
+        .iter()
+        .map(|e| e.id.to_string())
+        .collect();
+    ids.sort();
+    assert_eq!(meta["lineage"]["store"], server.base.as_str(), "{meta}");
+    assert_eq!(meta["lineage"]["version"], meta["store_version"]);
+    assert_eq!(meta["lineage"]["episodes"], serde_json::json!(ids));
     // A wrong token is refused with the service's reason, not a panic.
     let (base, run_s) = (
         server.base.clone(),

@@ -598,6 +598,141 @@ async fn the_service_edits_for_admins_and_for_the_uploader_of_the_episode() {
         for action in ["episodes.set_valid", "episodes.delete", "episodes.tag"] {
             assert!(audit.contains(action), "{kind}: {action} not audited: {audit}");
         }
+        assert_operator_precedence(&store, &server, dir.path(), &own, kind).await;
         server.stop().await;
     }
+}
+
+/// Who collected an upload's episodes: the recording's own operator field, else the one the
+/// upload named, else the uploading token's name (docs/CURATION.md).
+async fn assert_operator_precedence(store: &Store, server: &support::Server, dir: &Path, by_token: &str, kind: &str) {
+    let operators = || async {
+        let episodes = store.snapshot(None).await.unwrap().episodes().await.unwrap();
+        episodes
+            .into_iter()
+            .map(|e| (e.id.to_string(), e.operator))
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let before = operators().await;
+    assert_eq!(
+        before[by_token].as_deref(),
+        Some("uploader"),
+        "{kind}: the token's name"
+    );
+    // The episode's lineage names its upload and uploader; the upload is the service's own.
+    let lineage = server
+        .get_json(&format!("/v1/episodes/{by_token}/lineage"), &server.tokens.reader)
+        .await;
+    assert_eq!(lineage["source"]["upload"]["uploader"], "uploader", "{kind}: {lineage}");
+    assert_eq!(lineage["history"][0]["edit"]["op"], "set_valid", "{kind}: {lineage}");
+    let upload_id = lineage["source"]["upload"]["id"].as_str().unwrap();
+    let upload = server
+        .get_json(&format!("/v1/uploads/{upload_id}"), &server.tokens.admin)
+        .await;
+    assert_eq!(upload["created_by"], "uploader", "{upload}");
+    assert!(lineage["used_by"].as_array().unwrap().is_empty());
+    let uploader = server.client(&server.tokens.uploader);
+    let bi_arx5 = dir.join("bi_arx5.zip");
+    support::zip_folder(&support::fixtures().join("lerobot_bi_arx5"), "bi_arx5", &bi_arx5);
+    let named = touchline_client::UploadOptions {
+        system: None,
+        operator: Some(" Ada L. ".into()),
+    };
+    // The LeRobot dataset names no operator; the bag's `touchline` metadata names its own.
+    for (path, expected) in [
+        (bi_arx5, "Ada L."),
+        (support::fixtures().join("vr_teleop/clean/vr_demo_0.mcap"), "fixture"),
+    ] {
+        let before = operators().await;
+        let accepted = uploader.upload_with(&path, &named).await.unwrap();
+        let job = uploader
+            .wait_job(&accepted.job.id, std::time::Duration::from_secs(120))
+            .await
+            .unwrap();
+        assert_eq!(job.state, touchline_client::JobState::Succeeded, "{kind}: {job:?}");
+        let after = operators().await;
+        let new: Vec<_> = after.iter().filter(|(id, _)| !before.contains_key(*id)).collect();
+        assert!(!new.is_empty(), "{kind}: {path:?} added no episode");
+        for (id, operator) in new {
+            assert_eq!(operator.as_deref(), Some(expected), "{kind}: {path:?}: episode {id}");
+        }
+    }
+    let bad = reqwest::Client::new()
+        .post(server.url("/v1/uploads?filename=x.mcap&operator=%0Aline"))
+        .bearer_auth(&server.tokens.uploader)
+        .header("content-type", "application/octet-stream")
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad.status().as_u16(), 422, "{kind}: an operator with a line break");
+    assert!(bad.text().await.unwrap().contains("operator="));
+}
+
+/// The user study's satisfaction: recorded per operator per system as commits that never
+/// lose each other's rating, and shown beside the operator's attempts and valid rate.
+#[test]
+fn operators_rate_the_systems_and_quality_shows_it_beside_their_attempts() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = store(dir.path());
+    let root = dir.path();
+    let rt = touchline_testkit::runtime(4);
+    let first = rt
+        .block_on(async { store.snapshot(None).await.unwrap().episodes().await.unwrap() })
+        .into_iter()
+        .find(|e| e.system == CollectionSystem::TacUmi)
+        .unwrap()
+        .id
+        .to_string();
+    json_of(&touchline(
+        root,
+        &["--json", "episodes", "set", "operator", "Ada", "--episodes", &first],
+    ));
+    // Two raters at once, each from the same version: both ratings stay.
+    let (a, b) = (touchline_testkit::local_store(root), touchline_testkit::local_store(root));
+    rt.block_on(async {
+        let (ra, rb) = tokio::join!(
+            touchline_store::rate_operator(&a, "Ada", CollectionSystem::TacUmi, 9.6, Some("ana".into()), None),
+            touchline_store::rate_operator(&b, "Bo", CollectionSystem::SlamUmi, 7.0, Some("ana".into()), None),
+        );
+        assert_ne!(ra.unwrap(), rb.unwrap());
+    });
+    let latest = rt.block_on(store.latest_version()).unwrap();
+    for (args, says) in [
+        (
+            vec!["operators", "rate", "Ada", "--system", "tacumi", "--satisfaction", "11"],
+            "satisfaction",
+        ),
+        (
+            vec!["operators", "rate", " ", "--system", "tacumi", "--satisfaction", "5"],
+            "operator",
+        ),
+    ] {
+        let err = failure(&touchline(root, &args));
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+    assert_eq!(rt.block_on(store.latest_version()).unwrap(), latest);
+    let listed = json_of(&touchline(root, &["--json", "operators", "list"]));
+    assert_eq!(listed["Ada"]["tacumi"]["satisfaction"], 9.6, "{listed}");
+    assert_eq!(listed["Bo"]["slam-umi"]["satisfaction"], 7.0, "{listed}");
+    let quality = json_of(&touchline(
+        root,
+        &[
+            "--json",
+            "quality",
+            "--by",
+            "system-and-operator",
+            "--version",
+            &latest.to_string(),
+        ],
+    ));
+    let groups = quality["groups"].as_array().unwrap();
+    let ada = groups.iter().find(|g| g["operator"] == "Ada").unwrap();
+    assert_eq!(
+        (ada["system"].as_str(), ada["satisfaction"].as_f64()),
+        (Some("tacumi"), Some(9.6))
+    );
+    assert_eq!(ada["attempts"], 1, "{ada}");
+    let unrated = groups.iter().find(|g| g["operator"].is_null()).unwrap();
+    assert!(unrated["satisfaction"].is_null(), "{unrated}");
 }

@@ -605,3 +605,96 @@ fn the_dashboard_in_a_browser_shows_the_apis_numbers_every_chart_and_a_drill_dow
         server.stop().await;
     });
 }
+
+/// What `script` returns once it is a string other than `""` and `"sending..."` (the edit
+/// form's answer arrives asynchronously).
+async fn settled_text(browser: &Browser, script: &str) -> String {
+    for _ in 0..200 {
+        let value = browser.script(script).await;
+        let text = value.as_str().unwrap_or_default().to_owned();
+        if !text.is_empty() && text != "sending..." {
+            return text;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("{script}: no answer");
+}
+
+/// The drill-down as the curation front end (docs/CURATION.md): the page asks for the token
+/// once and keeps it in session storage, marks the episode invalid through the API's own
+/// route, and the edit is in `/v1/episodes/{id}`, the next version and the page's history.
+#[test]
+fn the_drill_down_marks_an_episode_invalid_through_the_api_with_the_token_asked_once() {
+    let test = "the_drill_down_marks_an_episode_invalid_through_the_api_with_the_token_asked_once";
+    let Some((driver, chromium)) = chromedriver(test) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    touchline_testkit::runtime(2).block_on(async {
+        let store = viz_store(dir.path()).await;
+        let (_, server) = support::serve_fresh(&store, dir.path(), "sqlite", Default::default()).await;
+        let before = store.latest_version().await.unwrap();
+        let snapshot = store.snapshot(None).await.unwrap();
+        let target = snapshot
+            .episodes()
+            .await
+            .unwrap()
+            .into_iter()
+            .find(|e| e.valid)
+            .unwrap()
+            .id
+            .to_string();
+        let browser = Browser::start(&driver, &chromium, &PAGE_ARGS).await;
+        let page = server.url(&format!("/dashboard/episodes/{target}"));
+        browser.go(&page).await;
+        let result = "return document.getElementById('curate-result').textContent";
+        // Without a reason nothing is sent; the token is kept and its field hidden.
+        browser
+            .script(&format!(
+                "document.getElementById('curate-token').value = {:?}; \
+                 document.querySelector('button[data-op=invalid]').click(); return 0;",
+                server.tokens.admin
+            ))
+            .await;
+        assert_eq!(settled_text(&browser, result).await, "give a reason");
+        assert_eq!(store.latest_version().await.unwrap(), before);
+        let kept = browser
+            .script("return [sessionStorage.getItem('touchline-token'), document.getElementById('token-field').hidden, document.cookie]")
+            .await;
+        assert_eq!(kept, serde_json::json!([server.tokens.admin, true, ""]));
+        // With one, the edit goes through the API and commits the next version.
+        browser
+            .script(
+                "document.getElementById('curate-reason').value = 'gripper slipped'; \
+                 document.querySelector('button[data-op=invalid]').click(); return 0;",
+            )
+            .await;
+        let said = settled_text(&browser, result).await;
+        assert_eq!(said, format!("committed as version {}", before + 1));
+        let detail = server
+            .get_json(&format!("/v1/episodes/{target}"), &server.tokens.reader)
+            .await;
+        assert_eq!(detail["valid"], false, "{detail}");
+        assert_eq!(detail["version"], before + 1);
+        let record = store
+            .snapshot(Some(before + 1))
+            .await
+            .unwrap()
+            .episode(&touchline_store::EpisodeId::new(target.as_str()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(record.invalid_reason.as_deref(), Some("gripper slipped"));
+        // The page of the new version shows the edit, by the token's name.
+        browser.go(&page).await;
+        let history = browser
+            .script("return [...document.querySelectorAll('#history tbody td')].map(td => td.textContent)")
+            .await;
+        let cells: Vec<&str> = history.as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+        assert_eq!(cells.first().copied(), Some((before + 1).to_string().as_str()), "{cells:?}");
+        assert!(cells.contains(&"admin") && cells.contains(&"gripper slipped"), "{cells:?}");
+        let audit = server.get_json("/v1/audit", &server.tokens.admin).await.to_string();
+        assert!(audit.contains("episodes.set_valid"), "{audit}");
+        browser.stop().await;
+        server.stop().await;
+    });
+}

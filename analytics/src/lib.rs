@@ -115,6 +115,24 @@ pub struct GroupQuality {
     pub joint_idle_fraction: f64,
     /// Cross-demo consistency in joint space (DTW to the medoid / joint path length).
     pub joint_consistency: Option<f64>,
+    /// The operator's satisfaction with the system, 0 to 10 (`touchline operators rate`;
+    /// grouped by operator alone: the mean over the systems they rated); none: not rated,
+    /// or not grouped by operator.
+    pub satisfaction: Option<f64>,
+}
+
+/// Fills each operator group's `satisfaction` from the version's ratings.
+pub fn add_ratings(groups: &mut [GroupQuality], ratings: &touchline_store::OperatorRatings) {
+    for group in groups {
+        let Some(by_system) = group.operator.as_ref().and_then(|o| ratings.get(o)) else {
+            continue;
+        };
+        group.satisfaction = match &group.system {
+            Some(system) => by_system.get(system).map(|r| r.satisfaction),
+            None if by_system.is_empty() => None,
+            None => Some(by_system.values().map(|r| r.satisfaction).sum::<f64>() / by_system.len() as f64),
+        };
+    }
 }
 
 /// Mean over the group's tasks of each task's cross-demo consistency: demos are only
@@ -296,6 +314,7 @@ pub fn aggregate(run: &QualityRun, by: GroupBy) -> Result<Vec<GroupQuality>> {
             joint_consistency: task_consistency(members(), &run.joint_trajectories, |e| {
                 e.joint_quality.as_ref().map(|q| q.path_length_rad)
             }),
+            satisfaction: None,
         });
     }
     Ok(rows)

@@ -209,3 +209,44 @@ fn refusal(e: StoreError) -> ApiError {
         other => ApiError::Store(other),
     }
 }
+
+/// Where an episode came from and what used it.
+#[utoipa::path(get, path = "/v1/episodes/{id}/lineage", tag = "curation",
+    params(("id" = String, Path, description = "The episode's id"), crate::reads::VersionQuery),
+    responses(
+        (status = 200, description = "The episode's source (its upload, uploader and sha256), its edit history and tags, and the checkpoints and exports registered with the store that used it (`used_by`, each with the count of episodes it used)", body = Object),
+        (status = 400, description = "A malformed parameter", body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 404, description = "No such episode in that version (a deleted one has its lineage)", body = ErrorBody)),
+    security(("bearer" = [])))]
+pub(crate) async fn episode_lineage(
+    State(service): State<Service>,
+    crate::state::Reader(_caller): crate::state::Reader,
+    UrlPath(id): UrlPath<String>,
+    crate::extract::Query(q): crate::extract::Query<crate::reads::VersionQuery>,
+) -> Result<axum::Json<serde_json::Value>> {
+    let snapshot = crate::reads::snapshot(&service, q.version).await?;
+    let episode = crate::reads::episode_id(&id)?;
+    let lineage = snapshot.lineage(&episode).await?;
+    let curation = snapshot.curation(&episode);
+    // A use's episode list can be a whole store's: the count says enough here.
+    let used_by: Vec<serde_json::Value> = lineage
+        .used_by
+        .iter()
+        .map(|u| {
+            serde_json::json!({
+                "id": u.id, "kind": u.kind, "location": u.location, "detail": u.detail,
+                "registered_at": u.registered_at, "store": u.lineage.store, "version": u.lineage.version,
+                "episodes": u.lineage.episodes.len(), "spec_sha256": u.lineage.spec_sha256,
+            })
+        })
+        .collect();
+    Ok(axum::Json(serde_json::json!({
+        "episode": lineage.episode,
+        "version": lineage.version,
+        "deleted": lineage.deleted,
+        "source": lineage.source,
+        "tags": curation.map(|c| c.tags.clone()).unwrap_or_default(),
+        "history": curation.map(|c| c.history.clone()).unwrap_or_default(),
+        "used_by": used_by,
+    })))
+}

@@ -204,7 +204,8 @@ impl Service {
                 .await??
             }
         };
-        let report = touchline_ingest::ingest_path(&self.0.store, &root, system, &self.0.ingest, progress.as_ref())
+        let config = upload_config(&self.0.ingest, upload);
+        let report = touchline_ingest::ingest_path(&self.0.store, &root, system, &config, progress.as_ref())
             .await
             .map_err(|e| {
                 ApiError::BadRequest(strip_prefix(&touchline_store::error_line(&e), &work, &source, upload))
@@ -213,6 +214,19 @@ impl Service {
         let json = serde_json::to_value(&report).map_err(|e| ApiError::BadRequest(format!("ingest report: {e}")))?;
         Ok((json, version))
     }
+}
+
+/// The ingest settings of one upload: its episodes' operator, where the recording names
+/// none of its own, is the one the upload named, else the uploading token's name (the
+/// service's `[ingest] operator` would name everyone's recordings after one person).
+fn upload_config(ingest: &touchline_ingest::IngestConfig, upload: &UploadRow) -> touchline_ingest::IngestConfig {
+    let mut config = ingest.clone();
+    config.operator = Some(upload.operator.clone().unwrap_or_else(|| upload.created_by.clone()));
+    config.upload = Some(touchline_store::UploadOrigin {
+        id: upload.id.clone(),
+        uploader: upload.created_by.clone(),
+    });
+    config
 }
 
 /// Paths in a failed job's message, as the uploader knows them (inside their archive).

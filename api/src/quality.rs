@@ -48,9 +48,13 @@ pub(crate) async fn quality(
     )
     .await?;
     let by = q.by.unwrap_or(touchline_analytics::GroupBy::System);
+    let ratings = service.0.store.snapshot(Some(run.version)).await?.operator_ratings()?;
     // polars' aggregate is CPU work: a CPU task, off the threads that serve requests.
     let (version, groups) = touchline_store::spawn_cpu("the quality aggregate", move || {
-        touchline_analytics::aggregate(&run, by).map(|groups| (run.version, groups))
+        touchline_analytics::aggregate(&run, by).map(|mut groups| {
+            touchline_analytics::add_ratings(&mut groups, &ratings);
+            (run.version, groups)
+        })
     })
     .await?
     .map_err(|e| ApiError::BadRequest(format!("quality aggregate: {}", touchline_store::error_line(&e))))?;

@@ -29,7 +29,7 @@ const MAX_JSON_INTEGER: u64 = (1 << 53) - 1;
 pub(crate) struct VersionQuery {
     /// The store version (default: the latest).
     #[param(minimum = 0, maximum = 9007199254740991.0)]
-    version: Option<u64>,
+    pub(crate) version: Option<u64>,
 }
 
 /// Which episodes to list.

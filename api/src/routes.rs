@@ -96,7 +96,7 @@ impl utoipa::Modify for BearerScheme {
         exports::create_export, exports::list_exports, exports::get_export, exports::download_export,
         batches::batches,
         reads::info, reads::episodes, reads::episode, reads::frames, reads::media, reads::stats,
-        crate::edits::patch_episode, crate::edits::edit_selection,
+        crate::edits::patch_episode, crate::edits::edit_selection, crate::edits::episode_lineage,
         admin::list_tokens, admin::create_token, admin::revoke_token, admin::audit,
     ),
     modifiers(&BearerScheme),
@@ -140,6 +140,7 @@ pub fn router(service: Service) -> Router {
         )
         .route("/v1/episodes/edit", post(crate::edits::edit_selection))
         .route("/v1/episodes/{id}/frames", get(reads::frames))
+        .route("/v1/episodes/{id}/lineage", get(crate::edits::episode_lineage))
         .route("/v1/episodes/{id}/media/{stream}/{frame}", get(reads::media))
         .route("/v1/stats", get(reads::stats))
         .route("/v1/jobs", get(jobs::list_jobs))

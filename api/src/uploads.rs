@@ -26,7 +26,7 @@ use touchline_store::CollectionSystem;
 use utoipa::IntoParams;
 
 use crate::archive::{self, Container};
-use crate::db::{UploadRow, UploadState};
+use crate::db::{NewUpload, UploadRow, UploadState};
 use crate::error::{ApiError, ErrorBody, Result};
 use crate::state::{Partial, Reader, Service, Uploader};
 
@@ -39,6 +39,10 @@ pub(crate) struct UploadQuery {
     /// The collection system; detected from the bytes when absent, refused when it disagrees.
     #[param(inline)]
     system: Option<CollectionSystem>,
+    /// Who collected the recording: its episodes' operator where the recording names none
+    /// (default: the token's name). One line of printable text.
+    #[param(min_length = 1, max_length = 128)]
+    operator: Option<String>,
 }
 
 /// A resumable upload's announcement.
@@ -53,6 +57,23 @@ pub(crate) struct ResumableQuery {
     /// The total size in bytes (at most `max_upload_bytes`, 413 past it).
     #[param(minimum = 0, maximum = 9007199254740991.0)]
     size: u64,
+    /// Who collected the recording (as for `POST /v1/uploads`).
+    #[param(min_length = 1, max_length = 128)]
+    operator: Option<String>,
+}
+
+/// The operator an upload names, refused (422) when it is blank, longer than 128 characters
+/// or holds control characters: it becomes a label in every quality table.
+fn parse_operator(operator: Option<&str>) -> Result<Option<String>> {
+    let Some(raw) = operator else { return Ok(None) };
+    let trimmed = raw.trim();
+    // A line break is refused, not trimmed away: it would say the value was not what was meant.
+    if trimmed.is_empty() || trimmed.chars().count() > 128 || raw.chars().any(char::is_control) {
+        return Err(ApiError::Unprocessable(format!(
+            "operator={raw:?}: expected one line of 1 to 128 printable characters"
+        )));
+    }
+    Ok(Some(trimmed.to_owned()))
 }
 
 fn parse_system(system: Option<&str>) -> Result<Option<CollectionSystem>> {
@@ -107,8 +128,10 @@ impl Service {
         caller: &str,
         filename: Option<&str>,
         system: Option<CollectionSystem>,
+        operator: Option<&str>,
         size: Option<u64>,
     ) -> Result<UploadRow> {
+        let operator = parse_operator(operator)?;
         // A system no one configured is refused before a byte is stored (a lab names its
         // own in [[ingest.systems]]).
         if let Some(system) = system
@@ -138,9 +161,18 @@ impl Service {
         tokio::fs::File::create(&path).await.map_err(ApiError::io(&path))?;
         let size = size.map(|s| i64::try_from(s).unwrap_or(i64::MAX));
         let system = system.map(|s| s.to_string());
+        let path = path.to_string_lossy();
         self.0
             .db
-            .create_upload(&id, &filename, system.as_deref(), size, &path.to_string_lossy(), caller)
+            .create_upload(&NewUpload {
+                id: &id,
+                filename: &filename,
+                system: system.as_deref(),
+                declared_size: size,
+                path: &path,
+                created_by: caller,
+                operator: operator.as_deref(),
+            })
             .await
     }
 
@@ -393,7 +425,7 @@ fn accepted(accepted: UploadAccepted) -> Response {
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
         (status = 415, description = "The bytes are not a recording touchline reads: an MCAP file, or a zip or tar of a LeRobot dataset, a UMI replay buffer or a SLAM-UMI folder (the body is binary, so the document cannot say more)", body = ErrorBody),
-        (status = 422, description = "Well-formed but refused: an unknown collection system, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
+        (status = 422, description = "Well-formed but refused: an unknown collection system, an operator that is not one line of printable text, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn upload(
     State(service): State<Service>,
@@ -407,6 +439,7 @@ pub(crate) async fn upload(
             &caller.name,
             query.filename.as_deref(),
             query.system,
+            query.operator.as_deref(),
             content_length(&headers),
         )
         .await?;
@@ -427,7 +460,7 @@ pub(crate) async fn upload(
         (status = 201, description = "Send the bytes with PATCH from Upload-Offset 0", body = UploadRow),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody),
         (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
-        (status = 422, description = "An unknown collection system", body = ErrorBody)),
+        (status = 422, description = "An unknown collection system, or an operator that is not one line of printable text", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn create_resumable(
     State(service): State<Service>,
@@ -435,7 +468,13 @@ pub(crate) async fn create_resumable(
     Query(query): Query<ResumableQuery>,
 ) -> Result<Response> {
     let upload = service
-        .new_upload(&caller.name, query.filename.as_deref(), query.system, Some(query.size))
+        .new_upload(
+            &caller.name,
+            query.filename.as_deref(),
+            query.system,
+            query.operator.as_deref(),
+            Some(query.size),
+        )
         .await?;
     service
         .0
@@ -497,7 +536,7 @@ async fn upload_row(service: &Service, id: &str) -> Result<UploadRow> {
         (status = 404, body = ErrorBody), (status = 409, description = "Upload-Offset is not what the server has", body = ErrorBody),
         (status = 413, description = "Larger than the service's `max_upload_bytes` (`[service]` of touchline.toml)", body = ErrorBody),
         (status = 415, description = "The bytes are not a recording touchline reads: an MCAP file, or a zip or tar of a LeRobot dataset, a UMI replay buffer or a SLAM-UMI folder (the body is binary, so the document cannot say more)", body = ErrorBody),
-        (status = 422, description = "Well-formed but refused: an unknown collection system, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
+        (status = 422, description = "Well-formed but refused: an unknown collection system, an operator that is not one line of printable text, an unsafe archive entry, a recording of another system than named", body = ErrorBody)),
     security(("bearer" = [])))]
 pub(crate) async fn patch_upload(
     State(service): State<Service>,

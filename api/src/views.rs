@@ -42,6 +42,8 @@ const PIECES_IN_FLIGHT: usize = 2;
 /// Where the service's pages link.
 const EPISODE_HREF: &str = "/dashboard/episodes/{id}";
 const RECORDING_HREF: &str = "/dashboard/episodes/{id}/recording.rrd";
+/// Where the drill-down's edit form sends its edits (the API's own route).
+const EDIT_API: &str = "/v1/episodes/{id}";
 
 /// The dashboard of the store's latest version: from the cache, or computed now (the data's
 /// reads decode on the CPU runtime, the aggregate and the page render as CPU tasks).
@@ -59,6 +61,7 @@ pub(crate) async fn rendered(service: &Service) -> Result<Arc<Rendered>> {
     let mut data = touchline_viz::dashboard_data(&service.0.store, Some(latest)).await?;
     data.episode_href = EPISODE_HREF.into();
     data.recording_href = Some(RECORDING_HREF.into());
+    data.edit_api = Some(EDIT_API.into());
     service.0.metrics.dashboard_renders.inc();
     let rendered = touchline_store::spawn_cpu("rendering the dashboard", move || {
         let html = Bytes::from(touchline_viz::dashboard_html(&data));

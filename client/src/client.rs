@@ -39,6 +39,12 @@ async fn check(response: reqwest::Response) -> Result<reqwest::Response> {
 
 impl Client {
     /// A client of the server at `base` (`http://host:port`) using `token`.
+    /// The server's base URL (no trailing slash).
+    pub fn base_url(&self) -> &str {
+        &self.base
+    }
+
+    /// A client of the server at `base` (`http://host:port`) with a bearer `token`.
     pub fn new(base: &str, token: &str) -> Result<Self> {
         let http = reqwest::Client::builder()
             .connect_timeout(Duration::from_secs(10))
@@ -71,15 +77,13 @@ impl Client {
     /// Uploads the recording at `path` (an MCAP file, a zip or a tar) in one request,
     /// streaming it from disk.
     pub async fn upload(&self, path: &Path, system: Option<&str>) -> Result<UploadAccepted> {
+        self.upload_with(path, &UploadOptions::system(system)).await
+    }
+
+    /// [`Client::upload`] naming the system and the operator who collected the recording.
+    pub async fn upload_with(&self, path: &Path, options: &UploadOptions) -> Result<UploadAccepted> {
         let file = tokio::fs::File::open(path).await.map_err(ClientError::io(path))?;
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let mut query = vec![("filename", name)];
-        if let Some(system) = system {
-            query.push(("system", system.to_owned()));
-        }
+        let query = options.query(path, None);
         let request = self.http.post(self.url("/v1/uploads")).query(&query).body(file);
         self.json(request, &format!("uploading {}", path.display())).await
     }
@@ -93,15 +97,20 @@ impl Client {
         piece: usize,
         retries: usize,
     ) -> Result<UploadAccepted> {
+        self.upload_resumable_with(path, &UploadOptions::system(system), piece, retries)
+            .await
+    }
+
+    /// [`Client::upload_resumable`] naming the system and the operator.
+    pub async fn upload_resumable_with(
+        &self,
+        path: &Path,
+        options: &UploadOptions,
+        piece: usize,
+        retries: usize,
+    ) -> Result<UploadAccepted> {
         let bytes = tokio::fs::metadata(path).await.map_err(ClientError::io(path))?.len();
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let mut query = vec![("filename", name), ("size", bytes.to_string())];
-        if let Some(system) = system {
-            query.push(("system", system.to_owned()));
-        }
+        let query = options.query(path, Some(bytes));
         let created: UploadRow = self
             .json(
                 self.http.post(self.url("/v1/uploads/resumable")).query(&query),
@@ -332,5 +341,35 @@ impl Client {
             })
             .boxed(),
         )
+    }
+}
+
+/// What an upload says about its recording besides its bytes.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct UploadOptions {
+    /// The collection system (detected from the bytes when absent).
+    pub system: Option<String>,
+    /// Who collected it (the token's name when absent and the recording names no one).
+    pub operator: Option<String>,
+}
+
+impl UploadOptions {
+    fn system(system: Option<&str>) -> Self {
+        UploadOptions {
+            system: system.map(str::to_owned),
+            operator: None,
+        }
+    }
+
+    fn query(&self, path: &Path, size: Option<u64>) -> Vec<(&'static str, String)> {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut query = vec![("filename", name)];
+        query.extend(size.map(|s| ("size", s.to_string())));
+        query.extend(self.system.clone().map(|s| ("system", s)));
+        query.extend(self.operator.clone().map(|o| ("operator", o)));
+        query
     }
 }

@@ -25,7 +25,7 @@ mod client;
 mod error;
 mod wire;
 
-pub use client::Client;
+pub use client::{Client, UploadOptions};
 pub use error::{ClientError, Result};
 pub use wire::{
     ARROW_STREAM, BatchRequest, Cursor, ExportEncode, ExportFormat, ExportImageSize, ExportRequest, ExportRow,

@@ -198,6 +198,10 @@ pub struct UploadRow {
     pub created_by: String,
     /// When it was made (ms since the Unix epoch).
     pub created_ms: i64,
+    /// Who collected the recording, as the uploader named it (`?operator=`); its episodes
+    /// take it where the recording names none, else the token's name.
+    #[serde(default)]
+    pub operator: Option<String>,
 }
 
 /// The state of an ingest job.

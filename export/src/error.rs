@@ -35,6 +35,17 @@ pub enum ExportError {
         store: PathBuf,
     },
 
+    /// An export's record of its lineage does not read.
+    #[error("{path}: {field}: {reason}")]
+    BadLineage {
+        /// The export's file.
+        path: PathBuf,
+        /// The entry or key.
+        field: &'static str,
+        /// Why, in words.
+        reason: String,
+    },
+
     /// A file or directory of the export could not be written.
     #[error("{path}: {action}: {source}")]
     Io {

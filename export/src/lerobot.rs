@@ -12,14 +12,14 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::json;
-use touchline_store::{CpuTask, EpisodeRecord, Snapshot, TableName, spawn_cpu};
+use touchline_store::{CpuTask, EpisodeRecord, Snapshot, TableName, UseKind, spawn_cpu};
 
 use crate::error::{ExportError, Result};
 use crate::layout::{
     AV1_MIN_PSNR_DB, AV1_QUANTIZER, CHUNKS_SIZE, Encode, EpisodeBatch, EpisodeRows, ImageSize, Layout, VideoFeature,
     frame_size, keeps_recorded,
 };
-use crate::options::{ExportOptions, ExportReport, select_episodes};
+use crate::options::{ExportOptions, ExportReport, lineage_of, register, select_episodes};
 use crate::output::{OutputKind, check_out, dir_bytes, publish, staging_dir};
 use crate::stats::{FeatureStats, StatsShape, count_pixels, sample_indices};
 use crate::video::{ClosedFile, Placed, StreamVideos, VIDEO_FILE_MB};
@@ -69,8 +69,16 @@ pub async fn export_lerobot(
             return Err(e);
         }
     };
+    let lineage = lineage_of(snapshot, &selected);
+    let lineage_file = staging.join(LINEAGE_FILE);
+    if let Err(e) = write_json(&lineage_file, &json!({ "lineage": &lineage })) {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
     let bytes = dir_bytes(&staging);
     publish(&staging, &options.out)?;
+    let mut notes = notes;
+    register(snapshot, UseKind::LerobotExport, &options.out, &lineage, &mut notes).await;
     let robot_type = robot_type(&selected);
     Ok(ExportReport {
         out: options.out.clone(),
@@ -87,8 +95,13 @@ pub async fn export_lerobot(
             .map(|o| o.keys().cloned().collect())
             .unwrap_or_default(),
         notes,
+        lineage,
     })
 }
+
+/// Where a LeRobot export records the store, version and episodes it was made from (a file
+/// of its own: lerobot reads `info.json` and would not expect touchline's keys there).
+pub const LINEAGE_FILE: &str = "meta/touchline.json";
 
 /// The streams whose recordings every selected episode kept become video features (the
 /// recorded stream re-muxed); the others stay image features.

@@ -31,6 +31,7 @@
 mod error;
 mod layout;
 mod lerobot;
+mod lineage;
 mod options;
 mod output;
 mod stats;
@@ -39,6 +40,7 @@ mod video;
 
 pub use error::{ExportError, Result};
 pub use layout::{AV1_MIN_PSNR_DB, AV1_QUANTIZER, Encode, ImageSize};
-pub use lerobot::export_lerobot;
+pub use lerobot::{LINEAGE_FILE, export_lerobot};
+pub use lineage::export_lineage;
 pub use options::{ExportOptions, ExportReport, select_episodes};
 pub use umi::export_umi;

@@ -1,9 +1,9 @@
 //! What an export takes (the selection, where it goes) and what it reports; the selection
 //! itself, shared by every format.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use touchline_store::{EpisodeQuery, EpisodeRecord, EpisodeSelection};
+use touchline_store::{EpisodeQuery, EpisodeRecord, EpisodeSelection, Lineage, Snapshot, UseKind, UseRecord};
 
 use crate::error::Result;
 use crate::layout::{Encode, ImageSize};
@@ -52,6 +52,38 @@ pub struct ExportReport {
     pub features: Vec<String>,
     /// What a user should know: streams exported from training copies, derived vectors.
     pub notes: Vec<String>,
+    /// The store, version and episodes it was made from (also in the export's own metadata,
+    /// and registered with the store: `touchline lineage`).
+    pub lineage: Lineage,
+}
+
+/// The lineage an export of `selected` from `snapshot` records.
+pub(crate) fn lineage_of(snapshot: &Snapshot, selected: &[EpisodeRecord]) -> Lineage {
+    Lineage {
+        store: snapshot.store().location().to_owned(),
+        version: snapshot.version(),
+        episodes: selected.iter().map(|e| e.id.clone()).collect(),
+        spec_sha256: None,
+    }
+}
+
+/// Registers the export at `out` with the store it was made from. The export is written by
+/// then: a registration that fails becomes a note, not a failed export.
+pub(crate) async fn register(
+    snapshot: &Snapshot,
+    kind: UseKind,
+    out: &Path,
+    lineage: &Lineage,
+    notes: &mut Vec<String>,
+) {
+    let location = std::path::absolute(out).unwrap_or_else(|_| out.to_owned());
+    let record = UseRecord::new(kind, location.display().to_string(), lineage.clone());
+    if let Err(e) = snapshot.store().register_use(&record).await {
+        notes.push(format!(
+            "not registered with the store ({}); the export records its lineage itself",
+            touchline_store::error_line(&e)
+        ));
+    }
 }
 
 /// The selected episodes of `snapshot`, in the store's order (the selection every command

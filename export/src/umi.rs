@@ -9,10 +9,10 @@ use std::path::Path;
 use std::time::Instant;
 
 use serde_json::json;
-use touchline_store::{EpisodeRecord, Snapshot, StreamName};
+use touchline_store::{EpisodeRecord, Snapshot, StreamName, UseKind};
 
 use crate::error::{ExportError, Result};
-use crate::options::{ExportOptions, ExportReport, select_episodes};
+use crate::options::{ExportOptions, ExportReport, lineage_of, register, select_episodes};
 use crate::output::{OutputKind, check_out, publish, remove, staging_path};
 
 /// How a stream's images go into its `camera{j}_rgb` array.
@@ -133,6 +133,9 @@ pub async fn export_umi(
     };
     let bytes = std::fs::metadata(&staging).map(|m| m.len()).unwrap_or(0);
     publish(&staging, &options.out)?;
+    let lineage = lineage_of(snapshot, &selected);
+    let mut notes = notes;
+    register(snapshot, UseKind::UmiExport, &options.out, &lineage, &mut notes).await;
     let mut tasks: Vec<String> = Vec::new();
     for e in &selected {
         if !tasks.contains(&e.task) {
@@ -150,6 +153,7 @@ pub async fn export_umi(
         robot_type: None,
         features: Vec::new(),
         notes,
+        lineage,
     })
 }
 
@@ -163,6 +167,8 @@ struct BufferWriter<'a> {
     images: Vec<Option<Images>>,
     ends: Vec<i64>,
     total: usize,
+    store: String,
+    version: u64,
 }
 
 impl BufferWriter<'_> {
@@ -304,6 +310,9 @@ impl BufferWriter<'_> {
             &json!({
                 "task": one_task,
                 "touchline": {
+                    // The lineage (docs/CURATION.md): the ids below are its episodes.
+                    "store": self.store,
+                    "version": self.version,
                     "fps": selected.first().map(|e| e.fps),
                     "episode_ids": selected.iter().map(|e| e.id.to_string()).collect::<Vec<_>>(),
                     "tasks": tasks,
@@ -383,6 +392,8 @@ async fn write_buffer(
         robots: (0..arms).map(|_| RobotArrays::default()).collect(),
         ends: Vec::with_capacity(selected.len()),
         total: 0,
+        store: snapshot.store().location().to_owned(),
+        version: snapshot.version(),
     };
     for (k, e) in selected.iter().enumerate() {
         let tracks = snapshot.arm_tracks(&e.id).await?;

@@ -46,6 +46,10 @@ pub struct IngestConfig {
     /// the recording's `robot_type` and format. Not read from the file.
     #[serde(skip)]
     pub system: Option<CollectionSystem>,
+    /// The service upload the recording came in, recorded with its source (the lineage of
+    /// its episodes). Not read from the file.
+    #[serde(skip)]
+    pub upload: Option<touchline_store::UploadOrigin>,
 }
 
 impl IngestConfig {
@@ -84,6 +88,7 @@ impl Default for IngestConfig {
             robot_model: Vec::new(),
             systems: Vec::new(),
             system: None,
+            upload: None,
         }
     }
 }

@@ -173,6 +173,7 @@ pub async fn ingest_path(
         return Ok(report);
     }
     let mut sink = StoreSink::begin(store).await?;
+    let upload = config.upload.clone();
     let (owned, config, read_source) = (path.to_owned(), config.clone(), source.clone());
     let (mut report, sink) = off_runtime(path, progress, move |progress| {
         let (path, source, config) = (owned.as_path(), &read_source, &config);
@@ -199,7 +200,9 @@ pub async fn ingest_path(
     let ids = sink.episodes().iter().map(|e| e.id.clone()).collect();
     let system = report.system;
     let message = format!("ingest {} {} ({} episodes)", system, source.name, report.episodes.len());
-    match sink.commit(source.record(system, ids), message).await? {
+    let mut record = source.record(system, ids);
+    record.upload = upload;
+    match sink.commit(record, message).await? {
         CommitOutcome::Committed { version } => report.version = Some(version),
         CommitOutcome::AlreadyPresent { version, .. } => {
             report.version = Some(version);

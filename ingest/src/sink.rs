@@ -282,6 +282,8 @@ impl SourceInfo {
             system,
             episodes,
             added_in: 0,
+            bytes: Some(self.bytes),
+            upload: None,
         }
     }
 }

@@ -126,6 +126,23 @@ pub struct EditReport {
     pub message: String,
     /// Whether this was a dry run.
     pub dry_run: bool,
+    /// For a delete: the checkpoints and exports registered with the store that used the
+    /// episodes it deletes (they keep what they were made from; the delete only says so).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub used_by: Vec<UsedBy>,
+}
+
+/// A registered checkpoint or export that used episodes an edit deletes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct UsedBy {
+    /// What it is.
+    pub kind: crate::lineage::UseKind,
+    /// Where it is.
+    pub location: String,
+    /// A word on it (`step 1200`).
+    pub detail: Option<String>,
+    /// The deleted episodes it used.
+    pub episodes: Vec<String>,
 }
 
 /// Applies `request` to the latest version as one commit; nothing is committed for a dry
@@ -137,27 +154,16 @@ pub async fn edit_episodes(store: &Store, request: &EditRequest) -> Result<EditR
     let version = snapshot.version();
     let live = snapshot.episodes().await?;
     let pool = if request.edit == EpisodeEdit::Restore {
-        // The deleted episodes, as their other edits make them.
-        let mut deleted: Vec<EpisodeRecord> = snapshot
-            .as_recorded()
-            .episodes()
-            .await?
-            .into_iter()
-            .filter(|e| snapshot.is_deleted(&e.id))
-            .collect();
-        for record in &mut deleted {
-            if let Some(c) = snapshot.curation(&record.id) {
-                c.apply(record);
+        // A purged episode has no row left to select: its id is refused by name first.
+        for id in &request.selection.episodes {
+            if let Some(purged) = crate::ids::EpisodeId::new(id.as_str())
+                .ok()
+                .and_then(|e| snapshot.curation(&e).and_then(|c| c.purged_in))
+            {
+                return Err(purged_refusal(version, id, purged));
             }
         }
-        if deleted.is_empty() {
-            return Err(StoreError::EmptySelection {
-                expression: format!("{} among deleted episodes", request.selection.describe()),
-                version,
-                episodes: 0,
-            });
-        }
-        deleted
+        deleted_pool(&snapshot, request).await?
     } else {
         live.clone()
     };
@@ -169,6 +175,9 @@ pub async fn edit_episodes(store: &Store, request: &EditRequest) -> Result<EditR
         ));
     }
     let selected = request.selection.select(&pool, version)?;
+    if request.edit == EpisodeEdit::Restore {
+        refuse_purged(&snapshot, &selected)?;
+    }
     if request.edit == EpisodeEdit::Delete && selected.len() == live.len() && !request.all {
         return Err(refused(
             &request.edit,
@@ -199,7 +208,11 @@ pub async fn edit_episodes(store: &Store, request: &EditRequest) -> Result<EditR
         changed,
         message,
         dry_run: request.dry_run,
+        used_by: Vec::new(),
     };
+    if request.edit == EpisodeEdit::Delete && !report.changed.is_empty() {
+        report.used_by = used_by(store, &report.changed).await?;
+    }
     if request.dry_run || report.changed.is_empty() {
         return Ok(report);
     }
@@ -219,6 +232,70 @@ pub async fn edit_episodes(store: &Store, request: &EditRequest) -> Result<EditR
         report.committed = Some(version);
     }
     Ok(report)
+}
+
+/// The registered uses of the episodes in `changed`.
+async fn used_by(store: &Store, changed: &[EpisodeChange]) -> Result<Vec<UsedBy>> {
+    let mut found = Vec::new();
+    for record in store.uses().await? {
+        let episodes: Vec<String> = changed
+            .iter()
+            .filter(|c| record.lineage.episodes.iter().any(|e| e.as_str() == c.episode))
+            .map(|c| c.episode.clone())
+            .collect();
+        if !episodes.is_empty() {
+            found.push(UsedBy {
+                kind: record.kind,
+                location: record.location,
+                detail: record.detail,
+                episodes,
+            });
+        }
+    }
+    Ok(found)
+}
+
+/// The deleted episodes a restore selects among, as their other edits make them.
+async fn deleted_pool(snapshot: &crate::store::Snapshot, request: &EditRequest) -> Result<Vec<EpisodeRecord>> {
+    let mut deleted: Vec<EpisodeRecord> = snapshot
+        .as_recorded()
+        .episodes()
+        .await?
+        .into_iter()
+        .filter(|e| snapshot.is_deleted(&e.id))
+        .collect();
+    for record in &mut deleted {
+        if let Some(c) = snapshot.curation(&record.id) {
+            c.apply(record);
+        }
+    }
+    if deleted.is_empty() {
+        return Err(StoreError::EmptySelection {
+            expression: format!("{} among deleted episodes", request.selection.describe()),
+            version: snapshot.version(),
+            episodes: 0,
+        });
+    }
+    Ok(deleted)
+}
+
+/// A restore of an episode whose rows compaction dropped is refused, naming it.
+fn refuse_purged(snapshot: &crate::store::Snapshot, selected: &[&EpisodeRecord]) -> Result<()> {
+    if let Some((record, purged)) = selected
+        .iter()
+        .find_map(|r| snapshot.curation(&r.id).and_then(|c| c.purged_in).map(|v| (r, v)))
+    {
+        return Err(purged_refusal(snapshot.version(), record.id.as_str(), purged));
+    }
+    Ok(())
+}
+
+fn purged_refusal(version: u64, episode: &str, purged: u64) -> StoreError {
+    refused(
+        &EpisodeEdit::Restore,
+        version,
+        &format!("episode {episode}'s rows were removed by store compact in version {purged}: it can no longer be restored"),
+    )
 }
 
 fn refused(edit: &EpisodeEdit, version: u64, reason: &str) -> StoreError {

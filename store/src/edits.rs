@@ -245,6 +245,10 @@ pub struct EpisodeCuration {
     /// Every edit, oldest first.
     #[serde(default)]
     pub history: Vec<EditEntry>,
+    /// The version whose compaction dropped rows of this deleted episode (`store compact`):
+    /// it can no longer be restored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub purged_in: Option<u64>,
 }
 
 impl EpisodeCuration {

@@ -75,6 +75,21 @@ pub enum StoreError {
         reason: String,
     },
 
+    /// Version `version` is older than the store's retention: gc has let it go.
+    #[error(
+        "version {version} has expired: gc let the versions before {before} go on {at} (retention {retention_days} days); read version {before} or later"
+    )]
+    VersionExpired {
+        /// The version asked for.
+        version: u64,
+        /// The first version still retained.
+        before: u64,
+        /// When gc decided it.
+        at: String,
+        /// The retention it applied.
+        retention_days: f64,
+    },
+
     /// Version `version` does not exist (latest is `latest`).
     #[error("version {version} does not exist (latest is {latest})")]
     VersionNotFound {

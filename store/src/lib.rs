@@ -41,38 +41,51 @@
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
 mod checksum;
+mod compact;
 mod cpu;
 mod curate;
 mod edits;
 mod error;
 mod ids;
+mod lineage;
 mod location;
 mod maintenance;
 mod manifest;
+mod merge;
 mod query;
+mod ratings;
 mod records;
+mod retention;
 mod schema;
 mod store;
 mod writer;
 
 pub use checksum::{ROW_CHECKSUM, VALUE_CHECKSUMS};
+pub use compact::{
+    CompactReport, CompactRequest, CompactedFile, DEFAULT_COMPACT_AFTER, DEFAULT_MIN_DELETED_FRACTION, compact,
+};
 pub use cpu::{
     CpuTask, cpu_threads, init_cpu_threads, par_map, par_map_on, spawn_cpu, spawn_cpu_future, spawn_cpu_long,
 };
-pub use curate::{EditReport, EditRequest, EpisodeChange, EpisodeSelection, edit_episodes};
+pub use curate::{EditReport, EditRequest, EpisodeChange, EpisodeSelection, UsedBy, edit_episodes};
 pub use edits::{EditEntry, EpisodeCuration, EpisodeEdit, Outcome, Tag};
 pub use error::{Result, StoreError, error_line};
 pub use ids::{CollectionSystem, EpisodeId, FrameIndex, StreamName, TableName, TrackingState};
+pub use lineage::{EpisodeLineage, LINEAGE_DIR, Lineage, UseKind, UseRecord, use_id};
 pub use location::{S3Settings, StoreLocation};
-pub use maintenance::{GcReport, LogEntry, SnapshotFile, SqlDialect, StoreInfo, TableInfo, VerifyReport, sql_views};
-pub use manifest::{
-    DATA_DIR, DataFile, EpisodeSpan, Manifest, Operation, OperationKind, SourceRecord, TableState, VERSIONS_DIR,
-    manifest_path,
+pub use maintenance::{
+    GcReport, LogEntry, SizeInfo, SnapshotFile, SqlDialect, StoreInfo, TableInfo, VerifyReport, sql_views,
 };
+pub use manifest::{
+    DATA_DIR, DataFile, EpisodeSpan, Manifest, Operation, OperationKind, SourceRecord, TableState, UploadOrigin,
+    VERSIONS_DIR, manifest_path,
+};
+pub use merge::{MergeReport, MergeRequest, merge_store};
 pub use query::{
     Column as QueryColumn, ColumnKind as QueryColumnKind, Comparison as QueryComparison, EpisodeQuery,
     Expr as QueryExpr, Literal as QueryLiteral,
 };
+pub use ratings::{MAX_SATISFACTION, OperatorRating, OperatorRatings, RATINGS_ATTACHMENT, rate_operator};
 pub use records::{
     ARM_COLUMNS, ArmState, EpisodeEmbeddings, EpisodeQuality, EpisodeRecord, EpisodeScores, FORCE_FIELD_COLS,
     FORCE_FIELD_LEN, FORCE_FIELD_ROWS, ForceField, FrameRecord, JointQuality, MediaRecord, QUATERNION_NORM_TOLERANCE,
@@ -80,6 +93,7 @@ pub use records::{
     frames_from_batch, frames_to_batch, joints_from_batch, media_from_batch, media_to_batch, scores_to_batch,
     video_from_batch, video_to_batch,
 };
+pub use retention::{DEFAULT_RETENTION, EXPIRED_MARKER, Expiry};
 pub use schema::{
     FORMAT_VERSION, TRAIN_IMAGE_SIDE, embeddings_schema, episodes_schema, frames_schema, media_schema,
     schema_fingerprint, schema_for, scores_schema, video_schema,

@@ -77,6 +77,9 @@ pub struct GcReport {
     pub removed_bytes: u64,
     /// Unreferenced files younger than the grace period, kept because a commit may still be on its way.
     pub kept_recent: usize,
+    /// Versions before this one are expired (none: every version is retained): their files
+    /// that no retained version references are free.
+    pub expired_before: Option<u64>,
 }
 
 /// One line of `log`.
@@ -96,6 +99,9 @@ pub struct LogEntry {
     pub removed_files: usize,
     /// Episodes whose edits this version changed.
     pub edited_episodes: usize,
+    /// Expired: older than the store's retention, its data may have been removed by gc
+    /// (`snapshot` refuses it).
+    pub expired: bool,
 }
 
 /// `store info`.
@@ -124,6 +130,33 @@ pub struct StoreInfo {
     /// Episodes deleted by edits (tombstones; their rows stay in the files and in
     /// `frames`/media counts until compaction).
     pub deleted_episodes: usize,
+    /// Where the bytes go: per system and operator, the deleted episodes' share, the
+    /// training copies against the recordings.
+    pub sizes: SizeInfo,
+}
+
+/// The store's bytes by what they hold. An episode's share of a file is apportioned by its
+/// rows (a file holds the rows of many episodes, compressed together), so the figures per
+/// system and operator are estimates that add up to the tables' bytes.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SizeInfo {
+    /// Bytes of every table's files in this version.
+    pub total_bytes: u64,
+    /// Bytes of the live episodes' rows, per collection system.
+    pub per_system: BTreeMap<String, u64>,
+    /// Bytes of the live episodes' rows, per operator (`(none)` where none is recorded).
+    pub per_operator: BTreeMap<String, u64>,
+    /// Bytes of deleted episodes' rows (what compaction would free).
+    pub deleted_bytes: u64,
+    /// Bytes of the training copies of images (the `media/*` tables: decoded, resized).
+    pub training_copy_bytes: u64,
+    /// Bytes of the recorded video streams kept as encoded (the `video/*` tables).
+    pub recorded_video_bytes: u64,
+    /// Bytes of the recordings as ingested, where their size was recorded (sources of
+    /// earlier builds have none), and how many sources that covers.
+    pub source_bytes: u64,
+    /// Sources whose size is known.
+    pub sources_sized: usize,
 }
 
 /// Size of one table in one version.
@@ -137,14 +170,66 @@ pub struct TableInfo {
     pub bytes: u64,
 }
 
+/// [`SizeInfo`] of `snapshot`, whose live episodes are `live`.
+fn sizes(snapshot: &crate::store::Snapshot, live: &[crate::records::EpisodeRecord]) -> SizeInfo {
+    let manifest = snapshot.manifest();
+    // Each episode's bytes over every table, its share of each file by rows.
+    let mut per_episode: std::collections::HashMap<&crate::ids::EpisodeId, f64> = std::collections::HashMap::new();
+    let mut info = SizeInfo::default();
+    for (name, state) in &manifest.tables {
+        for file in &state.files {
+            info.total_bytes += file.size;
+            match name {
+                TableName::Media(_) => info.training_copy_bytes += file.size,
+                TableName::Video(_) => info.recorded_video_bytes += file.size,
+                _ => {}
+            }
+            if file.rows == 0 {
+                continue;
+            }
+            let per_row = file.size as f64 / file.rows as f64;
+            for span in &file.episodes {
+                *per_episode.entry(&span.episode).or_default() += per_row * span.rows as f64;
+            }
+        }
+    }
+    for episode in live {
+        let bytes = per_episode.get(&episode.id).copied().unwrap_or(0.0).round() as u64;
+        *info.per_system.entry(episode.system.as_str().to_owned()).or_default() += bytes;
+        let operator = episode.operator.clone().unwrap_or_else(|| "(none)".to_owned());
+        *info.per_operator.entry(operator).or_default() += bytes;
+    }
+    info.deleted_bytes = snapshot
+        .deleted_episodes()
+        .map(|(id, _)| per_episode.get(id).copied().unwrap_or(0.0).round() as u64)
+        .sum();
+    for source in &manifest.sources {
+        if let Some(bytes) = source.bytes {
+            info.source_bytes += bytes;
+            info.sources_sized += 1;
+        }
+    }
+    info
+}
+
 impl Store {
     /// Checks every data file referenced by `version` (or by every version when `None`):
     /// present, of the recorded size and sha256, a readable Parquet file of the table's
     /// schema and row count.
     pub async fn verify(&self, version: Option<u64>) -> Result<VerifyReport> {
+        let expired_before = self.expiry().await?.map_or(0, |e| e.before);
         let versions = match version {
-            Some(v) => vec![v],
-            None => self.versions().await?,
+            Some(v) => {
+                self.check_retained(v).await?;
+                vec![v]
+            }
+            // The versions gc let go are not checked: their files may be gone by design.
+            None => self
+                .versions()
+                .await?
+                .into_iter()
+                .filter(|v| *v >= expired_before)
+                .collect(),
         };
         if versions.is_empty() {
             return Err(StoreError::NotAStore {
@@ -158,10 +243,10 @@ impl Store {
             problems: Vec::new(),
         };
         if version.is_none() {
-            // The chain has no holes: every version from 0 to the newest has its manifest.
+            // The chain has no holes: every retained version has its manifest.
             let newest = versions.last().copied().unwrap_or(0);
             let present: BTreeSet<u64> = versions.iter().copied().collect();
-            for missing in (0..=newest).filter(|v| !present.contains(v)) {
+            for missing in (expired_before..=newest).filter(|v| !present.contains(v)) {
                 report.problems.push(format!(
                     "version {missing}: its manifest {} is missing (versions 0 to {newest} must all be present)",
                     crate::manifest::manifest_path(missing)
@@ -210,10 +295,19 @@ impl Store {
                         .collect()
                 })
                 .unwrap_or_default();
-            for episode in manifest.episode_edits.keys().filter(|e| !stored.contains(e)) {
-                report.problems.push(format!(
-                    "version {v}: episode_edits names episode {episode}, which the version does not hold"
-                ));
+            for (episode, curation) in &manifest.episode_edits {
+                // A purged episode's rows are gone by design (store compact); it stays deleted.
+                if curation.purged_in.is_some() {
+                    if !curation.deleted {
+                        report.problems.push(format!(
+                            "version {v}: episode {episode} is purged (its rows compacted away) but not deleted"
+                        ));
+                    }
+                } else if !stored.contains(episode) {
+                    report.problems.push(format!(
+                        "version {v}: episode_edits names episode {episode}, which the version does not hold"
+                    ));
+                }
             }
         }
         Ok(report)
@@ -327,10 +421,39 @@ impl Store {
     /// Removes data files that no version references and that are older than `grace`
     /// (so that a commit in flight keeps its files). Never removes a referenced file.
     pub async fn gc(&self, grace: Duration, dry_run: bool) -> Result<GcReport> {
-        let mut referenced = BTreeSet::new();
+        self.gc_retaining(grace, None, dry_run).await
+    }
+
+    /// [`Store::gc`], letting go of the versions replaced longer than `retention` ago (none:
+    /// keep every version): they are marked expired first, then the files only they
+    /// reference are removed like any unreferenced file.
+    pub async fn gc_retaining(&self, grace: Duration, retention: Option<Duration>, dry_run: bool) -> Result<GcReport> {
+        let mut manifests = Vec::new();
         for v in self.versions().await? {
             // A manifest that does not parse stops gc: its files cannot be known to be free.
-            let manifest = self.manifest(v).await?;
+            manifests.push(self.manifest(v).await?);
+        }
+        let previous = self.expiry().await?;
+        let mut before = previous.map_or(0, |e| e.before);
+        if let Some(retention) = retention {
+            let times: Vec<(u64, DateTime<Utc>)> = manifests.iter().map(|m| (m.version, m.committed_at)).collect();
+            let first = crate::retention::first_retained(&times, retention, Utc::now());
+            if first > before {
+                before = first;
+                if !dry_run {
+                    // Noted before any file goes: a gc killed after this refuses reads that
+                    // could otherwise find files missing.
+                    self.set_expiry(&crate::retention::Expiry {
+                        before,
+                        at: Utc::now(),
+                        retention_s: retention.as_secs(),
+                    })
+                    .await?;
+                }
+            }
+        }
+        let mut referenced = BTreeSet::new();
+        for manifest in manifests.iter().filter(|m| m.version >= before) {
             referenced.extend(manifest.all_files().map(|(_, f)| f.path.clone()));
         }
         let cutoff = Utc::now() - chrono::Duration::from_std(grace).unwrap_or(chrono::Duration::MAX);
@@ -347,6 +470,7 @@ impl Store {
             removed: Vec::new(),
             removed_bytes: 0,
             kept_recent: 0,
+            expired_before: (before > 0).then_some(before),
         };
         for meta in listed {
             let path = meta.location.to_string();
@@ -411,6 +535,7 @@ impl Store {
 
     /// Every version with what its commit added and removed.
     pub async fn log(&self) -> Result<Vec<LogEntry>> {
+        let expired_before = self.expiry().await?.map_or(0, |e| e.before);
         let mut out = Vec::new();
         let mut previous: BTreeSet<String> = BTreeSet::new();
         for v in self.versions().await? {
@@ -436,6 +561,7 @@ impl Store {
                     .values()
                     .filter(|c| c.history.last().is_some_and(|e| e.version == v))
                     .count(),
+                expired: v < expired_before,
             });
             previous = current;
         }
@@ -480,10 +606,12 @@ impl Store {
         .collect();
         let mut system_frames = systems.clone();
         let deleted = snapshot.deleted_episodes().count();
-        for episode in snapshot.episodes().await? {
+        let live = snapshot.episodes().await?;
+        for episode in &live {
             *systems.entry(episode.system.as_str().to_owned()).or_default() += 1;
             *system_frames.entry(episode.system.as_str().to_owned()).or_default() += u64::from(episode.frame_count);
         }
+        let sizes = sizes(&snapshot, &live);
         Ok(StoreInfo {
             location: self.location().to_owned(),
             version: manifest.version,
@@ -496,6 +624,7 @@ impl Store {
             system_frames,
             sources: manifest.sources.len(),
             deleted_episodes: deleted,
+            sizes,
         })
     }
 

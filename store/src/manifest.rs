@@ -105,6 +105,22 @@ pub struct SourceRecord {
     pub episodes: Vec<EpisodeId>,
     /// The version it was ingested in.
     pub added_in: u64,
+    /// Its bytes as ingested (none: a build before sizes were recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bytes: Option<u64>,
+    /// The service upload it came in (none: ingested from the command line, or by a build
+    /// before uploads were recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upload: Option<UploadOrigin>,
+}
+
+/// The service upload a recording came in.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct UploadOrigin {
+    /// The upload's id (`GET /v1/uploads/{id}`).
+    pub id: String,
+    /// The name of the token that uploaded it.
+    pub uploader: String,
 }
 
 /// A whole snapshot of the store.

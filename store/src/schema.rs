@@ -128,6 +128,33 @@ pub(crate) fn schemas_agree(expected: &Schema, found: &Schema) -> bool {
         && e.iter().zip(f).all(|(e, f)| describe_field(e) == describe_field(f))
 }
 
+/// `batch`, read from a file of `table` of this or an earlier layout, in this build's layout:
+/// the columns appended since (nullable, by the layout rule) added as nulls. A batch that is
+/// not of an earlier layout of the table is refused naming what differs.
+pub(crate) fn conform(
+    table: &TableName,
+    batch: &arrow::array::RecordBatch,
+) -> crate::error::Result<arrow::array::RecordBatch> {
+    let expected = schema_for(table);
+    if batch.schema().fields() == expected.fields() {
+        return Ok(batch.clone());
+    }
+    if !schemas_agree(&expected, &batch.schema()) {
+        return Err(crate::error::StoreError::SchemaMismatch {
+            path: format!("(rows of table {table})"),
+            table: table.to_string(),
+            expected: describe_schema(&expected),
+            found: describe_schema(&batch.schema()),
+        });
+    }
+    let mut columns = batch.columns().to_vec();
+    for field in expected.fields().iter().skip(columns.len()) {
+        columns.push(arrow::array::new_null_array(field.data_type(), batch.num_rows()));
+    }
+    arrow::array::RecordBatch::try_new(Arc::clone(&expected), columns)
+        .map_err(|e| crate::error::StoreError::arrow(format!("table {table}: the rows in this layout"), e))
+}
+
 /// Whether `fingerprint` is that of `schema` or of one of its earlier layouts (the schema
 /// less trailing nullable fields): what `verify` accepts of a version's table.
 pub(crate) fn fingerprint_is_compatible(schema: &Schema, fingerprint: &str) -> bool {

@@ -246,6 +246,119 @@ fn crash_round(rt: &tokio::runtime::Runtime, backend: Backend, full_run: Duratio
     (kills, gc.removed.len())
 }
 
+const COMPACT_ENV: &str = "TOUCHLINE_COMPACT_CHILD_STORE";
+/// Episodes of the compaction test's store, and how many of them are deleted.
+const COMPACT_EPISODES: u32 = 8;
+
+/// The compaction: every deleted episode's rows, whatever their age.
+#[test]
+#[ignore = "child process of `killed_compactions_never_damage_the_store`"]
+fn compact_child() {
+    let Ok(location) = std::env::var(COMPACT_ENV) else { return };
+    touchline_testkit::current_thread_runtime().block_on(async {
+        let store = open_spec(&location).await;
+        let request = touchline_store::CompactRequest {
+            older_than: Duration::ZERO,
+            ..Default::default()
+        };
+        touchline_store::compact(&store, &request).await.expect("compact");
+    });
+}
+
+/// A store of `COMPACT_EPISODES` episodes in one commit, all but every fourth deleted; the
+/// live ones' ids.
+async fn compactable(store: &Store) -> Vec<String> {
+    let mut txn = store.begin().await.expect("begin");
+    let episodes: Vec<_> = (0..COMPACT_EPISODES)
+        .map(|k| synthetic(&format!("ep-{k:02}"), &SHAPE, k))
+        .collect();
+    stage(&mut txn, &episodes).await.expect("stage");
+    txn.commit("episodes").await.expect("commit");
+    let (live, gone): (Vec<String>, Vec<String>) = episodes
+        .iter()
+        .map(|e| e.episode.id.to_string())
+        .partition(|id| id.ends_with("00") || id.ends_with("04"));
+    let request = touchline_store::EditRequest {
+        selection: touchline_store::EpisodeSelection {
+            episodes: gone,
+            ..Default::default()
+        },
+        edit: touchline_store::EpisodeEdit::Delete,
+        reason: Some("crash test".into()),
+        author: None,
+        all: false,
+        dry_run: false,
+    };
+    touchline_store::edit_episodes(store, &request).await.expect("delete");
+    live
+}
+
+/// After a compaction killed anywhere: the version is the one before or the compaction's,
+/// every version verifies, the live episodes read whole.
+async fn assert_compaction_consistent(store: &Store, base: u64, live: &[String]) -> u64 {
+    let latest = store.latest_version().await.expect("latest");
+    assert!(latest == base || latest == base + 1, "version {latest} after base {base}");
+    let report = store.verify(None).await.expect("verify runs");
+    assert!(report.ok(), "verify after a killed compaction: {:?}", report.problems);
+    let snapshot = store.snapshot(None).await.expect("snapshot");
+    let mut ids: Vec<String> = snapshot
+        .episodes()
+        .await
+        .expect("episodes")
+        .iter()
+        .map(|e| e.id.to_string())
+        .collect();
+    ids.sort();
+    assert_eq!(ids, live);
+    for id in live {
+        let frames = snapshot.frames(&touchline_store::EpisodeId::new(id.as_str()).expect("id")).await;
+        assert_eq!(frames.expect("frames").len(), SHAPE.frames as usize);
+    }
+    latest
+}
+
+#[test]
+fn killed_compactions_never_damage_the_store() {
+    let _alone = ALONE.lock();
+    let rt = touchline_testkit::current_thread_runtime();
+    for backend in backends("killed_compactions_never_damage_the_store") {
+        let spawn = |test: &TestStore| child_command(test, "compact_child", COMPACT_ENV, "").spawn().expect("spawn");
+        // How long one whole compaction takes here, now.
+        let (calibration, store) = rt.block_on(TestStore::new(backend));
+        rt.block_on(compactable(&store));
+        let started = Instant::now();
+        assert!(spawn(&calibration).wait().expect("child runs").success());
+        let full_run = started.elapsed();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(13);
+        let (mut kills, mut runs) = (0, 0);
+        while kills < kill_points().min(6) && runs < 40 {
+            runs += 1;
+            let (test, store) = rt.block_on(TestStore::new(backend));
+            let mut live = rt.block_on(compactable(&store));
+            live.sort();
+            let base = rt.block_on(store.latest_version()).expect("latest");
+            let mut child = spawn(&test);
+            std::thread::sleep(Duration::from_millis(
+                rng.random_range(0..full_run.as_millis().max(20) as u64),
+            ));
+            if child.try_wait().expect("poll").is_none() {
+                child.kill().expect("kill");
+                kills += 1;
+            }
+            let _ = child.wait();
+            rt.block_on(assert_compaction_consistent(&rt.block_on(test.reopen()), base, &live));
+            // Run again to the end: compacted once, and gc leaves only what is referenced.
+            assert!(spawn(&test).wait().expect("child runs").success());
+            let fresh = rt.block_on(test.reopen());
+            assert_eq!(rt.block_on(assert_compaction_consistent(&fresh, base, &live)), base + 1);
+            let gc = rt.block_on(fresh.gc(Duration::ZERO, false)).expect("gc");
+            assert_eq!(rt.block_on(count_objects(&test, "data")), gc.referenced_files, "{backend:?}");
+        }
+        assert!(kills > 0, "{backend:?}: no compaction was killed mid-run in {runs} runs");
+        eprintln!("{backend:?}: {kills} of {runs} compactions killed mid-run: 0 corrupt versions, 0 lost episodes");
+    }
+}
+
 const WRITER_ENV: &str = "TOUCHLINE_WRITER_CHILD";
 const WRITERS: u32 = 8;
 const SOURCES_PER_WRITER: u32 = 3;

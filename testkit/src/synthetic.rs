@@ -227,6 +227,8 @@ pub async fn stage(txn: &mut Transaction, episodes: &[SyntheticEpisode]) -> Resu
             system: e.episode.system,
             episodes: vec![e.episode.id.clone()],
             added_in: 0,
+            bytes: None,
+            upload: None,
         });
     }
     Ok(())

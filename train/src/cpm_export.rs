@@ -33,6 +33,9 @@ pub struct CpmExport {
     /// The sha256 of the checkpoint's `checkpoint.json`, which `cpm.json` names too (none
     /// for a model exported from memory).
     pub checkpoint_sha256: Option<String>,
+    /// The data the checkpoint was trained on, as it records it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lineage: Option<touchline_store::Lineage>,
 }
 
 /// `cpm.json`: the model's configuration, the action normaliser and pair spec of its batches,
@@ -67,6 +70,9 @@ pub struct CheckpointIdentity {
     pub step: u64,
     /// The store version it was trained from.
     pub store_version: Option<u64>,
+    /// The data it was trained on (store, version, episodes, spec hash), where recorded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lineage: Option<touchline_store::Lineage>,
 }
 
 /// What an export is made of: the model, the configuration of its run, the action normaliser
@@ -106,6 +112,7 @@ pub fn export_cpm(checkpoint: &Path, out: &Path) -> Result<CpmExport> {
         sha256,
         step: meta.state.step,
         store_version: meta.store_version,
+        lineage: meta.lineage.clone(),
     };
     write_cpm_export(
         &CpmExportSource {
@@ -165,5 +172,6 @@ pub fn write_cpm_export(source: &CpmExportSource<'_>, out: &Path) -> Result<CpmE
         tensors: tensors.len(),
         parameters,
         checkpoint_sha256: source.checkpoint.map(|c| c.sha256.clone()),
+        lineage: source.checkpoint.and_then(|c| c.lineage.clone()),
     })
 }

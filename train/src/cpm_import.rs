@@ -30,6 +30,8 @@ struct ImportDocument {
 struct ImportedFrom {
     step: u64,
     store_version: Option<u64>,
+    #[serde(default)]
+    lineage: Option<touchline_store::Lineage>,
 }
 
 fn bad(path: &Path, reason: impl Into<String>) -> TrainError {
@@ -64,7 +66,9 @@ pub fn import_cpm(export: &Path, out: &Path) -> Result<PathBuf> {
     let device = Device::flex();
     let weights = WeightFile::open(&export.join(CPM_WEIGHTS_FILE))?;
     let model = weights.load(doc.train.cpm.init(&device)?, &SamePaths::default())?;
-    let (step, store_version) = doc.checkpoint.as_ref().map_or((0, None), |c| (c.step, c.store_version));
+    let (step, store_version, lineage) = doc
+        .checkpoint
+        .map_or((0, None, None), |c| (c.step, c.store_version, c.lineage));
     let meta = CheckpointMeta {
         config: doc.train,
         state: TrainState {
@@ -73,6 +77,7 @@ pub fn import_cpm(export: &Path, out: &Path) -> Result<PathBuf> {
         },
         store_version,
         normalizer: doc.normalizer,
+        lineage,
     };
     Trainer::write_model_checkpoint(&model, &meta, out)
 }

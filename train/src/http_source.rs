@@ -16,6 +16,7 @@ pub struct HttpSource {
     client: Client,
     spec: PairSpec,
     version: Option<u64>,
+    episodes: Option<Vec<touchline_store::EpisodeId>>,
     runtime: tokio::runtime::Handle,
 }
 
@@ -27,6 +28,7 @@ impl HttpSource {
             client,
             spec,
             version: None,
+            episodes: None,
             runtime,
         }
     }
@@ -73,10 +75,38 @@ impl BatchSource for HttpSource {
             status: response.status().as_u16(),
             message: "the answer has no x-touchline-shard-batches header".into(),
         })?;
+        // The stream's schema names the episodes the spec resolved to (`touchline.pairs`):
+        // the run's lineage. An answer without it leaves the lineage unknown, not the run.
+        if self.episodes.is_none()
+            && let Ok(body) = self.runtime.block_on(response.bytes())
+        {
+            self.episodes = resolved_episodes(&body);
+        }
         Ok(usize::try_from(batches).unwrap_or(usize::MAX))
     }
 
     fn version(&self) -> Option<u64> {
         self.version
     }
+
+    fn lineage(&self) -> Option<touchline_store::Lineage> {
+        Some(touchline_store::Lineage {
+            store: self.client.base_url().to_owned(),
+            version: self.version?,
+            episodes: self.episodes.clone()?,
+            spec_sha256: Some(crate::source::spec_sha256(&self.spec)),
+        })
+    }
+}
+
+/// The episode ids in an Arrow IPC stream's `touchline.pairs` schema metadata.
+fn resolved_episodes(body: &[u8]) -> Option<Vec<touchline_store::EpisodeId>> {
+    let reader = arrow::ipc::reader::StreamReader::try_new(std::io::Cursor::new(body), None).ok()?;
+    let pairs: serde_json::Value = serde_json::from_str(reader.schema().metadata().get("touchline.pairs")?).ok()?;
+    pairs
+        .get("episodes")?
+        .as_array()?
+        .iter()
+        .map(|id| touchline_store::EpisodeId::new(id.as_str()?).ok())
+        .collect()
 }

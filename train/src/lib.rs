@@ -34,6 +34,7 @@ mod embed;
 mod error;
 mod guidance;
 mod http_source;
+mod lineage;
 mod nn;
 mod resnet;
 mod run;
@@ -58,6 +59,7 @@ pub use embed::{EMBEDDINGS_ATTACHMENT, EmbedReport, EmbeddingsInfo, FrozenEncode
 pub use error::{Result, TrainError};
 pub use guidance::{GuidanceError, GuidanceSteps, Sampler, SamplingStep, guide_epsilon, guide_velocity, guided_steps};
 pub use http_source::HttpSource;
+pub use lineage::{ArtifactLineage, artifact_lineage};
 pub use nn::{
     Attention, Block, BlockShape, IMAGENET_MEAN, IMAGENET_STD, LayerScale, Mlp, images_to_tensor, l2_normalize,
 };

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use burn::prelude::*;
 use touchline_client::Client;
-use touchline_store::{EpisodeId, Snapshot, Store, error_line};
+use touchline_store::{EpisodeId, Lineage, Snapshot, Store, UseKind, UseRecord, error_line};
 use touchline_transforms::{Holdout, NoiseMode, PairSampler, PairSpec, SplitPart};
 
 use crate::cpm::Cpm;
@@ -122,6 +122,7 @@ pub fn train_cpm(
         None => None,
         Some(_) => validation_source(batches, validation_spec, events),
     };
+    trainer.add_lineage(validation.as_ref().and_then(|v| v.lineage()));
     let state = trainer.state();
     events(RunEvent::Started {
         total_steps: state.total_steps,
@@ -137,7 +138,29 @@ pub fn train_cpm(
     let history = trainer.run(source.as_mut(), validation, plan.out, plan.max_steps, &mut |m| {
         events(RunEvent::Metrics(m));
     })?;
+    if let (Batches::Store(store), Some(lineage)) = (batches, trainer.lineage()) {
+        register_run(store, plan.out, trainer.state().step, lineage.clone(), events);
+    }
     Ok(history.last().cloned())
+}
+
+/// Registers the run folder with the store it trained from, so that the store can say which
+/// checkpoints used an episode. A registration that fails is said and does not fail the run:
+/// the checkpoints, which record their lineage themselves, are written.
+fn register_run(store: &Store, out: &Path, step: u64, lineage: Lineage, events: &mut dyn FnMut(RunEvent<'_>)) {
+    let location = std::path::absolute(out).unwrap_or_else(|_| out.to_owned());
+    let mut record = UseRecord::new(UseKind::Checkpoint, location.display().to_string(), lineage);
+    record.detail = Some(format!("step {step}"));
+    let registered = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())
+        .and_then(|rt| rt.block_on(store.register_use(&record)).map_err(|e| error_line(&e)));
+    if let Err(reason) = registered {
+        events(RunEvent::Note(format!(
+            "the run is not registered with the store ({reason}); its checkpoints record their lineage"
+        )));
+    }
 }
 
 /// The validation side, or none where it holds nothing (fewer than two episodes, on either

@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use arrow::array::RecordBatch;
 use futures::StreamExt;
-use touchline_store::Store;
+use touchline_store::{Lineage, Store};
 use touchline_transforms::{PairSampler, PairSpec};
 
 use crate::error::{Result, TrainError, invalid};
@@ -20,6 +20,7 @@ pub struct LocalSource {
     sampler: Arc<PairSampler>,
     runtime: tokio::runtime::Runtime,
     version: u64,
+    store: String,
 }
 
 impl LocalSource {
@@ -41,6 +42,7 @@ impl LocalSource {
             sampler: Arc::new(sampler),
             runtime,
             version,
+            store: store.location().to_owned(),
         })
     }
 
@@ -75,4 +77,20 @@ impl BatchSource for LocalSource {
     fn version(&self) -> Option<u64> {
         Some(self.version)
     }
+
+    fn lineage(&self) -> Option<Lineage> {
+        Some(Lineage {
+            store: self.store.clone(),
+            version: self.version,
+            episodes: self.sampler.episode_ids(),
+            spec_sha256: Some(spec_sha256(self.sampler.spec())),
+        })
+    }
+}
+
+/// sha256 of the spec's JSON (its fields in declaration order, so one spec gives one hash).
+pub(crate) fn spec_sha256(spec: &PairSpec) -> String {
+    use sha2::Digest as _;
+    let json = serde_json::to_vec(spec).unwrap_or_default();
+    hex::encode(sha2::Sha256::digest(&json))
 }

@@ -11,6 +11,7 @@ use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::store::ModuleRecord;
 use serde::{Deserialize, Serialize};
+use touchline_store::Lineage;
 use touchline_transforms::{FittedNormalizer, NormalizerSpec, PairSpec};
 
 use crate::batch::{ActionColumn, TrainBatch, embedding_columns, image_columns};
@@ -279,6 +280,11 @@ pub trait BatchSource {
     fn batches_per_epoch(&mut self) -> Result<usize>;
     /// The store version the batches come from.
     fn version(&self) -> Option<u64>;
+    /// The store, version, episodes and spec the batches come from, where the source knows
+    /// them (recorded in the checkpoints and registered with the store).
+    fn lineage(&self) -> Option<Lineage> {
+        None
+    }
 }
 
 /// Where a run stands; saved in every checkpoint.
@@ -309,6 +315,10 @@ pub struct CheckpointMeta {
     /// scale * a + offset to get actions back. Fitted once, on the training split (or given),
     /// and the one validation, scoring and guidance use (`config.spec.normalizer` holds it too).
     pub normalizer: Option<FittedNormalizer>,
+    /// The data the run trained and validated on: the store, its version, the episodes and
+    /// the spec's hash (none for checkpoints of earlier builds and runs over HTTP).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lineage: Option<Lineage>,
 }
 
 /// One line of `metrics.jsonl`.
@@ -501,6 +511,7 @@ pub struct Trainer {
     device: Device,
     store_version: Option<u64>,
     normalizer: Option<FittedNormalizer>,
+    lineage: Option<Lineage>,
     started: Instant,
     samples: u64,
 }
@@ -566,6 +577,7 @@ impl Trainer {
             device,
             store_version: source.version(),
             normalizer,
+            lineage: source.lineage(),
             started: Instant::now(),
             samples: 0,
         })
@@ -623,6 +635,7 @@ impl Trainer {
             device,
             store_version: meta.store_version,
             normalizer: meta.normalizer,
+            lineage: meta.lineage,
             started: Instant::now(),
             samples: 0,
         })
@@ -636,6 +649,24 @@ impl Trainer {
     /// The configuration (with the input shape filled in).
     pub fn config(&self) -> &TrainConfig {
         &self.config
+    }
+
+    /// The data the run used, as its checkpoints record it.
+    pub fn lineage(&self) -> Option<&Lineage> {
+        self.lineage.as_ref()
+    }
+
+    /// Adds the episodes of another source of the same store version (the validation side)
+    /// to what the checkpoints record as used.
+    pub fn add_lineage(&mut self, other: Option<Lineage>) {
+        let (Some(lineage), Some(other)) = (self.lineage.as_mut(), other) else {
+            return;
+        };
+        if lineage.store == other.store && lineage.version == other.version {
+            lineage.episodes.extend(other.episodes);
+            lineage.episodes.sort();
+            lineage.episodes.dedup();
+        }
     }
 
     /// The run's action normaliser (fitted on the training split, or given).
@@ -744,6 +775,7 @@ impl Trainer {
             state: self.state,
             store_version: self.store_version,
             normalizer: self.normalizer.clone(),
+            lineage: self.lineage.clone(),
         };
         write_checkpoint_folder(&self.model, &meta, Some(&optimizer[..]), dir)
     }

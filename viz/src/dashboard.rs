@@ -1,5 +1,6 @@
-//! The dashboard: one self-contained HTML page (no scripts, no network requests), its charts
-//! drawn as SVG on the server. It answers the paper's questions at a glance: the "User study"
+//! The dashboard: one self-contained HTML page (no scripts, no network requests; the service's
+//! drill-down adds one small script, its edit form: see `curation`), its charts drawn as SVG
+//! on the server. It answers the paper's questions at a glance: the "User study"
 //! table per collection system, the metric distributions side by side, the trajectories of
 //! one task overlaid per system (top and side view), feasibility-score curves, and a drill-down
 //! per episode with a link to its Rerun recording.
@@ -169,6 +170,8 @@ pub struct EpisodeCard {
     pub scores: Vec<(u32, f32)>,
     /// Mean feasibility score per observation offset (frames), where scored.
     pub by_offset: Vec<(i32, f64)>,
+    /// Its edits, oldest first (docs/CURATION.md).
+    pub history: Vec<touchline_store::EditEntry>,
 }
 
 /// Everything the page shows, gathered once (the service and the CLI draw the same data).
@@ -189,6 +192,11 @@ pub struct DashboardData {
     pub episode_href: String,
     /// Link of an episode's Rerun recording, `{id}` replaced; none: no link.
     pub recording_href: Option<String>,
+    /// Attempts, valid data and length per system per operator (the paper's user study).
+    pub operators: Vec<GroupQuality>,
+    /// The edit route of an episode, `{id}` replaced (the service's pages); none: the
+    /// drill-down shows the edit history without the edit form.
+    pub edit_api: Option<String>,
 }
 
 /// Reads what the page shows of `version` (the latest if `None`). Reads only: missing
@@ -208,14 +216,18 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
     .await?;
     let analytics = |e: touchline_analytics::AnalyticsError| VizError::Analytics(e.to_string());
     // polars' aggregates are CPU work: a CPU task, off the runtime (a server's) threads.
-    let (run, systems, system_tasks) = touchline_store::spawn_cpu("the dashboard's quality aggregates", move || {
-        let systems = aggregate(&run, GroupBy::System)?;
-        let system_tasks = aggregate(&run, GroupBy::SystemAndTask)?;
-        Ok::<_, touchline_analytics::AnalyticsError>((run, systems, system_tasks))
-    })
-    .await?
-    .map_err(analytics)?;
+    let (run, systems, system_tasks, operators) =
+        touchline_store::spawn_cpu("the dashboard's quality aggregates", move || {
+            let systems = aggregate(&run, GroupBy::System)?;
+            let system_tasks = aggregate(&run, GroupBy::SystemAndTask)?;
+            let operators = aggregate(&run, GroupBy::SystemAndOperator)?;
+            Ok::<_, touchline_analytics::AnalyticsError>((run, systems, system_tasks, operators))
+        })
+        .await?
+        .map_err(analytics)?;
     let snapshot = store.snapshot(Some(version)).await?;
+    let mut operators = operators;
+    touchline_analytics::add_ratings(&mut operators, &snapshot.operator_ratings()?);
     let mut episodes = Vec::with_capacity(run.episodes.len());
     for record in run.episodes {
         let tracks = snapshot.arm_tracks(&record.id).await?;
@@ -238,11 +250,16 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
         let stored = stored_scores(&snapshot, &record.id).await?;
         let scores = stored.as_ref().map(|s| s.own()).unwrap_or_default();
         let by_offset = stored.as_ref().map(|s| s.mean_by_offset()).unwrap_or_default();
+        let history = snapshot
+            .curation(&record.id)
+            .map(|c| c.history.clone())
+            .unwrap_or_default();
         episodes.push(EpisodeCard {
             record,
             path,
             scores,
             by_offset,
+            history,
         });
     }
     episodes.sort_by(|a, b| {
@@ -256,10 +273,12 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
         episodes,
         episode_href: "#episode-{id}".into(),
         recording_href: None,
+        operators,
+        edit_api: None,
     })
 }
 
-fn escape(text: &str) -> String {
+pub(crate) fn escape(text: &str) -> String {
     text.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
@@ -317,6 +336,8 @@ pub fn dashboard_html(data: &DashboardData) -> String {
     page.push_str(&groups_table("systems", &data.systems, false));
     page.push_str("<h2>Per task</h2>\n");
     page.push_str(&groups_table("system-tasks", &data.system_tasks, true));
+    page.push_str("<h2>Per operator</h2>\n");
+    page.push_str(&crate::curation::operators_table(&data.operators));
     page.push_str("<h2>Distributions per system</h2>\n<div class=\"charts\" id=\"distributions\">\n");
     for metric in MetricRow::ALL {
         if let Some(value) = metric.episode {
@@ -742,7 +763,9 @@ fn episode_section(data: &DashboardData, card: &EpisodeCard) -> String {
             );
         }
     }
-    out.push_str("</tbody></table><div class=\"charts\">");
+    out.push_str("</tbody></table>");
+    out.push_str(&crate::curation::curation_html(card, data.edit_api.as_deref()));
+    out.push_str("<div class=\"charts\">");
     if card.path.len() > 1 {
         out.push_str(&trajectory_svg(
             "top view (x, y)",
@@ -798,6 +821,7 @@ mod tests {
             joint_sparc: f64::NAN,
             joint_idle_fraction: f64::NAN,
             joint_consistency: None,
+            satisfaction: None,
         }
     }
 
@@ -834,6 +858,7 @@ mod tests {
             path: vec![[0.0, 0.0, 0.0], [0.1, 0.05, 0.02], [0.2, 0.0, 0.04]],
             scores: vec![(0, 0.1), (1, 0.3)],
             by_offset: vec![(-3, 0.2), (0, 0.6), (3, 0.25)],
+            history: Vec::new(),
         }
     }
 
@@ -849,7 +874,25 @@ mod tests {
             ],
             episode_href: "#episode-{id}".into(),
             recording_href: Some("rec/{id}.rrd".into()),
+            operators: vec![],
+            edit_api: None,
         }
+    }
+
+    #[test]
+    fn the_operator_table_counts_as_the_user_study_does() {
+        let mut g = group("tacumi", 0.8, 1.0);
+        g.operator = Some("Ada & Bo".into());
+        let table = crate::curation::operators_table(std::slice::from_ref(&g));
+        assert!(table.contains("Ada &amp; Bo"), "{table}");
+        assert!(table.contains(&format!(
+            "data-key=\"attempts\" data-value=\"{0}\">{0}</td>",
+            g.attempts
+        )));
+        assert!(
+            table.contains("data-key=\"valid_rate\" data-value=\"0.8\">80</td>"),
+            "{table}"
+        );
     }
 
     #[test]

@@ -14,6 +14,7 @@
 
 #![cfg_attr(not(test), warn(clippy::indexing_slicing))]
 
+mod curation;
 mod dashboard;
 mod error;
 mod files;

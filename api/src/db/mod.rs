@@ -45,9 +45,35 @@ impl MigrationSource<'static> for Embedded {
                     Cow::Borrowed(include_str!("../../migrations/0002_exports.sql")),
                     false,
                 ),
+                Migration::new(
+                    3,
+                    Cow::Borrowed("upload operator"),
+                    MigrationType::Simple,
+                    Cow::Borrowed(include_str!("../../migrations/0003_upload_operator.sql")),
+                    false,
+                ),
             ])
         })
     }
+}
+
+/// An upload about to receive its bytes.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct NewUpload<'a> {
+    /// Its id.
+    pub id: &'a str,
+    /// The file name (made safe).
+    pub filename: &'a str,
+    /// The collection system the client named.
+    pub system: Option<&'a str>,
+    /// The total size the client announced.
+    pub declared_size: Option<i64>,
+    /// Where its bytes go.
+    pub path: &'a str,
+    /// The token that makes it.
+    pub created_by: &'a str,
+    /// The operator the client named.
+    pub operator: Option<&'a str>,
 }
 
 /// What a token may do; each role may do what the ones before it may.
@@ -182,6 +208,7 @@ fn upload_from(row: &AnyRow) -> Result<UploadRow> {
         job_id: row.try_get("job_id").map_err(get)?,
         created_by: row.try_get("created_by").map_err(get)?,
         created_ms: row.try_get("created_ms").map_err(get)?,
+        operator: row.try_get("operator").map_err(get)?,
     })
 }
 
@@ -207,8 +234,7 @@ fn job_from(row: &AnyRow) -> Result<JobRow> {
     })
 }
 
-const UPLOAD_COLUMNS: &str =
-    "id, filename, system, declared_size, received, sha256, kind, state, path, job_id, created_by, created_ms";
+const UPLOAD_COLUMNS: &str = "id, filename, system, declared_size, received, sha256, kind, state, path, job_id, created_by, created_ms, operator";
 const JOB_COLUMNS: &str =
     "id, upload_id, state, stage, done, total, error, report, version, attempts, created_ms, updated_ms";
 
@@ -386,28 +412,22 @@ impl Db {
 
     // -- uploads -----------------------------------------------------------------------------
 
-    /// Records a new upload receiving into `path`.
-    pub async fn create_upload(
-        &self,
-        id: &str,
-        filename: &str,
-        system: Option<&str>,
-        declared_size: Option<i64>,
-        path: &str,
-        created_by: &str,
-    ) -> Result<UploadRow> {
+    /// Records a new upload receiving into its `path`.
+    pub(crate) async fn create_upload(&self, new: &NewUpload<'_>) -> Result<UploadRow> {
         let now = now_ms();
+        let id = new.id;
         sqlx::query(
-            "INSERT INTO uploads (id, filename, system, declared_size, received, state, path, created_by, created_ms, updated_ms) \
-             VALUES ($1, $2, $3, $4, 0, 'receiving', $5, $6, $7, $7)",
+            "INSERT INTO uploads (id, filename, system, declared_size, received, state, path, created_by, created_ms, updated_ms, operator) \
+             VALUES ($1, $2, $3, $4, 0, 'receiving', $5, $6, $7, $7, $8)",
         )
         .bind(id)
-        .bind(filename)
-        .bind(system)
-        .bind(declared_size)
-        .bind(path)
-        .bind(created_by)
+        .bind(new.filename)
+        .bind(new.system)
+        .bind(new.declared_size)
+        .bind(new.path)
+        .bind(new.created_by)
         .bind(now)
+        .bind(new.operator)
         .execute(&self.pool)
         .await
         .map_err(db_error("recording an upload"))?;

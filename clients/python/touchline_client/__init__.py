@@ -72,12 +72,13 @@ class Client:
 
     # -- uploads and jobs ------------------------------------------------------------------
 
-    def upload(self, path: str, system: Optional[str] = None) -> Dict[str, Any]:
+    def upload(self, path: str, system: Optional[str] = None, operator: Optional[str] = None) -> Dict[str, Any]:
         """Uploads a recording (MCAP file, or zip/tar of a dataset folder) in one request,
-        streamed from disk. Returns ``{"upload", "job", "duplicate"}``."""
+        streamed from disk. ``operator`` names who collected it (default: the token's name,
+        where the recording names no one). Returns ``{"upload", "job", "duplicate"}``."""
         size = os.path.getsize(path)
-        query = urllib.parse.urlencode({k: v for k, v in
-                                        {"filename": os.path.basename(path), "system": system}.items() if v is not None})
+        fields = {"filename": os.path.basename(path), "system": system, "operator": operator}
+        query = urllib.parse.urlencode({k: v for k, v in fields.items() if v is not None})
         with open(path, "rb") as file:
             return self._send_body("POST", f"/v1/uploads?{query}", file, size)
 

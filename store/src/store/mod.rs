@@ -26,6 +26,7 @@ mod snapshot;
 mod transaction;
 
 pub use builder::StoreBuilder;
+pub(crate) use snapshot::rows_without;
 pub use snapshot::{FrameSample, Snapshot};
 pub use transaction::{CommitOutcome, Transaction};
 
@@ -324,7 +325,10 @@ impl Store {
     /// A consistent read view of `version` (the latest when `None`).
     pub async fn snapshot(&self, version: Option<u64>) -> Result<Snapshot> {
         let version = match version {
-            Some(v) => v,
+            Some(v) => {
+                self.check_retained(v).await?;
+                v
+            }
             None => self.latest_version().await?,
         };
         Ok(Snapshot::new(self.clone(), Arc::new(self.manifest(version).await?)))
@@ -341,6 +345,8 @@ impl Store {
             sources: Vec::new(),
             attachments: BTreeMap::new(),
             edits: Vec::new(),
+            purged: std::collections::BTreeSet::new(),
+            merges: Vec::new(),
         })
     }
 

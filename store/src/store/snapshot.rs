@@ -256,32 +256,7 @@ impl Snapshot {
     /// A whole file's batches without the rows of deleted episodes (found by the file's
     /// episode spans, so no column is decoded for it).
     fn without_deleted(&self, file: &DataFile, batches: Vec<RecordBatch>) -> Result<Vec<RecordBatch>> {
-        if !file.episodes.iter().any(|s| self.is_deleted(&s.episode)) {
-            return Ok(batches);
-        }
-        let dropped: Vec<std::ops::Range<u64>> = file
-            .episodes
-            .iter()
-            .filter(|s| self.is_deleted(&s.episode))
-            .map(|s| s.first_row..s.first_row + s.rows)
-            .collect();
-        let mut out = Vec::with_capacity(batches.len());
-        let mut offset = 0u64;
-        for batch in batches {
-            let rows = batch.num_rows() as u64;
-            let mask: arrow::array::BooleanArray = (offset..offset + rows)
-                .map(|r| Some(!dropped.iter().any(|d| d.contains(&r))))
-                .collect();
-            offset += rows;
-            let kept = arrow::compute::filter_record_batch(&batch, &mask).map_err(|e| StoreError::CorruptDataFile {
-                path: file.path.clone(),
-                reason: e.to_string(),
-            })?;
-            if kept.num_rows() > 0 {
-                out.push(kept);
-            }
-        }
-        Ok(out)
+        rows_without(file, batches, |e| self.is_deleted(e))
     }
 
     /// All episodes of this version.
@@ -557,4 +532,39 @@ impl Snapshot {
         }
         Ok(out)
     }
+}
+
+/// `batches` (the whole of `file`, in order) without the rows of the episodes `drop` names,
+/// found by the file's episode spans, so no column is decoded for it.
+pub(crate) fn rows_without(
+    file: &DataFile,
+    batches: Vec<RecordBatch>,
+    drop: impl Fn(&EpisodeId) -> bool,
+) -> Result<Vec<RecordBatch>> {
+    if !file.episodes.iter().any(|s| drop(&s.episode)) {
+        return Ok(batches);
+    }
+    let dropped: Vec<std::ops::Range<u64>> = file
+        .episodes
+        .iter()
+        .filter(|s| drop(&s.episode))
+        .map(|s| s.first_row..s.first_row + s.rows)
+        .collect();
+    let mut out = Vec::with_capacity(batches.len());
+    let mut offset = 0u64;
+    for batch in batches {
+        let rows = batch.num_rows() as u64;
+        let mask: arrow::array::BooleanArray = (offset..offset + rows)
+            .map(|r| Some(!dropped.iter().any(|d| d.contains(&r))))
+            .collect();
+        offset += rows;
+        let kept = arrow::compute::filter_record_batch(&batch, &mask).map_err(|e| StoreError::CorruptDataFile {
+            path: file.path.clone(),
+            reason: e.to_string(),
+        })?;
+        if kept.num_rows() > 0 {
+            out.push(kept);
+        }
+    }
+    Ok(out)
 }

@@ -43,6 +43,8 @@ pub struct Transaction {
     pub(super) sources: Vec<SourceRecord>,
     pub(super) attachments: BTreeMap<String, serde_json::Value>,
     pub(super) edits: Vec<PendingEdit>,
+    pub(super) purged: BTreeSet<EpisodeId>,
+    pub(super) merges: Vec<(String, Vec<String>, serde_json::Value)>,
 }
 
 /// An edit staged for some episodes, applied on whichever version the commit lands on.
@@ -89,6 +91,11 @@ impl Transaction {
         Ok(())
     }
 
+    /// Bytes of the data files this transaction has added so far.
+    pub fn added_bytes(&self) -> u64 {
+        self.added.values().flatten().map(|f| f.size).sum()
+    }
+
     /// Writes `batches` as one new data file of `table`.
     pub async fn write_table(&mut self, table: TableName, batches: &[RecordBatch]) -> Result<()> {
         let mut writer = self.table_writer(table)?;
@@ -116,6 +123,19 @@ impl Transaction {
         self.removed.insert(table.clone(), files);
     }
 
+    /// Drops the files `paths` of `table` from the new version (compaction writes their
+    /// live rows anew). A file a concurrent commit removed already makes the commit conflict.
+    pub fn remove_files(&mut self, table: &TableName, paths: impl IntoIterator<Item = String>) {
+        self.removed.entry(table.clone()).or_default().extend(paths);
+    }
+
+    /// Marks deleted `episodes` as purged: compaction dropped some of their rows, so they
+    /// can no longer be restored. Each must still be deleted in the version the commit lands
+    /// on (a concurrent restore is a conflict).
+    pub fn purge_episodes(&mut self, episodes: impl IntoIterator<Item = EpisodeId>) {
+        self.purged.extend(episodes);
+    }
+
     /// Records the source these changes came from; a commit of a source already in the
     /// store does nothing and says so.
     pub fn record_source(&mut self, source: SourceRecord) {
@@ -125,6 +145,18 @@ impl Transaction {
     /// Attaches a named JSON document to the new version (replacing one of the same name).
     pub fn attach(&mut self, name: impl Into<String>, value: serde_json::Value) {
         self.attachments.insert(name.into(), value);
+    }
+
+    /// Sets `value` at `path` (object keys) inside the attachment `name` of whichever
+    /// version the commit lands on, keeping the rest of it: concurrent writers of different
+    /// keys never lose each other's.
+    pub fn merge_attachment(
+        &mut self,
+        name: impl Into<String>,
+        path: impl IntoIterator<Item = String>,
+        value: serde_json::Value,
+    ) {
+        self.merges.push((name.into(), path.into_iter().collect(), value));
     }
 
     /// Stages `edit` for `episodes` (each must be in the version the commit lands on): no data
@@ -241,7 +273,23 @@ impl Transaction {
         } else {
             OperationKind::Append
         };
-        let episode_edits = self.apply_edits(base, &tables, version)?;
+        let mut episode_edits = self.apply_edits(base, &tables, version)?;
+        for episode in &self.purged {
+            match episode_edits.get_mut(episode) {
+                Some(curation) if curation.deleted => {
+                    curation.purged_in.get_or_insert(version);
+                }
+                _ => {
+                    return Err(StoreError::CommitConflict {
+                        version,
+                        reason: format!(
+                            "episode {episode}, whose rows this compaction drops, is not deleted in version {} (restored meanwhile): compact again",
+                            base.version
+                        ),
+                    });
+                }
+            }
+        }
         let mut sources = base.sources.clone();
         sources.extend(self.sources.iter().cloned().map(|mut s| {
             s.added_in = version;
@@ -249,6 +297,10 @@ impl Transaction {
         }));
         let mut attachments = base.attachments.clone();
         attachments.extend(self.attachments.clone());
+        for (name, path, value) in &self.merges {
+            let slot = attachments.entry(name.clone()).or_insert(serde_json::Value::Null);
+            set_at(slot, path, value.clone());
+        }
         Ok(Manifest {
             format_version: FORMAT_VERSION,
             version,
@@ -298,7 +350,19 @@ impl Transaction {
                         ),
                     });
                 }
-                out.entry(episode.clone()).or_default().record(EditEntry {
+                let curation = out.entry(episode.clone()).or_default();
+                if pending.edit == EpisodeEdit::Restore
+                    && let Some(purged) = curation.purged_in
+                {
+                    return Err(StoreError::EditRefused {
+                        edit: "restore",
+                        version: base.version,
+                        reason: format!(
+                            "episode {episode}'s rows were removed by store compact in version {purged}: it can no longer be restored"
+                        ),
+                    });
+                }
+                curation.record(EditEntry {
                     version,
                     at,
                     author: pending.author.clone(),
@@ -308,5 +372,24 @@ impl Transaction {
             }
         }
         Ok(out)
+    }
+}
+
+/// Sets `value` at `path` (object keys) under `slot`, making objects of what is not one.
+fn set_at(slot: &mut serde_json::Value, path: &[String], value: serde_json::Value) {
+    match path.split_first() {
+        None => *slot = value,
+        Some((key, rest)) => {
+            if !slot.is_object() {
+                *slot = serde_json::Value::Object(serde_json::Map::new());
+            }
+            if let Some(object) = slot.as_object_mut() {
+                set_at(
+                    object.entry(key.clone()).or_insert(serde_json::Value::Null),
+                    rest,
+                    value,
+                );
+            }
+        }
     }
 }
