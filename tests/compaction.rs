@@ -62,6 +62,7 @@ fn dir_bytes(dir: &Path) -> u64 {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[expect(clippy::too_many_lines, reason = "one store through compaction, gc and retention")]
 async fn compaction_rewrites_mostly_deleted_files_and_gc_frees_them_past_the_retention() {
     let dir = tempfile::tempdir().unwrap();
     let store_dir = dir.path().join("store");

@@ -689,7 +689,10 @@ fn operators_rate_the_systems_and_quality_shows_it_beside_their_attempts() {
         &["--json", "episodes", "set", "operator", "Ada", "--episodes", &first],
     ));
     // Two raters at once, each from the same version: both ratings stay.
-    let (a, b) = (touchline_testkit::local_store(root), touchline_testkit::local_store(root));
+    let (a, b) = (
+        touchline_testkit::local_store(root),
+        touchline_testkit::local_store(root),
+    );
     rt.block_on(async {
         let (ra, rb) = tokio::join!(
             touchline_store::rate_operator(&a, "Ada", CollectionSystem::TacUmi, 9.6, Some("ana".into()), None),

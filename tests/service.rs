@@ -355,7 +355,11 @@ async fn the_auth_matrix_holds_on_every_route() {
                     None
                 } else if path.starts_with("/v1/tokens") || path == "/v1/audit" {
                     Some(2)
-                } else if path.starts_with("/v1/uploads") && method != "get" {
+                } else if (path.starts_with("/v1/uploads") && method != "get")
+                    || path == "/v1/episodes/edit"
+                    || (path == "/v1/episodes/{id}" && method == "patch")
+                {
+                    // Uploads and edits (an uploader edits only the episodes of their uploads).
                     Some(1)
                 } else {
                     Some(0)

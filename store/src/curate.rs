@@ -294,7 +294,9 @@ fn purged_refusal(version: u64, episode: &str, purged: u64) -> StoreError {
     refused(
         &EpisodeEdit::Restore,
         version,
-        &format!("episode {episode}'s rows were removed by store compact in version {purged}: it can no longer be restored"),
+        &format!(
+            "episode {episode}'s rows were removed by store compact in version {purged}: it can no longer be restored"
+        ),
     )
 }
 

@@ -254,7 +254,9 @@ const COMPACT_EPISODES: u32 = 8;
 #[test]
 #[ignore = "child process of `killed_compactions_never_damage_the_store`"]
 fn compact_child() {
-    let Ok(location) = std::env::var(COMPACT_ENV) else { return };
+    let Ok(location) = std::env::var(COMPACT_ENV) else {
+        return;
+    };
     touchline_testkit::current_thread_runtime().block_on(async {
         let store = open_spec(&location).await;
         let request = touchline_store::CompactRequest {
@@ -297,7 +299,10 @@ async fn compactable(store: &Store) -> Vec<String> {
 /// every version verifies, the live episodes read whole.
 async fn assert_compaction_consistent(store: &Store, base: u64, live: &[String]) -> u64 {
     let latest = store.latest_version().await.expect("latest");
-    assert!(latest == base || latest == base + 1, "version {latest} after base {base}");
+    assert!(
+        latest == base || latest == base + 1,
+        "version {latest} after base {base}"
+    );
     let report = store.verify(None).await.expect("verify runs");
     assert!(report.ok(), "verify after a killed compaction: {:?}", report.problems);
     let snapshot = store.snapshot(None).await.expect("snapshot");
@@ -311,7 +316,9 @@ async fn assert_compaction_consistent(store: &Store, base: u64, live: &[String])
     ids.sort();
     assert_eq!(ids, live);
     for id in live {
-        let frames = snapshot.frames(&touchline_store::EpisodeId::new(id.as_str()).expect("id")).await;
+        let frames = snapshot
+            .frames(&touchline_store::EpisodeId::new(id.as_str()).expect("id"))
+            .await;
         assert_eq!(frames.expect("frames").len(), SHAPE.frames as usize);
     }
     latest
@@ -322,7 +329,11 @@ fn killed_compactions_never_damage_the_store() {
     let _alone = ALONE.lock();
     let rt = touchline_testkit::current_thread_runtime();
     for backend in backends("killed_compactions_never_damage_the_store") {
-        let spawn = |test: &TestStore| child_command(test, "compact_child", COMPACT_ENV, "").spawn().expect("spawn");
+        let spawn = |test: &TestStore| {
+            child_command(test, "compact_child", COMPACT_ENV, "")
+                .spawn()
+                .expect("spawn")
+        };
         // How long one whole compaction takes here, now.
         let (calibration, store) = rt.block_on(TestStore::new(backend));
         rt.block_on(compactable(&store));
@@ -352,9 +363,16 @@ fn killed_compactions_never_damage_the_store() {
             let fresh = rt.block_on(test.reopen());
             assert_eq!(rt.block_on(assert_compaction_consistent(&fresh, base, &live)), base + 1);
             let gc = rt.block_on(fresh.gc(Duration::ZERO, false)).expect("gc");
-            assert_eq!(rt.block_on(count_objects(&test, "data")), gc.referenced_files, "{backend:?}");
+            assert_eq!(
+                rt.block_on(count_objects(&test, "data")),
+                gc.referenced_files,
+                "{backend:?}"
+            );
         }
-        assert!(kills > 0, "{backend:?}: no compaction was killed mid-run in {runs} runs");
+        assert!(
+            kills > 0,
+            "{backend:?}: no compaction was killed mid-run in {runs} runs"
+        );
         eprintln!("{backend:?}: {kills} of {runs} compactions killed mid-run: 0 corrupt versions, 0 lost episodes");
     }
 }
