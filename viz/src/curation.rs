@@ -7,8 +7,9 @@
 use std::fmt::Write as _;
 
 use touchline_analytics::GroupQuality;
+use touchline_store::{EditEntry, EpisodeRecord};
 
-use crate::dashboard::{EpisodeCard, escape};
+use crate::html::escape;
 
 /// Attempts, valid data, valid rate and length per system per operator, as the paper's user
 /// study reports them (attempts: every recorded episode, failed and invalid ones included).
@@ -42,8 +43,7 @@ pub(crate) fn operators_table(groups: &[GroupQuality]) -> String {
 
 /// The episode's tags and edit history; with `edit_api` (the service's route, `{id}`
 /// replaced), the edit form and its script.
-pub(crate) fn curation_html(card: &EpisodeCard, edit_api: Option<&str>) -> String {
-    let e = &card.record;
+pub(crate) fn curation_html(e: &EpisodeRecord, history: &[EditEntry], edit_api: Option<&str>) -> String {
     let mut out = String::from("<div class=\"curation\"><h3>Curation</h3><p id=\"tags\">tags: ");
     if e.tags.is_empty() {
         out.push_str("none");
@@ -52,11 +52,11 @@ pub(crate) fn curation_html(card: &EpisodeCard, edit_api: Option<&str>) -> Strin
         let _ = write!(out, "<span class=\"tag\">{}</span> ", escape(tag));
     }
     out.push_str("</p>");
-    if card.history.is_empty() {
+    if history.is_empty() {
         out.push_str("<p id=\"history-none\">No edit: as ingested.</p>");
     } else {
         out.push_str("<table id=\"history\"><thead><tr><th>version</th><th>when</th><th>who</th><th>edit</th><th>why</th></tr></thead><tbody>");
-        for entry in &card.history {
+        for entry in history {
             let edit = serde_json::to_value(&entry.edit)
                 .map(|v| v.to_string())
                 .unwrap_or_default();
@@ -128,11 +128,11 @@ const CURATE_SCRIPT: &str = r#"(function () {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use touchline_store::{EditEntry, EpisodeEdit, EpisodeId, EpisodeRecord};
+    use touchline_store::{EpisodeEdit, EpisodeId};
 
-    fn card() -> EpisodeCard {
-        EpisodeCard {
-            record: EpisodeRecord {
+    fn card() -> (EpisodeRecord, Vec<EditEntry>) {
+        (
+            EpisodeRecord {
                 id: EpisodeId::new("tacumi-abc-000").unwrap(),
                 system: touchline_store::CollectionSystem::TacUmi,
                 task: "wipe".into(),
@@ -156,10 +156,7 @@ mod tests {
                 recorded_action_names: None,
                 tags: vec!["week-50".into()],
             },
-            path: vec![],
-            scores: vec![],
-            by_offset: vec![],
-            history: vec![EditEntry {
+            vec![EditEntry {
                 version: 4,
                 at: chrono_now(),
                 author: Some("<ana>".into()),
@@ -169,7 +166,7 @@ mod tests {
                     reason: Some("slipped".into()),
                 },
             }],
-        }
+        )
     }
 
     fn chrono_now() -> chrono::DateTime<chrono::Utc> {
@@ -178,13 +175,13 @@ mod tests {
 
     #[test]
     fn the_history_and_tags_show_escaped_and_the_form_only_where_there_is_a_route() {
-        let card = card();
-        let static_page = curation_html(&card, None);
+        let (record, history) = card();
+        let static_page = curation_html(&record, &history, None);
         assert!(static_page.contains("<span class=\"tag\">week-50</span>"));
         assert!(static_page.contains("&lt;ana&gt;") && !static_page.contains("<ana>"));
         assert!(static_page.contains("set_valid"), "{static_page}");
         assert!(!static_page.contains("<script") && !static_page.contains("<form"));
-        let served = curation_html(&card, Some("/v1/episodes/{id}"));
+        let served = curation_html(&record, &history, Some("/v1/episodes/{id}"));
         assert!(served.contains("data-api=\"/v1/episodes/tacumi-abc-000\""), "{served}");
         assert!(served.contains("sessionStorage") && served.contains("Bearer"));
         assert!(!served.contains("cookie"));

@@ -13,6 +13,7 @@ use touchline_store::{CollectionSystem, EpisodeRecord, Store};
 use touchline_transforms::{QualityOptions, quality_metrics};
 
 use crate::error::{Result, VizError};
+use crate::html::escape;
 use crate::recording::{slug, system_rgb};
 use crate::views::stored_scores;
 
@@ -276,13 +277,6 @@ pub async fn dashboard_data(store: &Store, version: Option<u64>) -> Result<Dashb
         operators,
         edit_api: None,
     })
-}
-
-pub(crate) fn escape(text: &str) -> String {
-    text.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
 }
 
 fn fmt_value(v: Option<f64>) -> String {
@@ -764,7 +758,11 @@ fn episode_section(data: &DashboardData, card: &EpisodeCard) -> String {
         }
     }
     out.push_str("</tbody></table>");
-    out.push_str(&crate::curation::curation_html(card, data.edit_api.as_deref()));
+    out.push_str(&crate::curation::curation_html(
+        &card.record,
+        &card.history,
+        data.edit_api.as_deref(),
+    ));
     out.push_str("<div class=\"charts\">");
     if card.path.len() > 1 {
         out.push_str(&trajectory_svg(

@@ -18,6 +18,7 @@ mod curation;
 mod dashboard;
 mod error;
 mod files;
+mod html;
 mod recording;
 mod stream;
 mod views;
