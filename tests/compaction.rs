@@ -7,30 +7,11 @@
 
 mod support;
 
+use support::{json_of, touchline};
+
 use std::path::Path;
-use std::process::{Command, Output};
 
 use touchline_store::{EditRequest, EpisodeEdit, EpisodeSelection, Store, StoreError};
-
-fn touchline(store: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_touchline"))
-        .arg("--store")
-        .arg(store)
-        .args(args)
-        .env("TOUCHLINE_USER", "ana")
-        .output()
-        .unwrap()
-}
-
-fn ok(output: &Output) -> serde_json::Value {
-    assert!(
-        output.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_slice(&output.stdout).unwrap()
-}
 
 async fn delete(store: &Store, episodes: Vec<String>) {
     let request = EditRequest {
@@ -81,7 +62,7 @@ async fn compaction_rewrites_mostly_deleted_files_and_gc_frees_them_past_the_ret
     let deleted_in = store.latest_version().await.unwrap();
 
     // A delete younger than --older-than stays restorable: nothing is rewritten.
-    let young = ok(&touchline(
+    let young = json_of(&touchline(
         &store_dir,
         &["--json", "store", "compact", "--older-than", "1h"],
     ));
@@ -90,14 +71,14 @@ async fn compaction_rewrites_mostly_deleted_files_and_gc_frees_them_past_the_ret
         "{young}"
     );
     assert_eq!(young["too_recent"], 1);
-    let dry = ok(&touchline(
+    let dry = json_of(&touchline(
         &store_dir,
         &["--json", "store", "compact", "--older-than", "0s", "--dry-run"],
     ));
     assert!(dry["committed"].is_null());
     assert_eq!(store.latest_version().await.unwrap(), deleted_in);
     // Half the rows of the TacUMI dataset's files are the deleted episode's: rewritten.
-    let report = ok(&touchline(
+    let report = json_of(&touchline(
         &store_dir,
         &["--json", "store", "compact", "--older-than", "0s"],
     ));
@@ -141,14 +122,14 @@ async fn compaction_rewrites_mostly_deleted_files_and_gc_frees_them_past_the_ret
     assert!(verify.ok(), "{:?}", verify.problems);
 
     // Every version is retained: gc frees nothing the earlier versions read.
-    let kept_all = ok(&touchline(
+    let kept_all = json_of(&touchline(
         &store_dir,
         &["--json", "store", "gc", "--grace", "0", "--retention", "forever"],
     ));
     assert!(kept_all["removed"].as_array().unwrap().is_empty(), "{kept_all}");
     let bytes_before = dir_bytes(&store_dir.join("data"));
     // A retention of zero lets every version but the latest go, and gc frees their files.
-    let freed = ok(&touchline(
+    let freed = json_of(&touchline(
         &store_dir,
         &["--json", "store", "gc", "--grace", "0", "--retention", "0s"],
     ));
@@ -156,7 +137,7 @@ async fn compaction_rewrites_mostly_deleted_files_and_gc_frees_them_past_the_ret
     let removed = freed["removed"].as_array().unwrap();
     assert_eq!(removed.len(), files.len(), "the replaced files: {freed}");
     assert!(dir_bytes(&store_dir.join("data")) < bytes_before);
-    let log = ok(&touchline(&store_dir, &["--json", "store", "log"]));
+    let log = json_of(&touchline(&store_dir, &["--json", "store", "log"]));
     for entry in log.as_array().unwrap() {
         let version = entry["version"].as_u64().unwrap();
         assert_eq!(entry["expired"], version < compacted, "{entry}");

@@ -6,38 +6,14 @@
 
 mod support;
 
+use support::{failure, json_of, touchline};
+
 use std::path::Path;
-use std::process::{Command, Output};
 
 use touchline_store::{
     CollectionSystem, EditRequest, EpisodeEdit, EpisodeId, EpisodeSelection, FrameIndex, Store, StoreError, Tag,
 };
 use touchline_transforms::{ChunkSpec, EpisodeFilter, NoiseSpec, PairSampler, PairSpec};
-
-fn touchline(store: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_touchline"))
-        .arg("--store")
-        .arg(store)
-        .args(args)
-        .env("TOUCHLINE_USER", "ana")
-        .output()
-        .unwrap()
-}
-
-fn json_of(output: &Output) -> serde_json::Value {
-    assert!(
-        output.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_slice(&output.stdout).unwrap()
-}
-
-fn failure(output: &Output) -> String {
-    assert!(!output.status.success(), "{}", String::from_utf8_lossy(&output.stdout));
-    String::from_utf8_lossy(&output.stderr).into_owned()
-}
 
 /// The TacUMI LeRobot fixture (two episodes) and the SLAM-UMI replay buffer.
 fn store(dir: &Path) -> Store {

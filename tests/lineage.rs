@@ -6,8 +6,9 @@
 
 mod support;
 
+use support::{json_of, touchline};
+
 use std::path::Path;
-use std::process::{Command, Output};
 
 /// A model and batches small enough for a few steps in a debug build (tests/cpm_cli.rs).
 const TINY: &str = r#"
@@ -34,26 +35,6 @@ embed_dim = 8
 cnn_channels = [4, 4, 8]
 action_channels = 8
 "#;
-
-fn touchline(store: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_touchline"))
-        .arg("--store")
-        .arg(store)
-        .args(args)
-        .env("TOUCHLINE_USER", "ana")
-        .output()
-        .unwrap()
-}
-
-fn ok(output: &Output) -> serde_json::Value {
-    assert!(
-        output.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_slice(&output.stdout).unwrap_or(serde_json::Value::Null)
-}
 
 fn s(path: &Path) -> &str {
     path.to_str().unwrap()
@@ -84,7 +65,7 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).unwrap();
     let run = dir.path().join("run");
-    ok(&touchline(
+    json_of(&touchline(
         &store_dir,
         &["train", "cpm", "--config", s(&config), "--out", s(&run)],
     ));
@@ -96,7 +77,7 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
     assert_eq!(lineage["episodes"], serde_json::json!(ids));
     assert_eq!(lineage["spec_sha256"].as_str().unwrap().len(), 64);
     // The checkpoint's lineage read back lists both episodes with their source.
-    let listed = ok(&touchline(&store_dir, &["--json", "lineage", s(&run)]));
+    let listed = json_of(&touchline(&store_dir, &["--json", "lineage", s(&run)]));
     assert_eq!(listed["kind"], "checkpoint");
     let rows = listed["episodes"].as_array().unwrap();
     assert_eq!(rows.len(), 2, "{listed}");
@@ -111,15 +92,15 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
     let umi = dir.path().join("buffer.zarr.zip");
     let cpm = dir.path().join("cpm");
     let one = ids[0].as_str();
-    ok(&touchline(
+    json_of(&touchline(
         &store_dir,
         &["--json", "export", "lerobot", "--out", s(&lerobot)],
     ));
-    ok(&touchline(
+    json_of(&touchline(
         &store_dir,
         &["--json", "export", "umi", "--out", s(&umi), "--episodes", one],
     ));
-    ok(&touchline(
+    json_of(&touchline(
         &store_dir,
         &[
             "--json",
@@ -139,7 +120,7 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
         (&umi, "umi_export", 1),
         (&cpm, "cpm_export", 2),
     ] {
-        let listed = ok(&touchline(&store_dir, &["--json", "lineage", s(path)]));
+        let listed = json_of(&touchline(&store_dir, &["--json", "lineage", s(path)]));
         assert_eq!(listed["kind"], kind, "{listed}");
         assert_eq!(listed["episodes"].as_array().unwrap().len(), count, "{kind}: {listed}");
     }
@@ -152,7 +133,7 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
 
     // From the episode's side: its source, and what used it.
     let other = ids[1].as_str();
-    let episode = ok(&touchline(&store_dir, &["--json", "lineage", "--episode", other]));
+    let episode = json_of(&touchline(&store_dir, &["--json", "lineage", "--episode", other]));
     assert_eq!(episode["source"]["sha256"], source_sha.as_str());
     let mut used: Vec<&str> = episode["used_by"]
         .as_array()
@@ -172,13 +153,13 @@ async fn checkpoints_and_exports_know_their_episodes_and_the_store_knows_them() 
         &store_dir,
         &["episodes", "delete", "--episodes", other, "--reason", "slipped"],
     );
-    ok(&deleted);
+    json_of(&deleted);
     let said = String::from_utf8_lossy(&deleted.stderr);
     assert!(said.contains("checkpoint at") && said.contains(s(&run)), "{said}");
     assert!(said.contains("lerobot export at"), "{said}");
-    let after = ok(&touchline(&store_dir, &["--json", "lineage", "--episode", other]));
+    let after = json_of(&touchline(&store_dir, &["--json", "lineage", "--episode", other]));
     assert_eq!(after["deleted"], true);
-    let listed = ok(&touchline(&store_dir, &["--json", "lineage", s(&run)]));
+    let listed = json_of(&touchline(&store_dir, &["--json", "lineage", s(&run)]));
     let row = listed["episodes"]
         .as_array()
         .unwrap()
@@ -202,7 +183,7 @@ async fn store_info_says_where_the_bytes_go() {
     let store_dir = dir.path().join("store");
     let store = support::lerobot_store(&store_dir).await;
     support::ingest(&store, &support::fixtures().join("slam_umi/dataset.zarr.zip")).await;
-    let info = ok(&touchline(&store_dir, &["--json", "store", "info"]));
+    let info = json_of(&touchline(&store_dir, &["--json", "store", "info"]));
     let sizes = &info["sizes"];
     let sum = |v: &serde_json::Value| {
         v.as_object()
@@ -237,7 +218,7 @@ async fn store_info_says_where_the_bytes_go() {
         .into_iter()
         .find(|e| e.system == touchline_store::CollectionSystem::SlamUmi)
         .unwrap();
-    ok(&touchline(
+    json_of(&touchline(
         &store_dir,
         &[
             "episodes",
@@ -248,7 +229,7 @@ async fn store_info_says_where_the_bytes_go() {
             "drift",
         ],
     ));
-    let info = ok(&touchline(&store_dir, &["--json", "store", "info"]));
+    let info = json_of(&touchline(&store_dir, &["--json", "store", "info"]));
     let sizes = &info["sizes"];
     let deleted = sizes["deleted_bytes"].as_u64().unwrap();
     assert!(deleted > 0, "{sizes}");

@@ -7,30 +7,11 @@
 
 mod support;
 
+use support::{json_of, touchline};
+
 use std::path::Path;
-use std::process::{Command, Output};
 
 use touchline_store::{EditRequest, EpisodeEdit, EpisodeSelection, Store, Tag};
-
-fn touchline(store: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_touchline"))
-        .arg("--store")
-        .arg(store)
-        .args(args)
-        .env("TOUCHLINE_USER", "ana")
-        .output()
-        .unwrap()
-}
-
-fn ok(output: &Output) -> serde_json::Value {
-    assert!(
-        output.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_slice(&output.stdout).unwrap()
-}
 
 async fn edit(store: &Store, episodes: &[&str], edit: EpisodeEdit) {
     let request = EditRequest {
@@ -116,12 +97,12 @@ async fn a_merge_brings_the_other_stores_live_episodes_in_once() {
     }
     assert_eq!(ours.latest_version().await.unwrap(), version);
 
-    let dry = ok(&touchline(&ours_dir, &["--json", "merge", other_s, "--dry-run"]));
+    let dry = json_of(&touchline(&ours_dir, &["--json", "merge", other_s, "--dry-run"]));
     assert_eq!(dry["episodes"].as_array().unwrap().len(), 2, "{dry}");
     assert!(dry["committed"].is_null());
     assert_eq!(ours.latest_version().await.unwrap(), version);
 
-    let report = ok(&touchline(
+    let report = json_of(&touchline(
         &ours_dir,
         &[
             "--json",
@@ -171,7 +152,7 @@ async fn a_merge_brings_the_other_stores_live_episodes_in_once() {
     assert_eq!(source.added_in, version + 1);
 
     // Twice adds nothing.
-    let again = ok(&touchline(&ours_dir, &["--json", "merge", other_s]));
+    let again = json_of(&touchline(&ours_dir, &["--json", "merge", other_s]));
     assert!(again["committed"].is_null(), "{again}");
     assert_eq!(again["already_present"].as_array().unwrap().len(), 2);
     assert_eq!(ours.latest_version().await.unwrap(), version + 1);

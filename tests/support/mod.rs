@@ -252,3 +252,33 @@ pub fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// `touchline --store STORE ARGS...` as a user runs it (`TOUCHLINE_USER=ana`: the author of
+/// the edits it makes).
+pub fn touchline(store: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_touchline"))
+        .arg("--store")
+        .arg(store)
+        .args(args)
+        .env("TOUCHLINE_USER", "ana")
+        .output()
+        .unwrap()
+}
+
+/// What a command that must succeed printed, as JSON (`null` where it printed none); the
+/// test fails with its output where it failed.
+pub fn json_of(output: &std::process::Output) -> serde_json::Value {
+    assert!(
+        output.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).unwrap_or(serde_json::Value::Null)
+}
+
+/// The error a command that must fail printed.
+pub fn failure(output: &std::process::Output) -> String {
+    assert!(!output.status.success(), "{}", String::from_utf8_lossy(&output.stdout));
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
